@@ -1,0 +1,292 @@
+"""Snapshots: one JSON object that carries everything needed to recompute every matrix by hand.
+
+Format ``hybridviz-snapshot``, version 1 (DESIGN.md). Writing takes an :class:`~hybridviz.analysis.Analysis`
+and its mechanism; reading validates every field and raises one SnapshotError naming the field, so a
+malformed file never half-loads a session; checking recomputes everything and lists the mismatches.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hybridviz.analysis import INVERSES, Analysis, Settings, analyze
+from hybridviz.errors import HybridvizError, SnapshotError
+from hybridviz.mechanism import Mechanism
+from hybridviz.scene import SCENES_DIR, load_scene
+
+FORMAT = "hybridviz-snapshot"
+VERSION = 1
+MATRIX_NAMES = ("J_t", "J_c", "P_ap", "P_af", "P_af_active", "wP_ep", "jP_ep", "F_p", "wP_ef", "jP_ef",
+                "F_f", "wP_ap", "wP_af", "wF_p")
+MOTION_NAMES = {"dr": "dr", "dr_allowable": "dr_allowable", "dr_filtered": "dr_filtered",
+                "dtheta_requested": "dtheta_requested", "dtheta_allowable": "dtheta_allowable",
+                "dtheta_filtered": "dtheta_filtered"}
+FORCE_NAMES = ("contact_force", "tau_requested", "tau_filtered")
+CHECK_TOL = 1e-7  # agreement of a recomputed number: |a - b| <= CHECK_TOL * (1 + |b|)
+
+
+@dataclass(frozen=True)
+class SnapshotState:
+    """What a snapshot restores: the scene, the configuration, the settings and dr."""
+
+    scene_id: str
+    q: np.ndarray
+    dr: np.ndarray
+    settings: Settings
+
+
+def to_dict(mechanism: Mechanism, analysis: Analysis) -> dict:
+    """Return the snapshot of `analysis` as a JSON-ready dict."""
+    q = analysis.q
+    positions = mechanism.joint_positions(q)
+    joints = []
+    for joint, q_i, p in zip(mechanism.joints, q, positions):
+        entry = {"name": joint.name, "type": joint.type, "active": bool(joint.active),
+                 "virtual": bool(joint.virtual), "q": float(q_i), "position": _list(p)}
+        if joint.type == "prismatic":
+            entry["axis"] = list(joint.axis)
+        joints.append(entry)
+    p_ee, angle_ee = analysis.T_world_ee
+    ee = mechanism.scene.end_effector
+    contacts = []
+    for i, (contact, point) in enumerate(zip(mechanism.scene.contacts, mechanism.contact_points(q))):
+        branch_a, branch_b = mechanism.branches(i)
+        contacts.append({"name": contact.name, "type": contact.type, "point": _list(point),
+                         "branch_a": list(branch_a), "branch_b": list(branch_b)})
+    c = analysis.checks
+    return {
+        "format": FORMAT,
+        "version": VERSION,
+        "scene": analysis.scene_id,
+        "settings": {
+            "inverse": analysis.settings.inverse,
+            "essential_position": [list(col) for col in analysis.settings.essential_position],
+            "essential_force": [list(col) for col in analysis.settings.essential_force],
+            "essential_position_names": list(analysis.position_names),
+            "essential_force_names": list(analysis.force_names),
+            "contact_force": list(analysis.settings.contact_force),
+            "metric": "identity",
+        },
+        "mechanism": {
+            "joints": joints,
+            "end_effector": {"position": _list(p_ee), "angle": float(angle_ee),
+                             "chain": list(mechanism.chain(ee.robot, ee.link))},
+            "contacts": contacts,
+        },
+        "motion": {key: _list(getattr(analysis, attr)) for key, attr in MOTION_NAMES.items()},
+        "force": {key: _list(getattr(analysis, key)) for key in FORCE_NAMES},
+        "matrices": {name: _rows(getattr(analysis, name)) for name in MATRIX_NAMES},
+        "raibert_craig_I_minus_S": (None if analysis.selection_I_minus_S is None
+                                    else _rows(analysis.selection_I_minus_S)),
+        "checks": {
+            "position_feasible": c.position_feasible,
+            "force_feasible": c.force_feasible,
+            "position_reason": c.position_reason,
+            "force_reason": c.force_reason,
+            "verdict": c.verdict,
+            "residuals": {"position": c.residuals_position, "force": c.residuals_force},
+            "idempotence": c.idempotence,
+            "J_c_P_ap": c.J_c_P_ap,
+            "P_af_T_P_ap": c.P_af_T_P_ap,
+            "work": c.work,
+            "ranks": c.ranks,
+            "essential_error": analysis.essential_error,
+        },
+    }
+
+
+def dumps(mechanism: Mechanism, analysis: Analysis) -> str:
+    """Return the snapshot JSON text (indented, stable key order)."""
+    return _format(to_dict(mechanism, analysis), 0)
+
+
+def _format(value, depth: int) -> str:
+    """JSON with one line per vector or matrix row, so a snapshot reads like the panel."""
+    pad, inner = " " * depth, " " * (depth + 1)
+    if isinstance(value, dict):
+        if not value:
+            return "{}"
+        items = [f"{inner}{json.dumps(k)}: {_format(v, depth + 1)}" for k, v in value.items()]
+        return "{\n" + ",\n".join(items) + "\n" + pad + "}"
+    if isinstance(value, list) and value and all(isinstance(v, (list, dict)) for v in value):
+        return "[\n" + ",\n".join(inner + _format(v, depth + 1) for v in value) + "\n" + pad + "]"
+    if isinstance(value, list):
+        return "[" + ", ".join(_format(v, depth + 1) for v in value) + "]"
+    return json.dumps(value, allow_nan=False)
+
+
+def _list(v) -> list[float]:
+    return [float(x) for x in np.asarray(v).ravel()]
+
+
+def _rows(A) -> list[list[float]]:
+    return [[float(x) for x in row] for row in np.asarray(A)]
+
+
+# --------------------------------------------------------------------------------------------------
+# Reading
+
+
+def parse(text: str | bytes) -> dict:
+    """Parse snapshot JSON text, rejecting NaN and Infinity; raise SnapshotError on bad JSON."""
+    if isinstance(text, bytes):
+        try:
+            text = text.decode("utf-8")
+        except UnicodeDecodeError:
+            raise SnapshotError("not a snapshot: the file is not UTF-8 text (expected hybridviz JSON)") from None
+
+    def reject(token):
+        raise SnapshotError(f"not a valid snapshot: {token} is not a finite number")
+
+    try:
+        data = json.loads(text, parse_constant=reject)
+    except json.JSONDecodeError as exc:
+        raise SnapshotError(f"not a snapshot: invalid JSON at line {exc.lineno}, column {exc.colno} "
+                            f"({exc.msg})") from None
+    if not isinstance(data, dict):
+        raise SnapshotError("not a snapshot: expected a JSON object at the top level")
+    if data.get("format") != FORMAT:
+        raise SnapshotError(f"field 'format': expected {FORMAT!r}, got {data.get('format')!r}")
+    if data.get("version") != VERSION:
+        raise SnapshotError(f"field 'version': this hybridviz reads version {VERSION}, "
+                            f"got {data.get('version')!r}")
+    return data
+
+
+def read_state(data: dict, scenes_dir: Path | str = SCENES_DIR) -> tuple[SnapshotState, Mechanism]:
+    """Validate a parsed snapshot against its scene and return what it restores and the mechanism."""
+    scene_id = _field(data, "scene", str)
+    try:
+        scene = load_scene(scene_id, scenes_dir)
+    except HybridvizError as exc:
+        raise SnapshotError(f"field 'scene': {exc}") from None
+    mechanism = Mechanism(scene)
+    settings_raw = _field(data, "settings", dict)
+    inverse = _field(settings_raw, "inverse", str, "settings.inverse")
+    if inverse not in INVERSES:
+        raise SnapshotError(f"field 'settings.inverse': expected one of {', '.join(INVERSES)}, got {inverse!r}")
+    k3 = 3 * mechanism.n_contacts
+    ep = _matrix(settings_raw, "essential_position", None, 3, "settings.essential_position")
+    ef = _matrix(settings_raw, "essential_force", None, k3, "settings.essential_force")
+    f_c = _vector(settings_raw, "contact_force", k3, "settings.contact_force")
+    settings = Settings(essential_position=tuple(map(tuple, ep)), essential_force=tuple(map(tuple, ef)),
+                        contact_force=tuple(f_c), inverse=inverse)
+    mech = _field(data, "mechanism", dict)
+    joints = _field(mech, "joints", list, "mechanism.joints")
+    if len(joints) != mechanism.n:
+        raise SnapshotError(f"field 'mechanism.joints': scene {scene_id!r} has {mechanism.n} joints, "
+                            f"the snapshot lists {len(joints)}")
+    q = np.empty(mechanism.n)
+    for i, (entry, joint) in enumerate(zip(joints, mechanism.joints)):
+        where = f"mechanism.joints[{i}]"
+        if not isinstance(entry, dict):
+            raise SnapshotError(f"field '{where}': expected an object")
+        if entry.get("name") != joint.name:
+            raise SnapshotError(f"field '{where}.name': expected {joint.name!r}, got {entry.get('name')!r}")
+        q[i] = _number(entry, "q", f"{where}.q")
+    motion = _field(data, "motion", dict)
+    dr = _vector(motion, "dr", 3, "motion.dr")
+    residual = mechanism.closure_residual(q)
+    if np.max(np.abs(residual), initial=0.0) > 1e-6:
+        raise SnapshotError(f"field 'mechanism.joints': the configuration does not close the loop "
+                            f"(residual {np.max(np.abs(residual)):.3g}); the file was changed by hand?")
+    return SnapshotState(scene_id=scene_id, q=q, dr=dr, settings=settings), mechanism
+
+
+def load(text: str | bytes, scenes_dir: Path | str = SCENES_DIR) -> tuple[SnapshotState, Mechanism, Analysis]:
+    """Parse, validate and recompute a snapshot; raise SnapshotError for anything wrong with it."""
+    data = parse(text)
+    state, mechanism = read_state(data, scenes_dir)
+    try:
+        analysis = analyze(mechanism, state.q, state.dr, state.settings)
+    except HybridvizError as exc:
+        raise SnapshotError(f"the snapshot's settings cannot be analysed: {exc}") from None
+    return state, mechanism, analysis
+
+
+def check(text: str | bytes, scenes_dir: Path | str = SCENES_DIR) -> list[str]:
+    """Recompute a snapshot from its mechanism and settings; return one line per mismatch."""
+    data = parse(text)
+    state, mechanism, analysis = load(text, scenes_dir)
+    expected = to_dict(mechanism, analysis)
+    mismatches: list[str] = []
+    for section in ("motion", "force", "matrices", "mechanism", "checks", "raibert_craig_I_minus_S",
+                    "settings"):
+        _compare(data.get(section), expected[section], section, mismatches)
+    return mismatches
+
+
+def _compare(got, want, where: str, out: list[str]) -> None:
+    if len(out) > 200:
+        return
+    if isinstance(want, dict):
+        if not isinstance(got, dict):
+            out.append(f"{where}: expected an object, got {_short(got)}")
+            return
+        for key in want:
+            if key not in got:
+                out.append(f"{where}.{key}: missing")
+            else:
+                _compare(got[key], want[key], f"{where}.{key}", out)
+        return
+    if isinstance(want, list):
+        if not isinstance(got, list) or len(got) != len(want):
+            out.append(f"{where}: expected a list of {len(want)}, got {_short(got)}")
+            return
+        for i, (g, w) in enumerate(zip(got, want)):
+            _compare(g, w, f"{where}[{i}]", out)
+        return
+    if isinstance(want, bool) or want is None or isinstance(want, str):
+        if got != want:
+            out.append(f"{where}: snapshot has {_short(got)}, recomputed {_short(want)}")
+        return
+    if isinstance(got, bool) or not isinstance(got, (int, float)):
+        out.append(f"{where}: expected a number, got {_short(got)}")
+    elif abs(got - want) > CHECK_TOL * (1.0 + abs(want)):
+        out.append(f"{where}: snapshot has {got:.10g}, recomputed {want:.10g}")
+
+
+def _short(v) -> str:
+    text = json.dumps(v)
+    return text if len(text) < 60 else text[:57] + "..."
+
+
+def _field(obj: dict, key: str, kind: type, where: str | None = None):
+    where = where or key
+    if key not in obj:
+        raise SnapshotError(f"field '{where}': missing")
+    value = obj[key]
+    if not isinstance(value, kind) or (kind is str and not value):
+        raise SnapshotError(f"field '{where}': expected {kind.__name__}, got {_short(value)}")
+    return value
+
+
+def _number(obj: dict, key: str, where: str) -> float:
+    value = obj.get(key)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise SnapshotError(f"field '{where}': expected a finite number, got {_short(value)}")
+    return float(value)
+
+
+def _vector(obj: dict, key: str, length: int, where: str) -> np.ndarray:
+    value = _field(obj, key, list, where)
+    if len(value) != length:
+        raise SnapshotError(f"field '{where}': expected {length} numbers, got {len(value)}")
+    return np.array([_number({"v": v}, "v", f"{where}[{i}]") for i, v in enumerate(value)])
+
+
+def _matrix(obj: dict, key: str, rows: int | None, cols: int, where: str) -> np.ndarray:
+    value = _field(obj, key, list, where)
+    if rows is not None and len(value) != rows:
+        raise SnapshotError(f"field '{where}': expected {rows} rows, got {len(value)}")
+    out = np.empty((len(value), cols))
+    for i, row in enumerate(value):
+        if not isinstance(row, list):
+            raise SnapshotError(f"field '{where}[{i}]': expected a list of {cols} numbers")
+        out[i] = _vector({"r": row}, "r", cols, f"{where}[{i}]")
+    return out
