@@ -1,0 +1,175 @@
+"""The hybrid controller at work in the plant: one physical-outcome test per scene and mode, the
+closed-form filters against the paper's literal formulas, and the simulate command."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hybridviz import method
+from hybridviz.analysis import Settings, analyze
+from hybridviz.control import Controller, reference_pose
+from hybridviz.errors import HybridvizError
+from hybridviz.mechanism import Mechanism
+from hybridviz.scene import load_scene
+from hybridviz.sim import Simulation
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _run(scene_name: str, mode: str, seconds: float | None = None, scene=None) -> Simulation:
+    scene = scene or load_scene(scene_name)
+    sim = Simulation(scene, mode)
+    duration = seconds if seconds is not None else scene.task.duration + scene.task.settle
+    sim.step(int(round(duration / scene.dt)))
+    return sim
+
+
+@pytest.fixture(scope="module")
+def jig():
+    return {mode: _run("jig_hand", mode) for mode in ("west_asada", "p_ap", "no_force")}
+
+
+@pytest.mark.parametrize("scene_name", ["jig_hand", "peg_in_hole", "two_robot_grasp"])
+def test_closed_form_filters_equal_the_literal_formulas(scene_name):
+    scene = load_scene(scene_name)
+    mechanism = Mechanism(scene)
+    controller = Controller(mechanism)
+    q, _, J_t, J_c = controller.measure(mechanism.q_start[:controller.n_robot], np.zeros(controller.n_robot))
+    F, _, _, force_map = controller.filters(J_t, J_c)
+    a = analyze(mechanism, q, scene.dr, Settings.from_scene(scene))
+    assert np.allclose(F, a.F_p, atol=1e-9), "F_p closed form differs from eq. (29)"
+    assert np.allclose(force_map, a.F_f @ J_c.T, atol=1e-9), "F_f J_c^T closed form differs from eq. (30)"
+
+
+def test_selection_filter_is_the_position_filter_for_the_peg():
+    """With the constraint at the end effector, Raibert-Craig's I - S is West-Asada's filter."""
+    mechanism = Mechanism(load_scene("peg_in_hole"))
+    controller = Controller(mechanism, "selection")
+    q, _, J_t, J_c = controller.measure(mechanism.q_start[:3], np.zeros(3))
+    F_sel, _, _, _ = controller.filters(J_t, J_c)
+    controller.set_mode("west_asada")
+    F_p, _, _, _ = controller.filters(J_t, J_c)
+    assert np.allclose(J_t @ F_sel, J_t @ F_p, atol=1e-9)
+
+
+def test_reference_path_reaches_each_waypoint_smoothly():
+    waypoints = np.array([[0.15, 0.1, 0.0], [0.3, 0.0, 0.0]])
+    d, v = reference_pose(waypoints, 4.0, 2.0)
+    assert np.allclose(d, waypoints[0]) and np.allclose(v, 0.0)
+    d, v = reference_pose(waypoints, 4.0, 5.0)
+    assert np.allclose(d, waypoints[1]) and np.allclose(v, 0.0)
+
+
+def test_jig_hand_west_asada_regulates_force_and_tracks(jig):
+    sim = jig["west_asada"]
+    after = [r for r in sim.records if r.t >= 0.5]
+    normal = np.array([-r.contact_force[1] for r in after])
+    assert np.all(np.abs(normal - 20.0) < 0.05 * 20.0), (
+        f"the normal force left 20 N +- 5 %: {normal.min():.2f} .. {normal.max():.2f} N")
+    errors = np.array([r.essential_error for r in sim.records])
+    rms = float(np.sqrt(np.mean(np.sum(errors**2, axis=1))))
+    assert rms < 0.002, f"essential tracking error {rms * 1000:.2f} mm RMS (limit 2 mm)"
+    assert all(r.in_contact for r in sim.records), "the jig hand lost contact"
+    assert sim.summary()["time_without_contact"] == 0.0
+    final = sim.records[-1]
+    x0 = sim.mechanism.end_effector_pose(sim.mechanism.q_start)[0]
+    assert final.ee_position[0] - x0[0] == pytest.approx(0.3, abs=0.002), "the end effector moved 0.3 m"
+
+
+def test_jig_hand_p_ap_alone_tracks_much_worse(jig):
+    good = jig["west_asada"].summary()["essential_error_rms"]
+    bad = jig["p_ap"].summary()["essential_error_rms"]
+    assert bad > 5 * good, f"P_ap alone: {bad * 1000:.2f} mm RMS vs the filter's {good * 1000:.2f} mm"
+
+
+def test_jig_hand_without_force_loop_does_not_regulate_force(jig):
+    sim = jig["no_force"]
+    summary = sim.summary()
+    normal = np.array([-r.contact_force[1] for r in sim.records if r.t >= 0.5])
+    assert summary["time_without_contact"] > 0 or np.max(np.abs(normal - 20.0)) > 2.0
+    assert any("contact lost" in w for r in sim.records for w in r.warnings)
+
+
+@pytest.mark.parametrize("mode", ["west_asada", "selection"])
+def test_peg_is_inserted_with_no_lateral_force(mode):
+    sim = _run("peg_in_hole", mode)
+    start = sim.mechanism.end_effector_pose(sim.mechanism.q_start)[0]
+    final = sim.records[-1]
+    assert final.ee_position[1] - start[1] == pytest.approx(-0.05, abs=0.002), "the peg went in 5 cm"
+    lateral = np.array([r.contact_force[0] for r in sim.records if r.t >= sim.scene.task.settle])
+    moment = np.array([r.contact_force[2] for r in sim.records if r.t >= sim.scene.task.settle])
+    assert np.sqrt(np.mean(lateral**2)) < 1.0, "lateral force above 1 N RMS"
+    assert np.sqrt(np.mean(moment**2)) < 0.1, "moment above 0.1 N m RMS"
+
+
+def test_two_robots_carry_the_object_and_squeeze_it():
+    sim = _run("two_robot_grasp", "west_asada")
+    errors = np.array([r.essential_error[:2] for r in sim.records])  # x, y of the object
+    rms = float(np.sqrt(np.mean(np.sum(errors**2, axis=1))))
+    assert rms < 0.002, f"the object left its path: {rms * 1000:.2f} mm RMS"
+    squeeze = np.array([r.contact_force[0] for r in sim.records if r.t >= sim.scene.task.settle])
+    assert np.all(np.abs(squeeze - 10.0) < 1.0), f"squeeze {squeeze.min():.2f} .. {squeeze.max():.2f} N"
+
+
+def test_selection_mode_is_refused_where_it_does_not_apply():
+    with pytest.raises(HybridvizError, match="peg_in_hole"):
+        Simulation(load_scene("jig_hand"), "selection")
+    sim = Simulation(load_scene("jig_hand"))
+    with pytest.raises(HybridvizError):
+        sim.set_mode("selection")
+    with pytest.raises(HybridvizError):
+        sim.set_mode("bogus")
+    sim.set_mode("p_ap")
+    assert sim.mode == "p_ap"
+
+
+def test_torque_limit_hits_are_reported():
+    scene = load_scene("jig_hand")
+    robot = scene.robots[0]
+    weak = dataclasses.replace(robot, links=tuple(dataclasses.replace(l, torque_limit=3.0) for l in robot.links))
+    sim = Simulation(dataclasses.replace(scene, robots=(weak,)))
+    record = sim.step(50)
+    assert record.torque_saturated and any("torque limit" in w for w in record.warnings)
+    assert np.all(np.abs(record.tau) <= 3.0 + 1e-12)
+    assert sim.summary()["torque_limit_hits"] > 0
+
+
+def test_target_offset_moves_the_end_effector():
+    sim = Simulation(load_scene("jig_hand"))
+    sim.step(600)
+    x_before = sim.records[-1].ee_position[0]
+    sim.set_target_offset([0.05, 0.0, 0.0])
+    sim.step(600)
+    moved = sim.records[-1]
+    assert moved.ee_position[0] - x_before > 0.05, "the drag moved the end effector along x"
+    assert np.max(np.abs(moved.essential_error)) < 0.002, "and it follows the dragged target"
+    assert moved.in_contact
+    with pytest.raises(HybridvizError):
+        sim.set_target_offset([1.0, 2.0])
+
+
+def test_simulate_command_writes_json(tmp_path):
+    out = tmp_path / "run.json"
+    done = subprocess.run([sys.executable, "app.py", "simulate", "--scene", "peg_in_hole", "--duration", "0.2",
+                           "--out", str(out)], cwd=ROOT, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    result = json.loads(out.read_text())
+    assert result["scene"] == "peg_in_hole" and result["mode"] == "west_asada"
+    assert len(result["series"]["t"]) == 200 and len(result["series"]["q"][0]) == 4
+    assert "essential_error_rms" in result["summary"] and "essential tracking error" in done.stdout
+
+
+@pytest.mark.parametrize("flags", [["--mode", "selection"], ["--duration", "-1"], ["--mode", "fast"],
+                                   ["--scene", "nowhere"]])
+def test_simulate_command_bad_flags_exit_2(flags):
+    done = subprocess.run([sys.executable, "app.py", "simulate", *flags], cwd=ROOT, capture_output=True,
+                          text=True)
+    assert done.returncode == 2
+    assert done.stderr.startswith("error:") and len(done.stderr.strip().splitlines()) == 1

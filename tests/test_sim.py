@@ -1,0 +1,130 @@
+"""The pymunk plant against independent computations: Pinocchio's constrained dynamics, statics,
+Newton's third law across a grasp, and determinism."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from hybridviz.control import Controller
+from hybridviz.errors import HybridvizError
+from hybridviz.mechanism import PLANAR_ROWS, Mechanism
+from hybridviz.scene import load_scene
+from hybridviz.sim import Plant, Simulation, StepRecord
+
+
+def _light_virtual_joints(scene):
+    """The scene with massless-ish virtual joints, as in the plant (which has no virtual bodies)."""
+    return dataclasses.replace(scene, contacts=tuple(dataclasses.replace(c, virtual_mass=1e-6)
+                                                      for c in scene.contacts))
+
+
+def test_jig_hand_plant_matches_pinocchio_constrained_dynamics():
+    scene = _light_virtual_joints(load_scene("jig_hand"))
+    mechanism = Mechanism(scene)
+    plant, controller = Plant(scene, mechanism), Controller(mechanism)
+    model = controller.model
+    data = model.createData()
+    fa, fb = (model.frames[model.getFrameId(name)] for name in ("foot/a", "foot/b"))
+    cm = pin.RigidConstraintModel(pin.ContactType.CONTACT_6D, model, fa.parentJoint, fa.placement,
+                                  fb.parentJoint, fb.placement, pin.LOCAL_WORLD_ALIGNED)
+    cd = cm.createData()
+    pin.initConstraintDynamics(model, data, [cm], [cd])
+    settings = pin.ProximalSettings(1e-12, 1e-10, 50)
+
+    q, _, _, J_c = controller.measure(mechanism.q_start[:3], np.zeros(3))
+    N = np.linalg.svd(J_c)[2][3:].T
+    qd = N @ np.array([0.4, -0.3])  # an allowable motion: the foot slides and turns
+    plant.set_state(q[:3], qd[:3])
+    tau = pin.computeGeneralizedGravity(model, data, q) + J_c.T @ np.array([0.0, -20.0, 0.0])
+    tau += np.array([2.0, -1.0, 0.5, 0.0, 0.0])
+    tau[3:] = 0.0
+    for _ in range(50):
+        theta, theta_dot = plant.joint_state()
+        q, qd, _, _ = controller.measure(theta, theta_dot)
+        qdd = pin.constraintDynamics(model, data, q, qd, tau, [cm], [cd], settings)[:3]
+        wrench_pin = -data.lambda_c[list(PLANAR_ROWS)]  # lambda is the force on the arm
+        plant.step(tau[:3])
+        qdd_plant = (plant.joint_state()[1] - theta_dot) / plant.dt
+        assert np.linalg.norm(qdd_plant - qdd) < 0.02 * np.linalg.norm(qdd), (
+            f"joint accelerations differ: plant {qdd_plant}, Pinocchio {qdd}")
+        assert plant.wrench[1] == pytest.approx(wrench_pin[1], rel=0.02), "normal contact force differs"
+        assert abs(plant.wrench[0]) < 1e-6, "a frictionless surface pushes along its normal only"
+        assert plant.in_contact
+
+
+def test_jig_hand_static_hold_reads_the_pushed_force():
+    scene = load_scene("jig_hand")
+    mechanism = Mechanism(scene)
+    plant, controller = Plant(scene, mechanism), Controller(mechanism)
+    q, _, _, J_c = controller.measure(mechanism.q_start[:3], np.zeros(3))
+    # Hold the arm with a torque that statics says presses 20 N down and nothing else.
+    tau = pin.computeGeneralizedGravity(controller.model, controller.data, q) + J_c.T @ np.array([0, -20.0, 0])
+    for _ in range(200):
+        plant.step(tau[:3])
+    assert plant.wrench[1] == pytest.approx(-20.0, rel=1e-3)
+
+
+def test_jig_hand_lifts_off_when_pulled_up():
+    scene = load_scene("jig_hand")
+    mechanism = Mechanism(scene)
+    plant, controller = Plant(scene, mechanism), Controller(mechanism)
+    q, _, _, J_c = controller.measure(mechanism.q_start[:3], np.zeros(3))
+    tau = pin.computeGeneralizedGravity(controller.model, controller.data, q) + J_c.T @ np.array([0, 5.0, 0])
+    for _ in range(50):
+        plant.step(tau[:3])
+    assert not plant.in_contact, "a one-sided contact must let go when the arm pulls up"
+    assert np.allclose(plant.wrench, 0.0)
+
+
+def test_grasp_wrench_obeys_newtons_third_law():
+    """The grasp sensor reads branch b's inverse dynamics; branch a's must read the opposite wrench."""
+    scene = load_scene("two_robot_grasp")
+    sim = Simulation(scene)
+    plant = sim._plant
+    sim.step(300)
+    model, data = plant.model, plant.data
+    theta0, theta_dot0 = plant.joint_state()
+    tau = sim._controller.update(sim.t, theta0, theta_dot0, plant.wrench, True).tau
+    plant.step(tau[:6])
+    qdd = (plant.joint_state()[1] - theta_dot0) / plant.dt
+    inverse = pin.rnea(model, data, theta0, theta_dot0, qdd)
+    pin.computeJointJacobians(model, data, theta0)
+    J_a = pin.getFrameJacobian(model, data, model.getFrameId("grasp/a"), pin.LOCAL_WORLD_ALIGNED)
+    J_a = J_a[list(PLANAR_ROWS)][:, :3]
+    force_on_a = np.linalg.solve(J_a.T, inverse[:3] - tau[:3])
+    assert np.allclose(-force_on_a, plant.wrench, atol=0.05), (force_on_a, plant.wrench)
+    assert plant.wrench[0] == pytest.approx(10.0, rel=0.02)
+
+
+def test_same_run_twice_is_identical():
+    a, b = Simulation(load_scene("jig_hand")), Simulation(load_scene("jig_hand"))
+    ra, rb = a.step(400), b.step(400)
+    assert np.array_equal(ra.q, rb.q) and np.array_equal(ra.tau, rb.tau)
+    assert np.array_equal(ra.contact_force, rb.contact_force)
+    a.reset()
+    again = a.step(400)
+    assert np.array_equal(again.q, ra.q), "reset must give back the same run"
+
+
+def test_records_are_frozen_bounded_and_shaped():
+    scene = load_scene("jig_hand")
+    sim = Simulation(scene, record_seconds=0.05)
+    record = sim.step(100)
+    assert isinstance(record, StepRecord)
+    assert len(sim.records) == 50 and sim.records[-1] is record
+    assert sim.t == pytest.approx(0.1)
+    n = sim.mechanism.n
+    assert record.q.shape == (n,) and record.qd.shape == (n,) and record.tau.shape == (n,)
+    assert record.contact_force.shape == (3,) and record.ee_target.shape == (3,)
+    assert record.essential_error.shape == (2,) and record.ee_position.shape == (2,)
+    assert np.all(record.tau[~sim.mechanism.active] == 0.0), "passive joints get no torque"
+    assert sim.q.shape == (n,)
+    assert np.max(np.abs(sim.mechanism.closure_residual(sim.q))) < 1e-3
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        record.t = 0.0  # type: ignore[misc]
+    with pytest.raises(HybridvizError):
+        sim.step(0)
