@@ -276,7 +276,6 @@ class Plant:
             if sensor[0] == "surface":
                 _, body, foot, normal = sensor
                 total = np.zeros(2)
-                moment = 0.0
                 touching = []
 
                 def read(arbiter, total=total, touching=touching):
@@ -288,7 +287,9 @@ class Plant:
 
                 body.each_arbiter(read)
                 force_on_link = total / self.dt
-                w[0], w[1], w[2] = -force_on_link[0], -force_on_link[1], moment
+                # The force acts on the circle's rim below the foot point: its moment about the foot is
+                # zero without friction and FOOT_RADIUS times the friction force otherwise (ignored).
+                w[0], w[1], w[2] = -force_on_link[0], -force_on_link[1], 0.0
                 if not touching or float(force_on_link @ normal) <= 0.0:
                     contact = False
             else:

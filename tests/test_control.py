@@ -12,7 +12,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hybridviz import method
 from hybridviz.analysis import Settings, analyze
 from hybridviz.control import Controller, reference_pose
 from hybridviz.errors import HybridvizError
