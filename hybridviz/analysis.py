@@ -7,6 +7,10 @@ planar wrenches ``(f_x, f_y, m_z)`` per contact, the force the robot exerts on t
 
 from __future__ import annotations
 
+import math
+import threading
+import weakref
+from collections import OrderedDict
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -166,106 +170,388 @@ def analyze(mechanism: Mechanism, q: np.ndarray, dr, settings: Settings) -> Anal
 
     Raises SettingsError for a bad setting (non-finite dr, dependent essential columns, unknown
     inverse) and ConfigurationError if the configuration produces non-finite results.
+
+    Everything that does not depend on ``dr`` is computed once per (mechanism, q, settings) and kept in
+    a small per-mechanism memo (see ``_Memo``): a drag update, which changes only ``dr``, costs a few
+    matrix-vector products. The memo changes no number: a result is the same with or without it.
     """
-    dr = np.asarray(dr, dtype=float)
+    dr = np.array(dr, dtype=float)
     if dr.shape != (3,) or not np.all(np.isfinite(dr)):
         raise SettingsError(f"dr must be 3 finite numbers (dx, dy, dphi), got {dr.tolist()!r}")
+    q = np.array(q, dtype=float)
+    part = _memo(mechanism).lookup(mechanism, q, settings)
+
+    # One product gives every dr-dependent vector: rows of part.W are documented in _with_settings.
+    n = mechanism.n
+    v = part.W @ dr
+    if not np.all(np.isfinite(v)):
+        raise ConfigurationError("dr'' is not finite at this configuration; "
+                                 "move away from the singularity or reset")
+    v.setflags(write=False)
+    dr.setflags(write=False)
+    q.setflags(write=False)
+    dtheta_r, dtheta_a, dtheta_f = v[:n], v[n:2 * n], v[2 * n:3 * n]
+    dr_a, dr_f = v[3 * n:3 * n + 3], v[3 * n + 3:3 * n + 6]
+    eq22, eq23 = v[3 * n + 6:4 * n + 6], v[4 * n + 6:5 * n + 6]
+    err_a, err_f = v[5 * n + 6:5 * n + 9], v[5 * n + 9:5 * n + 12]
+    c = part.checks
+    checks = Checks(
+        position_feasible=c.position_feasible, force_feasible=c.force_feasible,
+        position_reason=c.position_reason, force_reason=c.force_reason,
+        idempotence=dict(c.idempotence), J_c_P_ap=c.J_c_P_ap, P_af_T_P_ap=c.P_af_T_P_ap,
+        residuals_position={"eq22": _norm(eq22), "eq23": _norm(eq23), **c.residuals_position},
+        residuals_force=dict(c.residuals_force), work=float(part.tau_f @ dtheta_f),
+        ranks=dict(c.ranks), singular=c.singular, warnings=c.warnings,
+    )
+    p_ee, angle_ee = part.T_world_ee
+    return Analysis(
+        scene_id=part.scene_id, settings=settings, q=q, joint_names=part.joint_names,
+        active=part.active, position_names=part.position_names, force_names=part.force_names,
+        T_world_ee=(p_ee.copy(), angle_ee), dr=dr, dr_allowable=dr_a, dr_filtered=dr_f,
+        dtheta_requested=dtheta_r, dtheta_allowable=dtheta_a, dtheta_filtered=dtheta_f,
+        essential_error={"dr_allowable": _norm(err_a), "dr_filtered": _norm(err_f)},
+        checks=checks, **part.matrices,
+    )
+
+# --------------------------------------------------------------------------------------------------
+# The dr-independent part, computed once per (q, settings) and remembered.
+#
+# Reuse, not shortcuts: one SVD of J_t gives J_t^+ and rank(J_t); one SVD of J_c gives J_c^+,
+# (J_c^T)^+ = (J_c^+)^T, rank(J_c) and the orthogonal projector onto range(P_af) = range(J_c^T) that
+# (A7) needs; one stacked SVD gives the inverses in (29) and (30) with the ranks that decide
+# feasibility; one stacked SVD gives every other rank. Every rank decision uses linalg's one tolerance.
+
+_MEMO_SIZE = 8  # configurations (and settings per configuration) remembered per mechanism
+
+
+class _Memo:
+    """Per-mechanism memo of the dr-independent part of ``analyze``, least recently used first out."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.per_q: OrderedDict = OrderedDict()  # (q bytes, inverse) -> _PerQ
+        self.per_settings: OrderedDict = OrderedDict()  # Settings -> _PerSettings
+        self.parts: OrderedDict = OrderedDict()  # (q bytes, Settings) -> _Part
+
+    def lookup(self, mechanism: Mechanism, q: np.ndarray, settings: Settings) -> "_Part":
+        key = (q.tobytes(), settings)
+        try:
+            hash(key)
+        except TypeError:  # settings built with lists: correct, just not remembered
+            s = _with_scene_settings(mechanism, settings)
+            return _with_settings(mechanism, _with_configuration(mechanism, q, settings.inverse), s)
+        with self.lock:
+            part = self.parts.get(key)
+            if part is not None:
+                self.parts.move_to_end(key)
+                return part
+        # Computed outside the lock: another thread may compute the same part; both are equal.
+        s = self._get(self.per_settings, settings, lambda: _with_scene_settings(mechanism, settings))
+        per_q = self._get(self.per_q, (key[0], settings.inverse),
+                          lambda: _with_configuration(mechanism, q, settings.inverse))
+        part = _with_settings(mechanism, per_q, s)
+        self._put(self.parts, key, part)
+        return part
+
+    def _get(self, table: OrderedDict, key, compute):
+        with self.lock:
+            value = table.get(key)
+            if value is not None:
+                table.move_to_end(key)
+                return value
+        value = compute()
+        self._put(table, key, value)
+        return value
+
+    def _put(self, table: OrderedDict, key, value) -> None:
+        with self.lock:
+            table[key] = value
+            table.move_to_end(key)
+            while len(table) > _MEMO_SIZE:
+                table.popitem(last=False)
+
+
+_MEMOS: "weakref.WeakKeyDictionary[Mechanism, _Memo]" = weakref.WeakKeyDictionary()
+_MEMOS_LOCK = threading.Lock()
+
+
+def _memo(mechanism: Mechanism) -> _Memo:
+    """Return the memo of `mechanism` (it goes away with the mechanism)."""
+    memo = _MEMOS.get(mechanism)
+    if memo is None:
+        with _MEMOS_LOCK:
+            memo = _MEMOS.setdefault(mechanism, _Memo())
+    return memo
+
+
+@dataclass(frozen=True)
+class _PerSettings:
+    """What depends on the settings only."""
+
+    E_p: np.ndarray
+    E_f: np.ndarray
+    wP_ep: np.ndarray
+    wP_ef: np.ndarray
+    contact_force: np.ndarray
+    position_names: tuple[str, ...]
+    force_names: tuple[str, ...]
+    inverse: str
+
+
+@dataclass(frozen=True)
+class _PerQ:
+    """What depends on the configuration (and the inverse) only."""
+
+    J_t: np.ndarray
+    J_c: np.ndarray
+    J_t_pinv: np.ndarray
+    J_c_pinv_T: np.ndarray  # (J_c^T)^+ = (J_c^+)^T, (3k, n)
+    well_conditioned: bool  # J_t and J_c of full row rank with condition number <= _COND_MAX
+    P_ap: np.ndarray
+    P_af: np.ndarray
+    P_af_active: np.ndarray
+    wP_ap: np.ndarray
+    wP_af: np.ndarray
+    T_world_ee: tuple[np.ndarray, float]
+    selection: np.ndarray | None
+    ranks: dict[str, int]
+    idempotence: dict[str, float]
+    J_c_P_ap: float
+    P_af_T_P_ap: float
+    warnings: tuple[str, ...]
+    singular: bool
+    joint_names: tuple[str, ...]
+    active: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Part:
+    """Everything of an Analysis but the dr-dependent vectors, and the matrix that gives those."""
+
+    scene_id: str
+    joint_names: tuple[str, ...]
+    active: np.ndarray
+    position_names: tuple[str, ...]
+    force_names: tuple[str, ...]
+    T_world_ee: tuple[np.ndarray, float]
+    matrices: dict[str, np.ndarray]  # the Analysis fields that do not depend on dr
+    W: np.ndarray  # (5n + 12, 3): every dr-dependent vector is a block of W @ dr
+    tau_f: np.ndarray
+    checks: Checks  # with the dr-independent residuals only, and work = 0
+
+
+_COND_MAX = 1e4
+"""Largest condition number of J_t (and of J_c) at which rank(jP_ep) = alpha and rank(jP_ef) = beta
+are taken from the shapes: then jP_ep and jP_ef are oblique projectors (nonzero singular values >= 1)
+whose rounding noise, about 1e-16 times the condition number, stays far below linalg's tolerance.
+Beyond it the ranks come from an SVD like every other rank."""
+
+
+def _with_scene_settings(mechanism: Mechanism, settings: Settings) -> _PerSettings:
+    """Validate the settings against the scene and return their projectors, eqs. (15), (16)."""
     if settings.inverse not in INVERSES:
         raise SettingsError(f"unknown inverse {settings.inverse!r}: use moore_penrose or one_two")
-    scene = mechanism.scene
     k3 = 3 * mechanism.n_contacts
-    f_c = np.asarray(settings.contact_force, dtype=float)
+    f_c = np.array(settings.contact_force, dtype=float)
     if f_c.shape != (k3,) or not np.all(np.isfinite(f_c)):
         raise SettingsError(f"the contact force must be {k3} finite numbers, got {f_c.tolist()!r}")
     E_p = np.array(settings.essential_position, dtype=float).reshape(-1, 3).T
     E_f = np.array(settings.essential_force, dtype=float).reshape(-1, k3).T
-    inverse = settings.inverse
-    q = np.asarray(q, dtype=float)
+    out = _PerSettings(
+        E_p=E_p, E_f=E_f, wP_ep=method.essential_projector(E_p), wP_ef=method.essential_projector(E_f),
+        contact_force=f_c, position_names=column_names(settings.essential_position, POSITION_AXES),
+        force_names=column_names(settings.essential_force, mechanism.scene.force_axis_names()),
+        inverse=settings.inverse,
+    )
+    _freeze(vars(out))
+    return out
 
+
+def _with_configuration(mechanism: Mechanism, q: np.ndarray, inverse: str) -> _PerQ:
+    """Return the Jacobians, the allowable projectors (11), (12), (A7), (17), (18) and their ranks."""
+    n, k3 = mechanism.n, 3 * mechanism.n_contacts
     J_t, J_c = mechanism.jacobians(q)
-    J_t_pinv = linalg.pinv(J_t)
-    P_ap, P_af = method.allowable_projectors(J_c, inverse=inverse)
-    P_af_active = method.active_force_projector(P_af, mechanism.active)
-    wP_ep = method.essential_projector(E_p)
-    jP_ep = method.joint_essential_motion(J_t, wP_ep)
-    F_p = method.filter_matrix(P_ap, jP_ep, inverse=inverse)
-    wP_ef = method.essential_projector(E_f)
-    jP_ef = method.joint_essential_force(J_c, wP_ef)
-    F_f = method.filter_matrix(P_af_active, jP_ef, inverse=inverse)
-    wP_ap = method.work_allowable_motion(J_t, P_ap)
-    wP_af = method.work_allowable_force(J_c, P_af)
-    wF_p = J_t @ F_p @ J_t_pinv
-
-    dtheta_r = J_t_pinv @ dr
-    dtheta_a = P_ap @ dtheta_r
-    dtheta_f = F_p @ dtheta_r
-    dr_a = J_t @ dtheta_a
-    dr_f = J_t @ dtheta_f
-    tau_r = J_c.T @ f_c
-    tau_f = F_f @ tau_r
-
-    position_names = column_names(settings.essential_position, POSITION_AXES)
-    force_names = column_names(settings.essential_force, scene.force_axis_names())
-    ranks = {
-        "J_t": linalg.rank(J_t),
-        "J_c": linalg.rank(J_c),
-        "P_ap": linalg.rank(P_ap),
-        "P_af": linalg.rank(P_af),
-        "P_af_active": linalg.rank(P_af_active),
-        "J_t P_ap": linalg.rank(J_t @ P_ap),
-        "jP_ep": linalg.rank(jP_ep),
-        "jP_ep P_ap": linalg.rank(jP_ep @ P_ap),
-        "jP_ef": linalg.rank(jP_ef),
-        "jP_ef P_af_active": linalg.rank(jP_ef @ P_af_active),
-    }
-    position = method.motion_feasibility(jP_ep, P_ap, ranks["J_t P_ap"], position_names)
-    force = method.force_feasibility(jP_ef, P_af_active, ranks["P_af_active"], force_names)
+    (J_t_pinv, r_t, cond_t, _), (J_c_pinv, r_c, cond_c, V_c) = _pinv_ranks((J_t, J_c))
+    if inverse == "moore_penrose":
+        G = J_c_pinv @ J_c
+    else:
+        G = linalg.inverse_12(J_c) @ J_c
+    P_ap = np.eye(n) - G
+    P_af = G.T.copy()
+    # (A7) on span(A) and range(P_af) = range(J_c^T), whose orthogonal projector is V_r V_r^T.
+    V_in = _intersection_basis(np.diag(mechanism.active.astype(float)), V_c @ V_c.T)
+    P_af_active = V_in @ V_in.T
+    J_c_pinv_T = J_c_pinv.T
+    J_t_P_ap = J_t @ P_ap
+    if inverse == "moore_penrose":
+        # Orthogonal projectors: their singular values are 1 and 0 up to rounding (about 1e-15).
+        r_ap, r_af = n - r_c, r_c
+    else:
+        r_ap, r_af = _ranks(np.stack([P_ap, P_af]))
+    ranks = {"J_t": r_t, "J_c": r_c, "P_ap": r_ap, "P_af": r_af, "P_af_active": V_in.shape[1],
+             "J_t P_ap": _ranks(J_t_P_ap[None])[0]}
     warnings = []
-    singular = ranks["J_t"] < 3 or ranks["J_c"] < k3
-    if ranks["J_t"] < 3:
-        warnings.append(f"The arm is at a singular configuration: J_t has rank {ranks['J_t']} < 3, "
+    if r_t < 3:
+        warnings.append(f"The arm is at a singular configuration: J_t has rank {r_t} < 3, "
                         "so some end-effector motions cannot be requested at all.")
-    if ranks["J_c"] < k3:
-        warnings.append(f"The contact Jacobian lost rank ({ranks['J_c']} < {k3}): the constraint is "
+    if r_c < k3:
+        warnings.append(f"The contact Jacobian lost rank ({r_c} < {k3}): the constraint is "
                         "at a singular configuration.")
-    checks = Checks(
-        position_feasible=position.feasible,
-        force_feasible=force.feasible,
-        position_reason=position.reason,
-        force_reason=force.reason,
-        idempotence={name: method.idempotence_error(P)
-                     for name, P in (("P_ap", P_ap), ("P_af", P_af), ("F_p", F_p), ("F_f", F_f))},
-        J_c_P_ap=_max_abs(J_c @ P_ap),
-        P_af_T_P_ap=_max_abs(P_af.T @ P_ap),
-        residuals_position=method.filter_residuals(F_p, P_ap, jP_ep, dtheta_r),
-        residuals_force=method.filter_residuals(F_f, P_af_active, jP_ef, tau_r),
-        work=float(tau_f @ dtheta_f),
+    out = _PerQ(
+        J_t=J_t, J_c=J_c, J_t_pinv=J_t_pinv, J_c_pinv_T=J_c_pinv_T,
+        well_conditioned=bool(r_t == 3 and r_c == k3 and cond_t <= _COND_MAX and cond_c <= _COND_MAX),
+        P_ap=P_ap, P_af=P_af, P_af_active=P_af_active,
+        wP_ap=J_t_P_ap @ J_t_pinv, wP_af=J_c_pinv_T @ P_af @ J_c.T,
+        T_world_ee=mechanism.end_effector_pose(q), selection=selection_matrix(mechanism, q),
         ranks=ranks,
-        singular=bool(singular),
-        warnings=tuple(warnings),
+        idempotence={"P_ap": _max_abs(P_ap @ P_ap - P_ap), "P_af": _max_abs(P_af @ P_af - P_af)},
+        J_c_P_ap=_max_abs(J_c @ P_ap), P_af_T_P_ap=_max_abs(P_af.T @ P_ap),
+        warnings=tuple(warnings), singular=bool(r_t < 3 or r_c < k3),
+        joint_names=tuple(j.name for j in mechanism.joints), active=mechanism.active.copy(),
     )
-    essential_error = {
-        "dr_allowable": float(np.linalg.norm(wP_ep @ (dr_a - dr))),
-        "dr_filtered": float(np.linalg.norm(wP_ep @ (dr_f - dr))),
-    }
-    result = Analysis(
-        scene_id=scene.id, settings=settings, q=q.copy(), joint_names=tuple(j.name for j in mechanism.joints),
-        active=mechanism.active.copy(), position_names=position_names, force_names=force_names,
-        T_world_ee=mechanism.end_effector_pose(q), J_t=J_t, J_c=J_c, J_t_pinv=J_t_pinv,
-        P_ap=P_ap, P_af=P_af, P_af_active=P_af_active, E_p=E_p, E_f=E_f, wP_ep=wP_ep, jP_ep=jP_ep,
-        F_p=F_p, wP_ef=wP_ef, jP_ef=jP_ef, F_f=F_f, wP_ap=wP_ap, wP_af=wP_af, wF_p=wF_p,
-        selection_I_minus_S=selection_matrix(mechanism, q),
-        dr=dr.copy(), dr_allowable=dr_a, dr_filtered=dr_f, dtheta_requested=dtheta_r,
-        dtheta_allowable=dtheta_a, dtheta_filtered=dtheta_f, contact_force=f_c.copy(),
-        tau_requested=tau_r, tau_filtered=tau_f, essential_error=essential_error, checks=checks,
+    _freeze(vars(out))
+    return out
+
+
+def _with_settings(mechanism: Mechanism, g: _PerQ, s: _PerSettings) -> _Part:
+    """Return the filters (19), (20), (29), (30), their checks, and the matrix W of the dr part."""
+    n = mechanism.n
+    jP_ep = g.J_t_pinv @ s.wP_ep @ g.J_t
+    jP_ef = g.J_c.T @ s.wP_ef @ g.J_c_pinv_T
+    M = np.stack([jP_ep @ g.P_ap, jP_ef @ g.P_af_active])
+    if s.inverse == "moore_penrose":
+        (G_p, G_f), (r_pa, r_fa) = _pinv_stacked(M)
+    else:
+        G_p, G_f = linalg.inverse_12(M[0]), linalg.inverse_12(M[1])
+        r_pa, r_fa = _ranks(M)
+    if g.well_conditioned:
+        r_p, r_f = s.E_p.shape[1], s.E_f.shape[1]
+    else:
+        r_p, r_f = _ranks(np.stack([jP_ep, jP_ef]))
+    F_p = g.P_ap @ G_p @ jP_ep
+    F_f = g.P_af_active @ G_f @ jP_ef
+    wF_p = g.J_t @ F_p @ g.J_t_pinv
+    tau_r = g.J_c.T @ s.contact_force
+    tau_f = F_f @ tau_r
+    ranks = {**g.ranks, "jP_ep": r_p, "jP_ep P_ap": r_pa, "jP_ef": r_f, "jP_ef P_af_active": r_fa}
+    position = method.motion_feasibility(jP_ep, g.P_ap, g.ranks["J_t P_ap"], s.position_names)
+    force = method.force_feasibility(jP_ef, g.P_af_active, g.ranks["P_af_active"], s.force_names)
+    checks = Checks(
+        position_feasible=position.feasible, force_feasible=force.feasible,
+        position_reason=position.reason, force_reason=force.reason,
+        idempotence={**g.idempotence, "F_p": _max_abs(F_p @ F_p - F_p), "F_f": _max_abs(F_f @ F_f - F_f)},
+        J_c_P_ap=g.J_c_P_ap, P_af_T_P_ap=g.P_af_T_P_ap,
+        residuals_position={"eq24": _max_abs(g.P_ap @ F_p - F_p), "eq25": _max_abs(jP_ep @ F_p - jP_ep)},
+        residuals_force=_residuals(F_f, g.P_af_active, jP_ef, tau_r),
+        work=0.0, ranks=ranks, singular=g.singular, warnings=g.warnings,
     )
-    for name, value in vars(result).items():
-        if isinstance(value, np.ndarray):
-            if value.dtype.kind == "f" and not np.all(np.isfinite(value)):
-                raise ConfigurationError(f"{name} is not finite at this configuration; "
-                                         "move away from the singularity or reset")
-            value.setflags(write=False)
-    return result
+    # Rows of W, each block applied to dr: dtheta_r = J_t^+ dr, dtheta' = P_ap dtheta_r,
+    # dtheta'' = F_p dtheta_r, dr' = J_t dtheta', dr'' = J_t dtheta'', then the residual vectors of
+    # (22) (P_ap - I) dtheta'' and (23) jP_ep (dtheta'' - dtheta_r), and the essential errors
+    # wP_ep (dr' - dr), wP_ep (dr'' - dr).
+    dtheta_a = g.P_ap @ g.J_t_pinv
+    dtheta_f = F_p @ g.J_t_pinv
+    W = np.concatenate([g.J_t_pinv, dtheta_a, dtheta_f, g.wP_ap, wF_p, g.P_ap @ dtheta_f - dtheta_f,
+                        jP_ep @ (dtheta_f - g.J_t_pinv), s.wP_ep @ g.wP_ap - s.wP_ep,
+                        s.wP_ep @ wF_p - s.wP_ep])
+    matrices = dict(
+        J_t=g.J_t, J_c=g.J_c, J_t_pinv=g.J_t_pinv, P_ap=g.P_ap, P_af=g.P_af, P_af_active=g.P_af_active,
+        E_p=s.E_p, E_f=s.E_f, wP_ep=s.wP_ep, jP_ep=jP_ep, F_p=F_p, wP_ef=s.wP_ef, jP_ef=jP_ef, F_f=F_f,
+        wP_ap=g.wP_ap, wP_af=g.wP_af, wF_p=wF_p, selection_I_minus_S=g.selection,
+        contact_force=s.contact_force, tau_requested=tau_r, tau_filtered=tau_f,
+    )
+    _freeze({**matrices, "W": W})
+    return _Part(
+        scene_id=mechanism.scene.id, joint_names=g.joint_names, active=g.active, position_names=s.position_names,
+        force_names=s.force_names, T_world_ee=g.T_world_ee, matrices=matrices, W=W, tau_f=tau_f,
+        checks=checks,
+    )
+
+
+# ------------------------------------------------------------------ SVD helpers, linalg's tolerance
+
+
+def _pinv_ranks(matrices):
+    """Return (A^+, rank, condition number of the kept part, V_r) for each matrix A, by thin SVDs.
+
+    Matrices of one shape share one stacked SVD call. V_r (n, r) spans the row space of A.
+    """
+    shapes = {A.shape for A in matrices}
+    if len(shapes) == 1 and matrices[0].shape[0] > 0:
+        U, s, Vt = np.linalg.svd(np.stack(matrices), full_matrices=False)
+        factors = list(zip(U, s, Vt))
+    else:
+        factors = [np.linalg.svd(A, full_matrices=False) if A.shape[0] else None for A in matrices]
+    out = []
+    for A, f in zip(matrices, factors):
+        if f is None:
+            out.append((np.zeros(A.T.shape), 0, 1.0, np.zeros((A.shape[1], 0))))
+            continue
+        U, s, Vt = f
+        r = int(np.count_nonzero(s > max(linalg.ATOL, linalg.RTOL * float(s[0]))))
+        V_r = Vt[:r].T
+        out.append(((V_r / s[:r]) @ U[:, :r].T, r, float(s[0] / s[r - 1]) if r else 1.0, V_r))
+    return out
+
+
+def _ranks(stacked: np.ndarray) -> list[int]:
+    """Return the rank of each matrix of `stacked` (p, m, n) under linalg's tolerance, by one SVD."""
+    s = np.linalg.svd(stacked, compute_uv=False)
+    cut = np.maximum(linalg.ATOL, linalg.RTOL * s[:, :1])
+    return (s > cut).sum(axis=1).tolist()
+
+
+def _pinv_stacked(stacked: np.ndarray):
+    """Return the Moore-Penrose inverse and the rank of each matrix of `stacked` (p, n, n), by one SVD."""
+    U, s, Vt = np.linalg.svd(stacked)
+    keep = s > np.maximum(linalg.ATOL, linalg.RTOL * s[:, :1])
+    inv_s = np.where(keep, 1.0 / np.where(keep, s, 1.0), 0.0)
+    X = np.matmul(Vt.transpose(0, 2, 1) * inv_s[:, None, :], U.transpose(0, 2, 1))
+    return X, keep.sum(axis=1).tolist()
+
+
+def _intersection_basis(P_L: np.ndarray, P_M: np.ndarray) -> np.ndarray:
+    """Return orthonormal columns spanning L ∩ M by (A7), for orthogonal projectors P_L, P_M (n, n).
+
+    ``linalg.intersection_projector`` evaluates 2 P_L (P_L + P_M)^+ P_M with linalg's tolerance and
+    keeps the eigenvectors of its symmetric part above 1/2. For orthogonal projectors that is one
+    eigendecomposition of S = P_L + P_M: a pair of principal vectors at angle theta gives S the
+    eigenvalues 1 + cos(theta) and 1 - cos(theta); when the tolerance cuts the second, (A7) keeps the
+    first eigenvector (its value in (A7) is (1 + cos(theta)) / 2 > 1/2), and otherwise (A7) gives 0
+    there. So L ∩ M is spanned by the eigenvectors with 2 - w at or below S's rank cut-off.
+    """
+    w, Q = np.linalg.eigh(P_L + P_M)
+    cut = max(linalg.ATOL, linalg.RTOL * float(w[-1])) if w.size else linalg.ATOL
+    return Q[:, 2.0 - w <= cut]
+
+
+def _freeze(fields: dict) -> None:
+    """Check that every float array in `fields` is finite and make every array read-only."""
+    arrays = [v for v in fields.values() if isinstance(v, np.ndarray)]
+    floats = [a.ravel() for a in arrays if a.dtype.kind == "f"]
+    if floats and not np.isfinite(np.concatenate(floats)).all():
+        name = next(k for k, v in fields.items() if isinstance(v, np.ndarray) and v.dtype.kind == "f"
+                    and not np.all(np.isfinite(v)))
+        raise ConfigurationError(f"{name} is not finite at this configuration; "
+                                 "move away from the singularity or reset")
+    for a in arrays:
+        a.setflags(write=False)
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
+def _residuals(F: np.ndarray, P_a: np.ndarray, P_e: np.ndarray, x: np.ndarray) -> dict[str, float]:
+    """Return ``method.filter_residuals(F, P_a, P_e, x)``, eqs. (22)-(25), with fewer temporaries."""
+    t = F @ x
+    return {"eq22": _norm(P_a @ t - t), "eq23": _norm(P_e @ (t - x)),
+            "eq24": _max_abs(P_a @ F - F), "eq25": _max_abs(P_e @ F - P_e)}
+
+
+def _norm(v: np.ndarray) -> float:
+    return math.sqrt(float(v @ v))
 
 
 def selection_matrix(mechanism: Mechanism, q: np.ndarray) -> np.ndarray | None:
@@ -287,4 +573,4 @@ def selection_matrix(mechanism: Mechanism, q: np.ndarray) -> np.ndarray | None:
 
 
 def _max_abs(A: np.ndarray) -> float:
-    return float(np.max(np.abs(A))) if A.size else 0.0
+    return float(np.abs(A).max()) if A.size else 0.0
