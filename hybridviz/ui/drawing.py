@@ -1,0 +1,244 @@
+"""The 3D view of one session: meshes, arrows, ghost arms, the gizmo, the twist-space inset.
+
+Each class draws one concept into a viser scene API (``client.scene``, or ``server.scene`` for the
+standalone HTML export) and has ``update(analysis, ...)``. No method math here: vectors and matrices
+come from an :class:`~hybridviz.analysis.Analysis`, poses from the mechanism.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from hybridviz import geometry
+from hybridviz.analysis import Analysis
+from hybridviz.mechanism import Mechanism
+
+P = geometry.PALETTE
+Z_ARROWS = 0.08
+VECTORS = (("dr", "dr", "dr"), ("dr_allowable", "dr'", "dr_allowable"), ("dr_filtered", "dr''", "dr_filtered"))
+MIN_ARROW = 1e-6  # [m] shorter arrows are hidden (a zero-length arrow has no direction)
+
+
+def _rgb(name: str) -> tuple[int, int, int]:
+    return P[name]
+
+
+def flat_lighting(scene_api) -> None:
+    """Light the view like a printed figure: true colours, no shading, no shadows, no fog."""
+    scene_api.configure_fog(1.0, 1e4, enabled=False)
+    scene_api.configure_environment_map(None)
+    scene_api.configure_default_lights(enabled=False, cast_shadow=False)
+    scene_api.add_light_ambient("/light", intensity=math.pi)  # three.js: ambient * albedo / pi
+
+
+def add_part_mesh(scene_api, name: str, mesh, opacity: float | None = None) -> None:
+    """Add a vertex-coloured trimesh as one flat-coloured mesh per colour (true colours under
+    ambient light; viser's GLB path renders vertex colours dark without an environment map)."""
+    colors = mesh.visual.vertex_colors[:, :3]
+    face_colors = colors[mesh.faces[:, 0]]
+    for i, color in enumerate(np.unique(face_colors, axis=0)):
+        faces = mesh.faces[np.all(face_colors == color, axis=1)]
+        used, inverse = np.unique(faces, return_inverse=True)
+        scene_api.add_mesh_simple(f"{name}/c{i}", mesh.vertices[used].astype(np.float32),
+                                  inverse.reshape(-1, 3).astype(np.uint32), color=tuple(int(c) for c in color),
+                                  opacity=opacity, flat_shading=True, cast_shadow=False, receive_shadow=False)
+
+
+class MechanismView:
+    """The environment, the links, the joints (active and virtual drawn differently), the contacts."""
+
+    def __init__(self, scene_api, mechanism: Mechanism, root: str = "/mech"):
+        self.mechanism = mechanism
+        self.root = root
+        self.frames: dict[tuple, object] = {}
+        for part in geometry.environment_parts(mechanism.scene):
+            add_part_mesh(scene_api, f"{root}/env/{part.name}", part.mesh)
+        for part in geometry.link_parts(mechanism.scene) + geometry.virtual_joint_parts(mechanism):
+            frame = self._frame(scene_api, part.frame)
+            add_part_mesh(scene_api, f"{frame.name}/{part.name}", part.mesh)
+        self.contacts = []
+        for i in range(mechanism.n_contacts):
+            self.contacts.append(scene_api.add_frame(f"{root}/contact_{i}", show_axes=False))
+            add_part_mesh(scene_api, f"{root}/contact_{i}/marker", geometry.contact_marker())
+
+    def _frame(self, scene_api, key: tuple):
+        if key not in self.frames:
+            name = f"{self.root}/" + "/".join(str(k) for k in key)
+            self.frames[key] = scene_api.add_frame(name, show_axes=False)
+        return self.frames[key]
+
+    def update(self, q: np.ndarray) -> None:
+        T = geometry.part_transforms(self.mechanism, q)
+        for key, frame in self.frames.items():
+            M = T[key]
+            frame.position = (M[0, 3], M[1, 3], M[2, 3])
+            frame.wxyz = geometry.quaternion_z(math.atan2(M[1, 0], M[0, 0]))
+        for handle, p in zip(self.contacts, self.mechanism.contact_points(q)):
+            handle.position = (p[0], p[1], 0.0)
+
+
+class GhostArm:
+    """A translucent arm at ``q + dtheta`` for one of the analysis's joint motions."""
+
+    def __init__(self, scene_api, mechanism: Mechanism, name: str, color: tuple[int, int, int],
+                 attribute: str):
+        self.mechanism = mechanism
+        self.attribute = attribute
+        self.frames = {}
+        for robot in mechanism.scene.robots:
+            for link in robot.links:
+                frame = scene_api.add_frame(f"/ghost_{name}/{robot.name}/{link.name}", show_axes=False)
+                mesh = geometry.bar((0.0, 0.0), (link.length, 0.0), geometry.LINK_WIDTH * 0.7, color, 0.015)
+                add_part_mesh(scene_api, f"{frame.name}/bar", mesh, opacity=0.35)
+                self.frames[(robot.name, link.name)] = frame
+
+    def update(self, analysis: Analysis) -> None:
+        q = analysis.q + getattr(analysis, self.attribute)
+        for key, (origin, angle) in self.mechanism.link_poses(q).items():
+            self.frames[key].position = (origin[0], origin[1], 0.0)
+            self.frames[key].wxyz = geometry.quaternion_z(angle)
+
+
+class VectorArrows:
+    """dr, dr' and dr'' as arrows at the end effector, and their rotation parts as arcs."""
+
+    def __init__(self, scene_api, root: str = "/vectors"):
+        self.arrows = {}
+        for i, (key, _, color) in enumerate(VECTORS):  # dr widest and lowest, so dr'' on it shows both
+            width = (0.013, 0.009, 0.006)[i]
+            self.arrows[key] = scene_api.add_arrows(
+                f"{root}/{key}", points=np.array([[[0.0, 0.0, 0.0], [0.01, 0.0, 0.0]]]),
+                colors=_rgb(color), shaft_radius=width, head_radius=width * 2.4, head_length=width * 4.5)
+        self.arcs = scene_api.add_line_segments(f"{root}/arcs", points=np.zeros((3 * 24, 2, 3)),
+                                                colors=np.zeros((3 * 24, 2, 3), dtype=np.uint8),
+                                                thickness=3.0, thickness_units="screen")
+
+    def update(self, analysis: Analysis) -> None:
+        p_ee, angle_ee = analysis.T_world_ee
+        arcs, colors = [], []
+        for i, (key, _, color) in enumerate(VECTORS):
+            v = getattr(analysis, key)
+            arrow = self.arrows[key]
+            tip = (p_ee[0] + v[0], p_ee[1] + v[1], Z_ARROWS + 0.002 * i)
+            if math.hypot(v[0], v[1]) > MIN_ARROW:
+                arrow.points = np.array([[[p_ee[0], p_ee[1], Z_ARROWS + 0.002 * i], tip]])
+                arrow.visible = True
+            else:
+                arrow.visible = False
+            radius = 0.07 + 0.025 * i
+            angles = angle_ee + np.linspace(0.0, float(v[2]), 25)
+            pts = np.stack([p_ee[0] + radius * np.cos(angles), p_ee[1] + radius * np.sin(angles),
+                            np.full(25, Z_ARROWS)], axis=1)
+            arcs.append(np.stack([pts[:-1], pts[1:]], axis=1))
+            colors.append(np.tile(np.array(_rgb(color), dtype=np.uint8), (24, 2, 1)))
+        self.arcs.points = np.concatenate(arcs).astype(np.float32)
+        self.arcs.colors = np.concatenate(colors)
+
+
+class DragGizmo:
+    """The planar gizmo at the end effector (x, y, rotation about z); its pose minus the end
+    effector's pose is dr."""
+
+    def __init__(self, scene_api, on_change, name: str = "/gizmo"):
+        self.handle = scene_api.add_transform_controls(
+            name, scale=0.28, active_axes=(True, True, False), depth_test=False, line_width=3.0)
+        self.handle.on_update(on_change)
+
+    def place(self, analysis: Analysis) -> None:
+        """Put the gizmo at the end effector plus dr (does not fire the callback)."""
+        p_ee, angle_ee = analysis.T_world_ee
+        dr = analysis.dr
+        self.handle.position = (p_ee[0] + dr[0], p_ee[1] + dr[1], 0.1)
+        self.handle.wxyz = geometry.quaternion_z(angle_ee + dr[2])
+
+    def pose(self) -> tuple[float, float, float]:
+        """Return the gizmo's planar pose (x, y, angle)."""
+        w, x, y, z = (float(v) for v in self.handle.wxyz)
+        px, py = (float(v) for v in self.handle.position[:2])
+        return px, py, 2.0 * math.atan2(z, w)
+
+
+class TwistSpaceView:
+    """The paper's Figures 5 and 6: twist space (dx, dy, dphi) with the allowable subspace
+    (range of wP_ap), the essential subspace (range of wP_ep) and dr, dr', dr''.
+
+    A subspace is drawn as the image of a cube's edges and axes under its projector: a plane shows
+    as a flat hexagon, a line as a segment. Vectors are scaled together to fit the inset.
+    """
+
+    SIZE = 0.32  # [m] half-size of the inset in the world view
+
+    def __init__(self, scene_api, origin, root: str = "/twist"):
+        # Tilt the inset so the dphi axis (its z) shows in the top view.
+        tilt = geometry.quaternion_z(0.0)
+        a, b = -0.9, 0.6  # rotation about x, then about z (a readable oblique view)
+        qx = (math.cos(a / 2), math.sin(a / 2), 0.0, 0.0)
+        qz = (math.cos(b / 2), 0.0, 0.0, math.sin(b / 2))
+        tilt = _qmul(qx, qz)
+        self.group = scene_api.add_frame(root, show_axes=False, position=(origin[0], origin[1], 0.0),
+                                         wxyz=tilt)
+        s = self.SIZE
+        axes = np.array([[[-s, 0, 0], [s, 0, 0]], [[0, -s, 0], [0, s, 0]], [[0, 0, -s], [0, 0, s]]])
+        scene_api.add_line_segments(f"{root}/axes", points=axes, colors=_rgb("axes"), thickness=1.5, thickness_units="screen")
+        for text, pos in (("dx", (s * 1.1, 0, 0)), ("dy", (0, s * 1.1, 0)), ("dφ", (0, 0, s * 1.1))):
+            scene_api.add_label(f"{root}/label_{text}", text, position=pos, font_screen_scale=0.8)
+        scene_api.add_label(f"{root}/title", "twist space (Fig. 5, 6)", position=(-s, -s * 1.25, 0),
+                            font_screen_scale=0.8)
+        self.cube = _cube_segments(s * 0.8)
+        self.spaces = {
+            "wP_ap": scene_api.add_line_segments(f"{root}/allowable", points=self.cube.astype(np.float32),
+                                                 colors=_rgb("allowable_space"), thickness=2.0, thickness_units="screen"),
+            "wP_ep": scene_api.add_line_segments(f"{root}/essential", points=self.cube.astype(np.float32),
+                                                 colors=_rgb("essential_space"), thickness=2.0, thickness_units="screen"),
+        }
+        self.arrows = {key: scene_api.add_arrows(f"{root}/{key}", points=np.array([[[0, 0, 0], [0.01, 0, 0]]]),
+                                                 colors=_rgb(color), shaft_radius=0.006, head_radius=0.015,
+                                                 head_length=0.03)
+                       for key, _, color in VECTORS}
+
+    def update(self, analysis: Analysis) -> None:
+        for key, handle in self.spaces.items():
+            M = getattr(analysis, key)
+            handle.points = (self.cube @ M.T).astype(np.float32)
+        vectors = {key: getattr(analysis, key) for key, _, _ in VECTORS}
+        longest = max(float(np.max(np.abs(v))) for v in vectors.values())
+        scale = self.SIZE * 0.9 / longest if longest > MIN_ARROW else 0.0
+        for key, v in vectors.items():
+            tip = v * scale
+            if float(np.max(np.abs(tip))) > 1e-4:
+                self.arrows[key].points = np.array([[[0.0, 0.0, 0.0], tip]], dtype=np.float32)
+                self.arrows[key].visible = True
+            else:
+                self.arrows[key].visible = False
+
+
+class ScaleBar:
+    """A 0.5 m scale bar with its label."""
+
+    def __init__(self, scene_api, corner, length: float = 0.5, root: str = "/scale"):
+        x, y = corner
+        ticks = np.array([[[x, y, 0.05], [x + length, y, 0.05]],
+                          [[x, y - 0.02, 0.05], [x, y + 0.02, 0.05]],
+                          [[x + length, y - 0.02, 0.05], [x + length, y + 0.02, 0.05]]])
+        scene_api.add_line_segments(f"{root}/bar", points=ticks, colors=(30, 30, 30), thickness=3.0, thickness_units="screen")
+        scene_api.add_label(f"{root}/label", f"{length:g} m", position=(x + length / 2, y - 0.05, 0.05),
+                            anchor="top-center", font_screen_scale=0.8)
+
+
+def _cube_segments(h: float) -> np.ndarray:
+    """The 12 edges and 3 axes of the cube [-h, h]^3 as (15, 2, 3) segments."""
+    corners = np.array([[x, y, z] for x in (-h, h) for y in (-h, h) for z in (-h, h)])
+    edges = [(i, j) for i in range(8) for j in range(i + 1, 8)
+             if np.count_nonzero(corners[i] != corners[j]) == 1]
+    segs = [[corners[i], corners[j]] for i, j in edges]
+    segs += [[[-h, 0, 0], [h, 0, 0]], [[0, -h, 0], [0, h, 0]], [[0, 0, -h], [0, 0, h]]]
+    return np.array(segs, dtype=float)
+
+
+def _qmul(a, b):
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return (w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2)

@@ -1,0 +1,79 @@
+"""Exports of one session besides the snapshot JSON: PNG bytes of a render and a standalone HTML page.
+
+The standalone page is viser's ``as_html()`` of the session's 3D view (redrawn into a private,
+process-wide export server, since ``as_html`` exists only on ``server.scene``) with the matrices,
+the motion numbers, the checks and the legend appended, so it opens offline.
+"""
+
+from __future__ import annotations
+
+import html
+import struct
+import threading
+import zlib
+
+import numpy as np
+
+from hybridviz.ui import drawing, panels
+
+_export_lock = threading.Lock()
+_export_server = None
+
+
+def png_bytes(image: np.ndarray) -> bytes:
+    """Encode an (H, W, 3) or (H, W, 4) uint8 image as PNG."""
+    image = np.ascontiguousarray(image, dtype=np.uint8)
+    h, w = image.shape[:2]
+    channels = 1 if image.ndim == 2 else image.shape[2]
+    color_type = {1: 0, 3: 2, 4: 6}[channels]
+    raw = b"".join(b"\x00" + image[y].tobytes() for y in range(h))
+
+    def chunk(tag: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+
+    header = struct.pack(">IIBBBBB", w, h, 8, color_type, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b"")
+
+
+def _server():
+    global _export_server
+    if _export_server is None:
+        import viser
+
+        _export_server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    return _export_server
+
+
+def standalone_html(session) -> str:
+    """Return a self-contained HTML page of the session's 3D view and its matrices."""
+    analysis = session.analysis
+    with _export_lock:
+        server = _server()
+        api = server.scene
+        api.reset()
+        drawing.flat_lighting(api)
+        view = drawing.MechanismView(api, session.mechanism)
+        view.update(analysis.q)
+        for name, color, attr in (("allowable", "ghost_allowable", "dtheta_allowable"),
+                                  ("filtered", "ghost_filtered", "dtheta_filtered")):
+            drawing.GhostArm(api, session.mechanism, name, drawing.P[color], attr).update(analysis)
+        drawing.VectorArrows(api).update(analysis)
+        drawing.TwistSpaceView(api, session.inset_origin).update(analysis)
+        drawing.ScaleBar(api, (session.view_box[0, 0] + 0.05, session.view_box[0, 1] + 0.08))
+        pose = session.camera_pose(aspect=16 / 9, covered=0.3)
+        server.initial_camera.position = pose["position"]
+        server.initial_camera.look_at = pose["look_at"]
+        server.initial_camera.up = pose["up"]
+        server.initial_camera.fov = pose["fov"]
+        page = api.as_html()
+        api.reset()
+    report = (f'<style>{panels.css()} #hv-report {{ padding: 12px 18px; font-family: system-ui, sans-serif; }}'
+              '</style><section id="hv-report">'
+              f"<h2>hybridviz: {html.escape(session.scene.title)}</h2>"
+              f"{panels.motion_html(analysis)}{panels.checks_html(analysis)}{panels.legend_html()}"
+              f"{panels.matrices_html(analysis, session.scene)}</section>")
+    # The viewer fills the window; put the report in a scrollable panel beside it.
+    report = ('<div style="position:fixed;right:0;top:0;bottom:0;width:460px;overflow:auto;'
+              'background:#fff;border-left:1px solid #ddd;z-index:1000">' + report + "</div>")
+    end = page.rindex("</body>")
+    return page[:end] + report + page[end:]

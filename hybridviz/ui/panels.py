@@ -1,0 +1,192 @@
+"""The control panel of one session: essential toggles, the numbers of dr, dr', dr'', the checks,
+the live matrices as labelled tables, and the legend.
+
+Each class owns a few GUI handles and has ``update(analysis)``; the HTML is built from the analysis's
+numbers only (formatting, no method math). Names: twist rows ``x y φ``, wrench rows from
+``scene.force_axis_names()``, joint columns by joint name with passive joints marked ``°``.
+"""
+
+from __future__ import annotations
+
+import html
+from pathlib import Path
+
+import numpy as np
+
+from hybridviz import geometry
+from hybridviz.analysis import Analysis
+from hybridviz.scene import POSITION_AXES, Scene
+
+STATIC = Path(__file__).resolve().parent.parent.parent / "static"
+TWIST_NAMES = ("x", "y", "φ")
+PASSIVE_MARK = "°"
+MATRICES = (  # name, what it is, rows, columns ("twist" | "joint" | "wrench" | "closure")
+    ("J_t", "task Jacobian: joint rates → end-effector twist", "twist", "joint"),
+    ("J_c", "contact Jacobian: joint rates → closure-loop twist, eq. (5)", "closure", "joint"),
+    ("P_ap", "allowable motion projector, eq. (11)", "joint", "joint"),
+    ("P_af", "allowable force projector, eq. (12)", "joint", "joint"),
+    ("wP_ep", "essential position projector (work space), eq. (15)", "twist", "twist"),
+    ("jP_ep", "essential position projector (joint space), eq. (19)", "joint", "joint"),
+    ("F_p", "position filter, eq. (29)", "joint", "joint"),
+    ("F_f", "force filter, eq. (30)", "joint", "joint"),
+    ("wP_ap", "allowable motion seen at the end effector, eq. (17)", "twist", "twist"),
+)
+
+
+def css() -> str:
+    """Return the style sheet of the matrix tables and panels (static/matrix.css)."""
+    return (STATIC / "matrix.css").read_text(encoding="utf-8")
+
+
+def fmt(value: float) -> str:
+    """Format one matrix entry: three significant digits, rounding noise shown as 0."""
+    v = float(value)
+    if abs(v) < 5e-12:
+        return "0"
+    return f"{v:.3g}"
+
+
+def _axis_names(kind: str, analysis: Analysis, scene: Scene) -> list[tuple[str, bool]]:
+    """Return (label, passive) for each row or column of a matrix of `kind`."""
+    if kind == "joint":
+        return [(name + ("" if active else PASSIVE_MARK), not active)
+                for name, active in zip(analysis.joint_names, analysis.active)]
+    if kind == "twist":
+        return [(n, False) for n in TWIST_NAMES]
+    if kind == "wrench":
+        return [(n, False) for n in scene.force_axis_names()]
+    several = len(scene.contacts) > 1
+    return [((f"{c.name}.{n}" if several else n), False) for c in scene.contacts for n in TWIST_NAMES]
+
+
+def matrix_table(name: str, caption: str, M: np.ndarray, rows, cols) -> str:
+    """Return one labelled matrix as an HTML table (rows and cols are (label, passive) pairs)."""
+    head = "".join(f'<th class="{"passive" if p else ""}">{html.escape(c)}</th>' for c, p in cols)
+    body = []
+    for (label, passive), row in zip(rows, np.asarray(M)):
+        cells = "".join(f'<td class="{"zero" if fmt(v) == "0" else ""}">{fmt(v)}</td>' for v in row)
+        body.append(f'<tr><th class="{"passive" if passive else ""}">{html.escape(label)}</th>{cells}</tr>')
+    return (f'<table class="hv-matrix" data-matrix="{html.escape(name)}"><caption><b>{html.escape(name)}</b>'
+            f' <span>{html.escape(caption)}</span></caption><tr><th></th>{head}</tr>{"".join(body)}</table>')
+
+
+def matrices_html(analysis: Analysis, scene: Scene) -> str:
+    """Return every live matrix as labelled tables (and Raibert-Craig's I - S for the peg)."""
+    parts = []
+    for name, caption, row_kind, col_kind in MATRICES:
+        parts.append(matrix_table(name, caption, getattr(analysis, name), _axis_names(row_kind, analysis, scene),
+                                  _axis_names(col_kind, analysis, scene)))
+    if analysis.selection_I_minus_S is not None:
+        twist = _axis_names("twist", analysis, scene)
+        parts.append('<div class="hv-side-by-side">'
+                     + matrix_table("J_t F_p J_t+", "West & Asada's filter at the end effector",
+                                    analysis.wF_p, twist, twist)
+                     + matrix_table("I − S", "Raibert & Craig's selection (free directions)",
+                                    analysis.selection_I_minus_S, twist, twist)
+                     + "</div>")
+    parts.append(f'<p class="hv-note">{PASSIVE_MARK} passive (virtual) joint. Joint-space metric: the '
+                 'identity in SI units (it changes P_ap, not the essential part of dr\'\').</p>')
+    return '<div class="hv-matrices">' + "".join(parts) + "</div>"
+
+
+def motion_html(analysis: Analysis) -> str:
+    """Return the numbers of dr, dr', dr'' and the essential part each loses."""
+    swatch = {key: geometry.PALETTE[key] for key in ("dr", "dr_allowable", "dr_filtered")}
+    lost = {"dr": 0.0, "dr_allowable": analysis.essential_error["dr_allowable"],
+            "dr_filtered": analysis.essential_error["dr_filtered"]}
+    rows = []
+    for key, label in (("dr", "dr (requested)"), ("dr_allowable", "dr' = J_t P_ap J_t+ dr"),
+                       ("dr_filtered", "dr'' = J_t F_p J_t+ dr")):
+        v = getattr(analysis, key)
+        r, g, b = swatch[key]
+        kept = "keeps it" if lost[key] < 1e-9 else f"loses {lost[key]:.3g}"
+        rows.append(f'<tr data-vector="{key}"><th><span class="hv-swatch" style="background:rgb({r},{g},{b})">'
+                    f'</span>{html.escape(label)}</th>' + "".join(f"<td>{fmt(x)}</td>" for x in v)
+                    + f"<td>{kept}</td></tr>")
+    essential = ", ".join(analysis.position_names) or "none"
+    return ('<table class="hv-matrix hv-motion"><tr><th></th><th>dx [m]</th><th>dy [m]</th><th>dφ [rad]</th>'
+            f'<th>essential part ({html.escape(essential)})</th></tr>' + "".join(rows) + "</table>")
+
+
+def checks_html(analysis: Analysis) -> str:
+    """Return the checks: the verdict in plain words, the paper's identities, the ranks."""
+    c = analysis.checks
+    feasible = c.position_feasible and c.force_feasible
+    badge = ('<span class="hv-badge ok">Task feasible</span>' if feasible
+             else '<span class="hv-badge bad">Task infeasible</span>')
+    items = [("P P − P (idempotence)", ", ".join(f"{k}: {fmt(v)}" for k, v in c.idempotence.items())),
+             ("J_c P_ap = 0, eq. (6)-(7)", fmt(c.J_c_P_ap)),
+             ("P_af^T P_ap = 0, eq. (10)", fmt(c.P_af_T_P_ap)),
+             ("F_p residuals, eq. (22)-(25)", ", ".join(f"{k}: {fmt(v)}" for k, v in c.residuals_position.items())),
+             ("F_f residuals", ", ".join(f"{k}: {fmt(v)}" for k, v in c.residuals_force.items())),
+             ("τ^T dθ (allowable force, allowable motion)", fmt(c.work)),
+             ("ranks", ", ".join(f"{k}: {v}" for k, v in c.ranks.items()))]
+    rows = "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in items)
+    return (f'<div class="hv-checks" data-feasible="{str(feasible).lower()}">{badge}'
+            f'<p class="hv-verdict">{html.escape(c.verdict)}</p><table class="hv-matrix hv-check-table">{rows}</table></div>')
+
+
+def legend_html() -> str:
+    """Return the legend of the 3D view's colours and symbols."""
+    entries = (("dr", "dr requested (the gizmo)"), ("dr_allowable", "dr' (P_ap projection) and its ghost arm"),
+               ("dr_filtered", "dr'' (filtered by F_p) and its ghost arm"),
+               ("allowable_space", "allowable subspace, range of wP_ap"),
+               ("essential_space", "essential subspace, range of wP_ep"),
+               ("link", "links"), ("active_joint", "● active joint"),
+               ("virtual_joint", "○ / ▭ passive virtual joint (revolute / prismatic)"),
+               ("contact", "contact point"), ("leg", "jig-hand leg"), ("peg", "peg"), ("object", "held object"))
+    items = "".join(f'<li><span class="hv-swatch" style="background:rgb{geometry.PALETTE[k]}"></span>'
+                    f"{html.escape(text)}</li>" for k, text in entries)
+    return f'<ul class="hv-legend">{items}</ul><p class="hv-note">Rotations: arcs at the end effector. Arrows at true scale.</p>'
+
+
+class EssentialToggles:
+    """The Essential position (x, y, phi) and Essential force checkboxes of one scene."""
+
+    def __init__(self, gui, scene: Scene, on_change, order: float):
+        self.gui = gui
+        self.on_change = on_change
+        self.position_folder = gui.add_folder("Essential position", order=order)
+        self.force_folder = gui.add_folder("Essential force", order=order + 0.1)
+        self.position = {}
+        with self.position_folder:
+            for axis in POSITION_AXES:
+                box = gui.add_checkbox(axis, initial_value=axis in scene.essential_position)
+                box.on_update(lambda _event: self.on_change())
+                self.position[axis] = box
+        self.force = {}
+        self.build_force(scene)
+
+    def build_force(self, scene: Scene) -> None:
+        """(Re)create the force checkboxes for `scene`'s contacts."""
+        for box in self.force.values():
+            box.remove()
+        self.force = {}
+        with self.force_folder:
+            for axis in scene.force_axis_names():
+                box = self.gui.add_checkbox(axis, initial_value=axis in scene.essential_force)
+                box.on_update(lambda _event: self.on_change())
+                self.force[axis] = box
+
+    def names(self) -> tuple[tuple[str, ...], tuple[str, ...]]:
+        """Return the ticked position and force axis names, in axis order."""
+        return (tuple(a for a, box in self.position.items() if box.value),
+                tuple(a for a, box in self.force.items() if box.value))
+
+    def show(self, position: tuple[str, ...], force: tuple[str, ...]) -> None:
+        """Tick exactly the named axes (the caller suppresses the change callbacks)."""
+        for axis, box in self.position.items():
+            box.value = axis in position
+        for axis, box in self.force.items():
+            box.value = axis in force
+
+
+class HtmlPanel:
+    """One HTML block whose content is rebuilt from the analysis on every refresh."""
+
+    def __init__(self, gui, render, order: float):
+        self.render = render
+        self.handle = gui.add_html("", order=order)
+
+    def update(self, analysis: Analysis) -> None:
+        self.handle.content = self.render(analysis)

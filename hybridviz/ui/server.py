@@ -1,0 +1,100 @@
+"""The ``serve`` command: a viser server where every browser tab gets its own :class:`Session`."""
+
+from __future__ import annotations
+
+import socket
+import sys
+import threading
+import time
+
+from hybridviz.errors import HybridvizError
+from hybridviz.scene import load_scene
+
+
+def port_is_free(host: str, port: int) -> bool:
+    """Return True if nothing listens on host:port."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+class App:
+    """The running app: one viser server and a Session per connected client."""
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 8080, scene: str = "jig_hand", verbose: bool = False):
+        import viser
+
+        from hybridviz.ui.session import Session
+
+        load_scene(scene)  # an unknown scene is a one-line error before anything starts
+        self.scene_id = scene
+        self.requested_port = port
+        self.port_was_taken = port != 0 and not port_is_free(host, port)
+        self.server = viser.ViserServer(host=host, port=port, verbose=verbose)
+        self.host = host
+        self.sessions: dict[int, Session] = {}
+        self._lock = threading.Lock()
+        self._session_class = Session
+        self.server.on_client_connect(self._connect)
+        self.server.on_client_disconnect(self._disconnect)
+
+    @property
+    def port(self) -> int:
+        return self.server.get_port()
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}/"
+
+    def _connect(self, client) -> None:
+        session = self._session_class(client, self.scene_id)
+        client.camera.on_update(lambda _camera: session.on_camera())
+        with self._lock:
+            self.sessions[client.client_id] = session
+        for extra in _extra_panel_factories:
+            extra(session)
+
+    def _disconnect(self, client) -> None:
+        with self._lock:
+            session = self.sessions.pop(client.client_id, None)
+        if session is not None and hasattr(session, "close"):
+            session.close()
+
+    def stop(self) -> None:
+        with self._lock:
+            sessions = list(self.sessions.values())
+            self.sessions.clear()
+        for session in sessions:
+            if hasattr(session, "close"):
+                session.close()
+        self.server.stop()
+
+
+# Panels that other features add to every session (the simulation panel registers here).
+_extra_panel_factories: list = []
+
+
+def run_serve(args) -> int:
+    """Serve the app until interrupted; print the URL actually served."""
+    try:
+        app = App(host=args.host, port=args.port, scene=args.scene)
+    except OSError as exc:
+        raise HybridvizError(f"cannot serve on {args.host}:{args.port}: {exc.strerror}") from None
+    if app.port_was_taken or app.port != args.port:
+        sys.stdout.write(f"port {args.port} is taken; serving on port {app.port} instead\n")
+    sys.stdout.write(f"hybridviz is running at {app.url}  (scene {app.scene_id}; Ctrl+C to stop)\n")
+    sys.stdout.flush()
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        app.stop()
+
+
+run = run_serve

@@ -1,0 +1,396 @@
+"""One browser tab's session: its scene, configuration, settings, dr, drawing and panels.
+
+Events (gizmo drags, checkboxes, buttons, uploads) change the session's state under its lock and
+call :meth:`Session.refresh`, which runs :func:`~hybridviz.analysis.analyze` and redraws everything
+in one ``atomic()`` block. A state is committed only after its analysis succeeded: bad input gives a
+notification that says why and leaves the session exactly as it was.
+
+``Session`` draws into an *owner*: a viser ``ClientHandle`` in the app, or :class:`HeadlessOwner`
+(a server with no browser) for :func:`measure_drag_update`, the benchmark of one drag update.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import threading
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from hybridviz import geometry, snapshot
+from hybridviz.analysis import Analysis, Settings, analyze
+from hybridviz.errors import HybridvizError
+from hybridviz.mechanism import Mechanism, wrap_angle
+from hybridviz.scene import discover, load_scene
+from hybridviz.ui import drawing, export, panels
+
+DR_MAX_TRANSLATION = 0.5  # [m] a drag further than this from the end effector is clamped
+DR_MAX_ROTATION = 1.5  # [rad]
+APPLY_SUBSTEPS = 10  # closure steps when applying dtheta''
+INVERSE_LABELS = {"Moore-Penrose": "moore_penrose", "1,2-inverse": "one_two"}
+CAMERA_FOV = math.radians(3.0)
+
+
+class Session:
+    """The state and views of one browser tab. Every public method takes the session lock."""
+
+    def __init__(self, owner, scene_id: str, on_scene_change=None):
+        self.owner = owner
+        self.gui = owner.gui
+        self.scene_api = owner.scene
+        self.lock = threading.RLock()
+        self.on_scene_change = on_scene_change  # hook for the simulation panel
+        self._quiet = False  # True while Python sets GUI values (their callbacks must not refresh)
+        self.timings: list[float] = []  # seconds per drag update, event to end of atomic()
+        self.analysis: Analysis | None = None
+        self.extra_panels: list = []  # objects with rebuild(session) called on scene change
+        self._camera_fitted = False
+        with self.lock:
+            self._build_gui(scene_id)
+            self._load(scene_id)
+
+    # ---------------------------------------------------------------------------------- building
+    def _build_gui(self, scene_id: str) -> None:
+        gui = self.gui
+        try:
+            gui.configure_theme(control_width="large", dark_mode=False, show_logo=False,
+                                show_share_button=False, brand_color=(30, 90, 220))
+        except TypeError:  # a headless owner or an older theme signature
+            pass
+        gui.add_html(f"<style>{panels.css()}</style>", order=0)
+        self.scene_dropdown = gui.add_dropdown("Scene", tuple(discover()), initial_value=scene_id, order=1)
+        self.scene_dropdown.on_update(lambda _e: self._guarded(lambda: self.set_scene(self.scene_dropdown.value)))
+        self.description = gui.add_markdown("", order=2)
+        self.apply_button = gui.add_button("Apply motion", order=3, hint="move the arm along dtheta''")
+        self.apply_button.on_click(lambda _e: self._guarded(self.apply_motion))
+        self.reset_button = gui.add_button("Reset", order=4, hint="restore the scene's start")
+        self.reset_button.on_click(lambda _e: self._guarded(self.reset))
+        self.inverse = gui.add_dropdown("Inverse", tuple(INVERSE_LABELS), initial_value="Moore-Penrose", order=5)
+        self.inverse.on_update(lambda _e: self._guarded(self._settings_changed))
+        self.toggles: panels.EssentialToggles | None = None
+        self.toggles_order = 6.0
+        self.motion_folder = gui.add_folder("Motion: dr, dr', dr''", order=8)
+        with self.motion_folder:
+            self.motion_panel = panels.HtmlPanel(gui, panels.motion_html, order=0)
+        self.checks_folder = gui.add_folder("Checks", order=9)
+        with self.checks_folder:
+            self.checks_panel = panels.HtmlPanel(gui, panels.checks_html, order=0)
+        self.matrix_folder = gui.add_folder("Matrices", order=10, expand_by_default=False)
+        with self.matrix_folder:
+            self.matrix_panel = panels.HtmlPanel(gui, lambda a: panels.matrices_html(a, self.scene), order=0)
+        self.snapshot_folder = gui.add_folder("Snapshot", order=12)
+        with self.snapshot_folder:
+            buttons = (("Export snapshot", self.export_snapshot), ("Export PNG", self.export_png),
+                       ("Export GLB", self.export_glb), ("Export HTML", self.export_html))
+            for label, action in buttons:
+                gui.add_button(label).on_click(lambda _e, action=action: self._guarded(action))
+            self.upload = gui.add_upload_button("Import snapshot", mime_type="application/json")
+            self.upload.on_upload(lambda _e: self._guarded(lambda: self.import_snapshot(self.upload.value.content)))
+        self.legend_folder = gui.add_folder("Legend", order=13)
+        with self.legend_folder:
+            gui.add_html(panels.legend_html())
+
+    def _guarded(self, action) -> None:
+        """Run a GUI action unless Python itself is setting values; report user errors."""
+        if self._quiet:
+            return
+        try:
+            with self.lock:
+                action()
+        except HybridvizError as exc:
+            self.notify("Not applied", str(exc))
+
+    def notify(self, title: str, body: str, error: bool = True) -> None:
+        """Show a notification in this tab."""
+        self.owner.add_notification(title, body, auto_close_seconds=8.0, color="red" if error else "blue")
+
+    def _load(self, scene_id: str, state: snapshot.SnapshotState | None = None,
+              mechanism: Mechanism | None = None) -> None:
+        """Switch to a scene (validated first: on error nothing changes)."""
+        scene = mechanism.scene if mechanism is not None else load_scene(scene_id)
+        mechanism = mechanism or Mechanism(scene)
+        if state is None:
+            q, dr, settings = mechanism.q_start, np.asarray(scene.dr, float), Settings.from_scene(scene)
+        else:
+            q, dr, settings = state.q, state.dr, state.settings
+        analysis = analyze(mechanism, q, dr, settings)  # raises before anything changes
+        self.scene, self.mechanism = scene, mechanism
+        self.q, self.dr, self.settings = np.array(q, float), np.array(dr, float), settings
+        self._build_scene_views()
+        self._quiet = True
+        try:
+            self.scene_dropdown.value = scene.id
+            if self.toggles is None:
+                self.toggles = panels.EssentialToggles(self.gui, scene, self._on_toggle, self.toggles_order)
+            else:
+                self.toggles.build_force(scene)
+            self.toggles.show(analysis.position_names, analysis.force_names)
+            self.inverse.value = next(k for k, v in INVERSE_LABELS.items() if v == settings.inverse)
+        finally:
+            self._quiet = False
+        self.description.content = f"**{scene.title}.** {scene.description}"
+        self._draw(analysis, full=True)
+        self._fit_camera()
+        for extra in self.extra_panels:
+            extra.rebuild(self)
+
+    def _build_scene_views(self) -> None:
+        api, mech = self.scene_api, self.mechanism
+        api.reset()
+        drawing.flat_lighting(api)  # the camera is far away: fog would wash out colours
+        box = geometry.bounds(mech, mech.q_start)
+        self.inset_origin = (box[1, 0] + 0.6, (box[0, 1] + box[1, 1]) / 2.0)
+        self.view_box = np.array([[box[0, 0] - 0.1, box[0, 1] - 0.25],
+                                  [self.inset_origin[0] + 0.5, box[1, 1] + 0.15]])
+        self.mechanism_view = drawing.MechanismView(api, mech)
+        self.ghosts = [drawing.GhostArm(api, mech, "allowable", geometry.PALETTE["ghost_allowable"], "dtheta_allowable"),
+                       drawing.GhostArm(api, mech, "filtered", geometry.PALETTE["ghost_filtered"], "dtheta_filtered")]
+        self.arrows = drawing.VectorArrows(api)
+        self.twist_view = drawing.TwistSpaceView(api, self.inset_origin)
+        drawing.ScaleBar(api, (self.view_box[0, 0] + 0.05, self.view_box[0, 1] + 0.08))
+        self.gizmo = drawing.DragGizmo(api, self._on_gizmo)
+
+    def camera_pose(self, aspect: float = 16 / 9, covered: float = 0.25) -> dict:
+        """Return the near-orthographic top view that fits this scene in the part of a canvas of
+        `aspect` (width / height) left uncovered by the panel (the right `covered` fraction)."""
+        (x0, y0), (x1, y1) = self.view_box
+        free = aspect * (1.0 - covered)  # visible width per unit of height, left of the panel
+        half = max((y1 - y0) / 2.0, (x1 - x0) / 2.0 / free) * 1.08
+        width = 2.0 * half * aspect
+        cx, cy = x0 - (2.0 * half * free - (x1 - x0)) / 2.0 + width / 2.0, (y0 + y1) / 2.0
+        distance = half / math.tan(CAMERA_FOV / 2.0)
+        return {"position": (cx, cy - 1e-3, distance), "look_at": (cx, cy, 0.0), "up": (0.0, 1.0, 0.0),
+                "fov": CAMERA_FOV}
+
+    def _fit_camera(self) -> None:
+        camera = getattr(self.owner, "camera", None)
+        if camera is None:
+            return
+        try:
+            pose = self.camera_pose(aspect=float(camera.aspect))
+            camera.up_direction = pose["up"]
+            camera.position = pose["position"]
+            camera.look_at = pose["look_at"]
+            camera.fov = pose["fov"]
+            camera.far = pose["position"][2] * 2.0
+            self._camera_fitted = True
+        except (AssertionError, ValueError):  # the browser has not reported its camera yet
+            self._camera_fitted = False
+
+    def on_camera(self) -> None:
+        """Fit the camera the first time the browser reports it."""
+        with self.lock:
+            if not self._camera_fitted:
+                self._fit_camera()
+
+    # ----------------------------------------------------------------------------------- refresh
+    def refresh(self) -> float:
+        """Recompute the analysis of the current state and redraw; return the seconds it took."""
+        with self.lock:
+            start = time.perf_counter()
+            analysis = analyze(self.mechanism, self.q, self.dr, self.settings)
+            self._draw(analysis, full=False)
+            return time.perf_counter() - start
+
+    def _draw(self, analysis: Analysis, full: bool, place_gizmo: bool = True) -> None:
+        """Draw `analysis` in one atomic block; the matrices only when they can have changed."""
+        matrices_changed = full or self.analysis is None or not (
+            np.array_equal(self.analysis.q, analysis.q) and self.analysis.settings == analysis.settings)
+        with self.owner.atomic():
+            self.mechanism_view.update(analysis.q)
+            for ghost in self.ghosts:
+                ghost.update(analysis)
+            self.arrows.update(analysis)
+            self.twist_view.update(analysis)
+            if place_gizmo:  # never while the student holds it: that would fight the drag
+                self.gizmo.place(analysis)
+            self.motion_panel.update(analysis)
+            self.checks_panel.update(analysis)
+            if matrices_changed:
+                self.matrix_panel.update(analysis)
+        self.analysis = analysis
+
+    def _commit(self, q=None, dr=None, settings=None, place_gizmo: bool = True) -> bool:
+        """Analyse a proposed state; commit and draw it, or notify and keep the old one."""
+        q = self.q if q is None else np.asarray(q, float)
+        dr = self.dr if dr is None else np.asarray(dr, float)
+        settings = self.settings if settings is None else settings
+        analysis = analyze(self.mechanism, q, dr, settings)  # HybridvizError -> notification
+        self.q, self.dr, self.settings = q, dr, settings
+        self._draw(analysis, full=False, place_gizmo=place_gizmo)
+        return True
+
+    # ------------------------------------------------------------------------------------ events
+    def _on_gizmo(self, event) -> None:
+        start = time.perf_counter()
+        try:
+            with self.lock:
+                self.drag(*self.gizmo.pose(), snap=event.phase == "end")
+        except HybridvizError as exc:
+            self.notify("Drag not applied", str(exc))
+            return
+        self.timings.append(time.perf_counter() - start)
+        del self.timings[:-1000]
+
+    def drag(self, x: float, y: float, angle: float, snap: bool = False) -> None:
+        """Set dr from a gizmo pose (x, y, angle): the gizmo minus the end effector, clamped."""
+        with self.lock:
+            values = np.array([x, y, angle], dtype=float)
+            if not np.all(np.isfinite(values)):
+                raise HybridvizError("the gizmo pose is not finite; the drag was ignored")
+            p_ee, angle_ee = self.analysis.T_world_ee
+            dr = np.array([x - p_ee[0], y - p_ee[1], wrap_angle(angle - angle_ee)])
+            norm = math.hypot(dr[0], dr[1])
+            clamped = norm > DR_MAX_TRANSLATION or abs(dr[2]) > DR_MAX_ROTATION
+            if norm > DR_MAX_TRANSLATION:
+                dr[:2] *= DR_MAX_TRANSLATION / norm
+            dr[2] = float(np.clip(dr[2], -DR_MAX_ROTATION, DR_MAX_ROTATION))
+            self._commit(dr=dr, place_gizmo=snap)
+            if clamped and snap:
+                self.notify("Drag clamped", f"dr is limited to {DR_MAX_TRANSLATION} m and "
+                            f"{DR_MAX_ROTATION} rad from the end effector.", error=False)
+
+    def set_scene(self, scene_id: str) -> None:
+        """Load another scene with its defaults (on error the session keeps its scene)."""
+        with self.lock:
+            if scene_id == self.scene.id:
+                return
+            try:
+                self._load(scene_id)
+            except HybridvizError:
+                self._quiet = True
+                try:
+                    self.scene_dropdown.value = self.scene.id
+                finally:
+                    self._quiet = False
+                raise
+
+    def _on_toggle(self) -> None:
+        self._guarded(self._settings_changed)
+
+    def _settings_changed(self) -> None:
+        position, force = self.toggles.names()
+        settings = self.settings.with_names(self.scene, position=position, force=force)
+        settings = replace(settings, inverse=INVERSE_LABELS[self.inverse.value])
+        try:
+            self._commit(settings=settings)
+        except HybridvizError:
+            self._quiet = True
+            try:
+                self.toggles.show(self.analysis.position_names, self.analysis.force_names)
+                self.inverse.value = next(k for k, v in INVERSE_LABELS.items() if v == self.settings.inverse)
+            finally:
+                self._quiet = False
+            raise
+
+    def set_essential(self, position: tuple[str, ...], force: tuple[str, ...]) -> None:
+        """Tick exactly these essential axes and refresh (as if the student clicked them)."""
+        with self.lock:
+            self._quiet = True
+            try:
+                self.toggles.show(position, force)
+            finally:
+                self._quiet = False
+            self._settings_changed()
+
+    def apply_motion(self) -> None:
+        """Move the arm along dtheta'' and re-close the loop; the gizmo target stays where it is."""
+        with self.lock:
+            target = self.analysis.T_world_ee[0] + self.dr[:2], self.analysis.T_world_ee[1] + self.dr[2]
+            q = self.mechanism.move(self.q, self.analysis.dtheta_filtered, substeps=APPLY_SUBSTEPS)
+            p_ee, angle_ee = self.mechanism.end_effector_pose(q)
+            dr = np.array([target[0][0] - p_ee[0], target[0][1] - p_ee[1], wrap_angle(target[1] - angle_ee)])
+            self._commit(q=q, dr=dr)
+
+    def reset(self) -> None:
+        """Restore the scene's start: configuration, dr and settings from the scene file."""
+        with self.lock:
+            self._load(self.scene.id)
+
+    # ---------------------------------------------------------------------------------- snapshots
+    def snapshot_text(self) -> str:
+        """Return the snapshot JSON of the current state (exactly ``snapshot.dumps``)."""
+        with self.lock:
+            return snapshot.dumps(self.mechanism, self.analysis)
+
+    def export_snapshot(self) -> None:
+        self.owner.send_file_download(f"hybridviz-{self.scene.id}.json", self.snapshot_text().encode("utf-8"),
+                                      save_immediately=True)
+
+    def export_png(self) -> None:
+        image = self.owner.get_render(height=720, width=1080, transport_format="png", timeout=20.0)
+        self.owner.send_file_download(f"hybridviz-{self.scene.id}.png", export.png_bytes(image),
+                                      save_immediately=True)
+
+    def export_glb(self) -> None:
+        with self.lock:
+            data = geometry.scene_glb(self.mechanism, self.q)
+        self.owner.send_file_download(f"hybridviz-{self.scene.id}.glb", data, save_immediately=True)
+
+    def export_html(self) -> None:
+        with self.lock:
+            page = export.standalone_html(self)
+        self.owner.send_file_download(f"hybridviz-{self.scene.id}.html", page.encode("utf-8"),
+                                      save_immediately=True)
+
+    def import_snapshot(self, data: bytes) -> None:
+        """Restore scene, configuration, settings and dr from snapshot bytes (all or nothing)."""
+        with self.lock:
+            try:
+                state, mechanism, _ = snapshot.load(data)
+            except HybridvizError as exc:
+                self.notify("Import failed", str(exc))
+                return
+            self._load(state.scene_id, state=state, mechanism=mechanism)
+            self.notify("Snapshot imported", f"scene {state.scene_id}", error=False)
+
+
+# -------------------------------------------------------------------------------------- benchmark
+
+
+class HeadlessOwner:
+    """A viser server standing in for a browser tab (no camera, no downloads), for benchmarks."""
+
+    def __init__(self, server):
+        self.server = server
+        self.gui = server.gui
+        self.scene = server.scene
+        self.notifications: list[tuple[str, str]] = []
+
+    def atomic(self):
+        return self.server.atomic()
+
+    def add_notification(self, title: str, body: str, **_kwargs) -> None:
+        self.notifications.append((title, body))
+
+    def send_file_download(self, *_args, **_kwargs) -> None:
+        pass
+
+
+def measure_drag_update(scene_ids=None, repetitions: int = 200) -> dict[str, float]:
+    """Return the median seconds of one drag update (event to end of ``atomic()``) per scene.
+
+    Runs a Session on a local viser server without a browser and drives :meth:`Session.drag`
+    with a gizmo pose sweeping around the end effector, as a drag does.
+    """
+    import viser
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        out = {}
+        for scene_id in scene_ids or tuple(discover()):
+            server.gui.reset()
+            session = Session(HeadlessOwner(server), scene_id)
+            p_ee, angle_ee = session.analysis.T_world_ee
+            times = []
+            for i in range(repetitions):
+                a = 2.0 * math.pi * i / repetitions
+                start = time.perf_counter()
+                session.drag(p_ee[0] + 0.05 * math.cos(a), p_ee[1] + 0.05 * math.sin(a), angle_ee + 0.1 * math.sin(a))
+                times.append(time.perf_counter() - start)
+            out[scene_id] = statistics.median(times)
+        return out
+    finally:
+        server.stop()
