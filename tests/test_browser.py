@@ -1,0 +1,186 @@
+"""End to end: Playwright drives Debian's Chromium against a live app server started by the fixtures.
+
+Assertions read the page (what a student sees) and the tab's server-side session (what was computed).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hybridviz.scene import discover, load_scene
+from hybridviz.ui.browser import dismiss_notifications, node_screen_point, wait_until
+
+pytestmark = pytest.mark.browser
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _choose_scene(page, session, scene_id: str) -> None:
+    page.get_by_label("Scene").click()
+    page.get_by_role("option", name=scene_id, exact=True).click()
+    wait_until(lambda: session.scene.id == scene_id, message=f"scene {scene_id} to load")
+    page.get_by_text(load_scene(scene_id).title + ".").first.wait_for(timeout=10_000)
+
+
+def _checked(page, name: str) -> bool:
+    return page.get_by_role("checkbox", name=name, exact=True).is_checked()
+
+
+def _drag_gizmo_y(page, session, pixels: float) -> None:
+    """Grab the gizmo's y arrow with the mouse and pull it `pixels` up the screen."""
+    page.wait_for_timeout(500)
+    x, y = node_screen_point(page, "/gizmo", (0.0, 0.15, 0.0))
+    page.mouse.move(x, y)
+    page.mouse.down()
+    for i in range(1, 11):
+        page.mouse.move(x, y - pixels * i / 10)
+        page.wait_for_timeout(40)
+    page.mouse.up()
+
+
+def _download(page, button: str):
+    with page.expect_download(timeout=30_000) as info:
+        page.get_by_role("button", name=button, exact=True).click()
+    return info.value
+
+
+def test_page_connects_and_the_canvas_renders(open_tab):
+    page, session = open_tab()
+    dismiss_notifications(page)
+    image = page.locator("canvas").first.screenshot()
+    from hybridviz.ui.export import png_bytes  # noqa: F401 - the same PNG tooling the export uses
+
+    pixels = _decode_png_rgb(image)
+    assert pixels.std() > 10, "the 3D canvas screenshot is blank"
+    dark = np.count_nonzero(pixels.sum(axis=2) < 300)
+    assert dark > 500, "the arm (dark links) is not drawn on the canvas"
+    assert session.analysis.scene_id == "jig_hand"
+
+
+def test_every_scene_loads_with_the_toggles_of_its_file(open_tab):
+    page, session = open_tab()
+    for scene_id in reversed(list(discover())):
+        if session.scene.id != scene_id:
+            _choose_scene(page, session, scene_id)
+        scene = load_scene(scene_id)
+        for axis in ("x", "y", "phi"):
+            want = axis in scene.essential_position
+            wait_until(lambda: _checked(page, axis) == want, 10, message=f"{scene_id}: position {axis}")
+        for axis in scene.force_axis_names():
+            want = axis in scene.essential_force
+            wait_until(lambda: _checked(page, axis) == want, 10, message=f"{scene_id}: force {axis}")
+        assert session.analysis.position_names == scene.essential_position
+
+
+def test_ticking_phi_on_the_jig_hand_makes_the_task_infeasible_and_unticking_restores_it(open_tab):
+    page, session = open_tab()
+    assert page.get_by_text("Task feasible").is_visible()
+    page.get_by_role("checkbox", name="phi", exact=True).check()
+    page.get_by_text("Task infeasible").wait_for(timeout=10_000)
+    assert not session.analysis.checks.position_feasible
+    assert "Position task impossible" in page.inner_text("body")
+    page.get_by_role("checkbox", name="phi", exact=True).uncheck()
+    page.get_by_text("Task feasible").wait_for(timeout=10_000)
+    assert session.analysis.checks.position_feasible
+
+
+def test_a_mouse_drag_changes_dr_and_the_exported_snapshot_keeps_its_essential_part(open_tab, tmp_path):
+    page, session = open_tab()
+    dismiss_notifications(page)
+    dr_before = session.dr.copy()
+    _drag_gizmo_y(page, session, 60)
+    wait_until(lambda: abs(session.dr[1] - dr_before[1]) > 0.02, message="the drag to change dr")
+    time.sleep(0.3)
+    shown = page.locator('[data-vector="dr"]').inner_text()
+    assert f"{session.dr[1]:.3g}" in shown, f"the panel does not show the dragged dr: {shown}"
+
+    path = tmp_path / "snapshot.json"
+    _download(page, "Export snapshot").save_as(path)
+    data = json.loads(path.read_text())
+    dr = np.array(data["motion"]["dr"])
+    dr_filtered = np.array(data["motion"]["dr_filtered"])
+    wP_ep = np.array(data["matrices"]["wP_ep"])
+    assert np.allclose(dr, session.dr), "the snapshot's dr is not the dragged one"
+    assert abs(dr[1] - dr_before[1]) > 0.02
+    assert np.allclose(wP_ep @ dr_filtered, wP_ep @ dr, atol=1e-9), \
+        "dr'' lost part of the essential (x, y) motion of the dragged dr"
+    assert path.read_text() == session.snapshot_text(), "the download is not exactly snapshot.dumps"
+    check = subprocess.run([sys.executable, "app.py", "snapshot", "--check", str(path)], cwd=ROOT,
+                           capture_output=True, text=True, timeout=120)
+    assert check.returncode == 0, check.stdout + check.stderr
+
+
+def test_importing_a_broken_file_shows_why_and_changes_nothing(open_tab, tmp_path):
+    page, session = open_tab()
+    page.get_by_role("checkbox", name="phi", exact=True).check()
+    page.get_by_text("Task infeasible").wait_for(timeout=10_000)
+    before = session.snapshot_text()
+    broken = json.loads(before)
+    broken["mechanism"]["joints"] = broken["mechanism"]["joints"][:2]
+    for name, content in (("garbage.json", b"{ this is not json"),
+                          ("short.json", json.dumps(broken).encode())):
+        with page.expect_file_chooser() as chooser:
+            page.get_by_role("button", name="Import snapshot").click()
+        chooser.value.set_files(files=[{"name": name, "mimeType": "application/json", "buffer": content}])
+        page.get_by_text("Import failed").first.wait_for(timeout=10_000)
+        assert session.snapshot_text() == before
+        dismiss_notifications(page)
+    body = page.inner_text("body")
+    assert "mechanism.joints" in body, "the notification does not say which field is wrong"
+    assert _checked(page, "phi") and "Task infeasible" in body
+
+    # A valid snapshot of another state restores it.
+    page.get_by_role("button", name="Reset", exact=True).click()
+    wait_until(lambda: session.snapshot_text() != before, message="the reset")
+    with page.expect_file_chooser() as chooser:
+        page.get_by_role("button", name="Import snapshot").click()
+    chooser.value.set_files(files=[{"name": "ok.json", "mimeType": "application/json", "buffer": before.encode()}])
+    wait_until(lambda: session.snapshot_text() == before, message="the import to restore the state")
+    wait_until(lambda: _checked(page, "phi"), 10, message="the phi checkbox to follow the import")
+
+
+def test_two_browser_contexts_are_independent(open_tab):
+    page_a, session_a = open_tab()
+    page_b, session_b = open_tab()
+    assert session_a is not session_b
+    page_a.get_by_role("checkbox", name="phi", exact=True).check()
+    page_a.get_by_text("Task infeasible").wait_for(timeout=10_000)
+    _choose_scene(page_b, session_b, "peg_in_hole")
+    time.sleep(0.5)
+    assert session_a.scene.id == "jig_hand" and not session_a.analysis.checks.position_feasible
+    assert session_b.analysis.checks.position_feasible
+    assert not _checked(page_b, "phi")
+    assert "Task feasible" in page_b.inner_text("body")
+    assert page_a.get_by_label("Scene").input_value() == "jig_hand"
+
+
+def test_png_glb_and_html_exports_download(open_tab, tmp_path):
+    import trimesh
+
+    page, session = open_tab()
+    glb = _download(page, "Export GLB")
+    glb.save_as(tmp_path / "scene.glb")
+    loaded = trimesh.load(tmp_path / "scene.glb", file_type="glb")
+    assert len(loaded.geometry) >= 5
+    html_file = _download(page, "Export HTML")
+    html_file.save_as(tmp_path / "scene.html")
+    text = (tmp_path / "scene.html").read_text()
+    assert "__VISER_EMBED_DATA__" in text and 'data-matrix="F_p"' in text
+    png = _download(page, "Export PNG")
+    png.save_as(tmp_path / "view.png")
+    pixels = _decode_png_rgb((tmp_path / "view.png").read_bytes())
+    assert pixels.shape[0] > 100 and pixels.std() > 5
+
+
+def _decode_png_rgb(data: bytes) -> np.ndarray:
+    import imageio.v3 as iio
+
+    image = iio.imread(io.BytesIO(data), extension=".png")
+    return np.asarray(image)[..., :3].astype(float)
