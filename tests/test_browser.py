@@ -124,17 +124,16 @@ def test_importing_a_broken_file_shows_why_and_changes_nothing(open_tab, tmp_pat
     before = session.snapshot_text()
     broken = json.loads(before)
     broken["mechanism"]["joints"] = broken["mechanism"]["joints"][:2]
-    for name, content in (("garbage.json", b"{ this is not json"),
-                          ("short.json", json.dumps(broken).encode())):
+    for name, content, reason in (("garbage.json", b"{ this is not json", "invalid JSON"),
+                                  ("short.json", json.dumps(broken).encode(), "mechanism.joints")):
         with page.expect_file_chooser() as chooser:
             page.get_by_role("button", name="Import snapshot").click()
         chooser.value.set_files(files=[{"name": name, "mimeType": "application/json", "buffer": content}])
-        page.get_by_text("Import failed").first.wait_for(timeout=10_000)
+        page.get_by_text(reason).first.wait_for(timeout=10_000)  # the notification says why
+        assert "Import failed" in page.inner_text("body")
         assert session.snapshot_text() == before
         dismiss_notifications(page)
-    body = page.inner_text("body")
-    assert "mechanism.joints" in body, "the notification does not say which field is wrong"
-    assert _checked(page, "phi") and "Task infeasible" in body
+    assert _checked(page, "phi") and "Task infeasible" in page.inner_text("body")
 
     # A valid snapshot of another state restores it.
     page.get_by_role("button", name="Reset", exact=True).click()
