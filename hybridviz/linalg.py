@@ -16,6 +16,8 @@ is noise too), and then ``pinv`` of that noise is about 1e15 and the filters com
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from hybridviz.errors import SettingsError
@@ -25,6 +27,12 @@ RTOL = 1e-10
 
 ATOL = 1e-10
 """Absolute part of the rank tolerance: singular values below ``ATOL`` are zero, whatever ``s_max``."""
+
+PIVOT_TIE = 1e-9
+"""Complete pivoting in ``inverse_12`` treats entries within this relative distance of the largest as
+tied and takes the first in row order. The matrices of the method often have exactly equal entries
+(identical rows of a rank-1 product, say); without the rule, rounding at the 1e-16 level decides
+which one is chosen, and with it the 1,2-inverse, which is not unique."""
 
 INVERSES = ("moore_penrose", "one_two")
 """Names accepted by ``generalized_inverse`` (and by the ``inverse`` setting of the app)."""
@@ -63,7 +71,7 @@ def inverse_12(A: np.ndarray, rtol: float | None = None) -> np.ndarray:
     """Return a 1,2-inverse of ``A`` by West & Asada (1985), eqs. (A3)/(A4).
 
     With r = rank(A), Gaussian elimination with complete pivoting (the largest remaining entry at each
-    of r steps) picks r rows and r columns; A11 is that r x r block of A, nonsingular, and
+    of r steps, ties within ``PIVOT_TIE`` going to the first in row order) picks r rows and r columns; A11 is that r x r block of A, nonsingular, and
     X = Q [A11^-1 0; 0 0] P. X satisfies (D1) A X A = A and (D2) X A X = X, generally not (D3), (D4).
 
     A: shape (m, n). Returns shape (n, m), nonzero only on the r chosen columns and rows.
@@ -186,6 +194,78 @@ def intersection_projector(P_L: np.ndarray, P_M: np.ndarray) -> np.ndarray:
     return V_in @ V_in.T
 
 
+
+# --------------------------------------------------------------------------------------------------
+# Factorizations shared by several results (the fast path of ``analysis``). Same tolerance as above.
+
+
+def pinv_and_rank(matrices: Sequence[np.ndarray]) -> list[tuple[np.ndarray, int, float, np.ndarray]]:
+    """Return (A^+, rank, condition, V_r) for each matrix A, from one thin SVD each.
+
+    matrices: a sequence of (m, n) arrays; those of one shape share one stacked SVD call. condition is
+    s_max / s_r over the kept singular values (1 for rank 0); V_r (n, r) is an orthonormal basis of the
+    row space. A^+ and the rank are those of ``pinv`` and ``rank``.
+    """
+    shapes = {A.shape for A in matrices}
+    if len(shapes) == 1 and matrices[0].shape[0] > 0 and matrices[0].shape[1] > 0:
+        U, s, Vt = np.linalg.svd(np.stack(matrices), full_matrices=False)
+        factors = list(zip(U, s, Vt))
+    else:
+        factors = [_svd(A) if A.size else None for A in matrices]
+    out = []
+    for A, f in zip(matrices, factors):
+        if f is None:
+            out.append((np.zeros(A.T.shape), 0, 1.0, np.zeros((A.shape[1], 0))))
+            continue
+        U, s, Vt = f
+        r = int(np.count_nonzero(s > _cutoff(s, None)))
+        V_r = Vt[:r].T
+        out.append(((V_r / s[:r]) @ U[:, :r].T, r, float(s[0] / s[r - 1]) if r else 1.0, V_r))
+    return out
+
+
+def ranks(stacked: np.ndarray) -> list[int]:
+    """Return ``rank`` of each matrix of `stacked` (p, m, n), by one stacked SVD call.
+
+    >>> ranks(np.stack([np.eye(2), np.zeros((2, 2)), [[1.0, 2.0], [2.0, 4.0]]]))
+    [2, 0, 1]
+    """
+    s = np.linalg.svd(stacked, compute_uv=False)
+    cut = np.maximum(ATOL, RTOL * s[:, :1])
+    return (s > cut).sum(axis=1).tolist()
+
+
+def pinv_stacked(stacked: np.ndarray) -> tuple[np.ndarray, list[int]]:
+    """Return ``pinv`` and ``rank`` of each matrix of `stacked` (p, m, n), by one stacked SVD call.
+
+    Returns an array (p, n, m) of inverses and a list of p ranks.
+    """
+    U, s, Vt = np.linalg.svd(stacked, full_matrices=False)
+    keep = s > np.maximum(ATOL, RTOL * s[:, :1])
+    inv_s = np.where(keep, 1.0 / np.where(keep, s, 1.0), 0.0)
+    X = np.matmul(Vt.transpose(0, 2, 1) * inv_s[:, None, :], U.transpose(0, 2, 1))
+    return X, keep.sum(axis=1).tolist()
+
+
+def intersection_basis(P_L: np.ndarray, P_M: np.ndarray) -> np.ndarray:
+    """Return orthonormal columns spanning L ∩ M for orthogonal projectors P_L, P_M (n, n), by (A7).
+
+    ``intersection_projector`` evaluates 2 P_L (P_L + P_M)^+ P_M with the rank tolerance and keeps the
+    eigenvectors of its symmetric part above 1/2. For orthogonal inputs that takes one
+    eigendecomposition of S = P_L + P_M: two principal vectors at angle theta give S the eigenvalues
+    1 + cos(theta) and 1 - cos(theta); where the tolerance cuts the second, (A7) keeps the first
+    eigenvector (with (1 + cos(theta)) / 2 > 1/2), and elsewhere (A7) gives 0. So L ∩ M is spanned by
+    the eigenvectors whose eigenvalue w has 2 - w at or below S's cut-off. Returns shape (n, d).
+
+    >>> B = intersection_basis(np.diag([1.0, 1.0, 0.0]), np.diag([0.0, 1.0, 1.0]))
+    >>> print(np.abs(B.T))
+    [[0. 1. 0.]]
+    """
+    w, Q = np.linalg.eigh(P_L + P_M)
+    cut = max(ATOL, RTOL * float(w[-1])) if w.size else ATOL
+    return Q[:, 2.0 - w <= cut]
+
+
 def _cutoff(s: np.ndarray, rtol: float | None) -> float:
     """Return the threshold below which the singular values ``s`` (descending) count as zero."""
     s_max = float(s[0]) if s.size else 0.0
@@ -203,7 +283,8 @@ def _complete_pivoting(A: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
     m, n = W.shape
     rows, cols = np.arange(m), np.arange(n)
     for k in range(r):
-        i, j = np.unravel_index(np.argmax(np.abs(W[k:, k:])), (m - k, n - k))
+        block = np.abs(W[k:, k:])
+        i, j = np.unravel_index(np.argmax(block >= (1.0 - PIVOT_TIE) * block.max()), (m - k, n - k))
         i, j = i + k, j + k
         W[[k, i]], rows[[k, i]] = W[[i, k]], rows[[i, k]]
         W[:, [k, j]], cols[[k, j]] = W[:, [j, k]], cols[[j, k]]

@@ -233,6 +233,8 @@ def motion_feasibility(
     allowable_dof: int,
     essential_names: Sequence[str],
     direction_projectors: Sequence[np.ndarray] | None = None,
+    *,
+    ranks: tuple[int, int] | None = None,
 ) -> Feasibility:
     """Return whether the essential motions survive the constraint: rank(jP_ep P_ap) == rank(jP_ep).
 
@@ -240,7 +242,8 @@ def motion_feasibility(
     at the end effector (rank(J_t P_ap)). essential_names: one label per essential direction, e.g.
     ("x", "y"). direction_projectors: optional jP_ep of each essential direction alone, in the order of
     the names; with them the reason names the directions that no allowable motion reaches.
-    West & Asada (1985), eqs. (25)-(28).
+    ranks: optional (rank(jP_ep), rank(jP_ep P_ap)) when the caller already has them from its own
+    SVDs under ``linalg``'s tolerance; they are then not recomputed. West & Asada (1985), eqs. (25)-(28).
 
     >>> J_t = np.array([[-1.0, -1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], [1.0, 1.0, 0.0, 0.0]])
     >>> J_c = np.array([[-1.0, -1.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [1.0, 1.0, 0.0, -1.0]])
@@ -249,7 +252,8 @@ def motion_feasibility(
     >>> motion_feasibility(jP_y, P_ap, 1, ["y"], [jP_y]).reason
     'the constraint blocks the essential motion: no allowable joint motion moves the end effector along y'
     """
-    return _feasibility(jP_ep, P_ap, allowable_dof, essential_names, direction_projectors, _MOTION_WORDS)
+    return _feasibility(jP_ep, P_ap, allowable_dof, essential_names, direction_projectors, _MOTION_WORDS,
+                        ranks)
 
 
 def force_feasibility(
@@ -258,16 +262,20 @@ def force_feasibility(
     allowable_dof: int,
     essential_names: Sequence[str],
     direction_projectors: Sequence[np.ndarray] | None = None,
+    *,
+    ranks: tuple[int, int] | None = None,
 ) -> Feasibility:
     """Return whether the active joints can exert the essential forces: rank(jP_ef P_af) == rank(jP_ef).
 
     jP_ef: shape (n, n), eq. (20). P_af_active: shape (n, n), from ``active_force_projector``.
     allowable_dof: independent contact forces the active joints control (rank(P_af_active)).
     essential_names: one label per essential force, e.g. ("f_y",). direction_projectors: optional jP_ef
-    of each essential force alone, in the order of the names, to name the blocked ones.
+    of each essential force alone, in the order of the names, to name the blocked ones. ranks:
+    optional (rank(jP_ef), rank(jP_ef P_af_active)), as in ``motion_feasibility``.
     West & Asada (1985), eq. (30) and "Passive Joints".
     """
-    return _feasibility(jP_ef, P_af_active, allowable_dof, essential_names, direction_projectors, _FORCE_WORDS)
+    return _feasibility(jP_ef, P_af_active, allowable_dof, essential_names, direction_projectors, _FORCE_WORDS,
+                        ranks)
 
 
 def filter_residuals(F: np.ndarray, P_a: np.ndarray, P_e: np.ndarray, dtheta_r: np.ndarray) -> dict[str, float]:
@@ -324,9 +332,10 @@ def _feasibility(
     names: Sequence[str],
     direction_projectors: Sequence[np.ndarray] | None,
     words: dict[str, object],
+    ranks: tuple[int, int] | None = None,
 ) -> Feasibility:
     """Return the Feasibility of essential projector P_e against allowable projector P_a, in words."""
-    required, achieved = rank(P_e), rank(P_e @ P_a)
+    required, achieved = (rank(P_e), rank(P_e @ P_a)) if ranks is None else ranks
     listed = f" ({', '.join(names)})" if len(names) else ""
     task = f"{_count(required, words['noun'])}{listed}"
     if achieved == required:
