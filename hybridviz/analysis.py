@@ -314,10 +314,9 @@ class _PerQ:
     wP_af: np.ndarray
     T_world_ee: tuple[np.ndarray, float]
     selection: np.ndarray | None
-    ranks: dict[str, int]
-    idempotence: dict[str, float]
+    J_t_P_ap: np.ndarray
+    ranks: dict[str, int]  # all but "J_t P_ap", which joins the SVD of the filters
     J_c_P_ap: float
-    P_af_T_P_ap: float
     warnings: tuple[str, ...]
     singular: bool
     joint_names: tuple[str, ...]
@@ -371,7 +370,7 @@ def _with_configuration(mechanism: Mechanism, q: np.ndarray, inverse: str) -> _P
     """Return the Jacobians, the allowable projectors (11), (12), (A7), (17), (18) and their ranks."""
     n, k3 = mechanism.n, 3 * mechanism.n_contacts
     J_t, J_c = mechanism.jacobians(q)
-    (J_t_pinv, r_t, cond_t, _), (J_c_pinv, r_c, cond_c, V_c) = _pinv_ranks((J_t, J_c))
+    (J_t_pinv, r_t, cond_t, _), (J_c_pinv, r_c, cond_c, V_c) = linalg.pinv_and_rank((J_t, J_c))
     if inverse == "moore_penrose":
         G = J_c_pinv @ J_c
     else:
@@ -379,17 +378,14 @@ def _with_configuration(mechanism: Mechanism, q: np.ndarray, inverse: str) -> _P
     P_ap = np.eye(n) - G
     P_af = G.T.copy()
     # (A7) on span(A) and range(P_af) = range(J_c^T), whose orthogonal projector is V_r V_r^T.
-    V_in = _intersection_basis(np.diag(mechanism.active.astype(float)), V_c @ V_c.T)
-    P_af_active = V_in @ V_in.T
+    V_in = linalg.intersection_basis(np.diag(mechanism.active.astype(float)), V_c @ V_c.T)
     J_c_pinv_T = J_c_pinv.T
     J_t_P_ap = J_t @ P_ap
     if inverse == "moore_penrose":
         # Orthogonal projectors: their singular values are 1 and 0 up to rounding (about 1e-15).
         r_ap, r_af = n - r_c, r_c
     else:
-        r_ap, r_af = _ranks(np.stack([P_ap, P_af]))
-    ranks = {"J_t": r_t, "J_c": r_c, "P_ap": r_ap, "P_af": r_af, "P_af_active": V_in.shape[1],
-             "J_t P_ap": _ranks(J_t_P_ap[None])[0]}
+        r_ap, r_af = linalg.ranks(np.stack([P_ap, P_af]))
     warnings = []
     if r_t < 3:
         warnings.append(f"The arm is at a singular configuration: J_t has rank {r_t} < 3, "
@@ -400,13 +396,12 @@ def _with_configuration(mechanism: Mechanism, q: np.ndarray, inverse: str) -> _P
     out = _PerQ(
         J_t=J_t, J_c=J_c, J_t_pinv=J_t_pinv, J_c_pinv_T=J_c_pinv_T,
         well_conditioned=bool(r_t == 3 and r_c == k3 and cond_t <= _COND_MAX and cond_c <= _COND_MAX),
-        P_ap=P_ap, P_af=P_af, P_af_active=P_af_active,
+        P_ap=P_ap, P_af=P_af, P_af_active=V_in @ V_in.T,
         wP_ap=J_t_P_ap @ J_t_pinv, wP_af=J_c_pinv_T @ P_af @ J_c.T,
         T_world_ee=mechanism.end_effector_pose(q), selection=selection_matrix(mechanism, q),
-        ranks=ranks,
-        idempotence={"P_ap": _max_abs(P_ap @ P_ap - P_ap), "P_af": _max_abs(P_af @ P_af - P_af)},
-        J_c_P_ap=_max_abs(J_c @ P_ap), P_af_T_P_ap=_max_abs(P_af.T @ P_ap),
-        warnings=tuple(warnings), singular=bool(r_t < 3 or r_c < k3),
+        J_t_P_ap=J_t_P_ap,
+        ranks={"J_t": r_t, "J_c": r_c, "P_ap": r_ap, "P_af": r_af, "P_af_active": V_in.shape[1]},
+        J_c_P_ap=_max_abs(J_c @ P_ap), warnings=tuple(warnings), singular=bool(r_t < 3 or r_c < k3),
         joint_names=tuple(j.name for j in mechanism.joints), active=mechanism.active.copy(),
     )
     _freeze(vars(out))
@@ -418,31 +413,45 @@ def _with_settings(mechanism: Mechanism, g: _PerQ, s: _PerSettings) -> _Part:
     n = mechanism.n
     jP_ep = g.J_t_pinv @ s.wP_ep @ g.J_t
     jP_ef = g.J_c.T @ s.wP_ef @ g.J_c_pinv_T
-    M = np.stack([jP_ep @ g.P_ap, jP_ef @ g.P_af_active])
+    # One SVD call: the products inverted in (29) and (30), and J_t P_ap (padded) for its rank.
+    M = np.zeros((3, n, n))
+    np.matmul(jP_ep, g.P_ap, out=M[0])
+    np.matmul(jP_ef, g.P_af_active, out=M[1])
+    M[2, :3] = g.J_t_P_ap
     if s.inverse == "moore_penrose":
-        (G_p, G_f), (r_pa, r_fa) = _pinv_stacked(M)
+        (G_p, G_f, _), (r_pa, r_fa, r_tap) = linalg.pinv_stacked(M)
     else:
         G_p, G_f = linalg.inverse_12(M[0]), linalg.inverse_12(M[1])
-        r_pa, r_fa = _ranks(M)
+        r_pa, r_fa, r_tap = linalg.ranks(M)
     if g.well_conditioned:
         r_p, r_f = s.E_p.shape[1], s.E_f.shape[1]
     else:
-        r_p, r_f = _ranks(np.stack([jP_ep, jP_ef]))
+        r_p, r_f = linalg.ranks(np.stack([jP_ep, jP_ef]))
     F_p = g.P_ap @ G_p @ jP_ep
     F_f = g.P_af_active @ G_f @ jP_ef
     wF_p = g.J_t @ F_p @ g.J_t_pinv
     tau_r = g.J_c.T @ s.contact_force
     tau_f = F_f @ tau_r
-    ranks = {**g.ranks, "jP_ep": r_p, "jP_ep P_ap": r_pa, "jP_ef": r_f, "jP_ef P_af_active": r_fa}
-    position = method.motion_feasibility(jP_ep, g.P_ap, g.ranks["J_t P_ap"], s.position_names)
-    force = method.force_feasibility(jP_ef, g.P_af_active, g.ranks["P_af_active"], s.force_names)
+    ranks = {**g.ranks, "J_t P_ap": r_tap, "jP_ep": r_p, "jP_ep P_ap": r_pa, "jP_ef": r_f,
+             "jP_ef P_af_active": r_fa}
+    position = method.motion_feasibility(jP_ep, g.P_ap, r_tap, s.position_names, ranks=(r_p, r_pa))
+    force = method.force_feasibility(jP_ef, g.P_af_active, ranks["P_af_active"], s.force_names,
+                                     ranks=(r_f, r_fa))
+    # Every matrix check in one product: max |L R - S| per slice gives the idempotence of P_ap, P_af,
+    # F_p, F_f, then (24) P_a F - F and (25) P_e F - P_e for both filters, then P_af^T P_ap.
+    L = np.stack([g.P_ap, g.P_af, F_p, F_f, g.P_ap, g.P_af_active, jP_ep, jP_ef, g.P_af.T])
+    R = np.stack([g.P_ap, g.P_af, F_p, F_f, F_p, F_f, F_p, F_f, g.P_ap])
+    S = np.stack([g.P_ap, g.P_af, F_p, F_f, F_p, F_f, jP_ep, jP_ef, np.zeros((n, n))])
+    e = np.abs(np.matmul(L, R) - S).max(axis=(1, 2)).tolist() if n else [0.0] * 9
+    t = F_f @ tau_r
     checks = Checks(
         position_feasible=position.feasible, force_feasible=force.feasible,
         position_reason=position.reason, force_reason=force.reason,
-        idempotence={**g.idempotence, "F_p": _max_abs(F_p @ F_p - F_p), "F_f": _max_abs(F_f @ F_f - F_f)},
-        J_c_P_ap=g.J_c_P_ap, P_af_T_P_ap=g.P_af_T_P_ap,
-        residuals_position={"eq24": _max_abs(g.P_ap @ F_p - F_p), "eq25": _max_abs(jP_ep @ F_p - jP_ep)},
-        residuals_force=_residuals(F_f, g.P_af_active, jP_ef, tau_r),
+        idempotence={"P_ap": e[0], "P_af": e[1], "F_p": e[2], "F_f": e[3]},
+        J_c_P_ap=g.J_c_P_ap, P_af_T_P_ap=e[8],
+        residuals_position={"eq24": e[4], "eq25": e[6]},
+        residuals_force={"eq22": _norm(g.P_af_active @ t - t), "eq23": _norm(jP_ef @ (t - tau_r)),
+                         "eq24": e[5], "eq25": e[7]},
         work=0.0, ranks=ranks, singular=g.singular, warnings=g.warnings,
     )
     # Rows of W, each block applied to dr: dtheta_r = J_t^+ dr, dtheta' = P_ap dtheta_r,
@@ -460,94 +469,26 @@ def _with_settings(mechanism: Mechanism, g: _PerQ, s: _PerSettings) -> _Part:
         wP_ap=g.wP_ap, wP_af=g.wP_af, wF_p=wF_p, selection_I_minus_S=g.selection,
         contact_force=s.contact_force, tau_requested=tau_r, tau_filtered=tau_f,
     )
-    _freeze({**matrices, "W": W})
+    _freeze({"jP_ep": jP_ep, "jP_ef": jP_ef, "F_p": F_p, "F_f": F_f, "wF_p": wF_p, "tau_r": tau_r,
+             "tau_f": tau_f, "W": W})
     return _Part(
-        scene_id=mechanism.scene.id, joint_names=g.joint_names, active=g.active, position_names=s.position_names,
-        force_names=s.force_names, T_world_ee=g.T_world_ee, matrices=matrices, W=W, tau_f=tau_f,
-        checks=checks,
+        scene_id=mechanism.scene.id, joint_names=g.joint_names, active=g.active,
+        position_names=s.position_names, force_names=s.force_names, T_world_ee=g.T_world_ee,
+        matrices=matrices, W=W, tau_f=tau_f, checks=checks,
     )
-
-
-# ------------------------------------------------------------------ SVD helpers, linalg's tolerance
-
-
-def _pinv_ranks(matrices):
-    """Return (A^+, rank, condition number of the kept part, V_r) for each matrix A, by thin SVDs.
-
-    Matrices of one shape share one stacked SVD call. V_r (n, r) spans the row space of A.
-    """
-    shapes = {A.shape for A in matrices}
-    if len(shapes) == 1 and matrices[0].shape[0] > 0:
-        U, s, Vt = np.linalg.svd(np.stack(matrices), full_matrices=False)
-        factors = list(zip(U, s, Vt))
-    else:
-        factors = [np.linalg.svd(A, full_matrices=False) if A.shape[0] else None for A in matrices]
-    out = []
-    for A, f in zip(matrices, factors):
-        if f is None:
-            out.append((np.zeros(A.T.shape), 0, 1.0, np.zeros((A.shape[1], 0))))
-            continue
-        U, s, Vt = f
-        r = int(np.count_nonzero(s > max(linalg.ATOL, linalg.RTOL * float(s[0]))))
-        V_r = Vt[:r].T
-        out.append(((V_r / s[:r]) @ U[:, :r].T, r, float(s[0] / s[r - 1]) if r else 1.0, V_r))
-    return out
-
-
-def _ranks(stacked: np.ndarray) -> list[int]:
-    """Return the rank of each matrix of `stacked` (p, m, n) under linalg's tolerance, by one SVD."""
-    s = np.linalg.svd(stacked, compute_uv=False)
-    cut = np.maximum(linalg.ATOL, linalg.RTOL * s[:, :1])
-    return (s > cut).sum(axis=1).tolist()
-
-
-def _pinv_stacked(stacked: np.ndarray):
-    """Return the Moore-Penrose inverse and the rank of each matrix of `stacked` (p, n, n), by one SVD."""
-    U, s, Vt = np.linalg.svd(stacked)
-    keep = s > np.maximum(linalg.ATOL, linalg.RTOL * s[:, :1])
-    inv_s = np.where(keep, 1.0 / np.where(keep, s, 1.0), 0.0)
-    X = np.matmul(Vt.transpose(0, 2, 1) * inv_s[:, None, :], U.transpose(0, 2, 1))
-    return X, keep.sum(axis=1).tolist()
-
-
-def _intersection_basis(P_L: np.ndarray, P_M: np.ndarray) -> np.ndarray:
-    """Return orthonormal columns spanning L ∩ M by (A7), for orthogonal projectors P_L, P_M (n, n).
-
-    ``linalg.intersection_projector`` evaluates 2 P_L (P_L + P_M)^+ P_M with linalg's tolerance and
-    keeps the eigenvectors of its symmetric part above 1/2. For orthogonal projectors that is one
-    eigendecomposition of S = P_L + P_M: a pair of principal vectors at angle theta gives S the
-    eigenvalues 1 + cos(theta) and 1 - cos(theta); when the tolerance cuts the second, (A7) keeps the
-    first eigenvector (its value in (A7) is (1 + cos(theta)) / 2 > 1/2), and otherwise (A7) gives 0
-    there. So L ∩ M is spanned by the eigenvectors with 2 - w at or below S's rank cut-off.
-    """
-    w, Q = np.linalg.eigh(P_L + P_M)
-    cut = max(linalg.ATOL, linalg.RTOL * float(w[-1])) if w.size else linalg.ATOL
-    return Q[:, 2.0 - w <= cut]
 
 
 def _freeze(fields: dict) -> None:
     """Check that every float array in `fields` is finite and make every array read-only."""
     arrays = [v for v in fields.values() if isinstance(v, np.ndarray)]
-    floats = [a.ravel() for a in arrays if a.dtype.kind == "f"]
-    if floats and not np.isfinite(np.concatenate(floats)).all():
+    total = sum(float(a.sum()) for a in arrays if a.dtype.kind == "f")  # inf or nan if any entry is
+    if not math.isfinite(total):
         name = next(k for k, v in fields.items() if isinstance(v, np.ndarray) and v.dtype.kind == "f"
                     and not np.all(np.isfinite(v)))
         raise ConfigurationError(f"{name} is not finite at this configuration; "
                                  "move away from the singularity or reset")
     for a in arrays:
         a.setflags(write=False)
-
-
-def _frozen(a: np.ndarray) -> np.ndarray:
-    a.setflags(write=False)
-    return a
-
-
-def _residuals(F: np.ndarray, P_a: np.ndarray, P_e: np.ndarray, x: np.ndarray) -> dict[str, float]:
-    """Return ``method.filter_residuals(F, P_a, P_e, x)``, eqs. (22)-(25), with fewer temporaries."""
-    t = F @ x
-    return {"eq22": _norm(P_a @ t - t), "eq23": _norm(P_e @ (t - x)),
-            "eq24": _max_abs(P_a @ F - F), "eq25": _max_abs(P_e @ F - P_e)}
 
 
 def _norm(v: np.ndarray) -> float:
