@@ -1,0 +1,550 @@
+"""The benchmark and soak commands, and the naive reference they measure the product against.
+
+``python app.py bench`` times, for every scene, one analysis refresh (``analysis.analyze``, the work
+behind one drag update) two ways: a drag update (the configuration and settings unchanged, only ``dr``
+new, as while a student drags the gizmo) and a fresh configuration (nothing remembered). Beside each it
+times the naive reference below, in the same run, interleaved call by call, and gives the ratio. It
+also times one control step of the simulation (``Simulation.step(1)``: kinematics, filters, control
+law, plant step), the real-time factor ``dt / step``, and the peak memory. ``python app.py soak`` runs
+many refreshes and simulated minutes in one process and reports the memory before and after.
+
+The naive reference, :func:`naive_analysis`, applies the paper's formulas literally with
+``numpy.linalg.pinv`` and recomputes everything on every call: every inverse where a formula writes
+one, every rank by its own SVD. It uses the product's one rank tolerance (``linalg.ATOL``,
+``linalg.RTOL``; numpy's default cut-off gives wrong filters, see ``notes/numerics.md``) and the same
+Pinocchio kinematics, so the ratio measures the filters, not the kinematics. It lives here, not in the
+product; ``tests/test_bench.py`` checks that the product equals it to rounding.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import math
+import platform
+import resource
+import sys
+import time
+import tracemalloc
+from dataclasses import replace
+
+import numpy as np
+
+from hybridviz import linalg
+from hybridviz.analysis import Settings, analyze
+from hybridviz.errors import HybridvizError
+from hybridviz.mechanism import Mechanism
+from hybridviz.scene import discover, load_scene
+
+MATRIX_FIELDS = ("J_t", "J_c", "J_t_pinv", "P_ap", "P_af", "P_af_active", "E_p", "E_f", "wP_ep", "jP_ep",
+                 "F_p", "wP_ef", "jP_ef", "F_f", "wP_ap", "wP_af", "wF_p")
+VECTOR_FIELDS = ("dr_allowable", "dr_filtered", "dtheta_requested", "dtheta_allowable", "dtheta_filtered",
+                 "tau_requested", "tau_filtered")
+PIVOT_TIE = 1e-9  # relative tie in complete pivoting, as linalg.inverse_12
+RANK_NAMES = ("J_t", "J_c", "P_ap", "P_af", "P_af_active", "J_t P_ap", "jP_ep", "jP_ep P_ap", "jP_ef",
+              "jP_ef P_af_active")
+
+
+# --------------------------------------------------------------------------------------------------
+# The naive reference: the paper's formulas, literally
+
+
+def naive_pinv(A: np.ndarray) -> np.ndarray:
+    """Return ``numpy.linalg.pinv(A)`` with the product's rank tolerance, max(ATOL, RTOL s_max)."""
+    A = np.asarray(A, dtype=float)
+    s_max = np.linalg.norm(A, 2) if A.size else 0.0
+    if s_max <= linalg.ATOL:
+        return np.zeros(A.T.shape)
+    return np.linalg.pinv(A, rcond=max(linalg.RTOL, linalg.ATOL / s_max))
+
+
+def naive_rank(A: np.ndarray) -> int:
+    """Return ``numpy.linalg.matrix_rank(A)`` with the product's rank tolerance."""
+    A = np.asarray(A, dtype=float)
+    if A.size == 0:
+        return 0
+    return int(np.linalg.matrix_rank(A, tol=max(linalg.ATOL, linalg.RTOL * np.linalg.norm(A, 2))))
+
+
+def naive_inverse_12(A: np.ndarray) -> np.ndarray:
+    """Return the 1,2-inverse of (A3)/(A4): complete pivoting picks r rows and columns, X = Q [A11^-1 0; 0 0] P.
+
+    The pivot is the largest remaining entry; entries within a relative ``PIVOT_TIE`` of it count as
+    tied and the first in row order wins, so rounding cannot flip the choice between equal entries.
+    """
+    A = np.asarray(A, dtype=float)
+    m, n = A.shape
+    r = naive_rank(A)
+    W = A.copy()
+    rows, cols = list(range(m)), list(range(n))
+    for k in range(r):
+        block = np.abs(W[k:, k:])
+        i, j = divmod(int(np.argmax(block >= (1.0 - PIVOT_TIE) * block.max())), n - k)
+        i, j = i + k, j + k
+        W[[k, i]] = W[[i, k]]
+        rows[k], rows[i] = rows[i], rows[k]
+        W[:, [k, j]] = W[:, [j, k]]
+        cols[k], cols[j] = cols[j], cols[k]
+        for row in range(k + 1, m):
+            W[row, k:] -= W[row, k] / W[k, k] * W[k, k:]
+    X = np.zeros((n, m))
+    A11 = A[np.ix_(rows[:r], cols[:r])]
+    X[np.ix_(cols[:r], rows[:r])] = np.linalg.inv(A11)
+    return X
+
+
+def naive_inverse(A: np.ndarray, inverse: str) -> np.ndarray:
+    """Return the generalized inverse named by `inverse`, computed afresh."""
+    return naive_pinv(A) if inverse == "moore_penrose" else naive_inverse_12(A)
+
+
+def naive_analysis(mechanism: Mechanism, q: np.ndarray, dr, settings: Settings) -> dict:
+    """Return every matrix, vector, rank and check of an Analysis by the literal formulas.
+
+    West & Asada (1985), eqs. (11), (12), (15)-(20), (22)-(25), (29), (30), (A7); (15)/(16) as
+    E (E^T E)^-1 E^T, (18) as (J_c^T)^+ P_af J_c^T, (20) as J_c^T wP_ef (J_c^T)^+ (README). No result is
+    reused: each formula recomputes the inverses it writes.
+    """
+    inv = settings.inverse
+    dr = np.asarray(dr, dtype=float)
+    k3 = 3 * mechanism.n_contacts
+    n = mechanism.n
+    f_c = np.asarray(settings.contact_force, dtype=float)
+    E_p = np.array(settings.essential_position, dtype=float).reshape(-1, 3).T
+    E_f = np.array(settings.essential_force, dtype=float).reshape(-1, k3).T
+    J_t, J_c = mechanism.jacobians(np.asarray(q, dtype=float))
+    I = np.eye(n)
+    P_ap = I - naive_inverse(J_c, inv) @ J_c  # (11)
+    P_af = (naive_inverse(J_c, inv) @ J_c).T  # (12)
+    # Passive joints: span(A) ∩ range(P_af) by (A7) on orthogonal projectors A A^+ of the inputs.
+    A = np.diag(mechanism.active.astype(float))
+    P_L = A @ naive_pinv(A)
+    P_M = P_af @ naive_pinv(P_af)
+    two_way = 2.0 * P_L @ naive_pinv(P_L + P_M) @ P_M
+    eigenvalues, V = np.linalg.eigh(0.5 * (two_way + two_way.T))
+    P_af_active = V[:, eigenvalues > 0.5] @ V[:, eigenvalues > 0.5].T
+    wP_ep = E_p @ np.linalg.inv(E_p.T @ E_p) @ E_p.T if E_p.size else np.zeros((3, 3))  # (15)
+    wP_ef = E_f @ np.linalg.inv(E_f.T @ E_f) @ E_f.T if E_f.size else np.zeros((k3, k3))  # (16)
+    jP_ep = naive_pinv(J_t) @ wP_ep @ J_t  # (19)
+    jP_ef = J_c.T @ wP_ef @ naive_pinv(J_c.T)  # (20)
+    F_p = P_ap @ naive_inverse(jP_ep @ P_ap, inv) @ jP_ep  # (29)
+    F_f = P_af_active @ naive_inverse(jP_ef @ P_af_active, inv) @ jP_ef  # (30)
+    wP_ap = J_t @ P_ap @ naive_pinv(J_t)  # (17)
+    wP_af = naive_pinv(J_c.T) @ P_af @ J_c.T  # (18)
+    wF_p = J_t @ F_p @ naive_pinv(J_t)
+    dtheta_r = naive_pinv(J_t) @ dr
+    dtheta_a = P_ap @ dtheta_r
+    dtheta_f = F_p @ dtheta_r
+    tau_r = J_c.T @ f_c
+    tau_f = F_f @ tau_r
+    ranks = {"J_t": naive_rank(J_t), "J_c": naive_rank(J_c), "P_ap": naive_rank(P_ap),
+             "P_af": naive_rank(P_af), "P_af_active": naive_rank(P_af_active),
+             "J_t P_ap": naive_rank(J_t @ P_ap), "jP_ep": naive_rank(jP_ep),
+             "jP_ep P_ap": naive_rank(jP_ep @ P_ap), "jP_ef": naive_rank(jP_ef),
+             "jP_ef P_af_active": naive_rank(jP_ef @ P_af_active)}
+
+    def residuals(F, P_a, P_e, x):  # (22)-(25)
+        t = F @ x
+        return {"eq22": float(np.linalg.norm(P_a @ t - t)), "eq23": float(np.linalg.norm(P_e @ t - P_e @ x)),
+                "eq24": float(np.max(np.abs(P_a @ F - F))), "eq25": float(np.max(np.abs(P_e @ F - P_e)))}
+
+    return {
+        "J_t": J_t, "J_c": J_c, "J_t_pinv": naive_pinv(J_t), "P_ap": P_ap, "P_af": P_af,
+        "P_af_active": P_af_active, "E_p": E_p, "E_f": E_f, "wP_ep": wP_ep, "jP_ep": jP_ep, "F_p": F_p,
+        "wP_ef": wP_ef, "jP_ef": jP_ef, "F_f": F_f, "wP_ap": wP_ap, "wP_af": wP_af, "wF_p": wF_p,
+        "dtheta_requested": dtheta_r, "dtheta_allowable": dtheta_a, "dtheta_filtered": dtheta_f,
+        "dr_allowable": J_t @ dtheta_a, "dr_filtered": J_t @ dtheta_f,
+        "tau_requested": tau_r, "tau_filtered": tau_f, "ranks": ranks,
+        "position_feasible": ranks["jP_ep P_ap"] == ranks["jP_ep"],
+        "force_feasible": ranks["jP_ef P_af_active"] == ranks["jP_ef"],
+        "idempotence": {name: float(np.max(np.abs(P @ P - P)))
+                        for name, P in (("P_ap", P_ap), ("P_af", P_af), ("F_p", F_p), ("F_f", F_f))},
+        "residuals_position": residuals(F_p, P_ap, jP_ep, dtheta_r),
+        "residuals_force": residuals(F_f, P_af_active, jP_ef, tau_r),
+        "work": float(tau_f @ dtheta_f),
+        "T_world_ee": mechanism.end_effector_pose(np.asarray(q, dtype=float)),
+    }
+
+
+def random_configurations(mechanism: Mechanism, count: int, seed: int = 0, size: float = 0.15) -> list:
+    """Return `count` closed configurations reached by random allowable moves from the start."""
+    rng = np.random.default_rng(seed)
+    q = mechanism.q_start
+    out = [q]
+    while len(out) < count:
+        _, J_c = mechanism.jacobians(q)
+        _, s, Vt = np.linalg.svd(J_c)
+        N = Vt[int(np.sum(s > 1e-10 * max(1.0, s[0] if s.size else 1.0))):].T
+        try:
+            q = mechanism.close(q + N @ (size * rng.standard_normal(N.shape[1])))
+        except HybridvizError:
+            q = out[int(rng.integers(len(out)))]
+            continue
+        out.append(q)
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# Timing
+
+
+def _stats(ns: list[int]) -> dict:
+    """Return median and 95th percentile of per-call times in nanoseconds, in microseconds."""
+    a = np.asarray(ns, dtype=float) / 1e3
+    return {"median_us": float(np.median(a)), "p95_us": float(np.percentile(a, 95)), "n": int(a.size)}
+
+
+def _interleaved(fast, naive, repetitions: int, warmup: int = 20) -> tuple[dict, dict]:
+    """Time fast(i) and naive(i) alternately, call by call, so both see the same machine."""
+    for i in range(min(warmup, repetitions)):
+        fast(i)
+        naive(i)
+    t_fast, t_naive = [], []
+    clock = time.perf_counter_ns
+    for i in range(repetitions):
+        t0 = clock()
+        fast(i)
+        t1 = clock()
+        naive(i)
+        t2 = clock()
+        t_fast.append(t1 - t0)
+        t_naive.append(t2 - t1)
+    return _stats(t_fast), _stats(t_naive)
+
+
+def _peak_traced_kib(work, calls: int) -> float:
+    """Return the peak Python memory (KiB) traced while `work(i)` runs `calls` times."""
+    gc.collect()
+    tracemalloc.start()
+    try:
+        tracemalloc.reset_peak()
+        base = tracemalloc.get_traced_memory()[0]
+        for i in range(calls):
+            work(i)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    return (peak - base) / 1024.0
+
+
+def _figure(fast: dict, naive: dict | None) -> dict:
+    out = {"fast": fast, "naive": naive}
+    if naive is not None:
+        out["ratio_median"] = naive["median_us"] / fast["median_us"]
+        out["ratio_p95"] = naive["p95_us"] / fast["p95_us"]
+    return out
+
+
+def bench_scene(scene_id: str, repetitions: int, seed: int = 0) -> dict:
+    """Return the figures of one scene: refreshes (drag, fresh configuration), control step, memory."""
+    mechanism = Mechanism(load_scene(scene_id))
+    settings = Settings.from_scene(mechanism.scene)
+    configurations = random_configurations(mechanism, 32, seed=seed)  # more than the memo keeps
+    rng = np.random.default_rng(seed + 1)
+    drs = [0.02 * rng.standard_normal(3) for _ in range(64)]
+    q0 = configurations[0]
+
+    def drag(i):
+        analyze(mechanism, q0, drs[i % 64], settings)
+
+    def fresh(i):
+        analyze(mechanism, configurations[i % 32], drs[i % 64], settings)
+
+    def naive_drag(i):
+        naive_analysis(mechanism, q0, drs[i % 64], settings)
+
+    def naive_fresh(i):
+        naive_analysis(mechanism, configurations[i % 32], drs[i % 64], settings)
+
+    drag_fast, drag_naive = _interleaved(drag, naive_drag, repetitions)
+    fresh_fast, fresh_naive = _interleaved(fresh, naive_fresh, repetitions)
+    calls = min(repetitions, 200)
+    memory = {"analysis_fast_kib": _peak_traced_kib(fresh, calls),
+              "analysis_naive_kib": _peak_traced_kib(naive_fresh, calls)}
+    result = {
+        "scene": scene_id,
+        "joints": mechanism.n,
+        "contacts": mechanism.n_contacts,
+        "refresh_drag": _figure(drag_fast, drag_naive),
+        "refresh_fresh_configuration": _figure(fresh_fast, fresh_naive),
+    }
+    control = bench_control(scene_id, repetitions)
+    result.update(control)
+    if control.get("control_step") is not None:
+        memory["simulation_kib"] = control.pop("_simulation_kib")
+        result.pop("_simulation_kib", None)
+    memory["process_peak_rss_mib"] = _peak_rss_mib()
+    result["peak_memory"] = memory
+    return result
+
+
+def naive_filters(controller, J_t: np.ndarray, J_c: np.ndarray):
+    """Return the controller's (F, J_t^+, J_c^+, force_map) by the literal formulas, for west_asada.
+
+    F = F_p = P_ap (jP_ep P_ap)^+ jP_ep (29) and force_map = F_f J_c^T with F_f of (30) on
+    span(A) ∩ range(P_af) (A7), every inverse by ``numpy.linalg.pinv`` and computed afresh.
+    """
+    n = J_c.shape[1]
+    E_p, E_f = controller.E_p, controller.E_f
+    P_ap = np.eye(n) - naive_pinv(J_c) @ J_c
+    P_af = (naive_pinv(J_c) @ J_c).T
+    jP_ep = naive_pinv(J_t) @ (E_p @ np.linalg.inv(E_p.T @ E_p) @ E_p.T) @ J_t
+    F_p = P_ap @ naive_pinv(jP_ep @ P_ap) @ jP_ep
+    A = np.diag(controller.active.astype(float))
+    P_L, P_M = A @ naive_pinv(A), P_af @ naive_pinv(P_af)
+    two_way = 2.0 * P_L @ naive_pinv(P_L + P_M) @ P_M
+    eigenvalues, V = np.linalg.eigh(0.5 * (two_way + two_way.T))
+    P_af_active = V[:, eigenvalues > 0.5] @ V[:, eigenvalues > 0.5].T
+    if E_f.size:
+        jP_ef = J_c.T @ (E_f @ np.linalg.inv(E_f.T @ E_f) @ E_f.T) @ naive_pinv(J_c.T)
+        F_f = P_af_active @ naive_pinv(jP_ef @ P_af_active) @ jP_ef
+    else:
+        F_f = np.zeros((n, n))
+    return F_p, naive_pinv(J_t), naive_pinv(J_c), F_f @ J_c.T
+
+
+def _control_loop(scene_id: str, naive: bool):
+    """Return a function that runs one control step (sensors, controller, plant) of a fresh plant.
+
+    The product's ``Controller`` or, with `naive`, the same controller whose filters are
+    :func:`naive_filters`; both on the product's ``Plant``, as ``Simulation.step`` drives them.
+    """
+    from hybridviz.control import Controller
+    from hybridviz.sim import Plant
+
+    scene = load_scene(scene_id)
+    mechanism = Mechanism(scene)
+    plant = Plant(scene, mechanism)
+    controller = Controller(mechanism, "west_asada")
+    if naive:
+        controller.filters = lambda J_t, J_c: naive_filters(controller, J_t, J_c)
+    state = {"steps": 0}
+
+    def step(_i=None):
+        t = state["steps"] * plant.dt
+        theta, theta_dot = plant.joint_state()
+        out = controller.update(t, theta, theta_dot, plant.wrench.copy(), plant.in_contact)
+        plant.step(out.tau[:plant.n_robot])
+        state["steps"] += 1
+        return out
+
+    return step
+
+
+def bench_control(scene_id: str, repetitions: int) -> dict:
+    """Return the control-step figures of one scene, or a note when the simulation is not available.
+
+    ``control_step``: one ``Simulation.step(1)`` (sensors, kinematics, filters, control law, pymunk
+    step, records). ``control_loop``: the bare loop of controller and plant, product against the naive
+    filters, interleaved. The real-time factor is dt over the median (and p95) ``Simulation.step``.
+    """
+    try:
+        from hybridviz.sim import Simulation
+    except ImportError as exc:
+        return {"control_step": None, "real_time_factor": None,
+                "control_note": f"hybridviz.sim is not available ({exc})"}
+    scene = load_scene(scene_id)
+    sim = Simulation(scene, "west_asada")
+    dt = float(sim.dt)
+    steps = max(repetitions, 200)
+    clock = time.perf_counter_ns
+    for _ in range(20):
+        sim.step(1)
+    times = []
+    for _ in range(steps):
+        t0 = clock()
+        sim.step(1)
+        times.append(clock() - t0)
+        if sim.t > scene.task.duration + scene.task.settle:
+            sim.reset()
+    fast = _stats(times)
+    sim.reset()
+    kib = _peak_traced_kib(lambda i: sim.step(1), min(steps, 200))
+    loop_fast, loop_naive = _interleaved(_control_loop(scene_id, False), _control_loop(scene_id, True),
+                                         min(steps, 3000))
+    return {
+        "control_step": _figure(fast, None),
+        "control_loop": _figure(loop_fast, loop_naive),
+        "real_time_factor": {"median": dt / (fast["median_us"] * 1e-6), "p95": dt / (fast["p95_us"] * 1e-6),
+                             "dt_s": dt},
+        "_simulation_kib": kib,
+    }
+
+
+def _peak_rss_mib() -> float:
+    """Return the process's peak resident memory in MiB (Linux reports KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _rss_mib() -> float:
+    """Return the process's current resident memory in MiB."""
+    with open("/proc/self/statm") as f:
+        pages = int(f.read().split()[1])
+    return pages * resource.getpagesize() / 2**20
+
+
+# --------------------------------------------------------------------------------------------------
+# Commands
+
+
+def _scenes(args: argparse.Namespace) -> list[str]:
+    known = list(discover())
+    chosen = args.scene or known
+    for sid in chosen:
+        if sid not in known:
+            raise HybridvizError(f"unknown scene {sid!r} for --scene: choose from {', '.join(known)}")
+    return chosen
+
+
+def run_bench(args: argparse.Namespace) -> int:
+    """Run ``python app.py bench``: print a table per scene (or ``--json``); return the exit code."""
+    if args.repetitions < 10:
+        raise HybridvizError(f"--repetitions must be at least 10, got {args.repetitions}")
+    results = [bench_scene(sid, args.repetitions) for sid in _scenes(args)]
+    report = {"command": "python app.py " + " ".join(sys.argv[1:]) if sys.argv[1:] else "python app.py bench",
+              "repetitions": args.repetitions, "machine": _machine(), "scenes": results}
+    if args.json:
+        sys.stdout.write(json.dumps(report, indent=1) + "\n")
+    else:
+        sys.stdout.write(format_report(report))
+    return 0
+
+
+def _machine() -> dict:
+    import os
+
+    return {"python": platform.python_version(), "numpy": np.__version__, "cpus": os.cpu_count(),
+            "processor": platform.processor() or platform.machine(),
+            "OPENBLAS_CORETYPE": os.environ.get("OPENBLAS_CORETYPE")}
+
+
+def format_report(report: dict) -> str:
+    """Return the bench report as plain-text tables, one per scene."""
+    lines = [f"hybridviz bench: {report['repetitions']} repetitions per figure, median and 95th "
+             f"percentile; naive = the literal formulas with numpy.linalg.pinv, same run, interleaved",
+             f"machine: {report['machine']}", ""]
+    head = f"  {'figure':<36}{'median':>11}{'p95':>11}{'naive med':>12}{'naive p95':>12}{'ratio':>8}"
+    for r in report["scenes"]:
+        lines.append(f"scene {r['scene']} ({r['joints']} joints, {r['contacts']} contact(s))")
+        lines.append(head)
+        for label, key in (("analysis refresh, drag [us]", "refresh_drag"),
+                           ("analysis refresh, new q [us]", "refresh_fresh_configuration"),
+                           ("control step, Simulation.step [us]", "control_step"),
+                           ("controller + plant loop [us]", "control_loop")):
+            fig = r.get(key)
+            if fig is None:
+                if key == "control_step":
+                    lines.append(f"  {label:<36}{'n/a':>11}   {r.get('control_note', '')}")
+                continue
+            f, nv = fig["fast"], fig["naive"]
+            row = f"  {label:<36}{f['median_us']:>11.1f}{f['p95_us']:>11.1f}"
+            if nv is not None:
+                row += f"{nv['median_us']:>12.1f}{nv['p95_us']:>12.1f}{fig['ratio_median']:>7.1f}x"
+            lines.append(row)
+        rtf = r.get("real_time_factor")
+        if rtf is not None:
+            lines.append(f"  {'real-time factor (dt/step)':<36}{rtf['median']:>11.1f}{rtf['p95']:>11.1f}"
+                         f"   at dt = {rtf['dt_s'] * 1e3:g} ms")
+        m = r["peak_memory"]
+        text = (f"analysis {m['analysis_fast_kib']:.0f} KiB (naive {m['analysis_naive_kib']:.0f} KiB)"
+                + (f", simulation {m['simulation_kib']:.0f} KiB" if "simulation_kib" in m else "")
+                + f", process peak RSS {m['process_peak_rss_mib']:.0f} MiB")
+        lines.append(f"  {'peak memory (traced)':<36}{text}")
+        lines.append("")
+    return "\n".join(lines) + "\n"
+
+
+def run_soak(args: argparse.Namespace) -> int:
+    """Run ``python app.py soak``: many refreshes and simulated minutes; memory before and after."""
+    if args.refreshes < 1 or args.minutes < 0:
+        raise HybridvizError("--refreshes must be at least 1 and --minutes not negative")
+    report = soak(args.refreshes, args.minutes)
+    if args.json:
+        sys.stdout.write(json.dumps(report, indent=1) + "\n")
+    else:
+        sys.stdout.write(
+            f"soak: {report['refreshes']} analysis refreshes over {len(report['scenes'])} scenes "
+            f"({report['refresh_seconds']:.1f} s), {report['simulated_minutes']:g} simulated minutes "
+            f"({report['simulation_seconds']:.1f} s wall)\n"
+            f"memory (RSS): {report['rss_start_mib']:.1f} MiB at start, {report['rss_before_mib']:.1f} MiB "
+            f"after warm-up, {report['rss_after_mib']:.1f} MiB after: growth {report['growth_mib']:+.2f} MiB "
+            f"(target < 10 MiB: "
+            f"{'met' if report['growth_ok'] else 'NOT met'})\n"
+            + (f"simulation: {report['simulation_note']}\n" if report.get("simulation_note") else ""))
+    return 0 if report["growth_ok"] else 1
+
+
+def soak(refreshes: int, minutes: float, seed: int = 0) -> dict:
+    """Return the soak figures: `refreshes` analyses and `minutes` simulated minutes, memory around them.
+
+    Refreshes cycle over every scene, over new configurations, every essential position choice and
+    random dr, as a class of students would. Simulations run their task to the end, then start again,
+    round robin over the scenes. Memory is the resident set size: at the start, after a warm-up (every
+    code path once, and each simulation run until its bounded record history is full, which counts
+    towards the simulated minutes), and at the end; growth is end minus warm-up.
+    """
+    start = _rss_mib()
+    scenes = list(discover())
+    mechanisms = [Mechanism(load_scene(sid)) for sid in scenes]
+    plans = []
+    for m in mechanisms:
+        base = Settings.from_scene(m.scene)
+        settings = [base.with_names(m.scene, position=p) for p in (("x",), ("x", "y"), ("y",), ())]
+        plans.append((m, random_configurations(m, 40, seed=seed), settings))
+    rng = np.random.default_rng(seed)
+    drs = 0.02 * rng.standard_normal((256, 3))
+    for m, qs, settings in plans:
+        for q in qs[:10]:
+            for s in settings:
+                analyze(m, q, drs[0], s)
+    note, sims = None, []
+    target = minutes * 60.0
+    simulated, steps = 0.0, 0
+    t1 = time.perf_counter()
+    if minutes > 0:
+        try:
+            from hybridviz.sim import Simulation
+        except ImportError as exc:
+            note = f"hybridviz.sim is not available ({exc}); no simulated minutes"
+        else:
+            sims = [Simulation(load_scene(sid), "west_asada") for sid in scenes]
+            for sim in sims:  # fill the record history: its size is bounded, not a leak
+                while simulated < target - 1e-9:
+                    held = len(sim.records)
+                    n = max(1, min(1000, int(round((target - simulated) / sim.dt))))
+                    sim.step(n)
+                    steps += n
+                    simulated += n * sim.dt
+                    if len(sim.records) < held + n:
+                        break
+    warm_seconds = time.perf_counter() - t1
+    gc.collect()
+    before = _rss_mib()
+    t0 = time.perf_counter()
+    for i in range(refreshes):
+        m, qs, settings = plans[i % len(plans)]
+        j = i // len(plans)
+        # A student drags for a while (same q and settings), then moves the arm or changes a setting.
+        analyze(m, qs[(j // 25) % len(qs)], drs[i % 256], settings[(j // 100) % len(settings)])
+    refresh_seconds = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    i = 0
+    while sims and simulated < target - 1e-9:
+        # Round robin: each run goes to the end of its task (move plus settling), then starts again.
+        sim = sims[i % len(sims)]
+        i += 1
+        task = sim.scene.task
+        n = max(1, int(round(min(task.duration + task.settle, target - simulated) / sim.dt)))
+        sim.reset()
+        sim.step(n)
+        steps += n
+        simulated += n * sim.dt
+    sim_seconds = warm_seconds + time.perf_counter() - t1
+    gc.collect()
+    after = _rss_mib()
+    return {"refreshes": refreshes, "scenes": scenes, "refresh_seconds": refresh_seconds,
+            "simulated_minutes": simulated / 60.0, "simulation_steps": steps,
+            "simulation_seconds": sim_seconds, "simulation_note": note,
+            "rss_start_mib": start, "rss_before_mib": before, "rss_after_mib": after,
+            "growth_mib": after - before, "growth_ok": bool(after - before < 10.0)}

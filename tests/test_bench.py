@@ -1,0 +1,122 @@
+"""The fast analysis equals the naive reference to rounding; bench, soak and load run in a short mode."""
+
+import itertools
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hybridviz import bench, cli
+from hybridviz.analysis import Settings, analyze
+from hybridviz.mechanism import Mechanism
+from hybridviz.scene import POSITION_AXES, discover, load_scene, parse_scene
+
+SCENES = list(discover())
+
+
+def _subsets(names):
+    return [c for r in range(len(names) + 1) for c in itertools.combinations(names, r)]
+
+
+def _stretched_jig_hand():
+    """The arm stretched flat along the surface: J_t loses rank (the SVD fallbacks must agree too)."""
+    text = Path(load_scene("jig_hand").source).read_text()
+    text = text.replace("base = [0.0, 0.0]", "base = [0.0, 0.3]")
+    for q in ("1.095", "-1.922", "0.827"):
+        text = text.replace(f"q = {q} ", "q = 0.0 ")
+    return Mechanism(parse_scene(text, "stretched"))
+
+
+def _assert_equal_to_naive(mech, q, dr, settings, label):
+    a = analyze(mech, q, dr, settings)
+    b = bench.naive_analysis(mech, q, dr, settings)
+    for name in bench.MATRIX_FIELDS + bench.VECTOR_FIELDS:
+        np.testing.assert_allclose(getattr(a, name), b[name], rtol=1e-9, atol=1e-9,
+                                   err_msg=f"{label}: {name} differs from the literal formula")
+    assert a.checks.ranks == b["ranks"], label
+    assert a.checks.position_feasible == b["position_feasible"], label
+    assert a.checks.force_feasible == b["force_feasible"], label
+    for kind in ("residuals_position", "residuals_force"):
+        for key, value in b[kind].items():
+            assert abs(getattr(a.checks, kind)[key] - value) < 1e-9, (label, kind, key)
+    for key, value in b["idempotence"].items():
+        assert abs(a.checks.idempotence[key] - value) < 1e-9, (label, key)
+    assert abs(a.checks.work - b["work"]) < 1e-9, label
+
+
+@pytest.mark.parametrize("scene_id", SCENES)
+@pytest.mark.parametrize("inverse", ["moore_penrose", "one_two"])
+def test_fast_analysis_equals_the_naive_reference(scene_id, inverse):
+    """Every essential-variable choice, random closed configurations, several dr per configuration."""
+    mech = Mechanism(load_scene(scene_id))
+    base = Settings.from_scene(mech.scene)
+    rng = np.random.default_rng(11)
+    for q in bench.random_configurations(mech, 4, seed=7):
+        for position in _subsets(POSITION_AXES):
+            for force in _subsets(mech.scene.force_axis_names()):
+                settings = replace(base.with_names(mech.scene, position=position, force=force),
+                                   inverse=inverse)
+                for _ in range(2):  # the second dr reuses what the first computed for (q, settings)
+                    dr = 0.02 * rng.standard_normal(3)
+                    _assert_equal_to_naive(mech, q, dr, settings, (scene_id, inverse, position, force))
+
+
+@pytest.mark.parametrize("inverse", ["moore_penrose", "one_two"])
+def test_fast_analysis_equals_the_naive_reference_at_a_singular_configuration(inverse):
+    mech = _stretched_jig_hand()
+    base = Settings.from_scene(mech.scene)
+    for position in _subsets(POSITION_AXES):
+        settings = replace(base.with_names(mech.scene, position=position), inverse=inverse)
+        _assert_equal_to_naive(mech, mech.q_start, [0.01, 0.01, 0.0], settings, position)
+
+
+def test_remembered_results_do_not_depend_on_the_callers_arrays():
+    mech = Mechanism(load_scene("jig_hand"))
+    settings = Settings.from_scene(mech.scene)
+    q = mech.q_start.copy()
+    first = analyze(mech, q, [0.01, 0.0, 0.0], settings)
+    q[0] += 0.1  # the caller changes its array: the next analysis of the start must not see it
+    again = analyze(mech, mech.q_start, [0.01, 0.0, 0.0], settings)
+    np.testing.assert_array_equal(first.q, mech.q_start)
+    np.testing.assert_array_equal(first.F_p, again.F_p)
+    with pytest.raises(ValueError):
+        first.F_p[0, 0] = 1.0
+
+
+def test_bench_json_in_short_mode(capsys):
+    assert cli.main(["bench", "--json", "--repetitions", "200"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert [r["scene"] for r in report["scenes"]] == SCENES
+    for r in report["scenes"]:
+        for key in ("refresh_drag", "refresh_fresh_configuration"):
+            fig = r[key]
+            assert fig["fast"]["n"] == 200 and fig["naive"]["n"] == 200
+            assert 0 < fig["fast"]["median_us"] <= fig["fast"]["p95_us"]
+            assert fig["ratio_median"] == pytest.approx(fig["naive"]["median_us"] / fig["fast"]["median_us"])
+        assert r["control_step"]["fast"]["median_us"] > 0
+        assert r["control_loop"]["naive"]["median_us"] > 0
+        assert r["real_time_factor"]["median"] > 0
+        assert r["peak_memory"]["analysis_fast_kib"] > 0
+
+
+def test_bench_table_names_every_figure(capsys):
+    assert cli.main(["bench", "--repetitions", "50", "--scene", "peg_in_hole"]) == 0
+    out = capsys.readouterr().out
+    for words in ("scene peg_in_hole", "analysis refresh, drag", "analysis refresh, new q", "control step",
+                  "real-time factor", "peak memory", "ratio"):
+        assert words in out
+
+
+def test_bench_rejects_an_unknown_scene(capsys):
+    assert cli.main(["bench", "--scene", "nowhere", "--repetitions", "50"]) == 2
+    assert "unknown scene 'nowhere'" in capsys.readouterr().err
+
+
+def test_soak_in_short_mode(capsys):
+    assert cli.main(["soak", "--json", "--refreshes", "2000", "--minutes", "0.05"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["refreshes"] == 2000
+    assert report["simulated_minutes"] == pytest.approx(0.05, abs=1e-6)
+    assert report["growth_ok"] and report["growth_mib"] < 10.0
