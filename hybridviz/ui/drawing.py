@@ -22,7 +22,14 @@ MIN_ARROW = 1e-6  # [m] shorter arrows are hidden (a zero-length arrow has no di
 
 
 def _rgb(name: str) -> tuple[int, int, int]:
-    return P[name]
+    """The palette colour for per-vertex colours (arrows, line segments given a colour per point):
+    the page treats those as linear and shows them as sRGB, so undo that to match the meshes.
+    A single colour for a whole line set is managed as sRGB already: use ``P[name]`` there."""
+    return _linear(P[name])
+
+
+def _linear(color) -> tuple[int, int, int]:
+    return tuple(int(round(255.0 * (c / 255.0) ** 2.2)) for c in color)
 
 
 def flat_lighting(scene_api) -> None:
@@ -181,7 +188,7 @@ class TwistSpaceView:
                                          wxyz=tilt)
         s = self.SIZE
         axes = np.array([[[-s, 0, 0], [s, 0, 0]], [[0, -s, 0], [0, s, 0]], [[0, 0, -s], [0, 0, s]]])
-        scene_api.add_line_segments(f"{root}/axes", points=axes, colors=_rgb("axes"), thickness=1.5, thickness_units="screen")
+        scene_api.add_line_segments(f"{root}/axes", points=axes, colors=P["axes"], thickness=1.5, thickness_units="screen")
         for text, pos in (("dx", (s * 1.1, 0, 0)), ("dy", (0, s * 1.1, 0)), ("dφ", (0, 0, s * 1.1))):
             scene_api.add_label(f"{root}/label_{text}", text, position=pos, font_screen_scale=0.8)
         scene_api.add_label(f"{root}/title", "twist space (Fig. 5, 6)", position=(-s, -s * 1.25, 0),
@@ -189,9 +196,9 @@ class TwistSpaceView:
         self.cube = _cube_segments(s * 0.8)
         self.spaces = {
             "wP_ap": scene_api.add_line_segments(f"{root}/allowable", points=self.cube.astype(np.float32),
-                                                 colors=_rgb("allowable_space"), thickness=2.0, thickness_units="screen"),
+                                                 colors=P["allowable_space"], thickness=2.0, thickness_units="screen"),
             "wP_ep": scene_api.add_line_segments(f"{root}/essential", points=self.cube.astype(np.float32),
-                                                 colors=_rgb("essential_space"), thickness=2.0, thickness_units="screen"),
+                                                 colors=P["essential_space"], thickness=2.0, thickness_units="screen"),
         }
         self.arrows = {key: scene_api.add_arrows(f"{root}/{key}", points=np.array([[[0, 0, 0], [0.01, 0, 0]]]),
                                                  colors=_rgb(color), shaft_radius=0.006, head_radius=0.015,
@@ -225,6 +232,31 @@ class ScaleBar:
         scene_api.add_line_segments(f"{root}/bar", points=ticks, colors=(30, 30, 30), thickness=3.0, thickness_units="screen")
         scene_api.add_label(f"{root}/label", f"{length:g} m", position=(x + length / 2, y - 0.05, 0.05),
                             anchor="top-center", font_screen_scale=0.8)
+
+
+class SceneLegend:
+    """A legend drawn in the view (so screenshots and the HTML export carry it): swatch and words."""
+
+    ENTRIES = (("dr", "dr requested (gizmo)"), ("dr_allowable", "dr' = J_t P_ap J_t+ dr, ghost after dθ'"),
+               ("dr_filtered", "dr'' = J_t F_p J_t+ dr, ghost after dθ''"),
+               ("allowable_space", "allowable subspace (range wP_ap)"),
+               ("essential_space", "essential subspace (range wP_ep)"),
+               ("active_joint", "● active joint"), ("virtual_joint", "○ ▭ passive virtual joints"),
+               ("contact", "contact point"))
+
+    def __init__(self, scene_api, corner, columns: int = 2, width: float = 1.2, root: str = "/legend"):
+        x0, y0 = corner
+        segments, colors = [], []
+        for i, (key, text) in enumerate(self.ENTRIES):
+            row, col = i % math.ceil(len(self.ENTRIES) / columns), i // math.ceil(len(self.ENTRIES) / columns)
+            x, y = x0 + col * width, y0 - row * 0.075
+            segments.append([[x, y, 0.05], [x + 0.08, y, 0.05]])
+            colors.append([_rgb(key), _rgb(key)])
+            scene_api.add_label(f"{root}/{i}", text, position=(x + 0.11, y, 0.05), anchor="center-left",
+                                font_screen_scale=0.8)
+        scene_api.add_line_segments(f"{root}/swatches", points=np.array(segments, dtype=np.float32),
+                                    colors=np.array(colors, dtype=np.uint8), thickness=6.0,
+                                    thickness_units="screen")
 
 
 def _cube_segments(h: float) -> np.ndarray:

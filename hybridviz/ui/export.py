@@ -60,6 +60,7 @@ def standalone_html(session) -> str:
         drawing.VectorArrows(api).update(analysis)
         drawing.TwistSpaceView(api, session.inset_origin).update(analysis)
         drawing.ScaleBar(api, (session.view_box[0, 0] + 0.05, session.view_box[0, 1] + 0.08))
+        drawing.SceneLegend(api, (session.view_box[0, 0] + 0.75, session.view_box[0, 1] + 0.3))
         pose = session.camera_pose(aspect=16 / 9, covered=0.3)
         server.initial_camera.position = pose["position"]
         server.initial_camera.look_at = pose["look_at"]

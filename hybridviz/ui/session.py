@@ -142,7 +142,7 @@ class Session:
         drawing.flat_lighting(api)  # the camera is far away: fog would wash out colours
         box = geometry.bounds(mech, mech.q_start)
         self.inset_origin = (box[1, 0] + 0.6, (box[0, 1] + box[1, 1]) / 2.0)
-        self.view_box = np.array([[box[0, 0] - 0.1, box[0, 1] - 0.25],
+        self.view_box = np.array([[box[0, 0] - 0.1, box[0, 1] - 0.45],
                                   [self.inset_origin[0] + 0.5, box[1, 1] + 0.15]])
         self.mechanism_view = drawing.MechanismView(api, mech)
         self.ghosts = [drawing.GhostArm(api, mech, "allowable", geometry.PALETTE["ghost_allowable"], "dtheta_allowable"),
@@ -150,6 +150,7 @@ class Session:
         self.arrows = drawing.VectorArrows(api)
         self.twist_view = drawing.TwistSpaceView(api, self.inset_origin)
         drawing.ScaleBar(api, (self.view_box[0, 0] + 0.05, self.view_box[0, 1] + 0.08))
+        drawing.SceneLegend(api, (self.view_box[0, 0] + 0.75, self.view_box[0, 1] + 0.3))
         self.gizmo = drawing.DragGizmo(api, self._on_gizmo)
 
     def camera_pose(self, aspect: float = 16 / 9, covered: float = 0.25) -> dict:
