@@ -120,3 +120,26 @@ def test_soak_in_short_mode(capsys):
     assert report["refreshes"] == 2000
     assert report["simulated_minutes"] == pytest.approx(0.05, abs=1e-6)
     assert report["growth_ok"] and report["growth_mib"] < 10.0
+
+
+def test_load_in_short_mode(capsys):
+    """3 students for 5 s on 127.0.0.1: every run saw them, dragged, and the simulations ran."""
+    assert cli.main(["load", "--json", "--clients", "3", "--duration", "5"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["host"] == "127.0.0.1" and report["clients"] == 3
+    assert report["error_count"] == 0
+    for name, run in report["runs"].items():
+        assert run["sessions_seen_by_server"] == 3, name
+        assert run["drag_latency"]["n"] > 10, name
+        assert 0 < run["drag_latency"]["median_ms"] <= run["drag_latency"]["p95_ms"], name
+        assert run["server_refresh"]["n"] > 10, name
+    pool = report["runs"]["drag_and_pool_simulations"]
+    assert pool["simulations"] == 3 and pool["simulation_min_real_time_fraction"] > 0
+    assert report["capacity"]["largest_real_time"] >= 0
+    assert set(report["targets"]) >= {"p95_drag_latency_below_50_ms", "every_simulation_kept_real_time"}
+
+
+def test_load_refuses_unbounded_runs(capsys):
+    assert cli.main(["load", "--clients", "0"]) == 2
+    assert cli.main(["load", "--duration", "100000"]) == 2
+    assert "--duration must be between" in capsys.readouterr().err

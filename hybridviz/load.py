@@ -1,0 +1,616 @@
+"""The load test: a class of simulated students against a live server, all on 127.0.0.1.
+
+``python app.py load --clients 30 --duration 60`` starts the app's server (``hybridviz.ui.server.App``)
+on a free port of 127.0.0.1 and, in a second process, N students that speak viser's own websocket
+protocol with viser's own message classes (``viser._messages``): each connects as the browser does
+(subprotocol ``viser-v<version>``, then a ``ViewerCameraMessage``), finds its gizmo and toggles in the
+messages its session sends, and then drags the gizmo at 20 Hz (``TransformControlsDragStartMessage``,
+``TransformControlsUpdateMessage``, ``...DragEndMessage``), ticks an essential-variable toggle now and
+then (``GuiUpdateMessage``) and presses "Apply motion" and "Reset". A drag update waits for the answer
+of the previous one (a frame with the session's redrawn nodes or panels), so the refresh latency is
+the time from sending a drag update to receiving its redraw.
+
+Each student also runs a simulation of the scene's task (``hybridviz.sim.Simulation``), restarted when
+the task ends. The app has no Run button yet, so the simulations run where the app would run them:
+in a pool of worker processes next to the server, one process per core (the GIL allows one core per
+process), each stepping its share of the simulations against the wall clock. A simulation keeps real
+time when its clock never falls more than ``LAG_LIMIT`` behind the wall clock after its first second.
+After the class, a probe (simulations only) finds the largest number that keep real time on the pool.
+
+Traffic goes to 127.0.0.1 only, every loop is bounded by the duration, and every process is ended
+before the command returns.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import math
+import multiprocessing as mp
+import os
+import resource
+import sys
+import time
+
+import numpy as np
+
+from hybridviz.errors import HybridvizError
+
+HOST = "127.0.0.1"
+DRAG_HZ = 20.0  # viser sends about one drag update every 50 ms
+LAG_LIMIT = 0.1  # [s] a simulation further behind the wall clock than this has lost real time
+WARMUP = 1.0  # [s] of each simulation not judged (process start, first steps)
+WORKER_NICE = 5  # scheduling priority of the simulation workers, below the server's
+MAX_CLIENTS = 100
+MAX_DURATION = 600.0
+REDRAW_TYPES = frozenset({"SceneNodeUpdateMessage", "GuiUpdateMessage", "SetPositionMessage",
+                          "SetOrientationMessage", "ArrowMessage", "LineSegmentsMessage"})
+
+
+# --------------------------------------------------------------------------------------------------
+# Simulation workers (one process per core)
+
+
+def _simulation_worker(conn) -> None:
+    """Serve simulation runs: receive (scene_ids, seconds, start_at), reply with one dict per sim."""
+    from hybridviz.scene import load_scene
+    from hybridviz.sim import Simulation
+
+    os.nice(WORKER_NICE)  # drag updates come first: a simulation may lose real time, a student may not wait
+    scenes = {}
+    while True:
+        job = conn.recv()
+        if job is None:
+            return
+        scene_ids, seconds, start_at = job
+        sims = []
+        for sid in scene_ids:
+            scene = scenes.setdefault(sid, load_scene(sid))
+            sims.append(Simulation(scene, "west_asada", record_seconds=1.0))
+        conn.send(_run_in_real_time(sims, seconds, start_at))
+
+
+def _run_in_real_time(sims, seconds: float, start_at: float) -> list[dict]:
+    """Step every simulation so that its clock follows the wall clock from `start_at` for `seconds`."""
+    while time.time() < start_at:
+        time.sleep(min(0.01, max(0.0, start_at - time.time())))
+    t0 = time.perf_counter()
+    steps = [0] * len(sims)
+    run_steps = [0] * len(sims)
+    max_lag = [0.0] * len(sims)
+    cpu = [0.0] * len(sims)
+    ends = [int(round((s.scene.task.duration + s.scene.task.settle) / s.dt)) for s in sims]
+    while True:
+        now = time.perf_counter() - t0
+        if now >= seconds:
+            break
+        idle = True
+        for i, sim in enumerate(sims):
+            due = int(now / sim.dt) - steps[i]
+            if due <= 0:
+                continue
+            idle = False
+            n = min(due, 20, ends[i] - run_steps[i])
+            c0 = time.perf_counter()
+            sim.step(n)
+            cpu[i] += time.perf_counter() - c0
+            steps[i] += n
+            run_steps[i] += n
+            if run_steps[i] >= ends[i]:  # the task is over: the student runs it again
+                sim.reset()
+                run_steps[i] = 0
+            lag = (time.perf_counter() - t0) - steps[i] * sim.dt
+            if now > WARMUP:
+                max_lag[i] = max(max_lag[i], lag)
+        if idle:
+            time.sleep(0.0005)
+    wall = time.perf_counter() - t0
+    return [{"scene": sim.scene.id, "simulated_s": steps[i] * sim.dt, "wall_s": wall,
+             "real_time_fraction": steps[i] * sim.dt / wall, "max_lag_s": max_lag[i],
+             "cpu_per_step_us": cpu[i] / max(steps[i], 1) * 1e6,
+             "kept_real_time": bool(max_lag[i] <= LAG_LIMIT)} for i, sim in enumerate(sims)]
+
+
+class SimulationPool:
+    """Worker processes (spawned, one per core) that run simulations in real time."""
+
+    def __init__(self, workers: int):
+        ctx = mp.get_context("spawn")
+        self._conns, self._procs = [], []
+        for _ in range(workers):
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_simulation_worker, args=(child,), daemon=True)
+            proc.start()
+            self._conns.append(parent)
+            self._procs.append(proc)
+
+    @property
+    def workers(self) -> int:
+        return len(self._procs)
+
+    def start(self, scene_ids: list[str], seconds: float, start_at: float) -> None:
+        """Start `scene_ids` (one simulation each) round robin over the workers at `start_at`."""
+        for w, conn in enumerate(self._conns):
+            conn.send((scene_ids[w::len(self._conns)], seconds, start_at))
+
+    def results(self, timeout: float) -> list[dict]:
+        """Return every simulation's figures from the last start; raise if a worker is silent."""
+        out = []
+        deadline = time.time() + timeout
+        for conn in self._conns:
+            if not conn.poll(max(0.0, deadline - time.time())):
+                raise HybridvizError("a simulation worker did not answer in time")
+            out.extend(conn.recv())
+        return out
+
+    def run(self, scene_ids: list[str], seconds: float) -> list[dict]:
+        self.start(scene_ids, seconds, time.time() + 0.2)
+        return self.results(seconds + 30.0)
+
+    def close(self) -> None:
+        for conn in self._conns:
+            try:
+                conn.send(None)
+            except (BrokenPipeError, OSError):
+                pass
+        for proc in self._procs:
+            proc.join(timeout=5.0)
+            if proc.is_alive():
+                proc.terminate()
+                proc.join(timeout=5.0)
+
+
+def probe_capacity(pool: SimulationPool, scene_id: str, seconds: float, limit: int) -> dict:
+    """Return the largest number of simultaneous simulations (up to `limit`) that all keep real time.
+
+    Doubling from 1 until one falls behind, then bisection; each try runs `seconds`.
+    """
+    tries = {}
+
+    def ok(k: int) -> bool:
+        if k not in tries:
+            res = pool.run([scene_id] * k, seconds)
+            if not all(r["kept_real_time"] for r in res):  # once more: one scheduling hiccup is not a verdict
+                res = pool.run([scene_id] * k, seconds)
+            tries[k] = {"all_kept_real_time": all(r["kept_real_time"] for r in res),
+                        "worst_max_lag_s": max(r["max_lag_s"] for r in res),
+                        "cpu_per_step_us": float(np.median([r["cpu_per_step_us"] for r in res]))}
+        return tries[k]["all_kept_real_time"]
+
+    good, bad, k = 0, None, 1
+    while k <= limit:
+        if ok(k):
+            good, k = k, k * 2
+        else:
+            bad = k
+            break
+    if bad is None and good < limit:
+        if ok(limit):
+            good = limit
+        else:
+            bad = limit
+    if bad is not None:
+        while bad - good > 1:
+            mid = (good + bad) // 2
+            if ok(mid):
+                good = mid
+            else:
+                bad = mid
+    return {"largest_real_time": good, "limit": limit, "seconds_per_try": seconds,
+            "tries": {str(k): v for k, v in sorted(tries.items())}}
+
+
+# --------------------------------------------------------------------------------------------------
+# Simulated students (one asyncio process, speaking viser's websocket protocol)
+
+
+def _decode(frame: bytes) -> list[dict]:
+    """Return the messages of one server frame (zstd-compressed msgpack, then raw buffers)."""
+    import msgspec
+    import zstandard
+
+    n_inner = int.from_bytes(frame[:8], "little")
+    n_comp = int.from_bytes(frame[8:16], "little")
+    inner = zstandard.ZstdDecompressor().decompress(frame[16:16 + n_comp], max_output_size=n_inner)
+    return msgspec.msgpack.decode(inner)["messages"]
+
+
+def _encode(message) -> bytes:
+    """Return a viser message as the browser sends it: msgpack of its serializable dict."""
+    import msgspec
+
+    return msgspec.msgpack.encode(message.as_serializable_dict())
+
+
+def _track(messages: list[dict], ui: dict) -> None:
+    """Keep what a student needs from its session's messages: gizmo, checkboxes, buttons (they may be
+    rebuilt, with new names, when the session rebuilds a view)."""
+    gizmo = ui["gizmo"]
+    for m in messages:
+        kind = m["type"]
+        if kind == "TransformControlsMessage":
+            gizmo["name"], gizmo["owner"] = m["name"], m.get("owner", "")
+        elif kind == "SetPositionMessage" and m["name"] == gizmo["name"]:
+            gizmo["position"] = tuple(m["position"])
+        elif kind == "SetOrientationMessage" and m["name"] == gizmo["name"]:
+            gizmo["wxyz"] = tuple(m["wxyz"])
+        elif kind == "GuiCheckboxMessage":
+            ui["checkboxes"][m["props"]["label"]] = [m["uuid"], bool(m["value"])]
+        elif kind == "GuiButtonMessage":
+            ui["buttons"][m["props"]["label"]] = m["uuid"]
+        elif kind == "GuiButtonGroupMessage":
+            ui["groups"][m["props"]["label"]] = (m["uuid"], tuple(m["props"]["options"]))
+
+
+async def _student(index: int, port: int, seconds: float, start_at: float, play: bool, out: dict) -> None:
+    """One student: connect, find the gizmo and toggles, then drag, toggle and apply until the end."""
+    import viser
+    import websockets
+    from viser import _messages as vm
+
+    rec = {"index": index, "drag_latency_s": [], "toggle_latency_s": [], "button_latency_s": [],
+           "drags_sent": 0, "ticks_skipped": 0, "unanswered": 0, "played": False, "errors": [],
+           "notifications": {}}
+    out[index] = rec
+    ui = {"gizmo": {"name": None, "owner": "", "position": None, "wxyz": (1.0, 0.0, 0.0, 0.0)},
+          "checkboxes": {}, "buttons": {}, "groups": {}}
+    try:
+        async with websockets.connect(f"ws://{HOST}:{port}", subprotocols=[f"viser-v{viser.__version__}"],
+                                      max_size=None, open_timeout=30) as ws:
+            # As the browser does: the server builds the session after the first camera message.
+            await ws.send(_encode(vm.ViewerCameraMessage(
+                wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.5, 0.5, 20.0), fov=0.05, near=0.01, far=1000.0,
+                image_height=720, image_width=1280, look_at=(0.5, 0.5, 0.0), up_direction=(0.0, 1.0, 0.0))))
+            deadline = max(start_at, time.time() + 10.0) + 30.0
+            quiet_since = None
+            while time.time() < deadline:  # until the session has been built and has gone quiet
+                try:
+                    frame = await asyncio.wait_for(ws.recv(), 0.3)
+                except asyncio.TimeoutError:
+                    if ui["gizmo"]["position"] is not None and ui["checkboxes"]:
+                        quiet_since = quiet_since or time.time()
+                        if time.time() - quiet_since > 0.5:
+                            break
+                    continue
+                quiet_since = None
+                _track(_decode(frame), ui)
+            if ui["gizmo"]["position"] is None:
+                raise HybridvizError("the session never sent its gizmo")
+            await _drive(ws, vm, ui, seconds, start_at, play, rec, index)
+    except Exception as exc:  # recorded, not raised: one student's failure must not hide the others
+        rec["errors"].append(f"{type(exc).__name__}: {exc}")
+
+
+async def _drive(ws, vm, ui, seconds, start_at, play, rec, index) -> None:
+    """Drag at DRAG_HZ (stop-and-wait), tick a toggle every 3 s, apply and reset every 10 s."""
+    answered = asyncio.Event()
+    answered.set()
+    pending = {"t": None, "kind": None}
+
+    async def reader():
+        async for frame in ws:
+            messages = _decode(frame)
+            _track(messages, ui)
+            if pending["t"] is None:
+                continue
+            kinds = {m["type"] for m in messages}
+            for m in messages:
+                if m["type"] == "NotificationShowMessage":
+                    title = m.get("props", {}).get("title", "?")
+                    rec["notifications"][title] = rec["notifications"].get(title, 0) + 1
+            # A drag is answered by its redraw or by a notification saying why it was not applied; a
+            # toggle or a button by whatever the session sends (Reset rebuilds the scene).
+            if kinds & REDRAW_TYPES or "NotificationShowMessage" in kinds or (pending["kind"] != "drag" and kinds):
+                rec[f"{pending['kind']}_latency_s"].append(time.perf_counter() - pending["t"])
+                pending["t"] = None
+                answered.set()
+
+    async def send(message, kind):
+        if not answered.is_set():
+            try:
+                await asyncio.wait_for(answered.wait(), 2.0)
+            except asyncio.TimeoutError:
+                rec["unanswered"] += 1
+                pending["t"] = None
+                answered.set()
+        answered.clear()
+        pending["t"], pending["kind"] = time.perf_counter(), kind
+        await ws.send(_encode(message))
+
+    task = asyncio.create_task(reader())
+    try:
+        while time.time() < start_at:
+            await asyncio.sleep(0.01)
+        t0 = time.perf_counter()
+        gizmo, checkboxes, buttons = ui["gizmo"], ui["checkboxes"], ui["buttons"]
+        x0, y0, z0 = gizmo["position"]
+        rng = np.random.default_rng(index)
+        phase = rng.uniform(0.0, 2.0 * math.pi)
+        toggle = [label for label in ("x", "y", "phi") if label in checkboxes][:1]
+        next_toggle = min(3.0, 0.3 * seconds) + rng.uniform(0, 1)
+        next_apply = min(10.0, 0.6 * seconds) + rng.uniform(0, 1)
+        run = ui["groups"].get("Run")
+        if play and run is not None and "Play" in run[1]:
+            await send(vm.GuiUpdateMessage(uuid=run[0], updates={"value": "Play"}), "button")
+            rec["played"] = True
+        tick, period = 0, 1.0 / DRAG_HZ
+        await ws.send(_encode(vm.TransformControlsDragStartMessage(name=gizmo["name"], owner=gizmo["owner"])))
+        while True:
+            now = time.perf_counter() - t0
+            if now >= seconds:
+                break
+            if now >= next_toggle and toggle:
+                uuid, value = checkboxes[toggle[0]]
+                checkboxes[toggle[0]][1] = not value
+                await send(vm.GuiUpdateMessage(uuid=uuid, updates={"value": not value}), "toggle")
+                next_toggle += 3.0
+            elif now >= next_apply and "Apply motion" in buttons and "Reset" in buttons:
+                await send(vm.GuiUpdateMessage(uuid=buttons["Apply motion"], updates={"value": True}), "button")
+                await send(vm.GuiUpdateMessage(uuid=buttons["Reset"], updates={"value": True}), "button")
+                next_apply += 10.0
+                run = ui["groups"].get("Run")
+                if rec["played"] and run is not None:  # Reset rebuilds the Simulation folder: play again
+                    await send(vm.GuiUpdateMessage(uuid=run[0], updates={"value": "Play"}), "button")
+            elif answered.is_set():
+                a = phase + 2.0 * math.pi * 0.25 * now  # a slow circle, 4 s a turn, 5 cm radius
+                position = (x0 + 0.05 * math.cos(a), y0 + 0.05 * math.sin(a), z0)
+                await send(vm.TransformControlsUpdateMessage(name=gizmo["name"], wxyz=gizmo["wxyz"],
+                                                            position=position, owner=gizmo["owner"]), "drag")
+                rec["drags_sent"] += 1
+            else:
+                rec["ticks_skipped"] += 1
+            tick += 1
+            await asyncio.sleep(max(0.0, t0 + tick * period - time.perf_counter()))
+        await ws.send(_encode(vm.TransformControlsDragEndMessage(name=gizmo["name"], owner=gizmo["owner"])))
+        await asyncio.sleep(0.2)
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+
+
+def _students_process(port: int, clients: int, seconds: float, start_at: float, play: bool, conn) -> None:
+    """Run every student in one asyncio loop; send back their records and this process's CPU time."""
+    async def main():
+        out = {}
+        await asyncio.gather(*(_student(i, port, seconds, start_at, play, out) for i in range(clients)))
+        return out
+
+    out = asyncio.run(main())
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    conn.send({"students": [out[i] for i in sorted(out)], "cpu_s": usage.ru_utime + usage.ru_stime})
+
+
+# --------------------------------------------------------------------------------------------------
+# The command
+
+
+def _stats(values) -> dict:
+    a = np.asarray(values, dtype=float)
+    if a.size == 0:
+        return {"n": 0, "median_ms": None, "p95_ms": None, "max_ms": None}
+    return {"n": int(a.size), "median_ms": float(np.median(a) * 1e3),
+            "p95_ms": float(np.percentile(a, 95) * 1e3), "max_ms": float(a.max() * 1e3)}
+
+
+class _AppSimulationWatch:
+    """Follow the app's own simulations (each session's Simulation folder) against the wall clock.
+
+    A run is one Simulation object while it plays; its lag is the wall time since it started playing
+    minus the simulated time since then (the app's speed slider stays at 1).
+    """
+
+    def __init__(self):
+        self.runs = {}  # id(sim) -> {"wall0", "t0", "wall", "simulated", "max_lag"}
+
+    def sample(self, sessions) -> None:
+        now = time.perf_counter()
+        for session in sessions:
+            panel = getattr(session, "simulation", None)
+            sim = getattr(panel, "sim", None)
+            if sim is None or not getattr(panel, "playing", False):
+                continue
+            t = sim.t
+            run = self.runs.get(id(sim))
+            if run is None or t < run["t0"] + run["simulated"] - 1e-9:  # new, or reset and played again
+                self.runs[id(sim)] = {"wall0": now, "t0": t, "wall": 0.0, "simulated": 0.0, "max_lag": 0.0}
+                continue
+            run["wall"], run["simulated"] = now - run["wall0"], t - run["t0"]
+            if run["wall"] > WARMUP:
+                run["max_lag"] = max(run["max_lag"], run["wall"] - run["simulated"])
+
+    def results(self) -> list[dict]:
+        return [{"simulated_s": r["simulated"], "wall_s": r["wall"],
+                 "real_time_fraction": r["simulated"] / max(r["wall"], 1e-9), "max_lag_s": r["max_lag"],
+                 "cpu_per_step_us": None, "kept_real_time": bool(r["max_lag"] <= LAG_LIMIT)}
+                for r in self.runs.values() if r["wall"] > WARMUP]
+
+
+def _class_run(app, pool, clients: int, seconds: float, scene_id: str, simulations: str) -> dict:
+    """Run `clients` students for `seconds` against `app`.
+
+    simulations: ``"none"``; ``"app"``, each student presses Play in its tab's Simulation folder (the
+    app steps it in a thread of the server process); or ``"pool"``, one simulation per student in the
+    worker processes.
+    """
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe()
+    # The students connect first (the server builds a session for each); the clock of dragging and
+    # simulating then starts for everyone at once.
+    start_at = time.time() + 3.0 + 0.15 * clients
+    proc = ctx.Process(target=_students_process,
+                       args=(app.port, clients, seconds, start_at, simulations == "app", child), daemon=True)
+    cpu0 = time.process_time()
+    proc.start()
+    watch = _AppSimulationWatch()
+    try:
+        if simulations == "pool":
+            pool.start([scene_id] * clients, seconds, start_at)
+        seen = {}  # every session seen: a session leaves app.sessions when its student disconnects
+        deadline = start_at + seconds + 90.0
+        while not parent.poll(0.1):
+            for session in list(app.sessions.values()):
+                seen[id(session)] = session
+            if simulations == "app" and start_at < time.time() < start_at + seconds:
+                watch.sample(list(seen.values()))
+            if time.time() > deadline or not proc.is_alive():
+                raise HybridvizError("the simulated students did not finish in time")
+        students = parent.recv()
+        server_cpu = time.process_time() - cpu0
+        if simulations == "pool":
+            sims = pool.results(timeout=max(1.0, start_at + seconds + 60.0 - time.time()))
+        else:
+            sims = watch.results()
+        proc.join(timeout=10.0)
+    finally:
+        if proc.is_alive():
+            proc.terminate()
+            proc.join(timeout=5.0)
+    records = students["students"]
+    drag = [t for s in records for t in s["drag_latency_s"]]
+    errors = [f"student {s['index']}: {e}" for s in records for e in s["errors"]]
+    kept = sum(r["kept_real_time"] for r in sims)
+    out = {
+        "clients": clients, "seconds": seconds, "simulations_run_by": simulations,
+        "sessions_seen_by_server": len(seen), "students_pressed_play": sum(s["played"] for s in records),
+        "drag_latency": _stats(drag),
+        "toggle_latency": _stats([t for s in records for t in s["toggle_latency_s"]]),
+        "button_latency": _stats([t for s in records for t in s["button_latency_s"]]),
+        "server_refresh": _stats([t for s in seen.values() for t in s.timings]),
+        "drags_sent": sum(s["drags_sent"] for s in records),
+        "drag_ticks_skipped": sum(s["ticks_skipped"] for s in records),
+        "unanswered": sum(s["unanswered"] for s in records),
+        "notifications": {k: sum(s["notifications"].get(k, 0) for s in records)
+                          for k in sorted({k for s in records for k in s["notifications"]})},
+        "cpu_seconds": {"server_process": server_cpu, "students_process": students["cpu_s"]},
+        "errors": errors[:20], "error_count": len(errors),
+        "simulations": len(sims), "simulations_kept_real_time": kept,
+        "every_simulation_kept_real_time": bool(sims) and kept == len(sims),
+        "simulation_worst_max_lag_s": max((r["max_lag_s"] for r in sims), default=0.0),
+        "simulation_min_real_time_fraction": min((r["real_time_fraction"] for r in sims), default=1.0),
+    }
+    per_step = [r["cpu_per_step_us"] for r in sims if r["cpu_per_step_us"] is not None]
+    out["simulation_cpu_per_step_us"] = float(np.median(per_step)) if per_step else None
+    return out
+
+
+def _app_has_simulations() -> bool:
+    """Return True when the app's sessions have a Simulation folder (``hybridviz.ui.simulation``)."""
+    import importlib.util
+
+    return importlib.util.find_spec("hybridviz.ui.simulation") is not None
+
+
+def load_test(clients: int, seconds: float, scene_id: str = "jig_hand", probe: bool = True) -> dict:
+    """Run the load test and return its figures (see the module docstring).
+
+    Runs of the class: dragging only (a third of the duration, to separate the costs); dragging while
+    every student plays the app's own simulation (the whole duration), where the app has one; dragging
+    with the simulations in the worker processes (half the duration, or the whole where the app has
+    none); then the capacity probe of the worker processes.
+    """
+    from hybridviz.ui.server import App
+
+    workers = max(1, min(2, os.cpu_count() or 1))
+    pool = SimulationPool(workers)
+    app = None
+    runs = {}
+    try:
+        app = App(host=HOST, port=0, scene=scene_id)
+        runs["drag_only"] = _class_run(app, pool, clients, max(1.0, seconds / 3.0), scene_id, "none")
+        in_app = _app_has_simulations()
+        if in_app:
+            runs["drag_and_app_simulations"] = _class_run(app, pool, clients, seconds, scene_id, "app")
+        runs["drag_and_pool_simulations"] = _class_run(app, pool, clients, seconds / 2.0 if in_app else seconds,
+                                                       scene_id, "pool")
+        app.stop()
+        app = None
+        main = runs["drag_and_app_simulations" if in_app else "drag_and_pool_simulations"]
+        p95 = main["drag_latency"]["p95_ms"]
+        report = {
+            "command": f"python app.py load --clients {clients} --duration {seconds:g}",
+            "host": HOST, "scene": scene_id, "clients": clients, "seconds": seconds, "workers": workers,
+            "worker_nice": WORKER_NICE, "lag_limit_s": LAG_LIMIT, "runs": runs,
+            "targets": {"run": "drag_and_app_simulations" if in_app else "drag_and_pool_simulations",
+                        "p95_drag_latency_below_50_ms": bool(p95 is not None and p95 < 50.0),
+                        "every_simulation_kept_real_time": main["every_simulation_kept_real_time"]},
+            "error_count": sum(r["error_count"] for r in runs.values()),
+        }
+        if probe:
+            try_seconds = 3.0 if seconds >= 20 else 1.0
+            limit = max(2 * clients, 8) if seconds >= 20 else max(clients, 4)
+            report["capacity"] = probe_capacity(pool, scene_id, try_seconds, min(limit, 64))
+        return report
+    finally:
+        if app is not None:
+            app.stop()
+        pool.close()
+
+
+_TITLES = {"drag_only": "dragging only",
+           "drag_and_app_simulations": "dragging, every student playing the app's simulation (server threads)",
+           "drag_and_pool_simulations": "dragging, one simulation per student in the worker processes"}
+
+
+def format_report(r: dict) -> str:
+    def ms(s):
+        if not s["n"]:
+            return "none"
+        return f"median {s['median_ms']:.1f} ms, p95 {s['p95_ms']:.1f} ms, max {s['max_ms']:.1f} ms (n = {s['n']})"
+
+    lines = [f"hybridviz load: {r['clients']} simulated students on {r['host']}, scene {r['scene']} "
+             f"({r['workers']} simulation worker process(es) at nice {r['worker_nice']}; a simulation keeps "
+             f"real time while it stays within {r['lag_limit_s'] * 1e3:.0f} ms of the wall clock)"]
+    for key, p in r["runs"].items():
+        lines += [
+            f"{_TITLES[key]}: {p['clients']} students for {p['seconds']:g} s "
+            f"(server saw {p['sessions_seen_by_server']} sessions)",
+            f"  drag refresh latency (send -> redraw received): {ms(p['drag_latency'])}",
+            f"  server refresh (event -> end of atomic):         {ms(p['server_refresh'])}",
+            f"  toggle latency: {ms(p['toggle_latency'])}",
+            f"  apply/reset/play latency: {ms(p['button_latency'])}",
+            f"  drag updates sent: {p['drags_sent']} (20 Hz ticks skipped waiting for a redraw: "
+            f"{p['drag_ticks_skipped']}; unanswered after 2 s: {p['unanswered']})",
+            *([f"  notifications: " + ", ".join(f"{k} x{v}" for k, v in p["notifications"].items())]
+              if p["notifications"] else []),
+            f"  CPU: server process {p['cpu_seconds']['server_process']:.1f} s, students process "
+            f"{p['cpu_seconds']['students_process']:.1f} s",
+        ]
+        if p["simulations_run_by"] != "none":
+            cpu = p["simulation_cpu_per_step_us"]
+            lines.append(
+                f"  simulations: {p['simulations_kept_real_time']} of {p['simulations']} kept real time (worst lag "
+                f"{p['simulation_worst_max_lag_s'] * 1e3:.0f} ms, lowest sim/wall "
+                f"{p['simulation_min_real_time_fraction']:.3f}" + (f", {cpu:.0f} us CPU per step)" if cpu else ")"))
+        if p["error_count"]:
+            lines.append(f"  errors ({p['error_count']}): " + "; ".join(p["errors"][:3]))
+    t = r["targets"]
+    lines.append(f"targets ({_TITLES[t['run']]}): p95 drag latency < 50 ms: "
+                 f"{'met' if t['p95_drag_latency_below_50_ms'] else 'NOT met'}; every simulation kept real time: "
+                 f"{'met' if t['every_simulation_kept_real_time'] else 'NOT met'}")
+    if "capacity" in r:
+        c = r["capacity"]
+        lines.append(f"capacity: at most {c['largest_real_time']} simultaneous simulations keep real time on "
+                     f"{r['workers']} worker process(es) (simulations only, {c['seconds_per_try']:g} s per try, "
+                     f"tried up to {c['limit']})")
+    return "\n".join(lines) + "\n"
+
+
+def run_load(args: argparse.Namespace) -> int:
+    """Run ``python app.py load``; print the report (or ``--json``); return the exit code."""
+    if not 1 <= args.clients <= MAX_CLIENTS:
+        raise HybridvizError(f"--clients must be between 1 and {MAX_CLIENTS}, got {args.clients}")
+    if not 1.0 <= args.duration <= MAX_DURATION:
+        raise HybridvizError(f"--duration must be between 1 and {MAX_DURATION:g} seconds, got {args.duration:g}")
+    # viser prints its banner and "Server stopped" on standard output: keep it for the report alone.
+    with contextlib.redirect_stdout(sys.stderr):
+        report = load_test(args.clients, float(args.duration))
+    if args.json:
+        sys.stdout.write(json.dumps(report, indent=1) + "\n")
+    else:
+        sys.stdout.write(format_report(report))
+    return 0 if report["error_count"] == 0 else 1
+
+
+run = run_load
