@@ -17,19 +17,34 @@ sensor is the inverse dynamics of one branch: with joint accelerations from the 
 the step, ``J^T w = M qdd + b(q, qd) - tau`` on that robot (Pinocchio RNEA), solved for the planar
 wrench w at the contact frame. Wrench convention (DESIGN.md): the force the robot exerts on the
 environment in world axes at the contact point; for a grasp, the force branch a exerts on branch b.
+
+Speed (one student's simulation runs a 1 ms step in real time, 30 share a 2-core server): by default
+``Simulation.step`` runs the controller's fast path (:mod:`control`) and the plant's lean step
+(:meth:`Plant.step_values`): torques, state and contact impulses through pymunk's chipmunk functions
+directly (the surface sensor's arbiter walk is a bare cffi callback, not ``each_arbiter``), the joint
+state read once per step, plain floats throughout, and records kept as tuples until someone looks at
+them. ``Simulation(..., fast=False)`` runs the straightforward path (``Controller.update`` on the
+reference path, ``Plant.step``); ``tests/test_control.py`` checks both give the same runs.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass
+from operator import mul
 
 import numpy as np
 import pinocchio as pin
 import pymunk
 
-from hybridviz.control import Controller, check_mode
+try:  # pymunk's own cffi bindings (pymunk is pinned): the lean plant step calls chipmunk directly
+    from pymunk._chipmunk_cffi import ffi as _ffi, lib as _cp
+except ImportError:  # pragma: no cover - another pymunk build: the lean step uses the public API
+    _ffi = _cp = None
+
+from hybridviz.control import Controller, _inverse, check_mode
 from hybridviz.errors import HybridvizError
 from hybridviz.mechanism import PLANAR_ROWS, Mechanism
 from hybridviz.scene import Scene
@@ -120,6 +135,7 @@ class Plant:
         for ci, contact in enumerate(scene.contacts):
             self._add_contact(ci, contact, mechanism)
         self.reset_measurements()
+        self._prepare_lean()
 
     def _add_contact(self, ci, contact, mechanism: Mechanism) -> None:
         space = self.space
@@ -216,6 +232,7 @@ class Plant:
         for shape in self.space.shapes:
             if shape.body is not None and shape.body.body_type == pymunk.Body.DYNAMIC:
                 self.space.reindex_shapes_for_body(shape.body)
+        self._state = None
 
     def _robot_of(self, index: int):
         k = 0
@@ -242,12 +259,24 @@ class Plant:
 
     def reset_measurements(self) -> None:
         k3 = 3 * len(self.scene.contacts)
-        self.wrench = np.zeros(k3)
+        self._wrench = [0.0] * k3
         self.in_contact = True
+        self._state = None
+
+    @property
+    def wrench(self) -> np.ndarray:
+        """The last contact wrench reading (3k,), robot on environment [N, N, N m]."""
+        return np.array(self._wrench)
+
+    @wrench.setter
+    def wrench(self, value) -> None:
+        self._wrench = np.asarray(value, dtype=float).tolist()
 
     # ------------------------------------------------------------------------------------- step
     def step(self, tau: np.ndarray) -> None:
         """Apply joint torques tau (n_robot,) [N m] for one step dt and update the wrench sensor."""
+        self._state = None
+        wrench = np.zeros(3 * len(self.scene.contacts))
         bodies, parent = self.bodies, self.parent
         for i, t in enumerate(tau):
             t = float(t)
@@ -272,7 +301,7 @@ class Plant:
             pin.computeJointJacobians(self.model, self.data, q)
         contact = True
         for ci, sensor in enumerate(self.sensors):
-            w = self.wrench[3 * ci:3 * ci + 3]
+            w = wrench[3 * ci:3 * ci + 3]
             if sensor[0] == "surface":
                 _, body, foot, normal = sensor
                 total = np.zeros(2)
@@ -298,23 +327,170 @@ class Plant:
                 J = J[list(PLANAR_ROWS)][:, cols]
                 rhs = inverse[cols] - np.asarray(tau, dtype=float)[cols]
                 w[:] = sign * np.linalg.solve(J.T, rhs)
+        self._wrench = wrench.tolist()
         self.in_contact = contact
+
+    # -------------------------------------------------------------------------------- lean step
+    def _prepare_lean(self) -> None:
+        """Set up :meth:`step_values`: chipmunk handles, net-torque layout, sensor callbacks."""
+        self._lean = _cp is not None and all(hasattr(b, "_body") for b in self.bodies)
+        n = self.n_robot
+        child = [-1] * n
+        for i, p in enumerate(self.parent):
+            if p >= 0:
+                if child[p] >= 0:
+                    self._lean = False  # a link with two children: keep the += order of Plant.step
+                child[p] = i
+        self._child = child
+        self._needs_dynamics = any(s[0] == "dynamics" for s in self.sensors)
+        if not self._lean:
+            return
+        self._ptr = [b._body for b in self.bodies]
+        self._lean_sensors = []
+        for ci, sensor in enumerate(self.sensors):
+            if sensor[0] == "surface":
+                _, body, foot, normal = sensor
+                acc = [0.0, 0.0, 0]
+                foot_ptr = foot._shape
+                single = len(body.shapes) == 1  # then every arbiter of the body is the foot's
+                shape_a, shape_b = _ffi.new("cpShape **"), _ffi.new("cpShape **")
+
+                def read(_body, arbiter, _data, acc=acc, single=single, foot_ptr=foot_ptr,
+                         impulse=_cp.cpArbiterTotalImpulse, shapes=_cp.cpArbiterGetShapes,
+                         shape_a=shape_a, shape_b=shape_b):
+                    if not single:
+                        shapes(arbiter, shape_a, shape_b)
+                        if shape_a[0] != foot_ptr and shape_b[0] != foot_ptr:
+                            return
+                    v = impulse(arbiter)
+                    acc[0] += v.x
+                    acc[1] += v.y
+                    acc[2] += 1
+
+                callback = _ffi.callback("void(cpBody *, cpArbiter *, void *)", read)
+                self._lean_sensors.append((ci, True, (body._body, callback, acc,
+                                                      float(normal[0]), float(normal[1]))))
+            else:
+                _, cols, frame, sign = sensor
+                self._lean_sensors.append((ci, False, (cols.tolist(), frame, sign)))
+
+    def read_state(self) -> tuple[list, list]:
+        """Return the robot joint angles and rates as lists (cached from the last lean step)."""
+        if self._state is not None:
+            return self._state
+        if not self._lean:
+            theta, theta_dot = self.joint_state()
+            return theta.tolist(), theta_dot.tolist()
+        return self._read_state()
+
+    def _read_state(self) -> tuple[list, list]:
+        angle, rate = _cp.cpBodyGetAngle, _cp.cpBodyGetAngularVelocity
+        a = [angle(b) for b in self._ptr]
+        w = [rate(b) for b in self._ptr]
+        theta, theta_dot = [], []
+        for i, p in enumerate(self.parent):
+            if p < 0:
+                theta.append(a[i] - self.base_angle[i])
+                theta_dot.append(w[i])
+            else:
+                theta.append(a[i] - a[p])
+                theta_dot.append(w[i] - w[p])
+        return theta, theta_dot
+
+    def step_values(self, tau: list, theta: list, theta_dot: list) -> None:
+        """:meth:`step` on floats: tau (n_robot,) list, theta and theta_dot the state before the step.
+
+        Each body gets its net joint torque ``tau_i - tau_child`` in one call (the same numbers as
+        ``+=`` in :meth:`step`, which starts from the zero torque pymunk leaves after every step).
+        """
+        if not self._lean:
+            self.step(np.array(tau[:self.n_robot]))
+            return
+        child, set_torque = self._child, _cp.cpBodySetTorque
+        for ptr, c, t in zip(self._ptr, child, tau):
+            set_torque(ptr, t - tau[c] if c >= 0 else t)
+        self.space.step(self.dt)
+        state = self._state = self._read_state()
+        dt = self.dt
+        wrench = self._wrench = [0.0] * (3 * len(self.sensors))
+        contact = True
+        inverse = None
+        for ci, surface, data in self._lean_sensors:
+            if surface:
+                body, callback, acc, nx, ny = data
+                acc[0] = acc[1] = 0.0
+                acc[2] = 0
+                _cp.cpBodyEachArbiter(body, callback, _ffi.NULL)
+                fx, fy = acc[0] / dt, acc[1] / dt
+                # The moment about the foot (FOOT_RADIUS times the friction force) is ignored: Plant.step.
+                wrench[3 * ci] = -fx
+                wrench[3 * ci + 1] = -fy
+                if not acc[2] or fx * nx + fy * ny <= 0.0:
+                    contact = False
+            else:
+                cols, frame, sign = data
+                model, pdata = self.model, self.data
+                if inverse is None:
+                    nr = self.n_robot
+                    q = self._q_full
+                    q[:nr] = theta
+                    v = np.zeros(model.nv)
+                    a = np.zeros(model.nv)
+                    v[:nr] = theta_dot
+                    a[:nr] = [(w1 - w0) / dt for w1, w0 in zip(state[1], theta_dot)]
+                    inverse = pin.rnea(model, pdata, q, v, a).tolist()
+                    pin.computeJointJacobians(model, pdata, q)
+                J = pin.getFrameJacobian(model, pdata, frame, pin.LOCAL_WORLD_ALIGNED).tolist()
+                # Solve J^T w = rhs on the planar rows and the robot's columns.
+                JT = [[J[r][c] for r in PLANAR_ROWS] for c in cols]
+                rhs = [inverse[c] - tau[c] for c in cols]
+                JT_inv, _ = _inverse(JT)
+                if JT_inv is None:
+                    w = np.linalg.solve(np.array(JT), np.array(rhs)).tolist()
+                else:
+                    w = [sum(x * y for x, y in zip(row, rhs)) for row in JT_inv]
+                wrench[3 * ci:3 * ci + 3] = [sign * x for x in w]
+        self.in_contact = contact
+
+
+_CONTACT_LOST = "contact lost: the jig hand has lifted off the surface"
+_RECORD_FIELDS = tuple(f.name for f in dataclasses.fields(StepRecord))
+
+
+def _record_of(raw: tuple, _new=object.__new__, _array=np.array) -> StepRecord:
+    """Build the StepRecord of one step from the tuple the fast loop keeps.
+
+    The frozen dataclass's ``__init__`` sets its 13 fields one ``object.__setattr__`` at a time; filling
+    ``__dict__`` in one call makes the same object in under half the time.
+    """
+    (t, q, qd, measured, f_target, ee_x, ee_y, ee_a, target, err, tau, in_contact, saturated) = raw
+    warnings = () if in_contact else (_CONTACT_LOST,)
+    if saturated:
+        warnings += ("torque limit hit on " + ", ".join(saturated),)
+    record = _new(StepRecord)
+    record.__dict__.update(zip(_RECORD_FIELDS, (
+        t, _array(q), _array(qd), _array(measured), _array(f_target), _array((ee_x, ee_y)), ee_a,
+        _array(target), _array(err), _array(tau), in_contact, bool(saturated), warnings)))
+    return record
 
 
 class Simulation:
     """The plant, the controller and the mechanism of one scene, stepped together.
 
     ``step`` advances the plant by whole control steps (one control step per plant step, ``scene.dt``)
-    and keeps the last ``record_seconds`` of :class:`StepRecord`; ``summary`` covers the whole run.
-    Not thread-safe: each session owns its Simulation.
+    and keeps the last ``record_seconds`` of :class:`StepRecord`; ``summary`` covers the whole run
+    (every step). Not thread-safe: each session owns its Simulation. ``fast=False`` runs the
+    straightforward reference path (same results to rounding, several times slower).
     """
 
-    def __init__(self, scene: Scene, mode: str = "west_asada", record_seconds: float = 20.0):
+    def __init__(self, scene: Scene, mode: str = "west_asada", record_seconds: float = 20.0, *,
+                 fast: bool = True):
         self.scene = scene
         self.mechanism = Mechanism(scene)
         check_mode(self.mechanism, mode)
         self.mode = mode
         self.dt = scene.dt
+        self.fast = fast
         self._record_len = max(1, int(round(record_seconds / scene.dt)))
         self._offset = np.zeros(3)
         self.reset()
@@ -323,14 +499,22 @@ class Simulation:
     def reset(self) -> None:
         """Go back to t = 0, the start configuration at rest, an empty history."""
         self._plant = Plant(self.scene, self.mechanism)
-        self._controller = Controller(self.mechanism, self.mode)
+        self._controller = Controller(self.mechanism, self.mode, fast=self.fast)
         self._controller.set_target_offset(self._offset)
         self._steps = 0
-        self._q = self.mechanism.q_start.copy()
-        self._records: deque[StepRecord] = deque(maxlen=self._record_len)
-        self._acc = {"sq_err": 0.0, "sq_err_axes": np.zeros(len(self.scene.essential_position)), "n": 0,
+        self._q = self.mechanism.q_start.tolist()
+        # Entries are StepRecords or, from the fast loop, the raw tuples they are built from on demand.
+        self._records: deque = deque(maxlen=self._record_len)
+        n_axes = len(self.scene.essential_position)
+        self._acc = {"sq_err": 0.0, "sq_err_axes": [0.0] * n_axes, "n": 0,
                      "sq_force": 0.0, "max_force": 0.0, "max_rel": 0.0, "n_force": 0,
                      "no_contact": 0, "violation": 0.0, "saturated": 0, "lost_at": None}
+        E_f = self._controller.E_f
+        unit = E_f.size and np.all((E_f == 0.0) | (E_f == 1.0)) and np.all(E_f.sum(axis=0) == 1.0)
+        self._ef_index = [int(np.argmax(col)) for col in E_f.T] if unit else None
+        self._ef_rows = [[(k, float(v)) for k, v in enumerate(col) if v != 0.0] for col in E_f.T]
+        # The essential force target is the task's (constant): its norm, as the reference path has it.
+        self._target_norm = float(np.linalg.norm(E_f.T @ self._controller._force))
 
     def set_mode(self, mode: str) -> None:
         """Switch the controller mode mid-run; raises HybridvizError where the mode does not apply."""
@@ -350,18 +534,86 @@ class Simulation:
     @property
     def q(self) -> np.ndarray:
         """The current configuration (n,) in the mechanism's column order, virtual joints included."""
-        return self._q.copy()
+        return np.array(self._q)
 
     @property
     def records(self) -> list[StepRecord]:
         """The most recent step records (at most ``record_seconds`` of them), oldest first."""
-        return list(self._records)
+        records = self._records
+        if records and (type(records[0]) is tuple or type(records[-1]) is tuple):
+            built = [r if type(r) is StepRecord else _record_of(r) for r in records]
+            self._records = deque(built, maxlen=self._record_len)
+            return built
+        return list(records)
 
     # ------------------------------------------------------------------------------------- step
     def step(self, n: int = 1) -> StepRecord:
         """Advance n control steps (each one plant step of dt) and return the last record."""
         if n < 1:
             raise HybridvizError(f"step needs n >= 1, got {n}")
+        if not self.fast:
+            return self._step_reference(n)
+        plant, controller = self._plant, self._controller
+        control, advance, read_state = controller.step_values, plant.step_values, plant.read_state
+        nr, dt = plant.n_robot, self.dt
+        settle = self.scene.task.settle
+        acc = self._acc
+        sq_axes = acc["sq_err_axes"]
+        ef_rows, ef_index = self._ef_rows, self._ef_index
+        target_norm = self._target_norm
+        sq_err, violation, sq_force = acc["sq_err"], acc["violation"], acc["sq_force"]
+        max_force, max_rel, n_force = acc["max_force"], acc["max_rel"], acc["n_force"]
+        append = self._records.append
+        steps = self._steps
+        for _ in range(n):
+            t = steps * dt
+            theta, theta_dot = read_state()
+            measured = plant._wrench
+            in_contact = plant.in_contact
+            (tau, q, qd, ee_x, ee_y, ee_a, target, err, f_target, residual,
+             saturated) = control(t, theta, theta_dot, measured, in_contact)
+            advance(tau, theta, theta_dot)
+            steps += 1
+            if not in_contact:
+                acc["no_contact"] += 1
+                if acc["lost_at"] is None:
+                    acc["lost_at"] = t
+            if saturated:
+                acc["saturated"] += 1
+            for i, e in enumerate(err):
+                e2 = e * e
+                sq_err += e2
+                sq_axes[i] += e2
+            if residual:
+                v = max(map(abs, residual))
+                if v > violation:
+                    violation = v
+            if t >= settle and steps > 1:
+                if ef_index is not None:  # E_f selects force axes
+                    fe = [measured[k] - f_target[k] for k in ef_index]
+                else:
+                    fe = [sum([c * (measured[k] - f_target[k]) for k, c in row]) for row in ef_rows]
+                if fe:
+                    sq_force += sum(map(mul, fe, fe))
+                    worst = max(map(abs, fe))
+                    if worst > max_force:
+                        max_force = worst
+                    if target_norm > 0 and worst / target_norm > max_rel:
+                        max_rel = worst / target_norm
+                n_force += 1
+            append((t, q, qd, measured, f_target, ee_x, ee_y, ee_a, target, err, tau, in_contact,
+                    saturated))
+        acc["n"] += n
+        acc["sq_err"], acc["violation"], acc["sq_force"] = sq_err, violation, sq_force
+        acc["max_force"], acc["max_rel"], acc["n_force"] = max_force, max_rel, n_force
+        self._steps = steps
+        self._q = q
+        record = _record_of(self._records[-1])
+        self._records[-1] = record
+        return record
+
+    def _step_reference(self, n: int) -> StepRecord:
+        """The straightforward step: ``Controller.update`` (reference path), ``Plant.step``, numpy."""
         plant, controller = self._plant, self._controller
         e_axes = self._controller.E_f
         settle = self.scene.task.settle
@@ -375,10 +627,10 @@ class Simulation:
             out = controller.update(t, theta, theta_dot, measured, in_contact)
             plant.step(out.tau[:plant.n_robot])
             self._steps += 1
-            self._q = out.q
+            self._q = out.q.tolist()
             warnings = []
             if not in_contact:
-                warnings.append("contact lost: the jig hand has lifted off the surface")
+                warnings.append(_CONTACT_LOST)
                 acc["no_contact"] += 1
                 if acc["lost_at"] is None:
                     acc["lost_at"] = t
@@ -387,7 +639,7 @@ class Simulation:
                 acc["saturated"] += 1
             err = out.essential_error
             acc["sq_err"] += float(err @ err)
-            acc["sq_err_axes"] += err * err
+            acc["sq_err_axes"] = [a + float(e * e) for a, e in zip(acc["sq_err_axes"], err)]
             acc["n"] += 1
             acc["violation"] = max(acc["violation"], float(np.max(np.abs(out.closure_residual))))
             if t >= settle and self._steps > 1:
@@ -410,7 +662,8 @@ class Simulation:
     def summary(self) -> dict:
         """Return the run's figures: RMS essential error, force error after settling, contact time, ...
 
-        Keys: ``essential_error_rms`` [m or rad, norm over the essential axes], ``essential_error_rms_axes``
+        Every figure covers every control step of the run (not only the recorded ones). Keys:
+        ``essential_error_rms`` [m or rad, norm over the essential axes], ``essential_error_rms_axes``
         (per axis), ``force_error_rms`` and ``force_error_max`` [N or N m, essential force components,
         after ``task.settle``], ``force_error_max_relative`` (to the essential target, None if it is 0),
         ``time_without_contact`` [s], ``first_contact_loss`` [s or None], ``max_constraint_violation``

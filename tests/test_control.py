@@ -1,5 +1,6 @@
 """The hybrid controller at work in the plant: one physical-outcome test per scene and mode, the
-closed-form filters against the paper's literal formulas, and the simulate command."""
+closed-form filters against the paper's literal formulas, the fast step against the straightforward
+reference path (every scene and mode, to 1e-9 of each series' scale), and the simulate command."""
 
 from __future__ import annotations
 
@@ -172,3 +173,111 @@ def test_simulate_command_bad_flags_exit_2(flags):
                           text=True)
     assert done.returncode == 2
     assert done.stderr.startswith("error:") and len(done.stderr.strip().splitlines()) == 1
+
+
+# ------------------------------------------------------------------ fast path against the reference
+CASES = [("jig_hand", "west_asada"), ("jig_hand", "p_ap"), ("jig_hand", "no_force"),
+         ("peg_in_hole", "west_asada"), ("peg_in_hole", "p_ap"), ("peg_in_hole", "selection"),
+         ("peg_in_hole", "no_force"), ("two_robot_grasp", "west_asada"), ("two_robot_grasp", "p_ap"),
+         ("two_robot_grasp", "no_force")]
+SERIES = ("q", "qd", "tau", "contact_force", "force_target", "ee_position", "ee_target", "essential_error")
+REL = 1e-9
+
+
+def _assert_same_runs(fast: list, reference: list, what: str) -> None:
+    """Every step's vectors agree to REL of the run's scale; flags and warnings are equal."""
+    assert len(fast) == len(reference)
+    for name in SERIES:
+        a = np.array([getattr(r, name) for r in fast])
+        b = np.array([getattr(r, name) for r in reference])
+        scale = max(float(np.max(np.abs(b))), 1e-3)
+        assert np.max(np.abs(a - b)) <= REL * scale, (
+            f"{what}: {name} differs by {np.max(np.abs(a - b)):.3g} (scale {scale:.3g})")
+    a = np.array([r.ee_angle for r in fast])
+    b = np.array([r.ee_angle for r in reference])
+    assert np.max(np.abs(a - b)) <= REL, f"{what}: ee_angle differs"
+    for name in ("t", "in_contact", "torque_saturated", "warnings"):
+        assert [getattr(r, name) for r in fast] == [getattr(r, name) for r in reference], f"{what}: {name}"
+
+
+@pytest.mark.parametrize("scene_name,mode", CASES)
+def test_fast_path_reproduces_the_reference_path(scene_name, mode):
+    """The default step (floats, closed forms, lean plant) against the straightforward one (fast=False:
+    Pinocchio kinematics, SVD/QR filters, numpy, Plant.step), over the whole task."""
+    scene = load_scene(scene_name)
+    steps = int(round((scene.task.duration + scene.task.settle) / scene.dt))
+    fast = Simulation(scene, mode, record_seconds=steps * scene.dt)
+    reference = Simulation(scene, mode, record_seconds=steps * scene.dt, fast=False)
+    assert fast._controller.fast_note == "fast path on", fast._controller.fast_note
+    assert fast._controller._fast_mode == mode, "the fast path must cover every shipped scene and mode"
+    fast.step(steps)  # one call: records kept as tuples, built on demand
+    reference.step(steps)
+    _assert_same_runs(fast.records, reference.records, f"{scene_name}/{mode}")
+    s_fast, s_ref = fast.summary(), reference.summary()
+    assert s_fast.keys() == s_ref.keys()
+    for key, value in s_ref.items():
+        if isinstance(value, float):
+            assert s_fast[key] == pytest.approx(value, rel=1e-6, abs=1e-12), key
+        elif isinstance(value, dict):
+            assert s_fast[key] == pytest.approx(value, rel=1e-6), key
+        else:
+            assert s_fast[key] == value, key
+    assert np.allclose(fast.q, reference.q, rtol=0, atol=1e-12)
+
+
+def test_fast_path_follows_mode_switches_and_drags_like_the_reference():
+    """theta_d's virtual entries, the applied offset and the force integral carry over identically."""
+    runs = []
+    for fast in (True, False):
+        sim = Simulation(load_scene("jig_hand"), fast=fast)
+        sim.step(300)
+        sim.set_target_offset([0.02, 0.0, 0.01])
+        sim.step(200)
+        sim.set_mode("p_ap")
+        sim.step(200)
+        sim.set_mode("no_force")
+        sim.step(100)
+        sim.set_mode("west_asada")
+        sim.step(200)
+        runs.append(sim.records)
+    _assert_same_runs(*runs, "jig_hand with switches")
+
+
+def test_ill_conditioned_steps_fall_back_to_the_reference_path(monkeypatch):
+    """Past FAST_COND_LIMIT the fast path hands the step to the reference path (SVD, rank tolerance)."""
+    from hybridviz import control
+
+    scene = load_scene("peg_in_hole")
+    reference = Simulation(scene, fast=False)
+    reference.step(300)
+    monkeypatch.setattr(control, "FAST_COND_LIMIT", 0.0)  # every closed form counts as ill-conditioned
+    sim = Simulation(scene)
+    calls = []
+    original = sim._controller._update_reference
+    sim._controller._update_reference = lambda *a: calls.append(1) or original(*a)
+    sim.step(300)
+    assert len(calls) == 300
+    _assert_same_runs(sim.records, reference.records, "fallback")
+
+
+def test_update_keeps_its_contract_on_both_paths():
+    """Controller.update returns ControlOutput on either path; an instance-level ``filters`` (as the
+    benchmark's naive reference installs) sends every step through the reference path that calls it."""
+    mechanism = Mechanism(load_scene("jig_hand"))
+    theta, rate = mechanism.q_start[:3], np.zeros(3)
+    force = np.array([0.0, -20.0, 0.0])
+    fast, reference = Controller(mechanism), Controller(mechanism, fast=False)
+    a = fast.update(0.1, theta, rate, force, True)
+    b = reference.update(0.1, theta, rate, force, True)
+    for field in dataclasses.fields(a):
+        x, y = getattr(a, field.name), getattr(b, field.name)
+        if isinstance(y, np.ndarray):
+            assert isinstance(x, np.ndarray) and x.shape == y.shape
+            assert np.allclose(x, y, rtol=1e-9, atol=1e-9), field.name
+        else:
+            assert x == pytest.approx(y) if isinstance(y, float) else x == y, field.name
+    patched = Controller(mechanism)
+    seen = []
+    patched.filters = lambda J_t, J_c: seen.append(1) or Controller.filters(patched, J_t, J_c)
+    patched.update(0.1, theta, rate, force, True)
+    assert seen == [1]

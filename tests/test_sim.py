@@ -1,5 +1,5 @@
 """The pymunk plant against independent computations: Pinocchio's constrained dynamics, statics,
-Newton's third law across a grasp, and determinism."""
+Newton's third law across a grasp, and determinism; the lean plant step against ``Plant.step``."""
 
 from __future__ import annotations
 
@@ -128,3 +128,39 @@ def test_records_are_frozen_bounded_and_shaped():
         record.t = 0.0  # type: ignore[misc]
     with pytest.raises(HybridvizError):
         sim.step(0)
+
+
+@pytest.mark.parametrize("scene_name", ["jig_hand", "peg_in_hole", "two_robot_grasp"])
+def test_lean_plant_step_matches_plant_step(scene_name):
+    """Plant.step_values (direct chipmunk calls, cffi arbiter walk, float sensors) against Plant.step:
+    the same torques give the same states (bit for bit: the same chipmunk inputs) and wrenches."""
+    scene = load_scene(scene_name)
+    mechanism = Mechanism(scene)
+    plants = Plant(scene, mechanism), Plant(scene, mechanism)
+    controller = Controller(mechanism, fast=False)
+    q, _, _, J_c = controller.measure(mechanism.q_start[:plants[0].n_robot], np.zeros(plants[0].n_robot))
+    nr = plants[0].n_robot
+    hold = pin.computeGeneralizedGravity(controller.model, controller.data, q)[:nr]
+    push = (J_c.T @ np.asarray(scene.task.force, dtype=float))[:nr]
+    lean, reference = plants
+    for i in range(150):
+        tau = hold + push + 0.5 * np.sin(0.05 * i + np.arange(nr))
+        theta, theta_dot = lean.read_state()
+        lean.step_values(tau.tolist(), theta, theta_dot)
+        reference.step(tau)
+        a, b = lean.joint_state(), reference.joint_state()
+        assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]), f"states differ at step {i}"
+        assert lean.read_state() == (a[0].tolist(), a[1].tolist()), "the cached state is the plant's"
+        assert np.allclose(lean.wrench, reference.wrench, rtol=1e-9, atol=1e-9), (lean.wrench, reference.wrench)
+        assert lean.in_contact == reference.in_contact
+    if scene_name == "jig_hand":
+        assert np.array_equal(lean.wrench, reference.wrench), "the surface sensor reads the same impulses"
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_both_paths_are_deterministic(fast):
+    a, b = Simulation(load_scene("peg_in_hole"), fast=fast), Simulation(load_scene("peg_in_hole"), fast=fast)
+    ra, rb = a.step(300), b.step(300)
+    assert np.array_equal(ra.q, rb.q) and np.array_equal(ra.tau, rb.tau)
+    assert np.array_equal(ra.contact_force, rb.contact_force)
+    assert a.summary() == b.summary()
