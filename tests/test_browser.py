@@ -136,7 +136,7 @@ def test_importing_a_broken_file_shows_why_and_changes_nothing(open_tab, tmp_pat
     assert _checked(page, "phi") and "Task infeasible" in page.inner_text("body")
 
     # A valid snapshot of another state restores it.
-    page.get_by_role("button", name="Reset", exact=True).click()
+    page.get_by_role("button", name="Reset", exact=True).first.click()
     wait_until(lambda: session.snapshot_text() != before, message="the reset")
     with page.expect_file_chooser() as chooser:
         page.get_by_role("button", name="Import snapshot").click()
@@ -183,3 +183,37 @@ def _decode_png_rgb(data: bytes) -> np.ndarray:
 
     image = iio.imread(io.BytesIO(data), extension=".png")
     return np.asarray(image)[..., :3].astype(float)
+
+
+def _arm_pose_on_page(page) -> list[float]:
+    return page.evaluate("""() => {
+        const o = window.__viserMutable.nodeRefFromName['/mech/link/arm/elbow'];
+        return [o.position.x, o.position.y, o.position.z, o.quaternion.w, o.quaternion.z];
+    }""")
+
+
+def test_play_updates_the_plots_and_pause_stops_the_arm(open_tab):
+    page, session = open_tab()
+    dismiss_notifications(page)
+    panel = session.simulation
+    plot = page.locator(".uplot").first
+    plot.scroll_into_view_if_needed()
+    before_plot = plot.screenshot()
+    before_arm = _arm_pose_on_page(page)
+    page.get_by_role("button", name="Play", exact=True).click()
+    wait_until(lambda: panel.sim.t > 1.0 and panel.plot_updates >= 5, 30, message="the simulation to run 1 s")
+    page.wait_for_function("() => { const e = document.querySelector('[data-sim-t]');"
+                           " return e && parseFloat(e.dataset.simT) > 0.5; }", timeout=10_000)
+    assert plot.screenshot() != before_plot, "the contact-force plot did not change while playing"
+    assert not np.allclose(_arm_pose_on_page(page), before_arm, atol=1e-6), "the arm did not move while playing"
+    assert panel.frames / max(panel.sim.t, 1e-9) > 10, "the arm is redrawn too rarely"
+
+    page.get_by_role("button", name="Pause", exact=True).click()
+    wait_until(lambda: not panel.playing, message="the pause")
+    time.sleep(0.3)
+    t_paused, arm_paused = panel.sim.t, _arm_pose_on_page(page)
+    time.sleep(1.0)
+    assert panel.sim.t == t_paused, "the simulation kept running after Pause"
+    assert np.allclose(_arm_pose_on_page(page), arm_paused, atol=1e-9), "the arm kept moving after Pause"
+    page.get_by_role("button", name="Reset", exact=True).nth(1).click()
+    wait_until(lambda: panel.sim.t == 0.0, message="the simulation reset")

@@ -27,7 +27,7 @@ def wait_until(predicate, timeout: float = 20.0, interval: float = 0.05, message
     raise TimeoutError(f"timed out after {timeout} s waiting for {message}")
 
 
-def connect(app, context, timeout: float = 30.0):
+def connect(app, context, timeout: float = 60.0):
     """Open the app in `context`; return (page, session) once the tab is connected and drawn."""
     before = set(app.sessions)
     page = context.new_page()

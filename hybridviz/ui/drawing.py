@@ -101,6 +101,10 @@ class GhostArm:
                 add_part_mesh(scene_api, f"{frame.name}/bar", mesh, opacity=0.35)
                 self.frames[(robot.name, link.name)] = frame
 
+    def set_visible(self, visible: bool) -> None:
+        for frame in self.frames.values():
+            frame.visible = visible
+
     def update(self, analysis: Analysis) -> None:
         q = analysis.q + getattr(analysis, self.attribute)
         for key, (origin, angle) in self.mechanism.link_poses(q).items():

@@ -51,7 +51,15 @@ class App:
         return f"http://{self.host}:{self.port}/"
 
     def _connect(self, client) -> None:
-        session = self._session_class(client, self.scene_id)
+        try:
+            session = self._session_class(client, self.scene_id)
+        except Exception as exc:  # noqa: BLE001 - the tab says why instead of hanging
+            import traceback
+
+            traceback.print_exc()
+            client.add_notification("The app could not start this tab", f"{type(exc).__name__}: {exc}",
+                                    color="red")
+            return
         client.camera.on_update(lambda _camera: session.on_camera())
         with self._lock:
             self.sessions[client.client_id] = session

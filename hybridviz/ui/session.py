@@ -49,6 +49,9 @@ class Session:
         self._camera_fitted = False
         with self.lock:
             self._build_gui(scene_id)
+            self.simulation = _simulation_panel(self)
+            if self.simulation is not None:
+                self.extra_panels.append(self.simulation)
             self._load(scene_id)
 
     # ---------------------------------------------------------------------------------- building
@@ -200,7 +203,8 @@ class Session:
         matrices_changed = full or self.analysis is None or not (
             np.array_equal(self.analysis.q, analysis.q) and self.analysis.settings == analysis.settings)
         with self.owner.atomic():
-            self.mechanism_view.update(analysis.q)
+            if not any(getattr(extra, "active", False) for extra in self.extra_panels):
+                self.mechanism_view.update(analysis.q)  # else the simulation draws the arm
             for ghost in self.ghosts:
                 ghost.update(analysis)
             self.arrows.update(analysis)
@@ -249,6 +253,9 @@ class Session:
                 dr[:2] *= DR_MAX_TRANSLATION / norm
             dr[2] = float(np.clip(dr[2], -DR_MAX_ROTATION, DR_MAX_ROTATION))
             self._commit(dr=dr, place_gizmo=snap)
+            for extra in self.extra_panels:
+                if hasattr(extra, "set_target_offset"):
+                    extra.set_target_offset(dr)
             if clamped and snap:
                 self.notify("Drag clamped", f"dr is limited to {DR_MAX_TRANSLATION} m and "
                             f"{DR_MAX_ROTATION} rad from the end effector.", error=False)
@@ -310,6 +317,12 @@ class Session:
         with self.lock:
             self._load(self.scene.id)
 
+    def close(self) -> None:
+        """Stop what runs for this tab (the simulation thread)."""
+        for extra in self.extra_panels:
+            if hasattr(extra, "close"):
+                extra.close()
+
     # ---------------------------------------------------------------------------------- snapshots
     def snapshot_text(self) -> str:
         """Return the snapshot JSON of the current state (exactly ``snapshot.dumps``)."""
@@ -346,6 +359,16 @@ class Session:
                 return
             self._load(state.scene_id, state=state, mechanism=mechanism)
             self.notify("Snapshot imported", f"scene {state.scene_id}", error=False)
+
+
+def _simulation_panel(session: Session):
+    """Return the session's Simulation folder, or None where the simulation is not available."""
+    try:
+        from hybridviz.ui.simulation import SimulationPanel
+        import hybridviz.sim  # noqa: F401 - the plant (pymunk); the panel needs it
+    except ImportError:
+        return None
+    return SimulationPanel(session)
 
 
 # -------------------------------------------------------------------------------------- benchmark
