@@ -439,9 +439,13 @@ def _with_settings(mechanism: Mechanism, g: _PerQ, s: _PerSettings) -> _Part:
                                      ranks=(r_f, r_fa))
     # Every matrix check in one product: max |L R - S| per slice gives the idempotence of P_ap, P_af,
     # F_p, F_f, then (24) P_a F - F and (25) P_e F - P_e for both filters, then P_af^T P_ap.
-    L = np.stack([g.P_ap, g.P_af, F_p, F_f, g.P_ap, g.P_af_active, jP_ep, jP_ef, g.P_af.T])
-    R = np.stack([g.P_ap, g.P_af, F_p, F_f, F_p, F_f, F_p, F_f, g.P_ap])
-    S = np.stack([g.P_ap, g.P_af, F_p, F_f, F_p, F_f, jP_ep, jP_ef, np.zeros((n, n))])
+    L, R, S = np.empty((9, n, n)), np.empty((9, n, n)), np.zeros((9, n, n))
+    L[0] = R[0] = S[0] = R[8] = L[4] = g.P_ap
+    L[1] = R[1] = S[1] = g.P_af
+    L[2] = R[2] = S[2] = R[4] = S[4] = R[6] = F_p
+    L[3] = R[3] = S[3] = R[5] = S[5] = R[7] = F_f
+    L[5], L[6], L[7], L[8] = g.P_af_active, jP_ep, jP_ef, g.P_af.T
+    S[6], S[7] = jP_ep, jP_ef
     e = np.abs(np.matmul(L, R) - S).max(axis=(1, 2)).tolist() if n else [0.0] * 9
     t = F_f @ tau_r
     checks = Checks(
@@ -481,10 +485,10 @@ def _with_settings(mechanism: Mechanism, g: _PerQ, s: _PerSettings) -> _Part:
 def _freeze(fields: dict) -> None:
     """Check that every float array in `fields` is finite and make every array read-only."""
     arrays = [v for v in fields.values() if isinstance(v, np.ndarray)]
-    total = sum(float(a.sum()) for a in arrays if a.dtype.kind == "f")  # inf or nan if any entry is
-    if not math.isfinite(total):
-        name = next(k for k, v in fields.items() if isinstance(v, np.ndarray) and v.dtype.kind == "f"
-                    and not np.all(np.isfinite(v)))
+    floats = [a.ravel() for a in arrays if a.dtype.kind == "f"]
+    if floats and not np.isfinite(np.concatenate(floats)).all():
+        name = next((k for k, v in fields.items() if isinstance(v, np.ndarray) and v.dtype.kind == "f"
+                     and not np.all(np.isfinite(v))), "a result")
         raise ConfigurationError(f"{name} is not finite at this configuration; "
                                  "move away from the singularity or reset")
     for a in arrays:
