@@ -167,32 +167,33 @@ def _inverse(A: list) -> tuple[list | None, float]:
         cond = (max(abs(a) + abs(d) + abs(g), abs(b) + abs(e) + abs(h), abs(c) + abs(f) + abs(i))
                 * max(abs(u) + abs(x) + abs(o), abs(v) + abs(y) + abs(p), abs(w) + abs(z) + abs(s)))
         return X, (cond if cond == cond else math.inf)
-    else:
-        W = [list(row) + [1.0 if j == k else 0.0 for j in range(n)] for k, row in enumerate(A)]
-        for k in range(n):
-            p = max(range(k, n), key=lambda r: abs(W[r][k]))
-            if W[p][k] == 0.0:
-                return None, math.inf
-            W[k], W[p] = W[p], W[k]
-            pivot = W[k]
-            inv = 1.0 / pivot[k]
-            pivot[:] = [v * inv for v in pivot]
-            for r in range(n):
-                if r != k:
-                    row = W[r]
-                    m = row[k]
-                    if m != 0.0:
-                        row[:] = [v - m * pv for v, pv in zip(row, pivot)]
-        X = [row[n:] for row in W]
-    norm_a = max(sum(abs(row[j]) for row in A) for j in range(n))
-    norm_x = max(sum(abs(row[j]) for row in X) for j in range(n))
-    cond = norm_a * norm_x
+    W = [list(row) + [1.0 if j == k else 0.0 for j in range(n)] for k, row in enumerate(A)]
+    for k in range(n):
+        p, best = k, abs(W[k][k])
+        for r in range(k + 1, n):
+            v = abs(W[r][k])
+            if v > best:
+                p, best = r, v
+        if best == 0.0:
+            return None, math.inf
+        W[k], W[p] = W[p], W[k]
+        inv = 1.0 / W[k][k]
+        pivot = [v * inv for v in W[k][k:]]  # columns before k are zero in the pivot row
+        W[k][k:] = pivot
+        for r in range(n):
+            if r != k:
+                row = W[r]
+                m = row[k]
+                if m != 0.0:
+                    row[k:] = [v - m * pv for v, pv in zip(row[k:], pivot)]
+    X = [row[n:] for row in W]
+    cond = max(sum(map(abs, col)) for col in zip(*A)) * max(sum(map(abs, col)) for col in zip(*X))
     return X, (cond if cond == cond else math.inf)
 
 
 def _gram_inverse(J: list) -> tuple[list | None, float]:
     """Return ((J J^T)^-1, its condition number) for J given as a list of rows."""
-    return _inverse([[sum(a * b for a, b in zip(ri, rj)) for rj in J] for ri in J])
+    return _inverse([[sum(map(mul, ri, rj)) for rj in J] for ri in J])
 
 
 def _matvec(A: list, x: list) -> list:

@@ -457,20 +457,34 @@ _CONTACT_LOST = "contact lost: the jig hand has lifted off the surface"
 _RECORD_FIELDS = tuple(f.name for f in dataclasses.fields(StepRecord))
 
 
-def _record_of(raw: tuple, _new=object.__new__, _array=np.array) -> StepRecord:
-    """Build the StepRecord of one step from the tuple the fast loop keeps.
+def _record_layout(n: int, k3: int, alpha: int) -> tuple:
+    """Return the slices of one flat record tuple: t, q, qd, contact_force, force_target, ee (x, y,
+    angle), ee_target, essential_error, tau, in_contact, saturated names."""
+    bounds, at = [], 1
+    for size in (n, n, k3, k3, 3, 3, alpha, n):
+        bounds.append(slice(at, at + size))
+        at += size
+    return tuple(bounds) + (at, at + 1)
 
-    The frozen dataclass's ``__init__`` sets its 13 fields one ``object.__setattr__`` at a time; filling
-    ``__dict__`` in one call makes the same object in under half the time.
+
+def _record_of(raw: tuple, layout: tuple, _new=object.__new__, _array=np.array) -> StepRecord:
+    """Build the StepRecord of one step from the flat tuple the fast loop keeps.
+
+    A flat tuple of floats holds no GC-tracked objects (the collector untracks it), so a long history
+    costs the garbage collector nothing. The frozen dataclass's ``__init__`` sets its 13 fields one
+    ``object.__setattr__`` at a time; filling ``__dict__`` in one call makes the same object faster.
     """
-    (t, q, qd, measured, f_target, ee_x, ee_y, ee_a, target, err, tau, in_contact, saturated) = raw
+    s_q, s_qd, s_f, s_ft, s_ee, s_tg, s_err, s_tau, i_contact, i_sat = layout
+    in_contact, saturated = raw[i_contact], raw[i_sat]
     warnings = () if in_contact else (_CONTACT_LOST,)
     if saturated:
         warnings += ("torque limit hit on " + ", ".join(saturated),)
+    ee = raw[s_ee]
     record = _new(StepRecord)
     record.__dict__.update(zip(_RECORD_FIELDS, (
-        t, _array(q), _array(qd), _array(measured), _array(f_target), _array((ee_x, ee_y)), ee_a,
-        _array(target), _array(err), _array(tau), in_contact, bool(saturated), warnings)))
+        raw[0], _array(raw[s_q]), _array(raw[s_qd]), _array(raw[s_f]), _array(raw[s_ft]),
+        _array(ee[:2]), ee[2], _array(raw[s_tg]), _array(raw[s_err]), _array(raw[s_tau]), in_contact,
+        bool(saturated), warnings)))
     return record
 
 
@@ -503,7 +517,7 @@ class Simulation:
         self._controller.set_target_offset(self._offset)
         self._steps = 0
         self._q = self.mechanism.q_start.tolist()
-        # Entries are StepRecords or, from the fast loop, the raw tuples they are built from on demand.
+        # Entries are StepRecords or, from the fast loop, the flat tuples they are built from on demand.
         self._records: deque = deque(maxlen=self._record_len)
         n_axes = len(self.scene.essential_position)
         self._acc = {"sq_err": 0.0, "sq_err_axes": [0.0] * n_axes, "n": 0,
@@ -513,6 +527,7 @@ class Simulation:
         unit = E_f.size and np.all((E_f == 0.0) | (E_f == 1.0)) and np.all(E_f.sum(axis=0) == 1.0)
         self._ef_index = [int(np.argmax(col)) for col in E_f.T] if unit else None
         self._ef_rows = [[(k, float(v)) for k, v in enumerate(col) if v != 0.0] for col in E_f.T]
+        self._layout = _record_layout(self.mechanism.n, 3 * self.mechanism.n_contacts, n_axes)
         # The essential force target is the task's (constant): its norm, as the reference path has it.
         self._target_norm = float(np.linalg.norm(E_f.T @ self._controller._force))
 
@@ -541,7 +556,8 @@ class Simulation:
         """The most recent step records (at most ``record_seconds`` of them), oldest first."""
         records = self._records
         if records and (type(records[0]) is tuple or type(records[-1]) is tuple):
-            built = [r if type(r) is StepRecord else _record_of(r) for r in records]
+            layout = self._layout
+            built = [r if type(r) is StepRecord else _record_of(r, layout) for r in records]
             self._records = deque(built, maxlen=self._record_len)
             return built
         return list(records)
@@ -601,14 +617,14 @@ class Simulation:
                     if target_norm > 0 and worst / target_norm > max_rel:
                         max_rel = worst / target_norm
                 n_force += 1
-            append((t, q, qd, measured, f_target, ee_x, ee_y, ee_a, target, err, tau, in_contact,
+            append((t, *q, *qd, *measured, *f_target, ee_x, ee_y, ee_a, *target, *err, *tau, in_contact,
                     saturated))
         acc["n"] += n
         acc["sq_err"], acc["violation"], acc["sq_force"] = sq_err, violation, sq_force
         acc["max_force"], acc["max_rel"], acc["n_force"] = max_force, max_rel, n_force
         self._steps = steps
         self._q = q
-        record = _record_of(self._records[-1])
+        record = _record_of(self._records[-1], self._layout)
         self._records[-1] = record
         return record
 
