@@ -26,8 +26,8 @@ from hybridviz.mechanism import Mechanism, wrap_angle
 from hybridviz.scene import discover, load_scene
 from hybridviz.ui import drawing, export, panels
 
-DR_MAX_TRANSLATION = 0.5  # [m] a drag further than this from the end effector is clamped
-DR_MAX_ROTATION = 1.5  # [rad]
+DR_MAX_TRANSLATION = 0.3  # [m] a drag further than this from the end effector is clamped
+DR_MAX_ROTATION = 1.0  # [rad]
 APPLY_SUBSTEPS = 10  # closure steps when applying dtheta''
 INVERSE_LABELS = {"Moore-Penrose": "moore_penrose", "1,2-inverse": "one_two"}
 CAMERA_FOV = math.radians(3.0)
