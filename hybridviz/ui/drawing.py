@@ -243,8 +243,8 @@ class SceneLegend:
 
     ENTRIES = (("dr", "dr requested (gizmo)"), ("dr_allowable", "dr' = J_t P_ap J_t+ dr, ghost after dθ'"),
                ("dr_filtered", "dr'' = J_t F_p J_t+ dr, ghost after dθ''"),
-               ("allowable_space", "allowable subspace (range wP_ap)"),
-               ("essential_space", "essential subspace (range wP_ep)"),
+               ("allowable_space", "allowable subspace: wP_ap × unit cube"),
+               ("essential_space", "essential subspace: wP_ep × unit cube"),
                ("active_joint", "● active joint"), ("virtual_joint", "○ ▭ passive virtual joints"),
                ("contact", "contact point"))
 

@@ -130,8 +130,8 @@ def legend_html() -> str:
     """Return the legend of the 3D view's colours and symbols."""
     entries = (("dr", "dr requested (the gizmo)"), ("dr_allowable", "dr' (P_ap projection) and its ghost arm"),
                ("dr_filtered", "dr'' (filtered by F_p) and its ghost arm"),
-               ("allowable_space", "allowable subspace, range of wP_ap"),
-               ("essential_space", "essential subspace, range of wP_ep"),
+               ("allowable_space", "allowable subspace, range of wP_ap (its image of a cube)"),
+               ("essential_space", "essential subspace, range of wP_ep (its image of a cube)"),
                ("link", "links"), ("active_joint", "● active joint"),
                ("virtual_joint", "○ / ▭ passive virtual joint (revolute / prismatic)"),
                ("contact", "contact point"), ("leg", "jig-hand leg"), ("peg", "peg"), ("object", "held object"))
