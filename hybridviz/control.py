@@ -249,43 +249,6 @@ class _PlanarKinematics:
             self.joints.append((model.parents[j] - 1, *_se2_of(model.jointPlacements[j]),
                                 kind == "JointModelRZ"))
         self.model = model
-        # Gravity: each joint's body (mass, centre of mass in the joint frame) and the gravity vector.
-        self.bodies = [(float(model.inertias[j].mass), float(model.inertias[j].lever[0]),
-                        float(model.inertias[j].lever[1])) for j in range(1, model.njoints)]
-        g = model.gravity.linear
-        self.gravity_xy = (float(g[0]), float(g[1]))
-
-    def gravity(self, poses: list, count: int) -> list:
-        """Return the generalized gravity g(q) of joints 0..count-1 (subtrees closed under parents).
-
-        For an RZ joint i, ``g_i = g_x (sum m y_c - M y_i) - g_y (sum m x_c - M x_i)`` over its
-        subtree's centres of mass; for a PX joint, ``-M g . axis`` (Pinocchio's
-        ``computeGeneralizedGravity``, M qdd + b + g = tau).
-        """
-        gx, gy = self.gravity_xy
-        mass = [0.0] * count
-        mx = [0.0] * count
-        my = [0.0] * count
-        joints, bodies = self.joints, self.bodies
-        for j in range(count - 1, -1, -1):
-            x, y, c, s = poses[j]
-            m, lx, ly = bodies[j]
-            M, X, Y = mass[j] + m, mx[j] + m * (x + c * lx - s * ly), my[j] + m * (y + s * lx + c * ly)
-            mass[j], mx[j], my[j] = M, X, Y
-            p = joints[j][0]
-            if p >= 0:
-                mass[p] += M
-                mx[p] += X
-                my[p] += Y
-        out = []
-        for j in range(count):
-            x, y, c, s = poses[j]
-            if joints[j][5]:
-                out.append(gx * (my[j] - mass[j] * y) - gy * (mx[j] - mass[j] * x))
-            else:
-                out.append(-mass[j] * (gx * c + gy * s))
-        return out
-
     def frame(self, fid: int) -> tuple[int, tuple[float, float, float, float], list[int]]:
         """Return (parent joint index, placement (x, y, cos, sin), support joints from the root)."""
         f = self.model.frames[fid]
@@ -687,6 +650,7 @@ class Controller:
             "L_v_pick": ([row[0] for row in sparse_rows(L_v)]
                          if nv and all(len(row) == 1 for row in sparse_rows(L_v)) else None), "J_cv": J_cv.tolist(), "M_f": M_f, "M_f_nonzero": M_f_nonzero,
             "force_gram": force_gram, "E_f_cols": self.E_f.T.tolist(), "limits": self.limits.tolist(),
+            "lowest_limit": float(np.min(self.limits[:nr])),
             "waypoints": [tuple(map(float, w)) for w in self._waypoints], "force": self._force.tolist(),
             "v_c": self._v_c.tolist() if np.any(self._v_c) else None,
             "virtual": [(ci, slide, pivot, float(p[0]), float(p[1]), float(d[0]), float(d[1]), angle)
@@ -701,12 +665,6 @@ class Controller:
         if (not np.allclose(np.array(Jt), J_t_ref[:, :nr], atol=1e-9)
                 or not np.allclose(np.array(full_c).reshape(k3, n), J_c_ref, atol=1e-9)):
             raise _NotCovered("the planar kinematics do not reproduce Pinocchio's Jacobians")
-        for q_check in (mech.q_start, mech.q_start + 0.3):
-            poses = [None] * n
-            kin.poses(q_check.tolist(), 0, n, poses)
-            g_ref = pin.computeGeneralizedGravity(self.model, self.data, q_check)[:nr]
-            if not np.allclose(kin.gravity(poses, nr), g_ref, rtol=1e-9, atol=1e-9):
-                raise _NotCovered("the planar gravity does not reproduce Pinocchio's")
         return fast
 
     def _fast_mode_for(self, mode: str) -> str | None:
@@ -776,7 +734,6 @@ class Controller:
                 ja = [[u - v for u, v in zip(ra, rb)] for ra, rb in zip(ja, jb)]
             J_c.extend(ja)
             residual += [xa - xb, ya - yb, math.atan2(sa * cb - ca * sb, ca * cb + sa * sb)]
-        self._poses = poses
         return J_t, J_c, ee, residual
 
     def step_values(self, t: float, theta: list, theta_dot: list, f_measured: list, in_contact: bool):
@@ -958,18 +915,18 @@ class Controller:
                     u = sum([c * w[j] for j, c in row])
                     tau = [x + u * y for x, y in zip(tau, J_c[k])]
         self._first = False
-        gravity = fast["kin"].gravity(self._poses, nr)
-        limits = fast["limits"]
-        names = self.joint_names
+        # Gravity from Pinocchio (about 1 us with the conversions, faster than on floats here).
+        gravity = pin.computeGeneralizedGravity(self.model, self.data, np.array(q)).tolist()
+        out = [x + g for x, g in zip(tau, gravity)]
         saturated = ()
-        out = [0.0] * n
-        for i in range(nr):
-            x = tau[i] + gravity[i]
-            lim = limits[i]
-            if x > lim or x < -lim:
-                x = lim if x > lim else -lim
-                saturated += (names[i],)
-            out[i] = x
+        if max(map(abs, out)) > fast["lowest_limit"]:  # else no joint can be at its limit
+            limits, names = fast["limits"], self.joint_names
+            for i in range(nr):
+                x, lim = out[i], limits[i]
+                if x > lim or x < -lim:
+                    out[i] = lim if x > lim else -lim
+                    saturated += (names[i],)
+        out += [0.0] * nv
 
         error_pose = [target[0] - ee_x, target[1] - ee_y, wrap_angle(target[2] - ee_a)]
         err = [error_pose[a] for a in self.essential_axes]

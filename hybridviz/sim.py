@@ -479,12 +479,12 @@ def _record_of(raw: tuple, layout: tuple, _new=object.__new__, _array=np.array) 
     warnings = () if in_contact else (_CONTACT_LOST,)
     if saturated:
         warnings += ("torque limit hit on " + ", ".join(saturated),)
-    ee = raw[s_ee]
+    values = _array(raw[:i_contact])  # one array; the fields are views of it
+    e = s_ee.start
     record = _new(StepRecord)
     record.__dict__.update(zip(_RECORD_FIELDS, (
-        raw[0], _array(raw[s_q]), _array(raw[s_qd]), _array(raw[s_f]), _array(raw[s_ft]),
-        _array(ee[:2]), ee[2], _array(raw[s_tg]), _array(raw[s_err]), _array(raw[s_tau]), in_contact,
-        bool(saturated), warnings)))
+        raw[0], values[s_q], values[s_qd], values[s_f], values[s_ft], values[e:e + 2], raw[e + 2],
+        values[s_tg], values[s_err], values[s_tau], in_contact, bool(saturated), warnings)))
     return record
 
 
