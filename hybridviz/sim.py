@@ -530,6 +530,11 @@ class Simulation:
         self._layout = _record_layout(self.mechanism.n, 3 * self.mechanism.n_contacts, n_axes)
         # The essential force target is the task's (constant): its norm, as the reference path has it.
         self._target_norm = float(np.linalg.norm(E_f.T @ self._controller._force))
+        plant, controller = self._plant, self._controller
+        # What the fast loop needs, in one tuple (one attribute load a call instead of a dozen).
+        self._context = (plant, controller.step_values, plant.step_values, plant.read_state, self.dt,
+                         self.scene.task.settle, self._acc, self._acc["sq_err_axes"], self._ef_rows,
+                         self._ef_index, self._target_norm, self._records.append, self._layout)
 
     def set_mode(self, mode: str) -> None:
         """Switch the controller mode mid-run; raises HybridvizError where the mode does not apply."""
@@ -555,10 +560,11 @@ class Simulation:
     def records(self) -> list[StepRecord]:
         """The most recent step records (at most ``record_seconds`` of them), oldest first."""
         records = self._records
-        if records and (type(records[0]) is tuple or type(records[-1]) is tuple):
+        if any(type(r) is tuple for r in records):
             layout = self._layout
             built = [r if type(r) is StepRecord else _record_of(r, layout) for r in records]
-            self._records = deque(built, maxlen=self._record_len)
+            records.clear()  # the same deque: the fast loop holds its append
+            records.extend(built)
             return built
         return list(records)
 
@@ -569,17 +575,10 @@ class Simulation:
             raise HybridvizError(f"step needs n >= 1, got {n}")
         if not self.fast:
             return self._step_reference(n)
-        plant, controller = self._plant, self._controller
-        control, advance, read_state = controller.step_values, plant.step_values, plant.read_state
-        nr, dt = plant.n_robot, self.dt
-        settle = self.scene.task.settle
-        acc = self._acc
-        sq_axes = acc["sq_err_axes"]
-        ef_rows, ef_index = self._ef_rows, self._ef_index
-        target_norm = self._target_norm
+        (plant, control, advance, read_state, dt, settle, acc, sq_axes, ef_rows, ef_index, target_norm,
+         append, layout) = self._context
         sq_err, violation, sq_force = acc["sq_err"], acc["violation"], acc["sq_force"]
         max_force, max_rel, n_force = acc["max_force"], acc["max_rel"], acc["n_force"]
-        append = self._records.append
         steps = self._steps
         for _ in range(n):
             t = steps * dt
@@ -624,8 +623,8 @@ class Simulation:
         acc["max_force"], acc["max_rel"], acc["n_force"] = max_force, max_rel, n_force
         self._steps = steps
         self._q = q
-        record = _record_of(self._records[-1], self._layout)
-        self._records[-1] = record
+        records = self._records
+        record = records[-1] = _record_of(records[-1], layout)
         return record
 
     def _step_reference(self, n: int) -> StepRecord:

@@ -164,3 +164,16 @@ def test_both_paths_are_deterministic(fast):
     assert np.array_equal(ra.q, rb.q) and np.array_equal(ra.tau, rb.tau)
     assert np.array_equal(ra.contact_force, rb.contact_force)
     assert a.summary() == b.summary()
+
+
+def test_records_built_on_demand_are_step_records_whatever_the_step_sizes():
+    sim = Simulation(load_scene("jig_hand"), record_seconds=0.02)
+    first = sim.step(1)
+    sim.step(7)
+    last = sim.step(1)
+    records = sim.records
+    assert len(records) == 9 and all(isinstance(r, StepRecord) for r in records)
+    assert records[0] is first and records[-1] is last and sim.records[3] is records[3]
+    assert [r.t for r in records] == pytest.approx([i * sim.dt for i in range(9)])
+    sim.step(30)
+    assert len(sim.records) == 20 and all(isinstance(r, StepRecord) for r in sim.records)
