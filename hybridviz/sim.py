@@ -387,15 +387,9 @@ class Plant:
         angle, rate = _cp.cpBodyGetAngle, _cp.cpBodyGetAngularVelocity
         a = [angle(b) for b in self._ptr]
         w = [rate(b) for b in self._ptr]
-        theta, theta_dot = [], []
-        for i, p in enumerate(self.parent):
-            if p < 0:
-                theta.append(a[i] - self.base_angle[i])
-                theta_dot.append(w[i])
-            else:
-                theta.append(a[i] - a[p])
-                theta_dot.append(w[i] - w[p])
-        return theta, theta_dot
+        parent = self.parent
+        return ([x - (a[p] if p >= 0 else base) for x, p, base in zip(a, parent, self.base_angle)],
+                [x - w[p] if p >= 0 else x for x, p in zip(w, parent)])
 
     def step_values(self, tau: list, theta: list, theta_dot: list) -> None:
         """:meth:`step` on floats: tau (n_robot,) list, theta and theta_dot the state before the step.
