@@ -19,6 +19,7 @@ product; ``tests/test_bench.py`` checks that the product equals it to rounding.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import gc
 import json
 import math
@@ -378,7 +379,13 @@ def _peak_rss_mib() -> float:
 
 
 def _rss_mib() -> float:
-    """Return the process's current resident memory in MiB."""
+    """Return the process's current resident memory in MiB, after a garbage collection and after
+    handing freed heap back to the system (glibc keeps freed blocks resident otherwise)."""
+    gc.collect()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
     with open("/proc/self/statm") as f:
         pages = int(f.read().split()[1])
     return pages * resource.getpagesize() / 2**20
@@ -468,8 +475,8 @@ def run_soak(args: argparse.Namespace) -> int:
             f"({report['refresh_seconds']:.1f} s), {report['simulated_minutes']:g} simulated minutes "
             f"({report['simulation_seconds']:.1f} s wall)\n"
             f"memory (RSS): {report['rss_start_mib']:.1f} MiB at start, {report['rss_before_mib']:.1f} MiB "
-            f"after warm-up, {report['rss_after_mib']:.1f} MiB after: growth {report['growth_mib']:+.2f} MiB "
-            f"(target < 10 MiB: "
+            f"before, {report['rss_after_mib']:.1f} MiB after: growth {report['growth_mib']:+.2f} MiB (peak "
+            f"{report['rss_peak_mib']:.1f} MiB; target < 10 MiB: "
             f"{'met' if report['growth_ok'] else 'NOT met'})\n"
             + (f"simulation: {report['simulation_note']}\n" if report.get("simulation_note") else ""))
     return 0 if report["growth_ok"] else 1
@@ -479,10 +486,13 @@ def soak(refreshes: int, minutes: float, seed: int = 0) -> dict:
     """Return the soak figures: `refreshes` analyses and `minutes` simulated minutes, memory around them.
 
     Refreshes cycle over every scene, over new configurations, every essential position choice and
-    random dr, as a class of students would. Simulations run their task to the end, then start again,
-    round robin over the scenes. Memory is the resident set size: at the start, after a warm-up (every
-    code path once, and each simulation run until its bounded record history is full, which counts
-    towards the simulated minutes), and at the end; growth is end minus warm-up.
+    random dr, as a class of students would. Simulations run their task to the end (move plus
+    settling), then start again, round robin over the scenes. Memory is the resident set size (after
+    a garbage collection and ``malloc_trim``) at the start, before the work and after it. "Before" is
+    taken in steady state: everything built, and every code path run once as below (one refresh
+    pattern, one whole task per simulation), because the allocators keep the memory of the freed
+    step records of a run for the next one; both before and after, the simulations have just been
+    reset. Growth is after minus before; the peak is reported too.
     """
     start = _rss_mib()
     scenes = list(discover())
@@ -499,9 +509,6 @@ def soak(refreshes: int, minutes: float, seed: int = 0) -> dict:
             for s in settings:
                 analyze(m, q, drs[0], s)
     note, sims = None, []
-    target = minutes * 60.0
-    simulated, steps = 0.0, 0
-    t1 = time.perf_counter()
     if minutes > 0:
         try:
             from hybridviz.sim import Simulation
@@ -509,16 +516,11 @@ def soak(refreshes: int, minutes: float, seed: int = 0) -> dict:
             note = f"hybridviz.sim is not available ({exc}); no simulated minutes"
         else:
             sims = [Simulation(load_scene(sid), "west_asada") for sid in scenes]
-            for sim in sims:  # fill the record history: its size is bounded, not a leak
-                while simulated < target - 1e-9:
-                    held = len(sim.records)
-                    n = max(1, min(1000, int(round((target - simulated) / sim.dt))))
-                    sim.step(n)
-                    steps += n
-                    simulated += n * sim.dt
-                    if len(sim.records) < held + n:
-                        break
-    warm_seconds = time.perf_counter() - t1
+            for sim in sims:  # warm-up: one whole task each, as below, not counted in the minutes
+                task = sim.scene.task
+                sim.step(max(1, int(round((task.duration + task.settle) / sim.dt))))
+            for sim in sims:
+                sim.reset()
     gc.collect()
     before = _rss_mib()
     t0 = time.perf_counter()
@@ -529,9 +531,8 @@ def soak(refreshes: int, minutes: float, seed: int = 0) -> dict:
         analyze(m, qs[(j // 25) % len(qs)], drs[i % 256], settings[(j // 100) % len(settings)])
     refresh_seconds = time.perf_counter() - t0
     t1 = time.perf_counter()
-    i = 0
+    simulated, target, steps, i = 0.0, minutes * 60.0, 0, 0
     while sims and simulated < target - 1e-9:
-        # Round robin: each run goes to the end of its task (move plus settling), then starts again.
         sim = sims[i % len(sims)]
         i += 1
         task = sim.scene.task
@@ -540,11 +541,14 @@ def soak(refreshes: int, minutes: float, seed: int = 0) -> dict:
         sim.step(n)
         steps += n
         simulated += n * sim.dt
-    sim_seconds = warm_seconds + time.perf_counter() - t1
+    sim_seconds = time.perf_counter() - t1
+    for sim in sims:
+        sim.reset()
     gc.collect()
     after = _rss_mib()
     return {"refreshes": refreshes, "scenes": scenes, "refresh_seconds": refresh_seconds,
             "simulated_minutes": simulated / 60.0, "simulation_steps": steps,
             "simulation_seconds": sim_seconds, "simulation_note": note,
             "rss_start_mib": start, "rss_before_mib": before, "rss_after_mib": after,
-            "growth_mib": after - before, "growth_ok": bool(after - before < 10.0)}
+            "rss_peak_mib": _peak_rss_mib(), "growth_mib": after - before,
+            "growth_ok": bool(after - before < 10.0)}
