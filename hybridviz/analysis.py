@@ -104,6 +104,8 @@ class Checks:
     ranks: dict[str, int]
     singular: bool  # J_t or J_c lost rank at this configuration
     warnings: tuple[str, ...] = ()
+    notes: tuple[str, ...] = ()  # facts worth showing beside the verdict that are not problems
+
 
     @property
     def verdict(self) -> str:
@@ -151,6 +153,8 @@ class Analysis:
     wP_ap: np.ndarray  # (3, 3) eq. (17)
     wP_af: np.ndarray  # (3k, 3k) eq. (18)
     wF_p: np.ndarray  # (3, 3) J_t F_p J_t^+: the filter seen at the end effector
+    allowable_twist_basis: np.ndarray  # (3, r) orthonormal basis of range(J_t P_ap): allowable ee motions
+    essential_twist_basis: np.ndarray  # (3, alpha) orthonormal basis of range(E_p)
     selection_I_minus_S: np.ndarray | None  # Raibert-Craig I - S in world axes, when it applies
     dr: np.ndarray  # (3,) requested end-effector motion
     dr_allowable: np.ndarray  # (3,) dr' = J_t P_ap J_t^+ dr
@@ -201,7 +205,7 @@ def analyze(mechanism: Mechanism, q: np.ndarray, dr, settings: Settings) -> Anal
         idempotence=dict(c.idempotence), J_c_P_ap=c.J_c_P_ap, P_af_T_P_ap=c.P_af_T_P_ap,
         residuals_position={"eq22": _norm(eq22), "eq23": _norm(eq23), **c.residuals_position},
         residuals_force=dict(c.residuals_force), work=float(part.tau_f @ dtheta_f),
-        ranks=dict(c.ranks), singular=c.singular, warnings=c.warnings,
+        ranks=dict(c.ranks), singular=c.singular, warnings=c.warnings, notes=c.notes,
     )
     p_ee, angle_ee = part.T_world_ee
     return Analysis(
@@ -292,6 +296,7 @@ class _PerSettings:
     E_f: np.ndarray
     wP_ep: np.ndarray
     wP_ef: np.ndarray
+    essential_twist_basis: np.ndarray
     contact_force: np.ndarray
     position_names: tuple[str, ...]
     force_names: tuple[str, ...]
@@ -315,6 +320,7 @@ class _PerQ:
     T_world_ee: tuple[np.ndarray, float]
     selection: np.ndarray | None
     J_t_P_ap: np.ndarray
+    allowable_twist_basis: np.ndarray
     ranks: dict[str, int]  # all but "J_t P_ap", which joins the SVD of the filters
     J_c_P_ap: float
     warnings: tuple[str, ...]
@@ -358,6 +364,7 @@ def _with_scene_settings(mechanism: Mechanism, settings: Settings) -> _PerSettin
     E_f = np.array(settings.essential_force, dtype=float).reshape(-1, k3).T
     out = _PerSettings(
         E_p=E_p, E_f=E_f, wP_ep=method.essential_projector(E_p), wP_ef=method.essential_projector(E_f),
+        essential_twist_basis=linalg.range_basis(E_p),
         contact_force=f_c, position_names=column_names(settings.essential_position, POSITION_AXES),
         force_names=column_names(settings.essential_force, mechanism.scene.force_axis_names()),
         inverse=settings.inverse,
@@ -399,7 +406,7 @@ def _with_configuration(mechanism: Mechanism, q: np.ndarray, inverse: str) -> _P
         P_ap=P_ap, P_af=P_af, P_af_active=V_in @ V_in.T,
         wP_ap=J_t_P_ap @ J_t_pinv, wP_af=J_c_pinv_T @ P_af @ J_c.T,
         T_world_ee=mechanism.end_effector_pose(q), selection=selection_matrix(mechanism, q),
-        J_t_P_ap=J_t_P_ap,
+        J_t_P_ap=J_t_P_ap, allowable_twist_basis=linalg.range_basis(J_t_P_ap),
         ranks={"J_t": r_t, "J_c": r_c, "P_ap": r_ap, "P_af": r_af, "P_af_active": V_in.shape[1]},
         J_c_P_ap=_max_abs(J_c @ P_ap), warnings=tuple(warnings), singular=bool(r_t < 3 or r_c < k3),
         joint_names=tuple(j.name for j in mechanism.joints), active=mechanism.active.copy(),
@@ -434,9 +441,13 @@ def _with_settings(mechanism: Mechanism, g: _PerQ, s: _PerSettings) -> _Part:
     tau_f = F_f @ tau_r
     ranks = {**g.ranks, "J_t P_ap": r_tap, "jP_ep": r_p, "jP_ep P_ap": r_pa, "jP_ef": r_f,
              "jP_ef P_af_active": r_fa}
-    position = method.motion_feasibility(jP_ep, g.P_ap, r_tap, s.position_names, ranks=(r_p, r_pa))
-    force = method.force_feasibility(jP_ef, g.P_af_active, ranks["P_af_active"], s.force_names,
-                                     ranks=(r_f, r_fa))
+    # One projector per essential direction, built only if a reason must name the blocked ones.
+    position = method.motion_feasibility(
+        jP_ep, g.P_ap, r_tap, s.position_names,
+        (g.J_t_pinv @ method.essential_projector(e[:, None]) @ g.J_t for e in s.E_p.T), ranks=(r_p, r_pa))
+    force = method.force_feasibility(
+        jP_ef, g.P_af_active, ranks["P_af_active"], s.force_names,
+        (g.J_c.T @ method.essential_projector(e[:, None]) @ g.J_c_pinv_T for e in s.E_f.T), ranks=(r_f, r_fa))
     # Every matrix check in one product: max |L R - S| per slice gives the idempotence of P_ap, P_af,
     # F_p, F_f, then (24) P_a F - F and (25) P_e F - P_e for both filters, then P_af^T P_ap.
     L, R, S = np.empty((9, n, n)), np.empty((9, n, n)), np.zeros((9, n, n))
@@ -457,6 +468,7 @@ def _with_settings(mechanism: Mechanism, g: _PerQ, s: _PerSettings) -> _Part:
         residuals_force={"eq22": _norm(g.P_af_active @ t - t), "eq23": _norm(jP_ef @ (t - tau_r)),
                          "eq24": e[5], "eq25": e[7]},
         work=0.0, ranks=ranks, singular=g.singular, warnings=g.warnings,
+        notes=_projector_note(g.wP_ap, r_tap),
     )
     # Rows of W, each block applied to dr: dtheta_r = J_t^+ dr, dtheta' = P_ap dtheta_r,
     # dtheta'' = F_p dtheta_r, dr' = J_t dtheta', dr'' = J_t dtheta'', then the residual vectors of
@@ -471,6 +483,7 @@ def _with_settings(mechanism: Mechanism, g: _PerQ, s: _PerSettings) -> _Part:
         J_t=g.J_t, J_c=g.J_c, J_t_pinv=g.J_t_pinv, P_ap=g.P_ap, P_af=g.P_af, P_af_active=g.P_af_active,
         E_p=s.E_p, E_f=s.E_f, wP_ep=s.wP_ep, jP_ep=jP_ep, F_p=F_p, wP_ef=s.wP_ef, jP_ef=jP_ef, F_f=F_f,
         wP_ap=g.wP_ap, wP_af=g.wP_af, wF_p=wF_p, selection_I_minus_S=g.selection,
+        allowable_twist_basis=g.allowable_twist_basis, essential_twist_basis=s.essential_twist_basis,
         contact_force=s.contact_force, tau_requested=tau_r, tau_filtered=tau_f,
     )
     _freeze({"jP_ep": jP_ep, "jP_ef": jP_ef, "F_p": F_p, "F_f": F_f, "wF_p": wF_p, "tau_r": tau_r,
@@ -480,6 +493,17 @@ def _with_settings(mechanism: Mechanism, g: _PerQ, s: _PerSettings) -> _Part:
         position_names=s.position_names, force_names=s.force_names, T_world_ee=g.T_world_ee,
         matrices=matrices, W=W, tau_f=tau_f, checks=checks,
     )
+
+
+def _projector_note(wP_ap: np.ndarray, dof: int) -> tuple[str, ...]:
+    """Say so when (17) is not a projector: J_t^+ J_t != I on joints that do not move the end effector."""
+    error = method.idempotence_error(wP_ap)
+    if error <= 1e-9:
+        return ()
+    return (f"wP_ap = J_t P_ap J_t+ (eq. 17) is not idempotent here (|wP_ap^2 - wP_ap| = {error:.2g}): "
+            "some joints (virtual joints, another robot's) do not move the end effector, so J_t+ J_t is "
+            "not the identity. The allowable end-effector motions are range(J_t P_ap), "
+            f"{dof}-dimensional; the twist-space view draws that subspace.",)
 
 
 def _freeze(fields: dict) -> None:

@@ -228,3 +228,30 @@ def test_singular_configuration_is_reported_not_nan():
     assert "singular" in a.checks.verdict
     for name in ("J_t_pinv", "F_p", "F_f", "dr_filtered", "dtheta_filtered"):
         assert np.all(np.isfinite(getattr(a, name))), name
+
+
+@pytest.mark.parametrize("scene_id", SCENES)
+def test_twist_space_bases_span_the_allowable_and_essential_motions(mechanisms, scene_id):
+    """The twist-space view draws range(J_t P_ap) and range(E_p): orthonormal bases of exactly those."""
+    mech = mechanisms[scene_id]
+    for q in _random_closed_configurations(mech, 3, seed=8):
+        for inverse in ("moore_penrose", "one_two"):
+            a = analyze(mech, q, mech.scene.dr, _settings(mech.scene, ("x", "phi"), (), inverse))
+            J_t, J_c = mech.jacobians(q)
+            reachable = J_t @ _null_basis(J_c)  # allowable end-effector motions, computed here
+            B = a.allowable_twist_basis
+            np.testing.assert_allclose(B.T @ B, np.eye(B.shape[1]), atol=1e-12)
+            assert B.shape[1] == np.linalg.matrix_rank(reachable, tol=1e-9)
+            np.testing.assert_allclose(B @ B.T @ reachable, reachable, atol=1e-9)
+            E = a.essential_twist_basis
+            np.testing.assert_allclose(E @ E.T, np.diag([1.0, 0.0, 1.0]), atol=1e-12)
+            W = a.wP_ap
+            idempotent = np.abs(W @ W - W).max() < 1e-9
+            assert bool(a.checks.notes) == (not idempotent)
+
+
+def test_blocked_direction_is_named_in_the_reason(mechanisms):
+    mech = mechanisms["peg_in_hole"]
+    a = analyze(mech, mech.q_start, mech.scene.dr, _settings(mech.scene, ("x",), ("fx",)))
+    assert not a.checks.position_feasible
+    assert a.checks.position_reason.endswith("moves the end effector along x"), a.checks.position_reason
