@@ -18,7 +18,11 @@ applied on the active joints only, clipped at each link's torque limit. ``F`` is
 the mode: ``F_p = P_ap (jP_ep P_ap)^g jP_ep`` (eq. (29)) for ``west_asada`` and ``no_force``, ``P_ap``
 alone (eq. (11)) for ``p_ap``, and Raibert and Craig's ``J_t^+ (I - S) J_t`` for ``selection``, whose
 force filter is ``J_t^T S (J_t^T)^+`` in place of ``F_f = P_af (jP_ef P_af)^g jP_ef`` (eq. (30)).
-``no_force`` switches the force loop off (no ``tau_f`` at all). The integral term and the re-closing of
+``no_force`` switches the force loop off (no ``tau_f`` at all). ``E_p`` and ``E_f`` are the
+essential variables of an :class:`~hybridviz.analysis.Settings` (the scene's by default; a student's
+choice via ``Controller(..., settings=...)`` or ``set_settings`` mid-run, refused with the analysis's
+reason by :func:`check_settings` when the task is impossible); ``f_c`` is always the task's force,
+regulated along the chosen essential force directions. The integral term and the re-closing of
 the reference are what ``notes/control.md`` found necessary for robustness; gains are per scene.
 
 Closed forms (no pinv per step): with N an orthonormal basis of null(J_c) and ``B = E_p^T J_t N``
@@ -42,7 +46,9 @@ because at these sizes numpy's per-call overhead, not arithmetic, is the whole c
   (n_robot x n_robot: 3 x 3 for the jig hand), and ``F_f J_c^T w = J_c^T Q (E_f^T Q)^-1 E_f^T w``
   with the constant k3 x k3 matrix ``Q (E_f^T Q)^-1 E_f^T`` (for the jig hand: push along ``J_c^T e_y``);
 - each small inverse is guarded by its 1-norm condition number (``FAST_COND_LIMIT``); past it, or for a
-  mechanism or mode the closed forms do not cover, the step runs the reference path instead.
+  mechanism, mode or choice of essential variables the closed forms do not cover (``K`` not square,
+  as with one essential motion on the jig hand; ``E_f^T Q`` not square outside the grasp; essential
+  directions that are not unit axes), the step runs the reference path instead.
 ``tests/test_control.py`` checks that both paths give the same runs on every scene and mode.
 """
 
@@ -56,8 +62,8 @@ import numpy as np
 import pinocchio as pin
 
 from hybridviz import method
-from hybridviz.analysis import force_columns, position_columns, selection_matrix
-from hybridviz.errors import HybridvizError
+from hybridviz.analysis import Settings, analyze, selection_matrix
+from hybridviz.errors import HybridvizError, SettingsError
 from hybridviz.mechanism import PLANAR_ROWS, Mechanism, wrap_angle
 
 MODES = ("west_asada", "p_ap", "selection", "no_force")
@@ -93,6 +99,44 @@ def check_mode(mechanism: Mechanism, mode: str) -> None:
             f"mode 'selection' (Raibert-Craig) needs the constraint at the end effector (a peg in a hole "
             f"held by the end-effector link, as in scene peg_in_hole); scene {mechanism.scene.id!r} is "
             "not such a scene: use west_asada, p_ap or no_force")
+
+
+class InfeasibleTaskError(SettingsError):
+    """The chosen essential variables ask for a motion or a force the constraint does not allow."""
+
+
+def check_settings(mechanism: Mechanism, settings: Settings, q: np.ndarray | None = None) -> None:
+    """Raise InfeasibleTaskError, with the analysis's plain-words reason, unless the task is feasible.
+
+    The essential variables of `settings` are checked at configuration `q` (n,) (default: the scene's
+    start) by :func:`~hybridviz.analysis.analyze`, West & Asada (1985), eqs. (25)-(28); a malformed
+    setting raises its own SettingsError there.
+    """
+    q = mechanism.q_start if q is None else np.asarray(q, dtype=float)
+    checks = analyze(mechanism, q, np.zeros(3), settings).checks
+    parts = []
+    if not checks.position_feasible:
+        parts.append("Position task impossible: " + checks.position_reason)
+    if not checks.force_feasible:
+        parts.append("Force task impossible: " + checks.force_reason)
+    if parts:
+        raise InfeasibleTaskError(" ".join(parts))
+
+
+def _unit_axes(E: np.ndarray) -> list[int] | None:
+    """Return the row index of each column of E when every column is a unit axis, else None."""
+    axes = []
+    for col in E.T:
+        hits = np.flatnonzero(col != 0.0)
+        if len(hits) != 1 or col[hits[0]] != 1.0:
+            return None
+        axes.append(int(hits[0]))
+    return axes
+
+
+def _projector(E: np.ndarray) -> np.ndarray:
+    """Return the orthogonal projector onto the columns of E: E E^T for unit axes (exactly)."""
+    return E @ E.T if _unit_axes(E) is not None else method.essential_projector(E)
 
 
 def reference_pose(waypoints: np.ndarray, duration: float, t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -291,8 +335,11 @@ class Controller:
 
     OFFSET_SPEED = 0.5  # a student's target drag is followed at most this fast [m/s or rad/s]
 
-    def __init__(self, mechanism: Mechanism, mode: str = "west_asada", *, fast: bool = True):
+    def __init__(self, mechanism: Mechanism, mode: str = "west_asada", *, settings: Settings | None = None,
+                 fast: bool = True):
         check_mode(mechanism, mode)
+        if settings is not None:
+            check_settings(mechanism, settings)
         scene = mechanism.scene
         self.mechanism = mechanism
         self.scene = scene
@@ -316,9 +363,7 @@ class Controller:
                 self.limits[i] = link.torque_limit
                 i += 1
         self.n_robot = i  # robot joints come first in column order
-        self.E_p = np.array(position_columns(scene.essential_position), dtype=float).reshape(-1, 3).T
-        self.E_f = np.array(force_columns(scene, scene.essential_force), dtype=float).reshape(-1, k3).T
-        self.essential_axes = [("x", "y", "phi").index(a) for a in scene.essential_position]
+        self._set_essential(settings if settings is not None else Settings.from_scene(scene))
         self._ee = self.model.getFrameId("end_effector")
         self._fa = [self.model.getFrameId(f"{c.name}/a") for c in scene.contacts]
         self._fb = [self.model.getFrameId(f"{c.name}/b") for c in scene.contacts]
@@ -358,6 +403,30 @@ class Controller:
                 self.fast_note = f"reference path: {why}"
         self._fast_mode = self._fast_mode_for(mode)
         self.reset()
+
+    def _set_essential(self, settings: Settings) -> None:
+        """Take the essential variables of `settings`: E_p (3, alpha), E_f (3k, beta) and what follows."""
+        k3 = 3 * self.mechanism.n_contacts
+        self.settings = settings
+        self.E_p = np.array(settings.essential_position, dtype=float).reshape(-1, 3).T
+        self.E_f = np.array(settings.essential_force, dtype=float).reshape(-1, k3).T
+        self._wP_ep, self._wP_ef = _projector(self.E_p), _projector(self.E_f)
+        # Unit axes: the fast path picks rows; general directions take the reference path (E_p^T).
+        self.essential_axes = _unit_axes(self.E_p)
+
+    def set_settings(self, settings: Settings, q: np.ndarray | None = None) -> None:
+        """Build the filters from the essential variables of `settings` from the next step on.
+
+        The task force stays the scene's; it is regulated along the new essential force directions.
+        Raises InfeasibleTaskError (the analysis's reason, checked at configuration `q` (n,), default
+        the start) or SettingsError, and then nothing changes. The reference, the force integral and
+        the target offset carry over.
+        """
+        check_settings(self.mechanism, settings, q)
+        self._set_essential(settings)
+        if self._fast is not None:
+            self._fast.update(self._fast_force(self._fast["Q"], self._fast["nv"]))
+        self._fast_mode = self._fast_mode_for(self.mode)
 
     # ------------------------------------------------------------------------------------ state
     def reset(self) -> None:
@@ -468,7 +537,7 @@ class Controller:
                 F = N @ np.linalg.solve(B, EJ)
             else:
                 P_ap = N @ N.T
-                F = method.filter_matrix(P_ap, method.joint_essential_motion(J_t, self.E_p @ self.E_p.T))
+                F = method.filter_matrix(P_ap, method.joint_essential_motion(J_t, self._wP_ep))
         if mode == "no_force":
             return F, J_t_pinv, J_c_pinv, None
         if mode == "selection":
@@ -488,7 +557,7 @@ class Controller:
             force_map = T @ np.linalg.solve(B_f, self.E_f.T)
         else:
             P_af_active = T @ T.T
-            jP_ef = C @ self.E_f @ self.E_f.T @ C_pinv
+            jP_ef = C @ self._wP_ef @ C_pinv
             force_map = method.filter_matrix(P_af_active, jP_ef) @ C
         return F, J_t_pinv, J_c_pinv, force_map
 
@@ -560,9 +629,11 @@ class Controller:
 
         error_pose = target - np.array([ee_p[0], ee_p[1], ee_a])
         error_pose[2] = wrap_angle(error_pose[2])
+        axes = self.essential_axes
         return ControlOutput(
             tau=clipped, q=q, qd=qd, ee_position=ee_p, ee_angle=ee_a, ee_target=target,
-            essential_error=error_pose[self.essential_axes], force_target=f_target,
+            essential_error=error_pose[axes] if axes is not None else self.E_p.T @ error_pose,
+            force_target=f_target,
             closure_residual=residual, saturated=saturated,
         )
 
@@ -621,17 +692,6 @@ class Controller:
         def sparse_rows(A):
             return [[(k, float(v)) for k, v in enumerate(row) if v != 0.0] for row in A]
 
-        # The force filter. Square B_f = E_f^T Q: F_f J_c^T w = J_c^T M_f w with the constant
-        # M_f = Q B_f^-1 E_f^T. No passive joints and fewer essential forces than contact rows (the
-        # grasp): eq. (30) reduces to F_f J_c^T w = J_c^T G^-1 E_f (E_f^T G^-1 E_f)^-1 E_f^T w, G = J_c J_c^T
-        # (per step). Anything else: the reference path.
-        M_f, force_gram = None, False
-        B = self.E_f.T @ Q
-        if B.shape[0] == B.shape[1] and B.size and np.linalg.cond(B) < FAST_COND_LIMIT:
-            M_f = sparse_rows(Q @ np.linalg.solve(B, self.E_f.T))
-        elif nv == 0 and 0 < B.shape[0] < B.shape[1] and np.allclose(self.E_f.T @ self.E_f, np.eye(B.shape[0])):
-            force_gram = True
-        M_f_nonzero = [(k, row) for k, row in enumerate(M_f or []) if row]
         def spec(frame):
             """(joint, x, y, cos, sin, robot chain): chain None when it is every robot joint, all RZ."""
             j, placement, chain = frame
@@ -648,8 +708,9 @@ class Controller:
                               for ci, slide, pivot, p, d, angle in self._virtual],
             "Q_rows": sparse_rows(Q.T), "L_v": L_v.tolist(), "L_v_rows": sparse_rows(L_v),
             "L_v_pick": ([row[0] for row in sparse_rows(L_v)]
-                         if nv and all(len(row) == 1 for row in sparse_rows(L_v)) else None), "J_cv": J_cv.tolist(), "M_f": M_f, "M_f_nonzero": M_f_nonzero,
-            "force_gram": force_gram, "E_f_cols": self.E_f.T.tolist(), "limits": self.limits.tolist(),
+                         if nv and all(len(row) == 1 for row in sparse_rows(L_v)) else None),
+            "J_cv": J_cv.tolist(), "Q": Q,
+            **self._fast_force(Q, nv), "limits": self.limits.tolist(),
             "lowest_limit": float(np.min(self.limits[:nr])),
             "waypoints": [tuple(map(float, w)) for w in self._waypoints], "force": self._force.tolist(),
             "v_c": self._v_c.tolist() if np.any(self._v_c) else None,
@@ -667,10 +728,32 @@ class Controller:
             raise _NotCovered("the planar kinematics do not reproduce Pinocchio's Jacobians")
         return fast
 
+    def _fast_force(self, Q: np.ndarray, nv: int) -> dict:
+        """Return the fast path's force filter for the current E_f (Q: basis of range(J_cv)^perp).
+
+        Square B_f = E_f^T Q: F_f J_c^T w = J_c^T M_f w with the constant M_f = Q B_f^-1 E_f^T (no
+        essential force: M_f = 0). No passive joints and fewer essential forces than contact rows (the
+        grasp): eq. (30) reduces to F_f J_c^T w = J_c^T G^-1 E_f (E_f^T G^-1 E_f)^-1 E_f^T w, G = J_c J_c^T
+        (per step). Anything else: M_f None and not force_gram (the reference path).
+        """
+        k3 = Q.shape[0]
+        M_f, force_gram = None, False
+        B = self.E_f.T @ Q
+        if B.shape[0] == 0:
+            M_f = [[] for _ in range(k3)]
+        elif B.shape[0] == B.shape[1] and np.linalg.cond(B) < FAST_COND_LIMIT:
+            M_f = [[(k, float(v)) for k, v in enumerate(row) if v != 0.0]
+                   for row in Q @ np.linalg.solve(B, self.E_f.T)]
+        elif (nv == 0 and 0 < B.shape[0] < B.shape[1]
+              and np.allclose(self.E_f.T @ self.E_f, np.eye(B.shape[0]))):
+            force_gram = True
+        return {"M_f": M_f, "M_f_nonzero": [(k, row) for k, row in enumerate(M_f or []) if row],
+                "force_gram": force_gram, "E_f_cols": self.E_f.T.tolist()}
+
     def _fast_mode_for(self, mode: str) -> str | None:
         """Return `mode` if the fast path covers it for this mechanism, else None."""
         fast = self._fast
-        if fast is None:
+        if fast is None or self.essential_axes is None:
             return None
         if mode in ("west_asada", "no_force") and fast["m"] + len(self.essential_axes) != self.n_robot:
             return None

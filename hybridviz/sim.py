@@ -44,6 +44,7 @@ try:  # pymunk's own cffi bindings (pymunk is pinned): the lean plant step calls
 except ImportError:  # pragma: no cover - another pymunk build: the lean step uses the public API
     _ffi = _cp = None
 
+from hybridviz.analysis import POSITION_AXES, Settings, column_names
 from hybridviz.control import Controller, _inverse, check_mode
 from hybridviz.errors import HybridvizError
 from hybridviz.mechanism import PLANAR_ROWS, Mechanism
@@ -67,7 +68,7 @@ class StepRecord:
     ee_position: np.ndarray  # (2,) [m]
     ee_angle: float  # [rad]
     ee_target: np.ndarray  # (3,) (x, y, phi)
-    essential_error: np.ndarray  # (alpha,) target - actual along the essential axes
+    essential_error: np.ndarray  # (alpha,) E_p^T (target - actual): along the essential directions in use
     tau: np.ndarray  # (n,) applied joint torques [N m], zeros on passive joints
     in_contact: bool
     torque_saturated: bool
@@ -488,47 +489,85 @@ class Simulation:
     ``step`` advances the plant by whole control steps (one control step per plant step, ``scene.dt``)
     and keeps the last ``record_seconds`` of :class:`StepRecord`; ``summary`` covers the whole run
     (every step). Not thread-safe: each session owns its Simulation. ``fast=False`` runs the
-    straightforward reference path (same results to rounding, several times slower).
+    straightforward reference path (same results to rounding, several times slower). ``settings``
+    (an :class:`~hybridviz.analysis.Settings`, None for the scene's) gives the essential variables the
+    controller's filters are built from; an impossible task raises
+    :class:`~hybridviz.control.InfeasibleTaskError` with the analysis's reason.
     """
 
     def __init__(self, scene: Scene, mode: str = "west_asada", record_seconds: float = 20.0, *,
-                 fast: bool = True):
+                 settings: Settings | None = None, fast: bool = True):
         self.scene = scene
         self.mechanism = Mechanism(scene)
         check_mode(self.mechanism, mode)
         self.mode = mode
         self.dt = scene.dt
         self.fast = fast
+        self._settings = settings  # None: the scene's essential variables (never checked, as always)
         self._record_len = max(1, int(round(record_seconds / scene.dt)))
         self._offset = np.zeros(3)
         self.reset()
 
     # ------------------------------------------------------------------------------- controls
     def reset(self) -> None:
-        """Go back to t = 0, the start configuration at rest, an empty history."""
+        """Go back to t = 0, the start configuration at rest, an empty history (the settings stay)."""
         self._plant = Plant(self.scene, self.mechanism)
-        self._controller = Controller(self.mechanism, self.mode, fast=self.fast)
+        self._controller = Controller(self.mechanism, self.mode, settings=self._settings, fast=self.fast)
         self._controller.set_target_offset(self._offset)
         self._steps = 0
         self._q = self.mechanism.q_start.tolist()
         # Entries are StepRecords or, from the fast loop, the flat tuples they are built from on demand.
         self._records: deque = deque(maxlen=self._record_len)
-        n_axes = len(self.scene.essential_position)
-        self._acc = {"sq_err": 0.0, "sq_err_axes": [0.0] * n_axes, "n": 0,
+        self._acc = {"sq_err": 0.0, "sq_err_axes": [], "n": 0,
                      "sq_force": 0.0, "max_force": 0.0, "max_rel": 0.0, "n_force": 0,
                      "no_contact": 0, "violation": 0.0, "saturated": 0, "lost_at": None}
-        E_f = self._controller.E_f
+        self._axes_done: dict[str, list] = {}  # essential axis -> [sum of squared errors, steps] before
+        self._axes_from = 0  # the step from which the current essential axes apply
+        self._configure()
+
+    def _configure(self) -> None:
+        """Set what depends on the essential variables: record layout, force rows, the fast context."""
+        controller = self._controller
+        self._axis_names = column_names(controller.settings.essential_position, POSITION_AXES)
+        n_axes = len(self._axis_names)
+        self._acc["sq_err_axes"] = [0.0] * n_axes
+        E_f = controller.E_f
         unit = E_f.size and np.all((E_f == 0.0) | (E_f == 1.0)) and np.all(E_f.sum(axis=0) == 1.0)
         self._ef_index = [int(np.argmax(col)) for col in E_f.T] if unit else None
         self._ef_rows = [[(k, float(v)) for k, v in enumerate(col) if v != 0.0] for col in E_f.T]
         self._layout = _record_layout(self.mechanism.n, 3 * self.mechanism.n_contacts, n_axes)
         # The essential force target is the task's (constant): its norm, as the reference path has it.
-        self._target_norm = float(np.linalg.norm(E_f.T @ self._controller._force))
-        plant, controller = self._plant, self._controller
+        self._target_norm = float(np.linalg.norm(E_f.T @ controller._force))
+        plant = self._plant
         # What the fast loop needs, in one tuple (one attribute load a call instead of a dozen).
         self._context = (plant, controller.step_values, plant.step_values, plant.read_state, self.dt,
                          self.scene.task.settle, self._acc, self._acc["sq_err_axes"], self._ef_rows,
                          self._ef_index, self._target_norm, self._records.append, self._layout)
+
+    @property
+    def settings(self) -> Settings:
+        """The settings whose essential variables the controller uses (the scene's by default)."""
+        return self._controller.settings
+
+    def set_settings(self, settings: Settings) -> None:
+        """Rebuild the controller's filters from the essential variables of `settings`, mid-run.
+
+        From the next step on, F_p and F_f come from its E_p and E_f, the tracking error is measured
+        along its essential directions and the task force is regulated along its essential force
+        directions; the state, the reference and the force integral carry over (``reset`` keeps the
+        settings). Raises InfeasibleTaskError (a HybridvizError) with the analysis's reason when the task
+        is impossible at the current configuration, and then nothing changes.
+        """
+        self._controller.set_settings(settings, q=np.array(self._q))
+        self._build_records()  # the pending tuples in the old layout, before it changes
+        count = self._acc["n"] - self._axes_from
+        for name, v in zip(self._axis_names, self._acc["sq_err_axes"]):
+            done = self._axes_done.setdefault(name, [0.0, 0])
+            done[0] += v
+            done[1] += count
+        self._axes_from = self._acc["n"]
+        self._settings = settings
+        self._configure()
 
     def set_mode(self, mode: str) -> None:
         """Switch the controller mode mid-run; raises HybridvizError where the mode does not apply."""
@@ -553,6 +592,15 @@ class Simulation:
     @property
     def records(self) -> list[StepRecord]:
         """The most recent step records (at most ``record_seconds`` of them), oldest first."""
+        return self._build_records()
+
+    @property
+    def last_record(self) -> StepRecord | None:
+        """The record of the last step (None before the first), without building the others."""
+        return self._records[-1] if self._records else None  # step() leaves a StepRecord there
+
+    def _build_records(self) -> list[StepRecord]:
+        """Turn every flat tuple of the history into its StepRecord, in place; return them all."""
         records = self._records
         if any(type(r) is tuple for r in records):
             layout = self._layout
@@ -648,16 +696,17 @@ class Simulation:
                 acc["saturated"] += 1
             err = out.essential_error
             acc["sq_err"] += float(err @ err)
-            acc["sq_err_axes"] = [a + float(e * e) for a, e in zip(acc["sq_err_axes"], err)]
+            acc["sq_err_axes"][:] = [a + float(e * e) for a, e in zip(acc["sq_err_axes"], err)]
             acc["n"] += 1
             acc["violation"] = max(acc["violation"], float(np.max(np.abs(out.closure_residual))))
             if t >= settle and self._steps > 1:
                 fe = e_axes.T @ (measured - out.force_target)
                 target = float(np.linalg.norm(e_axes.T @ out.force_target))
-                acc["sq_force"] += float(fe @ fe)
-                acc["max_force"] = max(acc["max_force"], float(np.max(np.abs(fe))))
-                if target > 0:
-                    acc["max_rel"] = max(acc["max_rel"], float(np.max(np.abs(fe))) / target)
+                if fe.size:  # else no essential force to regulate
+                    acc["sq_force"] += float(fe @ fe)
+                    acc["max_force"] = max(acc["max_force"], float(np.max(np.abs(fe))))
+                    if target > 0:
+                        acc["max_rel"] = max(acc["max_rel"], float(np.max(np.abs(fe))) / target)
                 acc["n_force"] += 1
             record = StepRecord(
                 t=t, q=out.q, qd=out.qd, contact_force=measured, force_target=out.force_target,
@@ -672,23 +721,28 @@ class Simulation:
         """Return the run's figures: RMS essential error, force error after settling, contact time, ...
 
         Every figure covers every control step of the run (not only the recorded ones). Keys:
-        ``essential_error_rms`` [m or rad, norm over the essential axes], ``essential_error_rms_axes``
-        (per axis), ``force_error_rms`` and ``force_error_max`` [N or N m, essential force components,
-        after ``task.settle``], ``force_error_max_relative`` (to the essential target, None if it is 0),
+        ``essential_error_rms`` [m or rad, norm over the essential axes in use at each step],
+        ``essential_error_rms_axes`` (per axis, over the steps it was essential), ``force_error_rms``
+        and ``force_error_max`` [N or N m, the essential force components in use, after ``task.settle``],
+        ``force_error_max_relative`` (to the essential target, None if it is 0),
         ``time_without_contact`` [s], ``first_contact_loss`` [s or None], ``max_constraint_violation``
         [m or rad], ``torque_limit_hits`` (steps), ``steps``, ``t`` [s].
         """
         acc = self._acc
         n = max(acc["n"], 1)
         nf = max(acc["n_force"], 1)
+        axes = {name: list(v) for name, v in self._axes_done.items()}
+        for name, v in zip(self._axis_names, acc["sq_err_axes"]):
+            done = axes.setdefault(name, [0.0, 0])
+            done[0] += v
+            done[1] += acc["n"] - self._axes_from
         target = float(np.linalg.norm(self._controller.E_f.T @ self._controller._force))
         return {
             "mode": self.mode,
             "t": self.t,
             "steps": self._steps,
             "essential_error_rms": math.sqrt(acc["sq_err"] / n),
-            "essential_error_rms_axes": dict(zip(self.scene.essential_position,
-                                                 (math.sqrt(v / n) for v in acc["sq_err_axes"]))),
+            "essential_error_rms_axes": {name: math.sqrt(v / max(c, 1)) for name, (v, c) in axes.items()},
             "force_error_rms": math.sqrt(acc["sq_force"] / nf),
             "force_error_max": acc["max_force"],
             "force_error_max_relative": acc["max_rel"] if target > 0 else None,

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from hybridviz.analysis import Settings, analyze
-from hybridviz.control import Controller, reference_pose
+from hybridviz.control import Controller, InfeasibleTaskError, reference_pose
 from hybridviz.errors import HybridvizError
 from hybridviz.mechanism import Mechanism
 from hybridviz.scene import load_scene
@@ -200,6 +200,17 @@ def _assert_same_runs(fast: list, reference: list, what: str) -> None:
         assert [getattr(r, name) for r in fast] == [getattr(r, name) for r in reference], f"{what}: {name}"
 
 
+def _assert_same_summaries(s_fast: dict, s_ref: dict) -> None:
+    assert s_fast.keys() == s_ref.keys()
+    for key, value in s_ref.items():
+        if isinstance(value, float):
+            assert s_fast[key] == pytest.approx(value, rel=1e-6, abs=1e-12), key
+        elif isinstance(value, dict):
+            assert s_fast[key] == pytest.approx(value, rel=1e-6), key
+        else:
+            assert s_fast[key] == value, key
+
+
 @pytest.mark.parametrize("scene_name,mode", CASES)
 def test_fast_path_reproduces_the_reference_path(scene_name, mode):
     """The default step (floats, closed forms, lean plant) against the straightforward one (fast=False:
@@ -213,15 +224,7 @@ def test_fast_path_reproduces_the_reference_path(scene_name, mode):
     fast.step(steps)  # one call: records kept as tuples, built on demand
     reference.step(steps)
     _assert_same_runs(fast.records, reference.records, f"{scene_name}/{mode}")
-    s_fast, s_ref = fast.summary(), reference.summary()
-    assert s_fast.keys() == s_ref.keys()
-    for key, value in s_ref.items():
-        if isinstance(value, float):
-            assert s_fast[key] == pytest.approx(value, rel=1e-6, abs=1e-12), key
-        elif isinstance(value, dict):
-            assert s_fast[key] == pytest.approx(value, rel=1e-6), key
-        else:
-            assert s_fast[key] == value, key
+    _assert_same_summaries(fast.summary(), reference.summary())
     assert np.allclose(fast.q, reference.q, rtol=0, atol=1e-12)
 
 
@@ -281,3 +284,95 @@ def test_update_keeps_its_contract_on_both_paths():
     patched.filters = lambda J_t, J_c: seen.append(1) or Controller.filters(patched, J_t, J_c)
     patched.update(0.1, theta, rate, force, True)
     assert seen == [1]
+
+
+# ------------------------------------------------------------------ the student's essential variables
+CHOICES = [  # (scene, essential position, essential force, does the fast path cover it)
+    ("jig_hand", ("x",), None, False),  # one essential motion, two allowable: B is 1 x 2
+    ("jig_hand", None, (), True),  # no essential force: F_f = 0
+    ("peg_in_hole", None, ("fx",), False),  # one essential force, two active allowable ones
+    ("two_robot_grasp", None, ("fx", "fy"), True),  # the grasp's Gram form with two rows
+]
+
+
+def _chosen(scene, position, force) -> Settings:
+    return Settings.from_scene(scene).with_names(scene, position=position, force=force)
+
+
+@pytest.mark.parametrize("scene_name,position,force,covered", CHOICES)
+def test_chosen_essential_variables_run_alike_on_both_paths(scene_name, position, force, covered):
+    """A feasible non-default choice: the fast step (or its fallback) against the reference path, and the
+    error is measured along the chosen essential directions."""
+    scene = load_scene(scene_name)
+    settings = _chosen(scene, position, force)
+    checks = analyze(Mechanism(scene), Mechanism(scene).q_start, np.zeros(3), settings).checks
+    assert checks.position_feasible and checks.force_feasible, checks.verdict
+    steps = 800
+    fast = Simulation(scene, settings=settings, record_seconds=steps * scene.dt)
+    reference = Simulation(scene, settings=settings, record_seconds=steps * scene.dt, fast=False)
+    assert (fast._controller._fast_mode == "west_asada") == covered, fast._controller._fast_mode
+    fast.step(steps)
+    reference.step(steps)
+    _assert_same_runs(fast.records, reference.records, f"{scene_name} with {settings}")
+    E_p = np.array(settings.essential_position).reshape(-1, 3).T
+    record = fast.records[-1]
+    error = record.ee_target - np.array([*record.ee_position, record.ee_angle])
+    assert np.allclose(record.essential_error, E_p.T @ error, atol=1e-12)
+    names = position if position is not None else scene.essential_position
+    assert tuple(fast.summary()["essential_error_rms_axes"]) == names
+    _assert_same_summaries(fast.summary(), reference.summary())
+
+
+def test_the_scene_settings_given_explicitly_change_nothing():
+    scene = load_scene("jig_hand")
+    default, explicit = Simulation(scene), Simulation(scene, settings=Settings.from_scene(scene))
+    a, b = default.step(500), explicit.step(500)
+    assert np.array_equal(a.q, b.q) and np.array_equal(a.tau, b.tau)
+    assert default.summary() == explicit.summary()
+
+
+def test_an_impossible_choice_is_refused_with_the_analysis_reason():
+    scene = load_scene("jig_hand")
+    mechanism = Mechanism(scene)
+    settings = _chosen(scene, ("x", "y", "phi"), None)
+    reason = analyze(mechanism, mechanism.q_start, np.zeros(3), settings).checks.position_reason
+    with pytest.raises(InfeasibleTaskError, match="Position task impossible") as caught:
+        Simulation(scene, settings=settings)
+    assert isinstance(caught.value, HybridvizError) and reason in str(caught.value)
+    sim, untouched = Simulation(scene), Simulation(scene)
+    sim.step(200)
+    untouched.step(200)
+    with pytest.raises(InfeasibleTaskError):
+        sim.set_settings(settings)
+    with pytest.raises(InfeasibleTaskError, match="Force task impossible"):
+        sim.set_settings(_chosen(scene, None, ("fx",)))  # the frictionless surface takes no fx
+    assert sim.settings == Settings.from_scene(scene)
+    a, b = sim.step(200), untouched.step(200)
+    assert np.array_equal(a.q, b.q) and np.array_equal(a.tau, b.tau), "a refused choice changed the run"
+
+
+def test_settings_changed_mid_run_apply_alike_on_both_paths():
+    """Dropping the essential force, then giving it back: the filters follow from the next step."""
+    scene = load_scene("jig_hand")
+    runs = []
+    for fast in (True, False):
+        sim = Simulation(scene, fast=fast)
+        sim.step(300)
+        sim.set_settings(_chosen(scene, None, ()))
+        sim.step(200)
+        sim.set_settings(_chosen(scene, ("x",), ("fy",)))
+        sim.step(100)
+        assert sim.records[-1].essential_error.shape == (1,)
+        sim.set_settings(Settings.from_scene(scene))
+        sim.step(200)
+        runs.append(sim)
+    records, other = runs[0].records, runs[1].records
+    for part in (slice(0, 500), slice(500, 600), slice(600, 800)):  # alpha 2, 1, 2
+        _assert_same_runs(records[part], other[part], f"jig_hand with settings changes, steps {part}")
+    assert [r.essential_error.shape for r in records[599:601]] == [(1,), (2,)]
+    summary = runs[0].summary()
+    _assert_same_summaries(summary, runs[1].summary())
+    x = np.array([r.essential_error[0] for r in records])
+    y = np.array([r.essential_error[1] for r in records[:500] + records[600:]])
+    assert summary["essential_error_rms_axes"]["x"] == pytest.approx(np.sqrt(np.mean(x**2)), rel=1e-9)
+    assert summary["essential_error_rms_axes"]["y"] == pytest.approx(np.sqrt(np.mean(y**2)), rel=1e-9)
