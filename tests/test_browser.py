@@ -217,3 +217,29 @@ def test_play_updates_the_plots_and_pause_stops_the_arm(open_tab):
     assert np.allclose(_arm_pose_on_page(page), arm_paused, atol=1e-9), "the arm kept moving after Pause"
     page.get_by_role("button", name="Reset", exact=True).nth(1).click()
     wait_until(lambda: panel.sim.t == 0.0, message="the simulation reset")
+
+
+def test_play_uses_the_tabs_essential_variables_and_refuses_an_impossible_task(open_tab):
+    page, session = open_tab()
+    dismiss_notifications(page)
+    panel = session.simulation
+    phi = page.get_by_role("checkbox", name="phi", exact=True)
+    phi.check()
+    page.get_by_text("Task infeasible").wait_for(timeout=10_000)
+    reason = session.analysis.checks.position_reason
+    page.get_by_role("button", name="Play", exact=True).click()
+    notification = page.locator(".mantine-Notification-root").filter(has_text="Simulation not started")
+    notification.filter(has_text=reason).first.wait_for(timeout=10_000)  # it says why, in the core's words
+    time.sleep(0.5)
+    assert panel.sim.t == 0.0 and not panel.playing, "an impossible task must not start"
+    assert panel.sim.settings.essential_position != session.settings.essential_position
+    dismiss_notifications(page)
+
+    phi.uncheck()
+    page.get_by_text("Task feasible").wait_for(timeout=10_000)
+    page.get_by_role("button", name="Play", exact=True).click()
+    wait_until(lambda: panel.sim.t > 0.2, 30, message="the simulation to run with x, y essential")
+    assert panel.sim.settings == session.settings
+    page.get_by_text("Controller: essential position x, y, essential force fy").first.wait_for(timeout=10_000)
+    page.get_by_role("button", name="Pause", exact=True).click()
+    wait_until(lambda: not panel.playing, message="the pause")

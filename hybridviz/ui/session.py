@@ -292,6 +292,9 @@ class Session:
             finally:
                 self._quiet = False
             raise
+        for extra in self.extra_panels:  # the simulation follows the tab's essential variables
+            if hasattr(extra, "set_settings"):
+                extra.set_settings(self.settings)
 
     def set_essential(self, position: tuple[str, ...], force: tuple[str, ...]) -> None:
         """Tick exactly these essential axes and refresh (as if the student clicked them)."""

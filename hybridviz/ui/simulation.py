@@ -1,8 +1,13 @@
 """The Simulation folder of one session: Play, Pause, Step, Reset, speed, mode, live plots, warnings.
 
 Each tab owns one :class:`~hybridviz.sim.Simulation`, stepped by its own background thread so the page
-never freezes. The thread steps the simulation under the panel's lock, then draws the arm from the
-simulation's configuration (at ``FRAME_HZ``) and the uPlot plots (at ``PLOT_HZ``) under the session's
+never freezes. The controller uses the tab's essential variables (the checkboxes): Play and Step first
+apply the tab's current choice and refuse to start, saying why, when the task is impossible; a change
+while a run is under way rebuilds the filters on the fly from the next step (or, if the new task is
+impossible, pauses the run and says why). The status line names the essential variables in use.
+
+The thread steps the simulation under the panel's lock, then draws the arm from the simulation's
+configuration (at ``FRAME_HZ``) and the uPlot plots (at ``PLOT_HZ``) under the session's
 lock, never holding both (the session takes them in the other order on a scene change).
 """
 
@@ -15,6 +20,7 @@ from collections import deque
 
 import numpy as np
 
+from hybridviz.analysis import POSITION_AXES, column_names
 from hybridviz.errors import HybridvizError
 
 MODES = ("west_asada", "p_ap", "selection", "no_force")
@@ -40,6 +46,9 @@ class SimulationPanel:
         self._wake = threading.Event()
         self._thread: threading.Thread | None = None
         self._warned: set[str] = set()
+        self._wanted = None  # the tab's settings, pushed by the session
+        self._refused: str | None = None  # why the tab's settings are not the simulation's, if they are not
+        self._essential_cache = (None, "")
         self._last_plot = 0.0
         self.frames = 0  # arm redraws since start (for tests and the frame rate)
         self.plot_updates = 0
@@ -64,11 +73,14 @@ class SimulationPanel:
         with self.lock:
             self.playing = False
             self.active = False
+            self._wanted, self._refused = session.settings, None
             try:
                 self.sim = Simulation(session.scene, mode="west_asada")
             except HybridvizError as exc:
                 self.sim = None
                 session.notify("No simulation for this scene", str(exc))
+            else:
+                self._adopt_wanted()  # an impossible choice is refused (and said) at Play
             self._warned.clear()
             self._samples.clear()
         self._quiet = True
@@ -76,10 +88,24 @@ class SimulationPanel:
             self.mode.value = "west_asada"
         finally:
             self._quiet = False
+        self._rebuild_plots()
+        self._status_text(None)
+
+    def _rebuild_plots(self) -> None:
+        """Replace the plots by ones with the series of the simulation's essential variables."""
+        session = self.session
+        with session.lock:  # the thread draws the plots under it
+            self._replace_plots(session)
+
+    def _replace_plots(self, session) -> None:
         for plot in self.plots:
             plot.remove()
         self.plots = []
-        self._series = self._series_of(session)
+        self._samples.clear()
+        if self.sim is None:
+            self._series = []
+            return
+        self._series = self._series_of(session, self.sim.settings)
         with self.folder:
             for i, (title, names, _) in enumerate(self._series):
                 empty = tuple(np.zeros(1) for _ in range(len(names) + 1))
@@ -88,24 +114,91 @@ class SimulationPanel:
                      **({"dash": [6, 4]} if "target" in name else {})} for j, name in enumerate(names))
                 self.plots.append(self.gui.add_uplot(
                     empty, series, title=title, scales={"x": {"time": False}}, aspect=2.0, order=4 + i))
-        self._status_text(None)
 
     @staticmethod
-    def _series_of(session) -> list:
-        """Return (title, series names, pick(record) -> list of values) for the three plots."""
-        scene = session.scene
-        axes = scene.force_axis_names()
-        forces = [axes.index(a) for a in scene.essential_force] or [0, 1]
-        force_names = [f"{axes[i]} [N]" for i in forces] + [f"{axes[i]} target" for i in forces]
-        error_names = [f"{a} error [{'mrad' if a == 'phi' else 'mm'}]" for a in scene.essential_position]
+    def _series_of(session, settings) -> list:
+        """Return (title, series names, pick(record) -> list of values) for the three plots.
+
+        The force plot shows the essential force components E_f^T f (fx and fy when there are none),
+        the error plot the record's essential error, both for the essential variables of `settings`.
+        """
+        axes = session.scene.force_axis_names()
+        E_f = np.array(settings.essential_force, dtype=float).reshape(-1, len(axes))
+        if not len(E_f):
+            E_f = np.eye(len(axes))[:2]
+        names = column_names(E_f, axes)
+        force_names = [f"{a} [N]" for a in names] + [f"{a} target" for a in names]
+        error_names = [f"{a} error [{'mrad' if a == 'phi' else 'mm'}]"
+                       for a in column_names(settings.essential_position, POSITION_AXES)]
         active = [i for i, j in enumerate(session.mechanism.joints) if j.active]
         torque_names = [f"τ {session.mechanism.joints[i].name}" for i in active]
         return [
             ("Contact force vs target", force_names,
-             lambda r: [r.contact_force[i] for i in forces] + [r.force_target[i] for i in forces]),
+             lambda r: (E_f @ r.contact_force).tolist() + (E_f @ r.force_target).tolist()),
             ("Essential tracking error", error_names, lambda r: [1e3 * e for e in r.essential_error]),
             ("Joint torques [N m]", torque_names, lambda r: [r.tau[i] for i in active]),
         ]
+
+    # ----------------------------------------------------------------------------------- settings
+    def _adopt_wanted(self) -> str | None:
+        """Give the simulation the tab's settings if they differ; return why not (None: adopted).
+
+        Holds the panel lock (the caller's). Refused settings leave the simulation as it was.
+        """
+        if self.sim is None or self._wanted is None or self._wanted == self.sim.settings:
+            self._refused = None
+            return None
+        try:
+            self.sim.set_settings(self._wanted)
+        except HybridvizError as exc:
+            self._refused = str(exc)
+            return self._refused
+        self._refused = None
+        return None
+
+    def set_settings(self, settings) -> None:
+        """Follow the tab's new settings (the session calls this after a checkbox or Inverse change).
+
+        Before a run they are taken now, or refused at Play. During a run (playing or paused) the
+        filters are rebuilt on the fly from the next step; an impossible task pauses the run instead.
+        Both are said in a notification and on the status line.
+        """
+        with self.lock:
+            if self.sim is None:
+                return
+            before = _essential(self.sim.settings)
+            self._wanted = settings
+            refused = self._adopt_wanted()
+            running, t, was_playing = self.active, self.sim.t, self.playing
+            if refused is not None and running:
+                self.playing = False
+            changed = _essential(self.sim.settings) != before
+            record = self._last_record() if running else None
+        if changed:
+            self._rebuild_plots()
+        if running and refused is not None and _essential(settings) != before:
+            self.session.notify("Simulation paused" if was_playing else "Simulation keeps its task",
+                                f"t = {t:.3f} s: the new essential variables are not used. {refused}")
+        elif running and changed:
+            self.session.notify("Simulation updated",
+                                f"From t = {t:.3f} s the controller's filters use {self._essential_text()}.",
+                                error=False)
+        self._status_text(record)
+
+    def _last_record(self):
+        return self.sim.last_record if self.sim is not None else None
+
+    def _essential_text(self) -> str:
+        """Name the essential variables the controller uses (cached per settings)."""
+        settings = self.sim.settings
+        if self._essential_cache[0] is settings:
+            return self._essential_cache[1]
+        position = ", ".join(column_names(settings.essential_position, POSITION_AXES)) or "none"
+        force_axes = self.session.scene.force_axis_names()
+        force = ", ".join(column_names(settings.essential_force, force_axes)) or "none"
+        text = f"essential position {position}, essential force {force}"
+        self._essential_cache = (settings, text)
+        return text
 
     # ----------------------------------------------------------------------------------- events
     def _button(self, name: str) -> None:
@@ -125,24 +218,44 @@ class SimulationPanel:
             ghost.set_visible(not active)
 
     def play(self) -> None:
+        """Run with the tab's current settings; refuse (and say why) when their task is impossible."""
+        if not self._start():
+            return
         with self.lock:
-            if self.sim is None:
-                return
             self.playing = True
-            self._activate(True)
         self._ensure_thread()
         self._wake.set()
+
+    def _start(self) -> bool:
+        """Adopt the tab's settings before running; False (notified) when there is nothing to run."""
+        with self.lock:
+            if self.sim is None:
+                return False
+            before = _essential(self.sim.settings)
+            refused = self._adopt_wanted()
+            if refused is None:
+                self._activate(True)
+            else:
+                self.playing = False
+            changed = _essential(self.sim.settings) != before
+            record = self._last_record()
+        if changed:
+            self._rebuild_plots()
+        if refused is not None:
+            self.session.notify("Simulation not started", refused)
+            self._status_text(record)
+            return False
+        return True
 
     def pause(self) -> None:
         with self.lock:
             self.playing = False
 
     def step(self, n: int) -> None:
+        if not self._start():
+            return
         with self.lock:
-            if self.sim is None:
-                return
             self.playing = False
-            self._activate(True)
             record = self.sim.step(n)
         self._draw(record, plots=True)
 
@@ -241,7 +354,9 @@ class SimulationPanel:
             if self.sim is None or self.sim.scene is not session.scene:
                 return  # the scene changed meanwhile
             if record is not None:
-                self._samples.append((record.t, [pick(record) for _, _, pick in self._series]))
+                values = [pick(record) for _, _, pick in self._series]
+                if all(len(v) == len(names) for v, (_, names, _) in zip(values, self._series)):
+                    self._samples.append((record.t, values))  # else a step from before a settings change
             with session.owner.atomic():
                 if record is not None:
                     session.mechanism_view.update(record.q)
@@ -271,15 +386,25 @@ class SimulationPanel:
         self.plot_updates += 1
 
     def _status_text(self, record) -> None:
+        sim = self.sim
+        essential = ""
+        if sim is not None:
+            essential = (f'<p class="hv-note" data-sim-essential>Controller: '
+                         f'{html.escape(self._essential_text())}.</p>')
+        if self._refused is not None:
+            essential += (f'<p class="hv-badge bad" data-sim-refused>Your essential variables are not used: '
+                          f'{html.escape(self._refused)}</p>')
         if record is None:
-            self.status.content = '<p class="hv-note">t = 0.000 s. Press Play to run the hybrid controller.</p>'
+            t = sim.t if sim is not None else 0.0
+            self.status.content = (f'<p class="hv-note">t = {t:.3f} s. Press Play to run the hybrid '
+                                   f'controller.</p>{essential}')
             return
         warning = ""
         if record.warnings:
             warning = "".join(f'<p class="hv-badge bad">⚠ {html.escape(w)}</p>' for w in record.warnings)
         state = "running" if self.playing else "paused"
         self.status.content = (f'<p class="hv-note" data-sim-t="{record.t:.4f}">t = {record.t:.3f} s, {state}, '
-                               f'mode {html.escape(self.sim.mode)}</p>{warning}')
+                               f'mode {html.escape(sim.mode)}</p>{essential}{warning}')
 
     def _warn(self, record) -> None:
         """Notify once per kind of trouble (contact lost, torque limit) until the next Reset."""
@@ -289,3 +414,8 @@ class SimulationPanel:
                 self._warned.add(kind)
                 detail = next((w for w in record.warnings if kind in w), text)
                 self.session.notify(text, f"t = {record.t:.3f} s: {detail}")
+
+
+def _essential(settings) -> tuple:
+    """The part of the settings the controller uses: the essential position and force columns."""
+    return settings.essential_position, settings.essential_force
