@@ -241,14 +241,20 @@ def joint_angle_for_drawing(mechanism: Mechanism, index: int) -> float:
     return 0.0
 
 
+def part_poses(mechanism: Mechanism, q: np.ndarray) -> dict[tuple, tuple[float, float, float]]:
+    """Return the planar pose (x [m], y [m], angle [rad]) of every drawing frame at configuration
+    `q` (n,): the same frames as :func:`part_transforms`, as plain floats for a per-frame redraw."""
+    out: dict[tuple, tuple[float, float, float]] = {("world",): (0.0, 0.0, 0.0)}
+    for (robot, link), (origin, angle) in mechanism.link_poses(q).items():
+        out[("link", robot, link)] = (float(origin[0]), float(origin[1]), float(angle))
+    for i, p in enumerate(mechanism.joint_positions(q)):
+        out[("joint", i)] = (float(p[0]), float(p[1]), joint_angle_for_drawing(mechanism, i))
+    return out
+
+
 def part_transforms(mechanism: Mechanism, q: np.ndarray) -> dict[tuple, np.ndarray]:
     """Return the 4x4 world transform of every drawing frame at configuration `q` (n,)."""
-    out: dict[tuple, np.ndarray] = {("world",): np.eye(4)}
-    for (robot, link), (origin, angle) in mechanism.link_poses(q).items():
-        out[("link", robot, link)] = pose_matrix(origin, angle)
-    for i, p in enumerate(mechanism.joint_positions(q)):
-        out[("joint", i)] = pose_matrix(p, joint_angle_for_drawing(mechanism, i))
-    return out
+    return {key: pose_matrix((x, y), angle) for key, (x, y, angle) in part_poses(mechanism, q).items()}
 
 
 def bounds(mechanism: Mechanism, q: np.ndarray) -> np.ndarray:

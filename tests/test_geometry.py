@@ -77,3 +77,12 @@ def test_pose_matrix_and_quaternion_describe_the_same_rotation():
     w, x, y, z = geometry.quaternion_z(angle)
     assert math.isclose(2 * math.atan2(z, w), angle)
     assert np.allclose(T[:2, 3], (1.0, 2.0)) and math.isclose(math.atan2(T[1, 0], T[0, 0]), angle)
+
+
+def test_part_poses_are_the_part_transforms_as_planar_poses(mechanism):
+    q = mechanism.q_start + 0.05
+    T = geometry.part_transforms(mechanism, q)
+    poses = geometry.part_poses(mechanism, q)
+    assert poses.keys() == T.keys()
+    for key, (x, y, angle) in poses.items():
+        assert np.allclose(T[key], geometry.pose_matrix((x, y), angle)), f"frame {key} is posed differently"
