@@ -3,6 +3,11 @@
 Each class draws one concept into a viser scene API (``client.scene``, or ``server.scene`` for the
 standalone HTML export) and has ``update(analysis, ...)``. No method math here: vectors and matrices
 come from an :class:`~hybridviz.analysis.Analysis`, poses from the mechanism.
+
+A drag runs every ``update`` about 20 times a second per student, and viser compares every assigned
+property with ``np.allclose``: so each object remembers what it last drew and returns at once when
+its inputs did not change (a drag changes dr, never q), draws a moving multi-part thing as one node,
+and keeps constant geometry (colours, arc parameters) out of the per-frame path.
 """
 
 from __future__ import annotations
@@ -19,6 +24,8 @@ P = geometry.PALETTE
 Z_ARROWS = 0.08
 VECTORS = (("dr", "dr", "dr"), ("dr_allowable", "dr'", "dr_allowable"), ("dr_filtered", "dr''", "dr_filtered"))
 MIN_ARROW = 1e-6  # [m] shorter arrows are hidden (a zero-length arrow has no direction)
+ARC_SEGMENTS = 24  # line segments per rotation arc
+GHOST_OPACITY = 0.35
 
 
 def _rgb(name: str) -> tuple[int, int, int]:
@@ -60,6 +67,7 @@ class MechanismView:
         self.mechanism = mechanism
         self.root = root
         self.frames: dict[tuple, object] = {}
+        self._drawn_q: bytes | None = None  # the configuration on the page
         for part in geometry.environment_parts(mechanism.scene):
             add_part_mesh(scene_api, f"{root}/env/{part.name}", part.mesh)
         for part in geometry.link_parts(mechanism.scene) + geometry.virtual_joint_parts(mechanism):
@@ -77,39 +85,67 @@ class MechanismView:
         return self.frames[key]
 
     def update(self, q: np.ndarray) -> None:
-        T = geometry.part_transforms(self.mechanism, q)
-        for key, frame in self.frames.items():
-            M = T[key]
-            frame.position = (M[0, 3], M[1, 3], M[2, 3])
-            frame.wxyz = geometry.quaternion_z(math.atan2(M[1, 0], M[0, 0]))
+        """Pose every frame at configuration `q` (n,); nothing to do when `q` is the one drawn."""
+        q = np.asarray(q, dtype=float)
+        key = q.tobytes()
+        if key == self._drawn_q:
+            return
+        poses = geometry.part_poses(self.mechanism, q)
+        for frame_key, frame in self.frames.items():
+            x, y, angle = poses[frame_key]
+            frame.position = (x, y, 0.0)
+            frame.wxyz = geometry.quaternion_z(angle)
         for handle, p in zip(self.contacts, self.mechanism.contact_points(q)):
-            handle.position = (p[0], p[1], 0.0)
+            handle.position = (float(p[0]), float(p[1]), 0.0)
+        self._drawn_q = key
 
 
 class GhostArm:
-    """A translucent arm at ``q + dtheta`` for one of the analysis's joint motions."""
+    """A translucent arm at ``q + dtheta`` for one of the analysis's joint motions.
+
+    One node for the whole arm: every link is an instance of one unit bar (x from 0 to 1), stretched
+    along x to its link's length, so a redraw is one assignment of positions and one of rotations.
+    """
 
     def __init__(self, scene_api, mechanism: Mechanism, name: str, color: tuple[int, int, int],
                  attribute: str):
         self.mechanism = mechanism
         self.attribute = attribute
-        self.frames = {}
-        for robot in mechanism.scene.robots:
-            for link in robot.links:
-                frame = scene_api.add_frame(f"/ghost_{name}/{robot.name}/{link.name}", show_axes=False)
-                mesh = geometry.bar((0.0, 0.0), (link.length, 0.0), geometry.LINK_WIDTH * 0.7, color, 0.015)
-                add_part_mesh(scene_api, f"{frame.name}/bar", mesh, opacity=0.35)
-                self.frames[(robot.name, link.name)] = frame
+        self.links = [(robot.name, link.name) for robot in mechanism.scene.robots for link in robot.links]
+        self._drawn: bytes | None = None  # q + dtheta on the page
+        self.handle = None
+        if not self.links:
+            return
+        lengths = [link.length for robot in mechanism.scene.robots for link in robot.links]
+        unit = geometry.bar((0.0, 0.0), (1.0, 0.0), geometry.LINK_WIDTH * 0.7, color, 0.015)
+        n = len(self.links)
+        self.handle = scene_api.add_batched_meshes_simple(
+            f"/ghost_{name}", unit.vertices.astype(np.float32), unit.faces.astype(np.uint32),
+            batched_wxyzs=np.tile(np.array([1.0, 0.0, 0.0, 0.0], np.float32), (n, 1)),
+            batched_positions=np.zeros((n, 3), np.float32),
+            batched_scales=np.array([[length, 1.0, 1.0] for length in lengths], np.float32),
+            batched_colors=_linear(color),  # instance colours are read as linear, like vertex colours
+            opacity=GHOST_OPACITY, lod="off", flat_shading=True, cast_shadow=False, receive_shadow=False)
 
     def set_visible(self, visible: bool) -> None:
-        for frame in self.frames.values():
-            frame.visible = visible
+        if self.handle is not None:
+            self.handle.visible = visible
 
     def update(self, analysis: Analysis) -> None:
+        """Pose the ghost at ``analysis.q + dtheta``; nothing to do when that is the one drawn."""
         q = analysis.q + getattr(analysis, self.attribute)
-        for key, (origin, angle) in self.mechanism.link_poses(q).items():
-            self.frames[key].position = (origin[0], origin[1], 0.0)
-            self.frames[key].wxyz = geometry.quaternion_z(angle)
+        key = q.tobytes()
+        if self.handle is None or key == self._drawn:
+            return
+        poses = self.mechanism.link_poses(q)
+        positions, wxyzs = [], []
+        for link in self.links:
+            origin, angle = poses[link]
+            positions.append((origin[0], origin[1], 0.0))
+            wxyzs.append(geometry.quaternion_z(angle))
+        self.handle.batched_positions = np.array(positions, dtype=np.float32)
+        self.handle.batched_wxyzs = np.array(wxyzs, dtype=np.float32)
+        self._drawn = key
 
 
 class VectorArrows:
@@ -122,30 +158,38 @@ class VectorArrows:
             self.arrows[key] = scene_api.add_arrows(
                 f"{root}/{key}", points=np.array([[[0.0, 0.0, 0.0], [0.01, 0.0, 0.0]]]),
                 colors=_rgb(color), shaft_radius=width, head_radius=width * 2.4, head_length=width * 4.5)
-        self.arcs = scene_api.add_line_segments(f"{root}/arcs", points=np.zeros((3 * 24, 2, 3)),
-                                                colors=np.zeros((3 * 24, 2, 3), dtype=np.uint8),
+        # Constant per frame: the fraction along each arc, each arc's radius, the colours.
+        self._arc_t = np.linspace(0.0, 1.0, ARC_SEGMENTS + 1)
+        self._arc_radius = (0.07 + 0.025 * np.arange(len(VECTORS)))[:, None]
+        colors = np.array([_rgb(color) for _, _, color in VECTORS], dtype=np.uint8)
+        colors = np.repeat(colors[:, None, None, :], ARC_SEGMENTS, axis=1).repeat(2, axis=2)
+        self.arcs = scene_api.add_line_segments(f"{root}/arcs", points=np.zeros((len(VECTORS) * ARC_SEGMENTS, 2, 3)),
+                                                colors=colors.reshape(-1, 2, 3),
                                                 thickness=3.0, thickness_units="screen")
+        self._drawn: tuple | None = None  # the end-effector pose and vectors on the page
 
     def update(self, analysis: Analysis) -> None:
         p_ee, angle_ee = analysis.T_world_ee
-        arcs, colors = [], []
-        for i, (key, _, color) in enumerate(VECTORS):
-            v = getattr(analysis, key)
+        x0, y0, angle_ee = float(p_ee[0]), float(p_ee[1]), float(angle_ee)
+        vectors = [getattr(analysis, key) for key, _, _ in VECTORS]
+        drawn = (x0, y0, angle_ee, *(float(c) for v in vectors for c in v))
+        if drawn == self._drawn:
+            return
+        for i, ((key, _, _), v) in enumerate(zip(VECTORS, vectors)):
             arrow = self.arrows[key]
-            tip = (p_ee[0] + v[0], p_ee[1] + v[1], Z_ARROWS + 0.002 * i)
-            if math.hypot(v[0], v[1]) > MIN_ARROW:
-                arrow.points = np.array([[[p_ee[0], p_ee[1], Z_ARROWS + 0.002 * i], tip]])
-                arrow.visible = True
-            else:
-                arrow.visible = False
-            radius = 0.07 + 0.025 * i
-            angles = angle_ee + np.linspace(0.0, float(v[2]), 25)
-            pts = np.stack([p_ee[0] + radius * np.cos(angles), p_ee[1] + radius * np.sin(angles),
-                            np.full(25, Z_ARROWS)], axis=1)
-            arcs.append(np.stack([pts[:-1], pts[1:]], axis=1))
-            colors.append(np.tile(np.array(_rgb(color), dtype=np.uint8), (24, 2, 1)))
-        self.arcs.points = np.concatenate(arcs).astype(np.float32)
-        self.arcs.colors = np.concatenate(colors)
+            vx, vy, z = float(v[0]), float(v[1]), Z_ARROWS + 0.002 * i
+            visible = math.hypot(vx, vy) > MIN_ARROW
+            if visible:
+                arrow.points = np.array([[[x0, y0, z], [x0 + vx, y0 + vy, z]]], dtype=np.float32)
+            arrow.visible = visible
+        dphi = np.array([float(v[2]) for v in vectors])[:, None]
+        angles = angle_ee + dphi * self._arc_t  # (3, segments + 1)
+        pts = np.empty(angles.shape + (3,), dtype=np.float32)
+        pts[..., 0] = x0 + self._arc_radius * np.cos(angles)
+        pts[..., 1] = y0 + self._arc_radius * np.sin(angles)
+        pts[..., 2] = Z_ARROWS
+        self.arcs.points = np.stack([pts[:, :-1], pts[:, 1:]], axis=2).reshape(-1, 2, 3)
+        self._drawn = drawn
 
 
 class DragGizmo:
@@ -204,25 +248,37 @@ class TwistSpaceView:
             "wP_ep": scene_api.add_line_segments(f"{root}/essential", points=self.cube.astype(np.float32),
                                                  colors=P["essential_space"], thickness=2.0, thickness_units="screen"),
         }
-        self.arrows = {key: scene_api.add_arrows(f"{root}/{key}", points=np.array([[[0, 0, 0], [0.01, 0, 0]]]),
-                                                 colors=_rgb(color), shaft_radius=0.006, head_radius=0.015,
-                                                 head_length=0.03)
-                       for key, _, color in VECTORS}
+        # dr, dr', dr'' share one style: one node, one arrow per vector long enough to show.
+        self._colors = np.array([_rgb(color) for _, _, color in VECTORS], dtype=np.uint8)
+        self.arrows = scene_api.add_arrows(f"{root}/vectors", points=np.zeros((len(VECTORS), 2, 3), np.float32),
+                                           colors=self._colors, shaft_radius=0.006, head_radius=0.015,
+                                           head_length=0.03, visible=False)
+        self._drawn_spaces: dict[str, bytes] = {}  # projector bytes on the page, per subspace
+        self._drawn_vectors: bytes | None = None
+        self._drawn_shown: tuple[bool, ...] = (True,) * len(VECTORS)  # which vectors the node holds
 
     def update(self, analysis: Analysis) -> None:
-        for key, handle in self.spaces.items():
-            M = getattr(analysis, key)
-            handle.points = (self.cube @ M.T).astype(np.float32)
-        vectors = {key: getattr(analysis, key) for key, _, _ in VECTORS}
-        longest = max(float(np.max(np.abs(v))) for v in vectors.values())
+        for key, handle in self.spaces.items():  # the projectors change with q and settings, not dr
+            M = np.asarray(getattr(analysis, key), dtype=float)
+            if self._drawn_spaces.get(key) != M.tobytes():
+                handle.points = (self.cube @ M.T).astype(np.float32)
+                self._drawn_spaces[key] = M.tobytes()
+        V = np.array([getattr(analysis, key) for key, _, _ in VECTORS], dtype=float)  # (3 vectors, 3)
+        if V.tobytes() == self._drawn_vectors:
+            return
+        longest = float(np.abs(V).max())
         scale = self.SIZE * 0.9 / longest if longest > MIN_ARROW else 0.0
-        for key, v in vectors.items():
-            tip = v * scale
-            if float(np.max(np.abs(tip))) > 1e-4:
-                self.arrows[key].points = np.array([[[0.0, 0.0, 0.0], tip]], dtype=np.float32)
-                self.arrows[key].visible = True
-            else:
-                self.arrows[key].visible = False
+        tips = V * scale
+        shown = np.abs(tips).max(axis=1) > 1e-4  # a shorter arrow has no direction to show
+        if shown.any():
+            points = np.zeros((int(shown.sum()), 2, 3), dtype=np.float32)
+            points[:, 1] = tips[shown]
+            self.arrows.points = points
+            if tuple(shown) != self._drawn_shown:  # the same batch as the points: never out of step
+                self.arrows.colors = self._colors[shown]
+                self._drawn_shown = tuple(shown)
+        self.arrows.visible = bool(shown.any())
+        self._drawn_vectors = V.tobytes()
 
 
 class ScaleBar:
