@@ -182,11 +182,16 @@ class EssentialToggles:
 
 
 class HtmlPanel:
-    """One HTML block whose content is rebuilt from the analysis on every refresh."""
+    """One HTML block whose content is rebuilt from the analysis on every refresh and sent to the
+    page only when the text changed (a drag often leaves the checks' text as it was)."""
 
     def __init__(self, gui, render, order: float):
         self.render = render
         self.handle = gui.add_html("", order=order)
+        self._shown = ""  # the content on the page
 
     def update(self, analysis: Analysis) -> None:
-        self.handle.content = self.render(analysis)
+        content = self.render(analysis)
+        if content != self._shown:
+            self.handle.content = content
+            self._shown = content
