@@ -13,6 +13,7 @@ active joints only. With ``v_r`` the reference end-effector twist and ``f_c`` th
     tau      = K_p F (theta_d - theta) + K_d F (theta_d' - theta')  position loop
              + F_f [tau_f + K_f (tau_f - tau_m) + K_i int (tau_f - tau_m) dt]   force loop, tau_m = J_c^T f_m
              + g(theta)                                             FFB (gravity, Pinocchio)
+             + A [K_a J_t^+ (x_r - x) + D_a (J_t^+ v_r - theta')]   arbitrary directions, held loosely
 
 applied on the active joints only, clipped at each link's torque limit. ``F`` is the motion filter of
 the mode: ``F_p = P_ap (jP_ep P_ap)^g jP_ep`` (eq. (29)) for ``west_asada`` and ``no_force``, ``P_ap``
@@ -24,6 +25,24 @@ choice via ``Controller(..., settings=...)`` or ``set_settings`` mid-run, refuse
 reason by :func:`check_settings` when the task is impossible); ``f_c`` is always the task's force,
 regulated along the chosen essential force directions. The integral term and the re-closing of
 the reference are what ``notes/control.md`` found necessary for robustness; gains are per scene.
+
+Arbitrary directions. West & Asada's arbitrary position variables "do not have to be controlled
+exactly, but [...] can vary over some range". With fewer essential motions than allowable degrees of
+freedom (the jig hand with only ``x`` essential: alpha = 1, dim null(J_c) = 2) ``F_p`` has rank alpha
+and the allowable motions it filters out get neither stiffness nor damping: the arm turns freely about
+its foot and the foot lifts off. ``A = (I - F_p) P_ap`` is the projector onto those arbitrary allowable
+motions (idempotent since ``P_ap F_p = F_p`` and ``F_p^2 = F_p``; ``A F_p = 0``; and
+``E_p^T J_t A = 0``: an arbitrary motion moves no essential variable). The re-closed reference carries
+nothing along them (``A (theta_d - theta) = A F_p (...) = 0``), so a ``K_a A (theta_d - theta)`` term would
+be damping only; the arbitrary variables are instead pulled toward the task path itself, ``x_r`` (the
+start pose plus the waypoint path and offset, all three coordinates, angle wrapped), through the joint
+displacement ``J_t^+ (x_r - x)`` that would reach it to first order, projected by ``A``. The gains are
+``K_a = ARBITRARY_STIFFNESS K_p`` (0.05: 20 times softer than the essential loop, so the arbitrary
+variables wander by millimetres where the essential ones are held to tenths) and
+``D_a = sqrt(ARBITRARY_STIFFNESS) K_d``, which keeps the loop's damping ratio that of the essential
+loop (zeta ~ D / sqrt(K M)). When the essential motions use every allowable degree of freedom (every
+scene's default) ``A = 0`` exactly: the term is not evaluated at all, so those runs are unchanged bit for
+bit. The term runs on the reference path (the fast path hands such choices to it anyway).
 
 Closed forms (no pinv per step): with N an orthonormal basis of null(J_c) and ``B = E_p^T J_t N``
 square, ``F_p = N B^-1 E_p^T J_t``; with T an orthonormal basis of the active allowable torques and
@@ -69,6 +88,8 @@ from hybridviz.mechanism import PLANAR_ROWS, Mechanism, wrap_angle
 MODES = ("west_asada", "p_ap", "selection", "no_force")
 DEFAULT_GAINS = {"kp": 1500.0, "kd": 30.0, "kf": 0.5, "ki": 200.0}
 FAST_COND_LIMIT = 1e6
+ARBITRARY_STIFFNESS = 0.05
+"""K_a / K_p of the loose hold on the arbitrary allowable directions (D_a / K_d is its square root)."""
 """The fast path's closed forms run while the 1-norm condition number of each small matrix they invert
 (``K``, or a Gram ``J J^T``) stays below this; beyond it the step takes the reference path (SVD, rank
 tolerance). At 1e6 the two agree to about 1e-10 relative (``notes/numerics.md``)."""
@@ -363,6 +384,10 @@ class Controller:
                 self.limits[i] = link.torque_limit
                 i += 1
         self.n_robot = i  # robot joints come first in column order
+        # Allowable degrees of freedom: dim null(J_c) at the start (constant off singularities).
+        _, J_c0 = mechanism.jacobians(mechanism.q_start)
+        sv = np.linalg.svd(J_c0, compute_uv=False)
+        self.n_allowable = n - int(np.count_nonzero(sv > 1e-10 * max(sv[0], 1.0)))
         self._set_essential(settings if settings is not None else Settings.from_scene(scene))
         self._ee = self.model.getFrameId("end_effector")
         self._fa = [self.model.getFrameId(f"{c.name}/a") for c in scene.contacts]
@@ -561,6 +586,21 @@ class Controller:
             force_map = method.filter_matrix(P_af_active, jP_ef) @ C
         return F, J_t_pinv, J_c_pinv, force_map
 
+    def arbitrary_filter(self, J_c: np.ndarray, F: np.ndarray) -> np.ndarray | None:
+        """Return A = (I - F_p) P_ap (n, n), the projector onto the arbitrary allowable motions, or None.
+
+        None (nothing to hold) unless the mode filters with F_p (west_asada, no_force) and the
+        essential motions are fewer than the allowable degrees of freedom; then A = 0 exactly and the
+        term is skipped, so the default runs are untouched. F is the mode's F_p at this configuration.
+        """
+        if self.mode not in ("west_asada", "no_force") or self.E_p.shape[1] >= self.n_allowable:
+            return None
+        _, s, Vt = np.linalg.svd(J_c)
+        r = int(np.count_nonzero(s > 1e-10 * max(s[0], 1.0)))
+        N = Vt[r:].T
+        P_ap = N @ N.T
+        return P_ap - F @ P_ap
+
     # ------------------------------------------------------------------------------------- step
     def update(self, t: float, theta: np.ndarray, theta_dot: np.ndarray, f_measured: np.ndarray,
                in_contact: bool) -> ControlOutput:
@@ -611,6 +651,13 @@ class Controller:
         self._theta_d = theta_d.tolist()
 
         tau = self.kp * (F @ (theta_d - q)) + self.kd * (F @ (theta_d_dot - qd))
+        A = self.arbitrary_filter(J_c, F)
+        if A is not None:  # hold the arbitrary allowable directions loosely near the task path
+            error_pose = target - np.array([ee_p[0], ee_p[1], ee_a])
+            error_pose[2] = wrap_angle(error_pose[2])
+            k_a = ARBITRARY_STIFFNESS * self.kp
+            d_a = math.sqrt(ARBITRARY_STIFFNESS) * self.kd
+            tau = tau + A @ (k_a * (J_t_pinv @ error_pose) + d_a * (J_t_pinv @ v_r - qd))
         f_target = self._force.copy()
         if force_map is not None:
             if self._first:

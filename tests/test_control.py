@@ -182,6 +182,31 @@ CASES = [("jig_hand", "west_asada"), ("jig_hand", "p_ap"), ("jig_hand", "no_forc
          ("two_robot_grasp", "no_force")]
 SERIES = ("q", "qd", "tau", "contact_force", "force_target", "ee_position", "ee_target", "essential_error")
 REL = 1e-9
+# The default runs as the commit before the arbitrary-direction hold (45abb16) had them, fast path:
+# (essential_error_rms, force_error_rms, sum |q|, sum |tau|, sum |contact_force|) over the whole task.
+# Every default uses all its allowable degrees of freedom, so (I - F_p) P_ap = 0 and nothing may change.
+BEFORE = {
+    ("jig_hand", "no_force"): (0.00010884919717906663, 20.0, 16348.88052220172, 167177.82872165335,
+                               0.0019025025861247346),
+    ("jig_hand", "p_ap"): (0.0578419369743873, 0.0005080097433937317, 17168.218335545076, 38526.82521921133,
+                           69980.00003491002),
+    ("jig_hand", "west_asada"): (0.00010297802098596741, 0.0007710645886550577, 16878.19543179204,
+                                 40796.51592861733, 69980.00001079321),
+    ("peg_in_hole", "no_force"): (7.627610823150831e-05, 0.36200145194132105, 9785.64461786118,
+                                  113334.26992331001, 1678.8147297762248),
+    ("peg_in_hole", "p_ap"): (0.00985658722144964, 0.0013668696963361473, 9770.844578707514,
+                              113959.44302531419, 595.8455342061516),
+    ("peg_in_hole", "selection"): (7.62745724008277e-05, 0.0019191602878046892, 9785.644734983856,
+                                   113953.50093770082, 597.301845447652),
+    ("peg_in_hole", "west_asada"): (7.627457239941893e-05, 0.0019191602878317672, 9785.644734983853,
+                                    113953.50093770091, 597.3018454476171),
+    ("two_robot_grasp", "no_force"): (0.00011426615214328738, 10.00358196920028, 26814.41029850097,
+                                      167627.13546496493, 860.1350459840439),
+    ("two_robot_grasp", "p_ap"): (0.09956525929803078, 0.0003534116476446716, 27558.826585748182,
+                                  193489.03151405987, 64963.17821303293),
+    ("two_robot_grasp", "west_asada"): (0.00011428524072775143, 0.0004258157007675109, 26814.409943225357,
+                                        208386.21652793302, 65878.52170589776),
+}
 
 
 def _assert_same_runs(fast: list, reference: list, what: str) -> None:
@@ -226,6 +251,10 @@ def test_fast_path_reproduces_the_reference_path(scene_name, mode):
     _assert_same_runs(fast.records, reference.records, f"{scene_name}/{mode}")
     _assert_same_summaries(fast.summary(), reference.summary())
     assert np.allclose(fast.q, reference.q, rtol=0, atol=1e-12)
+    summary, records = fast.summary(), fast.records
+    now = (summary["essential_error_rms"], summary["force_error_rms"],
+           *(float(np.abs([getattr(r, name) for r in records]).sum()) for name in ("q", "tau", "contact_force")))
+    assert now == pytest.approx(BEFORE[scene_name, mode], rel=1e-9), "the default run changed"
 
 
 def test_fast_path_follows_mode_switches_and_drags_like_the_reference():
@@ -376,3 +405,38 @@ def test_settings_changed_mid_run_apply_alike_on_both_paths():
     y = np.array([r.essential_error[1] for r in records[:500] + records[600:]])
     assert summary["essential_error_rms_axes"]["x"] == pytest.approx(np.sqrt(np.mean(x**2)), rel=1e-9)
     assert summary["essential_error_rms_axes"]["y"] == pytest.approx(np.sqrt(np.mean(y**2)), rel=1e-9)
+
+
+def test_arbitrary_directions_are_held_loosely():
+    """Jig hand with only x essential: one allowable direction is arbitrary (the arm turning about its
+    foot). Unheld, the foot lifted off after about 1 s and the run went wild; held at K_a = 0.05 K_p the
+    hand stays on the surface for the whole task, x tracks, and y and phi stay within a loose range."""
+
+    scene = load_scene("jig_hand")
+    settings = _chosen(scene, ("x",), None)
+    steps = int(round((scene.task.duration + scene.task.settle) / scene.dt))
+    sim = Simulation(scene, settings=settings, record_seconds=steps * scene.dt)
+    controller = sim._controller
+    assert controller.n_allowable == 2 and controller.E_p.shape[1] == 1
+    sim.step(steps)
+    summary, records = sim.summary(), sim.records
+    assert summary["time_without_contact"] == 0.0 and all(r.in_contact for r in records)
+    assert summary["essential_error_rms"] < 0.002, "x tracks within 2 mm RMS"
+    error = np.array([r.ee_target - np.array([*r.ee_position, r.ee_angle]) for r in records])
+    # Loose, not free: y within 5 mm of the path and phi within 20 mrad (about 1 degree, which tilts the
+    # 0.3 m leg's top by 6 mm), a range a 20 times softer loop keeps with margin; a runaway leaves it in
+    # well under a second (it reached metres).
+    assert np.max(np.abs(error[:, 1])) < 0.005, f"y drifted {np.max(np.abs(error[:, 1])) * 1000:.2f} mm"
+    assert np.max(np.abs(error[:, 2])) < 0.02, f"phi drifted {np.max(np.abs(error[:, 2])) * 1000:.2f} mrad"
+    normal = np.array([-r.contact_force[1] for r in records if r.t >= 0.5])
+    assert np.all(np.abs(normal - 20.0) < 1.0), "the 20 N push is still regulated"
+    # The projector itself: idempotent, annihilates F_p, moves no essential variable.
+    q, _, J_t, J_c = controller.measure(np.array(records[-1].q[:3]), np.zeros(3))
+    F = controller.filters(J_t, J_c)[0]
+    A = controller.arbitrary_filter(J_c, F)
+    assert np.allclose(A @ A, A, atol=1e-9) and np.allclose(A @ F, 0.0, atol=1e-9)
+    assert np.allclose(controller.E_p.T @ J_t @ A, 0.0, atol=1e-9) and np.linalg.matrix_rank(A, 1e-9) == 1
+    # Every scene's default uses all its allowable directions: no arbitrary term at all.
+    for name in ("jig_hand", "peg_in_hole", "two_robot_grasp"):
+        c = Controller(Mechanism(load_scene(name)))
+        assert c.arbitrary_filter(*c.mechanism.jacobians(c.mechanism.q_start)[1:], None) is None
