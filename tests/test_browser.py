@@ -243,3 +243,50 @@ def test_play_uses_the_tabs_essential_variables_and_refuses_an_impossible_task(o
     page.get_by_text("Controller: essential position x, y, essential force fy").first.wait_for(timeout=10_000)
     page.get_by_role("button", name="Pause", exact=True).click()
     wait_until(lambda: not panel.playing, message="the pause")
+
+
+def test_play_during_a_reset_never_touches_the_ghosts_the_reset_removed(monkeypatch):
+    """Regression: Play right after Apply/Reset raised "Cannot assign to 'visible' on a removed handle".
+
+    Server-side and deterministic: Play is pressed (from another thread, as viser's callbacks run)
+    exactly when the Reset has removed the scene's nodes and not yet drawn the new ones.
+    """
+    import threading
+
+    import viser
+
+    from hybridviz.ui import drawing
+    from hybridviz.ui.session import HeadlessOwner, Session
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    session = None
+    try:
+        session = Session(HeadlessOwner(server), "jig_hand")
+        panel = session.simulation
+        errors, players = [], []
+        real = drawing.flat_lighting
+
+        def play():
+            try:
+                panel.play()
+            except Exception as exc:  # noqa: BLE001 - the assertion shows it
+                errors.append(exc)
+
+        def lighting(api):  # called right after the reset removed every node
+            real(api)
+            if not players:
+                players.append(threading.Thread(target=play))
+                players[0].start()
+                players[0].join(0.5)
+
+        monkeypatch.setattr(drawing, "flat_lighting", lighting)
+        session.reset()
+        players[0].join(30)
+        assert not errors, errors
+        wait_until(lambda: panel.playing and panel.active, 10, message="Play after the reset")
+        assert all(g.handle is None or not g.handle.visible for g in session.ghosts)
+        panel.pause()
+    finally:
+        if session is not None:
+            session.close()
+        server.stop()

@@ -217,6 +217,16 @@ class Session:
                 self.matrix_panel.update(analysis)
         self.analysis = analysis
 
+    def show_ghosts(self, visible: bool) -> None:
+        """Show or hide the ghost arms (the simulation hides them while it drives the arm).
+
+        Under the session lock: the ghosts are the current scene's, never handles that a rebuild
+        (``_build_scene_views``, which resets the scene) has removed.
+        """
+        with self.lock:
+            for ghost in self.ghosts:
+                ghost.set_visible(visible)
+
     def _commit(self, q=None, dr=None, settings=None, place_gizmo: bool = True) -> bool:
         """Analyse a proposed state; commit and draw it, or notify and keep the old one."""
         q = self.q if q is None else np.asarray(q, float)

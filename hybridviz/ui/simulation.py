@@ -212,10 +212,14 @@ class SimulationPanel:
             self.reset()
 
     def _activate(self, active: bool) -> None:
-        """The arm shows the simulation (ghost arms hidden) or the kinematic state again."""
+        """The arm shows the simulation (ghost arms hidden) or the kinematic state again.
+
+        The caller holds the session lock, then the panel lock (the session's order): a scene
+        rebuild (Reset, Apply, a new scene) replaces the ghost handles under the session lock, so
+        only the current ones are touched, never those a rebuild has just removed.
+        """
         self.active = active
-        for ghost in self.session.ghosts:
-            ghost.set_visible(not active)
+        self.session.show_ghosts(not active)
 
     def play(self) -> None:
         """Run with the tab's current settings; refuse (and say why) when their task is impossible."""
@@ -228,6 +232,10 @@ class SimulationPanel:
 
     def _start(self) -> bool:
         """Adopt the tab's settings before running; False (notified) when there is nothing to run."""
+        with self.session.lock:
+            return self._start_locked()
+
+    def _start_locked(self) -> bool:
         with self.lock:
             if self.sim is None:
                 return False
@@ -260,15 +268,15 @@ class SimulationPanel:
         self._draw(record, plots=True)
 
     def reset(self) -> None:
-        with self.lock:
-            if self.sim is None:
-                return
-            self.playing = False
-            self._activate(False)
-            self.sim.reset()
-            self._warned.clear()
-            self._samples.clear()
-        with self.session.lock:
+        with self.session.lock:  # before the panel lock: _activate touches the session's ghosts
+            with self.lock:
+                if self.sim is None:
+                    return
+                self.playing = False
+                self._activate(False)
+                self.sim.reset()
+                self._warned.clear()
+                self._samples.clear()
             self.session._draw(self.session.analysis, full=False)
         self._draw(None, plots=True)
 
