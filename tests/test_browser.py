@@ -290,3 +290,77 @@ def test_play_during_a_reset_never_touches_the_ghosts_the_reset_removed(monkeypa
         if session is not None:
             session.close()
         server.stop()
+
+
+def test_stale_gizmo_updates_queued_behind_a_slow_one_are_dropped():
+    """Drag coalescing: of the updates that queued while the session was busy, only the latest runs."""
+    import threading
+    from types import SimpleNamespace
+
+    import viser
+
+    from hybridviz.ui.session import HeadlessOwner, Session
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        session = Session(HeadlessOwner(server), "jig_hand")
+        handled = []
+        real = session.drag
+        session.drag = lambda *a, **k: (handled.append(a), real(*a, **k))
+        move = SimpleNamespace(phase="update")
+        with session.lock:  # a slow moment: five updates queue behind it
+            threads = [threading.Thread(target=session._on_gizmo, args=(move,)) for _ in range(5)]
+            for t in threads:
+                t.start()
+            time.sleep(0.3)
+        for t in threads:
+            t.join(10)
+        assert len(handled) == 1 and session.drags_dropped == 4
+        session._on_gizmo(SimpleNamespace(phase="end"))  # the end of a drag is never dropped
+        assert len(handled) == 2
+        session.close()
+    finally:
+        server.stop()
+
+
+def test_the_apps_simulations_run_in_worker_processes_and_a_crashed_worker_is_said(live_app):
+    """Play steps the tab's simulation in the app's pool, paced to the wall clock; a killed worker
+    stops the run with a notification (no hang) and Reset starts a new simulation."""
+    import os
+    import signal
+
+    import viser
+
+    from hybridviz.ui.session import HeadlessOwner, Session
+
+    pool = live_app.sim_pool
+    assert pool is not None and pool.workers >= 1
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    owner = HeadlessOwner(server)
+    session = Session(owner, "jig_hand", sim_pool=pool)
+    try:
+        panel = session.simulation
+        assert panel.remote and os.getpid() not in pool.pids()
+        start = time.perf_counter()
+        panel.play()
+        wait_until(lambda: panel.sim.t > 1.0, 30, message="a second of simulation")
+        wall = time.perf_counter() - start
+        assert panel.sim.t <= wall + 0.05, "the simulation ran ahead of the wall clock"
+        assert panel.sim.info["real_time_fraction"] > 0.5 and panel.frames > 10
+        panel.pause()
+        t_paused = panel.sim.t
+        time.sleep(0.5)
+        assert panel.sim.t == t_paused
+        panel.play()
+        time.sleep(0.3)
+        os.kill(panel.sim._worker.proc.pid, signal.SIGKILL)
+        wait_until(lambda: any(t == "Simulation stopped" and "exited unexpectedly" in b
+                               for t, b in owner.notifications), 15, message="the crash notification")
+        assert not panel.playing
+        panel.reset()  # a new simulation in a new worker
+        panel.play()
+        wait_until(lambda: panel.sim.t > 0.2, 30, message="the new simulation to run")
+        panel.pause()
+    finally:
+        session.close()
+        server.stop()

@@ -39,6 +39,7 @@ class App:
         self.sessions: dict[int, Session] = {}
         self._lock = threading.Lock()
         self._session_class = Session
+        self.sim_pool = _start_pool()
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
 
@@ -52,7 +53,7 @@ class App:
 
     def _connect(self, client) -> None:
         try:
-            session = self._session_class(client, self.scene_id)
+            session = self._session_class(client, self.scene_id, sim_pool=self.sim_pool)
         except Exception as exc:  # noqa: BLE001 - the tab says why instead of hanging
             import traceback
 
@@ -80,6 +81,21 @@ class App:
             if hasattr(session, "close"):
                 session.close()
         self.server.stop()
+        if self.sim_pool is not None:
+            self.sim_pool.close()
+            self.sim_pool = None
+
+
+def _start_pool():
+    """The simulation worker processes (one per core), or None: the tabs then step in threads here."""
+    try:
+        from hybridviz.simpool import SimPool
+
+        return SimPool()
+    except Exception as exc:  # noqa: BLE001 - the app still works, each tab simulates in a thread
+        sys.stderr.write(f"hybridviz: simulation workers unavailable ({type(exc).__name__}: {exc}); "
+                         "simulations run in the server process\n")
+        return None
 
 
 # Panels that other features add to every session (the simulation panel registers here).

@@ -11,6 +11,7 @@ notification that says why and leaves the session exactly as it was.
 
 from __future__ import annotations
 
+import itertools
 import math
 import statistics
 import threading
@@ -36,8 +37,9 @@ CAMERA_FOV = math.radians(3.0)
 class Session:
     """The state and views of one browser tab. Every public method takes the session lock."""
 
-    def __init__(self, owner, scene_id: str, on_scene_change=None):
+    def __init__(self, owner, scene_id: str, on_scene_change=None, sim_pool=None):
         self.owner = owner
+        self.sim_pool = sim_pool  # a hybridviz.simpool.SimPool (the app's), or None: a thread here
         self.gui = owner.gui
         self.scene_api = owner.scene
         self.lock = threading.RLock()
@@ -47,6 +49,9 @@ class Session:
         self.analysis: Analysis | None = None
         self.extra_panels: list = []  # objects with rebuild(session) called on scene change
         self._camera_fitted = False
+        self._drag_tickets = itertools.count(1)  # drag coalescing: the newest event's ticket wins
+        self._drag_latest = 0
+        self.drags_dropped = 0  # stale gizmo updates skipped (a newer one was queued)
         with self.lock:
             self._build_gui(scene_id)
             self.simulation = _simulation_panel(self)
@@ -239,9 +244,17 @@ class Session:
 
     # ------------------------------------------------------------------------------------ events
     def _on_gizmo(self, event) -> None:
+        """One gizmo event. Only the latest pose counts: viser runs callbacks in a thread pool, so
+        while one update is drawn others may queue on the lock; a queued update that a newer one has
+        overtaken is dropped (the newer one reads the gizmo's latest pose), so a slow moment never
+        builds a queue. The end of a drag is always handled (it places the gizmo)."""
         start = time.perf_counter()
+        self._drag_latest = ticket = next(self._drag_tickets)
         try:
             with self.lock:
+                if ticket != self._drag_latest and event.phase != "end":
+                    self.drags_dropped += 1
+                    return
                 self.drag(*self.gizmo.pose(), snap=event.phase == "end")
         except HybridvizError as exc:
             self.notify("Drag not applied", str(exc))

@@ -50,6 +50,10 @@ class SimulationPanel:
         self._refused: str | None = None  # why the tab's settings are not the simulation's, if they are not
         self._essential_cache = (None, "")
         self._last_plot = 0.0
+        self._mail: list = []  # (kind, value) from the worker, for the thread to draw (remote runs)
+        self._mail_lock = threading.Lock()
+        self._pace = None  # the pacing of the remote run, from its last frame
+        self._behind_said = False
         self.frames = 0  # arm redraws since start (for tests and the frame rate)
         self.plot_updates = 0
         gui = self.gui
@@ -59,6 +63,7 @@ class SimulationPanel:
             row = gui.add_button_group("Run", ("Play", "Pause", "Step", "Reset"), order=1)
             row.on_click(lambda event: self._button(event.target.value))
             self.speed = gui.add_slider("Speed (× real time)", min=0.1, max=4.0, step=0.1, initial_value=1.0, order=2)
+            self.speed.on_update(lambda _e: self._speed_changed())
             self.mode = gui.add_dropdown("Mode", MODES, initial_value="west_asada", order=3)
             self.mode.on_update(lambda _e: self._set_mode())
         self.plots: list = []
@@ -74,8 +79,12 @@ class SimulationPanel:
             self.playing = False
             self.active = False
             self._wanted, self._refused = session.settings, None
+            self._close_sim()
             try:
-                self.sim = Simulation(session.scene, mode="west_asada")
+                if getattr(session, "sim_pool", None) is not None:  # stepped in a worker process
+                    self.sim = session.sim_pool.create(session.scene, mode="west_asada", on_event=self._on_event)
+                else:  # no pool: stepped by this panel's thread in the server process
+                    self.sim = Simulation(session.scene, mode="west_asada")
             except HybridvizError as exc:
                 self.sim = None
                 session.notify("No simulation for this scene", str(exc))
@@ -83,6 +92,7 @@ class SimulationPanel:
                 self._adopt_wanted()  # an impossible choice is refused (and said) at Play
             self._warned.clear()
             self._samples.clear()
+            self._clear_mail()
         self._quiet = True
         try:
             self.mode.value = "west_asada"
@@ -221,14 +231,40 @@ class SimulationPanel:
         self.active = active
         self.session.show_ghosts(not active)
 
+    @property
+    def remote(self) -> bool:
+        """True when the simulation is stepped in a worker process (the app's pool)."""
+        return self.sim is not None and hasattr(self.sim, "play")
+
     def play(self) -> None:
         """Run with the tab's current settings; refuse (and say why) when their task is impossible."""
         if not self._start():
             return
         with self.lock:
-            self.playing = True
+            if self.remote:
+                try:
+                    self.sim.play(float(self.speed.value))
+                except HybridvizError as exc:
+                    self.playing = False
+                    message = str(exc)
+                else:
+                    self.playing, message = True, None
+                    self._behind_said = False
+            else:
+                self.playing, message = True, None
+        if message is not None:
+            self.session.notify("Simulation stopped", message)
+            return
         self._ensure_thread()
         self._wake.set()
+
+    def _speed_changed(self) -> None:
+        with self.lock:
+            if self.remote and self.playing:
+                try:
+                    self.sim.set_speed(float(self.speed.value))
+                except HybridvizError:
+                    pass  # said by the lost-worker notification
 
     def _start(self) -> bool:
         """Adopt the tab's settings before running; False (notified) when there is nothing to run."""
@@ -239,6 +275,13 @@ class SimulationPanel:
         with self.lock:
             if self.sim is None:
                 return False
+            lost = getattr(self.sim, "lost", None)
+            if lost is not None:
+                self.playing = False
+        if lost is not None:
+            self.session.notify("Simulation stopped", lost)
+            return False
+        with self.lock:
             before = _essential(self.sim.settings)
             refused = self._adopt_wanted()
             if refused is None:
@@ -258,25 +301,51 @@ class SimulationPanel:
     def pause(self) -> None:
         with self.lock:
             self.playing = False
+            if self.remote and self.sim.lost is None:
+                try:
+                    self.sim.pause()  # answered once the worker has stopped stepping it
+                except HybridvizError:
+                    pass  # said by the lost-worker notification
 
     def step(self, n: int) -> None:
         if not self._start():
             return
         with self.lock:
             self.playing = False
-            record = self.sim.step(n)
+            try:
+                record = self.sim.step(n)
+            except HybridvizError as exc:
+                record, message = None, str(exc)
+            else:
+                message = None
+        if message is not None:
+            self.session.notify("Simulation stopped", message)
+            return
         self._draw(record, plots=True)
 
     def reset(self) -> None:
         with self.session.lock:  # before the panel lock: _activate touches the session's ghosts
+            if getattr(self.sim, "lost", None) is not None:  # its worker died: a new simulation
+                self._activate(False)
+                self.rebuild(self.session)
+                self.session._draw(self.session.analysis, full=False)
+                return
             with self.lock:
                 if self.sim is None:
                     return
                 self.playing = False
                 self._activate(False)
-                self.sim.reset()
+                try:
+                    self.sim.reset()
+                except HybridvizError as exc:
+                    message = str(exc)
+                else:
+                    message = None
                 self._warned.clear()
                 self._samples.clear()
+                self._clear_mail()
+            if message is not None:
+                self.session.notify("Simulation stopped", message)
             self.session._draw(self.session.analysis, full=False)
         self._draw(None, plots=True)
 
@@ -322,7 +391,54 @@ class SimulationPanel:
             self.playing = False
             self.session.notify("Simulation stopped", f"{type(exc).__name__}: {exc}")
 
+    # --------------------------------------------------------------------------- remote frames
+    def _on_event(self, kind: str, value) -> None:
+        """From the pool's reader thread: keep it for this panel's thread (never draw here)."""
+        with self._mail_lock:
+            self._mail.append((kind, value))
+            if len(self._mail) > 128:  # the page is far behind: keep the latest
+                del self._mail[:-64]
+        if kind == "lost":
+            self.playing = False
+            self._ensure_thread()
+        self._wake.set()
+
+    def _clear_mail(self) -> None:
+        with self._mail_lock:
+            self._mail.clear()
+        self._pace = None
+
+    def _loop_remote(self) -> None:
+        """Draw the latest frame the worker streamed (older ones only add plot samples)."""
+        while not self._closed.is_set():
+            self._wake.wait(0.2)
+            self._wake.clear()
+            with self._mail_lock:
+                mail, self._mail = self._mail, []
+            records = [v[0] for k, v in mail if k == "frame"]
+            for kind, value in mail:
+                if kind == "frame":
+                    self._pace = value[1]
+                elif kind in ("stopped", "lost"):
+                    self.playing = False
+                    self.session.notify("Simulation stopped", str(value))
+            if not records:
+                if any(k in ("stopped", "lost") for k, _ in mail):
+                    self._draw(None, plots=False)
+                continue
+            now = time.perf_counter()
+            self._draw(records[-1], plots=now - self._last_plot >= 1.0 / PLOT_HZ, earlier=records[:-1])
+            pace = self._pace
+            if pace is not None and pace.get("behind") and not self._behind_said and self.playing:
+                self._behind_said = True
+                self.session.notify("Simulation behind real time",
+                                    f"The server is busy: the simulation runs at {pace['real_time_fraction']:.2f}x "
+                                    f"real time ({pace['lag']:.2f} s behind the wall clock).")
+
     def _loop(self) -> None:
+        if self.remote:
+            self._loop_remote()
+            return
         frame = 1.0 / FRAME_HZ
         while not self._closed.is_set():
             if not self.playing:
@@ -349,22 +465,29 @@ class SimulationPanel:
             self._closed.wait(max(0.0, frame - (time.perf_counter() - start)))
 
     def close(self) -> None:
-        """Stop the thread (the tab closed)."""
+        """Stop the thread and free the worker's simulation (the tab closed)."""
         self.playing = False
         self._closed.set()
         self._wake.set()
+        with self.lock:
+            self._close_sim()
+
+    def _close_sim(self) -> None:
+        if self.sim is not None and hasattr(self.sim, "close"):
+            self.sim.close()
 
     # ---------------------------------------------------------------------------------- drawing
-    def _draw(self, record, plots: bool) -> None:
-        """Draw the arm at `record` (None: nothing new) and, if `plots`, the plots of the samples."""
+    def _draw(self, record, plots: bool, earlier=()) -> None:
+        """Draw the arm at `record` (None: nothing new) and, if `plots`, the plots of the samples
+        (`earlier` records, streamed but not drawn, add their samples)."""
         session = self.session
         with session.lock:
             if self.sim is None or self.sim.scene is not session.scene:
                 return  # the scene changed meanwhile
-            if record is not None:
-                values = [pick(record) for _, _, pick in self._series]
+            for r in (*earlier, *((record,) if record is not None else ())):
+                values = [pick(r) for _, _, pick in self._series]
                 if all(len(v) == len(names) for v, (_, names, _) in zip(values, self._series)):
-                    self._samples.append((record.t, values))  # else a step from before a settings change
+                    self._samples.append((r.t, values))  # else a step from before a settings change
             with session.owner.atomic():
                 if record is not None:
                     session.mechanism_view.update(record.q)
@@ -402,6 +525,9 @@ class SimulationPanel:
         if self._refused is not None:
             essential += (f'<p class="hv-badge bad" data-sim-refused>Your essential variables are not used: '
                           f'{html.escape(self._refused)}</p>')
+        lost = getattr(sim, "lost", None)
+        if record is None and lost is not None:
+            essential += f'<p class="hv-badge bad" data-sim-lost>⚠ {html.escape(lost)}</p>'
         if record is None:
             t = sim.t if sim is not None else 0.0
             self.status.content = (f'<p class="hv-note">t = {t:.3f} s. Press Play to run the hybrid '
@@ -411,6 +537,13 @@ class SimulationPanel:
         if record.warnings:
             warning = "".join(f'<p class="hv-badge bad">⚠ {html.escape(w)}</p>' for w in record.warnings)
         state = "running" if self.playing else "paused"
+        pace = self._pace if self.playing and self.remote else None
+        if pace is not None and pace.get("behind"):
+            warning += (f'<p class="hv-badge bad" data-sim-behind>⚠ Behind real time: '
+                        f'{pace["real_time_fraction"]:.2f}x (the server is busy)</p>')
+        if lost is not None:
+            warning += f'<p class="hv-badge bad" data-sim-lost>⚠ {html.escape(lost)}</p>'
+            state = "stopped"
         self.status.content = (f'<p class="hv-note" data-sim-t="{record.t:.4f}">t = {record.t:.3f} s, {state}, '
                                f'mode {html.escape(sim.mode)}</p>{essential}{warning}')
 
