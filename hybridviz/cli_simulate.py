@@ -26,7 +26,7 @@ def simulate(scene_name: str, mode: str, duration: float | None) -> tuple[dict, 
     if not math.isfinite(duration) or duration <= 0 or duration > MAX_DURATION:
         raise HybridvizError(f"--duration must be a number of seconds in (0, {MAX_DURATION:g}], got {duration:g}")
     steps = max(1, int(round(duration / scene.dt)))
-    sim = Simulation(scene, mode, record_seconds=steps * scene.dt + scene.dt)
+    sim = Simulation(scene, mode, record_seconds=steps * scene.dt + scene.dt, record_every=1)  # every step
     sim.step(steps)
     records = sim.records
 

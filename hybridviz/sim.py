@@ -487,16 +487,24 @@ class Simulation:
     """The plant, the controller and the mechanism of one scene, stepped together.
 
     ``step`` advances the plant by whole control steps (one control step per plant step, ``scene.dt``)
-    and keeps the last ``record_seconds`` of :class:`StepRecord`; ``summary`` covers the whole run
-    (every step). Not thread-safe: each session owns its Simulation. ``fast=False`` runs the
+    and keeps a history of :class:`StepRecord` over the last ``record_seconds``: every
+    ``record_every``-th step (the steps whose index is a multiple of it: t = 0, 10 dt, 20 dt, ... by
+    default) plus always the latest one, so ``records`` holds at most
+    ``ceil(record_seconds / dt / record_every) + 1`` records. The default 10 keeps 2000 points of a
+    20 s window, several times what a plot shows, at a tenth of the memory of every step (about 1.7
+    instead of 17 MiB a tab, 3 instead of 30 once ``records`` was read); ``record_every=1`` keeps every
+    step (``python app.py simulate`` writes the full time series that way). ``summary`` covers every
+    step of the run whatever the history keeps (running sums and maxima). Not thread-safe: each session owns its Simulation. ``fast=False`` runs the
     straightforward reference path (same results to rounding, several times slower). ``settings``
     (an :class:`~hybridviz.analysis.Settings`, None for the scene's) gives the essential variables the
     controller's filters are built from; an impossible task raises
     :class:`~hybridviz.control.InfeasibleTaskError` with the analysis's reason.
     """
 
+    RECORD_EVERY = 10  # the default decimation of the history
+
     def __init__(self, scene: Scene, mode: str = "west_asada", record_seconds: float = 20.0, *,
-                 settings: Settings | None = None, fast: bool = True):
+                 settings: Settings | None = None, fast: bool = True, record_every: int | None = None):
         self.scene = scene
         self.mechanism = Mechanism(scene)
         check_mode(self.mechanism, mode)
@@ -504,7 +512,12 @@ class Simulation:
         self.dt = scene.dt
         self.fast = fast
         self._settings = settings  # None: the scene's essential variables (never checked, as always)
+        every = self.RECORD_EVERY if record_every is None else record_every
+        if int(every) != every or every < 1:
+            raise HybridvizError(f"record_every must be a whole number >= 1, got {record_every!r}")
+        self.record_every = int(every)
         self._record_len = max(1, int(round(record_seconds / scene.dt)))
+        self._history_len = -(-self._record_len // self.record_every)  # ceil
         self._offset = np.zeros(3)
         self.reset()
 
@@ -516,8 +529,11 @@ class Simulation:
         self._controller.set_target_offset(self._offset)
         self._steps = 0
         self._q = self.mechanism.q_start.tolist()
-        # Entries are StepRecords or, from the fast loop, the flat tuples they are built from on demand.
-        self._records: deque = deque(maxlen=self._record_len)
+        # The decimated history (every record_every-th step). Entries are StepRecords or, from the fast
+        # loop, the flat tuples they are built from on demand; _latest is the last step's StepRecord.
+        self._records: deque = deque(maxlen=self._history_len)
+        self._latest: StepRecord | None = None
+        self._pending = False  # whether the history may hold tuples not built yet
         self._acc = {"sq_err": 0.0, "sq_err_axes": [], "n": 0,
                      "sq_force": 0.0, "max_force": 0.0, "max_rel": 0.0, "n_force": 0,
                      "no_contact": 0, "violation": 0.0, "saturated": 0, "lost_at": None}
@@ -542,7 +558,7 @@ class Simulation:
         # What the fast loop needs, in one tuple (one attribute load a call instead of a dozen).
         self._context = (plant, controller.step_values, plant.step_values, plant.read_state, self.dt,
                          self.scene.task.settle, self._acc, self._acc["sq_err_axes"], self._ef_rows,
-                         self._ef_index, self._target_norm, self._records.append, self._layout)
+                         self._ef_index, self._target_norm, self._records, self._layout, self.record_every)
 
     @property
     def settings(self) -> Settings:
@@ -591,21 +607,27 @@ class Simulation:
 
     @property
     def records(self) -> list[StepRecord]:
-        """The most recent step records (at most ``record_seconds`` of them), oldest first."""
-        return self._build_records()
+        """The kept step records, oldest first: every ``record_every``-th step of the last
+        ``record_seconds``, then the latest step (every step when ``record_every`` is 1)."""
+        built = self._build_records()
+        latest = self._latest
+        if latest is not None and (not built or built[-1] is not latest):
+            built.append(latest)
+        return built
 
     @property
     def last_record(self) -> StepRecord | None:
         """The record of the last step (None before the first), without building the others."""
-        return self._records[-1] if self._records else None  # step() leaves a StepRecord there
+        return self._latest
 
     def _build_records(self) -> list[StepRecord]:
         """Turn every flat tuple of the history into its StepRecord, in place; return them all."""
         records = self._records
-        if any(type(r) is tuple for r in records):
+        if self._pending:  # step(n > 1) may have left tuples (a step(1) turns its own at once)
+            self._pending = False
             layout = self._layout
             built = [r if type(r) is StepRecord else _record_of(r, layout) for r in records]
-            records.clear()  # the same deque: the fast loop holds its append
+            records.clear()  # the same deque: the fast loop holds it
             records.extend(built)
             return built
         return list(records)
@@ -618,7 +640,9 @@ class Simulation:
         if not self.fast:
             return self._step_reference(n)
         (plant, control, advance, read_state, dt, settle, acc, sq_axes, ef_rows, ef_index, target_norm,
-         append, layout) = self._context
+         records, layout, every) = self._context
+        append = records.append
+        kept = False
         sq_err, violation, sq_force = acc["sq_err"], acc["violation"], acc["sq_force"]
         max_force, max_rel, n_force = acc["max_force"], acc["max_rel"], acc["n_force"]
         steps = self._steps
@@ -630,6 +654,7 @@ class Simulation:
             (tau, q, qd, ee_x, ee_y, ee_a, target, err, f_target, residual,
              saturated) = control(t, theta, theta_dot, measured, in_contact)
             advance(tau, theta, theta_dot)
+            kept = steps % every == 0
             steps += 1
             if not in_contact:
                 acc["no_contact"] += 1
@@ -658,15 +683,22 @@ class Simulation:
                     if target_norm > 0 and worst / target_norm > max_rel:
                         max_rel = worst / target_norm
                 n_force += 1
-            append((t, *q, *qd, *measured, *f_target, ee_x, ee_y, ee_a, *target, *err, *tau, in_contact,
-                    saturated))
+            if kept:
+                append((t, *q, *qd, *measured, *f_target, ee_x, ee_y, ee_a, *target, *err, *tau, in_contact,
+                        saturated))
         acc["n"] += n
         acc["sq_err"], acc["violation"], acc["sq_force"] = sq_err, violation, sq_force
         acc["max_force"], acc["max_rel"], acc["n_force"] = max_force, max_rel, n_force
         self._steps = steps
         self._q = q
-        records = self._records
-        record = records[-1] = _record_of(records[-1], layout)
+        if n > 1:
+            self._pending = True
+        if kept:  # the latest step is in the history too: the same object in both
+            record = records[-1] = _record_of(records[-1], layout)
+        else:
+            record = _record_of((t, *q, *qd, *measured, *f_target, ee_x, ee_y, ee_a, *target, *err, *tau,
+                                 in_contact, saturated), layout)
+        self._latest = record
         return record
 
     def _step_reference(self, n: int) -> StepRecord:
@@ -676,8 +708,10 @@ class Simulation:
         settle = self.scene.task.settle
         acc = self._acc
         record = None
+        every = self.record_every
         for _ in range(n):
             t = self._steps * self.dt
+            kept = self._steps % every == 0
             theta, theta_dot = plant.joint_state()
             measured = plant.wrench.copy()
             in_contact = plant.in_contact
@@ -714,7 +748,9 @@ class Simulation:
                 essential_error=err, tau=out.tau, in_contact=in_contact,
                 torque_saturated=bool(out.saturated), warnings=tuple(warnings),
             )
-            self._records.append(record)
+            if kept:
+                self._records.append(record)
+            self._latest = record
         return record
 
     def summary(self) -> dict:

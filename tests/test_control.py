@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def _run(scene_name: str, mode: str, seconds: float | None = None, scene=None) -> Simulation:
     scene = scene or load_scene(scene_name)
-    sim = Simulation(scene, mode)
+    sim = Simulation(scene, mode, record_every=1)
     duration = seconds if seconds is not None else scene.task.duration + scene.task.settle
     sim.step(int(round(duration / scene.dt)))
     return sim
@@ -242,8 +242,8 @@ def test_fast_path_reproduces_the_reference_path(scene_name, mode):
     Pinocchio kinematics, SVD/QR filters, numpy, Plant.step), over the whole task."""
     scene = load_scene(scene_name)
     steps = int(round((scene.task.duration + scene.task.settle) / scene.dt))
-    fast = Simulation(scene, mode, record_seconds=steps * scene.dt)
-    reference = Simulation(scene, mode, record_seconds=steps * scene.dt, fast=False)
+    fast = Simulation(scene, mode, record_seconds=steps * scene.dt, record_every=1)
+    reference = Simulation(scene, mode, record_seconds=steps * scene.dt, fast=False, record_every=1)
     assert fast._controller.fast_note == "fast path on", fast._controller.fast_note
     assert fast._controller._fast_mode == mode, "the fast path must cover every shipped scene and mode"
     fast.step(steps)  # one call: records kept as tuples, built on demand
@@ -261,7 +261,7 @@ def test_fast_path_follows_mode_switches_and_drags_like_the_reference():
     """theta_d's virtual entries, the applied offset and the force integral carry over identically."""
     runs = []
     for fast in (True, False):
-        sim = Simulation(load_scene("jig_hand"), fast=fast)
+        sim = Simulation(load_scene("jig_hand"), fast=fast, record_every=1)
         sim.step(300)
         sim.set_target_offset([0.02, 0.0, 0.01])
         sim.step(200)
@@ -280,10 +280,10 @@ def test_ill_conditioned_steps_fall_back_to_the_reference_path(monkeypatch):
     from hybridviz import control
 
     scene = load_scene("peg_in_hole")
-    reference = Simulation(scene, fast=False)
+    reference = Simulation(scene, fast=False, record_every=1)
     reference.step(300)
     monkeypatch.setattr(control, "FAST_COND_LIMIT", 0.0)  # every closed form counts as ill-conditioned
-    sim = Simulation(scene)
+    sim = Simulation(scene, record_every=1)
     calls = []
     original = sim._controller._update_reference
     sim._controller._update_reference = lambda *a: calls.append(1) or original(*a)
@@ -337,8 +337,9 @@ def test_chosen_essential_variables_run_alike_on_both_paths(scene_name, position
     checks = analyze(Mechanism(scene), Mechanism(scene).q_start, np.zeros(3), settings).checks
     assert checks.position_feasible and checks.force_feasible, checks.verdict
     steps = 800
-    fast = Simulation(scene, settings=settings, record_seconds=steps * scene.dt)
-    reference = Simulation(scene, settings=settings, record_seconds=steps * scene.dt, fast=False)
+    fast = Simulation(scene, settings=settings, record_seconds=steps * scene.dt, record_every=1)
+    reference = Simulation(scene, settings=settings, record_seconds=steps * scene.dt, fast=False,
+                           record_every=1)
     assert (fast._controller._fast_mode == "west_asada") == covered, fast._controller._fast_mode
     fast.step(steps)
     reference.step(steps)
@@ -385,7 +386,7 @@ def test_settings_changed_mid_run_apply_alike_on_both_paths():
     scene = load_scene("jig_hand")
     runs = []
     for fast in (True, False):
-        sim = Simulation(scene, fast=fast)
+        sim = Simulation(scene, fast=fast, record_every=1)
         sim.step(300)
         sim.set_settings(_chosen(scene, None, ()))
         sim.step(200)
@@ -411,11 +412,10 @@ def test_arbitrary_directions_are_held_loosely():
     """Jig hand with only x essential: one allowable direction is arbitrary (the arm turning about its
     foot). Unheld, the foot lifted off after about 1 s and the run went wild; held at K_a = 0.05 K_p the
     hand stays on the surface for the whole task, x tracks, and y and phi stay within a loose range."""
-
     scene = load_scene("jig_hand")
     settings = _chosen(scene, ("x",), None)
     steps = int(round((scene.task.duration + scene.task.settle) / scene.dt))
-    sim = Simulation(scene, settings=settings, record_seconds=steps * scene.dt)
+    sim = Simulation(scene, settings=settings, record_seconds=steps * scene.dt, record_every=1)
     controller = sim._controller
     assert controller.n_allowable == 2 and controller.E_p.shape[1] == 1
     sim.step(steps)

@@ -112,7 +112,7 @@ def test_same_run_twice_is_identical():
 
 def test_records_are_frozen_bounded_and_shaped():
     scene = load_scene("jig_hand")
-    sim = Simulation(scene, record_seconds=0.05)
+    sim = Simulation(scene, record_seconds=0.05, record_every=1)
     record = sim.step(100)
     assert isinstance(record, StepRecord)
     assert len(sim.records) == 50 and sim.records[-1] is record
@@ -167,7 +167,7 @@ def test_both_paths_are_deterministic(fast):
 
 
 def test_records_built_on_demand_are_step_records_whatever_the_step_sizes():
-    sim = Simulation(load_scene("jig_hand"), record_seconds=0.02)
+    sim = Simulation(load_scene("jig_hand"), record_seconds=0.02, record_every=1)
     first = sim.step(1)
     sim.step(7)
     last = sim.step(1)
@@ -177,3 +177,64 @@ def test_records_built_on_demand_are_step_records_whatever_the_step_sizes():
     assert [r.t for r in records] == pytest.approx([i * sim.dt for i in range(9)])
     sim.step(30)
     assert len(sim.records) == 20 and all(isinstance(r, StepRecord) for r in sim.records)
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_history_is_decimated_bounded_and_ends_with_the_latest_step(fast):
+    """By default every 10th step of the last record_seconds is kept, plus the latest step; the kept
+    records are the very ones a full history has, whatever the step sizes."""
+    scene = load_scene("jig_hand")
+    full = Simulation(scene, record_seconds=0.05, record_every=1, fast=fast)
+    sim = Simulation(scene, record_seconds=0.05, fast=fast)
+    assert sim.record_every == Simulation.RECORD_EVERY == 10 and sim.last_record is None and sim.records == []
+    first = sim.step(1)
+    assert sim.records == [first] and sim.last_record is first
+    for n in (1, 7, 1, 13, 77):
+        last = sim.step(n)
+        assert sim.last_record is last and sim.records[-1] is last
+    full.step(100)
+    assert sim.records[0] is sim.records[0], "records are built once"
+    ts = [r.t for r in sim.records]
+    assert ts == pytest.approx([0.05, 0.06, 0.07, 0.08, 0.09, 0.099]), ts
+    by_t = {round(r.t / scene.dt): r for r in full.records}
+    for r in sim.records:
+        other = by_t[round(r.t / scene.dt)]
+        for field in dataclasses.fields(StepRecord):
+            a, b = getattr(r, field.name), getattr(other, field.name)
+            assert np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b, field.name
+    assert len(full.records) == 50
+    assert sim.summary() == full.summary(), "the summary covers every step whatever the history keeps"
+    with pytest.raises(HybridvizError):
+        Simulation(scene, record_every=0)
+
+
+@pytest.mark.parametrize("scene_name", ["jig_hand", "two_robot_grasp"])
+def test_summary_running_sums_equal_the_full_history(scene_name):
+    """The summary's running sums and maxima against the same figures computed from every step."""
+    scene = load_scene(scene_name)
+    robot = scene.robots[0]  # weak first robot: some torque-limit hits to count
+    weak = dataclasses.replace(robot, links=tuple(dataclasses.replace(l, torque_limit=l.torque_limit * 0.6)
+                                                  for l in robot.links))
+    scene = dataclasses.replace(scene, robots=(weak, *scene.robots[1:]))
+    full = Simulation(scene, record_every=1)
+    decimated = Simulation(scene)
+    full.step(900)
+    for n in (1, 299, 600):
+        decimated.step(n)
+    records = full.records
+    assert len(records) == 900
+    summary = full.summary()
+    assert decimated.summary() == summary
+    err = np.array([r.essential_error for r in records])
+    assert summary["essential_error_rms"] == pytest.approx(np.sqrt(np.mean(np.sum(err**2, axis=1))), rel=1e-12)
+    for name, column in zip(summary["essential_error_rms_axes"], err.T):
+        assert summary["essential_error_rms_axes"][name] == pytest.approx(np.sqrt(np.mean(column**2)), rel=1e-12)
+    E_f = full._controller.E_f
+    after = [r for r in records[1:] if r.t >= scene.task.settle]
+    fe = np.array([E_f.T @ (r.contact_force - r.force_target) for r in after]).reshape(len(after), -1)
+    if fe.size:
+        assert summary["force_error_rms"] == pytest.approx(np.sqrt(np.mean(np.sum(fe**2, axis=1))), rel=1e-12)
+        assert summary["force_error_max"] == pytest.approx(np.max(np.abs(fe)), rel=1e-12)
+    assert summary["torque_limit_hits"] == sum(r.torque_saturated for r in records)
+    assert summary["time_without_contact"] == pytest.approx(sum(not r.in_contact for r in records) * scene.dt)
+    assert summary["steps"] == 900 and summary["t"] == pytest.approx(0.9)
