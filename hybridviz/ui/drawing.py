@@ -215,69 +215,161 @@ class DragGizmo:
         return px, py, 2.0 * math.atan2(z, w)
 
 
-class TwistSpaceView:
-    """The paper's Figures 5 and 6: twist space (dx, dy, dphi) with the allowable subspace
-    (range of wP_ap), the essential subspace (range of wP_ep) and dr, dr', dr''.
+class SubspaceView:
+    """One subspace of twist space, drawn from an orthonormal basis (3, r) of it: nothing (r = 0), a
+    line through the origin (r = 1), a disc in its plane, outlined and lightly filled (r = 2), or the
+    whole space, a faint cube labelled "all of R³" (r = 3). Every point drawn is origin ± s * columns.
 
-    A subspace is drawn as the image of a cube's edges and axes under its projector: a plane shows
-    as a flat hexagon, a line as a segment. Vectors are scaled together to fit the inset.
+    A disc, not a square, because a disc depends only on the plane, not on which orthonormal pair
+    spans it: the picture does not spin when the basis turns within the same plane.
+    """
+
+    RIM_SEGMENTS = 48
+
+    def __init__(self, scene_api, root: str, title: str, color: str, extent: float, cube: float,
+                 label_toward, label_anchor: str, thickness: float = 1.0, lift=(0.0, 0.0, 0.0)):
+        self.title = title
+        self.extent = extent  # [inset units] half-length of the line, radius of the disc
+        self._toward = np.asarray(label_toward, dtype=float)  # the label sits at the end drawn this way
+        c = P[color]
+        angles = np.linspace(0.0, 2.0 * math.pi, self.RIM_SEGMENTS + 1)
+        self._circle = np.stack([np.cos(angles), np.sin(angles)], axis=1)  # (segments + 1, 2)
+        # Lifted toward the camera, so a subspace drawn on top of the other one shows both.
+        scene_api.add_frame(root, show_axes=False, position=tuple(float(v) for v in lift))
+        zeros = np.zeros((1, 2, 3), np.float32)
+        self.line = scene_api.add_line_segments(f"{root}/line", points=zeros, colors=c, thickness=4.0 * thickness,
+                                                thickness_units="screen", visible=False)
+        self.rim = scene_api.add_line_segments(f"{root}/rim", points=np.zeros((self.RIM_SEGMENTS, 2, 3), np.float32),
+                                               colors=c, thickness=2.5 * thickness, thickness_units="screen",
+                                               visible=False)
+        fan = [(0, i, i + 1) for i in range(1, self.RIM_SEGMENTS)] + [(0, self.RIM_SEGMENTS, 1)]
+        self.fill = scene_api.add_mesh_simple(
+            f"{root}/fill", np.zeros((self.RIM_SEGMENTS + 1, 3), np.float32), np.array(fan, np.uint32),
+            color=c, opacity=0.16, side="double", flat_shading=True, cast_shadow=False,
+            receive_shadow=False, visible=False)
+        self.corner = np.array([cube, cube, cube])
+        self.cube = scene_api.add_line_segments(f"{root}/all", points=_cube_edges(cube).astype(np.float32),
+                                                colors=_faint(c), thickness=1.5, thickness_units="screen",
+                                                visible=False)
+        self.label = scene_api.add_label(f"{root}/label", title, position=(0.0, 0.0, 0.0),
+                                         font_screen_scale=0.75, anchor=label_anchor, visible=False)
+        self._drawn: tuple | None = None  # the basis on the page
+
+    def update(self, basis: np.ndarray) -> None:
+        """Draw the subspace spanned by the columns of `basis` (3, r), orthonormal; nothing to do
+        when it is the basis drawn."""
+        B = np.asarray(basis, dtype=float).reshape(3, -1)
+        key = (B.shape, B.tobytes())
+        if key == self._drawn:
+            return
+        r = B.shape[1]
+        h = self.extent
+        if r == 1:
+            end = h * B[:, 0]
+            end = end if end @ self._toward >= 0.0 else -end
+            self.line.points = np.array([[-end, end]], dtype=np.float32)
+            self.label.position = tuple(float(v) for v in 1.12 * end)
+            self.label.text = f"{self.title}: a line"
+        elif r == 2:
+            rim = h * self._circle @ B.T  # (segments + 1, 3): origin + s * (cos t, sin t) columns
+            self.rim.points = np.stack([rim[:-1], rim[1:]], axis=1).astype(np.float32)
+            self.fill.vertices = np.vstack([np.zeros((1, 3)), rim[:-1]]).astype(np.float32)
+            self.label.position = tuple(float(v) for v in 1.08 * rim[int(np.argmax(rim @ self._toward))])
+            self.label.text = f"{self.title}: a plane"
+        elif r >= 3:
+            self.label.position = tuple(float(v) for v in self.corner * np.sign(self._toward) * 1.05)
+            self.label.text = f"{self.title}: all of R³"
+        self.line.visible = r == 1
+        self.rim.visible = self.fill.visible = r == 2
+        self.cube.visible = r >= 3
+        self.label.visible = r >= 1
+        self._drawn = key
+
+
+class TwistSpaceView:
+    """The paper's Figures 5 and 6: twist space (dx, dy, dphi) with the allowable subspace (the
+    end-effector motions the constraints allow, range(J_t P_ap)), the essential subspace
+    (range(E_p)) and dr, dr', dr''.
+
+    The subspaces come from the analysis's orthonormal bases, not from wP_ap and wP_ep: eq. (17)'s
+    wP_ap = J_t P_ap J_t^+ is not a projector when some joints do not move the end effector, so its
+    image of a cube is not the allowable subspace. Vectors are scaled together to fit the inset; a
+    dashed line from the tip of dr to the tips of dr' and dr'' shows what each changed (for dr'' it
+    is perpendicular to the essential subspace: the essential part is kept).
     """
 
     SIZE = 0.32  # [m] half-size of the inset in the world view
+    DASHES = 8  # dashes per connector
 
     def __init__(self, scene_api, origin, root: str = "/twist"):
-        # Tilt the inset so the dphi axis (its z) shows in the top view.
-        tilt = geometry.quaternion_z(0.0)
-        a, b = -0.9, 0.6  # rotation about x, then about z (a readable oblique view)
+        # An oblique view: the dx-dy plane nearly face-on like the main view (dx right, dy up, so dr
+        # points the same way in both), dphi receding up and to the left. Rotation about x, then y.
+        a, b = -0.41, -0.58
         qx = (math.cos(a / 2), math.sin(a / 2), 0.0, 0.0)
-        qz = (math.cos(b / 2), 0.0, 0.0, math.sin(b / 2))
-        tilt = _qmul(qx, qz)
+        qy = (math.cos(b / 2), 0.0, math.sin(b / 2), 0.0)
         self.group = scene_api.add_frame(root, show_axes=False, position=(origin[0], origin[1], 0.0),
-                                         wxyz=tilt)
+                                         wxyz=_qmul(qy, qx))
+        # The direction toward the camera (world +z) in inset coordinates: the last row of Ry(b) Rx(a).
+        toward_camera = np.array([-math.sin(b), math.cos(b) * math.sin(a), math.cos(b) * math.cos(a)])
         s = self.SIZE
         axes = np.array([[[-s, 0, 0], [s, 0, 0]], [[0, -s, 0], [0, s, 0]], [[0, 0, -s], [0, 0, s]]])
         scene_api.add_line_segments(f"{root}/axes", points=axes, colors=P["axes"], thickness=1.5, thickness_units="screen")
         for text, pos in (("dx", (s * 1.1, 0, 0)), ("dy", (0, s * 1.1, 0)), ("dφ", (0, 0, s * 1.1))):
             scene_api.add_label(f"{root}/label_{text}", text, position=pos, font_screen_scale=0.8)
-        scene_api.add_label(f"{root}/title", "twist space (Fig. 5, 6)", position=(-s, -s * 1.25, 0),
-                            font_screen_scale=0.8)
-        self.cube = _cube_segments(s * 0.8)
+        scene_api.add_label(f"{root}/title", "twist space (Fig. 5, 6)", position=(0.0, -s * 1.45, 0.0),
+                            anchor="top-center", font_screen_scale=0.8)
+        # Labels below the origin (vectors dragged upward stay clear): allowable to the lower right,
+        # essential to the lower left (the label_toward directions are those screen directions in
+        # inset coordinates). The essential subspace is drawn thinner and on top of the allowable one.
         self.spaces = {
-            "wP_ap": scene_api.add_line_segments(f"{root}/allowable", points=self.cube.astype(np.float32),
-                                                 colors=P["allowable_space"], thickness=2.0, thickness_units="screen"),
-            "wP_ep": scene_api.add_line_segments(f"{root}/essential", points=self.cube.astype(np.float32),
-                                                 colors=P["essential_space"], thickness=2.0, thickness_units="screen"),
+            "allowable_twist_basis": SubspaceView(scene_api, f"{root}/allowable", "allowable", "allowable_space",
+                                                  s * 0.9, s * 0.8, label_toward=(0.84, -0.7, -0.9),
+                                                  label_anchor="top-left", thickness=1.4),
+            "essential_twist_basis": SubspaceView(scene_api, f"{root}/essential", "essential", "essential_space",
+                                                  s * 0.9, s * 0.7, label_toward=(-0.84, -1.1, 0.1),
+                                                  label_anchor="top-right", thickness=0.8,
+                                                  lift=toward_camera * 0.01),
         }
-        # dr, dr', dr'' share one style: one node, one arrow per vector long enough to show.
-        self._colors = np.array([_rgb(color) for _, _, color in VECTORS], dtype=np.uint8)
-        self.arrows = scene_api.add_arrows(f"{root}/vectors", points=np.zeros((len(VECTORS), 2, 3), np.float32),
-                                           colors=self._colors, shaft_radius=0.006, head_radius=0.015,
-                                           head_length=0.03, visible=False)
-        self._drawn_spaces: dict[str, bytes] = {}  # projector bytes on the page, per subspace
+        # dr widest, dr'' thinnest (as in the main view), each thinner one lifted toward the camera
+        # past the wider ones' surface, so dr'' lying on dr shows both.
+        self.arrows, self._widths = [], (0.011, 0.0075, 0.0045)
+        for i, (width, (key, _, color)) in enumerate(zip(self._widths, VECTORS)):
+            self.arrows.append(scene_api.add_arrows(
+                f"{root}/{key}", points=np.zeros((1, 2, 3), np.float32), colors=_rgb(color),
+                shaft_radius=width, head_radius=width * 2.4, head_length=width * 4.5,
+                position=tuple(float(v) for v in toward_camera * 0.03 * i), visible=False))
+        colors = np.array([_rgb(color) for _, _, color in VECTORS[1:]], dtype=np.uint8)
+        self.connectors = scene_api.add_line_segments(
+            f"{root}/connectors", points=np.zeros((2 * self.DASHES, 2, 3), np.float32),
+            colors=np.repeat(colors, self.DASHES, axis=0)[:, None, :].repeat(2, axis=1),
+            thickness=1.5, thickness_units="screen")
+        dash = np.linspace(0.0, 1.0, 2 * self.DASHES + 1)[:-1].reshape(self.DASHES, 2)  # (dashes, 2)
+        self._dash = dash[None, :, :, None]  # fractions along each connector
         self._drawn_vectors: bytes | None = None
-        self._drawn_shown: tuple[bool, ...] = (True,) * len(VECTORS)  # which vectors the node holds
+        self._drawn_shown: tuple[bool, ...] | None = None  # which arrows are visible on the page
 
     def update(self, analysis: Analysis) -> None:
-        for key, handle in self.spaces.items():  # the projectors change with q and settings, not dr
-            M = np.asarray(getattr(analysis, key), dtype=float)
-            if self._drawn_spaces.get(key) != M.tobytes():
-                handle.points = (self.cube @ M.T).astype(np.float32)
-                self._drawn_spaces[key] = M.tobytes()
+        for key, space in self.spaces.items():  # the bases change with q and settings, not with dr
+            space.update(getattr(analysis, key))
         V = np.array([getattr(analysis, key) for key, _, _ in VECTORS], dtype=float)  # (3 vectors, 3)
         if V.tobytes() == self._drawn_vectors:
             return
-        longest = float(np.abs(V).max())
-        scale = self.SIZE * 0.9 / longest if longest > MIN_ARROW else 0.0
-        tips = V * scale
-        shown = np.abs(tips).max(axis=1) > 1e-4  # a shorter arrow has no direction to show
-        if shown.any():
-            points = np.zeros((int(shown.sum()), 2, 3), dtype=np.float32)
-            points[:, 1] = tips[shown]
-            self.arrows.points = points
-            if tuple(shown) != self._drawn_shown:  # the same batch as the points: never out of step
-                self.arrows.colors = self._colors[shown]
-                self._drawn_shown = tuple(shown)
-        self.arrows.visible = bool(shown.any())
+        lengths = np.linalg.norm(V, axis=1)
+        scale = self.SIZE / float(lengths.max()) if lengths.max() > MIN_ARROW else 0.0
+        tips, lengths = V * scale, lengths * scale
+        shown = tuple(bool(v) for v in lengths > 1e-4)  # a shorter arrow has no direction to show
+        for arrow, tip, length, width, visible in zip(self.arrows, tips, lengths, self._widths, shown):
+            if visible:  # a short arrow gets a smaller head, so it still shows a shaft and a direction
+                arrow.points = np.array([[[0.0, 0.0, 0.0], tip]], dtype=np.float32)
+                arrow.head_length = min(width * 4.5, 0.4 * float(length))
+                arrow.head_radius = min(width * 2.4, 0.55 * arrow.head_length)
+        # Dashes from dr's tip to the tips of dr' and dr'' (points along the segment between two tips).
+        ends = tips[1:, None, None, :]
+        self.connectors.points = (tips[0] + (ends - tips[0]) * self._dash).reshape(-1, 2, 3).astype(np.float32)
+        if shown != self._drawn_shown:
+            for arrow, visible in zip(self.arrows, shown):
+                arrow.visible = visible
+            self._drawn_shown = shown
         self._drawn_vectors = V.tobytes()
 
 
@@ -299,8 +391,8 @@ class SceneLegend:
 
     ENTRIES = (("dr", "dr requested (gizmo)"), ("dr_allowable", "dr' = J_t P_ap J_t+ dr, ghost after dθ'"),
                ("dr_filtered", "dr'' = J_t F_p J_t+ dr, ghost after dθ''"),
-               ("allowable_space", "allowable subspace: wP_ap × unit cube"),
-               ("essential_space", "essential subspace: wP_ep × unit cube"),
+               ("allowable_space", "allowable subspace: range(J_t P_ap), inset"),
+               ("essential_space", "essential subspace: range(E_p), inset"),
                ("active_joint", "● active joint"), ("virtual_joint", "○ ▭ passive virtual joints"),
                ("contact", "contact point"))
 
@@ -319,14 +411,17 @@ class SceneLegend:
                                     thickness_units="screen")
 
 
-def _cube_segments(h: float) -> np.ndarray:
-    """The 12 edges and 3 axes of the cube [-h, h]^3 as (15, 2, 3) segments."""
+def _cube_edges(h: float) -> np.ndarray:
+    """The 12 edges of the cube [-h, h]^3 as (12, 2, 3) segments."""
     corners = np.array([[x, y, z] for x in (-h, h) for y in (-h, h) for z in (-h, h)])
     edges = [(i, j) for i in range(8) for j in range(i + 1, 8)
              if np.count_nonzero(corners[i] != corners[j]) == 1]
-    segs = [[corners[i], corners[j]] for i, j in edges]
-    segs += [[[-h, 0, 0], [h, 0, 0]], [[0, -h, 0], [0, h, 0]], [[0, 0, -h], [0, 0, h]]]
-    return np.array(segs, dtype=float)
+    return np.array([[corners[i], corners[j]] for i, j in edges], dtype=float)
+
+
+def _faint(color, amount: float = 0.55) -> tuple[int, int, int]:
+    """The colour mixed `amount` of the way toward white (for the quiet 'all of R³' cube)."""
+    return tuple(int(round(c + (255 - c) * amount)) for c in color)
 
 
 def _qmul(a, b):

@@ -109,7 +109,8 @@ def motion_html(analysis: Analysis) -> str:
 
 
 def checks_html(analysis: Analysis) -> str:
-    """Return the checks: the verdict in plain words, the paper's identities, the ranks."""
+    """Return the checks: the verdict in plain words, the notes (facts that are not problems, in the
+    quiet note style), the paper's identities, the ranks."""
     c = analysis.checks
     feasible = c.position_feasible and c.force_feasible
     badge = ('<span class="hv-badge ok">Task feasible</span>' if feasible
@@ -122,22 +123,27 @@ def checks_html(analysis: Analysis) -> str:
              ("τ^T dθ (allowable force, allowable motion)", fmt(c.work)),
              ("ranks", ", ".join(f"{k}: {v}" for k, v in c.ranks.items()))]
     rows = "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in items)
+    notes = "".join(f'<p class="hv-note" data-check-note>{html.escape(n)}</p>' for n in c.notes)
     return (f'<div class="hv-checks" data-feasible="{str(feasible).lower()}">{badge}'
-            f'<p class="hv-verdict">{html.escape(c.verdict)}</p><table class="hv-matrix hv-check-table">{rows}</table></div>')
+            f'<p class="hv-verdict">{html.escape(c.verdict)}</p>{notes}'
+            f'<table class="hv-matrix hv-check-table">{rows}</table></div>')
 
 
 def legend_html() -> str:
     """Return the legend of the 3D view's colours and symbols."""
     entries = (("dr", "dr requested (the gizmo)"), ("dr_allowable", "dr' (P_ap projection) and its ghost arm"),
                ("dr_filtered", "dr'' (filtered by F_p) and its ghost arm"),
-               ("allowable_space", "allowable subspace, range of wP_ap (its image of a cube)"),
-               ("essential_space", "essential subspace, range of wP_ep (its image of a cube)"),
+               ("allowable_space", "allowable subspace (inset): the end-effector motions the constraints allow, "
+                                   "range(J_t P_ap)"),
+               ("essential_space", "essential subspace (inset): range(E_p)"),
                ("link", "links"), ("active_joint", "● active joint"),
                ("virtual_joint", "○ / ▭ passive virtual joint (revolute / prismatic)"),
                ("contact", "contact point"), ("leg", "jig-hand leg"), ("peg", "peg"), ("object", "held object"))
     items = "".join(f'<li><span class="hv-swatch" style="background:rgb{geometry.PALETTE[k]}"></span>'
                     f"{html.escape(text)}</li>" for k, text in entries)
-    return f'<ul class="hv-legend">{items}</ul><p class="hv-note">Rotations: arcs at the end effector. Arrows at true scale.</p>'
+    return (f'<ul class="hv-legend">{items}</ul><p class="hv-note">Rotations: arcs at the end effector. Arrows at '
+            'true scale. In the inset a subspace is a line, a disc (a plane) or a cube (all of R³); dashes join '
+            'the tip of dr to the tips of dr\' and dr\'\'.</p>')
 
 
 class EssentialToggles:
