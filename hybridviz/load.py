@@ -10,12 +10,13 @@ then (``GuiUpdateMessage``) and presses "Apply motion" and "Reset". A drag updat
 of the previous one (a frame with the session's redrawn nodes or panels), so the refresh latency is
 the time from sending a drag update to receiving its redraw.
 
-Each student also runs a simulation of the scene's task (``hybridviz.sim.Simulation``), restarted when
-the task ends. The app has no Run button yet, so the simulations run where the app would run them:
-in a pool of worker processes next to the server, one process per core (the GIL allows one core per
-process), each stepping its share of the simulations against the wall clock. A simulation keeps real
-time when its clock never falls more than ``LAG_LIMIT`` behind the wall clock after its first second.
-After the class, a probe (simulations only) finds the largest number that keep real time on the pool.
+Each student also presses Play in its tab's Simulation folder (and again after each Reset, which
+rebuilds it), so the simulations run where the app runs them: in the app's pool of worker processes
+(``hybridviz.simpool``, one per core, below the server's priority), paced against the wall clock and
+streaming ~30 frames a second back to the tab. A simulation keeps real time when its clock never
+falls more than ``LAG_LIMIT`` behind the wall clock after its first second, as measured by the
+worker that steps it. After the class, a probe (simulations only, on the same workers) finds the
+largest number that keep real time at once.
 
 Traffic goes to 127.0.0.1 only, every loop is bounded by the duration, and every process is ended
 before the command returns.
@@ -37,12 +38,10 @@ import time
 import numpy as np
 
 from hybridviz.errors import HybridvizError
+from hybridviz.simpool import LAG_LIMIT, WARMUP, WORKER_NICE
 
 HOST = "127.0.0.1"
 DRAG_HZ = 20.0  # viser sends about one drag update every 50 ms
-LAG_LIMIT = 0.1  # [s] a simulation further behind the wall clock than this has lost real time
-WARMUP = 1.0  # [s] of each simulation not judged (process start, first steps)
-WORKER_NICE = 5  # scheduling priority of the simulation workers, below the server's
 MAX_CLIENTS = 100
 MAX_DURATION = 600.0
 REDRAW_TYPES = frozenset({"SceneNodeUpdateMessage", "GuiUpdateMessage", "SetPositionMessage",
@@ -50,132 +49,41 @@ REDRAW_TYPES = frozenset({"SceneNodeUpdateMessage", "GuiUpdateMessage", "SetPosi
 
 
 # --------------------------------------------------------------------------------------------------
-# Simulation workers (one process per core)
+# The capacity probe (the app's own worker processes, simulations only)
 
 
-def _simulation_worker(conn) -> None:
-    """Serve simulation runs: receive (scene_ids, seconds, start_at), reply with one dict per sim."""
-    from hybridviz.scene import load_scene
-    from hybridviz.sim import Simulation
-
-    os.nice(WORKER_NICE)  # drag updates come first: a simulation may lose real time, a student may not wait
-    scenes = {}
-    while True:
-        job = conn.recv()
-        if job is None:
-            return
-        scene_ids, seconds, start_at = job
-        sims = []
-        for sid in scene_ids:
-            scene = scenes.setdefault(sid, load_scene(sid))
-            sims.append(Simulation(scene, "west_asada", record_seconds=1.0))
-        conn.send(_run_in_real_time(sims, seconds, start_at))
-
-
-def _run_in_real_time(sims, seconds: float, start_at: float) -> list[dict]:
-    """Step every simulation so that its clock follows the wall clock from `start_at` for `seconds`."""
-    while time.time() < start_at:
-        time.sleep(min(0.01, max(0.0, start_at - time.time())))
-    t0 = time.perf_counter()
-    steps = [0] * len(sims)
-    run_steps = [0] * len(sims)
-    max_lag = [0.0] * len(sims)
-    cpu = [0.0] * len(sims)
-    ends = [int(round((s.scene.task.duration + s.scene.task.settle) / s.dt)) for s in sims]
-    while True:
-        now = time.perf_counter() - t0
-        if now >= seconds:
-            break
-        idle = True
-        for i, sim in enumerate(sims):
-            due = int(now / sim.dt) - steps[i]
-            if due <= 0:
-                continue
-            idle = False
-            n = min(due, 20, ends[i] - run_steps[i])
-            c0 = time.perf_counter()
-            sim.step(n)
-            cpu[i] += time.perf_counter() - c0
-            steps[i] += n
-            run_steps[i] += n
-            if run_steps[i] >= ends[i]:  # the task is over: the student runs it again
-                sim.reset()
-                run_steps[i] = 0
-            lag = (time.perf_counter() - t0) - steps[i] * sim.dt
-            if now > WARMUP:
-                max_lag[i] = max(max_lag[i], lag)
-        if idle:
-            time.sleep(0.0005)
-    wall = time.perf_counter() - t0
-    return [{"scene": sim.scene.id, "simulated_s": steps[i] * sim.dt, "wall_s": wall,
-             "real_time_fraction": steps[i] * sim.dt / wall, "max_lag_s": max_lag[i],
-             "cpu_per_step_us": cpu[i] / max(steps[i], 1) * 1e6,
-             "kept_real_time": bool(max_lag[i] <= LAG_LIMIT)} for i, sim in enumerate(sims)]
-
-
-class SimulationPool:
-    """Worker processes (spawned, one per core) that run simulations in real time."""
-
-    def __init__(self, workers: int):
-        ctx = mp.get_context("spawn")
-        self._conns, self._procs = [], []
-        for _ in range(workers):
-            parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_simulation_worker, args=(child,), daemon=True)
-            proc.start()
-            self._conns.append(parent)
-            self._procs.append(proc)
-
-    @property
-    def workers(self) -> int:
-        return len(self._procs)
-
-    def start(self, scene_ids: list[str], seconds: float, start_at: float) -> None:
-        """Start `scene_ids` (one simulation each) round robin over the workers at `start_at`."""
-        for w, conn in enumerate(self._conns):
-            conn.send((scene_ids[w::len(self._conns)], seconds, start_at))
-
-    def results(self, timeout: float) -> list[dict]:
-        """Return every simulation's figures from the last start; raise if a worker is silent."""
-        out = []
-        deadline = time.time() + timeout
-        for conn in self._conns:
-            if not conn.poll(max(0.0, deadline - time.time())):
-                raise HybridvizError("a simulation worker did not answer in time")
-            out.extend(conn.recv())
-        return out
-
-    def run(self, scene_ids: list[str], seconds: float) -> list[dict]:
-        self.start(scene_ids, seconds, time.time() + 0.2)
-        return self.results(seconds + 30.0)
-
-    def close(self) -> None:
-        for conn in self._conns:
-            try:
-                conn.send(None)
-            except (BrokenPipeError, OSError):
-                pass
-        for proc in self._procs:
-            proc.join(timeout=5.0)
-            if proc.is_alive():
-                proc.terminate()
-                proc.join(timeout=5.0)
-
-
-def probe_capacity(pool: SimulationPool, scene_id: str, seconds: float, limit: int) -> dict:
+def probe_capacity(pool, scene_id: str, seconds: float, limit: int) -> dict:
     """Return the largest number of simultaneous simulations (up to `limit`) that all keep real time.
 
-    Doubling from 1 until one falls behind, then bisection; each try runs `seconds`.
+    Runs them in the app's pool (``hybridviz.simpool.SimPool``, the processes that step the tabs'
+    simulations), paced as a playing tab's. Doubling from 1 until one falls behind, then bisection;
+    each try runs `seconds`.
     """
+    from hybridviz.scene import load_scene
+
+    scene = load_scene(scene_id)
     tries = {}
+
+    def run(k: int) -> list[dict]:
+        sims = [pool.create(scene) for _ in range(k)]
+        try:
+            for sim in sims:
+                sim.play(1.0)
+            time.sleep(seconds)
+            for sim in sims:
+                sim.pause()
+            return [dict(sim.info or {"max_lag": float("inf"), "cpu_per_step_us": float("nan")}) for sim in sims]
+        finally:
+            for sim in sims:
+                sim.close()
 
     def ok(k: int) -> bool:
         if k not in tries:
-            res = pool.run([scene_id] * k, seconds)
-            if not all(r["kept_real_time"] for r in res):  # once more: one scheduling hiccup is not a verdict
-                res = pool.run([scene_id] * k, seconds)
-            tries[k] = {"all_kept_real_time": all(r["kept_real_time"] for r in res),
-                        "worst_max_lag_s": max(r["max_lag_s"] for r in res),
+            res = run(k)
+            if not all(r["max_lag"] <= LAG_LIMIT for r in res):  # once more: one hiccup is not a verdict
+                res = run(k)
+            tries[k] = {"all_kept_real_time": all(r["max_lag"] <= LAG_LIMIT for r in res),
+                        "worst_max_lag_s": max(r["max_lag"] for r in res),
                         "cpu_per_step_us": float(np.median([r["cpu_per_step_us"] for r in res]))}
         return tries[k]["all_kept_real_time"]
 
@@ -397,12 +305,13 @@ def _stats(values) -> dict:
 class _AppSimulationWatch:
     """Follow the app's own simulations (each session's Simulation folder) against the wall clock.
 
-    A run is one Simulation object while it plays; its lag is the wall time since it started playing
-    minus the simulated time since then (the app's speed slider stays at 1).
+    A run is one Play of one simulation. Where the app steps it in a worker process, the worker's own
+    pacing figures are used (its lag behind the wall clock, measured where it is stepped); in the
+    thread fallback, the wall time since it started playing minus the simulated time since then.
     """
 
     def __init__(self):
-        self.runs = {}  # id(sim) -> {"wall0", "t0", "wall", "simulated", "max_lag"}
+        self.runs = {}  # key -> {"wall", "simulated", "max_lag", "cpu"}
 
     def sample(self, sessions) -> None:
         now = time.perf_counter()
@@ -411,10 +320,17 @@ class _AppSimulationWatch:
             sim = getattr(panel, "sim", None)
             if sim is None or not getattr(panel, "playing", False):
                 continue
+            info = getattr(sim, "info", None)
+            if hasattr(sim, "play"):
+                if info is not None:
+                    self.runs[(id(sim), info["run"])] = {"wall": info["wall"], "simulated": info["simulated"],
+                                                         "max_lag": info["max_lag"], "cpu": info["cpu_per_step_us"]}
+                continue
             t = sim.t
             run = self.runs.get(id(sim))
             if run is None or t < run["t0"] + run["simulated"] - 1e-9:  # new, or reset and played again
-                self.runs[id(sim)] = {"wall0": now, "t0": t, "wall": 0.0, "simulated": 0.0, "max_lag": 0.0}
+                self.runs[id(sim)] = {"wall0": now, "t0": t, "wall": 0.0, "simulated": 0.0, "max_lag": 0.0,
+                                      "cpu": None}
                 continue
             run["wall"], run["simulated"] = now - run["wall0"], t - run["t0"]
             if run["wall"] > WARMUP:
@@ -423,16 +339,15 @@ class _AppSimulationWatch:
     def results(self) -> list[dict]:
         return [{"simulated_s": r["simulated"], "wall_s": r["wall"],
                  "real_time_fraction": r["simulated"] / max(r["wall"], 1e-9), "max_lag_s": r["max_lag"],
-                 "cpu_per_step_us": None, "kept_real_time": bool(r["max_lag"] <= LAG_LIMIT)}
+                 "cpu_per_step_us": r["cpu"], "kept_real_time": bool(r["max_lag"] <= LAG_LIMIT)}
                 for r in self.runs.values() if r["wall"] > WARMUP]
 
 
-def _class_run(app, pool, clients: int, seconds: float, scene_id: str, simulations: str) -> dict:
+def _class_run(app, clients: int, seconds: float, scene_id: str, simulations: str) -> dict:
     """Run `clients` students for `seconds` against `app`.
 
-    simulations: ``"none"``; ``"app"``, each student presses Play in its tab's Simulation folder (the
-    app steps it in a thread of the server process); or ``"pool"``, one simulation per student in the
-    worker processes.
+    simulations: ``"none"``, or ``"app"``: each student presses Play in its tab's Simulation folder,
+    and the app runs it where it runs every tab's (its worker processes, or threads without them).
     """
     ctx = mp.get_context("spawn")
     parent, child = ctx.Pipe()
@@ -445,8 +360,6 @@ def _class_run(app, pool, clients: int, seconds: float, scene_id: str, simulatio
     proc.start()
     watch = _AppSimulationWatch()
     try:
-        if simulations == "pool":
-            pool.start([scene_id] * clients, seconds, start_at)
         seen = {}  # every session seen: a session leaves app.sessions when its student disconnects
         deadline = start_at + seconds + 90.0
         while not parent.poll(0.1):
@@ -458,10 +371,7 @@ def _class_run(app, pool, clients: int, seconds: float, scene_id: str, simulatio
                 raise HybridvizError("the simulated students did not finish in time")
         students = parent.recv()
         server_cpu = time.process_time() - cpu0
-        if simulations == "pool":
-            sims = pool.results(timeout=max(1.0, start_at + seconds + 60.0 - time.time()))
-        else:
-            sims = watch.results()
+        sims = watch.results()
         proc.join(timeout=10.0)
     finally:
         if proc.is_alive():
@@ -473,6 +383,9 @@ def _class_run(app, pool, clients: int, seconds: float, scene_id: str, simulatio
     kept = sum(r["kept_real_time"] for r in sims)
     out = {
         "clients": clients, "seconds": seconds, "simulations_run_by": simulations,
+        "simulations_in": ("worker processes" if app.sim_pool is not None else "server threads")
+        if simulations == "app" else None,
+        "drags_dropped_by_server": sum(getattr(s, "drags_dropped", 0) for s in seen.values()),
         "sessions_seen_by_server": len(seen), "students_pressed_play": sum(s["played"] for s in records),
         "drag_latency": _stats(drag),
         "toggle_latency": _stats([t for s in records for t in s["toggle_latency_s"]]),
@@ -495,62 +408,45 @@ def _class_run(app, pool, clients: int, seconds: float, scene_id: str, simulatio
     return out
 
 
-def _app_has_simulations() -> bool:
-    """Return True when the app's sessions have a Simulation folder (``hybridviz.ui.simulation``)."""
-    import importlib.util
-
-    return importlib.util.find_spec("hybridviz.ui.simulation") is not None
-
-
 def load_test(clients: int, seconds: float, scene_id: str = "jig_hand", probe: bool = True) -> dict:
     """Run the load test and return its figures (see the module docstring).
 
-    Runs of the class: dragging only (a third of the duration, to separate the costs); dragging while
-    every student plays the app's own simulation (the whole duration), where the app has one; dragging
-    with the simulations in the worker processes (half the duration, or the whole where the app has
-    none); then the capacity probe of the worker processes.
+    Runs of the class: dragging only (a third of the duration, to separate the costs), then dragging
+    while every student plays the app's own simulation (the whole duration); then the capacity probe
+    on the app's simulation workers.
     """
     from hybridviz.ui.server import App
 
-    workers = max(1, min(2, os.cpu_count() or 1))
-    pool = SimulationPool(workers)
     app = None
     runs = {}
     try:
         app = App(host=HOST, port=0, scene=scene_id)
-        runs["drag_only"] = _class_run(app, pool, clients, max(1.0, seconds / 3.0), scene_id, "none")
-        in_app = _app_has_simulations()
-        if in_app:
-            runs["drag_and_app_simulations"] = _class_run(app, pool, clients, seconds, scene_id, "app")
-        runs["drag_and_pool_simulations"] = _class_run(app, pool, clients, seconds / 2.0 if in_app else seconds,
-                                                       scene_id, "pool")
-        app.stop()
-        app = None
-        main = runs["drag_and_app_simulations" if in_app else "drag_and_pool_simulations"]
+        workers = app.sim_pool.workers if app.sim_pool is not None else 0
+        runs["drag_only"] = _class_run(app, clients, max(1.0, seconds / 3.0), scene_id, "none")
+        runs["drag_and_app_simulations"] = _class_run(app, clients, seconds, scene_id, "app")
+        main = runs["drag_and_app_simulations"]
         p95 = main["drag_latency"]["p95_ms"]
         report = {
             "command": f"python app.py load --clients {clients} --duration {seconds:g}",
             "host": HOST, "scene": scene_id, "clients": clients, "seconds": seconds, "workers": workers,
             "worker_nice": WORKER_NICE, "lag_limit_s": LAG_LIMIT, "runs": runs,
-            "targets": {"run": "drag_and_app_simulations" if in_app else "drag_and_pool_simulations",
+            "targets": {"run": "drag_and_app_simulations",
                         "p95_drag_latency_below_50_ms": bool(p95 is not None and p95 < 50.0),
                         "every_simulation_kept_real_time": main["every_simulation_kept_real_time"]},
             "error_count": sum(r["error_count"] for r in runs.values()),
         }
-        if probe:
-            try_seconds = 3.0 if seconds >= 20 else 1.0
+        if probe and app.sim_pool is not None:
+            try_seconds = 3.0 if seconds >= 20 else 1.5
             limit = max(2 * clients, 8) if seconds >= 20 else max(clients, 4)
-            report["capacity"] = probe_capacity(pool, scene_id, try_seconds, min(limit, 64))
+            report["capacity"] = probe_capacity(app.sim_pool, scene_id, try_seconds, min(limit, 64))
         return report
     finally:
         if app is not None:
             app.stop()
-        pool.close()
 
 
 _TITLES = {"drag_only": "dragging only",
-           "drag_and_app_simulations": "dragging, every student playing the app's simulation (server threads)",
-           "drag_and_pool_simulations": "dragging, one simulation per student in the worker processes"}
+           "drag_and_app_simulations": "dragging, every student playing the app's simulation"}
 
 
 def format_report(r: dict) -> str:
@@ -571,7 +467,8 @@ def format_report(r: dict) -> str:
             f"  toggle latency: {ms(p['toggle_latency'])}",
             f"  apply/reset/play latency: {ms(p['button_latency'])}",
             f"  drag updates sent: {p['drags_sent']} (20 Hz ticks skipped waiting for a redraw: "
-            f"{p['drag_ticks_skipped']}; unanswered after 2 s: {p['unanswered']})",
+            f"{p['drag_ticks_skipped']}; unanswered after 2 s: {p['unanswered']}; stale updates dropped by "
+            f"the server: {p['drags_dropped_by_server']})",
             *([f"  notifications: " + ", ".join(f"{k} x{v}" for k, v in p["notifications"].items())]
               if p["notifications"] else []),
             f"  CPU: server process {p['cpu_seconds']['server_process']:.1f} s, students process "
@@ -580,7 +477,8 @@ def format_report(r: dict) -> str:
         if p["simulations_run_by"] != "none":
             cpu = p["simulation_cpu_per_step_us"]
             lines.append(
-                f"  simulations: {p['simulations_kept_real_time']} of {p['simulations']} kept real time (worst lag "
+                f"  simulations (in {p['simulations_in']}): {p['simulations_kept_real_time']} of "
+                f"{p['simulations']} runs kept real time (worst lag "
                 f"{p['simulation_worst_max_lag_s'] * 1e3:.0f} ms, lowest sim/wall "
                 f"{p['simulation_min_real_time_fraction']:.3f}" + (f", {cpu:.0f} us CPU per step)" if cpu else ")"))
         if p["error_count"]:
@@ -592,7 +490,8 @@ def format_report(r: dict) -> str:
     if "capacity" in r:
         c = r["capacity"]
         lines.append(f"capacity: at most {c['largest_real_time']} simultaneous simulations keep real time on "
-                     f"{r['workers']} worker process(es) (simulations only, {c['seconds_per_try']:g} s per try, "
+                     f"the app's {r['workers']} worker process(es) (simulations only, no students; "
+                     f"{c['seconds_per_try']:g} s per try, "
                      f"tried up to {c['limit']})")
     return "\n".join(lines) + "\n"
 

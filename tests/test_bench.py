@@ -133,8 +133,9 @@ def test_load_in_short_mode(capsys):
         assert run["drag_latency"]["n"] > 10, name
         assert 0 < run["drag_latency"]["median_ms"] <= run["drag_latency"]["p95_ms"], name
         assert run["server_refresh"]["n"] > 10, name
-    pool = report["runs"]["drag_and_pool_simulations"]
-    assert pool["simulations"] == 3 and pool["simulation_min_real_time_fraction"] > 0
+    sims = report["runs"]["drag_and_app_simulations"]  # the students pressed Play in the app
+    assert sims["students_pressed_play"] == 3 and sims["simulations_in"] == "worker processes"
+    assert sims["simulations"] >= 3 and sims["simulation_min_real_time_fraction"] > 0
     assert report["capacity"]["largest_real_time"] >= 0
     assert set(report["targets"]) >= {"p95_drag_latency_below_50_ms", "every_simulation_kept_real_time"}
 
