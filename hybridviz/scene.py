@@ -9,11 +9,10 @@ along the work surface, y up, SI units, angles in radians. Every problem in a fi
 
 from __future__ import annotations
 
-import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Mapping
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -21,6 +20,7 @@ else:  # pragma: no cover - exercised on Python 3.10 only
     import tomli as tomllib
 
 from hybridviz.errors import SceneError
+from hybridviz.fields import FieldError, Fields
 
 SCENES_DIR = Path(__file__).resolve().parent.parent / "scenes"
 POSITION_AXES = ("x", "y", "phi")
@@ -190,109 +190,12 @@ def parse_scene(text: str, scene_id: str, source: str = "<string>") -> Scene:
     except tomllib.TOMLDecodeError as exc:
         raise SceneError(f"{source}: not valid TOML ({exc})") from None
     try:
-        return _build_scene(_Fields(raw, ""), scene_id, source)
-    except _FieldError as exc:
+        return _build_scene(Fields(raw, ""), scene_id, source)
+    except FieldError as exc:
         raise SceneError(f"{source}: field '{exc.field}': {exc.message}") from None
 
 
-class _FieldError(Exception):
-    def __init__(self, field_name: str, message: str):
-        super().__init__(message)
-        self.field = field_name
-        self.message = message
-
-
-class _Fields:
-    """A TOML table read with typed getters that name the full field path on error."""
-
-    def __init__(self, raw: Any, path: str):
-        if not isinstance(raw, dict):
-            raise _FieldError(path or "(top level)", "expected a table")
-        self.raw = raw
-        self.path = path
-        self.used: set[str] = set()
-
-    def _name(self, key: str) -> str:
-        return f"{self.path}.{key}" if self.path else key
-
-    def _get(self, key: str, default: Any) -> Any:
-        self.used.add(key)
-        if key not in self.raw:
-            if default is _REQUIRED:
-                raise _FieldError(self._name(key), "missing (this field is required)")
-            return default
-        return self.raw[key]
-
-    def string(self, key: str, default: Any = None, choices: tuple[str, ...] | None = None) -> str:
-        value = self._get(key, _REQUIRED if default is None else default)
-        if not isinstance(value, str) or not value:
-            raise _FieldError(self._name(key), f"expected a non-empty string, got {value!r}")
-        if choices is not None and value not in choices:
-            raise _FieldError(self._name(key), f"expected one of {', '.join(choices)}, got {value!r}")
-        return value
-
-    def number(self, key: str, default: Any = None, minimum: float | None = None,
-               positive: bool = False) -> float:
-        value = self._get(key, _REQUIRED if default is None else default)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise _FieldError(self._name(key), f"expected a finite number, got {value!r}")
-        if positive and value <= 0:
-            raise _FieldError(self._name(key), f"expected a number > 0, got {value!r}")
-        if minimum is not None and value < minimum:
-            raise _FieldError(self._name(key), f"expected a number >= {minimum}, got {value!r}")
-        return float(value)
-
-    def boolean(self, key: str, default: bool) -> bool:
-        value = self._get(key, default)
-        if not isinstance(value, bool):
-            raise _FieldError(self._name(key), f"expected true or false, got {value!r}")
-        return value
-
-    def vector(self, key: str, length: int, default: Any = None, unit: bool = False) -> tuple:
-        value = self._get(key, _REQUIRED if default is None else default)
-        ok = isinstance(value, (list, tuple)) and len(value) == length and all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value
-        )
-        if not ok:
-            raise _FieldError(self._name(key), f"expected a list of {length} finite numbers, got {value!r}")
-        vec = tuple(float(v) for v in value)
-        if unit:
-            norm = math.hypot(*vec)
-            if norm < 1e-9:
-                raise _FieldError(self._name(key), "expected a non-zero direction")
-            vec = tuple(v / norm for v in vec)
-        return vec
-
-    def strings(self, key: str, default: Any = None) -> tuple[str, ...]:
-        value = self._get(key, _REQUIRED if default is None else default)
-        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-            raise _FieldError(self._name(key), f"expected a list of strings, got {value!r}")
-        return tuple(value)
-
-    def table(self, key: str, required: bool = True) -> "_Fields | None":
-        value = self._get(key, _REQUIRED if required else None)
-        if value is None:
-            return None
-        return _Fields(value, self._name(key))
-
-    def tables(self, key: str, required: bool = True) -> list["_Fields"]:
-        value = self._get(key, _REQUIRED if required else [])
-        if not isinstance(value, list) or (required and not value):
-            raise _FieldError(self._name(key), "expected a non-empty array of tables ([[...]])")
-        return [_Fields(v, f"{self._name(key)}[{i}]") for i, v in enumerate(value)]
-
-    def finish(self) -> None:
-        unknown = sorted(set(self.raw) - self.used)
-        if unknown:
-            where = self.path or "the top level"
-            raise _FieldError(self._name(unknown[0]),
-                              f"unknown field in {where} (known: {', '.join(sorted(self.used))})")
-
-
-_REQUIRED = object()
-
-
-def _build_scene(f: _Fields, scene_id: str, source: str) -> Scene:
+def _build_scene(f: Fields, scene_id: str, source: str) -> Scene:
     title = f.string("title")
     description = f.string("description", default=" ").strip()
     gravity = f.vector("gravity", 2, default=(0.0, -9.81))
@@ -315,12 +218,12 @@ def _build_scene(f: _Fields, scene_id: str, source: str) -> Scene:
     essential_position = defaults.strings("essential_position")
     for name in essential_position:
         if name not in POSITION_AXES:
-            raise _FieldError("defaults.essential_position",
+            raise FieldError("defaults.essential_position",
                               f"unknown axis {name!r}: expected names from {', '.join(POSITION_AXES)}")
     essential_force = defaults.strings("essential_force")
     for name in essential_force:
         if name not in force_names:
-            raise _FieldError("defaults.essential_force",
+            raise FieldError("defaults.essential_force",
                               f"unknown axis {name!r}: expected names from {', '.join(force_names)}")
     contact_force = defaults.vector("contact_force", 3 * len(contacts))
     dr = defaults.vector("dr", 3)
@@ -328,16 +231,9 @@ def _build_scene(f: _Fields, scene_id: str, source: str) -> Scene:
 
     task_f = f.table("task")
     duration = task_f.number("duration", positive=True)
-    waypoints_raw = task_f._get("waypoints", _REQUIRED)
-    if not isinstance(waypoints_raw, list) or not waypoints_raw:
-        raise _FieldError("task.waypoints", "expected a non-empty list of [dx, dy, dphi] displacements")
-    waypoints = []
-    for i, w in enumerate(waypoints_raw):
-        holder = _Fields({"w": w}, f"task.waypoints[{i}]")
-        waypoints.append(holder.vector("w", 3))
     task = Task(
         duration=duration,
-        waypoints=tuple(waypoints),
+        waypoints=task_f.vectors("waypoints", 3, what="[dx, dy, dphi] displacements"),
         force=task_f.vector("force", 3 * len(contacts)),
         settle=task_f.number("settle", default=0.5, minimum=0.0),
     )
@@ -348,7 +244,7 @@ def _build_scene(f: _Fields, scene_id: str, source: str) -> Scene:
     if control_f is not None:
         for key in control_f.raw:
             if key not in CONTROL_KEYS:
-                raise _FieldError(f"control.{key}",
+                raise FieldError(f"control.{key}",
                                   f"unknown gain (known: {', '.join(CONTROL_KEYS)})")
             control[key] = control_f.number(key, minimum=0.0)
     f.finish()
@@ -365,11 +261,11 @@ def _unique(names: list[str], where: str, what: str) -> None:
     seen = set()
     for name in names:
         if name in seen:
-            raise _FieldError(where, f"two {what}s are named {name!r}: names must be unique")
+            raise FieldError(where, f"two {what}s are named {name!r}: names must be unique")
         seen.add(name)
 
 
-def _robot(f: _Fields) -> Robot:
+def _robot(f: Fields) -> Robot:
     name = f.string("name")
     base = f.vector("base", 2, default=(0.0, 0.0))
     base_angle = f.number("base_angle", default=0.0)
@@ -392,15 +288,15 @@ def _robot(f: _Fields) -> Robot:
     return Robot(name=name, base=base, base_angle=base_angle, links=tuple(links))
 
 
-def _link_frame(f: _Fields, robots, links, default_tip: bool = False) -> LinkFrame:
+def _link_frame(f: Fields, robots, links, default_tip: bool = False) -> LinkFrame:
     robot_name = f.string("robot")
     robot = next((r for r in robots if r.name == robot_name), None)
     if robot is None:
-        raise _FieldError(f"{f.path}.robot",
+        raise FieldError(f"{f.path}.robot",
                           f"no robot named {robot_name!r} (robots: {', '.join(r.name for r in robots)})")
     link = f.string("link", default=robot.links[-1].name)
     if (robot_name, link) not in links:
-        raise _FieldError(f"{f.path}.link", f"robot {robot_name!r} has no link {link!r} "
+        raise FieldError(f"{f.path}.link", f"robot {robot_name!r} has no link {link!r} "
                           f"(links: {', '.join(li.name for li in robot.links)})")
     tip = next(li for li in robot.links if li.name == link).length if default_tip else 0.0
     point = f.vector("point", 2, default=(tip, 0.0))
@@ -409,7 +305,7 @@ def _link_frame(f: _Fields, robots, links, default_tip: bool = False) -> LinkFra
     return LinkFrame(robot=robot_name, link=link, point=point, angle=angle)
 
 
-def _feature(f: _Fields) -> Feature:
+def _feature(f: Fields) -> Feature:
     kind = f.string("type", choices=FEATURE_TYPES)
     feature = Feature(
         name=f.string("name"),
@@ -426,8 +322,8 @@ def _feature(f: _Fields) -> Feature:
     return feature
 
 
-def _attachment(f: _Fields, robots, links) -> Attachment:
-    frame = _Fields({k: v for k, v in f.raw.items() if k in ("robot", "link")}, f.path)
+def _attachment(f: Fields, robots, links) -> Attachment:
+    frame = Fields({k: v for k, v in f.raw.items() if k in ("robot", "link")}, f.path)
     robot_link = _link_frame(frame, robots, links)
     f.used.update({"robot", "link"})
     shape = f.string("shape", choices=("segment", "box"))
@@ -449,7 +345,7 @@ def _attachment(f: _Fields, robots, links) -> Attachment:
     return att
 
 
-def _contact(f: _Fields, robots, links, features) -> Contact:
+def _contact(f: Fields, robots, links, features) -> Contact:
     name = f.string("name")
     kind = f.string("type", choices=CONTACT_TYPES)
     at = _link_frame(f.table("at"), robots, links)
@@ -457,13 +353,13 @@ def _contact(f: _Fields, robots, links, features) -> Contact:
     if kind == "grasp":
         other = _link_frame(f.table("other"), robots, links)
         if other.robot == at.robot:
-            raise _FieldError(f"{f.path}.other.robot", "a grasp joins two different robots")
+            raise FieldError(f"{f.path}.other.robot", "a grasp joins two different robots")
     else:
         feature = f.string("feature")
         want = "line" if kind == "surface" else "hole"
         match = next((x for x in features if x.name == feature), None)
         if match is None or match.type != want:
-            raise _FieldError(f"{f.path}.feature",
+            raise FieldError(f"{f.path}.feature",
                               f"a {kind} contact needs a feature of type {want!r}; {feature!r} is not one")
     contact = Contact(name=name, type=kind, at=at, feature=feature, other=other,
                       virtual_mass=f.number("virtual_mass", default=0.05, positive=True))

@@ -49,3 +49,9 @@ def test_broken_scene_gets_one_message_naming_file_and_field(change, message):
 def test_unknown_scene_lists_the_known_ones():
     with pytest.raises(SceneError, match="unknown scene 'nope': the scenes are .*jig_hand"):
         load_scene("nope")
+
+
+def test_a_bad_waypoint_is_named_by_its_index():
+    text = JIG.replace("waypoints = [[0.3, 0.0, 0.0]]", "waypoints = [[0.3, 0.0]]")
+    with pytest.raises(SceneError, match=r"field 'task.waypoints\[0\]': expected a list of 3 finite numbers"):
+        parse_scene(text, "broken", source="broken.toml")
