@@ -292,6 +292,32 @@ def _se2_of(M: pin.SE3) -> tuple[float, float, float, float]:
     return float(t[0]), float(t[1]), float(R[0, 0]), float(R[1, 0])
 
 
+def _split_h(K: list, EJ: list, ee_cols: list, rest: list) -> list | None:
+    """Return H = the last alpha columns of [K; EJ]^-1 by blocks (see ``Controller._split_for``), or None
+    when a block is singular or [K; EJ] is past FAST_COND_LIMIT (1-norm condition, from the blocks)."""
+    C_inv, _ = _inverse([[row[k] for k in ee_cols] for row in EJ])
+    R_inv, _ = _inverse([[row[k] for k in rest] for row in K])
+    if C_inv is None or R_inv is None:
+        return None
+    C_cols = list(zip(*C_inv))
+    AC = [[sum(map(mul, [row[k] for k in ee_cols], col)) for col in C_cols] for row in K]  # A_e C^-1
+    AC_cols = list(zip(*AC))
+    lower = [[-sum(map(mul, r, col)) for col in AC_cols] for r in R_inv]  # -A_r^-1 A_e C^-1
+    # 1-norm condition of [K; EJ] (EJ is zero off ee_cols) from its blocks and those of its inverse.
+    norm = max([sum([abs(row[j]) for row in K]) for j in rest]
+               + [sum([abs(row[j]) for row in K]) + sum([abs(row[j]) for row in EJ]) for j in ee_cols])
+    norm_inv = max([sum(map(abs, col)) for col in zip(*R_inv)]
+                   + [sum(map(abs, c)) + sum(map(abs, l)) for c, l in zip(C_cols, zip(*lower))])
+    if norm * norm_inv > FAST_COND_LIMIT:
+        return None
+    H = [None] * (len(ee_cols) + len(rest))
+    for k, row in zip(ee_cols, C_inv):
+        H[k] = row
+    for k, row in zip(rest, lower):
+        H[k] = row
+    return H
+
+
 class _NotCovered(Exception):
     """The fast path's closed forms do not cover this mechanism or mode (the reference path runs)."""
 
@@ -798,7 +824,31 @@ class Controller:
                 "force_gram": force_gram, "E_f_cols": self.E_f.T.tolist()}
 
     def _fast_mode_for(self, mode: str) -> str | None:
-        """Return `mode` if the fast path covers it for this mechanism, else None."""
+        """Return `mode` if the fast path covers it for this mechanism, else None (and set the split)."""
+        self._k_split = self._split_for()
+        return self._fast_mode_for_(mode)
+
+    def _split_for(self) -> tuple | None:
+        """Return (ee columns, other columns) when K = [Q^T J_cr; E_p^T J_t] is block-triangular, else None.
+
+        E_p^T J_t has non-zero columns only on the end effector's chain (robot a in a grasp). When that
+        chain has alpha joints and the others number m, K with its columns so ordered is
+        [[A_e, A_r], [C, 0]] with square C (alpha x alpha) and A_r (m x m), and the columns of K^-1 that
+        F_p needs are H = [C^-1; -A_r^-1 A_e C^-1]: two 3 x 3 inverses instead of a 6 x 6 one.
+        """
+        fast = self._fast
+        if fast is None or self.essential_axes is None:
+            return None
+        chain = fast["ee_spec"][5]
+        if chain is None:
+            return None
+        ee_cols = sorted(k for k, _ in chain)
+        rest = [k for k in range(self.n_robot) if k not in ee_cols]
+        if len(ee_cols) != len(self.essential_axes) or len(rest) != fast["m"] or len(rest) > 3 or len(ee_cols) > 3:
+            return None
+        return ee_cols, rest
+
+    def _fast_mode_for_(self, mode: str) -> str | None:
         fast = self._fast
         if fast is None or self.essential_axes is None:
             return None
@@ -890,11 +940,17 @@ class Controller:
         if mode in ("west_asada", "no_force"):
             K = [_combine(row, J_c) for row in fast["Q_rows"]]
             EJ = [J_t[a] for a in self.essential_axes]
-            K_inv, cond = _inverse(K + EJ)
-            if K_inv is None or cond > FAST_COND_LIMIT:
-                return self._fallback(t, theta, theta_dot, f_measured, in_contact)
-            m = fast["m"]
-            H = [row[m:] for row in K_inv]  # F = H E_p^T J_t on the robot joints
+            split = self._k_split
+            if split is None:
+                K_inv, cond = _inverse(K + EJ)
+                if K_inv is None or cond > FAST_COND_LIMIT:
+                    return self._fallback(t, theta, theta_dot, f_measured, in_contact)
+                m = fast["m"]
+                H = [row[m:] for row in K_inv]  # F = H E_p^T J_t on the robot joints
+            else:
+                H = _split_h(K, EJ, *split)
+                if H is None:
+                    return self._fallback(t, theta, theta_dot, f_measured, in_contact)
             F_r = None  # applied as H (E_p^T J_t x)
         elif mode == "p_ap":
             J_full = [rc + rv for rc, rv in zip(J_c, J_cv)]
@@ -930,9 +986,7 @@ class Controller:
             S_inv, cond = _inverse([[sum(a * b for a, b in zip(e, ge)) for ge in GE] for e in E_cols])
             if S_inv is None or cond > FAST_COND_LIMIT:
                 return self._fallback(t, theta, theta_dot, f_measured, in_contact)
-            beta = len(E_cols)
-            GES = [[sum(GE[b][r] * S_inv[b][c] for b in range(beta)) for c in range(beta)] for r in range(k3)]
-            M_step = [[sum(GES[r][c] * E_cols[c][k] for c in range(beta)) for k in range(k3)] for r in range(k3)]
+            M_step = (GE, S_inv, E_cols)  # applied to w below without forming the k3 x k3 product
 
         # State updates from here on (no fallback below).
         ee_x, ee_y, ee_c, ee_s = ee
@@ -1039,7 +1093,10 @@ class Controller:
                 u = [w[r] - sum(IS[r][c] * w[c] for c in range(3)) for r in range(3)]
                 tau = [x + y for x, y in zip(tau, _tmatvec(J_t, u, nr))]
             elif M_step is not None:  # the grasp: F_f J_c^T w = J_c^T G^-1 E_f (E_f^T G^-1 E_f)^-1 E_f^T w
-                tau = [x + y for x, y in zip(tau, _tmatvec(J_c, _matvec(M_step, w), nr))]
+                GE, S_inv, E_cols = M_step
+                z = _matvec(S_inv, [sum(map(mul, e, w)) for e in E_cols])  # (E^T G^-1 E)^-1 E^T w
+                y = _combine(enumerate(z), GE)  # G^-1 E z
+                tau = [x + y for x, y in zip(tau, _tmatvec(J_c, y, nr))]
             else:  # F_f J_c^T w = J_c^T Q (E_f^T Q)^-1 E_f^T w
                 for k, row in fast["M_f_nonzero"]:
                     u = sum([c * w[j] for j, c in row])

@@ -440,3 +440,20 @@ def test_arbitrary_directions_are_held_loosely():
     for name in ("jig_hand", "peg_in_hole", "two_robot_grasp"):
         c = Controller(Mechanism(load_scene(name)))
         assert c.arbitrary_filter(*c.mechanism.jacobians(c.mechanism.q_start)[1:], None) is None
+
+
+def test_grasp_filter_by_blocks_equals_the_full_inverse():
+    """The two arms' K = [J_c; E_p^T J_t] is [[A_e, A_r], [C, 0]]: H from two 3 x 3 inverses equals the
+    last columns of the 6 x 6 inverse (the fast-vs-reference runs above cover it over the whole task)."""
+    from hybridviz import control
+
+    controller = Controller(Mechanism(load_scene("two_robot_grasp")))
+    assert controller._k_split == ([0, 1, 2], [3, 4, 5])
+    q = controller.mechanism.q_start.tolist()
+    J_t, J_c, _, _ = controller._kinematics(q)
+    K = [control._combine(row, J_c) for row in controller._fast["Q_rows"]]
+    EJ = [J_t[a] for a in controller.essential_axes]
+    full, cond = control._inverse(K + EJ)
+    H = control._split_h(K, EJ, *controller._k_split)
+    assert np.allclose(np.array(H), np.array(full)[:, 3:], rtol=0, atol=1e-12 * np.max(np.abs(full)))
+    assert Controller(Mechanism(load_scene("jig_hand")))._k_split is None  # one arm: the 3 x 3 closed form
