@@ -68,6 +68,7 @@ class MechanismView:
         self.root = root
         self.frames: dict[tuple, object] = {}
         self._drawn_q: bytes | None = None  # the configuration on the page
+        self._drawn_poses: dict = {}  # frame key -> the pose on the page
         for part in geometry.environment_parts(mechanism.scene):
             add_part_mesh(scene_api, f"{root}/env/{part.name}", part.mesh)
         for part in geometry.link_parts(mechanism.scene) + geometry.virtual_joint_parts(mechanism):
@@ -91,12 +92,20 @@ class MechanismView:
         if key == self._drawn_q:
             return
         poses = geometry.part_poses(self.mechanism, q)
+        drawn = self._drawn_poses
         for frame_key, frame in self.frames.items():
-            x, y, angle = poses[frame_key]
+            pose = poses[frame_key]
+            if drawn.get(frame_key) == pose:  # a frame that did not move (a fixed joint): no message
+                continue
+            x, y, angle = pose
             frame.position = (x, y, 0.0)
             frame.wxyz = geometry.quaternion_z(angle)
-        for handle, p in zip(self.contacts, self.mechanism.contact_points(q)):
-            handle.position = (float(p[0]), float(p[1]), 0.0)
+            drawn[frame_key] = pose
+        for i, (handle, p) in enumerate(zip(self.contacts, self.mechanism.contact_points(q))):
+            position = (float(p[0]), float(p[1]), 0.0)
+            if drawn.get(("contact", i)) != position:
+                handle.position = position
+                drawn[("contact", i)] = position
         self._drawn_q = key
 
 

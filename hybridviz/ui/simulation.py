@@ -6,9 +6,14 @@ apply the tab's current choice and refuse to start, saying why, when the task is
 while a run is under way rebuilds the filters on the fly from the next step (or, if the new task is
 impossible, pauses the run and says why). The status line names the essential variables in use.
 
-The thread steps the simulation under the panel's lock, then draws the arm from the simulation's
-configuration (at ``FRAME_HZ``) and the uPlot plots (at ``PLOT_HZ``) under the session's
-lock, never holding both (the session takes them in the other order on a scene change).
+Without the app's worker pool, the panel's thread steps the simulation under the panel's lock, then
+draws the arm from the simulation's configuration (at ``FRAME_HZ``) and the uPlot plots (at ``PLOT_HZ``)
+under the session's lock, never holding both (the session takes them in the other order on a scene
+change). With the pool (the app), the workers step the simulations and stream frames; one drawing
+thread for all tabs (:class:`_Drawer`) draws each tab's latest frame in turn (older frames only add
+plot samples), skipping a tab whose session is busy (a drag) until its next turn, instead of a thread
+per tab contending for the GIL. The status line's clock is refreshed at ``STATUS_HZ`` (at once when
+its state changes) and the plots at ``PLOT_HZ``: they are read, not watched like the arm.
 """
 
 from __future__ import annotations
@@ -25,7 +30,8 @@ from hybridviz.errors import HybridvizError
 
 MODES = ("west_asada", "p_ap", "selection", "no_force")
 FRAME_HZ = 30.0  # arm redraws per second while playing
-PLOT_HZ = 8.0  # plot redraws per second
+PLOT_HZ = 5.0  # plot redraws per second (the arm is drawn at FRAME_HZ)
+STATUS_HZ = 5.0  # status-line clock refreshes per second while playing (changes of state at once)
 PLOT_SECONDS = 6.0  # the plots show the last this many simulated seconds
 PLOT_POINTS = 300  # at most this many points per series
 STEP_SECONDS = 0.01  # simulated time per press of Step
@@ -50,6 +56,8 @@ class SimulationPanel:
         self._refused: str | None = None  # why the tab's settings are not the simulation's, if they are not
         self._essential_cache = (None, "")
         self._last_plot = 0.0
+        self._last_status = 0.0  # when the status line's clock was last sent
+        self._status_key = None  # the status line's content but the clock, as last sent
         self._mail: list = []  # (kind, value) from the worker, for the thread to draw (remote runs)
         self._mail_lock = threading.Lock()
         self._pace = None  # the pacing of the remote run, from its last frame
@@ -255,6 +263,9 @@ class SimulationPanel:
         if message is not None:
             self.session.notify("Simulation stopped", message)
             return
+        if self.remote:
+            _drawer().wake(self)
+            return
         self._ensure_thread()
         self._wake.set()
 
@@ -306,6 +317,9 @@ class SimulationPanel:
                     self.sim.pause()  # answered once the worker has stopped stepping it
                 except HybridvizError:
                     pass  # said by the lost-worker notification
+            record = self._last_record() if self.active else None
+        if record is not None:  # the status line's clock is throttled while playing: say where it stopped
+            self._draw(record, plots=True)
 
     def step(self, n: int) -> None:
         if not self._start():
@@ -400,45 +414,45 @@ class SimulationPanel:
                 del self._mail[:-64]
         if kind == "lost":
             self.playing = False
-            self._ensure_thread()
-        self._wake.set()
+        _drawer().wake(self)
 
     def _clear_mail(self) -> None:
         with self._mail_lock:
             self._mail.clear()
         self._pace = None
 
-    def _loop_remote(self) -> None:
-        """Draw the latest frame the worker streamed (older ones only add plot samples)."""
-        while not self._closed.is_set():
-            self._wake.wait(0.2)
-            self._wake.clear()
-            with self._mail_lock:
-                mail, self._mail = self._mail, []
-            records = [v[0] for k, v in mail if k == "frame"]
-            for kind, value in mail:
-                if kind == "frame":
-                    self._pace = value[1]
-                elif kind in ("stopped", "lost"):
-                    self.playing = False
-                    self.session.notify("Simulation stopped", str(value))
-            if not records:
-                if any(k in ("stopped", "lost") for k, _ in mail):
-                    self._draw(None, plots=False)
-                continue
-            now = time.perf_counter()
-            self._draw(records[-1], plots=now - self._last_plot >= 1.0 / PLOT_HZ, earlier=records[:-1])
-            pace = self._pace
-            if pace is not None and pace.get("behind") and not self._behind_said and self.playing:
-                self._behind_said = True
-                self.session.notify("Simulation behind real time",
-                                    f"The server is busy: the simulation runs at {pace['real_time_fraction']:.2f}x "
-                                    f"real time ({pace['lag']:.2f} s behind the wall clock).")
+    def _drain(self) -> None:
+        """Draw the latest frame the worker streamed (older ones only add plot samples).
+
+        Called by the drawing thread (:class:`_Drawer`) with the session's lock held.
+        """
+        if self._closed.is_set():
+            return
+        with self._mail_lock:
+            mail, self._mail = self._mail, []
+        if not mail:
+            return
+        records = [v[0] for k, v in mail if k == "frame"]
+        for kind, value in mail:
+            if kind == "frame":
+                self._pace = value[1]
+            elif kind in ("stopped", "lost"):
+                self.playing = False
+                self.session.notify("Simulation stopped", str(value))
+        if not records:
+            if any(k in ("stopped", "lost") for k, _ in mail):
+                self._draw(None, plots=False)
+            return
+        now = time.perf_counter()
+        self._draw(records[-1], plots=now - self._last_plot >= 1.0 / PLOT_HZ, earlier=records[:-1])
+        pace = self._pace
+        if pace is not None and pace.get("behind") and not self._behind_said and self.playing:
+            self._behind_said = True
+            self.session.notify("Simulation behind real time",
+                                f"The server is busy: the simulation runs at {pace['real_time_fraction']:.2f}x "
+                                f"real time ({pace['lag']:.2f} s behind the wall clock).")
 
     def _loop(self) -> None:
-        if self.remote:
-            self._loop_remote()
-            return
         frame = 1.0 / FRAME_HZ
         while not self._closed.is_set():
             if not self.playing:
@@ -471,6 +485,7 @@ class SimulationPanel:
         self._wake.set()
         with self.lock:
             self._close_sim()
+        self._clear_mail()
 
     def _close_sim(self) -> None:
         if self.sim is not None and hasattr(self.sim, "close"):
@@ -491,7 +506,7 @@ class SimulationPanel:
             with session.owner.atomic():
                 if record is not None:
                     session.mechanism_view.update(record.q)
-                self._status_text(record)
+                self._status_text(record, throttle=record is not None and self.playing)
                 if plots:
                     self._plot()
         self.frames += 1
@@ -516,7 +531,9 @@ class SimulationPanel:
             plot.data = (t, *values.T)
         self.plot_updates += 1
 
-    def _status_text(self, record) -> None:
+    def _status_text(self, record, throttle: bool = False) -> None:
+        """Say the simulation's state; with `throttle` (a streamed frame), the clock alone is
+        refreshed at most STATUS_HZ times a second, any other change at once."""
         sim = self.sim
         essential = ""
         if sim is not None:
@@ -530,6 +547,7 @@ class SimulationPanel:
             essential += f'<p class="hv-badge bad" data-sim-lost>⚠ {html.escape(lost)}</p>'
         if record is None:
             t = sim.t if sim is not None else 0.0
+            self._status_key = None
             self.status.content = (f'<p class="hv-note">t = {t:.3f} s. Press Play to run the hybrid '
                                    f'controller.</p>{essential}')
             return
@@ -544,6 +562,11 @@ class SimulationPanel:
         if lost is not None:
             warning += f'<p class="hv-badge bad" data-sim-lost>⚠ {html.escape(lost)}</p>'
             state = "stopped"
+        key = (state, sim.mode, essential, warning)
+        now = time.perf_counter()
+        if throttle and key == self._status_key and now - self._last_status < 1.0 / STATUS_HZ:
+            return
+        self._status_key, self._last_status = key, now
         self.status.content = (f'<p class="hv-note" data-sim-t="{record.t:.4f}">t = {record.t:.3f} s, {state}, '
                                f'mode {html.escape(sim.mode)}</p>{essential}{warning}')
 
@@ -555,6 +578,73 @@ class SimulationPanel:
                 self._warned.add(kind)
                 detail = next((w for w in record.warnings if kind in w), text)
                 self.session.notify(text, f"t = {record.t:.3f} s: {detail}")
+
+
+class _Drawer:
+    """The one thread that draws every tab's streamed simulation frames, in turn.
+
+    A panel with new mail (a frame, a stop) is marked dirty; the thread takes the dirty panels and
+    draws each one's latest frame under its session's lock. A session whose lock is taken (a drag
+    being drawn) is left for the next turn rather than waited for, so one busy tab never holds up
+    the others; its mail keeps, and only its latest frame is drawn.
+    """
+
+    def __init__(self):
+        self._cond = threading.Condition()
+        self._dirty: dict[int, SimulationPanel] = {}
+        self._thread = threading.Thread(target=self._run, name="hybridviz-sim-drawer", daemon=True)
+        self._thread.start()
+
+    def wake(self, panel: SimulationPanel) -> None:
+        with self._cond:
+            self._dirty[id(panel)] = panel
+            self._cond.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._dirty:
+                    self._cond.wait()
+                batch = list(self._dirty.values())
+                self._dirty.clear()
+            busy = []
+            for panel in batch:
+                lock = panel.session.lock
+                if not lock.acquire(blocking=False):
+                    busy.append(panel)
+                    continue
+                error = None
+                try:
+                    panel._drain()
+                except Exception as exc:  # noqa: BLE001 - reported to the student and on stderr
+                    import traceback
+
+                    traceback.print_exc()
+                    panel.playing = False
+                    error = f"{type(exc).__name__}: {exc}"
+                finally:
+                    lock.release()
+                if error is not None:
+                    panel.session.notify("Simulation stopped", error)
+            if busy:
+                with self._cond:
+                    for panel in busy:
+                        self._dirty.setdefault(id(panel), panel)
+                if len(busy) == len(batch):  # only busy tabs: let their drags finish
+                    time.sleep(0.003)
+
+
+_DRAWER: _Drawer | None = None
+_DRAWER_LOCK = threading.Lock()
+
+
+def _drawer() -> _Drawer:
+    global _DRAWER
+    if _DRAWER is None:
+        with _DRAWER_LOCK:
+            if _DRAWER is None:
+                _DRAWER = _Drawer()
+    return _DRAWER
 
 
 def _essential(settings) -> tuple:
