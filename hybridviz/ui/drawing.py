@@ -98,15 +98,51 @@ class MechanismView:
             if drawn.get(frame_key) == pose:  # a frame that did not move (a fixed joint): no message
                 continue
             x, y, angle = pose
-            frame.position = (x, y, 0.0)
-            frame.wxyz = geometry.quaternion_z(angle)
+            _set_position(frame, (x, y, 0.0))
+            _set_wxyz(frame, tuple(float(c) for c in geometry.quaternion_z(angle)))
             drawn[frame_key] = pose
         for i, (handle, p) in enumerate(zip(self.contacts, self.mechanism.contact_points(q))):
             position = (float(p[0]), float(p[1]), 0.0)
             if drawn.get(("contact", i)) != position:
-                handle.position = position
+                _set_position(handle, position)
                 drawn[("contact", i)] = position
         self._drawn_q = key
+
+
+def _close(a, b) -> bool:
+    """np.allclose(a, b) (viser's test for an unchanged pose) on a few plain floats."""
+    return all(abs(x - y) <= 1e-8 + 1e-5 * abs(y) for x, y in zip(a, b))
+
+
+def _set_pose(handle, value: tuple, attribute: str, message) -> None:
+    """``handle.<attribute> = value`` as viser's setter does it (skip if unchanged, else store it and
+    queue the message), without its numpy casts and ``np.allclose``: the arm sends these ~10 times a
+    frame per tab, where viser's setter costs ~25 us each. Falls back to the setter elsewhere."""
+    impl = getattr(handle, "_impl", None)
+    current = getattr(impl, attribute, None)
+    queue = getattr(getattr(impl, "api", None), "_queue_scene_message", None)
+    if message is None or queue is None or current is None or len(current) != len(value):
+        setattr(handle, attribute, value)
+        return
+    if _close(value, current.tolist()):
+        return
+    current[:] = value
+    queue(message(impl.name, value))
+
+
+def _set_position(handle, value: tuple) -> None:
+    _set_pose(handle, value, "position", _POSITION_MESSAGE)
+
+
+def _set_wxyz(handle, value: tuple) -> None:
+    _set_pose(handle, value, "wxyz", _ORIENTATION_MESSAGE)
+
+
+try:
+    from viser._messages import SetOrientationMessage as _ORIENTATION_MESSAGE
+    from viser._messages import SetPositionMessage as _POSITION_MESSAGE
+except ImportError:  # another viser: the public setters
+    _ORIENTATION_MESSAGE = _POSITION_MESSAGE = None
 
 
 class GhostArm:
