@@ -13,6 +13,7 @@ and keeps constant geometry (colours, arc parameters) out of the per-frame path.
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 
@@ -50,14 +51,49 @@ def flat_lighting(scene_api) -> None:
 def add_part_mesh(scene_api, name: str, mesh, opacity: float | None = None) -> None:
     """Add a vertex-coloured trimesh as one flat-coloured mesh per colour (true colours under
     ambient light; viser's GLB path renders vertex colours dark without an environment map)."""
+    _add_pieces(scene_api, name, _mesh_pieces(mesh), opacity)
+
+
+def _mesh_pieces(mesh) -> list:
+    """Split a vertex-coloured trimesh into (vertices, faces, colour) of one colour each."""
     colors = mesh.visual.vertex_colors[:, :3]
     face_colors = colors[mesh.faces[:, 0]]
-    for i, color in enumerate(np.unique(face_colors, axis=0)):
+    pieces = []
+    for color in np.unique(face_colors, axis=0):
         faces = mesh.faces[np.all(face_colors == color, axis=1)]
         used, inverse = np.unique(faces, return_inverse=True)
-        scene_api.add_mesh_simple(f"{name}/c{i}", mesh.vertices[used].astype(np.float32),
-                                  inverse.reshape(-1, 3).astype(np.uint32), color=tuple(int(c) for c in color),
-                                  opacity=opacity, flat_shading=True, cast_shadow=False, receive_shadow=False)
+        pieces.append((mesh.vertices[used].astype(np.float32), inverse.reshape(-1, 3).astype(np.uint32),
+                       tuple(int(c) for c in color)))
+    return pieces
+
+
+def _add_pieces(scene_api, name: str, pieces, opacity: float | None = None) -> None:
+    for i, (vertices, faces, color) in enumerate(pieces):
+        scene_api.add_mesh_simple(f"{name}/c{i}", vertices, faces, color=color, opacity=opacity,
+                                  flat_shading=True, cast_shadow=False, receive_shadow=False)
+
+
+_SCENE_MESHES: list = []  # (scene, (environment, moving)): the last few scenes drawn
+_SCENE_MESHES_LOCK = threading.Lock()
+
+
+def _scene_meshes(mechanism: Mechanism):
+    """The mechanism view's meshes, split by colour, memoised per scene (equal scenes give equal
+    meshes): a Reset rebuilds the view, and building the hatched ground, bars and joints costs
+    ~40 ms of CPU per tab. The arrays are only read (sent to the page), never changed."""
+    scene = mechanism.scene
+    with _SCENE_MESHES_LOCK:
+        for cached, value in _SCENE_MESHES:
+            if cached is scene or cached == scene:
+                return value
+    environment = [(part.name, _mesh_pieces(part.mesh)) for part in geometry.environment_parts(scene)]
+    moving = [(part.frame, part.name, _mesh_pieces(part.mesh))
+              for part in geometry.link_parts(scene) + geometry.virtual_joint_parts(mechanism)]
+    value = (environment, moving)
+    with _SCENE_MESHES_LOCK:
+        _SCENE_MESHES.insert(0, (scene, value))
+        del _SCENE_MESHES[8:]
+    return value
 
 
 class MechanismView:
@@ -69,11 +105,12 @@ class MechanismView:
         self.frames: dict[tuple, object] = {}
         self._drawn_q: bytes | None = None  # the configuration on the page
         self._drawn_poses: dict = {}  # frame key -> the pose on the page
-        for part in geometry.environment_parts(mechanism.scene):
-            add_part_mesh(scene_api, f"{root}/env/{part.name}", part.mesh)
-        for part in geometry.link_parts(mechanism.scene) + geometry.virtual_joint_parts(mechanism):
-            frame = self._frame(scene_api, part.frame)
-            add_part_mesh(scene_api, f"{frame.name}/{part.name}", part.mesh)
+        environment, moving = _scene_meshes(mechanism)
+        for name, pieces in environment:
+            _add_pieces(scene_api, f"{root}/env/{name}", pieces)
+        for frame_key, name, pieces in moving:
+            frame = self._frame(scene_api, frame_key)
+            _add_pieces(scene_api, f"{frame.name}/{name}", pieces)
         self.contacts = []
         for i in range(mechanism.n_contacts):
             self.contacts.append(scene_api.add_frame(f"{root}/contact_{i}", show_axes=False))

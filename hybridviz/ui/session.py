@@ -148,7 +148,7 @@ class Session:
         api, mech = self.scene_api, self.mechanism
         api.reset()
         drawing.flat_lighting(api)  # the camera is far away: fog would wash out colours
-        box = geometry.bounds(mech, mech.q_start)
+        box = _bounds(mech)
         self.inset_origin = (box[1, 0] + 0.6, (box[0, 1] + box[1, 1]) / 2.0)
         self.view_box = np.array([[box[0, 0] - 0.1, box[0, 1] - 0.45],
                                   [self.inset_origin[0] + 0.5, box[1, 1] + 0.15]])
@@ -385,6 +385,25 @@ class Session:
                 return
             self._load(state.scene_id, state=state, mechanism=mechanism)
             self.notify("Snapshot imported", f"scene {state.scene_id}", error=False)
+
+
+_BOUNDS: list = []  # (scene, q_start bytes, box) for the last few scenes
+_BOUNDS_LOCK = threading.Lock()
+
+
+def _bounds(mech: Mechanism) -> np.ndarray:
+    """geometry.bounds at the start configuration, memoised per scene (a Reset rebuilds the view;
+    the bounds build every mesh again, ~40 ms of CPU)."""
+    key = np.asarray(mech.q_start, float).tobytes()
+    with _BOUNDS_LOCK:
+        for scene, q, box in _BOUNDS:
+            if q == key and (scene is mech.scene or scene == mech.scene):
+                return box.copy()
+    box = geometry.bounds(mech, mech.q_start)
+    with _BOUNDS_LOCK:
+        _BOUNDS.insert(0, (mech.scene, key, box.copy()))
+        del _BOUNDS[8:]
+    return box
 
 
 def _simulation_panel(session: Session):

@@ -75,7 +75,7 @@ class SimulationPanel:
             self.mode = gui.add_dropdown("Mode", MODES, initial_value="west_asada", order=3)
             self.mode.on_update(lambda _e: self._set_mode())
         self.plots: list = []
-        self._samples: deque = deque(maxlen=int(PLOT_SECONDS * FRAME_HZ * 2))  # (t, values per plot)
+        self._samples: deque = deque(maxlen=int(PLOT_SECONDS * FRAME_HZ * 2))  # [t, values of every plot]
         self._quiet = False
 
     # --------------------------------------------------------------------------------- building
@@ -500,9 +500,14 @@ class SimulationPanel:
             if self.sim is None or self.sim.scene is not session.scene:
                 return  # the scene changed meanwhile
             for r in (*earlier, *((record,) if record is not None else ())):
-                values = [pick(r) for _, _, pick in self._series]
-                if all(len(v) == len(names) for v, (_, names, _) in zip(values, self._series)):
-                    self._samples.append((r.t, values))  # else a step from before a settings change
+                row = [r.t]
+                for _, names, pick in self._series:
+                    values = pick(r)
+                    if len(values) != len(names):
+                        break  # a step from before a settings change
+                    row += values
+                else:
+                    self._samples.append(row)  # t, then every plot's values in turn
             with session.owner.atomic():
                 if record is not None:
                     session.mechanism_view.update(record.q)
@@ -516,19 +521,19 @@ class SimulationPanel:
     def _plot(self) -> None:
         """Send the last PLOT_SECONDS of samples (one per drawn frame) to the plots."""
         self._last_plot = time.perf_counter()
-        samples = list(self._samples)
-        if samples:
-            t_end = samples[-1][0]
-            samples = [s for s in samples if s[0] >= t_end - PLOT_SECONDS]
-            samples = samples[::max(1, len(samples) // PLOT_POINTS)]
-        for i, (plot, (_, names, _)) in enumerate(zip(self.plots, self._series)):
-            if not samples:
+        columns = 1 + sum(len(names) for _, names, _ in self._series)
+        rows = np.array(self._samples, dtype=float).reshape(-1, columns) if self._samples else None
+        if rows is not None:  # one array for all three plots: the last PLOT_SECONDS, at most PLOT_POINTS
+            rows = rows[rows[:, 0] >= rows[-1, 0] - PLOT_SECONDS]
+            rows = rows[::max(1, len(rows) // PLOT_POINTS)]
+            rows[:, 1:] = np.where(np.isfinite(rows[:, 1:]), rows[:, 1:], 0.0)
+        start = 1
+        for plot, (_, names, _) in zip(self.plots, self._series):
+            if rows is None:
                 plot.data = tuple(np.zeros(1) for _ in range(len(names) + 1))
                 continue
-            t = np.array([s[0] for s in samples], dtype=float)
-            values = np.array([s[1][i] for s in samples], dtype=float).reshape(len(samples), len(names))
-            values = np.where(np.isfinite(values), values, 0.0)
-            plot.data = (t, *values.T)
+            plot.data = (rows[:, 0].copy(), *(rows[:, start + j].copy() for j in range(len(names))))
+            start += len(names)
         self.plot_updates += 1
 
     def _status_text(self, record, throttle: bool = False) -> None:
