@@ -19,7 +19,7 @@ COMMANDS = {
     "snapshot": ("hybridviz.cli", "write a snapshot of a scene, or check one"),
     "simulate": ("hybridviz.cli_simulate", "run the hybrid controller in the pymunk plant, headless"),
     "bench": ("hybridviz.bench", "measure analysis refresh, control step, real-time factor, memory"),
-    "load": ("hybridviz.load", "simulate a class of students against a live server on 127.0.0.1"),
+    "load": ("hybridviz.ui.load", "simulate a class of students against a live server on 127.0.0.1"),
     "soak": ("hybridviz.bench", "many analysis refreshes and simulated minutes; memory before and after"),
 }
 MODES = ("west_asada", "p_ap", "selection", "no_force")

@@ -7,8 +7,8 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-CORE = ("hybridviz.linalg", "hybridviz.method", "hybridviz.scene", "hybridviz.mechanism", "hybridviz.analysis",
-        "hybridviz.snapshot", "hybridviz.geometry")
+# Every module of the package outside ui/, found on disk so a new core module is checked too.
+CORE = tuple(sorted(f"hybridviz.{p.stem}" for p in (ROOT / "hybridviz").glob("*.py") if p.stem != "__init__"))
 
 BLOCKER = """
 import sys
@@ -35,6 +35,7 @@ assert not any(n == "viser" or n.startswith("viser.") for n in sys.modules)
 
 
 def test_the_core_imports_and_runs_with_viser_blocked():
+    assert {"hybridviz.analysis", "hybridviz.sim", "hybridviz.control", "hybridviz.cli"} <= set(CORE)
     result = subprocess.run([sys.executable, "-c", BLOCKER, *CORE], cwd=ROOT, capture_output=True, text=True,
                             timeout=120)
     assert result.returncode == 0, result.stderr
