@@ -18,7 +18,7 @@ import numpy as np
 from hybridviz import linalg, method
 from hybridviz.errors import ConfigurationError, SettingsError
 from hybridviz.mechanism import Mechanism
-from hybridviz.scene import FORCE_AXES, POSITION_AXES, Scene
+from hybridviz.scene import POSITION_AXES, Scene
 
 INVERSES = ("moore_penrose", "one_two")
 

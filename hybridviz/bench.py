@@ -22,13 +22,11 @@ import argparse
 import ctypes
 import gc
 import json
-import math
 import platform
 import resource
 import sys
 import time
 import tracemalloc
-from dataclasses import replace
 
 import numpy as np
 

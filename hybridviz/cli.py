@@ -8,6 +8,7 @@ Commands other than ``snapshot`` live in their own modules (imported only when u
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 import importlib
 import sys
 from pathlib import Path
@@ -151,10 +152,8 @@ def run(args: argparse.Namespace) -> int:
         if len(args.contact_force) != 3 * len(scene.contacts):
             raise HybridvizError(f"--contact-force needs {3 * len(scene.contacts)} numbers for scene "
                                  f"{scene.id!r}, got {len(args.contact_force)}")
-        settings = Settings(settings.essential_position, settings.essential_force,
-                            tuple(args.contact_force), settings.inverse)
-    settings = Settings(settings.essential_position, settings.essential_force, settings.contact_force,
-                        args.inverse)
+        settings = replace(settings, contact_force=tuple(args.contact_force))
+    settings = replace(settings, inverse=args.inverse)
     dr = scene.dr if args.dr is None else args.dr
     analysis = analyze(mechanism, mechanism.q_start, dr, settings)
     text = snapshot.dumps(mechanism, analysis)

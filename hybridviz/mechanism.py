@@ -264,10 +264,6 @@ class Mechanism:
             q = self.close(q + dtheta / substeps)
         return q
 
-    def actuated_index(self) -> np.ndarray:
-        """Return the column indices of the active joints."""
-        return np.flatnonzero(self.active)
-
 
 def _angle(R: np.ndarray) -> float:
     return math.atan2(R[1, 0], R[0, 0])

@@ -23,9 +23,8 @@ FORMAT = "hybridviz-snapshot"
 VERSION = 1
 MATRIX_NAMES = ("J_t", "J_c", "P_ap", "P_af", "P_af_active", "wP_ep", "jP_ep", "F_p", "wP_ef", "jP_ef",
                 "F_f", "wP_ap", "wP_af", "wF_p")
-MOTION_NAMES = {"dr": "dr", "dr_allowable": "dr_allowable", "dr_filtered": "dr_filtered",
-                "dtheta_requested": "dtheta_requested", "dtheta_allowable": "dtheta_allowable",
-                "dtheta_filtered": "dtheta_filtered"}
+MOTION_NAMES = ("dr", "dr_allowable", "dr_filtered", "dtheta_requested", "dtheta_allowable",
+                "dtheta_filtered")
 FORCE_NAMES = ("contact_force", "tau_requested", "tau_filtered")
 CHECK_TOL = 1e-7  # agreement of a recomputed number: |a - b| <= CHECK_TOL * (1 + |b|)
 
@@ -78,7 +77,7 @@ def to_dict(mechanism: Mechanism, analysis: Analysis) -> dict:
                              "chain": list(mechanism.chain(ee.robot, ee.link))},
             "contacts": contacts,
         },
-        "motion": {key: _list(getattr(analysis, attr)) for key, attr in MOTION_NAMES.items()},
+        "motion": {key: _list(getattr(analysis, key)) for key in MOTION_NAMES},
         "force": {key: _list(getattr(analysis, key)) for key in FORCE_NAMES},
         "matrices": {name: _rows(getattr(analysis, name)) for name in MATRIX_NAMES},
         "raibert_craig_I_minus_S": (None if analysis.selection_I_minus_S is None
@@ -200,7 +199,10 @@ def read_state(data: dict, scenes_dir: Path | str = SCENES_DIR) -> tuple[Snapsho
 
 def load(text: str | bytes, scenes_dir: Path | str = SCENES_DIR) -> tuple[SnapshotState, Mechanism, Analysis]:
     """Parse, validate and recompute a snapshot; raise SnapshotError for anything wrong with it."""
-    data = parse(text)
+    return _recompute(parse(text), scenes_dir)
+
+
+def _recompute(data: dict, scenes_dir: Path | str) -> tuple[SnapshotState, Mechanism, Analysis]:
     state, mechanism = read_state(data, scenes_dir)
     try:
         analysis = analyze(mechanism, state.q, state.dr, state.settings)
@@ -212,7 +214,7 @@ def load(text: str | bytes, scenes_dir: Path | str = SCENES_DIR) -> tuple[Snapsh
 def check(text: str | bytes, scenes_dir: Path | str = SCENES_DIR) -> list[str]:
     """Recompute a snapshot from its mechanism and settings; return one line per mismatch."""
     data = parse(text)
-    state, mechanism, analysis = load(text, scenes_dir)
+    _, mechanism, analysis = _recompute(data, scenes_dir)
     expected = to_dict(mechanism, analysis)
     mismatches: list[str] = []
     for section in ("motion", "force", "matrices", "mechanism", "checks", "raibert_craig_I_minus_S",

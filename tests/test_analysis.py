@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from hybridviz.analysis import Settings, analyze
-from hybridviz.errors import ConfigurationError, SettingsError
+from hybridviz.errors import SettingsError
 from hybridviz.mechanism import Mechanism
 from hybridviz.scene import POSITION_AXES, discover, load_scene, parse_scene
 

@@ -55,8 +55,6 @@ def test_page_connects_and_the_canvas_renders(open_tab):
     page, session = open_tab()
     dismiss_notifications(page)
     image = page.locator("canvas").first.screenshot()
-    from hybridviz.ui.export import png_bytes  # noqa: F401 - the same PNG tooling the export uses
-
     pixels = _decode_png_rgb(image)
     assert pixels.std() > 10, "the 3D canvas screenshot is blank"
     dark = np.count_nonzero(pixels.sum(axis=2) < 300)

@@ -30,7 +30,6 @@ import contextlib
 import json
 import math
 import multiprocessing as mp
-import os
 import resource
 import sys
 import time
@@ -469,7 +468,7 @@ def format_report(r: dict) -> str:
             f"  drag updates sent: {p['drags_sent']} (20 Hz ticks skipped waiting for a redraw: "
             f"{p['drag_ticks_skipped']}; unanswered after 2 s: {p['unanswered']}; stale updates dropped by "
             f"the server: {p['drags_dropped_by_server']})",
-            *([f"  notifications: " + ", ".join(f"{k} x{v}" for k, v in p["notifications"].items())]
+            *(["  notifications: " + ", ".join(f"{k} x{v}" for k, v in p["notifications"].items())]
               if p["notifications"] else []),
             f"  CPU: server process {p['cpu_seconds']['server_process']:.1f} s, students process "
             f"{p['cpu_seconds']['students_process']:.1f} s",
