@@ -139,6 +139,7 @@ def _track(messages: list[dict], ui: dict) -> None:
         kind = m["type"]
         if kind == "TransformControlsMessage":
             gizmo["name"], gizmo["owner"] = m["name"], m.get("owner", "")
+            gizmo["built"] += 1
         elif kind == "SetPositionMessage" and m["name"] == gizmo["name"]:
             gizmo["position"] = tuple(m["position"])
         elif kind == "SetOrientationMessage" and m["name"] == gizmo["name"]:
@@ -161,7 +162,7 @@ async def _student(index: int, port: int, seconds: float, start_at: float, play:
            "drags_sent": 0, "ticks_skipped": 0, "unanswered": 0, "played": False, "errors": [],
            "notifications": {}}
     out[index] = rec
-    ui = {"gizmo": {"name": None, "owner": "", "position": None, "wxyz": (1.0, 0.0, 0.0, 0.0)},
+    ui = {"gizmo": {"name": None, "owner": "", "position": None, "wxyz": (1.0, 0.0, 0.0, 0.0), "built": 0},
           "checkboxes": {}, "buttons": {}, "groups": {}}
     try:
         async with websockets.connect(f"ws://{HOST}:{port}", subprotocols=[f"viser-v{viser.__version__}"],
@@ -254,12 +255,22 @@ async def _drive(ws, vm, ui, seconds, start_at, play, rec, index) -> None:
                 await send(vm.GuiUpdateMessage(uuid=uuid, updates={"value": not value}), "toggle")
                 next_toggle += 3.0
             elif now >= next_apply and "Apply motion" in buttons and "Reset" in buttons:
+                # The student lets go of the gizmo to press the buttons, and grabs it again after: Reset
+                # rebuilds the gizmo, and viser routes the updates of a drag that is still open to the
+                # gizmo it started on (removed), so without this every later drag would change nothing.
+                await ws.send(_encode(vm.TransformControlsDragEndMessage(name=gizmo["name"], owner=gizmo["owner"])))
                 await send(vm.GuiUpdateMessage(uuid=buttons["Apply motion"], updates={"value": True}), "button")
+                built = gizmo["built"]
                 await send(vm.GuiUpdateMessage(uuid=buttons["Reset"], updates={"value": True}), "button")
                 next_apply += 10.0
                 run = ui["groups"].get("Run")
                 if rec["played"] and run is not None:  # Reset rebuilds the Simulation folder: play again
                     await send(vm.GuiUpdateMessage(uuid=run[0], updates={"value": "Play"}), "button")
+                for _ in range(200):  # the new gizmo is on the page (at most 2 s)
+                    if gizmo["built"] > built:
+                        break
+                    await asyncio.sleep(0.01)
+                await ws.send(_encode(vm.TransformControlsDragStartMessage(name=gizmo["name"], owner=gizmo["owner"])))
             elif answered.is_set():
                 a = phase + 2.0 * math.pi * 0.25 * now  # a slow circle, 4 s a turn, 5 cm radius
                 position = (x0 + 0.05 * math.cos(a), y0 + 0.05 * math.sin(a), z0)
