@@ -175,11 +175,49 @@ def _set_wxyz(handle, value: tuple) -> None:
     _set_pose(handle, value, "wxyz", _ORIENTATION_MESSAGE)
 
 
+def set_props(handle, **props) -> int:
+    """Assign props of one scene node as viser's setters do (an unchanged value sends nothing; a
+    changed one is stored and sent), but all changed props in ONE ``SceneNodeUpdateMessage``, and
+    without viser's per-assignment type-hint casts (~20-30 us each, a drag assigns ~15).
+
+    Arrays are stored and sent at the dtype of the prop's current value (float32 points, ...), each
+    as a private copy, as viser's setter does. Return the number of props sent (0: no message).
+    Falls back to the public setters where viser's internals are not the ones expected.
+    """
+    impl = getattr(handle, "_impl", None)
+    queue = getattr(getattr(impl, "api", None), "_queue_scene_message", None)
+    stored = getattr(impl, "props", None)
+    if _UPDATE_MESSAGE is None or queue is None or stored is None:
+        for name, value in props.items():
+            setattr(handle, name, value)
+        return len(props)
+    if impl.removed:  # as viser's setter: a removed node must not come back on the page
+        raise RuntimeError(f"Cannot assign to {', '.join(props)!r} on a removed {type(handle).__name__}.")
+    updates = {}
+    for name, value in props.items():
+        current = getattr(stored, name)
+        if isinstance(current, np.ndarray):
+            value = np.asarray(value, dtype=current.dtype)
+            if value.shape == current.shape and np.array_equal(value, current):
+                continue
+            setattr(stored, name, value.copy())
+            updates[name] = value.copy()
+        else:
+            if current == value:
+                continue
+            setattr(stored, name, value)
+            updates[name] = value
+    if updates:
+        queue(_UPDATE_MESSAGE(impl.name, updates))
+    return len(updates)
+
+
 try:
+    from viser._messages import SceneNodeUpdateMessage as _UPDATE_MESSAGE
     from viser._messages import SetOrientationMessage as _ORIENTATION_MESSAGE
     from viser._messages import SetPositionMessage as _POSITION_MESSAGE
 except ImportError:  # another viser: the public setters
-    _ORIENTATION_MESSAGE = _POSITION_MESSAGE = None
+    _ORIENTATION_MESSAGE = _POSITION_MESSAGE = _UPDATE_MESSAGE = None
 
 
 class GhostArm:
@@ -225,8 +263,8 @@ class GhostArm:
             origin, angle = poses[link]
             positions.append((origin[0], origin[1], 0.0))
             wxyzs.append(geometry.quaternion_z(angle))
-        self.handle.batched_positions = np.array(positions, dtype=np.float32)
-        self.handle.batched_wxyzs = np.array(wxyzs, dtype=np.float32)
+        set_props(self.handle, batched_positions=np.array(positions, dtype=np.float32),
+                  batched_wxyzs=np.array(wxyzs, dtype=np.float32))
         self._drawn = key
 
 
@@ -262,7 +300,7 @@ class VectorArrows:
             vx, vy, z = float(v[0]), float(v[1]), Z_ARROWS + 0.002 * i
             visible = math.hypot(vx, vy) > MIN_ARROW
             if visible:
-                arrow.points = np.array([[[x0, y0, z], [x0 + vx, y0 + vy, z]]], dtype=np.float32)
+                set_props(arrow, points=np.array([[[x0, y0, z], [x0 + vx, y0 + vy, z]]], dtype=np.float32))
             arrow.visible = visible
         dphi = np.array([float(v[2]) for v in vectors])[:, None]
         angles = angle_ee + dphi * self._arc_t  # (3, segments + 1)
@@ -270,7 +308,7 @@ class VectorArrows:
         pts[..., 0] = x0 + self._arc_radius * np.cos(angles)
         pts[..., 1] = y0 + self._arc_radius * np.sin(angles)
         pts[..., 2] = Z_ARROWS
-        self.arcs.points = np.stack([pts[:, :-1], pts[:, 1:]], axis=2).reshape(-1, 2, 3)
+        set_props(self.arcs, points=np.stack([pts[:, :-1], pts[:, 1:]], axis=2).reshape(-1, 2, 3))
         self._drawn = drawn
 
 
@@ -349,13 +387,13 @@ class SubspaceView:
         if r == 1:
             end = h * B[:, 0]
             end = end if end @ self._toward >= 0.0 else -end
-            self.line.points = np.array([[-end, end]], dtype=np.float32)
+            set_props(self.line, points=np.array([[-end, end]]))
             self.label.position = tuple(float(v) for v in 1.12 * end)
             self.label.text = f"{self.title}: a line"
         elif r == 2:
             rim = h * self._circle @ B.T  # (segments + 1, 3): origin + s * (cos t, sin t) columns
-            self.rim.points = np.stack([rim[:-1], rim[1:]], axis=1).astype(np.float32)
-            self.fill.vertices = np.vstack([np.zeros((1, 3)), rim[:-1]]).astype(np.float32)
+            set_props(self.rim, points=np.stack([rim[:-1], rim[1:]], axis=1))
+            set_props(self.fill, vertices=np.vstack([np.zeros((1, 3)), rim[:-1]]))
             self.label.position = tuple(float(v) for v in 1.08 * rim[int(np.argmax(rim @ self._toward))])
             self.label.text = f"{self.title}: a plane"
         elif r >= 3:
@@ -442,12 +480,12 @@ class TwistSpaceView:
         shown = tuple(bool(v) for v in lengths > 1e-4)  # a shorter arrow has no direction to show
         for arrow, tip, length, width, visible in zip(self.arrows, tips, lengths, self._widths, shown):
             if visible:  # a short arrow gets a smaller head, so it still shows a shaft and a direction
-                arrow.points = np.array([[[0.0, 0.0, 0.0], tip]], dtype=np.float32)
-                arrow.head_length = min(width * 4.5, 0.4 * float(length))
-                arrow.head_radius = min(width * 2.4, 0.55 * arrow.head_length)
+                head_length = min(width * 4.5, 0.4 * float(length))
+                set_props(arrow, points=np.array([[[0.0, 0.0, 0.0], tip]], dtype=np.float32),
+                          head_length=head_length, head_radius=min(width * 2.4, 0.55 * head_length))
         # Dashes from dr's tip to the tips of dr' and dr'' (points along the segment between two tips).
         ends = tips[1:, None, None, :]
-        self.connectors.points = (tips[0] + (ends - tips[0]) * self._dash).reshape(-1, 2, 3).astype(np.float32)
+        set_props(self.connectors, points=(tips[0] + (ends - tips[0]) * self._dash).reshape(-1, 2, 3))
         if shown != self._drawn_shown:
             for arrow, visible in zip(self.arrows, shown):
                 arrow.visible = visible
