@@ -220,6 +220,7 @@ class Session:
             self.checks_panel.update(analysis)
             if matrices_changed:
                 self.matrix_panel.update(analysis)
+        self.owner.flush()  # send the answer now, not after viser's 1/60 s window
         self.analysis = analysis
 
     def show_ghosts(self, visible: bool) -> None:
@@ -430,6 +431,9 @@ class HeadlessOwner:
 
     def atomic(self):
         return self.server.atomic()
+
+    def flush(self) -> None:
+        self.server.flush()
 
     def add_notification(self, title: str, body: str, **_kwargs) -> None:
         self.notifications.append((title, body))
