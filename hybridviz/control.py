@@ -49,25 +49,12 @@ square, ``F_p = N B^-1 E_p^T J_t``; with T an orthonormal basis of the active al
 ``B_f = E_f^T (J_c^T)^+ T`` square, ``F_f J_c^T w = T B_f^-1 E_f^T w``. Other shapes fall back to the
 literal formulas of :mod:`hybridviz.method`.
 
-Two paths compute the same step. The reference path (``Controller(..., fast=False)``, and whenever
-``filters`` is overridden on an instance) is the one above: Pinocchio kinematics, SVDs and QR in numpy.
-The fast path (the default, what ``Simulation.step`` runs) evaluates the same equations on Python floats,
-because at these sizes numpy's per-call overhead, not arithmetic, is the whole cost
-(``notes/control.md``, "Cost of one control step"):
-
-- planar kinematics of the mechanism's own Pinocchio model (joint placements, RZ/PX joints, frames) on
-  floats; gravity from Pinocchio;
-- the structure is constant and precomputed: the virtual joints' contact-Jacobian columns ``J_cv`` do
-  not depend on q (a slide along a fixed line, a pivot at the contact point), so with ``Q`` an
-  orthonormal basis of ``range(J_cv)^perp`` (the wrenches that load no passive joint),
-  ``null(J_c) = {y : Q^T J_cr y_r = 0, y_v = -J_cv^+ J_cr y_r}``. Then ``F_p`` (eq. (29) in its closed
-  form) is ``K^-1 [0; E_p^T J_t]`` on the robot joints with the square ``K = [Q^T J_cr; E_p^T J_t]``
-  (n_robot x n_robot: 3 x 3 for the jig hand), and ``F_f J_c^T w = J_c^T Q (E_f^T Q)^-1 E_f^T w``
-  with the constant k3 x k3 matrix ``Q (E_f^T Q)^-1 E_f^T`` (for the jig hand: push along ``J_c^T e_y``);
-- each small inverse is guarded by its 1-norm condition number (``FAST_COND_LIMIT``); past it, or for a
-  mechanism, mode or choice of essential variables the closed forms do not cover (``K`` not square,
-  as with one essential motion on the jig hand; ``E_f^T Q`` not square outside the grasp; essential
-  directions that are not unit axes), the step runs the reference path instead.
+Two paths compute the same step. This module is the reference path (``Controller(..., fast=False)``,
+and whenever ``filters`` is overridden on an instance): the equations above with Pinocchio kinematics,
+SVDs and QR in numpy, the arbitrary-direction hold included. The fast path (the default, what
+``Simulation.step`` runs through :meth:`Controller.step_values`) is :mod:`hybridviz.control_fast`: the
+same equations on Python floats, specialised per structure, for the mechanisms, modes and essential
+variables its closed forms cover, and handing every other step to the reference path.
 ``tests/test_control.py`` checks that both paths give the same runs on every scene and mode.
 """
 
@@ -75,24 +62,22 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from operator import mul, sub
 
 import numpy as np
 import pinocchio as pin
 
 from hybridviz import method
 from hybridviz.analysis import Settings, analyze, selection_matrix
+from hybridviz.control_fast import FAST_COND_LIMIT, FastPath, NotCovered
 from hybridviz.errors import HybridvizError, SettingsError
 from hybridviz.mechanism import PLANAR_ROWS, Mechanism, wrap_angle
 
 MODES = ("west_asada", "p_ap", "selection", "no_force")
 DEFAULT_GAINS = {"kp": 1500.0, "kd": 30.0, "kf": 0.5, "ki": 200.0}
-FAST_COND_LIMIT = 1e6
 ARBITRARY_STIFFNESS = 0.05
 """K_a / K_p of the loose hold on the arbitrary allowable directions (D_a / K_d is its square root)."""
-"""The fast path's closed forms run while the 1-norm condition number of each small matrix they invert
-(``K``, or a Gram ``J J^T``) stays below this; beyond it the step takes the reference path (SVD, rank
-tolerance). At 1e6 the two agree to about 1e-10 relative (``notes/numerics.md``)."""
+__all__ = ["ARBITRARY_STIFFNESS", "DEFAULT_GAINS", "FAST_COND_LIMIT", "MODES", "ControlOutput", "Controller",
+           "InfeasibleTaskError", "check_mode", "check_settings", "reference_pose"]
 
 
 @dataclass(frozen=True)
@@ -183,195 +168,6 @@ def reference_pose(waypoints: np.ndarray, duration: float, t: float) -> tuple[np
     return start + s * delta, ds * delta
 
 
-def _reference_pose_floats(waypoints: list, duration: float, t: float) -> tuple[list, list]:
-    """:func:`reference_pose` on lists of floats (the same operations, so the same numbers)."""
-    w = len(waypoints)
-    T = duration / w
-    if t >= duration:
-        return list(waypoints[-1]), [0.0, 0.0, 0.0]
-    i = int(t // T)
-    u = (t - i * T) / T
-    start = waypoints[i - 1] if i > 0 else (0.0, 0.0, 0.0)
-    end = waypoints[i]
-    s = u**3 * (10.0 - 15.0 * u + 6.0 * u * u)
-    ds = 30.0 * u * u * (1.0 - u) ** 2 / T
-    delta = [end[0] - start[0], end[1] - start[1], end[2] - start[2]]
-    return ([start[0] + s * delta[0], start[1] + s * delta[1], start[2] + s * delta[2]],
-            [ds * delta[0], ds * delta[1], ds * delta[2]])
-
-
-# ------------------------------------------------------------------------- small algebra on floats
-def _inverse(A: list) -> tuple[list | None, float]:
-    """Return (A^-1, 1-norm condition number) of a small square matrix given as a list of rows.
-
-    Closed forms up to 3 x 3, Gauss-Jordan with partial pivoting above; (None, inf) when singular.
-    """
-    n = len(A)
-    if n == 1:
-        a = A[0][0]
-        return ([[1.0 / a]], 1.0) if a != 0.0 else (None, math.inf)
-    if n == 2:
-        (a, b), (c, d) = A
-        det = a * d - b * c
-        if det == 0.0:
-            return None, math.inf
-        X = [[d / det, -b / det], [-c / det, a / det]]
-        cond = (max(abs(a) + abs(c), abs(b) + abs(d)) * max(abs(d) + abs(c), abs(b) + abs(a)) / abs(det))
-        return X, (cond if cond == cond else math.inf)
-    if n == 3:
-        (a, b, c), (d, e, f), (g, h, i) = A
-        c0, c1, c2 = e * i - f * h, f * g - d * i, d * h - e * g
-        det = a * c0 + b * c1 + c * c2
-        if det == 0.0:
-            return None, math.inf
-        r = 1.0 / det
-        X = [[c0 * r, (c * h - b * i) * r, (b * f - c * e) * r],
-             [c1 * r, (a * i - c * g) * r, (c * d - a * f) * r],
-             [c2 * r, (b * g - a * h) * r, (a * e - b * d) * r]]
-        (u, v, w), (x, y, z), (o, p, s) = X
-        cond = (max(abs(a) + abs(d) + abs(g), abs(b) + abs(e) + abs(h), abs(c) + abs(f) + abs(i))
-                * max(abs(u) + abs(x) + abs(o), abs(v) + abs(y) + abs(p), abs(w) + abs(z) + abs(s)))
-        return X, (cond if cond == cond else math.inf)
-    W = [list(row) + [1.0 if j == k else 0.0 for j in range(n)] for k, row in enumerate(A)]
-    for k in range(n):
-        p, best = k, abs(W[k][k])
-        for r in range(k + 1, n):
-            v = abs(W[r][k])
-            if v > best:
-                p, best = r, v
-        if best == 0.0:
-            return None, math.inf
-        W[k], W[p] = W[p], W[k]
-        inv = 1.0 / W[k][k]
-        pivot = [v * inv for v in W[k][k:]]  # columns before k are zero in the pivot row
-        W[k][k:] = pivot
-        for r in range(n):
-            if r != k:
-                row = W[r]
-                m = row[k]
-                if m != 0.0:
-                    row[k:] = [v - m * pv for v, pv in zip(row[k:], pivot)]
-    X = [row[n:] for row in W]
-    cond = max(sum(map(abs, col)) for col in zip(*A)) * max(sum(map(abs, col)) for col in zip(*X))
-    return X, (cond if cond == cond else math.inf)
-
-
-def _gram_inverse(J: list) -> tuple[list | None, float]:
-    """Return ((J J^T)^-1, its condition number) for J given as a list of rows."""
-    return _inverse([[sum(map(mul, ri, rj)) for rj in J] for ri in J])
-
-
-def _matvec(A: list, x: list) -> list:
-    return [sum(map(mul, row, x)) for row in A]
-
-
-def _combine(coefficients, rows: list) -> list:
-    """Return sum_k c_k rows[k] (rows of equal length) for (k, c_k) pairs, or coefficient lists."""
-    out = None
-    for k, c in coefficients:
-        r = rows[k]
-        out = [c * v for v in r] if out is None else [o + c * v for o, v in zip(out, r)]
-    return out if out is not None else [0.0] * len(rows[0])
-
-
-def _tmatvec(A: list, x: list, n: int) -> list:
-    """Return A^T x for A given as rows of length n."""
-    out = [0.0] * n
-    for row, xi in zip(A, x):
-        if xi != 0.0:
-            out = [o + a * xi for o, a in zip(out, row)]
-    return out
-
-
-def _se2_of(M: pin.SE3) -> tuple[float, float, float, float]:
-    """Return (x, y, cos, sin) of a planar placement; raise _NotCovered for any other."""
-    t, R = M.translation, M.rotation
-    if abs(t[2]) > 1e-12 or abs(R[2, 2] - 1.0) > 1e-12 or max(abs(R[0, 2]), abs(R[1, 2]), abs(R[2, 0]),
-                                                            abs(R[2, 1])) > 1e-12:
-        raise _NotCovered("a placement is not planar")
-    return float(t[0]), float(t[1]), float(R[0, 0]), float(R[1, 0])
-
-
-def _split_h(K: list, EJ: list, ee_cols: list, rest: list) -> list | None:
-    """Return H = the last alpha columns of [K; EJ]^-1 by blocks (see ``Controller._split_for``), or None
-    when a block is singular or [K; EJ] is past FAST_COND_LIMIT (1-norm condition, from the blocks)."""
-    C_inv, _ = _inverse([[row[k] for k in ee_cols] for row in EJ])
-    R_inv, _ = _inverse([[row[k] for k in rest] for row in K])
-    if C_inv is None or R_inv is None:
-        return None
-    C_cols = list(zip(*C_inv))
-    AC = [[sum(map(mul, [row[k] for k in ee_cols], col)) for col in C_cols] for row in K]  # A_e C^-1
-    AC_cols = list(zip(*AC))
-    lower = [[-sum(map(mul, r, col)) for col in AC_cols] for r in R_inv]  # -A_r^-1 A_e C^-1
-    # 1-norm condition of [K; EJ] (EJ is zero off ee_cols) from its blocks and those of its inverse.
-    norm = max([sum([abs(row[j]) for row in K]) for j in rest]
-               + [sum([abs(row[j]) for row in K]) + sum([abs(row[j]) for row in EJ]) for j in ee_cols])
-    norm_inv = max([sum(map(abs, col)) for col in zip(*R_inv)]
-                   + [sum(map(abs, c)) + sum(map(abs, l)) for c, l in zip(C_cols, zip(*lower))])
-    if norm * norm_inv > FAST_COND_LIMIT:
-        return None
-    H = [None] * (len(ee_cols) + len(rest))
-    for k, row in zip(ee_cols, C_inv):
-        H[k] = row
-    for k, row in zip(rest, lower):
-        H[k] = row
-    return H
-
-
-class _NotCovered(Exception):
-    """The fast path's closed forms do not cover this mechanism or mode (the reference path runs)."""
-
-
-class _PlanarKinematics:
-    """Forward kinematics and frame Jacobians of a planar Pinocchio model (RZ and PX joints) on floats.
-
-    Joint j's world pose is (x, y, cos, sin) after its motion; an RZ column at point p is
-    ``(-(p_y - y_j), p_x - x_j, 1)``, a PX column its world axis ``(cos, sin, 0)``: Pinocchio's
-    ``LOCAL_WORLD_ALIGNED`` rows [0, 1, 5].
-    """
-
-    def __init__(self, model: pin.Model):
-        self.joints = []  # (parent index or -1, x, y, cos, sin, revolute)
-        for j in range(1, model.njoints):
-            jm = model.joints[j]
-            kind = jm.shortname()
-            if kind not in ("JointModelRZ", "JointModelPX") or jm.idx_q != j - 1 or jm.idx_v != j - 1:
-                raise _NotCovered(f"joint {model.names[j]} is not a planar RZ/PX joint in column order")
-            self.joints.append((model.parents[j] - 1, *_se2_of(model.jointPlacements[j]),
-                                kind == "JointModelRZ"))
-        self.model = model
-    def frame(self, fid: int) -> tuple[int, tuple[float, float, float, float], list[int]]:
-        """Return (parent joint index, placement (x, y, cos, sin), support joints from the root)."""
-        f = self.model.frames[fid]
-        j = f.parentJoint - 1
-        chain = []
-        k = j
-        while k >= 0:
-            chain.append(k)
-            k = self.joints[k][0]
-        return j, _se2_of(f.placement), chain[::-1]
-
-    def poses(self, q: list, lo: int, hi: int, out: list) -> None:
-        """Fill out[j] = (x, y, cos, sin) for joints lo <= j < hi (parents already done)."""
-        joints = self.joints
-        cos, sin = math.cos, math.sin
-        for j in range(lo, hi):
-            p, px, py, pc, ps, revolute = joints[j]
-            if p < 0:
-                x, y, c, s = px, py, pc, ps
-            else:
-                X, Y, C, S = out[p]
-                x, y = X + C * px - S * py, Y + S * px + C * py
-                c, s = C * pc - S * ps, S * pc + C * ps
-            v = q[j]
-            if revolute:
-                cq, sq = cos(v), sin(v)
-                c, s = c * cq - s * sq, s * cq + c * sq
-            else:
-                x, y = x + v * c, y + v * s
-            out[j] = (x, y, c, s)
-
-
 class Controller:
     """The hybrid controller of one mechanism; holds the reference and the force integral.
 
@@ -443,16 +239,15 @@ class Controller:
         self._waypoints = np.array(scene.task.waypoints, dtype=float)
         self._force = np.array(scene.task.force, dtype=float)
         self.fast = fast
-        self._fast = None  # the fast path's precomputed structure, or None
+        self._fast = None  # the fast path's structure (control_fast.FastPath), or None
         self.fast_note = "fast path off (fast=False)"
         if fast:
             try:
-                self._fast = self._prepare_fast()
+                self._fast = FastPath(self)
                 self.fast_note = "fast path on"
-            except _NotCovered as why:
-                self._fast = None
+            except NotCovered as why:
                 self.fast_note = f"reference path: {why}"
-        self._fast_mode = self._fast_mode_for(mode)
+        self._configure_fast()
         self.reset()
 
     def _set_essential(self, settings: Settings) -> None:
@@ -476,8 +271,8 @@ class Controller:
         check_settings(self.mechanism, settings, q)
         self._set_essential(settings)
         if self._fast is not None:
-            self._fast.update(self._fast_force(self._fast["Q"], self._fast["nv"]))
-        self._fast_mode = self._fast_mode_for(self.mode)
+            self._fast.set_force(self.E_f)
+        self._configure_fast()
 
     # ------------------------------------------------------------------------------------ state
     def reset(self) -> None:
@@ -514,7 +309,7 @@ class Controller:
         """Switch the controller mode (raises HybridvizError where it does not apply)."""
         check_mode(self.mechanism, mode)
         self.mode = mode
-        self._fast_mode = self._fast_mode_for(mode)
+        self._configure_fast()
 
     def set_target_offset(self, offset) -> None:
         """Set an extra end-effector displacement (3,) (dx, dy, dphi) added to the task target."""
@@ -636,7 +431,7 @@ class Controller:
         the contact wrench sensor (robot on environment). in_contact: False once the sensor says the
         contact has lifted off (the force integral is then frozen).
         """
-        if self._fast_mode is None or "filters" in self.__dict__:
+        if self._fast_step is None or "filters" in self.__dict__:
             return self._update_reference(t, theta, theta_dot, f_measured, in_contact)
         (tau, q, qd, ee_x, ee_y, ee_a, target, err, f_target, residual,
          saturated) = self.step_values(t, np.asarray(theta, dtype=float).tolist(),
@@ -711,415 +506,25 @@ class Controller:
         )
 
     # -------------------------------------------------------------------------------- fast path
-    def _prepare_fast(self) -> dict:
-        """Precompute what the fast path needs; raise _NotCovered where its closed forms do not apply."""
-        mech = self.mechanism
-        nr, n, k3 = self.n_robot, self.n, 3 * mech.n_contacts
-        virtual = [j.virtual for j in mech.joints]
-        if any(virtual[:nr]) or not all(virtual[nr:]):
-            raise _NotCovered("robot joints do not come first")
-        if not np.array_equal(self.passive, np.array(virtual)):
-            raise _NotCovered("a robot joint is passive")
-        kin = _PlanarKinematics(self.model)
-        ee = kin.frame(self._ee)
-        fa = [kin.frame(f) for f in self._fa]
-        fb = [kin.frame(f) for f in self._fb]
-        for j, _, chain in [ee, *fa]:
-            if j >= nr or any(k >= nr for k in chain):
-                raise _NotCovered("a robot frame hangs on a virtual joint")
-        for j, (x, y, _, _), chain in fb:
-            if j < nr:
-                if any(k >= nr for k in chain):
-                    raise _NotCovered("a grasp frame hangs on a virtual joint")
-                continue
-            # A virtual chain: a slide on a fixed line from the universe, optionally a pivot at its
-            # origin, the contact frame at the last joint's origin. Then J_cv does not depend on q.
-            revolute = [kin.joints[k][5] for k in chain]
-            placements_ok = all(kin.joints[k][1] == 0.0 and kin.joints[k][2] == 0.0 for k in chain[1:])
-            if (any(k < nr for k in chain) or revolute[0] or not all(revolute[1:]) or len(chain) > 2
-                    or not placements_ok or (x, y) != (0.0, 0.0) or kin.joints[chain[0]][0] != -1):
-                raise _NotCovered("a virtual chain is not a slide with an optional pivot")
-        nv = n - nr
-        # Constant J_cv (k3, nv) and its pseudo-inverse; Q: orthonormal basis of range(J_cv)^perp.
-        q0 = mech.q_start.tolist()
-        poses = [None] * n
-        kin.poses(q0, 0, n, poses)
-        J_cv = np.zeros((k3, nv))
-        for i, (j, _, chain) in enumerate(fb):
-            if j < nr:
-                continue
-            for k in chain:
-                x, y, c, s = poses[k]
-                J_cv[3 * i:3 * i + 3, k - nr] = (0.0, 0.0, -1.0) if kin.joints[k][5] else (-c, -s, 0.0)
-        if nv:
-            U, sv, _ = np.linalg.svd(J_cv)
-            if int(np.count_nonzero(sv > 1e-10 * max(sv[0], 1.0))) != nv:
-                raise _NotCovered("the virtual joints are not independent")
-            Q = U[:, nv:]
-            L_v = np.linalg.solve(J_cv.T @ J_cv, J_cv.T)
-        else:
-            Q = np.eye(k3)
-            L_v = np.zeros((0, k3))
-        m = Q.shape[1]
-
-        def sparse_rows(A):
-            return [[(k, float(v)) for k, v in enumerate(row) if v != 0.0] for row in A]
-
-        def spec(frame):
-            """(joint, x, y, cos, sin, robot chain): chain None when it is every robot joint, all RZ."""
-            j, placement, chain = frame
-            robot = [(k, kin.joints[k][5]) for k in chain if k < nr]
-            if [k for k, _ in robot] == list(range(nr)) and all(r for _, r in robot):
-                robot = None
-            return (j, *placement, robot)
-
-        fast = {
-            "kin": kin, "ee": ee, "fa": fa, "fb": fb, "nv": nv, "m": m, "k3": k3,
-            "ee_spec": spec(ee), "fa_specs": [spec(f) for f in fa], "fb_specs": [spec(f) for f in fb],
-            "virtual_specs": [(ci, slide, pivot, float(p[0]), float(p[1]), float(d[0]), float(d[1]),
-                               math.cos(angle), math.sin(angle))
-                              for ci, slide, pivot, p, d, angle in self._virtual],
-            "Q_rows": sparse_rows(Q.T), "L_v": L_v.tolist(), "L_v_rows": sparse_rows(L_v),
-            "L_v_pick": ([row[0] for row in sparse_rows(L_v)]
-                         if nv and all(len(row) == 1 for row in sparse_rows(L_v)) else None),
-            "J_cv": J_cv.tolist(), "Q": Q,
-            **self._fast_force(Q, nv), "limits": self.limits.tolist(),
-            "lowest_limit": float(np.min(self.limits[:nr])),
-            "waypoints": [tuple(map(float, w)) for w in self._waypoints], "force": self._force.tolist(),
-            "v_c": self._v_c.tolist() if np.any(self._v_c) else None,
-            "virtual": [(ci, slide, pivot, float(p[0]), float(p[1]), float(d[0]), float(d[1]), angle)
-                        for ci, slide, pivot, p, d, angle in self._virtual],
-            "I_minus_S": None if self._I_minus_S is None else self._I_minus_S.tolist(),
-        }
-        # Self-check against Pinocchio at the start configuration.
-        self._fast = fast
-        J_t_ref, J_c_ref = mech.jacobians(mech.q_start)
-        Jt, Jc, *_ = self._kinematics(list(q0))
-        full_c = [rc + rv for rc, rv in zip(Jc, fast["J_cv"])]
-        if (not np.allclose(np.array(Jt), J_t_ref[:, :nr], atol=1e-9)
-                or not np.allclose(np.array(full_c).reshape(k3, n), J_c_ref, atol=1e-9)):
-            raise _NotCovered("the planar kinematics do not reproduce Pinocchio's Jacobians")
-        return fast
-
-    def _fast_force(self, Q: np.ndarray, nv: int) -> dict:
-        """Return the fast path's force filter for the current E_f (Q: basis of range(J_cv)^perp).
-
-        Square B_f = E_f^T Q: F_f J_c^T w = J_c^T M_f w with the constant M_f = Q B_f^-1 E_f^T (no
-        essential force: M_f = 0). No passive joints and fewer essential forces than contact rows (the
-        grasp): eq. (30) reduces to F_f J_c^T w = J_c^T G^-1 E_f (E_f^T G^-1 E_f)^-1 E_f^T w, G = J_c J_c^T
-        (per step). Anything else: M_f None and not force_gram (the reference path).
-        """
-        k3 = Q.shape[0]
-        M_f, force_gram = None, False
-        B = self.E_f.T @ Q
-        if B.shape[0] == 0:
-            M_f = [[] for _ in range(k3)]
-        elif B.shape[0] == B.shape[1] and np.linalg.cond(B) < FAST_COND_LIMIT:
-            M_f = [[(k, float(v)) for k, v in enumerate(row) if v != 0.0]
-                   for row in Q @ np.linalg.solve(B, self.E_f.T)]
-        elif (nv == 0 and 0 < B.shape[0] < B.shape[1]
-              and np.allclose(self.E_f.T @ self.E_f, np.eye(B.shape[0]))):
-            force_gram = True
-        return {"M_f": M_f, "M_f_nonzero": [(k, row) for k, row in enumerate(M_f or []) if row],
-                "force_gram": force_gram, "E_f_cols": self.E_f.T.tolist()}
-
-    def _fast_mode_for(self, mode: str) -> str | None:
-        """Return `mode` if the fast path covers it for this mechanism, else None (and set the split)."""
-        self._k_split = self._split_for()
-        return self._fast_mode_for_(mode)
-
-    def _split_for(self) -> tuple | None:
-        """Return (ee columns, other columns) when K = [Q^T J_cr; E_p^T J_t] is block-triangular, else None.
-
-        E_p^T J_t has non-zero columns only on the end effector's chain (robot a in a grasp). When that
-        chain has alpha joints and the others number m, K with its columns so ordered is
-        [[A_e, A_r], [C, 0]] with square C (alpha x alpha) and A_r (m x m), and the columns of K^-1 that
-        F_p needs are H = [C^-1; -A_r^-1 A_e C^-1]: two 3 x 3 inverses instead of a 6 x 6 one.
-        """
-        fast = self._fast
-        if fast is None or self.essential_axes is None:
-            return None
-        chain = fast["ee_spec"][5]
-        if chain is None:
-            return None
-        ee_cols = sorted(k for k, _ in chain)
-        rest = [k for k in range(self.n_robot) if k not in ee_cols]
-        if len(ee_cols) != len(self.essential_axes) or len(rest) != fast["m"] or len(rest) > 3 or len(ee_cols) > 3:
-            return None
-        return ee_cols, rest
-
-    def _fast_mode_for_(self, mode: str) -> str | None:
-        fast = self._fast
-        if fast is None or self.essential_axes is None:
-            return None
-        if mode in ("west_asada", "no_force") and fast["m"] + len(self.essential_axes) != self.n_robot:
-            return None
-        if mode in ("west_asada", "p_ap") and fast["M_f"] is None and not fast["force_gram"]:
-            return None
-        if mode == "selection" and fast["I_minus_S"] is None:
-            return None
-        return mode
-
-    def _kinematics(self, q: list):
-        """Fill the virtual joints of q (n,) from the robot joints; return (J_t, J_c, ee, residual).
-
-        J_t (3 rows of n_robot) and J_c (3k rows of n_robot) are the robot columns (J_t has no other
-        non-zero ones; J_c's virtual columns are the constant J_cv); ee = (x, y, cos, sin).
-        """
-        fast = self._fast
-        nr, n = self.n_robot, self.n
-        poses = [None] * n
-        poses_of = fast["kin"].poses
-        poses_of(q, 0, nr, poses)
-
-        def jacobian(chain, px, py):
-            """Robot columns (3 rows of n_robot) of a frame's Jacobian at its origin (px, py)."""
-            if chain is None:  # every robot joint, all revolute
-                return ([poses[k][1] - py for k in range(nr)], [px - poses[k][0] for k in range(nr)],
-                        [1.0] * nr)
-            jx, jy, jw = [0.0] * nr, [0.0] * nr, [0.0] * nr
-            for k, revolute in chain:
-                x, y, c, s = poses[k]
-                if revolute:
-                    jx[k], jy[k], jw[k] = y - py, px - x, 1.0
-                else:
-                    jx[k], jy[k] = c, s
-            return jx, jy, jw
-
-        pa = []
-        for j, fx, fy, fc, fs, _ in fast["fa_specs"]:
-            x, y, c, s = poses[j]
-            pa.append((x + c * fx - s * fy, y + s * fx + c * fy, c * fc - s * fs, s * fc + c * fs))
-        for ci, slide, pivot, lx, ly, dx, dy, cl, sl in fast["virtual_specs"]:
-            x, y, c, s = pa[ci]
-            q[slide] = (x - lx) * dx + (y - ly) * dy
-            if pivot is not None:  # wrap(angle_a - line angle)
-                q[pivot] = math.atan2(s * cl - c * sl, c * cl + s * sl)
-        if n > nr:
-            poses_of(q, nr, n, poses)
-        j, fx, fy, fc, fs, chain = fast["ee_spec"]
-        x, y, c, s = poses[j]
-        ee = (x + c * fx - s * fy, y + s * fx + c * fy, c * fc - s * fs, s * fc + c * fs)
-        J_t = list(jacobian(chain, ee[0], ee[1]))
-        J_c = []
-        residual = []
-        for (_, _, _, _, _, chain_a), (j, fx, fy, fc, fs, chain_b), p_a in zip(fast["fa_specs"],
-                                                                            fast["fb_specs"], pa):
-            x, y, c, s = poses[j]
-            xb, yb, cb, sb = x + c * fx - s * fy, y + s * fx + c * fy, c * fc - s * fs, s * fc + c * fs
-            xa, ya, ca, sa = p_a
-            ja = jacobian(chain_a, xa, ya)
-            if j < nr:  # a grasp: branch b is the other robot
-                jb = jacobian(chain_b, xb, yb)
-                ja = [[u - v for u, v in zip(ra, rb)] for ra, rb in zip(ja, jb)]
-            J_c.extend(ja)
-            residual += [xa - xb, ya - yb, math.atan2(sa * cb - ca * sb, ca * cb + sa * sb)]
-        return J_t, J_c, ee, residual
+    def _configure_fast(self) -> None:
+        """Build the fast step of the current mode and essential variables (None: the reference path)."""
+        self._fast_step = None if self._fast is None else self._fast.step_for(self)
+        self._fast_mode = None if self._fast_step is None else self.mode
 
     def step_values(self, t: float, theta: list, theta_dot: list, f_measured: list, in_contact: bool):
         """One control step on floats: what :meth:`update` returns, as lists and floats.
 
-        Returns (tau, q, qd, ee_x, ee_y, ee_angle, ee_target, essential_error, force_target,
-        closure_residual, saturated). Runs the reference path where the fast one does not apply (a
-        mode or mechanism it does not cover, an ill-conditioned configuration).
+        theta, theta_dot: lists (n_robot,); f_measured: list (3k,) (read, never kept). Returns (tau,
+        q, qd, ee_x, ee_y, ee_angle, ee_target, essential_error, force_target, closure_residual,
+        saturated): lists of floats but for the floats and the tuple of names; force_target is shared
+        between steps and must not be modified. Runs the reference path where the fast one does not
+        apply (a mode, mechanism or choice it does not cover, an ill-conditioned configuration).
         """
-        mode = self._fast_mode
-        if mode is None or "filters" in self.__dict__:
-            return self._values_of(self._update_reference(t, np.array(theta), np.array(theta_dot),
-                                                          np.array(f_measured), in_contact))
-        fast = self._fast
-        nr, n, dt = self.n_robot, self.n, self.dt
-        nv, k3 = fast["nv"], fast["k3"]
-        q = self._theta_d[:]
-        q[:nr] = theta
-        J_t, J_c, ee, residual = self._kinematics(q)
-        J_cv = fast["J_cv"]
-
-        # Filters, as small matrices on the robot columns (guarded; else the reference path).
-        # F_rows: the robot rows of F on the columns it acts on (nr for all but p_ap: n).
-        if mode in ("west_asada", "no_force"):
-            K = [_combine(row, J_c) for row in fast["Q_rows"]]
-            EJ = [J_t[a] for a in self.essential_axes]
-            split = self._k_split
-            if split is None:
-                K_inv, cond = _inverse(K + EJ)
-                if K_inv is None or cond > FAST_COND_LIMIT:
-                    return self._fallback(t, theta, theta_dot, f_measured, in_contact)
-                m = fast["m"]
-                H = [row[m:] for row in K_inv]  # F = H E_p^T J_t on the robot joints
-            else:
-                H = _split_h(K, EJ, *split)
-                if H is None:
-                    return self._fallback(t, theta, theta_dot, f_measured, in_contact)
-            F_r = None  # applied as H (E_p^T J_t x)
-        elif mode == "p_ap":
-            J_full = [rc + rv for rc, rv in zip(J_c, J_cv)]
-            G_inv, cond = _gram_inverse(J_full)
-            Gt_inv, cond_t = _gram_inverse(J_t)
-            if G_inv is None or Gt_inv is None or max(cond, cond_t) > FAST_COND_LIMIT:
-                return self._fallback(t, theta, theta_dot, f_measured, in_contact)
-            GJ = [[sum(g * J_full[k][j] for k, g in enumerate(grow)) for j in range(n)] for grow in G_inv]
-            # F = I - J_c^T (J_c J_c^T)^-1 J_c, all n rows and columns.
-            F_all = [[(1.0 if i == j else 0.0) - sum(J_full[k][i] * GJ[k][j] for k in range(k3))
-                      for j in range(n)] for i in range(n)]
-            F_r = F_all[:nr]
-        else:  # selection
-            Gt_inv, cond_t = _gram_inverse(J_t)
-            if Gt_inv is None or cond_t > FAST_COND_LIMIT:
-                return self._fallback(t, theta, theta_dot, f_measured, in_contact)
-            J_t_pinv = [[sum(J_t[k][i] * Gt_inv[k][l] for k in range(3)) for l in range(3)] for i in range(nr)]
-            IS = fast["I_minus_S"]
-            ISJ = [[sum(IS[a][b] * J_t[b][j] for b in range(3)) for j in range(nr)] for a in range(3)]
-            F_r = [[sum(p * r[j] for p, r in zip(prow, ISJ)) for j in range(nr)] for prow in J_t_pinv]
-
-        J_full = G_inv = None
-        if mode in ("west_asada", "p_ap") and fast["force_gram"] or fast["v_c"] is not None:
-            J_full = [rc + rv for rc, rv in zip(J_c, J_cv)]
-            G_inv, cond = _gram_inverse(J_full)
-            if G_inv is None or cond > FAST_COND_LIMIT:
-                return self._fallback(t, theta, theta_dot, f_measured, in_contact)
-        M_step = None
-        if mode in ("west_asada", "p_ap") and fast["force_gram"]:
-            # M = G^-1 E (E^T G^-1 E)^-1 E^T, (k3, k3)
-            E_cols = fast["E_f_cols"]
-            GE = [_matvec(G_inv, e) for e in E_cols]  # columns G^-1 e
-            S_inv, cond = _inverse([[sum(a * b for a, b in zip(e, ge)) for ge in GE] for e in E_cols])
-            if S_inv is None or cond > FAST_COND_LIMIT:
-                return self._fallback(t, theta, theta_dot, f_measured, in_contact)
-            M_step = (GE, S_inv, E_cols)  # applied to w below without forming the k3 x k3 product
-
-        # State updates from here on (no fallback below).
-        ee_x, ee_y, ee_c, ee_s = ee
-        ee_a = math.atan2(ee_s, ee_c)
-        if self._x0 is None:
-            self._x0 = [ee_x, ee_y, ee_a]
-        disp, v_r = _reference_pose_floats(fast["waypoints"], self.scene.task.duration, t)
-        applied = self._applied
-        if self._offset != applied:  # a drag still being followed (else every step below is 0)
-            lim = self.OFFSET_SPEED * dt
-            for i in range(3):
-                d = self._offset[i] - applied[i]
-                step = -lim if d < -lim else (lim if d > lim else d)
-                applied[i] = applied[i] + step
-                v_r[i] = v_r[i] + step / dt
-        x0 = self._x0
-        target = [x0[0] + disp[0] + applied[0], x0[1] + disp[1] + applied[1], x0[2] + disp[2] + applied[2]]
-
-        # qd: virtual rates from J_c qd = 0 (least squares, constant J_cv).
-        qd = theta_dot[:]
-        L_v_rows, L_v_pick = fast["L_v_rows"], fast["L_v_pick"]
-        if L_v_pick is not None:  # each virtual rate is one contact row: c_k (-J_cr[k] theta_dot)
-            qd += [c * -sum(map(mul, J_c[k], theta_dot)) for k, c in L_v_pick]
-        elif nv:
-            rhs = [-sum(map(mul, row, theta_dot)) for row in J_c]
-            qd += [sum([c * rhs[k] for k, c in row]) for row in L_v_rows]
-
-        def filt(x):
-            """F x for a full x (n,): all n entries."""
-            if mode == "p_ap":
-                return _matvec(F_all, x)
-            y = [sum(map(mul, row, x)) for row in F_r]
-            if nv:
-                if mode == "selection":  # F = J_t^+ (I - S) J_t has no virtual rows
-                    y += [0.0] * nv
-                else:  # y_v = -J_cv^+ J_cr y_r, so that J_c y = 0
-                    Jy = [sum(map(mul, row, y)) for row in J_c]
-                    y += [-sum([c * Jy[k] for k, c in row]) for row in L_v_rows]
-            return y
-
-        kp, kd = self.kp, self.kd
-        if F_r is None and fast["v_c"] is None:
-            # west_asada / no_force: F x = H (E_p^T J_t x) on the robot rows, y_v = -J_cv^+ J_cr y_r.
-            # Re-close the reference on the constraint, then integrate the filtered trajectory (FFA).
-            theta_d_old = self._theta_d
-            s = [sum(map(mul, e, map(sub, theta_d_old, q))) for e in EJ]
-            y = [sum(map(mul, h, s)) for h in H]
-            ev = [v_r[a] for a in self.essential_axes]
-            theta_d_dot = [sum(map(mul, h, ev)) for h in H]  # F J_t^+ v_r = H E_p^T v_r
-            theta_d = [(a + b) + c * dt for a, b, c in zip(q, y, theta_d_dot)]
-            if nv:
-                z = [b + c * dt for b, c in zip(y, theta_d_dot)]
-                if L_v_pick is not None:
-                    theta_d += [q[nr + i] - c * sum(map(mul, J_c[k], z)) for i, (k, c) in enumerate(L_v_pick)]
-                else:
-                    Jz = [sum(map(mul, row, z)) for row in J_c]
-                    theta_d += [q[nr + i] - sum([c * Jz[k] for k, c in row])
-                                for i, row in enumerate(L_v_rows)]
-            self._theta_d = theta_d
-            r = [kp * sum(map(mul, e, map(sub, theta_d, q))) + kd * sum(map(mul, e, map(sub, theta_d_dot, qd)))
-                 for e in EJ]
-            tau = [sum(map(mul, h, r)) for h in H]
-        else:
-            if F_r is None:  # west_asada / no_force with a moving feature: F_r explicitly
-                F_r = [_combine(enumerate(hrow), EJ) for hrow in H]
-            # Reference: re-close on the constraint, then integrate the filtered trajectory (FFA).
-            theta_d = [a + b for a, b in zip(q, filt([a - b for a, b in zip(self._theta_d, q)]))]
-            if mode == "p_ap":
-                theta_d_dot = _matvec(F_all, _tmatvec(J_t, _matvec(Gt_inv, v_r), nr) + [0.0] * nv)
-            elif mode == "selection":
-                theta_d_dot = filt(_matvec(J_t_pinv, v_r) + [0.0] * nv)
-            else:
-                ev = [v_r[a] for a in self.essential_axes]
-                y = [sum(map(mul, hrow, ev)) for hrow in H]
-                if nv:
-                    Jy = [sum(map(mul, row, y)) for row in J_c]
-                    y += [-sum([c * Jy[k] for k, c in row]) for row in L_v_rows]
-                theta_d_dot = y
-            if fast["v_c"] is not None:  # + J_c^+ v_c = J_c^T (J_c J_c^T)^-1 v_c
-                theta_d_dot = [a + b for a, b in
-                               zip(theta_d_dot, _tmatvec(J_full, _matvec(G_inv, fast["v_c"]), n))]
-            theta_d = [a + b * dt for a, b in zip(theta_d, theta_d_dot)]
-            self._theta_d = theta_d
-
-            a = [x - y for x, y in zip(theta_d, q)]
-            b = [x - y for x, y in zip(theta_d_dot, qd)]
-            tau = [kp * sum(map(mul, row, a)) + kd * sum(map(mul, row, b)) for row in F_r]
-        f_target = fast["force"]  # shared, never modified
-        if mode != "no_force":
-            if self._first:
-                f_measured = f_target  # no reading yet: start from the target, not from a transient
-            kf, ki = self.kf, self.ki
-            integral = self._integral
-            w = []
-            if in_contact:
-                for k, (x, y) in enumerate(zip(f_target, f_measured)):
-                    e = x - y
-                    integral[k] = i = integral[k] + e * dt
-                    w.append(x + kf * e + ki * i)
-            else:
-                w = [x + kf * (x - y) + ki * i for x, y, i in zip(f_target, f_measured, integral)]
-            if mode == "selection":  # force_map = J_t^T S
-                IS = fast["I_minus_S"]
-                u = [w[r] - sum(IS[r][c] * w[c] for c in range(3)) for r in range(3)]
-                tau = [x + y for x, y in zip(tau, _tmatvec(J_t, u, nr))]
-            elif M_step is not None:  # the grasp: F_f J_c^T w = J_c^T G^-1 E_f (E_f^T G^-1 E_f)^-1 E_f^T w
-                GE, S_inv, E_cols = M_step
-                z = _matvec(S_inv, [sum(map(mul, e, w)) for e in E_cols])  # (E^T G^-1 E)^-1 E^T w
-                y = _combine(enumerate(z), GE)  # G^-1 E z
-                tau = [x + y for x, y in zip(tau, _tmatvec(J_c, y, nr))]
-            else:  # F_f J_c^T w = J_c^T Q (E_f^T Q)^-1 E_f^T w
-                for k, row in fast["M_f_nonzero"]:
-                    u = sum([c * w[j] for j, c in row])
-                    tau = [x + u * y for x, y in zip(tau, J_c[k])]
-        self._first = False
-        # Gravity from Pinocchio (about 1 us with the conversions, faster than on floats here).
-        gravity = pin.computeGeneralizedGravity(self.model, self.data, np.array(q)).tolist()
-        out = [x + g for x, g in zip(tau, gravity)]
-        saturated = ()
-        if max(map(abs, out)) > fast["lowest_limit"]:  # else no joint can be at its limit
-            limits, names = fast["limits"], self.joint_names
-            for i in range(nr):
-                x, lim = out[i], limits[i]
-                if x > lim or x < -lim:
-                    out[i] = lim if x > lim else -lim
-                    saturated += (names[i],)
-        out += [0.0] * nv
-
-        error_pose = [target[0] - ee_x, target[1] - ee_y, wrap_angle(target[2] - ee_a)]
-        err = [error_pose[a] for a in self.essential_axes]
-        return out, q, qd, ee_x, ee_y, ee_a, target, err, f_target, residual, saturated
-
-    def _fallback(self, t, theta, theta_dot, f_measured, in_contact):
+        step = self._fast_step
+        if step is not None and "filters" not in self.__dict__:
+            values = step(t, theta, theta_dot, f_measured, in_contact)
+            if values is not None:
+                return values
         return self._values_of(self._update_reference(t, np.array(theta), np.array(theta_dot),
                                                       np.array(f_measured), in_contact))
 

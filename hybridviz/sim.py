@@ -45,9 +45,10 @@ except ImportError:  # pragma: no cover - another pymunk build: the lean step us
     _ffi = _cp = None
 
 from hybridviz.analysis import POSITION_AXES, Settings, column_names
-from hybridviz.control import Controller, _inverse, check_mode
+from hybridviz.control import Controller, check_mode
 from hybridviz.errors import HybridvizError
 from hybridviz.mechanism import PLANAR_ROWS, Mechanism
+from hybridviz.planar_floats import inverse as small_inverse
 from hybridviz.scene import Scene
 
 FOOT_RADIUS = 0.005  # radius of the contact circle at the jig hand's foot [m]
@@ -439,7 +440,7 @@ class Plant:
                 # Solve J^T w = rhs on the planar rows and the robot's columns.
                 JT = [[J[r][c] for r in PLANAR_ROWS] for c in cols]
                 rhs = [inverse[c] - tau[c] for c in cols]
-                JT_inv, _ = _inverse(JT)
+                JT_inv, _ = small_inverse(JT)
                 if JT_inv is None:
                     w = np.linalg.solve(np.array(JT), np.array(rhs)).tolist()
                 else:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -246,6 +247,8 @@ def test_fast_path_reproduces_the_reference_path(scene_name, mode):
     reference = Simulation(scene, mode, record_seconds=steps * scene.dt, fast=False, record_every=1)
     assert fast._controller.fast_note == "fast path on", fast._controller.fast_note
     assert fast._controller._fast_mode == mode, "the fast path must cover every shipped scene and mode"
+    unrolled = scene_name != "two_robot_grasp" and mode in ("west_asada", "no_force")
+    assert _builder(fast) == ("_arm3_step" if unrolled else "_general_step")
     fast.step(steps)  # one call: records kept as tuples, built on demand
     reference.step(steps)
     _assert_same_runs(fast.records, reference.records, f"{scene_name}/{mode}")
@@ -255,6 +258,56 @@ def test_fast_path_reproduces_the_reference_path(scene_name, mode):
     now = (summary["essential_error_rms"], summary["force_error_rms"],
            *(float(np.abs([getattr(r, name) for r in records]).sum()) for name in ("q", "tau", "contact_force")))
     assert now == pytest.approx(BEFORE[scene_name, mode], rel=1e-9), "the default run changed"
+
+
+def _builder(sim: Simulation) -> str:
+    """The name of the control_fast function that built the simulation's fast step."""
+    return sim._controller._fast_step.__qualname__.split(".")[0]
+
+
+@pytest.mark.parametrize("scene_name,mode", [(s, m) for s in ("jig_hand", "peg_in_hole")
+                                             for m in ("west_asada", "no_force")])
+def test_unrolled_arm_step_is_the_general_step_bit_for_bit(scene_name, mode, monkeypatch):
+    """The jig hand's and the peg's unrolled step (K from its affine rows, masked 3 x 3 products, dense
+    J_cv^+) adds only exact zeros to what the general step computes: the same numbers, every step."""
+    from hybridviz import control_fast
+
+    scene = load_scene(scene_name)
+    steps = int(round((scene.task.duration + scene.task.settle) / scene.dt))
+    unrolled = Simulation(scene, mode, record_seconds=steps * scene.dt, record_every=1)
+    monkeypatch.setattr(control_fast, "_arm3_covers", lambda fp: False)
+    general = Simulation(scene, mode, record_seconds=steps * scene.dt, record_every=1)
+    assert (_builder(unrolled), _builder(general)) == ("_arm3_step", "_general_step")
+    unrolled.step(steps)
+    general.step(steps)
+    for name in SERIES + ("ee_angle",):
+        a = np.array([getattr(r, name) for r in unrolled.records])
+        b = np.array([getattr(r, name) for r in general.records])
+        assert np.array_equal(a, b), f"{scene_name}/{mode}: {name} differs"
+    for name in ("in_contact", "torque_saturated", "warnings"):
+        assert [getattr(r, name) for r in unrolled.records] == [getattr(r, name) for r in general.records], name
+    assert unrolled.summary() == general.summary()
+
+
+def test_fast_path_on_a_tilted_surface_reproduces_the_reference_path():
+    """A surface at 0.1 rad: Q^T J_c mixes the contact's x and y rows (the unrolled K's general
+    coefficients) and the essential fy is not along the normal."""
+    scene = load_scene("jig_hand")
+    mechanism = Mechanism(scene)
+    controller = Controller(mechanism, fast=False)
+    controller.measure(mechanism.q_start[:3], np.zeros(3))
+    foot = controller.data.oMf[controller._fa[0]].translation[:2]
+    surface = dataclasses.replace(scene.features[0], point=(float(foot[0]), float(foot[1])),
+                                  direction=(math.cos(0.1), math.sin(0.1)))
+    tilted = dataclasses.replace(scene, features=(surface,))
+    fast = Simulation(tilted, record_every=1)
+    reference = Simulation(tilted, fast=False, record_every=1)
+    assert _builder(fast) == "_arm3_step"
+    assert all(len(row) == 2 for row in fast._controller._fast.Q_rows), "Q^T mixes the contact rows"
+    fast.step(800)
+    reference.step(800)
+    _assert_same_runs(fast.records, reference.records, "jig_hand on a tilted surface")
+    assert fast.summary()["time_without_contact"] == 0.0
 
 
 def test_fast_path_follows_mode_switches_and_drags_like_the_reference():
@@ -277,12 +330,12 @@ def test_fast_path_follows_mode_switches_and_drags_like_the_reference():
 
 def test_ill_conditioned_steps_fall_back_to_the_reference_path(monkeypatch):
     """Past FAST_COND_LIMIT the fast path hands the step to the reference path (SVD, rank tolerance)."""
-    from hybridviz import control
+    from hybridviz import control_fast
 
     scene = load_scene("peg_in_hole")
     reference = Simulation(scene, fast=False, record_every=1)
     reference.step(300)
-    monkeypatch.setattr(control, "FAST_COND_LIMIT", 0.0)  # every closed form counts as ill-conditioned
+    monkeypatch.setattr(control_fast, "FAST_COND_LIMIT", 0.0)  # every closed form counts as ill-conditioned
     sim = Simulation(scene, record_every=1)
     calls = []
     original = sim._controller._update_reference
@@ -445,15 +498,18 @@ def test_arbitrary_directions_are_held_loosely():
 def test_grasp_filter_by_blocks_equals_the_full_inverse():
     """The two arms' K = [J_c; E_p^T J_t] is [[A_e, A_r], [C, 0]]: H from two 3 x 3 inverses equals the
     last columns of the 6 x 6 inverse (the fast-vs-reference runs above cover it over the whole task)."""
-    from hybridviz import control
+    from hybridviz import control_fast, planar_floats
 
     controller = Controller(Mechanism(load_scene("two_robot_grasp")))
-    assert controller._k_split == ([0, 1, 2], [3, 4, 5])
+    fast = controller._fast
+    split = fast.split_for(controller.essential_axes)
+    assert split == ([0, 1, 2], [3, 4, 5])
     q = controller.mechanism.q_start.tolist()
-    J_t, J_c, _, _ = controller._kinematics(q)
-    K = [control._combine(row, J_c) for row in controller._fast["Q_rows"]]
+    J_t, J_c, _, _ = fast.kinematics(q)
+    K = [planar_floats.combine(row, J_c) for row in fast.Q_rows]
     EJ = [J_t[a] for a in controller.essential_axes]
-    full, cond = control._inverse(K + EJ)
-    H = control._split_h(K, EJ, *controller._k_split)
-    assert np.allclose(np.array(H), np.array(full)[:, 3:], rtol=0, atol=1e-12 * np.max(np.abs(full)))
-    assert Controller(Mechanism(load_scene("jig_hand")))._k_split is None  # one arm: the 3 x 3 closed form
+    full = np.linalg.inv(np.array(K + EJ))
+    H = control_fast.split_h(K, EJ, *split)
+    assert np.allclose(np.array(H), full[:, 3:], rtol=0, atol=1e-12 * np.max(np.abs(full)))
+    jig = Controller(Mechanism(load_scene("jig_hand")))
+    assert jig._fast.split_for(jig.essential_axes) is None  # one arm: the 3 x 3 closed form
