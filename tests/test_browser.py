@@ -290,35 +290,47 @@ def test_play_during_a_reset_never_touches_the_ghosts_the_reset_removed(monkeypa
         server.stop()
 
 
-def test_stale_gizmo_updates_queued_behind_a_slow_one_are_dropped():
-    """Drag coalescing: of the updates that queued while the session was busy, only the latest runs."""
-    import threading
+def test_gizmo_updates_that_queue_while_a_tab_is_busy_merge_into_its_latest_pose():
+    """Drag coalescing: updates that arrive while a tab's session is busy merge into one drag of the
+    gizmo's latest pose (an end of drag among them is kept), and a busy tab never holds up another's."""
     from types import SimpleNamespace
 
     import viser
 
     from hybridviz.ui.session import HeadlessOwner, Session
 
-    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    servers = [viser.ViserServer(host="127.0.0.1", port=0, verbose=False) for _ in range(2)]
+    sessions = []
     try:
-        session = Session(HeadlessOwner(server), "jig_hand")
-        handled = []
-        real = session.drag
-        session.drag = lambda *a, **k: (handled.append(a), real(*a, **k))
-        move = SimpleNamespace(phase="update")
-        with session.lock:  # a slow moment: five updates queue behind it
-            threads = [threading.Thread(target=session._on_gizmo, args=(move,)) for _ in range(5)]
-            for t in threads:
-                t.start()
-            time.sleep(0.3)
-        for t in threads:
-            t.join(10)
-        assert len(handled) == 1 and session.drags_dropped == 4
-        session._on_gizmo(SimpleNamespace(phase="end"))  # the end of a drag is never dropped
-        assert len(handled) == 2
-        session.close()
+        busy, other = sessions[:] = [Session(HeadlessOwner(server), "jig_hand") for server in servers]
+        handled = {id(busy): [], id(other): []}
+        for session in sessions:
+            real = session._drag_locked
+            session._drag_locked = (lambda x, y, angle, snap, session=session, real=real:
+                                    (handled[id(session)].append((x, y, angle, snap)), real(x, y, angle, snap))[1])
+        p_ee, angle_ee = busy.analysis.T_world_ee
+        move, end = SimpleNamespace(phase="update"), SimpleNamespace(phase="end")
+        with busy.lock:  # a slow moment: five updates arrive, the gizmo moving on each
+            for i in range(5):
+                busy.gizmo.handle.position = (p_ee[0] + 0.01 * (i + 1), p_ee[1], 0.1)
+                busy._on_gizmo(move)
+            other._on_gizmo(move)  # in line after the busy tab, drawn while it is still busy
+            wait_until(lambda: len(handled[id(other)]) == 1, 10, message="the other tab's drag")
+            assert handled[id(busy)] == [] and busy.drags_dropped == 4
+        wait_until(lambda: len(handled[id(busy)]) == 1, 10, message="the busy tab's drag")
+        x, _, _, snap = handled[id(busy)][0]
+        assert x == pytest.approx(p_ee[0] + 0.05) and not snap, "the drag drawn is not the latest pose"
+        assert busy.dr[0] == pytest.approx(0.05), "dr is not the latest gizmo pose minus the end effector"
+        with busy.lock:
+            busy._on_gizmo(move)
+            busy._on_gizmo(end)  # merged into the update waiting in line: the drag snaps the gizmo
+        wait_until(lambda: len(handled[id(busy)]) == 2, 10, message="the end of the drag")
+        assert handled[id(busy)][1][3] is True and busy.drags_dropped == 5
     finally:
-        server.stop()
+        for session in sessions:
+            session.close()
+        for server in servers:
+            server.stop()
 
 
 def test_the_apps_simulations_run_in_worker_processes_and_a_crashed_worker_is_said(live_app):

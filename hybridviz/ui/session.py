@@ -11,7 +11,6 @@ notification that says why and leaves the session exactly as it was.
 
 from __future__ import annotations
 
-import itertools
 import math
 import statistics
 import threading
@@ -49,9 +48,7 @@ class Session:
         self.analysis: Analysis | None = None
         self.extra_panels: list = []  # objects with rebuild(session) called on scene change
         self._camera_fitted = False
-        self._drag_tickets = itertools.count(1)  # drag coalescing: the newest event's ticket wins
-        self._drag_latest = 0
-        self.drags_dropped = 0  # stale gizmo updates skipped (a newer one was queued)
+        self.drags_dropped = 0  # stale gizmo updates merged into a newer one (see _on_gizmo)
         with self.lock:
             self._build_gui(scene_id)
             self.simulation = _simulation_panel(self)
@@ -159,7 +156,7 @@ class Session:
         self.twist_view = drawing.TwistSpaceView(api, self.inset_origin)
         drawing.ScaleBar(api, (self.view_box[0, 0] + 0.05, self.view_box[0, 1] + 0.08))
         drawing.SceneLegend(api, (self.view_box[0, 0] + 0.75, self.view_box[0, 1] + 0.3))
-        self.gizmo = drawing.DragGizmo(api, self._on_gizmo)
+        self.gizmo = drawing.DragGizmo(api, self._on_gizmo_async)
 
     def camera_pose(self, aspect: float = 16 / 9, covered: float = 0.25) -> dict:
         """Return the near-orthographic top view that fits this scene in the part of a canvas of
@@ -245,44 +242,61 @@ class Session:
 
     # ------------------------------------------------------------------------------------ events
     def _on_gizmo(self, event) -> None:
-        """One gizmo event. Only the latest pose counts: viser runs callbacks in a thread pool, so
-        while one update is drawn others may queue on the lock; a queued update that a newer one has
-        overtaken is dropped (the newer one reads the gizmo's latest pose), so a slow moment never
-        builds a queue. The end of a drag is always handled (it places the gizmo)."""
-        start = time.perf_counter()
-        self._drag_latest = ticket = next(self._drag_tickets)
+        """One gizmo event: queue this tab's drag for the server's drag thread (:class:`DragQueue`).
+
+        Only the latest pose counts: an update that finds this tab already waiting in line merges
+        into it (counted in ``drags_dropped``; the drag drawn reads the gizmo's latest pose), so a
+        slow moment never builds a queue. The end of a drag is never lost (it places the gizmo).
+        """
+        if not drag_queue().put(self, end=event.phase == "end"):
+            self.drags_dropped += 1
+
+    async def _on_gizmo_async(self, event) -> None:
+        """viser runs an ``async`` callback at once on its event loop, in order, instead of on its
+        thread pool; queueing a drag never blocks, so this is the gizmo's callback."""
+        self._on_gizmo(event)
+
+    def _gizmo_drag(self, arrived: float, end: bool):
+        """Draw the drag to the gizmo's latest pose (the drag thread calls this holding the lock);
+        return dr for the simulation's target (sent after the lock is released), or None."""
         try:
-            with self.lock:
-                if ticket != self._drag_latest and event.phase != "end":
-                    self.drags_dropped += 1
-                    return
-                self.drag(*self.gizmo.pose(), snap=event.phase == "end")
+            dr = self._drag_locked(*self.gizmo.pose(), snap=end)
         except HybridvizError as exc:
             self.notify("Drag not applied", str(exc))
-            return
-        self.timings.append(time.perf_counter() - start)
+            return None
+        self.timings.append(time.perf_counter() - arrived)
         del self.timings[:-1000]
+        return dr
 
     def drag(self, x: float, y: float, angle: float, snap: bool = False) -> None:
         """Set dr from a gizmo pose (x, y, angle): the gizmo minus the end effector, clamped."""
         with self.lock:
-            values = np.array([x, y, angle], dtype=float)
-            if not np.all(np.isfinite(values)):
-                raise HybridvizError("the gizmo pose is not finite; the drag was ignored")
-            p_ee, angle_ee = self.analysis.T_world_ee
-            dr = np.array([x - p_ee[0], y - p_ee[1], wrap_angle(angle - angle_ee)])
-            norm = math.hypot(dr[0], dr[1])
-            clamped = norm > DR_MAX_TRANSLATION or abs(dr[2]) > DR_MAX_ROTATION
-            if norm > DR_MAX_TRANSLATION:
-                dr[:2] *= DR_MAX_TRANSLATION / norm
-            dr[2] = float(np.clip(dr[2], -DR_MAX_ROTATION, DR_MAX_ROTATION))
-            self._commit(dr=dr, place_gizmo=snap)
-            for extra in self.extra_panels:
-                if hasattr(extra, "set_target_offset"):
-                    extra.set_target_offset(dr)
-            if clamped and snap:
-                self.notify("Drag clamped", f"dr is limited to {DR_MAX_TRANSLATION} m and "
-                            f"{DR_MAX_ROTATION} rad from the end effector.", error=False)
+            dr = self._drag_locked(x, y, angle, snap)
+        self.send_target_offset(dr)
+
+    def _drag_locked(self, x: float, y: float, angle: float, snap: bool) -> np.ndarray:
+        values = np.array([x, y, angle], dtype=float)
+        if not np.all(np.isfinite(values)):
+            raise HybridvizError("the gizmo pose is not finite; the drag was ignored")
+        p_ee, angle_ee = self.analysis.T_world_ee
+        dr = np.array([x - p_ee[0], y - p_ee[1], wrap_angle(angle - angle_ee)])
+        norm = math.hypot(dr[0], dr[1])
+        clamped = norm > DR_MAX_TRANSLATION or abs(dr[2]) > DR_MAX_ROTATION
+        if norm > DR_MAX_TRANSLATION:
+            dr[:2] *= DR_MAX_TRANSLATION / norm
+        dr[2] = float(np.clip(dr[2], -DR_MAX_ROTATION, DR_MAX_ROTATION))
+        self._commit(dr=dr, place_gizmo=snap)
+        if clamped and snap:
+            self.notify("Drag clamped", f"dr is limited to {DR_MAX_TRANSLATION} m and "
+                        f"{DR_MAX_ROTATION} rad from the end effector.", error=False)
+        return self.dr
+
+    def send_target_offset(self, dr: np.ndarray) -> None:
+        """Let a running simulation follow dr (a pipe write to its worker: never under the lock,
+        where a worker busy stepping would stall this tab's drawing)."""
+        for extra in self.extra_panels:
+            if hasattr(extra, "set_target_offset"):
+                extra.set_target_offset(dr)
 
     def set_scene(self, scene_id: str) -> None:
         """Load another scene with its defaults (on error the session keeps its scene)."""
@@ -386,6 +400,74 @@ class Session:
                 return
             self._load(state.scene_id, state=state, mechanism=mechanism)
             self.notify("Snapshot imported", f"scene {state.scene_id}", error=False)
+
+
+class DragQueue:
+    """The one thread that draws every tab's gizmo drags, in the order the tabs asked.
+
+    viser runs a plain callback on a 32-thread pool: a class dragging at 20 Hz kept dozens of threads
+    contending for the GIL and the session locks, each update finishing late. Here a gizmo event only
+    puts its tab in line (a tab already in line keeps its place and merges: the drag drawn reads the
+    gizmo's latest pose, and an end of drag is remembered), and this thread draws the tabs in turn,
+    each update drawn and flushed before the next starts. A tab whose session is busy (a Reset, a
+    simulation frame) is passed over until its lock is free, so it never holds up the others.
+    """
+
+    def __init__(self):
+        self._cond = threading.Condition()
+        self._line: dict[int, list] = {}  # id(session) -> [session, first arrival, end seen], in order
+        self._thread = threading.Thread(target=self._run, name="hybridviz-drags", daemon=True)
+        self._thread.start()
+
+    def put(self, session: "Session", end: bool) -> bool:
+        """Put `session` in line for a drag; False when it was already waiting (merged into it)."""
+        with self._cond:
+            slot = self._line.get(id(session))
+            if slot is not None:
+                slot[2] = slot[2] or end
+                return False
+            self._line[id(session)] = [session, time.perf_counter(), end]
+            self._cond.notify()
+            return True
+
+    def _next(self) -> list:
+        """Wait for the first tab in line whose session lock is free; return its slot, lock held."""
+        with self._cond:
+            while True:
+                for key, slot in self._line.items():
+                    if slot[0].lock.acquire(blocking=False):
+                        del self._line[key]
+                        return slot
+                self._cond.wait(None if not self._line else 0.002)
+
+    def _run(self) -> None:
+        while True:
+            session, arrived, end = self._next()
+            dr = None
+            try:
+                dr = session._gizmo_drag(arrived, end)
+            except Exception:  # noqa: BLE001 - one tab's failure must not stop every tab's drags
+                import traceback
+
+                traceback.print_exc()
+            finally:
+                session.lock.release()
+            if dr is not None:
+                session.send_target_offset(dr)
+
+
+_DRAG_QUEUE: DragQueue | None = None
+_DRAG_QUEUE_LOCK = threading.Lock()
+
+
+def drag_queue() -> DragQueue:
+    """The server's drag thread (started on first use)."""
+    global _DRAG_QUEUE
+    if _DRAG_QUEUE is None:
+        with _DRAG_QUEUE_LOCK:
+            if _DRAG_QUEUE is None:
+                _DRAG_QUEUE = DragQueue()
+    return _DRAG_QUEUE
 
 
 _BOUNDS: list = []  # (scene, q_start bytes, box) for the last few scenes

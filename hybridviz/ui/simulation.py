@@ -386,7 +386,10 @@ class SimulationPanel:
         """Let a drag move the simulated task's target while the simulation runs."""
         with self.lock:
             if self.sim is not None and self.active:
-                self.sim.set_target_offset(np.asarray(dr, dtype=float))
+                try:
+                    self.sim.set_target_offset(np.asarray(dr, dtype=float))
+                except HybridvizError:
+                    pass  # said by the lost-worker notification
 
     # ----------------------------------------------------------------------------------- thread
     def _ensure_thread(self) -> None:
