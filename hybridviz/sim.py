@@ -33,7 +33,7 @@ import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass
-from operator import mul
+from operator import mul, sub
 
 import numpy as np
 import pinocchio as pin
@@ -348,6 +348,7 @@ class Plant:
         if not self._lean:
             return
         self._ptr = [b._body for b in self.bodies]
+        self._before = [p if p >= 0 else n + i for i, p in enumerate(self.parent)]  # see _read_state
         self._lean_sensors = []
         for ci, sensor in enumerate(self.sensors):
             if sensor[0] == "surface":
@@ -386,12 +387,13 @@ class Plant:
         return self._read_state()
 
     def _read_state(self) -> tuple[list, list]:
-        angle, rate = _cp.cpBodyGetAngle, _cp.cpBodyGetAngularVelocity
-        a = [angle(b) for b in self._ptr]
-        w = [rate(b) for b in self._ptr]
-        parent = self.parent
-        return ([x - (a[p] if p >= 0 else base) for x, p, base in zip(a, parent, self.base_angle)],
-                [x - w[p] if p >= 0 else x for x, p in zip(w, parent)])
+        """Joint angle = body angle - parent's (the base angle at a base); rate likewise (0 at a base)."""
+        ptr, before, n = self._ptr, self._before, self.n_robot
+        a = list(map(_cp.cpBodyGetAngle, ptr))
+        w = list(map(_cp.cpBodyGetAngularVelocity, ptr))
+        a_before, w_before = a + self.base_angle, w + [0.0] * n  # entry n + i: body i's base
+        return (list(map(sub, a, map(a_before.__getitem__, before))),
+                list(map(sub, w, map(w_before.__getitem__, before))))
 
     def step_values(self, tau: list, theta: list, theta_dot: list) -> None:
         """:meth:`step` on floats: tau (n_robot,) list, theta and theta_dot the state before the step.
