@@ -331,12 +331,44 @@ def _control_loop(scene_id: str, naive: bool):
     return step
 
 
+def _step_parts(scene_id: str, steps: int) -> tuple[dict, dict]:
+    """Time ``Controller.step_values`` and ``Plant.step_values`` apart, in the loop ``Simulation.step`` runs.
+
+    A fresh controller (west_asada) and plant run the scene's task from the start, over again once it
+    is done; the rest of a ``Simulation.step`` (records, running sums) is its figure minus these two.
+    """
+    from hybridviz.control import Controller
+    from hybridviz.sim import Plant
+
+    scene = load_scene(scene_id)
+    mechanism = Mechanism(scene)
+    end = int(round((scene.task.duration + scene.task.settle) / scene.dt))
+    clock = time.perf_counter_ns
+    t_control, t_plant, done = [], [], 0
+    while done < steps:
+        plant, controller = Plant(scene, mechanism), Controller(mechanism, "west_asada")
+        for i in range(min(end, steps - done)):
+            theta, theta_dot = plant.read_state()
+            wrench = plant.wrench.tolist()
+            t0 = clock()
+            values = controller.step_values(i * plant.dt, theta, theta_dot, wrench, plant.in_contact)
+            t1 = clock()
+            plant.step_values(values[0], theta, theta_dot)
+            t2 = clock()
+            t_control.append(t1 - t0)
+            t_plant.append(t2 - t1)
+        done += min(end, steps - done)
+    return _stats(t_control), _stats(t_plant)
+
+
 def bench_control(scene_id: str, repetitions: int) -> dict:
     """Return the control-step figures of one scene, or a note when the simulation is not available.
 
     ``control_step``: one ``Simulation.step(1)`` (sensors, kinematics, filters, control law, pymunk
-    step, records). ``control_loop``: the bare loop of controller and plant, product against the naive
-    filters, interleaved. The real-time factor is dt over the median (and p95) ``Simulation.step``.
+    step, records), and its two parts ``controller_step`` (``Controller.step_values``) and
+    ``plant_step`` (``Plant.step_values``). ``control_loop``: the bare loop of controller and plant,
+    product against the naive filters, interleaved. The real-time factor is dt over the median (and
+    p95) ``Simulation.step``.
     """
     try:
         from hybridviz.sim import Simulation
@@ -360,10 +392,13 @@ def bench_control(scene_id: str, repetitions: int) -> dict:
     fast = _stats(times)
     sim.reset()
     kib = _peak_traced_kib(lambda i: sim.step(1), min(steps, 200))
+    controller_part, plant_part = _step_parts(scene_id, steps)
     loop_fast, loop_naive = _interleaved(_control_loop(scene_id, False), _control_loop(scene_id, True),
                                          min(steps, 3000))
     return {
         "control_step": _figure(fast, None),
+        "controller_step": _figure(controller_part, None),
+        "plant_step": _figure(plant_part, None),
         "control_loop": _figure(loop_fast, loop_naive),
         "real_time_factor": {"median": dt / (fast["median_us"] * 1e-6), "p95": dt / (fast["p95_us"] * 1e-6),
                              "dt_s": dt},
@@ -436,6 +471,8 @@ def format_report(report: dict) -> str:
         for label, key in (("analysis refresh, drag [us]", "refresh_drag"),
                            ("analysis refresh, new q [us]", "refresh_fresh_configuration"),
                            ("control step, Simulation.step [us]", "control_step"),
+                           ("  of which Controller.step_values", "controller_step"),
+                           ("  of which Plant.step_values", "plant_step"),
                            ("controller + plant loop [us]", "control_loop")):
             fig = r.get(key)
             if fig is None:

@@ -96,6 +96,8 @@ def test_bench_json_in_short_mode(capsys):
             assert 0 < fig["fast"]["median_us"] <= fig["fast"]["p95_us"]
             assert fig["ratio_median"] == pytest.approx(fig["naive"]["median_us"] / fig["fast"]["median_us"])
         assert r["control_step"]["fast"]["median_us"] > 0
+        assert r["controller_step"]["fast"]["n"] == r["plant_step"]["fast"]["n"] == 200
+        assert 0 < r["controller_step"]["fast"]["median_us"] < r["control_step"]["fast"]["median_us"]
         assert r["control_loop"]["naive"]["median_us"] > 0
         assert r["real_time_factor"]["median"] > 0
         assert r["peak_memory"]["analysis_fast_kib"] > 0
@@ -105,7 +107,8 @@ def test_bench_table_names_every_figure(capsys):
     assert cli.main(["bench", "--repetitions", "50", "--scene", "peg_in_hole"]) == 0
     out = capsys.readouterr().out
     for words in ("scene peg_in_hole", "analysis refresh, drag", "analysis refresh, new q", "control step",
-                  "real-time factor", "peak memory", "ratio"):
+                  "of which Controller.step_values", "of which Plant.step_values", "real-time factor",
+                  "peak memory", "ratio"):
         assert words in out
 
 
