@@ -4,20 +4,27 @@ The server process keeps one core for the pages (drag updates, websocket traffic
 run in ``workers`` spawned processes (one per core, at a lower priority, ``WORKER_NICE``), each
 stepping its share of :class:`~hybridviz.sim.Simulation` objects against the wall clock:
 
-* a playing simulation is stepped once per frame (``FRAME_HZ``) by as many control steps as the wall
-  clock asks for (times the speed), so it never runs ahead; after a stall it makes up the debt in the
-  next frames, up to ``MAX_CATCHUP`` seconds, and drops what is older (the run then reports that it
-  fell behind real time);
-* per frame it streams back only what the page draws: the last step record (q for the arm, one plot
-  sample per frame) and its pacing (lag behind the wall clock, the real-time fraction, whether it is
-  behind), never the whole history.
+* a worker has one frame clock (``FRAME_HZ``) for all its simulations: at each tick every playing
+  simulation is due as many control steps as the wall clock asks for (times its speed), so none runs
+  ahead, and all the due ones are advanced by ONE :func:`hybridviz.batch.step_many` call (which
+  vectorises the controller over the simulations that share scene, mode and settings); after a stall a
+  simulation makes up the debt in the next frames, up to ``MAX_CATCHUP`` seconds, and drops what is
+  older (the run then reports that it fell behind real time). The time of the call is shared among the
+  runs in proportion to their steps (``cpu_per_step_us``: the mean cost of a step in this worker's
+  frames). A run whose step raised stops and says why; the others go on;
+* per tick it sends back ONE pipe message with what the pages draw for every due run: its last step
+  record (q for the arm, one plot sample per frame) and its pacing (lag behind the wall clock, the
+  real-time fraction, whether it is behind), never the whole history.
 
 :class:`RemoteSimulation` is the server-side proxy with the part of the Simulation API the panel uses
 (``t``, ``settings``, ``mode``, ``dt``, ``scene``, ``last_record``, ``step``, ``reset``, ``set_mode``,
-``set_settings``, ``set_target_offset``) plus ``play``/``pause``/``set_speed``. Requests that return
-something wait for the worker's answer (with a timeout); a worker that exits fails its requests with
-:class:`SimulationLostError` and tells every simulation it ran (``on_event("lost", reason)``) instead
-of hanging. This module holds no viser code.
+``set_settings``, ``set_target_offset``) plus ``play``/``pause``/``set_speed``. Nothing a server
+thread calls writes to a pipe: messages go to the worker's outbox, which one sender thread per worker
+sends in batches, so a busy worker never blocks a thread that holds a tab's lock; a drag's target
+offsets coalesce there (the latest one wins, in order with the other messages of its simulation).
+Requests that return something wait for the worker's answer (with a timeout); a worker that exits
+fails its requests with :class:`SimulationLostError` and tells every simulation it ran
+(``on_event("lost", reason)``) instead of hanging. This module holds no viser code.
 """
 
 from __future__ import annotations
@@ -25,8 +32,11 @@ from __future__ import annotations
 import itertools
 import multiprocessing as mp
 import os
+import pickle
 import threading
 import time
+
+import numpy as np
 
 from hybridviz.errors import HybridvizError
 
@@ -55,14 +65,14 @@ def default_workers() -> int:
 
 
 class _Run:
-    """One simulation in a worker, with its pacing against the wall clock."""
+    """One simulation in a worker, with its pacing against the wall clock (times in perf_counter s)."""
 
     def __init__(self, sim):
         self.sim = sim
         self.playing = False
         self.speed = 1.0
         self.run = 0  # plays so far (a new run each Play)
-        self.cpu = 0.0
+        self.cpu = 0.0  # [s] of stepping charged to this run
         self.cpu_steps = 0
 
     def start(self, speed: float, now: float) -> None:
@@ -70,7 +80,6 @@ class _Run:
         self.run += 1
         self.anchor(now)
         self.wall0, self.steps0, self.max_lag, self.dropped, self.behind_until = now, self._steps(), 0.0, 0.0, 0.0
-        self.next_frame = now
 
     def anchor(self, now: float) -> None:
         self.anchor_wall, self.anchor_steps = now, self._steps()
@@ -78,37 +87,52 @@ class _Run:
     def _steps(self) -> int:
         return int(round(self.sim.t / self.sim.dt))
 
-    def advance(self, now: float):
-        """Step what the wall clock asks for (never more); return the last record or None."""
-        sim = self.sim
-        due = self.anchor_steps + int(self.speed * (now - self.anchor_wall) / sim.dt + 1e-9) - self._steps()
-        bound = int(MAX_CATCHUP * self.speed / sim.dt)
+    def due(self, now: float) -> int:
+        """Return the control steps the wall clock asks for at `now` (never more; debt beyond
+        MAX_CATCHUP is dropped and reported)."""
+        dt = self.sim.dt
+        due = self.anchor_steps + int(self.speed * (now - self.anchor_wall) / dt + 1e-9) - self._steps()
+        bound = int(MAX_CATCHUP * self.speed / dt)
         if due > bound:  # a long stall: make up MAX_CATCHUP of it, drop the rest (and say so)
             self.anchor_steps -= due - bound
-            self.dropped += (due - bound) * sim.dt / self.speed
+            self.dropped += (due - bound) * dt / self.speed
             self.behind_until = now + 1.0
             due = bound
-        self.next_frame += 1.0 / FRAME_HZ
-        if self.next_frame < now:  # late: the next frame one period from now, no burst of frames
-            self.next_frame = now + 1.0 / FRAME_HZ
-        if due <= 0:
-            return None
-        c0 = time.perf_counter()
-        record = sim.step(due)
-        self.cpu += time.perf_counter() - c0
-        self.cpu_steps += due
-        return record
+        return max(due, 0)
 
-    def info(self, now: float) -> dict:
+    def charge(self, seconds: float, steps: int) -> None:
+        """Count `steps` control steps that took `seconds` of this worker's time."""
+        self.cpu += seconds
+        self.cpu_steps += steps
+
+    def info(self, now: float, frame: int, frame_seconds: float) -> dict:
+        """The run's pacing at `now`, the end of the worker's frame number `frame` (the runs stepped
+        together share it), which began `frame_seconds` earlier: its steps were due up to that start,
+        so at one speed ``lag - dropped - frame_seconds`` is under one step (dt / speed)."""
         wall = now - self.wall0
         simulated = (self._steps() - self.steps0) * self.sim.dt / self.speed
         lag = wall - simulated
         if wall > WARMUP:
             self.max_lag = max(self.max_lag, lag)
-        return {"run": self.run, "wall": wall, "simulated": simulated, "lag": lag, "max_lag": self.max_lag,
+        return {"run": self.run, "frame": frame, "frame_seconds": frame_seconds, "wall": wall,
+                "simulated": simulated, "lag": lag, "max_lag": self.max_lag,
                 "real_time_fraction": simulated / wall if wall > 0 else 1.0, "dropped": self.dropped,
                 "behind": now < self.behind_until or (wall > WARMUP and lag > LAG_LIMIT),
                 "cpu_per_step_us": self.cpu / max(self.cpu_steps, 1) * 1e6}
+
+
+class _FrameClock:
+    """One worker's frame ticks, FRAME_HZ apart; a late tick moves the next one a period on (no burst)."""
+
+    def __init__(self):
+        self.next = time.perf_counter()
+        self.count = 0  # frames so far
+
+    def tick(self, now: float) -> None:
+        self.count += 1
+        self.next += 1.0 / FRAME_HZ
+        if self.next < now:
+            self.next = now + 1.0 / FRAME_HZ
 
 
 def _state(run: _Run) -> dict:
@@ -116,99 +140,123 @@ def _state(run: _Run) -> dict:
     return {"t": sim.t, "settings": sim.settings, "mode": sim.mode, "record": sim.last_record}
 
 
+def _handle(runs: dict, op: str, sim_id: int, args: tuple):
+    """Carry out one request in the worker; return its answer (raise what the simulation raises)."""
+    from hybridviz.sim import Simulation
+
+    if op == "create":
+        scene, mode, settings, record_seconds = args
+        runs[sim_id] = _Run(Simulation(scene, mode, record_seconds, settings=settings))
+        return _state(runs[sim_id])
+    run = runs.get(sim_id)
+    if run is None:  # closed (or "ping")
+        return None
+    if op == "close":
+        del runs[sim_id]
+    elif op == "play":
+        run.start(args[0], time.perf_counter())
+    elif op == "pause":
+        run.playing = False
+        return _state(run)
+    elif op == "speed":
+        run.speed = max(1e-3, float(args[0]))
+        if run.playing:
+            run.anchor(time.perf_counter())
+    elif op == "step":
+        run.playing = False
+        run.sim.step(args[0])
+        return _state(run)
+    elif op == "reset":
+        run.playing = False
+        run.sim.reset()
+        return _state(run)
+    elif op == "set_mode":
+        run.sim.set_mode(args[0])
+        return _state(run)
+    elif op == "set_settings":
+        run.sim.set_settings(args[0])
+        return _state(run)
+    elif op == "offset":
+        run.sim.set_target_offset(args[0])
+    return None
+
+
+def _step_frame(runs: dict, now: float, frame: int, step_many) -> list:
+    """Advance every playing run by what is due at `now` in one `step_many` call; return the events
+    (kind, sim_id, None, ok, value) of frame number `frame`: ("frame", (record, info)) or
+    ("stopped", error)."""
+    due = [(sim_id, run, run.due(now)) for sim_id, run in runs.items() if run.playing]
+    due = [d for d in due if d[2] > 0]
+    if not due:
+        return []
+    c0 = time.perf_counter()
+    try:
+        results = step_many([run.sim for _, run, _ in due], [count for _, _, count in due])
+    except Exception as exc:  # noqa: BLE001 - not step_many's contract; every run of the batch says why
+        results = [exc] * len(due)
+    seconds = time.perf_counter() - c0
+    total = sum(count for _, _, count in due)
+    events, done = [], time.perf_counter()
+    for (sim_id, run, count), result in zip(due, results):
+        run.charge(seconds * count / total, count)
+        if isinstance(result, Exception):
+            run.playing = False
+            events.append(("stopped", sim_id, None, False, _portable(result)))
+        elif result is not None:
+            events.append(("frame", sim_id, None, True, (result, run.info(done, frame, done - now))))
+    return events
+
+
 def _worker_main(conn, nice: int) -> None:
-    """Serve requests and step the playing simulations until told to stop (or the server is gone)."""
+    """Serve requests and step the playing simulations until told to stop (or the server is gone).
+
+    Receives lists of (op, sim_id, req, args); sends lists of (kind, sim_id, req, ok, value): the
+    replies to one list of requests, or the events of one frame. Between two frames it serves at most
+    one list, so a stream of requests cannot hold the frames up.
+    """
     try:
         os.nice(nice)
     except OSError:
         pass
-    from hybridviz.sim import Simulation
+    from hybridviz.batch import step_many
 
     runs: dict[int, _Run] = {}
+    clock = _FrameClock()
+    try:
+        while True:
+            playing = any(run.playing for run in runs.values())
+            now = time.perf_counter()
+            if playing and now >= clock.next:
+                clock.tick(now)
+                events = _step_frame(runs, now, clock.count, step_many)
+                if events:
+                    conn.send(events)
+            timeout = max(0.0, clock.next - time.perf_counter()) if playing else 0.2
+            if conn.poll(timeout) and not _serve(conn, conn.recv(), runs):
+                return
+    except (EOFError, OSError):  # the server is gone
+        return
 
-    def handle(message) -> bool:
-        op, sim_id, req, args = message
+
+def _serve(conn, messages: list, runs: dict) -> bool:
+    """Carry out one list of requests and send their answers at once; False when told to stop."""
+    replies = []
+    for op, sim_id, req, args in messages:
         if op == "stop":
             return False
-        run = runs.get(sim_id)
         try:
-            if op == "create":
-                scene, mode, settings, record_seconds = args
-                run = runs[sim_id] = _Run(Simulation(scene, mode, record_seconds, settings=settings))
-                value = _state(run)
-            elif run is None:
-                value = None
-            elif op == "close":
-                runs.pop(sim_id, None)
-                value = None
-            elif op == "play":
-                run.start(args[0], time.perf_counter())
-                value = None
-            elif op == "pause":
-                run.playing = False
-                value = _state(run)
-            elif op == "speed":
-                run.speed = max(1e-3, float(args[0]))
-                if run.playing:
-                    run.anchor(time.perf_counter())
-                value = None
-            elif op == "step":
-                run.playing = False
-                run.sim.step(args[0])
-                value = _state(run)
-            elif op == "reset":
-                run.playing = False
-                run.sim.reset()
-                value = _state(run)
-            elif op == "set_mode":
-                run.sim.set_mode(args[0])
-                value = _state(run)
-            elif op == "set_settings":
-                run.sim.set_settings(args[0])
-                value = _state(run)
-            elif op == "offset":
-                run.sim.set_target_offset(args[0])
-                value = None
-            else:
-                value = None
+            value, ok = _handle(runs, op, sim_id, args), True
         except Exception as exc:  # noqa: BLE001 - sent back to the caller, raised there
-            if req is not None:
-                conn.send(("reply", sim_id, req, False, _portable(exc)))
-            return True
-        if req is not None:
-            conn.send(("reply", sim_id, req, True, value))
-        return True
-
-    while True:
-        playing = [r for r in runs.values() if r.playing]
-        timeout = 0.2 if not playing else max(0.0, min(r.next_frame for r in playing) - time.perf_counter())
-        try:
-            if conn.poll(timeout):
-                while True:
-                    if not handle(conn.recv()):
-                        return
-                    if not conn.poll(0):
-                        break
-        except (EOFError, OSError):  # the server is gone
-            return
-        for sim_id, run in list(runs.items()):
-            now = time.perf_counter()
-            if not run.playing or now < run.next_frame:
-                continue
-            try:
-                record = run.advance(now)
-            except Exception as exc:  # noqa: BLE001 - the run stops; the tab says why
-                run.playing = False
-                conn.send(("stopped", sim_id, None, False, _portable(exc)))
-                continue
-            if record is not None:
-                conn.send(("frame", sim_id, None, True, (record, run.info(time.perf_counter()))))
+            value, ok = _portable(exc), False
+        if req is not None:  # casts are not answered
+            replies.append(("reply", sim_id, req, ok, value))
+    if replies:
+        conn.send(replies)
+    return True
 
 
 def _portable(exc: Exception) -> Exception:
     """Return `exc` if it survives pickling, else a HybridvizError with its text."""
-    import pickle
-
     try:
         pickle.loads(pickle.dumps(exc))
         return exc
@@ -220,59 +268,148 @@ def _portable(exc: Exception) -> Exception:
 # The server side
 
 
+class _Outbox:
+    """The messages for one worker, in order, until its sender thread takes them all at once.
+
+    A target offset replaces its simulation's unsent offset unless another message of that simulation
+    was queued after it: the latest offset wins and every simulation's messages keep their order.
+    """
+
+    def __init__(self):
+        self._cond = threading.Condition()
+        self._messages: list = []  # (op, sim_id, req, args)
+        self._offset_at: dict[int, int] = {}  # sim_id -> index of its unsent, replaceable offset
+        self.closed = False
+
+    def put(self, message, lost_reason) -> None:
+        """Queue `message`; raise SimulationLostError(lost_reason()) once the worker is gone."""
+        op, sim_id = message[0], message[1]
+        with self._cond:
+            if self.closed:
+                raise SimulationLostError(lost_reason())
+            at = self._offset_at.pop(sim_id, None)
+            if op == "offset":
+                if at is not None:
+                    self._messages[at] = message
+                    self._offset_at[sim_id] = at
+                    return
+                self._offset_at[sim_id] = len(self._messages)
+            self._messages.append(message)
+            self._cond.notify()
+
+    def take(self) -> list | None:
+        """Wait for messages and return them all (None once closed)."""
+        with self._cond:
+            while not self._messages and not self.closed:
+                self._cond.wait()
+            if self.closed:
+                return None
+            messages, self._messages = self._messages, []
+            self._offset_at.clear()
+            return messages
+
+    def close(self) -> bool:
+        """Refuse further messages; return whether this call closed it."""
+        with self._cond:
+            was, self.closed = self.closed, True
+            self._messages.clear()
+            self._offset_at.clear()
+            self._cond.notify_all()
+            return not was
+
+
 class _Worker:
+    """One worker process, its outbox, and two threads: the sender (outbox to pipe) and the reader
+    (pipe to the waiting requests and to each simulation's ``on_event``)."""
+
     def __init__(self, ctx, nice: int):
         self.conn, child = ctx.Pipe()
         self.proc = ctx.Process(target=_worker_main, args=(child, nice), daemon=True, name="hybridviz-simworker")
         self.proc.start()
         child.close()
-        self.send_lock = threading.Lock()
+        self.outbox = _Outbox()
         self.sims: dict[int, RemoteSimulation] = {}
         self.pending: dict[int, list] = {}  # request id -> [event, ok, value]
-        self.alive = True
         self.reader = threading.Thread(target=self._read, name="hybridviz-simpool-reader", daemon=True)
+        self.sender = threading.Thread(target=self._send_loop, name="hybridviz-simpool-sender", daemon=True)
         self.reader.start()
+        self.sender.start()
+
+    @property
+    def alive(self) -> bool:
+        return not self.outbox.closed
 
     def send(self, message) -> None:
-        with self.send_lock:
-            if not self.alive:
-                raise SimulationLostError(self.lost_reason())
-            try:
-                self.conn.send(message)
-            except (OSError, ValueError) as exc:
-                raise SimulationLostError(self.lost_reason()) from exc
+        """Queue `message` (op, sim_id, req, args) for the worker; never waits for the pipe."""
+        self.outbox.put(message, self.lost_reason)
 
     def lost_reason(self) -> str:
         code = self.proc.exitcode
         return ("the simulation process of this tab exited unexpectedly"
                 + (f" (exit code {code})" if code is not None else "") + "; press Reset to start a new simulation")
 
+    def _send_loop(self) -> None:
+        """The sender thread: each batch of queued messages in one pipe message."""
+        while (messages := self.outbox.take()) is not None:
+            try:
+                self.conn.send_bytes(self._pickled(messages))
+            except OSError:  # the pipe is closed: the worker is gone
+                self._lose()
+                return
+
+    def _pickled(self, messages: list) -> bytes:
+        """Return `messages` pickled; a message that cannot be leaves out and fails its request."""
+        try:
+            return pickle.dumps(messages, pickle.HIGHEST_PROTOCOL)
+        except Exception:  # noqa: BLE001 - find the culprits, send the others
+            return pickle.dumps([m for m in messages if self._picklable(m)], pickle.HIGHEST_PROTOCOL)
+
+    def _picklable(self, message) -> bool:
+        try:
+            pickle.dumps(message, pickle.HIGHEST_PROTOCOL)
+            return True
+        except Exception as exc:  # noqa: BLE001 - the caller gets the reason
+            slot = self.pending.pop(message[2], None)
+            if slot is not None:
+                slot[1], slot[2] = False, HybridvizError(
+                    f"cannot send {message[0]!r} to the simulation process ({type(exc).__name__}: {exc}); "
+                    "pass plain values (numbers, settings, scenes)")
+                slot[0].set()
+            return False
+
     def _read(self) -> None:
+        """The reader thread: answers to their requests, frames and stops to their simulations."""
         while True:
             try:
-                kind, sim_id, req, ok, value = self.conn.recv()
+                events = self.conn.recv()
             except (EOFError, OSError):
                 break
             except Exception:  # noqa: BLE001 - an unpicklable message: keep reading
                 continue
-            if kind == "reply":
-                slot = self.pending.pop(req, None)
-                if slot is not None:
-                    slot[1], slot[2] = ok, value
-                    slot[0].set()
-                continue
-            sim = self.sims.get(sim_id)
-            if sim is not None:
-                sim._event(kind, ok, value)
-        with self.send_lock:
-            self.alive = False
+            for kind, sim_id, req, ok, value in events:
+                if kind == "reply":
+                    slot = self.pending.pop(req, None)
+                    if slot is not None:
+                        slot[1], slot[2] = ok, value
+                        slot[0].set()
+                    continue
+                sim = self.sims.get(sim_id)
+                if sim is not None:
+                    sim._event(kind, ok, value)
+        self._lose()
+
+    def _lose(self) -> None:
+        """The worker is gone: fail its requests and tell each of its simulations (once)."""
+        if not self.outbox.close():
+            return
         self.proc.join(timeout=1.0)
+        reason = self.lost_reason()
         for slot in list(self.pending.values()):
-            slot[1], slot[2] = False, SimulationLostError(self.lost_reason())
+            slot[1], slot[2] = False, SimulationLostError(reason)
             slot[0].set()
         self.pending.clear()
         for sim in list(self.sims.values()):
-            sim._event("lost", False, self.lost_reason())
+            sim._event("lost", False, reason)
 
     def stop(self) -> None:
         try:
@@ -283,6 +420,7 @@ class _Worker:
         if self.proc.is_alive():
             self.proc.terminate()
             self.proc.join(timeout=3.0)
+        self.reader.join(timeout=3.0)
         try:
             self.conn.close()
         except OSError:
@@ -309,22 +447,31 @@ class SimPool:
     def pids(self) -> list[int]:
         return [w.proc.pid for w in self._workers]
 
-    def _pick(self) -> _Worker:
-        """The live worker with the fewest simulations (a dead one is replaced)."""
-        with self._lock:
-            if self._closed:
-                raise SimulationLostError("the server is stopping")
-            for i, w in enumerate(self._workers):
-                if not w.alive:
-                    self._workers[i] = _Worker(self._ctx, self._nice)
-            return min(self._workers, key=lambda w: len(w.sims))
+    def _pick(self, scene) -> _Worker:
+        """The worker for a new simulation of `scene` (a dead one is replaced first); hold ``_lock``.
+
+        The rule: the live worker with the fewest simulations, so the counts of any two workers never
+        differ by more than one as tabs arrive; among the workers tied for the fewest, the one already
+        running the most simulations of an equal scene, so tabs of one scene gather on one worker while
+        the counts stay even (each frame's ``step_many`` batch vectorises a scene's runs together);
+        then the first. Thirty tabs of one scene on two workers: fifteen each.
+        """
+        if self._closed:
+            raise SimulationLostError("the server is stopping")
+        for i, w in enumerate(self._workers):
+            if not w.alive:
+                self._workers[i] = _Worker(self._ctx, self._nice)
+        fewest = min(len(w.sims) for w in self._workers)
+        tied = [w for w in self._workers if len(w.sims) == fewest]
+        return max(tied, key=lambda w: sum(s.scene is scene or s.scene == scene for s in list(w.sims.values())))
 
     def create(self, scene, mode: str = "west_asada", settings=None, record_seconds: float = 2.0,
                on_event=None) -> "RemoteSimulation":
         """Make a simulation of `scene` in a worker; `on_event(kind, value)` gets its frames and troubles."""
-        worker = self._pick()
-        sim = RemoteSimulation(worker, next(self._ids), scene, on_event)
-        worker.sims[sim.sim_id] = sim
+        with self._lock:  # picked and registered at once, so concurrent tabs see each other's choice
+            worker = self._pick(scene)
+            sim = RemoteSimulation(worker, next(self._ids), scene, on_event)
+            worker.sims[sim.sim_id] = sim
         try:
             sim._adopt(sim._call("create", (scene, mode, settings, record_seconds)))
         except BaseException:
@@ -378,6 +525,8 @@ class RemoteSimulation:
     def _call(self, op: str, args=()):
         if self.lost is not None:
             raise SimulationLostError(self.lost)
+        if self.closed:
+            raise HybridvizError("this simulation was closed; make a new one with SimPool.create")
         return _request(self._worker, (op, self.sim_id, None, args))
 
     def _cast(self, op: str, args=()) -> None:
@@ -420,7 +569,11 @@ class RemoteSimulation:
         self._adopt(self._call("set_settings", (settings,)))
 
     def set_target_offset(self, offset) -> None:
-        self._cast("offset", (offset,))
+        """Move the task's target by `offset` (3,) (dx, dy, dphi) [m, m, rad]; never waits (coalesced)."""
+        offset = np.asarray(offset, dtype=float)
+        if offset.shape != (3,) or not np.all(np.isfinite(offset)):
+            raise HybridvizError(f"a target offset must be 3 finite numbers (dx, dy, dphi), got {offset!r}")
+        self._cast("offset", (offset.tolist(),))
 
     # Running in the worker ---------------------------------------------------------------------
     def play(self, speed: float = 1.0) -> None:
@@ -433,7 +586,7 @@ class RemoteSimulation:
         self._adopt(self._call("pause"))
 
     def close(self) -> None:
-        """Forget this simulation (the tab closed or rebuilt it)."""
+        """Forget this simulation (the tab closed or rebuilt it); its frames stop."""
         if self.closed:
             return
         self.closed = True

@@ -1,0 +1,369 @@
+"""The simulation worker pool: pacing against the wall clock, one batch per frame, coalesced offsets,
+requests answered as the Simulation itself answers them, lost workers, closing, balance.
+
+The pacing rules and a frame's batch are checked in this process with a fake clock (exact figures);
+the rest against real worker processes, asserting on the workers' own pacing figures and on the
+same work done by a local Simulation, never on tight wall timings.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from hybridviz import simpool
+from hybridviz.analysis import Settings
+from hybridviz.batch import step_many
+from hybridviz.control import InfeasibleTaskError
+from hybridviz.errors import HybridvizError
+from hybridviz.scene import load_scene
+from hybridviz.sim import Simulation
+from hybridviz.simpool import MAX_CATCHUP, SimPool, SimulationLostError
+
+WAIT = 60.0  # [s] the most any test waits for an event that a live worker sends within a frame or two
+
+
+@pytest.fixture(scope="module")
+def pool():
+    """One worker, so every simulation of a test shares its frames."""
+    p = SimPool(workers=1)
+    yield p
+    p.close()
+
+
+@pytest.fixture(scope="module")
+def jig():
+    return load_scene("jig_hand")
+
+
+class _Events:
+    """The events a proxy's `on_event` gets, in order, with a way to wait for enough of them."""
+
+    def __init__(self):
+        self.items: list = []  # (tag, kind, value)
+        self.cond = threading.Condition()
+
+    def sink(self, tag):
+        def on_event(kind, value):
+            with self.cond:
+                self.items.append((tag, kind, value))
+                self.cond.notify_all()
+        return on_event
+
+    def wait_for(self, predicate, what: str, troubles=("stopped", "lost")) -> None:
+        """Wait until `predicate(items)`; fail at once when a simulation stops or is lost instead."""
+        def trouble():
+            return [(t, k, v) for t, k, v in self.items if k in troubles]
+
+        with self.cond:
+            met = self.cond.wait_for(lambda: predicate(self.items) or trouble(), WAIT)
+            assert not trouble(), f"waiting for {what}: {trouble()}"
+            assert met, f"no {what} within {WAIT:g} s"
+
+    def frames(self, tag) -> list:
+        with self.cond:
+            return [v for t, k, v in self.items if t == tag and k == "frame"]
+
+
+def _assert_same_record(a, b) -> None:
+    assert a.t == b.t
+    for name in ("q", "qd", "contact_force", "ee_position", "ee_target", "tau"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=1e-9, atol=1e-9, err_msg=name)
+
+
+# --------------------------------------------------------------------------------------------------
+# In this process: the pacing rules and one frame's batch
+
+
+def test_pacing_never_runs_ahead_and_drops_debt_older_than_max_catchup(jig):
+    run = simpool._Run(Simulation(jig, record_seconds=0.1))
+    dt = jig.dt
+    run.start(1.0, now=100.0)
+    assert run.due(100.0) == 0
+    assert run.due(100.0 + 50.5 * dt) == 50  # whole steps up to the wall clock, never the next one
+    run.sim.step(50)
+    assert run.due(100.0 + 50.5 * dt) == 0
+    info = run.info(100.0 + 50.5 * dt, frame=1, frame_seconds=0.0)
+    assert info["simulated"] == pytest.approx(50 * dt) and info["lag"] == pytest.approx(0.5 * dt)
+    assert not info["behind"] and info["dropped"] == 0.0
+    # A 2 s stall: MAX_CATCHUP of it is made up, the rest dropped and reported.
+    later = 102.0 + 50.5 * dt
+    bound = int(MAX_CATCHUP / dt)
+    assert run.due(later) == bound
+    assert run.dropped == pytest.approx(2.0 - MAX_CATCHUP)
+    run.sim.step(bound)
+    assert run.due(later) == 0
+    info = run.info(later, frame=2, frame_seconds=0.0)
+    assert info["behind"] and info["dropped"] == pytest.approx(2.0 - MAX_CATCHUP)
+    assert info["lag"] - info["dropped"] == pytest.approx(0.5 * dt)
+    # Twice real time: twice the steps per second of wall clock.
+    run.speed = 2.0
+    run.anchor(later)
+    assert run.due(later + 0.10025) == 200
+
+
+def test_a_frame_steps_every_due_run_in_one_call_and_shares_its_time(jig):
+    peg = load_scene("peg_in_hole")
+    scenes = (jig, jig, peg)
+    runs = {i + 1: simpool._Run(Simulation(s, record_seconds=0.1)) for i, s in enumerate(scenes)}
+    twins = [Simulation(s, record_seconds=0.1) for s in scenes]
+    for k, run in enumerate(runs.values()):
+        run.start(1.0, now=10.0 + 0.004 * k)  # pressed Play at different moments
+    runs[4] = simpool._Run(Simulation(jig, record_seconds=0.1))  # not playing: not stepped
+    calls = []
+
+    def recording(sims, counts):
+        calls.append(list(counts))
+        return step_many(sims, counts)
+
+    events = simpool._step_frame(runs, 10.0 + 0.0335, 7, recording)
+    assert calls == [[33, 29, 25]]  # one call, each run's own due steps
+    assert [(kind, sim_id) for kind, sim_id, *_ in events] == [("frame", 1), ("frame", 2), ("frame", 3)]
+    for (_, _, _, ok, (record, info)), twin, count in zip(events, twins, calls[0]):
+        assert ok and info["frame"] == 7
+        _assert_same_record(record, twin.step(count))  # as if each had been stepped alone
+    per_step = [runs[i].cpu / runs[i].cpu_steps for i in (1, 2, 3)]
+    assert per_step == pytest.approx([per_step[0]] * 3)  # the call's time in proportion to steps
+    assert runs[4].cpu_steps == 0
+
+
+def test_a_run_whose_step_raises_stops_with_its_reason_and_the_others_go_on(jig):
+    runs = {i: simpool._Run(Simulation(jig, record_seconds=0.1)) for i in (1, 2)}
+    for run in runs.values():
+        run.start(1.0, now=0.0)
+
+    def failing_first(sims, counts):
+        return [HybridvizError("contact lost: the jig hand has lifted off the surface"), sims[1].step(counts[1])]
+
+    events = simpool._step_frame(runs, 0.05, 1, failing_first)
+    (kind1, id1, _, ok1, value1), (kind2, id2, _, ok2, _) = events
+    assert (kind1, id1, ok1) == ("stopped", 1, False) and "lifted off" in str(value1)
+    assert (kind2, id2, ok2) == ("frame", 2, True)
+    assert not runs[1].playing and runs[2].playing
+    assert [kind for kind, *_ in simpool._step_frame(runs, 0.1, 2, step_many)] == ["frame"]
+
+
+def test_the_outbox_keeps_order_and_lets_the_latest_offset_win():
+    box = simpool._Outbox()
+    reason = lambda: "gone"  # noqa: E731
+    for message in [("offset", 1, None, ([1.0, 0, 0],)), ("offset", 2, None, ([2.0, 0, 0],)),
+                    ("offset", 1, None, ([3.0, 0, 0],)), ("play", 1, None, (1.0,)),
+                    ("offset", 1, None, ([4.0, 0, 0],)), ("offset", 1, None, ([5.0, 0, 0],)),
+                    ("offset", 2, None, ([6.0, 0, 0],))]:
+        box.put(message, reason)
+    assert len(box._messages) == 4
+    assert box.take() == [("offset", 1, None, ([3.0, 0, 0],)), ("offset", 2, None, ([6.0, 0, 0],)),
+                          ("play", 1, None, (1.0,)), ("offset", 1, None, ([5.0, 0, 0],))]
+    box.put(("offset", 1, None, ([7.0, 0, 0],)), reason)  # after a take: a new message, not a replacement
+    assert box.take() == [("offset", 1, None, ([7.0, 0, 0],))]
+    box.close()
+    with pytest.raises(SimulationLostError, match="gone"):
+        box.put(("play", 1, None, (1.0,)), reason)
+    assert box.take() is None
+
+
+# --------------------------------------------------------------------------------------------------
+# Real worker processes
+
+
+def test_playing_simulations_keep_to_the_wall_clock_in_shared_frames(pool, jig):
+    events = _Events()
+    sims = [pool.create(jig, on_event=events.sink(i)) for i in range(3)]
+    try:
+        for sim in sims:
+            sim.play(1.0)
+        events.wait_for(lambda items: all(sum(t == i and k == "frame" for t, k, _ in items) >= 45 for i in range(3)),
+                        "45 frames of each simulation")
+        for sim in sims:
+            sim.pause()
+    finally:
+        for sim in sims:
+            sim.close()
+    order = [(v[1]["frame"], t) for t, k, v in events.items if k == "frame"]
+    seen = [f for f, _ in order]
+    assert seen == sorted(seen), "the events of one frame arrive together, frames in order"
+    by_frame: dict[int, set] = {}
+    for f, tag in order:
+        assert tag not in by_frame.setdefault(f, set()), "one frame per simulation per worker frame"
+        by_frame[f].add(tag)
+    assert sum(len(tags) == 3 for tags in by_frame.values()) >= 10, "the three are stepped in the same frames"
+    for i, sim in enumerate(sims):
+        frames = events.frames(i)
+        times = [record.t for record, _ in frames]
+        assert times == sorted(set(times)), "each simulation's frames in order, each a step further"
+        for _, info in frames:
+            assert info["lag"] >= info["frame_seconds"] >= 0.0, "never ahead of the wall clock"
+            # Up to the frame's start, the wall clock was simulated (to the step) or dropped and said.
+            assert -1e-9 <= info["lag"] - info["dropped"] - info["frame_seconds"] < jig.dt
+        assert frames[-1][1]["real_time_fraction"] <= 1.0
+        assert sim.t >= times[-1]  # the pause's answer is at least where the last frame was
+
+
+def test_requests_answer_as_the_simulation_itself_does(pool, jig):
+    remote, local = pool.create(jig), Simulation(jig, record_seconds=2.0)
+    try:
+        assert remote.t == 0.0 and remote.settings == local.settings and remote.mode == "west_asada"
+        _assert_same_record(remote.step(40), local.step(40))
+        remote.set_target_offset([0.01, -0.002, 0.0])
+        local.set_target_offset([0.01, -0.002, 0.0])
+        _assert_same_record(remote.step(25), local.step(25))
+        remote.set_mode("p_ap")
+        local.set_mode("p_ap")
+        _assert_same_record(remote.step(10), local.step(10))
+        assert remote.mode == "p_ap"
+        with pytest.raises(HybridvizError) as caught:
+            local.set_mode("selection")
+        with pytest.raises(HybridvizError, match="mode 'selection'") as remote_caught:
+            remote.set_mode("selection")
+        assert str(remote_caught.value) == str(caught.value)
+        impossible = Settings.from_scene(jig).with_names(jig, position=("x", "y", "phi"))
+        with pytest.raises(InfeasibleTaskError, match="Position task impossible"):
+            remote.set_settings(impossible)
+        assert remote.settings == local.settings
+        with pytest.raises(HybridvizError, match="3 finite numbers"):
+            remote.set_target_offset([0.01, 0.0])
+        with pytest.raises(HybridvizError, match="cannot send 'set_settings'"):
+            remote.set_settings(lambda: None)  # cannot be pickled: said, and the pipe stays usable
+        remote.reset()
+        local.reset()
+        assert remote.t == 0.0 and remote.last_record is None and remote.info is None
+        _assert_same_record(remote.step(5), local.step(5))
+        remote.play(1.0)
+        remote.set_speed(2.0)
+        remote.pause()
+        assert remote.t >= 5 * jig.dt
+    finally:
+        remote.close()
+    with pytest.raises(HybridvizError, match="closed"):
+        remote.step(1)
+
+
+def test_offsets_never_wait_for_a_busy_worker_and_the_latest_wins(jig):
+    p = SimPool(workers=1)
+    try:
+        sim = p.create(jig)
+        worker = sim._worker
+        os.kill(worker.proc.pid, signal.SIGSTOP)  # the worker reads nothing: the pipe fills up
+        try:
+            done = threading.Event()
+            offsets = [np.array([0.001 * k, 0.0, 0.0]) for k in range(1, 2001)]
+
+            def drag():
+                for _ in range(20000):  # ~1 MB of casts: more than the pipe holds, the sender blocks
+                    sim.set_speed(1.0)
+                for offset in offsets:
+                    sim.set_target_offset(offset)
+                done.set()
+
+            threading.Thread(target=drag, daemon=True).start()
+            assert done.wait(WAIT), "a cast waited for the worker"
+            queued = [m for m in worker.outbox._messages if m[0] == "offset"]
+            assert len(queued) == 1 and queued[0][3][0] == offsets[-1].tolist(), "the latest offset waits alone"
+        finally:
+            os.kill(worker.proc.pid, signal.SIGCONT)
+        local = Simulation(jig, record_seconds=2.0)
+        local.set_target_offset(offsets[-1])
+        _assert_same_record(sim.step(3), local.step(3))
+        sim.close()
+    finally:
+        p.close()
+
+
+def test_a_killed_worker_fails_requests_and_tells_every_simulation(jig):
+    p = SimPool(workers=1)
+    try:
+        events = _Events()
+        sims = [p.create(jig, on_event=events.sink(i)) for i in range(2)]
+        sims[0].play(1.0)
+        events.wait_for(lambda items: any(k == "frame" for _, k, _ in items), "frame")
+        os.kill(sims[0]._worker.proc.pid, signal.SIGKILL)
+        events.wait_for(lambda items: {t for t, k, _ in items if k == "lost"} == {0, 1}, "'lost' for both",
+                        troubles=("stopped",))
+        for tag, kind, value in events.items:
+            if kind == "lost":
+                assert "exited unexpectedly" in value and "Reset" in value
+        for sim in sims:
+            with pytest.raises(SimulationLostError, match="exited unexpectedly"):
+                sim.pause()
+            with pytest.raises(SimulationLostError):
+                sim.step(1)
+            with pytest.raises(SimulationLostError):
+                sim.play(1.0)
+            sim.close()
+        fresh = p.create(jig)  # a new worker replaces the dead one
+        assert fresh.step(2).t == pytest.approx(jig.dt)
+        fresh.close()
+    finally:
+        p.close()
+
+
+def test_a_request_in_flight_when_the_worker_dies_fails_instead_of_hanging(jig):
+    p = SimPool(workers=1)
+    try:
+        sim = p.create(jig)
+        worker = sim._worker
+        os.kill(worker.proc.pid, signal.SIGSTOP)
+        failed = []
+
+        def ask():
+            try:
+                sim.step(1)
+            except SimulationLostError as exc:
+                failed.append(str(exc))
+
+        asking = threading.Thread(target=ask, daemon=True)
+        asking.start()
+        deadline = time.monotonic() + WAIT
+        while not worker.pending and time.monotonic() < deadline:  # until the request is in flight
+            time.sleep(0.01)
+        assert worker.pending
+        os.kill(worker.proc.pid, signal.SIGKILL)
+        asking.join(WAIT)
+        assert not asking.is_alive() and failed and "exited unexpectedly" in failed[0]
+    finally:
+        p.close()
+
+
+def test_closing_a_simulation_stops_its_frames(pool, jig):
+    events = _Events()
+    kept, closed = pool.create(jig, on_event=events.sink("kept")), pool.create(jig, on_event=events.sink("closed"))
+    try:
+        kept.play(1.0)
+        closed.play(1.0)
+        events.wait_for(lambda items: any(t == "closed" and k == "frame" for t, k, _ in items), "frame")
+        closed.close()
+        after = len(events.frames("closed"))
+        before = len(events.frames("kept"))
+        events.wait_for(lambda items: sum(t == "kept" and k == "frame" for t, k, _ in items) >= before + 15,
+                        "15 more frames of the other simulation")
+        assert len(events.frames("closed")) == after
+        kept.pause()
+    finally:
+        kept.close()
+
+
+def test_thirty_tabs_spread_evenly_and_tabs_of_one_scene_gather_on_one_worker():
+    jig, peg = load_scene("jig_hand"), load_scene("peg_in_hole")
+    p = SimPool(workers=2)
+    try:
+        # Arrivals A B B A A B B A ...: the fewest-first rule alone would give each worker both scenes.
+        sims = [p.create(jig if "ABBA"[k % 4] == "A" else peg) for k in range(30)]
+        by_worker: dict[int, list] = {}
+        for sim in sims:
+            by_worker.setdefault(id(sim._worker), []).append(sim.scene.id)
+        assert sorted(len(ids) for ids in by_worker.values()) == [15, 15]
+        assert sorted(tuple(set(ids)) for ids in by_worker.values()) == [("jig_hand",), ("peg_in_hole",)]
+        for sim in sims[:12]:  # six of each scene
+            sim.close()
+        counts = sorted(len(w.sims) for w in p._workers)
+        newcomers = [p.create(jig) for _ in range(12)]
+        assert counts == [9, 9] and sorted(len(w.sims) for w in p._workers) == [15, 15]
+        for sim in sims[12:] + newcomers:
+            sim.close()
+    finally:
+        p.close()
