@@ -1,15 +1,49 @@
-"""Step many simulations together: one call advances the tabs of a worker process (conventions: DESIGN.md).
+"""Step many simulations together: the controller of Figure 7 vectorised over a worker's tabs.
 
-:func:`step_many` is the stable entry point of the worker processes (:mod:`hybridviz.simpool`): it
-advances each simulation by its own number of control steps with the same result as calling
+:func:`step_many` is the entry point of the worker processes (:mod:`hybridviz.simpool`): it advances
+each simulation by its own number of control steps with the same result, to rounding, as calling
 ``Simulation.step`` on each, and isolates a simulation whose step raises from the others.
+
+Why: one ``Simulation.step`` costs tens of microseconds of Python overhead on 3 x 5 matrices; thirty tabs
+at 1000 steps/s cannot afford it one at a time. Simulations whose arithmetic has the same shape (equal
+scenes, mode and essential variables) are stepped in lock-step as arrays of shape (B, ...); the plants
+stay separate (one pymunk space each, ``Plant.step_values``). The control law is the module docstring
+of :mod:`hybridviz.control` (conventions: DESIGN.md) in closed forms that cover every feasible choice of
+essential variables, with ``P = I - J_c^T G^-1 J_c``, ``G = J_c J_c^T`` (J_c of full row rank):
+
+- motion filter, West & Asada (1985), eq. (29) with Moore-Penrose inverses: for ``west_asada`` and
+  ``no_force``, with ``M = E_p^T J_t`` (alpha, n), ``F_p = P M^T (M P M^T)^-1 M``; for ``p_ap``,
+  ``F = P`` (eq. (11)); for ``selection``, ``F = J_t^+ (I - S) J_t``;
+- force filter, eq. (30): with ``W`` an orthonormal basis of the wrenches that load no passive joint
+  (constant: the passive columns of J_c are), ``V = W^T E_f`` and ``Z = (W^T G W)^-1 V``,
+  ``F_f J_c^T w = J_c^T W Z (V^T Z)^-1 E_f^T w`` (the metric is the joint torques', as in
+  ``Controller.filters``); square V gives the constant ``J_c^T W V^-1 E_f^T w``;
+- the arbitrary allowable directions ``A = (I - F_p) P`` held loosely, the first-step force reading,
+  the force integral frozen off contact, the target-offset rate limit, gravity feed-forward, torque
+  clipping and saturation names: as ``Controller._update_reference``.
+
+Each small inverse is guarded by its 1-norm condition number (``control.FAST_COND_LIMIT``); a simulation
+past it at a step, or whose mechanism these planar kinematics do not cover, takes ``Simulation.step``
+for that step (or run) while the others keep the lock-step.
 """
 
 from __future__ import annotations
 
+import math
+import time
+import weakref
 from collections.abc import Sequence
+from itertools import chain
 
-from hybridviz.sim import Simulation, StepRecord
+import numpy as np
+import pinocchio as pin
+
+from hybridviz import control
+from hybridviz.control import ARBITRARY_STIFFNESS, Controller
+from hybridviz.mechanism import Mechanism
+from hybridviz.sim import Simulation, StepRecord, _record_of
+
+_CONST_TOL = 1e-9  # how far the passive columns of J_c may move from their start values [1 or m]
 
 
 def step_many(sims: Sequence[Simulation], counts: Sequence[int]) -> list[StepRecord | Exception | None]:
@@ -21,19 +55,896 @@ def step_many(sims: Sequence[Simulation], counts: Sequence[int]) -> list[StepRec
     untouched (result None); otherwise the result is the last StepRecord. A simulation whose step raises
     gets the exception as its result and the others go on (its state is whatever the failing step left).
 
-    sims: B simulations (distinct objects); counts: B whole numbers >= 0 (a negative count is that
-    simulation's error, as ``Simulation.step`` reports it).
+    sims: B distinct simulations; counts: B whole numbers >= 0 (a negative count is that simulation's
+    error, as ``Simulation.step`` reports it).
     """
     if len(sims) != len(counts):
         raise ValueError(f"step_many needs one count per simulation, got {len(sims)} sims and "
                          f"{len(counts)} counts")
-    results: list[StepRecord | Exception | None] = []
-    for sim, count in zip(sims, counts):
+    results: list[StepRecord | Exception | None] = [None] * len(sims)
+    groups: list[tuple[object, list[int]]] = []
+    for i, (sim, count) in enumerate(zip(sims, counts)):
         if count == 0:
-            results.append(None)
             continue
-        try:
-            results.append(sim.step(count))
-        except Exception as exc:  # noqa: BLE001 - the contract: one failing tab does not stop the others
-            results.append(exc)
+        key = _group_key(sim, count)
+        if key is None:
+            results[i] = _step_one(sim, count)
+            continue
+        for other_key, members in groups:
+            if other_key[0] == key[0] and other_key[1:] == key[1:]:
+                members.append(i)
+                break
+        else:
+            groups.append((key, [i]))
+    for _, members in groups:
+        if len(members) == 1:  # nothing to amortise: the simulation's own step
+            i = members[0]
+            results[i] = _step_one(sims[i], counts[i])
+            continue
+        _Group([sims[i] for i in members], [int(counts[i]) for i in members]).run(results, members)
     return results
+
+
+def _step_one(sim: Simulation, count: int) -> StepRecord | Exception:
+    try:
+        return sim.step(count)
+    except Exception as exc:  # noqa: BLE001 - the contract: one failing tab does not stop the others
+        return exc
+
+
+def _group_key(sim: Simulation, count) -> tuple | None:
+    """Return what must be equal for simulations to step together, or None (step it alone)."""
+    controller = sim._controller
+    if (not sim.fast or "filters" in controller.__dict__ or int(count) != count or count < 1
+            or np.any(controller.passive[:controller.n_robot])
+            or _kinematics_of(sim.mechanism, controller) is None):
+        return None
+    s = controller.settings
+    return (sim.scene, controller.mode, s.essential_position, s.essential_force)
+
+
+# ------------------------------------------------------------------------------- kinematics
+class PlanarTree:
+    """Poses and frame Jacobians of one planar tree of RZ/PX joints, batched over B configurations.
+
+    Nodes: 0 the universe, 1..m the joints (topological order), then the frames. A node's pose is
+    (x, y, phi) after its joint's motion: ``phi`` is linear in q, and the positions are linear in
+    ``(cos phi, sin phi)`` of the joints and ``q (cos phi, sin phi)`` of the prismatic ones. An RZ column of
+    a node's Jacobian at its origin p is ``(y_k - p_y, p_x - x_k, 1)``, a PX column
+    ``(cos phi_k, sin phi_k, 0)``: Pinocchio's ``LOCAL_WORLD_ALIGNED`` rows [0, 1, 5].
+    """
+
+    def __init__(self, joints: list[tuple], frames: list[tuple]):
+        """joints: m tuples (parent joint or -1, x, y, angle, revolute); frames: (parent joint, x, y, angle),
+        placements in the parent joint's frame [m, m, rad]."""
+        m = len(joints)
+        nodes = [(p, x, y, a) for p, x, y, a, _ in joints] + list(frames)
+        N = len(nodes) + 1
+        self.m = m
+        self.revolute = np.array([r for *_, r in joints], dtype=bool)
+        self.prismatic = ~self.revolute
+        support = np.zeros((m, N), dtype=bool)  # support[k, v]: joint k moves node v
+        phi0 = np.zeros(N)
+        KX, KY = np.zeros((m + 1, N)), np.zeros((m + 1, N))
+        for v, (p, x, y, a) in enumerate(nodes, start=1):
+            if p >= 0:
+                support[:, v] = support[:, p + 1]
+                KX[:, v], KY[:, v] = KX[:, p + 1], KY[:, p + 1]
+            if v <= m:
+                support[v - 1, v] = True
+            phi0[v] = (phi0[p + 1] if p >= 0 else 0.0) + a
+            KX[p + 1, v] += x
+            KY[p + 1, v] += y
+        self.support = support
+        self.phi0 = phi0
+        self.A_rev = (support * self.revolute[:, None]).astype(float)  # phi = q A_rev + phi0
+        self.KX, self.KY = KX, KY
+        self.A_prism = (support * self.prismatic[:, None]).astype(float)
+
+    def phi(self, q: np.ndarray) -> np.ndarray:
+        """Return the angle [rad] of every node (B, N) for q (B, m)."""
+        return q @ self.A_rev + self.phi0
+
+    def positions(self, c: np.ndarray, s: np.ndarray, qc: np.ndarray, qs: np.ndarray):
+        """Return x, y [m] of every node (B, N) from cos and sin of the joints' angles (B, m) and their
+        products with the prismatic joints' values qc = q cos phi, qs = q sin phi (B, m)."""
+        KX, KY = self.KX, self.KY
+        x = KX[0] + c @ KX[1:] - s @ KY[1:] + (qc * self.prismatic) @ self.A_prism
+        y = KY[0] + s @ KX[1:] + c @ KY[1:] + (qs * self.prismatic) @ self.A_prism
+        return x, y
+
+    def poses(self, q: np.ndarray):
+        """Return x, y, cos phi, sin phi of every node, each (B, N), for q (B, m) [rad or m]."""
+        phi = self.phi(q)
+        c, s = np.cos(phi), np.sin(phi)
+        cj, sj = c[:, 1:self.m + 1], s[:, 1:self.m + 1]
+        x, y = self.positions(cj, sj, q * cj, q * sj)
+        return x, y, c, s
+
+    def jacobians(self, x, y, c, s, nodes: list[int]) -> np.ndarray:
+        """Return the planar Jacobians (B, len(nodes), 3, m) of the nodes at their origins, from the node
+        positions x, y (B, N) and the joints' cos, sin (B, m)."""
+        m = self.m
+        sup = self.support[:, nodes].T  # (ns, m)
+        rev, pri = sup * self.revolute, sup * self.prismatic
+        xn, yn = x[:, nodes, None], y[:, nodes, None]
+        xj, yj = x[:, None, 1:m + 1], y[:, None, 1:m + 1]
+        jx = rev * (yj - yn) + pri * c[:, None, :]
+        jy = rev * (xn - xj) + pri * s[:, None, :]
+        jw = np.broadcast_to(rev.astype(float), jx.shape)
+        return np.stack((jx, jy, jw), axis=2)
+
+
+class MechanismKinematics:
+    """Configuration, J_t, J_c, closure residual and gravity torques of a mechanism, batched over B.
+
+    The robot joints (the first n_robot columns) form one tree; the contacts' virtual joints form
+    another rooted at the ground, whose values follow from the branch-a frame and the feature line (as
+    in ``Controller.measure``) and whose Jacobian columns must be constant (a slide along a fixed line,
+    a pivot at the contact point). Then everything but the angles is affine in
+    ``z = (cos phi_k, sin phi_k, q_k cos phi_k, q_k sin phi_k)`` of the robot joints: one product
+    ``z L + b`` gives the end effector's position, J_t, J_c, the gravity torques ``g(q)`` (Pinocchio's
+    ``computeGeneralizedGravity``: ``-sum_b m_b J_b^T g`` over the bodies' centres of mass), the slide
+    values and the closure residual's positions. Raises ValueError for a model it does not cover.
+    """
+
+    def __init__(self, mechanism: Mechanism, controller: Controller):
+        model = controller.model
+        n, nr = controller.n, controller.n_robot
+        k = mechanism.n_contacts
+        self.n, self.nr, self.k = n, nr, k
+        joints = []
+        for j in range(1, model.njoints):
+            jm = model.joints[j]
+            kind = jm.shortname()
+            if kind not in ("JointModelRZ", "JointModelPX") or jm.idx_q != j - 1 or jm.idx_v != j - 1:
+                raise ValueError(f"joint {model.names[j]} is not a planar RZ/PX joint in column order")
+            joints.append((model.parents[j] - 1, *_planar(model.jointPlacements[j]), kind == "JointModelRZ"))
+        if len(joints) != n:
+            raise ValueError("the model's joints are not the mechanism's columns")
+        for j, (p, *_rest) in enumerate(joints):
+            if p >= 0 and (p < nr) != (j < nr):
+                raise ValueError("a virtual joint hangs on a robot joint or the reverse")
+        frames = {"R": [], "V": []}
+        where = {}
+        for fid in [controller._ee, *controller._fa, *controller._fb]:
+            f = model.frames[fid]
+            j = f.parentJoint - 1
+            side = "R" if j < nr else "V"
+            if fid not in where:
+                where[fid] = (side, len(frames[side]))
+                frames[side].append((j if side == "R" else j - nr, *_planar(f.placement)))
+        if where[controller._ee][0] != "R" or any(where[f][0] != "R" for f in controller._fa):
+            raise ValueError("the end effector or a contact's branch a is not on a robot")
+        com, masses = [], []  # the robot bodies' centres of mass (Pinocchio's inertia j is on joint j)
+        for j in range(1, nr + 1):
+            lever = model.inertias[j].lever
+            com.append((j - 1, float(lever[0]), float(lever[1]), 0.0))
+            masses.append(model.inertias[j].mass)
+        robot = PlanarTree(joints[:nr], frames["R"] + com)
+        virtual = PlanarTree([(p - nr if p >= 0 else -1, x, y, a, r) for p, x, y, a, r in joints[nr:]],
+                             frames["V"])
+        self.robot = robot
+        node = {fid: (side, (robot.m if side == "R" else virtual.m) + 1 + i) for fid, (side, i) in where.items()}
+        fa = [node[f][1] for f in controller._fa]
+        fb = [node[f] for f in controller._fb]
+        ee = node[controller._ee][1]
+        first_com = nr + 1 + len(frames["R"])
+        self.com = list(range(first_com, first_com + nr))
+        self.com_weights = robot.support[:, self.com] * np.array(masses)  # (nr, nr): joint k, body b
+        gravity = model.gravity.linear
+        self.gravity = (float(gravity[0]), float(gravity[1]))
+
+        # The virtual tree: constant Jacobians at the branch-b frames, positions affine in the slides.
+        self.slides, self.pivots = [], []  # (contact, column); (contact, column, line angle)
+        for ci, slide, pivot, _p, _d, angle in controller._virtual:
+            self.slides.append((ci, slide))
+            if pivot is not None:
+                self.pivots.append((ci, pivot, angle))
+        filled = sorted([c for _, c in self.slides] + [c for _, c, _ in self.pivots])
+        if filled != list(range(nr, n)):
+            raise ValueError("the virtual joints are not each a contact's slide or pivot")
+        self._virtual = [(ci, float(p[0]), float(p[1]), float(d[0]), float(d[1]))
+                         for ci, _, _, p, d, _ in controller._virtual]
+        v_nodes = [b for side, b in fb if side == "V"]
+        J_V = np.zeros((len(v_nodes), 3, n - nr))
+        self._x_b0 = np.zeros((len(v_nodes), 2))
+        if v_nodes:
+            rng = np.random.default_rng(0)
+            samples = [np.zeros((1, n - nr)), rng.uniform(-2.0, 2.0, (3, n - nr))]
+            for q_v in samples:
+                x, y, c, s = virtual.poses(q_v)
+                J = virtual.jacobians(x, y, c[:, 1:virtual.m + 1], s[:, 1:virtual.m + 1], v_nodes)
+                if q_v.shape[0] == 1:
+                    J_V = J[0]
+                    self._x_b0 = np.stack((x[0, v_nodes], y[0, v_nodes]), axis=1)
+                elif np.max(np.abs(J - J_V), initial=0.0) > 1e-12:
+                    raise ValueError("a virtual chain's Jacobian depends on its configuration")
+        pivot_cols = [c - nr for _, c, _ in self.pivots]
+        if np.any(J_V[:, :2, pivot_cols] != 0.0):
+            raise ValueError("a contact frame does not sit on its pivot")
+        self._J_V = J_V
+        self._v_index = {b: i for i, b in enumerate(v_nodes)}
+        self._fa, self._fb, self._ee = fa, fb, ee
+        self._phi0_b = [virtual.phi0[b] if side == "V" else None for side, b in fb]
+        self._pivot_of = [[c for ci2, c, _ in self.pivots if ci2 == ci and virtual.support[c - nr, fb[ci][1]]]
+                          for ci in range(k)]
+
+        # Angles: every robot joint, then the end effector, (branch a - line) per pivot, and the
+        # residual angle of each contact (its linear part: branch a minus the pivot-free branch b).
+        cols = [robot.A_rev[:, 1:nr + 1], robot.A_rev[:, [ee]]]
+        offsets = [robot.phi0[1:nr + 1], robot.phi0[[ee]]]
+        for ci, _, angle in self.pivots:
+            cols.append(robot.A_rev[:, [fa[ci]]])
+            offsets.append(robot.phi0[[fa[ci]]] - angle)
+        for ci, (side, b) in enumerate(fb):
+            a_col = robot.A_rev[:, [fa[ci]]]
+            if side == "R":
+                cols.append(a_col - robot.A_rev[:, [b]])
+                offsets.append(robot.phi0[[fa[ci]]] - robot.phi0[[b]])
+            else:
+                cols.append(a_col)
+                offsets.append(robot.phi0[[fa[ci]]] - virtual.phi0[b])
+        A_phi, phi0 = np.hstack(cols), np.concatenate(offsets)
+        self.P = P = A_phi.shape[1]
+        # cos x = sin(x + pi/2): one call gives both (rounding, as sin and cos themselves).
+        self.A_sc, self.phi_sc = np.hstack((A_phi, A_phi)), np.concatenate((phi0 + math.pi / 2, phi0))
+        self.prismatic = robot.prismatic
+        Z = 2 * P + (2 * nr if self.prismatic.any() else 0)
+        basis = np.vstack((np.zeros((1, Z)), np.eye(Z)))
+        out = self._affine(basis)
+        self.L, self.b = out[1:] - out[0], out[0]
+        sizes = [2, 3 * n, nr, len(self.slides), 2 * k, 3 * k * n]
+        bounds = np.concatenate(([0], np.cumsum(sizes)))
+        self._slices = [slice(int(a), int(e)) for a, e in zip(bounds[:-1], bounds[1:])]
+        self.J_c_start = int(bounds[-2])  # J_c comes last: (J_c, E_p^T J_t) is one block for the group
+        slide_cols, pivot_cols = [c for _, c in self.slides], [c for _, c, _ in self.pivots]
+        self._in_order = slide_cols + pivot_cols == list(range(nr, n))
+        self._slide_cols, self._pivot_cols = slide_cols, pivot_cols
+        self._pivot_on_b = np.array([[float(col in cols) for cols in self._pivot_of] for col in pivot_cols]
+                                    ).reshape(len(pivot_cols), k)
+
+    def path(self, waypoints: np.ndarray, duration: float, dt: float) -> np.ndarray:
+        """The scene's task path at every step (:func:`path_table`), computed once per mechanism."""
+        key = (waypoints.tobytes(), duration, dt)
+        if getattr(self, "_path_key", None) != key:
+            self._path_key, self._path = key, path_table(waypoints, duration, dt)
+        return self._path
+
+    def _affine(self, z: np.ndarray) -> np.ndarray:
+        """The affine outputs (ee x, y; J_t; g; slide values; closure x, y; J_c) as one row per z."""
+        robot, nr, n, k, P = self.robot, self.nr, self.n, self.k, self.P
+        c, s = z[:, :nr], z[:, P:P + nr]
+        qc, qs = (z[:, 2 * P:2 * P + nr], z[:, 2 * P + nr:]) if z.shape[1] > 2 * P else (0.0 * c, 0.0 * s)
+        B = z.shape[0]
+        x, y = robot.positions(c, s, qc, qs)
+        nodes = [self._ee, *self._fa, *[b for side, b in self._fb if side == "R"]]
+        J = robot.jacobians(x, y, c, s, nodes)  # (B, nodes, 3, nr)
+        J_t = np.zeros((B, 3, n))
+        J_t[:, :, :nr] = J[:, 0]
+        J_c = np.zeros((B, k, 3, n))
+        slide = np.zeros((B, len(self.slides)))
+        res = np.zeros((B, k, 2))
+        xa = np.stack((x[:, self._fa], y[:, self._fa]), axis=2)  # (B, k, 2)
+        for i, (ci, _col) in enumerate(self.slides):
+            _, lx, ly, dx, dy = self._virtual[i]
+            slide[:, i] = (xa[:, ci, 0] - lx) * dx + (xa[:, ci, 1] - ly) * dy
+        r = 1 + k
+        for ci, (side, b) in enumerate(self._fb):
+            J_c[:, ci, :, :nr] = J[:, 1 + ci]
+            if side == "R":
+                J_c[:, ci, :, :nr] -= J[:, r]
+                res[:, ci] = xa[:, ci] - np.stack((x[:, b], y[:, b]), axis=1)
+                r += 1
+            else:
+                v = self._v_index[b]
+                J_c[:, ci, :, nr:] = -self._J_V[v]
+                q_v = np.zeros((B, n - nr))
+                for i, (_, col) in enumerate(self.slides):
+                    q_v[:, col - nr] = slide[:, i]
+                res[:, ci] = xa[:, ci] - (self._x_b0[v] + q_v @ self._J_V[v, :2].T)
+        xj, yj = x[:, 1:nr + 1], y[:, 1:nr + 1]
+        gx, gy = self.gravity
+        total = self.com_weights.sum(axis=1)
+        moment = (gx * yj - gy * xj) * total + (gy * x[:, self.com] - gx * y[:, self.com]) @ self.com_weights.T
+        g = -moment * robot.revolute - (gx * c + gy * s) * total * robot.prismatic
+        ee = np.stack((x[:, self._ee], y[:, self._ee]), axis=1)
+        return np.hstack((ee, J_t.reshape(B, -1), g, slide, res.reshape(B, -1), J_c.reshape(B, -1)))
+
+    def features(self, theta: np.ndarray) -> np.ndarray:
+        """Return z (B, Z) at theta (B, n_robot): cos, then sin of the angle columns (the robot joints,
+        the end effector, the pivots' and residuals' angles), then q cos, q sin of prismatic joints."""
+        phi = theta @ self.A_sc[:, :self.P] + self.phi_sc[self.P:]; sc = np.concatenate((np.cos(phi), np.sin(phi)), axis=1)
+        if self.prismatic.any():
+            nr, P = self.nr, self.P
+            return np.concatenate((sc, theta * sc[:, :nr], theta * sc[:, P:P + nr]), axis=1)
+        return sc
+
+    def evaluate(self, theta: np.ndarray):
+        """Return (q (B, n), end-effector pose (x, y, angle) (B, 3), J_t (B, 3, n), J_c (B, 3k, n),
+        closure residual's largest magnitude (B,), gravity torques (B, n_robot)) at robot joint angles
+        theta (B, n_robot) [rad]."""
+        z = self.features(theta)
+        return self.unpack(theta, z @ self.L + self.b, z)
+
+    def unpack(self, theta, out, z):
+        """Split ``out = z L + b`` and the angle columns of z into the quantities of :meth:`evaluate`."""
+        B, n, nr, k, P = theta.shape[0], self.n, self.nr, self.k, self.P
+        s_ee, s_t, s_g, s_slide, s_res, s_c = self._slices
+        c, s = z[:, :P], z[:, P:2 * P]
+        pose = np.concatenate((out[:, s_ee], np.arctan2(s[:, nr:nr + 1], c[:, nr:nr + 1])), axis=1)
+        i, m = nr + 1, len(self.pivots)
+        pivots = np.arctan2(s[:, i:i + m], c[:, i:i + m]) if m else None
+        slide = out[:, s_slide]
+        if self._in_order:
+            q = np.concatenate((theta, slide, pivots), axis=1) if m else np.concatenate((theta, slide), axis=1)
+        else:
+            q = np.empty((B, n))
+            q[:, :nr] = theta
+            q[:, self._slide_cols] = slide
+            if m:
+                q[:, self._pivot_cols] = pivots
+        violation = None
+        if k:
+            angle = np.arctan2(s[:, i + m:i + m + k], c[:, i + m:i + m + k])
+            if m:  # minus the pivots on branch b: wrap(angle_a - angle_b)
+                angle = angle - pivots @ self._pivot_on_b
+                angle = np.arctan2(np.sin(angle), np.cos(angle))
+            violation = np.abs(np.concatenate((out[:, s_res], angle), axis=1)).max(axis=1)
+        J_t = out[:, s_t].reshape(B, 3, n)
+        J_c = out[:, s_c].reshape(B, 3 * k, n)
+        return q, pose, J_t, J_c, violation, out[:, s_g]
+
+
+def _planar(M: pin.SE3) -> tuple[float, float, float]:
+    """Return (x, y, angle) of a planar placement; raise ValueError for any other."""
+    t, R = M.translation, M.rotation
+    if abs(t[2]) > 1e-12 or abs(R[2, 2] - 1.0) > 1e-12 or max(abs(R[0, 2]), abs(R[1, 2]), abs(R[2, 0]),
+                                                            abs(R[2, 1])) > 1e-12:
+        raise ValueError("a placement is not planar")
+    return float(t[0]), float(t[1]), math.atan2(R[1, 0], R[0, 0])
+
+
+_KINEMATICS: "weakref.WeakKeyDictionary[Mechanism, MechanismKinematics | None]" = weakref.WeakKeyDictionary()
+
+
+def _kinematics_of(mechanism: Mechanism, controller: Controller) -> MechanismKinematics | None:
+    """Return the mechanism's batched kinematics (remembered with the mechanism), None if not covered."""
+    try:
+        return _KINEMATICS[mechanism]
+    except KeyError:
+        pass
+    try:
+        kin = MechanismKinematics(mechanism, controller)
+    except ValueError:
+        kin = None
+    _KINEMATICS[mechanism] = kin
+    return kin
+
+
+# ------------------------------------------------------------------------------ the lock-step
+def _inverse(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return (A^-1, ok) for symmetric positive definite matrices A (B, k, k) (Gram matrices).
+
+    ok (B,): the bound ``k tr(A) tr(A^-1)`` on the 1-norm condition number (``||A||_1 <= sqrt(k) ||A||_2
+    <= sqrt(k) tr(A)`` for such matrices) is at most ``control.FAST_COND_LIMIT``; a singular or
+    non-finite matrix is not ok.
+    """
+    k = A.shape[-1]
+    if k == 1:
+        A_inv = 1.0 / A
+    else:
+        try:
+            A_inv = np.linalg.inv(A)
+        except np.linalg.LinAlgError:  # a singular one: invert the others one by one
+            A_inv = np.full_like(A, np.nan)
+            for i, a in enumerate(A):
+                try:
+                    A_inv[i] = np.linalg.inv(a)
+                except np.linalg.LinAlgError:
+                    pass
+    bound = np.trace(A, axis1=1, axis2=2) * np.trace(A_inv, axis1=1, axis2=2)
+    return A_inv, bound <= control.FAST_COND_LIMIT / k
+
+
+def contact_bits_violation(in_contact: np.ndarray, bits, violation) -> np.ndarray:
+    """The last three columns of a buffered row (B, 3): contact, saturation bits, closure violation."""
+    out = np.zeros((len(in_contact), 3))
+    out[:, 0] = in_contact
+    out[:, 1] = bits
+    if violation is not None:
+        out[:, 2] = violation
+    return out
+
+
+def _mv(A: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Return A x for stacks A (B, r, c) and x (B, c): (B, r)."""
+    return (A @ x[..., None])[..., 0]
+
+
+_CHUNK = 256  # steps kept in the row buffer before they go into the simulations' histories
+
+
+class _Group:
+    """Simulations of equal scene, mode and essential variables, stepped together (arrays (B, ...)).
+
+    The controller's state (theta_d, force integral, applied offset, x0, first step) lives in arrays
+    while the group runs. Each step writes one row per simulation (the record's numbers, contact,
+    saturation, closure violation) into a buffer; :meth:`_flush` turns a simulation's rows into its
+    history and running figures exactly as ``Simulation.step`` does, before a step it takes alone
+    (``Simulation.step(1)``), every ``_CHUNK`` steps and at the end of its count.
+    """
+
+    def __init__(self, sims: list[Simulation], counts: list[int]):
+        order = sorted(range(len(sims)), key=lambda i: -counts[i])  # those still stepping: a prefix
+        self.order = order
+        self.sims = [sims[i] for i in order]
+        self.counts = [counts[i] for i in order]
+        rep = self.sims[0]
+        c = rep._controller
+        self.kin = kin = _kinematics_of(rep.mechanism, c)
+        self.mode = c.mode
+        n, nr, k3 = c.n, c.n_robot, 3 * rep.mechanism.n_contacts
+        self.n, self.nr, self.k3 = n, nr, k3
+        self.dt = c.dt
+        self.gains = (c.kp, c.kd, c.kf, c.ki)
+        self.E_p, self.E_f = c.E_p, c.E_f
+        alpha = self.E_p.shape[1]
+        self.f_target = c._force.copy()
+        self.waypoints = c._waypoints
+        self.duration = rep.scene.task.duration
+        self.path = kin.path(self.waypoints, self.duration, self.dt)
+        self.settle = rep.scene.task.settle
+        self.v_c = c._v_c.copy() if np.any(c._v_c) else None
+        self.limits = c.limits
+        self.lowest_limit = float(np.min(c.limits))
+        self.active = (~c.passive).astype(float)
+        self.names = c.joint_names
+        self.offset_speed = c.OFFSET_SPEED
+        self.hold = self.mode in ("west_asada", "no_force") and alpha < c.n_allowable
+        self.k_a, self.d_a = ARBITRARY_STIFFNESS * c.kp, math.sqrt(ARBITRARY_STIFFNESS) * c.kd
+        self.any_passive = bool(np.any(c.passive))
+        self.target_norm = float(np.linalg.norm(self.E_f.T @ self.f_target))
+        if self.mode == "selection":
+            self.I_minus_S = c._I_minus_S
+            self.S_sel = np.eye(3) - c._I_minus_S
+        self._prepare_force(c)
+        self._prepare_map()
+        self.pow2 = 2.0 ** np.arange(n)
+        # Row layout: the record tuple's numbers (Simulation's _record_layout), then contact,
+        # saturation bits and the closure violation.
+        self.width = 1 + 3 * n + 2 * k3 + 6 + alpha
+        self.raw_width = 2 * nr + k3 + 1  # theta, theta_dot, wrench, in_contact
+        self.fast_motion = self.mode in ("west_asada", "no_force") and self.v_c is None
+        B = len(self.sims)
+        self.no_bits, self.zeros_v = np.zeros((B, 1)), np.zeros((B, n - nr))
+        self.rows = None
+        B = len(self.sims)
+        self.alive = np.ones(B, dtype=bool)
+        self.failures: dict[int, Exception] = {}
+        self.start = [0] * B  # the first buffered row not yet flushed, per simulation
+        self.state = {"theta_d": np.zeros((B, n)), "integral": np.zeros((B, k3)), "applied": np.zeros((B, 3)),
+                      "offset": np.zeros((B, 3)), "x0": np.zeros((B, 3)), "first": np.zeros(B, dtype=bool),
+                      "steps": np.zeros(B, dtype=int)}
+        for i in range(B):
+            self._load(i)
+        self.fresh = bool(self.state["first"].any() or np.isnan(self.state["x0"]).any())
+        self.dragging = bool((self.state["offset"] != self.state["applied"]).any())
+        self._views = (None,)
+
+    def _prepare_force(self, c: Controller) -> None:
+        """W (wrenches that load no passive joint), the virtual-rate map, and the force filter's parts."""
+        J_c0 = self.kin.evaluate(c.mechanism.q_start[None, :self.nr])[3][0]
+        k3 = self.k3
+        passive = c.passive
+        if np.any(passive):
+            _, sv, Vt = np.linalg.svd(J_c0[:, passive].T)
+            rank = int(np.count_nonzero(sv > 1e-10 * max(sv[0], 1.0)))
+            W = Vt[rank:].T
+        else:
+            W = np.eye(k3)
+        self.virtual_cols = c._virtual_cols
+        self.virtual_in_order = list(self.virtual_cols) == list(range(self.nr, self.n))
+        Jv = J_c0[:, self.virtual_cols]
+        self.L_v = np.linalg.solve(Jv.T @ Jv, Jv.T) if len(self.virtual_cols) else None
+        self.W, self.V = W, W.T @ self.E_f  # V: (m, beta)
+        self.M_f = None
+        if self.V.shape[1] == 0:
+            self.M_f = np.zeros((k3, k3))
+        elif self.V.shape[0] == self.V.shape[1] and np.linalg.cond(self.V, 1) <= control.FAST_COND_LIMIT:
+            self.M_f = W @ np.linalg.solve(self.V, self.E_f.T)  # F_f J_c^T w = J_c^T M_f w
+
+    def _prepare_map(self) -> None:
+        """Append to the kinematics' affine map z -> (..., J_c) what is linear in J_t and J_c too:
+        M = E_p^T J_t (right after J_c: A = [J_c; M] is one block), the robot rows of J_c^T M_f (the
+        force filter when it is constant) and -L_v J_cr (the virtual rates from the robot ones)."""
+        kin, n, nr, k3 = self.kin, self.n, self.nr, self.k3
+        L = np.vstack((kin.L, kin.b))  # the last row: the constant part
+        J_t = L[:, kin._slices[1]].reshape(-1, 3, n)
+        J_c = L[:, kin._slices[5]].reshape(-1, k3, n)
+        blocks = [L, (self.E_p.T @ J_t).reshape(len(L), -1)]
+        self.slice_JM = self.slice_LJ = None
+        at = L.shape[1] + blocks[1].shape[1]
+        if self.M_f is not None:
+            blocks.append((J_c.transpose(0, 2, 1)[:, :nr] @ self.M_f).reshape(len(L), -1))
+            self.slice_JM = slice(at, at + nr * k3)
+            at += nr * k3
+        if self.L_v is not None:
+            blocks.append((-self.L_v @ J_c[:, :, :nr]).reshape(len(L), -1))
+            self.slice_LJ = slice(at, at + blocks[-1].shape[1])
+        full = np.hstack(blocks)
+        self.L, self.b = full[:-1], full[-1]
+        self.slice_A = slice(kin.J_c_start, kin.J_c_start + (k3 + self.E_p.shape[1]) * n)
+
+    # ------------------------------------------------------------------------ state in and out
+    def _load(self, i: int) -> None:
+        sim, st = self.sims[i], self.state
+        c = sim._controller
+        st["theta_d"][i] = c._theta_d
+        st["integral"][i] = c._integral
+        st["applied"][i] = c._applied
+        st["offset"][i] = c._offset
+        st["x0"][i] = c._x0 if c._x0 is not None else np.nan
+        st["first"][i] = c._first
+        st["steps"][i] = sim._steps
+
+    def _write_back(self, i: int) -> None:
+        c, st = self.sims[i]._controller, self.state
+        c._theta_d = st["theta_d"][i].tolist()
+        c._integral = st["integral"][i].tolist()
+        c._applied = st["applied"][i].tolist()
+        x0 = st["x0"][i]
+        c._x0 = None if np.isnan(x0[0]) else x0.tolist()
+        c._first = bool(st["first"][i])
+
+    def _flush(self, i: int, stop: int, last: bool) -> None:
+        """Put buffered rows start..stop-1 of simulation i into its history and running figures.
+
+        last: this ends its count, so its latest record is built (as Simulation.step leaves it)."""
+        sim, start = self.sims[i], self.start[i]
+        self.start[i] = stop
+        if stop <= start:
+            return
+        R = self.rows[start:stop, i]
+        n, k3, alpha, w = self.n, self.k3, self.E_p.shape[1], self.width
+        acc, T = sim._acc, stop - start
+        steps0 = sim._steps
+        R[:, 0] *= self.dt  # the step index -> t = steps dt, as Simulation.step has it
+        t = R[:, 0]
+        err = R[:, w - n - alpha:w - n]
+        e2 = err * err
+        acc["sq_err"] += float(e2.sum())
+        acc["sq_err_axes"][:] = [a + float(v) for a, v in zip(acc["sq_err_axes"], e2.sum(axis=0))]
+        contact = R[:, w] > 0.5
+        if not contact.all():
+            acc["no_contact"] += int(T - contact.sum())
+            if acc["lost_at"] is None:
+                acc["lost_at"] = float(t[np.argmin(contact)])
+        saturated = R[:, w + 1]
+        acc["saturated"] += int(np.count_nonzero(saturated))
+        if k3:
+            acc["violation"] = max(acc["violation"], float(R[:, w + 2].max()))
+        after = steps0 + 1 + np.arange(T)  # each step's count after it
+        force = (t >= self.settle) & (after > 1)
+        if force.any():
+            f = 1 + 2 * n
+            fe = (R[force, f:f + k3] - R[force, f + k3:f + 2 * k3]) @ self.E_f
+            if fe.shape[1]:
+                acc["sq_force"] += float((fe * fe).sum())
+                worst = float(np.abs(fe).max())
+                acc["max_force"] = max(acc["max_force"], worst)
+                if self.target_norm > 0:
+                    acc["max_rel"] = max(acc["max_rel"], worst / self.target_norm)
+            acc["n_force"] += int(force.sum())
+        acc["n"] += T
+        every, records = sim.record_every, sim._records
+        kept = np.flatnonzero((after - 1) % every == 0)
+        values = R[:, :w]
+        for j in kept:
+            records.append((*values[j].tolist(), bool(contact[j]), self._names(saturated[j])))
+        sim._steps = steps0 + T
+        sim._q = values[-1, 1:1 + n].tolist()
+        if last:
+            if len(kept) and kept[-1] == T - 1:
+                record = records[-1] = _record_of(records[-1], sim._layout)
+            else:
+                record = _record_of((*values[-1].tolist(), bool(contact[-1]), self._names(saturated[-1])),
+                                    sim._layout)
+            sim._latest = record
+
+    def _names(self, bits: float) -> tuple[str, ...]:
+        """The names of the joints whose torque was clipped, from a row's saturation bits."""
+        if not bits:
+            return ()
+        b = int(bits)
+        return tuple(name for j, name in enumerate(self.names) if b >> j & 1)
+
+    # ------------------------------------------------------------------------------------ run
+    def run(self, results: list, members: list[int]) -> None:
+        """Step every simulation its count; put each one's last record (or exception) in results."""
+        B = len(self.sims)
+        b, done = B, 0
+        self.rows = np.empty((min(_CHUNK, self.counts[0]), B, self.width + 3))
+        self.f_targets = np.broadcast_to(self.f_target, (B, self.k3))
+        with np.errstate(all="ignore"):  # a row past a guard is computed, then stepped alone
+            while b:
+                s = done % _CHUNK
+                if s == 0 and done:
+                    for i in range(b):
+                        if self.alive[i]:
+                            self._flush(i, _CHUNK, last=False)
+                        self.start[i] = 0
+                self._lockstep(b, s)
+                done += 1
+                while b and self.counts[b - 1] <= done:
+                    b -= 1
+                    self._finish(b, s + 1, results, members)
+
+    def _finish(self, i: int, stop: int, results: list, members: list[int]) -> None:
+        slot = members[self.order[i]]
+        if not self.alive[i]:
+            results[slot] = self.failures[i]
+            return
+        sim = self.sims[i]
+        self._write_back(i)
+        self._flush(i, stop, last=True)
+        if self.counts[i] > 1:
+            sim._pending = True
+        results[slot] = sim._latest
+
+    def _lockstep(self, b: int, s: int) -> None:
+        """Control step s (row s of the buffer) of simulations 0..b-1, each plant its own step."""
+        if self._views[0] != b:  # the prefix of simulations still stepping
+            self._views = (b, self.sims[:b], [sim._plant for sim in self.sims[:b]],
+                           {name: a[:b] for name, a in self.state.items()})
+        _, sims, plants, st = self._views
+        nr, alive = self.nr, self.alive[:b]
+        everyone = alive.all()
+        if everyone:
+            states = [p.read_state() for p in plants]
+            raw = np.fromiter(chain.from_iterable(th + thd + p._wrench + [p.in_contact]
+                                                  for (th, thd), p in zip(states, plants)),
+                              float, b * self.raw_width).reshape(b, self.raw_width)
+        else:  # a failed plant is not read again
+            idle = (self.state["theta_d"][0, :nr].tolist(), [0.0] * nr)
+            states = [p.read_state() if a else idle for p, a in zip(plants, alive)]
+            raw = np.array([th + thd + (p._wrench + [p.in_contact] if a else [0.0] * self.k3 + [True])
+                            for (th, thd), p, a in zip(states, plants, alive)])
+        row = self.rows[s, :b]
+        contact = raw[:, -1:]
+        self.everyone_in_contact = bool(contact.all())
+        new, ok, tau = self._control(st, raw[:, :nr], raw[:, nr:2 * nr], raw[:, 2 * nr:-1], contact, row)
+        if not everyone:
+            ok &= alive
+        step = ok.tolist()
+        for i, (plant, torques, state) in enumerate(zip(plants, tau.tolist(), states)):
+            if step[i]:
+                try:
+                    plant.step_values(torques, *state)
+                except Exception as exc:  # noqa: BLE001 - this one fails, the others go on
+                    ok[i] = False
+                    self._fail(i, s, exc)
+        self.fresh = False  # every row of this step was a first one or stepped alone
+        if ok.all():
+            for name, value in new.items():
+                st[name][...] = value
+            if self.dragging:
+                self.dragging = bool((self.state["offset"] != self.state["applied"]).any())
+            return
+        for name, value in new.items():
+            st[name][ok] = value[ok] if np.ndim(value) else value
+        for i in np.flatnonzero(~ok & alive):  # past a guard: this step alone
+            self._write_back(i)
+            self._flush(i, s, last=False)
+            try:
+                sims[i].step(1)
+            except Exception as exc:  # noqa: BLE001
+                self.alive[i] = False
+                self.failures[i] = exc
+                continue
+            self._load(i)
+            self.start[i] = s + 1
+        self.dragging = bool((self.state["offset"] != self.state["applied"]).any())
+
+    def _fail(self, i: int, s: int, exc: Exception) -> None:
+        """Take simulation i out of the lock-step at step s; its result is the exception."""
+        self._write_back(i)  # the state before the failing step
+        self._flush(i, s, last=False)
+        self.alive[i] = False
+        self.failures[i] = exc
+
+    # ---------------------------------------------------------------------------- the controller
+    def _control(self, st: dict, theta, theta_dot, f_m, in_contact, row) -> tuple[dict, np.ndarray]:
+        """One step of the controller for B simulations: the new state, and ok (B,); fills row (B, L).
+
+        theta, theta_dot: (B, n_robot) [rad, rad/s]; f_m: (B, 3k) the wrench sensor; in_contact (B, 1)
+        (1.0 or 0.0). ok is False where a guard failed (that simulation's step runs alone instead).
+        """
+        kin, mode, dt = self.kin, self.mode, self.dt
+        kp, kd, kf, ki = self.gains
+        n, nr = self.n, self.nr
+        z = kin.features(theta)
+        out = z @ self.L + self.b
+        q, pose, J_t, J_c, violation, gravity = kin.unpack(theta, out, z)
+        B = q.shape[0]
+        if self.slice_LJ is not None:  # virtual rates from J_c qd = 0 (least squares)
+            qd_v = _mv(out[:, self.slice_LJ].reshape(B, -1, nr), theta_dot)
+            if self.virtual_in_order:
+                qd = np.concatenate((theta_dot, qd_v), axis=1)
+            else:
+                qd = np.zeros((B, n))
+                qd[:, :nr] = theta_dot
+                qd[:, self.virtual_cols] = qd_v
+        elif n > nr:
+            qd = np.concatenate((theta_dot, np.zeros((B, n - nr))), axis=1)
+        else:
+            qd = theta_dot
+        steps = st["steps"]
+        new = {"steps": steps + 1}
+        x0 = st["x0"]
+        if self.fresh:  # a first step: x0 from the measured pose
+            x0 = new["x0"] = np.where(np.isnan(x0[:, :1]), pose, x0)
+            new["first"] = False
+        path = self.path[np.minimum(steps, len(self.path) - 1)]
+        disp, v_r = path[:, 0], path[:, 1]
+        applied = st["applied"]
+        if self.dragging:  # a target offset still being followed
+            lim = self.offset_speed * dt
+            step = np.clip(st["offset"] - applied, -lim, lim)
+            applied = new["applied"] = applied + step
+            v_r = v_r + step / dt
+        target = x0 + disp + applied
+        error_pose = target - pose
+        error_pose[:, 2] = np.arctan2(np.sin(error_pose[:, 2]), np.cos(error_pose[:, 2]))
+
+        if self.fast_motion:
+            # A = [J_c; M], M = E_p^T J_t (zero on the virtual joints): F_p = H M with
+            # H = A^T (A A^T)^-1 [0; I], eq. (29), and M H = I, so theta_d <- (q + H M (theta_d - q))
+            # + H E_p^T v_r dt and tau = H (K_p M (theta_d - q) + K_d (E_p^T v_r - M qd)), rounded as
+            # the reference path rounds them (K_p amplifies one ulp of theta_d).
+            A = out[:, self.slice_A].reshape(B, -1, n)
+            A_T = A.transpose(0, 2, 1)
+            Gamma_inv, ok = _inverse(A @ A_T)
+            H = A_T @ Gamma_inv[:, :, self.k3:]
+            M_r = A[:, self.k3:, :nr]
+            e_v = v_r @ self.E_p
+            y = H @ np.stack((_mv(M_r, st["theta_d"][:, :nr] - theta), e_v), axis=2)
+            theta_d = (q + y[:, :, 0]) + y[:, :, 1] * dt  # the reference path's association
+            r = kp * _mv(M_r, theta_d[:, :nr] - theta) + kd * (e_v - _mv(M_r, theta_dot))
+            tau = _mv(H[:, :nr], r)
+            if self.hold:  # (I - F_p) P = I - A^T (A A^T)^-1 A: the arbitrary directions, held loosely
+                J_tT = J_t.transpose(0, 2, 1)
+                Gt_inv, good = _inverse(J_t @ J_tT)
+                ok &= good
+                x = _mv(J_tT, _mv(Gt_inv, self.k_a * error_pose + self.d_a * v_r)) - self.d_a * qd
+                tau = tau + (x - _mv(A_T, _mv(Gamma_inv, _mv(A, x))))[:, :nr]
+        else:
+            theta_d, tau, ok = self._motion(st, q, qd, J_t, J_c, v_r, error_pose)
+        new["theta_d"] = theta_d
+
+        if mode != "no_force":
+            f_target = self.f_target
+            error = f_target - f_m
+            if self.fresh and st["first"].any():  # no reading yet: start from the target
+                error[st["first"]] = 0.0
+            integral = st["integral"]
+            if self.everyone_in_contact:
+                integral = integral + error * dt
+            else:  # frozen while the contact is lost
+                integral = np.where(in_contact > 0.5, integral + error * dt, integral)
+            new["integral"] = integral
+            wrench = f_target + kf * error + ki * integral
+            if self.slice_JM is not None:  # F_f J_c^T w = J_c^T M_f w
+                tau = tau + _mv(out[:, self.slice_JM].reshape(B, nr, -1), wrench)
+            else:
+                tau_f, good = self._force(J_t, J_c, wrench)
+                ok &= good
+                tau = tau + tau_f
+        tau = tau + gravity
+        bits = self.no_bits[:B]
+        if np.abs(tau).max() > self.lowest_limit:  # else no joint can be at its limit
+            clipped = np.clip(tau, -self.limits[:nr], self.limits[:nr])
+            bits = ((clipped != tau) @ self.pow2[:nr])[:, None]
+            tau = clipped
+        # The record's numbers (t as the step index), then contact, saturation bits, closure violation.
+        np.concatenate((steps[:, None], q, qd, f_m, self.f_targets[:B], pose, target, error_pose @ self.E_p,
+                        tau, self.zeros_v[:B], in_contact, bits,
+                        violation[:, None] if violation is not None else self.no_bits[:B]), axis=1, out=row)
+        return new, ok, tau
+
+    def _motion(self, st, q, qd, J_t, J_c, v_r, error_pose):
+        """theta_d, the robot joints' motion torques and ok, for the modes with no closed form above
+        (p_ap, selection, and west_asada/no_force with a moving feature)."""
+        kp, kd, dt, mode = *self.gains[:2], self.dt, self.mode
+        J_cT, J_tT = J_c.transpose(0, 2, 1), J_t.transpose(0, 2, 1)
+        G_inv, ok = _inverse(J_c @ J_cT)
+        Gt_inv, good = _inverse(J_t @ J_tT)
+        ok &= good
+        J_t_pinv = J_tT @ Gt_inv  # (B, n, 3)
+        if mode == "p_ap":
+            def F(x):
+                return x - _mv(J_cT, _mv(G_inv, _mv(J_c, x)))
+        elif mode == "selection":  # F = J_t^+ (I - S) J_t
+            def F(x):
+                return _mv(J_t_pinv, _mv(J_t, x) @ self.I_minus_S.T)
+        else:
+            A = np.concatenate((J_c, self.E_p.T @ J_t), axis=1)
+            A_T = A.transpose(0, 2, 1)
+            Gamma_inv, good = _inverse(A @ A_T)
+            ok &= good
+            H = A_T @ Gamma_inv[:, :, self.k3:]
+            M = A[:, self.k3:]
+
+            def F(x):
+                return _mv(H, _mv(M, x))
+        theta_d_dot = F(_mv(J_t_pinv, v_r))
+        if self.v_c is not None:
+            theta_d_dot = theta_d_dot + _mv(J_cT, G_inv @ self.v_c)
+        theta_d = (q + F(st["theta_d"] - q)) + theta_d_dot * dt
+        tau = F(kp * (theta_d - q) + kd * (theta_d_dot - qd))
+        if self.hold:
+            x = _mv(J_t_pinv, self.k_a * error_pose + self.d_a * v_r) - self.d_a * qd
+            tau = tau + (x - _mv(A_T, _mv(Gamma_inv, _mv(A, x))))
+        return theta_d, tau[:, :self.nr], ok
+
+    def _force(self, J_t, J_c, wrench):
+        """The robot joints' force-loop torques and ok, where the force filter is not constant."""
+        if self.mode == "selection":  # force_map = J_t^T S
+            return _mv(J_t.transpose(0, 2, 1), wrench @ self.S_sel.T)[:, :self.nr], True
+        # F_f J_c^T w = J_c^T W Z (V^T Z)^-1 E_f^T w, Z = (W^T G W)^-1 V, eq. (30)
+        J_cT = J_c.transpose(0, 2, 1)
+        U_inv, ok = _inverse(self.W.T @ (J_c @ J_cT) @ self.W)
+        Z = U_inv @ self.V
+        Sf_inv, good = _inverse(self.V.T @ Z)
+        return _mv(J_cT, _mv(Z, _mv(Sf_inv, wrench @ self.E_f)) @ self.W.T)[:, :self.nr], ok & good
+
+
+def path_table(waypoints: np.ndarray, duration: float, dt: float) -> np.ndarray:
+    """Return :func:`~hybridviz.control.reference_pose` at t = k dt, k = 0..K: (K + 1, 2, 3) displacement
+    and twist, K the first step at which the path holds (entry K is the hold, for every later step).
+
+    The same operations as ``_reference_pose_floats`` in :mod:`hybridviz.control`, on all steps at once.
+    """
+    K = int(math.ceil(duration / dt))
+    while K > 0 and (K - 1) * dt >= duration:
+        K -= 1
+    while K * dt < duration:
+        K += 1
+    t = np.arange(K) * dt
+    w = len(waypoints)
+    T = duration / w
+    i = np.minimum(t // T, w - 1).astype(int)
+    u = (t - i * T) / T
+    s = u**3 * (10.0 - 15.0 * u + 6.0 * u * u)
+    ds = 30.0 * u * u * (1.0 - u) ** 2 / T
+    starts = np.vstack((np.zeros((1, 3)), waypoints[:-1]))
+    delta = waypoints[i] - starts[i]
+    table = np.zeros((K + 1, 2, 3))
+    table[:K, 0] = starts[i] + s[:, None] * delta
+    table[:K, 1] = ds[:, None] * delta
+    table[K, 0] = waypoints[-1]
+    return table
+
+
+# -------------------------------------------------------------------------------- benchmark
+def measure_batch(scene, sizes: Sequence[int] = (1, 5, 15, 30), settings=None, steps: int = 200,
+                  repeats: int = 3) -> dict[int, float]:
+    """Return microseconds per simulation-step of :func:`step_many` for groups of each size (plant in).
+
+    scene: a Scene; settings: its essential variables (None: the scene's). Each group's simulations
+    start from different target offsets and are warmed up for 50 steps; the figure is the median of
+    `repeats` calls of `steps` steps each.
+    """
+    figures = {}
+    for size in sizes:
+        sims = [Simulation(scene, settings=settings) for _ in range(size)]
+        for k, sim in enumerate(sims):
+            sim.set_target_offset([0.002 * k, 0.0, 0.0])
+        step_many(sims, [50] * size)
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            step_many(sims, [steps] * size)
+            times.append(time.perf_counter() - start)
+        figures[size] = float(np.median(times)) / (steps * size) * 1e6
+    return figures
