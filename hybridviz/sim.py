@@ -19,7 +19,7 @@ wrench w at the contact frame. Wrench convention (DESIGN.md): the force the robo
 environment in world axes at the contact point; for a grasp, the force branch a exerts on branch b.
 
 Speed (one student's simulation runs a 1 ms step in real time, 30 share a 2-core server): by default
-``Simulation.step`` runs the controller's fast path (:mod:`control`) and the plant's lean step
+``Simulation.step`` runs the controller's fast path (:mod:`control_fast`) and the plant's lean step
 (:meth:`Plant.step_values`): torques, state and contact impulses through pymunk's chipmunk functions
 directly (the surface sensor's arbiter walk is a bare cffi callback, not ``each_arbiter``), the joint
 state read once per step, plain floats throughout, and records kept as tuples until someone looks at
@@ -674,17 +674,22 @@ class Simulation:
                 if v > violation:
                     violation = v
             if t >= settle and steps > 1:
+                worst = 0.0  # the largest essential force error of the step (0 without any)
                 if ef_index is not None:  # E_f selects force axes
-                    fe = [measured[k] - f_target[k] for k in ef_index]
+                    for k in ef_index:
+                        e = measured[k] - f_target[k]
+                        sq_force += e * e
+                        e = abs(e)
+                        if e > worst:
+                            worst = e
                 else:
                     fe = [sum([c * (measured[k] - f_target[k]) for k, c in row]) for row in ef_rows]
-                if fe:
                     sq_force += sum(map(mul, fe, fe))
-                    worst = max(map(abs, fe))
-                    if worst > max_force:
-                        max_force = worst
-                    if target_norm > 0 and worst / target_norm > max_rel:
-                        max_rel = worst / target_norm
+                    worst = max(map(abs, fe), default=0.0)
+                if worst > max_force:
+                    max_force = worst
+                if target_norm > 0 and worst / target_norm > max_rel:
+                    max_rel = worst / target_norm
                 n_force += 1
             if kept:
                 append((t, *q, *qd, *measured, *f_target, ee_x, ee_y, ee_a, *target, *err, *tau, in_contact,
