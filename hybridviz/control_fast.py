@@ -43,8 +43,8 @@ import numpy as np
 import pinocchio as pin
 
 from hybridviz.mechanism import wrap_angle
-from hybridviz.planar_floats import (NotPlanar, PlanarMechanism, combine, gram_inverse, inverse, inverse3,
-                                     matvec, tmatvec)
+from hybridviz.planar_floats import (NotPlanar, PlanarMechanism, block_h, combine, gram_inverse, inverse,
+                                     inverse3, matvec, tmatvec)
 
 if TYPE_CHECKING:
     from hybridviz.control import Controller
@@ -57,32 +57,6 @@ tolerance). At 1e6 the two agree to about 1e-10 relative (``notes/numerics.md``)
 
 class NotCovered(Exception):
     """The fast path's closed forms do not cover this mechanism or mode (the reference path runs)."""
-
-
-def split_h(K: list, EJ: list, ee_cols: list, rest: list) -> list | None:
-    """Return H = the last alpha columns of [K; EJ]^-1 by blocks (see :meth:`FastPath.split_for`), or
-    None when a block is singular or [K; EJ] is past FAST_COND_LIMIT (1-norm condition, from the blocks)."""
-    C_inv, _ = inverse([[row[k] for k in ee_cols] for row in EJ])
-    R_inv, _ = inverse([[row[k] for k in rest] for row in K])
-    if C_inv is None or R_inv is None:
-        return None
-    C_cols = list(zip(*C_inv))
-    AC = [[sum(map(mul, [row[k] for k in ee_cols], col)) for col in C_cols] for row in K]  # A_e C^-1
-    AC_cols = list(zip(*AC))
-    lower = [[-sum(map(mul, r, col)) for col in AC_cols] for r in R_inv]  # -A_r^-1 A_e C^-1
-    # 1-norm condition of [K; EJ] (EJ is zero off ee_cols) from its blocks and those of its inverse.
-    norm = max([sum([abs(row[j]) for row in K]) for j in rest]
-               + [sum([abs(row[j]) for row in K]) + sum([abs(row[j]) for row in EJ]) for j in ee_cols])
-    norm_inv = max([sum(map(abs, col)) for col in zip(*R_inv)]
-                   + [sum(map(abs, c)) + sum(map(abs, l)) for c, l in zip(C_cols, zip(*lower))])
-    if norm * norm_inv > FAST_COND_LIMIT:
-        return None
-    H = [None] * (len(ee_cols) + len(rest))
-    for k, row in zip(ee_cols, C_inv):
-        H[k] = row
-    for k, row in zip(rest, lower):
-        H[k] = row
-    return H
 
 
 def reference_pose_floats(waypoints: list, duration: float, t: float) -> tuple[list, list]:
@@ -202,7 +176,8 @@ class FastPath:
         E_p^T J_t has non-zero columns only on the end effector's chain (robot a in a grasp). When that
         chain has alpha joints and the others number m, K with its columns so ordered is
         [[A_e, A_r], [C, 0]] with square C (alpha x alpha) and A_r (m x m), and the columns of K^-1 that
-        F_p needs are H = [C^-1; -A_r^-1 A_e C^-1]: two 3 x 3 inverses instead of a 6 x 6 one.
+        F_p needs are H = [C^-1; -A_r^-1 A_e C^-1] (:func:`~hybridviz.planar_floats.block_h`): two 3 x 3
+        inverses instead of a 6 x 6 one.
         """
         chain = self.ee_spec[5]
         if axes is None or chain is None:
@@ -255,6 +230,7 @@ def _general_step(c: Controller, fp: FastPath, mode: str) -> Callable:
     axes = c.essential_axes
     split = fp.split_for(axes) if mode in ("west_asada", "no_force") else None
     J_cv, Q_rows, L_v, v_c = fp.J_cv, fp.Q_rows, fp.L_v, fp.v_c
+    Q_is_identity = Q_rows == [[(k, 1.0)] for k in range(k3)]  # no virtual joints: K's rows are J_c's
     IS, limits, names, lowest = fp.I_minus_S, fp.limits, c.joint_names, fp.lowest_limit
     force_gram = mode in ("west_asada", "p_ap") and fp.force_gram
     E_cols, M_f_nonzero, f_target = fp.E_f_cols, fp.M_f_nonzero, fp.force
@@ -270,7 +246,7 @@ def _general_step(c: Controller, fp: FastPath, mode: str) -> Callable:
         # Filters, as small matrices on the robot columns (guarded; else the reference path).
         # F_r: the robot rows of F on the columns it acts on (nr for all but p_ap: n).
         if mode in ("west_asada", "no_force"):
-            K = [combine(row, J_c) for row in Q_rows]
+            K = J_c if Q_is_identity else [combine(row, J_c) for row in Q_rows]
             EJ = [J_t[a] for a in axes]
             if split is None:
                 K_inv, cond = inverse(K + EJ)
@@ -278,12 +254,12 @@ def _general_step(c: Controller, fp: FastPath, mode: str) -> Callable:
                     return None
                 H = [row[m:] for row in K_inv]  # F = H E_p^T J_t on the robot joints
             else:
-                H = split_h(K, EJ, *split)
-                if H is None:
+                H, cond = block_h(K, EJ, *split)
+                if H is None or cond > FAST_COND_LIMIT:
                     return None
             F_r = None  # applied as H (E_p^T J_t x)
         elif mode == "p_ap":
-            J_full = [rc + rv for rc, rv in zip(J_c, J_cv)]
+            J_full = [rc + rv for rc, rv in zip(J_c, J_cv)] if nv else J_c
             G_inv, cond = gram_inverse(J_full)
             Gt_inv, cond_t = gram_inverse(J_t)
             if G_inv is None or Gt_inv is None or max(cond, cond_t) > FAST_COND_LIMIT:
@@ -303,7 +279,7 @@ def _general_step(c: Controller, fp: FastPath, mode: str) -> Callable:
 
         J_full = G_inv = None
         if force_gram or v_c is not None:
-            J_full = [rc + rv for rc, rv in zip(J_c, J_cv)]
+            J_full = [rc + rv for rc, rv in zip(J_c, J_cv)] if nv else J_c
             G_inv, cond = gram_inverse(J_full)
             if G_inv is None or cond > FAST_COND_LIMIT:
                 return None

@@ -79,7 +79,11 @@ def inverse(A: list) -> tuple[list | None, float]:
 
 def gram_inverse(J: list) -> tuple[list | None, float]:
     """Return ((J J^T)^-1, its condition number) for J given as a list of rows."""
-    return inverse([[sum(map(mul, ri, rj)) for rj in J] for ri in J])
+    G = [[0.0] * len(J) for _ in J]
+    for i, ri in enumerate(J):
+        for j in range(i + 1):
+            G[i][j] = G[j][i] = sum(map(mul, ri, J[j]))
+    return inverse(G)
 
 
 def matvec(A: list, x: list) -> list:
@@ -103,6 +107,80 @@ def combine(coefficients, rows: list) -> list:
         r = rows[k]
         out = [c * v for v in r] if out is None else [o + c * v for o, v in zip(out, r)]
     return out if out is not None else [0.0] * len(rows[0])
+
+
+def block_h(K: list, EJ: list, ee_cols: list, rest: list) -> tuple[list | None, float]:
+    """Return (H, 1-norm condition of M) for M = [K; EJ] whose EJ rows are zero off the columns ee_cols:
+    H is the last alpha (= len(EJ)) columns of M^-1, as rows by joint, computed by blocks.
+
+    With M's columns ordered (ee_cols, rest), M = [[A_e, A_r], [C, 0]] with C (alpha x alpha) and A_r
+    (m x m, m = len(rest)) square, and M^-1 = [[0, C^-1], [A_r^-1, -A_r^-1 A_e C^-1]]: two small
+    inverses instead of one of size alpha + m. The condition comes from the blocks of M and M^-1;
+    (None, inf) when C or A_r is singular. Two 3 x 3 blocks (two three-joint arms) run unrolled, with
+    the same operations in the same order.
+    """
+    if len(ee_cols) == len(rest) == 3:
+        return _block_h33(K, EJ, ee_cols, rest)
+    C_inv, _ = inverse([[row[k] for k in ee_cols] for row in EJ])
+    R_inv, _ = inverse([[row[k] for k in rest] for row in K])
+    if C_inv is None or R_inv is None:
+        return None, math.inf
+    C_cols = list(zip(*C_inv))
+    AC = [[sum(map(mul, [row[k] for k in ee_cols], col)) for col in C_cols] for row in K]  # A_e C^-1
+    AC_cols = list(zip(*AC))
+    lower = [[-sum(map(mul, r, col)) for col in AC_cols] for r in R_inv]  # -A_r^-1 A_e C^-1
+    norm = max([sum([abs(row[j]) for row in K]) for j in rest]
+               + [sum([abs(row[j]) for row in K]) + sum([abs(row[j]) for row in EJ]) for j in ee_cols])
+    norm_inv = max([sum(map(abs, col)) for col in zip(*R_inv)]
+                   + [sum(map(abs, c)) + sum(map(abs, l)) for c, l in zip(C_cols, zip(*lower))])
+    H = [None] * (len(ee_cols) + len(rest))
+    for k, row in zip(ee_cols, C_inv):
+        H[k] = row
+    for k, row in zip(rest, lower):
+        H[k] = row
+    return H, norm * norm_inv
+
+
+def _block_h33(K: list, EJ: list, ee_cols: list, rest: list) -> tuple[list | None, float]:
+    """:func:`block_h` for 3 x 3 blocks, unrolled."""
+    e0, e1, e2 = ee_cols
+    r0, r1, r2 = rest
+    (k0, k1, k2), (j0, j1, j2) = K, EJ
+    C_inv, _ = inverse3(j0[e0], j0[e1], j0[e2], j1[e0], j1[e1], j1[e2], j2[e0], j2[e1], j2[e2])
+    R_inv, _ = inverse3(k0[r0], k0[r1], k0[r2], k1[r0], k1[r1], k1[r2], k2[r0], k2[r1], k2[r2])
+    if C_inv is None or R_inv is None:
+        return None, math.inf
+    c00, c01, c02, c10, c11, c12, c20, c21, c22 = C_inv
+    s00, s01, s02, s10, s11, s12, s20, s21, s22 = R_inv
+    a00, a01, a02 = k0[e0], k0[e1], k0[e2]  # A_e
+    a10, a11, a12 = k1[e0], k1[e1], k1[e2]
+    a20, a21, a22 = k2[e0], k2[e1], k2[e2]
+    p00, p01, p02 = (a00 * c00 + a01 * c10 + a02 * c20, a00 * c01 + a01 * c11 + a02 * c21,
+                     a00 * c02 + a01 * c12 + a02 * c22)  # A_e C^-1
+    p10, p11, p12 = (a10 * c00 + a11 * c10 + a12 * c20, a10 * c01 + a11 * c11 + a12 * c21,
+                     a10 * c02 + a11 * c12 + a12 * c22)
+    p20, p21, p22 = (a20 * c00 + a21 * c10 + a22 * c20, a20 * c01 + a21 * c11 + a22 * c21,
+                     a20 * c02 + a21 * c12 + a22 * c22)
+    l0 = (-(s00 * p00 + s01 * p10 + s02 * p20), -(s00 * p01 + s01 * p11 + s02 * p21),
+          -(s00 * p02 + s01 * p12 + s02 * p22))  # -A_r^-1 A_e C^-1
+    l1 = (-(s10 * p00 + s11 * p10 + s12 * p20), -(s10 * p01 + s11 * p11 + s12 * p21),
+          -(s10 * p02 + s11 * p12 + s12 * p22))
+    l2 = (-(s20 * p00 + s21 * p10 + s22 * p20), -(s20 * p01 + s21 * p11 + s22 * p21),
+          -(s20 * p02 + s21 * p12 + s22 * p22))
+    norm = max(abs(k0[r0]) + abs(k1[r0]) + abs(k2[r0]), abs(k0[r1]) + abs(k1[r1]) + abs(k2[r1]),
+               abs(k0[r2]) + abs(k1[r2]) + abs(k2[r2]),
+               abs(a00) + abs(a10) + abs(a20) + (abs(j0[e0]) + abs(j1[e0]) + abs(j2[e0])),
+               abs(a01) + abs(a11) + abs(a21) + (abs(j0[e1]) + abs(j1[e1]) + abs(j2[e1])),
+               abs(a02) + abs(a12) + abs(a22) + (abs(j0[e2]) + abs(j1[e2]) + abs(j2[e2])))
+    norm_inv = max(abs(s00) + abs(s10) + abs(s20), abs(s01) + abs(s11) + abs(s21),
+                   abs(s02) + abs(s12) + abs(s22),
+                   abs(c00) + abs(c10) + abs(c20) + (abs(l0[0]) + abs(l1[0]) + abs(l2[0])),
+                   abs(c01) + abs(c11) + abs(c21) + (abs(l0[1]) + abs(l1[1]) + abs(l2[1])),
+                   abs(c02) + abs(c12) + abs(c22) + (abs(l0[2]) + abs(l1[2]) + abs(l2[2])))
+    H = [None] * 6
+    H[e0], H[e1], H[e2] = (c00, c01, c02), (c10, c11, c12), (c20, c21, c22)
+    H[r0], H[r1], H[r2] = l0, l1, l2
+    return H, norm * norm_inv
 
 
 # ---------------------------------------------------------------------------------- kinematics

@@ -498,7 +498,7 @@ def test_arbitrary_directions_are_held_loosely():
 def test_grasp_filter_by_blocks_equals_the_full_inverse():
     """The two arms' K = [J_c; E_p^T J_t] is [[A_e, A_r], [C, 0]]: H from two 3 x 3 inverses equals the
     last columns of the 6 x 6 inverse (the fast-vs-reference runs above cover it over the whole task)."""
-    from hybridviz import control_fast, planar_floats
+    from hybridviz import planar_floats
 
     controller = Controller(Mechanism(load_scene("two_robot_grasp")))
     fast = controller._fast
@@ -509,7 +509,28 @@ def test_grasp_filter_by_blocks_equals_the_full_inverse():
     K = [planar_floats.combine(row, J_c) for row in fast.Q_rows]
     EJ = [J_t[a] for a in controller.essential_axes]
     full = np.linalg.inv(np.array(K + EJ))
-    H = control_fast.split_h(K, EJ, *split)
+    H, cond = planar_floats.block_h(K, EJ, *split)
     assert np.allclose(np.array(H), full[:, 3:], rtol=0, atol=1e-12 * np.max(np.abs(full)))
+    assert cond == pytest.approx(np.linalg.cond(np.array(K + EJ), 1), rel=1e-9)
     jig = Controller(Mechanism(load_scene("jig_hand")))
     assert jig._fast.split_for(jig.essential_axes) is None  # one arm: the 3 x 3 closed form
+
+
+@pytest.mark.parametrize("alpha,m", [(1, 3), (2, 3), (3, 3), (2, 2), (3, 1)])
+def test_block_inverse_equals_numpy_on_random_blocks(alpha, m):
+    """block_h against numpy's inverse of M = [[A_e, A_r], [C, 0]] (columns shuffled), any block sizes."""
+    from hybridviz import planar_floats
+
+    rng = np.random.default_rng(alpha * 10 + m)
+    for _ in range(20):
+        n = alpha + m
+        columns = rng.permutation(n)
+        ee_cols, rest = sorted(columns[:alpha].tolist()), sorted(columns[alpha:].tolist())
+        M = rng.normal(size=(n, n))
+        M[m:, rest] = 0.0  # EJ is zero off the end effector's columns
+        H, cond = planar_floats.block_h(M[:m].tolist(), M[m:].tolist(), ee_cols, rest)
+        full = np.linalg.inv(M)
+        assert np.allclose(np.array(H), full[:, m:], rtol=1e-9, atol=1e-9)
+        assert cond == pytest.approx(np.linalg.cond(M, 1), rel=1e-9)
+    singular = np.zeros((n, n))
+    assert planar_floats.block_h(singular[:m].tolist(), singular[m:].tolist(), ee_cols, rest) == (None, math.inf)
