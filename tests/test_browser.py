@@ -374,3 +374,67 @@ def test_the_apps_simulations_run_in_worker_processes_and_a_crashed_worker_is_sa
     finally:
         session.close()
         server.stop()
+
+
+def test_set_props_sends_one_message_with_only_the_changed_props_and_nothing_when_unchanged():
+    """drawing.set_props against viser's own bookkeeping: what it stores is what viser's setter then
+    finds unchanged, and what it sends is exactly the props that changed, in one message."""
+    import viser
+
+    from hybridviz.ui import drawing
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        arrow = server.scene.add_arrows("/a", points=np.zeros((1, 2, 3), np.float32), colors=(1, 2, 3),
+                                        shaft_radius=0.01, head_radius=0.02, head_length=0.03)
+        sent = []
+        buffer = server._websock_server.get_message_buffer()
+        real = buffer.push
+        buffer.push = lambda message: (sent.append(message), real(message))[1]
+        points = np.array([[[0.0, 0.0, 0.0], [0.1, 0.2, 0.0]]])  # float64: stored as the prop's float32
+        assert drawing.set_props(arrow, points=points, head_length=0.03) == 1
+        assert len(sent) == 1 and set(sent[0].updates) == {"points"}
+        assert sent[0].updates["points"].dtype == np.float32
+        assert sent[0].updates["points"] is not arrow.points, "the message must not alias the stored array"
+        np.testing.assert_array_equal(arrow.points, points.astype(np.float32))
+        arrow.points = points.astype(np.float32)  # viser's setter finds nothing to send
+        arrow.head_length = 0.03
+        assert len(sent) == 1
+        assert drawing.set_props(arrow, points=points, head_length=0.03) == 0 and len(sent) == 1
+        assert drawing.set_props(arrow, points=2 * points, head_length=0.05, head_radius=0.02) == 2
+        assert len(sent) == 2 and set(sent[1].updates) == {"points", "head_length"}
+        assert arrow.head_length == 0.05
+        arrow.remove()
+        with pytest.raises(RuntimeError, match="removed"):
+            drawing.set_props(arrow, head_length=0.1)
+    finally:
+        server.stop()
+
+
+def test_server_load_degrades_the_frame_rate_while_drags_wait_and_recovers_with_hysteresis():
+    """ServerLoad on an injected clock and drag-wait totals: 30 Hz until drags wait more than
+    LOADED_WAIT on average over a window, 15 Hz until they wait less than UNLOADED_WAIT."""
+    from hybridviz.ui import simulation as sim_ui
+
+    clock, totals = [0.0], [0.0, 0]
+    load = sim_ui.ServerLoad(lambda: tuple(totals), window=1.0, clock=lambda: clock[0])
+
+    def second(drags: int, wait_each: float) -> float:
+        clock[0] += 1.0
+        totals[0] += drags * wait_each
+        totals[1] += drags
+        return load.frame_interval()
+
+    fast, slow = 1.0 / sim_ui.FRAME_HZ, 1.0 / sim_ui.LOADED_FRAME_HZ
+    assert load.frame_interval() == fast  # nothing measured yet
+    assert second(100, 0.5 * sim_ui.LOADED_WAIT) == fast
+    assert second(0, 0.0) == fast  # no drags: nothing waits
+    assert second(100, 2.0 * sim_ui.LOADED_WAIT) == slow
+    middle = (sim_ui.LOADED_WAIT + sim_ui.UNLOADED_WAIT) / 2.0
+    assert second(100, middle) == slow, "between the thresholds the rate must stay where it was"
+    assert second(100, 0.5 * sim_ui.UNLOADED_WAIT) == fast
+    assert second(100, middle) == fast
+    clock[0] += 0.5  # within a window nothing is re-measured
+    totals[0] += 10.0
+    totals[1] += 1
+    assert load.frame_interval() == fast

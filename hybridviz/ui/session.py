@@ -73,7 +73,7 @@ class Session:
         self.reset_button = gui.add_button("Reset", order=4, hint="restore the scene's start")
         self.reset_button.on_click(lambda _e: self._guarded(self.reset))
         self.inverse = gui.add_dropdown("Inverse", tuple(INVERSE_LABELS), initial_value="Moore-Penrose", order=5)
-        self.inverse.on_update(lambda _e: self._guarded(self._settings_changed))
+        self.inverse.on_update(lambda _e: self._on_toggle())
         self.toggles: panels.EssentialToggles | None = None
         self.toggles_order = 6.0
         self.motion_folder = gui.add_folder("Motion: dr, dr', dr''", order=8)
@@ -314,7 +314,13 @@ class Session:
                 raise
 
     def _on_toggle(self) -> None:
+        """A checkbox or the Inverse dropdown changed: redraw under the lock, then let the
+        simulation follow (a round trip to its worker: never under the lock, where a busy worker
+        would stall this tab's drags and frames)."""
+        if self._quiet:
+            return
         self._guarded(self._settings_changed)
+        self._push_settings()
 
     def _settings_changed(self) -> None:
         position, force = self.toggles.names()
@@ -330,7 +336,10 @@ class Session:
             finally:
                 self._quiet = False
             raise
-        for extra in self.extra_panels:  # the simulation follows the tab's essential variables
+
+    def _push_settings(self) -> None:
+        """The simulation follows the tab's essential variables (the settings as they are now)."""
+        for extra in self.extra_panels:
             if hasattr(extra, "set_settings"):
                 extra.set_settings(self.settings)
 
@@ -343,6 +352,7 @@ class Session:
             finally:
                 self._quiet = False
             self._settings_changed()
+        self._push_settings()
 
     def apply_motion(self) -> None:
         """Move the arm along dtheta'' and re-close the loop; the gizmo target stays where it is."""
@@ -416,6 +426,7 @@ class DragQueue:
     def __init__(self):
         self._cond = threading.Condition()
         self._line: dict[int, list] = {}  # id(session) -> [session, first arrival, end seen], in order
+        self._waited, self._drawn = 0.0, 0  # running totals: seconds drags waited in line, drags drawn
         self._thread = threading.Thread(target=self._run, name="hybridviz-drags", daemon=True)
         self._thread.start()
 
@@ -440,9 +451,17 @@ class DragQueue:
                         return slot
                 self._cond.wait(None if not self._line else 0.002)
 
+    def waits(self) -> tuple[float, int]:
+        """Return the running totals (seconds drags waited in line before drawing, drags drawn)."""
+        with self._cond:
+            return self._waited, self._drawn
+
     def _run(self) -> None:
         while True:
             session, arrived, end = self._next()
+            with self._cond:
+                self._waited += time.perf_counter() - arrived
+                self._drawn += 1
             dr = None
             try:
                 dr = session._gizmo_drag(arrived, end)

@@ -12,7 +12,9 @@ under the session's lock, never holding both (the session takes them in the othe
 change). With the pool (the app), the workers step the simulations and stream frames; one drawing
 thread for all tabs (:class:`_Drawer`) draws each tab's latest frame in turn (older frames only add
 plot samples), skipping a tab whose session is busy (a drag) until its next turn, instead of a thread
-per tab contending for the GIL. The status line's clock is refreshed at ``STATUS_HZ`` (at once when
+per tab contending for the GIL; at ``FRAME_HZ``, or ``LOADED_FRAME_HZ`` while the server process is
+loaded (drags wait for it, :class:`ServerLoad`), so that the drags keep their latency when a whole
+class plays. The status line's clock is refreshed at ``STATUS_HZ`` (at once when
 its state changes) and the plots at ``PLOT_HZ``: they are read, not watched like the arm.
 """
 
@@ -27,9 +29,13 @@ import numpy as np
 
 from hybridviz.analysis import POSITION_AXES, column_names
 from hybridviz.errors import HybridvizError
+from hybridviz.ui.session import drag_queue
 
 MODES = ("west_asada", "p_ap", "selection", "no_force")
 FRAME_HZ = 30.0  # arm redraws per second while playing
+LOADED_FRAME_HZ = 15.0  # ... while the server process is loaded (see ServerLoad)
+LOADED_WAIT = 0.010  # [s] the server is loaded while drags wait longer than this for the drag thread
+UNLOADED_WAIT = 0.004  # [s] ... and no longer loaded once they wait less than this (on average)
 PLOT_HZ = 5.0  # plot redraws per second (the arm is drawn at FRAME_HZ)
 STATUS_HZ = 5.0  # status-line clock refreshes per second while playing (changes of state at once)
 PLOT_SECONDS = 6.0  # the plots show the last this many simulated seconds
@@ -61,6 +67,7 @@ class SimulationPanel:
         self._mail: list = []  # (kind, value) from the worker, for the thread to draw (remote runs)
         self._mail_lock = threading.Lock()
         self._pace = None  # the pacing of the remote run, from its last frame
+        self._last_frame = 0.0  # when the drawing thread last drew this tab's mail
         self._behind_said = False
         self.frames = 0  # arm redraws since start (for tests and the frame rate)
         self.plot_updates = 0
@@ -417,7 +424,15 @@ class SimulationPanel:
                 del self._mail[:-64]
         if kind == "lost":
             self.playing = False
-        _drawer().wake(self)
+        _drawer().wake(self, urgent=kind != "frame")
+
+    def _due(self, now: float, interval: float) -> float:
+        """Seconds until this tab's mail should be drawn (<= 0: now); a stop or a lost worker is
+        drawn at once, frames at most once per `interval` seconds."""
+        with self._mail_lock:
+            if any(kind != "frame" for kind, _ in self._mail):
+                return 0.0
+        return self._last_frame + interval - now
 
     def _clear_mail(self) -> None:
         with self._mail_lock:
@@ -435,6 +450,7 @@ class SimulationPanel:
             mail, self._mail = self._mail, []
         if not mail:
             return
+        self._last_frame = time.perf_counter()
         records = [v[0] for k, v in mail if k == "frame"]
         for kind, value in mail:
             if kind == "frame":
@@ -588,23 +604,60 @@ class SimulationPanel:
                 self.session.notify(text, f"t = {record.t:.3f} s: {detail}")
 
 
+class ServerLoad:
+    """Whether the server is loaded, judged by what a student feels: how long drag updates waited
+    for the drag thread (from arrival to the start of their drawing), on average over the last
+    `window` seconds, with hysteresis (loaded above LOADED_WAIT, no longer below UNLOADED_WAIT).
+
+    `waits` returns the running totals (seconds waited, drags drawn), e.g. the drag queue's; `clock`
+    is injectable for tests.
+    """
+
+    def __init__(self, waits, window: float = 1.0, clock=time.perf_counter):
+        self.window, self._waits, self._clock = window, waits, clock
+        self._since = (clock(), *waits())
+        self.loaded = False
+
+    def update(self) -> bool:
+        """Re-measure once per window; return whether the server is loaded."""
+        now = self._clock()
+        if now - self._since[0] >= self.window:
+            waited, drawn = self._waits()
+            n = drawn - self._since[2]
+            mean = (waited - self._since[1]) / n if n else 0.0
+            self.loaded = mean > (UNLOADED_WAIT if self.loaded else LOADED_WAIT)
+            self._since = (now, waited, drawn)
+        return self.loaded
+
+    def frame_interval(self) -> float:
+        """Seconds between two arm redraws of one playing tab: 1/FRAME_HZ, or 1/LOADED_FRAME_HZ
+        while the server is loaded (every streamed frame still adds its plot sample)."""
+        return 1.0 / (LOADED_FRAME_HZ if self.update() else FRAME_HZ)
+
+
 class _Drawer:
     """The one thread that draws every tab's streamed simulation frames, in turn.
 
     A panel with new mail (a frame, a stop) is marked dirty; the thread takes the dirty panels and
-    draws each one's latest frame under its session's lock. A session whose lock is taken (a drag
-    being drawn) is left for the next turn rather than waited for, so one busy tab never holds up
-    the others; its mail keeps, and only its latest frame is drawn.
+    draws each one's latest frame under its session's lock, at most once per frame interval
+    (:class:`ServerLoad`: 30 Hz, 15 Hz while drags wait for the server; a stop at once). A session whose
+    lock is taken (a drag being drawn) is left for the next turn rather than waited for, so one busy
+    tab never holds up the others; its mail keeps, and only its latest frame is drawn.
     """
 
     def __init__(self):
         self._cond = threading.Condition()
         self._dirty: dict[int, SimulationPanel] = {}
+        self.load = ServerLoad(drag_queue().waits)
         self._thread = threading.Thread(target=self._run, name="hybridviz-sim-drawer", daemon=True)
         self._thread.start()
 
-    def wake(self, panel: SimulationPanel) -> None:
+    def wake(self, panel: SimulationPanel, urgent: bool = False) -> None:
+        """Mark `panel` as having mail; a panel already marked waits for its turn (its frame is not
+        due yet) unless the mail is `urgent` (a stop)."""
         with self._cond:
+            if id(panel) in self._dirty and not urgent:
+                return
             self._dirty[id(panel)] = panel
             self._cond.notify()
 
@@ -615,11 +668,19 @@ class _Drawer:
                     self._cond.wait()
                 batch = list(self._dirty.values())
                 self._dirty.clear()
-            busy = []
+            interval, later, drawn = self.load.frame_interval(), [], 0
             for panel in batch:
+                wait = panel._due(time.perf_counter(), interval)
+                if wait > 0.0:
+                    later.append(wait)
+                    with self._cond:
+                        self._dirty.setdefault(id(panel), panel)
+                    continue
                 lock = panel.session.lock
                 if not lock.acquire(blocking=False):
-                    busy.append(panel)
+                    later.append(0.003)  # its drag is being drawn: next turn
+                    with self._cond:
+                        self._dirty.setdefault(id(panel), panel)
                     continue
                 error = None
                 try:
@@ -632,14 +693,12 @@ class _Drawer:
                     error = f"{type(exc).__name__}: {exc}"
                 finally:
                     lock.release()
+                drawn += 1
                 if error is not None:
                     panel.session.notify("Simulation stopped", error)
-            if busy:
+            if later and not drawn:  # nothing to draw yet: sleep until the first tab is due
                 with self._cond:
-                    for panel in busy:
-                        self._dirty.setdefault(id(panel), panel)
-                if len(busy) == len(batch):  # only busy tabs: let their drags finish
-                    time.sleep(0.003)
+                    self._cond.wait(min(later))
 
 
 _DRAWER: _Drawer | None = None
