@@ -406,8 +406,11 @@ def _general_step(c: Controller, fp: FastPath, mode: str) -> Callable:
 def _arm3_covers(fp: FastPath) -> bool:
     """Whether :func:`_arm3_step` applies: one arm of three revolute joints (the end effector and the
     contact frame on its last link) and one contact on a fixed feature."""
-    return (fp.n_robot == 3 and len(fp.fa_specs) == 1 and len(fp.virtual_specs) == 1
-            and fp.ee_spec[5] is None and fp.fa_specs[0][5] is None and fp.v_c is None)
+    if not (fp.n_robot == 3 and len(fp.fa_specs) == 1 and len(fp.virtual_specs) == 1
+            and fp.ee_spec[5] is None and fp.fa_specs[0][5] is None and fp.v_c is None):
+        return False
+    _, slide, pivot, *_ = fp.virtual_specs[0]
+    return fp.fb_specs[0][0] == (slide if pivot is None else pivot)  # branch b on the chain's last joint
 
 
 def _arm3_step(c: Controller, fp: FastPath) -> Callable:
