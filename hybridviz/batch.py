@@ -301,8 +301,7 @@ class MechanismKinematics:
         slide_cols, pivot_cols = [c for _, c in self.slides], [c for _, c, _ in self.pivots]
         self._in_order = slide_cols + pivot_cols == list(range(nr, n))
         self._slide_cols, self._pivot_cols = slide_cols, pivot_cols
-        self._pivot_on_b = np.array([[float(col in cols) for cols in self._pivot_of] for col in pivot_cols]
-                                    ).reshape(len(pivot_cols), k)
+        self._unpivoted = [ci for ci in range(k) if not self._pivot_of[ci]]  # residual angles to measure
 
     def path(self, waypoints: np.ndarray, duration: float, dt: float) -> np.ndarray:
         """The scene's task path at every step (:func:`path_table`), computed once per mechanism."""
@@ -354,7 +353,7 @@ class MechanismKinematics:
     def features(self, theta: np.ndarray) -> np.ndarray:
         """Return z (B, Z) at theta (B, n_robot): cos, then sin of the angle columns (the robot joints,
         the end effector, the pivots' and residuals' angles), then q cos, q sin of prismatic joints."""
-        phi = theta @ self.A_sc[:, :self.P] + self.phi_sc[self.P:]; sc = np.concatenate((np.cos(phi), np.sin(phi)), axis=1)
+        sc = np.sin(theta @ self.A_sc + self.phi_sc)
         if self.prismatic.any():
             nr, P = self.nr, self.P
             return np.concatenate((sc, theta * sc[:, :nr], theta * sc[:, P:P + nr]), axis=1)
@@ -368,32 +367,30 @@ class MechanismKinematics:
         return self.unpack(theta, z @ self.L + self.b, z)
 
     def unpack(self, theta, out, z):
-        """Split ``out = z L + b`` and the angle columns of z into the quantities of :meth:`evaluate`."""
-        B, n, nr, k, P = theta.shape[0], self.n, self.nr, self.k, self.P
+        """Split ``out = z L + b`` and the angle columns of z into the quantities of :meth:`evaluate`.
+
+        A pivot's contact angle closes by construction (the pivot is computed from it): its residual is
+        zero to rounding and taken as 0; the others are ``wrap(angle_a - angle_b)``.
+        """
+        B, n, nr, P = theta.shape[0], self.n, self.nr, self.P
         s_ee, s_t, s_g, s_slide, s_res, s_c = self._slices
-        c, s = z[:, :P], z[:, P:2 * P]
-        pose = np.concatenate((out[:, s_ee], np.arctan2(s[:, nr:nr + 1], c[:, nr:nr + 1])), axis=1)
-        i, m = nr + 1, len(self.pivots)
-        pivots = np.arctan2(s[:, i:i + m], c[:, i:i + m]) if m else None
+        angles = np.arctan2(z[:, P + nr:2 * P], z[:, nr:P])  # ee, pivots, residuals: wrapped
+        pose = np.concatenate((out[:, s_ee], angles[:, :1]), axis=1)
+        m = len(self.pivots)
         slide = out[:, s_slide]
         if self._in_order:
-            q = np.concatenate((theta, slide, pivots), axis=1) if m else np.concatenate((theta, slide), axis=1)
+            q = np.concatenate((theta, slide, angles[:, 1:1 + m]), axis=1)
         else:
             q = np.empty((B, n))
             q[:, :nr] = theta
             q[:, self._slide_cols] = slide
-            if m:
-                q[:, self._pivot_cols] = pivots
+            q[:, self._pivot_cols] = angles[:, 1:1 + m]
         violation = None
-        if k:
-            angle = np.arctan2(s[:, i + m:i + m + k], c[:, i + m:i + m + k])
-            if m:  # minus the pivots on branch b: wrap(angle_a - angle_b)
-                angle = angle - pivots @ self._pivot_on_b
-                angle = np.arctan2(np.sin(angle), np.cos(angle))
-            violation = np.abs(np.concatenate((out[:, s_res], angle), axis=1)).max(axis=1)
-        J_t = out[:, s_t].reshape(B, 3, n)
-        J_c = out[:, s_c].reshape(B, 3 * k, n)
-        return q, pose, J_t, J_c, violation, out[:, s_g]
+        if self.k:
+            free = angles[:, 1 + m:][:, self._unpivoted]
+            residual = np.concatenate((out[:, s_res], free), axis=1) if free.shape[1] else out[:, s_res]
+            violation = np.abs(residual).max(axis=1)
+        return q, pose, out[:, s_t].reshape(B, 3, n), out[:, s_c].reshape(B, 3 * self.k, n), violation, out[:, s_g]
 
 
 def _planar(M: pin.SE3) -> tuple[float, float, float]:
@@ -518,6 +515,7 @@ class _Group:
         self.fast_motion = self.mode in ("west_asada", "no_force") and self.v_c is None
         B = len(self.sims)
         self.no_bits, self.zeros_v = np.zeros((B, 1)), np.zeros((B, n - nr))
+        self.f_targets = np.broadcast_to(self.f_target, (B, k3))
         self.rows = None
         B = len(self.sims)
         self.alive = np.ones(B, dtype=bool)
@@ -665,7 +663,6 @@ class _Group:
         B = len(self.sims)
         b, done = B, 0
         self.rows = np.empty((min(_CHUNK, self.counts[0]), B, self.width + 3))
-        self.f_targets = np.broadcast_to(self.f_target, (B, self.k3))
         with np.errstate(all="ignore"):  # a row past a guard is computed, then stepped alone
             while b:
                 s = done % _CHUNK
@@ -808,9 +805,10 @@ class _Group:
             H = A_T @ Gamma_inv[:, :, self.k3:]
             M_r = A[:, self.k3:, :nr]
             e_v = v_r @ self.E_p
-            y = H @ np.stack((_mv(M_r, st["theta_d"][:, :nr] - theta), e_v), axis=2)
+            u = M_r @ np.stack((st["theta_d"][:, :nr] - theta, theta_dot), axis=2)  # M (theta_d - q), M qd
+            y = H @ np.stack((u[:, :, 0], e_v), axis=2)
             theta_d = (q + y[:, :, 0]) + y[:, :, 1] * dt  # the reference path's association
-            r = kp * _mv(M_r, theta_d[:, :nr] - theta) + kd * (e_v - _mv(M_r, theta_dot))
+            r = kp * _mv(M_r, theta_d[:, :nr] - theta) + kd * (e_v - u[:, :, 1])
             tau = _mv(H[:, :nr], r)
             if self.hold:  # (I - F_p) P = I - A^T (A A^T)^-1 A: the arbitrary directions, held loosely
                 J_tT = J_t.transpose(0, 2, 1)

@@ -1,0 +1,382 @@
+"""The batch stepper: step_many over a group against stepping each simulation alone (Simulation.step) and
+against the reference path (fast=False), on every scene and mode and over square and non-square choices
+of essential variables; the batched kinematics against Pinocchio; the closed-form filters against
+Controller.filters; failures, zero counts, guards and uncovered mechanisms."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from hybridviz import batch, control
+from hybridviz.analysis import Settings
+from hybridviz.control import Controller, reference_pose
+from hybridviz.errors import HybridvizError
+from hybridviz.mechanism import PLANAR_ROWS, Mechanism
+from hybridviz.scene import load_scene
+from hybridviz.sim import Simulation
+
+SCENES = ("jig_hand", "peg_in_hole", "two_robot_grasp")
+OFFSET = {"jig_hand": (0.004, 0.0, 0.0), "peg_in_hole": (0.0, -0.003, 0.0),  # along what each allows
+          "two_robot_grasp": (0.004, 0.002, 0.01)}
+SERIES = ("q", "qd", "tau", "contact_force", "force_target", "ee_position", "ee_target", "essential_error")
+REL = 1e-9
+
+
+def _rotated(scene):
+    """The scene with its first robot's base turned and moved (placements with angles)."""
+    robot = dataclasses.replace(scene.robots[0], base_angle=0.3, base=(0.05, -0.02))
+    return dataclasses.replace(scene, robots=(robot, *scene.robots[1:]))
+
+
+def _settings(scene, choice):
+    """Settings for a choice (position names or None, force names or None); None: the scene's."""
+    if choice is None:
+        return Settings.from_scene(scene)
+    position, force = choice
+    return Settings.from_scene(scene).with_names(scene, position=position, force=force)
+
+
+def _assert_same_runs(records, expected, what: str) -> None:
+    """Every step's vectors agree to REL of the run's scale; t, flags and warnings are equal."""
+    assert len(records) == len(expected), f"{what}: {len(records)} records, expected {len(expected)}"
+    for name in SERIES:  # flattened: the essential error changes length with the settings
+        assert [getattr(r, name).shape for r in records] == [getattr(r, name).shape for r in expected], name
+        a = np.concatenate([getattr(r, name) for r in records])
+        b = np.concatenate([getattr(r, name) for r in expected])
+        scale = max(float(np.max(np.abs(b), initial=0.0)), 1e-3)
+        assert np.max(np.abs(a - b), initial=0.0) <= REL * scale, (
+            f"{what}: {name} differs by {np.max(np.abs(a - b)):.3g} (scale {scale:.3g})")
+    a, b = np.array([r.ee_angle for r in records]), np.array([r.ee_angle for r in expected])
+    assert np.max(np.abs(a - b)) <= REL, f"{what}: ee_angle differs"
+    for name in ("t", "in_contact", "torque_saturated", "warnings"):
+        assert [getattr(r, name) for r in records] == [getattr(r, name) for r in expected], f"{what}: {name}"
+
+
+def _assert_same_summaries(summary: dict, expected: dict, rel: float = 1e-6) -> None:
+    """As tests/test_control.py: the force errors are small differences of large forces."""
+    assert summary.keys() == expected.keys()
+    for key, value in expected.items():
+        if isinstance(value, float):
+            assert summary[key] == pytest.approx(value, rel=rel, abs=1e-12), key
+        elif isinstance(value, dict):
+            assert summary[key] == pytest.approx(value, rel=rel, abs=1e-12), key
+        else:
+            assert summary[key] == value, key
+
+
+def _assert_same_state(sim: Simulation, other: Simulation, what: str) -> None:
+    """t, q, the controller's state and the plant's state agree (to rounding)."""
+    assert sim.t == other.t and sim._steps == other._steps, what
+    c, d = sim._controller, other._controller
+    for name in ("q", "theta_d", "integral", "applied_offset", "offset"):
+        a = getattr(sim, name) if name == "q" else getattr(c, name)
+        b = getattr(other, name) if name == "q" else getattr(d, name)
+        assert np.allclose(a, b, rtol=0, atol=1e-9 * max(1.0, float(np.max(np.abs(b), initial=0.0)))), (
+            f"{what}: {name}")
+    assert (c._x0 is None) == (d._x0 is None) and c._first == d._first, what
+    for a, b in zip(sim._plant.read_state(), other._plant.read_state()):
+        assert np.allclose(a, b, rtol=0, atol=1e-9), f"{what}: plant state"
+    assert sim._plant.in_contact == other._plant.in_contact, what
+
+
+# ------------------------------------------------------------------------------- kinematics
+@pytest.mark.parametrize("scene_name", SCENES)
+@pytest.mark.parametrize("rotate", [False, True])
+def test_batched_kinematics_equal_pinocchio(scene_name, rotate):
+    """q (virtual joints from the contact), J_t, J_c, the end-effector pose, the closure residual and
+    the gravity torques of MechanismKinematics against Pinocchio's frame Jacobians and
+    computeGeneralizedGravity, at random configurations around the start."""
+    scene = load_scene(scene_name)
+    scene = _rotated(scene) if rotate else scene
+    mechanism = Mechanism(scene)
+    controller = Controller(mechanism, fast=False)
+    kin = batch.MechanismKinematics(mechanism, controller)
+    nr = controller.n_robot
+    theta = mechanism.q_start[:nr] + np.random.default_rng(3).normal(0.0, 0.3, (6, nr))
+    q, pose, J_t, J_c, violation, gravity = kin.evaluate(theta)
+    model, data = controller.model, controller.data
+    P = list(PLANAR_ROWS)
+    for b in range(len(theta)):
+        q_ref = controller.measure(theta[b], np.zeros(nr))[0]  # the virtual joints' definition
+        assert np.allclose(q[b], q_ref, rtol=0, atol=1e-12)
+        pin.computeJointJacobians(model, data, q_ref)
+        pin.updateFramePlacements(model, data)
+        J_t_ref = pin.getFrameJacobian(model, data, controller._ee, pin.LOCAL_WORLD_ALIGNED)[P]
+        J_c_ref = np.vstack([(pin.getFrameJacobian(model, data, fa, pin.LOCAL_WORLD_ALIGNED)
+                              - pin.getFrameJacobian(model, data, fb, pin.LOCAL_WORLD_ALIGNED))[P]
+                             for fa, fb in zip(controller._fa, controller._fb)])
+        assert np.allclose(J_t[b], J_t_ref, rtol=0, atol=1e-12)
+        assert np.allclose(J_c[b], J_c_ref, rtol=0, atol=1e-12)
+        M = data.oMf[controller._ee]
+        assert np.allclose(pose[b], [*M.translation[:2], np.arctan2(M.rotation[1, 0], M.rotation[0, 0])],
+                           rtol=0, atol=1e-12)
+        assert violation[b] == pytest.approx(np.max(np.abs(controller._residual())), abs=1e-12)
+        g_ref = pin.computeGeneralizedGravity(model, data, q_ref)
+        assert np.allclose(gravity[b], g_ref[:nr], rtol=0, atol=1e-11)
+
+
+def test_the_kinematics_jacobians_are_the_derivatives_of_the_poses():
+    """Central differences of PlanarTree.poses against PlanarTree.jacobians (a prismatic joint in)."""
+    tree = batch.PlanarTree([(-1, 0.1, 0.2, 0.3, True), (0, 1.0, 0.0, 0.0, False), (1, 0.5, 0.1, -0.2, True)],
+                            [(2, 0.4, -0.3, 0.5), (1, 0.2, 0.1, 0.0)])
+    q = np.array([[0.4, 0.3, -0.7]])
+    nodes = [4, 5]
+    x, y, c, s = tree.poses(q)
+    J = tree.jacobians(x, y, c[:, 1:4], s[:, 1:4], nodes)[0]
+    h = 1e-6
+    for k in range(3):
+        dq = np.zeros((1, 3))
+        dq[0, k] = h
+        (xp, yp, cp, sp), (xm, ym, cm, sm) = tree.poses(q + dq), tree.poses(q - dq)
+        for i, v in enumerate(nodes):
+            d = [(xp - xm)[0, v], (yp - ym)[0, v], np.arctan2(sp[0, v], cp[0, v]) - np.arctan2(sm[0, v], cm[0, v])]
+            assert np.allclose(np.array(d) / (2 * h), J[i, :, k], atol=1e-8)
+
+
+@pytest.mark.parametrize("scene_name", SCENES)
+def test_path_table_is_the_reference_pose_at_every_step(scene_name):
+    scene = load_scene(scene_name)
+    waypoints = np.array(scene.task.waypoints, dtype=float)
+    table = batch.path_table(waypoints, scene.task.duration, scene.dt)
+    for k in range(len(table) + 5):
+        disp, twist = reference_pose(waypoints, scene.task.duration, k * scene.dt)
+        entry = table[min(k, len(table) - 1)]
+        assert np.allclose(entry[0], disp, rtol=0, atol=1e-15) and np.allclose(entry[1], twist, rtol=0, atol=1e-15)
+
+
+# ----------------------------------------------------------------------------------- filters
+@pytest.mark.parametrize("scene_name,mode,choice", [
+    ("jig_hand", "west_asada", None), ("jig_hand", "west_asada", (("y",), None)),
+    ("jig_hand", "west_asada", (("x",), ())), ("peg_in_hole", "west_asada", (None, ("fx",))),
+    ("peg_in_hole", "p_ap", None), ("peg_in_hole", "selection", None),
+    ("two_robot_grasp", "west_asada", (("x",), ("fx", "fy"))), ("two_robot_grasp", "p_ap", None)])
+def test_group_filters_equal_the_controllers(scene_name, mode, choice):
+    """One step of the group's controller from given states: theta_d and tau against Controller.update on
+    the reference path (SVD filters, eq. (29), (30), the arbitrary hold), at perturbed configurations."""
+    scene = load_scene(scene_name)
+    settings = _settings(scene, choice)
+    sims = [Simulation(scene, mode, settings=settings) for _ in range(3)]
+    for sim in sims:
+        sim.step(20)
+    group = batch._Group(sims, [1, 1, 1])
+    nr, rng = group.nr, np.random.default_rng(7)
+    theta = np.array([sim._plant.read_state()[0] for sim in sims]) + rng.normal(0.0, 0.01, (3, nr))
+    theta_dot = rng.normal(0.0, 0.1, (3, nr))
+    f_m = np.array([sim._plant._wrench for sim in sims]) + rng.normal(0.0, 0.5, (3, group.k3))
+    group.rows = np.zeros((1, 3, group.width + 3))
+    group._views = (None,)
+    group.everyone_in_contact = True
+    st = {name: a for name, a in group.state.items()}
+    new, ok, tau = group._control(st, theta, theta_dot, f_m, np.ones((3, 1)), group.rows[0])
+    assert ok.all()
+    for i, sim in enumerate(sims):
+        c = sim._controller
+        out = c._update_reference(sim.t, theta[i], theta_dot[i], f_m[i], True)
+        assert np.allclose(new["theta_d"][i], c.theta_d, rtol=0, atol=1e-12)
+        assert np.allclose(tau[i], out.tau[:nr], rtol=1e-9, atol=1e-9), (tau[i], out.tau)
+
+
+# ------------------------------------------------------------------------------------ runs
+CASES = [  # scene, mode, first choice, the choice set mid-run (None: the scene's)
+    ("jig_hand", "west_asada", None, (("y",), None)),
+    ("jig_hand", "west_asada", (("y",), None), (("x",), None)),
+    ("jig_hand", "west_asada", (("x",), ()), None),
+    ("jig_hand", "p_ap", None, (("y",), None)),
+    ("jig_hand", "no_force", None, (("x",), None)),
+    ("peg_in_hole", "west_asada", None, (None, ("fx",))),
+    ("peg_in_hole", "p_ap", (None, ("fx",)), None),
+    ("peg_in_hole", "selection", None, None),
+    ("peg_in_hole", "no_force", None, None),
+    ("two_robot_grasp", "west_asada", None, (("x", "y"), None)),
+    ("two_robot_grasp", "west_asada", (("x",), None), None),
+    ("two_robot_grasp", "p_ap", None, (None, ("fx", "fy"))),
+    ("two_robot_grasp", "no_force", None, (("x", "y"), None)),
+]
+CALLS = ([300, 150, 220], [0, 170, 80], [250, 250, 1])  # then set_settings, then AFTER
+AFTER = [200, 120, 201]
+
+
+def _schedule(sims, step, settings_after):
+    for counts in CALLS:
+        step(sims, counts)
+    for sim in sims:
+        sim.set_settings(settings_after)
+    step(sims, AFTER)
+
+
+def _alone(sims, counts):
+    for sim, count in zip(sims, counts):
+        if count:
+            sim.step(count)
+
+
+@pytest.mark.parametrize("scene_name,mode,first,then", CASES)
+def test_step_many_equals_each_simulation_stepped_alone(scene_name, mode, first, then):
+    """A group of three with different target offsets, counts and calls, and a set_settings mid-run: the
+    same records (every one kept for the first, every 10th for the others), summary and state as each
+    stepped alone with Simulation.step, and the first the same as on the reference path."""
+    scene = load_scene(scene_name)
+    settings = _settings(scene, first)
+
+    def make(**kw):
+        sims = [Simulation(scene, mode, settings=settings, record_every=1 if i == 0 else None, **kw)
+                for i in range(3)]
+        for i, sim in enumerate(sims):
+            sim.set_target_offset(np.array(OFFSET[scene_name]) * i)
+        return sims
+
+    batched, alone = make(), make()
+    reference = make(fast=False)[:1]
+    results = []
+    _schedule(batched, lambda sims, counts: results.append(batch.step_many(sims, counts)),
+              _settings(scene, then))
+    _schedule(alone, _alone, _settings(scene, then))
+    _schedule(reference, lambda sims, counts: _alone(sims, counts[:1]), _settings(scene, then))
+    assert [r is None for r in results[1]] == [True, False, False], "a count of 0 gives None"
+    for i, (sim, other) in enumerate(zip(batched, alone)):
+        what = f"{scene_name}/{mode} {first} -> {then}, simulation {i}"
+        _assert_same_runs(sim.records, other.records, what)
+        _assert_same_runs([sim.last_record], [other.last_record], what + " (last record)")
+        _assert_same_summaries(sim.summary(), other.summary())
+        _assert_same_state(sim, other, what)
+    assert results[-1][2] is batched[2].last_record
+    _assert_same_runs(batched[0].records, reference[0].records, f"{scene_name}/{mode} against the reference")
+    _assert_same_summaries(batched[0].summary(), reference[0].summary())
+
+
+def test_records_are_built_as_simulation_step_builds_them():
+    """The history's tuples turn into StepRecords on demand, the latest record is the history's last
+    when that step is kept, and a drag followed by a reset of the offset runs alike."""
+    scene = load_scene("jig_hand")
+    batched, alone = [Simulation(scene) for _ in range(2)], [Simulation(scene) for _ in range(2)]
+    for sims, step in ((batched, batch.step_many), (alone, _alone)):
+        step(sims, [31, 31])
+        for sim in sims:
+            sim.set_target_offset([0.03, 0.0, 0.0])
+        step(sims, [400, 10])
+        for sim in sims:
+            sim.set_target_offset([0.0, 0.0, 0.0])
+        step(sims, [290, 1])
+    for sim, other in zip(batched, alone):
+        assert sim._pending == other._pending
+        assert (sim.records[-1] is sim.last_record) == (other.records[-1] is other.last_record)
+        assert all(type(r) is type(o) for r, o in zip(sim.records, other.records))
+        _assert_same_runs(sim.records, other.records, "jig_hand with drags")
+        _assert_same_summaries(sim.summary(), other.summary())
+
+
+# ------------------------------------------------------------------------ failures and guards
+def test_counts_of_zero_leave_a_simulation_untouched():
+    scene = load_scene("jig_hand")
+    sims = [Simulation(scene) for _ in range(3)]
+    batch.step_many(sims, [120, 120, 120])
+    before = (sims[0].t, sims[0].records, sims[0].summary(), sims[0]._controller.theta_d,
+              sims[0]._plant.read_state(), sims[0].last_record)
+    results = batch.step_many(sims, [0, 50, 70])
+    after = (sims[0].t, sims[0].records, sims[0].summary(), sims[0]._controller.theta_d,
+             sims[0]._plant.read_state(), sims[0].last_record)
+    assert results[0] is None and results[1].t == pytest.approx(169 * scene.dt)
+    assert before[0] == after[0] and before[2] == after[2] and before[5] is after[5]
+    assert len(before[1]) == len(after[1]) and np.array_equal(before[3], after[3])
+    assert before[4] == after[4]
+    assert batch.step_many([], []) == []
+
+
+def test_a_failing_simulation_does_not_affect_the_others():
+    """Its plant raises at its 40th step of a call: its result is the exception, its history stops at
+    the step before, and the two others run as if stepped alone; a negative count is that one's error."""
+    scene = load_scene("peg_in_hole")
+    sims, alone = [Simulation(scene) for _ in range(3)], [Simulation(scene) for _ in range(3)]
+    for i, (sim, other) in enumerate(zip(sims, alone)):
+        sim.set_target_offset([0.0, -0.003 * i, 0.0])
+        other.set_target_offset([0.0, -0.003 * i, 0.0])
+    plant = sims[1]._plant
+    original, calls = plant.step_values, []
+
+    def failing(*args):
+        calls.append(1)
+        if len(calls) == 40:
+            raise RuntimeError("the plant blew up")
+        return original(*args)
+
+    plant.step_values = failing
+    results = batch.step_many(sims, [100, 100, 100])
+    assert isinstance(results[1], RuntimeError) and "blew up" in str(results[1])
+    assert sims[1].t == pytest.approx(39 * scene.dt) and len(sims[1].summary()) > 0
+    _alone(alone, [100, 100, 100])
+    for i in (0, 2):
+        _assert_same_runs(sims[i].records, alone[i].records, f"simulation {i} next to a failing one")
+    results = batch.step_many(sims, [10, -1, 10])
+    assert isinstance(results[1], HybridvizError) and "n >= 1" in str(results[1])
+    assert results[0].t == pytest.approx(109 * scene.dt)
+    with pytest.raises(ValueError, match="one count per simulation"):
+        batch.step_many(sims, [1, 2])
+
+
+def test_a_simulation_past_a_guard_takes_the_step_alone(monkeypatch):
+    """Rows whose inverse fails the condition guard step alone (Simulation.step(1)), the others keep the
+    lock-step; every row past the guard at every step gives the same runs too."""
+    scene = load_scene("jig_hand")
+    original = batch._inverse
+    calls = []
+
+    def flaky(A):
+        A_inv, ok = original(A)
+        calls.append(1)
+        if len(calls) % 7 == 0 and len(ok) > 1:
+            ok = ok.copy()
+            ok[1] = False
+        return A_inv, ok
+
+    stepped_alone = []
+    step = Simulation.step
+    monkeypatch.setattr(Simulation, "step", lambda self, n=1: stepped_alone.append(n) or step(self, n))
+    batched = [Simulation(scene, settings=_settings(scene, (("y",), None))) for _ in range(3)]
+    alone = [Simulation(scene, settings=_settings(scene, (("y",), None))) for _ in range(3)]
+    for i, (sim, other) in enumerate(zip(batched, alone)):
+        sim.set_target_offset([0.01 * i, 0.0, 0.0])
+        other.set_target_offset([0.01 * i, 0.0, 0.0])
+    monkeypatch.setattr(batch, "_inverse", flaky)
+    batch.step_many(batched, [300, 300, 300])
+    assert stepped_alone and set(stepped_alone) == {1}, "past the guard: Simulation.step(1)"
+    monkeypatch.setattr(batch, "_inverse", original)
+    _alone(alone, [300, 300, 300])
+    for sim, other in zip(batched, alone):
+        _assert_same_runs(sim.records, other.records, "jig_hand y with steps alone")
+        _assert_same_summaries(sim.summary(), other.summary())
+        _assert_same_state(sim, other, "jig_hand y with steps alone")
+    monkeypatch.setattr(control, "FAST_COND_LIMIT", 0.0)  # every closed form is ill-conditioned
+    stepped_alone.clear()
+    batch.step_many(batched, [50, 50, 50])
+    assert len(stepped_alone) == 150
+    _alone(alone, [50, 50, 50])
+    for sim, other in zip(batched, alone):
+        _assert_same_runs(sim.records, other.records, "every step alone")
+
+
+def test_what_the_batch_does_not_cover_steps_alone():
+    """The reference path (fast=False), a passive robot joint and an overridden filters step alone, with
+    Simulation.step's own results."""
+    scene = load_scene("two_robot_grasp")
+    links = tuple(dataclasses.replace(link, active=(i != 1)) for i, link in enumerate(scene.robots[1].links))
+    passive = dataclasses.replace(scene, robots=(scene.robots[0], dataclasses.replace(scene.robots[1], links=links)))
+    cases = {"reference path": lambda: Simulation(scene, fast=False), "passive joint": lambda: Simulation(passive)}
+    for what, make in cases.items():
+        sims, alone = [make(), make()], [make(), make()]
+        assert all(batch._group_key(sim, 1) is None for sim in sims), what
+        batch.step_many(sims, [60, 40])
+        _alone(alone, [60, 40])
+        for sim, other in zip(sims, alone):
+            assert all(np.array_equal(a.tau, b.tau) for a, b in zip(sim.records, other.records)), what
+    sim = Simulation(load_scene("jig_hand"))
+    sim._controller.filters = sim._controller.filters  # an instance override: the reference path
+    assert batch._group_key(sim, 1) is None
+
+
+def test_measure_batch_returns_microseconds_per_simulation_step():
+    figures = batch.measure_batch(load_scene("jig_hand"), sizes=(1, 3), steps=20, repeats=1)
+    assert set(figures) == {1, 3} and all(v > 0.0 for v in figures.values())
