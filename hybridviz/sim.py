@@ -465,7 +465,7 @@ def _record_layout(n: int, k3: int, alpha: int) -> tuple:
     return tuple(bounds) + (at, at + 1)
 
 
-def _record_of(raw: tuple, layout: tuple, _new=object.__new__, _array=np.array) -> StepRecord:
+def _record_of(raw: tuple, layout: tuple, _new=object.__new__, _fromiter=np.fromiter) -> StepRecord:
     """Build the StepRecord of one step from the flat tuple the fast loop keeps.
 
     A flat tuple of floats holds no GC-tracked objects (the collector untracks it), so a long history
@@ -477,7 +477,7 @@ def _record_of(raw: tuple, layout: tuple, _new=object.__new__, _array=np.array) 
     warnings = () if in_contact else (_CONTACT_LOST,)
     if saturated:
         warnings += ("torque limit hit on " + ", ".join(saturated),)
-    values = _array(raw[:i_contact])  # one array; the fields are views of it
+    values = _fromiter(raw, float, i_contact)  # one array of the leading floats; the fields are views of it
     e = s_ee.start
     record = _new(StepRecord)
     record.__dict__.update(zip(_RECORD_FIELDS, (
