@@ -30,6 +30,7 @@ fails its requests with :class:`SimulationLostError` and tells every simulation 
 from __future__ import annotations
 
 import itertools
+import math
 import multiprocessing as mp
 import os
 import pickle
@@ -82,7 +83,12 @@ class _Run:
         self.wall0, self.steps0, self.max_lag, self.dropped, self.behind_until = now, self._steps(), 0.0, 0.0, 0.0
 
     def anchor(self, now: float) -> None:
-        self.anchor_wall, self.anchor_steps = now, self._steps()
+        """Count the wall clock from the first multiple of the step period (dt / speed) at or after
+        `now`: runs at one speed then cross step boundaries together, so each frame asks the same
+        number of steps of each of them (one lock-step batch), and none starts ahead of the clock."""
+        period = self.sim.dt / self.speed
+        self.anchor_wall = math.ceil(now / period - 1e-6) * period  # - 1e-6: rounding of now / period
+        self.anchor_steps = self._steps()
 
     def _steps(self) -> int:
         return int(round(self.sim.t / self.sim.dt))
@@ -108,7 +114,8 @@ class _Run:
     def info(self, now: float, frame: int, frame_seconds: float) -> dict:
         """The run's pacing at `now`, the end of the worker's frame number `frame` (the runs stepped
         together share it), which began `frame_seconds` earlier: its steps were due up to that start,
-        so at one speed ``lag - dropped - frame_seconds`` is under one step (dt / speed)."""
+        so at one speed ``lag - dropped - frame_seconds`` is under two steps (dt / speed: one for the
+        anchor, one for the whole steps)."""
         wall = now - self.wall0
         simulated = (self._steps() - self.steps0) * self.sim.dt / self.speed
         lag = wall - simulated

@@ -112,8 +112,8 @@ def test_a_frame_steps_every_due_run_in_one_call_and_shares_its_time(jig):
     scenes = (jig, jig, peg)
     runs = {i + 1: simpool._Run(Simulation(s, record_seconds=0.1)) for i, s in enumerate(scenes)}
     twins = [Simulation(s, record_seconds=0.1) for s in scenes]
-    for k, run in enumerate(runs.values()):
-        run.start(1.0, now=10.0 + 0.004 * k)  # pressed Play at different moments
+    for run, pressed in zip(runs.values(), (10.0, 10.0046, 10.0081)):  # Play at different moments
+        run.start(1.0, now=pressed)  # each counts from the next whole step (10.0, 10.005, 10.009)
     runs[4] = simpool._Run(Simulation(jig, record_seconds=0.1))  # not playing: not stepped
     calls = []
 
@@ -121,8 +121,8 @@ def test_a_frame_steps_every_due_run_in_one_call_and_shares_its_time(jig):
         calls.append(list(counts))
         return step_many(sims, counts)
 
-    events = simpool._step_frame(runs, 10.0 + 0.0335, 7, recording)
-    assert calls == [[33, 29, 25]]  # one call, each run's own due steps
+    events = simpool._step_frame(runs, 10.0335, 7, recording)
+    assert calls == [[33, 28, 24]]  # one call, each run's own due steps
     assert [(kind, sim_id) for kind, sim_id, *_ in events] == [("frame", 1), ("frame", 2), ("frame", 3)]
     for (_, _, _, ok, (record, info)), twin, count in zip(events, twins, calls[0]):
         assert ok and info["frame"] == 7
@@ -130,6 +130,8 @@ def test_a_frame_steps_every_due_run_in_one_call_and_shares_its_time(jig):
     per_step = [runs[i].cpu / runs[i].cpu_steps for i in (1, 2, 3)]
     assert per_step == pytest.approx([per_step[0]] * 3)  # the call's time in proportion to steps
     assert runs[4].cpu_steps == 0
+    simpool._step_frame(runs, 10.0668, 8, recording)
+    assert calls[1] == [33, 33, 33]  # from the second frame on, in lock-step
 
 
 def test_a_run_whose_step_raises_stops_with_its_reason_and_the_others_go_on(jig):
@@ -197,9 +199,9 @@ def test_playing_simulations_keep_to_the_wall_clock_in_shared_frames(pool, jig):
         times = [record.t for record, _ in frames]
         assert times == sorted(set(times)), "each simulation's frames in order, each a step further"
         for _, info in frames:
-            assert info["lag"] >= info["frame_seconds"] >= 0.0, "never ahead of the wall clock"
-            # Up to the frame's start, the wall clock was simulated (to the step) or dropped and said.
-            assert -1e-9 <= info["lag"] - info["dropped"] - info["frame_seconds"] < jig.dt
+            assert info["lag"] >= info["frame_seconds"] - 1e-6 >= -1e-6, "never ahead of the wall clock"
+            # Up to the frame's start, the wall clock was simulated (to two steps) or dropped and said.
+            assert -1e-6 <= info["lag"] - info["dropped"] - info["frame_seconds"] < 2 * jig.dt
         assert frames[-1][1]["real_time_fraction"] <= 1.0
         assert sim.t >= times[-1]  # the pause's answer is at least where the last frame was
 
