@@ -326,6 +326,12 @@ def test_gizmo_updates_that_queue_while_a_tab_is_busy_merge_into_its_latest_pose
             busy._on_gizmo(end)  # merged into the update waiting in line: the drag snaps the gizmo
         wait_until(lambda: len(handled[id(busy)]) == 2, 10, message="the end of the drag")
         assert handled[id(busy)][1][3] is True and busy.drags_dropped == 5
+        with other.lock:  # a tab that closes while its drag waits in line is not drawn
+            other._on_gizmo(move)
+            other.close()
+        busy._on_gizmo(move)  # in line behind it: once drawn, the closed tab's turn has passed
+        wait_until(lambda: len(handled[id(busy)]) == 3, 10, message="the drag after the closed tab's")
+        assert len(handled[id(other)]) == 1
     finally:
         for session in sessions:
             session.close()

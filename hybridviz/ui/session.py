@@ -2,7 +2,8 @@
 
 Events (gizmo drags, checkboxes, buttons, uploads) change the session's state under its lock and
 call :meth:`Session.refresh`, which runs :func:`~hybridviz.analysis.analyze` and redraws everything
-in one ``atomic()`` block. A state is committed only after its analysis succeeded: bad input gives a
+in one ``atomic()`` block, flushed at once. Gizmo drags of every tab are drawn by one thread
+(:class:`DragQueue`), in order, the latest pose of each tab winning. A state is committed only after its analysis succeeded: bad input gives a
 notification that says why and leaves the session exactly as it was.
 
 ``Session`` draws into an *owner*: a viser ``ClientHandle`` in the app, or :class:`HeadlessOwner`
@@ -49,6 +50,7 @@ class Session:
         self.extra_panels: list = []  # objects with rebuild(session) called on scene change
         self._camera_fitted = False
         self.drags_dropped = 0  # stale gizmo updates merged into a newer one (see _on_gizmo)
+        self.closed = False
         with self.lock:
             self._build_gui(scene_id)
             self.simulation = _simulation_panel(self)
@@ -259,6 +261,8 @@ class Session:
     def _gizmo_drag(self, arrived: float, end: bool):
         """Draw the drag to the gizmo's latest pose (the drag thread calls this holding the lock);
         return dr for the simulation's target (sent after the lock is released), or None."""
+        if self.closed:  # the tab went away while its drag waited in line
+            return None
         try:
             dr = self._drag_locked(*self.gizmo.pose(), snap=end)
         except HybridvizError as exc:
@@ -369,7 +373,8 @@ class Session:
             self._load(self.scene.id)
 
     def close(self) -> None:
-        """Stop what runs for this tab (the simulation thread)."""
+        """Stop what runs for this tab (the simulation thread); a drag still in line is not drawn."""
+        self.closed = True
         for extra in self.extra_panels:
             if hasattr(extra, "close"):
                 extra.close()
