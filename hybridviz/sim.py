@@ -133,6 +133,7 @@ class Plant:
         self.model.gravity = pin.Motion(np.array([scene.gravity[0], scene.gravity[1], 0.0, 0.0, 0.0, 0.0]))
         self.data = self.model.createData()
         self._q_full = q0.copy()
+        self._v_full, self._a_full = np.zeros(self.model.nv), np.zeros(self.model.nv)  # for the lean step
         self.sensors = []  # per contact: ("surface", shape, normal) | ("dynamics", columns, frame, sign)
         for ci, contact in enumerate(scene.contacts):
             self._add_contact(ci, contact, mechanism)
@@ -430,23 +431,22 @@ class Plant:
                 model, pdata = self.model, self.data
                 if inverse is None:
                     nr = self.n_robot
-                    q = self._q_full
+                    q, v, a = self._q_full, self._v_full, self._a_full  # virtual entries stay 0
                     q[:nr] = theta
-                    v = np.zeros(model.nv)
-                    a = np.zeros(model.nv)
                     v[:nr] = theta_dot
                     a[:nr] = [(w1 - w0) / dt for w1, w0 in zip(state[1], theta_dot)]
                     inverse = pin.rnea(model, pdata, q, v, a).tolist()
                     pin.computeJointJacobians(model, pdata, q)
                 J = pin.getFrameJacobian(model, pdata, frame, pin.LOCAL_WORLD_ALIGNED).tolist()
                 # Solve J^T w = rhs on the planar rows and the robot's columns.
-                JT = [[J[r][c] for r in PLANAR_ROWS] for c in cols]
+                planar = [J[r] for r in PLANAR_ROWS]
+                JT = [[row[c] for row in planar] for c in cols]
                 rhs = [inverse[c] - tau[c] for c in cols]
                 JT_inv, _ = small_inverse(JT)
                 if JT_inv is None:
                     w = np.linalg.solve(np.array(JT), np.array(rhs)).tolist()
                 else:
-                    w = [sum(x * y for x, y in zip(row, rhs)) for row in JT_inv]
+                    w = [sum(map(mul, row, rhs)) for row in JT_inv]
                 wrench[3 * ci:3 * ci + 3] = [sign * x for x in w]
         self.in_contact = contact
 
