@@ -76,6 +76,7 @@ MODES = ("west_asada", "p_ap", "selection", "no_force")
 DEFAULT_GAINS = {"kp": 1500.0, "kd": 30.0, "kf": 0.5, "ki": 200.0}
 ARBITRARY_STIFFNESS = 0.05
 """K_a / K_p of the loose hold on the arbitrary allowable directions (D_a / K_d is its square root)."""
+# FAST_COND_LIMIT is the fast path's (hybridviz.control_fast, where it is read); re-exported here.
 __all__ = ["ARBITRARY_STIFFNESS", "DEFAULT_GAINS", "FAST_COND_LIMIT", "MODES", "ControlOutput", "Controller",
            "InfeasibleTaskError", "check_mode", "check_settings", "reference_pose"]
 

@@ -5,6 +5,8 @@ overhead, not arithmetic, is the whole cost of a step (``notes/control.md``, "Co
 step"), so the controller's fast path (:mod:`hybridviz.control_fast`) and the plant's lean sensor
 (:mod:`hybridviz.sim`) use these instead. Matrices are lists of rows; every inverse reports its 1-norm
 condition number so that its caller can fall back to the SVD path (``notes/numerics.md``).
+``tests/test_control.py`` checks them against numpy and Pinocchio (the fast path also checks its
+kinematics against Pinocchio's Jacobians whenever it is built).
 """
 
 from __future__ import annotations
@@ -18,7 +20,11 @@ import pinocchio as pin
 # ------------------------------------------------------------------------------------- algebra
 def inverse3(a, b, c, d, e, f, g, h, i) -> tuple[tuple | None, float]:
     """Return (the 9 entries of A^-1 row by row, 1-norm condition) of A = [[a, b, c], [d, e, f], [g, h, i]];
-    (None, inf) when singular."""
+    (None, inf) when singular.
+
+    >>> inverse3(2.0, 0.0, 0.0, 0.0, 4.0, 0.0, 0.0, 0.0, 1.0)
+    ((0.5, 0.0, 0.0, 0.0, 0.25, 0.0, 0.0, 0.0, 1.0), 4.0)
+    """
     c0, c1, c2 = e * i - f * h, f * g - d * i, d * h - e * g
     det = a * c0 + b * c1 + c * c2
     if det == 0.0:

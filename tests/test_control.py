@@ -534,3 +534,17 @@ def test_block_inverse_equals_numpy_on_random_blocks(alpha, m):
         assert cond == pytest.approx(np.linalg.cond(M, 1), rel=1e-9)
     singular = np.zeros((n, n))
     assert planar_floats.block_h(singular[:m].tolist(), singular[m:].tolist(), ee_cols, rest) == (None, math.inf)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 5])
+def test_small_inverse_equals_numpy(n):
+    """planar_floats.inverse (closed forms up to 3 x 3, Gauss-Jordan above) and its 1-norm condition."""
+    from hybridviz import planar_floats
+
+    rng = np.random.default_rng(n)
+    for _ in range(20):
+        A = rng.normal(size=(n, n))
+        X, cond = planar_floats.inverse(A.tolist())
+        assert np.allclose(np.array(X), np.linalg.inv(A), rtol=1e-9, atol=1e-9)
+        assert cond == pytest.approx(np.linalg.cond(A, 1), rel=1e-9)
+    assert planar_floats.inverse(np.zeros((n, n)).tolist()) == (None, math.inf)
