@@ -29,8 +29,8 @@ How the two paths are kept equal: ``tests/test_control.py`` runs every shipped s
 switches, target drags, settings changes, non-default essential variables and the ill-conditioned
 fallback both ways (``Simulation(..., fast=True)`` against ``fast=False``) and requires every recorded
 series to agree to 1e-9 of its scale (a tilted surface too, for the unrolled ``K``'s general rows); the
-unrolled arm step must give the general step's numbers bit for bit, and the grasp's block inverse the
-plain inverse of the matrix it stands for.
+unrolled arm step must give the general step's numbers bit for bit on the shipped scenes, and the
+grasp's block inverse the plain inverse of the matrix it stands for.
 """
 
 from __future__ import annotations
@@ -422,7 +422,8 @@ def _arm3_step(c: Controller, fp: FastPath) -> Callable:
     and G_i affine in the contact point and the end effector. ``F_p x = H E_p^T J_t x``, H the essential
     columns of K^-1, is applied as ``K^-1 (w * K x)`` with w the 0/1 mask of the essential rows, and
     the virtual rows through the dense ``J_cv^+``: the masked and zero terms add exact zeros, so the
-    numbers are those of :func:`_general_step`.
+    numbers are those of :func:`_general_step`, bit for bit where Q^T picks contact rows (features along
+    the world axes, as in every shipped scene) and to rounding otherwise.
     """
     mode, axes, m = c.mode, c.essential_axes, fp.m
     (_, px0, py0, pc0, ps0, _), (_, px1, py1, pc1, ps1, _), (_, px2, py2, pc2, ps2, _) = fp.kin.joints[:3]
