@@ -4,27 +4,37 @@
 each simulation by its own number of control steps with the same result, to rounding, as calling
 ``Simulation.step`` on each, and isolates a simulation whose step raises from the others.
 
-Why: one ``Simulation.step`` costs tens of microseconds of Python overhead on 3 x 5 matrices; thirty tabs
-at 1000 steps/s cannot afford it one at a time. Simulations whose arithmetic has the same shape (equal
-scenes, mode and essential variables) are stepped in lock-step as arrays of shape (B, ...); the plants
-stay separate (one pymunk space each, ``Plant.step_values``). The control law is the module docstring
-of :mod:`hybridviz.control` (conventions: DESIGN.md) in closed forms that cover every feasible choice of
-essential variables, with ``P = I - J_c^T G^-1 J_c``, ``G = J_c J_c^T`` (J_c of full row rank):
+Why: a ``Simulation.step`` is tens of microseconds of Python overhead on 3 x 5 matrices (about 250 us
+on the reference path, which runs every choice of essential variables the controller's fast path does
+not cover). Simulations whose arithmetic has the same shape (equal scenes, mode and essential
+variables) are stepped in lock-step as arrays of shape (B, ...), with the plants kept separate (one
+pymunk space each, ``Plant.step_values``). The control law is the module docstring of
+:mod:`hybridviz.control` (conventions: DESIGN.md) in closed forms that cover every feasible choice of
+essential variables and every mode, with J_c of full row rank and ``G = J_c J_c^T``:
 
-- motion filter, West & Asada (1985), eq. (29) with Moore-Penrose inverses: for ``west_asada`` and
-  ``no_force``, with ``M = E_p^T J_t`` (alpha, n), ``F_p = P M^T (M P M^T)^-1 M``; for ``p_ap``,
-  ``F = P`` (eq. (11)); for ``selection``, ``F = J_t^+ (I - S) J_t``;
+- kinematics: everything but the angles is affine in the cosines and sines of the robot joints'
+  angles, so one matrix product gives J_t, J_c, the gravity torques and the virtual joints' slides
+  (:class:`MechanismKinematics`);
+- motion filter, West & Asada (1985), eq. (29) with Moore-Penrose inverses: with ``M = E_p^T J_t``
+  (alpha, n) and ``A = [J_c; M]``, ``F_p = P M^T (M P M^T)^-1 M = A^T (A A^T)^-1 [0; I] M``
+  (``P = I - J_c^T G^-1 J_c``; the block inverse of ``A A^T`` has ``(M P M^T)^-1`` in its corner), for
+  ``west_asada`` and ``no_force``; ``F = P`` (eq. (11)) for ``p_ap``; ``F = J_t^+ (I - S) J_t`` for
+  ``selection``;
+- the arbitrary allowable directions held loosely: ``(I - F_p) P = I - A^T (A A^T)^-1 A``, the
+  projector onto the allowable motions that move no essential variable;
 - force filter, eq. (30): with ``W`` an orthonormal basis of the wrenches that load no passive joint
   (constant: the passive columns of J_c are), ``V = W^T E_f`` and ``Z = (W^T G W)^-1 V``,
-  ``F_f J_c^T w = J_c^T W Z (V^T Z)^-1 E_f^T w`` (the metric is the joint torques', as in
-  ``Controller.filters``); square V gives the constant ``J_c^T W V^-1 E_f^T w``;
-- the arbitrary allowable directions ``A = (I - F_p) P`` held loosely, the first-step force reading,
-  the force integral frozen off contact, the target-offset rate limit, gravity feed-forward, torque
-  clipping and saturation names: as ``Controller._update_reference``.
+  ``F_f J_c^T w = J_c^T W Z (V^T Z)^-1 E_f^T w`` (the joint-torque metric, as in
+  ``Controller.filters``); a square V gives the constant ``J_c^T W V^-1 E_f^T w``;
+- the first-step force reading, the force integral frozen off contact, the target-offset rate limit,
+  gravity feed-forward, torque clipping and saturation names: as ``Controller._update_reference``.
 
-Each small inverse is guarded by its 1-norm condition number (``control.FAST_COND_LIMIT``); a simulation
-past it at a step, or whose mechanism these planar kinematics do not cover, takes ``Simulation.step``
-for that step (or run) while the others keep the lock-step.
+Each small inverse is guarded by a bound on its 1-norm condition number (``control.FAST_COND_LIMIT``);
+a simulation past it at a step takes that step alone (``Simulation.step(1)``) while the others keep the
+lock-step, and one whose mechanism these kinematics do not cover (not planar RZ/PX joints, a passive
+robot joint, a virtual chain whose Jacobian moves) or that runs the reference path (``fast=False``)
+takes ``Simulation.step`` for the whole call. ``tests/test_batch.py`` checks every scene and mode
+against both.
 """
 
 from __future__ import annotations
@@ -43,7 +53,11 @@ from hybridviz.control import ARBITRARY_STIFFNESS, Controller
 from hybridviz.mechanism import Mechanism
 from hybridviz.sim import Simulation, StepRecord, _record_of
 
-_CONST_TOL = 1e-9  # how far the passive columns of J_c may move from their start values [1 or m]
+MIN_COVERED_GROUP = 8
+"""Where the controller's fast path covers the choice (``Simulation.step`` about 25-90 us a step),
+groups smaller than this step each simulation alone: a lock-step costs about 130 us of numpy calls
+whatever its size, plus each plant's step. Other choices (the reference path, about 250 us) are
+stepped together from one simulation on."""
 
 
 def step_many(sims: Sequence[Simulation], counts: Sequence[int]) -> list[StepRecord | Exception | None]:
@@ -70,16 +84,17 @@ def step_many(sims: Sequence[Simulation], counts: Sequence[int]) -> list[StepRec
         if key is None:
             results[i] = _step_one(sim, count)
             continue
-        for other_key, members in groups:
-            if other_key[0] == key[0] and other_key[1:] == key[1:]:
+        for other_key, members in groups:  # a list: scenes are equal by value but not hashable
+            if other_key == key:
                 members.append(i)
                 break
         else:
             groups.append((key, [i]))
     for _, members in groups:
-        if len(members) == 1:  # nothing to amortise: the simulation's own step
-            i = members[0]
-            results[i] = _step_one(sims[i], counts[i])
+        covered = getattr(sims[members[0]]._controller, "_fast_mode", None) is not None
+        if covered and len(members) < MIN_COVERED_GROUP:  # the controller's own fast step is cheaper
+            for i in members:
+                results[i] = _step_one(sims[i], counts[i])
             continue
         _Group([sims[i] for i in members], [int(counts[i]) for i in members]).run(results, members)
     return results
@@ -225,7 +240,8 @@ class MechanismKinematics:
         virtual = PlanarTree([(p - nr if p >= 0 else -1, x, y, a, r) for p, x, y, a, r in joints[nr:]],
                              frames["V"])
         self.robot = robot
-        node = {fid: (side, (robot.m if side == "R" else virtual.m) + 1 + i) for fid, (side, i) in where.items()}
+        node = {fid: (side, (robot.m if side == "R" else virtual.m) + 1 + i)
+                for fid, (side, i) in where.items()}
         fa = [node[f][1] for f in controller._fa]
         fb = [node[f] for f in controller._fb]
         ee = node[controller._ee][1]
@@ -266,7 +282,6 @@ class MechanismKinematics:
         self._J_V = J_V
         self._v_index = {b: i for i, b in enumerate(v_nodes)}
         self._fa, self._fb, self._ee = fa, fb, ee
-        self._phi0_b = [virtual.phi0[b] if side == "V" else None for side, b in fb]
         self._pivot_of = [[c for ci2, c, _ in self.pivots if ci2 == ci and virtual.support[c - nr, fb[ci][1]]]
                           for ci in range(k)]
 
@@ -345,7 +360,8 @@ class MechanismKinematics:
         xj, yj = x[:, 1:nr + 1], y[:, 1:nr + 1]
         gx, gy = self.gravity
         total = self.com_weights.sum(axis=1)
-        moment = (gx * yj - gy * xj) * total + (gy * x[:, self.com] - gx * y[:, self.com]) @ self.com_weights.T
+        moment = ((gx * yj - gy * xj) * total
+                  + (gy * x[:, self.com] - gx * y[:, self.com]) @ self.com_weights.T)
         g = -moment * robot.revolute - (gx * c + gy * s) * total * robot.prismatic
         ee = np.stack((x[:, self._ee], y[:, self._ee]), axis=1)
         return np.hstack((ee, J_t.reshape(B, -1), g, slide, res.reshape(B, -1), J_c.reshape(B, -1)))
@@ -390,7 +406,8 @@ class MechanismKinematics:
             free = angles[:, 1 + m:][:, self._unpivoted]
             residual = np.concatenate((out[:, s_res], free), axis=1) if free.shape[1] else out[:, s_res]
             violation = np.abs(residual).max(axis=1)
-        return q, pose, out[:, s_t].reshape(B, 3, n), out[:, s_c].reshape(B, 3 * self.k, n), violation, out[:, s_g]
+        J_t, J_c = out[:, s_t].reshape(B, 3, n), out[:, s_c].reshape(B, 3 * self.k, n)
+        return q, pose, J_t, J_c, violation, out[:, s_g]
 
 
 def _planar(M: pin.SE3) -> tuple[float, float, float]:
@@ -444,16 +461,6 @@ def _inverse(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return A_inv, bound <= control.FAST_COND_LIMIT / k
 
 
-def contact_bits_violation(in_contact: np.ndarray, bits, violation) -> np.ndarray:
-    """The last three columns of a buffered row (B, 3): contact, saturation bits, closure violation."""
-    out = np.zeros((len(in_contact), 3))
-    out[:, 0] = in_contact
-    out[:, 1] = bits
-    if violation is not None:
-        out[:, 2] = violation
-    return out
-
-
 def _mv(A: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Return A x for stacks A (B, r, c) and x (B, c): (B, r)."""
     return (A @ x[..., None])[..., 0]
@@ -495,12 +502,10 @@ class _Group:
         self.v_c = c._v_c.copy() if np.any(c._v_c) else None
         self.limits = c.limits
         self.lowest_limit = float(np.min(c.limits))
-        self.active = (~c.passive).astype(float)
         self.names = c.joint_names
         self.offset_speed = c.OFFSET_SPEED
         self.hold = self.mode in ("west_asada", "no_force") and alpha < c.n_allowable
         self.k_a, self.d_a = ARBITRARY_STIFFNESS * c.kp, math.sqrt(ARBITRARY_STIFFNESS) * c.kd
-        self.any_passive = bool(np.any(c.passive))
         self.target_norm = float(np.linalg.norm(self.E_f.T @ self.f_target))
         if self.mode == "selection":
             self.I_minus_S = c._I_minus_S
@@ -516,8 +521,7 @@ class _Group:
         B = len(self.sims)
         self.no_bits, self.zeros_v = np.zeros((B, 1)), np.zeros((B, n - nr))
         self.f_targets = np.broadcast_to(self.f_target, (B, k3))
-        self.rows = None
-        B = len(self.sims)
+        self.rows = None  # (steps, B, width + 3), from run
         self.alive = np.ones(B, dtype=bool)
         self.failures: dict[int, Exception] = {}
         self.start = [0] * B  # the first buffered row not yet flushed, per simulation
@@ -702,7 +706,7 @@ class _Group:
             raw = np.fromiter(chain.from_iterable(th + thd + p._wrench + [p.in_contact]
                                                   for (th, thd), p in zip(states, plants)),
                               float, b * self.raw_width).reshape(b, self.raw_width)
-        else:  # a failed plant is not read again
+        else:  # a failed plant is not read again: any finite state stands in for its row
             idle = (self.state["theta_d"][0, :nr].tolist(), [0.0] * nr)
             states = [p.read_state() if a else idle for p, a in zip(plants, alive)]
             raw = np.array([th + thd + (p._wrench + [p.in_contact] if a else [0.0] * self.k3 + [True])
@@ -751,11 +755,13 @@ class _Group:
         self.failures[i] = exc
 
     # ---------------------------------------------------------------------------- the controller
-    def _control(self, st: dict, theta, theta_dot, f_m, in_contact, row) -> tuple[dict, np.ndarray]:
-        """One step of the controller for B simulations: the new state, and ok (B,); fills row (B, L).
+    def _control(self, st: dict, theta, theta_dot, f_m, in_contact, row) -> tuple[dict, np.ndarray,
+                                                                                  np.ndarray]:
+        """One controller step of B simulations: (the new state, ok (B,), torques (B, n_robot) [N m]).
 
-        theta, theta_dot: (B, n_robot) [rad, rad/s]; f_m: (B, 3k) the wrench sensor; in_contact (B, 1)
-        (1.0 or 0.0). ok is False where a guard failed (that simulation's step runs alone instead).
+        st: the state arrays (B, ...); theta, theta_dot: (B, n_robot) [rad, rad/s]; f_m: (B, 3k) the
+        wrench sensor (robot on environment); in_contact (B, 1), 1.0 or 0.0. Fills row (B, width + 3).
+        ok is False where a guard failed (that simulation's step runs alone instead).
         """
         kin, mode, dt = self.kin, self.mode, self.dt
         kp, kd, kf, ki = self.gains
@@ -927,22 +933,24 @@ def path_table(waypoints: np.ndarray, duration: float, dt: float) -> np.ndarray:
 # -------------------------------------------------------------------------------- benchmark
 def measure_batch(scene, sizes: Sequence[int] = (1, 5, 15, 30), settings=None, steps: int = 200,
                   repeats: int = 3) -> dict[int, float]:
-    """Return microseconds per simulation-step of :func:`step_many` for groups of each size (plant in).
+    """Return CPU microseconds per simulation-step of :func:`step_many` for groups of each size.
 
-    scene: a Scene; settings: its essential variables (None: the scene's). Each group's simulations
-    start from different target offsets and are warmed up for 50 steps; the figure is the median of
-    `repeats` calls of `steps` steps each.
+    The plant is in; CPU time (``time.process_time``), not wall time, so the figure is the cost that
+    decides how many simulations a core holds and not the machine's load. scene: a Scene; settings:
+    its essential variables (None: the scene's). Each group's simulations start from different target
+    offsets and are warmed up for 50 steps; the figure is the median of `repeats` calls of `steps`
+    steps each.
     """
     figures = {}
     for size in sizes:
         sims = [Simulation(scene, settings=settings) for _ in range(size)]
         for k, sim in enumerate(sims):
-            sim.set_target_offset([0.002 * k, 0.0, 0.0])
+            sim.set_target_offset([0.0005 * k, 0.0, 0.0])
         step_many(sims, [50] * size)
         times = []
         for _ in range(repeats):
-            start = time.perf_counter()
+            start = time.process_time()
             step_many(sims, [steps] * size)
-            times.append(time.perf_counter() - start)
+            times.append(time.process_time() - start)
         figures[size] = float(np.median(times)) / (steps * size) * 1e6
     return figures

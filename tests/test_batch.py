@@ -26,6 +26,12 @@ SERIES = ("q", "qd", "tau", "contact_force", "force_target", "ee_position", "ee_
 REL = 1e-9
 
 
+@pytest.fixture(autouse=True)
+def every_group_in_lock_step(monkeypatch):
+    """Groups of every size run the lock-step here (covered choices need MIN_COVERED_GROUP otherwise)."""
+    monkeypatch.setattr(batch, "MIN_COVERED_GROUP", 1)
+
+
 def _rotated(scene):
     """The scene with its first robot's base turned and moved (placements with angles)."""
     robot = dataclasses.replace(scene.robots[0], base_angle=0.3, base=(0.05, -0.02))
@@ -133,7 +139,8 @@ def test_the_kinematics_jacobians_are_the_derivatives_of_the_poses():
         dq[0, k] = h
         (xp, yp, cp, sp), (xm, ym, cm, sm) = tree.poses(q + dq), tree.poses(q - dq)
         for i, v in enumerate(nodes):
-            d = [(xp - xm)[0, v], (yp - ym)[0, v], np.arctan2(sp[0, v], cp[0, v]) - np.arctan2(sm[0, v], cm[0, v])]
+            d = [(xp - xm)[0, v], (yp - ym)[0, v],
+                 np.arctan2(sp[0, v], cp[0, v]) - np.arctan2(sm[0, v], cm[0, v])]
             assert np.allclose(np.array(d) / (2 * h), J[i, :, k], atol=1e-8)
 
 
@@ -145,7 +152,8 @@ def test_path_table_is_the_reference_pose_at_every_step(scene_name):
     for k in range(len(table) + 5):
         disp, twist = reference_pose(waypoints, scene.task.duration, k * scene.dt)
         entry = table[min(k, len(table) - 1)]
-        assert np.allclose(entry[0], disp, rtol=0, atol=1e-15) and np.allclose(entry[1], twist, rtol=0, atol=1e-15)
+        assert np.allclose(entry[0], disp, rtol=0, atol=1e-15), k
+        assert np.allclose(entry[1], twist, rtol=0, atol=1e-15), k
 
 
 # ----------------------------------------------------------------------------------- filters
@@ -363,8 +371,10 @@ def test_what_the_batch_does_not_cover_steps_alone():
     Simulation.step's own results."""
     scene = load_scene("two_robot_grasp")
     links = tuple(dataclasses.replace(link, active=(i != 1)) for i, link in enumerate(scene.robots[1].links))
-    passive = dataclasses.replace(scene, robots=(scene.robots[0], dataclasses.replace(scene.robots[1], links=links)))
-    cases = {"reference path": lambda: Simulation(scene, fast=False), "passive joint": lambda: Simulation(passive)}
+    right = dataclasses.replace(scene.robots[1], links=links)
+    passive = dataclasses.replace(scene, robots=(scene.robots[0], right))
+    cases = {"reference path": lambda: Simulation(scene, fast=False),
+             "passive joint": lambda: Simulation(passive)}
     for what, make in cases.items():
         sims, alone = [make(), make()], [make(), make()]
         assert all(batch._group_key(sim, 1) is None for sim in sims), what
@@ -380,3 +390,21 @@ def test_what_the_batch_does_not_cover_steps_alone():
 def test_measure_batch_returns_microseconds_per_simulation_step():
     figures = batch.measure_batch(load_scene("jig_hand"), sizes=(1, 3), steps=20, repeats=1)
     assert set(figures) == {1, 3} and all(v > 0.0 for v in figures.values())
+
+
+def test_small_groups_of_covered_choices_step_alone(monkeypatch):
+    """Below MIN_COVERED_GROUP a choice the controller's fast path covers steps with Simulation.step; a
+    choice it does not cover is stepped in lock-step even alone (the reference path costs far more)."""
+    monkeypatch.setattr(batch, "MIN_COVERED_GROUP", 3)
+    groups = []
+    original = batch._Group.run
+    monkeypatch.setattr(batch._Group, "run",
+                        lambda self, *a: groups.append(len(self.sims)) or original(self, *a))
+    scene = load_scene("jig_hand")
+    y_only = _settings(scene, (("y",), None))
+    sims = [Simulation(scene), Simulation(scene), Simulation(scene, settings=y_only)]
+    assert sims[0]._controller._fast_mode is not None and sims[2]._controller._fast_mode is None
+    batch.step_many(sims, [20, 20, 20])
+    assert groups == [1], "the two covered ones alone, the uncovered one in a group of one"
+    batch.step_many(sims + [Simulation(scene)], [20, 20, 20, 20])
+    assert groups == [1, 3, 1]
