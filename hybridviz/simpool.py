@@ -7,7 +7,10 @@ stepping its share of :class:`~hybridviz.sim.Simulation` objects against the wal
 * a worker has one frame clock (``FRAME_HZ``) for all its simulations: at each tick every playing
   simulation is due as many control steps as the wall clock asks for (times its speed), so none runs
   ahead, and all the due ones are advanced by ONE :func:`hybridviz.batch.step_many` call (which
-  vectorises the controller over the simulations that share scene, mode and settings); after a stall a
+  vectorises the controller over the simulations that share scene, mode and settings). Each run counts
+  the clock from a whole step period, so runs at one speed are due the same steps at every tick and
+  step in lock-step. New tabs go to the worker with the fewest simulations, ties to the one with the
+  most of the same scene (``SimPool._pick``), so a worker's batches stay large. After a stall a
   simulation makes up the debt in the next frames, up to ``MAX_CATCHUP`` seconds, and drops what is
   older (the run then reports that it fell behind real time). The time of the call is shared among the
   runs in proportion to their steps (``cpu_per_step_us``: the mean cost of a step in this worker's
