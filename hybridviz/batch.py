@@ -461,6 +461,23 @@ def _inverse(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return A_inv, bound <= control.FAST_COND_LIMIT / k
 
 
+def _inverse_square(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return (A^-1, ok) for square matrices A (B, k, k): ok (B,) where the 1-norm condition number is
+    at most ``control.FAST_COND_LIMIT`` (the fast path's guard); singular or non-finite: not ok."""
+    try:
+        A_inv = np.linalg.inv(A)
+    except np.linalg.LinAlgError:  # a singular one: invert the others one by one
+        A_inv = np.full_like(A, np.nan)
+        for i, a in enumerate(A):
+            try:
+                A_inv[i] = np.linalg.inv(a)
+            except np.linalg.LinAlgError:
+                pass
+    norms = np.abs(np.concatenate((A, A_inv), axis=2)).sum(axis=1)  # column sums of both, (B, 2k)
+    k = A.shape[-1]
+    return A_inv, norms[:, :k].max(axis=1) * norms[:, k:].max(axis=1) <= control.FAST_COND_LIMIT
+
+
 def _mv(A: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Return A x for stacks A (B, r, c) and x (B, c): (B, r)."""
     return (A @ x[..., None])[..., 0]
@@ -574,6 +591,15 @@ class _Group:
         if self.L_v is not None:
             blocks.append((-self.L_v @ J_c[:, :, :nr]).reshape(len(L), -1))
             self.slice_LJ = slice(at, at + blocks[-1].shape[1])
+            at += blocks[-1].shape[1]
+        # As many essential motions as allowable degrees of freedom: F_p = N B^-1 M does not depend on
+        # the metric, and K = [W^T J_cr; M_r] (n_robot, n_robot) gives it (the controller's fast form).
+        self.m, alpha = self.W.shape[1], self.E_p.shape[1]
+        self.slice_K = None
+        if self.m + alpha == nr:
+            K = np.concatenate((self.W.T @ J_c[:, :, :nr], (self.E_p.T @ J_t)[:, :, :nr]), axis=1)
+            blocks.append(K.reshape(len(L), -1))
+            self.slice_K = slice(at, at + nr * nr)
         full = np.hstack(blocks)
         self.L, self.b = full[:-1], full[-1]
         self.slice_A = slice(kin.J_c_start, kin.J_c_start + (k3 + self.E_p.shape[1]) * n)
@@ -717,14 +743,7 @@ class _Group:
         new, ok, tau = self._control(st, raw[:, :nr], raw[:, nr:2 * nr], raw[:, 2 * nr:-1], contact, row)
         if not everyone:
             ok &= alive
-        step = ok.tolist()
-        for i, (plant, torques, state) in enumerate(zip(plants, tau.tolist(), states)):
-            if step[i]:
-                try:
-                    plant.step_values(torques, *state)
-                except Exception as exc:  # noqa: BLE001 - this one fails, the others go on
-                    ok[i] = False
-                    self._fail(i, s, exc)
+        self._step_plants(plants, tau.tolist(), states, ok, s)
         self.fresh = False  # every row of this step was a first one or stepped alone
         if ok.all():
             for name, value in new.items():
@@ -746,6 +765,26 @@ class _Group:
             self._load(i)
             self.start[i] = s + 1
         self.dragging = bool((self.state["offset"] != self.state["applied"]).any())
+
+    def _step_plants(self, plants: list, torques: list, states: list, ok: np.ndarray, s: int) -> None:
+        """Step each plant whose row is ok; one that raises is taken out (ok False) and the rest go on."""
+        rows = np.flatnonzero(ok).tolist()
+        if len(rows) == len(plants):
+            try:
+                for plant, tau, (theta, theta_dot) in zip(plants, torques, states):
+                    plant.step_values(tau, theta, theta_dot)
+                return
+            except Exception as exc:  # noqa: BLE001 - this one fails, the others go on
+                i = plants.index(plant)  # the plants before it have stepped
+                ok[i] = False
+                self._fail(i, s, exc)
+                rows = rows[i + 1:]
+        for i in rows:
+            try:
+                plants[i].step_values(torques[i], *states[i])
+            except Exception as exc:  # noqa: BLE001 - this one fails, the others go on
+                ok[i] = False
+                self._fail(i, s, exc)
 
     def _fail(self, i: int, s: int, exc: Exception) -> None:
         """Take simulation i out of the lock-step at step s; its result is the exception."""
@@ -806,16 +845,26 @@ class _Group:
             # + H E_p^T v_r dt and tau = H (K_p M (theta_d - q) + K_d (E_p^T v_r - M qd)), rounded as
             # the reference path rounds them (K_p amplifies one ulp of theta_d).
             A = out[:, self.slice_A].reshape(B, -1, n)
-            A_T = A.transpose(0, 2, 1)
-            Gamma_inv, ok = _inverse(A @ A_T)
-            H = A_T @ Gamma_inv[:, :, self.k3:]
             M_r = A[:, self.k3:, :nr]
             e_v = v_r @ self.E_p
-            u = M_r @ np.stack((st["theta_d"][:, :nr] - theta, theta_dot), axis=2)  # M (theta_d - q), M qd
-            y = H @ np.stack((u[:, :, 0], e_v), axis=2)
+            d = (st["theta_d"][:, :nr] - theta)[..., None]
+            u = M_r @ np.concatenate((d, theta_dot[..., None]), axis=2)  # M (theta_d - q), M qd
+            x = np.concatenate((u[:, :, :1], e_v[..., None]), axis=2)
+            if self.slice_K is not None:  # square: H_r = K^-1 [0; I], virtual rows -L_v J_cr H_r
+                K_inv, ok = _inverse_square(out[:, self.slice_K].reshape(B, nr, nr))
+                H_r = K_inv[:, :, self.m:]
+                y_r = H_r @ x
+                y = np.concatenate((y_r, out[:, self.slice_LJ].reshape(B, -1, nr) @ y_r), axis=1) if (
+                    self.slice_LJ is not None) else y_r
+            else:
+                A_T = A.transpose(0, 2, 1)
+                Gamma_inv, ok = _inverse(A @ A_T)
+                H = A_T @ Gamma_inv[:, :, self.k3:]
+                H_r = H[:, :nr]
+                y = H @ x
             theta_d = (q + y[:, :, 0]) + y[:, :, 1] * dt  # the reference path's association
             r = kp * _mv(M_r, theta_d[:, :nr] - theta) + kd * (e_v - u[:, :, 1])
-            tau = _mv(H[:, :nr], r)
+            tau = _mv(H_r, r)
             if self.hold:  # (I - F_p) P = I - A^T (A A^T)^-1 A: the arbitrary directions, held loosely
                 J_tT = J_t.transpose(0, 2, 1)
                 Gt_inv, good = _inverse(J_t @ J_tT)
