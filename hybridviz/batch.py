@@ -317,6 +317,7 @@ class MechanismKinematics:
         self._in_order = slide_cols + pivot_cols == list(range(nr, n))
         self._slide_cols, self._pivot_cols = slide_cols, pivot_cols
         self._unpivoted = [ci for ci in range(k) if not self._pivot_of[ci]]  # residual angles to measure
+        self.constants: dict = {}  # the groups' constants per (mode, E_p, E_f), see _Group
 
     def path(self, waypoints: np.ndarray, duration: float, dt: float) -> np.ndarray:
         """The scene's task path at every step (:func:`path_table`), computed once per mechanism."""
@@ -484,6 +485,8 @@ def _mv(A: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 
 _CHUNK = 256  # steps kept in the row buffer before they go into the simulations' histories
+_CONSTANTS = ("W", "V", "M_f", "L_v", "virtual_cols", "virtual_in_order", "L", "b", "m", "slice_JM",
+              "slice_LJ", "slice_K", "slice_A")  # what a group's mode and essential variables fix
 
 
 class _Group:
@@ -527,8 +530,13 @@ class _Group:
         if self.mode == "selection":
             self.I_minus_S = c._I_minus_S
             self.S_sel = np.eye(3) - c._I_minus_S
-        self._prepare_force(c)
-        self._prepare_map()
+        key = (self.mode, self.E_p.tobytes(), self.E_f.tobytes())
+        constants = kin.constants.get(key)
+        if constants is None:  # W, the force filter, the virtual-rate map, the affine map's blocks
+            self._prepare_force(c)
+            self._prepare_map()
+            constants = kin.constants[key] = {name: getattr(self, name) for name in _CONSTANTS}
+        self.__dict__.update(constants)
         self.pow2 = 2.0 ** np.arange(n)
         # Row layout: the record tuple's numbers (Simulation's _record_layout), then contact,
         # saturation bits and the closure violation.
@@ -625,60 +633,78 @@ class _Group:
         c._x0 = None if np.isnan(x0[0]) else x0.tolist()
         c._first = bool(st["first"][i])
 
-    def _flush(self, i: int, stop: int, last: bool) -> None:
-        """Put buffered rows start..stop-1 of simulation i into its history and running figures.
+    def _flush(self, ids: list[int], stop: int, last: bool) -> None:
+        """Put the buffered rows start..stop-1 of simulations `ids` into their histories and running
+        figures, as Simulation.step keeps them (one set of reductions for those with equal starts).
 
-        last: this ends its count, so its latest record is built (as Simulation.step leaves it)."""
-        sim, start = self.sims[i], self.start[i]
-        self.start[i] = stop
-        if stop <= start:
-            return
-        R = self.rows[start:stop, i]
+        last: this ends their counts, so each one's latest record is built as Simulation.step leaves it.
+        """
+        by_start: dict[int, list[int]] = {}
+        for i in ids:
+            by_start.setdefault(self.start[i], []).append(i)
+            self.start[i] = stop
+        for start, group in by_start.items():
+            if stop > start:
+                self._reduce(group, self.rows[start:stop][:, group], last)
+
+    def _reduce(self, ids: list[int], R: np.ndarray, last: bool) -> None:
+        """The running figures and kept records of simulations `ids` from their rows R (T, len(ids), L)."""
         n, k3, alpha, w = self.n, self.k3, self.E_p.shape[1], self.width
-        acc, T = sim._acc, stop - start
-        steps0 = sim._steps
-        R[:, 0] *= self.dt  # the step index -> t = steps dt, as Simulation.step has it
-        t = R[:, 0]
-        err = R[:, w - n - alpha:w - n]
-        e2 = err * err
-        acc["sq_err"] += float(e2.sum())
-        acc["sq_err_axes"][:] = [a + float(v) for a, v in zip(acc["sq_err_axes"], e2.sum(axis=0))]
-        contact = R[:, w] > 0.5
-        if not contact.all():
-            acc["no_contact"] += int(T - contact.sum())
-            if acc["lost_at"] is None:
-                acc["lost_at"] = float(t[np.argmin(contact)])
-        saturated = R[:, w + 1]
-        acc["saturated"] += int(np.count_nonzero(saturated))
-        if k3:
-            acc["violation"] = max(acc["violation"], float(R[:, w + 2].max()))
-        after = steps0 + 1 + np.arange(T)  # each step's count after it
+        sims = [self.sims[i] for i in ids]
+        T = R.shape[0]
+        R[:, :, 0] *= self.dt  # the step index -> t = steps dt, as Simulation.step has it
+        t = R[:, :, 0]
+        e2 = R[:, :, w - n - alpha:w - n] ** 2
+        sq_axes = e2.sum(axis=0)
+        contact = R[:, :, w] > 0.5
+        lost = (T - contact.sum(axis=0)).tolist()
+        first_lost = np.argmin(contact, axis=0)
+        saturated = R[:, :, w + 1]
+        n_saturated = np.count_nonzero(saturated, axis=0).tolist()
+        violation = R[:, :, w + 2].max(axis=0).tolist() if k3 else None
+        steps0 = np.array([sim._steps for sim in sims])
+        after = steps0 + 1 + np.arange(T)[:, None]  # (T, nb): each step's count after it
         force = (t >= self.settle) & (after > 1)
-        if force.any():
+        n_force = force.sum(axis=0).tolist()
+        fe = None
+        if self.E_f.shape[1] and force.any():
             f = 1 + 2 * n
-            fe = (R[force, f:f + k3] - R[force, f + k3:f + 2 * k3]) @ self.E_f
-            if fe.shape[1]:
-                acc["sq_force"] += float((fe * fe).sum())
-                worst = float(np.abs(fe).max())
-                acc["max_force"] = max(acc["max_force"], worst)
+            fe = (R[:, :, f:f + k3] - R[:, :, f + k3:f + 2 * k3]) @ self.E_f
+            sq_force = np.where(force, (fe * fe).sum(axis=2), 0.0).sum(axis=0).tolist()
+            worst = np.where(force, np.abs(fe).max(axis=2), 0.0).max(axis=0).tolist()
+        kept = (after - 1) % np.array([sim.record_every for sim in sims]) == 0
+        values = R[:, :, :w]
+        for j, sim in enumerate(sims):
+            acc = sim._acc
+            acc["sq_err"] += float(sq_axes[j].sum())
+            acc["sq_err_axes"][:] = [a + v for a, v in zip(acc["sq_err_axes"], sq_axes[j].tolist())]
+            if lost[j]:
+                acc["no_contact"] += lost[j]
+                if acc["lost_at"] is None:
+                    acc["lost_at"] = float(t[first_lost[j], j])
+            acc["saturated"] += n_saturated[j]
+            if violation is not None:
+                acc["violation"] = max(acc["violation"], violation[j])
+            if fe is not None:
+                acc["sq_force"] += sq_force[j]
+                acc["max_force"] = max(acc["max_force"], worst[j])
                 if self.target_norm > 0:
-                    acc["max_rel"] = max(acc["max_rel"], worst / self.target_norm)
-            acc["n_force"] += int(force.sum())
-        acc["n"] += T
-        every, records = sim.record_every, sim._records
-        kept = np.flatnonzero((after - 1) % every == 0)
-        values = R[:, :w]
-        for j in kept:
-            records.append((*values[j].tolist(), bool(contact[j]), self._names(saturated[j])))
-        sim._steps = steps0 + T
-        sim._q = values[-1, 1:1 + n].tolist()
-        if last:
-            if len(kept) and kept[-1] == T - 1:
-                record = records[-1] = _record_of(records[-1], sim._layout)
-            else:
-                record = _record_of((*values[-1].tolist(), bool(contact[-1]), self._names(saturated[-1])),
-                                    sim._layout)
-            sim._latest = record
+                    acc["max_rel"] = max(acc["max_rel"], worst[j] / self.target_norm)
+            acc["n_force"] += n_force[j]
+            acc["n"] += T
+            records = sim._records
+            rows = np.flatnonzero(kept[:, j]).tolist()
+            for r in rows:
+                records.append((*values[r, j].tolist(), bool(contact[r, j]), self._names(saturated[r, j])))
+            sim._steps += T
+            sim._q = values[-1, j, 1:1 + n].tolist()
+            if last:
+                if rows and rows[-1] == T - 1:
+                    record = records[-1] = _record_of(records[-1], sim._layout)
+                else:
+                    record = _record_of((*values[-1, j].tolist(), bool(contact[-1, j]),
+                                         self._names(saturated[-1, j])), sim._layout)
+                sim._latest = record
 
     def _names(self, bits: float) -> tuple[str, ...]:
         """The names of the joints whose torque was clipped, from a row's saturation bits."""
@@ -697,27 +723,28 @@ class _Group:
             while b:
                 s = done % _CHUNK
                 if s == 0 and done:
-                    for i in range(b):
-                        if self.alive[i]:
-                            self._flush(i, _CHUNK, last=False)
-                        self.start[i] = 0
+                    self._flush([i for i in range(b) if self.alive[i]], _CHUNK, last=False)
+                    self.start[:b] = [0] * b
                 self._lockstep(b, s)
                 done += 1
+                finished = []
                 while b and self.counts[b - 1] <= done:
                     b -= 1
-                    self._finish(b, s + 1, results, members)
+                    finished.append(b)
+                if finished:
+                    self._finish(finished, s + 1, results, members)
 
-    def _finish(self, i: int, stop: int, results: list, members: list[int]) -> None:
-        slot = members[self.order[i]]
-        if not self.alive[i]:
-            results[slot] = self.failures[i]
-            return
-        sim = self.sims[i]
-        self._write_back(i)
-        self._flush(i, stop, last=True)
-        if self.counts[i] > 1:
-            sim._pending = True
-        results[slot] = sim._latest
+    def _finish(self, ids: list[int], stop: int, results: list, members: list[int]) -> None:
+        """Hand simulations `ids` back (state, history, figures) at the end of their counts."""
+        live = [i for i in ids if self.alive[i]]
+        for i in live:
+            self._write_back(i)
+        self._flush(live, stop, last=True)
+        for i in ids:
+            sim = self.sims[i]
+            if self.alive[i] and self.counts[i] > 1:
+                sim._pending = True
+            results[members[self.order[i]]] = sim._latest if self.alive[i] else self.failures[i]
 
     def _lockstep(self, b: int, s: int) -> None:
         """Control step s (row s of the buffer) of simulations 0..b-1, each plant its own step."""
@@ -755,7 +782,7 @@ class _Group:
             st[name][ok] = value[ok] if np.ndim(value) else value
         for i in np.flatnonzero(~ok & alive):  # past a guard: this step alone
             self._write_back(i)
-            self._flush(i, s, last=False)
+            self._flush([i], s, last=False)
             try:
                 sims[i].step(1)
             except Exception as exc:  # noqa: BLE001
@@ -789,7 +816,7 @@ class _Group:
     def _fail(self, i: int, s: int, exc: Exception) -> None:
         """Take simulation i out of the lock-step at step s; its result is the exception."""
         self._write_back(i)  # the state before the failing step
-        self._flush(i, s, last=False)
+        self._flush([i], s, last=False)
         self.alive[i] = False
         self.failures[i] = exc
 
