@@ -444,3 +444,42 @@ def test_server_load_degrades_the_frame_rate_while_drags_wait_and_recovers_with_
     totals[0] += 10.0
     totals[1] += 1
     assert load.frame_interval() == fast
+
+
+def test_a_drag_never_waits_for_the_simulation_panel_and_its_offset_reaches_the_next_step():
+    """The drag thread sends every tab's target offset: it must not wait for a panel's lock (held
+    for long by a worker round trip or by the thread fallback's stepping); a simulation stepped in
+    the server takes the latest offset at its next step."""
+    import threading
+
+    import viser
+
+    from hybridviz.ui.session import HeadlessOwner, Session
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    session = None
+    try:
+        session = Session(HeadlessOwner(server), "jig_hand")  # no pool: the panel steps it here
+        panel = session.simulation
+        sent = []
+        real = panel.sim.set_target_offset
+        panel.sim.set_target_offset = lambda offset: (sent.append(np.array(offset)), real(offset))[1]
+        session.send_target_offset(np.array([0.01, 0.0, 0.0]))
+        assert panel._pending_offset is None, "an offset before the simulation runs must not be kept"
+        panel.step(1)  # the simulation now drives the arm
+        with panel.lock:  # as while a step or a worker round trip holds it
+            offsets = (np.array([0.02, 0.0, 0.0]), np.array([0.03, 0.01, 0.0]))
+            senders = [threading.Thread(target=session.send_target_offset, args=(dr,)) for dr in offsets]
+            for sender in senders:
+                sender.start()
+                sender.join(5)
+            assert not any(sender.is_alive() for sender in senders), "the drag waited for the panel's lock"
+            assert sent == []
+        panel.step(1)
+        assert len(sent) == 1 and np.array_equal(sent[0], offsets[-1]), "the next step must take the latest"
+        panel.step(1)
+        assert len(sent) == 1
+    finally:
+        if session is not None:
+            session.close()
+        server.stop()

@@ -67,6 +67,7 @@ class SimulationPanel:
         self._mail: list = []  # (kind, value) from the worker, for the thread to draw (remote runs)
         self._mail_lock = threading.Lock()
         self._pace = None  # the pacing of the remote run, from its last frame
+        self._pending_offset = None  # the latest drag's target offset, for a simulation stepped here
         self._last_frame = 0.0  # when the drawing thread last drew this tab's mail
         self._behind_said = False
         self.frames = 0  # arm redraws since start (for tests and the frame rate)
@@ -108,6 +109,7 @@ class SimulationPanel:
             self._warned.clear()
             self._samples.clear()
             self._clear_mail()
+            self._pending_offset = None
         self._quiet = True
         try:
             self.mode.value = "west_asada"
@@ -333,6 +335,7 @@ class SimulationPanel:
             return
         with self.lock:
             self.playing = False
+            self._take_offset()
             try:
                 record = self.sim.step(n)
             except HybridvizError as exc:
@@ -365,6 +368,7 @@ class SimulationPanel:
                 self._warned.clear()
                 self._samples.clear()
                 self._clear_mail()
+                self._pending_offset = None
             if message is not None:
                 self.session.notify("Simulation stopped", message)
             self.session._draw(self.session.analysis, full=False)
@@ -390,13 +394,29 @@ class SimulationPanel:
             self._quiet = False
 
     def set_target_offset(self, dr) -> None:
-        """Let a drag move the simulated task's target while the simulation runs."""
-        with self.lock:
-            if self.sim is not None and self.active:
-                try:
-                    self.sim.set_target_offset(np.asarray(dr, dtype=float))
-                except HybridvizError:
-                    pass  # said by the lost-worker notification
+        """Let a drag move the simulated task's target while the simulation runs.
+
+        Never waits (the server's one drag thread calls it for every tab): not for this panel's
+        lock, which a worker round trip (Play, Pause, Reset) can hold for long. A worker's
+        simulation takes the offset at once (its handle queues it without waiting); one stepped
+        here (no workers) takes the latest at its next step.
+        """
+        sim = self.sim
+        if sim is None or not self.active:
+            return
+        if not self.remote:
+            self._pending_offset = np.array(dr, dtype=float)
+            return
+        try:
+            sim.set_target_offset(np.asarray(dr, dtype=float))
+        except HybridvizError:
+            pass  # said by the lost-worker notification
+
+    def _take_offset(self) -> None:
+        """Give a simulation stepped here the latest drag's offset (the caller holds the lock)."""
+        offset, self._pending_offset = self._pending_offset, None
+        if offset is not None and self.sim is not None:
+            self.sim.set_target_offset(offset)
 
     # ----------------------------------------------------------------------------------- thread
     def _ensure_thread(self) -> None:
@@ -483,6 +503,7 @@ class SimulationPanel:
                 if not self.playing or self.sim is None:
                     continue
                 n = max(1, int(round(float(self.speed.value) * frame / self.sim.dt)))
+                self._take_offset()
                 try:
                     record = self.sim.step(n)
                 except HybridvizError as exc:
