@@ -826,35 +826,61 @@ class _Group:
         """One controller step of B simulations: (the new state, ok (B,), torques (B, n_robot) [N m]).
 
         st: the state arrays (B, ...); theta, theta_dot: (B, n_robot) [rad, rad/s]; f_m: (B, 3k) the
-        wrench sensor (robot on environment); in_contact (B, 1), 1.0 or 0.0. Fills row (B, width + 3).
+        wrench sensor (robot on environment); in_contact (B, 1), 1.0 or 0.0. Fills row (B, width + 3):
+        the record's numbers (t as the step index), then contact, saturation bits, closure violation.
         ok is False where a guard failed (that simulation's step runs alone instead).
         """
-        kin, mode, dt = self.kin, self.mode, self.dt
-        kp, kd, kf, ki = self.gains
-        n, nr = self.n, self.nr
-        z = kin.features(theta)
+        z = self.kin.features(theta)
         out = z @ self.L + self.b
-        q, pose, J_t, J_c, violation, gravity = kin.unpack(theta, out, z)
-        B = q.shape[0]
-        if self.slice_LJ is not None:  # virtual rates from J_c qd = 0 (least squares)
-            qd_v = _mv(out[:, self.slice_LJ].reshape(B, -1, nr), theta_dot)
-            if self.virtual_in_order:
-                qd = np.concatenate((theta_dot, qd_v), axis=1)
-            else:
-                qd = np.zeros((B, n))
-                qd[:, :nr] = theta_dot
-                qd[:, self.virtual_cols] = qd_v
-        elif n > nr:
-            qd = np.concatenate((theta_dot, np.zeros((B, n - nr))), axis=1)
+        q, pose, J_t, J_c, violation, gravity = self.kin.unpack(theta, out, z)
+        qd = self._rates(out, theta_dot)
+        new = {"steps": st["steps"] + 1}
+        target, error_pose, v_r = self._target(st, pose, new)
+        if self.fast_motion:
+            theta_d, tau, ok = self._essential_motion(st, out, q, qd, theta, theta_dot, J_t, v_r, error_pose)
         else:
-            qd = theta_dot
-        steps = st["steps"]
-        new = {"steps": steps + 1}
+            theta_d, tau, ok = self._motion(st, q, qd, J_t, J_c, v_r, error_pose)
+        new["theta_d"] = theta_d
+        if self.mode != "no_force":
+            tau_f, good = self._force_loop(st, out, J_t, J_c, f_m, in_contact, new)
+            tau = tau + tau_f
+            ok &= good
+        tau = tau + gravity
+        B = len(q)
+        bits = self.no_bits[:B]
+        if np.abs(tau).max() > self.lowest_limit:  # else no joint can be at its limit
+            limits = self.limits[:self.nr]
+            clipped = np.clip(tau, -limits, limits)
+            bits = ((clipped != tau) @ self.pow2[:self.nr])[:, None]
+            tau = clipped
+        np.concatenate((st["steps"][:, None], q, qd, f_m, self.f_targets[:B], pose, target,
+                        error_pose @ self.E_p, tau, self.zeros_v[:B], in_contact, bits,
+                        violation[:, None] if violation is not None else self.no_bits[:B]), axis=1, out=row)
+        return new, ok, tau
+
+    def _rates(self, out: np.ndarray, theta_dot: np.ndarray) -> np.ndarray:
+        """qd (B, n): the robot rates and the virtual ones from J_c qd = 0 (least squares, -L_v J_cr)."""
+        B, n, nr = len(theta_dot), self.n, self.nr
+        if self.slice_LJ is None:
+            return np.concatenate((theta_dot, np.zeros((B, n - nr))), axis=1) if n > nr else theta_dot
+        qd_v = _mv(out[:, self.slice_LJ].reshape(B, -1, nr), theta_dot)
+        if self.virtual_in_order:
+            return np.concatenate((theta_dot, qd_v), axis=1)
+        qd = np.zeros((B, n))
+        qd[:, :nr] = theta_dot
+        qd[:, self.virtual_cols] = qd_v
+        return qd
+
+    def _target(self, st: dict, pose: np.ndarray, new: dict):
+        """The target pose (B, 3), the error to it (B, 3) (angle wrapped) and the reference twist v_r
+        (B, 3): start pose x0, the task path at this step and the target offset followed at most
+        OFFSET_SPEED (its new value and x0 at a first step go into `new`)."""
+        dt = self.dt
         x0 = st["x0"]
         if self.fresh:  # a first step: x0 from the measured pose
             x0 = new["x0"] = np.where(np.isnan(x0[:, :1]), pose, x0)
             new["first"] = False
-        path = self.path[np.minimum(steps, len(self.path) - 1)]
+        path = self.path[np.minimum(st["steps"], len(self.path) - 1)]
         disp, v_r = path[:, 0], path[:, 1]
         applied = st["applied"]
         if self.dragging:  # a target offset still being followed
@@ -865,72 +891,66 @@ class _Group:
         target = x0 + disp + applied
         error_pose = target - pose
         error_pose[:, 2] = np.arctan2(np.sin(error_pose[:, 2]), np.cos(error_pose[:, 2]))
+        return target, error_pose, v_r
 
-        if self.fast_motion:
-            # A = [J_c; M], M = E_p^T J_t (zero on the virtual joints): F_p = H M with
-            # H = A^T (A A^T)^-1 [0; I], eq. (29), and M H = I, so theta_d <- (q + H M (theta_d - q))
-            # + H E_p^T v_r dt and tau = H (K_p M (theta_d - q) + K_d (E_p^T v_r - M qd)), rounded as
-            # the reference path rounds them (K_p amplifies one ulp of theta_d).
-            A = out[:, self.slice_A].reshape(B, -1, n)
-            M_r = A[:, self.k3:, :nr]
-            e_v = v_r @ self.E_p
-            d = (st["theta_d"][:, :nr] - theta)[..., None]
-            u = M_r @ np.concatenate((d, theta_dot[..., None]), axis=2)  # M (theta_d - q), M qd
-            x = np.concatenate((u[:, :, :1], e_v[..., None]), axis=2)
-            if self.slice_K is not None:  # square: H_r = K^-1 [0; I], virtual rows -L_v J_cr H_r
-                K_inv, ok = _inverse_square(out[:, self.slice_K].reshape(B, nr, nr))
-                H_r = K_inv[:, :, self.m:]
-                y_r = H_r @ x
-                y = np.concatenate((y_r, out[:, self.slice_LJ].reshape(B, -1, nr) @ y_r), axis=1) if (
-                    self.slice_LJ is not None) else y_r
-            else:
-                A_T = A.transpose(0, 2, 1)
-                Gamma_inv, ok = _inverse(A @ A_T)
-                H = A_T @ Gamma_inv[:, :, self.k3:]
-                H_r = H[:, :nr]
-                y = H @ x
-            theta_d = (q + y[:, :, 0]) + y[:, :, 1] * dt  # the reference path's association
-            r = kp * _mv(M_r, theta_d[:, :nr] - theta) + kd * (e_v - u[:, :, 1])
-            tau = _mv(H_r, r)
-            if self.hold:  # (I - F_p) P = I - A^T (A A^T)^-1 A: the arbitrary directions, held loosely
-                J_tT = J_t.transpose(0, 2, 1)
-                Gt_inv, good = _inverse(J_t @ J_tT)
-                ok &= good
-                x = _mv(J_tT, _mv(Gt_inv, self.k_a * error_pose + self.d_a * v_r)) - self.d_a * qd
-                tau = tau + (x - _mv(A_T, _mv(Gamma_inv, _mv(A, x))))[:, :nr]
+    def _essential_motion(self, st, out, q, qd, theta, theta_dot, J_t, v_r, error_pose):
+        """theta_d (B, n), the motion torques (B, n_robot) and ok, with F_p of eq. (29) (west_asada,
+        no_force).
+
+        With A = [J_c; M], M = E_p^T J_t (zero on the virtual joints): F_p = H M, H = A^T (A A^T)^-1 [0; I]
+        (for a square choice, H = K^-1 [0; I] on the robot rows and -L_v J_cr H on the virtual ones), and
+        M H = I, so theta_d <- (q + H M (theta_d - q)) + H E_p^T v_r dt and
+        tau = H (K_p M (theta_d - q) + K_d (E_p^T v_r - M qd)), rounded as the reference path rounds them
+        (K_p amplifies one ulp of theta_d); plus the loose hold (I - F_p) P = I - A^T (A A^T)^-1 A.
+        """
+        kp, kd = self.gains[:2]
+        B, n, nr, k3 = len(q), self.n, self.nr, self.k3
+        A = out[:, self.slice_A].reshape(B, -1, n)
+        M_r = A[:, k3:, :nr]
+        e_v = v_r @ self.E_p
+        d = (st["theta_d"][:, :nr] - theta)[..., None]
+        u = M_r @ np.concatenate((d, theta_dot[..., None]), axis=2)  # M (theta_d - q), M qd
+        x = np.concatenate((u[:, :, :1], e_v[..., None]), axis=2)
+        if self.slice_K is not None:  # square: no arbitrary directions
+            K_inv, ok = _inverse_square(out[:, self.slice_K].reshape(B, nr, nr))
+            H_r = K_inv[:, :, self.m:]
+            y = H_r @ x
+            if self.slice_LJ is not None:
+                y = np.concatenate((y, out[:, self.slice_LJ].reshape(B, -1, nr) @ y), axis=1)
         else:
-            theta_d, tau, ok = self._motion(st, q, qd, J_t, J_c, v_r, error_pose)
-        new["theta_d"] = theta_d
+            A_T = A.transpose(0, 2, 1)
+            Gamma_inv, ok = _inverse(A @ A_T)
+            H = A_T @ Gamma_inv[:, :, k3:]
+            H_r = H[:, :nr]
+            y = H @ x
+        theta_d = (q + y[:, :, 0]) + y[:, :, 1] * self.dt  # the reference path's association
+        tau = _mv(H_r, kp * _mv(M_r, theta_d[:, :nr] - theta) + kd * (e_v - u[:, :, 1]))
+        if self.hold:  # the arbitrary allowable directions, held loosely near the task path
+            J_tT = J_t.transpose(0, 2, 1)
+            Gt_inv, good = _inverse(J_t @ J_tT)
+            ok &= good
+            x = _mv(J_tT, _mv(Gt_inv, self.k_a * error_pose + self.d_a * v_r)) - self.d_a * qd
+            tau = tau + (x - _mv(A_T, _mv(Gamma_inv, _mv(A, x))))[:, :nr]
+        return theta_d, tau, ok
 
-        if mode != "no_force":
-            f_target = self.f_target
-            error = f_target - f_m
-            if self.fresh and st["first"].any():  # no reading yet: start from the target
-                error[st["first"]] = 0.0
-            integral = st["integral"]
-            if self.everyone_in_contact:
-                integral = integral + error * dt
-            else:  # frozen while the contact is lost
-                integral = np.where(in_contact > 0.5, integral + error * dt, integral)
-            new["integral"] = integral
-            wrench = f_target + kf * error + ki * integral
-            if self.slice_JM is not None:  # F_f J_c^T w = J_c^T M_f w
-                tau = tau + _mv(out[:, self.slice_JM].reshape(B, nr, -1), wrench)
-            else:
-                tau_f, good = self._force(J_t, J_c, wrench)
-                ok &= good
-                tau = tau + tau_f
-        tau = tau + gravity
-        bits = self.no_bits[:B]
-        if np.abs(tau).max() > self.lowest_limit:  # else no joint can be at its limit
-            clipped = np.clip(tau, -self.limits[:nr], self.limits[:nr])
-            bits = ((clipped != tau) @ self.pow2[:nr])[:, None]
-            tau = clipped
-        # The record's numbers (t as the step index), then contact, saturation bits, closure violation.
-        np.concatenate((steps[:, None], q, qd, f_m, self.f_targets[:B], pose, target, error_pose @ self.E_p,
-                        tau, self.zeros_v[:B], in_contact, bits,
-                        violation[:, None] if violation is not None else self.no_bits[:B]), axis=1, out=row)
-        return new, ok, tau
+    def _force_loop(self, st, out, J_t, J_c, f_m, in_contact, new):
+        """The force loop's torques (B, n_robot) and ok: F_f [f_c + K_f e + K_i int e dt] with the first
+        step's reading the target and the integral frozen off contact (its new value into `new`)."""
+        dt, kf, ki = self.dt, self.gains[2], self.gains[3]
+        f_target = self.f_target
+        error = f_target - f_m
+        if self.fresh and st["first"].any():  # no reading yet: start from the target
+            error[st["first"]] = 0.0
+        integral = st["integral"]
+        if self.everyone_in_contact:
+            integral = integral + error * dt
+        else:
+            integral = np.where(in_contact > 0.5, integral + error * dt, integral)
+        new["integral"] = integral
+        wrench = f_target + kf * error + ki * integral
+        if self.slice_JM is not None:  # F_f J_c^T w = J_c^T M_f w
+            return _mv(out[:, self.slice_JM].reshape(len(f_m), self.nr, -1), wrench), True
+        return self._force(J_t, J_c, wrench)
 
     def _motion(self, st, q, qd, J_t, J_c, v_r, error_pose):
         """theta_d, the robot joints' motion torques and ok, for the modes with no closed form above
