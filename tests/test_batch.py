@@ -408,3 +408,16 @@ def test_small_groups_of_covered_choices_step_alone(monkeypatch):
     assert groups == [1], "the two covered ones alone, the uncovered one in a group of one"
     batch.step_many(sims + [Simulation(scene)], [20, 20, 20, 20])
     assert groups == [1, 3, 1]
+
+
+def test_the_kinematics_cache_goes_with_the_simulations():
+    """The batched kinematics are remembered per Mechanism, weakly: a closed tab's cost goes with it."""
+    import gc
+
+    sims = [Simulation(load_scene("jig_hand")) for _ in range(3)]
+    batch.step_many(sims, [10, 10, 10])
+    mechanisms = {id(sim.mechanism) for sim in sims}
+    assert mechanisms <= {id(m) for m in batch._KINEMATICS.keys()}
+    del sims
+    gc.collect()
+    assert not mechanisms & {id(m) for m in batch._KINEMATICS.keys()}
