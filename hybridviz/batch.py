@@ -75,6 +75,8 @@ def step_many(sims: Sequence[Simulation], counts: Sequence[int]) -> list[StepRec
     if len(sims) != len(counts):
         raise ValueError(f"step_many needs one count per simulation, got {len(sims)} sims and "
                          f"{len(counts)} counts")
+    if len({id(sim) for sim in sims}) != len(sims):
+        raise ValueError("step_many got the same simulation twice: pass each once, with the sum of its counts")
     results: list[StepRecord | Exception | None] = [None] * len(sims)
     groups: list[tuple[object, list[int]]] = []
     for i, (sim, count) in enumerate(zip(sims, counts)):

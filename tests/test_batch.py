@@ -323,6 +323,8 @@ def test_a_failing_simulation_does_not_affect_the_others():
     assert results[0].t == pytest.approx(109 * scene.dt)
     with pytest.raises(ValueError, match="one count per simulation"):
         batch.step_many(sims, [1, 2])
+    with pytest.raises(ValueError, match="the same simulation twice"):
+        batch.step_many([sims[0], sims[0]], [1, 2])
 
 
 def test_a_simulation_past_a_guard_takes_the_step_alone(monkeypatch):
