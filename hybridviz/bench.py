@@ -5,7 +5,8 @@ behind one drag update) two ways: a drag update (the configuration and settings 
 new, as while a student drags the gizmo) and a fresh configuration (nothing remembered). Beside each it
 times the naive reference below, in the same run, interleaved call by call, and gives the ratio. It
 also times one control step of the simulation (``Simulation.step(1)``: kinematics, filters, control
-law, plant step), the real-time factor ``dt / step``, and the peak memory. ``python app.py soak`` runs
+law, plant step), the real-time factor ``dt / step``, the cost per simulation-step when a worker
+process steps a class's tabs together (:func:`bench_class_step`), and the peak memory. ``python app.py soak`` runs
 many refreshes and simulated minutes in one process and reports the memory before and after.
 
 The naive reference, :func:`naive_analysis`, applies the paper's formulas literally with
@@ -396,6 +397,7 @@ def bench_control(scene_id: str, repetitions: int) -> dict:
     loop_fast, loop_naive = _interleaved(_control_loop(scene_id, False), _control_loop(scene_id, True),
                                          min(steps, 3000))
     return {
+        "class_step": bench_class_step(scene, repetitions),
         "control_step": _figure(fast, None),
         "controller_step": _figure(controller_part, None),
         "plant_step": _figure(plant_part, None),
@@ -404,6 +406,41 @@ def bench_control(scene_id: str, repetitions: int) -> dict:
                              "dt_s": dt},
         "_simulation_kib": kib,
     }
+
+
+CLASS_TABS = 15  # 30 students' simulations on the app's 2 worker processes
+FRAME_STEPS = 33  # control steps a worker gives each tab per frame (1 ms steps, 30 frames a second)
+
+
+def bench_class_step(scene, repetitions: int) -> dict:
+    """Return the CPU cost of one simulation-step when a worker steps a class's tabs together.
+
+    ``CLASS_TABS`` simulations of the scene (default settings, different target offsets) advanced
+    ``FRAME_STEPS`` steps per call by :func:`hybridviz.batch.step_many`, as a worker process does each
+    frame: CPU microseconds per simulation-step (``time.process_time``, so the machine's other load does
+    not count), median and p95 over the calls, and how many such simulations one core keeps in real time.
+    """
+    from hybridviz.batch import step_many
+    from hybridviz.sim import Simulation
+
+    sims = [Simulation(scene) for _ in range(CLASS_TABS)]
+    for k, sim in enumerate(sims):
+        sim.set_target_offset([0.0005 * k, 0.0, 0.0])
+    counts = [FRAME_STEPS] * CLASS_TABS
+    step_many(sims, counts)  # warm-up: the group's constants
+    calls = max(5, min(repetitions // 20, 60))
+    us = []
+    for _ in range(calls):
+        start = time.process_time()
+        results = step_many(sims, counts)
+        us.append((time.process_time() - start) / (FRAME_STEPS * CLASS_TABS) * 1e6)
+        failed = [r for r in results if isinstance(r, Exception)]
+        if failed:
+            raise HybridvizError(f"a class simulation of {scene.id} failed in the benchmark: {failed[0]}")
+    median, p95 = float(np.median(us)), float(np.percentile(us, 95))
+    return {"tabs": CLASS_TABS, "steps_per_call": FRAME_STEPS, "calls": calls,
+            "per_simulation_us": {"median": median, "p95": p95},
+            "real_time_simulations_per_core": float(scene.dt) / (median * 1e-6)}
 
 
 def _peak_rss_mib() -> float:
@@ -484,6 +521,12 @@ def format_report(report: dict) -> str:
             if nv is not None:
                 row += f"{nv['median_us']:>12.1f}{nv['p95_us']:>12.1f}{fig['ratio_median']:>7.1f}x"
             lines.append(row)
+        cls = r.get("class_step")
+        if cls is not None:
+            per = cls["per_simulation_us"]
+            lines.append(f"  {'class: ' + str(cls['tabs']) + ' tabs in lock-step [us/sim]':<36}"
+                         f"{per['median']:>11.1f}{per['p95']:>11.1f}   CPU per simulation-step, "
+                         f"{cls['real_time_simulations_per_core']:.0f} real-time simulations a core")
         rtf = r.get("real_time_factor")
         if rtf is not None:
             lines.append(f"  {'real-time factor (dt/step)':<36}{rtf['median']:>11.1f}{rtf['p95']:>11.1f}"
