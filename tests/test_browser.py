@@ -483,3 +483,38 @@ def test_a_drag_never_waits_for_the_simulation_panel_and_its_offset_reaches_the_
         if session is not None:
             session.close()
         server.stop()
+
+
+def test_a_tabs_own_gizmo_does_not_echo_the_dragged_pose_but_still_reports_it():
+    """DragGizmo(echo=False), as in a tab's own scene: viser's update of the gizmo queues no
+    message (nobody else views the scene), and the callback still reads the dragged pose."""
+    import asyncio
+
+    import viser
+    from viser import _messages as vm
+
+    from hybridviz.ui import drawing
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        seen = []
+
+        async def on_change(event):
+            seen.append(gizmos[event.target is gizmos[1].handle].pose())
+
+        gizmos = [drawing.DragGizmo(server.scene, on_change, name=f"/g{i}", echo=echo)
+                  for i, echo in enumerate((True, False))]
+        sent = []
+        buffer = server._websock_server.get_message_buffer()
+        real = buffer.push
+        buffer.push = lambda message: (sent.append(message), real(message))[1]
+        loop = server._websock_server._background_event_loop
+        for name in ("/g0", "/g1"):
+            update = vm.TransformControlsUpdateMessage(name=name, wxyz=(1.0, 0.0, 0.0, 0.0),
+                                                       position=(0.25, -0.5, 0.1), owner="")
+            asyncio.run_coroutine_threadsafe(server.scene._handle_transform_controls_updates(0, update),
+                                             loop).result(10)
+        assert {m.name for m in sent} == {"/g0"}, "only the echoing gizmo may queue its pose"
+        assert seen == [(0.25, -0.5, 0.0), (0.25, -0.5, 0.0)]
+    finally:
+        server.stop()

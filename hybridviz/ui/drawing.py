@@ -316,10 +316,17 @@ class DragGizmo:
     """The planar gizmo at the end effector (x, y, rotation about z); its pose minus the end
     effector's pose is dr."""
 
-    def __init__(self, scene_api, on_change, name: str = "/gizmo"):
+    def __init__(self, scene_api, on_change, name: str = "/gizmo", echo: bool = True):
+        """`echo` False: the gizmo is in one tab's own scene (``client.scene``), where viser's echo
+        of every dragged pose to the scene's other viewers reaches nobody (the dragging tab is
+        excluded from it) yet queues two messages per update on the event loop (its handling of
+        an update 19 -> 5 us) and wakes the tab's sender for nothing: it is switched off."""
         self.handle = scene_api.add_transform_controls(
             name, scale=0.28, active_axes=(True, True, False), depth_test=False, line_width=3.0)
         self.handle.on_update(on_change)
+        aux = getattr(self.handle, "_impl_aux", None)
+        if not echo and hasattr(aux, "sync_cb"):
+            aux.sync_cb = None
 
     def place(self, analysis: Analysis) -> None:
         """Put the gizmo at the end effector plus dr (does not fire the callback)."""

@@ -158,7 +158,9 @@ class Session:
         self.twist_view = drawing.TwistSpaceView(api, self.inset_origin)
         drawing.ScaleBar(api, (self.view_box[0, 0] + 0.05, self.view_box[0, 1] + 0.08))
         drawing.SceneLegend(api, (self.view_box[0, 0] + 0.75, self.view_box[0, 1] + 0.3))
-        self.gizmo = drawing.DragGizmo(api, self._on_gizmo_async)
+        # A tab's own scene (a client's) has no other viewer for viser to echo the dragged pose to.
+        self.gizmo = drawing.DragGizmo(api, self._on_gizmo_async,
+                                       echo=getattr(self.owner, "client_id", None) is None)
 
     def camera_pose(self, aspect: float = 16 / 9, covered: float = 0.25) -> dict:
         """Return the near-orthographic top view that fits this scene in the part of a canvas of
