@@ -12,10 +12,11 @@ under the session's lock, never holding both (the session takes them in the othe
 change). With the pool (the app), the workers step the simulations and stream frames; one drawing
 thread for all tabs (:class:`_Drawer`) draws each tab's latest frame in turn (older frames only add
 plot samples), skipping a tab whose session is busy (a drag) until its next turn, instead of a thread
-per tab contending for the GIL; at ``FRAME_HZ``, or ``LOADED_FRAME_HZ`` while the server process is
-loaded (drags wait for it, :class:`ServerLoad`), so that the drags keep their latency when a whole
-class plays. The status line's clock is refreshed at ``STATUS_HZ`` (at once when
-its state changes) and the plots at ``PLOT_HZ``: they are read, not watched like the arm.
+per tab contending for the GIL; at ``FRAME_HZ``, or ``LOADED_FRAME_HZ`` while the server is loaded
+(drags wait for it, :class:`ServerLoad`), so that the drags keep their latency when a whole class
+plays. The status line's clock is refreshed at ``STATUS_HZ`` (at once when its state changes) and
+the plots at ``PLOT_HZ``: they are read, not watched like the arm. A drag's target offset never
+waits for a panel's lock (:meth:`SimulationPanel.set_target_offset`).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from hybridviz.ui.session import drag_queue
 
 MODES = ("west_asada", "p_ap", "selection", "no_force")
 FRAME_HZ = 30.0  # arm redraws per second while playing
-LOADED_FRAME_HZ = 15.0  # ... while the server process is loaded (see ServerLoad)
+LOADED_FRAME_HZ = 15.0  # ... while the server is loaded (see ServerLoad)
 LOADED_WAIT = 0.010  # [s] the server is loaded while drags wait longer than this for the drag thread
 UNLOADED_WAIT = 0.004  # [s] ... and no longer loaded once they wait less than this (on average)
 PLOT_HZ = 5.0  # plot redraws per second (the arm is drawn at FRAME_HZ)
@@ -661,9 +662,9 @@ class _Drawer:
 
     A panel with new mail (a frame, a stop) is marked dirty; the thread takes the dirty panels and
     draws each one's latest frame under its session's lock, at most once per frame interval
-    (:class:`ServerLoad`: 30 Hz, 15 Hz while drags wait for the server; a stop at once). A session whose
-    lock is taken (a drag being drawn) is left for the next turn rather than waited for, so one busy
-    tab never holds up the others; its mail keeps, and only its latest frame is drawn.
+    (:class:`ServerLoad`: 30 Hz, 15 Hz while drags wait for the server; a stop at once). A session
+    whose lock is taken (a drag being drawn) is left for the next turn rather than waited for, so
+    one busy tab never holds up the others; its mail keeps, and only its latest frame is drawn.
     """
 
     def __init__(self):
