@@ -525,7 +525,7 @@ class _Group:
         self.limits = c.limits
         self.lowest_limit = float(np.min(c.limits))
         self.names = c.joint_names
-        self.offset_speed = c.OFFSET_SPEED
+        self.offset_follow = (c.OFFSET_SPEED * self.dt, c.OFFSET_RATE * self.dt, c.OFFSET_SNAP)
         self.hold = self.mode in ("west_asada", "no_force") and alpha < c.n_allowable
         self.k_a, self.d_a = ARBITRARY_STIFFNESS * c.kp, math.sqrt(ARBITRARY_STIFFNESS) * c.kd
         self.target_norm = float(np.linalg.norm(self.E_f.T @ self.f_target))
@@ -875,8 +875,8 @@ class _Group:
 
     def _target(self, st: dict, pose: np.ndarray, new: dict):
         """The target pose (B, 3), the error to it (B, 3) (angle wrapped) and the reference twist v_r
-        (B, 3): start pose x0, the task path at this step and the target offset followed at most
-        OFFSET_SPEED (its new value and x0 at a first step go into `new`)."""
+        (B, 3): start pose x0, the task path at this step and the target offset followed as the
+        controller's OFFSET_* say (its new value and x0 at a first step go into `new`)."""
         dt = self.dt
         x0 = st["x0"]
         if self.fresh:  # a first step: x0 from the measured pose
@@ -885,9 +885,10 @@ class _Group:
         path = self.path[np.minimum(st["steps"], len(self.path) - 1)]
         disp, v_r = path[:, 0], path[:, 1]
         applied = st["applied"]
-        if self.dragging:  # a target offset still being followed
-            lim = self.offset_speed * dt
-            step = np.clip(st["offset"] - applied, -lim, lim)
+        if self.dragging:  # a target offset still being followed (Controller.OFFSET_RATE, ...)
+            lim, gain, snap = self.offset_follow
+            d = st["offset"] - applied
+            step = np.where(np.abs(d) <= snap, d, np.clip(gain * d, -lim, lim))
             applied = new["applied"] = applied + step
             v_r = v_r + step / dt
         target = x0 + disp + applied

@@ -177,7 +177,15 @@ class Controller:
     instance, since only the reference path calls it.
     """
 
-    OFFSET_SPEED = 0.5  # a student's target drag is followed at most this fast [m/s or rad/s]
+    # A student's drag moves the task target a little every frame (about 30 a second). The applied
+    # offset follows the requested one to first order: each step covers OFFSET_RATE dt of the distance
+    # still to go, at most OFFSET_SPEED dt, and a distance within OFFSET_SNAP at once (then it stops
+    # exactly). Stepping at full speed until each frame's target is reached instead turns every frame
+    # into a pulse of reference velocity whose kicks through the damping term lift the jig hand's foot
+    # off its surface (any drag with a y part did, at 0.5 m/s; tests/test_control.py has the drag).
+    OFFSET_SPEED = 0.1  # [m/s, rad/s]
+    OFFSET_RATE = 8.0  # [1/s]
+    OFFSET_SNAP = 1e-9  # [m, rad]
 
     def __init__(self, mechanism: Mechanism, mode: str = "west_asada", *, settings: Settings | None = None,
                  fast: bool = True):
@@ -303,7 +311,8 @@ class Controller:
 
     @property
     def applied_offset(self) -> np.ndarray:
-        """The part of the target offset already applied (3,) (it follows at most OFFSET_SPEED)."""
+        """The part of the target offset already applied (3,) (it follows to first order, at most
+        OFFSET_SPEED)."""
         return np.array(self._applied)
 
     def set_mode(self, mode: str) -> None:
@@ -458,7 +467,9 @@ class Controller:
         F, J_t_pinv, J_c_pinv, force_map = self.filters(J_t, J_c)
         disp, v_r = reference_pose(self._waypoints, self.scene.task.duration, t)
         applied = self.applied_offset
-        step = np.clip(self.offset - applied, -self.OFFSET_SPEED * dt, self.OFFSET_SPEED * dt)
+        d = self.offset - applied
+        lim = self.OFFSET_SPEED * dt
+        step = np.where(np.abs(d) <= self.OFFSET_SNAP, d, np.clip(self.OFFSET_RATE * dt * d, -lim, lim))
         applied = applied + step
         self._applied = applied.tolist()
         v_r = v_r + step / dt

@@ -204,14 +204,19 @@ class FastPath:
 
 # ------------------------------------------------------------------------------------ the steps
 def _follow_offset(c: Controller, v_r: list) -> list:
-    """Move the applied target offset toward the requested one by at most OFFSET_SPEED dt; add the
-    step's rate to v_r (3,) in place; return the applied offset (3,)."""
+    """Move the applied target offset toward the requested one as ``Controller._update_reference``
+    does (first order, OFFSET_RATE dt of the distance, at most OFFSET_SPEED dt, within OFFSET_SNAP at
+    once); add the step's rate to v_r (3,) in place; return the applied offset (3,)."""
     applied, offset, dt = c._applied, c._offset, c.dt
     if offset != applied:  # a drag still being followed (else every step below is 0)
-        lim = c.OFFSET_SPEED * dt
+        lim, gain, snap = c.OFFSET_SPEED * dt, c.OFFSET_RATE * dt, c.OFFSET_SNAP
         for i in range(3):
             d = offset[i] - applied[i]
-            step = -lim if d < -lim else (lim if d > lim else d)
+            if d > snap or d < -snap:
+                step = gain * d
+                step = -lim if step < -lim else (lim if step > lim else step)
+            else:
+                step = d
             applied[i] = applied[i] + step
             v_r[i] = v_r[i] + step / dt
     return applied

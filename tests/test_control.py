@@ -156,6 +156,43 @@ def test_target_offset_moves_the_end_effector():
         sim.set_target_offset([1.0, 2.0])
 
 
+@pytest.mark.parametrize("phase", [0.0, 1.6, 3.1, 4.7])
+def test_a_drag_moving_every_frame_keeps_the_jig_hand_on_its_surface(phase):
+    """The load test's student: the target pulled round a 5 cm circle (4 s a turn), a new offset every
+    frame (33 steps). With the offset followed at full speed frame by frame, every one of these lost
+    contact within 1.7 s and the arm flailed at its torque limits."""
+    scene = load_scene("jig_hand")
+    sim = Simulation(scene, record_seconds=5.0)
+    lost, worst = [], 0.0
+    for frame in range(90):  # 3 s
+        a = phase + 2.0 * np.pi * frame / 30.0 / 4.0
+        sim.set_target_offset(np.array(scene.dr) + 0.05 * np.array([np.cos(a), np.sin(a), 0.0]))
+        record = sim.step(33)
+        if not record.in_contact:
+            lost.append(record.t)
+        worst = max(worst, float(np.max(np.abs(record.essential_error))))
+    assert not lost, f"contact lost at t = {lost[0]:.3f} s"
+    assert worst < 0.01, f"essential error up to {worst * 1e3:.1f} mm"
+    assert sim.summary()["torque_limit_hits"] == 0
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_the_applied_offset_reaches_the_requested_one_exactly(fast):
+    """First order toward it (never faster than OFFSET_SPEED), then the last 1e-9 in one step."""
+    controller = Controller(Mechanism(load_scene("jig_hand")), fast=fast)
+    sim = Simulation(load_scene("jig_hand"), fast=fast)
+    sim.set_target_offset([0.03, -0.01, 0.02])
+    applied = [np.zeros(3)]
+    for _ in range(3000):
+        sim.step(1)
+        applied.append(sim._controller.applied_offset)
+    steps = np.abs(np.diff(applied, axis=0))
+    assert np.all(steps <= controller.OFFSET_SPEED * sim.dt * (1 + 1e-12))
+    assert steps[0, 0] == pytest.approx(controller.OFFSET_SPEED * sim.dt)  # 8 dt * 0.03 is more
+    assert steps[0, 1] == pytest.approx(controller.OFFSET_RATE * sim.dt * 0.01)
+    assert np.array_equal(applied[-1], [0.03, -0.01, 0.02])
+
+
 def test_simulate_command_writes_json(tmp_path):
     out = tmp_path / "run.json"
     done = subprocess.run([sys.executable, "app.py", "simulate", "--scene", "peg_in_hole", "--duration", "0.2",
