@@ -243,11 +243,49 @@ def test_play_uses_the_tabs_essential_variables_and_refuses_an_impossible_task(o
     wait_until(lambda: not panel.playing, message="the pause")
 
 
-def test_play_during_a_reset_never_touches_the_ghosts_the_reset_removed(monkeypatch):
-    """Regression: Play right after Apply/Reset raised "Cannot assign to 'visible' on a removed handle".
+def test_reset_keeps_the_scene_nodes_unless_the_scene_file_changed(monkeypatch):
+    """Reset restores the scene's start; it rebuilds the tab's scene nodes only for a changed file."""
+    import dataclasses
+
+    import viser
+
+    from hybridviz.ui import drawing
+    from hybridviz.ui import session as session_module
+    from hybridviz.ui.session import HeadlessOwner, Session
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    session = None
+    try:
+        session = Session(HeadlessOwner(server), "jig_hand")
+        start = session.snapshot_text()
+        view = session.mechanism_view
+        rebuilt = []
+        real = drawing.flat_lighting
+        monkeypatch.setattr(drawing, "flat_lighting", lambda api: (rebuilt.append(api), real(api)))
+        session.set_essential(("x",), ())
+        session.apply_motion()
+        assert session.snapshot_text() != start
+        session.reset()
+        assert session.snapshot_text() == start and not rebuilt and session.mechanism_view is view
+        assert np.array_equal(session.analysis.q, session.mechanism.q_start)
+
+        edited = dataclasses.replace(session.scene, dr=(0.05, 0.0, 0.0))  # the teacher edits the file
+        monkeypatch.setattr(session_module, "load_scene", lambda scene_id: edited)
+        session.reset()
+        assert rebuilt and session.mechanism_view is not view and session.scene == edited
+        assert np.allclose(session.dr, (0.05, 0.0, 0.0))
+    finally:
+        if session is not None:
+            session.close()
+        server.stop()
+
+
+def test_play_during_a_rebuild_never_touches_the_ghosts_the_rebuild_removed(monkeypatch):
+    """Regression: Play right after a rebuild of the scene's nodes (a Reset did one every time) raised
+    "Cannot assign to 'visible' on a removed handle".
 
     Server-side and deterministic: Play is pressed (from another thread, as viser's callbacks run)
-    exactly when the Reset has removed the scene's nodes and not yet drawn the new ones.
+    exactly when a scene switch has removed the scene's nodes and not yet drawn the new ones.
     """
     import threading
 
@@ -278,7 +316,7 @@ def test_play_during_a_reset_never_touches_the_ghosts_the_reset_removed(monkeypa
                 players[0].join(0.5)
 
         monkeypatch.setattr(drawing, "flat_lighting", lighting)
-        session.reset()
+        session.set_scene("peg_in_hole")
         players[0].join(30)
         assert not errors, errors
         wait_until(lambda: panel.playing and panel.active, 10, message="Play after the reset")

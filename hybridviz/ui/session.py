@@ -115,8 +115,12 @@ class Session:
         self.owner.add_notification(title, body, auto_close_seconds=8.0, color="red" if error else "blue")
 
     def _load(self, scene_id: str, state: snapshot.SnapshotState | None = None,
-              mechanism: Mechanism | None = None) -> None:
-        """Switch to a scene (validated first: on error nothing changes)."""
+              mechanism: Mechanism | None = None, keep_views: bool = False) -> None:
+        """Switch to a scene (validated first: on error nothing changes).
+
+        keep_views: the scene is the one shown (same mechanism): keep its scene nodes and redraw them
+        instead of building them again.
+        """
         scene = mechanism.scene if mechanism is not None else load_scene(scene_id)
         mechanism = mechanism or Mechanism(scene)
         if state is None:
@@ -126,7 +130,8 @@ class Session:
         analysis = analyze(mechanism, q, dr, settings)  # raises before anything changes
         self.scene, self.mechanism = scene, mechanism
         self.q, self.dr, self.settings = np.array(q, float), np.array(dr, float), settings
-        self._build_scene_views()
+        if not keep_views:
+            self._build_scene_views()
         self._quiet = True
         try:
             self.scene_dropdown.value = scene.id
@@ -371,9 +376,17 @@ class Session:
             self._commit(q=q, dr=dr)
 
     def reset(self) -> None:
-        """Restore the scene's start: configuration, dr and settings from the scene file."""
+        """Restore the scene's start: configuration, dr and settings from the scene file.
+
+        The file is read again (a teacher may have changed it). When it has not changed, the tab's
+        scene nodes are kept and redrawn: building them again costs ~35 ms of server CPU and ~300
+        messages, and a class presses Reset often.
+        """
         with self.lock:
-            self._load(self.scene.id)
+            scene = load_scene(self.scene.id)
+            unchanged = scene == self.scene
+            self._load(scene.id, mechanism=self.mechanism if unchanged else Mechanism(scene),
+                       keep_views=unchanged)
 
     def close(self) -> None:
         """Stop what runs for this tab (the simulation thread); a drag still in line is not drawn."""
