@@ -11,7 +11,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from hybridviz import batch, control
+from hybridviz import batch, batch_kinematics, control
 from hybridviz.analysis import Settings
 from hybridviz.control import Controller, reference_pose
 from hybridviz.errors import HybridvizError
@@ -100,7 +100,7 @@ def test_batched_kinematics_equal_pinocchio(scene_name, rotate):
     scene = _rotated(scene) if rotate else scene
     mechanism = Mechanism(scene)
     controller = Controller(mechanism, fast=False)
-    kin = batch.MechanismKinematics(mechanism, controller)
+    kin = batch_kinematics.MechanismKinematics(mechanism, controller)
     nr = controller.n_robot
     theta = mechanism.q_start[:nr] + np.random.default_rng(3).normal(0.0, 0.3, (6, nr))
     q, pose, J_t, J_c, violation, gravity = kin.evaluate(theta)
@@ -127,7 +127,7 @@ def test_batched_kinematics_equal_pinocchio(scene_name, rotate):
 
 def test_the_kinematics_jacobians_are_the_derivatives_of_the_poses():
     """Central differences of PlanarTree.poses against PlanarTree.jacobians (a prismatic joint in)."""
-    tree = batch.PlanarTree([(-1, 0.1, 0.2, 0.3, True), (0, 1.0, 0.0, 0.0, False), (1, 0.5, 0.1, -0.2, True)],
+    tree = batch_kinematics.PlanarTree([(-1, 0.1, 0.2, 0.3, True), (0, 1.0, 0.0, 0.0, False), (1, 0.5, 0.1, -0.2, True)],
                             [(2, 0.4, -0.3, 0.5), (1, 0.2, 0.1, 0.0)])
     q = np.array([[0.4, 0.3, -0.7]])
     nodes = [4, 5]
@@ -148,7 +148,7 @@ def test_the_kinematics_jacobians_are_the_derivatives_of_the_poses():
 def test_path_table_is_the_reference_pose_at_every_step(scene_name):
     scene = load_scene(scene_name)
     waypoints = np.array(scene.task.waypoints, dtype=float)
-    table = batch.path_table(waypoints, scene.task.duration, scene.dt)
+    table = batch_kinematics.path_table(waypoints, scene.task.duration, scene.dt)
     for k in range(len(table) + 5):
         disp, twist = reference_pose(waypoints, scene.task.duration, k * scene.dt)
         entry = table[min(k, len(table) - 1)]
@@ -419,7 +419,7 @@ def test_the_kinematics_cache_goes_with_the_simulations():
     sims = [Simulation(load_scene("jig_hand")) for _ in range(3)]
     batch.step_many(sims, [10, 10, 10])
     mechanisms = {id(sim.mechanism) for sim in sims}
-    assert mechanisms <= {id(m) for m in batch._KINEMATICS.keys()}
+    assert mechanisms <= {id(m) for m in batch_kinematics._REMEMBERED.keys()}
     del sims
     gc.collect()
-    assert not mechanisms & {id(m) for m in batch._KINEMATICS.keys()}
+    assert not mechanisms & {id(m) for m in batch_kinematics._REMEMBERED.keys()}
