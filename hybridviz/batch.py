@@ -127,34 +127,30 @@ def _inverse(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     non-finite matrix is not ok.
     """
     k = A.shape[-1]
-    if k == 1:
-        A_inv = 1.0 / A
-    else:
-        try:
-            A_inv = np.linalg.inv(A)
-        except np.linalg.LinAlgError:  # a singular one: invert the others one by one
-            A_inv = np.full_like(A, np.nan)
-            for i, a in enumerate(A):
-                try:
-                    A_inv[i] = np.linalg.inv(a)
-                except np.linalg.LinAlgError:
-                    pass
+    A_inv = 1.0 / A if k == 1 else _stacked_inverse(A)
     bound = np.trace(A, axis1=1, axis2=2) * np.trace(A_inv, axis1=1, axis2=2)
     return A_inv, bound <= control.FAST_COND_LIMIT / k
 
 
-def _inverse_square(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Return (A^-1, ok) for square matrices A (B, k, k): ok (B,) where the 1-norm condition number is
-    at most ``control.FAST_COND_LIMIT`` (the fast path's guard); singular or non-finite: not ok."""
+def _stacked_inverse(A: np.ndarray) -> np.ndarray:
+    """Return the inverses of a stack A (B, k, k); a singular matrix's inverse is all NaN (the guards
+    then refuse it), the others are inverted one by one."""
     try:
-        A_inv = np.linalg.inv(A)
-    except np.linalg.LinAlgError:  # a singular one: invert the others one by one
+        return np.linalg.inv(A)
+    except np.linalg.LinAlgError:
         A_inv = np.full_like(A, np.nan)
         for i, a in enumerate(A):
             try:
                 A_inv[i] = np.linalg.inv(a)
             except np.linalg.LinAlgError:
                 pass
+        return A_inv
+
+
+def _inverse_square(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return (A^-1, ok) for square matrices A (B, k, k): ok (B,) where the 1-norm condition number is
+    at most ``control.FAST_COND_LIMIT`` (the fast path's guard); singular or non-finite: not ok."""
+    A_inv = _stacked_inverse(A)
     norms = np.abs(np.concatenate((A, A_inv), axis=2)).sum(axis=1)  # column sums of both, (B, 2k)
     k = A.shape[-1]
     return A_inv, norms[:, :k].max(axis=1) * norms[:, k:].max(axis=1) <= control.FAST_COND_LIMIT
