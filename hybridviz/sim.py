@@ -452,6 +452,15 @@ class Plant:
 
 
 _CONTACT_LOST = "contact lost: the jig hand has lifted off the surface"
+
+
+class SimulationDivergedError(HybridvizError):
+    """The run blew up (a state that is no longer finite); only ``Simulation.reset`` recovers."""
+
+
+def _diverged(t: float, why: str) -> str:
+    return (f"the simulation diverged by t = {t:.3f} s ({why}): the controller lost the arm, "
+            f"e.g. past a singular configuration or its torque limits; press Reset to start again")
 _RECORD_FIELDS = tuple(f.name for f in dataclasses.fields(StepRecord))
 
 
@@ -637,11 +646,25 @@ class Simulation:
 
     # ------------------------------------------------------------------------------------- step
     def step(self, n: int = 1) -> StepRecord:
-        """Advance n control steps (each one plant step of dt) and return the last record."""
+        """Advance n control steps (each one plant step of dt) and return the last record.
+
+        Raises SimulationDivergedError (a HybridvizError) when the run has blown up: the joint state
+        is no longer finite, or a decomposition failed on it. The simulation then stays where it
+        was left (every later step raises too) until ``reset``.
+        """
         if n < 1:
             raise HybridvizError(f"step needs n >= 1, got {n}")
-        if not self.fast:
-            return self._step_reference(n)
+        t = self.t
+        try:
+            record = self._step_fast(n) if self.fast else self._step_reference(n)
+        except np.linalg.LinAlgError as exc:
+            raise SimulationDivergedError(_diverged(self.t if self.t > t else t, str(exc))) from exc
+        if not all(map(math.isfinite, self._q)):
+            raise SimulationDivergedError(_diverged(self.t, "the joint state is no longer finite"))
+        return record
+
+    def _step_fast(self, n: int) -> StepRecord:
+        """:meth:`step` on the fast path: the controller's and the plant's float steps."""
         (plant, control, advance, read_state, dt, settle, acc, sq_axes, ef_rows, ef_index, target_norm,
          records, layout, every) = self._context
         append = records.append

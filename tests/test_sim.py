@@ -238,3 +238,28 @@ def test_summary_running_sums_equal_the_full_history(scene_name):
     assert summary["torque_limit_hits"] == sum(r.torque_saturated for r in records)
     assert summary["time_without_contact"] == pytest.approx(sum(not r.in_contact for r in records) * scene.dt)
     assert summary["steps"] == 900 and summary["t"] == pytest.approx(0.9)
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_a_run_that_blows_up_stops_with_a_clear_error(fast):
+    """A state that is no longer finite (here injected into the plant) ends the run with a one-line
+    HybridvizError that says when and what to do, on every path, and every later step says it again."""
+    from hybridviz.batch import step_many
+    from hybridviz.sim import SimulationDivergedError
+
+    scene = load_scene("jig_hand")
+    sims = [Simulation(scene, fast=fast) for _ in range(3)]
+    for sim in sims:
+        sim.step(20)
+    sims[0]._plant.bodies[1].angular_velocity = float("nan")
+    with pytest.raises(SimulationDivergedError, match=r"diverged by t = 0\.0[2-3]\d s .*press Reset") as caught:
+        sims[0].step(10)
+    assert "\n" not in str(caught.value) and isinstance(caught.value, HybridvizError)
+    with pytest.raises(SimulationDivergedError):
+        sims[0].step(1)
+    sims[1]._plant.bodies[1].angular_velocity = float("nan")
+    results = step_many(sims[1:], [10, 10])  # in a group: the blown-up one fails, the other goes on
+    assert isinstance(results[0], SimulationDivergedError)
+    assert results[1].t == pytest.approx(0.029) and np.all(np.isfinite(results[1].q))
+    sims[0].reset()
+    assert np.all(np.isfinite(sims[0].step(5).q))
