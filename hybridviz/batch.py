@@ -40,7 +40,6 @@ against both.
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Sequence
 from itertools import chain
 
@@ -675,29 +674,3 @@ class _Group:
         Z = U_inv @ self.V
         Sf_inv, good = _inverse(self.V.T @ Z)
         return _mv(J_cT, _mv(Z, _mv(Sf_inv, wrench @ self.E_f)) @ self.W.T)[:, :self.nr], ok & good
-
-
-# -------------------------------------------------------------------------------- benchmark
-def measure_batch(scene, sizes: Sequence[int] = (1, 5, 15, 30), settings=None, steps: int = 200,
-                  repeats: int = 3) -> dict[int, float]:
-    """Return CPU microseconds per simulation-step of :func:`step_many` for groups of each size.
-
-    The plant is in; CPU time (``time.process_time``), not wall time, so the figure is the cost that
-    decides how many simulations a core holds and not the machine's load. scene: a Scene; settings:
-    its essential variables (None: the scene's). Each group's simulations start from different target
-    offsets and are warmed up for 50 steps; the figure is the median of `repeats` calls of `steps`
-    steps each.
-    """
-    figures = {}
-    for size in sizes:
-        sims = [Simulation(scene, settings=settings) for _ in range(size)]
-        for k, sim in enumerate(sims):
-            sim.set_target_offset([0.0005 * k, 0.0, 0.0])
-        step_many(sims, [50] * size)
-        times = []
-        for _ in range(repeats):
-            start = time.process_time()
-            step_many(sims, [steps] * size)
-            times.append(time.process_time() - start)
-        figures[size] = float(np.median(times)) / (steps * size) * 1e6
-    return figures

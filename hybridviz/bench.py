@@ -420,27 +420,43 @@ def bench_class_step(scene, repetitions: int) -> dict:
     frame: CPU microseconds per simulation-step (``time.process_time``, so the machine's other load does
     not count), median and p95 over the calls, and how many such simulations one core keeps in real time.
     """
-    from hybridviz.batch import step_many
-    from hybridviz.sim import Simulation
-
-    sims = [Simulation(scene) for _ in range(CLASS_TABS)]
-    for k, sim in enumerate(sims):
-        sim.set_target_offset([0.0005 * k, 0.0, 0.0])
-    counts = [FRAME_STEPS] * CLASS_TABS
-    step_many(sims, counts)  # warm-up: the group's constants
     calls = max(5, min(repetitions // 20, 60))
-    us = []
-    for _ in range(calls):
-        start = time.process_time()
-        results = step_many(sims, counts)
-        us.append((time.process_time() - start) / (FRAME_STEPS * CLASS_TABS) * 1e6)
-        failed = [r for r in results if isinstance(r, Exception)]
-        if failed:
-            raise HybridvizError(f"a class simulation of {scene.id} failed in the benchmark: {failed[0]}")
+    us = lockstep_times(scene, CLASS_TABS, FRAME_STEPS, calls)
     median, p95 = float(np.median(us)), float(np.percentile(us, 95))
     return {"tabs": CLASS_TABS, "steps_per_call": FRAME_STEPS, "calls": calls,
             "per_simulation_us": {"median": median, "p95": p95},
             "real_time_simulations_per_core": float(scene.dt) / (median * 1e-6)}
+
+
+def lockstep_times(scene, size: int, steps: int, calls: int, settings=None) -> list[float]:
+    """Return CPU microseconds per simulation-step of `calls` calls of :func:`hybridviz.batch.step_many`.
+
+    `size` simulations of the scene (settings: its essential variables, None for the scene's) start from
+    different target offsets, are warmed up by one call (the group's constants), then advance `steps`
+    steps a call; CPU time (``time.process_time``), so the machine's other load does not count.
+    """
+    from hybridviz.batch import step_many
+    from hybridviz.sim import Simulation
+
+    sims = [Simulation(scene, settings=settings) for _ in range(size)]
+    for k, sim in enumerate(sims):
+        sim.set_target_offset([0.0005 * k, 0.0, 0.0])
+    counts = [steps] * size
+    step_many(sims, counts)
+    us = []
+    for _ in range(calls):
+        start = time.process_time()
+        results = step_many(sims, counts)
+        us.append((time.process_time() - start) / (steps * size) * 1e6)
+        failed = [r for r in results if isinstance(r, Exception)]
+        if failed:
+            raise HybridvizError(f"a simulation of {scene.id} failed in the benchmark: {failed[0]}")
+    return us
+
+
+def measure_batch(scene, sizes=(1, 5, 15, 30), settings=None, steps: int = 200, repeats: int = 3) -> dict:
+    """Return the median of :func:`lockstep_times` for groups of each size: {size: us per simulation-step}."""
+    return {size: float(np.median(lockstep_times(scene, size, steps, repeats, settings))) for size in sizes}
 
 
 def _peak_rss_mib() -> float:

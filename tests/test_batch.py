@@ -11,7 +11,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from hybridviz import batch, batch_kinematics, control
+from hybridviz import batch, batch_kinematics, bench, control
 from hybridviz.analysis import Settings
 from hybridviz.control import Controller, reference_pose
 from hybridviz.errors import HybridvizError
@@ -390,7 +390,7 @@ def test_what_the_batch_does_not_cover_steps_alone():
 
 
 def test_measure_batch_returns_microseconds_per_simulation_step():
-    figures = batch.measure_batch(load_scene("jig_hand"), sizes=(1, 3), steps=20, repeats=1)
+    figures = bench.measure_batch(load_scene("jig_hand"), sizes=(1, 3), steps=20, repeats=1)
     assert set(figures) == {1, 3} and all(v > 0.0 for v in figures.values())
 
 
