@@ -455,6 +455,41 @@ def test_set_props_sends_one_message_with_only_the_changed_props_and_nothing_whe
         server.stop()
 
 
+def test_a_hidden_ghost_sends_nothing_and_shows_the_latest_drag_when_shown_again():
+    """While a simulation drives the arm its ghosts are hidden: a drag then poses them for nobody, so
+    it sends no ghost message; shown again, each ghost is at the last drag's q + dtheta."""
+    import viser
+
+    from hybridviz.ui.session import HeadlessOwner, Session
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        session = Session(HeadlessOwner(server), "jig_hand")
+        ghost_names = {ghost.handle._impl.name for ghost in session.ghosts}
+        sent = []
+        buffer = server._websock_server.get_message_buffer()
+        real = buffer.push
+        buffer.push = lambda message: (sent.append(message), real(message))[1]
+        p_ee, angle_ee = session.analysis.T_world_ee
+        session.show_ghosts(False)
+        for k in range(1, 4):
+            session.drag(p_ee[0] + 0.02 * k, p_ee[1] - 0.01 * k, angle_ee)
+        ghost_updates = [m for m in sent if getattr(m, "name", None) in ghost_names
+                         and type(m).__name__ == "SceneNodeUpdateMessage"]
+        assert ghost_updates == [], "hidden ghosts must not be redrawn"
+        assert len(sent) > 0, "the drags themselves were drawn"
+        session.show_ghosts(True)
+        analysis = session.analysis
+        for ghost in session.ghosts:
+            assert ghost.handle.visible
+            poses = session.mechanism.link_poses(analysis.q + getattr(analysis, ghost.attribute))
+            expected = np.array([(poses[link][0][0], poses[link][0][1], 0.0) for link in ghost.links], np.float32)
+            np.testing.assert_array_equal(ghost.handle.batched_positions, expected)
+        assert any(getattr(m, "name", None) in ghost_names for m in sent[len(ghost_updates):])
+    finally:
+        server.stop()
+
+
 def test_server_load_degrades_the_frame_rate_while_drags_wait_and_recovers_with_hysteresis():
     """ServerLoad on an injected clock and drag-wait totals: 30 Hz until drags wait more than
     LOADED_WAIT on average over a window, 15 Hz until they wait less than UNLOADED_WAIT."""

@@ -233,6 +233,7 @@ class GhostArm:
         self.attribute = attribute
         self.links = [(robot.name, link.name) for robot in mechanism.scene.robots for link in robot.links]
         self._drawn: bytes | None = None  # q + dtheta on the page
+        self._hidden: Analysis | None = None  # the latest analysis asked for while hidden, if any
         self.handle = None
         if not self.links:
             return
@@ -248,11 +249,24 @@ class GhostArm:
             opacity=GHOST_OPACITY, lod="off", flat_shading=True, cast_shadow=False, receive_shadow=False)
 
     def set_visible(self, visible: bool) -> None:
-        if self.handle is not None:
-            self.handle.visible = visible
+        """Show or hide the ghost. A hidden ghost is not redrawn (every drag of a playing tab would
+        pose it for nobody); shown again, it is first posed at the latest analysis asked for."""
+        if self.handle is None:
+            return
+        if visible and self._hidden is not None:
+            analysis, self._hidden = self._hidden, None
+            self._pose(analysis)
+        self.handle.visible = visible
 
     def update(self, analysis: Analysis) -> None:
-        """Pose the ghost at ``analysis.q + dtheta``; nothing to do when that is the one drawn."""
+        """Pose the ghost at ``analysis.q + dtheta`` (while hidden: when it is shown again); nothing
+        to do when that is the one drawn."""
+        if self.handle is not None and not self.handle.visible:
+            self._hidden = analysis
+            return
+        self._pose(analysis)
+
+    def _pose(self, analysis: Analysis) -> None:
         q = analysis.q + getattr(analysis, self.attribute)
         key = q.tobytes()
         if self.handle is None or key == self._drawn:
