@@ -492,7 +492,8 @@ def test_a_hidden_ghost_sends_nothing_and_shows_the_latest_drag_when_shown_again
 
 def test_server_load_degrades_the_frame_rate_while_drags_wait_and_recovers_with_hysteresis():
     """ServerLoad on an injected clock and drag-wait totals: 30 Hz until drags wait more than
-    LOADED_WAIT on average over a window, 15 Hz until they wait less than UNLOADED_WAIT."""
+    LOADED_WAIT on average over a window, 15 Hz until they wait less than UNLOADED_WAIT; the plots
+    likewise at PLOT_HZ, or LOADED_PLOT_HZ while loaded."""
     from hybridviz.ui import simulation as sim_ui
 
     clock, totals = [0.0], [0.0, 0]
@@ -505,13 +506,17 @@ def test_server_load_degrades_the_frame_rate_while_drags_wait_and_recovers_with_
         return load.frame_interval()
 
     fast, slow = 1.0 / sim_ui.FRAME_HZ, 1.0 / sim_ui.LOADED_FRAME_HZ
+    assert sim_ui.LOADED_PLOT_HZ < sim_ui.PLOT_HZ
     assert load.frame_interval() == fast  # nothing measured yet
     assert second(100, 0.5 * sim_ui.LOADED_WAIT) == fast
+    assert load.plot_interval() == 1.0 / sim_ui.PLOT_HZ
     assert second(0, 0.0) == fast  # no drags: nothing waits
     assert second(100, 2.0 * sim_ui.LOADED_WAIT) == slow
+    assert load.plot_interval() == 1.0 / sim_ui.LOADED_PLOT_HZ
     middle = (sim_ui.LOADED_WAIT + sim_ui.UNLOADED_WAIT) / 2.0
     assert second(100, middle) == slow, "between the thresholds the rate must stay where it was"
     assert second(100, 0.5 * sim_ui.UNLOADED_WAIT) == fast
+    assert load.plot_interval() == 1.0 / sim_ui.PLOT_HZ
     assert second(100, middle) == fast
     clock[0] += 0.5  # within a window nothing is re-measured
     totals[0] += 10.0

@@ -15,7 +15,7 @@ plot samples), skipping a tab whose session is busy (a drag) until its next turn
 per tab contending for the GIL; at ``FRAME_HZ``, or ``LOADED_FRAME_HZ`` while the server is loaded
 (drags wait for it, :class:`ServerLoad`), so that the drags keep their latency when a whole class
 plays. The status line's clock is refreshed at ``STATUS_HZ`` (at once when its state changes) and
-the plots at ``PLOT_HZ``: they are read, not watched like the arm. A drag's target offset never
+the plots at ``PLOT_HZ`` (``LOADED_PLOT_HZ`` while loaded): they are read, not watched like the arm. A drag's target offset never
 waits for a panel's lock (:meth:`SimulationPanel.set_target_offset`).
 """
 
@@ -38,6 +38,7 @@ LOADED_FRAME_HZ = 15.0  # ... while the server is loaded (see ServerLoad)
 LOADED_WAIT = 0.010  # [s] the server is loaded while drags wait longer than this for the drag thread
 UNLOADED_WAIT = 0.004  # [s] ... and no longer loaded once they wait less than this (on average)
 PLOT_HZ = 5.0  # plot redraws per second (the arm is drawn at FRAME_HZ)
+LOADED_PLOT_HZ = 2.0  # ... while the server is loaded (each redraw sends every plot's last seconds)
 STATUS_HZ = 5.0  # status-line clock refreshes per second while playing (changes of state at once)
 PLOT_SECONDS = 6.0  # the plots show the last this many simulated seconds
 PLOT_POINTS = 300  # at most this many points per series
@@ -460,8 +461,9 @@ class SimulationPanel:
             self._mail.clear()
         self._pace = None
 
-    def _drain(self) -> None:
-        """Draw the latest frame the worker streamed (older ones only add plot samples).
+    def _drain(self, plot_interval: float = 1.0 / PLOT_HZ) -> None:
+        """Draw the latest frame the worker streamed (older ones only add plot samples), and the
+        plots if they were last drawn `plot_interval` seconds ago or more.
 
         Called by the drawing thread (:class:`_Drawer`) with the session's lock held.
         """
@@ -484,7 +486,7 @@ class SimulationPanel:
                 self._draw(None, plots=False)
             return
         now = time.perf_counter()
-        self._draw(records[-1], plots=now - self._last_plot >= 1.0 / PLOT_HZ, earlier=records[:-1])
+        self._draw(records[-1], plots=now - self._last_plot >= plot_interval, earlier=records[:-1])
         pace = self._pace
         if pace is not None and pace.get("behind") and not self._behind_said and self.playing:
             self._behind_said = True
@@ -656,6 +658,11 @@ class ServerLoad:
         while the server is loaded (every streamed frame still adds its plot sample)."""
         return 1.0 / (LOADED_FRAME_HZ if self.update() else FRAME_HZ)
 
+    def plot_interval(self) -> float:
+        """Seconds between two plot redraws of one playing tab: 1/PLOT_HZ, or 1/LOADED_PLOT_HZ while
+        the server is loaded (as judged by the last :meth:`frame_interval`)."""
+        return 1.0 / (LOADED_PLOT_HZ if self.loaded else PLOT_HZ)
+
 
 class _Drawer:
     """The one thread that draws every tab's streamed simulation frames, in turn.
@@ -691,6 +698,7 @@ class _Drawer:
                 batch = list(self._dirty.values())
                 self._dirty.clear()
             interval, later, drawn = self.load.frame_interval(), [], 0
+            plot_interval = self.load.plot_interval()
             for panel in batch:
                 wait = panel._due(time.perf_counter(), interval)
                 if wait > 0.0:
@@ -706,7 +714,7 @@ class _Drawer:
                     continue
                 error = None
                 try:
-                    panel._drain()
+                    panel._drain(plot_interval)
                 except Exception as exc:  # noqa: BLE001 - reported to the student and on stderr
                     import traceback
 
