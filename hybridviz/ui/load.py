@@ -7,8 +7,9 @@ protocol with viser's own message classes (``viser._messages``): each connects a
 messages its session sends, and then drags the gizmo at 20 Hz (``TransformControlsDragStartMessage``,
 ``TransformControlsUpdateMessage``, ``...DragEndMessage``), ticks an essential-variable toggle now and
 then (``GuiUpdateMessage``) and presses "Apply motion" and "Reset". A drag update waits for the answer
-of the previous one (a frame with the session's redrawn nodes or panels), so the refresh latency is
-the time from sending a drag update to receiving its redraw.
+of the previous one (a frame with the session's redrawn scene nodes, which a simulation frame never
+passes for: ``ANSWER_TYPES``), so the refresh latency is the time from sending a drag update to
+receiving its redraw.
 
 Each student also presses Play in its tab's Simulation folder (and again after each Reset, which
 rebuilds it), so the simulations run where the app runs them: in the app's pool of worker processes
@@ -43,8 +44,11 @@ HOST = "127.0.0.1"
 DRAG_HZ = 20.0  # viser sends about one drag update every 50 ms
 MAX_CLIENTS = 100
 MAX_DURATION = 600.0
-REDRAW_TYPES = frozenset({"SceneNodeUpdateMessage", "GuiUpdateMessage", "SetPositionMessage",
-                          "SetOrientationMessage", "ArrowMessage", "LineSegmentsMessage"})
+ANSWER_TYPES = frozenset({"SceneNodeUpdateMessage", "NotificationShowMessage"})
+"""What answers a drag or a toggle: its redraw's scene-node updates (``drawing.set_props``: the dr
+arrows, the twist inset, the ghosts), which a streamed simulation frame never sends (it poses the arm's
+frames with SetPosition/SetOrientation and updates the status and the plots), or a notification saying
+why it was not applied. So a playing tab's frames never pass for a drag's answer."""
 
 
 # --------------------------------------------------------------------------------------------------
@@ -208,9 +212,9 @@ async def _drive(ws, vm, ui, seconds, start_at, play, rec, index) -> None:
                 if m["type"] == "NotificationShowMessage":
                     title = m.get("props", {}).get("title", "?")
                     rec["notifications"][title] = rec["notifications"].get(title, 0) + 1
-            # A drag is answered by its redraw or by a notification saying why it was not applied; a
-            # toggle or a button by whatever the session sends (Reset rebuilds the scene).
-            if kinds & REDRAW_TYPES or "NotificationShowMessage" in kinds or (pending["kind"] != "drag" and kinds):
+            # A drag or a toggle is answered by its redraw or a notification (ANSWER_TYPES); a button
+            # by whatever the session sends (Play may change only the status line).
+            if kinds & ANSWER_TYPES or (pending["kind"] == "button" and kinds):
                 rec[f"{pending['kind']}_latency_s"].append(time.perf_counter() - pending["t"])
                 pending["t"] = None
                 answered.set()
