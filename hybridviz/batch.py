@@ -6,11 +6,13 @@ each simulation by its own number of control steps with the same result, to roun
 
 Why: a ``Simulation.step`` is tens of microseconds of Python overhead on 3 x 5 matrices (about 250 us
 on the reference path, which runs every choice of essential variables the controller's fast path does
-not cover). Simulations whose arithmetic has the same shape (equal scenes, mode and essential
-variables) are stepped in lock-step as arrays of shape (B, ...), with the plants kept separate (one
-pymunk space each, ``Plant.step_values``). The control law is the module docstring of
-:mod:`hybridviz.control` (conventions: DESIGN.md) in closed forms that cover every feasible choice of
-essential variables and every mode, with J_c of full row rank and ``G = J_c J_c^T``:
+not cover). Simulations of equal scene and mode are stepped in lock-step as arrays of shape (B, ...)
+whatever their essential variables (per-simulation masks where they differ: a class toggling an
+essential axis splits a worker's tabs into choices, and a lock-step costs about the same numpy calls
+whatever its size), with the plants kept separate (one pymunk space each, ``Plant.step_values``).
+The control law is the module docstring of :mod:`hybridviz.control` (conventions: DESIGN.md) in closed
+forms that cover every feasible choice of essential variables and every mode, with J_c of full row rank
+and ``G = J_c J_c^T``:
 
 - kinematics: everything but the angles is affine in the cosines and sines of the robot joints'
   angles, so one matrix product gives J_t, J_c, the gravity torques and the virtual joints' slides
@@ -19,13 +21,18 @@ essential variables and every mode, with J_c of full row rank and ``G = J_c J_c^
   (alpha, n) and ``A = [J_c; M]``, ``F_p = P M^T (M P M^T)^-1 M = A^T (A A^T)^-1 [0; I] M``
   (``P = I - J_c^T G^-1 J_c``; the block inverse of ``A A^T`` has ``(M P M^T)^-1`` in its corner), for
   ``west_asada`` and ``no_force``; ``F = P`` (eq. (11)) for ``p_ap``; ``F = J_t^+ (I - S) J_t`` for
-  ``selection``;
+  ``selection``. With different essential axes side by side, M is padded to the full set,
+  ``M = D J_t`` with a 0/1 mask D of the simulation's axes, and ``A A^T + diag(1 - D)`` is inverted:
+  the padded block is decoupled (zero rows and columns of ``A A^T``), so its inverse is
+  ``((A A^T)_own^-1, I)`` and the padded rows contribute nothing (:class:`_Group`); essential motions
+  along general directions (not axes of the task frame) group with equal choices only;
 - the arbitrary allowable directions held loosely: ``(I - F_p) P = I - A^T (A A^T)^-1 A``, the
   projector onto the allowable motions that move no essential variable;
 - force filter, eq. (30): with ``W`` an orthonormal basis of the wrenches that load no passive joint
   (constant: the passive columns of J_c are), ``V = W^T E_f`` and ``Z = (W^T G W)^-1 V``,
   ``F_f J_c^T w = J_c^T W Z (V^T Z)^-1 E_f^T w`` (the joint-torque metric, as in
-  ``Controller.filters``); a square V gives the constant ``J_c^T W V^-1 E_f^T w``;
+  ``Controller.filters``); a square V gives the constant ``J_c^T W V^-1 E_f^T w``; different essential
+  forces side by side: E_f padded with zero columns, ``V^T Z`` as ``A A^T``;
 - the first-step force reading, the force integral frozen off contact, the target-offset rate limit,
   gravity feed-forward, torque clipping and saturation names: as ``Controller._update_reference``.
 
@@ -51,10 +58,12 @@ from hybridviz.control import ARBITRARY_STIFFNESS, Controller
 from hybridviz.sim import Simulation, StepRecord, _record_of
 
 MIN_COVERED_GROUP = 8
-"""Where the controller's fast path covers the choice (``Simulation.step`` about 25-90 us a step),
-groups smaller than this step each simulation alone: a lock-step costs about 130 us of numpy calls
-whatever its size, plus each plant's step. Other choices (the reference path, about 250 us) are
-stepped together from one simulation on."""
+"""Where the controller's fast path covers every member's choice (``Simulation.step`` about 25-90 us a
+step), groups smaller than this step each simulation alone: a lock-step costs about 130 us of numpy
+calls whatever its size, plus each plant's step (jig hand, 33-step frames: even at 8, alone or
+together, mixed choices or not). A group with another choice (the reference path, about 250 us) is
+stepped together from one simulation on, its covered members too: next to a lock-step that runs
+anyway, one covered member costs about what it costs alone and two or more cost less."""
 
 
 def step_many(sims: Sequence[Simulation], counts: Sequence[int]) -> list[StepRecord | Exception | None]:
@@ -90,7 +99,7 @@ def step_many(sims: Sequence[Simulation], counts: Sequence[int]) -> list[StepRec
         else:
             groups.append((key, [i]))
     for _, members in groups:
-        covered = getattr(sims[members[0]]._controller, "_fast_mode", None) is not None
+        covered = all(getattr(sims[i]._controller, "_fast_mode", None) is not None for i in members)
         if covered and len(members) < MIN_COVERED_GROUP:  # the controller's own fast step is cheaper
             for i in members:
                 results[i] = _step_one(sims[i], counts[i])
@@ -113,22 +122,43 @@ def _group_key(sim: Simulation, count) -> tuple | None:
             or np.any(controller.passive[:controller.n_robot])
             or kinematics_of(sim.mechanism, controller) is None):
         return None
-    s = controller.settings
-    return (sim.scene, controller.mode, s.essential_position, s.essential_force)
+    axes = controller.essential_axes
+    if axes is not None and len(set(axes)) == len(axes):  # axes of the task frame: any mix (masks)
+        return (sim.scene, controller.mode)
+    return (sim.scene, controller.mode, _choice(controller))  # general directions: equal choices only
 
 
 # ------------------------------------------------------------------------------ the lock-step
-def _inverse(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _inverse(A: np.ndarray, pad: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+             ) -> tuple[np.ndarray, np.ndarray]:
     """Return (A^-1, ok) for symmetric positive definite matrices A (B, k, k) (Gram matrices).
 
     ok (B,): the bound ``k tr(A) tr(A^-1)`` on the 1-norm condition number (``||A||_1 <= sqrt(k) ||A||_2
     <= sqrt(k) tr(A)`` for such matrices) is at most ``control.FAST_COND_LIMIT``; a singular or
     non-finite matrix is not ok.
+
+    pad: (identity, padded, kept) for Gram matrices of padded rows, whose rows and columns of A are zero
+    on the padding: identity (B, k, k) is 1.0 on the padding's diagonal, padded and kept (B,) count the
+    padding's and a simulation's own rows. A + identity is block diagonal (own block, I), so its inverse
+    is (own block^-1, I) and its product with the padded rows is the unpadded one; the guard is that of
+    the own block alone (k = kept, tr(A) is the own block's, tr((A + identity)^-1) - padded the own
+    inverse's), so the identity neither hides an ill-conditioned block nor makes a good one look bad.
+    No own rows: ok.
     """
+    if pad is not None:
+        identity, padded, kept = pad
+        A_inv = _stacked_inverse(A + identity)
+        own_trace = np.trace(A_inv, axis1=1, axis2=2) - padded
+        return A_inv, kept * np.trace(A, axis1=1, axis2=2) * own_trace <= control.FAST_COND_LIMIT
     k = A.shape[-1]
     A_inv = 1.0 / A if k == 1 else _stacked_inverse(A)
     bound = np.trace(A, axis1=1, axis2=2) * np.trace(A_inv, axis1=1, axis2=2)
     return A_inv, bound <= control.FAST_COND_LIMIT / k
+
+
+def _padding(keep: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The ``pad`` argument of :func:`_inverse` for own-row masks keep (B, k) of 1.0 and 0.0."""
+    return np.eye(keep.shape[1]) * (1.0 - keep)[:, None, :], (1.0 - keep).sum(axis=1), keep.sum(axis=1)
 
 
 def _stacked_inverse(A: np.ndarray) -> np.ndarray:
@@ -161,18 +191,58 @@ def _mv(A: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 
 _CHUNK = 256  # steps kept in the row buffer before they go into the simulations' histories
-_CONSTANTS = ("W", "V", "M_f", "L_v", "virtual_cols", "virtual_in_order", "L", "b", "m", "slice_JM",
-              "slice_LJ", "slice_K", "slice_A")  # what a group's mode and essential variables fix
+
+
+def _choice(controller: Controller) -> tuple:
+    """What identifies a controller's essential variables: the shapes and values of E_p and E_f."""
+    E_p, E_f = controller.E_p, controller.E_f
+    return E_p.shape, E_p.tobytes(), E_f.shape, E_f.tobytes()
+
+
+def _mask(rows: list[list[int]], width: int) -> np.ndarray:
+    """(B, width) of 1.0 at each simulation's own rows, 0.0 elsewhere."""
+    mask = np.zeros((len(rows), width))
+    for i, own in enumerate(rows):
+        mask[i, own] = 1.0
+    return mask
+
+
+def _stack(columns: list[np.ndarray], rows: int, width: int) -> np.ndarray:
+    """Stack matrices (rows, c_i) into (B, rows, width), zero columns padding each to `width`."""
+    out = np.zeros((len(columns), rows, width))
+    for i, E in enumerate(columns):
+        out[i, :, :E.shape[1]] = E
+    return out
 
 
 class _Group:
-    """Simulations of equal scene, mode and essential variables, stepped together (arrays (B, ...)).
+    """Simulations of equal scene and mode, stepped together (arrays (B, ...)), whatever their
+    essential variables.
 
     The controller's state (theta_d, force integral, applied offset, x0, first step) lives in arrays
     while the group runs. Each step writes one row per simulation (the record's numbers, contact,
     saturation, closure violation) into a buffer; :meth:`_flush` turns a simulation's rows into its
     history and running figures exactly as ``Simulation.step`` does, before a step it takes alone
     (``Simulation.step(1)``), every ``_CHUNK`` steps and at the end of its count.
+
+    Essential variables. Where every member has the same, what they fix is folded into the affine map
+    (E_p^T J_t next to J_c, J_c^T M_f, the square K). A mixed group (essential motions along axes of
+    the task frame, any mix of them) keeps per-simulation arrays instead (``members``):
+
+    - motion: the essential rows padded to the full set, ``M = D J_t`` with D (B, 3) the 0/1 mask of a
+      simulation's axes (F_p depends on the rows' span only, so their order does not matter), so
+      ``A = [J_c; D J_t]`` (3k + 3 rows) has zero rows and ``A A^T`` zero rows and columns on the
+      padding, which :func:`_inverse` fills with a decoupled identity block: ``(A A^T + I - D)^-1``
+      is ``((A A^T)_own^-1, I)`` and the padded rows contribute exactly nothing (``H``'s padded columns
+      are zero, ``D E_p^T v_r`` zero there); the row keeps ``D * error`` and each simulation's history
+      its own axes in its own order;
+    - force: E_f (3k, beta_i) padded with zero columns to the widest, ``V = W^T E_f`` (B, m, beta) and
+      ``V^T Z`` padded as ``A A^T``; where every member's force filter is constant (no essential
+      force, or a square V), the stack of M_f (B, 3k, 3k);
+    - the hold of the arbitrary directions: selected per simulation (``hold``).
+
+    The square K is a per-choice special case: a mixed group uses the Gram form for all its members
+    (one set of numpy calls whatever the mix; a sub-path for its square members would add calls).
     """
 
     def __init__(self, sims: list[Simulation], counts: list[int]):
@@ -188,8 +258,6 @@ class _Group:
         self.n, self.nr, self.k3 = n, nr, k3
         self.dt = c.dt
         self.gains = (c.kp, c.kd, c.kf, c.ki)
-        self.E_p, self.E_f = c.E_p, c.E_f
-        alpha = self.E_p.shape[1]
         self.f_target = c._force.copy()
         self.waypoints = c._waypoints
         self.duration = rep.scene.task.duration
@@ -200,23 +268,31 @@ class _Group:
         self.lowest_limit = float(np.min(c.limits))
         self.names = c.joint_names
         self.offset_follow = (c.OFFSET_SPEED * self.dt, c.OFFSET_RATE * self.dt, c.OFFSET_SNAP)
-        self.hold = self.mode in ("west_asada", "no_force") and alpha < c.n_allowable
         self.k_a, self.d_a = ARBITRARY_STIFFNESS * c.kp, math.sqrt(ARBITRARY_STIFFNESS) * c.kd
-        self.target_norm = float(np.linalg.norm(self.E_f.T @ self.f_target))
         if self.mode == "selection":
             self.I_minus_S = c._I_minus_S
             self.S_sel = np.eye(3) - c._I_minus_S
-        key = (self.mode, self.E_p.tobytes(), self.E_f.tobytes())
+        shared = kin.constants.get("shared")
+        if shared is None:  # what no choice changes: W, the virtual-rate map
+            shared = kin.constants["shared"] = self._shared_constants(c)
+        self.W, self.L_v, self.virtual_cols, self.virtual_in_order = shared
+        controllers = [sim._controller for sim in self.sims]
+        choices = [_choice(d) for d in controllers]
+        self.mixed = len(set(choices)) > 1
+        self.E_p, self.E_f = c.E_p, c.E_f  # a mixed group's are per simulation, in members
+        self.V, self.M_f = self._force_filter(c.E_f)
+        M_fs = [self._force_filter(d.E_f)[1] for d in controllers] if self.mixed else [self.M_f]
+        key = (self.mode, None if self.mixed else choices[0])
         constants = kin.constants.get(key)
-        if constants is None:  # W, the force filter, the virtual-rate map, the affine map's blocks
-            self._prepare_force(c)
-            self._prepare_map()
-            constants = kin.constants[key] = {name: getattr(self, name) for name in _CONSTANTS}
+        if constants is None:  # the affine map, with what a single choice fixes folded in
+            constants = kin.constants[key] = (self._map(np.eye(3), None, square=False) if self.mixed
+                                              else self._map(c.E_p, self.M_f, square=True))
         self.__dict__.update(constants)
+        self._prepare_members(controllers, M_fs)
         self.pow2 = 2.0 ** np.arange(n)
-        # Row layout: the record tuple's numbers (Simulation's _record_layout), then contact,
-        # saturation bits and the closure violation.
-        self.width = 1 + 3 * n + 2 * k3 + 6 + alpha
+        # Row layout: the record tuple's numbers (Simulation's _record_layout, with the widest alpha),
+        # then contact, saturation bits and the closure violation.
+        self.width = 1 + 3 * n + 2 * k3 + 6 + self.alpha
         self.raw_width = 2 * nr + k3 + 1  # theta, theta_dot, wrench, in_contact
         self.fast_motion = self.mode in ("west_asada", "no_force") and self.v_c is None
         B = len(self.sims)
@@ -235,58 +311,111 @@ class _Group:
         self.dragging = bool((self.state["offset"] != self.state["applied"]).any())
         self._views = (None,)
 
-    def _prepare_force(self, c: Controller) -> None:
-        """W (wrenches that load no passive joint), the virtual-rate map, and the force filter's parts."""
+    def _shared_constants(self, c: Controller) -> tuple:
+        """(W, L_v, virtual columns, whether they follow the robot's): W (3k, m) an orthonormal basis of
+        the wrenches that load no passive joint, L_v the virtual rates' least squares map (or None)."""
         J_c0 = self.kin.evaluate(c.mechanism.q_start[None, :self.nr])[3][0]
-        k3 = self.k3
         passive = c.passive
         if np.any(passive):
             _, sv, Vt = np.linalg.svd(J_c0[:, passive].T)
             rank = int(np.count_nonzero(sv > 1e-10 * max(sv[0], 1.0)))
             W = Vt[rank:].T
         else:
-            W = np.eye(k3)
-        self.virtual_cols = c._virtual_cols
-        self.virtual_in_order = list(self.virtual_cols) == list(range(self.nr, self.n))
-        Jv = J_c0[:, self.virtual_cols]
-        self.L_v = np.linalg.solve(Jv.T @ Jv, Jv.T) if len(self.virtual_cols) else None
-        self.W, self.V = W, W.T @ self.E_f  # V: (m, beta)
-        self.M_f = None
-        if self.V.shape[1] == 0:
-            self.M_f = np.zeros((k3, k3))
-        elif self.V.shape[0] == self.V.shape[1] and np.linalg.cond(self.V, 1) <= control.FAST_COND_LIMIT:
-            self.M_f = W @ np.linalg.solve(self.V, self.E_f.T)  # F_f J_c^T w = J_c^T M_f w
+            W = np.eye(self.k3)
+        virtual_cols = c._virtual_cols
+        Jv = J_c0[:, virtual_cols]
+        L_v = np.linalg.solve(Jv.T @ Jv, Jv.T) if len(virtual_cols) else None
+        return W, L_v, virtual_cols, list(virtual_cols) == list(range(self.nr, self.n))
 
-    def _prepare_map(self) -> None:
-        """Append to the kinematics' affine map z -> (..., J_c) what is linear in J_t and J_c too:
-        M = E_p^T J_t (right after J_c: A = [J_c; M] is one block), the robot rows of J_c^T M_f (the
-        force filter when it is constant) and -L_v J_cr (the virtual rates from the robot ones)."""
+    def _force_filter(self, E_f: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """(V, M_f) of essential forces E_f (3k, beta): V = W^T E_f (m, beta) and, where it is constant
+        (no essential force, or a square well-conditioned V), M_f (3k, 3k) with F_f J_c^T w = J_c^T M_f w."""
+        key = ("force", E_f.shape, E_f.tobytes())
+        known = self.kin.constants.get(key)
+        if known is None:
+            W = self.W
+            V, M_f = W.T @ E_f, None
+            if V.shape[1] == 0:
+                M_f = np.zeros((self.k3, self.k3))
+            elif V.shape[0] == V.shape[1] and np.linalg.cond(V, 1) <= control.FAST_COND_LIMIT:
+                M_f = W @ np.linalg.solve(V, E_f.T)
+            known = self.kin.constants[key] = (V, M_f)
+        return known
+
+    def _map(self, E_p: np.ndarray, M_f: np.ndarray | None, square: bool) -> dict:
+        """The kinematics' affine map z -> (..., J_c) with what is linear in J_t and J_c appended:
+        M = E_p^T J_t right after J_c (A = [J_c; M] is one block, ``slice_A``; a mixed group's E_p is
+        I, its A rows masked per simulation), -L_v J_cr (the virtual rates from the robot ones), the
+        robot rows of J_c^T M_f where M_f (3k, 3k) is given and, if `square` (one choice) and there are
+        as many essential motions as allowable degrees of freedom, K = [W^T J_cr; M_r] (n_robot,
+        n_robot): F_p = N B^-1 M does not depend on the metric there (the controller's fast form)."""
         kin, n, nr, k3 = self.kin, self.n, self.nr, self.k3
         L = np.vstack((kin.L, kin.b))  # the last row: the constant part
         J_t = L[:, kin._slices[1]].reshape(-1, 3, n)
         J_c = L[:, kin._slices[5]].reshape(-1, k3, n)
-        blocks = [L, (self.E_p.T @ J_t).reshape(len(L), -1)]
-        self.slice_JM = self.slice_LJ = None
-        at = L.shape[1] + blocks[1].shape[1]
-        if self.M_f is not None:
-            blocks.append((J_c.transpose(0, 2, 1)[:, :nr] @ self.M_f).reshape(len(L), -1))
-            self.slice_JM = slice(at, at + nr * k3)
-            at += nr * k3
-        if self.L_v is not None:
-            blocks.append((-self.L_v @ J_c[:, :, :nr]).reshape(len(L), -1))
-            self.slice_LJ = slice(at, at + blocks[-1].shape[1])
+        blocks, at = [L], L.shape[1]
+        found = {"slice_A": None, "slice_JM": None, "slice_LJ": None, "slice_K": None, "m": self.W.shape[1]}
+
+        def append(block: np.ndarray) -> slice:
+            nonlocal at
+            blocks.append(block.reshape(len(L), -1))
             at += blocks[-1].shape[1]
-        # As many essential motions as allowable degrees of freedom: F_p = N B^-1 M does not depend on
-        # the metric, and K = [W^T J_cr; M_r] (n_robot, n_robot) gives it (the controller's fast form).
-        self.m, alpha = self.W.shape[1], self.E_p.shape[1]
-        self.slice_K = None
-        if self.m + alpha == nr:
-            K = np.concatenate((self.W.T @ J_c[:, :, :nr], (self.E_p.T @ J_t)[:, :, :nr]), axis=1)
-            blocks.append(K.reshape(len(L), -1))
-            self.slice_K = slice(at, at + nr * nr)
+            return slice(at - blocks[-1].shape[1], at)
+
+        append(E_p.T @ J_t)
+        found["slice_A"] = slice(kin.J_c_start, kin.J_c_start + (k3 + E_p.shape[1]) * n)
+        if M_f is not None:
+            found["slice_JM"] = append(J_c.transpose(0, 2, 1)[:, :nr] @ M_f)
+        if self.L_v is not None:
+            found["slice_LJ"] = append(-self.L_v @ J_c[:, :, :nr])
+        if square and found["m"] + E_p.shape[1] == nr:
+            found["slice_K"] = append(np.concatenate((self.W.T @ J_c[:, :, :nr], (E_p.T @ J_t)[:, :, :nr]),
+                                                     axis=1))
         full = np.hstack(blocks)
-        self.L, self.b = full[:-1], full[-1]
-        self.slice_A = slice(kin.J_c_start, kin.J_c_start + (k3 + self.E_p.shape[1]) * n)
+        found["L"], found["b"] = full[:-1], full[-1]
+        return found
+
+    def _prepare_members(self, controllers: list[Controller], M_fs: list[np.ndarray | None]) -> None:
+        """The per-simulation figures and arrays (``members``, (B, ...)) of the essential variables.
+
+        Figures: alphas (each one's number of essential motions), own_errors (the columns of the row's
+        essential errors that are its own, in its order, or None: all of them), E_f_all (B, 3k, beta)
+        and target_norms, for the histories. Arrays: hold (B, 1) whether the arbitrary allowable
+        directions are held (fewer essential motions than allowable degrees of freedom, west_asada and
+        no_force) and free (B,) its negation; a mixed group's axes D (B, 3), keep_A (B, 3k + 3, 1) and
+        pad_A (A's own rows and its padding), E_fT (B, beta, 3k), V (B, m, beta), pad_f, and M_fT
+        (B, 3k, 3k) (M_f^T) where every member has a constant force filter.
+        """
+        B, k3 = len(controllers), self.k3
+        E_fs = [d.E_f for d in controllers]
+        self.alphas = [d.E_p.shape[1] for d in controllers]
+        self.E_f_all = _stack(E_fs, k3, max(E.shape[1] for E in E_fs))
+        self.target_norms = [float(np.linalg.norm(E.T @ self.f_target)) for E in E_fs]
+        hold = np.array([self.mode in ("west_asada", "no_force") and a < d.n_allowable
+                         for a, d in zip(self.alphas, controllers)])
+        self.hold_any, self.hold_all = bool(hold.any()), bool(hold.all())
+        self.members = members = {"hold": hold[:, None], "free": ~hold}
+        if not self.mixed:
+            self.alpha, self.own_errors = self.alphas[0], [None] * B
+            return
+        axes = [d.essential_axes for d in controllers]
+        self.alpha = 3  # the row's essential errors: D * error, every axis
+        self.own_errors = [None if a == [0, 1, 2] else a for a in axes]
+        D = _mask(axes, 3)
+        keep = np.concatenate((np.ones((B, k3)), D), axis=1)
+        members.update(axes=D, keep_A=keep[:, :, None], pad_A=_padding(keep))
+        betas = [E.shape[1] for E in E_fs]
+        members.update(E_fT=self.E_f_all.transpose(0, 2, 1).copy(), V=self.W.T @ self.E_f_all,
+                       pad_f=_padding(_mask([list(range(b)) for b in betas], self.E_f_all.shape[2])))
+        if all(M_f is not None for M_f in M_fs):
+            members["M_fT"] = np.array([M_f.T for M_f in M_fs])
+
+    def _prefix(self, b: int) -> dict:
+        """The state and per-simulation arrays of simulations 0..b-1 (views)."""
+        st = {name: a[:b] for name, a in self.state.items()}
+        for name, value in self.members.items():
+            st[name] = tuple(a[:b] for a in value) if isinstance(value, tuple) else value[:b]
+        return st
 
     # ------------------------------------------------------------------------ state in and out
     def _load(self, i: int) -> None:
@@ -325,7 +454,7 @@ class _Group:
 
     def _reduce(self, ids: list[int], R: np.ndarray, last: bool) -> None:
         """The running figures and kept records of simulations `ids` from their rows R (T, len(ids), L)."""
-        n, k3, alpha, w = self.n, self.k3, self.E_p.shape[1], self.width
+        n, k3, alpha, w = self.n, self.k3, self.alpha, self.width
         sims = [self.sims[i] for i in ids]
         T = R.shape[0]
         R[:, :, 0] *= self.dt  # the step index -> t = steps dt, as Simulation.step has it
@@ -343,17 +472,21 @@ class _Group:
         force = (t >= self.settle) & (after > 1)
         n_force = force.sum(axis=0).tolist()
         fe = None
-        if self.E_f.shape[1] and force.any():
+        if self.E_f_all.shape[2] and force.any():  # padded columns of E_f: zero errors, no change
             f = 1 + 2 * n
-            fe = (R[:, :, f:f + k3] - R[:, :, f + k3:f + 2 * k3]) @ self.E_f
+            error = R[:, :, f:f + k3] - R[:, :, f + k3:f + 2 * k3]
+            fe = (error[:, :, None, :] @ self.E_f_all[ids])[:, :, 0]
             sq_force = np.where(force, (fe * fe).sum(axis=2), 0.0).sum(axis=0).tolist()
             worst = np.where(force, np.abs(fe).max(axis=2), 0.0).max(axis=0).tolist()
         kept = (after - 1) % np.array([sim.record_every for sim in sims]) == 0
         values = R[:, :, :w]
+        errors = w - n - alpha  # the first essential error column
         for j, sim in enumerate(sims):
+            own = self.own_errors[ids[j]]  # None: every column is its own, in its order
             acc = sim._acc
-            acc["sq_err"] += float(sq_axes[j].sum())
-            acc["sq_err_axes"][:] = [a + v for a, v in zip(acc["sq_err_axes"], sq_axes[j].tolist())]
+            acc["sq_err"] += float(sq_axes[j].sum())  # the others' columns are zero
+            mine = sq_axes[j] if own is None else sq_axes[j, own]
+            acc["sq_err_axes"][:] = [a + v for a, v in zip(acc["sq_err_axes"], mine.tolist())]
             if lost[j]:
                 acc["no_contact"] += lost[j]
                 if acc["lost_at"] is None:
@@ -364,21 +497,25 @@ class _Group:
             if fe is not None:
                 acc["sq_force"] += sq_force[j]
                 acc["max_force"] = max(acc["max_force"], worst[j])
-                if self.target_norm > 0:
-                    acc["max_rel"] = max(acc["max_rel"], worst[j] / self.target_norm)
+                if self.target_norms[ids[j]] > 0:
+                    acc["max_rel"] = max(acc["max_rel"], worst[j] / self.target_norms[ids[j]])
             acc["n_force"] += n_force[j]
             acc["n"] += T
             records = sim._records
             rows = np.flatnonzero(kept[:, j]).tolist()
+            mine = values[:, j]
+            if own is not None:  # its own essential errors, in its order, where the row has every axis
+                mine = np.concatenate((mine[:, :errors], mine[:, [errors + a for a in own]],
+                                       mine[:, errors + alpha:]), axis=1)
             for r in rows:
-                records.append((*values[r, j].tolist(), bool(contact[r, j]), self._names(saturated[r, j])))
+                records.append((*mine[r].tolist(), bool(contact[r, j]), self._names(saturated[r, j])))
             sim._steps += T
             sim._q = values[-1, j, 1:1 + n].tolist()
             if last:
                 if rows and rows[-1] == T - 1:
                     record = records[-1] = _record_of(records[-1], sim._layout)
                 else:
-                    record = _record_of((*values[-1, j].tolist(), bool(contact[-1, j]),
+                    record = _record_of((*mine[-1].tolist(), bool(contact[-1, j]),
                                          self._names(saturated[-1, j])), sim._layout)
                 sim._latest = record
 
@@ -425,8 +562,7 @@ class _Group:
     def _lockstep(self, b: int, s: int) -> None:
         """Control step s (row s of the buffer) of simulations 0..b-1, each plant its own step."""
         if self._views[0] != b:  # the prefix of simulations still stepping
-            self._views = (b, self.sims[:b], [sim._plant for sim in self.sims[:b]],
-                           {name: a[:b] for name, a in self.state.items()})
+            self._views = (b, self.sims[:b], [sim._plant for sim in self.sims[:b]], self._prefix(b))
         _, sims, plants, st = self._views
         nr, alive = self.nr, self.alive[:b]
         everyone = alive.all()
@@ -501,10 +637,11 @@ class _Group:
                                                                                   np.ndarray]:
         """One controller step of B simulations: (the new state, ok (B,), torques (B, n_robot) [N m]).
 
-        st: the state arrays (B, ...); theta, theta_dot: (B, n_robot) [rad, rad/s]; f_m: (B, 3k) the
-        wrench sensor (robot on environment); in_contact (B, 1), 1.0 or 0.0. Fills row (B, width + 3):
-        the record's numbers (t as the step index), then contact, saturation bits, closure violation.
-        ok is False where a guard failed (that simulation's step runs alone instead).
+        st: the state and per-simulation arrays (B, ...) (:meth:`_prefix`); theta, theta_dot: (B,
+        n_robot) [rad, rad/s]; f_m: (B, 3k) the wrench sensor (robot on environment); in_contact (B, 1),
+        1.0 or 0.0. Fills row (B, width + 3): the record's numbers (t as the step index), then contact,
+        saturation bits, closure violation. ok is False where a guard failed (that simulation's step
+        runs alone instead).
         """
         z = self.kin.features(theta)
         out = z @ self.L + self.b
@@ -515,7 +652,7 @@ class _Group:
         if self.fast_motion:
             theta_d, tau, ok = self._essential_motion(st, out, q, qd, theta, theta_dot, J_t, v_r, error_pose)
         else:
-            theta_d, tau, ok = self._motion(st, q, qd, J_t, J_c, v_r, error_pose)
+            theta_d, tau, ok = self._motion(st, out, q, qd, J_t, J_c, v_r, error_pose)
         new["theta_d"] = theta_d
         if self.mode != "no_force":
             tau_f, good = self._force_loop(st, out, J_t, J_c, f_m, in_contact, new)
@@ -530,7 +667,7 @@ class _Group:
             bits = ((clipped != tau) @ self.pow2[:self.nr])[:, None]
             tau = clipped
         np.concatenate((st["steps"][:, None], q, qd, f_m, self.f_targets[:B], pose, target,
-                        error_pose @ self.E_p, tau, self.zeros_v[:B], in_contact, bits,
+                        self._essential(st, error_pose), tau, self.zeros_v[:B], in_contact, bits,
                         violation[:, None] if violation is not None else self.no_bits[:B]), axis=1, out=row)
         return new, ok, tau
 
@@ -579,12 +716,13 @@ class _Group:
         M H = I, so theta_d <- (q + H M (theta_d - q)) + H E_p^T v_r dt and
         tau = H (K_p M (theta_d - q) + K_d (E_p^T v_r - M qd)), rounded as the reference path rounds them
         (K_p amplifies one ulp of theta_d); plus the loose hold (I - F_p) P = I - A^T (A A^T)^-1 A.
+        A mixed group's padded rows of M are zero (see the class docstring).
         """
         kp, kd = self.gains[:2]
-        B, n, nr, k3 = len(q), self.n, self.nr, self.k3
-        A = out[:, self.slice_A].reshape(B, -1, n)
+        B, nr, k3 = len(q), self.nr, self.k3
+        A = self._A(st, out)
         M_r = A[:, k3:, :nr]
-        e_v = v_r @ self.E_p
+        e_v = self._essential(st, v_r)
         d = (st["theta_d"][:, :nr] - theta)[..., None]
         u = M_r @ np.concatenate((d, theta_dot[..., None]), axis=2)  # M (theta_d - q), M qd
         x = np.concatenate((u[:, :, :1], e_v[..., None]), axis=2)
@@ -596,19 +734,36 @@ class _Group:
                 y = np.concatenate((y, out[:, self.slice_LJ].reshape(B, -1, nr) @ y), axis=1)
         else:
             A_T = A.transpose(0, 2, 1)
-            Gamma_inv, ok = _inverse(A @ A_T)
+            Gamma_inv, ok = _inverse(A @ A_T, st.get("pad_A"))
             H = A_T @ Gamma_inv[:, :, k3:]
             H_r = H[:, :nr]
             y = H @ x
         theta_d = (q + y[:, :, 0]) + y[:, :, 1] * self.dt  # the reference path's association
         tau = _mv(H_r, kp * _mv(M_r, theta_d[:, :nr] - theta) + kd * (e_v - u[:, :, 1]))
-        if self.hold:  # the arbitrary allowable directions, held loosely near the task path
+        if self.hold_any:  # the arbitrary allowable directions, held loosely near the task path
             J_tT = J_t.transpose(0, 2, 1)
             Gt_inv, good = _inverse(J_t @ J_tT)
-            ok &= good
             x = _mv(J_tT, _mv(Gt_inv, self.k_a * error_pose + self.d_a * v_r)) - self.d_a * qd
-            tau = tau + (x - _mv(A_T, _mv(Gamma_inv, _mv(A, x))))[:, :nr]
+            tau, ok = self._held(st, tau, (x - _mv(A_T, _mv(Gamma_inv, _mv(A, x))))[:, :nr], ok, good)
         return theta_d, tau, ok
+
+    def _A(self, st: dict, out: np.ndarray) -> np.ndarray:
+        """A = [J_c; M] (B, 3k + alpha, n) from the affine map's output: M = E_p^T J_t, or a mixed
+        group's D J_t (rows of the axes a simulation does not hold essential zeroed)."""
+        A = out[:, self.slice_A].reshape(len(out), -1, self.n)
+        return A * st["keep_A"] if self.mixed else A
+
+    def _essential(self, st: dict, x: np.ndarray) -> np.ndarray:
+        """E_p^T x of task-frame vectors x (B, 3): (B, alpha); a mixed group's D * x (B, 3)."""
+        return x * st["axes"] if self.mixed else x @ self.E_p
+
+    def _held(self, st, tau, term, ok, good):
+        """(tau + term, ok & good) for the simulations that hold their arbitrary directions (st["hold"]);
+        the others keep tau and ok exactly (selected, not multiplied: a term that is not finite there
+        changes nothing)."""
+        if self.hold_all:
+            return tau + term, ok & good
+        return np.where(st["hold"], tau + term, tau), ok & (good | st["free"])
 
     def _force_loop(self, st, out, J_t, J_c, f_m, in_contact, new):
         """The force loop's torques (B, n_robot) and ok: F_f [f_c + K_f e + K_i int e dt] with the first
@@ -627,9 +782,11 @@ class _Group:
         wrench = f_target + kf * error + ki * integral
         if self.slice_JM is not None:  # F_f J_c^T w = J_c^T M_f w
             return _mv(out[:, self.slice_JM].reshape(len(f_m), self.nr, -1), wrench), True
-        return self._force(J_t, J_c, wrench)
+        if "M_fT" in st:  # a mixed group whose members all have a constant one: (M_f w)^T J_cr
+            return (wrench[:, None] @ st["M_fT"] @ J_c[:, :, :self.nr])[:, 0], True
+        return self._force(st, J_t, J_c, wrench)
 
-    def _motion(self, st, q, qd, J_t, J_c, v_r, error_pose):
+    def _motion(self, st, out, q, qd, J_t, J_c, v_r, error_pose):
         """theta_d, the robot joints' motion torques and ok, for the modes with no closed form above
         (p_ap, selection, and west_asada/no_force with a moving feature)."""
         kp, kd, dt, mode = *self.gains[:2], self.dt, self.mode
@@ -645,9 +802,9 @@ class _Group:
             def F(x):
                 return _mv(J_t_pinv, _mv(J_t, x) @ self.I_minus_S.T)
         else:
-            A = np.concatenate((J_c, self.E_p.T @ J_t), axis=1)
+            A = self._A(st, out)
             A_T = A.transpose(0, 2, 1)
-            Gamma_inv, good = _inverse(A @ A_T)
+            Gamma_inv, good = _inverse(A @ A_T, st.get("pad_A"))
             ok &= good
             H = A_T @ Gamma_inv[:, :, self.k3:]
             M = A[:, self.k3:]
@@ -659,18 +816,25 @@ class _Group:
             theta_d_dot = theta_d_dot + _mv(J_cT, G_inv @ self.v_c)
         theta_d = (q + F(st["theta_d"] - q)) + theta_d_dot * dt
         tau = F(kp * (theta_d - q) + kd * (theta_d_dot - qd))
-        if self.hold:
+        if self.hold_any:
             x = _mv(J_t_pinv, self.k_a * error_pose + self.d_a * v_r) - self.d_a * qd
-            tau = tau + (x - _mv(A_T, _mv(Gamma_inv, _mv(A, x))))
+            tau, ok = self._held(st, tau, x - _mv(A_T, _mv(Gamma_inv, _mv(A, x))), ok, True)
         return theta_d, tau[:, :self.nr], ok
 
-    def _force(self, J_t, J_c, wrench):
+    def _force(self, st, J_t, J_c, wrench):
         """The robot joints' force-loop torques and ok, where the force filter is not constant."""
         if self.mode == "selection":  # force_map = J_t^T S
             return _mv(J_t.transpose(0, 2, 1), wrench @ self.S_sel.T)[:, :self.nr], True
-        # F_f J_c^T w = J_c^T W Z (V^T Z)^-1 E_f^T w, Z = (W^T G W)^-1 V, eq. (30)
+        # F_f J_c^T w = J_c^T W Z (V^T Z)^-1 E_f^T w, Z = (W^T G W)^-1 V, eq. (30); V (B, m, beta)
         J_cT = J_c.transpose(0, 2, 1)
         U_inv, ok = _inverse(self.W.T @ (J_c @ J_cT) @ self.W)
-        Z = U_inv @ self.V
-        Sf_inv, good = _inverse(self.V.T @ Z)
-        return _mv(J_cT, _mv(Z, _mv(Sf_inv, wrench @ self.E_f)) @ self.W.T)[:, :self.nr], ok & good
+        if self.mixed:  # per simulation, padded
+            V = st["V"]
+            Z = U_inv @ V
+            Sf_inv, good = _inverse(V.transpose(0, 2, 1) @ Z, st["pad_f"])
+            e_f = _mv(st["E_fT"], wrench)
+        else:
+            Z = U_inv @ self.V
+            Sf_inv, good = _inverse(self.V.T @ Z)
+            e_f = wrench @ self.E_f
+        return _mv(J_cT, _mv(Z, _mv(Sf_inv, e_f)) @ self.W.T)[:, :self.nr], ok & good

@@ -157,35 +157,80 @@ def test_path_table_is_the_reference_pose_at_every_step(scene_name):
 
 
 # ----------------------------------------------------------------------------------- filters
-@pytest.mark.parametrize("scene_name,mode,choice", [
-    ("jig_hand", "west_asada", None), ("jig_hand", "west_asada", (("y",), None)),
-    ("jig_hand", "west_asada", (("x",), ())), ("peg_in_hole", "west_asada", (None, ("fx",))),
-    ("peg_in_hole", "p_ap", None), ("peg_in_hole", "selection", None),
-    ("two_robot_grasp", "west_asada", (("x",), ("fx", "fy"))), ("two_robot_grasp", "p_ap", None)])
-def test_group_filters_equal_the_controllers(scene_name, mode, choice):
+@pytest.mark.parametrize("scene_name,mode,choices", [
+    ("jig_hand", "west_asada", [None]), ("jig_hand", "west_asada", [(("y",), None)]),
+    ("jig_hand", "west_asada", [(("x",), ())]), ("peg_in_hole", "west_asada", [(None, ("fx",))]),
+    ("peg_in_hole", "p_ap", [None]), ("peg_in_hole", "selection", [None]),
+    ("two_robot_grasp", "west_asada", [(("x",), ("fx", "fy"))]), ("two_robot_grasp", "p_ap", [None]),
+    # mixed groups: per-simulation masks, padded Gram matrices and force filters
+    ("jig_hand", "west_asada", [None, (("y",), None), (("x",), ()), (("phi", "x"), None)]),
+    ("jig_hand", "no_force", [(("y",), None), None, (("x",), None)]),
+    ("peg_in_hole", "west_asada", [None, (None, ("fx",)), ((), ("mz",)), (None, ())]),
+    ("peg_in_hole", "p_ap", [(None, ("mz",)), None, ((), ())]),
+    ("two_robot_grasp", "west_asada", [(("y", "x"), ("fx", "fy")), None, (None, ()), (("phi",), ("mz",))]),
+])
+def test_group_filters_equal_the_controllers(scene_name, mode, choices):
     """One step of the group's controller from given states: theta_d and tau against Controller.update on
-    the reference path (SVD filters, eq. (29), (30), the arbitrary hold), at perturbed configurations."""
+    the reference path (SVD filters, eq. (29), (30), the arbitrary hold), at perturbed configurations;
+    simulations of different essential variables in one group, each against its own controller."""
     scene = load_scene(scene_name)
-    settings = _settings(scene, choice)
-    sims = [Simulation(scene, mode, settings=settings) for _ in range(3)]
+    sims = [Simulation(scene, mode, settings=_settings(scene, choices[i % len(choices)])) for i in range(
+        max(3, len(choices)))]
     for sim in sims:
         sim.step(20)
-    group = batch._Group(sims, [1, 1, 1])
-    nr, rng = group.nr, np.random.default_rng(7)
-    theta = np.array([sim._plant.read_state()[0] for sim in sims]) + rng.normal(0.0, 0.01, (3, nr))
-    theta_dot = rng.normal(0.0, 0.1, (3, nr))
-    f_m = np.array([sim._plant._wrench for sim in sims]) + rng.normal(0.0, 0.5, (3, group.k3))
-    group.rows = np.zeros((1, 3, group.width + 3))
+    group = batch._Group(sims, [1] * len(sims))
+    assert group.mixed == (len(choices) > 1)
+    B, nr, rng = len(sims), group.nr, np.random.default_rng(7)
+    theta = np.array([sim._plant.read_state()[0] for sim in sims]) + rng.normal(0.0, 0.01, (B, nr))
+    theta_dot = rng.normal(0.0, 0.1, (B, nr))
+    f_m = np.array([sim._plant._wrench for sim in sims]) + rng.normal(0.0, 0.5, (B, group.k3))
+    group.rows = np.zeros((1, B, group.width + 3))
     group._views = (None,)
     group.everyone_in_contact = True
-    st = {name: a for name, a in group.state.items()}
-    new, ok, tau = group._control(st, theta, theta_dot, f_m, np.ones((3, 1)), group.rows[0])
+    st = group._prefix(B)
+    new, ok, tau = group._control(st, theta, theta_dot, f_m, np.ones((B, 1)), group.rows[0])
     assert ok.all()
     for i, sim in enumerate(sims):
         c = sim._controller
         out = c._update_reference(sim.t, theta[i], theta_dot[i], f_m[i], True)
-        assert np.allclose(new["theta_d"][i], c.theta_d, rtol=0, atol=1e-12)
-        assert np.allclose(tau[i], out.tau[:nr], rtol=1e-9, atol=1e-9), (tau[i], out.tau)
+        assert np.allclose(new["theta_d"][i], c.theta_d, rtol=0, atol=1e-12), i
+        assert np.allclose(tau[i], out.tau[:nr], rtol=1e-9, atol=1e-9), (i, tau[i], out.tau)
+
+
+def _gram_with_bound(ratio: float, rng) -> np.ndarray:
+    """A 3x3 symmetric positive definite matrix whose guard bound 3 tr(A) tr(A^-1) is `ratio` times
+    control.FAST_COND_LIMIT: eigenvalues (1, 1, s), (2 + s)(2 + 1/s) = ratio LIMIT / 3 (the small root
+    of 2 s^2 - (T - 5) s + 2, written without cancellation)."""
+    T = ratio * control.FAST_COND_LIMIT / 3
+    s = 4 / ((T - 5) + np.sqrt((T - 5) ** 2 - 16))
+    Q = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    return Q @ np.diag([1.0, 1.0, s]) @ Q.T
+
+
+def test_padded_inverse_is_the_own_blocks_with_its_guard():
+    """Gram matrices with zero rows and columns on the padding (at any positions): the own block's inverse
+    (np.linalg.inv), an identity block, zero coupling, and the guard the own block alone gets from the
+    unpadded _inverse, on both sides of the limit; no own rows: identity, ok."""
+    rng = np.random.default_rng(11)
+    ratios = [1 - 1e-7, 1 + 1e-7, 0.5, 2.0, 1 - 1e-7]
+    keeps = [[1, 0, 1, 1, 0], [0, 1, 1, 0, 1], [1, 1, 1, 0, 0], [0, 0, 1, 1, 1], [1, 1, 0, 1, 0]]
+    own = np.array([_gram_with_bound(r, rng) for r in ratios])
+    padded = np.zeros((len(keeps) + 1, 5, 5))
+    for i, keep in enumerate(keeps):
+        rows = np.flatnonzero(keep)
+        padded[i][np.ix_(rows, rows)] = own[i]
+    keep = np.array(keeps + [[0] * 5], dtype=float)
+    A_inv, ok = batch._inverse(padded, batch._padding(keep))
+    _, ok_own = batch._inverse(own)
+    assert list(ok_own) == [True, False, True, False, True], "the construction straddles the limit"
+    assert list(ok) == list(ok_own) + [True]
+    for i, k in enumerate(keeps):
+        rows, pad = np.flatnonzero(k), np.flatnonzero(np.array(k) == 0)
+        expected = np.linalg.inv(own[i])
+        assert np.allclose(A_inv[i][np.ix_(rows, rows)], expected, rtol=0, atol=1e-9 * np.abs(expected).max())
+        assert np.array_equal(A_inv[i][np.ix_(pad, pad)], np.eye(len(pad)))
+        assert not A_inv[i][np.ix_(rows, pad)].any() and not A_inv[i][np.ix_(pad, rows)].any()
+    assert np.array_equal(A_inv[-1], np.eye(5))
 
 
 # ------------------------------------------------------------------------------------ runs
@@ -254,6 +299,76 @@ def test_step_many_equals_each_simulation_stepped_alone(scene_name, mode, first,
     assert results[-1][2] is batched[2].last_record
     _assert_same_runs(batched[0].records, reference[0].records, f"{scene_name}/{mode} against the reference")
     _assert_same_summaries(batched[0].summary(), reference[0].summary())
+
+
+MIXES = {  # scene: the choices stepped side by side (None: the scene's), then the ones set mid-run
+    "jig_hand": ([None, (("y",), None), (("x",), None), (None, ()), (("phi", "x"), None)],
+                 [(("y",), None), None, (("x",), None), (("y",), ()), (("x", "y"), ())]),
+    "peg_in_hole": ([None, (None, ("fx",)), (None, ("mz",)), ((), ("fx",)), (None, ())],
+                    [(None, ()), (None, ("fx",)), (None, ("fx", "mz")), ((), ("fx",)), (None, ("mz",))]),
+    "two_robot_grasp": ([None, (None, ("fy",)), (None, ("fx", "mz")), (None, ()), (("x", "y"), None)],
+                        [(("y", "x"), ("fx",)), (None, ("fy",)), None, (None, ("mz",)), None]),
+}
+MIXED_CALLS = ([300, 150, 220, 300, 90], [0, 170, 80, 10, 210], [130, 130, 1, 140, 130])
+MIXED_AFTER = [200, 120, 201, 60, 150]
+
+
+def _count_groups(monkeypatch) -> tuple[list[int], list[int]]:
+    """Record the size of every _Group step_many builds and the count of every Simulation.step."""
+    sizes, stepped_alone = [], []
+
+    class Counted(batch._Group):
+        def __init__(self, sims, counts):
+            sizes.append(len(sims))
+            super().__init__(sims, counts)
+
+    step = Simulation.step
+    monkeypatch.setattr(batch, "_Group", Counted)
+    monkeypatch.setattr(Simulation, "step", lambda self, n=1: stepped_alone.append(n) or step(self, n))
+    return sizes, stepped_alone
+
+
+@pytest.mark.parametrize("scene_name,mode", [
+    ("jig_hand", "west_asada"), ("jig_hand", "p_ap"), ("jig_hand", "no_force"), ("peg_in_hole", "west_asada"),
+    ("peg_in_hole", "selection"), ("two_robot_grasp", "west_asada"), ("two_robot_grasp", "no_force")])
+def test_mixed_choices_step_in_one_lock_step_as_each_alone(scene_name, mode, monkeypatch):
+    """Five simulations of different essential variables (positions, forces, none, square or not, axes in
+    another order), counts and offsets, and a set_settings mid-run on four of them: one lock-step a call,
+    no step taken alone, and the same records, summary and state as each stepped alone with
+    Simulation.step, and the same runs as each on the reference path."""
+    scene = load_scene(scene_name)
+    first, then = MIXES[scene_name]
+
+    def make(**kw):
+        sims = [Simulation(scene, mode, settings=_settings(scene, choice), record_every=1 if i == 0 else None,
+                           **kw) for i, choice in enumerate(first)]
+        for i, sim in enumerate(sims):
+            sim.set_target_offset(np.array(OFFSET[scene_name]) * (i - 2))
+        return sims
+
+    def schedule(sims, step):
+        for counts in MIXED_CALLS:
+            step(sims, counts)
+        for sim, choice in zip(sims[:4], then):  # the fifth keeps its choice
+            sim.set_settings(_settings(scene, choice))
+        step(sims, MIXED_AFTER)
+
+    batched, alone, reference = make(), make(), make(fast=False)
+    with monkeypatch.context() as patch:
+        sizes, stepped_alone = _count_groups(patch)
+        schedule(batched, batch.step_many)
+    assert sizes == [5, 4, 5, 5], "every call one lock-step of all the simulations it steps"
+    assert stepped_alone == [], "no simulation stepped alone"
+    schedule(alone, _alone)
+    schedule(reference, _alone)
+    for i, (sim, other, ref) in enumerate(zip(batched, alone, reference)):
+        what = f"{scene_name}/{mode} {first[i]} -> {then[i] if i < 4 else first[i]}, simulation {i}"
+        _assert_same_runs(sim.records, other.records, what)
+        _assert_same_runs([sim.last_record], [other.last_record], what + " (last record)")
+        _assert_same_summaries(sim.summary(), other.summary())
+        _assert_same_state(sim, other, what)
+        _assert_same_runs(sim.records, ref.records, what + " against the reference")
+        _assert_same_summaries(sim.summary(), ref.summary())
 
 
 def test_records_are_built_as_simulation_step_builds_them():
@@ -334,8 +449,8 @@ def test_a_simulation_past_a_guard_takes_the_step_alone(monkeypatch):
     original = batch._inverse
     calls = []
 
-    def flaky(A):
-        A_inv, ok = original(A)
+    def flaky(A, pad=None):
+        A_inv, ok = original(A, pad)
         calls.append(1)
         if len(calls) % 7 == 0 and len(ok) > 1:
             ok = ok.copy()
@@ -395,21 +510,24 @@ def test_measure_batch_returns_microseconds_per_simulation_step():
 
 
 def test_small_groups_of_covered_choices_step_alone(monkeypatch):
-    """Below MIN_COVERED_GROUP a choice the controller's fast path covers steps with Simulation.step; a
-    choice it does not cover is stepped in lock-step even alone (the reference path costs far more)."""
+    """Groups of only choices the controller's fast path covers step with Simulation.step below
+    MIN_COVERED_GROUP, mixed or not; a group with a choice it does not cover is one lock-step whatever
+    its size, the covered members included (the reference path costs far more)."""
     monkeypatch.setattr(batch, "MIN_COVERED_GROUP", 3)
-    groups = []
-    original = batch._Group.run
-    monkeypatch.setattr(batch._Group, "run",
-                        lambda self, *a: groups.append(len(self.sims)) or original(self, *a))
+    sizes, stepped_alone = _count_groups(monkeypatch)
     scene = load_scene("jig_hand")
-    y_only = _settings(scene, (("y",), None))
-    sims = [Simulation(scene), Simulation(scene), Simulation(scene, settings=y_only)]
-    assert sims[0]._controller._fast_mode is not None and sims[2]._controller._fast_mode is None
-    batch.step_many(sims, [20, 20, 20])
-    assert groups == [1], "the two covered ones alone, the uncovered one in a group of one"
-    batch.step_many(sims + [Simulation(scene)], [20, 20, 20, 20])
-    assert groups == [1, 3, 1]
+    y_only, x_phi = _settings(scene, (("y",), None)), _settings(scene, (("x", "phi"), None))
+    covered, other, uncovered = Simulation(scene), Simulation(scene, settings=x_phi), Simulation(scene, settings=y_only)
+    assert covered._controller._fast_mode is not None and other._controller._fast_mode is not None
+    assert uncovered._controller._fast_mode is None
+    batch.step_many([covered, other], [20, 20])
+    assert sizes == [] and stepped_alone == [20, 20], "two covered ones (mixed): each alone"
+    batch.step_many([covered, uncovered], [20, 20])
+    assert sizes == [2] and stepped_alone == [20, 20], "with an uncovered one: one lock-step"
+    batch.step_many([covered, other, Simulation(scene)], [20, 20, 20])
+    assert sizes == [2, 3] and stepped_alone == [20, 20], "three covered ones (mixed): one lock-step"
+    batch.step_many([uncovered], [20])
+    assert sizes == [2, 3, 1]
 
 
 def test_the_kinematics_cache_goes_with_the_simulations():
