@@ -371,6 +371,53 @@ def test_mixed_choices_step_in_one_lock_step_as_each_alone(scene_name, mode, mon
         _assert_same_summaries(sim.summary(), ref.summary())
 
 
+def test_a_failing_simulation_in_a_mixed_group_does_not_affect_the_others(monkeypatch):
+    """Four jig-hand choices in one lock-step; the (y) one's plant raises at its 40th step: its result is
+    the exception and its figures stop at the step before (as 39 steps alone), the others run as if
+    stepped alone."""
+    scene = load_scene("jig_hand")
+    choices = [None, (("y",), None), (("x",), None), (None, ())]
+    sims = [Simulation(scene, settings=_settings(scene, c)) for c in choices]
+    alone = [Simulation(scene, settings=_settings(scene, c)) for c in choices]
+    plant = sims[1]._plant
+    original, calls = plant.step_values, []
+
+    def failing(*args):
+        calls.append(1)
+        if len(calls) == 40:
+            raise RuntimeError("the plant blew up")
+        return original(*args)
+
+    plant.step_values = failing
+    with monkeypatch.context() as patch:
+        sizes, stepped_alone = _count_groups(patch)
+        results = batch.step_many(sims, [100, 100, 100, 100])
+    assert sizes == [4] and stepped_alone == []
+    assert isinstance(results[1], RuntimeError) and sims[1].t == pytest.approx(39 * scene.dt)
+    _alone(alone, [100, 39, 100, 100])
+    for i in range(4):
+        _assert_same_summaries(sims[i].summary(), alone[i].summary())
+        if i != 1:
+            _assert_same_runs(sims[i].records, alone[i].records, f"{choices[i]} next to a failing one")
+
+
+def test_general_directions_group_with_equal_choices_only(monkeypatch):
+    """An essential motion along (0.6, 0.8, 0) is no axis mask: simulations of that choice lock-step
+    together, apart from the axis choices (which lock-step together whatever their mix), each as alone."""
+    scene = load_scene("jig_hand")
+    general = dataclasses.replace(Settings.from_scene(scene), essential_position=((0.6, 0.8, 0.0),))
+    settings = [general, _settings(scene, (("y",), None)), general, _settings(scene, None)]
+    sims, alone = [[Simulation(scene, settings=s) for s in settings] for _ in range(2)]
+    with monkeypatch.context() as patch:
+        sizes, stepped_alone = _count_groups(patch)
+        batch.step_many(sims, [120, 120, 120, 120])
+    assert sorted(sizes) == [2, 2] and stepped_alone == []
+    _alone(alone, [120, 120, 120, 120])
+    for sim, other in zip(sims, alone):
+        _assert_same_runs(sim.records, other.records, "general directions")
+        _assert_same_summaries(sim.summary(), other.summary())
+
+
 def test_records_are_built_as_simulation_step_builds_them():
     """The history's tuples turn into StepRecords on demand, the latest record is the history's last
     when that step is kept, and a drag followed by a reset of the offset runs alike."""
@@ -442,9 +489,10 @@ def test_a_failing_simulation_does_not_affect_the_others():
         batch.step_many([sims[0], sims[0]], [1, 2])
 
 
-def test_a_simulation_past_a_guard_takes_the_step_alone(monkeypatch):
+@pytest.mark.parametrize("choices", [[(("y",), None)] * 3, [(("y",), None), None, (("x",), ())]])
+def test_a_simulation_past_a_guard_takes_the_step_alone(monkeypatch, choices):
     """Rows whose inverse fails the condition guard step alone (Simulation.step(1)), the others keep the
-    lock-step; every row past the guard at every step gives the same runs too."""
+    lock-step; every row past the guard at every step gives the same runs too (one choice, mixed)."""
     scene = load_scene("jig_hand")
     original = batch._inverse
     calls = []
@@ -460,8 +508,8 @@ def test_a_simulation_past_a_guard_takes_the_step_alone(monkeypatch):
     stepped_alone = []
     step = Simulation.step
     monkeypatch.setattr(Simulation, "step", lambda self, n=1: stepped_alone.append(n) or step(self, n))
-    batched = [Simulation(scene, settings=_settings(scene, (("y",), None))) for _ in range(3)]
-    alone = [Simulation(scene, settings=_settings(scene, (("y",), None))) for _ in range(3)]
+    batched = [Simulation(scene, settings=_settings(scene, c)) for c in choices]
+    alone = [Simulation(scene, settings=_settings(scene, c)) for c in choices]
     for i, (sim, other) in enumerate(zip(batched, alone)):
         sim.set_target_offset([0.01 * i, 0.0, 0.0])
         other.set_target_offset([0.01 * i, 0.0, 0.0])
@@ -517,7 +565,8 @@ def test_small_groups_of_covered_choices_step_alone(monkeypatch):
     sizes, stepped_alone = _count_groups(monkeypatch)
     scene = load_scene("jig_hand")
     y_only, x_phi = _settings(scene, (("y",), None)), _settings(scene, (("x", "phi"), None))
-    covered, other, uncovered = Simulation(scene), Simulation(scene, settings=x_phi), Simulation(scene, settings=y_only)
+    covered, other = Simulation(scene), Simulation(scene, settings=x_phi)
+    uncovered = Simulation(scene, settings=y_only)
     assert covered._controller._fast_mode is not None and other._controller._fast_mode is not None
     assert uncovered._controller._fast_mode is None
     batch.step_many([covered, other], [20, 20])
