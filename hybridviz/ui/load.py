@@ -136,8 +136,8 @@ def _encode(message) -> bytes:
 
 
 def _track(messages: list[dict], ui: dict) -> None:
-    """Keep what a student needs from its session's messages: gizmo, checkboxes, buttons (they may be
-    rebuilt, with new names, when the session rebuilds a view)."""
+    """Keep what a student needs from its session's messages: gizmo, checkboxes and their values,
+    buttons (they may be rebuilt, with new names, when the session rebuilds a view)."""
     gizmo = ui["gizmo"]
     for m in messages:
         kind = m["type"]
@@ -150,6 +150,10 @@ def _track(messages: list[dict], ui: dict) -> None:
             gizmo["wxyz"] = tuple(m["wxyz"])
         elif kind == "GuiCheckboxMessage":
             ui["checkboxes"][m["props"]["label"]] = [m["uuid"], bool(m["value"])]
+        elif kind == "GuiUpdateMessage" and "value" in m.get("updates", {}):
+            for box in ui["checkboxes"].values():  # Reset ticks the scene's own choice again
+                if box[0] == m["uuid"]:
+                    box[1] = bool(m["updates"]["value"])
         elif kind == "GuiButtonMessage":
             ui["buttons"][m["props"]["label"]] = m["uuid"]
         elif kind == "GuiButtonGroupMessage":
