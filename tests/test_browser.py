@@ -563,6 +563,31 @@ def test_a_drag_never_waits_for_the_simulation_panel_and_its_offset_reaches_the_
         server.stop()
 
 
+def test_the_status_says_when_the_controller_ignores_the_tabs_inverse():
+    """The controller's filters use Moore-Penrose inverses: with the tab's Inverse set to the 1,2-inverse,
+    the simulation's status says that choice applies to the analysis only (and says nothing by default)."""
+    import viser
+
+    from hybridviz.ui.session import HeadlessOwner, Session
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    session = None
+    try:
+        session = Session(HeadlessOwner(server), "jig_hand")  # no pool: the panel steps it here
+        panel = session.simulation
+        panel.step(1)
+        assert "Moore-Penrose" not in panel.status.content
+        session.inverse.value = "1,2-inverse"
+        session._on_toggle()
+        assert session.settings.inverse == "one_two"
+        panel.step(1)
+        assert "your Inverse choice applies to the analysis only" in panel.status.content
+    finally:
+        if session is not None:
+            session.close()
+        server.stop()
+
+
 def test_a_tabs_own_gizmo_does_not_echo_the_dragged_pose_but_still_reports_it():
     """DragGizmo(echo=False), as in a tab's own scene: viser's update of the gizmo queues no
     message (nobody else views the scene), and the callback still reads the dragged pose."""

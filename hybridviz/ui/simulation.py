@@ -226,6 +226,8 @@ class SimulationPanel:
         force_axes = self.session.scene.force_axis_names()
         force = ", ".join(column_names(settings.essential_force, force_axes)) or "none"
         text = f"essential position {position}, essential force {force}"
+        if settings.inverse != "moore_penrose":  # the controller's filters are Moore-Penrose's
+            text += "; Moore-Penrose inverses (your Inverse choice applies to the analysis only)"
         self._essential_cache = (settings, text)
         return text
 
