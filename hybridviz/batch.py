@@ -21,8 +21,9 @@ and ``G = J_c J_c^T``:
   (alpha, n) and ``A = [J_c; M]``, ``F_p = P M^T (M P M^T)^-1 M = A^T (A A^T)^-1 [0; I] M``
   (``P = I - J_c^T G^-1 J_c``; the block inverse of ``A A^T`` has ``(M P M^T)^-1`` in its corner), for
   ``west_asada`` and ``no_force``; ``F = P`` (eq. (11)) for ``p_ap``; ``F = J_t^+ (I - S) J_t`` for
-  ``selection``. With different essential axes side by side, M is padded to the full set,
-  ``M = D J_t`` with a 0/1 mask D of the simulation's axes, and ``A A^T + diag(1 - D)`` is inverted:
+  ``selection``. With different essential axes side by side, M is padded to the axes any of them
+  holds, ``M = D U^T J_t`` with U those axes and D the 0/1 mask of the simulation's own, and
+  ``A A^T + diag(1 - D)`` is inverted:
   the padded block is decoupled (zero rows and columns of ``A A^T``), so its inverse is
   ``((A A^T)_own^-1, I)`` and the padded rows contribute nothing (:class:`_Group`); essential motions
   along general directions (not axes of the task frame) group with equal choices only;
@@ -229,9 +230,10 @@ class _Group:
     (E_p^T J_t next to J_c, J_c^T M_f, the square K). A mixed group (essential motions along axes of
     the task frame, any mix of them) keeps per-simulation arrays instead (``members``):
 
-    - motion: the essential rows padded to the full set, ``M = D J_t`` with D (B, 3) the 0/1 mask of a
-      simulation's axes (F_p depends on the rows' span only, so their order does not matter), so
-      ``A = [J_c; D J_t]`` (3k + 3 rows) has zero rows and ``A A^T`` zero rows and columns on the
+    - motion: the essential rows padded to the union of the members' axes (``union``, U: those columns
+      of I), ``M = D U^T J_t`` with D (B, u) the 0/1 mask of a simulation's own axes (F_p depends on
+      the rows' span only, so their order does not matter), so ``A = [J_c; D U^T J_t]`` (3k + u rows;
+      an axis nobody holds costs no row) has zero rows and ``A A^T`` zero rows and columns on the
       padding, which :func:`_inverse` fills with a decoupled identity block: ``(A A^T + I - D)^-1``
       is ``((A A^T)_own^-1, I)`` and the padded rows contribute exactly nothing (``H``'s padded columns
       are zero, ``D E_p^T v_r`` zero there); the row keeps ``D * error`` and each simulation's history
@@ -279,14 +281,16 @@ class _Group:
         controllers = [sim._controller for sim in self.sims]
         choices = [_choice(d) for d in controllers]
         self.mixed = len(set(choices)) > 1
-        self.E_p, self.E_f = c.E_p, c.E_f  # a mixed group's are per simulation, in members
+        self.E_p, self.E_f = c.E_p, c.E_f  # one choice's (a mixed group's are in members)
         self.V, self.M_f = self._force_filter(c.E_f)
         M_fs = [self._force_filter(d.E_f)[1] for d in controllers] if self.mixed else [self.M_f]
-        key = (self.mode, None if self.mixed else choices[0])
+        self.union = (np.array(sorted({a for d in controllers for a in d.essential_axes}), dtype=int)
+                      if self.mixed else None)  # the axes any member holds essential
+        key = (self.mode, ("axes", *self.union.tolist()) if self.mixed else choices[0])
         constants = kin.constants.get(key)
         if constants is None:  # the affine map, with what a single choice fixes folded in
-            constants = kin.constants[key] = (self._map(np.eye(3), None, square=False) if self.mixed
-                                              else self._map(c.E_p, self.M_f, square=True))
+            constants = kin.constants[key] = (self._map(np.eye(3)[:, self.union], None, square=False)
+                                              if self.mixed else self._map(c.E_p, self.M_f, square=True))
         self.__dict__.update(constants)
         self._prepare_members(controllers, M_fs)
         self.pow2 = 2.0 ** np.arange(n)
@@ -378,30 +382,31 @@ class _Group:
     def _prepare_members(self, controllers: list[Controller], M_fs: list[np.ndarray | None]) -> None:
         """The per-simulation figures and arrays (``members``, (B, ...)) of the essential variables.
 
-        Figures: alphas (each one's number of essential motions), own_errors (the columns of the row's
-        essential errors that are its own, in its order, or None: all of them), E_f_all (B, 3k, beta)
-        and target_norms, for the histories. Arrays: hold (B, 1) whether the arbitrary allowable
+        Figures: alpha (the row's number of essential errors), own_errors (the columns of them that
+        are a simulation's own, in its order, or None: all of them), E_f_all (B, 3k, beta) and
+        target_norms, for the histories. Arrays: hold (B, 1) whether the arbitrary allowable
         directions are held (fewer essential motions than allowable degrees of freedom, west_asada and
-        no_force) and free (B,) its negation; a mixed group's axes D (B, 3), keep_A (B, 3k + 3, 1) and
+        no_force) and free (B,) its negation; a mixed group's axes D (B, u), keep_A (B, 3k + u, 1) and
         pad_A (A's own rows and its padding), E_fT (B, beta, 3k), V (B, m, beta), pad_f, and M_fT
         (B, 3k, 3k) (M_f^T) where every member has a constant force filter.
         """
         B, k3 = len(controllers), self.k3
         E_fs = [d.E_f for d in controllers]
-        self.alphas = [d.E_p.shape[1] for d in controllers]
+        alphas = [d.E_p.shape[1] for d in controllers]
         self.E_f_all = _stack(E_fs, k3, max(E.shape[1] for E in E_fs))
         self.target_norms = [float(np.linalg.norm(E.T @ self.f_target)) for E in E_fs]
         hold = np.array([self.mode in ("west_asada", "no_force") and a < d.n_allowable
-                         for a, d in zip(self.alphas, controllers)])
+                         for a, d in zip(alphas, controllers)])
         self.hold_any, self.hold_all = bool(hold.any()), bool(hold.all())
         self.members = members = {"hold": hold[:, None], "free": ~hold}
         if not self.mixed:
-            self.alpha, self.own_errors = self.alphas[0], [None] * B
+            self.alpha, self.own_errors = alphas[0], [None] * B
             return
-        axes = [d.essential_axes for d in controllers]
-        self.alpha = 3  # the row's essential errors: D * error, every axis
-        self.own_errors = [None if a == [0, 1, 2] else a for a in axes]
-        D = _mask(axes, 3)
+        at = {axis: i for i, axis in enumerate(self.union.tolist())}
+        axes = [[at[a] for a in d.essential_axes] for d in controllers]  # positions in the union
+        self.alpha = len(self.union)  # the row's essential errors: D * error on the union's axes
+        self.own_errors = [None if a == list(range(self.alpha)) else a for a in axes]
+        D = _mask(axes, self.alpha)
         keep = np.concatenate((np.ones((B, k3)), D), axis=1)
         members.update(axes=D, keep_A=keep[:, :, None], pad_A=_padding(keep))
         betas = [E.shape[1] for E in E_fs]
@@ -754,8 +759,8 @@ class _Group:
         return A * st["keep_A"] if self.mixed else A
 
     def _essential(self, st: dict, x: np.ndarray) -> np.ndarray:
-        """E_p^T x of task-frame vectors x (B, 3): (B, alpha); a mixed group's D * x (B, 3)."""
-        return x * st["axes"] if self.mixed else x @ self.E_p
+        """E_p^T x of task-frame vectors x (B, 3): (B, alpha); a mixed group's D * x on its axes."""
+        return x[:, self.union] * st["axes"] if self.mixed else x @ self.E_p
 
     def _held(self, st, tau, term, ok, good):
         """(tau + term, ok & good) for the simulations that hold their arbitrary directions (st["hold"]);

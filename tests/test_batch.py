@@ -165,6 +165,7 @@ def test_path_table_is_the_reference_pose_at_every_step(scene_name):
     # mixed groups: per-simulation masks, padded Gram matrices and force filters
     ("jig_hand", "west_asada", [None, (("y",), None), (("x",), ()), (("phi", "x"), None)]),
     ("jig_hand", "no_force", [(("y",), None), None, (("x",), None)]),
+    ("peg_in_hole", "west_asada", [((), ("fx",)), ((), ("mz",)), ((), ())]),  # no essential motion at all
     ("peg_in_hole", "west_asada", [None, (None, ("fx",)), ((), ("mz",)), (None, ())]),
     ("peg_in_hole", "p_ap", [(None, ("mz",)), None, ((), ())]),
     ("two_robot_grasp", "west_asada", [(("y", "x"), ("fx", "fy")), None, (None, ()), (("phi",), ("mz",))]),
@@ -301,12 +302,15 @@ def test_step_many_equals_each_simulation_stepped_alone(scene_name, mode, first,
     _assert_same_summaries(batched[0].summary(), reference[0].summary())
 
 
-MIXES = {  # scene: the choices stepped side by side (None: the scene's), then the ones set mid-run
-    "jig_hand": ([None, (("y",), None), (("x",), None), (None, ()), (("phi", "x"), None)],
+MIXES = {  # scene, the choices stepped side by side (None: the scene's), then the ones set mid-run
+    "jig_hand": ("jig_hand", [None, (("y",), None), (("x",), None), (None, ()), (("phi", "x"), None)],
                  [(("y",), None), None, (("x",), None), (("y",), ()), (("x", "y"), ())]),
-    "peg_in_hole": ([None, (None, ("fx",)), (None, ("mz",)), ((), ("fx",)), (None, ())],
+    "jig_hand_xy": ("jig_hand", [(("y",), None), None, (("y",), ()), (("y", "x"), ()), (("x",), None)],
+                    [None, (("y", "x"), None), (("x",), ()), (("y",), None), None]),  # no phi: 2 axes
+    "peg_in_hole": ("peg_in_hole", [None, (None, ("fx",)), (None, ("mz",)), ((), ("fx",)), (None, ())],
                     [(None, ()), (None, ("fx",)), (None, ("fx", "mz")), ((), ("fx",)), (None, ("mz",))]),
-    "two_robot_grasp": ([None, (None, ("fy",)), (None, ("fx", "mz")), (None, ()), (("x", "y"), None)],
+    "two_robot_grasp": ("two_robot_grasp",
+                        [None, (None, ("fy",)), (None, ("fx", "mz")), (None, ()), (("x", "y"), None)],
                         [(("y", "x"), ("fx",)), (None, ("fy",)), None, (None, ("mz",)), None]),
 }
 MIXED_CALLS = ([300, 150, 220, 300, 90], [0, 170, 80, 10, 210], [130, 130, 1, 140, 130])
@@ -328,16 +332,17 @@ def _count_groups(monkeypatch) -> tuple[list[int], list[int]]:
     return sizes, stepped_alone
 
 
-@pytest.mark.parametrize("scene_name,mode", [
-    ("jig_hand", "west_asada"), ("jig_hand", "p_ap"), ("jig_hand", "no_force"), ("peg_in_hole", "west_asada"),
-    ("peg_in_hole", "selection"), ("two_robot_grasp", "west_asada"), ("two_robot_grasp", "no_force")])
-def test_mixed_choices_step_in_one_lock_step_as_each_alone(scene_name, mode, monkeypatch):
+@pytest.mark.parametrize("mix,mode", [
+    ("jig_hand", "west_asada"), ("jig_hand", "p_ap"), ("jig_hand", "no_force"), ("jig_hand_xy", "west_asada"),
+    ("peg_in_hole", "west_asada"), ("peg_in_hole", "selection"), ("two_robot_grasp", "west_asada"),
+    ("two_robot_grasp", "no_force")])
+def test_mixed_choices_step_in_one_lock_step_as_each_alone(mix, mode, monkeypatch):
     """Five simulations of different essential variables (positions, forces, none, square or not, axes in
     another order), counts and offsets, and a set_settings mid-run on four of them: one lock-step a call,
     no step taken alone, and the same records, summary and state as each stepped alone with
     Simulation.step, and the same runs as each on the reference path."""
+    scene_name, first, then = MIXES[mix]
     scene = load_scene(scene_name)
-    first, then = MIXES[scene_name]
 
     def make(**kw):
         sims = [Simulation(scene, mode, settings=_settings(scene, choice), record_every=1 if i == 0 else None,
