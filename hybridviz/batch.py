@@ -195,9 +195,9 @@ _CHUNK = 256  # steps kept in the row buffer before they go into the simulations
 
 
 def _choice(controller: Controller) -> tuple:
-    """What identifies a controller's essential variables: the shapes and values of E_p and E_f."""
-    E_p, E_f = controller.E_p, controller.E_f
-    return E_p.shape, E_p.tobytes(), E_f.shape, E_f.tobytes()
+    """What identifies a controller's essential variables: the columns of E_p and E_f (its settings')."""
+    settings = controller.settings
+    return settings.essential_position, settings.essential_force
 
 
 def _mask(rows: list[list[int]], width: int) -> np.ndarray:
@@ -384,24 +384,29 @@ class _Group:
 
         Figures: alpha (the row's number of essential errors), own_errors (the columns of them that
         are a simulation's own, in its order, or None: all of them), E_f_all (B, 3k, beta) and
-        target_norms, for the histories. Arrays: hold (B, 1) whether the arbitrary allowable
-        directions are held (fewer essential motions than allowable degrees of freedom, west_asada and
-        no_force) and free (B,) its negation; a mixed group's axes D (B, u), keep_A (B, 3k + u, 1) and
-        pad_A (A's own rows and its padding), E_fT (B, beta, 3k), V (B, m, beta), pad_f, and M_fT
-        (B, 3k, 3k) (M_f^T) where every member has a constant force filter.
+        target_norms, for the histories; hold_any and hold_all: whether some or every member holds the
+        arbitrary allowable directions (fewer essential motions than allowable degrees of freedom,
+        west_asada and no_force). A mixed group's arrays: hold (B, 1) and free (B,) (its negation),
+        axes D (B, u), keep_A (B, 3k + u, 1) and pad_A (A's own rows and its padding), E_fT (B, beta,
+        3k), V (B, m, beta), pad_f, and M_fT (B, 3k, 3k) (M_f^T) where every member has a constant
+        force filter.
         """
         B, k3 = len(controllers), self.k3
+        if not self.mixed:
+            self.alpha, self.own_errors = self.E_p.shape[1], [None] * B
+            self.E_f_all = np.broadcast_to(self.E_f, (B, *self.E_f.shape))
+            self.target_norms = [float(np.linalg.norm(self.E_f.T @ self.f_target))] * B
+            self.hold_all = self.hold_any = (self.mode in ("west_asada", "no_force")
+                                             and self.alpha < controllers[0].n_allowable)
+            self.members = {}
+            return
         E_fs = [d.E_f for d in controllers]
-        alphas = [d.E_p.shape[1] for d in controllers]
         self.E_f_all = _stack(E_fs, k3, max(E.shape[1] for E in E_fs))
         self.target_norms = [float(np.linalg.norm(E.T @ self.f_target)) for E in E_fs]
-        hold = np.array([self.mode in ("west_asada", "no_force") and a < d.n_allowable
-                         for a, d in zip(alphas, controllers)])
+        hold = np.array([self.mode in ("west_asada", "no_force") and d.E_p.shape[1] < d.n_allowable
+                         for d in controllers])
         self.hold_any, self.hold_all = bool(hold.any()), bool(hold.all())
-        self.members = members = {"hold": hold[:, None], "free": ~hold}
-        if not self.mixed:
-            self.alpha, self.own_errors = alphas[0], [None] * B
-            return
+        members = {"hold": hold[:, None], "free": ~hold}
         at = {axis: i for i, axis in enumerate(self.union.tolist())}
         axes = [[at[a] for a in d.essential_axes] for d in controllers]  # positions in the union
         self.alpha = len(self.union)  # the row's essential errors: D * error on the union's axes
@@ -414,6 +419,7 @@ class _Group:
                        pad_f=_padding(_mask([list(range(b)) for b in betas], self.E_f_all.shape[2])))
         if all(M_f is not None for M_f in M_fs):
             members["M_fT"] = np.array([M_f.T for M_f in M_fs])
+        self.members = members
 
     def _prefix(self, b: int) -> dict:
         """The state and per-simulation arrays of simulations 0..b-1 (views)."""
