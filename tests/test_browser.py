@@ -568,7 +568,7 @@ def test_the_status_says_when_the_controller_ignores_the_tabs_inverse():
     the simulation's status says that choice applies to the analysis only (and says nothing by default)."""
     import viser
 
-    from hybridviz.ui.session import HeadlessOwner, Session
+    from hybridviz.ui.session import HeadlessOwner, Session, settings_pusher
 
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     session = None
@@ -580,8 +580,58 @@ def test_the_status_says_when_the_controller_ignores_the_tabs_inverse():
         session.inverse.value = "1,2-inverse"
         session._on_toggle()
         assert session.settings.inverse == "one_two"
+        assert settings_pusher().wait(), "the settings push must land"
+        assert panel.sim.settings.inverse == "one_two", "the simulation follows the tab's settings"
         panel.step(1)
         assert "your Inverse choice applies to the analysis only" in panel.status.content
+    finally:
+        if session is not None:
+            session.close()
+        server.stop()
+
+
+def test_a_toggle_never_waits_for_the_simulation_and_its_latest_settings_land_last():
+    """A toggle's push to a simulation whose worker is slow (blocked here) runs off the callback:
+    the toggles return at once, later ones merge into the waiting push, and the simulation ends up
+    with the tab's last choice."""
+    import threading
+
+    import viser
+
+    from hybridviz.ui.session import HeadlessOwner, Session, settings_pusher
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    session = None
+    try:
+        session = Session(HeadlessOwner(server), "jig_hand")
+        panel = session.simulation
+        release, pushed = threading.Event(), []
+        real = panel.set_settings
+
+        def slow(settings):  # a worker busy stepping: the round trip waits until released
+            release.wait(10)
+            pushed.append(settings)
+            real(settings)
+
+        panel.set_settings = slow
+        choices = [("y",), ("x",), ("y",)]
+
+        def toggle_all():
+            for position in choices:
+                session._quiet = True
+                session.toggles.show(position, ("fy",))
+                session._quiet = False
+                session._on_toggle()
+
+        toggler = threading.Thread(target=toggle_all)
+        toggler.start()
+        toggler.join(5)
+        assert not toggler.is_alive(), "a toggle waited for the simulation's round trip"
+        assert session.analysis.position_names == ("y",), "each toggle is drawn at once"
+        release.set()
+        assert settings_pusher().wait()
+        assert 1 <= len(pushed) <= 2, "a push waiting in line takes the later changes"
+        assert pushed[-1] == session.settings and panel.sim.settings == session.settings
     finally:
         if session is not None:
             session.close()

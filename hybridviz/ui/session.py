@@ -44,6 +44,7 @@ class Session:
         self.gui = owner.gui
         self.scene_api = owner.scene
         self.lock = threading.RLock()
+        self._push_lock = threading.Lock()  # one settings push to the simulation at a time (SettingsPusher)
         self.on_scene_change = on_scene_change  # hook for the simulation panel
         self._quiet = False  # True while Python sets GUI values (their callbacks must not refresh)
         self.timings: list[float] = []  # seconds per drag update, event to end of atomic()
@@ -328,11 +329,11 @@ class Session:
     def _on_toggle(self) -> None:
         """A checkbox or the Inverse dropdown changed: redraw under the lock, then let the
         simulation follow (a round trip to its worker: never under the lock, where a busy worker
-        would stall this tab's drags and frames)."""
+        would stall this tab's drags and frames, nor on viser's callback thread: SettingsPusher)."""
         if self._quiet:
             return
         self._guarded(self._settings_changed)
-        self._push_settings()
+        settings_pusher().push(self)
 
     def _settings_changed(self) -> None:
         position, force = self.toggles.names()
@@ -498,6 +499,71 @@ class DragQueue:
 
 _DRAG_QUEUE: DragQueue | None = None
 _DRAG_QUEUE_LOCK = threading.Lock()
+
+
+class SettingsPusher:
+    """Hands each tab's new essential variables to its simulation off viser's callback threads.
+
+    A simulation in a worker process takes new settings in a round trip that waits for the worker's
+    next frame: tens of ms, seconds when the worker is behind. On viser's pool of 32 callback
+    threads, a class ticking its toggles at once can then hold every thread, and all tabs' toggles
+    and buttons queue behind them. Here a tab's push waits in line instead, at most one per tab (it
+    reads the tab's settings when it runs, so later changes merge into it), and a tab's pushes run in
+    order. Play and Step adopt the tab's current settings themselves, pushed or not.
+    """
+
+    def __init__(self, threads: int = 4):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._lock = threading.Condition()
+        self._queued: set[int] = set()  # sessions with a push waiting to start
+        self._busy = 0  # pushes queued or running
+        self._executor = ThreadPoolExecutor(threads, thread_name_prefix="hybridviz-settings")
+
+    def push(self, session: "Session") -> None:
+        """Let `session`'s simulation follow its settings soon (never waits)."""
+        with self._lock:
+            if id(session) in self._queued:
+                return  # the waiting push reads the latest settings
+            self._queued.add(id(session))
+            self._busy += 1
+        self._executor.submit(self._run, session)
+
+    def wait(self, timeout: float = 10.0) -> bool:
+        """Wait until every push so far has run (tests); return False on timeout."""
+        with self._lock:
+            return self._lock.wait_for(lambda: self._busy == 0, timeout)
+
+    def _run(self, session: "Session") -> None:
+        try:
+            with session._push_lock:  # one at a time per tab, so the latest settings land last
+                with self._lock:
+                    self._queued.discard(id(session))
+                if not session.closed:
+                    session._push_settings()
+        except Exception as exc:  # noqa: BLE001 - reported to the student and on stderr
+            import traceback
+
+            traceback.print_exc()
+            session.notify("Simulation not updated", f"{type(exc).__name__}: {exc}")
+        finally:
+            with self._lock:
+                self._busy -= 1
+                self._lock.notify_all()
+
+
+_SETTINGS_PUSHER: SettingsPusher | None = None
+_SETTINGS_PUSHER_LOCK = threading.Lock()
+
+
+def settings_pusher() -> SettingsPusher:
+    """The server's settings pusher (started on first use)."""
+    global _SETTINGS_PUSHER
+    if _SETTINGS_PUSHER is None:
+        with _SETTINGS_PUSHER_LOCK:
+            if _SETTINGS_PUSHER is None:
+                _SETTINGS_PUSHER = SettingsPusher()
+    return _SETTINGS_PUSHER
 
 
 def drag_queue() -> DragQueue:

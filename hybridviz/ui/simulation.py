@@ -299,6 +299,7 @@ class SimulationPanel:
         with self.lock:
             if self.sim is None:
                 return False
+            self._wanted = self.session.settings  # the tab's choice now, its push landed or not
             lost = getattr(self.sim, "lost", None)
             if lost is not None:
                 self.playing = False
