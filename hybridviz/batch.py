@@ -61,10 +61,10 @@ from hybridviz.sim import Simulation, StepRecord, _record_of
 MIN_COVERED_GROUP = 8
 """Where the controller's fast path covers every member's choice (``Simulation.step`` about 25-90 us a
 step), groups smaller than this step each simulation alone: a lock-step costs about 130 us of numpy
-calls whatever its size, plus each plant's step (jig hand, 33-step frames: even at 8, alone or
-together, mixed choices or not). A group with another choice (the reference path, about 250 us) is
-stepped together from one simulation on, its covered members too: next to a lock-step that runs
-anyway, one covered member costs about what it costs alone and two or more cost less."""
+calls whatever its size, plus each plant's step (measured on the jig hand in 33-step frames: break-even
+at about 8, for one choice and for mixed ones alike). A group with another choice (the reference path,
+about 250 us) is stepped together from one simulation on, its covered members too: next to a lock-step
+that runs anyway, one covered member costs about what it costs alone and two or more cost less."""
 
 
 def step_many(sims: Sequence[Simulation], counts: Sequence[int]) -> list[StepRecord | Exception | None]:
