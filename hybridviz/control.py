@@ -10,7 +10,7 @@ active joints only. With ``v_r`` the reference end-effector twist and ``f_c`` th
     theta_d' = F J_t^+ v_r + J_c^+ v_c                              trajectory filter, FFA
     theta_d <- theta_d + theta_d' dt
     tau_f    = J_c^T f_c                                            desired joint force
-    tau      = K_p F (theta_d - theta) + K_d F (theta_d' - theta')  position loop
+    tau      = K_p F (theta_d - theta) + K_d F (theta_d' - theta')  position loop (F -> I off contact)
              + F_f [tau_f + K_f (tau_f - tau_m) + K_i int (tau_f - tau_m) dt]   force loop, tau_m = J_c^T f_m
              + g(theta)                                             FFB (gravity, Pinocchio)
              + A [K_a J_t^+ (x_r - x) + D_a (J_t^+ v_r - theta')]   arbitrary directions, held loosely
@@ -43,6 +43,20 @@ variables wander by millimetres where the essential ones are held to tenths) and
 loop (zeta ~ D / sqrt(K M)). When the essential motions use every allowable degree of freedom (every
 scene's default) ``A = 0`` exactly: the term is not evaluated at all, so those runs are unchanged bit for
 bit. The term runs on the reference path (the fast path hands such choices to it anyway).
+
+Contact lost. The paper's controller assumes that the contact holds. Off it, the joint motions that
+``F`` filters out (those the constraint forbade) get no feedback at all: the free arm is under-actuated
+(``notes/control.md``). A one-sided contact does lift off, e.g. when a dragged target brings the
+constrained arm near a singular configuration, where the essential motions need fast joint motions
+(the jig hand's target dragged round a 5 cm circle, at its far side: the smallest singular value of
+``E_p^T J_t N`` falls from 0.15 to 0.03). Left to ``F``'s feedback, the arm then flails at its torque limits, its joints at
+hundreds of rad/s within a second, until the state is no longer finite. So while the contact sensor
+reads no contact (``in_contact`` False, one step old like the force reading), the position loop acts on
+every joint: ``tau = K_p (theta_d - theta) + K_d (theta_d' - theta') + ...``, stiffness and damping in
+every direction about the reference, while the force loop keeps pushing toward the surface. The arm is
+back in contact within a few steps and ``F`` takes over again. This is outside the paper. Runs that
+keep their contact (every scene's default run) are unchanged bit for bit. Off-contact steps run on the
+reference path.
 
 Closed forms (no pinv per step): with N an orthonormal basis of null(J_c) and ``B = E_p^T J_t N``
 square, ``F_p = N B^-1 E_p^T J_t``; with T an orthonormal basis of the active allowable torques and
@@ -483,7 +497,10 @@ class Controller:
         theta_d = theta_d + theta_d_dot * dt
         self._theta_d = theta_d.tolist()
 
-        tau = self.kp * (F @ (theta_d - q)) + self.kd * (F @ (theta_d_dot - qd))
+        if in_contact:
+            tau = self.kp * (F @ (theta_d - q)) + self.kd * (F @ (theta_d_dot - qd))
+        else:  # contact lost: feedback on every joint (module docstring, "Contact lost")
+            tau = self.kp * (theta_d - q) + self.kd * (theta_d_dot - qd)
         A = self.arbitrary_filter(J_c, F)
         if A is not None:  # hold the arbitrary allowable directions loosely near the task path
             error_pose = target - np.array([ee_p[0], ee_p[1], ee_a])
@@ -530,10 +547,11 @@ class Controller:
         q, qd, ee_x, ee_y, ee_angle, ee_target, essential_error, force_target, closure_residual,
         saturated): lists of floats but for the floats and the tuple of names; force_target is shared
         between steps and must not be modified. Runs the reference path where the fast one does not
-        apply (a mode, mechanism or choice it does not cover, an ill-conditioned configuration).
+        apply (a mode, mechanism or choice it does not cover, an ill-conditioned configuration) and
+        while the contact is lost (its feedback then acts on every joint: module docstring).
         """
         step = self._fast_step
-        if step is not None and "filters" not in self.__dict__:
+        if step is not None and in_contact and "filters" not in self.__dict__:
             values = step(t, theta, theta_dot, f_measured, in_contact)
             if values is not None:
                 return values

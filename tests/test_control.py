@@ -176,6 +176,27 @@ def test_a_drag_moving_every_frame_keeps_the_jig_hand_on_its_surface(phase):
     assert sim.summary()["torque_limit_hits"] == 0
 
 
+@pytest.mark.parametrize("phase,fast", [(3.75, True), (3.75, False), (4.5, True)])
+def test_a_contact_lost_near_a_singular_configuration_is_regained_without_flailing(phase, fast):
+    """The same circle drag for 8 s, from the two phases (of 26 tried, 0.25 apart) where the hand
+    target nears a singular configuration of the constrained arm and the foot lifts off. With F's
+    feedback alone off contact, the arm then spun at its torque limits (joint rates of hundreds of
+    rad/s, 1.2 and 1.8 s off the surface, metres of error, NaN within seconds); with the feedback on
+    every joint while the contact is lost, it is back on the surface within steps."""
+    scene = load_scene("jig_hand")
+    sim = Simulation(scene, record_seconds=10.0, record_every=1, fast=fast)
+    for frame in range(240):
+        a = phase + 2.0 * np.pi * frame / 30.0 / 4.0
+        sim.set_target_offset(np.array(scene.dr) + 0.05 * np.array([np.cos(a), np.sin(a), 0.0]))
+        sim.step(33)
+    records, summary = sim.records, sim.summary()
+    assert 0.0 < summary["time_without_contact"] < 0.05, "the foot lifts off, and only briefly"
+    assert float(np.max(np.abs([r.qd for r in records]))) < 5.0, "no joint may spin up [rad/s]"
+    assert summary["torque_limit_hits"] == 0
+    assert float(np.max(np.abs([r.essential_error for r in records]))) < 0.01
+    assert records[-1].in_contact
+
+
 @pytest.mark.parametrize("fast", [True, False])
 def test_the_applied_offset_reaches_the_requested_one_exactly(fast):
     """First order toward it (never faster than OFFSET_SPEED), then the last 1e-9 in one step."""
@@ -224,8 +245,10 @@ REL = 1e-9
 # (essential_error_rms, force_error_rms, sum |q|, sum |tau|, sum |contact_force|) over the whole task.
 # Every default uses all its allowable degrees of freedom, so (I - F_p) P_ap = 0 and nothing may change.
 BEFORE = {
-    ("jig_hand", "no_force"): (0.00010884919717906663, 20.0, 16348.88052220172, 167177.82872165335,
-                               0.0019025025861247346),
+    # no_force: the foot lifts off at the first step and stays off; since the feedback acts on every
+    # joint off contact (control's "Contact lost"), the arm hovers there (joint rates under 0.3 rad/s).
+    ("jig_hand", "no_force"): (0.00015960967696541562, 19.990306610212706, 16829.529909670313,
+                               166455.06916225376, 31.102880627596722),
     ("jig_hand", "p_ap"): (0.0578419369743873, 0.0005080097433937317, 17168.218335545076, 38526.82521921133,
                            69980.00003491002),
     ("jig_hand", "west_asada"): (0.00010297802098596741, 0.0007710645886550577, 16878.19543179204,
