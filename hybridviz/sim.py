@@ -451,7 +451,8 @@ class Plant:
         self.in_contact = contact
 
 
-_CONTACT_LOST = "contact lost: the jig hand has lifted off the surface"
+_CONTACT_LOST = ("contact lost: the force sensor reads no contact; until it does, the controller holds "
+                 "every joint on its reference (the paper assumes the contact holds)")
 
 
 class SimulationDivergedError(HybridvizError):
