@@ -39,7 +39,8 @@ and ``G = J_c J_c^T``:
 
 Each small inverse is guarded by a bound on its 1-norm condition number (``control.FAST_COND_LIMIT``);
 a simulation past it at a step takes that step alone (``Simulation.step(1)``) while the others keep the
-lock-step, and one whose mechanism these kinematics do not cover (not planar RZ/PX joints, a passive
+lock-step, as does one whose contact sensor reads no contact (its feedback then acts on every joint:
+"Contact lost" in :mod:`hybridviz.control`), and one whose mechanism these kinematics do not cover (not planar RZ/PX joints, a passive
 robot joint, a virtual chain whose Jacobian moves) or that runs the reference path (``fast=False``)
 takes ``Simulation.step`` for the whole call. ``tests/test_batch.py`` checks every scene and mode
 against both.
@@ -591,6 +592,8 @@ class _Group:
         contact = raw[:, -1:]
         self.everyone_in_contact = bool(contact.all())
         new, ok, tau = self._control(st, raw[:, :nr], raw[:, nr:2 * nr], raw[:, 2 * nr:-1], contact, row)
+        if not self.everyone_in_contact:  # off contact the feedback acts on every joint: the step alone
+            ok &= contact[:, 0] > 0.5
         if not everyone:
             ok &= alive
         self._step_plants(plants, tau.tolist(), states, ok, s)
