@@ -50,6 +50,8 @@ LAG_LIMIT = 0.1  # [s] further behind the wall clock than this, a simulation has
 WARMUP = 1.0  # [s] of each run not judged (first steps, process scheduling)
 WORKER_NICE = 5  # scheduling priority of the workers, below the server's: drag updates come first
 REQUEST_TIMEOUT = 30.0  # [s] a request's answer; a live worker answers within a frame or two
+SERVE_BUDGET = 0.010  # [s] a worker serves the requests waiting in its pipe for at most this between frames
+SEND_INTERVAL = 0.005  # [s] between two pipe messages to a worker (a drag's offsets merge meanwhile)
 
 
 class SimulationLostError(HybridvizError):
@@ -221,8 +223,11 @@ def _worker_main(conn, nice: int) -> None:
     """Serve requests and step the playing simulations until told to stop (or the server is gone).
 
     Receives lists of (op, sim_id, req, args); sends lists of (kind, sim_id, req, ok, value): the
-    replies to one list of requests, or the events of one frame. Between two frames it serves at most
-    one list, so a stream of requests cannot hold the frames up.
+    replies to one list of requests, or the events of one frame. Between two frames it serves the
+    lists waiting in its pipe for at most SERVE_BUDGET, so a stream of requests cannot hold the frames
+    up, nor the pipe back up behind the frames. (Serving one list a frame, 30 a second, a class's
+    drags outran it: the pipe filled, the server's sender blocked on it, and every request behind
+    waited seconds, up to REQUEST_TIMEOUT.)
     """
     try:
         os.nice(nice)
@@ -242,10 +247,20 @@ def _worker_main(conn, nice: int) -> None:
                 if events:
                     conn.send(events)
             timeout = max(0.0, clock.next - time.perf_counter()) if playing else 0.2
-            if conn.poll(timeout) and not _serve(conn, conn.recv(), runs):
+            if conn.poll(timeout) and not _serve_waiting(conn, runs):
                 return
     except (EOFError, OSError):  # the server is gone
         return
+
+
+def _serve_waiting(conn, runs: dict, budget: float = SERVE_BUDGET) -> bool:
+    """Serve the request lists in the pipe (one at least) until none is left or `budget` seconds
+    have gone; False when told to stop."""
+    end = time.perf_counter() + budget
+    while _serve(conn, conn.recv(), runs):
+        if time.perf_counter() >= end or not conn.poll(0):
+            return True
+    return False
 
 
 def _serve(conn, messages: list, runs: dict) -> bool:
@@ -359,13 +374,15 @@ class _Worker:
                 + (f" (exit code {code})" if code is not None else "") + "; press Reset to start a new simulation")
 
     def _send_loop(self) -> None:
-        """The sender thread: each batch of queued messages in one pipe message."""
+        """The sender thread: each batch of queued messages in one pipe message, at most one every
+        SEND_INTERVAL (the outbox merges a drag's offsets meanwhile)."""
         while (messages := self.outbox.take()) is not None:
             try:
                 self.conn.send_bytes(self._pickled(messages))
             except OSError:  # the pipe is closed: the worker is gone
                 self._lose()
                 return
+            time.sleep(SEND_INTERVAL)
 
     def _pickled(self, messages: list) -> bytes:
         """Return `messages` pickled; a message that cannot be leaves out and fails its request."""

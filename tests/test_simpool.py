@@ -255,15 +255,21 @@ def test_offsets_never_wait_for_a_busy_worker_and_the_latest_wins(jig):
             done = threading.Event()
             offsets = [np.array([0.001 * k, 0.0, 0.0]) for k in range(1, 2001)]
 
+            stuck = []
+
             def drag():
-                for _ in range(20000):  # ~1 MB of casts: more than the pipe holds, the sender blocks
+                for _ in range(200_000):  # casts until the sender is stuck on the full pipe: a backlog
                     sim.set_speed(1.0)
+                    if len(worker.outbox._messages) >= 20_000:  # 10 send intervals worth: not sent
+                        stuck.append(True)
+                        break
                 for offset in offsets:
                     sim.set_target_offset(offset)
                 done.set()
 
             threading.Thread(target=drag, daemon=True).start()
             assert done.wait(WAIT), "a cast waited for the worker"
+            assert stuck, "the pipe never filled: the test needs the sender blocked"
             queued = [m for m in worker.outbox._messages if m[0] == "offset"]
             assert len(queued) == 1 and queued[0][3][0] == offsets[-1].tolist(), "the latest offset waits alone"
         finally:
@@ -274,6 +280,30 @@ def test_offsets_never_wait_for_a_busy_worker_and_the_latest_wins(jig):
         sim.close()
     finally:
         p.close()
+
+
+def test_a_worker_serves_every_request_list_waiting_in_its_pipe_within_its_budget():
+    """Between frames a worker serves all the lists waiting (a class's drags send more than one a
+    frame; one a frame let its pipe back up and requests wait seconds), but stops at its budget."""
+    import multiprocessing as mp
+
+    server, worker = mp.Pipe()
+    try:
+        for req in range(1, 6):  # five pipe messages, one request each
+            server.send([("ping", 0, req, ())])
+        assert simpool._serve_waiting(worker, {})
+        assert not worker.poll(0), "every waiting list served"
+        replies = [server.recv() for _ in range(5)]
+        assert [r[0][2] for r in replies] == [1, 2, 3, 4, 5], "answered in order"
+        for req in range(6, 9):
+            server.send([("ping", 0, req, ())])
+        assert simpool._serve_waiting(worker, {}, budget=0.0)
+        assert server.recv()[0][2] == 6 and worker.poll(0), "past its budget: the rest at the next frame"
+        server.send([("stop", 0, None, ())])
+        assert simpool._serve_waiting(worker, {}) is False, "told to stop"
+    finally:
+        server.close()
+        worker.close()
 
 
 def test_a_killed_worker_fails_requests_and_tells_every_simulation(jig):
