@@ -39,8 +39,8 @@ and ``G = J_c J_c^T``:
 
 Each small inverse is guarded by a bound on its 1-norm condition number (``control.FAST_COND_LIMIT``);
 a simulation past it at a step takes that step alone (``Simulation.step(1)``) while the others keep the
-lock-step, as does one whose contact sensor reads no contact (its feedback then acts on every joint:
-"Contact lost" in :mod:`hybridviz.control`), and one whose mechanism these kinematics do not cover (not planar RZ/PX joints, a passive
+lock-step (one whose contact sensor reads no contact stays in it: its feedback then acts on every
+joint, "Contact lost" in :mod:`hybridviz.control`), and one whose mechanism these kinematics do not cover (not planar RZ/PX joints, a passive
 robot joint, a virtual chain whose Jacobian moves) or that runs the reference path (``fast=False``)
 takes ``Simulation.step`` for the whole call. ``tests/test_batch.py`` checks every scene and mode
 against both.
@@ -592,8 +592,6 @@ class _Group:
         contact = raw[:, -1:]
         self.everyone_in_contact = bool(contact.all())
         new, ok, tau = self._control(st, raw[:, :nr], raw[:, nr:2 * nr], raw[:, 2 * nr:-1], contact, row)
-        if not self.everyone_in_contact:  # off contact the feedback acts on every joint: the step alone
-            ok &= contact[:, 0] > 0.5
         if not everyone:
             ok &= alive
         self._step_plants(plants, tau.tolist(), states, ok, s)
@@ -664,9 +662,10 @@ class _Group:
         new = {"steps": st["steps"] + 1}
         target, error_pose, v_r = self._target(st, pose, new)
         if self.fast_motion:
-            theta_d, tau, ok = self._essential_motion(st, out, q, qd, theta, theta_dot, J_t, v_r, error_pose)
+            theta_d, tau, ok = self._essential_motion(st, out, q, qd, theta, theta_dot, J_t, v_r, error_pose,
+                                                      in_contact)
         else:
-            theta_d, tau, ok = self._motion(st, out, q, qd, J_t, J_c, v_r, error_pose)
+            theta_d, tau, ok = self._motion(st, out, q, qd, J_t, J_c, v_r, error_pose, in_contact)
         new["theta_d"] = theta_d
         if self.mode != "no_force":
             tau_f, good = self._force_loop(st, out, J_t, J_c, f_m, in_contact, new)
@@ -721,7 +720,7 @@ class _Group:
         error_pose[:, 2] = np.arctan2(np.sin(error_pose[:, 2]), np.cos(error_pose[:, 2]))
         return target, error_pose, v_r
 
-    def _essential_motion(self, st, out, q, qd, theta, theta_dot, J_t, v_r, error_pose):
+    def _essential_motion(self, st, out, q, qd, theta, theta_dot, J_t, v_r, error_pose, in_contact):
         """theta_d (B, n), the motion torques (B, n_robot) and ok, with F_p of eq. (29) (west_asada,
         no_force).
 
@@ -730,7 +729,8 @@ class _Group:
         M H = I, so theta_d <- (q + H M (theta_d - q)) + H E_p^T v_r dt and
         tau = H (K_p M (theta_d - q) + K_d (E_p^T v_r - M qd)), rounded as the reference path rounds them
         (K_p amplifies one ulp of theta_d); plus the loose hold (I - F_p) P = I - A^T (A A^T)^-1 A.
-        A mixed group's padded rows of M are zero (see the class docstring).
+        A mixed group's padded rows of M are zero (see the class docstring). Off contact (in_contact
+        (B, 1) 0.0) the feedback acts on every joint: K_p (theta_d - q) + K_d (theta_d' - qd).
         """
         kp, kd = self.gains[:2]
         B, nr, k3 = len(q), self.nr, self.k3
@@ -754,6 +754,9 @@ class _Group:
             y = H @ x
         theta_d = (q + y[:, :, 0]) + y[:, :, 1] * self.dt  # the reference path's association
         tau = _mv(H_r, kp * _mv(M_r, theta_d[:, :nr] - theta) + kd * (e_v - u[:, :, 1]))
+        if not self.everyone_in_contact:  # control's "Contact lost": no filter on the feedback
+            feedback = kp * (theta_d[:, :nr] - theta) + kd * (y[:, :nr, 1] - theta_dot)
+            tau = np.where(in_contact > 0.5, tau, feedback)
         if self.hold_any:  # the arbitrary allowable directions, held loosely near the task path
             J_tT = J_t.transpose(0, 2, 1)
             Gt_inv, good = _inverse(J_t @ J_tT)
@@ -800,9 +803,10 @@ class _Group:
             return (wrench[:, None] @ st["M_fT"] @ J_c[:, :, :self.nr])[:, 0], True
         return self._force(st, J_t, J_c, wrench)
 
-    def _motion(self, st, out, q, qd, J_t, J_c, v_r, error_pose):
+    def _motion(self, st, out, q, qd, J_t, J_c, v_r, error_pose, in_contact):
         """theta_d, the robot joints' motion torques and ok, for the modes with no closed form above
-        (p_ap, selection, and west_asada/no_force with a moving feature)."""
+        (p_ap, selection, and west_asada/no_force with a moving feature); off contact (in_contact
+        (B, 1) 0.0) the feedback acts on every joint."""
         kp, kd, dt, mode = *self.gains[:2], self.dt, self.mode
         J_cT, J_tT = J_c.transpose(0, 2, 1), J_t.transpose(0, 2, 1)
         G_inv, ok = _inverse(J_c @ J_cT)
@@ -829,7 +833,10 @@ class _Group:
         if self.v_c is not None:
             theta_d_dot = theta_d_dot + _mv(J_cT, G_inv @ self.v_c)
         theta_d = (q + F(st["theta_d"] - q)) + theta_d_dot * dt
-        tau = F(kp * (theta_d - q) + kd * (theta_d_dot - qd))
+        feedback = kp * (theta_d - q) + kd * (theta_d_dot - qd)
+        tau = F(feedback)
+        if not self.everyone_in_contact:  # control's "Contact lost": no filter on the feedback
+            tau = np.where(in_contact > 0.5, tau, feedback)
         if self.hold_any:
             x = _mv(J_t_pinv, self.k_a * error_pose + self.d_a * v_r) - self.d_a * qd
             tau, ok = self._held(st, tau, x - _mv(A_T, _mv(Gamma_inv, _mv(A, x))), ok, True)

@@ -318,9 +318,7 @@ MIXED_AFTER = [200, 120, 201, 60, 150]
 
 
 def _count_groups(monkeypatch) -> tuple[list[int], list[int]]:
-    """Record the size of every _Group step_many builds and the count of every Simulation.step taken
-    in contact (a step whose contact sensor reads no contact is taken alone by design: its feedback
-    acts on every joint, control's "Contact lost")."""
+    """Record the size of every _Group step_many builds and the count of every Simulation.step."""
     sizes, stepped_alone = [], []
 
     class Counted(batch._Group):
@@ -330,8 +328,7 @@ def _count_groups(monkeypatch) -> tuple[list[int], list[int]]:
 
     step = Simulation.step
     monkeypatch.setattr(batch, "_Group", Counted)
-    monkeypatch.setattr(Simulation, "step", lambda self, n=1: (stepped_alone.append(n) if self._plant.in_contact
-                                                               else None) or step(self, n))
+    monkeypatch.setattr(Simulation, "step", lambda self, n=1: stepped_alone.append(n) or step(self, n))
     return sizes, stepped_alone
 
 
