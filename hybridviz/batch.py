@@ -40,9 +40,9 @@ and ``G = J_c J_c^T``:
 Each small inverse is guarded by a bound on its 1-norm condition number (``control.FAST_COND_LIMIT``);
 a simulation past it at a step takes that step alone (``Simulation.step(1)``) while the others keep the
 lock-step (one whose contact sensor reads no contact stays in it: its feedback then acts on every
-joint, "Contact lost" in :mod:`hybridviz.control`), and one whose mechanism these kinematics do not cover (not planar RZ/PX joints, a passive
-robot joint, a virtual chain whose Jacobian moves) or that runs the reference path (``fast=False``)
-takes ``Simulation.step`` for the whole call. ``tests/test_batch.py`` checks every scene and mode
+joint, "Contact lost" in :mod:`hybridviz.control`), and one whose mechanism these kinematics do not
+cover (not planar RZ/PX joints, a passive robot joint, a virtual chain whose Jacobian moves) or that
+runs the reference path (``fast=False``) takes ``Simulation.step`` for the whole call. ``tests/test_batch.py`` checks every scene and mode
 against both.
 """
 
