@@ -317,6 +317,20 @@ MIXED_CALLS = ([300, 150, 220, 300, 90], [0, 170, 80, 10, 210], [130, 130, 1, 14
 MIXED_AFTER = [200, 120, 201, 60, 150]
 
 
+def _break_plant(sim: Simulation, at: int) -> None:
+    """Make `sim`'s plant raise RuntimeError("the plant blew up") at its `at`-th step from now."""
+    plant = sim._plant
+    original, calls = plant.step_values, []
+
+    def failing(*args):
+        calls.append(1)
+        if len(calls) == at:
+            raise RuntimeError("the plant blew up")
+        return original(*args)
+
+    plant.step_values = failing
+
+
 def _count_groups(monkeypatch) -> tuple[list[int], list[int]]:
     """Record the size of every _Group step_many builds and the count of every Simulation.step."""
     sizes, stepped_alone = [], []
@@ -384,16 +398,7 @@ def test_a_failing_simulation_in_a_mixed_group_does_not_affect_the_others(monkey
     choices = [None, (("y",), None), (("x",), None), (None, ())]
     sims = [Simulation(scene, settings=_settings(scene, c)) for c in choices]
     alone = [Simulation(scene, settings=_settings(scene, c)) for c in choices]
-    plant = sims[1]._plant
-    original, calls = plant.step_values, []
-
-    def failing(*args):
-        calls.append(1)
-        if len(calls) == 40:
-            raise RuntimeError("the plant blew up")
-        return original(*args)
-
-    plant.step_values = failing
+    _break_plant(sims[1], at=40)
     with monkeypatch.context() as patch:
         sizes, stepped_alone = _count_groups(patch)
         results = batch.step_many(sims, [100, 100, 100, 100])
@@ -469,16 +474,7 @@ def test_a_failing_simulation_does_not_affect_the_others():
     for i, (sim, other) in enumerate(zip(sims, alone)):
         sim.set_target_offset([0.0, -0.003 * i, 0.0])
         other.set_target_offset([0.0, -0.003 * i, 0.0])
-    plant = sims[1]._plant
-    original, calls = plant.step_values, []
-
-    def failing(*args):
-        calls.append(1)
-        if len(calls) == 40:
-            raise RuntimeError("the plant blew up")
-        return original(*args)
-
-    plant.step_values = failing
+    _break_plant(sims[1], at=40)
     results = batch.step_many(sims, [100, 100, 100])
     assert isinstance(results[1], RuntimeError) and "blew up" in str(results[1])
     assert sims[1].t == pytest.approx(39 * scene.dt) and len(sims[1].summary()) > 0
