@@ -42,8 +42,8 @@ a simulation past it at a step takes that step alone (``Simulation.step(1)``) wh
 lock-step (one whose contact sensor reads no contact stays in it: its feedback then acts on every
 joint, "Contact lost" in :mod:`hybridviz.control`), and one whose mechanism these kinematics do not
 cover (not planar RZ/PX joints, a passive robot joint, a virtual chain whose Jacobian moves) or that
-runs the reference path (``fast=False``) takes ``Simulation.step`` for the whole call. ``tests/test_batch.py`` checks every scene and mode
-against both.
+runs the reference path (``fast=False``) takes ``Simulation.step`` for the whole call.
+``tests/test_batch.py`` checks every scene and mode against both.
 """
 
 from __future__ import annotations

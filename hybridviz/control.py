@@ -49,14 +49,14 @@ Contact lost. The paper's controller assumes that the contact holds. Off it, the
 (``notes/control.md``). A one-sided contact does lift off, e.g. when a dragged target brings the
 constrained arm near a singular configuration, where the essential motions need fast joint motions (the
 jig hand's target dragged round a 5 cm circle, at its far side: the smallest singular value of
-``E_p^T J_t N`` falls from 0.15 to 0.03). Left to ``F``'s feedback, the arm then flails at its torque limits,
-its joints at hundreds of rad/s within a second, until the state is no longer finite. So while the
-contact sensor reads no contact (``in_contact`` False, one step old like the force reading), the
+``E_p^T J_t N`` falls from 0.15 to 0.03). Left to ``F``'s feedback, the arm then flails at its torque
+limits, its joints at hundreds of rad/s within a second, until the state is no longer finite. So while
+the contact sensor reads no contact (``in_contact`` False, one step old like the force reading), the
 position loop acts on every joint: ``tau = K_p (theta_d - theta) + K_d (theta_d' - theta') + ...``,
 stiffness and damping in every direction about the reference, while the force loop keeps pushing toward
 the surface. The arm is back in contact within a few steps and ``F`` takes over again. This is outside
-the paper. Runs that keep their contact (every scene's default run) are unchanged bit for bit.
-Off-contact steps run on the reference path.
+the paper. Runs that keep their contact (every scene's default run) are unchanged bit for bit. A single
+step off contact runs on the reference path; ``batch.step_many`` applies the same law in its lock-step.
 
 Closed forms (no pinv per step): with N an orthonormal basis of null(J_c) and ``B = E_p^T J_t N``
 square, ``F_p = N B^-1 E_p^T J_t``; with T an orthonormal basis of the active allowable torques and

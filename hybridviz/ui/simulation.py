@@ -15,8 +15,8 @@ plot samples), skipping a tab whose session is busy (a drag) until its next turn
 per tab contending for the GIL; at ``FRAME_HZ``, or ``LOADED_FRAME_HZ`` while the server is loaded
 (drags wait for it, :class:`ServerLoad`), so that the drags keep their latency when a whole class
 plays. The status line's clock is refreshed at ``STATUS_HZ`` (at once when its state changes) and
-the plots at ``PLOT_HZ`` (``LOADED_PLOT_HZ`` while loaded): they are read, not watched like the arm. A drag's target offset never
-waits for a panel's lock (:meth:`SimulationPanel.set_target_offset`).
+the plots at ``PLOT_HZ`` (``LOADED_PLOT_HZ`` while loaded): they are read, not watched like the arm.
+A drag's target offset never waits for a panel's lock (:meth:`SimulationPanel.set_target_offset`).
 """
 
 from __future__ import annotations
