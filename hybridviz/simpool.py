@@ -51,7 +51,6 @@ WARMUP = 1.0  # [s] of each run not judged (first steps, process scheduling)
 WORKER_NICE = 5  # scheduling priority of the workers, below the server's: drag updates come first
 REQUEST_TIMEOUT = 30.0  # [s] a request's answer; a live worker answers within a frame or two
 SERVE_BUDGET = 0.010  # [s] a worker serves the requests waiting in its pipe for at most this between frames
-SEND_INTERVAL = 0.005  # [s] between two pipe messages to a worker (a drag's offsets merge meanwhile)
 
 
 class SimulationLostError(HybridvizError):
@@ -374,15 +373,13 @@ class _Worker:
                 + (f" (exit code {code})" if code is not None else "") + "; press Reset to start a new simulation")
 
     def _send_loop(self) -> None:
-        """The sender thread: each batch of queued messages in one pipe message, at most one every
-        SEND_INTERVAL (the outbox merges a drag's offsets meanwhile)."""
+        """The sender thread: each batch of queued messages in one pipe message."""
         while (messages := self.outbox.take()) is not None:
             try:
                 self.conn.send_bytes(self._pickled(messages))
             except OSError:  # the pipe is closed: the worker is gone
                 self._lose()
                 return
-            time.sleep(SEND_INTERVAL)
 
     def _pickled(self, messages: list) -> bytes:
         """Return `messages` pickled; a message that cannot be leaves out and fails its request."""

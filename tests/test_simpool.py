@@ -260,7 +260,7 @@ def test_offsets_never_wait_for_a_busy_worker_and_the_latest_wins(jig):
             def drag():
                 for _ in range(200_000):  # casts until the sender is stuck on the full pipe: a backlog
                     sim.set_speed(1.0)
-                    if len(worker.outbox._messages) >= 20_000:  # 10 send intervals worth: not sent
+                    if len(worker.outbox._messages) >= 20_000:  # far more than one batch: not sent
                         stuck.append(True)
                         break
                 for offset in offsets:
