@@ -497,10 +497,6 @@ class DragQueue:
                 session.send_target_offset(dr)
 
 
-_DRAG_QUEUE: DragQueue | None = None
-_DRAG_QUEUE_LOCK = threading.Lock()
-
-
 class SettingsPusher:
     """Hands each tab's new essential variables to its simulation off viser's callback threads.
 
@@ -552,28 +548,25 @@ class SettingsPusher:
                 self._lock.notify_all()
 
 
-_SETTINGS_PUSHER: SettingsPusher | None = None
-_SETTINGS_PUSHER_LOCK = threading.Lock()
+def one_per_server(make):
+    """Return a function that builds ``make()`` on its first call (once, whichever thread calls
+    first) and returns that same object ever after: the server's shared worker threads."""
+    lock, made = threading.Lock(), []
+
+    def get():
+        if not made:
+            with lock:
+                if not made:
+                    made.append(make())
+        return made[0]
+
+    return get
 
 
-def settings_pusher() -> SettingsPusher:
-    """The server's settings pusher (started on first use)."""
-    global _SETTINGS_PUSHER
-    if _SETTINGS_PUSHER is None:
-        with _SETTINGS_PUSHER_LOCK:
-            if _SETTINGS_PUSHER is None:
-                _SETTINGS_PUSHER = SettingsPusher()
-    return _SETTINGS_PUSHER
-
-
-def drag_queue() -> DragQueue:
-    """The server's drag thread (started on first use)."""
-    global _DRAG_QUEUE
-    if _DRAG_QUEUE is None:
-        with _DRAG_QUEUE_LOCK:
-            if _DRAG_QUEUE is None:
-                _DRAG_QUEUE = DragQueue()
-    return _DRAG_QUEUE
+settings_pusher = one_per_server(SettingsPusher)
+"""The server's settings pusher (started on first use)."""
+drag_queue = one_per_server(DragQueue)
+"""The server's drag thread (started on first use)."""
 
 
 _BOUNDS: list = []  # (scene, q_start bytes, box) for the last few scenes

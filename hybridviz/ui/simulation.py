@@ -30,7 +30,7 @@ import numpy as np
 
 from hybridviz.analysis import POSITION_AXES, column_names
 from hybridviz.errors import HybridvizError
-from hybridviz.ui.session import drag_queue
+from hybridviz.ui.session import drag_queue, one_per_server
 
 MODES = ("west_asada", "p_ap", "selection", "no_force")
 FRAME_HZ = 30.0  # arm redraws per second while playing
@@ -734,17 +734,7 @@ class _Drawer:
                     self._cond.wait(min(later))
 
 
-_DRAWER: _Drawer | None = None
-_DRAWER_LOCK = threading.Lock()
-
-
-def _drawer() -> _Drawer:
-    global _DRAWER
-    if _DRAWER is None:
-        with _DRAWER_LOCK:
-            if _DRAWER is None:
-                _DRAWER = _Drawer()
-    return _DRAWER
+_drawer = one_per_server(_Drawer)
 
 
 def _essential(settings) -> tuple:
