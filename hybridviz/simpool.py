@@ -1,8 +1,9 @@
 """Simulations off the server's GIL: a small pool of worker processes that step the tabs' simulations.
 
 The server process keeps one core for the pages (drag updates, websocket traffic); the simulations
-run in ``workers`` spawned processes (one per core, at a lower priority, ``WORKER_NICE``), each
-stepping its share of :class:`~hybridviz.sim.Simulation` objects against the wall clock:
+run in ``workers`` spawned processes (one per other core, at least one: ``default_workers``; at
+``WORKER_NICE``), each stepping its share of :class:`~hybridviz.sim.Simulation` objects against the
+wall clock:
 
 * a worker has one frame clock (``FRAME_HZ``) for all its simulations: at each tick every playing
   simulation is due as many control steps as the wall clock asks for (times its speed), so none runs
@@ -12,8 +13,8 @@ stepping its share of :class:`~hybridviz.sim.Simulation` objects against the wal
   step in lock-step. New tabs go to the worker with the fewest simulations, ties to the one with the
   most of the same scene (``SimPool._pick``), so a worker's batches stay large. After a stall a
   simulation makes up the debt in the next frames, up to ``MAX_CATCHUP`` seconds, and drops what is
-  older (the run then reports that it fell behind real time). The time of the call is shared among the
-  runs in proportion to their steps (``cpu_per_step_us``: the mean cost of a step in this worker's
+  older (the run then reports that it fell behind real time). The CPU time of the call is shared among
+  the runs in proportion to their steps (``cpu_per_step_us``: the mean cost of a step in this worker's
   frames). A run whose step raised stops and says why; the others go on;
 * per tick it sends back ONE pipe message with what the pages draw for every due run: its last step
   record (q for the arm, one plot sample per frame) and its pacing (lag behind the wall clock, the
@@ -48,7 +49,8 @@ FRAME_HZ = 30.0  # frames streamed per second of a playing simulation
 MAX_CATCHUP = 0.25  # [s] of wall clock a simulation makes up after a stall; older debt is dropped
 LAG_LIMIT = 0.1  # [s] further behind the wall clock than this, a simulation has lost real time
 WARMUP = 1.0  # [s] of each run not judged (first steps, process scheduling)
-WORKER_NICE = 5  # scheduling priority of the workers, below the server's: drag updates come first
+WORKER_NICE = 0  # the workers' scheduling priority: the server's (at nice 5, 63 of 178 class runs kept
+# real time against 148-179 at 0, with the same drag latency: the worker has the core the server leaves)
 REQUEST_TIMEOUT = 30.0  # [s] a request's answer; a live worker answers within a frame or two
 SERVE_BUDGET = 0.010  # [s] a worker serves the requests waiting in its pipe for at most this between frames
 
@@ -58,11 +60,19 @@ class SimulationLostError(HybridvizError):
 
 
 def default_workers() -> int:
-    """One worker per core this process may run on."""
+    """One worker per core this process may run on, less the one the server keeps (at least one).
+
+    On this project's 2 cores that is one worker for a class's 30 simulations, not two of 15: a
+    lock-step of 30 costs 15-19 us a simulation-step against 19-25 us for 15 (``step_many``'s numpy
+    calls are shared by more simulations), and a second worker only competes with the server for the
+    core it needs. Measured with ``python app.py load``: p95 drag latency 52.6 ms with two workers,
+    41-45 ms with one.
+    """
     try:
-        return max(1, len(os.sched_getaffinity(0)))
+        cores = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
-        return max(1, os.cpu_count() or 1)
+        cores = os.cpu_count() or 1
+    return max(1, cores - 1)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -111,7 +121,7 @@ class _Run:
         return max(due, 0)
 
     def charge(self, seconds: float, steps: int) -> None:
-        """Count `steps` control steps that took `seconds` of this worker's time."""
+        """Count `steps` control steps that took `seconds` of this worker's CPU time."""
         self.cpu += seconds
         self.cpu_steps += steps
 
@@ -200,12 +210,12 @@ def _step_frame(runs: dict, now: float, frame: int, step_many) -> list:
     due = [d for d in due if d[2] > 0]
     if not due:
         return []
-    c0 = time.perf_counter()
+    c0 = time.thread_time()  # CPU, not wall: a worker that waits for a core is not charged the wait
     try:
         results = step_many([run.sim for _, run, _ in due], [count for _, _, count in due])
     except Exception as exc:  # noqa: BLE001 - not step_many's contract; every run of the batch says why
         results = [exc] * len(due)
-    seconds = time.perf_counter() - c0
+    seconds = time.thread_time() - c0
     total = sum(count for _, _, count in due)
     events, done = [], time.perf_counter()
     for (sim_id, run, count), result in zip(due, results):

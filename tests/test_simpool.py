@@ -399,3 +399,9 @@ def test_thirty_tabs_spread_evenly_and_tabs_of_one_scene_gather_on_one_worker():
             sim.close()
     finally:
         p.close()
+
+
+@pytest.mark.parametrize("cores, workers", [(1, 1), (2, 1), (4, 3), (8, 7)])
+def test_the_server_keeps_one_core_and_the_workers_get_the_others(monkeypatch, cores, workers):
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(cores)))
+    assert simpool.default_workers() == workers
