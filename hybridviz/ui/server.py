@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import socket
 import sys
 import threading
@@ -42,6 +43,7 @@ class App:
         self.sim_pool = _start_pool()
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
+        _freeze_startup_objects()
 
     @property
     def port(self) -> int:
@@ -84,6 +86,15 @@ class App:
         if self.sim_pool is not None:
             self.sim_pool.close()
             self.sim_pool = None
+
+
+def _freeze_startup_objects() -> None:
+    """Take what is alive once the app is up (modules, viser's, numpy's and Pinocchio's objects) out
+    of the cyclic garbage collector's sight: under a class's load, each full collection traversed
+    them all (about 150k objects) for 50-130 ms holding the GIL, a pause that every drag in flight
+    waited out, 18 times in 100 s. Objects made later (sessions, their handles) are collected as usual."""
+    gc.collect()
+    gc.freeze()
 
 
 def _start_pool():
