@@ -31,6 +31,7 @@ import contextlib
 import json
 import math
 import multiprocessing as mp
+import os
 import resource
 import sys
 import time
@@ -42,6 +43,7 @@ from hybridviz.simpool import LAG_LIMIT, WARMUP, WORKER_NICE
 
 HOST = "127.0.0.1"
 DRAG_HZ = 20.0  # viser sends about one drag update every 50 ms
+STUDENTS_NICE = 10  # the simulated students run below the server: in a class their browsers are not on its machine
 MAX_CLIENTS = 100
 MAX_DURATION = 600.0
 ANSWER_TYPES = frozenset({"SceneNodeUpdateMessage", "NotificationShowMessage"})
@@ -298,6 +300,11 @@ async def _drive(ws, vm, ui, seconds, start_at, play, rec, index) -> None:
 
 def _students_process(port: int, clients: int, seconds: float, start_at: float, play: bool, conn) -> None:
     """Run every student in one asyncio loop; send back their records and this process's CPU time."""
+    try:
+        os.nice(STUDENTS_NICE)
+    except OSError:
+        pass
+
     async def main():
         out = {}
         await asyncio.gather(*(_student(i, port, seconds, start_at, play, out) for i in range(clients)))
