@@ -671,3 +671,47 @@ def test_a_tabs_own_gizmo_does_not_echo_the_dragged_pose_but_still_reports_it():
         assert seen == [(0.25, -0.5, 0.0), (0.25, -0.5, 0.0)]
     finally:
         server.stop()
+
+
+def _rotate_z(wxyz, v):
+    """v (3,) rotated by the unit quaternion wxyz about z (a planar frame's rotation)."""
+    w, _, _, z = wxyz
+    c, s = w * w - z * z, 2.0 * w * z  # cos and sin of the angle
+    return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
+
+
+def test_every_contact_marker_is_drawn_at_its_contact_point_and_costs_no_message_a_frame():
+    """The marker is a child of its link's frame: composed through the scene graph (the parent's pose
+    as sent, then the child's fixed position) it lands on Mechanism.contact_points at any q, and a
+    redraw sends poses for the moving frames only."""
+    import viser
+
+    from hybridviz.mechanism import Mechanism
+    from hybridviz.ui.drawing import MechanismView
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    rng = np.random.default_rng(3)
+    try:
+        for scene_id in discover():
+            mechanism = Mechanism(load_scene(scene_id))
+            view = MechanismView(server.scene, mechanism, root=f"/{scene_id}")
+            contacts = mechanism.scene.contacts
+            parents = [view.frames[("link", c.at.robot, c.at.link)] for c in contacts]
+            assert len(view.contacts) == len(contacts)
+            for handle, parent in zip(view.contacts, parents):  # in the scene tree under its link
+                assert handle.name.rsplit("/", 1)[0] == parent.name
+            sent = []
+            buffer = server._websock_server.get_message_buffer()
+            real = buffer.push
+            buffer.push = lambda message: (sent.append(message), real(message))[1]
+            for _ in range(3):
+                q = mechanism.q_start + rng.uniform(-0.3, 0.3, mechanism.n)
+                del sent[:]
+                view.update(q)
+                assert sent and not [m for m in sent if "contact_" in getattr(m, "name", "")]
+                for handle, parent, expected in zip(view.contacts, parents, mechanism.contact_points(q)):
+                    world = np.asarray(parent.position) + _rotate_z(parent.wxyz, np.asarray(handle.position))
+                    np.testing.assert_allclose(world[:2], expected, atol=1e-9)
+            buffer.push = real
+    finally:
+        server.stop()

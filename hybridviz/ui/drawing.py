@@ -111,10 +111,15 @@ class MechanismView:
         for frame_key, name, pieces in moving:
             frame = self._frame(scene_api, frame_key)
             _add_pieces(scene_api, f"{frame.name}/{name}", pieces)
+        # A contact's point (branch a) is a point fixed on a link: its marker is a child of that link's
+        # frame, so a redraw of the arm sends nothing for it (8 -> 7 messages a frame on the jig hand).
         self.contacts = []
-        for i in range(mechanism.n_contacts):
-            self.contacts.append(scene_api.add_frame(f"{root}/contact_{i}", show_axes=False))
-            add_part_mesh(scene_api, f"{root}/contact_{i}/marker", geometry.contact_marker())
+        for i, contact in enumerate(mechanism.scene.contacts):
+            at = contact.at
+            link = self._frame(scene_api, ("link", at.robot, at.link))
+            self.contacts.append(scene_api.add_frame(f"{link.name}/contact_{i}", show_axes=False,
+                                                     position=(float(at.point[0]), float(at.point[1]), 0.0)))
+            add_part_mesh(scene_api, f"{link.name}/contact_{i}/marker", geometry.contact_marker())
 
     def _frame(self, scene_api, key: tuple):
         if key not in self.frames:
@@ -138,11 +143,6 @@ class MechanismView:
             _set_position(frame, (x, y, 0.0))
             _set_wxyz(frame, tuple(float(c) for c in geometry.quaternion_z(angle)))
             drawn[frame_key] = pose
-        for i, (handle, p) in enumerate(zip(self.contacts, self.mechanism.contact_points(q))):
-            position = (float(p[0]), float(p[1]), 0.0)
-            if drawn.get(("contact", i)) != position:
-                _set_position(handle, position)
-                drawn[("contact", i)] = position
         self._drawn_q = key
 
 
