@@ -241,6 +241,25 @@ def joint_angle_for_drawing(mechanism: Mechanism, index: int) -> float:
     return 0.0
 
 
+def fixed_drawing_frames(mechanism: Mechanism) -> dict[tuple, tuple[tuple, float]]:
+    """Return the drawing frames whose pose is fixed in another's, as {key: (parent key, angle)}: at
+    every q the frame is at its parent's origin, turned by `angle` from it (a scene graph then poses
+    it with no message of its own).
+
+    A virtual pivot whose joint is placed at a virtual slide's with no offset (a surface contact's
+    pivot on its slide) is one: a revolute joint does not move its own origin, and a pivot is drawn
+    at angle 0 while its slide is drawn along the slide's constant direction.
+    """
+    model, out = mechanism.model, {}
+    for i, joint in enumerate(mechanism.joints):
+        parent = model.parents[i + 1] - 1  # column of the parent joint (-1: the world)
+        if (joint.virtual and joint.type == "revolute" and parent >= 0 and mechanism.joints[parent].virtual
+                and model.jointPlacements[i + 1].isIdentity()):
+            out[("joint", i)] = (("joint", parent), joint_angle_for_drawing(mechanism, i)
+                                 - joint_angle_for_drawing(mechanism, parent))
+    return out
+
+
 def part_poses(mechanism: Mechanism, q: np.ndarray) -> dict[tuple, tuple[float, float, float]]:
     """Return the planar pose (x [m], y [m], angle [rad]) of every drawing frame at configuration
     `q` (n,): the same frames as :func:`part_transforms`, as plain floats for a per-frame redraw."""

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import subprocess
 import sys
 import time
@@ -673,6 +674,11 @@ def test_a_tabs_own_gizmo_does_not_echo_the_dragged_pose_but_still_reports_it():
         server.stop()
 
 
+def _angle_z(wxyz) -> float:
+    """The angle of a rotation about z given as a unit quaternion wxyz."""
+    return 2.0 * math.atan2(wxyz[3], wxyz[0])
+
+
 def _rotate_z(wxyz, v):
     """v (3,) rotated by the unit quaternion wxyz about z (a planar frame's rotation)."""
     w, _, _, z = wxyz
@@ -680,12 +686,13 @@ def _rotate_z(wxyz, v):
     return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
 
 
-def test_every_contact_marker_is_drawn_at_its_contact_point_and_costs_no_message_a_frame():
-    """The marker is a child of its link's frame: composed through the scene graph (the parent's pose
-    as sent, then the child's fixed position) it lands on Mechanism.contact_points at any q, and a
-    redraw sends poses for the moving frames only."""
+def test_every_contact_marker_and_drawing_frame_lands_where_the_mechanism_puts_it_via_the_scene_tree():
+    """A contact marker is a child of its link's frame, a pivot on its slide a child of the slide's:
+    composed through the scene tree (the parent's pose as sent, then the child's fixed pose) each lands
+    on Mechanism.contact_points / geometry.part_poses at any q, and a redraw sends nothing for them."""
     import viser
 
+    from hybridviz import geometry
     from hybridviz.mechanism import Mechanism
     from hybridviz.ui.drawing import MechanismView
 
@@ -695,6 +702,7 @@ def test_every_contact_marker_is_drawn_at_its_contact_point_and_costs_no_message
         for scene_id in discover():
             mechanism = Mechanism(load_scene(scene_id))
             view = MechanismView(server.scene, mechanism, root=f"/{scene_id}")
+            fixed = geometry.fixed_drawing_frames(mechanism)
             contacts = mechanism.scene.contacts
             parents = [view.frames[("link", c.at.robot, c.at.link)] for c in contacts]
             assert len(view.contacts) == len(contacts)
@@ -712,6 +720,18 @@ def test_every_contact_marker_is_drawn_at_its_contact_point_and_costs_no_message
                 for handle, parent, expected in zip(view.contacts, parents, mechanism.contact_points(q)):
                     world = np.asarray(parent.position) + _rotate_z(parent.wxyz, np.asarray(handle.position))
                     np.testing.assert_allclose(world[:2], expected, atol=1e-9)
+                poses = geometry.part_poses(mechanism, q)  # every frame, as composed through the scene tree
+                for key, frame in view.frames.items():
+                    if key in fixed:
+                        parent = view.frames[fixed[key][0]]
+                        assert frame.name.rsplit("/", 1)[0] == parent.name
+                        assert not [m for m in sent if getattr(m, "name", "") == frame.name]
+                        position, drawn = parent.position, _angle_z(parent.wxyz) + _angle_z(frame.wxyz)
+                    else:
+                        position, drawn = frame.position, _angle_z(frame.wxyz)
+                    x, y, angle = poses[key]
+                    np.testing.assert_allclose(position[:2], (x, y), atol=1e-9)
+                    assert math.remainder(drawn - angle, 2 * math.pi) == pytest.approx(0.0, abs=1e-6)
             buffer.push = real
     finally:
         server.stop()

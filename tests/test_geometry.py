@@ -86,3 +86,21 @@ def test_part_poses_are_the_part_transforms_as_planar_poses(mechanism):
     assert poses.keys() == T.keys()
     for key, (x, y, angle) in poses.items():
         assert np.allclose(T[key], geometry.pose_matrix((x, y), angle)), f"frame {key} is posed differently"
+
+
+def test_a_fixed_drawing_frame_is_at_its_parents_origin_turned_by_its_angle_at_any_q():
+    """Against part_poses (Pinocchio's forward kinematics) on every scene, at random q."""
+    rng = np.random.default_rng(5)
+    found = 0
+    for scene_id in discover():
+        m = Mechanism(load_scene(scene_id))
+        fixed = geometry.fixed_drawing_frames(m)
+        found += len(fixed)
+        for _ in range(5):
+            poses = geometry.part_poses(m, m.q_start + rng.uniform(-0.5, 0.5, m.n))
+            for key, (parent, angle) in fixed.items():
+                px, py, pa = poses[parent]
+                x, y, a = poses[key]
+                assert (x, y) == pytest.approx((px, py), abs=1e-12)
+                assert math.remainder(a - (pa + angle), 2 * math.pi) == pytest.approx(0.0, abs=1e-12)
+    assert found >= 1  # the jig hand's foot pivot, on its slide

@@ -103,6 +103,7 @@ class MechanismView:
         self.mechanism = mechanism
         self.root = root
         self.frames: dict[tuple, object] = {}
+        self._fixed = geometry.fixed_drawing_frames(mechanism)  # posed by their parent: no message a frame
         self._drawn_q: bytes | None = None  # the configuration on the page
         self._drawn_poses: dict = {}  # frame key -> the pose on the page
         environment, moving = _scene_meshes(mechanism)
@@ -112,7 +113,8 @@ class MechanismView:
             frame = self._frame(scene_api, frame_key)
             _add_pieces(scene_api, f"{frame.name}/{name}", pieces)
         # A contact's point (branch a) is a point fixed on a link: its marker is a child of that link's
-        # frame, so a redraw of the arm sends nothing for it (8 -> 7 messages a frame on the jig hand).
+        # frame, so a redraw of the arm sends nothing for it (with the foot's pivot: 8 -> 6 messages a
+        # frame on the jig hand).
         self.contacts = []
         for i, contact in enumerate(mechanism.scene.contacts):
             at = contact.at
@@ -123,8 +125,13 @@ class MechanismView:
 
     def _frame(self, scene_api, key: tuple):
         if key not in self.frames:
-            name = f"{self.root}/" + "/".join(str(k) for k in key)
-            self.frames[key] = scene_api.add_frame(name, show_axes=False)
+            if key in self._fixed:
+                parent, angle = self._fixed[key]
+                name = f"{self._frame(scene_api, parent).name}/" + "_".join(str(k) for k in key)
+                self.frames[key] = scene_api.add_frame(name, show_axes=False, wxyz=geometry.quaternion_z(angle))
+            else:
+                name = f"{self.root}/" + "/".join(str(k) for k in key)
+                self.frames[key] = scene_api.add_frame(name, show_axes=False)
         return self.frames[key]
 
     def update(self, q: np.ndarray) -> None:
@@ -137,7 +144,7 @@ class MechanismView:
         drawn = self._drawn_poses
         for frame_key, frame in self.frames.items():
             pose = poses[frame_key]
-            if drawn.get(frame_key) == pose:  # a frame that did not move (a fixed joint): no message
+            if drawn.get(frame_key) == pose or frame_key in self._fixed:  # did not move, or its parent moves it
                 continue
             x, y, angle = pose
             _set_position(frame, (x, y, 0.0))
