@@ -33,7 +33,8 @@ import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass
-from operator import mul, sub
+from functools import partial
+from operator import itemgetter, mul, sub
 
 import numpy as np
 import pinocchio as pin
@@ -350,6 +351,9 @@ class Plant:
             return
         self._ptr = [b._body for b in self.bodies]
         self._before = [p if p >= 0 else n + i for i, p in enumerate(self.parent)]  # see _read_state
+        self._pick_before = itemgetter(*self._before) if n > 1 else (lambda a, b=tuple(self._before): [a[i] for i in b])
+        self._zeros = [0.0] * n
+        self._step_space = self._first_step  # pymunk's Space.step once (it checks the bodies), then chipmunk's
         self._lean_sensors = []
         for ci, sensor in enumerate(self.sensors):
             if sensor[0] == "surface":
@@ -389,12 +393,18 @@ class Plant:
 
     def _read_state(self) -> tuple[list, list]:
         """Joint angle = body angle - parent's (the base angle at a base); rate likewise (0 at a base)."""
-        ptr, before, n = self._ptr, self._before, self.n_robot
+        ptr, pick = self._ptr, self._pick_before
         a = list(map(_cp.cpBodyGetAngle, ptr))
         w = list(map(_cp.cpBodyGetAngularVelocity, ptr))
-        a_before, w_before = a + self.base_angle, w + [0.0] * n  # entry n + i: body i's base
-        return (list(map(sub, a, map(a_before.__getitem__, before))),
-                list(map(sub, w, map(w_before.__getitem__, before))))
+        # Entry n + i of the extended lists: body i's base (its angle; rate 0).
+        return list(map(sub, a, pick(a + self.base_angle))), list(map(sub, w, pick(w + self._zeros)))
+
+    def _first_step(self, dt: float) -> None:
+        """The first lean step through pymunk's ``Space.step`` (it checks every body's mass and moment);
+        later ones call chipmunk's ``cpSpaceStep`` itself: the plant adds and removes nothing and has no
+        collision or post-step callbacks, which is all the rest of ``Space.step`` handles."""
+        self.space.step(dt)
+        self._step_space = partial(_cp.cpSpaceStep, self.space._space)
 
     def step_values(self, tau: list, theta: list, theta_dot: list) -> None:
         """:meth:`step` on floats: tau (n_robot,) list, theta and theta_dot the state before the step.
@@ -408,7 +418,7 @@ class Plant:
         child, set_torque = self._child, _cp.cpBodySetTorque
         for ptr, c, t in zip(self._ptr, child, tau):
             set_torque(ptr, t - tau[c] if c >= 0 else t)
-        self.space.step(self.dt)
+        self._step_space(self.dt)
         state = self._state = self._read_state()
         dt = self.dt
         wrench = self._wrench = [0.0] * (3 * len(self.sensors))
