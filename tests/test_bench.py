@@ -100,8 +100,8 @@ def test_bench_json_in_short_mode(capsys):
         assert 0 < r["controller_step"]["fast"]["median_us"] < r["control_step"]["fast"]["median_us"]
         assert r["control_loop"]["naive"]["median_us"] > 0
         assert r["real_time_factor"]["median"] > 0
-        cls = r["class_step"]  # a worker's frame: 15 tabs stepped together by batch.step_many
-        assert cls["tabs"] == 15 and cls["steps_per_call"] == 33 and cls["calls"] >= 5
+        cls = r["class_step"]  # a worker's frame: a class of 30 tabs stepped together by batch.step_many
+        assert cls["tabs"] == 30 and cls["steps_per_call"] == 33 and cls["calls"] >= 5
         assert 0 < cls["per_simulation_us"]["median"] <= cls["per_simulation_us"]["p95"]
         assert cls["real_time_simulations_per_core"] == pytest.approx(
             r["real_time_factor"]["dt_s"] / (cls["per_simulation_us"]["median"] * 1e-6))
@@ -112,7 +112,7 @@ def test_bench_table_names_every_figure(capsys):
     assert cli.main(["bench", "--repetitions", "50", "--scene", "peg_in_hole"]) == 0
     out = capsys.readouterr().out
     for words in ("scene peg_in_hole", "analysis refresh, drag", "analysis refresh, new q", "control step",
-                  "of which Controller.step_values", "of which Plant.step_values", "class: 15 tabs in lock-step",
+                  "of which Controller.step_values", "of which Plant.step_values", "class: 30 tabs in lock-step",
                   "real-time factor",
                   "peak memory", "ratio"):
         assert words in out
