@@ -49,8 +49,8 @@ FRAME_HZ = 30.0  # frames streamed per second of a playing simulation
 MAX_CATCHUP = 0.25  # [s] of wall clock a simulation makes up after a stall; older debt is dropped
 LAG_LIMIT = 0.1  # [s] further behind the wall clock than this, a simulation has lost real time
 WARMUP = 1.0  # [s] of each run not judged (first steps, process scheduling)
-WORKER_NICE = 0  # the workers' scheduling priority: the server's (at nice 5, 63 of 178 class runs kept
-# real time against 148-179 at 0, with the same drag latency: the worker has the core the server leaves)
+WORKER_NICE = 0  # the workers' scheduling priority: the server's (at nice 5 a class kept 63 and 0 of ~178
+# simulation runs in real time, at 0 89-179, with the same drag latency: README, Performance)
 REQUEST_TIMEOUT = 30.0  # [s] a request's answer; a live worker answers within a frame or two
 SERVE_BUDGET = 0.010  # [s] a worker serves the requests waiting in its pipe for at most this between frames
 
@@ -462,7 +462,7 @@ class _Worker:
 
 
 class SimPool:
-    """Worker processes (spawned, one per core, at ``nice``) that run the tabs' simulations."""
+    """Worker processes (spawned, ``default_workers()`` of them, at ``nice``) that run the tabs' simulations."""
 
     def __init__(self, workers: int | None = None, nice: int = WORKER_NICE):
         self._ctx = mp.get_context("spawn")

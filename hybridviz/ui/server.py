@@ -98,7 +98,8 @@ def _freeze_startup_objects() -> None:
 
 
 def _start_pool():
-    """The simulation worker processes (one per core), or None: the tabs then step in threads here."""
+    """The simulation worker processes (one per core the server does not keep, at least one), or None:
+    the tabs then step in threads here."""
     try:
         from hybridviz.simpool import SimPool
 
