@@ -408,7 +408,7 @@ def bench_control(scene_id: str, repetitions: int) -> dict:
     }
 
 
-CLASS_TABS = 30  # 30 students' simulations in the app's one worker process (2 cores: simpool.default_workers)
+CLASS_TABS = 30  # a class's simulations, in the app's one worker on 2 cores (simpool.default_workers)
 FRAME_STEPS = 33  # control steps a worker gives each tab per frame (1 ms steps, 30 frames a second)
 
 

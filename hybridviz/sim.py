@@ -351,9 +351,10 @@ class Plant:
             return
         self._ptr = [b._body for b in self.bodies]
         self._before = [p if p >= 0 else n + i for i, p in enumerate(self.parent)]  # see _read_state
-        self._pick_before = itemgetter(*self._before) if n > 1 else (lambda a, b=tuple(self._before): [a[i] for i in b])
+        before = tuple(self._before)
+        self._pick_before = itemgetter(*before) if n > 1 else (lambda a: [a[i] for i in before])
         self._zeros = [0.0] * n
-        self._step_space = self._first_step  # pymunk's Space.step once (it checks the bodies), then chipmunk's
+        self._step_space = self._first_step  # pymunk's Space.step once (it checks the bodies)
         self._lean_sensors = []
         for ci, sensor in enumerate(self.sensors):
             if sensor[0] == "surface":

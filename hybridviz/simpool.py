@@ -63,10 +63,10 @@ def default_workers() -> int:
     """One worker per core this process may run on, less the one the server keeps (at least one).
 
     On this project's 2 cores that is one worker for a class's 30 simulations, not two of 15: a
-    lock-step of 30 costs 15-19 us a simulation-step against 19-25 us for 15 (``step_many``'s numpy
+    lock-step of 30 costs 15-22 us a simulation-step against 19-24 us for 15 (``step_many``'s numpy
     calls are shared by more simulations), and a second worker only competes with the server for the
-    core it needs. Measured with ``python app.py load``: p95 drag latency 52.6 ms with two workers,
-    41-45 ms with one.
+    core it needs. ``python app.py load`` on the same code: p95 drag latency 52.6 ms with two workers,
+    41.3 ms with one (README, Performance).
     """
     try:
         cores = len(os.sched_getaffinity(0))
@@ -462,7 +462,8 @@ class _Worker:
 
 
 class SimPool:
-    """Worker processes (spawned, ``default_workers()`` of them, at ``nice``) that run the tabs' simulations."""
+    """Worker processes (spawned, ``default_workers()`` of them, at ``nice``) that run the tabs'
+    simulations."""
 
     def __init__(self, workers: int | None = None, nice: int = WORKER_NICE):
         self._ctx = mp.get_context("spawn")

@@ -143,8 +143,10 @@ class MechanismView:
         poses = geometry.part_poses(self.mechanism, q)
         drawn = self._drawn_poses
         for frame_key, frame in self.frames.items():
+            if frame_key in self._fixed:  # its parent's pose places it
+                continue
             pose = poses[frame_key]
-            if drawn.get(frame_key) == pose or frame_key in self._fixed:  # did not move, or its parent moves it
+            if drawn.get(frame_key) == pose:  # a frame that did not move (a fixed joint): no message
                 continue
             x, y, angle = pose
             _set_position(frame, (x, y, 0.0))

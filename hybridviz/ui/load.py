@@ -14,9 +14,9 @@ receiving its redraw.
 Each student also presses Play in its tab's Simulation folder (and again after each Reset, which
 rebuilds it), so the simulations run where the app runs them: in the app's pool of worker processes
 (``hybridviz.simpool``, one per core the server does not keep, at its priority), paced against the
-wall clock and streaming ~30 frames a second back to the tab. A simulation keeps real time when its clock never
-falls more than ``LAG_LIMIT`` behind the wall clock after its first second, as measured by the
-worker that steps it. After the class, a probe (simulations only, on the same workers) finds the
+wall clock and streaming ~30 frames a second back to the tab. A simulation keeps real time when its
+clock never falls more than ``LAG_LIMIT`` behind the wall clock after its first second, as measured
+by the worker that steps it. After the class, a probe (simulations only, on the same workers) finds the
 largest number that keep real time at once.
 
 Traffic goes to 127.0.0.1 only, every loop is bounded by the duration, and every process is ended
@@ -43,7 +43,7 @@ from hybridviz.simpool import LAG_LIMIT, WARMUP, WORKER_NICE
 
 HOST = "127.0.0.1"
 DRAG_HZ = 20.0  # viser sends about one drag update every 50 ms
-STUDENTS_NICE = 10  # the simulated students run below the server: in a class their browsers are not on its machine
+STUDENTS_NICE = 10  # the simulated students run below the server (a class's browsers are not on its machine)
 MAX_CLIENTS = 100
 MAX_DURATION = 600.0
 ANSWER_TYPES = frozenset({"SceneNodeUpdateMessage", "NotificationShowMessage"})

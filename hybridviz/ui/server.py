@@ -89,10 +89,10 @@ class App:
 
 
 def _freeze_startup_objects() -> None:
-    """Take what is alive once the app is up (modules, viser's, numpy's and Pinocchio's objects) out
-    of the cyclic garbage collector's sight: under a class's load, each full collection traversed
-    them all (about 150k objects) for 50-130 ms holding the GIL, a pause that every drag in flight
-    waited out, 18 times in 100 s. Objects made later (sessions, their handles) are collected as usual."""
+    """Take what is alive once the app is up (modules, viser's, numpy's and Pinocchio's objects, 98k)
+    out of the cyclic garbage collector's sight: under a class's load each full collection traversed
+    all ~150k objects for 50-130 ms holding the GIL, a pause that every drag in flight waited out,
+    16-19 times in 100 s. Objects made later (sessions, their handles) are collected as usual."""
     gc.collect()
     gc.freeze()
 
