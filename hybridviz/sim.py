@@ -350,8 +350,7 @@ class Plant:
         if not self._lean:
             return
         self._ptr = [b._body for b in self.bodies]
-        self._before = [p if p >= 0 else n + i for i, p in enumerate(self.parent)]  # see _read_state
-        before = tuple(self._before)
+        before = tuple(p if p >= 0 else n + i for i, p in enumerate(self.parent))  # see _read_state
         self._pick_before = itemgetter(*before) if n > 1 else (lambda a: [a[i] for i in before])
         self._zeros = [0.0] * n
         self._step_space = self._first_step  # pymunk's Space.step once (it checks the bodies)
