@@ -33,7 +33,8 @@ import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass
-from functools import partial
+from functools import lru_cache, partial
+from itertools import accumulate
 from operator import itemgetter, mul, sub
 
 import numpy as np
@@ -75,6 +76,14 @@ class StepRecord:
     in_contact: bool
     torque_saturated: bool
     warnings: tuple[str, ...]
+
+    def __reduce__(self):
+        """Pickle the eight float arrays as the bytes of one (a worker sends the record of every playing
+        tab each frame): 1-2 us each way instead of ~25 for eight numpy arrays."""
+        arrays = [getattr(self, name) for name in _RECORD_ARRAYS]
+        values = np.concatenate(arrays, dtype=float).tobytes()
+        return (_unpickle_record, (self.t, self.ee_angle, values, tuple(map(len, arrays)),
+                                   self.in_contact, self.torque_saturated, self.warnings))
 
 
 def _link_body_parameters(scene: Scene, robot, link) -> tuple[float, tuple[float, float], float]:
@@ -473,6 +482,25 @@ def _diverged(t: float, why: str) -> str:
     return (f"the simulation diverged by t = {t:.3f} s ({why}): the controller lost the arm, "
             f"e.g. past a singular configuration or its torque limits; press Reset to start again")
 _RECORD_FIELDS = tuple(f.name for f in dataclasses.fields(StepRecord))
+_RECORD_ARRAYS = ("q", "qd", "contact_force", "force_target", "ee_position", "ee_target", "essential_error",
+                  "tau")
+
+
+def _unpickle_record(t, ee_angle, values, sizes, in_contact, saturated, warnings) -> StepRecord:
+    """The StepRecord of :meth:`StepRecord.__reduce__`: its arrays are views of one array of `values`."""
+    v = np.frombuffer(values, dtype=float).copy()  # writable, as a record's arrays always are
+    q, qd, f, f_t, ee, target, err, tau = [v[i:j] for i, j in _record_bounds(sizes)]
+    record = object.__new__(StepRecord)
+    record.__dict__.update(zip(_RECORD_FIELDS, (t, q, qd, f, f_t, ee, ee_angle, target, err, tau, in_contact,
+                                                saturated, warnings)))
+    return record
+
+
+@lru_cache(maxsize=64)
+def _record_bounds(sizes: tuple) -> tuple:
+    """(start, end) of each of a record's arrays in its pickled values."""
+    ends = tuple(accumulate(sizes))
+    return tuple(zip((0,) + ends[:-1], ends))
 
 
 def _record_layout(n: int, k3: int, alpha: int) -> tuple:

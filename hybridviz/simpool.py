@@ -161,12 +161,23 @@ def _state(run: _Run) -> dict:
     return {"t": sim.t, "settings": sim.settings, "mode": sim.mode, "record": sim.last_record}
 
 
+def _intern(scene, scenes: list):
+    """Return the scene of `scenes` equal to `scene` (else `scene`): each request brings its own copy,
+    and ``step_many`` compares the group keys of a frame's simulations, which an identical scene object
+    passes at once (a tuple compares its items by identity first) and an equal copy only field by field."""
+    for other in scenes:
+        if other is scene or other == scene:
+            return other
+    return scene
+
+
 def _handle(runs: dict, op: str, sim_id: int, args: tuple):
     """Carry out one request in the worker; return its answer (raise what the simulation raises)."""
     from hybridviz.sim import Simulation
 
     if op == "create":
         scene, mode, settings, record_seconds = args
+        scene = _intern(scene, [run.sim.scene for run in runs.values()])
         runs[sim_id] = _Run(Simulation(scene, mode, record_seconds, settings=settings))
         return _state(runs[sim_id])
     run = runs.get(sim_id)

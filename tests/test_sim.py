@@ -4,6 +4,7 @@ Newton's third law across a grasp, and determinism; the lean plant step against 
 from __future__ import annotations
 
 import dataclasses
+import pickle
 
 import numpy as np
 import pinocchio as pin
@@ -128,6 +129,30 @@ def test_records_are_frozen_bounded_and_shaped():
         record.t = 0.0  # type: ignore[misc]
     with pytest.raises(HybridvizError):
         sim.step(0)
+
+
+@pytest.mark.parametrize("scene_name", ["jig_hand", "peg_in_hole", "two_robot_grasp"])
+def test_a_pickled_record_is_the_record(scene_name):
+    """A worker pickles a record a frame for every playing tab (StepRecord.__reduce__ packs its arrays
+    into one): unpickled, every field is equal, of the same type, dtype and shape, in the same order,
+    its arrays writable and independent of each other, and a record off contact keeps its warnings."""
+    sim = Simulation(load_scene(scene_name))
+    record = sim.step(30)
+    lifted = dataclasses.replace(record, in_contact=False, torque_saturated=True,
+                                 warnings=("contact lost", "torque limit hit on j1"))
+    for original in (record, lifted):
+        copy = pickle.loads(pickle.dumps(original, protocol=pickle.HIGHEST_PROTOCOL))
+        assert type(copy) is StepRecord and list(vars(copy)) == list(vars(original))
+        for field in dataclasses.fields(StepRecord):
+            a, b = getattr(original, field.name), getattr(copy, field.name)
+            assert type(a) is type(b), field.name
+            if isinstance(a, np.ndarray):
+                assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b), field.name
+                assert b.flags.writeable, field.name
+            else:
+                assert a == b, field.name
+        copy.q[:] = 7.0  # a view of the copy's own buffer: nothing else changes
+        assert not np.any(copy.qd == 7.0) and not np.any(original.q == 7.0)
 
 
 @pytest.mark.parametrize("scene_name", ["jig_hand", "peg_in_hole", "two_robot_grasp"])

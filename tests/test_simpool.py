@@ -9,6 +9,7 @@ same work done by a local Simulation, never on tight wall timings.
 from __future__ import annotations
 
 import os
+import pickle
 import signal
 import threading
 import time
@@ -148,6 +149,22 @@ def test_a_run_whose_step_raises_stops_with_its_reason_and_the_others_go_on(jig)
     assert (kind2, id2, ok2) == ("frame", 2, True)
     assert not runs[1].playing and runs[2].playing
     assert [kind for kind, *_ in simpool._step_frame(runs, 0.1, 2, step_many)] == ["frame"]
+
+
+def test_a_worker_keeps_one_object_of_each_scene_its_tabs_bring(jig):
+    """Each create request brings its own unpickled copy of the scene; the worker keeps the first one
+    of each (so a frame's group keys compare by identity), and a different scene stays apart."""
+    runs = {}
+    copies = [pickle.loads(pickle.dumps(s)) for s in (jig, jig, load_scene("peg_in_hole"), jig)]
+    for sim_id, scene in enumerate(copies, start=1):
+        simpool._handle(runs, "create", sim_id, (scene, "west_asada", None, 0.1))
+    scenes = [runs[i].sim.scene for i in (1, 2, 3, 4)]
+    assert scenes[0] is copies[0] and scenes[1] is scenes[0] and scenes[3] is scenes[0]
+    assert scenes[2] is copies[2] and scenes[2] != scenes[0]
+    records = step_many([runs[i].sim for i in (1, 2, 4)], [5, 5, 5])
+    expected = Simulation(jig, record_seconds=0.1).step(5)
+    for record in records:  # sharing the scene changes nothing in what each steps
+        _assert_same_record(record, expected)
 
 
 def test_the_outbox_keeps_order_and_lets_the_latest_offset_win():
