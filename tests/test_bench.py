@@ -12,6 +12,7 @@ from hybridviz import bench, cli
 from hybridviz.analysis import Settings, analyze
 from hybridviz.mechanism import Mechanism
 from hybridviz.scene import POSITION_AXES, discover, load_scene, parse_scene
+from hybridviz.ui import load
 
 SCENES = list(discover())
 
@@ -142,6 +143,8 @@ def test_load_in_short_mode(capsys):
         assert run["drag_latency"]["n"] > 10, name
         assert 0 < run["drag_latency"]["median_ms"] <= run["drag_latency"]["p95_ms"], name
         assert run["server_refresh"]["n"] > 10, name
+        lag = run["students_loop_lag"]  # the probe of the students' own delay ran through the run
+        assert lag["n"] > 0.2 * run["seconds"] / load.LAG_PROBE and lag["median_ms"] >= 0.0, name
     sims = report["runs"]["drag_and_app_simulations"]  # the students pressed Play in the app
     assert sims["students_pressed_play"] == 3 and sims["simulations_in"] == "worker processes"
     assert sims["simulations"] >= 3 and sims["simulation_min_real_time_fraction"] > 0

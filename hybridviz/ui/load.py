@@ -45,6 +45,7 @@ HOST = "127.0.0.1"
 DRAG_HZ = 20.0  # viser sends about one drag update every 50 ms
 STUDENTS_NICE = 10  # the simulated students run below the server (a class's browsers are not on its machine)
 MAX_CLIENTS = 100
+LAG_PROBE = 0.005  # [s] the period of the students' event-loop lag probe (_loop_lag)
 MAX_DURATION = 600.0
 ANSWER_TYPES = frozenset({"SceneNodeUpdateMessage", "NotificationShowMessage"})
 """What answers a drag or a toggle: its redraw's scene-node updates (``drawing.set_props``: the dr
@@ -209,6 +210,7 @@ async def _drive(ws, vm, ui, seconds, start_at, play, rec, index) -> None:
 
     async def reader():
         async for frame in ws:
+            received = time.perf_counter()  # before this frame's decoding, which is the student's own work
             messages = _decode(frame)
             _track(messages, ui)
             if pending["t"] is None:
@@ -221,7 +223,7 @@ async def _drive(ws, vm, ui, seconds, start_at, play, rec, index) -> None:
             # A drag or a toggle is answered by its redraw or a notification (ANSWER_TYPES); a button
             # by whatever the session sends (Play may change only the status line).
             if kinds & ANSWER_TYPES or (pending["kind"] == "button" and kinds):
-                rec[f"{pending['kind']}_latency_s"].append(time.perf_counter() - pending["t"])
+                rec[f"{pending['kind']}_latency_s"].append(received - pending["t"])
                 pending["t"] = None
                 answered.set()
 
@@ -306,13 +308,30 @@ def _students_process(port: int, clients: int, seconds: float, start_at: float, 
         pass
 
     async def main():
-        out = {}
+        out, lags = {}, []
+        probe = asyncio.create_task(_loop_lag(start_at, start_at + seconds, lags))
         await asyncio.gather(*(_student(i, port, seconds, start_at, play, out) for i in range(clients)))
-        return out
+        probe.cancel()
+        await asyncio.gather(probe, return_exceptions=True)
+        return out, lags
 
-    out = asyncio.run(main())
+    out, lags = asyncio.run(main())
     usage = resource.getrusage(resource.RUSAGE_SELF)
-    conn.send({"students": [out[i] for i in sorted(out)], "cpu_s": usage.ru_utime + usage.ru_stime})
+    conn.send({"students": [out[i] for i in sorted(out)], "cpu_s": usage.ru_utime + usage.ru_stime,
+               "loop_lag_s": lags})
+
+
+async def _loop_lag(start: float, end: float, lags: list) -> None:
+    """Record how late the students' event loop wakes a LAG_PROBE timer between wall times start and
+    end: every latency a student measures includes up to that much of this process's own delay (its
+    turn on a core, the other students' frames decoded first), which a class's browsers, each on its
+    own machine, do not add."""
+    while time.time() < start:
+        await asyncio.sleep(0.05)
+    while time.time() < end:
+        t = time.perf_counter()
+        await asyncio.sleep(LAG_PROBE)
+        lags.append(time.perf_counter() - t - LAG_PROBE)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -422,6 +441,7 @@ def _class_run(app, clients: int, seconds: float, scene_id: str, simulations: st
         "notifications": {k: sum(s["notifications"].get(k, 0) for s in records)
                           for k in sorted({k for s in records for k in s["notifications"]})},
         "cpu_seconds": {"server_process": server_cpu, "students_process": students["cpu_s"]},
+        "students_loop_lag": _stats(students["loop_lag_s"]),
         "errors": errors[:20], "error_count": len(errors),
         "simulations": len(sims), "simulations_kept_real_time": kept,
         "every_simulation_kept_real_time": bool(sims) and kept == len(sims),
@@ -498,6 +518,7 @@ def format_report(r: dict) -> str:
               if p["notifications"] else []),
             f"  CPU: server process {p['cpu_seconds']['server_process']:.1f} s, students process "
             f"{p['cpu_seconds']['students_process']:.1f} s",
+            f"  students' own event-loop lag (in every latency above): {ms(p['students_loop_lag'])}",
         ]
         if p["simulations_run_by"] != "none":
             cpu = p["simulation_cpu_per_step_us"]
