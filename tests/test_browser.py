@@ -456,6 +456,47 @@ def test_set_props_sends_one_message_with_only_the_changed_props_and_nothing_whe
         server.stop()
 
 
+def test_set_gui_prop_stores_and_sends_what_vipers_setter_does():
+    """panels.set_gui_prop against viser's own setter on an HTML block and a plot: the same stored
+    prop and the same GuiUpdateMessage (uuid and updates); on a removed handle it raises as viser does."""
+    import viser
+
+    from hybridviz.ui import panels
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        x = np.linspace(0.0, 1.0, 5)
+        handles = {"html": (server.gui.add_html("a"), server.gui.add_html("a"), "content", "<p>b</p>"),
+                   "plot": (server.gui.add_uplot(data=(x, x), series=(viser.uplot.Series(label="t"),
+                                                                      viser.uplot.Series(label="y"))),
+                            server.gui.add_uplot(data=(x, x), series=(viser.uplot.Series(label="t"),
+                                                                      viser.uplot.Series(label="y"))),
+                            "data", (x.copy(), 2.0 * x))}
+        sent = []
+        buffer = server._websock_server.get_message_buffer()
+        real = buffer.push
+        buffer.push = lambda message: (sent.append(message), real(message))[1]
+        for kind, (ours, theirs, name, value) in handles.items():
+            del sent[:]
+            panels.set_gui_prop(ours, name, value)
+            setattr(theirs, name, value)
+            assert [type(m).__name__ for m in sent] == ["GuiUpdateMessage"] * 2, kind
+            mine, viser_s = sent
+            assert mine.uuid == ours._impl.uuid and viser_s.uuid == theirs._impl.uuid, kind
+            assert set(mine.updates) == set(viser_s.updates) == {name}, kind
+            for a, b in ((mine.updates[name], viser_s.updates[name]), (getattr(ours, name), getattr(theirs, name))):
+                if isinstance(value, str):
+                    assert a == b == value, kind
+                else:
+                    assert len(a) == len(b) and all(np.array_equal(u, v) and np.asarray(u).dtype == np.asarray(v).dtype
+                                                    for u, v in zip(a, b)), kind
+            ours.remove()
+            with pytest.raises(RuntimeError, match="removed"):
+                panels.set_gui_prop(ours, name, value)
+    finally:
+        server.stop()
+
+
 def test_a_hidden_ghost_sends_nothing_and_shows_the_latest_drag_when_shown_again():
     """While a simulation drives the arm its ghosts are hidden: a drag then poses them for nobody, so
     it sends no ghost message; shown again, each ghost is at the last drag's q + dtheta."""

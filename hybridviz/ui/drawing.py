@@ -207,7 +207,9 @@ def set_props(handle, **props) -> int:
         current = getattr(stored, name)
         if isinstance(current, np.ndarray):
             value = np.asarray(value, dtype=current.dtype)
-            if value.shape == current.shape and np.array_equal(value, current):
+            # Unchanged when the bytes are (a tenth of np.array_equal's ~4 us on these few numbers; it
+            # differs only for -0.0 against 0.0, sent again, and NaN, kept, both harmless).
+            if value.shape == current.shape and value.tobytes() == current.tobytes():
                 continue
             setattr(stored, name, value.copy())
             updates[name] = value.copy()
@@ -310,6 +312,7 @@ class VectorArrows:
                                                 colors=colors.reshape(-1, 2, 3),
                                                 thickness=3.0, thickness_units="screen")
         self._drawn: tuple | None = None  # the end-effector pose and vectors on the page
+        self._shown: list[bool] | None = None  # which arrows are visible on the page
 
     def update(self, analysis: Analysis) -> None:
         p_ee, angle_ee = analysis.T_world_ee
@@ -318,13 +321,18 @@ class VectorArrows:
         drawn = (x0, y0, angle_ee, *(float(c) for v in vectors for c in v))
         if drawn == self._drawn:
             return
+        shown = []
         for i, ((key, _, _), v) in enumerate(zip(VECTORS, vectors)):
             arrow = self.arrows[key]
             vx, vy, z = float(v[0]), float(v[1]), Z_ARROWS + 0.002 * i
             visible = math.hypot(vx, vy) > MIN_ARROW
             if visible:
                 set_props(arrow, points=np.array([[[x0, y0, z], [x0 + vx, y0 + vy, z]]], dtype=np.float32))
-            arrow.visible = visible
+            shown.append(visible)
+        if shown != self._shown:  # viser's setter costs a few us even when nothing changes
+            for arrow, visible in zip(self.arrows.values(), shown):
+                arrow.visible = visible
+            self._shown = shown
         dphi = np.array([float(v[2]) for v in vectors])[:, None]
         angles = angle_ee + dphi * self._arc_t  # (3, segments + 1)
         pts = np.empty(angles.shape + (3,), dtype=np.float32)

@@ -89,19 +89,25 @@ def matrices_html(analysis: Analysis, scene: Scene) -> str:
     return '<div class="hv-matrices">' + "".join(parts) + "</div>"
 
 
+_MOTION_ROWS = tuple((key, html.escape(label)) for key, label in (  # escaped once, not at every drag
+    ("dr", "dr (requested)"), ("dr_allowable", "dr' = J_t P_ap J_t+ dr"), ("dr_filtered", "dr'' = J_t F_p J_t+ dr")))
+_CHECK_ROWS = tuple(html.escape(label) for label in (
+    "P P − P (idempotence)", "J_c P_ap = 0, eq. (6)-(7)", "P_af^T P_ap = 0, eq. (10)", "F_p residuals, eq. (22)-(25)",
+    "F_f residuals", "τ^T dθ (allowable force, allowable motion)", "ranks"))
+
+
 def motion_html(analysis: Analysis) -> str:
     """Return the numbers of dr, dr', dr'' and the essential part each loses."""
     swatch = {key: geometry.PALETTE[key] for key in ("dr", "dr_allowable", "dr_filtered")}
     lost = {"dr": 0.0, "dr_allowable": analysis.essential_error["dr_allowable"],
             "dr_filtered": analysis.essential_error["dr_filtered"]}
     rows = []
-    for key, label in (("dr", "dr (requested)"), ("dr_allowable", "dr' = J_t P_ap J_t+ dr"),
-                       ("dr_filtered", "dr'' = J_t F_p J_t+ dr")):
+    for key, label in _MOTION_ROWS:
         v = getattr(analysis, key)
         r, g, b = swatch[key]
         kept = "keeps it" if lost[key] < 1e-9 else f"loses {lost[key]:.3g}"
         rows.append(f'<tr data-vector="{key}"><th><span class="hv-swatch" style="background:rgb({r},{g},{b})">'
-                    f'</span>{html.escape(label)}</th>' + "".join(f"<td>{fmt(x)}</td>" for x in v)
+                    f'</span>{label}</th>' + "".join(f"<td>{fmt(x)}</td>" for x in v)
                     + f"<td>{kept}</td></tr>")
     essential = ", ".join(analysis.position_names) or "none"
     return ('<table class="hv-matrix hv-motion"><tr><th></th><th>dx [m]</th><th>dy [m]</th><th>dφ [rad]</th>'
@@ -115,14 +121,11 @@ def checks_html(analysis: Analysis) -> str:
     feasible = c.position_feasible and c.force_feasible
     badge = ('<span class="hv-badge ok">Task feasible</span>' if feasible
              else '<span class="hv-badge bad">Task infeasible</span>')
-    items = [("P P − P (idempotence)", ", ".join(f"{k}: {fmt(v)}" for k, v in c.idempotence.items())),
-             ("J_c P_ap = 0, eq. (6)-(7)", fmt(c.J_c_P_ap)),
-             ("P_af^T P_ap = 0, eq. (10)", fmt(c.P_af_T_P_ap)),
-             ("F_p residuals, eq. (22)-(25)", ", ".join(f"{k}: {fmt(v)}" for k, v in c.residuals_position.items())),
-             ("F_f residuals", ", ".join(f"{k}: {fmt(v)}" for k, v in c.residuals_force.items())),
-             ("τ^T dθ (allowable force, allowable motion)", fmt(c.work)),
-             ("ranks", ", ".join(f"{k}: {v}" for k, v in c.ranks.items()))]
-    rows = "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in items)
+    values = (", ".join(f"{k}: {fmt(v)}" for k, v in c.idempotence.items()), fmt(c.J_c_P_ap), fmt(c.P_af_T_P_ap),
+              ", ".join(f"{k}: {fmt(v)}" for k, v in c.residuals_position.items()),
+              ", ".join(f"{k}: {fmt(v)}" for k, v in c.residuals_force.items()), fmt(c.work),
+              ", ".join(f"{k}: {v}" for k, v in c.ranks.items()))  # one per row of _CHECK_ROWS
+    rows = "".join(f"<tr><th>{k}</th><td>{html.escape(v)}</td></tr>" for k, v in zip(_CHECK_ROWS, values))
     notes = "".join(f'<p class="hv-note" data-check-note>{html.escape(n)}</p>' for n in c.notes)
     return (f'<div class="hv-checks" data-feasible="{str(feasible).lower()}">{badge}'
             f'<p class="hv-verdict">{html.escape(c.verdict)}</p>{notes}'
@@ -199,5 +202,23 @@ class HtmlPanel:
     def update(self, analysis: Analysis) -> None:
         content = self.render(analysis)
         if content != self._shown:
-            self.handle.content = content
+            set_gui_prop(self.handle, "content", content)
             self._shown = content
+
+
+def set_gui_prop(handle, name: str, value) -> None:
+    """``handle.<name> = value`` as viser's setter does it (store it, queue one ``GuiUpdateMessage``) for
+    a value already of the prop's type (a string, a tuple of fresh float64 arrays), without the
+    setter's type-hint cast: 17 us of an HTML panel's ~27, 55 of a plot's ~67. Unlike the setter it
+    sends an unchanged value again: callers send changes only. Falls back to the setter where viser's
+    internals are not the ones expected, and on a removed handle (the setter raises, as it should)."""
+    impl = getattr(handle, "_impl", None)
+    props = getattr(impl, "props", None)
+    queue = getattr(handle, "_queue_update", None)
+    hook = getattr(handle, "_on_prop_assigned", None)
+    if queue is None or hook is None or not hasattr(props, name) or getattr(impl, "removed", True):
+        setattr(handle, name, value)
+        return
+    setattr(props, name, value)
+    queue(name, value)
+    hook(name)

@@ -30,6 +30,7 @@ import numpy as np
 
 from hybridviz.analysis import POSITION_AXES, column_names
 from hybridviz.errors import HybridvizError
+from hybridviz.ui.panels import set_gui_prop
 from hybridviz.ui.session import drag_queue, one_per_server
 
 MODES = ("west_asada", "p_ap", "selection", "no_force")
@@ -576,9 +577,9 @@ class SimulationPanel:
         start = 1
         for plot, (_, names, _) in zip(self.plots, self._series):
             if rows is None:
-                plot.data = tuple(np.zeros(1) for _ in range(len(names) + 1))
+                set_gui_prop(plot, "data", tuple(np.zeros(1) for _ in range(len(names) + 1)))
                 continue
-            plot.data = (rows[:, 0].copy(), *(rows[:, start + j].copy() for j in range(len(names))))
+            set_gui_prop(plot, "data", (rows[:, 0].copy(), *(rows[:, start + j].copy() for j in range(len(names)))))
             start += len(names)
         self.plot_updates += 1
 
@@ -599,8 +600,8 @@ class SimulationPanel:
         if record is None:
             t = sim.t if sim is not None else 0.0
             self._status_key = None
-            self.status.content = (f'<p class="hv-note">t = {t:.3f} s. Press Play to run the hybrid '
-                                   f'controller.</p>{essential}')
+            self._set_status(f'<p class="hv-note">t = {t:.3f} s. Press Play to run the hybrid '
+                             f'controller.</p>{essential}')
             return
         warning = ""
         if record.warnings:
@@ -618,8 +619,12 @@ class SimulationPanel:
         if throttle and key == self._status_key and now - self._last_status < 1.0 / STATUS_HZ:
             return
         self._status_key, self._last_status = key, now
-        self.status.content = (f'<p class="hv-note" data-sim-t="{record.t:.4f}">t = {record.t:.3f} s, {state}, '
-                               f'mode {html.escape(sim.mode)}</p>{essential}{warning}')
+        self._set_status(f'<p class="hv-note" data-sim-t="{record.t:.4f}">t = {record.t:.3f} s, {state}, '
+                         f'mode {html.escape(sim.mode)}</p>{essential}{warning}')
+
+    def _set_status(self, content: str) -> None:
+        if content != self.status.content:  # as viser's setter, which set_gui_prop skips: changes only
+            set_gui_prop(self.status, "content", content)
 
     def _warn(self, record) -> None:
         """Notify once per kind of trouble (contact lost, torque limit) until the next Reset."""
