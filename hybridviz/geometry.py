@@ -260,6 +260,26 @@ def fixed_drawing_frames(mechanism: Mechanism) -> dict[tuple, tuple[tuple, float
     return out
 
 
+def link_drawing_parents(scene) -> dict[tuple, tuple]:
+    """Return {link frame key: the previous link's frame key} along every robot's chain.
+
+    Drawn as a child of the previous link, a link frame sits at a constant offset (the previous
+    link's length, along it: each joint is a revolute at the end of the link before it) and only its
+    angle changes, so an arm's redraw sends one orientation per link instead of a position too.
+    """
+    return {("link", robot.name, b.name): ("link", robot.name, a.name)
+            for robot in scene.robots for a, b in zip(robot.links, robot.links[1:])}
+
+
+def relative_pose(parent: tuple[float, float, float], child: tuple[float, float, float]
+                  ) -> tuple[float, float, float]:
+    """The planar pose (x, y, angle) of `child` in the frame of `parent`, both given in the world."""
+    px, py, pa = parent
+    c, s = math.cos(pa), math.sin(pa)
+    dx, dy = child[0] - px, child[1] - py
+    return (c * dx + s * dy, -s * dx + c * dy, child[2] - pa)
+
+
 def part_poses(mechanism: Mechanism, q: np.ndarray) -> dict[tuple, tuple[float, float, float]]:
     """Return the planar pose (x [m], y [m], angle [rad]) of every drawing frame at configuration
     `q` (n,): the same frames as :func:`part_transforms`, as plain floats for a per-frame redraw."""

@@ -186,7 +186,7 @@ def _decode_png_rgb(data: bytes) -> np.ndarray:
 
 def _arm_pose_on_page(page) -> list[float]:
     return page.evaluate("""() => {
-        const o = window.__viserMutable.nodeRefFromName['/mech/link/arm/elbow'];
+        const o = window.__viserMutable.nodeRefFromName['/mech/link/arm/shoulder/elbow'];
         return [o.position.x, o.position.y, o.position.z, o.quaternion.w, o.quaternion.z];
     }""")
 
@@ -727,10 +727,25 @@ def _rotate_z(wxyz, v):
     return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
 
 
+def _world_pose(handle, nodes: dict) -> tuple[np.ndarray, float]:
+    """The world position (3,) and angle of a scene node composed through the scene tree: its own
+    pose as sent, then each ancestor's in `nodes` (name -> handle; other ancestors are at the origin)."""
+    position, angle = np.asarray(handle.position, float), _angle_z(handle.wxyz)
+    name = handle.name
+    while "/" in name.strip("/"):
+        name = name.rsplit("/", 1)[0]
+        parent = nodes.get(name)
+        if parent is not None:
+            position = np.asarray(parent.position, float) + _rotate_z(parent.wxyz, position)
+            angle += _angle_z(parent.wxyz)
+    return position, angle
+
+
 def test_every_contact_marker_and_drawing_frame_lands_where_the_mechanism_puts_it_via_the_scene_tree():
-    """A contact marker is a child of its link's frame, a pivot on its slide a child of the slide's:
-    composed through the scene tree (the parent's pose as sent, then the child's fixed pose) each lands
-    on Mechanism.contact_points / geometry.part_poses at any q, and a redraw sends nothing for them."""
+    """A contact marker is a child of its link's frame, a pivot on its slide a child of the slide's, a
+    link a child of the link before it: composed through the scene tree (each node's pose as sent) each
+    lands on Mechanism.contact_points / geometry.part_poses at any q; a redraw sends nothing for the
+    markers and the fixed frames, and for a link below another only its orientation."""
     import viser
 
     from hybridviz import geometry
@@ -744,32 +759,35 @@ def test_every_contact_marker_and_drawing_frame_lands_where_the_mechanism_puts_i
             mechanism = Mechanism(load_scene(scene_id))
             view = MechanismView(server.scene, mechanism, root=f"/{scene_id}")
             fixed = geometry.fixed_drawing_frames(mechanism)
+            chained = geometry.link_drawing_parents(mechanism.scene)
+            nodes = {frame.name: frame for frame in view.frames.values()}
             contacts = mechanism.scene.contacts
             parents = [view.frames[("link", c.at.robot, c.at.link)] for c in contacts]
             assert len(view.contacts) == len(contacts)
             for handle, parent in zip(view.contacts, parents):  # in the scene tree under its link
                 assert handle.name.rsplit("/", 1)[0] == parent.name
+            for key, parent_key in {**{k: p for k, (p, _) in fixed.items()}, **chained}.items():
+                assert view.frames[key].name.rsplit("/", 1)[0] == view.frames[parent_key].name, key
             sent = []
             buffer = server._websock_server.get_message_buffer()
             real = buffer.push
             buffer.push = lambda message: (sent.append(message), real(message))[1]
+            view.update(mechanism.q_start)
             for _ in range(3):
                 q = mechanism.q_start + rng.uniform(-0.3, 0.3, mechanism.n)
                 del sent[:]
                 view.update(q)
                 assert sent and not [m for m in sent if "contact_" in getattr(m, "name", "")]
-                for handle, parent, expected in zip(view.contacts, parents, mechanism.contact_points(q)):
-                    world = np.asarray(parent.position) + _rotate_z(parent.wxyz, np.asarray(handle.position))
-                    np.testing.assert_allclose(world[:2], expected, atol=1e-9)
+                for handle, expected in zip(view.contacts, mechanism.contact_points(q)):
+                    np.testing.assert_allclose(_world_pose(handle, nodes)[0][:2], expected, atol=1e-9)
                 poses = geometry.part_poses(mechanism, q)  # every frame, as composed through the scene tree
                 for key, frame in view.frames.items():
+                    kinds = {type(m).__name__ for m in sent if getattr(m, "name", "") == frame.name}
                     if key in fixed:
-                        parent = view.frames[fixed[key][0]]
-                        assert frame.name.rsplit("/", 1)[0] == parent.name
-                        assert not [m for m in sent if getattr(m, "name", "") == frame.name]
-                        position, drawn = parent.position, _angle_z(parent.wxyz) + _angle_z(frame.wxyz)
-                    else:
-                        position, drawn = frame.position, _angle_z(frame.wxyz)
+                        assert not kinds, key
+                    elif key in chained:  # a link turns about the end of the one before it
+                        assert kinds == {"SetOrientationMessage"}, key
+                    position, drawn = _world_pose(frame, nodes)
                     x, y, angle = poses[key]
                     np.testing.assert_allclose(position[:2], (x, y), atol=1e-9)
                     assert math.remainder(drawn - angle, 2 * math.pi) == pytest.approx(0.0, abs=1e-6)

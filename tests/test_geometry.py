@@ -104,3 +104,22 @@ def test_a_fixed_drawing_frame_is_at_its_parents_origin_turned_by_its_angle_at_a
                 assert (x, y) == pytest.approx((px, py), abs=1e-12)
                 assert math.remainder(a - (pa + angle), 2 * math.pi) == pytest.approx(0.0, abs=1e-12)
     assert found >= 1  # the jig hand's foot pivot, on its slide
+
+
+def test_a_chained_link_sits_at_the_end_of_the_link_before_it_at_any_q(mechanism):
+    """link_drawing_parents: in its parent's frame (relative_pose), a link is at the parent link's
+    length along it, turned by its own joint angle, at every q, so a redraw sends it an angle only."""
+    rng = np.random.default_rng(11)
+    lengths = {("link", r.name, link.name): link.length for r in mechanism.scene.robots for link in r.links}
+    chained = geometry.link_drawing_parents(mechanism.scene)
+    assert len(chained) == sum(len(r.links) - 1 for r in mechanism.scene.robots)
+    for _ in range(5):
+        q = mechanism.q_start + rng.uniform(-0.5, 0.5, mechanism.n)
+        poses = geometry.part_poses(mechanism, q)
+        for key, parent in chained.items():
+            x, y, angle = geometry.relative_pose(poses[parent], poses[key])
+            assert (x, y) == pytest.approx((lengths[parent], 0.0), abs=1e-12), key
+            # world angle = parent's + relative: composing the two poses gives the child's back
+            c, s = math.cos(poses[parent][2]), math.sin(poses[parent][2])
+            back = (poses[parent][0] + c * x - s * y, poses[parent][1] + s * x + c * y, poses[parent][2] + angle)
+            assert back == pytest.approx(poses[key], abs=1e-12), key

@@ -104,6 +104,7 @@ class MechanismView:
         self.root = root
         self.frames: dict[tuple, object] = {}
         self._fixed = geometry.fixed_drawing_frames(mechanism)  # posed by their parent: no message a frame
+        self._parents = geometry.link_drawing_parents(mechanism.scene)  # posed relative to their parent
         self._drawn_q: bytes | None = None  # the configuration on the page
         self._drawn_poses: dict = {}  # frame key -> the pose on the page
         environment, moving = _scene_meshes(mechanism)
@@ -129,6 +130,9 @@ class MechanismView:
                 parent, angle = self._fixed[key]
                 name = f"{self._frame(scene_api, parent).name}/" + "_".join(str(k) for k in key)
                 self.frames[key] = scene_api.add_frame(name, show_axes=False, wxyz=geometry.quaternion_z(angle))
+            elif key in self._parents:  # a link: under the link before it, as a kinematic tree
+                name = f"{self._frame(scene_api, self._parents[key]).name}/{key[-1]}"
+                self.frames[key] = scene_api.add_frame(name, show_axes=False)
             else:
                 name = f"{self.root}/" + "/".join(str(k) for k in key)
                 self.frames[key] = scene_api.add_frame(name, show_axes=False)
@@ -146,6 +150,8 @@ class MechanismView:
             if frame_key in self._fixed:  # its parent's pose places it
                 continue
             pose = poses[frame_key]
+            if frame_key in self._parents:  # its offset along the link before it never changes: _set_pose
+                pose = geometry.relative_pose(poses[self._parents[frame_key]], pose)  # then sends no position
             if drawn.get(frame_key) == pose:  # a frame that did not move (a fixed joint): no message
                 continue
             x, y, angle = pose
