@@ -503,9 +503,13 @@ def _record_bounds(sizes: tuple) -> tuple:
     return tuple(zip((0,) + ends[:-1], ends))
 
 
+_RECORD_FIXED = 9  # a flat record tuple's length is 3 n + 2 k3 + alpha + this (t, ee, ee_target, the flags)
+
+
 def _record_layout(n: int, k3: int, alpha: int) -> tuple:
     """Return the slices of one flat record tuple: t, q, qd, contact_force, force_target, ee (x, y,
-    angle), ee_target, essential_error, tau, in_contact, saturated names."""
+    angle), ee_target, essential_error, tau, in_contact, saturated names (a tuple of length
+    ``3 n + 2 k3 + alpha + _RECORD_FIXED``)."""
     bounds, at = [], 1
     for size in (n, n, k3, k3, 3, 3, alpha, n):
         bounds.append(slice(at, at + size))
@@ -626,7 +630,6 @@ class Simulation:
         is impossible at the current configuration, and then nothing changes.
         """
         self._controller.set_settings(settings, q=np.array(self._q))
-        self._build_records()  # the pending tuples in the old layout, before it changes
         count = self._acc["n"] - self._axes_from
         for name, v in zip(self._axis_names, self._acc["sq_err_axes"]):
             done = self._axes_done.setdefault(name, [0.0, 0])
@@ -676,8 +679,12 @@ class Simulation:
         records = self._records
         if self._pending:  # step(n > 1) may have left tuples (a step(1) turns its own at once)
             self._pending = False
-            layout = self._layout
-            built = [r if type(r) is StepRecord else _record_of(r, layout) for r in records]
+            n, k3 = self.mechanism.n, 3 * self.mechanism.n_contacts
+            layouts = {}  # by a tuple's length, which says its number of essential errors: tuples from
+            # before a change of settings keep theirs (set_settings builds nothing)
+            built = [r if type(r) is StepRecord else
+                     _record_of(r, layouts.get(len(r)) or layouts.setdefault(len(r), _record_layout(
+                         n, k3, len(r) - _RECORD_FIXED - 3 * n - 2 * k3))) for r in records]
             records.clear()  # the same deque: the fast loop holds it
             records.extend(built)
             return built
