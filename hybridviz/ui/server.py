@@ -11,6 +11,7 @@ import time
 from hybridviz.errors import HybridvizError
 from hybridviz.scene import load_scene
 
+GIL_SWITCH_INTERVAL = 0.001  # [s] Python's default is 0.005; see App.__init__
 
 def port_is_free(host: str, port: int) -> bool:
     """Return True if nothing listens on host:port."""
@@ -24,7 +25,14 @@ def port_is_free(host: str, port: int) -> bool:
 
 
 class App:
-    """The running app: one viser server and a Session per connected client."""
+    """The running app: one viser server and a Session per connected client.
+
+    The process's GIL switch interval is GIL_SWITCH_INTERVAL: a drag's redraw (~0.25 ms of CPU) runs on
+    the drag thread, which waits for the GIL while the event loop or the simulation drawer holds it,
+    up to one interval each time. In two interleaved pairs of load runs (30 students), 1 ms instead of
+    5 gave median drag latencies of 18.6 and 19.4 ms against 22.0 and 20.7, p95 40.8 and 36.6 against
+    41.1 and 40.1, with as many simulation runs in real time.
+    """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8080, scene: str = "jig_hand", verbose: bool = False):
         import viser
@@ -44,6 +52,7 @@ class App:
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
         _freeze_startup_objects()
+        sys.setswitchinterval(GIL_SWITCH_INTERVAL)
 
     @property
     def port(self) -> int:
