@@ -68,11 +68,56 @@ def default_workers() -> int:
     core it needs. ``python app.py load`` on the same code: p95 drag latency 52.6 ms with two workers,
     41.3 ms with one (README, Performance).
     """
+    return max(1, len(usable_cores()) - 1)
+
+
+def core_plan(workers: int, cores=None) -> tuple[set[int] | None, list[set[int] | None]]:
+    """Return (the server's cores, each worker's cores): the first core this process may run on for
+    the server, the others for the workers in turn; (None, [None, ...]) on a single core (nothing to
+    separate). `cores` defaults to this process's affinity.
+
+    A core of its own for each. The server is one GIL-bound process: with its threads free to run on
+    both cores, a handoff of the GIL between the drag thread, the event loop and the drawer can cross
+    cores, and those threads preempt the worker on its core (it waited for a core 12-18% of the time).
+    Same code, 30 students (``python app.py load``, README, Performance): free, the server answered a
+    drag in 7-9 ms at the median (event to end of its redraw); pinned, 1.3 ms.
+    """
+    cores = sorted(cores if cores is not None else usable_cores())
+    if len(cores) < 2:
+        return None, [None] * workers
+    rest = cores[1:]
+    return {cores[0]}, [{rest[i % len(rest)]} for i in range(workers)]
+
+
+def usable_cores() -> set[int]:
+    """The cores this process may run on (its affinity; all of them where the platform cannot say)."""
     try:
-        cores = len(os.sched_getaffinity(0))
+        return set(os.sched_getaffinity(0))
     except (AttributeError, OSError):
-        cores = os.cpu_count() or 1
-    return max(1, cores - 1)
+        return set(range(os.cpu_count() or 1))
+
+
+def pin_threads(cores: set[int] | None) -> bool:
+    """Run every thread of this process (and those it starts later) on `cores`; None: leave it.
+
+    Linux applies an affinity to one thread (a new thread inherits its creator's), so each thread in
+    /proc/self/task is set. Return whether it was done (False where the platform cannot).
+    """
+    if not cores:
+        return False
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    try:
+        for tid in tids:
+            try:
+                os.sched_setaffinity(tid, cores)
+            except ProcessLookupError:  # a thread that has just ended
+                pass
+    except (AttributeError, OSError):
+        return False
+    return True
 
 
 # --------------------------------------------------------------------------------------------------
@@ -239,7 +284,7 @@ def _step_frame(runs: dict, now: float, frame: int, step_many) -> list:
     return events
 
 
-def _worker_main(conn, nice: int) -> None:
+def _worker_main(conn, nice: int, cores: set[int] | None = None) -> None:
     """Serve requests and step the playing simulations until told to stop (or the server is gone).
 
     Receives lists of (op, sim_id, req, args); sends lists of (kind, sim_id, req, ok, value): the
@@ -253,6 +298,7 @@ def _worker_main(conn, nice: int) -> None:
         os.nice(nice)
     except OSError:
         pass
+    pin_threads(cores)
     from hybridviz.batch import step_many
 
     runs: dict[int, _Run] = {}
@@ -367,9 +413,11 @@ class _Worker:
     """One worker process, its outbox, and two threads: the sender (outbox to pipe) and the reader
     (pipe to the waiting requests and to each simulation's ``on_event``)."""
 
-    def __init__(self, ctx, nice: int):
+    def __init__(self, ctx, nice: int, cores: set[int] | None = None):
+        self.cores = cores
         self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_worker_main, args=(child, nice), daemon=True, name="hybridviz-simworker")
+        self.proc = ctx.Process(target=_worker_main, args=(child, nice, cores), daemon=True,
+                                name="hybridviz-simworker")
         self.proc.start()
         child.close()
         self.outbox = _Outbox()
@@ -474,15 +522,18 @@ class _Worker:
 
 class SimPool:
     """Worker processes (spawned, ``default_workers()`` of them, at ``nice``) that run the tabs'
-    simulations."""
+    simulations; with `pin`, each on its core of :func:`core_plan` (``server_cores`` is then the one
+    left for the server, which the caller pins itself to with :func:`pin_threads`)."""
 
-    def __init__(self, workers: int | None = None, nice: int = WORKER_NICE):
+    def __init__(self, workers: int | None = None, nice: int = WORKER_NICE, pin: bool = False):
         self._ctx = mp.get_context("spawn")
         self._nice = nice
         self._lock = threading.Lock()
         self._ids = itertools.count(1)
         self._closed = False
-        self._workers = [_Worker(self._ctx, nice) for _ in range(workers or default_workers())]
+        count = workers or default_workers()
+        self.server_cores, plan = core_plan(count) if pin else (None, [None] * count)
+        self._workers = [_Worker(self._ctx, nice, cores) for cores in plan]
         for w in self._workers:  # fail here (and let the caller fall back) if a worker cannot start
             _request(w, ("ping", 0, None, ()), timeout=60.0)
 
@@ -492,6 +543,11 @@ class SimPool:
 
     def pids(self) -> list[int]:
         return [w.proc.pid for w in self._workers]
+
+    @property
+    def worker_cores(self) -> list[set[int] | None]:
+        """Each worker's cores (None: not pinned)."""
+        return [w.cores for w in self._workers]
 
     def _pick(self, scene) -> _Worker:
         """The worker for a new simulation of `scene` (a dead one is replaced first); hold ``_lock``.
@@ -506,7 +562,7 @@ class SimPool:
             raise SimulationLostError("the server is stopping")
         for i, w in enumerate(self._workers):
             if not w.alive:
-                self._workers[i] = _Worker(self._ctx, self._nice)
+                self._workers[i] = _Worker(self._ctx, self._nice, w.cores)
         fewest = min(len(w.sims) for w in self._workers)
         tied = [w for w in self._workers if len(w.sims) == fewest]
         return max(tied, key=lambda w: sum(s.scene is scene or s.scene == scene for s in list(w.sims.values())))

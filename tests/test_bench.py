@@ -2,13 +2,14 @@
 
 import itertools
 import json
+import os
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from hybridviz import bench, cli
+from hybridviz import bench, cli, simpool
 from hybridviz.analysis import Settings, analyze
 from hybridviz.mechanism import Mechanism
 from hybridviz.scene import POSITION_AXES, discover, load_scene, parse_scene
@@ -134,6 +135,7 @@ def test_soak_in_short_mode(capsys):
 
 def test_load_in_short_mode(capsys):
     """3 students for 5 s on 127.0.0.1: every run saw them, dragged, and the simulations ran."""
+    cores = simpool.usable_cores()
     assert cli.main(["load", "--json", "--clients", "3", "--duration", "5"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["host"] == "127.0.0.1" and report["clients"] == 3
@@ -149,6 +151,11 @@ def test_load_in_short_mode(capsys):
     assert sims["students_pressed_play"] == 3 and sims["simulations_in"] == "worker processes"
     assert sims["simulations"] >= 3 and sims["simulation_min_real_time_fraction"] > 0
     assert report["capacity"]["largest_real_time"] >= 0
+    assert os.sched_getaffinity(0) == cores, "the app gives this process its cores back when it stops"
+    if len(cores) >= 2:  # the server and its worker had a core each
+        assert report["server_cores"] == [min(cores)] and report["worker_cores"] == [[sorted(cores)[1]]]
+    else:
+        assert report["server_cores"] is None and report["worker_cores"] == [None]
     assert set(report["targets"]) >= {"p95_drag_latency_below_50_ms", "every_simulation_kept_real_time"}
 
 

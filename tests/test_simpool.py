@@ -422,3 +422,57 @@ def test_thirty_tabs_spread_evenly_and_tabs_of_one_scene_gather_on_one_worker():
 def test_the_server_keeps_one_core_and_the_workers_get_the_others(monkeypatch, cores, workers):
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(cores)))
     assert simpool.default_workers() == workers
+
+
+@pytest.mark.parametrize("cores, workers, server, plan", [
+    ({0}, 1, None, [None]),  # one core: nothing to separate
+    ({0, 1}, 1, {0}, [{1}]),
+    ({5, 2}, 1, {2}, [{5}]),  # the allowed cores, whichever they are
+    ({0, 1, 2, 3}, 3, {0}, [{1}, {2}, {3}]),
+    ({0, 1}, 3, {0}, [{1}, {1}, {1}]),  # more workers than cores left: they share them
+])
+def test_the_core_plan_gives_the_server_the_first_core_and_each_worker_one_of_the_others(cores, workers, server,
+                                                                                         plan):
+    assert simpool.core_plan(workers, cores) == (server, plan)
+
+
+def test_pin_threads_moves_every_thread_of_the_process_and_the_ones_it_starts_later():
+    """In a child interpreter (this test process stays as it is): a thread started before the call and
+    one started after both run on the chosen core only."""
+    import subprocess
+    import sys
+
+    core = min(simpool.usable_cores())
+    code = f"""
+import os, threading
+from hybridviz.simpool import pin_threads
+stop = threading.Event()
+before = threading.Thread(target=stop.wait); before.start()
+assert pin_threads({{{core}}})
+after = threading.Thread(target=stop.wait); after.start()
+tids = [int(t) for t in os.listdir("/proc/self/task")]
+print(sorted({{frozenset(os.sched_getaffinity(t)) for t in tids}}, key=sorted), len(tids))
+stop.set()
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    masks, threads = out.stdout.rsplit(" ", 1)
+    assert masks == f"[frozenset({{{core}}})]" and int(threads) >= 3, out.stdout + out.stderr  # numpy may add its own
+
+
+def test_a_pinned_pool_runs_each_worker_on_its_core_and_leaves_the_first_to_the_server(jig):
+    cores = simpool.usable_cores()
+    p = SimPool(workers=1, pin=True)
+    try:
+        server, plan = simpool.core_plan(1)
+        assert p.server_cores == server
+        pid = p.pids()[0]
+        masks = {frozenset(os.sched_getaffinity(int(t))) for t in os.listdir(f"/proc/{pid}/task")}
+        assert masks == {frozenset(plan[0] if plan[0] is not None else cores)}, "every thread of the worker"
+        if len(cores) >= 2:
+            assert server == {min(cores)} and not server & plan[0]
+        events = _Events()
+        remote = p.create(jig, record_seconds=0.1, on_event=events.sink("a"))
+        remote.play()
+        events.wait_for(lambda items: len(events.frames("a")) >= 3, "frames from the pinned worker")
+    finally:
+        p.close()

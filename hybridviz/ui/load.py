@@ -39,7 +39,7 @@ import time
 import numpy as np
 
 from hybridviz.errors import HybridvizError
-from hybridviz.simpool import LAG_LIMIT, WARMUP, WORKER_NICE
+from hybridviz.simpool import LAG_LIMIT, WARMUP, WORKER_NICE, pin_threads, usable_cores
 
 HOST = "127.0.0.1"
 DRAG_HZ = 20.0  # viser sends about one drag update every 50 ms
@@ -300,12 +300,15 @@ async def _drive(ws, vm, ui, seconds, start_at, play, rec, index) -> None:
         await asyncio.gather(task, return_exceptions=True)
 
 
-def _students_process(port: int, clients: int, seconds: float, start_at: float, play: bool, conn) -> None:
-    """Run every student in one asyncio loop; send back their records and this process's CPU time."""
+def _students_process(port: int, clients: int, seconds: float, start_at: float, play: bool, conn,
+                      cores=None) -> None:
+    """Run every student in one asyncio loop (on `cores`, by default the server's, whose affinity a
+    spawned process inherits); send back their records and this process's CPU time."""
     try:
         os.nice(STUDENTS_NICE)
     except OSError:
         pass
+    pin_threads(cores)
 
     async def main():
         out, lags = {}, []
@@ -387,7 +390,7 @@ class _AppSimulationWatch:
                 for r in self.runs.values() if r["wall"] > WARMUP]
 
 
-def _class_run(app, clients: int, seconds: float, scene_id: str, simulations: str) -> dict:
+def _class_run(app, clients: int, seconds: float, scene_id: str, simulations: str, cores=None) -> dict:
     """Run `clients` students for `seconds` against `app`.
 
     simulations: ``"none"``, or ``"app"``: each student presses Play in its tab's Simulation folder,
@@ -399,7 +402,7 @@ def _class_run(app, clients: int, seconds: float, scene_id: str, simulations: st
     # simulating then starts for everyone at once.
     start_at = time.time() + 3.0 + 0.15 * clients
     proc = ctx.Process(target=_students_process,
-                       args=(app.port, clients, seconds, start_at, simulations == "app", child), daemon=True)
+                       args=(app.port, clients, seconds, start_at, simulations == "app", child, cores), daemon=True)
     cpu0 = time.process_time()
     proc.start()
     watch = _AppSimulationWatch()
@@ -464,17 +467,21 @@ def load_test(clients: int, seconds: float, scene_id: str = "jig_hand", probe: b
 
     app = None
     runs = {}
+    machine = usable_cores()  # before the app pins this process: the students run anywhere
     try:
-        app = App(host=HOST, port=0, scene=scene_id)
+        app = App(host=HOST, port=0, scene=scene_id, pin_cores=True)
         workers = app.sim_pool.workers if app.sim_pool is not None else 0
-        runs["drag_only"] = _class_run(app, clients, max(1.0, seconds / 3.0), scene_id, "none")
-        runs["drag_and_app_simulations"] = _class_run(app, clients, seconds, scene_id, "app")
+        runs["drag_only"] = _class_run(app, clients, max(1.0, seconds / 3.0), scene_id, "none", machine)
+        runs["drag_and_app_simulations"] = _class_run(app, clients, seconds, scene_id, "app", machine)
         main = runs["drag_and_app_simulations"]
         p95 = main["drag_latency"]["p95_ms"]
         report = {
             "command": f"python app.py load --clients {clients} --duration {seconds:g}",
             "host": HOST, "scene": scene_id, "clients": clients, "seconds": seconds, "workers": workers,
             "worker_nice": WORKER_NICE, "lag_limit_s": LAG_LIMIT, "runs": runs,
+            "server_cores": sorted(app.server_cores) if app.server_cores else None,
+            "worker_cores": ([sorted(c) if c else None for c in app.sim_pool.worker_cores]
+                             if app.sim_pool is not None else []),
             "targets": {"run": "drag_and_app_simulations",
                         "p95_drag_latency_below_50_ms": bool(p95 is not None and p95 < 50.0),
                         "every_simulation_kept_real_time": main["every_simulation_kept_real_time"]},
@@ -500,9 +507,14 @@ def format_report(r: dict) -> str:
             return "none"
         return f"median {s['median_ms']:.1f} ms, p95 {s['p95_ms']:.1f} ms, max {s['max_ms']:.1f} ms (n = {s['n']})"
 
+    def cores(c):
+        return "any core" if not c else "core " + ",".join(map(str, c))
+
+    placement = (f"; the server on {cores(r['server_cores'])}, the worker(s) on "
+                 f"{'; '.join(cores(c) for c in r['worker_cores'])}" if r["worker_cores"] else "")
     lines = [f"hybridviz load: {r['clients']} simulated students on {r['host']}, scene {r['scene']} "
-             f"({r['workers']} simulation worker process(es) at nice {r['worker_nice']}; a simulation keeps "
-             f"real time while it stays within {r['lag_limit_s'] * 1e3:.0f} ms of the wall clock)"]
+             f"({r['workers']} simulation worker process(es) at nice {r['worker_nice']}{placement}; a simulation "
+             f"keeps real time while it stays within {r['lag_limit_s'] * 1e3:.0f} ms of the wall clock)"]
     for key, p in r["runs"].items():
         lines += [
             f"{_TITLES[key]}: {p['clients']} students for {p['seconds']:g} s "

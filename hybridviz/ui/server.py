@@ -34,7 +34,8 @@ class App:
     41.1 and 40.1, with as many simulation runs in real time.
     """
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 8080, scene: str = "jig_hand", verbose: bool = False):
+    def __init__(self, host: str = "127.0.0.1", port: int = 8080, scene: str = "jig_hand", verbose: bool = False,
+                 pin_cores: bool = False):
         import viser
 
         from hybridviz.ui.session import Session
@@ -48,7 +49,15 @@ class App:
         self.sessions: dict[int, Session] = {}
         self._lock = threading.Lock()
         self._session_class = Session
-        self.sim_pool = _start_pool()
+        self.sim_pool = _start_pool(pin_cores)
+        self.server_cores = None  # the cores this process runs on, if pinned (until stop)
+        self._cores_before = None
+        if self.sim_pool is not None and self.sim_pool.server_cores is not None:
+            from hybridviz.simpool import pin_threads, usable_cores
+
+            before = usable_cores()
+            if pin_threads(self.sim_pool.server_cores):
+                self.server_cores, self._cores_before = self.sim_pool.server_cores, before
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
         _freeze_startup_objects()
@@ -95,6 +104,11 @@ class App:
         if self.sim_pool is not None:
             self.sim_pool.close()
             self.sim_pool = None
+        if self._cores_before is not None:  # the process goes on (a test, the load command): as it was
+            from hybridviz.simpool import pin_threads
+
+            pin_threads(self._cores_before)
+            self.server_cores = self._cores_before = None
 
 
 def _freeze_startup_objects() -> None:
@@ -106,13 +120,14 @@ def _freeze_startup_objects() -> None:
     gc.freeze()
 
 
-def _start_pool():
-    """The simulation worker processes (one per core the server does not keep, at least one), or None:
-    the tabs then step in threads here."""
+def _start_pool(pin: bool = False):
+    """The simulation worker processes (one per core the server does not keep, at least one; with
+    `pin`, each on a core of its own, the first core left to the server: ``simpool.core_plan``), or
+    None: the tabs then step in threads here (and nothing is pinned)."""
     try:
         from hybridviz.simpool import SimPool
 
-        return SimPool()
+        return SimPool(pin=pin)
     except Exception as exc:  # noqa: BLE001 - the app still works, each tab simulates in a thread
         sys.stderr.write(f"hybridviz: simulation workers unavailable ({type(exc).__name__}: {exc}); "
                          "simulations run in the server process\n")
@@ -126,7 +141,7 @@ _extra_panel_factories: list = []
 def run_serve(args) -> int:
     """Serve the app until interrupted; print the URL actually served."""
     try:
-        app = App(host=args.host, port=args.port, scene=args.scene)
+        app = App(host=args.host, port=args.port, scene=args.scene, pin_cores=True)
     except OSError as exc:
         raise HybridvizError(f"cannot serve on {args.host}:{args.port}: {exc.strerror}") from None
     if app.port_was_taken or app.port != args.port:
