@@ -39,7 +39,7 @@ import time
 import numpy as np
 
 from hybridviz.errors import HybridvizError
-from hybridviz.simpool import LAG_LIMIT, WARMUP, WORKER_NICE, pin_threads, usable_cores
+from hybridviz.simpool import LAG_LIMIT, WARMUP, WORKER_NICE
 
 HOST = "127.0.0.1"
 DRAG_HZ = 20.0  # viser sends about one drag update every 50 ms
@@ -300,15 +300,17 @@ async def _drive(ws, vm, ui, seconds, start_at, play, rec, index) -> None:
         await asyncio.gather(task, return_exceptions=True)
 
 
-def _students_process(port: int, clients: int, seconds: float, start_at: float, play: bool, conn,
-                      cores=None) -> None:
-    """Run every student in one asyncio loop (on `cores`, by default the server's, whose affinity a
-    spawned process inherits); send back their records and this process's CPU time."""
+def _students_process(port: int, clients: int, seconds: float, start_at: float, play: bool, conn) -> None:
+    """Run every student in one asyncio loop; send back their records and this process's CPU time.
+
+    The students run where the server does (a spawned process inherits its cores) and below it
+    (STUDENTS_NICE): a class's browsers take no time from the simulations' core, and here they take
+    only what the server leaves of its own.
+    """
     try:
         os.nice(STUDENTS_NICE)
     except OSError:
         pass
-    pin_threads(cores)
 
     async def main():
         out, lags = {}, []
@@ -390,7 +392,7 @@ class _AppSimulationWatch:
                 for r in self.runs.values() if r["wall"] > WARMUP]
 
 
-def _class_run(app, clients: int, seconds: float, scene_id: str, simulations: str, cores=None) -> dict:
+def _class_run(app, clients: int, seconds: float, scene_id: str, simulations: str) -> dict:
     """Run `clients` students for `seconds` against `app`.
 
     simulations: ``"none"``, or ``"app"``: each student presses Play in its tab's Simulation folder,
@@ -402,7 +404,7 @@ def _class_run(app, clients: int, seconds: float, scene_id: str, simulations: st
     # simulating then starts for everyone at once.
     start_at = time.time() + 3.0 + 0.15 * clients
     proc = ctx.Process(target=_students_process,
-                       args=(app.port, clients, seconds, start_at, simulations == "app", child, cores), daemon=True)
+                       args=(app.port, clients, seconds, start_at, simulations == "app", child), daemon=True)
     cpu0 = time.process_time()
     proc.start()
     watch = _AppSimulationWatch()
@@ -467,12 +469,11 @@ def load_test(clients: int, seconds: float, scene_id: str = "jig_hand", probe: b
 
     app = None
     runs = {}
-    machine = usable_cores()  # before the app pins this process: the students run anywhere
     try:
         app = App(host=HOST, port=0, scene=scene_id, pin_cores=True)
         workers = app.sim_pool.workers if app.sim_pool is not None else 0
-        runs["drag_only"] = _class_run(app, clients, max(1.0, seconds / 3.0), scene_id, "none", machine)
-        runs["drag_and_app_simulations"] = _class_run(app, clients, seconds, scene_id, "app", machine)
+        runs["drag_only"] = _class_run(app, clients, max(1.0, seconds / 3.0), scene_id, "none")
+        runs["drag_and_app_simulations"] = _class_run(app, clients, seconds, scene_id, "app")
         main = runs["drag_and_app_simulations"]
         p95 = main["drag_latency"]["p95_ms"]
         report = {
@@ -510,7 +511,8 @@ def format_report(r: dict) -> str:
     def cores(c):
         return "any core" if not c else "core " + ",".join(map(str, c))
 
-    placement = (f"; the server on {cores(r['server_cores'])}, the worker(s) on "
+    placement = (f"; the server (and the students, at nice {STUDENTS_NICE}) on {cores(r['server_cores'])}, "
+                 f"the worker(s) on "
                  f"{'; '.join(cores(c) for c in r['worker_cores'])}" if r["worker_cores"] else "")
     lines = [f"hybridviz load: {r['clients']} simulated students on {r['host']}, scene {r['scene']} "
              f"({r['workers']} simulation worker process(es) at nice {r['worker_nice']}{placement}; a simulation "
