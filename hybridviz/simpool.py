@@ -2,8 +2,9 @@
 
 The server process keeps one core for the pages (drag updates, websocket traffic); the simulations
 run in ``workers`` spawned processes (one per other core, at least one: ``default_workers``; at
-``WORKER_NICE``), each stepping its share of :class:`~hybridviz.sim.Simulation` objects against the
-wall clock:
+``WORKER_NICE``; with ``pin``, as the serve and load commands run them, each on a core of its own and
+the server on the first: ``core_plan``, ``pin_threads``), each stepping its share of
+:class:`~hybridviz.sim.Simulation` objects against the wall clock:
 
 * a worker has one frame clock (``FRAME_HZ``) for all its simulations: at each tick every playing
   simulation is due as many control steps as the wall clock asks for (times its speed), so none runs

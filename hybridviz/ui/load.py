@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import functools
 import json
 import math
 import multiprocessing as mp
@@ -123,12 +124,20 @@ def probe_capacity(pool, scene_id: str, seconds: float, limit: int) -> dict:
 def _decode(frame: bytes) -> list[dict]:
     """Return the messages of one server frame (zstd-compressed msgpack, then raw buffers)."""
     import msgspec
-    import zstandard
 
     n_inner = int.from_bytes(frame[:8], "little")
     n_comp = int.from_bytes(frame[8:16], "little")
-    inner = zstandard.ZstdDecompressor().decompress(frame[16:16 + n_comp], max_output_size=n_inner)
+    inner = _decompressor().decompress(frame[16:16 + n_comp], max_output_size=n_inner)
     return msgspec.msgpack.decode(inner)["messages"]
+
+
+@functools.lru_cache(maxsize=1)
+def _decompressor():
+    """One zstd decompressor for the students' process (one thread): making one costs ~47 us, more
+    than decoding a frame, and the students receive ~1000 frames a second in a class."""
+    import zstandard
+
+    return zstandard.ZstdDecompressor()
 
 
 def _encode(message) -> bytes:
