@@ -13,7 +13,8 @@ receiving its redraw.
 
 Each student also presses Play in its tab's Simulation folder (and again after each Reset, which
 rebuilds it), so the simulations run where the app runs them: in the app's pool of worker processes
-(``hybridviz.simpool``, one per core the server does not keep, at its priority), paced against the
+(``hybridviz.simpool``, one per core the server does not keep, at its priority, each on a core of its
+own and the server on the first, as ``serve`` runs them), paced against the
 wall clock and streaming ~30 frames a second back to the tab. A simulation keeps real time when its
 clock never falls more than ``LAG_LIMIT`` behind the wall clock after its first second, as measured
 by the worker that steps it. After the class, a probe (simulations only, on the same workers) finds the
