@@ -3,6 +3,7 @@
 import itertools
 import json
 import os
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -135,7 +136,7 @@ def test_soak_in_short_mode(capsys):
 
 def test_load_in_short_mode(capsys):
     """3 students for 5 s on 127.0.0.1: every run saw them, dragged, and the simulations ran."""
-    cores = simpool.usable_cores()
+    cores, interval = simpool.usable_cores(), sys.getswitchinterval()
     assert cli.main(["load", "--json", "--clients", "3", "--duration", "5"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["host"] == "127.0.0.1" and report["clients"] == 3
@@ -152,6 +153,7 @@ def test_load_in_short_mode(capsys):
     assert sims["simulations"] >= 3 and sims["simulation_min_real_time_fraction"] > 0
     assert report["capacity"]["largest_real_time"] >= 0
     assert os.sched_getaffinity(0) == cores, "the app gives this process its cores back when it stops"
+    assert sys.getswitchinterval() == interval, "... and its GIL switch interval"
     if len(cores) >= 2:  # the server and its worker had a core each
         assert report["server_cores"] == [min(cores)] and report["worker_cores"] == [[sorted(cores)[1]]]
     else:

@@ -11,7 +11,8 @@ import time
 from hybridviz.errors import HybridvizError
 from hybridviz.scene import load_scene
 
-GIL_SWITCH_INTERVAL = 0.001  # [s] Python's default is 0.005; see App.__init__
+GIL_SWITCH_INTERVAL = 0.001  # [s] Python's default is 0.005; see App
+
 
 def port_is_free(host: str, port: int) -> bool:
     """Return True if nothing listens on host:port."""
@@ -61,6 +62,7 @@ class App:
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
         _freeze_startup_objects()
+        self._interval_before = sys.getswitchinterval()
         sys.setswitchinterval(GIL_SWITCH_INTERVAL)
 
     @property
@@ -104,7 +106,8 @@ class App:
         if self.sim_pool is not None:
             self.sim_pool.close()
             self.sim_pool = None
-        if self._cores_before is not None:  # the process goes on (a test, the load command): as it was
+        sys.setswitchinterval(self._interval_before)  # the process goes on (a test, the load command)
+        if self._cores_before is not None:  # ... as it was
             from hybridviz.simpool import pin_threads
 
             pin_threads(self._cores_before)
