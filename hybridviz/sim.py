@@ -79,7 +79,7 @@ class StepRecord:
 
     def __reduce__(self):
         """Pickle the eight float arrays as the bytes of one (a worker sends the record of every playing
-        tab each frame): 1-2 us each way instead of ~25 for eight numpy arrays."""
+        tab each frame): about 4 us each way instead of 9-14 for eight numpy arrays."""
         arrays = [getattr(self, name) for name in _RECORD_ARRAYS]
         values = np.concatenate(arrays, dtype=float).tobytes()
         return (_unpickle_record, (self.t, self.ee_angle, values, tuple(map(len, arrays)),
@@ -680,11 +680,17 @@ class Simulation:
         if self._pending:  # step(n > 1) may have left tuples (a step(1) turns its own at once)
             self._pending = False
             n, k3 = self.mechanism.n, 3 * self.mechanism.n_contacts
-            layouts = {}  # by a tuple's length, which says its number of essential errors: tuples from
-            # before a change of settings keep theirs (set_settings builds nothing)
-            built = [r if type(r) is StepRecord else
-                     _record_of(r, layouts.get(len(r)) or layouts.setdefault(len(r), _record_layout(
-                         n, k3, len(r) - _RECORD_FIXED - 3 * n - 2 * k3))) for r in records]
+            # A layout by a tuple's length, which says its number of essential errors: tuples from before
+            # a change of settings keep theirs (set_settings builds none).
+            layouts: dict[int, tuple] = {}
+            built = []
+            for r in records:
+                if type(r) is not StepRecord:
+                    length = len(r)
+                    if length not in layouts:
+                        layouts[length] = _record_layout(n, k3, length - _RECORD_FIXED - 3 * n - 2 * k3)
+                    r = _record_of(r, layouts[length])
+                built.append(r)
             records.clear()  # the same deque: the fast loop holds it
             records.extend(built)
             return built

@@ -484,12 +484,14 @@ def test_set_gui_prop_stores_and_sends_what_vipers_setter_does():
             mine, viser_s = sent
             assert mine.uuid == ours._impl.uuid and viser_s.uuid == theirs._impl.uuid, kind
             assert set(mine.updates) == set(viser_s.updates) == {name}, kind
-            for a, b in ((mine.updates[name], viser_s.updates[name]), (getattr(ours, name), getattr(theirs, name))):
+            pairs = ((mine.updates[name], viser_s.updates[name]), (getattr(ours, name), getattr(theirs, name)))
+            for a, b in pairs:  # what is sent, and what is stored
                 if isinstance(value, str):
                     assert a == b == value, kind
                 else:
-                    assert len(a) == len(b) and all(np.array_equal(u, v) and np.asarray(u).dtype == np.asarray(v).dtype
-                                                    for u, v in zip(a, b)), kind
+                    assert len(a) == len(b), kind
+                    for u, v in zip(a, b):
+                        assert np.array_equal(u, v) and np.asarray(u).dtype == np.asarray(v).dtype, kind
             ours.remove()
             with pytest.raises(RuntimeError, match="removed"):
                 panels.set_gui_prop(ours, name, value)

@@ -120,6 +120,7 @@ def test_a_chained_link_sits_at_the_end_of_the_link_before_it_at_any_q(mechanism
             x, y, angle = geometry.relative_pose(poses[parent], poses[key])
             assert (x, y) == pytest.approx((lengths[parent], 0.0), abs=1e-12), key
             # world angle = parent's + relative: composing the two poses gives the child's back
-            c, s = math.cos(poses[parent][2]), math.sin(poses[parent][2])
-            back = (poses[parent][0] + c * x - s * y, poses[parent][1] + s * x + c * y, poses[parent][2] + angle)
+            px, py, pa = poses[parent]
+            c, s = math.cos(pa), math.sin(pa)
+            back = (px + c * x - s * y, py + s * x + c * y, pa + angle)
             assert back == pytest.approx(poses[key], abs=1e-12), key

@@ -431,8 +431,7 @@ def test_the_server_keeps_one_core_and_the_workers_get_the_others(monkeypatch, c
     ({0, 1, 2, 3}, 3, {0}, [{1}, {2}, {3}]),
     ({0, 1}, 3, {0}, [{1}, {1}, {1}]),  # more workers than cores left: they share them
 ])
-def test_the_core_plan_gives_the_server_the_first_core_and_each_worker_one_of_the_others(cores, workers, server,
-                                                                                         plan):
+def test_the_core_plan_gives_the_server_the_first_core_and_the_workers_the_others(cores, workers, server, plan):
     assert simpool.core_plan(workers, cores) == (server, plan)
 
 
@@ -456,7 +455,8 @@ stop.set()
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     masks, threads = out.stdout.rsplit(" ", 1)
-    assert masks == f"[frozenset({{{core}}})]" and int(threads) >= 3, out.stdout + out.stderr  # numpy may add its own
+    assert masks == f"[frozenset({{{core}}})]", out.stdout + out.stderr
+    assert int(threads) >= 3, out.stdout  # the main thread, the two started here, and numpy's if any
 
 
 def test_a_pinned_pool_runs_each_worker_on_its_core_and_leaves_the_first_to_the_server(jig):

@@ -522,11 +522,11 @@ def format_report(r: dict) -> str:
         return "any core" if not c else "core " + ",".join(map(str, c))
 
     placement = (f"; the server (and the students, at nice {STUDENTS_NICE}) on {cores(r['server_cores'])}, "
-                 f"the worker(s) on "
-                 f"{'; '.join(cores(c) for c in r['worker_cores'])}" if r["worker_cores"] else "")
+                 f"the worker(s) on {'; '.join(cores(c) for c in r['worker_cores'])}" if r["worker_cores"] else "")
     lines = [f"hybridviz load: {r['clients']} simulated students on {r['host']}, scene {r['scene']} "
-             f"({r['workers']} simulation worker process(es) at nice {r['worker_nice']}{placement}; a simulation "
-             f"keeps real time while it stays within {r['lag_limit_s'] * 1e3:.0f} ms of the wall clock)"]
+             f"({r['workers']} simulation worker process(es) at nice {r['worker_nice']}{placement}; "
+             f"a simulation keeps real time while it stays within {r['lag_limit_s'] * 1e3:.0f} ms of the wall "
+             f"clock)"]
     for key, p in r["runs"].items():
         lines += [
             f"{_TITLES[key]}: {p['clients']} students for {p['seconds']:g} s "

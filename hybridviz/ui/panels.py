@@ -90,10 +90,11 @@ def matrices_html(analysis: Analysis, scene: Scene) -> str:
 
 
 _MOTION_ROWS = tuple((key, html.escape(label)) for key, label in (  # escaped once, not at every drag
-    ("dr", "dr (requested)"), ("dr_allowable", "dr' = J_t P_ap J_t+ dr"), ("dr_filtered", "dr'' = J_t F_p J_t+ dr")))
+    ("dr", "dr (requested)"), ("dr_allowable", "dr' = J_t P_ap J_t+ dr"),
+    ("dr_filtered", "dr'' = J_t F_p J_t+ dr")))
 _CHECK_ROWS = tuple(html.escape(label) for label in (
-    "P P − P (idempotence)", "J_c P_ap = 0, eq. (6)-(7)", "P_af^T P_ap = 0, eq. (10)", "F_p residuals, eq. (22)-(25)",
-    "F_f residuals", "τ^T dθ (allowable force, allowable motion)", "ranks"))
+    "P P − P (idempotence)", "J_c P_ap = 0, eq. (6)-(7)", "P_af^T P_ap = 0, eq. (10)",
+    "F_p residuals, eq. (22)-(25)", "F_f residuals", "τ^T dθ (allowable force, allowable motion)", "ranks"))
 
 
 def motion_html(analysis: Analysis) -> str:
@@ -121,7 +122,8 @@ def checks_html(analysis: Analysis) -> str:
     feasible = c.position_feasible and c.force_feasible
     badge = ('<span class="hv-badge ok">Task feasible</span>' if feasible
              else '<span class="hv-badge bad">Task infeasible</span>')
-    values = (", ".join(f"{k}: {fmt(v)}" for k, v in c.idempotence.items()), fmt(c.J_c_P_ap), fmt(c.P_af_T_P_ap),
+    values = (", ".join(f"{k}: {fmt(v)}" for k, v in c.idempotence.items()),
+              fmt(c.J_c_P_ap), fmt(c.P_af_T_P_ap),
               ", ".join(f"{k}: {fmt(v)}" for k, v in c.residuals_position.items()),
               ", ".join(f"{k}: {fmt(v)}" for k, v in c.residuals_force.items()), fmt(c.work),
               ", ".join(f"{k}: {v}" for k, v in c.ranks.items()))  # one per row of _CHECK_ROWS
@@ -209,8 +211,8 @@ class HtmlPanel:
 def set_gui_prop(handle, name: str, value) -> None:
     """``handle.<name> = value`` as viser's setter does it (store it, queue one ``GuiUpdateMessage``) for
     a value already of the prop's type (a string, a tuple of fresh float64 arrays), without the
-    setter's type-hint cast: 17 us of an HTML panel's ~27, 55 of a plot's ~67. Unlike the setter it
-    sends an unchanged value again: callers send changes only. Falls back to the setter where viser's
+    setter's type-hint cast: 17 us of an HTML panel's ~27, 55-76 of a plot's 67-89. Unlike the
+    setter it sends an unchanged value again: callers send changes only. Falls back to the setter where viser's
     internals are not the ones expected, and on a removed handle (the setter raises, as it should)."""
     impl = getattr(handle, "_impl", None)
     props = getattr(impl, "props", None)

@@ -35,8 +35,8 @@ class App:
     41.1 and 40.1, with as many simulation runs in real time.
     """
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 8080, scene: str = "jig_hand", verbose: bool = False,
-                 pin_cores: bool = False):
+    def __init__(self, host: str = "127.0.0.1", port: int = 8080, scene: str = "jig_hand",
+                 verbose: bool = False, pin_cores: bool = False):
         import viser
 
         from hybridviz.ui.session import Session

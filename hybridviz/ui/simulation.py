@@ -579,7 +579,8 @@ class SimulationPanel:
             if rows is None:
                 set_gui_prop(plot, "data", tuple(np.zeros(1) for _ in range(len(names) + 1)))
                 continue
-            set_gui_prop(plot, "data", (rows[:, 0].copy(), *(rows[:, start + j].copy() for j in range(len(names)))))
+            columns = (rows[:, start + j].copy() for j in range(len(names)))
+            set_gui_prop(plot, "data", (rows[:, 0].copy(), *columns))
             start += len(names)
         self.plot_updates += 1
 
