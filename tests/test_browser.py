@@ -796,3 +796,76 @@ def test_every_contact_marker_and_drawing_frame_lands_where_the_mechanism_puts_i
             buffer.push = real
     finally:
         server.stop()
+
+
+def _children(pid: int) -> list[int]:
+    """The processes whose parent is `pid` (from /proc)."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(entry.name))
+    return out
+
+
+def _thread_cores(pid: int) -> set[frozenset]:
+    """The distinct affinities of the threads of process `pid`."""
+    import os
+
+    return {frozenset(os.sched_getaffinity(int(t.name))) for t in Path(f"/proc/{pid}/task").iterdir()}
+
+
+def test_the_serve_command_runs_the_page_and_its_simulation_each_on_a_core_of_its_own(browser):
+    """`python app.py serve`, as a user starts it: the page loads, Play runs the simulation in the
+    worker process (the status line's clock moves), every thread of the server runs on the first core
+    and the worker's on another (simpool.core_plan); Ctrl+C stops it cleanly."""
+    import os
+    import signal
+    import socket
+
+    from hybridviz import simpool
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen([sys.executable, "app.py", "serve", "--port", str(port)], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    context = None
+    try:
+        lines = []  # viser's banner may come first
+        while not any("hybridviz is running at" in line for line in lines):
+            line = proc.stdout.readline()
+            assert line, "".join(lines) + proc.stderr.read()  # it exited
+            lines.append(line)
+        assert f"http://127.0.0.1:{port}/" in lines[-1], lines
+        context = browser.new_context(viewport={"width": 1400, "height": 900})
+        page = context.new_page()
+        page.goto(f"http://127.0.0.1:{port}/")
+        page.get_by_role("button", name="Play", exact=True).wait_for(timeout=60_000)
+        dismiss_notifications(page)
+        page.get_by_role("button", name="Play", exact=True).click()
+        page.wait_for_function("() => { const e = document.querySelector('[data-sim-t]');"
+                               " return e && parseFloat(e.dataset.simT) > 0.5; }", timeout=60_000)
+        server, plan = simpool.core_plan(simpool.default_workers())
+        workers = [pid for pid in _children(proc.pid)
+                   if "spawn_main" in Path(f"/proc/{pid}/cmdline").read_text() and
+                   "resource_tracker" not in Path(f"/proc/{pid}/cmdline").read_text()]
+        assert len(workers) == len(plan), workers
+        everywhere = frozenset(os.sched_getaffinity(0))
+        assert _thread_cores(proc.pid) == {frozenset(server) if server else everywhere}
+        assert sorted(map(sorted, (c for w in workers for c in _thread_cores(w)))) == sorted(
+            sorted(c) if c else sorted(everywhere) for c in plan)
+    finally:
+        if context is not None:
+            context.close()
+        proc.send_signal(signal.SIGINT)
+        try:
+            code = proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            raise
+    assert code == 0, proc.stderr.read()
