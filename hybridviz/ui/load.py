@@ -47,8 +47,8 @@ HOST = "127.0.0.1"
 DRAG_HZ = 20.0  # viser sends about one drag update every 50 ms
 STUDENTS_NICE = 10  # the simulated students run below the server (a class's browsers are not on its machine)
 MAX_CLIENTS = 100
-LAG_PROBE = 0.005  # [s] the period of the students' event-loop lag probe (_loop_lag)
 MAX_DURATION = 600.0
+LAG_PROBE = 0.005  # [s] the period of the students' event-loop lag probe (_loop_lag)
 ANSWER_TYPES = frozenset({"SceneNodeUpdateMessage", "NotificationShowMessage"})
 """What answers a drag or a toggle: its redraw's scene-node updates (``drawing.set_props``: the dr
 arrows, the twist inset, the ghosts), which a streamed simulation frame never sends (it poses the arm's
