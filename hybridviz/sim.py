@@ -503,13 +503,10 @@ def _record_bounds(sizes: tuple) -> tuple:
     return tuple(zip((0,) + ends[:-1], ends))
 
 
-_RECORD_FIXED = 9  # a flat record tuple's length is 3 n + 2 k3 + alpha + this (t, ee, ee_target, the flags)
-
-
 def _record_layout(n: int, k3: int, alpha: int) -> tuple:
     """Return the slices of one flat record tuple: t, q, qd, contact_force, force_target, ee (x, y,
     angle), ee_target, essential_error, tau, in_contact, saturated names (a tuple of length
-    ``3 n + 2 k3 + alpha + _RECORD_FIXED``)."""
+    ``layout[-1] + 1``)."""
     bounds, at = [], 1
     for size in (n, n, k3, k3, 3, 3, alpha, n):
         bounds.append(slice(at, at + size))
@@ -680,15 +677,16 @@ class Simulation:
         if self._pending:  # step(n > 1) may have left tuples (a step(1) turns its own at once)
             self._pending = False
             n, k3 = self.mechanism.n, 3 * self.mechanism.n_contacts
-            # A layout by a tuple's length, which says its number of essential errors: tuples from before
-            # a change of settings keep theirs (set_settings builds none).
+            # A layout by a tuple's length, which says its number of essential errors (beyond the length
+            # with none): tuples from before a change of settings keep theirs (set_settings builds none).
+            no_errors = _record_layout(n, k3, 0)[-1] + 1
             layouts: dict[int, tuple] = {}
             built = []
             for r in records:
                 if type(r) is not StepRecord:
                     length = len(r)
                     if length not in layouts:
-                        layouts[length] = _record_layout(n, k3, length - _RECORD_FIXED - 3 * n - 2 * k3)
+                        layouts[length] = _record_layout(n, k3, length - no_errors)
                     r = _record_of(r, layouts[length])
                 built.append(r)
             records.clear()  # the same deque: the fast loop holds it
