@@ -4,6 +4,7 @@ import itertools
 import json
 import os
 import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -151,6 +152,11 @@ def test_load_in_short_mode(capsys):
     sims = report["runs"]["drag_and_app_simulations"]  # the students pressed Play in the app
     assert sims["students_pressed_play"] == 3 and sims["simulations_in"] == "worker processes"
     assert sims["simulations"] >= 3 and sims["simulation_min_real_time_fraction"] > 0
+    frames = sims["worker_frames"]  # the worker's frames the server saw, and when runs lost real time
+    assert frames["n"] > 0 and 0 < frames["median_ms"] <= frames["p95_ms"] <= frames["max_ms"]
+    lost = sims["simulations_lost_real_time_at"]
+    assert sum(n for _, n in lost) == sims["simulations"] - sims["simulations_kept_real_time"]
+    assert all(0.0 <= t <= sims["seconds"] for t, _ in lost) and [t for t, _ in lost] == sorted(t for t, _ in lost)
     assert report["capacity"]["largest_real_time"] >= 0
     assert os.sched_getaffinity(0) == cores, "the app gives this process its cores back when it stops"
     assert sys.getswitchinterval() == interval, "... and its GIL switch interval"
@@ -159,6 +165,33 @@ def test_load_in_short_mode(capsys):
     else:
         assert report["server_cores"] is None and report["worker_cores"] == [None]
     assert set(report["targets"]) >= {"p95_drag_latency_below_50_ms", "every_simulation_kept_real_time"}
+
+
+def test_the_load_report_says_when_runs_lost_real_time_and_how_long_the_worker_frames_took():
+    """A run's loss of real time is dated at the first sample past LAG_LIMIT (and stays so), and losses
+    within a second of each other count as one stall; every frame the server saw is counted once."""
+    from types import SimpleNamespace as NS
+
+    def session(max_lag, frame, seconds):
+        info = {"run": 1, "wall": 5.0, "simulated": 5.0 - max_lag, "max_lag": max_lag, "cpu_per_step_us": 20.0,
+                "frame": frame, "frame_seconds": seconds}
+        return NS(simulation=NS(playing=True, sim=NS(info=info, play=None)))
+
+    watch = load._AppSimulationWatch(time.perf_counter() - 10.0)
+    a, b = session(0.05, 7, 0.020), session(0.05, 7, 0.020)  # two tabs, the same worker frame
+    watch.sample([a, b])
+    a.simulation.sim.info.update(max_lag=load.LAG_LIMIT + 0.01, frame=8, frame_seconds=0.090)
+    watch.sample([a, b])
+    a.simulation.sim.info.update(max_lag=0.3, frame=9, frame_seconds=0.030)
+    time.sleep(0.05)
+    watch.sample([a, b])
+    results = watch.results()
+    assert [r["kept_real_time"] for r in results] == [False, True]
+    lost = results[0]["lost_real_time_at_s"]
+    assert 10.0 <= lost < 10.05 and results[1]["lost_real_time_at_s"] is None, "dated at the first crossing"
+    assert sorted(watch.frames.values()) == [0.020, 0.030, 0.090], "each frame once"
+    assert load._losses([53.3, 10.0, 53.5, 53.31, 54.4]) == [[10.0, 1], [53.3, 3], [54.4, 1]]
+    assert load._losses([]) == []
 
 
 def test_load_refuses_unbounded_runs(capsys):

@@ -17,8 +17,10 @@ rebuilds it), so the simulations run where the app runs them: in the app's pool 
 own and the server on the first, as ``serve`` runs them), paced against the
 wall clock and streaming ~30 frames a second back to the tab. A simulation keeps real time when its
 clock never falls more than ``LAG_LIMIT`` behind the wall clock after its first second, as measured
-by the worker that steps it. After the class, a probe (simulations only, on the same workers) finds the
-largest number that keep real time at once.
+by the worker that steps it. The report dates each loss of real time (many runs within a second of each
+other: one stall of the worker that steps them all) and gives the wall time of the worker's frames the
+server saw. After the class, a probe (simulations only, on the same workers) finds the largest number
+that keep real time at once.
 
 Traffic goes to 127.0.0.1 only, every loop is bounded by the duration, and every process is ended
 before the command returns.
@@ -369,8 +371,10 @@ class _AppSimulationWatch:
     thread fallback, the wall time since it started playing minus the simulated time since then.
     """
 
-    def __init__(self):
-        self.runs = {}  # key -> {"wall", "simulated", "max_lag", "cpu"}
+    def __init__(self, start: float):
+        self.runs = {}  # key -> {"wall", "simulated", "max_lag", "cpu", "lost_at"}
+        self.start = start  # perf_counter s at the start of the class's clock (lost_at counts from it)
+        self.frames = {}  # (frame number, its wall time) -> its wall time [s]: the worker frames seen
 
     def sample(self, sessions) -> None:
         now = time.perf_counter()
@@ -382,24 +386,45 @@ class _AppSimulationWatch:
             info = getattr(sim, "info", None)
             if hasattr(sim, "play"):
                 if info is not None:
-                    self.runs[(id(sim), info["run"])] = {"wall": info["wall"], "simulated": info["simulated"],
-                                                         "max_lag": info["max_lag"], "cpu": info["cpu_per_step_us"]}
+                    key = (id(sim), info["run"])
+                    lost_at = self.runs.get(key, {}).get("lost_at")
+                    if lost_at is None and info["max_lag"] > LAG_LIMIT:
+                        lost_at = now - self.start
+                    self.runs[key] = {"wall": info["wall"], "simulated": info["simulated"], "max_lag": info["max_lag"],
+                                      "cpu": info["cpu_per_step_us"], "lost_at": lost_at}
+                    self.frames[(info["frame"], info["frame_seconds"])] = info["frame_seconds"]
                 continue
             t = sim.t
             run = self.runs.get(id(sim))
             if run is None or t < run["t0"] + run["simulated"] - 1e-9:  # new, or reset and played again
                 self.runs[id(sim)] = {"wall0": now, "t0": t, "wall": 0.0, "simulated": 0.0, "max_lag": 0.0,
-                                      "cpu": None}
+                                      "cpu": None, "lost_at": None}
                 continue
             run["wall"], run["simulated"] = now - run["wall0"], t - run["t0"]
             if run["wall"] > WARMUP:
                 run["max_lag"] = max(run["max_lag"], run["wall"] - run["simulated"])
+                if run["lost_at"] is None and run["max_lag"] > LAG_LIMIT:
+                    run["lost_at"] = now - self.start
 
     def results(self) -> list[dict]:
         return [{"simulated_s": r["simulated"], "wall_s": r["wall"],
                  "real_time_fraction": r["simulated"] / max(r["wall"], 1e-9), "max_lag_s": r["max_lag"],
-                 "cpu_per_step_us": r["cpu"], "kept_real_time": bool(r["max_lag"] <= LAG_LIMIT)}
+                 "cpu_per_step_us": r["cpu"], "kept_real_time": bool(r["max_lag"] <= LAG_LIMIT),
+                 "lost_real_time_at_s": r["lost_at"]}
                 for r in self.runs.values() if r["wall"] > WARMUP]
+
+
+def _losses(times: list[float], window: float = 1.0) -> list[list]:
+    """When runs lost real time: [start of the window (s into the class run), runs] for each stretch of
+    `window` seconds in which some did. Many runs in one window is one stall of the worker that steps
+    them all, not as many slow simulations."""
+    out: list[list] = []
+    for t in sorted(times):
+        if out and t - out[-1][0] < window:
+            out[-1][1] += 1
+        else:
+            out.append([t, 1])
+    return out
 
 
 def _class_run(app, clients: int, seconds: float, scene_id: str, simulations: str) -> dict:
@@ -417,7 +442,7 @@ def _class_run(app, clients: int, seconds: float, scene_id: str, simulations: st
                        args=(app.port, clients, seconds, start_at, simulations == "app", child), daemon=True)
     cpu0 = time.process_time()
     proc.start()
-    watch = _AppSimulationWatch()
+    watch = _AppSimulationWatch(time.perf_counter() + start_at - time.time())
     try:
         seen = {}  # every session seen: a session leaves app.sessions when its student disconnects
         deadline = start_at + seconds + 90.0
@@ -465,6 +490,9 @@ def _class_run(app, clients: int, seconds: float, scene_id: str, simulations: st
     }
     per_step = [r["cpu_per_step_us"] for r in sims if r["cpu_per_step_us"] is not None]
     out["simulation_cpu_per_step_us"] = float(np.median(per_step)) if per_step else None
+    out["simulations_lost_real_time_at"] = _losses([r["lost_real_time_at_s"] for r in sims
+                                                    if r["lost_real_time_at_s"] is not None])
+    out["worker_frames"] = _stats(list(watch.frames.values()))  # wall time, tick to the frame's end
     return out
 
 
@@ -551,6 +579,11 @@ def format_report(r: dict) -> str:
                 f"{p['simulations']} runs kept real time (worst lag "
                 f"{p['simulation_worst_max_lag_s'] * 1e3:.0f} ms, lowest sim/wall "
                 f"{p['simulation_min_real_time_fraction']:.3f}" + (f", {cpu:.0f} us CPU per step)" if cpu else ")"))
+            if p["worker_frames"]["n"]:
+                lines.append(f"  worker frames seen (wall time, tick to end): {ms(p['worker_frames'])}")
+            if p["simulations_lost_real_time_at"]:
+                lines.append("  runs that lost real time, by when (s into the run: runs): " + ", ".join(
+                    f"{t:.1f}: {n}" for t, n in p["simulations_lost_real_time_at"]))
         if p["error_count"]:
             lines.append(f"  errors ({p['error_count']}): " + "; ".join(p["errors"][:3]))
     t = r["targets"]
