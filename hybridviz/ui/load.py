@@ -386,12 +386,10 @@ class _AppSimulationWatch:
             info = getattr(sim, "info", None)
             if hasattr(sim, "play"):
                 if info is not None:
-                    key = (id(sim), info["run"])
-                    lost_at = self.runs.get(key, {}).get("lost_at")
-                    if lost_at is None and info["max_lag"] > LAG_LIMIT:
-                        lost_at = now - self.start
-                    self.runs[key] = {"wall": info["wall"], "simulated": info["simulated"], "max_lag": info["max_lag"],
-                                      "cpu": info["cpu_per_step_us"], "lost_at": lost_at}
+                    run = self.runs.setdefault((id(sim), info["run"]), {"lost_at": None})
+                    run.update(wall=info["wall"], simulated=info["simulated"], max_lag=info["max_lag"],
+                               cpu=info["cpu_per_step_us"])
+                    self._date_loss(run, now)
                     self.frames[(info["frame"], info["frame_seconds"])] = info["frame_seconds"]
                 continue
             t = sim.t
@@ -403,8 +401,12 @@ class _AppSimulationWatch:
             run["wall"], run["simulated"] = now - run["wall0"], t - run["t0"]
             if run["wall"] > WARMUP:
                 run["max_lag"] = max(run["max_lag"], run["wall"] - run["simulated"])
-                if run["lost_at"] is None and run["max_lag"] > LAG_LIMIT:
-                    run["lost_at"] = now - self.start
+                self._date_loss(run, now)
+
+    def _date_loss(self, run: dict, now: float) -> None:
+        """Date the run's loss of real time (s into the class) at the first sample past LAG_LIMIT."""
+        if run["lost_at"] is None and run["max_lag"] > LAG_LIMIT:
+            run["lost_at"] = now - self.start
 
     def results(self) -> list[dict]:
         return [{"simulated_s": r["simulated"], "wall_s": r["wall"],
