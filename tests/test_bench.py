@@ -193,6 +193,15 @@ def test_the_load_report_says_when_runs_lost_real_time_and_how_long_the_worker_f
     assert load._losses([53.3, 10.0, 53.5, 53.31, 54.4]) == [[10.0, 1], [53.3, 3], [54.4, 1]]
     assert load._losses([]) == []
 
+    # A simulation in a server thread (no worker): the watch's own clock against the simulated time.
+    threaded = NS(simulation=NS(playing=True, sim=NS(t=0.0)))
+    watch = load._AppSimulationWatch(time.perf_counter())
+    watch.sample([threaded])  # the run starts
+    time.sleep(load.WARMUP + 0.15)
+    watch.sample([threaded])  # its clock stood still: more than LAG_LIMIT behind after the warm-up
+    (run,) = watch.results()
+    assert not run["kept_real_time"] and run["lost_real_time_at_s"] >= load.WARMUP and not watch.frames
+
 
 def test_load_refuses_unbounded_runs(capsys):
     assert cli.main(["load", "--clients", "0"]) == 2
