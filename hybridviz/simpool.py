@@ -79,10 +79,10 @@ def core_plan(workers: int, cores=None) -> tuple[set[int] | None, list[set[int] 
 
     A core of its own for each. The server is one GIL-bound process: with its threads free to run on
     both cores, a handoff of the GIL between the drag thread, the event loop and the drawer can cross
-    cores, and those threads preempt the worker on its core. Measured in a class (30 students, ``python app.py load``; README, Performance): the worker waited
-    for a core 12-18% of the time, pinned 1%; the server answered a drag in 6.8-9.7 ms at the median
-    (event to the end of its redraw), pinned 1.8-3.9 ms; every simulation run kept real time in 10 of
-    12 runs pinned, in 2 of 10 free.
+    cores, and those threads preempt the worker on its core. Measured in a class (30 students,
+    ``python app.py load``; README, Performance): the worker waited for a core 12-18% of the time,
+    pinned 1%; the server answered a drag in 6.8-9.7 ms at the median (event to the end of its redraw),
+    pinned 1.8-3.9 ms; every simulation run kept real time in 10 of 12 runs pinned, in 2 of 10 free.
     """
     cores = sorted(cores if cores is not None else usable_cores())
     if len(cores) < 2:
