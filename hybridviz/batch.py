@@ -9,7 +9,9 @@ on the reference path, which runs every choice of essential variables the contro
 not cover). Simulations of equal scene and mode are stepped in lock-step as arrays of shape (B, ...)
 whatever their essential variables (per-simulation masks where they differ: a class toggling an
 essential axis splits a worker's tabs into choices, and a lock-step costs about the same numpy calls
-whatever its size), with the plants kept separate (one pymunk space each, ``Plant.step_values``).
+whatever its size). The plants that can (``shared_space.can_share``: the jig hand) step in one chipmunk
+space for the lock-step (:mod:`hybridviz.shared_space`, bit for bit as each in its own), the others each
+in its own (``Plant.step_values``).
 The control law is the module docstring of :mod:`hybridviz.control` (conventions: DESIGN.md) in closed
 forms that cover every feasible choice of essential variables and every mode, with J_c of full row rank
 and ``G = J_c J_c^T``:
@@ -49,12 +51,14 @@ runs the reference path (``fast=False``) takes ``Simulation.step`` for the whole
 from __future__ import annotations
 
 import math
+from collections import Counter
 from collections.abc import Sequence
+from contextlib import contextmanager
 from itertools import chain
 
 import numpy as np
 
-from hybridviz import control
+from hybridviz import control, shared_space
 from hybridviz.batch_kinematics import kinematics_of
 from hybridviz.control import ARBITRARY_STIFFNESS, Controller
 from hybridviz.sim import Simulation, StepRecord, _record_of
@@ -66,6 +70,10 @@ calls whatever its size, plus each plant's step (measured on the jig hand in 33-
 at about 8, for one choice and for mixed ones alike). A group with another choice (the reference path,
 about 250 us) is stepped together from one simulation on, its covered members too: next to a lock-step
 that runs anyway, one covered member costs about what it costs alone and two or more cost less."""
+
+SHARE_FROM = 4
+"""The fewest plants of a lock-step that step in one shared chipmunk space (:mod:`hybridviz.shared_space`)
+rather than each in its own."""
 
 
 def step_many(sims: Sequence[Simulation], counts: Sequence[int]) -> list[StepRecord | Exception | None]:
@@ -315,6 +323,7 @@ class _Group:
         self.fresh = bool(self.state["first"].any() or np.isnan(self.state["x0"]).any())
         self.dragging = bool((self.state["offset"] != self.state["applied"]).any())
         self._views = (None,)
+        self._hosts, self._hosted, self._whole = [], [], None  # shared chipmunk spaces: _share_plants
 
     def _shared_constants(self, c: Controller) -> tuple:
         """(W, L_v, virtual columns, whether they follow the robot's): W (3k, m) an orthonormal basis of
@@ -544,7 +553,8 @@ class _Group:
         B = len(self.sims)
         b, done = B, 0
         self.rows = np.empty((min(_CHUNK, self.counts[0]), B, self.width + 3))
-        with np.errstate(all="ignore"):  # a row past a guard is computed, then stepped alone
+        self._share_plants()
+        with np.errstate(all="ignore"), self._synced():  # a row past a guard is computed, then stepped alone
             while b:
                 s = done % _CHUNK
                 if s == 0 and done:
@@ -558,6 +568,86 @@ class _Group:
                     finished.append(b)
                 if finished:
                     self._finish(finished, s + 1, results, members)
+
+    # ------------------------------------------------------------------ shared chipmunk spaces
+    def _share_plants(self) -> None:
+        """Put the plants that step the whole run (the group's largest count) and can share one space
+        into shared spaces (up to CAPACITY each), reusing the spaces they are already in; the others
+        step in their own."""
+        self._hosts: list = []
+        self._hosted: list[tuple] = []  # (shared space, the group rows of its members)
+        self._loose = list(range(len(self.sims)))  # rows whose plants step in their own spaces
+        self._whole = None  # the shared space that holds every row in order, if one does
+        plants = [sim._plant for sim in self.sims]
+        rows = [i for i, p in enumerate(plants) if self.counts[i] == self.counts[0] and shared_space.can_share(p)]
+        if len(rows) < SHARE_FROM:
+            return
+        for start in range(0, len(rows), shared_space.CAPACITY):
+            chunk = [plants[i] for i in rows[start:start + shared_space.CAPACITY]]
+            known = Counter(p._host for p in chunk if p._host is not None and p._host not in self._hosts)
+            host = next((h for h, _ in known.most_common() if h.accepts(chunk[0])), None)
+            if host is None:
+                host = shared_space.SharedSpace(chunk[0])
+            host.bind([p for p in chunk if host.accepts(p)])
+            self._hosts.append(host)
+        self._index_shared()
+
+    def _index_shared(self) -> None:
+        """The group rows of each shared space's members (after a plant left one)."""
+        row = {id(sim._plant): i for i, sim in enumerate(self.sims)}
+        self._hosted = [(h, np.array([row[id(p)] for p in h.plants], dtype=np.intp)) for h in self._hosts if h.plants]
+        hosted = {i for _, rows in self._hosted for i in rows.tolist()}
+        self._loose = [i for i in range(len(self.sims)) if i not in hosted]
+        self._versions = [h.version for h, _ in self._hosted]
+        whole = len(self._hosted) == 1 and not self._loose and np.array_equal(self._hosted[0][1], np.arange(len(self.sims)))
+        self._whole = self._hosted[0][0] if whole else None
+
+    @contextmanager
+    def _synced(self):
+        """At the end of the run, the shared spaces' members get their state (Plant.read_state)."""
+        try:
+            yield
+        finally:
+            for host, _ in self._hosted:
+                host.sync()
+
+    def _read_shared(self, b: int, plants: list, alive: np.ndarray) -> tuple[np.ndarray, list]:
+        """The rows (theta, theta_dot, wrench, in_contact) of simulations 0..b-1 and the loose ones'
+        state lists, where some plants step in shared spaces."""
+        if [h.version for h, _ in self._hosted] != self._versions:
+            self._index_shared()
+        if self._whole is not None:
+            return self._whole.raw, []
+        raw = np.empty((b, self.raw_width))
+        states = [None] * b
+        for host, rows in self._hosted:
+            raw[rows] = host.raw
+        for i in self._loose:
+            if i >= b:
+                break
+            p = plants[i]
+            if alive[i]:
+                states[i] = th, thd = p.read_state()
+                raw[i] = th + thd + p._wrench + [p.in_contact]
+            else:  # a failed plant is not read again: any finite state stands in for its row
+                raw[i] = self.state["theta_d"][0, :self.nr].tolist() + [0.0] * (self.nr + self.k3) + [True]
+        return raw, states
+
+    def _step_shared(self, plants: list, tau: np.ndarray, ok: np.ndarray, s: int) -> None:
+        """Step the shared spaces' members; one whose row is not ok leaves its space first (it steps
+        alone, or not at all)."""
+        left = [i for _, rows in self._hosted for i in rows[~ok[rows]].tolist()]
+        for i in left:
+            plants[i]._leave_host()
+        if left:
+            self._index_shared()
+        for host, rows in self._hosted:
+            try:
+                host.step(tau if host is self._whole else tau[rows])
+            except Exception as exc:  # noqa: BLE001 - these fail, the others go on
+                for i in rows.tolist():
+                    ok[i] = False
+                    self._fail(i, s, exc)
 
     def _finish(self, ids: list[int], stop: int, results: list, members: list[int]) -> None:
         """Hand simulations `ids` back (state, history, figures) at the end of their counts."""
@@ -578,7 +668,9 @@ class _Group:
         _, sims, plants, st = self._views
         nr, alive = self.nr, self.alive[:b]
         everyone = alive.all()
-        if everyone:
+        if self._hosted:
+            raw, states = self._read_shared(b, plants, alive)
+        elif everyone:
             states = [p.read_state() for p in plants]
             raw = np.fromiter(chain.from_iterable(th + thd + p._wrench + [p.in_contact]
                                                   for (th, thd), p in zip(states, plants)),
@@ -594,7 +686,7 @@ class _Group:
         new, ok, tau = self._control(st, raw[:, :nr], raw[:, nr:2 * nr], raw[:, 2 * nr:-1], contact, row)
         if not everyone:
             ok &= alive
-        self._step_plants(plants, tau.tolist(), states, ok, s)
+        self._step_plants(plants, tau, states, ok, s)
         self.fresh = False  # every row of this step was a first one or stepped alone
         if ok.all():
             for name, value in new.items():
@@ -617,19 +709,14 @@ class _Group:
             self.start[i] = s + 1
         self.dragging = bool((self.state["offset"] != self.state["applied"]).any())
 
-    def _step_plants(self, plants: list, torques: list, states: list, ok: np.ndarray, s: int) -> None:
+    def _step_plants(self, plants: list, tau: np.ndarray, states: list, ok: np.ndarray, s: int) -> None:
         """Step each plant whose row is ok; one that raises is taken out (ok False) and the rest go on."""
-        rows = np.flatnonzero(ok).tolist()
-        if len(rows) == len(plants):
-            try:
-                for plant, tau, (theta, theta_dot) in zip(plants, torques, states):
-                    plant.step_values(tau, theta, theta_dot)
-                return
-            except Exception as exc:  # noqa: BLE001 - this one fails, the others go on
-                i = plants.index(plant)  # the plants before it have stepped
-                ok[i] = False
-                self._fail(i, s, exc)
-                rows = rows[i + 1:]
+        if self._hosted:
+            self._step_shared(plants, tau, ok, s)
+            rows = [i for i in self._loose if i < len(plants) and ok[i]]
+        else:
+            rows = np.flatnonzero(ok).tolist()
+        torques = tau.tolist()
         for i in rows:
             try:
                 plants[i].step_values(torques[i], *states[i])
@@ -643,6 +730,7 @@ class _Group:
         self._flush([i], s, last=False)
         self.alive[i] = False
         self.failures[i] = exc
+        self.sims[i]._plant._leave_host()
 
     # ---------------------------------------------------------------------------- the controller
     def _control(self, st: dict, theta, theta_dot, f_m, in_contact, row) -> tuple[dict, np.ndarray,

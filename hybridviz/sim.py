@@ -23,7 +23,8 @@ Speed (one student's simulation runs a 1 ms step in real time, 30 share a 2-core
 (:meth:`Plant.step_values`): torques, state and contact impulses through pymunk's chipmunk functions
 directly (the surface sensor's arbiter walk is a bare cffi callback, not ``each_arbiter``), the joint
 state read once per step, plain floats throughout, and records kept as tuples until someone looks at
-them. ``Simulation(..., fast=False)`` runs the straightforward path (``Controller.update`` on the
+them. In a worker's lock-step the plants of many simulations can step in one chipmunk space
+(:mod:`hybridviz.shared_space`). ``Simulation(..., fast=False)`` runs the straightforward path (``Controller.update`` on the
 reference path, ``Plant.step``); ``tests/test_control.py`` checks both give the same runs.
 """
 
@@ -110,6 +111,13 @@ class Plant:
         space.iterations = int(scene.control.get("iterations", 30))
         space.collision_slop = COLLISION_SLOP
         self.space = space
+        self._host = None  # the shared space this plant steps in (hybridviz.shared_space), if any
+        # Everything the plant adds to its space, in order (bodies, constraints, shapes): what moves to
+        # a shared space and back, the constraints in the order chipmunk's solver takes them.
+        self.objects: tuple[list, list, list] = ([], [], [])
+        # The plant's own static body (not the space's): it moves with the plant.
+        self.static = pymunk.Body(body_type=pymunk.Body.STATIC)
+        self._add(self.static)
         self.bodies: list[pymunk.Body] = []
         self.parent: list[int] = []  # index of the previous link's body, -1 at a base
         self.base_angle: list[float] = []
@@ -124,7 +132,7 @@ class Plant:
                 body = pymunk.Body(mass, moment)
                 body.center_of_gravity = com
                 if prev < 0:
-                    joint = pymunk.PivotJoint(space.static_body, body, robot.base, (0.0, 0.0))
+                    joint = pymunk.PivotJoint(self.static, body, robot.base, (0.0, 0.0))
                 else:
                     joint = pymunk.PivotJoint(self.bodies[prev], body, (self._lengths[prev], 0.0),
                                               (0.0, 0.0))
@@ -133,7 +141,7 @@ class Plant:
                 self.parent.append(prev)
                 self.base_angle.append(robot.base_angle)
                 self._body_of[(robot.name, link.name)] = i
-                space.add(body, joint)
+                self._add(body, joint)
                 prev = i
                 i += 1
         self.n_robot = i
@@ -163,17 +171,17 @@ class Plant:
             inside = np.array(body_a.local_to_world(leg.start if leg else (0.0, 0.0))) - np.array(p_a)
             if inside @ normal < 0:
                 normal = -normal  # the normal points from the surface toward the robot
-            surface = space.static_body
+            surface = self.static
             if any(feature.velocity):
                 surface = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
                 surface.velocity = feature.velocity
-                space.add(surface)
+                self._add(surface)
             # The circle starts sunk by the collision slop, where a resting contact settles anyway.
             base = np.array(feature.point) - (FOOT_RADIUS - COLLISION_SLOP) * normal
             seg = pymunk.Segment(surface, tuple(base - feature.length * d), tuple(base + feature.length * d), 0.0)
             foot = pymunk.Circle(body_a, FOOT_RADIUS, contact.at.point)
             seg.friction = foot.friction = math.sqrt(feature.friction) if feature.friction > 0 else 0.0
-            space.add(seg, foot)
+            self._add(seg, foot)
             self.sensors.append(("surface", body_a, foot, normal))
             return
         if contact.type == "hole":
@@ -182,11 +190,11 @@ class Plant:
             mass = SLIDER_MASS_RATIO * body_a.mass
             slider = pymunk.Body(mass, math.inf)
             slider.position = p_a
-            ground = space.static_body
+            ground = self.static
             if any(feature.velocity):
                 ground = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
                 ground.velocity = feature.velocity
-                space.add(ground)
+                self._add(ground)
             mouth = np.array(feature.point)
             groove = pymunk.GrooveJoint(ground, slider, tuple(mouth - 0.5 * feature.depth * d),
                                         tuple(mouth + feature.depth * d), (0.0, 0.0))
@@ -194,7 +202,7 @@ class Plant:
             gear = pymunk.GearJoint(slider, body_a, body_a.angle - slider.angle, 1.0)
             for c in (groove, pivot, gear):
                 c.collide_bodies = False
-            space.add(slider, groove, pivot, gear)
+            self._add(slider, groove, pivot, gear)
             self.slider = slider
             frame = self.model.getFrameId(f"{contact.name}/a")
             cols = self._robot_columns(contact.at.robot)
@@ -204,9 +212,22 @@ class Plant:
         pivot = pymunk.PivotJoint(body_a, body_b, contact.at.point, contact.other.point)
         gear = pymunk.GearJoint(body_a, body_b, body_b.angle - body_a.angle, 1.0)
         pivot.collide_bodies = gear.collide_bodies = False
-        space.add(pivot, gear)
+        self._add(pivot, gear)
         frame = self.model.getFrameId(f"{contact.name}/b")
         self.sensors.append(("dynamics", self._robot_columns(contact.other.robot), frame, 1.0))
+
+    def _add(self, *objects) -> None:
+        """Add `objects` to the plant's space, each in order (pymunk adds a call's bodies first)."""
+        bodies, constraints, shapes = self.objects
+        for obj in objects:
+            (bodies if isinstance(obj, pymunk.Body) else
+             constraints if isinstance(obj, pymunk.Constraint) else shapes).append(obj)
+            self.space.add(obj)
+
+    def _leave_host(self) -> None:
+        """Back to the plant's own space (from a shared one) before anything but a shared step."""
+        if self._host is not None:
+            self._host.release(self)
 
     def _robot_columns(self, robot_name: str) -> np.ndarray:
         cols, k = [], 0
@@ -220,6 +241,7 @@ class Plant:
     # ------------------------------------------------------------------------------------ state
     def set_state(self, theta: np.ndarray, theta_dot: np.ndarray) -> None:
         """Put the robots at joint angles theta (n_robot,) [rad] and rates theta_dot [rad/s]."""
+        self._leave_host()
         angle = w = 0.0
         origin = v_origin = None
         for i, body in enumerate(self.bodies):
@@ -288,6 +310,7 @@ class Plant:
     # ------------------------------------------------------------------------------------- step
     def step(self, tau: np.ndarray) -> None:
         """Apply joint torques tau (n_robot,) [N m] for one step dt and update the wrench sensor."""
+        self._leave_host()
         self._state = None
         wrench = np.zeros(3 * len(self.scene.contacts))
         bodies, parent = self.bodies, self.parent
@@ -421,6 +444,8 @@ class Plant:
         Each body gets its net joint torque ``tau_i - tau_child`` in one call (the same numbers as
         ``+=`` in :meth:`step`, which starts from the zero torque pymunk leaves after every step).
         """
+        if self._host is not None:
+            self._host.release(self)
         if not self._lean:
             self.step(np.array(tau[:self.n_robot]))
             return
@@ -576,6 +601,8 @@ class Simulation:
     # ------------------------------------------------------------------------------- controls
     def reset(self) -> None:
         """Go back to t = 0, the start configuration at rest, an empty history (the settings stay)."""
+        if hasattr(self, "_plant"):
+            self._plant._leave_host()  # its shared space steps only plants in use
         self._plant = Plant(self.scene, self.mechanism)
         self._controller = Controller(self.mechanism, self.mode, settings=self._settings, fast=self.fast)
         self._controller.set_target_offset(self._offset)

@@ -11,7 +11,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from hybridviz import batch, batch_kinematics, bench, control
+from hybridviz import batch, batch_kinematics, bench, control, shared_space
 from hybridviz.analysis import Settings
 from hybridviz.control import Controller, reference_pose
 from hybridviz.errors import HybridvizError
@@ -28,8 +28,13 @@ REL = 1e-9
 
 @pytest.fixture(autouse=True)
 def every_group_in_lock_step(monkeypatch):
-    """Groups of every size run the lock-step here (covered choices need MIN_COVERED_GROUP otherwise)."""
+    """Groups of every size run the lock-step here (covered choices need MIN_COVERED_GROUP otherwise),
+    the plants of any number of them share a chipmunk space where they can (SHARE_FROM), and a plant made
+    to fail (_break_plant) steps in its own space, where Plant.step_values runs."""
     monkeypatch.setattr(batch, "MIN_COVERED_GROUP", 1)
+    monkeypatch.setattr(batch, "SHARE_FROM", 1)
+    can_share = shared_space.can_share
+    monkeypatch.setattr(shared_space, "can_share", lambda plant: not hasattr(plant, "broken") and can_share(plant))
 
 
 def _rotated(scene):
@@ -329,6 +334,7 @@ def _break_plant(sim: Simulation, at: int) -> None:
         return original(*args)
 
     plant.step_values = failing
+    plant.broken = True
 
 
 def _count_groups(monkeypatch) -> tuple[list[int], list[int]]:

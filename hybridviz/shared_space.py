@@ -1,0 +1,320 @@
+"""Many plants in one chipmunk space: the plant step of a lock-step in a few calls, not a few per plant.
+
+Why: in a lock-step of 30 jig hands (:mod:`hybridviz.batch`) each plant's own step (torques, the
+chipmunk step, the joint state, the contact sensor: ``Plant.step_values``) took 7.6 us, more than half
+of the lock-step, of which chipmunk's own work is about 2 us. A :class:`SharedSpace` holds the plants
+of a lock-step in one pymunk space and steps them with one call each to set the torques, step, and read
+the bodies' angles and rates (pymunk's batched body iterators), plus one cffi arbiter walk a contact.
+
+The plants do not interact: each plant's shapes get a collision category bit of their own (so at most
+``CAPACITY`` plants a space), and chipmunk's solver order within a plant is kept. Bodies integrate
+independently, a plant's arbiter is solved before its constraints (as in its own space), and its
+constraints keep the order they were created in. After a plant leaves, the remaining constraints are
+re-added in that order (chipmunk removes from its arrays by swapping the last element in). A plant
+with more than one surface contact could have two arbiters whose order would then depend on the
+space; :func:`can_share` keeps such plants (and those whose sensors need inverse dynamics) in their
+own spaces. So a plant steps bit for bit as it does alone (``tests/test_shared_space.py``).
+
+A plant moves between its own space and a shared one (:meth:`SharedSpace.admit`,
+:meth:`SharedSpace.release`) with its bodies, constraints (their accumulated impulses are theirs) and
+shapes. The contact it touched at the last step goes with it, with the impulses that warm-start the
+solver (pymunk's own arbiter restore, as its pickling does). One case is not carried: a contact that
+broke fewer than ``collision_persistence`` (3) steps before the move. Chipmunk keeps such a contact
+cached, and if it closes again within those steps the solver starts from the old impulses. After a
+move it starts cold instead, as it does for any contact broken longer. The move is otherwise exact.
+Any other use of a hosted plant (its own step, a new state, a reset) first releases it
+(``Plant._leave_host``), so a shared space only ever steps the plants its lock-step drives.
+
+This relies on pymunk's private cffi layer (``_chipmunk_cffi``, the arbiter struct, the pickling
+helpers); pymunk is pinned (7.3.1).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pymunk
+from pymunk._chipmunk_cffi import ffi, lib
+
+CAPACITY = 32  # plants a space: one collision category bit each
+_CONTACT_BYTES = ffi.sizeof("struct cpContact")
+_GET = ffi.addressof(lib, "pmSpaceBodyGetIteratorFuncBatched")
+_SET = ffi.addressof(lib, "pmSpaceBodySetIteratorFuncBatched")
+_ARBITER_FIELDS = ("e", "u", "surface_vr", "count", "n", "swapped", "state", "processCollision")
+
+
+def can_share(plant) -> bool:
+    """Whether `plant` can step in a shared space bit for bit: the lean step, at most one contact
+    that can touch (one arbiter), and no sensor that needs the plant's inverse dynamics."""
+    return plant._lean and len(plant.sensors) <= 1 and all(s[0] == "surface" for s in plant.sensors)
+
+
+def space_signature(space: pymunk.Space) -> tuple:
+    """The space parameters chipmunk's step depends on (plants share a space only where they match)."""
+    return (tuple(space.gravity), space.iterations, space.collision_slop, space.collision_bias,
+            space.collision_persistence, space.damping)
+
+
+def _batch(fields: int, floats: int) -> ffi.CData:
+    data = ffi.new("pmBatchedData *")
+    data.fields = fields
+    data.floatArray = lib.pmFloatArrayNew(max(floats, 1))
+    data.intArray = lib.pmIntArrayNew(max(floats, 1))
+    return data
+
+
+class SharedSpace:
+    """A pymunk space for the plants of one lock-step (equal scene: equal dt and space parameters).
+
+    ``plants`` are the members in the order of the lock-step's rows; :meth:`step` takes their torques
+    (H, n_robot) and leaves their joint state, wrench and contact flag in ``raw`` (H, 2 n_robot + 3k + 1,
+    the row layout of ``batch._Group``); :meth:`sync` writes them into the plants.
+    """
+
+    def __init__(self, template):
+        own = template.space
+        space = self.space = pymunk.Space()
+        space.gravity = own.gravity
+        space.iterations = own.iterations
+        space.collision_slop = own.collision_slop
+        space.collision_bias = own.collision_bias
+        space.collision_persistence = own.collision_persistence
+        space.damping = own.damping
+        self.signature = space_signature(space)
+        self.dt = template.dt
+        # Warm starting scales cached impulses by dt / the previous dt (0 before a space's first step:
+        # none). A plant that stepped in its own space has them at dt; one that did not has none.
+        lib.cpSpaceSetCurrentTimeStep(space._space, self.dt)
+        self.nr = template.n_robot
+        self.k3 = 3 * len(template.sensors)
+        self.plants: list = []  # in the lock-step's row order
+        self._blocks: list = []  # in the order of their constraints in chipmunk's array
+        self._bits: dict[int, int] = {}  # id(plant) -> its category bit
+        self._layout = None  # the body order and buffers, rebuilt after a change
+        self.raw = np.zeros((0, 2 * self.nr + self.k3 + 1))
+        self.version = 0  # counts membership changes
+
+    def accepts(self, plant) -> bool:
+        return (can_share(plant) and plant.dt == self.dt and plant.n_robot == self.nr
+                and 3 * len(plant.sensors) == self.k3 and space_signature(plant.space) == self.signature)
+
+    # ----------------------------------------------------------------------------- membership
+    def bind(self, plants: list) -> list:
+        """Make `plants` the members, in this order: release the others, admit the missing ones; return
+        the members. A plant whose contact broke within the last steps is not admitted yet (the
+        module docstring): it steps in its own space until the contact closes or is forgotten."""
+        if len(plants) == len(self.plants) and all(a is b for a, b in zip(plants, self.plants)):
+            return self.plants
+        keep = {id(p) for p in plants}
+        for p in [p for p in self.plants if id(p) not in keep]:
+            self.release(p)
+        for p in plants:
+            if p._host is not self and not _recently_broken(p):
+                self.admit(p)
+        members = [p for p in plants if p._host is self]
+        index = {id(p): i for i, p in enumerate(self.plants)}
+        self.raw = self.raw[[index[id(p)] for p in members]]
+        self.plants = members
+        self._changed()
+        return members
+
+    def admit(self, plant) -> None:
+        """Move `plant` (its own space's or another shared space's) into this space."""
+        if len(self.plants) >= CAPACITY:
+            raise ValueError(f"a shared space holds at most {CAPACITY} plants (one collision bit each)")
+        if not self.accepts(plant):
+            raise ValueError("this plant cannot share this space (another scene, or not can_share)")
+        if plant._host is not None:
+            plant._host.release(plant)
+        row = plant.read_state()
+        bit = min(set(range(CAPACITY)) - set(self._bits.values()))
+        shape_filter = pymunk.ShapeFilter(categories=1 << bit, mask=1 << bit)
+        for shape in plant.objects[2]:
+            shape.filter = shape_filter
+        _move(plant, plant.space, self.space)
+        self._bits[id(plant)] = bit
+        self.plants.append(plant)
+        self._blocks.append(plant)
+        self.raw = np.vstack([self.raw, [*row[0], *row[1], *plant._wrench, plant.in_contact]])
+        plant._host = self
+        self._changed()
+
+    def release(self, plant) -> None:
+        """Move `plant` back into its own space, with its state as this space last stepped it."""
+        i = next(k for k, p in enumerate(self.plants) if p is plant)
+        self._sync_one(i)
+        # Chipmunk removes a constraint by moving the array's last one into its slot, which would
+        # reorder another plant's constraints (the solver's order within a plant). So the plants after
+        # this one in the array go first, last constraint first (each removal then takes the array's
+        # end), and come back in order after.
+        k = next(k for k, p in enumerate(self._blocks) if p is plant)
+        after = self._blocks[k + 1:]
+        if after:
+            self.space.remove(*reversed([c for p in after for c in p.objects[1]]))
+        _move(plant, self.space, plant.space)
+        if after:
+            self.space.add(*[c for p in after for c in p.objects[1]])
+        del self._blocks[k]
+        plant._host = None
+        del self.plants[i]
+        del self._bits[id(plant)]
+        self.raw = np.delete(self.raw, i, axis=0)
+        self._changed()
+
+    def _changed(self) -> None:
+        self._layout = None
+        self.version += 1
+
+    def _prepare(self) -> tuple:
+        """The order in which chipmunk iterates the bodies (pymunk's BODY_ID: the Body's handle), the
+        batched calls' buffers, and the index maps of the joints' torques, angles and rates."""
+        ids = _batch(lib.BODY_ID, 0)
+        lib.cpSpaceEachBody(self.space._space, _GET, ids)
+        order = [int(x) for x in ffi.unpack(ids.intArray.arr, ids.intArray.num)]
+        count = len(order)
+        position = {handle: k for k, handle in enumerate(order)}
+        template = self.plants[0]
+        nr, child, parent = self.nr, template._child, template.parent
+        # The net torque of body j is tau_j - tau_child (Plant.step_values): tau @ net.
+        net = np.eye(nr)
+        for j, c in enumerate(child):
+            if c >= 0:
+                net[c, j] = -1.0
+        torques = np.zeros(count)
+        setter = _batch(lib.TORQUE, 0)
+        setter.floatArray.arr = ffi.cast("cpFloat *", ffi.from_buffer(torques))
+        setter.floatArray.max = count
+        # The getter writes (angle, rate) pairs into `bodies` itself: rows 0..count-1 in chipmunk's
+        # order, two spare rows (pymunk grows its array one push before it is full: it never does
+        # here), then one row (base angle, 0) per base joint. A joint's (angle, rate) is its body's row
+        # less its parent body's row or its base row.
+        bases = [j for j, p in enumerate(parent) if p < 0]
+        bodies = np.zeros((count + 2 + len(bases), 2))
+        bodies[count + 2:, 0] = [template.base_angle[j] for j in bases]
+        getter = _batch(lib.ANGLE | lib.ANGULAR_VELOCITY, 0)
+        getter.floatArray.arr = ffi.cast("cpFloat *", ffi.from_buffer(bodies))
+        getter.floatArray.max = 2 * (count + 2)
+        own, less = [], []
+        for plant in self.plants:
+            rows = [position[_handle(body)] for body in plant.bodies]
+            own += rows
+            less += [rows[p] if p >= 0 else count + 2 + bases.index(j) for j, p in enumerate(parent)]
+        where = np.array(own, dtype=np.intp)
+        return (net, setter, torques, where, getter, bodies, np.array(less, dtype=np.intp),
+                [p._lean_sensors for p in self.plants])
+
+    # ----------------------------------------------------------------------------------- step
+    def step(self, tau: np.ndarray) -> np.ndarray:
+        """Apply joint torques tau (H, n_robot) [N m] to the members for one step dt; return ``raw``.
+
+        The same numbers as each member's ``Plant.step_values``: each body gets its net joint torque
+        ``tau_i - tau_child``, a joint angle is the body's angle less its parent's (the base angle at a
+        base), and the wrench and contact flag come from the foot's arbiters.
+        """
+        checked = self._layout is not None
+        if not checked:
+            self._layout = self._prepare()
+        net, setter, torques, where, getter, bodies, less, sensors = self._layout
+        torques[where] = (tau @ net).ravel()
+        space = self.space._space
+        setter.floatArray.num = 0  # the setter reads the buffer from its start
+        lib.cpSpaceEachBody(space, _SET, setter)
+        if checked:
+            lib.cpSpaceStep(space, self.dt)
+        else:  # pymunk's own step once after a change: it checks the new bodies' masses and moments
+            self.space.step(self.dt)
+        getter.floatArray.num = 0
+        lib.cpSpaceEachBody(space, _GET, getter)
+        H, nr = len(self.plants), self.nr
+        joints = (bodies[where] - bodies[less]).reshape(H, nr, 2)
+        raw = np.empty_like(self.raw)
+        raw[:, :2 * nr] = joints.transpose(0, 2, 1).reshape(H, 2 * nr)  # theta, then theta_dot
+        if self.k3:
+            dt, each, null, readings = self.dt, lib.cpBodyEachArbiter, ffi.NULL, []
+            for ((_, _, (body, callback, acc, nx, ny)),) in sensors:
+                acc[0] = acc[1] = 0.0
+                acc[2] = 0
+                each(body, callback, null)
+                fx, fy = acc[0] / dt, acc[1] / dt
+                # The moment about the foot is ignored, as in Plant.step_values.
+                readings.append((-fx, -fy, 0.0, bool(acc[2]) and fx * nx + fy * ny > 0.0))
+            raw[:, 2 * nr:] = readings
+        else:
+            raw[:, -1] = 1.0
+        self.raw = raw
+        return raw
+
+    def sync(self) -> None:
+        """Write the members' state, wrench and contact flag (``raw``) into the plants."""
+        for i in range(len(self.plants)):
+            self._sync_one(i)
+
+    def _sync_one(self, i: int) -> None:
+        plant, row, nr = self.plants[i], self.raw[i].tolist(), self.nr
+        plant._state = (row[:nr], row[nr:2 * nr])
+        plant._wrench = row[2 * nr:-1]
+        plant.in_contact = bool(row[-1])
+
+
+def _handle(body: pymunk.Body) -> int:
+    return int(ffi.cast("uintptr_t", lib.cpBodyGetUserData(body._body)))
+
+
+def _move(plant, source: pymunk.Space, target: pymunk.Space) -> None:
+    """Move the plant's bodies, constraints and shapes from `source` to `target`, with the contact it
+    touched at source's last step (a contact cached longer is dropped: the module docstring)."""
+    bodies, constraints, shapes = plant.objects
+    saved = _save_arbiters(source, shapes)
+    if target is plant.space:  # its own space has not stepped since the plant left (the warm start's dt)
+        lib.cpSpaceSetCurrentTimeStep(target._space, lib.cpSpaceGetCurrentTimeStep(source._space))
+    source.remove(*shapes, *constraints, *bodies)
+    target.add(*bodies)
+    target.add(*constraints)
+    target.add(*shapes)
+    stamp = lib.cpSpaceGetTimestamp(target._space)
+    for a, b, fields, contacts in saved:
+        arbiter = lib.cpArbiterNew(a._shape, b._shape)
+        for name, value in fields.items():
+            setattr(arbiter, name, value)
+        arbiter.stamp = stamp
+        count = fields["count"]
+        arbiter.contacts = lib.cpContactArrAlloc(count)
+        ffi.memmove(arbiter.contacts, contacts, count * _CONTACT_BYTES)
+        lib.cpSpaceAddCachedArbiter(target._space, arbiter)  # copies the contacts, frees ours
+
+
+def _recently_broken(plant) -> bool:
+    """Whether a contact of `plant` broke within the last ``collision_persistence`` steps (chipmunk
+    still caches it: a move would forget it)."""
+    space = plant._host.space if plant._host is not None else plant.space
+    mine = {_pointer(s._shape) for s in plant.objects[2]}
+    if not mine:
+        return False
+    stamp = lib.cpSpaceGetTimestamp(space._space)
+    return any(arbiter.stamp != stamp for arbiter in space._get_arbiters() if _pointer(arbiter.a) in mine)
+
+
+def _pointer(cdata) -> int:
+    return int(ffi.cast("uintptr_t", cdata))
+
+
+def _save_arbiters(space: pymunk.Space, shapes: list) -> list:
+    """The arbiters of `shapes` that `space`'s last step touched, as (shape a, shape b, fields, contacts)."""
+    if not shapes:
+        return []
+    by_pointer = {_pointer(s._shape): s for s in shapes}
+    stamp = lib.cpSpaceGetTimestamp(space._space)
+    saved = []
+    for arbiter in space._get_arbiters():
+        a, b = by_pointer.get(_pointer(arbiter.a)), by_pointer.get(_pointer(arbiter.b))
+        if a is None and b is None:
+            continue
+        if a is None or b is None:
+            raise ValueError("a plant's shape touches a shape of another plant")
+        if arbiter.stamp != stamp or arbiter.count == 0:
+            continue  # broken before the last step: dropped (the module docstring)
+        fields = {name: getattr(arbiter, name) for name in _ARBITER_FIELDS}
+        fields["surface_vr"] = (arbiter.surface_vr.x, arbiter.surface_vr.y)
+        fields["n"] = (arbiter.n.x, arbiter.n.y)
+        contacts = ffi.buffer(arbiter.contacts, arbiter.count * _CONTACT_BYTES)[:]
+        saved.append((a, b, fields, contacts))
+    return saved
