@@ -63,17 +63,21 @@ from hybridviz.batch_kinematics import kinematics_of
 from hybridviz.control import ARBITRARY_STIFFNESS, Controller
 from hybridviz.sim import Simulation, StepRecord, _record_of
 
-MIN_COVERED_GROUP = 8
+MIN_COVERED_GROUP = 7
 """Where the controller's fast path covers every member's choice (``Simulation.step`` about 25-90 us a
 step), groups smaller than this step each simulation alone: a lock-step costs about 130 us of numpy
-calls whatever its size, plus each plant's step (measured on the jig hand in 33-step frames: break-even
-at about 8, for one choice and for mixed ones alike). A group with another choice (the reference path,
-about 250 us) is stepped together from one simulation on, its covered members too: next to a lock-step
-that runs anyway, one covered member costs about what it costs alone and two or more cost less."""
+calls whatever its size, plus the plants' step. Measured on the jig hand in 33-step frames (CPU a
+simulation-step, best of two): 6 tabs 27.3 us in a lock-step against 25.1 alone, 7 tabs 24.3-25.3
+against 26.2-26.4, 8 tabs 21.7 against 25.6 (in their own spaces the break-even was at 8, for one choice
+and for mixed ones alike). A group with another choice (the reference path, about 250 us) is stepped
+together from one simulation on, its covered members too: next to a lock-step that runs anyway, one
+covered member costs about what it costs alone and two or more cost less."""
 
-SHARE_FROM = 4
+SHARE_FROM = 2
 """The fewest plants of a lock-step that step in one shared chipmunk space (:mod:`hybridviz.shared_space`)
-rather than each in its own."""
+rather than each in its own: from two on it costs less at every size measured (jig hand, 33-step frames,
+CPU a simulation-step: 2 tabs 65.7 against 68.4 us, 4 tabs 36.8 against 41.0, 8 tabs 21.7 against 26.2,
+30 tabs 10.6 against 14.8)."""
 
 
 def step_many(sims: Sequence[Simulation], counts: Sequence[int]) -> list[StepRecord | Exception | None]:

@@ -530,8 +530,8 @@ def load_test(clients: int, seconds: float, scene_id: str = "jig_hand", probe: b
         }
         if probe and app.sim_pool is not None:
             try_seconds = 3.0 if seconds >= 20 else 1.5
-            limit = max(2 * clients, 8) if seconds >= 20 else max(clients, 4)
-            report["capacity"] = probe_capacity(app.sim_pool, scene_id, try_seconds, min(limit, 64))
+            limit = max(4 * clients, 8) if seconds >= 20 else max(clients, 4)
+            report["capacity"] = probe_capacity(app.sim_pool, scene_id, try_seconds, min(limit, 128))
         return report
     finally:
         if app is not None:
