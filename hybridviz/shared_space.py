@@ -25,6 +25,12 @@ move it starts cold instead, as it does for any contact broken longer. The move 
 Any other use of a hosted plant (its own step, a new state, a reset) first releases it
 (``Plant._leave_host``), so a shared space only ever steps the plants its lock-step drives.
 
+Memory: restoring a contact takes a chipmunk arbiter (184 bytes) that chipmunk keeps in its pool for
+the space's life, so a plant costs that much more each time it moves while touching (one plant moved in
+and out 10,000 times: 90 bytes a move; 30 tabs paused and resumed 18,000 times in 9,000 frames: RSS
++4.3 MiB). A plant's own space takes its first contact buffer (32 KiB) when a contact first comes home;
+``Simulation.reset`` drops the old plant's contact instead.
+
 This relies on pymunk's private cffi layer (``_chipmunk_cffi``, the arbiter struct, the pickling
 helpers); pymunk is pinned (7.3.1).
 """
@@ -54,12 +60,18 @@ def space_signature(space: pymunk.Space) -> tuple:
             space.collision_persistence, space.damping)
 
 
-def _batch(fields: int, floats: int) -> ffi.CData:
+def _batch(fields: int, values: np.ndarray) -> tuple:
+    """pymunk's batched-call argument over the floats of `values` (float64, C order), which its body
+    iterators read or write in place; Python owns every part (the tuple keeps them alive). pymunk grows
+    a float array one push before it is full, so a getter's `values` must hold two floats more than
+    it pushes."""
+    floats = ffi.new("pmFloatArray *")
+    floats.arr = ffi.cast("cpFloat *", ffi.from_buffer(values))
+    floats.max = values.size
+    ints = ffi.new("pmIntArray *")  # unused by these fields
     data = ffi.new("pmBatchedData *")
-    data.fields = fields
-    data.floatArray = lib.pmFloatArrayNew(max(floats, 1))
-    data.intArray = lib.pmIntArrayNew(max(floats, 1))
-    return data
+    data.fields, data.floatArray, data.intArray = fields, floats, ints
+    return data, floats, ints, values
 
 
 class SharedSpace:
@@ -138,8 +150,10 @@ class SharedSpace:
         plant._host = self
         self._changed()
 
-    def release(self, plant) -> None:
-        """Move `plant` back into its own space, with its state as this space last stepped it."""
+    def release(self, plant, keep_contact: bool = True) -> None:
+        """Move `plant` back into its own space, with its state as this space last stepped it (and its
+        contact, unless `keep_contact` is False: a plant nobody steps again, whose contact would only
+        take a contact buffer)."""
         i = next(k for k, p in enumerate(self.plants) if p is plant)
         self._sync_one(i)
         # Chipmunk removes a constraint by moving the array's last one into its slot, which would
@@ -150,7 +164,7 @@ class SharedSpace:
         after = self._blocks[k + 1:]
         if after:
             self.space.remove(*reversed([c for p in after for c in p.objects[1]]))
-        _move(plant, self.space, plant.space)
+        _move(plant, self.space, plant.space, keep_contact)
         if after:
             self.space.add(*[c for p in after for c in p.objects[1]])
         del self._blocks[k]
@@ -167,9 +181,12 @@ class SharedSpace:
     def _prepare(self) -> tuple:
         """The order in which chipmunk iterates the bodies (pymunk's BODY_ID: the Body's handle), the
         batched calls' buffers, and the index maps of the joints' torques, angles and rates."""
-        ids = _batch(lib.BODY_ID, 0)
+        ids, no_floats = ffi.new("pmBatchedData *"), ffi.new("pmFloatArray *")
+        ids.fields, ids.floatArray = lib.BODY_ID, no_floats
+        ids.intArray = handles = lib.pmIntArrayNew(len(self.space.bodies) + 2)
         lib.cpSpaceEachBody(self.space._space, _GET, ids)
-        order = [int(x) for x in ffi.unpack(ids.intArray.arr, ids.intArray.num)]
+        order = [int(x) for x in ffi.unpack(handles.arr, handles.num)]
+        lib.pmIntArrayFree(handles)
         count = len(order)
         position = {handle: k for k, handle in enumerate(order)}
         template = self.plants[0]
@@ -180,9 +197,7 @@ class SharedSpace:
             if c >= 0:
                 net[c, j] = -1.0
         torques = np.zeros(count)
-        setter = _batch(lib.TORQUE, 0)
-        setter.floatArray.arr = ffi.cast("cpFloat *", ffi.from_buffer(torques))
-        setter.floatArray.max = count
+        setter = _batch(lib.TORQUE, torques)
         # The getter writes (angle, rate) pairs into `bodies` itself: rows 0..count-1 in chipmunk's
         # order, two spare rows (pymunk grows its array one push before it is full: it never does
         # here), then one row (base angle, 0) per base joint. A joint's (angle, rate) is its body's row
@@ -190,9 +205,7 @@ class SharedSpace:
         bases = [j for j, p in enumerate(parent) if p < 0]
         bodies = np.zeros((count + 2 + len(bases), 2))
         bodies[count + 2:, 0] = [template.base_angle[j] for j in bases]
-        getter = _batch(lib.ANGLE | lib.ANGULAR_VELOCITY, 0)
-        getter.floatArray.arr = ffi.cast("cpFloat *", ffi.from_buffer(bodies))
-        getter.floatArray.max = 2 * (count + 2)
+        getter = _batch(lib.ANGLE | lib.ANGULAR_VELOCITY, bodies[:count + 2])
         own, less = [], []
         for plant in self.plants:
             rows = [position[_handle(body)] for body in plant.bodies]
@@ -216,14 +229,14 @@ class SharedSpace:
         net, setter, torques, where, getter, bodies, less, sensors = self._layout
         torques[where] = (tau @ net).ravel()
         space = self.space._space
-        setter.floatArray.num = 0  # the setter reads the buffer from its start
-        lib.cpSpaceEachBody(space, _SET, setter)
+        setter[1].num = 0  # the setter reads the buffer from its start
+        lib.cpSpaceEachBody(space, _SET, setter[0])
         if checked:
             lib.cpSpaceStep(space, self.dt)
         else:  # pymunk's own step once after a change: it checks the new bodies' masses and moments
             self.space.step(self.dt)
-        getter.floatArray.num = 0
-        lib.cpSpaceEachBody(space, _GET, getter)
+        getter[1].num = 0
+        lib.cpSpaceEachBody(space, _GET, getter[0])
         H, nr = len(self.plants), self.nr
         joints = (bodies[where] - bodies[less]).reshape(H, nr, 2)
         raw = np.empty_like(self.raw)
@@ -259,13 +272,19 @@ def _handle(body: pymunk.Body) -> int:
     return int(ffi.cast("uintptr_t", lib.cpBodyGetUserData(body._body)))
 
 
-def _move(plant, source: pymunk.Space, target: pymunk.Space) -> None:
+def _move(plant, source: pymunk.Space, target: pymunk.Space, keep_contact: bool = True) -> None:
     """Move the plant's bodies, constraints and shapes from `source` to `target`, with the contact it
     touched at source's last step (a contact cached longer is dropped: the module docstring)."""
     bodies, constraints, shapes = plant.objects
-    saved = _save_arbiters(source, shapes)
-    if target is plant.space:  # its own space has not stepped since the plant left (the warm start's dt)
+    saved = _save_arbiters(source, shapes) if keep_contact else []
+    if target is plant.space:  # back home: its own space has not stepped since the plant left
         lib.cpSpaceSetCurrentTimeStep(target._space, lib.cpSpaceGetCurrentTimeStep(source._space))
+        # Restoring a contact takes a fresh contact buffer; chipmunk reuses its oldest one only once
+        # it is more than collision_persistence steps old, and allocates another (32 KiB, for good)
+        # otherwise. The empty space's clock moves on, so its buffers count as old: nothing in it
+        # refers to them.
+        stamp = lib.cpSpaceGetTimestamp(target._space) + target.collision_persistence + 2
+        lib.cpSpaceSetTimestamp(target._space, stamp)
     source.remove(*shapes, *constraints, *bodies)
     target.add(*bodies)
     target.add(*constraints)

@@ -224,10 +224,11 @@ class Plant:
              constraints if isinstance(obj, pymunk.Constraint) else shapes).append(obj)
             self.space.add(obj)
 
-    def _leave_host(self) -> None:
-        """Back to the plant's own space (from a shared one) before anything but a shared step."""
+    def _leave_host(self, keep_contact: bool = True) -> None:
+        """Back to the plant's own space (from a shared one) before anything but a shared step;
+        `keep_contact` False for a plant that will not step again (``SharedSpace.release``)."""
         if self._host is not None:
-            self._host.release(self)
+            self._host.release(self, keep_contact)
 
     def _robot_columns(self, robot_name: str) -> np.ndarray:
         cols, k = [], 0
@@ -602,7 +603,7 @@ class Simulation:
     def reset(self) -> None:
         """Go back to t = 0, the start configuration at rest, an empty history (the settings stay)."""
         if hasattr(self, "_plant"):
-            self._plant._leave_host()  # its shared space steps only plants in use
+            self._plant._leave_host(keep_contact=False)  # a shared space steps only plants in use
         self._plant = Plant(self.scene, self.mechanism)
         self._controller = Controller(self.mechanism, self.mode, settings=self._settings, fast=self.fast)
         self._controller.set_target_offset(self._offset)
