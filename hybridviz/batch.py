@@ -558,7 +558,8 @@ class _Group:
         b, done = B, 0
         self.rows = np.empty((min(_CHUNK, self.counts[0]), B, self.width + 3))
         self._share_plants()
-        with np.errstate(all="ignore"), self._synced():  # a row past a guard is computed, then stepped alone
+        # A row past a guard is computed, then stepped alone.
+        with np.errstate(all="ignore"), self._synced():
             while b:
                 s = done % _CHUNK
                 if s == 0 and done:
@@ -583,7 +584,8 @@ class _Group:
         self._loose = list(range(len(self.sims)))  # rows whose plants step in their own spaces
         self._whole = None  # the shared space that holds every row in order, if one does
         plants = [sim._plant for sim in self.sims]
-        rows = [i for i, p in enumerate(plants) if self.counts[i] == self.counts[0] and shared_space.can_share(p)]
+        rows = [i for i, p in enumerate(plants)
+                if self.counts[i] == self.counts[0] and shared_space.can_share(p)]
         if len(rows) < SHARE_FROM:
             return
         for start in range(0, len(rows), shared_space.CAPACITY):
@@ -599,11 +601,13 @@ class _Group:
     def _index_shared(self) -> None:
         """The group rows of each shared space's members (after a plant left one)."""
         row = {id(sim._plant): i for i, sim in enumerate(self.sims)}
-        self._hosted = [(h, np.array([row[id(p)] for p in h.plants], dtype=np.intp)) for h in self._hosts if h.plants]
+        self._hosted = [(h, np.array([row[id(p)] for p in h.plants], dtype=np.intp))
+                        for h in self._hosts if h.plants]
         hosted = {i for _, rows in self._hosted for i in rows.tolist()}
         self._loose = [i for i in range(len(self.sims)) if i not in hosted]
         self._versions = [h.version for h, _ in self._hosted]
-        whole = len(self._hosted) == 1 and not self._loose and np.array_equal(self._hosted[0][1], np.arange(len(self.sims)))
+        whole = (len(self._hosted) == 1 and not self._loose
+                 and np.array_equal(self._hosted[0][1], np.arange(len(self.sims))))
         self._whole = self._hosted[0][0] if whole else None
 
     @contextmanager

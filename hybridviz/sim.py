@@ -24,7 +24,8 @@ Speed (one student's simulation runs a 1 ms step in real time, 30 share a 2-core
 directly (the surface sensor's arbiter walk is a bare cffi callback, not ``each_arbiter``), the joint
 state read once per step, plain floats throughout, and records kept as tuples until someone looks at
 them. In a worker's lock-step the plants of many simulations can step in one chipmunk space
-(:mod:`hybridviz.shared_space`). ``Simulation(..., fast=False)`` runs the straightforward path (``Controller.update`` on the
+(:mod:`hybridviz.shared_space`).
+``Simulation(..., fast=False)`` runs the straightforward path (``Controller.update`` on the
 reference path, ``Plant.step``); ``tests/test_control.py`` checks both give the same runs.
 """
 

@@ -149,6 +149,15 @@ def test_load_in_short_mode(capsys):
         assert run["server_refresh"]["n"] > 10, name
         lag = run["students_loop_lag"]  # the probe of the students' own delay ran through the run
         assert lag["n"] > 0.2 * run["seconds"] / load.LAG_PROBE and lag["median_ms"] >= 0.0, name
+        stalls = run["students_loop_stalls_at"]  # its lags of LOOP_STALL or more, dated
+        assert all(0.0 <= t <= run["seconds"] + 1.0 for t, _ in stalls), name
+        assert sum(n for _, n in stalls) <= lag["n"], name
+        assert (stalls == []) == (lag["max_ms"] < 1e3 * load.LOOP_STALL), name
+        steal = run["steal"]  # the host's steal time on each CPU, from /proc/stat
+        assert set(steal["cpus"]) == {str(c) for c in range(os.cpu_count())}, name
+        assert all(v >= 0.0 for v in steal["cpus"].values()), name
+        assert 0.0 <= steal["worst_second"]["steal_s"] <= max(steal["cpus"].values()) + 1e-9, name
+        assert len(steal["before_losses"]) == len(run["simulations_lost_real_time_at"]), name
     sims = report["runs"]["drag_and_app_simulations"]  # the students pressed Play in the app
     assert sims["students_pressed_play"] == 3 and sims["simulations_in"] == "worker processes"
     assert sims["simulations"] >= 3 and sims["simulation_min_real_time_fraction"] > 0

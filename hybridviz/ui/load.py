@@ -51,6 +51,8 @@ STUDENTS_NICE = 10  # the simulated students run below the server (a class's bro
 MAX_CLIENTS = 100
 MAX_DURATION = 600.0
 LAG_PROBE = 0.005  # [s] the period of the students' event-loop lag probe (_loop_lag)
+LOOP_STALL = 0.05  # [s] a lag of the students' event loop this long is dated in the report (a stall of
+# the machine shows there and in the simulations' losses of real time at the same moment)
 ANSWER_TYPES = frozenset({"SceneNodeUpdateMessage", "NotificationShowMessage"})
 """What answers a drag or a toggle: its redraw's scene-node updates (``drawing.set_props``: the dr
 arrows, the twist inset, the ghosts), which a streamed simulation frame never sends (it poses the arm's
@@ -325,30 +327,33 @@ def _students_process(port: int, clients: int, seconds: float, start_at: float, 
         pass
 
     async def main():
-        out, lags = {}, []
-        probe = asyncio.create_task(_loop_lag(start_at, start_at + seconds, lags))
+        out, lags, stalls = {}, [], []
+        probe = asyncio.create_task(_loop_lag(start_at, start_at + seconds, lags, stalls))
         await asyncio.gather(*(_student(i, port, seconds, start_at, play, out) for i in range(clients)))
         probe.cancel()
         await asyncio.gather(probe, return_exceptions=True)
-        return out, lags
+        return out, lags, stalls
 
-    out, lags = asyncio.run(main())
+    out, lags, stalls = asyncio.run(main())
     usage = resource.getrusage(resource.RUSAGE_SELF)
     conn.send({"students": [out[i] for i in sorted(out)], "cpu_s": usage.ru_utime + usage.ru_stime,
-               "loop_lag_s": lags})
+               "loop_lag_s": lags, "loop_stalls_at_s": stalls})
 
 
-async def _loop_lag(start: float, end: float, lags: list) -> None:
+async def _loop_lag(start: float, end: float, lags: list, stalls: list) -> None:
     """Record how late the students' event loop wakes a LAG_PROBE timer between wall times start and
     end: every latency a student measures includes up to that much of this process's own delay (its
     turn on a core, the other students' frames decoded first), which a class's browsers, each on its
-    own machine, do not add."""
+    own machine, do not add. A lag of LOOP_STALL or more is also dated (s after start, at its end)."""
     while time.time() < start:
         await asyncio.sleep(0.05)
     while time.time() < end:
         t = time.perf_counter()
         await asyncio.sleep(LAG_PROBE)
-        lags.append(time.perf_counter() - t - LAG_PROBE)
+        lag = time.perf_counter() - t - LAG_PROBE
+        lags.append(lag)
+        if lag >= LOOP_STALL:
+            stalls.append(time.time() - start)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -417,9 +422,9 @@ class _AppSimulationWatch:
 
 
 def _losses(times: list[float], window: float = 1.0) -> list[list]:
-    """When runs lost real time: [start of the window (s into the class run), runs] for each stretch of
-    `window` seconds in which some did. Many runs in one window is one stall of the worker that steps
-    them all, not as many slow simulations."""
+    """Times (s into the class run) grouped as [start of the window, how many] for each stretch of
+    `window` seconds with some: when runs lost real time (many runs in one window is one stall of the
+    worker that steps them all, not as many slow simulations), or when the students' loop stalled."""
     out: list[list] = []
     for t in sorted(times):
         if out and t - out[-1][0] < window:
@@ -448,11 +453,15 @@ def _class_run(app, clients: int, seconds: float, scene_id: str, simulations: st
     try:
         seen = {}  # every session seen: a session leaves app.sessions when its student disconnects
         deadline = start_at + seconds + 90.0
+        steal = []  # (s into the run, each CPU's steal time so far [s])
         while not parent.poll(0.1):
             for session in list(app.sessions.values()):
                 seen[id(session)] = session
-            if simulations == "app" and start_at < time.time() < start_at + seconds:
-                watch.sample(list(seen.values()))
+            now = time.time()
+            if start_at < now < start_at + seconds:
+                steal.append((now - start_at, _steal_seconds()))
+                if simulations == "app":
+                    watch.sample(list(seen.values()))
             if time.time() > deadline or not proc.is_alive():
                 raise HybridvizError("the simulated students did not finish in time")
         students = parent.recv()
@@ -484,6 +493,7 @@ def _class_run(app, clients: int, seconds: float, scene_id: str, simulations: st
                           for k in sorted({k for s in records for k in s["notifications"]})},
         "cpu_seconds": {"server_process": server_cpu, "students_process": students["cpu_s"]},
         "students_loop_lag": _stats(students["loop_lag_s"]),
+        "students_loop_stalls_at": _losses(students["loop_stalls_at_s"]),
         "errors": errors[:20], "error_count": len(errors),
         "simulations": len(sims), "simulations_kept_real_time": kept,
         "every_simulation_kept_real_time": bool(sims) and kept == len(sims),
@@ -495,7 +505,45 @@ def _class_run(app, clients: int, seconds: float, scene_id: str, simulations: st
     out["simulations_lost_real_time_at"] = _losses([r["lost_real_time_at_s"] for r in sims
                                                     if r["lost_real_time_at_s"] is not None])
     out["worker_frames"] = _stats(list(watch.frames.values()))  # wall time, tick to the frame's end
+    out["steal"] = _steal_report(steal, [t for t, _ in out["simulations_lost_real_time_at"]])
     return out
+
+
+def _steal_seconds() -> dict[int, float]:
+    """Each CPU's steal time so far [s] from /proc/stat: time the hypervisor gave this virtual CPU's
+    turn to something else (empty where the kernel does not say)."""
+    out = {}
+    try:
+        with open("/proc/stat") as f:
+            for line in f:
+                if line.startswith("cpu") and line[3].isdigit():
+                    fields = line.split()
+                    out[int(fields[0][3:])] = int(fields[8]) / _CLOCK_TICKS
+    except (OSError, IndexError, ValueError):
+        return {}
+    return out
+
+
+_CLOCK_TICKS = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+
+def _steal_report(samples: list, losses: list[float]) -> dict:
+    """Steal time per CPU over the run, its worst second, and in the second before each loss of real
+    time (when the host stalls this machine, the simulations' losses come with steal on its cores)."""
+    if len(samples) < 2 or not samples[0][1]:
+        return {"cpus": {}, "worst_second": None, "before_losses": []}
+    t = np.array([when for when, _ in samples])
+    cpus = sorted(samples[0][1])
+    total = {c: samples[-1][1].get(c, 0.0) - samples[0][1].get(c, 0.0) for c in cpus}
+
+    def window(c: int, end: float) -> float:  # steal of CPU c in the second before `end`
+        i, j = np.searchsorted(t, end - 1.0), np.searchsorted(t, end, side="right") - 1
+        return samples[j][1].get(c, 0.0) - samples[min(i, j)][1].get(c, 0.0) if j >= 0 else 0.0
+
+    worst = max(((window(c, end), c, end) for c in cpus for end in t), default=None)
+    return {"cpus": total,
+            "worst_second": {"cpu": worst[1], "steal_s": worst[0], "at_s": float(worst[2])} if worst else None,
+            "before_losses": [{"at_s": at, "steal_s": {c: window(c, at + 0.2) for c in cpus}} for at in losses]}
 
 
 def load_test(clients: int, seconds: float, scene_id: str = "jig_hand", probe: bool = True) -> dict:
@@ -574,6 +622,9 @@ def format_report(r: dict) -> str:
             f"{p['cpu_seconds']['students_process']:.1f} s",
             f"  students' own event-loop lag (in every latency above): {ms(p['students_loop_lag'])}",
         ]
+        if p["students_loop_stalls_at"]:
+            lines.append(f"  students' event loop {LOOP_STALL * 1e3:.0f} ms late or more, by when (s into the "
+                         "run: times): " + ", ".join(f"{t:.1f}: {n}" for t, n in p["students_loop_stalls_at"]))
         if p["simulations_run_by"] != "none":
             cpu = p["simulation_cpu_per_step_us"]
             lines.append(
@@ -586,6 +637,15 @@ def format_report(r: dict) -> str:
             if p["simulations_lost_real_time_at"]:
                 lines.append("  runs that lost real time, by when (s into the run: runs): " + ", ".join(
                     f"{t:.1f}: {n}" for t, n in p["simulations_lost_real_time_at"]))
+        steal = p["steal"]
+        if steal["cpus"]:
+            w = steal["worst_second"]
+            lines.append("  host steal time (the hypervisor ran something else): " + ", ".join(
+                f"CPU {c} {v:.2f} s" for c, v in steal["cpus"].items()) + f" over the run; worst second "
+                f"{w['steal_s'] * 1e3:.0f} ms on CPU {w['cpu']} at {w['at_s']:.1f} s")
+            for loss in steal["before_losses"]:
+                lines.append(f"    in the second before the loss at {loss['at_s']:.1f} s: " + ", ".join(
+                    f"CPU {c} {v * 1e3:.0f} ms" for c, v in loss["steal_s"].items()))
         if p["error_count"]:
             lines.append(f"  errors ({p['error_count']}): " + "; ".join(p["errors"][:3]))
     t = r["targets"]
