@@ -637,9 +637,13 @@ class _Group:
             if alive[i]:
                 states[i] = th, thd = p.read_state()
                 raw[i] = th + thd + p._wrench + [p.in_contact]
-            else:  # a failed plant is not read again: any finite state stands in for its row
-                raw[i] = self.state["theta_d"][0, :self.nr].tolist() + [0.0] * (self.nr + self.k3) + [True]
+            else:
+                raw[i] = self._stand_in()
         return raw, states
+
+    def _stand_in(self) -> list:
+        """The row of a failed plant, which is not read again: any finite state stands in."""
+        return self.state["theta_d"][0, :self.nr].tolist() + [0.0] * (self.nr + self.k3) + [True]
 
     def _step_shared(self, plants: list, tau: np.ndarray, ok: np.ndarray, s: int) -> None:
         """Step the shared spaces' members; one whose row is not ok leaves its space first (it steps
@@ -683,11 +687,10 @@ class _Group:
             raw = np.fromiter(chain.from_iterable(th + thd + p._wrench + [p.in_contact]
                                                   for (th, thd), p in zip(states, plants)),
                               float, b * self.raw_width).reshape(b, self.raw_width)
-        else:  # a failed plant is not read again: any finite state stands in for its row
-            idle = (self.state["theta_d"][0, :nr].tolist(), [0.0] * nr)
-            states = [p.read_state() if a else idle for p, a in zip(plants, alive)]
-            raw = np.array([th + thd + (p._wrench + [p.in_contact] if a else [0.0] * self.k3 + [True])
-                            for (th, thd), p, a in zip(states, plants, alive)])
+        else:
+            states = [p.read_state() if a else None for p, a in zip(plants, alive)]
+            raw = np.array([state[0] + state[1] + p._wrench + [p.in_contact] if a else self._stand_in()
+                            for state, p, a in zip(states, plants, alive)])
         row = self.rows[s, :b]
         contact = raw[:, -1:]
         self.everyone_in_contact = bool(contact.all())

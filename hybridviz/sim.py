@@ -446,7 +446,7 @@ class Plant:
         Each body gets its net joint torque ``tau_i - tau_child`` in one call (the same numbers as
         ``+=`` in :meth:`step`, which starts from the zero torque pymunk leaves after every step).
         """
-        if self._host is not None:
+        if self._host is not None:  # _leave_host, inline: this is the loose plants' hot path
             self._host.release(self)
         if not self._lean:
             self.step(np.array(tau[:self.n_robot]))

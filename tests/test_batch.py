@@ -26,13 +26,14 @@ SERIES = ("q", "qd", "tau", "contact_force", "force_target", "ee_position", "ee_
 REL = 1e-9
 
 
-@pytest.fixture(autouse=True)
-def every_group_in_lock_step(monkeypatch):
+@pytest.fixture(autouse=True, params=["shared spaces", "own spaces"])
+def every_group_in_lock_step(monkeypatch, request):
     """Groups of every size run the lock-step here (covered choices need MIN_COVERED_GROUP otherwise),
-    the plants of any number of them share a chipmunk space where they can (SHARE_FROM), and a plant made
-    to fail (_break_plant) steps in its own space, where Plant.step_values runs."""
+    every test twice: the plants of any number of them in shared chipmunk spaces where they can
+    (SHARE_FROM 1), and each in its own; a plant made to fail (_break_plant) steps in its own space,
+    where Plant.step_values runs."""
     monkeypatch.setattr(batch, "MIN_COVERED_GROUP", 1)
-    monkeypatch.setattr(batch, "SHARE_FROM", 1)
+    monkeypatch.setattr(batch, "SHARE_FROM", 1 if request.param == "shared spaces" else 10**6)
     can_share = shared_space.can_share
     monkeypatch.setattr(shared_space, "can_share", lambda plant: not hasattr(plant, "broken") and can_share(plant))
 
