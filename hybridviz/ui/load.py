@@ -51,6 +51,7 @@ STUDENTS_NICE = 10  # the simulated students run below the server (a class's bro
 MAX_CLIENTS = 100
 MAX_DURATION = 600.0
 LAG_PROBE = 0.005  # [s] the period of the students' event-loop lag probe (_loop_lag)
+_CLOCK_TICKS = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100  # /proc/stat's unit: 1/s
 LOOP_STALL = 0.05  # [s] a lag of the students' event loop this long is dated in the report (a stall of
 # the machine shows there and in the simulations' losses of real time at the same moment)
 ANSWER_TYPES = frozenset({"SceneNodeUpdateMessage", "NotificationShowMessage"})
@@ -522,9 +523,6 @@ def _steal_seconds() -> dict[int, float]:
     except (OSError, IndexError, ValueError):
         return {}
     return out
-
-
-_CLOCK_TICKS = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
 
 
 def _steal_report(samples: list, losses: list[float]) -> dict:
