@@ -325,18 +325,32 @@ def _planar(M: pin.SE3) -> tuple[float, float, float]:
 
 
 _REMEMBERED: "weakref.WeakKeyDictionary[Mechanism, MechanismKinematics | None]" = weakref.WeakKeyDictionary()
+_OF_SCENE: dict[int, tuple[weakref.ref, MechanismKinematics | None]] = {}  # id(scene) -> (scene, its kinematics)
 
 
 def kinematics_of(mechanism: Mechanism, controller: Controller) -> MechanismKinematics | None:
-    """Return the mechanism's batched kinematics (remembered with the mechanism), None if not covered."""
+    """Return the mechanism's batched kinematics, None if not covered.
+
+    Remembered with the mechanism and with its scene object: every mechanism built from one Scene
+    object has the same model, so they share one (and its groups' constants). A worker builds a new
+    Simulation, so a new mechanism, at each rebuild of a tab's simulation (a class pressing Reset
+    rebuilds 30 in a second); making the kinematics again took ~1 ms of each.
+    """
     try:
         return _REMEMBERED[mechanism]
     except KeyError:
         pass
-    try:
-        kin = MechanismKinematics(mechanism, controller)
-    except ValueError:
-        kin = None
+    scene = mechanism.scene
+    known = _OF_SCENE.get(id(scene))
+    if known is not None and known[0]() is scene:
+        kin = known[1]
+    else:
+        try:
+            kin = MechanismKinematics(mechanism, controller)
+        except ValueError:
+            kin = None
+        key = id(scene)
+        _OF_SCENE[key] = (weakref.ref(scene, lambda _ref, key=key: _OF_SCENE.pop(key, None)), kin)
     _REMEMBERED[mechanism] = kin
     return kin
 
