@@ -598,3 +598,24 @@ def test_the_kinematics_cache_goes_with_the_simulations():
     del sims
     gc.collect()
     assert not mechanisms & {id(m) for m in batch_kinematics._REMEMBERED.keys()}
+
+
+def test_mechanisms_of_one_scene_object_share_their_kinematics_while_it_lives():
+    """A worker rebuilds a tab's Simulation (a new Mechanism) at each Reset from the one Scene object
+    it keeps: the kinematics are made once for that object, and an equal copy makes its own."""
+    import gc
+
+    scene, copy = load_scene("jig_hand"), load_scene("jig_hand")
+    first, again, other = Simulation(scene), Simulation(scene), Simulation(copy)
+    kin = batch_kinematics.kinematics_of(first.mechanism, first._controller)
+    assert batch_kinematics.kinematics_of(again.mechanism, again._controller) is kin
+    assert batch_kinematics.kinematics_of(other.mechanism, other._controller) is not kin
+    theta = np.array([first.mechanism.q_start[:kin.nr], [0.3, -0.4, 0.2]])
+    for a, b in zip(kin.evaluate(theta), batch_kinematics.MechanismKinematics(again.mechanism,
+                                                                              again._controller).evaluate(theta)):
+        if a is not None:
+            np.testing.assert_array_equal(a, b)  # the same numbers as its own would be
+    key = id(scene)
+    del first, again, scene
+    gc.collect()
+    assert key not in batch_kinematics._OF_SCENE, "gone with the scene object"
