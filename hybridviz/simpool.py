@@ -19,7 +19,10 @@ the server on the first: ``core_plan``, ``pin_threads``), each stepping its shar
   frames). A run whose step raised stops and says why; the others go on;
 * per tick it sends back ONE pipe message with what the pages draw for every due run: its last step
   record (q for the arm, one plot sample per frame) and its pacing (lag behind the wall clock, the
-  real-time fraction, whether it is behind), never the whole history.
+  real-time fraction, whether it is behind), never the whole history;
+* it keeps a log of its last ``FRAME_LOG`` frames (start, wall and CPU time, control steps, how late
+  the tick began) and of its garbage collector's pauses (:class:`FrameLog`), which
+  :meth:`SimPool.frame_logs` fetches: ``python app.py load`` reads every frame of a class from it.
 
 :class:`RemoteSimulation` is the server-side proxy with the part of the Simulation API the panel uses
 (``t``, ``settings``, ``mode``, ``dt``, ``scene``, ``last_record``, ``step``, ``reset``, ``set_mode``,
@@ -34,6 +37,8 @@ fails its requests with :class:`SimulationLostError` and tells every simulation 
 
 from __future__ import annotations
 
+import collections
+import gc
 import itertools
 import math
 import multiprocessing as mp
@@ -54,6 +59,7 @@ WORKER_NICE = 0  # the workers' scheduling priority: the server's (at nice 5 a c
 # simulation runs in real time, at 0 89-179, with the same drag latency: README, Performance)
 REQUEST_TIMEOUT = 30.0  # [s] a request's answer; a live worker answers within a frame or two
 SERVE_BUDGET = 0.010  # [s] a worker serves the requests waiting in its pipe for at most this between frames
+FRAME_LOG = 1 << 15  # frames a worker's FrameLog keeps (18 minutes at FRAME_HZ; 1.3 MB)
 
 
 class SimulationLostError(HybridvizError):
@@ -203,6 +209,44 @@ class _FrameClock:
             self.next = now + 1.0 / FRAME_HZ
 
 
+class FrameLog:
+    """A worker's last ``size`` frames and its garbage collector's pauses, for the load report.
+
+    A frame row: (start [perf_counter s, the same clock in every process of the machine], wall [s],
+    CPU of the stepping thread [s], control steps, late [s]: how long after its tick the frame began).
+    A pause: (start [perf_counter s], seconds, generation), the last 1000. The collector's callback
+    costs one Python call per collection.
+    """
+
+    COLUMNS = ("start", "wall", "cpu", "steps", "late")
+
+    def __init__(self, size: int = FRAME_LOG):
+        self._rows = np.zeros((size, len(self.COLUMNS)))
+        self.count = 0  # frames so far
+        self.pauses: collections.deque = collections.deque(maxlen=1000)
+        self._gc_started: float | None = None
+
+    def add(self, start: float, wall: float, cpu: float, steps: int, late: float) -> None:
+        self._rows[self.count % len(self._rows)] = (start, wall, cpu, steps, late)
+        self.count += 1
+
+    def on_gc(self, phase: str, info: dict) -> None:
+        """A ``gc.callbacks`` entry."""
+        if phase == "start":
+            self._gc_started = time.perf_counter()
+        elif self._gc_started is not None:
+            now = time.perf_counter()
+            self.pauses.append((self._gc_started, now - self._gc_started, info["generation"]))
+            self._gc_started = None
+
+    def since(self, start: float) -> dict:
+        """The frames that began at or after `start` (oldest first, a (k, 5) array) and the pauses."""
+        size = len(self._rows)
+        rows = self._rows[:self.count] if self.count <= size else np.roll(self._rows, -(self.count % size), axis=0)
+        return {"frames": rows[rows[:, 0] >= start].copy(), "columns": self.COLUMNS,
+                "gc_pauses": [p for p in self.pauses if p[0] >= start], "frames_logged": self.count}
+
+
 def _state(run: _Run) -> dict:
     sim = run.sim
     return {"t": sim.t, "settings": sim.settings, "mode": sim.mode, "record": sim.last_record}
@@ -260,10 +304,11 @@ def _handle(runs: dict, op: str, sim_id: int, args: tuple):
     return None
 
 
-def _step_frame(runs: dict, now: float, frame: int, step_many) -> list:
+def _step_frame(runs: dict, now: float, frame: int, step_many, log: FrameLog | None = None,
+                late: float = 0.0) -> list:
     """Advance every playing run by what is due at `now` in one `step_many` call; return the events
     (kind, sim_id, None, ok, value) of frame number `frame`: ("frame", (record, info)) or
-    ("stopped", error)."""
+    ("stopped", error). The frame goes into `log` (`late`: how long after its tick it began)."""
     due = [(sim_id, run, run.due(now)) for sim_id, run in runs.items() if run.playing]
     due = [d for d in due if d[2] > 0]
     if not due:
@@ -276,6 +321,8 @@ def _step_frame(runs: dict, now: float, frame: int, step_many) -> list:
     seconds = time.thread_time() - c0
     total = sum(count for _, _, count in due)
     events, done = [], time.perf_counter()
+    if log is not None:
+        log.add(now, done - now, seconds, total, late)
     for (sim_id, run, count), result in zip(due, results):
         run.charge(seconds * count / total, count)
         if isinstance(result, Exception):
@@ -305,40 +352,46 @@ def _worker_main(conn, nice: int, cores: set[int] | None = None) -> None:
 
     runs: dict[int, _Run] = {}
     clock = _FrameClock()
+    log = FrameLog()
+    gc.callbacks.append(log.on_gc)
     try:
         while True:
             playing = any(run.playing for run in runs.values())
             now = time.perf_counter()
             if playing and now >= clock.next:
+                late = now - clock.next
                 clock.tick(now)
-                events = _step_frame(runs, now, clock.count, step_many)
+                events = _step_frame(runs, now, clock.count, step_many, log, late)
                 if events:
                     conn.send(events)
             timeout = max(0.0, clock.next - time.perf_counter()) if playing else 0.2
-            if conn.poll(timeout) and not _serve_waiting(conn, runs):
+            if conn.poll(timeout) and not _serve_waiting(conn, runs, log=log):
                 return
     except (EOFError, OSError):  # the server is gone
         return
 
 
-def _serve_waiting(conn, runs: dict, budget: float = SERVE_BUDGET) -> bool:
+def _serve_waiting(conn, runs: dict, budget: float = SERVE_BUDGET, log: FrameLog | None = None) -> bool:
     """Serve the request lists in the pipe (one at least) until none is left or `budget` seconds
     have gone; False when told to stop."""
     end = time.perf_counter() + budget
-    while _serve(conn, conn.recv(), runs):
+    while _serve(conn, conn.recv(), runs, log):
         if time.perf_counter() >= end or not conn.poll(0):
             return True
     return False
 
 
-def _serve(conn, messages: list, runs: dict) -> bool:
+def _serve(conn, messages: list, runs: dict, log: FrameLog | None = None) -> bool:
     """Carry out one list of requests and send their answers at once; False when told to stop."""
     replies = []
     for op, sim_id, req, args in messages:
         if op == "stop":
             return False
         try:
-            value, ok = _handle(runs, op, sim_id, args), True
+            if op == "frame_log":  # the worker's, not a simulation's
+                value, ok = (log.since(*args) if log is not None else None), True
+            else:
+                value, ok = _handle(runs, op, sim_id, args), True
         except Exception as exc:  # noqa: BLE001 - sent back to the caller, raised there
             value, ok = _portable(exc), False
         if req is not None:  # casts are not answered
@@ -582,6 +635,16 @@ class SimPool:
             worker.sims.pop(sim.sim_id, None)
             raise
         return sim
+
+    def frame_logs(self, since: float = 0.0) -> list[dict | None]:
+        """Each worker's :meth:`FrameLog.since` `since` (perf_counter s); None for a worker that died."""
+        logs = []
+        for w in list(self._workers):
+            try:
+                logs.append(_request(w, ("frame_log", 0, None, (since,))))
+            except SimulationLostError:
+                logs.append(None)
+        return logs
 
     def close(self) -> None:
         """Stop every worker (the server stops)."""

@@ -161,8 +161,22 @@ def test_load_in_short_mode(capsys):
     sims = report["runs"]["drag_and_app_simulations"]  # the students pressed Play in the app
     assert sims["students_pressed_play"] == 3 and sims["simulations_in"] == "worker processes"
     assert sims["simulations"] >= 3 and sims["simulation_min_real_time_fraction"] > 0
-    frames = sims["worker_frames"]  # the worker's frames the server saw, and when runs lost real time
-    assert frames["n"] > 0 and 0 < frames["median_ms"] <= frames["p95_ms"] <= frames["max_ms"]
+    frames = sims["worker_frames"]  # every frame of the worker (its own log), and when runs lost real time
+    wall = frames["wall"]
+    assert frames["n"] == wall["n"] > 0.5 * 30 * sims["seconds"] / 2  # ~30 a second for most of the run
+    assert 0 < wall["median_ms"] <= wall["p95_ms"] <= wall["max_ms"]
+    per_step = frames["cpu_per_step_us"]
+    assert 0 < per_step["median"] <= per_step["p99"] <= per_step["max"]
+    slowest = frames["slowest"]
+    assert slowest[0]["wall_ms"] == pytest.approx(wall["max_ms"])
+    assert [f["wall_ms"] for f in slowest] == sorted((f["wall_ms"] for f in slowest), reverse=True)
+    for f in slowest:
+        assert f["cpu_per_step_us"] == pytest.approx(1e3 * f["cpu_ms"] / f["steps"])
+        assert f["slowdown"] == pytest.approx(f["cpu_per_step_us"] / per_step["median"])
+        assert 0.0 <= f["at_s"] <= sims["seconds"]
+    assert frames["gc_pauses"]["n"] >= 0
+    assert len(frames["before_losses"]) == len(sims["simulations_lost_real_time_at"])
+    assert report["runs"]["drag_only"]["worker_frames"]["n"] == 0, "no simulations, no frames"
     lost = sims["simulations_lost_real_time_at"]
     assert sum(n for _, n in lost) == sims["simulations"] - sims["simulations_kept_real_time"]
     assert all(0.0 <= t <= sims["seconds"] for t, _ in lost) and [t for t, _ in lost] == sorted(t for t, _ in lost)
@@ -178,7 +192,8 @@ def test_load_in_short_mode(capsys):
 
 def test_the_load_report_says_when_runs_lost_real_time_and_how_long_the_worker_frames_took():
     """A run's loss of real time is dated at the first sample past LAG_LIMIT (and stays so), and losses
-    within a second of each other count as one stall; every frame the server saw is counted once."""
+    within a second of each other count as one stall; the workers' frames in the run are each counted
+    once, the slowest first, with the slowest in the second before each loss."""
     from types import SimpleNamespace as NS
 
     def session(max_lag, frame, seconds):
@@ -198,7 +213,6 @@ def test_the_load_report_says_when_runs_lost_real_time_and_how_long_the_worker_f
     assert [r["kept_real_time"] for r in results] == [False, True]
     lost = results[0]["lost_real_time_at_s"]
     assert 10.0 <= lost < 10.05 and results[1]["lost_real_time_at_s"] is None, "dated at the first crossing"
-    assert sorted(watch.frames.values()) == [0.020, 0.030, 0.090], "each frame once"
     assert load._losses([53.3, 10.0, 53.5, 53.31, 54.4]) == [[10.0, 1], [53.3, 3], [54.4, 1]]
     assert load._losses([]) == []
 
@@ -209,7 +223,31 @@ def test_the_load_report_says_when_runs_lost_real_time_and_how_long_the_worker_f
     time.sleep(load.WARMUP + 0.15)
     watch.sample([threaded])  # its clock stood still: more than LAG_LIMIT behind after the warm-up
     (run,) = watch.results()
-    assert not run["kept_real_time"] and run["lost_real_time_at_s"] >= load.WARMUP and not watch.frames
+    assert not run["kept_real_time"] and run["lost_real_time_at_s"] >= load.WARMUP
+
+    # The workers' logs: (start, wall, cpu, steps, late), the run from t0 for 10 s.
+    t0 = 500.0
+    logs = [{"frames": np.array([[t0 - 1.0, 0.5, 0.5, 990, 0.0],  # before the run: not counted
+                                 [t0 + 0.5, 0.015, 0.015, 990, 0.001],
+                                 [t0 + 1.0, 0.100, 0.090, 1000, 0.040],
+                                 [t0 + 2.0, 0.020, 0.020, 1000, 0.0],
+                                 [t0 + 10.5, 0.9, 0.9, 990, 0.0]]),  # after it: not counted
+             "gc_pauses": [(t0 + 3.0, 0.012, 2), (t0 - 5.0, 0.5, 2)]},
+            {"frames": np.array([[t0 + 1.2, 0.030, 0.030, 500, 0.0]]), "gc_pauses": []},
+            None]  # a worker that died
+    frames = load._frames_report(logs, t0, 10.0, losses=[1.5, 0.2])
+    assert frames["n"] == 4 and frames["wall"]["max_ms"] == pytest.approx(100.0)
+    per_step = sorted([0.015 / 990, 0.090 / 1000, 0.020 / 1000, 0.030 / 500])
+    median = (per_step[1] + per_step[2]) / 2
+    assert frames["cpu_per_step_us"]["median"] == pytest.approx(median * 1e6)
+    assert [(f["worker"], round(f["at_s"], 9)) for f in frames["slowest"]] == [(0, 1.0), (1, 1.2), (0, 2.0), (0, 0.5)]
+    worst = frames["slowest"][0]
+    assert worst["slowdown"] == pytest.approx(0.090 / 1000 / median) and worst["late_ms"] == pytest.approx(40.0)
+    assert frames["gc_pauses"] == {"n": 1, "max_ms": pytest.approx(12.0)}
+    first, second = frames["before_losses"]
+    assert first["at_s"] == 1.5 and (first["frame"]["worker"], round(first["frame"]["at_s"], 9)) == (0, 1.0)
+    assert second == {"at_s": 0.2, "frame": None}, "no frame in the second before"
+    assert load._frames_report([], t0, 10.0, [])["n"] == 0
 
 
 def test_load_refuses_unbounded_runs(capsys):

@@ -133,6 +133,36 @@ def test_a_frame_steps_every_due_run_in_one_call_and_shares_its_time(jig):
     assert runs[4].cpu_steps == 0
     simpool._step_frame(runs, 10.0668, 8, recording)
     assert calls[1] == [33, 33, 33]  # from the second frame on, in lock-step
+    log = simpool.FrameLog()
+    before = {i: (runs[i].cpu, runs[i].cpu_steps) for i in (1, 2, 3)}
+    simpool._step_frame(runs, 10.1001, 9, recording, log, late=0.004)
+    (start, wall, cpu, steps, late), = log.since(0.0)["frames"]
+    assert (start, steps, late) == (10.1001, sum(calls[2]), 0.004)  # its start, every run's steps, its delay
+    for i, count in zip((1, 2, 3), calls[2]):  # the CPU the runs were charged is the frame's
+        assert runs[i].cpu - before[i][0] == pytest.approx(cpu * count / steps, rel=1e-9)
+        assert runs[i].cpu_steps - before[i][1] == count
+    assert wall > 0.0 and cpu > 0.0
+
+
+def test_a_worker_frame_log_keeps_the_last_frames_in_order_and_the_collector_pauses():
+    import gc
+
+    log = simpool.FrameLog(size=4)
+    for k in range(6):  # two past its size: the first two are gone
+        log.add(100.0 + k, 0.01 * k, 0.005 * k, 33 + k, 0.001 * k)
+    got = log.since(0.0)
+    assert got["frames_logged"] == 6 and got["columns"] == ("start", "wall", "cpu", "steps", "late")
+    assert got["frames"][:, 0].tolist() == [102.0, 103.0, 104.0, 105.0], "the last four, oldest first"
+    assert got["frames"][:, 3].tolist() == [35, 36, 37, 38]
+    assert log.since(103.5)["frames"][:, 0].tolist() == [104.0, 105.0]
+    gc.callbacks.append(log.on_gc)
+    try:
+        before = time.perf_counter()
+        gc.collect(1)
+    finally:
+        gc.callbacks.remove(log.on_gc)
+    (start, seconds, generation), = log.since(before)["gc_pauses"]
+    assert generation == 1 and start >= before and 0.0 <= seconds < time.perf_counter() - before
 
 
 def test_a_run_whose_step_raises_stops_with_its_reason_and_the_others_go_on(jig):
@@ -221,6 +251,11 @@ def test_playing_simulations_keep_to_the_wall_clock_in_shared_frames(pool, jig):
             assert -1e-6 <= info["lag"] - info["dropped"] - info["frame_seconds"] < 2 * jig.dt
         assert frames[-1][1]["real_time_fraction"] <= 1.0
         assert sim.t >= times[-1]  # the pause's answer is at least where the last frame was
+    (log,) = pool.frame_logs()  # the worker's own log has every frame it stepped, these among them
+    starts = log["frames"][:, 0]
+    assert np.all(np.diff(starts) > 0) and log["frames_logged"] >= len(by_frame)
+    for row in log["frames"][-10:]:
+        assert 0.0 < row[2] and 0.0 <= row[1] and row[3] >= 1 and row[4] >= 0.0  # wall, cpu, steps, late
 
 
 def test_requests_answer_as_the_simulation_itself_does(pool, jig):

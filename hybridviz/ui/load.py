@@ -18,9 +18,11 @@ own and the server on the first, as ``serve`` runs them), paced against the
 wall clock and streaming ~30 frames a second back to the tab. A simulation keeps real time when its
 clock never falls more than ``LAG_LIMIT`` behind the wall clock after its first second, as measured
 by the worker that steps it. The report dates each loss of real time (many runs within a second of each
-other: one stall of the worker that steps them all) and gives the wall time of the worker's frames the
-server saw. After the class, a probe (simulations only, on the same workers) finds the largest number
-that keep real time at once.
+other: one stall of the worker that steps them all) and reads every frame the workers stepped from
+their own logs (``simpool.FrameLog``): wall and CPU time, CPU per control step against the run's
+median (how much slower the same work ran), late starts, garbage-collector pauses, and the slowest
+frame before each loss. After the class, a probe (simulations only, on the same workers) finds the
+largest number that keep real time at once.
 
 Traffic goes to 127.0.0.1 only, every loop is bounded by the duration, and every process is ended
 before the command returns.
@@ -380,7 +382,6 @@ class _AppSimulationWatch:
     def __init__(self, start: float):
         self.runs = {}  # key -> {"wall", "simulated", "max_lag", "cpu", "lost_at"}
         self.start = start  # perf_counter s at the start of the class's clock (lost_at counts from it)
-        self.frames = {}  # (frame number, its wall time) -> its wall time [s]: the worker frames seen
 
     def sample(self, sessions) -> None:
         now = time.perf_counter()
@@ -396,7 +397,6 @@ class _AppSimulationWatch:
                     run.update(wall=info["wall"], simulated=info["simulated"], max_lag=info["max_lag"],
                                cpu=info["cpu_per_step_us"])
                     self._date_loss(run, now)
-                    self.frames[(info["frame"], info["frame_seconds"])] = info["frame_seconds"]
                 continue
             t = sim.t
             run = self.runs.get(id(sim))
@@ -505,9 +505,54 @@ def _class_run(app, clients: int, seconds: float, scene_id: str, simulations: st
     out["simulation_cpu_per_step_us"] = float(np.median(per_step)) if per_step else None
     out["simulations_lost_real_time_at"] = _losses([r["lost_real_time_at_s"] for r in sims
                                                     if r["lost_real_time_at_s"] is not None])
-    out["worker_frames"] = _stats(list(watch.frames.values()))  # wall time, tick to the frame's end
-    out["steal"] = _steal_report(steal, [t for t, _ in out["simulations_lost_real_time_at"]])
+    losses = [t for t, _ in out["simulations_lost_real_time_at"]]
+    logs = app.sim_pool.frame_logs(watch.start) if simulations == "app" and app.sim_pool is not None else []
+    out["worker_frames"] = _frames_report(logs, watch.start, seconds, losses)
+    out["steal"] = _steal_report(steal, losses)
     return out
+
+
+def _frames_report(logs: list, start: float, seconds: float, losses: list[float]) -> dict:
+    """Every frame the workers stepped in the run (their own logs, ``simpool.FrameLog``): wall time,
+    CPU per control step, late starts; the slowest frames; the garbage collector's pauses; and the
+    slowest frame in the second before each loss of real time (s into the run).
+
+    A frame's slowdown is its CPU per control step over the run's median: the same work (a lock-step
+    costs about the same at every step) taking that many times as long.
+    """
+    parts = [np.column_stack((np.full(len(log["frames"]), w), log["frames"]))
+             for w, log in enumerate(logs) if log is not None and len(log["frames"])]
+    rows = np.vstack(parts) if parts else np.zeros((0, 6))
+    rows = rows[(rows[:, 1] >= start) & (rows[:, 1] < start + seconds)]
+    pauses = [p for log in logs if log is not None for p in log["gc_pauses"] if start <= p[0] < start + seconds]
+    if not len(rows):
+        return {"n": 0, "wall": _stats([]), "cpu_per_step_us": None, "late": _stats([]), "slowest": [],
+                "gc_pauses": {"n": len(pauses), "max_ms": None}, "before_losses": [{"at_s": t, "frame": None}
+                                                                                    for t in losses]}
+    worker, at, wall, cpu, steps, late = rows.T
+    per_step = cpu / np.maximum(steps, 1.0)
+    median = float(np.median(per_step))
+
+    def frame(i: int) -> dict:
+        return {"worker": int(worker[i]), "at_s": float(at[i] - start), "wall_ms": float(wall[i] * 1e3),
+                "cpu_ms": float(cpu[i] * 1e3), "steps": int(steps[i]), "cpu_per_step_us": float(per_step[i] * 1e6),
+                "slowdown": float(per_step[i] / median) if median > 0 else None, "late_ms": float(late[i] * 1e3)}
+
+    def worst_before(t: float) -> dict | None:
+        near = np.flatnonzero((at - start <= t) & (at - start >= t - 1.0))
+        return frame(int(near[np.argmax(wall[near])])) if len(near) else None
+
+    return {"n": int(len(rows)), "wall": _stats(wall), "late": _stats(late),
+            "cpu_per_step_us": {"median": median * 1e6, "p99": float(np.percentile(per_step, 99) * 1e6),
+                                "max": float(per_step.max() * 1e6)},
+            "slowest": [frame(int(i)) for i in np.argsort(-wall, kind="stable")[:5]],
+            "gc_pauses": {"n": len(pauses), "max_ms": max((p[1] * 1e3 for p in pauses), default=None)},
+            "before_losses": [{"at_s": t, "frame": worst_before(t)} for t in losses]}
+
+
+def _frame_text(f: dict) -> str:
+    return (f"{f['at_s']:.1f} s: {f['wall_ms']:.0f} ms (CPU {f['cpu_ms']:.0f} ms for {f['steps']} steps, "
+            f"{f['cpu_per_step_us']:.0f} us a step, {f['slowdown']:.1f}x the median; began {f['late_ms']:.0f} ms late)")
 
 
 def _steal_seconds() -> dict[int, float]:
@@ -630,11 +675,22 @@ def format_report(r: dict) -> str:
                 f"{p['simulations']} runs kept real time (worst lag "
                 f"{p['simulation_worst_max_lag_s'] * 1e3:.0f} ms, lowest sim/wall "
                 f"{p['simulation_min_real_time_fraction']:.3f}" + (f", {cpu:.0f} us CPU per step)" if cpu else ")"))
-            if p["worker_frames"]["n"]:
-                lines.append(f"  worker frames seen (wall time, tick to end): {ms(p['worker_frames'])}")
+            frames = p["worker_frames"]
+            if frames["n"]:
+                gc_max = frames["gc_pauses"]["max_ms"]
+                lines += [
+                    f"  worker frames (every one, from the worker's log): {ms(frames['wall'])}; CPU a control "
+                    f"step median {frames['cpu_per_step_us']['median']:.1f} us, p99 "
+                    f"{frames['cpu_per_step_us']['p99']:.1f} us; late starts {ms(frames['late'])}; garbage "
+                    f"collector pauses {frames['gc_pauses']['n']}" + (f", longest {gc_max:.1f} ms" if gc_max else ""),
+                    "  slowest frames, at " + "; ".join(_frame_text(f) for f in frames["slowest"][:3])]
             if p["simulations_lost_real_time_at"]:
                 lines.append("  runs that lost real time, by when (s into the run: runs): " + ", ".join(
                     f"{t:.1f}: {n}" for t, n in p["simulations_lost_real_time_at"]))
+                for loss in frames["before_losses"]:
+                    if loss["frame"] is not None:
+                        lines.append(f"    the slowest frame in the second before the loss at {loss['at_s']:.1f} s, "
+                                     f"at {_frame_text(loss['frame'])}")
         steal = p["steal"]
         if steal["cpus"]:
             w = steal["worst_second"]
