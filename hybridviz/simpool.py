@@ -213,22 +213,25 @@ class FrameLog:
     """A worker's last ``size`` frames and its garbage collector's pauses, for the load report.
 
     A frame row: (start [perf_counter s, the same clock in every process of the machine], wall [s],
-    CPU of the stepping thread [s], control steps, late [s]: how long after its tick the frame began).
+    CPU of the stepping thread [s], control steps, late [s]: how long after its tick the frame began,
+    serving [s]: the time spent serving requests since the frame before).
     A pause: (start [perf_counter s], seconds, generation), the last 1000. The collector's callback
     costs one Python call per collection.
     """
 
-    COLUMNS = ("start", "wall", "cpu", "steps", "late")
+    COLUMNS = ("start", "wall", "cpu", "steps", "late", "serving")
 
     def __init__(self, size: int = FRAME_LOG):
         self._rows = np.zeros((size, len(self.COLUMNS)))
         self.count = 0  # frames so far
+        self.serving = 0.0  # [s] spent serving requests while playing since the last frame (the loop adds it)
         self.pauses: collections.deque = collections.deque(maxlen=1000)
         self._gc_started: float | None = None
 
-    def add(self, start: float, wall: float, cpu: float, steps: int, late: float) -> None:
-        self._rows[self.count % len(self._rows)] = (start, wall, cpu, steps, late)
+    def add(self, start: float, wall: float, cpu: float, steps: int, late: float, serving: float = 0.0) -> None:
+        self._rows[self.count % len(self._rows)] = (start, wall, cpu, steps, late, serving)
         self.count += 1
+        self.serving = 0.0
 
     def on_gc(self, phase: str, info: dict) -> None:
         """A ``gc.callbacks`` entry."""
@@ -322,7 +325,7 @@ def _step_frame(runs: dict, now: float, frame: int, step_many, log: FrameLog | N
     total = sum(count for _, _, count in due)
     events, done = [], time.perf_counter()
     if log is not None:
-        log.add(now, done - now, seconds, total, late)
+        log.add(now, done - now, seconds, total, late, log.serving)
     for (sim_id, run, count), result in zip(due, results):
         run.charge(seconds * count / total, count)
         if isinstance(result, Exception):
@@ -337,11 +340,13 @@ def _worker_main(conn, nice: int, cores: set[int] | None = None) -> None:
     """Serve requests and step the playing simulations until told to stop (or the server is gone).
 
     Receives lists of (op, sim_id, req, args); sends lists of (kind, sim_id, req, ok, value): the
-    replies to one list of requests, or the events of one frame. Between two frames it serves the
-    lists waiting in its pipe for at most SERVE_BUDGET, so a stream of requests cannot hold the frames
-    up, nor the pipe back up behind the frames. (Serving one list a frame, 30 a second, a class's
-    drags outran it: the pipe filled, the server's sender blocked on it, and every request behind
-    waited seconds, up to REQUEST_TIMEOUT.)
+    replies to requests, or the events of one frame. Between two frames it serves the requests
+    waiting in its pipe until the next tick, for SERVE_BUDGET at most, one request at least (the rest
+    waits, in order, for the next gap), so a stream of requests cannot hold the frames up, nor the pipe
+    back up behind the frames. (Serving one list a frame, 30 a second, a class's drags outran it: the
+    pipe filled, the server's sender blocked on it, and every request behind waited seconds, up to
+    REQUEST_TIMEOUT. Serving whole lists, the second a class pressed Reset held frames up by 13-15
+    ms: a list then holds several rebuilt simulations.)
     """
     try:
         os.nice(nice)
@@ -354,6 +359,7 @@ def _worker_main(conn, nice: int, cores: set[int] | None = None) -> None:
     clock = _FrameClock()
     log = FrameLog()
     gc.callbacks.append(log.on_gc)
+    backlog: collections.deque = collections.deque()  # requests received, not served yet (in order)
     try:
         while True:
             playing = any(run.playing for run in runs.values())
@@ -365,26 +371,48 @@ def _worker_main(conn, nice: int, cores: set[int] | None = None) -> None:
                 if events:
                     conn.send(events)
             timeout = max(0.0, clock.next - time.perf_counter()) if playing else 0.2
-            if conn.poll(timeout) and not _serve_waiting(conn, runs, log=log):
-                return
+            if backlog or conn.poll(timeout):
+                began = time.perf_counter()
+                # Up to the next tick, SERVE_BUDGET at most: a frame due waits for one request at most.
+                budget = min(SERVE_BUDGET, max(0.0, clock.next - began)) if playing else SERVE_BUDGET
+                served = _serve_waiting(conn, runs, budget, log, backlog)
+                if playing:  # time a frame may have waited for
+                    log.serving += time.perf_counter() - began
+                if not served:
+                    return
     except (EOFError, OSError):  # the server is gone
         return
 
 
-def _serve_waiting(conn, runs: dict, budget: float = SERVE_BUDGET, log: FrameLog | None = None) -> bool:
-    """Serve the request lists in the pipe (one at least) until none is left or `budget` seconds
-    have gone; False when told to stop."""
+def _serve_waiting(conn, runs: dict, budget: float = SERVE_BUDGET, log: FrameLog | None = None,
+                   backlog: collections.deque | None = None) -> bool:
+    """Serve the requests waiting, in order: those left in `backlog` by the last call, then the lists
+    in the pipe, until none is left or `budget` seconds have gone (one request at least); a list cut
+    short leaves its rest in `backlog`. False when told to stop.
+
+    The budget holds within a list: the server's sender thread sends what queued up as one list, and
+    in the second a class presses Reset that is several rebuilt simulations (2-4 ms each), which
+    served at once held a frame up by 13-15 ms."""
+    backlog = collections.deque() if backlog is None else backlog
     end = time.perf_counter() + budget
-    while _serve(conn, conn.recv(), runs, log):
-        if time.perf_counter() >= end or not conn.poll(0):
+    while True:
+        if not backlog:
+            if not conn.poll(0):
+                return True
+            backlog.extend(conn.recv())
+        if not _serve(conn, backlog, runs, log, end):
+            return False
+        if time.perf_counter() >= end:
             return True
-    return False
 
 
-def _serve(conn, messages: list, runs: dict, log: FrameLog | None = None) -> bool:
-    """Carry out one list of requests and send their answers at once; False when told to stop."""
+def _serve(conn, messages: collections.deque, runs: dict, log: FrameLog | None = None,
+           end: float = math.inf) -> bool:
+    """Carry out requests from the front of `messages` (one at least, then until the clock passes
+    `end`) and send their answers at once; False when told to stop."""
     replies = []
-    for op, sim_id, req, args in messages:
+    while messages:
+        op, sim_id, req, args = messages.popleft()
         if op == "stop":
             return False
         try:
@@ -396,6 +424,8 @@ def _serve(conn, messages: list, runs: dict, log: FrameLog | None = None) -> boo
             value, ok = _portable(exc), False
         if req is not None:  # casts are not answered
             replies.append(("reply", sim_id, req, ok, value))
+        if time.perf_counter() >= end:
+            break
     if replies:
         conn.send(replies)
     return True

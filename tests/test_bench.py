@@ -225,15 +225,15 @@ def test_the_load_report_says_when_runs_lost_real_time_and_how_long_the_worker_f
     (run,) = watch.results()
     assert not run["kept_real_time"] and run["lost_real_time_at_s"] >= load.WARMUP
 
-    # The workers' logs: (start, wall, cpu, steps, late), the run from t0 for 10 s.
+    # The workers' logs: (start, wall, cpu, steps, late, serving), the run from t0 for 10 s.
     t0 = 500.0
-    logs = [{"frames": np.array([[t0 - 1.0, 0.5, 0.5, 990, 0.0],  # before the run: not counted
-                                 [t0 + 0.5, 0.015, 0.015, 990, 0.001],
-                                 [t0 + 1.0, 0.100, 0.090, 1000, 0.040],
-                                 [t0 + 2.0, 0.020, 0.020, 1000, 0.0],
-                                 [t0 + 10.5, 0.9, 0.9, 990, 0.0]]),  # after it: not counted
+    logs = [{"frames": np.array([[t0 - 1.0, 0.5, 0.5, 990, 0.0, 0.0],  # before the run: not counted
+                                 [t0 + 0.5, 0.015, 0.015, 990, 0.001, 0.002],
+                                 [t0 + 1.0, 0.100, 0.090, 1000, 0.040, 0.035],
+                                 [t0 + 2.0, 0.020, 0.020, 1000, 0.0, 0.0],
+                                 [t0 + 10.5, 0.9, 0.9, 990, 0.0, 0.0]]),  # after it: not counted
              "gc_pauses": [(t0 + 3.0, 0.012, 2), (t0 - 5.0, 0.5, 2)]},
-            {"frames": np.array([[t0 + 1.2, 0.030, 0.030, 500, 0.0]]), "gc_pauses": []},
+            {"frames": np.array([[t0 + 1.2, 0.030, 0.030, 500, 0.0, 0.0]]), "gc_pauses": []},
             None]  # a worker that died
     frames = load._frames_report(logs, t0, 10.0, losses=[1.5, 0.2])
     assert frames["n"] == 4 and frames["wall"]["max_ms"] == pytest.approx(100.0)
@@ -243,6 +243,7 @@ def test_the_load_report_says_when_runs_lost_real_time_and_how_long_the_worker_f
     assert [(f["worker"], round(f["at_s"], 9)) for f in frames["slowest"]] == [(0, 1.0), (1, 1.2), (0, 2.0), (0, 0.5)]
     worst = frames["slowest"][0]
     assert worst["slowdown"] == pytest.approx(0.090 / 1000 / median) and worst["late_ms"] == pytest.approx(40.0)
+    assert worst["serving_ms"] == pytest.approx(35.0) and frames["serving"]["max_ms"] == pytest.approx(35.0)
     assert frames["gc_pauses"] == {"n": 1, "max_ms": pytest.approx(12.0)}
     first, second = frames["before_losses"]
     assert first["at_s"] == 1.5 and (first["frame"]["worker"], round(first["frame"]["at_s"], 9)) == (0, 1.0)

@@ -8,6 +8,7 @@ same work done by a local Simulation, never on tight wall timings.
 
 from __future__ import annotations
 
+import collections
 import os
 import pickle
 import signal
@@ -135,8 +136,10 @@ def test_a_frame_steps_every_due_run_in_one_call_and_shares_its_time(jig):
     assert calls[1] == [33, 33, 33]  # from the second frame on, in lock-step
     log = simpool.FrameLog()
     before = {i: (runs[i].cpu, runs[i].cpu_steps) for i in (1, 2, 3)}
+    log.serving = 0.002  # what the worker loop counts while it serves requests
     simpool._step_frame(runs, 10.1001, 9, recording, log, late=0.004)
-    (start, wall, cpu, steps, late), = log.since(0.0)["frames"]
+    (start, wall, cpu, steps, late, serving), = log.since(0.0)["frames"]
+    assert serving == 0.002 and log.serving == 0.0, "the serving before a frame goes into its row"
     assert (start, steps, late) == (10.1001, sum(calls[2]), 0.004)  # its start, every run's steps, its delay
     for i, count in zip((1, 2, 3), calls[2]):  # the CPU the runs were charged is the frame's
         assert runs[i].cpu - before[i][0] == pytest.approx(cpu * count / steps, rel=1e-9)
@@ -151,7 +154,7 @@ def test_a_worker_frame_log_keeps_the_last_frames_in_order_and_the_collector_pau
     for k in range(6):  # two past its size: the first two are gone
         log.add(100.0 + k, 0.01 * k, 0.005 * k, 33 + k, 0.001 * k)
     got = log.since(0.0)
-    assert got["frames_logged"] == 6 and got["columns"] == ("start", "wall", "cpu", "steps", "late")
+    assert got["frames_logged"] == 6 and got["columns"] == ("start", "wall", "cpu", "steps", "late", "serving")
     assert got["frames"][:, 0].tolist() == [102.0, 103.0, 104.0, 105.0], "the last four, oldest first"
     assert got["frames"][:, 3].tolist() == [35, 36, 37, 38]
     assert log.since(103.5)["frames"][:, 0].tolist() == [104.0, 105.0]
@@ -255,7 +258,7 @@ def test_playing_simulations_keep_to_the_wall_clock_in_shared_frames(pool, jig):
     starts = log["frames"][:, 0]
     assert np.all(np.diff(starts) > 0) and log["frames_logged"] >= len(by_frame)
     for row in log["frames"][-10:]:
-        assert 0.0 < row[2] and 0.0 <= row[1] and row[3] >= 1 and row[4] >= 0.0  # wall, cpu, steps, late
+        assert 0.0 < row[2] and 0.0 <= row[1] and row[3] >= 1 and row[4] >= 0.0 and row[5] >= 0.0
 
 
 def test_requests_answer_as_the_simulation_itself_does(pool, jig):
@@ -336,7 +339,8 @@ def test_offsets_never_wait_for_a_busy_worker_and_the_latest_wins(jig):
 
 def test_a_worker_serves_every_request_list_waiting_in_its_pipe_within_its_budget():
     """Between frames a worker serves all the lists waiting (a class's drags send more than one a
-    frame; one a frame let its pipe back up and requests wait seconds), but stops at its budget."""
+    frame; one a frame let its pipe back up and requests wait seconds), but stops at its budget, also
+    within a list (the server's sender sends what queued up as one), keeping the order."""
     import multiprocessing as mp
 
     server, worker = mp.Pipe()
@@ -351,6 +355,17 @@ def test_a_worker_serves_every_request_list_waiting_in_its_pipe_within_its_budge
             server.send([("ping", 0, req, ())])
         assert simpool._serve_waiting(worker, {}, budget=0.0)
         assert server.recv()[0][2] == 6 and worker.poll(0), "past its budget: the rest at the next frame"
+        assert simpool._serve_waiting(worker, {})
+        assert [server.recv()[0][2] for _ in range(2)] == [7, 8]
+        # The budget holds within a list: its rest waits in the backlog, served before newer lists.
+        backlog = collections.deque()
+        server.send([("ping", 0, req, ()) for req in (10, 11, 12)])
+        server.send([("ping", 0, 13, ())])
+        assert simpool._serve_waiting(worker, {}, budget=0.0, backlog=backlog)
+        assert [r[2] for r in server.recv()] == [10] and [m[2] for m in backlog] == [11, 12]
+        assert simpool._serve_waiting(worker, {}, backlog=backlog)
+        assert [r[2] for r in server.recv()] == [11, 12] and [r[2] for r in server.recv()] == [13]
+        assert not backlog and not worker.poll(0)
         server.send([("stop", 0, None, ())])
         assert simpool._serve_waiting(worker, {}) is False, "told to stop"
     finally:

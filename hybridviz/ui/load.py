@@ -514,35 +514,38 @@ def _class_run(app, clients: int, seconds: float, scene_id: str, simulations: st
 
 def _frames_report(logs: list, start: float, seconds: float, losses: list[float]) -> dict:
     """Every frame the workers stepped in the run (their own logs, ``simpool.FrameLog``): wall time,
-    CPU per control step, late starts; the slowest frames; the garbage collector's pauses; and the
-    slowest frame in the second before each loss of real time (s into the run).
+    CPU per control step, late starts (and the requests served before each); the slowest frames; the
+    garbage collector's pauses; and the slowest frame in the second before each loss of real time (s
+    into the run).
 
     A frame's slowdown is its CPU per control step over the run's median: the same work (a lock-step
     costs about the same at every step) taking that many times as long.
     """
     parts = [np.column_stack((np.full(len(log["frames"]), w), log["frames"]))
              for w, log in enumerate(logs) if log is not None and len(log["frames"])]
-    rows = np.vstack(parts) if parts else np.zeros((0, 6))
+    rows = np.vstack(parts) if parts else np.zeros((0, 7))
     rows = rows[(rows[:, 1] >= start) & (rows[:, 1] < start + seconds)]
     pauses = [p for log in logs if log is not None for p in log["gc_pauses"] if start <= p[0] < start + seconds]
     if not len(rows):
-        return {"n": 0, "wall": _stats([]), "cpu_per_step_us": None, "late": _stats([]), "slowest": [],
+        return {"n": 0, "wall": _stats([]), "cpu_per_step_us": None, "late": _stats([]), "serving": _stats([]),
+                "slowest": [],
                 "gc_pauses": {"n": len(pauses), "max_ms": None}, "before_losses": [{"at_s": t, "frame": None}
                                                                                     for t in losses]}
-    worker, at, wall, cpu, steps, late = rows.T
+    worker, at, wall, cpu, steps, late, serving = rows.T
     per_step = cpu / np.maximum(steps, 1.0)
     median = float(np.median(per_step))
 
     def frame(i: int) -> dict:
         return {"worker": int(worker[i]), "at_s": float(at[i] - start), "wall_ms": float(wall[i] * 1e3),
                 "cpu_ms": float(cpu[i] * 1e3), "steps": int(steps[i]), "cpu_per_step_us": float(per_step[i] * 1e6),
-                "slowdown": float(per_step[i] / median) if median > 0 else None, "late_ms": float(late[i] * 1e3)}
+                "slowdown": float(per_step[i] / median) if median > 0 else None, "late_ms": float(late[i] * 1e3),
+                "serving_ms": float(serving[i] * 1e3)}
 
     def worst_before(t: float) -> dict | None:
         near = np.flatnonzero((at - start <= t) & (at - start >= t - 1.0))
         return frame(int(near[np.argmax(wall[near])])) if len(near) else None
 
-    return {"n": int(len(rows)), "wall": _stats(wall), "late": _stats(late),
+    return {"n": int(len(rows)), "wall": _stats(wall), "late": _stats(late), "serving": _stats(serving),
             "cpu_per_step_us": {"median": median * 1e6, "p99": float(np.percentile(per_step, 99) * 1e6),
                                 "max": float(per_step.max() * 1e6)},
             "slowest": [frame(int(i)) for i in np.argsort(-wall, kind="stable")[:5]],
@@ -552,7 +555,8 @@ def _frames_report(logs: list, start: float, seconds: float, losses: list[float]
 
 def _frame_text(f: dict) -> str:
     return (f"{f['at_s']:.1f} s: {f['wall_ms']:.0f} ms (CPU {f['cpu_ms']:.0f} ms for {f['steps']} steps, "
-            f"{f['cpu_per_step_us']:.0f} us a step, {f['slowdown']:.1f}x the median; began {f['late_ms']:.0f} ms late)")
+            f"{f['cpu_per_step_us']:.0f} us a step, {f['slowdown']:.1f}x the median; began {f['late_ms']:.0f} ms late, "
+            f"after {f['serving_ms']:.0f} ms serving requests)")
 
 
 def _steal_seconds() -> dict[int, float]:
@@ -681,7 +685,8 @@ def format_report(r: dict) -> str:
                 lines += [
                     f"  worker frames (every one, from the worker's log): {ms(frames['wall'])}; CPU a control "
                     f"step median {frames['cpu_per_step_us']['median']:.1f} us, p99 "
-                    f"{frames['cpu_per_step_us']['p99']:.1f} us; late starts {ms(frames['late'])}; garbage "
+                    f"{frames['cpu_per_step_us']['p99']:.1f} us; late starts {ms(frames['late'])}; requests "
+                    f"served between frames {ms(frames['serving'])}; garbage "
                     f"collector pauses {frames['gc_pauses']['n']}" + (f", longest {gc_max:.1f} ms" if gc_max else ""),
                     "  slowest frames, at " + "; ".join(_frame_text(f) for f in frames["slowest"][:3])]
             if p["simulations_lost_real_time_at"]:
