@@ -325,7 +325,8 @@ def _planar(M: pin.SE3) -> tuple[float, float, float]:
 
 
 _REMEMBERED: "weakref.WeakKeyDictionary[Mechanism, MechanismKinematics | None]" = weakref.WeakKeyDictionary()
-_OF_SCENE: dict[int, tuple[weakref.ref, MechanismKinematics | None]] = {}  # id(scene) -> (scene, its kinematics)
+# id(scene) -> (a weak reference to the scene, its kinematics), while the scene object lives
+_OF_SCENE: dict[int, tuple[weakref.ref, MechanismKinematics | None]] = {}
 
 
 def kinematics_of(mechanism: Mechanism, controller: Controller) -> MechanismKinematics | None:

@@ -21,8 +21,9 @@ the server on the first: ``core_plan``, ``pin_threads``), each stepping its shar
   record (q for the arm, one plot sample per frame) and its pacing (lag behind the wall clock, the
   real-time fraction, whether it is behind), never the whole history;
 * it keeps a log of its last ``FRAME_LOG`` frames (start, wall and CPU time, control steps, how late
-  the tick began) and of its garbage collector's pauses (:class:`FrameLog`), which
-  :meth:`SimPool.frame_logs` fetches: ``python app.py load`` reads every frame of a class from it.
+  the tick began, the requests served before it) and of its garbage collector's pauses
+  (:class:`FrameLog`), which :meth:`SimPool.frame_logs` fetches: ``python app.py load`` reads every
+  frame of a class from it.
 
 :class:`RemoteSimulation` is the server-side proxy with the part of the Simulation API the panel uses
 (``t``, ``settings``, ``mode``, ``dt``, ``scene``, ``last_record``, ``step``, ``reset``, ``set_mode``,
@@ -224,12 +225,13 @@ class FrameLog:
     def __init__(self, size: int = FRAME_LOG):
         self._rows = np.zeros((size, len(self.COLUMNS)))
         self.count = 0  # frames so far
-        self.serving = 0.0  # [s] spent serving requests while playing since the last frame (the loop adds it)
+        self.serving = 0.0  # [s] serving requests while playing since the last frame (the loop adds it)
         self.pauses: collections.deque = collections.deque(maxlen=1000)
         self._gc_started: float | None = None
 
-    def add(self, start: float, wall: float, cpu: float, steps: int, late: float, serving: float = 0.0) -> None:
-        self._rows[self.count % len(self._rows)] = (start, wall, cpu, steps, late, serving)
+    def add(self, start: float, wall: float, cpu: float, steps: int, late: float) -> None:
+        """Log a frame, with the serving counted since the last one (and start that count again)."""
+        self._rows[self.count % len(self._rows)] = (start, wall, cpu, steps, late, self.serving)
         self.count += 1
         self.serving = 0.0
 
@@ -243,9 +245,12 @@ class FrameLog:
             self._gc_started = None
 
     def since(self, start: float) -> dict:
-        """The frames that began at or after `start` (oldest first, a (k, 5) array) and the pauses."""
+        """The frames that began at or after `start` (oldest first, a (k, 6) array) and the pauses."""
         size = len(self._rows)
-        rows = self._rows[:self.count] if self.count <= size else np.roll(self._rows, -(self.count % size), axis=0)
+        if self.count <= size:
+            rows = self._rows[:self.count]
+        else:  # the ring has wrapped: its oldest row is the next to be written
+            rows = np.roll(self._rows, -(self.count % size), axis=0)
         return {"frames": rows[rows[:, 0] >= start].copy(), "columns": self.COLUMNS,
                 "gc_pauses": [p for p in self.pauses if p[0] >= start], "frames_logged": self.count}
 
@@ -325,7 +330,7 @@ def _step_frame(runs: dict, now: float, frame: int, step_many, log: FrameLog | N
     total = sum(count for _, _, count in due)
     events, done = [], time.perf_counter()
     if log is not None:
-        log.add(now, done - now, seconds, total, late, log.serving)
+        log.add(now, done - now, seconds, total, late)
     for (sim_id, run, count), result in zip(due, results):
         run.charge(seconds * count / total, count)
         if isinstance(result, Exception):

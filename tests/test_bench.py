@@ -240,7 +240,8 @@ def test_the_load_report_says_when_runs_lost_real_time_and_how_long_the_worker_f
     per_step = sorted([0.015 / 990, 0.090 / 1000, 0.020 / 1000, 0.030 / 500])
     median = (per_step[1] + per_step[2]) / 2
     assert frames["cpu_per_step_us"]["median"] == pytest.approx(median * 1e6)
-    assert [(f["worker"], round(f["at_s"], 9)) for f in frames["slowest"]] == [(0, 1.0), (1, 1.2), (0, 2.0), (0, 0.5)]
+    slowest = [(f["worker"], round(f["at_s"], 9)) for f in frames["slowest"]]
+    assert slowest == [(0, 1.0), (1, 1.2), (0, 2.0), (0, 0.5)], "by wall time, each frame once"
     worst = frames["slowest"][0]
     assert worst["slowdown"] == pytest.approx(0.090 / 1000 / median) and worst["late_ms"] == pytest.approx(40.0)
     assert worst["serving_ms"] == pytest.approx(35.0) and frames["serving"]["max_ms"] == pytest.approx(35.0)

@@ -20,8 +20,8 @@ clock never falls more than ``LAG_LIMIT`` behind the wall clock after its first 
 by the worker that steps it. The report dates each loss of real time (many runs within a second of each
 other: one stall of the worker that steps them all) and reads every frame the workers stepped from
 their own logs (``simpool.FrameLog``): wall and CPU time, CPU per control step against the run's
-median (how much slower the same work ran), late starts, garbage-collector pauses, and the slowest
-frame before each loss. After the class, a probe (simulations only, on the same workers) finds the
+median (how much slower the same work ran), late starts and the requests served before them,
+garbage-collector pauses, and the slowest frame before each loss. After the class, a probe (simulations only, on the same workers) finds the
 largest number that keep real time at once.
 
 Traffic goes to 127.0.0.1 only, every loop is bounded by the duration, and every process is ended
@@ -525,21 +525,22 @@ def _frames_report(logs: list, start: float, seconds: float, losses: list[float]
              for w, log in enumerate(logs) if log is not None and len(log["frames"])]
     rows = np.vstack(parts) if parts else np.zeros((0, 7))
     rows = rows[(rows[:, 1] >= start) & (rows[:, 1] < start + seconds)]
-    pauses = [p for log in logs if log is not None for p in log["gc_pauses"] if start <= p[0] < start + seconds]
+    pauses = [p for log in logs if log is not None for p in log["gc_pauses"]
+              if start <= p[0] < start + seconds]
     if not len(rows):
-        return {"n": 0, "wall": _stats([]), "cpu_per_step_us": None, "late": _stats([]), "serving": _stats([]),
-                "slowest": [],
-                "gc_pauses": {"n": len(pauses), "max_ms": None}, "before_losses": [{"at_s": t, "frame": None}
-                                                                                    for t in losses]}
+        return {"n": 0, "wall": _stats([]), "late": _stats([]), "serving": _stats([]), "cpu_per_step_us": None,
+                "slowest": [], "gc_pauses": {"n": len(pauses), "max_ms": None},
+                "before_losses": [{"at_s": t, "frame": None} for t in losses]}
     worker, at, wall, cpu, steps, late, serving = rows.T
     per_step = cpu / np.maximum(steps, 1.0)
     median = float(np.median(per_step))
 
     def frame(i: int) -> dict:
         return {"worker": int(worker[i]), "at_s": float(at[i] - start), "wall_ms": float(wall[i] * 1e3),
-                "cpu_ms": float(cpu[i] * 1e3), "steps": int(steps[i]), "cpu_per_step_us": float(per_step[i] * 1e6),
-                "slowdown": float(per_step[i] / median) if median > 0 else None, "late_ms": float(late[i] * 1e3),
-                "serving_ms": float(serving[i] * 1e3)}
+                "cpu_ms": float(cpu[i] * 1e3), "steps": int(steps[i]),
+                "cpu_per_step_us": float(per_step[i] * 1e6),
+                "slowdown": float(per_step[i] / median) if median > 0 else None,
+                "late_ms": float(late[i] * 1e3), "serving_ms": float(serving[i] * 1e3)}
 
     def worst_before(t: float) -> dict | None:
         near = np.flatnonzero((at - start <= t) & (at - start >= t - 1.0))
@@ -555,8 +556,8 @@ def _frames_report(logs: list, start: float, seconds: float, losses: list[float]
 
 def _frame_text(f: dict) -> str:
     return (f"{f['at_s']:.1f} s: {f['wall_ms']:.0f} ms (CPU {f['cpu_ms']:.0f} ms for {f['steps']} steps, "
-            f"{f['cpu_per_step_us']:.0f} us a step, {f['slowdown']:.1f}x the median; began {f['late_ms']:.0f} ms late, "
-            f"after {f['serving_ms']:.0f} ms serving requests)")
+            f"{f['cpu_per_step_us']:.0f} us a step, {f['slowdown']:.1f}x the median; began "
+            f"{f['late_ms']:.0f} ms late, after {f['serving_ms']:.0f} ms serving requests)")
 
 
 def _steal_seconds() -> dict[int, float]:
@@ -683,19 +684,19 @@ def format_report(r: dict) -> str:
             if frames["n"]:
                 gc_max = frames["gc_pauses"]["max_ms"]
                 lines += [
-                    f"  worker frames (every one, from the worker's log): {ms(frames['wall'])}; CPU a control "
-                    f"step median {frames['cpu_per_step_us']['median']:.1f} us, p99 "
+                    f"  worker frames (every one, from the worker's log): {ms(frames['wall'])}; CPU a "
+                    f"control step median {frames['cpu_per_step_us']['median']:.1f} us, p99 "
                     f"{frames['cpu_per_step_us']['p99']:.1f} us; late starts {ms(frames['late'])}; requests "
-                    f"served between frames {ms(frames['serving'])}; garbage "
-                    f"collector pauses {frames['gc_pauses']['n']}" + (f", longest {gc_max:.1f} ms" if gc_max else ""),
+                    f"served between frames {ms(frames['serving'])}; garbage collector pauses "
+                    f"{frames['gc_pauses']['n']}" + (f", longest {gc_max:.1f} ms" if gc_max else ""),
                     "  slowest frames, at " + "; ".join(_frame_text(f) for f in frames["slowest"][:3])]
             if p["simulations_lost_real_time_at"]:
                 lines.append("  runs that lost real time, by when (s into the run: runs): " + ", ".join(
                     f"{t:.1f}: {n}" for t, n in p["simulations_lost_real_time_at"]))
                 for loss in frames["before_losses"]:
                     if loss["frame"] is not None:
-                        lines.append(f"    the slowest frame in the second before the loss at {loss['at_s']:.1f} s, "
-                                     f"at {_frame_text(loss['frame'])}")
+                        lines.append(f"    the slowest frame in the second before the loss at "
+                                     f"{loss['at_s']:.1f} s, at {_frame_text(loss['frame'])}")
         steal = p["steal"]
         if steal["cpus"]:
             w = steal["worst_second"]
