@@ -380,7 +380,7 @@ def _worker_main(conn, nice: int, cores: set[int] | None = None) -> None:
                 began = time.perf_counter()
                 # Up to the next tick, SERVE_BUDGET at most: a frame due waits for one request at most.
                 budget = min(SERVE_BUDGET, max(0.0, clock.next - began)) if playing else SERVE_BUDGET
-                served = _serve_waiting(conn, runs, budget, log, backlog)
+                served = _serve_waiting(conn, runs, backlog, budget, log)
                 if playing:  # time a frame may have waited for
                     log.serving += time.perf_counter() - began
                 if not served:
@@ -389,8 +389,8 @@ def _worker_main(conn, nice: int, cores: set[int] | None = None) -> None:
         return
 
 
-def _serve_waiting(conn, runs: dict, budget: float = SERVE_BUDGET, log: FrameLog | None = None,
-                   backlog: collections.deque | None = None) -> bool:
+def _serve_waiting(conn, runs: dict, backlog: collections.deque, budget: float = SERVE_BUDGET,
+                   log: FrameLog | None = None) -> bool:
     """Serve the requests waiting, in order: those left in `backlog` by the last call, then the lists
     in the pipe, until none is left or `budget` seconds have gone (one request at least); a list cut
     short leaves its rest in `backlog`. False when told to stop.
@@ -398,7 +398,6 @@ def _serve_waiting(conn, runs: dict, budget: float = SERVE_BUDGET, log: FrameLog
     The budget holds within a list: the server's sender thread sends what queued up as one list, and
     in the second a class presses Reset that is several rebuilt simulations (2-4 ms each), which
     served at once held a frame up by 13-15 ms."""
-    backlog = collections.deque() if backlog is None else backlog
     end = time.perf_counter() + budget
     while True:
         if not backlog:

@@ -344,30 +344,30 @@ def test_a_worker_serves_every_request_list_waiting_in_its_pipe_within_its_budge
     import multiprocessing as mp
 
     server, worker = mp.Pipe()
+    backlog = collections.deque()
     try:
         for req in range(1, 6):  # five pipe messages, one request each
             server.send([("ping", 0, req, ())])
-        assert simpool._serve_waiting(worker, {})
+        assert simpool._serve_waiting(worker, {}, backlog)
         assert not worker.poll(0), "every waiting list served"
         replies = [server.recv() for _ in range(5)]
         assert [r[0][2] for r in replies] == [1, 2, 3, 4, 5], "answered in order"
         for req in range(6, 9):
             server.send([("ping", 0, req, ())])
-        assert simpool._serve_waiting(worker, {}, budget=0.0)
+        assert simpool._serve_waiting(worker, {}, backlog, budget=0.0)
         assert server.recv()[0][2] == 6 and worker.poll(0), "past its budget: the rest at the next frame"
-        assert simpool._serve_waiting(worker, {})
+        assert simpool._serve_waiting(worker, {}, backlog)
         assert [server.recv()[0][2] for _ in range(2)] == [7, 8]
         # The budget holds within a list: its rest waits in the backlog, served before newer lists.
-        backlog = collections.deque()
         server.send([("ping", 0, req, ()) for req in (10, 11, 12)])
         server.send([("ping", 0, 13, ())])
-        assert simpool._serve_waiting(worker, {}, budget=0.0, backlog=backlog)
+        assert simpool._serve_waiting(worker, {}, backlog, budget=0.0)
         assert [r[2] for r in server.recv()] == [10] and [m[2] for m in backlog] == [11, 12]
-        assert simpool._serve_waiting(worker, {}, backlog=backlog)
+        assert simpool._serve_waiting(worker, {}, backlog)
         assert [r[2] for r in server.recv()] == [11, 12] and [r[2] for r in server.recv()] == [13]
         assert not backlog and not worker.poll(0)
         server.send([("stop", 0, None, ())])
-        assert simpool._serve_waiting(worker, {}) is False, "told to stop"
+        assert simpool._serve_waiting(worker, {}, backlog) is False, "told to stop"
     finally:
         server.close()
         worker.close()
