@@ -50,6 +50,7 @@ runs the reference path (``fast=False``) takes ``Simulation.step`` for the whole
 
 from __future__ import annotations
 
+import collections
 import math
 from collections import Counter
 from collections.abc import Sequence
@@ -72,6 +73,11 @@ against 26.2-26.4, 8 tabs 21.7 against 25.6 (in their own spaces the break-even 
 and for mixed ones alike). A group with another choice (the reference path, about 250 us) is stepped
 together from one simulation on, its covered members too: next to a lock-step that runs anyway, one
 covered member costs about what it costs alone and two or more cost less."""
+
+MEMBER_CACHE = 16
+"""Choices of essential variables (in a group's row order) whose per-simulation arrays a scene's
+kinematics keep for later frames (the latest used): a frame whose members' choices are those of an
+earlier one builds no arrays (0.4-1 ms of a class's 14 ms frames, with mixed choices)."""
 
 SHARE_FROM = 2
 """The fewest plants of a lock-step that step in one shared chipmunk space (:mod:`hybridviz.shared_space`)
@@ -292,20 +298,17 @@ class _Group:
             shared = kin.constants["shared"] = self._shared_constants(c)
         self.W, self.L_v, self.virtual_cols, self.virtual_in_order = shared
         controllers = [sim._controller for sim in self.sims]
-        choices = [_choice(d) for d in controllers]
-        self.mixed = len(set(choices)) > 1
-        self.E_p, self.E_f = c.E_p, c.E_f  # one choice's (a mixed group's are in members)
-        self.V, self.M_f = self._force_filter(c.E_f)
-        M_fs = [self._force_filter(d.E_f)[1] for d in controllers] if self.mixed else [self.M_f]
-        self.union = (np.array(sorted({a for d in controllers for a in d.essential_axes}), dtype=int)
-                      if self.mixed else None)  # the axes any member holds essential
-        key = (self.mode, ("axes", *self.union.tolist()) if self.mixed else choices[0])
-        constants = kin.constants.get(key)
-        if constants is None:  # the affine map, with what a single choice fixes folded in
-            constants = kin.constants[key] = (self._map(np.eye(3)[:, self.union], None, square=False)
-                                              if self.mixed else self._map(c.E_p, self.M_f, square=True))
-        self.__dict__.update(constants)
-        self._prepare_members(controllers, M_fs)
+        choices = tuple(_choice(d) for d in controllers)
+        known = kin.constants.setdefault("members", collections.OrderedDict())
+        bundle = known.get((self.mode, choices))
+        if bundle is None:  # what these choices, in this order, fix (read only: shared by later frames)
+            bundle = self._essentials(c, controllers, choices)
+            known[(self.mode, choices)] = bundle
+            while len(known) > MEMBER_CACHE:
+                known.popitem(last=False)
+        else:
+            known.move_to_end((self.mode, choices))
+        self.__dict__.update(bundle)
         self.pow2 = 2.0 ** np.arange(n)
         # Row layout: the record tuple's numbers (Simulation's _record_layout, with the widest alpha),
         # then contact, saturation bits and the closure violation.
@@ -328,6 +331,31 @@ class _Group:
         self.dragging = bool((self.state["offset"] != self.state["applied"]).any())
         self._views = (None,)
         self._hosts, self._hosted, self._whole = [], [], None  # shared chipmunk spaces: _share_plants
+
+    def _essentials(self, c: Controller, controllers: list[Controller], choices: tuple) -> dict:
+        """The attributes the members' choices of essential variables fix (``choices``, in row order;
+        c: the first member's controller): E_p, E_f, V, M_f, mixed and union, the affine map's
+        constants (:meth:`_map`) and the per-simulation arrays (:meth:`_prepare_members`), these made
+        read only (a later frame's group of the same choices shares them)."""
+        before = set(self.__dict__)
+        self.mixed = len(set(choices)) > 1
+        self.E_p, self.E_f = c.E_p, c.E_f  # one choice's (a mixed group's are in members)
+        self.V, self.M_f = self._force_filter(c.E_f)
+        M_fs = [self._force_filter(d.E_f)[1] for d in controllers] if self.mixed else [self.M_f]
+        self.union = (np.array(sorted({a for d in controllers for a in d.essential_axes}), dtype=int)
+                      if self.mixed else None)  # the axes any member holds essential
+        key = (self.mode, ("axes", *self.union.tolist()) if self.mixed else choices[0])
+        constants = self.kin.constants.get(key)
+        if constants is None:  # the affine map, with what a single choice fixes folded in
+            constants = self.kin.constants[key] = (self._map(np.eye(3)[:, self.union], None, square=False)
+                                                   if self.mixed else self._map(c.E_p, self.M_f, square=True))
+        self.__dict__.update(constants)
+        self._prepare_members(controllers, M_fs)
+        bundle = {name: value for name, value in self.__dict__.items() if name not in before}
+        for value in (self.E_f_all, *self.members.values()):  # the arrays made here
+            for a in value if isinstance(value, tuple) else (value,):
+                a.flags.writeable = False
+        return bundle
 
     def _shared_constants(self, c: Controller) -> tuple:
         """(W, L_v, virtual columns, whether they follow the robot's): W (3k, m) an orthonormal basis of
@@ -590,6 +618,11 @@ class _Group:
             return
         for start in range(0, len(rows), shared_space.CAPACITY):
             chunk = [plants[i] for i in rows[start:start + shared_space.CAPACITY]]
+            host = chunk[0]._host
+            if (host is not None and host not in self._hosts and len(host.plants) == len(chunk)
+                    and all(a is b for a, b in zip(chunk, host.plants))):  # as the last frame left them
+                self._hosts.append(host)
+                continue
             known = Counter(p._host for p in chunk if p._host is not None and p._host not in self._hosts)
             host = next((h for h, _ in known.most_common() if h.accepts(chunk[0])), None)
             if host is None:

@@ -619,3 +619,61 @@ def test_mechanisms_of_one_scene_object_share_their_kinematics_while_it_lives():
     del first, again, scene
     gc.collect()
     assert key not in batch_kinematics._OF_SCENE, "gone with the scene object"
+
+
+def test_frames_of_the_same_choices_share_the_member_arrays_and_spaces(monkeypatch):
+    """A worker steps the same tabs frame after frame: a group whose members' choices (in row order)
+    are an earlier frame's takes that frame's per-simulation arrays (read only), its plants stay in
+    the same shared space with no membership change, and the runs are those of each stepped alone.
+    A changed choice builds its own arrays; the cache keeps MEMBER_CACHE choice sequences."""
+    scene = load_scene("jig_hand")
+    choices = [None, (("y",), None), (("x",), None), (None, ()), (("phi", "x"), None), (("y",), None)]
+
+    def make():
+        sims = [Simulation(scene, settings=_settings(scene, c)) for c in choices]
+        for i, sim in enumerate(sims):
+            sim.set_target_offset(np.array(OFFSET["jig_hand"]) * (i - 2))
+        return sims
+
+    groups = []
+
+    class Kept(batch._Group):
+        def __init__(self, sims, counts):
+            super().__init__(sims, counts)
+            groups.append(self)
+
+    batched, alone = make(), make()
+    with monkeypatch.context() as patch:
+        patch.setattr(batch, "_Group", Kept)
+        patch.setattr(batch, "MEMBER_CACHE", 2)
+        for _ in range(3):
+            batch.step_many(batched, [40] * len(batched))
+        first, later = groups[0], groups[1:]
+        for g in later:
+            assert g.mixed and all(g.members[name] is first.members[name] for name in first.members)
+        assert not first.members["keep_A"].flags.writeable and not first.E_f_all.flags.writeable
+        host = batched[0]._plant._host
+        versions = host.version if host is not None else None
+        batch.step_many(batched, [40] * len(batched))
+        if host is not None:  # shared spaces (this file runs every test with and without)
+            assert all(sim._plant._host is host for sim in batched)
+            assert host.version == versions, "no plant moved in or out between equal frames"
+        batched[1].set_settings(_settings(scene, (("x",), None)))
+        batch.step_many(batched, [40] * len(batched))
+        changed = groups[-1]
+        assert changed.members["axes"] is not first.members["axes"]
+        assert changed.members["axes"][1].tolist() != first.members["axes"][1].tolist()
+        for order in (batched[::-1], batched[1:] + batched[:1]):  # two more sequences: the first goes
+            batch.step_many(order, [0] * len(order))  # counts of zero build no group
+            batch.step_many(order, [1] * len(order))
+        known = batch_kinematics.kinematics_of(batched[0].mechanism, batched[0]._controller).constants["members"]
+        assert len(known) == 2 and ("west_asada", tuple(batch._choice(s._controller) for s in batched)) not in known
+    for _ in range(4):
+        _alone(alone, [40] * len(alone))
+    alone[1].set_settings(_settings(scene, (("x",), None)))
+    _alone(alone, [40] * len(alone))
+    for order in (alone[::-1], alone[1:] + alone[:1]):
+        _alone(order, [1] * len(order))
+    for i, (sim, other) in enumerate(zip(batched, alone)):
+        _assert_same_runs(sim.records, other.records, f"simulation {i}")
+        _assert_same_state(sim, other, f"simulation {i}")
