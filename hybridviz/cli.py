@@ -1,4 +1,4 @@
-"""The command line: ``python app.py [serve|snapshot|simulate|bench|load] ...``.
+"""The command line: ``python app.py [serve|snapshot|simulate|bench|load|soak|hostcheck] ...``.
 
 Every user error prints one line ``error: ...`` on stderr and exits with code 2, never a traceback.
 Commands other than ``snapshot`` live in their own modules (imported only when used), each with
@@ -22,6 +22,7 @@ COMMANDS = {
     "bench": ("hybridviz.bench", "measure analysis refresh, control step, real-time factor, memory"),
     "load": ("hybridviz.ui.load", "simulate a class of students against a live server on 127.0.0.1"),
     "soak": ("hybridviz.bench", "many analysis refreshes and simulated minutes; memory before and after"),
+    "hostcheck": ("hybridviz.hostcheck", "is this machine steady? the same work on every core, window by window"),
 }
 MODES = ("west_asada", "p_ap", "selection", "no_force")
 
@@ -40,7 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
                      "position/force control, taught in the browser.")
     sub = parser.add_subparsers(dest="command", parser_class=_Parser)
     adders = {"serve": _serve_arguments, "snapshot": add_arguments, "simulate": _simulate_arguments,
-              "bench": _bench_arguments, "load": _load_arguments, "soak": _soak_arguments}
+              "bench": _bench_arguments, "load": _load_arguments, "soak": _soak_arguments,
+              "hostcheck": _hostcheck_arguments}
     for name, (_, help_text) in COMMANDS.items():
         adders[name](sub.add_parser(name, help=help_text, description=help_text))
     return parser
@@ -76,6 +78,11 @@ def _load_arguments(p: argparse.ArgumentParser) -> None:
 def _soak_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--refreshes", type=int, default=100_000, help="analysis refreshes")
     p.add_argument("--minutes", type=float, default=10.0, help="simulated minutes")
+    p.add_argument("--json", action="store_true", help="print the figures as JSON")
+
+
+def _hostcheck_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--duration", type=float, default=60.0, help="seconds to measure (default 60)")
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
 
 
