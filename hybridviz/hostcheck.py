@@ -7,7 +7,8 @@ less than half of the core's median is a slow window, and slow windows on every 
 often than independent slowdowns would give, are the host slowing the whole virtual machine. A worker
 due a fraction u of its core that runs at a fraction s of its speed (s < u) for a time D falls
 (1 - s / u) D further behind the wall clock: a class's worker (u about 0.42) at a tenth of its speed for
-130 ms loses what a simulation may (``simpool.LAG_LIMIT``, 100 ms), and no program rides that out.
+130 ms loses what a simulation may (``simpool.LAG_LIMIT``, 100 ms). Slicing the same work differently
+does not change that; only a smaller u does (at u = 0.21, the same stall costs 68 ms).
 
 Why: on this project's virtual machine the class's losses of real time came in stalls of the worker
 that the same work showed offline too (README, Performance); this command measures the machine alone,
