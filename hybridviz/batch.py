@@ -77,7 +77,8 @@ covered member costs about what it costs alone and two or more cost less."""
 MEMBER_CACHE = 16
 """Choices of essential variables (in a group's row order) whose per-simulation arrays a scene's
 kinematics keep for later frames (the latest used): a frame whose members' choices are those of an
-earlier one builds no arrays (0.4-1 ms of a class's 14 ms frames, with mixed choices)."""
+earlier one builds no arrays (mixed choices, 30 tabs: the group's build 430-460 -> 160 us offline;
+0.6-0.7 ms at the median of a class's 14 ms frames before)."""
 
 SHARE_FROM = 2
 """The fewest plants of a lock-step that step in one shared chipmunk space (:mod:`hybridviz.shared_space`)
