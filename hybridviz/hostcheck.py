@@ -21,7 +21,7 @@ import argparse
 import json
 import math
 import multiprocessing as mp
-import os
+import queue
 import sys
 import time
 
@@ -35,7 +35,9 @@ SLOW = 0.5  # a window holding less than this fraction of its core's median is s
 
 def _probe(core: int, seconds: float, window: float, out) -> None:
     """Count the work units of each `window` on `core` for `seconds`; put (core, counts) in `out`."""
-    os.sched_setaffinity(0, {core})
+    from hybridviz.simpool import pin_threads
+
+    pin_threads({core})  # every thread (numpy's too); where the platform cannot, the probe runs unpinned
     A = np.random.default_rng(core).random((30, 5, 5)) + 5.0 * np.eye(5)
     start = time.perf_counter()
     end, edge, done, counts = start + seconds, start + window, 0, []
@@ -63,6 +65,10 @@ def measure(seconds: float, window: float = WINDOW, cores: list[int] | None = No
         p.start()
     try:
         counts = dict(out.get(timeout=seconds + 60.0) for _ in procs)
+    except queue.Empty:
+        codes = [p.exitcode for p in procs]
+        raise HybridvizError(f"hostcheck: a probe process did not report (exit codes {codes}); "
+                             "run it again with nothing else running") from None
     finally:
         for p in procs:
             p.join(timeout=5.0)
