@@ -165,16 +165,26 @@ def _inverse(A: np.ndarray, pad: tuple[np.ndarray, np.ndarray, np.ndarray] | Non
     the own block alone (k = kept, tr(A) is the own block's, tr((A + identity)^-1) - padded the own
     inverse's), so the identity neither hides an ill-conditioned block nor makes a good one look bad.
     No own rows: ok.
+
+    The bound is also at least k^2 (``tr(A) tr(A^-1) >= k^2`` for such matrices): one below it (to
+    rounding) is the inverse of a numerically singular matrix, whose trace can come out small or
+    negative (about a third of 5 x 5 Gram matrices of rows equal to 1e-9).
     """
     if pad is not None:
         identity, padded, kept = pad
         A_inv = _stacked_inverse(A + identity)
         own_trace = np.trace(A_inv, axis1=1, axis2=2) - padded
-        return A_inv, kept * np.trace(A, axis1=1, axis2=2) * own_trace <= control.FAST_COND_LIMIT
+        bound = kept * np.trace(A, axis1=1, axis2=2) * own_trace
+        return A_inv, (bound <= control.FAST_COND_LIMIT) & (bound >= kept ** 3 * SPD_BOUND_FLOOR)
     k = A.shape[-1]
     A_inv = 1.0 / A if k == 1 else _stacked_inverse(A)
     bound = np.trace(A, axis1=1, axis2=2) * np.trace(A_inv, axis1=1, axis2=2)
-    return A_inv, bound <= control.FAST_COND_LIMIT / k
+    return A_inv, (bound <= control.FAST_COND_LIMIT / k) & (bound >= k * k * SPD_BOUND_FLOOR)
+
+
+SPD_BOUND_FLOOR = 1.0 - 1e-9
+""":func:`_inverse`'s lower bound ``k^2`` on ``tr(A) tr(A^-1)``, less rounding (``hybridviz/_lockstep.c``
+applies the same)."""
 
 
 def _padding(keep: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

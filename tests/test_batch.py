@@ -214,6 +214,27 @@ def _gram_with_bound(ratio: float, rng) -> np.ndarray:
     return Q @ np.diag([1.0, 1.0, s]) @ Q.T
 
 
+def test_numerically_singular_gram_matrices_are_refused():
+    """Gram matrices of two rows equal to 1e-9 (cond about 1e18): numpy's inverse is noise, whose trace
+    comes out negative or small for about a third of them; the guard refuses every one (the bound is
+    at least k^2), padded or not, and keeps well-conditioned ones."""
+    rng = np.random.default_rng(4)
+    A = rng.normal(size=(300, 5, 5))
+    A[:, 4] = A[:, 0] * (1 + 1e-9) + 1e-12
+    G = A @ A.transpose(0, 2, 1)
+    good = rng.normal(size=(300, 5, 5))
+    good = good @ good.transpose(0, 2, 1) + 5 * np.eye(5)
+    _, ok = batch._inverse(np.concatenate((G, good)))
+    assert not ok[:300].any() and ok[300:].all()
+    keep = np.ones((600, 6))
+    keep[:, 2] = 0.0  # a padded row and column in the middle
+    padded = np.zeros((600, 6, 6))
+    rows = [0, 1, 3, 4, 5]
+    padded[np.ix_(range(600), rows, rows)] = np.concatenate((G, good))
+    _, ok = batch._inverse(padded, batch._padding(keep))
+    assert not ok[:300].any() and ok[300:].all()
+
+
 def test_padded_inverse_is_the_own_blocks_with_its_guard():
     """Gram matrices with zero rows and columns on the padding (at any positions): the own block's inverse
     (np.linalg.inv), an identity block, zero coupling, and the guard the own block alone gets from the
