@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import collections
 import math
+import warnings
 from collections import Counter
 from collections.abc import Sequence
 from contextlib import contextmanager
@@ -63,6 +64,34 @@ from hybridviz import control, shared_space
 from hybridviz.batch_kinematics import kinematics_of
 from hybridviz.control import ARBITRARY_STIFFNESS, Controller
 from hybridviz.sim import Simulation, StepRecord, _record_of
+
+LOCKSTEP_ABI = 1
+"""The interface of the compiled motion loop (``hybridviz/_lockstep.c``'s ABI) this module calls."""
+
+
+def _compiled_lockstep():
+    """The compiled motion loop, or None where it was not built (no C compiler at install: the numpy
+    path runs the same arithmetic) or is stale (built from an older ``_lockstep.c``: reinstall)."""
+    try:
+        from hybridviz import _lockstep
+    except ImportError:
+        return None
+    if getattr(_lockstep, "ABI", None) != LOCKSTEP_ABI:
+        warnings.warn(f"hybridviz/_lockstep was built for ABI {getattr(_lockstep, 'ABI', None)}, this code "
+                      f"needs {LOCKSTEP_ABI}: using the numpy path; rebuild it with `pip install -e .`",
+                      RuntimeWarning, stacklevel=2)
+        return None
+    return _lockstep
+
+
+COMPILED = _compiled_lockstep()
+"""The compiled motion loop the lock-step uses (module ``hybridviz._lockstep``), or None: the numpy
+path (``_Group._essential_motion``), which is also its reference in the tests."""
+
+
+def motion_loop() -> str:
+    """Which motion loop the lock-step runs, for the benchmark and load reports: "compiled" or "numpy"."""
+    return "numpy" if COMPILED is None else "compiled"
 
 MIN_COVERED_GROUP = 7
 """Where the controller's fast path covers every member's choice (``Simulation.step`` about 25-90 us a
@@ -341,6 +370,10 @@ class _Group:
         self.fresh = bool(self.state["first"].any() or np.isnan(self.state["x0"]).any())
         self.dragging = bool((self.state["offset"] != self.state["applied"]).any())
         self._views = (None,)
+        self._compiled = COMPILED
+        self._u = (self.slice_A.stop - self.slice_A.start) // n - k3  # A's rows of essential motions
+        self._t0 = kin._slices[1].start  # J_t's columns in the affine map's output
+        self._no_hold = np.empty(0, dtype=bool)
         self._hosts, self._hosted, self._whole = [], [], None  # shared chipmunk spaces: _share_plants
 
     def _essentials(self, c: Controller, controllers: list[Controller], choices: tuple) -> dict:
@@ -735,10 +768,7 @@ class _Group:
             states = [p.read_state() if a else None for p, a in zip(plants, alive)]
             raw = np.array([state[0] + state[1] + p._wrench + [p.in_contact] if a else self._stand_in()
                             for state, p, a in zip(states, plants, alive)])
-        row = self.rows[s, :b]
-        contact = raw[:, -1:]
-        self.everyone_in_contact = bool(contact.all())
-        new, ok, tau = self._control(st, raw[:, :nr], raw[:, nr:2 * nr], raw[:, 2 * nr:-1], contact, row)
+        new, ok, tau = self._control(st, raw, self.rows[s, :b])
         if not everyone:
             ok &= alive
         self._step_plants(plants, tau, states, ok, s)
@@ -788,23 +818,27 @@ class _Group:
         self.sims[i]._plant._leave_host()
 
     # ---------------------------------------------------------------------------- the controller
-    def _control(self, st: dict, theta, theta_dot, f_m, in_contact, row) -> tuple[dict, np.ndarray,
-                                                                                  np.ndarray]:
+    def _control(self, st: dict, raw: np.ndarray, row: np.ndarray) -> tuple[dict, np.ndarray, np.ndarray]:
         """One controller step of B simulations: (the new state, ok (B,), torques (B, n_robot) [N m]).
 
-        st: the state and per-simulation arrays (B, ...) (:meth:`_prefix`); theta, theta_dot: (B,
-        n_robot) [rad, rad/s]; f_m: (B, 3k) the wrench sensor (robot on environment); in_contact (B, 1),
-        1.0 or 0.0. Fills row (B, width + 3): the record's numbers (t as the step index), then contact,
-        saturation bits, closure violation. ok is False where a guard failed (that simulation's step
-        runs alone instead).
+        st: the state and per-simulation arrays (B, ...) (:meth:`_prefix`); raw (B, raw_width): the
+        plants' readings, theta, theta_dot (n_robot each) [rad, rad/s], f_m (3k) the wrench sensor
+        (robot on environment) and in_contact, 1.0 or 0.0. Fills row (B, width + 3): the record's
+        numbers (t as the step index), then contact, saturation bits, closure violation. ok is False
+        where a guard failed (that simulation's step runs alone instead).
         """
+        nr = self.nr
+        theta, theta_dot, f_m, in_contact = raw[:, :nr], raw[:, nr:2 * nr], raw[:, 2 * nr:-1], raw[:, -1:]
+        self.everyone_in_contact = bool(in_contact.all())
         z = self.kin.features(theta)
         out = z @ self.L + self.b
         q, pose, J_t, J_c, violation, gravity = self.kin.unpack(theta, out, z)
         qd = self._rates(out, theta_dot)
         new = {"steps": st["steps"] + 1}
         target, error_pose, v_r = self._target(st, pose, new)
-        if self.fast_motion:
+        if self.fast_motion and self._compiled is not None:
+            theta_d, tau, ok = self._compiled_motion(st, out, q, qd, raw, v_r, error_pose)
+        elif self.fast_motion:
             theta_d, tau, ok = self._essential_motion(st, out, q, qd, theta, theta_dot, J_t, v_r, error_pose,
                                                       in_contact)
         else:
@@ -905,6 +939,22 @@ class _Group:
             Gt_inv, good = _inverse(J_t @ J_tT)
             x = _mv(J_tT, _mv(Gt_inv, self.k_a * error_pose + self.d_a * v_r)) - self.d_a * qd
             tau, ok = self._held(st, tau, (x - _mv(A_T, _mv(Gamma_inv, _mv(A, x))))[:, :nr], ok, good)
+        return theta_d, tau, ok
+
+    def _compiled_motion(self, st, out, q, qd, raw, v_r, error_pose):
+        """:meth:`_essential_motion`'s (theta_d, tau, ok) from the compiled loop (``hybridviz/_lockstep.c``,
+        the same arithmetic one simulation at a time)."""
+        B, n, nr = len(q), self.n, self.nr
+        theta_d, tau, ok = np.empty((B, n)), np.empty((B, nr)), np.empty(B, dtype=bool)
+        hold = st["hold"] if self.hold_any and not self.hold_all else self._no_hold
+        self._compiled.essential_motion(
+            out, st["keep_A"] if self.mixed else self._no_hold, st["theta_d"], raw, np.ascontiguousarray(q),
+            np.ascontiguousarray(qd), np.ascontiguousarray(self._essential(st, v_r)), error_pose,
+            np.ascontiguousarray(v_r), hold, theta_d, tau, ok, B, n, nr, self.k3, self._u, out.shape[1],
+            raw.shape[1], self.slice_A.start, -1 if self.slice_K is None else self.slice_K.start,
+            -1 if self.slice_K is None or self.slice_LJ is None else self.slice_LJ.start, self._t0,
+            self.m, self.dt, *self.gains[:2], self.k_a, self.d_a, control.FAST_COND_LIMIT,
+            self.everyone_in_contact, (2 if not self.hold_all else 1) if self.hold_any else 0)
         return theta_d, tau, ok
 
     def _A(self, st: dict, out: np.ndarray) -> np.ndarray:

@@ -26,14 +26,20 @@ SERIES = ("q", "qd", "tau", "contact_force", "force_target", "ee_position", "ee_
 REL = 1e-9
 
 
-@pytest.fixture(autouse=True, params=["shared spaces", "own spaces"])
+@pytest.fixture(autouse=True, params=["shared spaces", "own spaces", "numpy motion"])
 def every_group_in_lock_step(monkeypatch, request):
     """Groups of every size run the lock-step here (covered choices need MIN_COVERED_GROUP otherwise),
-    every test twice: the plants of any number of them in shared chipmunk spaces where they can
-    (SHARE_FROM 1), and each in its own; a plant made to fail (_break_plant) steps in its own space,
-    where Plant.step_values runs."""
+    every test three times: the plants of any number of them in shared chipmunk spaces where they can
+    (SHARE_FROM 1), and each in its own, both with the compiled motion loop (batch.COMPILED, which must
+    have been built); and in shared spaces with the numpy path instead ("numpy motion"). A plant made
+    to fail (_break_plant) steps in its own space, where Plant.step_values runs."""
     monkeypatch.setattr(batch, "MIN_COVERED_GROUP", 1)
-    monkeypatch.setattr(batch, "SHARE_FROM", 1 if request.param == "shared spaces" else 10**6)
+    monkeypatch.setattr(batch, "SHARE_FROM", 10**6 if request.param == "own spaces" else 1)
+    if request.param == "numpy motion":
+        monkeypatch.setattr(batch, "COMPILED", None)
+    else:
+        assert batch.COMPILED is not None, ("hybridviz._lockstep is not built: install with a C compiler "
+                                            "(`pip install -e .`)")
     can_share = shared_space.can_share
     monkeypatch.setattr(shared_space, "can_share", lambda plant: not hasattr(plant, "broken") and can_share(plant))
 
@@ -193,9 +199,8 @@ def test_group_filters_equal_the_controllers(scene_name, mode, choices):
     f_m = np.array([sim._plant._wrench for sim in sims]) + rng.normal(0.0, 0.5, (B, group.k3))
     group.rows = np.zeros((1, B, group.width + 3))
     group._views = (None,)
-    group.everyone_in_contact = True
     st = group._prefix(B)
-    new, ok, tau = group._control(st, theta, theta_dot, f_m, np.ones((B, 1)), group.rows[0])
+    new, ok, tau = group._control(st, np.hstack((theta, theta_dot, f_m, np.ones((B, 1)))), group.rows[0])
     assert ok.all()
     for i, sim in enumerate(sims):
         c = sim._controller
@@ -543,9 +548,23 @@ def test_a_simulation_past_a_guard_takes_the_step_alone(monkeypatch, choices):
         sim.set_target_offset([0.01 * i, 0.0, 0.0])
         other.set_target_offset([0.01 * i, 0.0, 0.0])
     monkeypatch.setattr(batch, "_inverse", flaky)
+    compiled = batch.COMPILED
+    if compiled is not None:  # the compiled loop's guards too: every 7th call fails row 1
+
+        class Flaky:
+            @staticmethod
+            def essential_motion(*args):
+                compiled.essential_motion(*args)
+                calls.append(1)
+                ok = args[12]
+                if len(calls) % 7 == 0 and len(ok) > 1:
+                    ok[1] = False
+
+        monkeypatch.setattr(batch, "COMPILED", Flaky)
     batch.step_many(batched, [300, 300, 300])
     assert stepped_alone and set(stepped_alone) == {1}, "past the guard: Simulation.step(1)"
     monkeypatch.setattr(batch, "_inverse", original)
+    monkeypatch.setattr(batch, "COMPILED", compiled)
     _alone(alone, [300, 300, 300])
     for sim, other in zip(batched, alone):
         _assert_same_runs(sim.records, other.records, "jig_hand y with steps alone")
