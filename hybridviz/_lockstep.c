@@ -1,20 +1,27 @@
-/* The motion part of the lock-step's controller, one simulation at a time, compiled.
+/* The lock-step's inner loops compiled: the motion controller and the plants' contact sensors.
 
-   hybridviz.batch._Group._essential_motion computes it as some forty numpy calls on stacks (B, k, k)
-   of a class's tabs; each call costs microseconds of overhead on matrices of 3 to 5 rows. This is the
-   same arithmetic, West & Asada (1985) eq. (29) in the closed forms of batch.py's module docstring,
-   as one loop over the simulations: the numpy path stays the reference, and tests/test_lockstep.py
-   checks the two against each other to rounding (guards, padding, contact lost, the loose hold).
+   essential_motion: hybridviz.batch._Group._essential_motion computes it as some forty numpy calls on
+   stacks (B, k, k) of a class's tabs; each call costs microseconds of overhead on matrices of 3 to 5
+   rows. This is the same arithmetic, West & Asada (1985) eq. (29) in the closed forms of batch.py's
+   module docstring, as one loop over the simulations: the numpy path stays the reference, and
+   tests/test_lockstep.py checks the two against each other to rounding (guards, padding, contact lost,
+   the loose hold).
+
+   surface_sensors: a shared chipmunk space's contact sensors (hybridviz.shared_space), one Python
+   callback per plant and step there, read here with chipmunk's own functions (their addresses come
+   from pymunk's cffi library, pinned): bit for bit the same sums, in the same order (compiled with
+   -ffp-contract=off, as everything here), checked in tests/test_shared_space.py.
 
    Arrays are C-contiguous float64 buffers (bool for ok and hold), sizes checked against the
    dimensions given. Matrices here are at most MAXD x MAXD. */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
+#include <stdint.h>
 #include <string.h>
 
 #define MAXD 16
-#define ABI 1 /* batch.py refuses a build whose ABI differs (a stale extension after an update) */
+#define ABI 2 /* hybridviz.compiled refuses a build whose ABI differs (a stale extension after an update) */
 #define FLOOR (1.0 - 1e-9) /* batch.SPD_BOUND_FLOOR: tr(G) tr(G^-1) >= k^2 for a Gram matrix G */
 
 /* Inverse of a symmetric positive definite k x k matrix G by Cholesky; 0 where a pivot is not
@@ -133,6 +140,7 @@ PyDoc_STRVAR(essential_motion_doc,
 
 static PyObject *essential_motion(PyObject *self, PyObject *args)
 {
+    (void)self;
     Py_buffer b_out, b_keep, b_thd, b_raw, b_q, b_qd, b_ev, b_err, b_vr, b_hold, b_new, b_tau, b_ok;
     Py_ssize_t B;
     int n, nr, k3, u, W, RW, a0, k0, lj0, t0, m, everyone, hold_mode;
@@ -318,14 +326,107 @@ done:
     return result;
 }
 
+/* ---------------------------------------------------------------- the plants' contact sensors */
+typedef struct { double x, y; } Vect; /* chipmunk's cpVect (cpFloat is double in pymunk) */
+typedef void (*ArbiterFunc)(void *body, void *arbiter, void *data);
+typedef void (*EachArbiter)(void *body, ArbiterFunc func, void *data);
+typedef Vect (*TotalImpulse)(const void *arbiter);
+typedef void (*GetShapes)(const void *arbiter, void **a, void **b);
+
+typedef struct {
+    double x, y;
+    long count;
+    int single;
+    void *foot;
+    TotalImpulse impulse;
+    GetShapes shapes;
+} Reading;
+
+/* Plant._lean_sensors' read(): the foot's arbiters' total impulses, summed in chipmunk's order. */
+static void read_arbiter(void *body, void *arbiter, void *data)
+{
+    (void)body;
+    Reading *r = data;
+    if (!r->single) {
+        void *a, *b;
+        r->shapes(arbiter, &a, &b);
+        if (a != r->foot && b != r->foot)
+            return;
+    }
+    Vect v = r->impulse(arbiter);
+    r->x += v.x;
+    r->y += v.y;
+    r->count += 1;
+}
+
+PyDoc_STRVAR(surface_sensors_doc,
+"surface_sensors(bodies, feet, single, normals, raw, H, c0, RW, dt, each_arbiter, total_impulse,\n"
+"                get_shapes)\n\n"
+"The surface contact sensor of H plants in a shared space, as shared_space.SharedSpace.step reads it\n"
+"through Plant._lean_sensors' callbacks: raw[i, c0:c0 + 4] = (-f_x, -f_y, 0, in contact) with f the\n"
+"foot's arbiters' total impulse over dt and in contact where it has one pressing along the normal.\n\n"
+"bodies, feet (H,) uint64: the cpBody and foot cpShape pointers; single (H,) bool: the body has one\n"
+"shape (every arbiter is the foot's); normals (H, 2); raw (H, RW) float64, written; each_arbiter,\n"
+"total_impulse, get_shapes: the addresses of chipmunk's cpBodyEachArbiter, cpArbiterTotalImpulse and\n"
+"cpArbiterGetShapes (pymunk's cffi library).");
+
+static PyObject *surface_sensors(PyObject *self, PyObject *args)
+{
+    (void)self;
+    Py_buffer b_bodies, b_feet, b_single, b_normals, b_raw;
+    Py_ssize_t H;
+    int c0, RW;
+    double dt;
+    unsigned long long f_each, f_impulse, f_shapes;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*w*niidKKK:surface_sensors", &b_bodies, &b_feet, &b_single, &b_normals,
+                          &b_raw, &H, &c0, &RW, &dt, &f_each, &f_impulse, &f_shapes))
+        return NULL;
+    Py_buffer *all[] = {&b_bodies, &b_feet, &b_single, &b_normals, &b_raw};
+    PyObject *result = NULL;
+    if (H < 0 || c0 < 0 || c0 + 4 > RW || !f_each || !f_impulse || !f_shapes) {
+        PyErr_SetString(PyExc_ValueError, "_lockstep.surface_sensors: inconsistent dimensions or a null function");
+        goto done;
+    }
+    if (!check(&b_bodies, H, 8, "bodies") || !check(&b_feet, H, 8, "feet") || !check(&b_single, H, 1, "single")
+        || !check(&b_normals, 2 * H, sizeof(double), "normals") || !check(&b_raw, H * RW, sizeof(double), "raw"))
+        goto done;
+    const unsigned long long *bodies = b_bodies.buf, *feet = b_feet.buf;
+    const char *single = b_single.buf;
+    const double *normals = b_normals.buf;
+    double *raw = b_raw.buf;
+    EachArbiter each = (EachArbiter)(uintptr_t)f_each;
+    for (Py_ssize_t i = 0; i < H; i++) {
+        if (!bodies[i]) {
+            PyErr_SetString(PyExc_ValueError, "_lockstep.surface_sensors: a null body");
+            goto done;
+        }
+        Reading r = {0.0, 0.0, 0, single[i], (void *)(uintptr_t)feet[i], (TotalImpulse)(uintptr_t)f_impulse,
+                     (GetShapes)(uintptr_t)f_shapes};
+        each((void *)(uintptr_t)bodies[i], read_arbiter, &r);
+        const double fx = r.x / dt, fy = r.y / dt;
+        double *row = raw + i * RW + c0;
+        row[0] = -fx;
+        row[1] = -fy;
+        row[2] = 0.0; /* the moment about the foot is ignored, as in Plant.step_values */
+        row[3] = (r.count && fx * normals[2 * i] + fy * normals[2 * i + 1] > 0.0) ? 1.0 : 0.0;
+    }
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    for (size_t i = 0; i < sizeof(all) / sizeof(all[0]); i++)
+        PyBuffer_Release(all[i]);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"essential_motion", essential_motion, METH_VARARGS, essential_motion_doc},
+    {"surface_sensors", surface_sensors, METH_VARARGS, surface_sensors_doc},
     {NULL, NULL, 0, NULL},
 };
 
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT, "_lockstep",
-    "The lock-step's motion controller compiled (hybridviz.batch; reference: its numpy path).", -1, methods,
+    "The lock-step's motion controller and contact sensors compiled (hybridviz.compiled).", -1, methods,
 };
 
 PyMODINIT_FUNC PyInit__lockstep(void)

@@ -52,7 +52,6 @@ from __future__ import annotations
 
 import collections
 import math
-import warnings
 from collections import Counter
 from collections.abc import Sequence
 from contextlib import contextmanager
@@ -60,38 +59,10 @@ from itertools import chain
 
 import numpy as np
 
-from hybridviz import control, shared_space
+from hybridviz import compiled, control, shared_space
 from hybridviz.batch_kinematics import kinematics_of
 from hybridviz.control import ARBITRARY_STIFFNESS, Controller
 from hybridviz.sim import Simulation, StepRecord, _record_of
-
-LOCKSTEP_ABI = 1
-"""The interface of the compiled motion loop (``hybridviz/_lockstep.c``'s ABI) this module calls."""
-
-
-def _compiled_lockstep():
-    """The compiled motion loop, or None where it was not built (no C compiler at install: the numpy
-    path runs the same arithmetic) or is stale (built from an older ``_lockstep.c``: reinstall)."""
-    try:
-        from hybridviz import _lockstep
-    except ImportError:
-        return None
-    if getattr(_lockstep, "ABI", None) != LOCKSTEP_ABI:
-        warnings.warn(f"hybridviz/_lockstep was built for ABI {getattr(_lockstep, 'ABI', None)}, this code "
-                      f"needs {LOCKSTEP_ABI}: using the numpy path; rebuild it with `pip install -e .`",
-                      RuntimeWarning, stacklevel=2)
-        return None
-    return _lockstep
-
-
-COMPILED = _compiled_lockstep()
-"""The compiled motion loop the lock-step uses (module ``hybridviz._lockstep``), or None: the numpy
-path (``_Group._essential_motion``), which is also its reference in the tests."""
-
-
-def motion_loop() -> str:
-    """Which motion loop the lock-step runs, for the benchmark and load reports: "compiled" or "numpy"."""
-    return "numpy" if COMPILED is None else "compiled"
 
 MIN_COVERED_GROUP = 7
 """Where the controller's fast path covers every member's choice (``Simulation.step`` about 25-90 us a
@@ -370,7 +341,7 @@ class _Group:
         self.fresh = bool(self.state["first"].any() or np.isnan(self.state["x0"]).any())
         self.dragging = bool((self.state["offset"] != self.state["applied"]).any())
         self._views = (None,)
-        self._compiled = COMPILED
+        self._compiled = compiled.lockstep  # or None: the numpy motion loop
         self._u = (self.slice_A.stop - self.slice_A.start) // n - k3  # A's rows of essential motions
         self._t0 = kin._slices[1].start  # J_t's columns in the affine map's output
         self._no_hold = np.empty(0, dtype=bool)

@@ -507,11 +507,11 @@ def run_bench(args: argparse.Namespace) -> int:
 def _machine() -> dict:
     import os
 
-    from hybridviz import batch
+    from hybridviz import compiled
 
     return {"python": platform.python_version(), "numpy": np.__version__, "cpus": os.cpu_count(),
             "processor": platform.processor() or platform.machine(),
-            "OPENBLAS_CORETYPE": os.environ.get("OPENBLAS_CORETYPE"), "lockstep_motion": batch.motion_loop()}
+            "OPENBLAS_CORETYPE": os.environ.get("OPENBLAS_CORETYPE"), "lockstep_loops": compiled.loops()}
 
 
 def format_report(report: dict) -> str:

@@ -41,10 +41,15 @@ import numpy as np
 import pymunk
 from pymunk._chipmunk_cffi import ffi, lib
 
+from hybridviz import compiled
+
 CAPACITY = 32  # plants a space: one collision category bit each
 _CONTACT_BYTES = ffi.sizeof("struct cpContact")
 _GET = ffi.addressof(lib, "pmSpaceBodyGetIteratorFuncBatched")
 _SET = ffi.addressof(lib, "pmSpaceBodySetIteratorFuncBatched")
+_CHIPMUNK = tuple(int(ffi.cast("uintptr_t", ffi.addressof(lib, name)))
+                  for name in ("cpBodyEachArbiter", "cpArbiterTotalImpulse", "cpArbiterGetShapes"))
+"""The addresses of the chipmunk functions the compiled contact sensors call (pymunk's own library)."""
 _ARBITER_FIELDS = ("e", "u", "surface_vr", "count", "n", "swapped", "state", "processCollision")
 
 
@@ -212,8 +217,22 @@ class SharedSpace:
             own += rows
             less += [rows[p] if p >= 0 else count + 2 + bases.index(j) for j, p in enumerate(parent)]
         where = np.array(own, dtype=np.intp)
-        return (net, setter, torques, where, getter, bodies, np.array(less, dtype=np.intp),
-                [p._lean_sensors for p in self.plants])
+        sensors = [p._lean_sensors for p in self.plants]
+        return (net, setter, torques, where, getter, bodies, np.array(less, dtype=np.intp), sensors,
+                self._compiled_sensors(sensors))
+
+    def _compiled_sensors(self, sensors: list) -> tuple | None:
+        """The compiled sensors' arguments (``_lockstep.surface_sensors``: the members' body and foot
+        pointers, whether the foot is the body's only shape, the surface normals), or None: the Python
+        callbacks read them (no compiled loops, or no contact)."""
+        kernel = compiled.lockstep
+        if kernel is None or not self.k3:
+            return None
+        data = [s[0][2] for s in sensors]  # (body, callback, acc, nx, ny, foot, single) each
+        pointers = np.array([[int(ffi.cast("uintptr_t", d[0])), int(ffi.cast("uintptr_t", d[5]))] for d in data],
+                            dtype=np.uint64)
+        return (kernel.surface_sensors, np.ascontiguousarray(pointers[:, 0]), np.ascontiguousarray(pointers[:, 1]),
+                np.array([d[6] for d in data], dtype=bool), np.array([d[3:5] for d in data], dtype=float))
 
     # ----------------------------------------------------------------------------------- step
     def step(self, tau: np.ndarray) -> np.ndarray:
@@ -226,7 +245,7 @@ class SharedSpace:
         checked = self._layout is not None
         if not checked:
             self._layout = self._prepare()
-        net, setter, torques, where, getter, bodies, less, sensors = self._layout
+        net, setter, torques, where, getter, bodies, less, sensors, fast = self._layout
         torques[where] = (tau @ net).ravel()
         space = self.space._space
         setter[1].num = 0  # the setter reads the buffer from its start
@@ -241,9 +260,12 @@ class SharedSpace:
         joints = (bodies[where] - bodies[less]).reshape(H, nr, 2)
         raw = np.empty_like(self.raw)
         raw[:, :2 * nr] = joints.transpose(0, 2, 1).reshape(H, 2 * nr)  # theta, then theta_dot
-        if self.k3:
+        if fast is not None:  # the same sums, compiled (hybridviz/_lockstep.c)
+            read, bodies_at, feet, single, normals = fast
+            read(bodies_at, feet, single, normals, raw, H, 2 * nr, raw.shape[1], self.dt, *_CHIPMUNK)
+        elif self.k3:
             dt, each, null, readings = self.dt, lib.cpBodyEachArbiter, ffi.NULL, []
-            for ((_, _, (body, callback, acc, nx, ny)),) in sensors:
+            for ((_, _, (body, callback, acc, nx, ny, _, _)),) in sensors:
                 acc[0] = acc[1] = 0.0
                 acc[2] = 0
                 each(body, callback, null)

@@ -410,8 +410,8 @@ class Plant:
                     acc[2] += 1
 
                 callback = _ffi.callback("void(cpBody *, cpArbiter *, void *)", read)
-                self._lean_sensors.append((ci, True, (body._body, callback, acc,
-                                                      float(normal[0]), float(normal[1]))))
+                self._lean_sensors.append((ci, True, (body._body, callback, acc, float(normal[0]),
+                                                      float(normal[1]), foot_ptr, single)))
             else:
                 _, cols, frame, sign = sensor
                 self._lean_sensors.append((ci, False, (cols.tolist(), frame, sign)))
@@ -462,7 +462,7 @@ class Plant:
         inverse = None
         for ci, surface, data in self._lean_sensors:
             if surface:
-                body, callback, acc, nx, ny = data
+                body, callback, acc, nx, ny, _, _ = data
                 acc[0] = acc[1] = 0.0
                 acc[2] = 0
                 _cp.cpBodyEachArbiter(body, callback, _ffi.NULL)

@@ -11,7 +11,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from hybridviz import batch, batch_kinematics, bench, control, shared_space
+from hybridviz import batch, batch_kinematics, bench, compiled, control, shared_space
 from hybridviz.analysis import Settings
 from hybridviz.control import Controller, reference_pose
 from hybridviz.errors import HybridvizError
@@ -30,15 +30,15 @@ REL = 1e-9
 def every_group_in_lock_step(monkeypatch, request):
     """Groups of every size run the lock-step here (covered choices need MIN_COVERED_GROUP otherwise),
     every test three times: the plants of any number of them in shared chipmunk spaces where they can
-    (SHARE_FROM 1), and each in its own, both with the compiled motion loop (batch.COMPILED, which must
-    have been built); and in shared spaces with the numpy path instead ("numpy motion"). A plant made
+    (SHARE_FROM 1), and each in its own, both with the compiled loops (hybridviz.compiled, which must
+    have been built); and in shared spaces with the numpy and Python loops instead ("numpy motion"). A plant made
     to fail (_break_plant) steps in its own space, where Plant.step_values runs."""
     monkeypatch.setattr(batch, "MIN_COVERED_GROUP", 1)
     monkeypatch.setattr(batch, "SHARE_FROM", 10**6 if request.param == "own spaces" else 1)
     if request.param == "numpy motion":
-        monkeypatch.setattr(batch, "COMPILED", None)
+        monkeypatch.setattr(compiled, "lockstep", None)
     else:
-        assert batch.COMPILED is not None, ("hybridviz._lockstep is not built: install with a C compiler "
+        assert compiled.lockstep is not None, ("hybridviz._lockstep is not built: install with a C compiler "
                                             "(`pip install -e .`)")
     can_share = shared_space.can_share
     monkeypatch.setattr(shared_space, "can_share", lambda plant: not hasattr(plant, "broken") and can_share(plant))
@@ -548,23 +548,25 @@ def test_a_simulation_past_a_guard_takes_the_step_alone(monkeypatch, choices):
         sim.set_target_offset([0.01 * i, 0.0, 0.0])
         other.set_target_offset([0.01 * i, 0.0, 0.0])
     monkeypatch.setattr(batch, "_inverse", flaky)
-    compiled = batch.COMPILED
-    if compiled is not None:  # the compiled loop's guards too: every 7th call fails row 1
+    kernel = compiled.lockstep
+    if kernel is not None:  # the compiled loop's guards too: every 7th call fails row 1
 
         class Flaky:
+            surface_sensors = staticmethod(kernel.surface_sensors)
+
             @staticmethod
             def essential_motion(*args):
-                compiled.essential_motion(*args)
+                kernel.essential_motion(*args)
                 calls.append(1)
                 ok = args[12]
                 if len(calls) % 7 == 0 and len(ok) > 1:
                     ok[1] = False
 
-        monkeypatch.setattr(batch, "COMPILED", Flaky)
+        monkeypatch.setattr(compiled, "lockstep", Flaky)
     batch.step_many(batched, [300, 300, 300])
     assert stepped_alone and set(stepped_alone) == {1}, "past the guard: Simulation.step(1)"
     monkeypatch.setattr(batch, "_inverse", original)
-    monkeypatch.setattr(batch, "COMPILED", compiled)
+    monkeypatch.setattr(compiled, "lockstep", kernel)
     _alone(alone, [300, 300, 300])
     for sim, other in zip(batched, alone):
         _assert_same_runs(sim.records, other.records, "jig_hand y with steps alone")

@@ -93,7 +93,7 @@ def test_bench_json_in_short_mode(capsys):
     assert cli.main(["bench", "--json", "--repetitions", "200"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert [r["scene"] for r in report["scenes"]] == SCENES
-    assert report["machine"]["lockstep_motion"] == "compiled"  # the class figure is the compiled loop's
+    assert report["machine"]["lockstep_loops"] == "compiled"  # the class figure is the compiled loop's
     for r in report["scenes"]:
         for key in ("refresh_drag", "refresh_fresh_configuration"):
             fig = r[key]
@@ -142,7 +142,7 @@ def test_load_in_short_mode(capsys):
     assert cli.main(["load", "--json", "--clients", "3", "--duration", "5"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["host"] == "127.0.0.1" and report["clients"] == 3
-    assert report["lockstep_motion"] == "compiled"
+    assert report["lockstep_loops"] == "compiled"
     assert report["error_count"] == 0
     for name, run in report["runs"].items():
         assert run["sessions_seen_by_server"] == 3, name

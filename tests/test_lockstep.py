@@ -13,16 +13,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hybridviz import batch
+from hybridviz import batch, compiled
 from hybridviz.analysis import Settings
 from hybridviz.scene import load_scene
 from hybridviz.sim import Simulation
 
 
 @pytest.fixture(autouse=True)
-def compiled():
-    assert batch.COMPILED is not None, "hybridviz._lockstep is not built: install with a C compiler (pip install -e .)"
-    return batch.COMPILED
+def kernel():
+    assert compiled.lockstep is not None, "hybridviz._lockstep is not built: install with a C compiler (pip install -e .)"
+    return compiled.lockstep
 
 
 def _group(scene_name: str, choices: list) -> batch._Group:
@@ -140,7 +140,7 @@ def test_rows_past_the_guard_are_refused_by_both(scene_name, choices):
     _assert_agree(numpy, compiled, "rows past the guard")
 
 
-def test_wrong_buffers_are_refused_with_their_names(compiled):
+def test_wrong_buffers_are_refused_with_their_names(kernel):
     group = _group("jig_hand", [None, (("y",), None)])
     rng = np.random.default_rng(2)
     st, out, q, qd, raw, J_t, v_r, error_pose = _inputs(group, rng, np.ones(len(group.sims)))
@@ -152,5 +152,5 @@ def test_wrong_buffers_are_refused_with_their_names(compiled):
     with pytest.raises(ValueError, match="not C-contiguous"):
         group._compiled_motion(st, out[:, ::2], q, qd, raw, v_r, error_pose)
     with pytest.raises(TypeError):
-        compiled.essential_motion(out)
-    assert compiled.ABI == batch.LOCKSTEP_ABI
+        kernel.essential_motion(out)
+    assert kernel.ABI == compiled.ABI

@@ -7,11 +7,22 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hybridviz import batch, shared_space
+from hybridviz import batch, compiled, shared_space
 from hybridviz.mechanism import Mechanism
 from hybridviz.scene import load_scene
 from hybridviz.shared_space import SharedSpace, can_share
 from hybridviz.sim import Plant, Simulation
+
+
+@pytest.fixture(autouse=True, params=["compiled sensors", "python sensors"])
+def sensors(request, monkeypatch):
+    """Every test twice: the shared spaces' contact sensors read by the compiled loop
+    (``_lockstep.surface_sensors``, which must have been built) and by the plants' Python callbacks."""
+    if request.param == "python sensors":
+        monkeypatch.setattr(compiled, "lockstep", None)
+    else:
+        assert compiled.lockstep is not None, "hybridviz._lockstep is not built: pip install -e . with a C compiler"
+    return request.param
 
 
 def _plants(n: int, scene_name: str = "jig_hand") -> list[Plant]:
@@ -44,7 +55,7 @@ def test_the_jig_hand_can_share_and_the_others_cannot():
     assert not can_share(_plants(1, "two_robot_grasp")[0])
 
 
-def test_shared_plants_step_bit_for_bit_as_each_alone():
+def test_shared_plants_step_bit_for_bit_as_each_alone(sensors):
     """Six jig hands under random torques (feet lifting off and landing), in and out of one shared space
     every few steps (moves, departures from the middle of chipmunk's arrays, reorders), against six
     stepped each in its own space: the same state, wrench and contact flag at every step, to the bit.
@@ -87,6 +98,7 @@ def test_shared_plants_step_bit_for_bit_as_each_alone():
             space.bind(list(rng.permutation(np.array(stay + others, dtype=object))))
     contacts = sum(1 for p in alone if p.in_contact)
     assert moves > 150 and 0 < contacts <= B  # the run moved plants and the feet touch
+    assert (space._layout[-1] is not None) == (sensors == "compiled sensors")  # the loop this run tested
 
 
 def test_a_plant_in_contact_moves_every_step_bit_for_bit():

@@ -601,7 +601,7 @@ def load_test(clients: int, seconds: float, scene_id: str = "jig_hand", probe: b
     while every student plays the app's own simulation (the whole duration); then the capacity probe
     on the app's simulation workers.
     """
-    from hybridviz import batch
+    from hybridviz import compiled
     from hybridviz.ui.server import App
 
     app = None
@@ -616,7 +616,7 @@ def load_test(clients: int, seconds: float, scene_id: str = "jig_hand", probe: b
         report = {
             "command": f"python app.py load --clients {clients} --duration {seconds:g}",
             "host": HOST, "scene": scene_id, "clients": clients, "seconds": seconds, "workers": workers,
-            "worker_nice": WORKER_NICE, "lag_limit_s": LAG_LIMIT, "lockstep_motion": batch.motion_loop(), "runs": runs,
+            "worker_nice": WORKER_NICE, "lag_limit_s": LAG_LIMIT, "lockstep_loops": compiled.loops(), "runs": runs,
             "server_cores": sorted(app.server_cores) if app.server_cores else None,
             "worker_cores": ([sorted(c) if c else None for c in app.sim_pool.worker_cores]
                              if app.sim_pool is not None else []),
@@ -652,7 +652,7 @@ def format_report(r: dict) -> str:
                  f"the worker(s) on {'; '.join(cores(c) for c in r['worker_cores'])}" if r["worker_cores"] else "")
     lines = [f"hybridviz load: {r['clients']} simulated students on {r['host']}, scene {r['scene']} "
              f"({r['workers']} simulation worker process(es) at nice {r['worker_nice']}{placement}; "
-             f"{r.get('lockstep_motion', 'numpy')} lock-step motion loop; "
+             f"{r.get('lockstep_loops', 'numpy')} lock-step loops; "
              f"a simulation keeps real time while it stays within {r['lag_limit_s'] * 1e3:.0f} ms of the wall "
              f"clock)"]
     for key, p in r["runs"].items():

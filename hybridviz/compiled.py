@@ -1,0 +1,39 @@
+"""The compiled inner loops of the lock-step (``hybridviz/_lockstep.c``), or None where they are not.
+
+``pip install -e .`` builds them where there is a C compiler (``setup.py``; optional). Without them, or
+with a build older than this code (a stale extension after an update), the lock-step runs the same
+arithmetic in numpy and Python: :mod:`hybridviz.batch`'s motion loop and
+:mod:`hybridviz.shared_space`'s contact sensors. Those stay the reference the compiled loops are
+tested against (``tests/test_lockstep.py``, ``tests/test_batch.py``, ``tests/test_shared_space.py``).
+
+Users read :data:`lockstep` when they set up (a group, a shared space's layout), so tests can swap it.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+ABI = 2
+"""The interface of ``_lockstep.c`` (its ABI) this code calls."""
+
+
+def _load():
+    try:
+        from hybridviz import _lockstep
+    except ImportError:
+        return None
+    if getattr(_lockstep, "ABI", None) != ABI:
+        warnings.warn(f"hybridviz/_lockstep was built for ABI {getattr(_lockstep, 'ABI', None)}, this code "
+                      f"needs {ABI}: running the numpy loops; rebuild it with `pip install -e .`",
+                      RuntimeWarning, stacklevel=2)
+        return None
+    return _lockstep
+
+
+lockstep = _load()
+"""The module ``hybridviz._lockstep`` (``essential_motion``, ``surface_sensors``), or None."""
+
+
+def loops() -> str:
+    """Which loops the lock-step runs, for the benchmark and load reports: "compiled" or "numpy"."""
+    return "numpy" if lockstep is None else "compiled"
