@@ -345,6 +345,7 @@ class _Group:
         self._u = (self.slice_A.stop - self.slice_A.start) // n - k3  # A's rows of essential motions
         self._t0 = kin._slices[1].start  # J_t's columns in the affine map's output
         self._no_hold = np.empty(0, dtype=bool)
+        self._whole_step = self._compiled_constants()
         self._hosts, self._hosted, self._whole = [], [], None  # shared chipmunk spaces: _share_plants
 
     def _essentials(self, c: Controller, controllers: list[Controller], choices: tuple) -> dict:
@@ -798,6 +799,8 @@ class _Group:
         numbers (t as the step index), then contact, saturation bits, closure violation. ok is False
         where a guard failed (that simulation's step runs alone instead).
         """
+        if self._whole_step is not None:
+            return self._compiled_control(st, raw, row)
         nr = self.nr
         theta, theta_dot, f_m, in_contact = raw[:, :nr], raw[:, nr:2 * nr], raw[:, 2 * nr:-1], raw[:, -1:]
         self.everyone_in_contact = bool(in_contact.all())
@@ -822,7 +825,7 @@ class _Group:
         tau = tau + gravity
         B = len(q)
         bits = self.no_bits[:B]
-        if np.abs(tau).max() > self.lowest_limit:  # else no joint can be at its limit
+        if not (np.abs(tau) <= self.lowest_limit).all():  # else no joint can be at its limit (NaN: clip)
             limits = self.limits[:self.nr]
             clipped = np.clip(tau, -limits, limits)
             bits = ((clipped != tau) @ self.pow2[:self.nr])[:, None]
@@ -830,6 +833,62 @@ class _Group:
         np.concatenate((st["steps"][:, None], q, qd, f_m, self.f_targets[:B], pose, target,
                         self._essential(st, error_pose), tau, self.zeros_v[:B], in_contact, bits,
                         violation[:, None] if violation is not None else self.no_bits[:B]), axis=1, out=row)
+        return new, ok, tau
+
+    def _compiled_constants(self) -> tuple | None:
+        """The compiled whole step's constant arguments (``_lockstep.control``), or None where it does
+        not cover this group: no compiled loops, a mode with no closed form (or a moving feature), a
+        kinematics whose q is not (theta, slides, pivot angles) in that order (prismatic joints), a force
+        filter that is not constant, or matrices past the loop's size."""
+        kin, n, nr, k3, u = self.kin, self.n, self.nr, self.k3, self._u
+        force = 0 if self.mode == "no_force" else 1 if self.slice_JM is not None else 2 if "M_fT" in self.members else None
+        if (self._compiled is None or not self.fast_motion or force is None or not kin._in_order
+                or kin.prismatic.any() or not (self.virtual_in_order or n == nr)
+                or (self.slice_LJ is not None) != (n > nr) or kin._slices[5].start != self.slice_A.start
+                or max(n, k3 + u) > 16 or kin.P - nr > 36 or k3 % 3):
+            return None
+        s_ee, _, s_g, s_slide, s_res, _ = kin._slices
+        k = k3 // 3
+        free = np.asarray(kin._unpivoted if k else [], dtype=np.int64)
+        buffers = (np.ascontiguousarray(self.path), np.ascontiguousarray(self.E_p if not self.mixed else np.empty(0)),
+                   np.asarray(self.union if self.mixed else [], dtype=np.int64),
+                   np.ascontiguousarray(self.f_target, dtype=float),
+                   np.ascontiguousarray(self.limits[:nr], dtype=float), free)
+        ints = (n, nr, k3, u, self.L.shape[1], self.L.shape[0], self.raw_width, kin.P, len(kin.pivots),
+                s_slide.stop - s_slide.start, 2 * k + len(free), self.slice_A.start,
+                -1 if self.slice_K is None else self.slice_K.start,
+                -1 if self.slice_LJ is None else self.slice_LJ.start, self._t0, self.m, s_ee.start, s_g.start,
+                s_slide.start, s_res.start, -1 if self.slice_JM is None else self.slice_JM.start, len(self.path),
+                force)
+        floats = (*self.offset_follow,)
+        hold_mode = (2 if not self.hold_all else 1) if self.hold_any else 0
+        return buffers, ints, floats, hold_mode
+
+    def _compiled_control(self, st: dict, raw: np.ndarray, row: np.ndarray) -> tuple[dict, np.ndarray, np.ndarray]:
+        """:meth:`_control` from the affine map on, compiled (``_lockstep.control``: the same steps one
+        simulation at a time)."""
+        (path, E_p, union, f_target, limits, free), ints, (lim, gain, snap), hold_mode = self._whole_step
+        B, n, nr, k3 = len(raw), self.n, self.nr, self.k3
+        self.everyone_in_contact = bool(raw[:, -1].all())
+        z = self.kin.features(raw[:, :nr])
+        out = z @ self.L + self.b
+        theta_d, integral, applied, x0 = np.empty((B, n)), np.empty((B, k3)), np.empty((B, 3)), np.empty((B, 3))
+        tau, ok = np.empty((B, nr)), np.empty(B, dtype=bool)
+        empty, mixed = self._no_hold, self.mixed
+        self._compiled.control(
+            out, z, raw, st["theta_d"], st["integral"], st["applied"], st["offset"], st["x0"], st["first"],
+            st["steps"], st["keep_A"] if mixed else empty, st["axes"] if mixed else empty,
+            st["hold"] if hold_mode == 2 else empty, st["M_fT"] if ints[-1] == 2 else empty, path, E_p, union,
+            f_target, limits, free, theta_d, integral, applied, x0, tau, ok, row, B, *ints, self.fresh,
+            self.dragging, hold_mode, self.everyone_in_contact, row.shape[1], self.dt, *self.gains, self.k_a,
+            self.d_a, control.FAST_COND_LIMIT, lim, gain, snap)
+        new = {"steps": st["steps"] + 1, "theta_d": theta_d}
+        if self.fresh:
+            new["x0"], new["first"] = x0, False
+        if self.dragging:
+            new["applied"] = applied
+        if self.mode != "no_force":
+            new["integral"] = integral
         return new, ok, tau
 
     def _rates(self, out: np.ndarray, theta_dot: np.ndarray) -> np.ndarray:

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import warnings
 
-ABI = 2
+ABI = 3
 """The interface of ``_lockstep.c`` (its ABI) this code calls."""
 
 

@@ -551,16 +551,19 @@ def test_a_simulation_past_a_guard_takes_the_step_alone(monkeypatch, choices):
     kernel = compiled.lockstep
     if kernel is not None:  # the compiled loop's guards too: every 7th call fails row 1
 
-        class Flaky:
-            surface_sensors = staticmethod(kernel.surface_sensors)
-
-            @staticmethod
-            def essential_motion(*args):
-                kernel.essential_motion(*args)
+        def flaky_kernel(name: str, ok_at: int):
+            def run(*args):
+                getattr(kernel, name)(*args)
                 calls.append(1)
-                ok = args[12]
+                ok = args[ok_at]
                 if len(calls) % 7 == 0 and len(ok) > 1:
                     ok[1] = False
+            return staticmethod(run)
+
+        class Flaky:
+            surface_sensors = staticmethod(kernel.surface_sensors)
+            essential_motion = flaky_kernel("essential_motion", 12)
+            control = flaky_kernel("control", 25)
 
         monkeypatch.setattr(compiled, "lockstep", Flaky)
     batch.step_many(batched, [300, 300, 300])

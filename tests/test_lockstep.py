@@ -154,3 +154,83 @@ def test_wrong_buffers_are_refused_with_their_names(kernel):
     with pytest.raises(TypeError):
         kernel.essential_motion(out)
     assert kernel.ABI == compiled.ABI
+
+
+WHOLE = [
+    ("jig_hand", [None], "west_asada"),  # the square K, J_c^T M_f in the map
+    ("jig_hand", [None, (("y",), None), (("x",), ())], "west_asada"),  # mixed: M_fT per simulation
+    ("jig_hand", [(("y",), None), None], "no_force"),
+    ("peg_in_hole", [None, (("y",), None)], "west_asada"),  # a residual angle in the closure violation
+    ("two_robot_grasp", [(None, ()), (("phi",), ())], "west_asada"),  # no virtual joints; M_f = 0
+]
+
+
+@pytest.mark.parametrize("scene_name, choices, mode", WHOLE)
+def test_the_compiled_step_equals_the_numpy_one(scene_name, choices, mode):
+    """_lockstep.control against _Group._control on the numpy path: the new state, ok, the torques and
+    the step's row, at random states: first steps (x0 from the pose, no force reading yet), a target
+    offset followed at its rate limit or snapped, contact lost on some rows, torques past the limits."""
+    scene = load_scene(scene_name)
+    base = Settings.from_scene(scene)
+    sims = []
+    for i in range(8):
+        choice = choices[i % len(choices)]
+        settings = base if choice is None else base.with_names(scene, position=choice[0], force=choice[1])
+        sims.append(Simulation(scene, mode, settings=settings))
+    for sim in sims:
+        sim.step(5)
+    group = batch._Group(sims, [1] * len(sims))
+    assert group._whole_step is not None, "the compiled step covers this group"
+    rng = np.random.default_rng(9)
+    B, nr, k3 = len(sims), group.nr, group.k3
+    group.rows = np.zeros((2, B, group.width + 3))
+    for trial in range(12):
+        st = group._prefix(B)
+        st["theta_d"][...] += rng.normal(0.0, 0.02, st["theta_d"].shape)
+        st["integral"][...] = rng.normal(0.0, 0.1, st["integral"].shape)
+        st["steps"][...] = rng.integers(0, len(group.path) + 50, B)
+        group.fresh = bool(trial % 3 == 0)
+        st["first"][...] = group.fresh & (rng.random(B) < 0.5)
+        st["x0"][...] = np.where(rng.random((B, 1)) < 0.3, np.nan, rng.normal(0.0, 0.01, (B, 3)) + 0.3)
+        if not group.fresh:
+            st["x0"][...] = np.nan_to_num(st["x0"], nan=0.3)
+        group.dragging = bool(trial % 2)
+        st["offset"][...] = st["applied"] + rng.normal(0.0, 0.01, (B, 3)) * (rng.random((B, 1)) < 0.7)
+        theta = np.array([s._plant.read_state()[0] for s in sims]) + rng.normal(0.0, 0.05, (B, nr))
+        contact = np.ones(B) if trial % 4 else (rng.random(B) > 0.3).astype(float)
+        raw = np.hstack((theta, rng.normal(0.0, 0.5, (B, nr)), rng.normal(0.0, 10.0, (B, k3)), contact[:, None]))
+        if trial % 5 == 4:  # large requests: torques past the joints' limits
+            raw[:, nr:2 * nr] *= 200.0
+        before = {name: value.copy() for name, value in st.items() if isinstance(value, np.ndarray)}
+        new_c, ok_c, tau_c = group._compiled_control(st, raw, group.rows[0])
+        whole, group._whole_step = group._whole_step, None
+        try:
+            new, ok, tau = group._control(st, raw, group.rows[1])
+        finally:
+            group._whole_step = whole
+        assert all(np.array_equal(st[name], value, equal_nan=True) for name, value in before.items()), "inputs kept"
+        what = f"{scene_name} {mode} trial {trial}"
+        assert np.array_equal(ok_c, np.broadcast_to(ok, ok_c.shape)), what
+        assert ok_c.any(), what
+        assert new_c.keys() == new.keys(), what
+        for name, value in new.items():
+            if np.ndim(value) == 0:  # first: False
+                assert new_c[name] == value, (what, name)
+                continue
+            assert np.allclose(new_c[name][ok_c], value[ok_c], rtol=1e-12, atol=1e-12), (what, name)
+        scale = max(1.0, float(np.abs(tau[ok_c]).max()))
+        assert np.allclose(tau_c[ok_c], tau[ok_c], rtol=0, atol=1e-10 * scale), what
+        rows_c, rows = group.rows[0][ok_c], group.rows[1][ok_c]
+        assert np.allclose(rows_c, rows, rtol=1e-11, atol=1e-10 * scale), (what, np.argwhere(~np.isclose(rows_c, rows)))
+        if trial % 5 == 4:
+            assert rows[:, -2].any(), "some torques were clipped (saturation bits)"
+
+
+def test_groups_the_compiled_step_does_not_cover_take_the_numpy_one():
+    """A force filter that is not constant (the grasp's one essential force of three wrench rows), a
+    mode with no closed form (p_ap): _control's numpy path, the motion loop compiled where it applies."""
+    scene = load_scene("two_robot_grasp")
+    group = batch._Group([Simulation(scene, "west_asada") for _ in range(3)], [1] * 3)
+    assert group._whole_step is None and group.fast_motion and group._compiled is not None
+    group = batch._Group([Simulation(load_scene("jig_hand"), "p_ap") for _ in range(3)], [1] * 3)
+    assert group._whole_step is None and not group.fast_motion
