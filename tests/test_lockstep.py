@@ -169,7 +169,8 @@ WHOLE = [
 def test_the_compiled_step_equals_the_numpy_one(scene_name, choices, mode):
     """_lockstep.control against _Group._control on the numpy path: the new state, ok, the torques and
     the step's row, at random states: first steps (x0 from the pose, no force reading yet), a target
-    offset followed at its rate limit or snapped, contact lost on some rows, torques past the limits."""
+    offset followed at its rate limit or snapped, contact lost on some rows, torques past the limits next
+    to a row that is not finite (which does not stop the others' clipping)."""
     scene = load_scene(scene_name)
     base = Settings.from_scene(scene)
     sims = []
@@ -199,8 +200,9 @@ def test_the_compiled_step_equals_the_numpy_one(scene_name, choices, mode):
         theta = np.array([s._plant.read_state()[0] for s in sims]) + rng.normal(0.0, 0.05, (B, nr))
         contact = np.ones(B) if trial % 4 else (rng.random(B) > 0.3).astype(float)
         raw = np.hstack((theta, rng.normal(0.0, 0.5, (B, nr)), rng.normal(0.0, 10.0, (B, k3)), contact[:, None]))
-        if trial % 5 == 4:  # large requests: torques past the joints' limits
+        if trial % 5 == 4:  # large requests: torques past the joints' limits, and one row not finite
             raw[:, nr:2 * nr] *= 200.0
+            raw[0, 0] = np.nan
         before = {name: value.copy() for name, value in st.items() if isinstance(value, np.ndarray)}
         new_c, ok_c, tau_c = group._compiled_control(st, raw, group.rows[0])
         whole, group._whole_step = group._whole_step, None
@@ -222,8 +224,8 @@ def test_the_compiled_step_equals_the_numpy_one(scene_name, choices, mode):
         assert np.allclose(tau_c[ok_c], tau[ok_c], rtol=0, atol=1e-10 * scale), what
         rows_c, rows = group.rows[0][ok_c], group.rows[1][ok_c]
         assert np.allclose(rows_c, rows, rtol=1e-11, atol=1e-10 * scale), (what, np.argwhere(~np.isclose(rows_c, rows)))
-        if trial % 5 == 4:
-            assert rows[:, -2].any(), "some torques were clipped (saturation bits)"
+        if trial % 5 == 4:  # the others clipped all the same
+            assert not ok_c[0] and rows[:, -2].any(), "some torques were clipped (saturation bits)"
 
 
 def test_groups_the_compiled_step_does_not_cover_take_the_numpy_one():
