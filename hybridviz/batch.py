@@ -39,6 +39,13 @@ and ``G = J_c J_c^T``:
 - the first-step force reading, the force integral frozen off contact, the target-offset rate limit,
   gravity feed-forward, torque clipping and saturation names: as ``Controller._update_reference``.
 
+Compiled: where ``hybridviz._lockstep`` was built (:mod:`hybridviz.compiled`), the same step from the
+affine map on runs one simulation at a time in C (``_lockstep.control``, for the groups whose q is
+(theta, slides, pivot angles) and whose force filter is constant: the jig hand, the peg, the two robots
+without an essential force; the motion loop alone, ``_lockstep.essential_motion``, for the other
+closed-form groups). The numpy code below is the fallback and the reference: ``tests/test_lockstep.py``
+checks the two against each other to rounding, and ``tests/test_batch.py`` runs every test on both.
+
 Each small inverse is guarded by a bound on its 1-norm condition number (``control.FAST_COND_LIMIT``);
 a simulation past it at a step takes that step alone (``Simulation.step(1)``) while the others keep the
 lock-step (one whose contact sensor reads no contact stays in it: its feedback then acts on every
@@ -64,15 +71,21 @@ from hybridviz.batch_kinematics import kinematics_of
 from hybridviz.control import ARBITRARY_STIFFNESS, Controller
 from hybridviz.sim import Simulation, StepRecord, _record_of
 
-MIN_COVERED_GROUP = 7
-"""Where the controller's fast path covers every member's choice (``Simulation.step`` about 25-90 us a
-step), groups smaller than this step each simulation alone: a lock-step costs about 130 us of numpy
-calls whatever its size, plus the plants' step. Measured on the jig hand in 33-step frames (CPU a
-simulation-step, best of two): 6 tabs 27.3 us in a lock-step against 25.1 alone, 7 tabs 24.3-25.3
-against 26.2-26.4, 8 tabs 21.7 against 25.6 (in their own spaces the break-even was at 8, for one choice
-and for mixed ones alike). A group with another choice (the reference path, about 250 us) is stepped
-together from one simulation on, its covered members too: next to a lock-step that runs anyway, one
-covered member costs about what it costs alone and two or more cost less."""
+MIN_COVERED_GROUP = 3
+"""Where the controller's fast path covers every member's choice (``Simulation.step`` about 25-80 us a
+step), groups smaller than this step each simulation alone; with the compiled loops
+(:mod:`hybridviz.compiled`) a lock-step costs about 30 us plus the plants' step, whatever its size.
+Measured in 33-step frames (CPU a simulation-step, best of two), lock-step against alone: jig hand 1 tab
+36.6 against 23.7 us, 2 tabs 20.4 against 24.0, 3 tabs 13.9 against 24.5; the peg 2 tabs 34.4 against
+33.7, 3 tabs 29.3 against 34.0; the two robots 2 tabs 84.4 against 79.8, 3 tabs 65.4 against 80.4.
+A group with another choice (the reference path, about 250 us) is stepped together from one simulation
+on, its covered members too: next to a lock-step that runs anyway, one covered member costs about what
+it costs alone and two or more cost less."""
+
+MIN_COVERED_GROUP_NUMPY = 7
+"""MIN_COVERED_GROUP where the loops are not compiled (a lock-step then costs about 130 us of numpy calls
+whatever its size): jig hand, 6 tabs 27.3 us in a lock-step against 25.1 alone, 7 tabs 24.3-25.3
+against 26.2-26.4, 8 tabs 21.7 against 25.6 (in their own spaces the break-even was at 8)."""
 
 MEMBER_CACHE = 16
 """Choices of essential variables (in a group's row order) whose per-simulation arrays a scene's
@@ -121,7 +134,8 @@ def step_many(sims: Sequence[Simulation], counts: Sequence[int]) -> list[StepRec
             groups.append((key, [i]))
     for _, members in groups:
         covered = all(getattr(sims[i]._controller, "_fast_mode", None) is not None for i in members)
-        if covered and len(members) < MIN_COVERED_GROUP:  # the controller's own fast step is cheaper
+        smallest = MIN_COVERED_GROUP if compiled.lockstep is not None else MIN_COVERED_GROUP_NUMPY
+        if covered and len(members) < smallest:  # the controller's own fast step is cheaper
             for i in members:
                 results[i] = _step_one(sims[i], counts[i])
             continue

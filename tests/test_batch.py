@@ -34,6 +34,7 @@ def every_group_in_lock_step(monkeypatch, request):
     have been built); and in shared spaces with the numpy and Python loops instead ("numpy motion"). A plant made
     to fail (_break_plant) steps in its own space, where Plant.step_values runs."""
     monkeypatch.setattr(batch, "MIN_COVERED_GROUP", 1)
+    monkeypatch.setattr(batch, "MIN_COVERED_GROUP_NUMPY", 1)
     monkeypatch.setattr(batch, "SHARE_FROM", 10**6 if request.param == "own spaces" else 1)
     if request.param == "numpy motion":
         monkeypatch.setattr(compiled, "lockstep", None)
@@ -615,6 +616,7 @@ def test_small_groups_of_covered_choices_step_alone(monkeypatch):
     MIN_COVERED_GROUP, mixed or not; a group with a choice it does not cover is one lock-step whatever
     its size, the covered members included (the reference path costs far more)."""
     monkeypatch.setattr(batch, "MIN_COVERED_GROUP", 3)
+    monkeypatch.setattr(batch, "MIN_COVERED_GROUP_NUMPY", 3)
     sizes, stepped_alone = _count_groups(monkeypatch)
     scene = load_scene("jig_hand")
     y_only, x_phi = _settings(scene, (("y",), None)), _settings(scene, (("x", "phi"), None))

@@ -180,6 +180,7 @@ def test_a_hosted_plant_stepped_on_its_own_leaves_and_no_other_moves(monkeypatch
     out of the shared space: the others stay where they were (to the bit), and it steps as it would alone
     (to rounding: the lock-step's controller equals Simulation.step's to rounding, tests/test_batch.py)."""
     monkeypatch.setattr(batch, "MIN_COVERED_GROUP", 1)
+    monkeypatch.setattr(batch, "MIN_COVERED_GROUP_NUMPY", 1)
     scene = load_scene("jig_hand")
     sims, twins = [Simulation(scene) for _ in range(5)], [Simulation(scene) for _ in range(5)]
     for sim, twin in zip(sims, twins):
