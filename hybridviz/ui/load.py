@@ -52,6 +52,7 @@ DRAG_HZ = 20.0  # viser sends about one drag update every 50 ms
 STUDENTS_NICE = 10  # the simulated students run below the server (a class's browsers are not on its machine)
 MAX_CLIENTS = 100
 MAX_DURATION = 600.0
+CAPACITY_LIMIT = 256  # the capacity probe tries up to 8 simulations a student, at most this many
 LAG_PROBE = 0.005  # [s] the period of the students' event-loop lag probe (_loop_lag)
 _CLOCK_TICKS = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100  # /proc/stat's unit: 1/s
 LOOP_STALL = 0.05  # [s] a lag of the students' event loop this long is dated in the report (a stall of
@@ -627,8 +628,8 @@ def load_test(clients: int, seconds: float, scene_id: str = "jig_hand", probe: b
         }
         if probe and app.sim_pool is not None:
             try_seconds = 3.0 if seconds >= 20 else 1.5
-            limit = max(4 * clients, 8) if seconds >= 20 else max(clients, 4)
-            report["capacity"] = probe_capacity(app.sim_pool, scene_id, try_seconds, min(limit, 128))
+            limit = max(8 * clients, 8) if seconds >= 20 else max(clients, 4)
+            report["capacity"] = probe_capacity(app.sim_pool, scene_id, try_seconds, min(limit, CAPACITY_LIMIT))
         return report
     finally:
         if app is not None:
@@ -716,7 +717,9 @@ def format_report(r: dict) -> str:
                  f"{'met' if t['every_simulation_kept_real_time'] else 'NOT met'}")
     if "capacity" in r:
         c = r["capacity"]
-        lines.append(f"capacity: at most {c['largest_real_time']} simultaneous simulations keep real time on "
+        most = (f"{c['limit']} or more (the probe's limit)" if c["largest_real_time"] >= c["limit"]
+                else f"at most {c['largest_real_time']}")
+        lines.append(f"capacity: {most} simultaneous simulations keep real time on "
                      f"the app's {r['workers']} worker process(es) (simulations only, no students; "
                      f"{c['seconds_per_try']:g} s per try, "
                      f"tried up to {c['limit']})")
