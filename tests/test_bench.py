@@ -254,6 +254,12 @@ def test_the_load_report_says_when_runs_lost_real_time_and_how_long_the_worker_f
     assert load._frames_report([], t0, 10.0, [])["n"] == 0
 
 
+def test_the_capacity_line_says_when_the_probe_reached_its_limit():
+    probe = {"largest_real_time": 240, "limit": 240, "seconds_per_try": 3.0}
+    assert "240 or more (the probe's limit) simultaneous" in load._capacity_line(probe, 1)
+    assert "at most 183 simultaneous" in load._capacity_line({**probe, "largest_real_time": 183}, 1)
+
+
 def test_load_refuses_unbounded_runs(capsys):
     assert cli.main(["load", "--clients", "0"]) == 2
     assert cli.main(["load", "--duration", "100000"]) == 2

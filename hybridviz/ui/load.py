@@ -716,14 +716,16 @@ def format_report(r: dict) -> str:
                  f"{'met' if t['p95_drag_latency_below_50_ms'] else 'NOT met'}; every simulation kept real time: "
                  f"{'met' if t['every_simulation_kept_real_time'] else 'NOT met'}")
     if "capacity" in r:
-        c = r["capacity"]
-        most = (f"{c['limit']} or more (the probe's limit)" if c["largest_real_time"] >= c["limit"]
-                else f"at most {c['largest_real_time']}")
-        lines.append(f"capacity: {most} simultaneous simulations keep real time on "
-                     f"the app's {r['workers']} worker process(es) (simulations only, no students; "
-                     f"{c['seconds_per_try']:g} s per try, "
-                     f"tried up to {c['limit']})")
+        lines.append(_capacity_line(r["capacity"], r["workers"]))
     return "\n".join(lines) + "\n"
+
+
+def _capacity_line(c: dict, workers: int) -> str:
+    most = (f"{c['limit']} or more (the probe's limit)" if c["largest_real_time"] >= c["limit"]
+            else f"at most {c['largest_real_time']}")
+    return (f"capacity: {most} simultaneous simulations keep real time on the app's {workers} worker "
+            f"process(es) (simulations only, no students; {c['seconds_per_try']:g} s per try, tried up to "
+            f"{c['limit']})")
 
 
 def run_load(args: argparse.Namespace) -> int:
