@@ -7,6 +7,11 @@
    tests/test_lockstep.py checks the two against each other to rounding (guards, padding, contact lost,
    the loose hold).
 
+   control: batch._Group._control from the affine map's output on (the kinematics' unpacking, the
+   virtual rates, the target, the motion loop above, a constant force filter, gravity, the torque
+   limits and the step's row), for the groups it covers (batch._Group._compiled_constants); checked
+   against the numpy _control in tests/test_lockstep.py, and whole runs in tests/test_batch.py.
+
    surface_sensors: a shared chipmunk space's contact sensors (hybridviz.shared_space), one Python
    callback per plant and step there, read here with chipmunk's own functions (their addresses come
    from pymunk's cffi library, pinned): bit for bit the same sums, in the same order (compiled with
@@ -167,6 +172,7 @@ static int motion_one(const Motion *p, const double *o, const double *keep, cons
                 H[j * u + i] = Kinv[j * nr + p->m + i];
     } else { /* H = A^T (A A^T)^-1 [0; I], A A^T padded with the identity */
         double G[MAXD * MAXD], trace = 0.0, inv_trace = 0.0, padded = 0.0;
+        G[0] = 0.0; /* R = 0 (no rows at all) reads nothing; this keeps the compiler sure of it */
         for (int r = 0; r < R; r++)
             for (int s = r; s < R; s++) {
                 double t = 0.0;
@@ -712,8 +718,11 @@ static PyMethodDef methods[] = {
 };
 
 static struct PyModuleDef module = {
-    PyModuleDef_HEAD_INIT, "_lockstep",
-    "The lock-step's motion controller and contact sensors compiled (hybridviz.compiled).", -1, methods,
+    .m_base = PyModuleDef_HEAD_INIT,
+    .m_name = "_lockstep",
+    .m_doc = "The lock-step's controller and contact sensors compiled (hybridviz.compiled).",
+    .m_size = -1,
+    .m_methods = methods,
 };
 
 PyMODINIT_FUNC PyInit__lockstep(void)
