@@ -1,4 +1,4 @@
-/* The lock-step's inner loops compiled: the motion controller and the plants' contact sensors.
+/* The lock-step's inner loops compiled: the controller's step and the plants' contact sensors.
 
    essential_motion: hybridviz.batch._Group._essential_motion computes it as some forty numpy calls on
    stacks (B, k, k) of a class's tabs; each call costs microseconds of overhead on matrices of 3 to 5
@@ -17,8 +17,8 @@
    from pymunk's cffi library, pinned): bit for bit the same sums, in the same order (compiled with
    -ffp-contract=off, as everything here), checked in tests/test_shared_space.py.
 
-   Arrays are C-contiguous float64 buffers (bool for ok and hold), sizes checked against the
-   dimensions given. Matrices here are at most MAXD x MAXD. */
+   Arrays are C-contiguous buffers, float64 but for the flags (bool) and the counts and indices
+   (int64), their sizes checked against the dimensions given. Matrices here are at most MAXD x MAXD. */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
