@@ -855,7 +855,8 @@ class _Group:
         kinematics whose q is not (theta, slides, pivot angles) in that order (prismatic joints), a force
         filter that is not constant, or matrices past the loop's size."""
         kin, n, nr, k3, u = self.kin, self.n, self.nr, self.k3, self._u
-        force = 0 if self.mode == "no_force" else 1 if self.slice_JM is not None else 2 if "M_fT" in self.members else None
+        force = (0 if self.mode == "no_force" else 1 if self.slice_JM is not None  # J_c^T M_f in the map
+                 else 2 if "M_fT" in self.members else None)  # M_f per simulation; None: not constant
         if (self._compiled is None or not self.fast_motion or force is None or not kin._in_order
                 or kin.prismatic.any() or not (self.virtual_in_order or n == nr)
                 or (self.slice_LJ is not None) != (n > nr) or kin._slices[5].start != self.slice_A.start
@@ -864,7 +865,8 @@ class _Group:
         s_ee, _, s_g, s_slide, s_res, _ = kin._slices
         k = k3 // 3
         free = np.asarray(kin._unpivoted if k else [], dtype=np.int64)
-        buffers = (np.ascontiguousarray(self.path), np.ascontiguousarray(self.E_p if not self.mixed else np.empty(0)),
+        buffers = (np.ascontiguousarray(self.path),
+                   np.ascontiguousarray(self.E_p if not self.mixed else np.empty(0)),
                    np.asarray(self.union if self.mixed else [], dtype=np.int64),
                    np.ascontiguousarray(self.f_target, dtype=float),
                    np.ascontiguousarray(self.limits[:nr], dtype=float), free)

@@ -21,7 +21,7 @@ from hybridviz.sim import Simulation
 
 @pytest.fixture(autouse=True)
 def kernel():
-    assert compiled.lockstep is not None, "hybridviz._lockstep is not built: install with a C compiler (pip install -e .)"
+    assert compiled.lockstep is not None, "hybridviz._lockstep is not built: pip install -e . with a C compiler"
     return compiled.lockstep
 
 
