@@ -122,6 +122,16 @@ static double norm1(const double *M, int k)
     return best;
 }
 
+/* Release the buffers an entry point took; return None, or NULL where it failed (the error set). */
+static PyObject *release(Py_buffer **all, size_t count, int failed)
+{
+    for (size_t i = 0; i < count; i++)
+        PyBuffer_Release(all[i]);
+    if (failed)
+        return NULL;
+    Py_RETURN_NONE;
+}
+
 static int check(Py_buffer *b, Py_ssize_t count, Py_ssize_t item, const char *name)
 {
     if (b->len != count * item) {
@@ -328,7 +338,6 @@ static PyObject *essential_motion(PyObject *self, PyObject *args)
         return NULL;
     Py_buffer *all[] = {&b_out, &b_keep, &b_thd, &b_raw, &b_q, &b_qd, &b_ev, &b_err, &b_vr, &b_hold,
                         &b_new, &b_tau, &b_ok};
-    PyObject *result = NULL;
     const int n = p.n, nr = p.nr, u = p.u, R = p.k3 + u;
     const Py_ssize_t D = sizeof(double);
     p.mixed = b_keep.len > 0;
@@ -356,12 +365,9 @@ static PyObject *essential_motion(PyObject *self, PyObject *args)
                                  th[RW - 1], q + b * n, qd + b * n, e_v + b * u, err + 3 * b, vr + 3 * b,
                                  hold_mode == 1 || (hold_mode == 2 && hold[b]), theta_new + b * n, tau + b * nr);
     }
-    result = Py_None;
-    Py_INCREF(result);
+    return release(all, sizeof(all) / sizeof(all[0]), 0);
 done:
-    for (size_t i = 0; i < sizeof(all) / sizeof(all[0]); i++)
-        PyBuffer_Release(all[i]);
-    return result;
+    return release(all, sizeof(all) / sizeof(all[0]), 1);
 }
 
 /* ------------------------------------------------------------------------- the whole step */
@@ -418,7 +424,6 @@ static PyObject *control(PyObject *self, PyObject *args)
     Py_buffer *all[] = {&b_out, &b_z, &b_raw, &b_thd, &b_int, &b_app, &b_off, &b_x0, &b_first, &b_steps,
                         &b_keep, &b_axes, &b_hold, &b_MfT, &b_path, &b_Ep, &b_union, &b_ft, &b_lim, &b_free,
                         &b_thd_new, &b_int_new, &b_app_new, &b_x0_new, &b_tau, &b_ok, &b_row};
-    PyObject *result = NULL;
     const int n = p.n, nr = p.nr, k3 = p.k3, u = p.u, R = k3 + u, nangles = P - nr;
     const int nfree = nres - 2 * (k3 / 3), k = k3 / 3;
     const Py_ssize_t D = sizeof(double), I = sizeof(long long);
@@ -610,12 +615,9 @@ static PyObject *control(PyObject *self, PyObject *args)
         row[at_col++] = bits;
         row[at_col++] = violation;
     }
-    result = Py_None;
-    Py_INCREF(result);
+    return release(all, sizeof(all) / sizeof(all[0]), 0);
 done:
-    for (size_t i = 0; i < sizeof(all) / sizeof(all[0]); i++)
-        PyBuffer_Release(all[i]);
-    return result;
+    return release(all, sizeof(all) / sizeof(all[0]), 1);
 }
 
 /* ---------------------------------------------------------------- the plants' contact sensors */
@@ -674,7 +676,6 @@ static PyObject *surface_sensors(PyObject *self, PyObject *args)
                           &b_raw, &H, &c0, &RW, &dt, &f_each, &f_impulse, &f_shapes))
         return NULL;
     Py_buffer *all[] = {&b_bodies, &b_feet, &b_single, &b_normals, &b_raw};
-    PyObject *result = NULL;
     if (H < 0 || c0 < 0 || c0 + 4 > RW || !f_each || !f_impulse || !f_shapes) {
         PyErr_SetString(PyExc_ValueError, "_lockstep.surface_sensors: inconsistent dimensions or a null function");
         goto done;
@@ -702,12 +703,9 @@ static PyObject *surface_sensors(PyObject *self, PyObject *args)
         row[2] = 0.0; /* the moment about the foot is ignored, as in Plant.step_values */
         row[3] = (r.count && fx * normals[2 * i] + fy * normals[2 * i + 1] > 0.0) ? 1.0 : 0.0;
     }
-    result = Py_None;
-    Py_INCREF(result);
+    return release(all, sizeof(all) / sizeof(all[0]), 0);
 done:
-    for (size_t i = 0; i < sizeof(all) / sizeof(all[0]); i++)
-        PyBuffer_Release(all[i]);
-    return result;
+    return release(all, sizeof(all) / sizeof(all[0]), 1);
 }
 
 static PyMethodDef methods[] = {
