@@ -2,7 +2,7 @@
 
 ``pip install -e .`` builds them where there is a C compiler (``setup.py``; optional). Without them, or
 with a build older than this code (a stale extension after an update), the lock-step runs the same
-arithmetic in numpy and Python: :mod:`hybridviz.batch`'s motion loop and
+arithmetic in numpy and Python: :mod:`hybridviz.batch`'s controller step and
 :mod:`hybridviz.shared_space`'s contact sensors. Those stay the reference the compiled loops are
 tested against (``tests/test_lockstep.py``, ``tests/test_batch.py``, ``tests/test_shared_space.py``).
 
@@ -31,7 +31,7 @@ def _load():
 
 
 lockstep = _load()
-"""The module ``hybridviz._lockstep`` (``essential_motion``, ``surface_sensors``), or None."""
+"""The module ``hybridviz._lockstep`` (``control``, ``essential_motion``, ``surface_sensors``), or None."""
 
 
 def loops() -> str:

@@ -4,7 +4,9 @@ Why: in a lock-step of 30 jig hands (:mod:`hybridviz.batch`) each plant's own st
 chipmunk step, the joint state, the contact sensor: ``Plant.step_values``) took 7.6 us, more than half
 of the lock-step, of which chipmunk's own work is about 2 us. A :class:`SharedSpace` holds the plants
 of a lock-step in one pymunk space and steps them with one call each to set the torques, step, and read
-the bodies' angles and rates (pymunk's batched body iterators), plus one cffi arbiter walk a contact.
+the bodies' angles and rates (pymunk's batched body iterators), plus one arbiter walk a contact (in C
+with chipmunk's own functions where :mod:`hybridviz.compiled` has the loops, through the plants' cffi
+callbacks otherwise: the same sums in the same order).
 
 The plants do not interact: each plant's shapes get a collision category bit of their own (so at most
 ``CAPACITY`` plants a space), and chipmunk's solver order within a plant is kept. Bodies integrate
