@@ -434,7 +434,8 @@ static PyObject *control(PyObject *self, PyObject *args)
         || k3 % 3 || nfree < 0 || nfree > nangles - 1 - npiv || force < 0 || force > 2
         || (force == 1 && (jm0 < 0 || jm0 + nr * k3 > W)) || s_ee < 0 || s_ee + 2 > W || s_g < 0
         || s_g + nr > W || s_slide < 0 || s_slide + nslide > W || s_res < 0 || s_res + 2 * k > W
-        || width != 1 + 3 * n + 2 * k3 + 6 + u + 3 || (p.lj0 >= 0) != (n > nr)) {
+        || width != 1 + 3 * n + 2 * k3 + 6 + u + 3 || (p.lj0 >= 0) != (n > nr) || nangles > 2 * MAXD + 4
+        || 2 * k + nfree > 3 * MAXD) {
         PyErr_SetString(PyExc_ValueError, "_lockstep.control: inconsistent dimensions");
         goto done;
     }
@@ -473,10 +474,6 @@ static PyObject *control(PyObject *self, PyObject *args)
         const double *o = out + b * W, *zb = z + b * Z, *th = raw + b * RW, *thd = th + nr, *f_m = thd + nr;
         const double contact = th[RW - 1];
         double angles[2 * MAXD + 4], q[MAXD], qd[MAXD], pose[3], target[3], err[3], vr[3], e_v[MAXD];
-        if (nangles > 2 * MAXD + 4) {
-            PyErr_SetString(PyExc_ValueError, "_lockstep.control: too many angle columns");
-            goto done;
-        }
         for (int c = 0; c < nangles; c++) /* ee, pivots, residuals: wrapped */
             angles[c] = atan2(zb[P + nr + c], zb[nr + c]);
         pose[0] = o[s_ee];
