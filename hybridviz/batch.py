@@ -358,7 +358,9 @@ class _Group:
         self._compiled = compiled.lockstep  # or None: the numpy motion loop
         self._u = (self.slice_A.stop - self.slice_A.start) // n - k3  # A's rows of essential motions
         self._t0 = kin._slices[1].start  # J_t's columns in the affine map's output
-        self._no_hold = np.empty(0, dtype=bool)
+        self._empty = np.empty(0)  # what the compiled loops get for an array a group does not use
+        # The loose hold of the arbitrary directions: 0 none, 1 every member, 2 each as st["hold"] says.
+        self._hold_mode = (1 if self.hold_all else 2) if self.hold_any else 0
         self._whole_step = self._compiled_constants()
         self._hosts, self._hosted, self._whole = [], [], None  # shared chipmunk spaces: _share_plants
 
@@ -876,28 +878,27 @@ class _Group:
                 -1 if self.slice_LJ is None else self.slice_LJ.start, self._t0, self.m, s_ee.start, s_g.start,
                 s_slide.start, s_res.start, -1 if self.slice_JM is None else self.slice_JM.start, len(self.path),
                 force)
-        floats = (*self.offset_follow,)
-        hold_mode = (2 if not self.hold_all else 1) if self.hold_any else 0
-        return buffers, ints, floats, hold_mode
+        return buffers, ints, force
 
     def _compiled_control(self, st: dict, raw: np.ndarray, row: np.ndarray) -> tuple[dict, np.ndarray, np.ndarray]:
         """:meth:`_control` from the affine map on, compiled (``_lockstep.control``: the same steps one
         simulation at a time)."""
-        (path, E_p, union, f_target, limits, free), ints, (lim, gain, snap), hold_mode = self._whole_step
+        (path, E_p, union, f_target, limits, free), ints, force = self._whole_step
+        hold_mode = self._hold_mode
         B, n, nr, k3 = len(raw), self.n, self.nr, self.k3
         self.everyone_in_contact = bool(raw[:, -1].all())
         z = self.kin.features(raw[:, :nr])
         out = z @ self.L + self.b
         theta_d, integral, applied, x0 = np.empty((B, n)), np.empty((B, k3)), np.empty((B, 3)), np.empty((B, 3))
         tau, ok = np.empty((B, nr)), np.empty(B, dtype=bool)
-        empty, mixed = self._no_hold, self.mixed
+        empty, mixed = self._empty, self.mixed
         self._compiled.control(
             out, z, raw, st["theta_d"], st["integral"], st["applied"], st["offset"], st["x0"], st["first"],
             st["steps"], st["keep_A"] if mixed else empty, st["axes"] if mixed else empty,
-            st["hold"] if hold_mode == 2 else empty, st["M_fT"] if ints[-1] == 2 else empty, path, E_p, union,
+            st["hold"] if hold_mode == 2 else empty, st["M_fT"] if force == 2 else empty, path, E_p, union,
             f_target, limits, free, theta_d, integral, applied, x0, tau, ok, row, B, *ints, self.fresh,
             self.dragging, hold_mode, self.everyone_in_contact, row.shape[1], self.dt, *self.gains, self.k_a,
-            self.d_a, control.FAST_COND_LIMIT, lim, gain, snap)
+            self.d_a, control.FAST_COND_LIMIT, *self.offset_follow)
         new = {"steps": st["steps"] + 1, "theta_d": theta_d}
         if self.fresh:
             new["x0"], new["first"] = x0, False
@@ -992,15 +993,15 @@ class _Group:
         the same arithmetic one simulation at a time)."""
         B, n, nr = len(q), self.n, self.nr
         theta_d, tau, ok = np.empty((B, n)), np.empty((B, nr)), np.empty(B, dtype=bool)
-        hold = st["hold"] if self.hold_any and not self.hold_all else self._no_hold
+        hold = st["hold"] if self._hold_mode == 2 else self._empty
         self._compiled.essential_motion(
-            out, st["keep_A"] if self.mixed else self._no_hold, st["theta_d"], raw, np.ascontiguousarray(q),
+            out, st["keep_A"] if self.mixed else self._empty, st["theta_d"], raw, np.ascontiguousarray(q),
             np.ascontiguousarray(qd), np.ascontiguousarray(self._essential(st, v_r)), error_pose,
             np.ascontiguousarray(v_r), hold, theta_d, tau, ok, B, n, nr, self.k3, self._u, out.shape[1],
             raw.shape[1], self.slice_A.start, -1 if self.slice_K is None else self.slice_K.start,
             -1 if self.slice_K is None or self.slice_LJ is None else self.slice_LJ.start, self._t0,
             self.m, self.dt, *self.gains[:2], self.k_a, self.d_a, control.FAST_COND_LIMIT,
-            self.everyone_in_contact, (2 if not self.hold_all else 1) if self.hold_any else 0)
+            self.everyone_in_contact, self._hold_mode)
         return theta_d, tau, ok
 
     def _A(self, st: dict, out: np.ndarray) -> np.ndarray:
