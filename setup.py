@@ -1,10 +1,10 @@
 """The compiled part of hybridviz (the rest is in pyproject.toml): the lock-step's inner loops.
 
 Optional: where it cannot be built (no C compiler), hybridviz runs the same arithmetic in numpy
-(hybridviz.compiled), and ``python app.py bench`` says which one it measured.
+(hybridviz.sim.compiled), and ``python app.py bench`` says which one it measured.
 """
 
 from setuptools import Extension, setup
 
-setup(ext_modules=[Extension("hybridviz._lockstep", ["hybridviz/_lockstep.c"], optional=True,
+setup(ext_modules=[Extension("hybridviz.sim._lockstep", ["hybridviz/sim/_lockstep.c"], optional=True,
                              extra_compile_args=["-O2", "-std=c99", "-ffp-contract=off"])])

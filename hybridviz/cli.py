@@ -18,11 +18,11 @@ from hybridviz.errors import HybridvizError
 COMMANDS = {
     "serve": ("hybridviz.ui.server", "start the browser app (the default command)"),
     "snapshot": ("hybridviz.cli", "write a snapshot of a scene, or check one"),
-    "simulate": ("hybridviz.cli_simulate", "run the hybrid controller in the pymunk plant, headless"),
-    "bench": ("hybridviz.bench", "measure analysis refresh, control step, real-time factor, memory"),
-    "load": ("hybridviz.ui.load", "simulate a class of students against a live server on 127.0.0.1"),
-    "soak": ("hybridviz.bench", "many analysis refreshes and simulated minutes; memory before and after"),
-    "hostcheck": ("hybridviz.hostcheck", "is this machine steady? the same work on every core, window by window"),
+    "simulate": ("hybridviz.tools.simulate", "run the hybrid controller in the pymunk plant, headless"),
+    "bench": ("hybridviz.tools.bench", "measure analysis refresh, control step, real-time factor, memory"),
+    "load": ("hybridviz.tools.load", "simulate a class of students against a live server on 127.0.0.1"),
+    "soak": ("hybridviz.tools.bench", "many analysis refreshes and simulated minutes; memory before and after"),
+    "hostcheck": ("hybridviz.tools.hostcheck", "is this machine steady? the same work on every core, window by window"),
 }
 MODES = ("west_asada", "p_ap", "selection", "no_force")
 

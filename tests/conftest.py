@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from hybridviz.ui import browser as tooling
+from hybridviz.tools import browser as tooling
 
 
 @pytest.fixture(scope="session")

@@ -11,13 +11,15 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from hybridviz import batch, batch_kinematics, bench, compiled, control, shared_space
+from hybridviz.sim import batch, batch_kinematics, compiled, control, shared_space
+
+from hybridviz.tools import bench
 from hybridviz.analysis import Settings
-from hybridviz.control import Controller, reference_pose
+from hybridviz.sim.control import Controller, reference_pose
 from hybridviz.errors import HybridvizError
 from hybridviz.mechanism import PLANAR_ROWS, Mechanism
 from hybridviz.scene import load_scene
-from hybridviz.sim import Simulation
+from hybridviz.sim.plant import Simulation
 
 SCENES = ("jig_hand", "peg_in_hole", "two_robot_grasp")
 OFFSET = {"jig_hand": (0.004, 0.0, 0.0), "peg_in_hole": (0.0, -0.003, 0.0),  # along what each allows
@@ -30,7 +32,7 @@ REL = 1e-9
 def every_group_in_lock_step(monkeypatch, request):
     """Groups of every size run the lock-step here (covered choices need MIN_COVERED_GROUP otherwise),
     every test three times: the plants of any number of them in shared chipmunk spaces where they can
-    (SHARE_FROM 1), and each in its own, both with the compiled loops (hybridviz.compiled, which must
+    (SHARE_FROM 1), and each in its own, both with the compiled loops (hybridviz.sim.compiled, which must
     have been built); and in shared spaces with the numpy and Python loops instead ("numpy motion"). A plant made
     to fail (_break_plant) steps in its own space, where Plant.step_values runs."""
     monkeypatch.setattr(batch, "MIN_COVERED_GROUP", 1)
@@ -39,7 +41,7 @@ def every_group_in_lock_step(monkeypatch, request):
     if request.param == "numpy motion":
         monkeypatch.setattr(compiled, "lockstep", None)
     else:
-        assert compiled.lockstep is not None, ("hybridviz._lockstep is not built: install with a C compiler "
+        assert compiled.lockstep is not None, ("hybridviz.sim._lockstep is not built: install with a C compiler "
                                             "(`pip install -e .`)")
     can_share = shared_space.can_share
     monkeypatch.setattr(shared_space, "can_share", lambda plant: not hasattr(plant, "broken") and can_share(plant))

@@ -11,11 +11,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hybridviz import bench, cli, simpool
+from hybridviz.tools import bench
+
+from hybridviz import cli
+
+from hybridviz.sim import pool as simpool
 from hybridviz.analysis import Settings, analyze
 from hybridviz.mechanism import Mechanism
 from hybridviz.scene import POSITION_AXES, discover, load_scene, parse_scene
-from hybridviz.ui import load
+from hybridviz.tools import load
 
 SCENES = list(discover())
 

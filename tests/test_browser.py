@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from hybridviz.scene import discover, load_scene
-from hybridviz.ui.browser import dismiss_notifications, node_screen_point, wait_until
+from hybridviz.tools.browser import dismiss_notifications, node_screen_point, wait_until
 
 pytestmark = pytest.mark.browser
 ROOT = Path(__file__).resolve().parent.parent
@@ -612,7 +612,8 @@ def test_the_status_says_when_the_controller_ignores_the_tabs_inverse():
     the simulation's status says that choice applies to the analysis only (and says nothing by default)."""
     import viser
 
-    from hybridviz.ui.session import HeadlessOwner, Session, settings_pusher
+    from hybridviz.ui.session import HeadlessOwner, Session
+    from hybridviz.ui.workers import settings_pusher
 
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     session = None
@@ -642,7 +643,8 @@ def test_a_toggle_never_waits_for_the_simulation_and_its_latest_settings_land_la
 
     import viser
 
-    from hybridviz.ui.session import HeadlessOwner, Session, settings_pusher
+    from hybridviz.ui.session import HeadlessOwner, Session
+    from hybridviz.ui.workers import settings_pusher
 
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     session = None
@@ -827,7 +829,7 @@ def test_the_serve_command_runs_the_page_and_its_simulation_each_on_a_core_of_it
     import signal
     import socket
 
-    from hybridviz import simpool
+    from hybridviz.sim import pool as simpool
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

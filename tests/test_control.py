@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 
 from hybridviz.analysis import Settings, analyze
-from hybridviz.control import Controller, InfeasibleTaskError, reference_pose
+from hybridviz.sim.control import Controller, InfeasibleTaskError, reference_pose
 from hybridviz.errors import HybridvizError
 from hybridviz.mechanism import Mechanism
 from hybridviz.scene import load_scene
-from hybridviz.sim import Simulation
+from hybridviz.sim.plant import Simulation
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -330,7 +330,7 @@ def _builder(sim: Simulation) -> str:
 def test_unrolled_arm_step_is_the_general_step_bit_for_bit(scene_name, mode, monkeypatch):
     """The jig hand's and the peg's unrolled step (K from its affine rows, masked 3 x 3 products, dense
     J_cv^+) adds only exact zeros to what the general step computes: the same numbers, every step."""
-    from hybridviz import control_fast
+    from hybridviz.sim import control_fast
 
     scene = load_scene(scene_name)
     steps = int(round((scene.task.duration + scene.task.settle) / scene.dt))
@@ -390,7 +390,7 @@ def test_fast_path_follows_mode_switches_and_drags_like_the_reference():
 
 def test_ill_conditioned_steps_fall_back_to_the_reference_path(monkeypatch):
     """Past FAST_COND_LIMIT the fast path hands the step to the reference path (SVD, rank tolerance)."""
-    from hybridviz import control_fast
+    from hybridviz.sim import control_fast
 
     scene = load_scene("peg_in_hole")
     reference = Simulation(scene, fast=False, record_every=1)
@@ -558,7 +558,7 @@ def test_arbitrary_directions_are_held_loosely():
 def test_grasp_filter_by_blocks_equals_the_full_inverse():
     """The two arms' K = [J_c; E_p^T J_t] is [[A_e, A_r], [C, 0]]: H from two 3 x 3 inverses equals the
     last columns of the 6 x 6 inverse (the fast-vs-reference runs above cover it over the whole task)."""
-    from hybridviz import planar_floats
+    from hybridviz.sim import planar_floats
 
     controller = Controller(Mechanism(load_scene("two_robot_grasp")))
     fast = controller._fast
@@ -579,7 +579,7 @@ def test_grasp_filter_by_blocks_equals_the_full_inverse():
 @pytest.mark.parametrize("alpha,m", [(1, 3), (2, 3), (3, 3), (2, 2), (3, 1)])
 def test_block_inverse_equals_numpy_on_random_blocks(alpha, m):
     """block_h against numpy's inverse of M = [[A_e, A_r], [C, 0]] (columns shuffled), any block sizes."""
-    from hybridviz import planar_floats
+    from hybridviz.sim import planar_floats
 
     rng = np.random.default_rng(alpha * 10 + m)
     for _ in range(20):
@@ -599,7 +599,7 @@ def test_block_inverse_equals_numpy_on_random_blocks(alpha, m):
 @pytest.mark.parametrize("n", [1, 2, 3, 4, 5])
 def test_small_inverse_equals_numpy(n):
     """planar_floats.inverse (closed forms up to 3 x 3, Gauss-Jordan above) and its 1-norm condition."""
-    from hybridviz import planar_floats
+    from hybridviz.sim import planar_floats
 
     rng = np.random.default_rng(n)
     for _ in range(20):

@@ -7,7 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from hybridviz import cli, hostcheck
+from hybridviz import cli
+
+from hybridviz.tools import hostcheck
 from hybridviz.errors import HybridvizError
 
 
@@ -44,7 +46,7 @@ def test_report_aligns_unequal_runs_and_refuses_nothing_measured():
 
 
 def test_hostcheck_command_measures_every_usable_core(capsys):
-    from hybridviz.simpool import usable_cores
+    from hybridviz.sim.pool import usable_cores
 
     assert cli.main(["hostcheck", "--duration", "1", "--json"]) == 0
     r = json.loads(capsys.readouterr().out)

@@ -1,4 +1,4 @@
-"""The compiled motion loop (hybridviz/_lockstep.c) against the numpy path it replaces.
+"""The compiled motion loop (hybridviz/sim/_lockstep.c) against the numpy path it replaces.
 
 ``_Group._essential_motion`` (numpy, checked against ``Controller.update``'s SVD filters in
 tests/test_batch.py) is the reference: at random configurations of every scene whose groups take the
@@ -13,15 +13,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hybridviz import batch, compiled
+from hybridviz.sim import batch, compiled
 from hybridviz.analysis import Settings
 from hybridviz.scene import load_scene
-from hybridviz.sim import Simulation
+from hybridviz.sim.plant import Simulation
 
 
 @pytest.fixture(autouse=True)
 def kernel():
-    assert compiled.lockstep is not None, "hybridviz._lockstep is not built: pip install -e . with a C compiler"
+    assert compiled.lockstep is not None, "hybridviz.sim._lockstep is not built: pip install -e . with a C compiler"
     return compiled.lockstep
 
 

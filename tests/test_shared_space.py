@@ -1,4 +1,4 @@
-"""Plants in a shared chipmunk space (hybridviz.shared_space) against the same plants each in its own space:
+"""Plants in a shared chipmunk space (hybridviz.sim.shared_space) against the same plants each in its own space:
 bit for bit, through contacts that open and close, moves in and out, reorders and departures; what may
 share and what may not; the one case a move does not carry (a contact broken in the last steps)."""
 
@@ -7,11 +7,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hybridviz import batch, compiled, shared_space
+from hybridviz.sim import batch, compiled, shared_space
 from hybridviz.mechanism import Mechanism
 from hybridviz.scene import load_scene
-from hybridviz.shared_space import SharedSpace, can_share
-from hybridviz.sim import Plant, Simulation
+from hybridviz.sim.shared_space import SharedSpace, can_share
+from hybridviz.sim.plant import Plant, Simulation
 
 
 @pytest.fixture(autouse=True, params=["compiled sensors", "python sensors"])
@@ -21,7 +21,7 @@ def sensors(request, monkeypatch):
     if request.param == "python sensors":
         monkeypatch.setattr(compiled, "lockstep", None)
     else:
-        assert compiled.lockstep is not None, "hybridviz._lockstep is not built: pip install -e . with a C compiler"
+        assert compiled.lockstep is not None, "hybridviz.sim._lockstep is not built: pip install -e . with a C compiler"
     return request.param
 
 

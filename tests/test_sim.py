@@ -10,11 +10,11 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from hybridviz.control import Controller
+from hybridviz.sim.control import Controller
 from hybridviz.errors import HybridvizError
 from hybridviz.mechanism import PLANAR_ROWS, Mechanism
 from hybridviz.scene import load_scene
-from hybridviz.sim import Plant, Simulation, StepRecord
+from hybridviz.sim.plant import Plant, Simulation, StepRecord
 
 
 def _light_virtual_joints(scene):
@@ -269,8 +269,8 @@ def test_summary_running_sums_equal_the_full_history(scene_name):
 def test_a_run_that_blows_up_stops_with_a_clear_error(fast):
     """A state that is no longer finite (here injected into the plant) ends the run with a one-line
     HybridvizError that says when and what to do, on every path, and every later step says it again."""
-    from hybridviz.batch import step_many
-    from hybridviz.sim import SimulationDivergedError
+    from hybridviz.sim.batch import step_many
+    from hybridviz.sim.plant import SimulationDivergedError
 
     scene = load_scene("jig_hand")
     sims = [Simulation(scene, fast=fast) for _ in range(3)]

@@ -18,14 +18,14 @@ import time
 import numpy as np
 import pytest
 
-from hybridviz import simpool
+from hybridviz.sim import pool as simpool
 from hybridviz.analysis import Settings
-from hybridviz.batch import step_many
-from hybridviz.control import InfeasibleTaskError
+from hybridviz.sim.batch import step_many
+from hybridviz.sim.control import InfeasibleTaskError
 from hybridviz.errors import HybridvizError
 from hybridviz.scene import load_scene
-from hybridviz.sim import Simulation
-from hybridviz.simpool import MAX_CATCHUP, SimPool, SimulationLostError
+from hybridviz.sim.plant import Simulation
+from hybridviz.sim.pool import MAX_CATCHUP, SimPool, SimulationLostError
 
 WAIT = 60.0  # [s] the most any test waits for an event that a live worker sends within a frame or two
 
@@ -494,7 +494,7 @@ def test_pin_threads_moves_every_thread_of_the_process_and_the_ones_it_starts_la
     core = min(simpool.usable_cores())
     code = f"""
 import os, threading
-from hybridviz.simpool import pin_threads
+from hybridviz.sim.pool import pin_threads
 stop = threading.Event()
 before = threading.Thread(target=stop.wait); before.start()
 assert pin_threads({{{core}}})

@@ -54,7 +54,7 @@ class App:
         self.server_cores = None  # the cores this process runs on, if pinned (until stop)
         self._cores_before = None
         if self.sim_pool is not None and self.sim_pool.server_cores is not None:
-            from hybridviz.simpool import pin_threads, usable_cores
+            from hybridviz.sim.pool import pin_threads, usable_cores
 
             before = usable_cores()
             if pin_threads(self.sim_pool.server_cores):
@@ -108,7 +108,7 @@ class App:
             self.sim_pool = None
         sys.setswitchinterval(self._interval_before)  # the process goes on (a test, the load command)
         if self._cores_before is not None:  # ... as it was
-            from hybridviz.simpool import pin_threads
+            from hybridviz.sim.pool import pin_threads
 
             pin_threads(self._cores_before)
             self.server_cores = self._cores_before = None
@@ -128,7 +128,7 @@ def _start_pool(pin: bool = False):
     `pin`, each on a core of its own, the first core left to the server: ``simpool.core_plan``), or
     None: the tabs then step in threads here (and nothing is pinned)."""
     try:
-        from hybridviz.simpool import SimPool
+        from hybridviz.sim.pool import SimPool
 
         return SimPool(pin=pin)
     except Exception as exc:  # noqa: BLE001 - the app still works, each tab simulates in a thread

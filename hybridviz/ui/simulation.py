@@ -1,6 +1,6 @@
 """The Simulation folder of one session: Play, Pause, Step, Reset, speed, mode, live plots, warnings.
 
-Each tab owns one :class:`~hybridviz.sim.Simulation`, stepped by its own background thread so the page
+Each tab owns one :class:`~hybridviz.sim.plant.Simulation`, stepped by its own background thread so the page
 never freezes. The controller uses the tab's essential variables (the checkboxes): Play and Step first
 apply the tab's current choice and refuse to start, saying why, when the task is impossible; a change
 while a run is under way rebuilds the filters on the fly from the next step (or, if the new task is
@@ -31,7 +31,7 @@ import numpy as np
 from hybridviz.analysis import POSITION_AXES, column_names
 from hybridviz.errors import HybridvizError
 from hybridviz.ui.panels import set_gui_prop
-from hybridviz.ui.session import drag_queue, one_per_server
+from hybridviz.ui.workers import drag_queue, one_per_server
 
 MODES = ("west_asada", "p_ap", "selection", "no_force")
 FRAME_HZ = 30.0  # arm redraws per second while playing
@@ -92,7 +92,7 @@ class SimulationPanel:
     # --------------------------------------------------------------------------------- building
     def rebuild(self, session) -> None:
         """Make a fresh simulation of the session's scene and plots with its series."""
-        from hybridviz.sim import Simulation
+        from hybridviz.sim.plant import Simulation
 
         with self.lock:
             self.playing = False

@@ -1,6 +1,6 @@
 """Step many simulations together: the controller of Figure 7 vectorised over a worker's tabs.
 
-:func:`step_many` is the entry point of the worker processes (:mod:`hybridviz.simpool`): it advances
+:func:`step_many` is the entry point of the worker processes (:mod:`hybridviz.sim.pool`): it advances
 each simulation by its own number of control steps with the same result, to rounding, as calling
 ``Simulation.step`` on each, and isolates a simulation whose step raises from the others.
 
@@ -10,15 +10,15 @@ not cover). Simulations of equal scene and mode are stepped in lock-step as arra
 whatever their essential variables (per-simulation masks where they differ: a class toggling an
 essential axis splits a worker's tabs into choices, and a lock-step costs about the same numpy calls
 whatever its size). The plants that can (``shared_space.can_share``: the jig hand) step in one chipmunk
-space for the lock-step (:mod:`hybridviz.shared_space`, bit for bit as each in its own), the others each
+space for the lock-step (:mod:`hybridviz.sim.shared_space`, bit for bit as each in its own), the others each
 in its own (``Plant.step_values``).
-The control law is the module docstring of :mod:`hybridviz.control` (conventions: DESIGN.md) in closed
+The control law is the module docstring of :mod:`hybridviz.sim.control` (conventions: DESIGN.md) in closed
 forms that cover every feasible choice of essential variables and every mode, with J_c of full row rank
 and ``G = J_c J_c^T``:
 
 - kinematics: everything but the angles is affine in the cosines and sines of the robot joints'
   angles, so one matrix product gives J_t, J_c, the gravity torques and the virtual joints' slides
-  (:class:`~hybridviz.batch_kinematics.MechanismKinematics`);
+  (:class:`~hybridviz.sim.batch_kinematics.MechanismKinematics`);
 - motion filter, West & Asada (1985), eq. (29) with Moore-Penrose inverses: with ``M = E_p^T J_t``
   (alpha, n) and ``A = [J_c; M]``, ``F_p = P M^T (M P M^T)^-1 M = A^T (A A^T)^-1 [0; I] M``
   (``P = I - J_c^T G^-1 J_c``; the block inverse of ``A A^T`` has ``(M P M^T)^-1`` in its corner), for
@@ -39,7 +39,7 @@ and ``G = J_c J_c^T``:
 - the first-step force reading, the force integral frozen off contact, the target-offset rate limit,
   gravity feed-forward, torque clipping and saturation names: as ``Controller._update_reference``.
 
-Compiled: where ``hybridviz._lockstep`` was built (:mod:`hybridviz.compiled`), the same step from the
+Compiled: where ``hybridviz.sim._lockstep`` was built (:mod:`hybridviz.sim.compiled`), the same step from the
 affine map on runs one simulation at a time in C (``_lockstep.control``, for the groups whose q is
 (theta, slides, pivot angles) and whose force filter is constant: the jig hand, the peg, the two robots
 without an essential force; the motion loop alone, ``_lockstep.essential_motion``, for the other
@@ -49,7 +49,7 @@ checks the two against each other to rounding, and ``tests/test_batch.py`` runs 
 Each small inverse is guarded by a bound on its 1-norm condition number (``control.FAST_COND_LIMIT``);
 a simulation past it at a step takes that step alone (``Simulation.step(1)``) while the others keep the
 lock-step (one whose contact sensor reads no contact stays in it: its feedback then acts on every
-joint, "Contact lost" in :mod:`hybridviz.control`), and one whose mechanism these kinematics do not
+joint, "Contact lost" in :mod:`hybridviz.sim.control`), and one whose mechanism these kinematics do not
 cover (not planar RZ/PX joints, a passive robot joint, a virtual chain whose Jacobian moves) or that
 runs the reference path (``fast=False``) takes ``Simulation.step`` for the whole call.
 ``tests/test_batch.py`` checks every scene and mode against both.
@@ -66,15 +66,15 @@ from itertools import chain
 
 import numpy as np
 
-from hybridviz import compiled, control, shared_space
-from hybridviz.batch_kinematics import kinematics_of
-from hybridviz.control import ARBITRARY_STIFFNESS, Controller
-from hybridviz.sim import Simulation, StepRecord, _record_of
+from hybridviz.sim import compiled, control, shared_space
+from hybridviz.sim.batch_kinematics import kinematics_of
+from hybridviz.sim.control import ARBITRARY_STIFFNESS, Controller
+from hybridviz.sim.plant import Simulation, StepRecord, _record_of
 
 MIN_COVERED_GROUP = 3
 """Where the controller's fast path covers every member's choice (``Simulation.step`` about 25-80 us a
 step), groups smaller than this step each simulation alone; with the compiled loops
-(:mod:`hybridviz.compiled`) a lock-step costs about 30 us plus the plants' step, whatever its size.
+(:mod:`hybridviz.sim.compiled`) a lock-step costs about 30 us plus the plants' step, whatever its size.
 Measured in 33-step frames (CPU a simulation-step, best of two), lock-step against alone: jig hand 1 tab
 36.6 against 23.7 us, 2 tabs 20.4 against 24.0, 3 tabs 13.9 against 24.5; the peg 2 tabs 34.4 against
 33.7, 3 tabs 29.3 against 34.0; the two robots 2 tabs 84.4 against 79.8, 3 tabs 65.4 against 80.4.
@@ -94,7 +94,7 @@ earlier one builds no arrays (mixed choices, 30 tabs: the group's build 430-460 
 0.6-0.7 ms at the median of a class's 14 ms frames before)."""
 
 SHARE_FROM = 2
-"""The fewest plants of a lock-step that step in one shared chipmunk space (:mod:`hybridviz.shared_space`)
+"""The fewest plants of a lock-step that step in one shared chipmunk space (:mod:`hybridviz.sim.shared_space`)
 rather than each in its own: from two on it costs less at every size measured (jig hand, 33-step frames,
 CPU a simulation-step: 2 tabs 65.7 against 68.4 us, 4 tabs 36.8 against 41.0, 8 tabs 21.7 against 26.2,
 30 tabs 10.6 against 14.8)."""
@@ -197,7 +197,7 @@ def _inverse(A: np.ndarray, pad: tuple[np.ndarray, np.ndarray, np.ndarray] | Non
 
 
 SPD_BOUND_FLOOR = 1.0 - 1e-9
-""":func:`_inverse`'s lower bound ``k^2`` on ``tr(A) tr(A^-1)``, less rounding (``hybridviz/_lockstep.c``
+""":func:`_inverse`'s lower bound ``k^2`` on ``tr(A) tr(A^-1)``, less rounding (``hybridviz/sim/_lockstep.c``
 applies the same)."""
 
 
@@ -989,7 +989,7 @@ class _Group:
         return theta_d, tau, ok
 
     def _compiled_motion(self, st, out, q, qd, raw, v_r, error_pose):
-        """:meth:`_essential_motion`'s (theta_d, tau, ok) from the compiled loop (``hybridviz/_lockstep.c``,
+        """:meth:`_essential_motion`'s (theta_d, tau, ok) from the compiled loop (``hybridviz/sim/_lockstep.c``,
         the same arithmetic one simulation at a time)."""
         B, n, nr = len(q), self.n, self.nr
         theta_d, tau, ok = np.empty((B, n)), np.empty((B, nr)), np.empty(B, dtype=bool)

@@ -24,7 +24,7 @@ Speed (one student's simulation runs a 1 ms step in real time, 30 share a 2-core
 directly (the surface sensor's arbiter walk is a bare cffi callback, not ``each_arbiter``), the joint
 state read once per step, plain floats throughout, and records kept as tuples until someone looks at
 them. In a worker's lock-step the plants of many simulations can step in one chipmunk space
-(:mod:`hybridviz.shared_space`).
+(:mod:`hybridviz.sim.shared_space`).
 ``Simulation(..., fast=False)`` runs the straightforward path (``Controller.update`` on the
 reference path, ``Plant.step``); ``tests/test_control.py`` checks both give the same runs.
 """
@@ -49,10 +49,10 @@ except ImportError:  # pragma: no cover - another pymunk build: the lean step us
     _ffi = _cp = None
 
 from hybridviz.analysis import POSITION_AXES, Settings, column_names
-from hybridviz.control import Controller, check_mode
+from hybridviz.sim.control import Controller, check_mode
 from hybridviz.errors import HybridvizError
 from hybridviz.mechanism import PLANAR_ROWS, Mechanism
-from hybridviz.planar_floats import inverse as small_inverse
+from hybridviz.sim.planar_floats import inverse as small_inverse
 from hybridviz.scene import Scene
 
 FOOT_RADIUS = 0.005  # radius of the contact circle at the jig hand's foot [m]
@@ -112,7 +112,7 @@ class Plant:
         space.iterations = int(scene.control.get("iterations", 30))
         space.collision_slop = COLLISION_SLOP
         self.space = space
-        self._host = None  # the shared space this plant steps in (hybridviz.shared_space), if any
+        self._host = None  # the shared space this plant steps in (hybridviz.sim.shared_space), if any
         # Everything the plant adds to its space, in order (bodies, constraints, shapes): what moves to
         # a shared space and back, the constraints in the order chipmunk's solver takes them.
         self.objects: tuple[list, list, list] = ([], [], [])
@@ -577,7 +577,7 @@ class Simulation:
     straightforward reference path (same results to rounding, several times slower). ``settings``
     (an :class:`~hybridviz.analysis.Settings`, None for the scene's) gives the essential variables the
     controller's filters are built from; an impossible task raises
-    :class:`~hybridviz.control.InfeasibleTaskError` with the analysis's reason.
+    :class:`~hybridviz.sim.control.InfeasibleTaskError` with the analysis's reason.
     """
 
     RECORD_EVERY = 10  # the default decimation of the history

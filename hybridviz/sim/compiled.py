@@ -1,9 +1,9 @@
-"""The compiled inner loops of the lock-step (``hybridviz/_lockstep.c``), or None where they are not.
+"""The compiled inner loops of the lock-step (``hybridviz/sim/_lockstep.c``), or None where they are not.
 
 ``pip install -e .`` builds them where there is a C compiler (``setup.py``; optional). Without them, or
 with a build older than this code (a stale extension after an update), the lock-step runs the same
-arithmetic in numpy and Python: :mod:`hybridviz.batch`'s controller step and
-:mod:`hybridviz.shared_space`'s contact sensors. Those stay the reference the compiled loops are
+arithmetic in numpy and Python: :mod:`hybridviz.sim.batch`'s controller step and
+:mod:`hybridviz.sim.shared_space`'s contact sensors. Those stay the reference the compiled loops are
 tested against (``tests/test_lockstep.py``, ``tests/test_batch.py``, ``tests/test_shared_space.py``).
 
 Users read :data:`lockstep` when they set up (a group, a shared space's layout), so tests can swap it.
@@ -19,7 +19,7 @@ ABI = 3
 
 def _load():
     try:
-        from hybridviz import _lockstep
+        from hybridviz.sim import _lockstep
     except ImportError:
         return None
     if getattr(_lockstep, "ABI", None) != ABI:
@@ -31,7 +31,7 @@ def _load():
 
 
 lockstep = _load()
-"""The module ``hybridviz._lockstep`` (``control``, ``essential_motion``, ``surface_sensors``), or None."""
+"""The module ``hybridviz.sim._lockstep`` (``control``, ``essential_motion``, ``surface_sensors``), or None."""
 
 
 def loops() -> str:

@@ -13,7 +13,7 @@ receiving its redraw.
 
 Each student also presses Play in its tab's Simulation folder (and again after each Reset, which
 rebuilds it), so the simulations run where the app runs them: in the app's pool of worker processes
-(``hybridviz.simpool``, one per core the server does not keep, at its priority, each on a core of its
+(``hybridviz.sim.pool``, one per core the server does not keep, at its priority, each on a core of its
 own and the server on the first, as ``serve`` runs them), paced against the
 wall clock and streaming ~30 frames a second back to the tab. A simulation keeps real time when its
 clock never falls more than ``LAG_LIMIT`` behind the wall clock after its first second, as measured
@@ -45,7 +45,7 @@ import time
 import numpy as np
 
 from hybridviz.errors import HybridvizError
-from hybridviz.simpool import LAG_LIMIT, WARMUP, WORKER_NICE
+from hybridviz.sim.pool import LAG_LIMIT, WARMUP, WORKER_NICE
 
 HOST = "127.0.0.1"
 DRAG_HZ = 20.0  # viser sends about one drag update every 50 ms
@@ -71,7 +71,7 @@ why it was not applied. So a playing tab's frames never pass for a drag's answer
 def probe_capacity(pool, scene_id: str, seconds: float, limit: int) -> dict:
     """Return the largest number of simultaneous simulations (up to `limit`) that all keep real time.
 
-    Runs them in the app's pool (``hybridviz.simpool.SimPool``, the processes that step the tabs'
+    Runs them in the app's pool (``hybridviz.sim.pool.SimPool``, the processes that step the tabs'
     simulations), paced as a playing tab's. Doubling from 1 until one falls behind, then bisection;
     each try runs `seconds`.
     """
@@ -602,7 +602,7 @@ def load_test(clients: int, seconds: float, scene_id: str = "jig_hand", probe: b
     while every student plays the app's own simulation (the whole duration); then the capacity probe
     on the app's simulation workers.
     """
-    from hybridviz import compiled
+    from hybridviz.sim import compiled
     from hybridviz.ui.server import App
 
     app = None

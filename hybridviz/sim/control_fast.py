@@ -1,12 +1,12 @@
-"""The controller's fast path: the step of :mod:`hybridviz.control` on Python floats, built per structure.
+"""The controller's fast path: the step of :mod:`hybridviz.sim.control` on Python floats, built per structure.
 
-:mod:`hybridviz.control` holds the controller and its reference path (Pinocchio kinematics, SVD and QR
+:mod:`hybridviz.sim.control` holds the controller and its reference path (Pinocchio kinematics, SVD and QR
 filters, numpy); this module evaluates the same equations on Python floats, because at these sizes
 numpy's per-call overhead, not arithmetic, is the whole cost (``notes/control.md``, "Cost of one control
 step"). Conventions: DESIGN.md. What it precomputes once per mechanism (:class:`FastPath`):
 
 - planar kinematics of the mechanism's own Pinocchio model on floats
-  (:class:`~hybridviz.planar_floats.PlanarMechanism`), checked against Pinocchio's Jacobians at the
+  (:class:`~hybridviz.sim.planar_floats.PlanarMechanism`), checked against Pinocchio's Jacobians at the
   start configuration; gravity stays Pinocchio's;
 - the virtual joints' contact-Jacobian columns ``J_cv``, which do not depend on q (a slide along a fixed
   line, a pivot at the contact point), so with ``Q`` an orthonormal basis of ``range(J_cv)^perp`` (the
@@ -37,17 +37,17 @@ from __future__ import annotations
 
 import math
 from operator import mul, sub
-from typing import TYPE_CHECKING, Callable
+from typing import Any, Callable
 
 import numpy as np
 import pinocchio as pin
 
 from hybridviz.mechanism import wrap_angle
-from hybridviz.planar_floats import (NotPlanar, PlanarMechanism, block_h, combine, gram_inverse, inverse,
-                                     inverse3, matvec, tmatvec)
+from hybridviz.sim.planar_floats import (NotPlanar, PlanarMechanism, block_h, combine, gram_inverse, inverse,
+                                         inverse3, matvec, tmatvec)
 
-if TYPE_CHECKING:
-    from hybridviz.control import Controller
+Controller = Any
+"""A :class:`hybridviz.sim.control.Controller` (not imported: that module imports this one)."""
 
 FAST_COND_LIMIT = 1e6
 """The fast path's closed forms run while the 1-norm condition number of each small matrix they invert
@@ -60,7 +60,7 @@ class NotCovered(Exception):
 
 
 def reference_pose_floats(waypoints: list, duration: float, t: float) -> tuple[list, list]:
-    """:func:`hybridviz.control.reference_pose` on lists of floats (the same operations, so the same
+    """:func:`hybridviz.sim.control.reference_pose` on lists of floats (the same operations, so the same
     numbers): the displacement (3,) and twist (3,) of the task path at time t [s]."""
     w = len(waypoints)
     T = duration / w
@@ -176,7 +176,7 @@ class FastPath:
         E_p^T J_t has non-zero columns only on the end effector's chain (robot a in a grasp). When that
         chain has alpha joints and the others number m, K with its columns so ordered is
         [[A_e, A_r], [C, 0]] with square C (alpha x alpha) and A_r (m x m), and the columns of K^-1 that
-        F_p needs are H = [C^-1; -A_r^-1 A_e C^-1] (:func:`~hybridviz.planar_floats.block_h`): two 3 x 3
+        F_p needs are H = [C^-1; -A_r^-1 A_e C^-1] (:func:`~hybridviz.sim.planar_floats.block_h`): two 3 x 3
         inverses instead of a 6 x 6 one.
         """
         chain = self.ee_spec[5]

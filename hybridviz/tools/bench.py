@@ -310,8 +310,8 @@ def _control_loop(scene_id: str, naive: bool):
     The product's ``Controller`` or, with `naive`, the same controller whose filters are
     :func:`naive_filters`; both on the product's ``Plant``, as ``Simulation.step`` drives them.
     """
-    from hybridviz.control import Controller
-    from hybridviz.sim import Plant
+    from hybridviz.sim.control import Controller
+    from hybridviz.sim.plant import Plant
 
     scene = load_scene(scene_id)
     mechanism = Mechanism(scene)
@@ -338,8 +338,8 @@ def _step_parts(scene_id: str, steps: int) -> tuple[dict, dict]:
     A fresh controller (west_asada) and plant run the scene's task from the start, over again once it
     is done; the rest of a ``Simulation.step`` (records, running sums) is its figure minus these two.
     """
-    from hybridviz.control import Controller
-    from hybridviz.sim import Plant
+    from hybridviz.sim.control import Controller
+    from hybridviz.sim.plant import Plant
 
     scene = load_scene(scene_id)
     mechanism = Mechanism(scene)
@@ -372,10 +372,10 @@ def bench_control(scene_id: str, repetitions: int) -> dict:
     p95) ``Simulation.step``.
     """
     try:
-        from hybridviz.sim import Simulation
+        from hybridviz.sim.plant import Simulation
     except ImportError as exc:
         return {"control_step": None, "real_time_factor": None,
-                "control_note": f"hybridviz.sim is not available ({exc})"}
+                "control_note": f"hybridviz.sim.plant is not available ({exc})"}
     scene = load_scene(scene_id)
     sim = Simulation(scene, "west_asada")
     dt = float(sim.dt)
@@ -416,7 +416,7 @@ def bench_class_step(scene, repetitions: int) -> dict:
     """Return the CPU cost of one simulation-step when a worker steps a class's tabs together.
 
     ``CLASS_TABS`` simulations of the scene (default settings, different target offsets) advanced
-    ``FRAME_STEPS`` steps per call by :func:`hybridviz.batch.step_many`, as a worker process does each
+    ``FRAME_STEPS`` steps per call by :func:`hybridviz.sim.batch.step_many`, as a worker process does each
     frame: CPU microseconds per simulation-step (``time.process_time``, so the machine's other load does
     not count), median and p95 over the calls, and how many such simulations one core keeps in real time.
     """
@@ -429,14 +429,14 @@ def bench_class_step(scene, repetitions: int) -> dict:
 
 
 def lockstep_times(scene, size: int, steps: int, calls: int, settings=None) -> list[float]:
-    """Return CPU microseconds per simulation-step of `calls` calls of :func:`hybridviz.batch.step_many`.
+    """Return CPU microseconds per simulation-step of `calls` calls of :func:`hybridviz.sim.batch.step_many`.
 
     `size` simulations of the scene (settings: its essential variables, None for the scene's) start from
     different target offsets, are warmed up by one call (the group's constants), then advance `steps`
     steps a call; CPU time (``time.process_time``), so the machine's other load does not count.
     """
-    from hybridviz.batch import step_many
-    from hybridviz.sim import Simulation
+    from hybridviz.sim.batch import step_many
+    from hybridviz.sim.plant import Simulation
 
     sims = [Simulation(scene, settings=settings) for _ in range(size)]
     for k, sim in enumerate(sims):
@@ -507,7 +507,7 @@ def run_bench(args: argparse.Namespace) -> int:
 def _machine() -> dict:
     import os
 
-    from hybridviz import compiled
+    from hybridviz.sim import compiled
 
     return {"python": platform.python_version(), "numpy": np.__version__, "cpus": os.cpu_count(),
             "processor": platform.processor() or platform.machine(),
@@ -607,9 +607,9 @@ def soak(refreshes: int, minutes: float, seed: int = 0) -> dict:
     note, sims = None, []
     if minutes > 0:
         try:
-            from hybridviz.sim import Simulation
+            from hybridviz.sim.plant import Simulation
         except ImportError as exc:
-            note = f"hybridviz.sim is not available ({exc}); no simulated minutes"
+            note = f"hybridviz.sim.plant is not available ({exc}); no simulated minutes"
         else:
             sims = [Simulation(load_scene(sid), "west_asada") for sid in scenes]
             for sim in sims:  # warm-up: one whole task each, as below, not counted in the minutes

@@ -1,4 +1,4 @@
-"""Planar kinematics batched over many configurations, for :mod:`hybridviz.batch`.
+"""Planar kinematics batched over many configurations, for :mod:`hybridviz.sim.batch`.
 
 Forward kinematics, frame Jacobians, the contacts' virtual joints and the gravity torques of a
 mechanism's own Pinocchio model (planar RZ/PX joints), evaluated for B configurations at once with
@@ -19,7 +19,7 @@ import pinocchio as pin
 from hybridviz.mechanism import Mechanism
 
 if TYPE_CHECKING:
-    from hybridviz.control import Controller
+    from hybridviz.sim.control import Controller
 
 
 # ------------------------------------------------------------------------------- kinematics
@@ -357,10 +357,10 @@ def kinematics_of(mechanism: Mechanism, controller: Controller) -> MechanismKine
 
 
 def path_table(waypoints: np.ndarray, duration: float, dt: float) -> np.ndarray:
-    """Return :func:`~hybridviz.control.reference_pose` at t = k dt, k = 0..K: (K + 1, 2, 3) displacement
+    """Return :func:`~hybridviz.sim.control.reference_pose` at t = k dt, k = 0..K: (K + 1, 2, 3) displacement
     and twist, K the first step at which the path holds (entry K is the hold, for every later step).
 
-    The same operations as ``reference_pose_floats`` in :mod:`hybridviz.control_fast`, on all steps at once.
+    The same operations as ``reference_pose_floats`` in :mod:`hybridviz.sim.control_fast`, on all steps at once.
     """
     K = int(math.ceil(duration / dt))
     while K > 0 and (K - 1) * dt >= duration:

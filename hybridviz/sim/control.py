@@ -66,7 +66,7 @@ literal formulas of :mod:`hybridviz.method`.
 Two paths compute the same step. This module is the reference path (``Controller(..., fast=False)``,
 and whenever ``filters`` is overridden on an instance): the equations above with Pinocchio kinematics,
 SVDs and QR in numpy, the arbitrary-direction hold included. The fast path (the default, what
-``Simulation.step`` runs through :meth:`Controller.step_values`) is :mod:`hybridviz.control_fast`: the
+``Simulation.step`` runs through :meth:`Controller.step_values`) is :mod:`hybridviz.sim.control_fast`: the
 same equations on Python floats, specialised per structure, for the mechanisms, modes and essential
 variables its closed forms cover, and handing every other step to the reference path.
 ``tests/test_control.py`` checks that both paths give the same runs on every scene and mode.
@@ -82,7 +82,7 @@ import pinocchio as pin
 
 from hybridviz import method
 from hybridviz.analysis import Settings, analyze, selection_matrix
-from hybridviz.control_fast import FAST_COND_LIMIT, FastPath, NotCovered
+from hybridviz.sim.control_fast import FAST_COND_LIMIT, FastPath, NotCovered
 from hybridviz.errors import HybridvizError, SettingsError
 from hybridviz.mechanism import PLANAR_ROWS, Mechanism, wrap_angle
 
@@ -90,7 +90,7 @@ MODES = ("west_asada", "p_ap", "selection", "no_force")
 DEFAULT_GAINS = {"kp": 1500.0, "kd": 30.0, "kf": 0.5, "ki": 200.0}
 ARBITRARY_STIFFNESS = 0.05
 """K_a / K_p of the loose hold on the arbitrary allowable directions (D_a / K_d is its square root)."""
-# FAST_COND_LIMIT is the fast path's (hybridviz.control_fast, where it is read); re-exported here.
+# FAST_COND_LIMIT is the fast path's (hybridviz.sim.control_fast, where it is read); re-exported here.
 __all__ = ["ARBITRARY_STIFFNESS", "DEFAULT_GAINS", "FAST_COND_LIMIT", "MODES", "ControlOutput", "Controller",
            "InfeasibleTaskError", "check_mode", "check_settings", "reference_pose"]
 

@@ -1,6 +1,6 @@
 /* The lock-step's inner loops compiled: the controller's step and the plants' contact sensors.
 
-   essential_motion: hybridviz.batch._Group._essential_motion computes it as some forty numpy calls on
+   essential_motion: hybridviz.sim.batch._Group._essential_motion computes it as some forty numpy calls on
    stacks (B, k, k) of a class's tabs; each call costs microseconds of overhead on matrices of 3 to 5
    rows. This is the same arithmetic, West & Asada (1985) eq. (29) in the closed forms of batch.py's
    module docstring, as one loop over the simulations: the numpy path stays the reference, and
@@ -12,7 +12,7 @@
    limits and the step's row), for the groups it covers (batch._Group._compiled_constants); checked
    against the numpy _control in tests/test_lockstep.py, and whole runs in tests/test_batch.py.
 
-   surface_sensors: a shared chipmunk space's contact sensors (hybridviz.shared_space), one Python
+   surface_sensors: a shared chipmunk space's contact sensors (hybridviz.sim.shared_space), one Python
    callback per plant and step there, read here with chipmunk's own functions (their addresses come
    from pymunk's cffi library, pinned): bit for bit the same sums, in the same order (compiled with
    -ffp-contract=off, as everything here), checked in tests/test_shared_space.py.
@@ -26,7 +26,7 @@
 #include <string.h>
 
 #define MAXD 16
-#define ABI 3 /* hybridviz.compiled refuses a build whose ABI differs (a stale extension after an update) */
+#define ABI 3 /* hybridviz.sim.compiled refuses a build whose ABI differs (a stale extension after an update) */
 #define FLOOR (1.0 - 1e-9) /* batch.SPD_BOUND_FLOOR: tr(G) tr(G^-1) >= k^2 for a Gram matrix G */
 
 /* Inverse of a symmetric positive definite k x k matrix G by Cholesky; 0 where a pivot is not
@@ -715,7 +715,7 @@ static PyMethodDef methods[] = {
 static struct PyModuleDef module = {
     .m_base = PyModuleDef_HEAD_INIT,
     .m_name = "_lockstep",
-    .m_doc = "The lock-step's controller and contact sensors compiled (hybridviz.compiled).",
+    .m_doc = "The lock-step's controller and contact sensors compiled (hybridviz.sim.compiled).",
     .m_size = -1,
     .m_methods = methods,
 };

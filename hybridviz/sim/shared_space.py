@@ -1,11 +1,11 @@
 """Many plants in one chipmunk space: the plant step of a lock-step in a few calls, not a few per plant.
 
-Why: in a lock-step of 30 jig hands (:mod:`hybridviz.batch`) each plant's own step (torques, the
+Why: in a lock-step of 30 jig hands (:mod:`hybridviz.sim.batch`) each plant's own step (torques, the
 chipmunk step, the joint state, the contact sensor: ``Plant.step_values``) took 7.6 us, more than half
 of the lock-step, of which chipmunk's own work is about 2 us. A :class:`SharedSpace` holds the plants
 of a lock-step in one pymunk space and steps them with one call each to set the torques, step, and read
 the bodies' angles and rates (pymunk's batched body iterators), plus one arbiter walk a contact (in C
-with chipmunk's own functions where :mod:`hybridviz.compiled` has the loops, through the plants' cffi
+with chipmunk's own functions where :mod:`hybridviz.sim.compiled` has the loops, through the plants' cffi
 callbacks otherwise: the same sums in the same order).
 
 The plants do not interact: each plant's shapes get a collision category bit of their own (so at most
@@ -43,7 +43,7 @@ import numpy as np
 import pymunk
 from pymunk._chipmunk_cffi import ffi, lib
 
-from hybridviz import compiled
+from hybridviz.sim import compiled
 
 CAPACITY = 32  # plants a space: one collision category bit each
 _CONTACT_BYTES = ffi.sizeof("struct cpContact")
@@ -262,7 +262,7 @@ class SharedSpace:
         joints = (bodies[where] - bodies[less]).reshape(H, nr, 2)
         raw = np.empty_like(self.raw)
         raw[:, :2 * nr] = joints.transpose(0, 2, 1).reshape(H, 2 * nr)  # theta, then theta_dot
-        if fast is not None:  # the same sums, compiled (hybridviz/_lockstep.c)
+        if fast is not None:  # the same sums, compiled (hybridviz/sim/_lockstep.c)
             read, bodies_at, feet, single, normals = fast
             read(bodies_at, feet, single, normals, raw, H, 2 * nr, raw.shape[1], self.dt, *_CHIPMUNK)
         elif self.k3:

@@ -1,4 +1,4 @@
-"""Make the README screenshot: python scripts/screenshot.py [--out static/screenshot.png] [--scene jig_hand].
+"""Make the README screenshot: ``python -m hybridviz.tools.screenshot [--out static/screenshot.png] [--scene jig_hand]``.
 
 Starts the app on a free port, opens it in headless Chromium (the browser tests' tooling), sets a
 readable dr with the Matrices folder closed, and saves the page.
@@ -11,11 +11,10 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from hybridviz.tools import browser as tooling
+from hybridviz.ui.server import App
 
-from hybridviz.ui import browser as tooling  # noqa: E402
-from hybridviz.ui.server import App  # noqa: E402
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def main() -> int:

@@ -13,7 +13,7 @@ import numpy as np
 
 from hybridviz.errors import HybridvizError
 from hybridviz.scene import load_scene
-from hybridviz.sim import Simulation
+from hybridviz.sim.plant import Simulation
 
 MAX_DURATION = 600.0  # [s] of simulated time
 

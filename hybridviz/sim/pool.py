@@ -4,11 +4,11 @@ The server process keeps one core for the pages (drag updates, websocket traffic
 run in ``workers`` spawned processes (one per other core, at least one: ``default_workers``; at
 ``WORKER_NICE``; with ``pin``, as the serve and load commands run them, each on a core of its own and
 the server on the first: ``core_plan``, ``pin_threads``), each stepping its share of
-:class:`~hybridviz.sim.Simulation` objects against the wall clock:
+:class:`~hybridviz.sim.plant.Simulation` objects against the wall clock:
 
 * a worker has one frame clock (``FRAME_HZ``) for all its simulations: at each tick every playing
   simulation is due as many control steps as the wall clock asks for (times its speed), so none runs
-  ahead, and all the due ones are advanced by ONE :func:`hybridviz.batch.step_many` call (which
+  ahead, and all the due ones are advanced by ONE :func:`hybridviz.sim.batch.step_many` call (which
   vectorises the controller over the simulations that share scene, mode and settings). Each run counts
   the clock from a whole step period, so runs at one speed are due the same steps at every tick and
   step in lock-step. New tabs go to the worker with the fewest simulations, ties to the one with the
@@ -272,7 +272,7 @@ def _intern(scene, scenes: list):
 
 def _handle(runs: dict, op: str, sim_id: int, args: tuple):
     """Carry out one request in the worker; return its answer (raise what the simulation raises)."""
-    from hybridviz.sim import Simulation
+    from hybridviz.sim.plant import Simulation
 
     if op == "create":
         scene, mode, settings, record_seconds = args
@@ -358,7 +358,7 @@ def _worker_main(conn, nice: int, cores: set[int] | None = None) -> None:
     except OSError:
         pass
     pin_threads(cores)
-    from hybridviz.batch import step_many
+    from hybridviz.sim.batch import step_many
 
     runs: dict[int, _Run] = {}
     clock = _FrameClock()

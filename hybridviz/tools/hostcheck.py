@@ -35,7 +35,7 @@ SLOW = 0.5  # a window holding less than this fraction of its core's median is s
 
 def _probe(core: int, seconds: float, window: float, out) -> None:
     """Count the work units of each `window` on `core` for `seconds`; put (core, counts) in `out`."""
-    from hybridviz.simpool import pin_threads
+    from hybridviz.sim.pool import pin_threads
 
     pin_threads({core})  # every thread (numpy's too); where the platform cannot, the probe runs unpinned
     A = np.random.default_rng(core).random((30, 5, 5)) + 5.0 * np.eye(5)
@@ -55,7 +55,7 @@ def _probe(core: int, seconds: float, window: float, out) -> None:
 
 def measure(seconds: float, window: float = WINDOW, cores: list[int] | None = None) -> dict:
     """Run one probe per core (default: every usable core) for `seconds`; return :func:`report`."""
-    from hybridviz.simpool import usable_cores
+    from hybridviz.sim.pool import usable_cores
 
     cores = sorted(usable_cores()) if cores is None else cores
     ctx = mp.get_context("spawn")

@@ -1,4 +1,4 @@
-"""Browser tooling shared by the end-to-end tests and ``scripts/screenshot.py`` (Playwright + Debian's
+"""Browser tooling shared by the end-to-end tests and :mod:`hybridviz.tools.screenshot` (Playwright + Debian's
 Chromium, imported only by them): launch, connect a tab to its server-side session, find the gizmo
 on screen."""
 

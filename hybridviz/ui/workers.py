@@ -1,0 +1,138 @@
+"""The server's shared threads: the drag thread that draws every tab's gizmo drags in turn, and the
+settings pusher that hands each tab's choices to its simulation (docs/design.md, "The browser app")."""
+
+from __future__ import annotations
+
+import threading
+import time
+import traceback
+from concurrent.futures import ThreadPoolExecutor
+
+
+class DragQueue:
+    """The one thread that draws every tab's gizmo drags, in the order the tabs asked.
+
+    viser runs a plain callback on a 32-thread pool: a class dragging at 20 Hz kept dozens of threads
+    contending for the GIL and the session locks, each update finishing late. Here a gizmo event only
+    puts its tab in line (a tab already in line keeps its place and merges: the drag drawn reads the
+    gizmo's latest pose, and an end of drag is remembered), and this thread draws the tabs in turn,
+    each update drawn and flushed before the next starts. A tab whose session is busy (a Reset, a
+    simulation frame) is passed over until its lock is free, so it never holds up the others.
+    """
+
+    def __init__(self):
+        self._cond = threading.Condition()
+        self._line: dict[int, list] = {}  # id(session) -> [session, first arrival, end seen], in order
+        self._waited, self._drawn = 0.0, 0  # running totals: seconds drags waited in line, drags drawn
+        self._thread = threading.Thread(target=self._run, name="hybridviz-drags", daemon=True)
+        self._thread.start()
+
+    def put(self, session, end: bool) -> bool:
+        """Put `session` in line for a drag; False when it was already waiting (merged into it)."""
+        with self._cond:
+            slot = self._line.get(id(session))
+            if slot is not None:
+                slot[2] = slot[2] or end
+                return False
+            self._line[id(session)] = [session, time.perf_counter(), end]
+            self._cond.notify()
+            return True
+
+    def _next(self) -> list:
+        """Wait for the first tab in line whose session lock is free; return its slot, lock held."""
+        with self._cond:
+            while True:
+                for key, slot in self._line.items():
+                    if slot[0].lock.acquire(blocking=False):
+                        del self._line[key]
+                        return slot
+                self._cond.wait(None if not self._line else 0.002)
+
+    def waits(self) -> tuple[float, int]:
+        """Return the running totals (seconds drags waited in line before drawing, drags drawn)."""
+        with self._cond:
+            return self._waited, self._drawn
+
+    def _run(self) -> None:
+        while True:
+            session, arrived, end = self._next()
+            with self._cond:
+                self._waited += time.perf_counter() - arrived
+                self._drawn += 1
+            dr = None
+            try:
+                dr = session._gizmo_drag(arrived, end)
+            except Exception:  # noqa: BLE001 - one tab's failure must not stop every tab's drags
+                traceback.print_exc()
+            finally:
+                session.lock.release()
+            if dr is not None:
+                session.send_target_offset(dr)
+
+
+class SettingsPusher:
+    """Hands each tab's new essential variables to its simulation off viser's callback threads.
+
+    A simulation in a worker process takes new settings in a round trip that waits for the worker's
+    next frame: tens of ms, seconds when the worker is behind. On viser's pool of 32 callback
+    threads, a class ticking its toggles at once can then hold every thread, and all tabs' toggles
+    and buttons queue behind them. Here a tab's push waits in line instead, at most one per tab (it
+    reads the tab's settings when it runs, so later changes merge into it), and a tab's pushes run in
+    order. Play and Step adopt the tab's current settings themselves, pushed or not.
+    """
+
+    def __init__(self, threads: int = 4):
+        self._lock = threading.Condition()
+        self._queued: set[int] = set()  # sessions with a push waiting to start
+        self._busy = 0  # pushes queued or running
+        self._executor = ThreadPoolExecutor(threads, thread_name_prefix="hybridviz-settings")
+
+    def push(self, session) -> None:
+        """Let `session`'s simulation follow its settings soon (never waits)."""
+        with self._lock:
+            if id(session) in self._queued:
+                return  # the waiting push reads the latest settings
+            self._queued.add(id(session))
+            self._busy += 1
+        self._executor.submit(self._run, session)
+
+    def wait(self, timeout: float = 10.0) -> bool:
+        """Wait until every push so far has run (tests); return False on timeout."""
+        with self._lock:
+            return self._lock.wait_for(lambda: self._busy == 0, timeout)
+
+    def _run(self, session) -> None:
+        try:
+            with session._push_lock:  # one at a time per tab, so the latest settings land last
+                with self._lock:
+                    self._queued.discard(id(session))
+                if not session.closed:
+                    session._push_settings()
+        except Exception as exc:  # noqa: BLE001 - reported to the student and on stderr
+            traceback.print_exc()
+            session.notify("Simulation not updated", f"{type(exc).__name__}: {exc}")
+        finally:
+            with self._lock:
+                self._busy -= 1
+                self._lock.notify_all()
+
+
+def one_per_server(make):
+    """Return a function that builds ``make()`` on its first call (once, whichever thread calls
+    first) and returns that same object ever after: the server's shared worker threads."""
+    lock, made = threading.Lock(), []
+
+    def get():
+        if not made:
+            with lock:
+                if not made:
+                    made.append(make())
+        return made[0]
+
+    return get
+
+
+settings_pusher = one_per_server(SettingsPusher)
+"""The server's settings pusher (started on first use)."""
+drag_queue = one_per_server(DragQueue)
+"""The server's drag thread (started on first use)."""
