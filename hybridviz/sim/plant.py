@@ -52,7 +52,6 @@ from hybridviz.analysis import POSITION_AXES, Settings, column_names
 from hybridviz.sim.control import Controller, check_mode
 from hybridviz.errors import HybridvizError
 from hybridviz.mechanism import PLANAR_ROWS, Mechanism
-from hybridviz.sim.planar_floats import inverse as small_inverse
 from hybridviz.scene import Scene
 
 FOOT_RADIUS = 0.005  # radius of the contact circle at the jig hand's foot [m]
@@ -153,9 +152,10 @@ class Plant:
         self.data = self.model.createData()
         self._q_full = q0.copy()
         self._v_full, self._a_full = np.zeros(self.model.nv), np.zeros(self.model.nv)  # for the lean step
-        self.sensors = []  # per contact: ("surface", shape, normal) | ("dynamics", columns, frame, sign)
+        self.sensors = []  # per contact: ("surface", body, foot, normal) | ("dynamics", contact index)
         for ci, contact in enumerate(scene.contacts):
             self._add_contact(ci, contact, mechanism)
+        self._prepare_dynamics(mechanism)
         self.reset_measurements()
         self._prepare_lean()
 
@@ -205,17 +205,94 @@ class Plant:
                 c.collide_bodies = False
             self._add(slider, groove, pivot, gear)
             self.slider = slider
-            frame = self.model.getFrameId(f"{contact.name}/a")
-            cols = self._robot_columns(contact.at.robot)
-            self.sensors.append(("dynamics", cols, frame, -1.0))
+            self.sensors.append(("dynamics", ci))
             return
         body_b = self.bodies[self._body_of[(contact.other.robot, contact.other.link)]]
         pivot = pymunk.PivotJoint(body_a, body_b, contact.at.point, contact.other.point)
         gear = pymunk.GearJoint(body_a, body_b, body_b.angle - body_a.angle, 1.0)
         pivot.collide_bodies = gear.collide_bodies = False
         self._add(pivot, gear)
-        frame = self.model.getFrameId(f"{contact.name}/b")
-        self.sensors.append(("dynamics", self._robot_columns(contact.other.robot), frame, 1.0))
+        self.sensors.append(("dynamics", ci))
+
+    def _prepare_dynamics(self, mechanism: Mechanism) -> None:
+        """Set up the inverse-dynamics wrench sensor of every hole and grasp contact, all at once.
+
+        With J_c = J_a - J_b (robot columns) and w_c the wrench branch a exerts on branch b, the robots'
+        equations of motion read ``J_c^T w = tau - (M qdd + b)`` (n_robot rows): one least-squares
+        problem for the wrenches of every such contact, after the surface contacts' arbiter readings are
+        moved to the right-hand side (two contacts on one robot: the table's force is not the peg's).
+        Each unknown wrench is three components where the robots' joints determine them, else only the
+        components the contact can carry (those that load none of its virtual joints: a hole's wrench has
+        no axial force); a reading still not determined is refused here in one line.
+        """
+        self._dynamic = [sensor[1] for sensor in self.sensors if sensor[0] == "dynamics"]
+        self._surface_rows = [ci for ci, sensor in enumerate(self.sensors) if sensor[0] == "surface"]
+        self._frames = [(self.model.getFrameId(f"{c.name}/a"), self.model.getFrameId(f"{c.name}/b"))
+                        for c in self.scene.contacts]
+        self._wrench_basis = None
+        if not self._dynamic:
+            return
+        nr = self.n_robot
+        _, J_c = mechanism.jacobians(mechanism.q_start)
+        A = np.hstack([J_c[3 * ci:3 * ci + 3, :nr].T for ci in self._dynamic])
+        if np.linalg.matrix_rank(A, tol=1e-9) == A.shape[1]:
+            return
+        virtual = np.array([j.virtual for j in mechanism.joints])
+        blocks = []
+        for ci in self._dynamic:
+            owned = virtual & np.array([j.owner == self.scene.contacts[ci].name for j in mechanism.joints])
+            J_v = J_c[3 * ci:3 * ci + 3][:, owned]
+            if J_v.shape[1]:
+                U, sv, _ = np.linalg.svd(J_v)
+                blocks.append(U[:, int(np.count_nonzero(sv > 1e-10)):])
+            else:
+                blocks.append(np.eye(3))
+        W = np.zeros((3 * len(self._dynamic), sum(b.shape[1] for b in blocks)))
+        r = c = 0
+        for b in blocks:
+            W[r:r + 3, c:c + b.shape[1]] = b
+            r, c = r + 3, c + b.shape[1]
+        if np.linalg.matrix_rank(A @ W, tol=1e-9) < W.shape[1]:
+            names = ", ".join(self.scene.contacts[ci].name for ci in self._dynamic)
+            raise HybridvizError(
+                f"scene {self.scene.id!r}: the robots' {nr} joint torques cannot tell the contact wrenches "
+                f"of {names} apart (their force sensor is the robots' inverse dynamics): give the robots "
+                "more joints or fewer contacts")
+        self._wrench_basis = W
+
+    def _dynamic_wrenches(self, q: np.ndarray, theta_dot: np.ndarray, qdd: np.ndarray, tau,
+                          wrench: list) -> None:
+        """Fill the hole and grasp entries of `wrench` (3k list) from the robots' inverse dynamics.
+
+        q: (nv,) the plant model's configuration (robot angles first, the rest 0); theta_dot, qdd:
+        (n_robot,) rates and accelerations over the step; tau: (n_robot,) the applied torques;
+        `wrench` holds the surface readings already (see :meth:`_prepare_dynamics`).
+        """
+        model, data, nr = self.model, self.data, self.n_robot
+        v, a = self._v_full, self._a_full  # virtual entries stay 0
+        v[:nr] = theta_dot
+        a[:nr] = qdd
+        rhs = np.asarray(tau, dtype=float)[:nr] - pin.rnea(model, data, q, v, a)[:nr]
+        pin.computeJointJacobians(model, data, q)
+        rows = PLANAR_ROWS
+
+        def J_c(ci):
+            fa, fb = self._frames[ci]
+            return (pin.getFrameJacobian(model, data, fa, pin.LOCAL_WORLD_ALIGNED)
+                    - pin.getFrameJacobian(model, data, fb, pin.LOCAL_WORLD_ALIGNED))[rows, :nr]
+
+        for ci in self._surface_rows:
+            rhs = rhs - J_c(ci).T @ np.array(wrench[3 * ci:3 * ci + 3])
+        A = np.hstack([J_c(ci).T for ci in self._dynamic])
+        W = self._wrench_basis
+        if W is None and A.shape[0] == A.shape[1]:
+            w = np.linalg.solve(A, rhs)
+        elif W is None:
+            w = np.linalg.lstsq(A, rhs, rcond=None)[0]
+        else:
+            w = W @ np.linalg.lstsq(A @ W, rhs, rcond=None)[0]
+        for i, ci in enumerate(self._dynamic):
+            wrench[3 * ci:3 * ci + 3] = w[3 * i:3 * i + 3].tolist()
 
     def _add(self, *objects) -> None:
         """Add `objects` to the plant's space, each in order (pymunk adds a call's bodies first)."""
@@ -230,15 +307,6 @@ class Plant:
         `keep_contact` False for a plant that will not step again (``SharedSpace.release``)."""
         if self._host is not None:
             self._host.release(self, keep_contact)
-
-    def _robot_columns(self, robot_name: str) -> np.ndarray:
-        cols, k = [], 0
-        for robot in self.scene.robots:
-            for _ in robot.links:
-                if robot.name == robot_name:
-                    cols.append(k)
-                k += 1
-        return np.array(cols)
 
     # ------------------------------------------------------------------------------------ state
     def set_state(self, theta: np.ndarray, theta_dot: np.ndarray) -> None:
@@ -322,21 +390,9 @@ class Plant:
                 bodies[i].torque += t
                 if parent[i] >= 0:
                     bodies[parent[i]].torque -= t
-        needs_dynamics = any(s[0] == "dynamics" for s in self.sensors)
-        if needs_dynamics:
+        if self._dynamic:
             theta0, theta_dot0 = self.joint_state()
         self.space.step(self.dt)
-        if needs_dynamics:
-            _, theta_dot1 = self.joint_state()
-            qdd = (theta_dot1 - theta_dot0) / self.dt
-            q = self._q_full
-            q[:self.n_robot] = theta0
-            v = np.zeros(self.model.nv)
-            a = np.zeros(self.model.nv)
-            v[:self.n_robot] = theta_dot0
-            a[:self.n_robot] = qdd
-            inverse = pin.rnea(self.model, self.data, q, v, a)
-            pin.computeJointJacobians(self.model, self.data, q)
         contact = True
         for ci, sensor in enumerate(self.sensors):
             w = wrench[3 * ci:3 * ci + 3]
@@ -359,13 +415,13 @@ class Plant:
                 w[0], w[1], w[2] = -force_on_link[0], -force_on_link[1], 0.0
                 if not touching or float(force_on_link @ normal) <= 0.0:
                     contact = False
-            else:
-                _, cols, frame, sign = sensor
-                J = pin.getFrameJacobian(self.model, self.data, frame, pin.LOCAL_WORLD_ALIGNED)
-                J = J[list(PLANAR_ROWS)][:, cols]
-                rhs = inverse[cols] - np.asarray(tau, dtype=float)[cols]
-                w[:] = sign * np.linalg.solve(J.T, rhs)
-        self._wrench = wrench.tolist()
+        wrench = wrench.tolist()
+        if self._dynamic:
+            _, theta_dot1 = self.joint_state()
+            q = self._q_full
+            q[:self.n_robot] = theta0
+            self._dynamic_wrenches(q, theta_dot0, (theta_dot1 - theta_dot0) / self.dt, tau, wrench)
+        self._wrench = wrench
         self.in_contact = contact
 
     # -------------------------------------------------------------------------------- lean step
@@ -380,7 +436,6 @@ class Plant:
                     self._lean = False  # a link with two children: keep the += order of Plant.step
                 child[p] = i
         self._child = child
-        self._needs_dynamics = any(s[0] == "dynamics" for s in self.sensors)
         if not self._lean:
             return
         self._ptr = [b._body for b in self.bodies]
@@ -412,9 +467,6 @@ class Plant:
                 callback = _ffi.callback("void(cpBody *, cpArbiter *, void *)", read)
                 self._lean_sensors.append((ci, True, (body._body, callback, acc, float(normal[0]),
                                                       float(normal[1]), foot_ptr, single)))
-            else:
-                _, cols, frame, sign = sensor
-                self._lean_sensors.append((ci, False, (cols.tolist(), frame, sign)))
 
     def read_state(self) -> tuple[list, list]:
         """Return the robot joint angles and rates as lists (cached from the last lean step)."""
@@ -459,41 +511,22 @@ class Plant:
         dt = self.dt
         wrench = self._wrench = [0.0] * (3 * len(self.sensors))
         contact = True
-        inverse = None
-        for ci, surface, data in self._lean_sensors:
-            if surface:
-                body, callback, acc, nx, ny, _, _ = data
-                acc[0] = acc[1] = 0.0
-                acc[2] = 0
-                _cp.cpBodyEachArbiter(body, callback, _ffi.NULL)
-                fx, fy = acc[0] / dt, acc[1] / dt
-                # The moment about the foot (FOOT_RADIUS times the friction force) is ignored: Plant.step.
-                wrench[3 * ci] = -fx
-                wrench[3 * ci + 1] = -fy
-                if not acc[2] or fx * nx + fy * ny <= 0.0:
-                    contact = False
-            else:
-                cols, frame, sign = data
-                model, pdata = self.model, self.data
-                if inverse is None:
-                    nr = self.n_robot
-                    q, v, a = self._q_full, self._v_full, self._a_full  # virtual entries stay 0
-                    q[:nr] = theta
-                    v[:nr] = theta_dot
-                    a[:nr] = [(w1 - w0) / dt for w1, w0 in zip(state[1], theta_dot)]
-                    inverse = pin.rnea(model, pdata, q, v, a).tolist()
-                    pin.computeJointJacobians(model, pdata, q)
-                J = pin.getFrameJacobian(model, pdata, frame, pin.LOCAL_WORLD_ALIGNED).tolist()
-                # Solve J^T w = rhs on the planar rows and the robot's columns.
-                planar = [J[r] for r in PLANAR_ROWS]
-                JT = [[row[c] for row in planar] for c in cols]
-                rhs = [inverse[c] - tau[c] for c in cols]
-                JT_inv, _ = small_inverse(JT)
-                if JT_inv is None:
-                    w = np.linalg.solve(np.array(JT), np.array(rhs)).tolist()
-                else:
-                    w = [sum(map(mul, row, rhs)) for row in JT_inv]
-                wrench[3 * ci:3 * ci + 3] = [sign * x for x in w]
+        for ci, _, data in self._lean_sensors:
+            body, callback, acc, nx, ny, _, _ = data
+            acc[0] = acc[1] = 0.0
+            acc[2] = 0
+            _cp.cpBodyEachArbiter(body, callback, _ffi.NULL)
+            fx, fy = acc[0] / dt, acc[1] / dt
+            # The moment about the foot (FOOT_RADIUS times the friction force) is ignored: Plant.step.
+            wrench[3 * ci] = -fx
+            wrench[3 * ci + 1] = -fy
+            if not acc[2] or fx * nx + fy * ny <= 0.0:
+                contact = False
+        if self._dynamic:
+            q = self._q_full
+            q[:self.n_robot] = theta
+            self._dynamic_wrenches(q, theta_dot, [(w1 - w0) / dt for w1, w0 in zip(state[1], theta_dot)],
+                                   tau, wrench)
         self.in_contact = contact
 
 
