@@ -523,22 +523,26 @@ def _norm(v: np.ndarray) -> float:
     return math.sqrt(float(v @ v))
 
 
-def selection_matrix(mechanism: Mechanism, q: np.ndarray) -> np.ndarray | None:
-    """Return Raibert and Craig's ``I - S`` (free directions) in world axes, where it applies.
+def selection_matrix(mechanism: Mechanism, q: np.ndarray, E_p: np.ndarray | None = None) -> np.ndarray:
+    """Return Raibert and Craig's ``I - S`` (position-controlled directions) at the end effector, (3, 3).
 
-    It applies when the only contact is a hole on the end effector's link: in the hole's frame the
-    peg may translate along the axis only, so ``I - S = diag(1, 0, 0)`` there (eq. (1)-(3) in the plane).
+    Raibert and Craig choose S by inspection in the task frame at the end effector: position control
+    along the essential motions, force control along the rest. So ``I - S`` is the orthogonal projector
+    onto the columns of E_p (3, alpha) (default: the scene's essential position variables), whatever
+    the contact. With the constraint at the end effector (the peg: ``y`` along the hole's axis) this is
+    eqs. (1)-(3) in the plane and equals West & Asada's ``J_t F_p J_t^+``; with the constraint
+    elsewhere (the jig hand) the constrained directions at the end effector depend on the
+    configuration and couple the task axes (``y`` and ``phi``), so no such S describes them: the
+    paper's Introduction, and what ``selection`` runs show. q (n,) is kept for the callers' symmetry.
     """
-    scene = mechanism.scene
-    ee = scene.end_effector
-    if len(scene.contacts) != 1:
-        return None
-    contact = scene.contacts[0]
-    if contact.type != "hole" or (contact.at.robot, contact.at.link) != (ee.robot, ee.link):
-        return None
-    axis = np.array(scene.feature(contact.feature).direction)
-    free = np.array([axis[0], axis[1], 0.0])
-    return np.outer(free, free)
+    del q
+    if E_p is None:
+        E_p = np.array(position_columns(mechanism.scene.essential_position), dtype=float).reshape(-1, 3).T
+    if E_p.shape[1] == 0:
+        return np.zeros((3, 3))
+    if np.all((E_p == 0.0) | (E_p == 1.0)) and np.all(E_p.sum(axis=0) == 1.0):
+        return E_p @ E_p.T  # task-frame axes: exactly the 0/1 diagonal of eq. (3)
+    return linalg.range_projector(E_p)
 
 
 def _max_abs(A: np.ndarray) -> float:

@@ -80,7 +80,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from hybridviz import method
+from hybridviz import linalg, method
 from hybridviz.analysis import Settings, analyze, selection_matrix
 from hybridviz.sim.control_fast import FAST_COND_LIMIT, FastPath, NotCovered
 from hybridviz.errors import HybridvizError, SettingsError
@@ -115,11 +115,6 @@ def check_mode(mechanism: Mechanism, mode: str) -> None:
     """Raise HybridvizError unless `mode` is known and applies to the mechanism's scene."""
     if mode not in MODES:
         raise HybridvizError(f"unknown controller mode {mode!r}: choose one of {', '.join(MODES)}")
-    if mode == "selection" and selection_matrix(mechanism, mechanism.q_start) is None:
-        raise HybridvizError(
-            f"mode 'selection' (Raibert-Craig) needs the constraint at the end effector (a peg in a hole "
-            f"held by the end-effector link, as in scene peg_in_hole); scene {mechanism.scene.id!r} is "
-            "not such a scene: use west_asada, p_ap or no_force")
 
 
 class InfeasibleTaskError(SettingsError):
@@ -240,6 +235,7 @@ class Controller:
         # Virtual joints per contact: (contact index, slide column, pivot column or None, line point,
         # direction, line angle).
         self._virtual = []
+        self._moving = []  # (pinocchio slide joint id, line point, velocity, line angle) of moving features
         col = {name: c for c, name in enumerate(names)}
         self._v_c = np.zeros(k3)
         for ci, contact in enumerate(scene.contacts):
@@ -251,6 +247,9 @@ class Controller:
             self._virtual.append((ci, col[f"{contact.name}_slide"], pivot, np.array(feature.point), d,
                                   math.atan2(d[1], d[0])))
             v = np.array(feature.velocity)
+            if np.any(v):
+                self._moving.append((self.model.getJointId(f"{contact.name}_slide"), np.array(feature.point), v,
+                                     math.atan2(d[1], d[0])))
             if contact.type == "surface":  # a frictionless surface moves the foot only along its normal
                 normal = np.array([-d[1], d[0]])
                 v = normal * float(normal @ v)
@@ -258,7 +257,16 @@ class Controller:
         self._virtual_cols = np.flatnonzero(self.passive & np.array([j.virtual for j in mechanism.joints]))
         self._robot_cols = np.arange(self.n_robot)
         self._planar = list(PLANAR_ROWS)
-        self._I_minus_S = selection_matrix(mechanism, mechanism.q_start)
+        ee = scene.end_effector
+        # Raibert and Craig's force command is the task's contact wrench carried to the end effector; at
+        # a single contact at the end effector's own point that map is the identity (the peg).
+        self._selection_at_ee = (len(scene.contacts) == 1 and scene.contacts[0].type != "grasp" and (
+            scene.contacts[0].at.robot, scene.contacts[0].at.link, scene.contacts[0].at.point)
+            == (ee.robot, ee.link, ee.point))
+        # The end effector's chain has as many joints as J_t's structural rank allows: with fewer than
+        # three the trajectory is filtered in workspace coordinates (:meth:`_trajectory_rate`).
+        J_t0, _ = mechanism.jacobians(mechanism.q_start)
+        self.task_rank = linalg.rank(J_t0)
         self._waypoints = np.array(scene.task.waypoints, dtype=float)
         self._force = np.array(scene.task.force, dtype=float)
         self.fast = fast
@@ -280,6 +288,7 @@ class Controller:
         self.E_p = np.array(settings.essential_position, dtype=float).reshape(-1, 3).T
         self.E_f = np.array(settings.essential_force, dtype=float).reshape(-1, k3).T
         self._wP_ep, self._wP_ef = _projector(self.E_p), _projector(self.E_f)
+        self._I_minus_S = selection_matrix(self.mechanism, self.mechanism.q_start, self.E_p)
         # Unit axes: the fast path picks rows; general directions take the reference path (E_p^T).
         self.essential_axes = _unit_axes(self.E_p)
 
@@ -343,16 +352,27 @@ class Controller:
         self._offset = offset.tolist()
 
     # ------------------------------------------------------------------------------- kinematics
-    def measure(self, theta: np.ndarray, theta_dot: np.ndarray):
-        """Return (q, qd, J_t, J_c) at the measured robot joint state (n_robot,) each."""
+    def measure(self, theta: np.ndarray, theta_dot: np.ndarray, t: float = 0.0):
+        """Return (q, qd, J_t, J_c) at the measured robot joint state (n_robot,) each, at time t [s].
+
+        A moving feature (its ``velocity``) is where it is at t: the controller's model moves its line
+        (the slide joint's placement), so the virtual joints, J_c and the closure residual follow it.
+        """
         model, data = self.model, self.data
         q = self.theta_d
         q[:self.n_robot] = theta
+        for jid, point, v, line_angle in self._moving:
+            x, y = point + v * t
+            c, s_ = math.cos(line_angle), math.sin(line_angle)
+            model.jointPlacements[jid] = pin.SE3(np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]]),
+                                                 np.array([x, y, 0.0]))
         if self._virtual:
             pin.framesForwardKinematics(model, data, q)
             for ci, slide, pivot, point, d, line_angle in self._virtual:
                 M = data.oMf[self._fa[ci]]
                 p = M.translation
+                if self._moving:
+                    point = self._feature_point(ci, point, t)
                 q[slide] = (p[0] - point[0]) * d[0] + (p[1] - point[1]) * d[1]
                 if pivot is not None:
                     q[pivot] = wrap_angle(math.atan2(M.rotation[1, 0], M.rotation[0, 0]) - line_angle)
@@ -372,6 +392,11 @@ class Controller:
             rhs = -J_c[:, :self.n_robot] @ theta_dot
             qd[self._virtual_cols] = np.linalg.solve(Jv.T @ Jv, Jv.T @ rhs)
         return q, qd, J_t, J_c
+
+    def _feature_point(self, ci: int, point: np.ndarray, t: float) -> np.ndarray:
+        """The line point (2,) of contact ci's feature at time t (it moves with the feature's velocity)."""
+        v = self.scene.feature(self.scene.contacts[ci].feature).velocity
+        return point + np.array(v) * t
 
     def _residual(self) -> np.ndarray:
         data = self.data
@@ -394,7 +419,9 @@ class Controller:
         r = int(np.count_nonzero(s > 1e-10 * max(s[0], 1.0)))
         N = Vt[r:].T  # (n, n - r) orthonormal basis of null(J_c)
         J_c_pinv = (Vt[:r].T / s[:r]) @ U[:, :r].T
-        J_t_pinv = J_t.T @ np.linalg.inv(J_t @ J_t.T)
+        # Fewer joints than task coordinates: J_t J_t^T is singular for every pose, so the rank-tolerant
+        # pseudo-inverse (and the workspace-coordinate filter below) instead of the closed form.
+        J_t_pinv = J_t.T @ np.linalg.inv(J_t @ J_t.T) if self.task_rank == 3 else linalg.pinv(J_t)
         mode = self.mode
         if mode == "p_ap":
             F = N @ N.T
@@ -405,6 +432,8 @@ class Controller:
             B = EJ @ N
             if B.shape[0] == B.shape[1]:
                 F = N @ np.linalg.solve(B, EJ)
+            elif self.task_rank < 3:  # workspace coordinates: E_p^T J_t F = E_p^T J_t (see _trajectory_rate)
+                F = N @ linalg.pinv(B) @ EJ
             else:
                 P_ap = N @ N.T
                 F = method.filter_matrix(P_ap, method.joint_essential_motion(J_t, self._wP_ep))
@@ -412,7 +441,7 @@ class Controller:
             return F, J_t_pinv, J_c_pinv, None
         if mode == "selection":
             S = np.eye(3) - self._I_minus_S
-            return F, J_t_pinv, J_c_pinv, J_t.T @ S
+            return F, J_t_pinv, J_c_pinv, J_t.T @ S @ self._wrench_to_ee()
         C = J_c.T  # (n, 3k)
         if np.any(self.passive):
             _, sp, Vtp = np.linalg.svd(C[self.passive])
@@ -430,6 +459,37 @@ class Controller:
             jP_ef = C @ self._wP_ef @ C_pinv
             force_map = method.filter_matrix(P_af_active, jP_ef) @ C
         return F, J_t_pinv, J_c_pinv, force_map
+
+    def _trajectory_rate(self, J_t, J_c, F, J_t_pinv, v_r) -> np.ndarray:
+        """Return the filtered joint rate (n,) for the reference twist v_r (3,): ``F J_t^+ v_r``.
+
+        With fewer joints than task coordinates (rank J_t < 3) ``J_t J_t^+ v_r`` is not ``v_r``, so the
+        joint-space form would keep the essential part of the wrong twist; the paper then works in
+        workspace coordinates: the allowable joint rate ``N y`` whose essential motion is the requested
+        one, ``E_p^T J_t N y = E_p^T v_r``, minimum norm: ``N (E_p^T J_t N)^+ E_p^T v_r`` (the same as
+        ``F_p J_t^+ v_r`` whenever J_t has full rank). Other modes keep ``F J_t^+ v_r``.
+        """
+        if self.task_rank == 3 or self.mode not in ("west_asada", "no_force"):
+            return F @ (J_t_pinv @ v_r)
+        N = linalg.null_space_basis(J_c)
+        return N @ (linalg.pinv(self.E_p.T @ J_t @ N) @ (self.E_p.T @ v_r))
+
+    def _wrench_to_ee(self) -> np.ndarray:
+        """Return the map (3, 3k) from the contact wrenches to one wrench at the end effector's point.
+
+        Each contact's force moves to the end effector with its moment about it,
+        ``m_ee = m_c + (p_c - p_ee) x f_c`` (positions at the last :meth:`measure`); exactly the identity
+        for a single contact at the end effector (Raibert and Craig's own case).
+        """
+        k = len(self._fa)
+        if self._selection_at_ee:
+            return np.eye(3)
+        p_ee = self.data.oMf[self._ee].translation
+        T = np.zeros((3, 3 * k))
+        for i, fa in enumerate(self._fa):
+            r = self.data.oMf[fa].translation - p_ee
+            T[:, 3 * i:3 * i + 3] = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [-r[1], r[0], 1.0]]
+        return T
 
     def arbitrary_filter(self, J_c: np.ndarray, F: np.ndarray) -> np.ndarray | None:
         """Return A = (I - F_p) P_ap (n, n), the projector onto the arbitrary allowable motions, or None.
@@ -469,7 +529,7 @@ class Controller:
     def _update_reference(self, t, theta, theta_dot, f_measured, in_contact) -> ControlOutput:
         """The reference step: Pinocchio kinematics, :meth:`filters` (SVD, QR), numpy throughout."""
         dt = self.dt
-        q, qd, J_t, J_c = self.measure(theta, theta_dot)
+        q, qd, J_t, J_c = self.measure(theta, theta_dot, t)
         data = self.data
         M_ee = data.oMf[self._ee]
         ee_p = M_ee.translation[:2].copy()
@@ -491,9 +551,9 @@ class Controller:
 
         # Reference: re-close on the constraint, then integrate the filtered trajectory (FFA).
         theta_d = q + F @ (self.theta_d - q)
-        theta_d_dot = F @ (J_t_pinv @ v_r)
-        if np.any(self._v_c):
-            theta_d_dot = theta_d_dot + J_c_pinv @ self._v_c
+        theta_d_dot = self._trajectory_rate(J_t, J_c, F, J_t_pinv, v_r)
+        if np.any(self._v_c):  # FFA, with no essential part: the moving constraint drags no essential variable
+            theta_d_dot = theta_d_dot + J_c_pinv @ self._v_c - F @ (J_c_pinv @ self._v_c)
         theta_d = theta_d + theta_d_dot * dt
         self._theta_d = theta_d.tolist()
 

@@ -94,6 +94,8 @@ class FastPath:
             raise NotCovered("robot joints do not come first")
         if not np.array_equal(controller.passive, np.array(virtual)):
             raise NotCovered("a robot joint is passive")
+        if controller._moving:
+            raise NotCovered("a feature moves (the controller's model follows it on the reference path)")
         try:
             planar = PlanarMechanism(controller.model, nr, controller._ee, controller._fa, controller._fb,
                                      controller._virtual, mech.q_start.tolist())
@@ -122,7 +124,7 @@ class FastPath:
         self.waypoints = [tuple(map(float, w)) for w in controller._waypoints]
         self.force = controller._force.tolist()  # shared with every step's output, never modified
         self.v_c = controller._v_c.tolist() if np.any(controller._v_c) else None
-        self.I_minus_S = None if controller._I_minus_S is None else controller._I_minus_S.tolist()
+        self.I_minus_S = None  # Raibert and Craig's I - S, from the essential motions (step_for)
         self.set_force(controller.E_f)
         # Self-check against Pinocchio at the start configuration.
         J_t_ref, J_c_ref = mech.jacobians(mech.q_start)
@@ -166,8 +168,8 @@ class FastPath:
             return None
         if mode in ("west_asada", "p_ap") and self.M_f is None and not self.force_gram:
             return None
-        if mode == "selection" and self.I_minus_S is None:
-            return None
+        if mode == "selection" and not controller._selection_at_ee:
+            return None  # the force command carried to the end effector: the reference path
         return mode
 
     def split_for(self, axes: list[int] | None) -> tuple | None:
@@ -197,6 +199,7 @@ class FastPath:
         mode = self.mode_for(controller, controller.mode)
         if mode is None:
             return None
+        self.I_minus_S = controller._I_minus_S.tolist()
         if mode in ("west_asada", "no_force") and _arm3_covers(self):
             return _arm3_step(controller, self)
         return _general_step(controller, self, mode)
