@@ -119,14 +119,12 @@ def test_two_robots_carry_the_object_and_squeeze_it():
     assert np.all(np.abs(squeeze - 10.0) < 1.0), f"squeeze {squeeze.min():.2f} .. {squeeze.max():.2f} N"
 
 
-def test_selection_mode_is_refused_where_it_does_not_apply():
-    with pytest.raises(HybridvizError, match="peg_in_hole"):
-        Simulation(load_scene("jig_hand"), "selection")
+def test_unknown_mode_is_refused_and_the_run_goes_on():
     sim = Simulation(load_scene("jig_hand"))
-    with pytest.raises(HybridvizError):
-        sim.set_mode("selection")
-    with pytest.raises(HybridvizError):
+    with pytest.raises(HybridvizError, match="unknown controller mode 'bogus'"):
         sim.set_mode("bogus")
+    assert sim.mode == "west_asada"
+    sim.set_mode("selection")  # Raibert-Craig applies to every scene (tests/test_every_scene.py)
     sim.set_mode("p_ap")
     assert sim.mode == "p_ap"
 
@@ -214,18 +212,31 @@ def test_the_applied_offset_reaches_the_requested_one_exactly(fast):
     assert np.array_equal(applied[-1], [0.03, -0.01, 0.02])
 
 
-def test_simulate_command_writes_json(tmp_path):
+def test_simulate_command_writes_a_json_summary_and_the_series_as_npz(tmp_path):
     out = tmp_path / "run.json"
     done = subprocess.run([sys.executable, "app.py", "simulate", "--scene", "peg_in_hole", "--duration", "0.2",
                            "--out", str(out)], cwd=ROOT, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     result = json.loads(out.read_text())
-    assert result["scene"] == "peg_in_hole" and result["mode"] == "west_asada"
-    assert len(result["series"]["t"]) == 200 and len(result["series"]["q"][0]) == 4
-    assert "essential_error_rms" in result["summary"] and "essential tracking error" in done.stdout
+    assert result["scene"] == "peg_in_hole" and result["mode"] == "west_asada" and result["version"] == 2
+    assert result["series"]["file"] == "run.npz" and result["series"]["steps"] == 200
+    series = np.load(tmp_path / "run.npz")
+    assert series["t"].shape == (200,) and series["q"].shape == (200, 4)
+    assert result["series"]["columns"]["q"] == result["joints"]
+    assert series["essential_error"].shape == (200, 1) and series["in_contact"].all()
+    assert np.allclose(np.diff(series["t"]), result["dt"])
+    # The arrays are the records, step for step.
+    sim = Simulation(load_scene("peg_in_hole"), record_seconds=0.201, record_every=1)
+    sim.step(200)
+    records = sim.records
+    for name in ("q", "qd", "tau", "contact_force", "force_target", "ee_target", "essential_error"):
+        np.testing.assert_array_equal(series[name], np.array([getattr(r, name) for r in records]), err_msg=name)
+    np.testing.assert_array_equal(series["ee_actual"][:, :2], [r.ee_position for r in records])
+    np.testing.assert_array_equal(series["ee_actual"][:, 2], [r.ee_angle for r in records])
+    assert "essential tracking error" in done.stdout and "run.npz" in done.stdout
 
 
-@pytest.mark.parametrize("flags", [["--mode", "selection"], ["--duration", "-1"], ["--mode", "fast"],
+@pytest.mark.parametrize("flags", [["--mode", "bogus"], ["--duration", "-1"], ["--mode", "fast"],
                                    ["--scene", "nowhere"]])
 def test_simulate_command_bad_flags_exit_2(flags):
     done = subprocess.run([sys.executable, "app.py", "simulate", *flags], cwd=ROOT, capture_output=True,

@@ -274,9 +274,9 @@ def test_requests_answer_as_the_simulation_itself_does(pool, jig):
         _assert_same_record(remote.step(10), local.step(10))
         assert remote.mode == "p_ap"
         with pytest.raises(HybridvizError) as caught:
-            local.set_mode("selection")
-        with pytest.raises(HybridvizError, match="mode 'selection'") as remote_caught:
-            remote.set_mode("selection")
+            local.set_mode("bogus")
+        with pytest.raises(HybridvizError, match="unknown controller mode 'bogus'") as remote_caught:
+            remote.set_mode("bogus")
         assert str(remote_caught.value) == str(caught.value)
         impossible = Settings.from_scene(jig).with_names(jig, position=("x", "y", "phi"))
         with pytest.raises(InfeasibleTaskError, match="Position task impossible"):

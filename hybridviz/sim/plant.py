@@ -57,6 +57,7 @@ from hybridviz.scene import Scene
 FOOT_RADIUS = 0.005  # radius of the contact circle at the jig hand's foot [m]
 SLIDER_MASS_RATIO = 0.02  # hole slider mass as a share of the peg link's mass
 COLLISION_SLOP = 1e-4  # [m]
+ITERATIONS_PER_CONTACT = 30  # the solver's default iterations, per contact (a scene's control.iterations wins)
 _ATTACHMENT_BOX = 0.01  # attachments are small boxes in the Pinocchio model [m]
 
 
@@ -108,7 +109,10 @@ class Plant:
         self.dt = scene.dt
         space = pymunk.Space()
         space.gravity = scene.gravity
-        space.iterations = int(scene.control.get("iterations", 30))
+        # Chipmunk's iterative solver: a contact loop takes about 30 iterations to read its forces to a
+        # per mille; two on one chain (a braced arm holding a peg) need about twice that (at 30 their
+        # readings were noisy enough to drive the force loop unstable), so 30 a contact by default.
+        space.iterations = int(scene.control.get("iterations", ITERATIONS_PER_CONTACT * max(1, len(scene.contacts))))
         space.collision_slop = COLLISION_SLOP
         self.space = space
         self._host = None  # the shared space this plant steps in (hybridviz.sim.shared_space), if any
@@ -574,6 +578,12 @@ def _record_layout(n: int, k3: int, alpha: int) -> tuple:
     return tuple(bounds) + (at, at + 1)
 
 
+def _flat_of(r: StepRecord) -> tuple:
+    """The flat tuple of a built record (:func:`_record_of` the other way; saturation as a flag)."""
+    return (r.t, *r.q, *r.qd, *r.contact_force, *r.force_target, *r.ee_position, r.ee_angle, *r.ee_target,
+            *r.essential_error, *r.tau, r.in_contact, r.torque_saturated)
+
+
 def _record_of(raw: tuple, layout: tuple, _new=object.__new__, _fromiter=np.fromiter) -> StepRecord:
     """Build the StepRecord of one step from the flat tuple the fast loop keeps.
 
@@ -732,6 +742,39 @@ class Simulation:
     def last_record(self) -> StepRecord | None:
         """The record of the last step (None before the first), without building the others."""
         return self._latest
+
+    def series(self) -> dict[str, np.ndarray]:
+        """Return the kept history (:attr:`records`) as arrays, one row a record, without building them.
+
+        Keys and shapes (T records): ``t`` (T,), ``q`` and ``qd`` (T, n), ``contact_force`` and
+        ``force_target`` (T, 3k), ``ee_actual`` (T, 3) (x, y, angle), ``ee_target`` (T, 3),
+        ``essential_error`` (T, alpha), ``tau`` (T, n), ``in_contact`` and ``torque_saturated`` (T,)
+        booleans. A history whose essential axes changed mid-run (rows of different widths) comes from
+        the built records, zero-padded to the widest.
+        """
+        rows = list(self._records)
+        latest = self._latest
+        if latest is not None and (not rows or rows[-1] is not latest):
+            rows.append(latest)
+        flat = [r if type(r) is not StepRecord else _flat_of(r) for r in rows]
+        n, k3 = self.mechanism.n, 3 * self.mechanism.n_contacts
+        width = max(map(len, flat), default=_record_layout(n, k3, len(self._axis_names))[-1] + 1)
+        layout = _record_layout(n, k3, width - (_record_layout(n, k3, 0)[-1] + 1))
+        s_q, s_qd, s_f, s_ft, s_ee, s_tg, s_err, s_tau, i_contact, i_sat = layout
+        if all(len(r) == width for r in flat):
+            values = np.array([r[:i_contact] for r in flat], dtype=float).reshape(len(flat), i_contact)
+        else:  # padded: the essential errors of the narrower rows, then zeros
+            values = np.zeros((len(flat), i_contact))
+            for row, r in zip(values, flat):
+                lay = _record_layout(n, k3, len(r) - (_record_layout(n, k3, 0)[-1] + 1))
+                row[:lay[6].start] = r[:lay[6].start]
+                row[s_err.start:s_err.start + lay[6].stop - lay[6].start] = r[lay[6]]
+                row[s_tau] = r[lay[7]]
+        return {"t": values[:, 0], "q": values[:, s_q], "qd": values[:, s_qd], "contact_force": values[:, s_f],
+                "force_target": values[:, s_ft], "ee_actual": values[:, s_ee], "ee_target": values[:, s_tg],
+                "essential_error": values[:, s_err], "tau": values[:, s_tau],
+                "in_contact": np.array([bool(r[-2]) for r in flat], dtype=bool),
+                "torque_saturated": np.array([bool(r[-1]) for r in flat], dtype=bool)}
 
     def _build_records(self) -> list[StepRecord]:
         """Turn every flat tuple of the history into its StepRecord, in place; return them all."""
@@ -929,4 +972,52 @@ class Simulation:
             "first_contact_loss": acc["lost_at"],
             "max_constraint_violation": acc["violation"],
             "torque_limit_hits": acc["saturated"],
+            "notes": self._notes(),
         }
+
+    def _notes(self) -> list[str]:
+        """Plain-words notes on the run, in the paper's terms: where it is outside the paper's model,
+        why a mode cannot do the task, and when the contact was lost."""
+        acc, scene, controller = self._acc, self.scene, self._controller
+        notes = []
+        series = None
+        for ci, contact in enumerate(scene.contacts):
+            feature = scene.feature(contact.feature) if contact.feature else None
+            if feature is None or feature.friction <= 0:
+                continue
+            note = (f"contact {contact.name!r} has friction {feature.friction:g}, outside the paper's "
+                    "frictionless model: the tangential force is a disturbance the filters do not model (the "
+                    "allowable motion slides along the surface; only the position loop resists it)")
+            if contact.type == "surface":
+                series = self.series() if series is None else series
+                d = np.array(feature.direction)
+                f = series["contact_force"][series["in_contact"], 3 * ci:3 * ci + 2]
+                normal = np.abs(f @ np.array([-d[1], d[0]]))
+                ratio = np.abs(f @ d)[normal > 0] / normal[normal > 0]
+                if ratio.size:
+                    note += (f"; the recorded tangential force reached {float(ratio.max()):.2g} of the normal "
+                             f"force" + (" (the friction cone's edge: the foot sticks, then slips)"
+                                         if ratio.max() >= 0.95 * feature.friction else ""))
+            notes.append(note)
+        if self.mode == "selection":
+            if not controller._selection_at_ee:
+                names = ", ".join(repr(c.name) for c in scene.contacts)
+                notes.append(
+                    f"Raibert and Craig's selection matrix S is chosen by inspection at the end effector, but "
+                    f"the constraint is at contact {names}, not at the end effector: there the allowed "
+                    "end-effector motions depend on the configuration and couple the task axes, so no "
+                    "constant S separates position from force (West & Asada 1985, Introduction); the "
+                    "position loop drives motions the constraint forbids and the force loop pushes along "
+                    "directions the constraint does not take up")
+            if controller.task_rank < 3:
+                notes.append(
+                    f"the end effector has {controller.task_rank} independent joint motions for 3 task "
+                    "coordinates: J_t^+ (I - S) J_t cannot give the motion (I - S) asks for, which "
+                    "West & Asada's filter in workspace coordinates does")
+        if self.mode == "no_force" and np.any(controller._force):
+            notes.append("no_force: the force loop is off, so nothing holds the contact force the task asks "
+                         "for (the paper's force filter F_f is what does)")
+        if acc["lost_at"] is not None:
+            notes.append(f"the contact was lost at t = {acc['lost_at']:.3f} s ({acc['no_contact'] * self.dt:.3g} s "
+                         "without contact in all); the paper's controller assumes that the contact holds")
+        return notes

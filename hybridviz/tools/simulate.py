@@ -1,6 +1,9 @@
 """``python app.py simulate``: run the hybrid controller in the pymunk plant, headless.
 
-Writes the time series and the summary as JSON (``--out``) and prints the summary in a few lines.
+Checks the scene's default essential variables first (an impossible task is the analysis's reason in
+one line, not a diverged run), prints the summary in a few lines and, with ``--out run.json``, writes
+the summary as JSON and every step's time series beside it as ``run.npz`` (``np.load("run.npz")``:
+one array a quantity, one row a step; the JSON's ``series.columns`` names their columns).
 """
 
 from __future__ import annotations
@@ -8,60 +11,82 @@ from __future__ import annotations
 import json
 import math
 import sys
+from pathlib import Path
 
 import numpy as np
 
+from hybridviz.analysis import Settings
 from hybridviz.errors import HybridvizError
-from hybridviz.scene import load_scene
+from hybridviz.mechanism import Mechanism
+from hybridviz.scene import POSITION_AXES, load_scene
+from hybridviz.sim.control import check_settings
 from hybridviz.sim.plant import Simulation
 
 MAX_DURATION = 600.0  # [s] of simulated time
+FORMAT_VERSION = 2  # 2: the series in an NPZ file beside the JSON (1 had every step in the JSON)
 
 
-def simulate(scene_name: str, mode: str, duration: float | None) -> tuple[dict, Simulation]:
-    """Run one simulation; return the JSON-ready result and the Simulation."""
+def simulate(scene_name: str, mode: str, duration: float | None) -> tuple[dict, dict, Simulation]:
+    """Run one simulation; return the JSON-ready result, the time series (arrays) and the Simulation."""
     scene = load_scene(scene_name)
     if duration is None:
         duration = scene.task.duration + scene.task.settle
     if not math.isfinite(duration) or duration <= 0 or duration > MAX_DURATION:
         raise HybridvizError(f"--duration must be a number of seconds in (0, {MAX_DURATION:g}], got {duration:g}")
+    mechanism = Mechanism(scene)
+    try:
+        check_settings(mechanism, Settings.from_scene(scene))
+    except HybridvizError as exc:
+        raise HybridvizError(f"scene {scene.id!r}: its default essential variables: {exc}") from None
     steps = max(1, int(round(duration / scene.dt)))
     sim = Simulation(scene, mode, record_seconds=steps * scene.dt + scene.dt, record_every=1)  # every step
     sim.step(steps)
-    records = sim.records
-
-    def column(name):
-        return np.array([getattr(r, name) for r in records]).tolist()
-
-    series = {
-        "t": column("t"), "q": column("q"), "qd": column("qd"),
-        "contact_force": column("contact_force"), "force_target": column("force_target"),
-        "ee_target": column("ee_target"),
-        "ee_actual": [[*r.ee_position.tolist(), r.ee_angle] for r in records],
-        "essential_error": column("essential_error"), "tau": column("tau"),
-        "in_contact": [r.in_contact for r in records],
-        "torque_saturated": [r.torque_saturated for r in records],
+    series = sim.series()
+    joints = [j.name for j in sim.mechanism.joints]
+    force_axes = list(scene.force_axis_names())
+    pose = ["x", "y", "phi"]
+    columns = {
+        "t": [], "q": joints, "qd": joints, "contact_force": force_axes, "force_target": force_axes,
+        "ee_actual": pose, "ee_target": pose,
+        "essential_error": [POSITION_AXES[i] if i is not None else f"e{k}"
+                            for k, i in enumerate(_axis_index(sim))],
+        "tau": joints, "in_contact": [], "torque_saturated": [],
     }
     result = {
-        "format": "hybridviz-simulation", "version": 1, "scene": scene.id, "mode": mode, "dt": scene.dt,
-        "duration": steps * scene.dt,
-        "joints": [j.name for j in sim.mechanism.joints],
+        "format": "hybridviz-simulation", "version": FORMAT_VERSION, "scene": scene.id, "mode": mode,
+        "dt": scene.dt, "duration": steps * scene.dt, "joints": joints,
         "essential_position": list(scene.essential_position),
         "essential_force": list(scene.essential_force),
-        "force_axes": list(scene.force_axis_names()),
-        "series": series, "summary": sim.summary(),
+        "force_axes": force_axes,
+        "series": {"steps": int(len(series["t"])), "columns": columns},
+        "summary": sim.summary(),
     }
-    return result, sim
+    return result, series, sim
+
+
+def _axis_index(sim: Simulation) -> list:
+    axes = sim._controller.essential_axes
+    return list(axes) if axes is not None else [None] * sim._controller.E_p.shape[1]
 
 
 def run_simulate(args) -> int:
     """Run the ``simulate`` command; return the exit code (HybridvizError -> one line, exit 2)."""
-    result, _ = simulate(args.scene, args.mode, args.duration)
+    result, series, _ = simulate(args.scene, args.mode, args.duration)
+    written = []
     if args.out is not None:
+        out = Path(args.out)
+        npz = out.with_suffix(".npz")
+        if npz == out:
+            raise HybridvizError(f"--out names the summary JSON (e.g. run.json); the series go beside it as "
+                                 f"run.npz; got {out}")
+        result["series"]["file"] = npz.name
         try:
-            args.out.write_text(json.dumps(result, allow_nan=False) + "\n", encoding="utf-8")
+            with open(npz, "wb") as handle:
+                np.savez(handle, **series)
+            out.write_text(json.dumps(result, allow_nan=False, indent=1) + "\n", encoding="utf-8")
         except OSError as exc:
-            raise HybridvizError(f"cannot write {args.out}: {exc.strerror}") from None
+            raise HybridvizError(f"cannot write {exc.filename or out}: {exc.strerror}") from None
+        written = [out, npz]
     s = result["summary"]
     rel = s["force_error_max_relative"]
     lines = [
@@ -71,9 +96,10 @@ def run_simulate(args) -> int:
         + (f" ({rel * 100:.3g} % of the target)" if rel is not None else ""),
         f"time without contact: {s['time_without_contact']:.3g} s; largest constraint violation: "
         f"{s['max_constraint_violation'] * 1000:.3g} mm; torque-limit hits: {s['torque_limit_hits']} steps",
+        *(f"note: {note}" for note in s["notes"]),
     ]
-    if args.out is not None:
-        lines.append(f"wrote {args.out}")
+    if written:
+        lines.append("wrote " + " and ".join(map(str, written)))
     sys.stdout.write("\n".join(lines) + "\n")
     return 0
 
