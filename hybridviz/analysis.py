@@ -139,6 +139,7 @@ class Analysis:
     J_t: np.ndarray  # (3, n)
     J_c: np.ndarray  # (3k, n)
     J_t_pinv: np.ndarray  # (n, 3)
+    J_t_request: np.ndarray  # (n, 3) dtheta_r = J_t_request dr: J_t^+, or the workspace form (method)
     P_ap: np.ndarray  # (n, n) eq. (11)
     P_af: np.ndarray  # (n, n) eq. (12)
     P_af_active: np.ndarray  # (n, n) onto span(A) ∩ range(P_af): forces the active joints can make
@@ -152,14 +153,14 @@ class Analysis:
     F_f: np.ndarray  # (n, n) eq. (30) on the active force space
     wP_ap: np.ndarray  # (3, 3) eq. (17)
     wP_af: np.ndarray  # (3k, 3k) eq. (18)
-    wF_p: np.ndarray  # (3, 3) J_t F_p J_t^+: the filter seen at the end effector
+    wF_p: np.ndarray  # (3, 3) J_t F_p J_t_request: the filter seen at the end effector, dr'' = wF_p dr
     allowable_twist_basis: np.ndarray  # (3, r) orthonormal basis of range(J_t P_ap): allowable ee motions
     essential_twist_basis: np.ndarray  # (3, alpha) orthonormal basis of range(E_p)
     selection_I_minus_S: np.ndarray | None  # Raibert-Craig I - S in world axes, when it applies
     dr: np.ndarray  # (3,) requested end-effector motion
-    dr_allowable: np.ndarray  # (3,) dr' = J_t P_ap J_t^+ dr
-    dr_filtered: np.ndarray  # (3,) dr'' = J_t F_p J_t^+ dr
-    dtheta_requested: np.ndarray  # (n,) J_t^+ dr
+    dr_allowable: np.ndarray  # (3,) dr' = J_t P_ap dtheta_r
+    dr_filtered: np.ndarray  # (3,) dr'' = J_t F_p dtheta_r
+    dtheta_requested: np.ndarray  # (n,) J_t_request dr (J_t^+ dr when J_t has full row rank)
     dtheta_allowable: np.ndarray  # (n,) P_ap dtheta_r
     dtheta_filtered: np.ndarray  # (n,) F_p dtheta_r
     contact_force: np.ndarray  # (3k,) requested contact wrench f_c
@@ -393,12 +394,14 @@ def _with_configuration(mechanism: Mechanism, q: np.ndarray, inverse: str) -> _P
         r_ap, r_af = n - r_c, r_c
     else:
         r_ap, r_af = linalg.ranks(np.stack([P_ap, P_af]))
+    # A rank the structure always has (a 2-joint arm's J_t: 2) is no singularity; a lost one is.
+    s_t, s_c = mechanism.structural_ranks["J_t"], mechanism.structural_ranks["J_c"]
     warnings = []
-    if r_t < 3:
-        warnings.append(f"The arm is at a singular configuration: J_t has rank {r_t} < 3, "
+    if r_t < s_t:
+        warnings.append(f"The arm is at a singular configuration: J_t has rank {r_t} here, {s_t} elsewhere, "
                         "so some end-effector motions cannot be requested at all.")
-    if r_c < k3:
-        warnings.append(f"The contact Jacobian lost rank ({r_c} < {k3}): the constraint is "
+    if r_c < s_c:
+        warnings.append(f"The contact Jacobian lost rank ({r_c} here, {s_c} elsewhere): the constraint is "
                         "at a singular configuration.")
     out = _PerQ(
         J_t=J_t, J_c=J_c, J_t_pinv=J_t_pinv, J_c_pinv_T=J_c_pinv_T,
@@ -408,7 +411,7 @@ def _with_configuration(mechanism: Mechanism, q: np.ndarray, inverse: str) -> _P
         T_world_ee=mechanism.end_effector_pose(q), selection=selection_matrix(mechanism, q),
         J_t_P_ap=J_t_P_ap, allowable_twist_basis=linalg.range_basis(J_t_P_ap),
         ranks={"J_t": r_t, "J_c": r_c, "P_ap": r_ap, "P_af": r_af, "P_af_active": V_in.shape[1]},
-        J_c_P_ap=_max_abs(J_c @ P_ap), warnings=tuple(warnings), singular=bool(r_t < 3 or r_c < k3),
+        J_c_P_ap=_max_abs(J_c @ P_ap), warnings=tuple(warnings), singular=bool(r_t < s_t or r_c < s_c),
         joint_names=tuple(j.name for j in mechanism.joints), active=mechanism.active.copy(),
     )
     _freeze(vars(out))
@@ -418,7 +421,11 @@ def _with_configuration(mechanism: Mechanism, q: np.ndarray, inverse: str) -> _P
 def _with_settings(mechanism: Mechanism, g: _PerQ, s: _PerSettings) -> _Part:
     """Return the filters (19), (20), (29), (30), their checks, and the matrix W of the dr part."""
     n = mechanism.n
-    jP_ep = g.J_t_pinv @ s.wP_ep @ g.J_t
+    full_row_rank = g.ranks["J_t"] == 3
+    if full_row_rank:
+        jP_ep, J_r = g.J_t_pinv @ s.wP_ep @ g.J_t, g.J_t_pinv  # (19), and dtheta_r = J_t^+ dr
+    else:  # fewer independent end-effector motions than task coordinates: workspace form
+        jP_ep, J_r, _ = method.essential_motion_request(g.J_t, s.wP_ep, g.J_t_pinv)
     jP_ef = g.J_c.T @ s.wP_ef @ g.J_c_pinv_T
     # One SVD call: the products inverted in (29) and (30), and J_t P_ap (padded) for its rank.
     M = np.zeros((3, n, n))
@@ -430,13 +437,12 @@ def _with_settings(mechanism: Mechanism, g: _PerQ, s: _PerSettings) -> _Part:
     else:
         G_p, G_f = linalg.inverse_12(M[0]), linalg.inverse_12(M[1])
         r_pa, r_fa, r_tap = linalg.ranks(M)
-    if g.well_conditioned:
-        r_p, r_f = s.E_p.shape[1], s.E_f.shape[1]
-    else:
-        r_p, r_f = linalg.ranks(np.stack([jP_ep, jP_ef]))
+    # Every essential motion is required (alpha), even where J_t cannot make some of them at all.
+    r_p = s.E_p.shape[1]
+    r_f = s.E_f.shape[1] if g.well_conditioned else linalg.ranks(jP_ef[None])[0]
     F_p = g.P_ap @ G_p @ jP_ep
     F_f = g.P_af_active @ G_f @ jP_ef
-    wF_p = g.J_t @ F_p @ g.J_t_pinv
+    wF_p = g.J_t @ F_p @ J_r
     tau_r = g.J_c.T @ s.contact_force
     tau_f = F_f @ tau_r
     ranks = {**g.ranks, "J_t P_ap": r_tap, "jP_ep": r_p, "jP_ep P_ap": r_pa, "jP_ef": r_f,
@@ -444,7 +450,8 @@ def _with_settings(mechanism: Mechanism, g: _PerQ, s: _PerSettings) -> _Part:
     # One projector per essential direction, built only if a reason must name the blocked ones.
     position = method.motion_feasibility(
         jP_ep, g.P_ap, r_tap, s.position_names,
-        (g.J_t_pinv @ method.essential_projector(e[:, None]) @ g.J_t for e in s.E_p.T), ranks=(r_p, r_pa))
+        (method.essential_motion_request(g.J_t, method.essential_projector(e[:, None]), g.J_t_pinv)[0]
+         for e in s.E_p.T), ranks=(r_p, r_pa))
     force = method.force_feasibility(
         jP_ef, g.P_af_active, ranks["P_af_active"], s.force_names,
         (g.J_c.T @ method.essential_projector(e[:, None]) @ g.J_c_pinv_T for e in s.E_f.T), ranks=(r_f, r_fa))
@@ -468,25 +475,26 @@ def _with_settings(mechanism: Mechanism, g: _PerQ, s: _PerSettings) -> _Part:
         residuals_force={"eq22": _norm(g.P_af_active @ t - t), "eq23": _norm(jP_ef @ (t - tau_r)),
                          "eq24": e[5], "eq25": e[7]},
         work=0.0, ranks=ranks, singular=g.singular, warnings=g.warnings,
-        notes=_projector_note(g.wP_ap, r_tap),
+        notes=_projector_note(g.wP_ap, r_tap) + _workspace_note(mechanism, full_row_rank),
     )
-    # Rows of W, each block applied to dr: dtheta_r = J_t^+ dr, dtheta' = P_ap dtheta_r,
+    # Rows of W, each block applied to dr: dtheta_r = J_t_request dr, dtheta' = P_ap dtheta_r,
     # dtheta'' = F_p dtheta_r, dr' = J_t dtheta', dr'' = J_t dtheta'', then the residual vectors of
     # (22) (P_ap - I) dtheta'' and (23) jP_ep (dtheta'' - dtheta_r), and the essential errors
     # wP_ep (dr' - dr), wP_ep (dr'' - dr).
-    dtheta_a = g.P_ap @ g.J_t_pinv
-    dtheta_f = F_p @ g.J_t_pinv
-    W = np.concatenate([g.J_t_pinv, dtheta_a, dtheta_f, g.wP_ap, wF_p, g.P_ap @ dtheta_f - dtheta_f,
-                        jP_ep @ (dtheta_f - g.J_t_pinv), s.wP_ep @ g.wP_ap - s.wP_ep,
+    dtheta_a = g.P_ap @ J_r
+    dtheta_f = F_p @ J_r
+    wP_ap_r = g.wP_ap if full_row_rank else g.J_t @ dtheta_a  # dr' = J_t P_ap dtheta_r
+    W = np.concatenate([J_r, dtheta_a, dtheta_f, wP_ap_r, wF_p, g.P_ap @ dtheta_f - dtheta_f,
+                        jP_ep @ (dtheta_f - J_r), s.wP_ep @ wP_ap_r - s.wP_ep,
                         s.wP_ep @ wF_p - s.wP_ep])
     matrices = dict(
-        J_t=g.J_t, J_c=g.J_c, J_t_pinv=g.J_t_pinv, P_ap=g.P_ap, P_af=g.P_af, P_af_active=g.P_af_active,
+        J_t=g.J_t, J_c=g.J_c, J_t_pinv=g.J_t_pinv, J_t_request=J_r, P_ap=g.P_ap, P_af=g.P_af, P_af_active=g.P_af_active,
         E_p=s.E_p, E_f=s.E_f, wP_ep=s.wP_ep, jP_ep=jP_ep, F_p=F_p, wP_ef=s.wP_ef, jP_ef=jP_ef, F_f=F_f,
         wP_ap=g.wP_ap, wP_af=g.wP_af, wF_p=wF_p, selection_I_minus_S=g.selection,
         allowable_twist_basis=g.allowable_twist_basis, essential_twist_basis=s.essential_twist_basis,
         contact_force=s.contact_force, tau_requested=tau_r, tau_filtered=tau_f,
     )
-    _freeze({"jP_ep": jP_ep, "jP_ef": jP_ef, "F_p": F_p, "F_f": F_f, "wF_p": wF_p, "tau_r": tau_r,
+    _freeze({"jP_ep": jP_ep, "J_t_request": J_r, "jP_ef": jP_ef, "F_p": F_p, "F_f": F_f, "wF_p": wF_p, "tau_r": tau_r,
              "tau_f": tau_f, "W": W})
     return _Part(
         scene_id=mechanism.scene.id, joint_names=g.joint_names, active=g.active,
@@ -504,6 +512,18 @@ def _projector_note(wP_ap: np.ndarray, dof: int) -> tuple[str, ...]:
             "some joints (virtual joints, another robot's) do not move the end effector, so J_t+ J_t is "
             "not the identity. The allowable end-effector motions are range(J_t P_ap), "
             f"{dof}-dimensional; the twist-space view draws that subspace.",)
+
+
+def _workspace_note(mechanism: Mechanism, full_row_rank: bool) -> tuple[str, ...]:
+    """Say so when the essential motions are taken in workspace coordinates (J_t of rank < 3)."""
+    rank_t = mechanism.structural_ranks["J_t"]
+    if full_row_rank or rank_t == 3:
+        return ()
+    return (f"The end effector has {rank_t} independent motions (J_t has rank {rank_t} at every "
+            "configuration), fewer than its 3 coordinates, so J_t+ dr cannot keep every requested motion. "
+            "As the paper does for fewer joints than task coordinates, the essential motions are requested in "
+            "workspace coordinates: dtheta_r = J_t+ dr + X+ (I - J_t J_t+) dr with X = wP_ep J_t, "
+            "jP_ep = X+ X, and dr'' keeps the essential part of dr.",)
 
 
 def _freeze(fields: dict) -> None:

@@ -132,6 +132,7 @@ class Mechanism:
         q_start = np.array(q0, dtype=float)
         q_start = self._seed_virtual_joints(q_start)
         self.q_start = self.close(q_start)
+        self.structural_ranks = self._structural_ranks()
 
     # ---------------------------------------------------------------------------------------- build
     def _add_link_frame(self, model: pin.Model, name: str, frame: LinkFrame) -> int:
@@ -154,6 +155,25 @@ class Mechanism:
             if len(ids) > 1:
                 q[self.model.joints[ids[1]].idx_q] = wrap_angle(angle_a - line_angle)
         return q
+
+    def _structural_ranks(self) -> dict[str, int]:
+        """Return the ranks J_t and J_c have at almost every closed configuration (the structure's).
+
+        A 2-joint arm's J_t has rank 2 everywhere: that is its structure, not a singular configuration.
+        The structural rank is the largest rank seen at the start and at two closed configurations
+        reached from it by small allowable moves (a rank can only drop at special configurations).
+        """
+        rng = np.random.default_rng(0)
+        configurations = [self.q_start]
+        for _ in range(2):
+            _, J_c = self.jacobians(self.q_start)
+            N = linalg.null_space_basis(J_c)
+            try:
+                configurations.append(self.close(self.q_start + N @ (0.05 * rng.standard_normal(N.shape[1]))))
+            except ConfigurationError:
+                continue
+        ranks = [tuple(linalg.rank(J) for J in self.jacobians(q)) for q in configurations]
+        return {"J_t": max(r[0] for r in ranks), "J_c": max(r[1] for r in ranks)}
 
     # ----------------------------------------------------------------------------------- kinematics
     def frame_pose(self, q: np.ndarray, frame_id: int) -> tuple[np.ndarray, float]:

@@ -123,6 +123,81 @@ def filter_matrix(P_a: np.ndarray, P_e: np.ndarray, inverse: str = "moore_penros
     return P_a @ generalized_inverse(P_e @ P_a, inverse) @ P_e
 
 
+@dataclass(frozen=True)
+class MotionFilter:
+    """The position filter of a task and the requested joint motion it acts on.
+
+    ``dtheta'' = F_p J_t_request dr`` is the filtered joint motion for a requested end-effector motion
+    ``dr`` (3,); ``dr'' = J_t dtheta''``. jP_ep and F_p: shape (n, n); J_t_request: shape (n, 3).
+    workspace: True when J_t has rank < 3 here, so the essential motions are taken in workspace
+    coordinates (see ``motion_filter``).
+    """
+
+    jP_ep: np.ndarray
+    F_p: np.ndarray
+    J_t_request: np.ndarray
+    workspace: bool
+
+
+def essential_motion_request(J_t: np.ndarray, wP_ep: np.ndarray, J_t_pinv: np.ndarray | None = None
+                             ) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Return (jP_ep, J_t_request, workspace): the essential projector in joint space and the request map.
+
+    With J_t of full row rank (3) this is the paper's joint-space form: jP_ep = J_t^+ wP_ep J_t (19) and
+    the requested joint motion J_t^+ dr. With fewer independent end-effector motions than task
+    coordinates (an arm of 1 or 2 joints, or a singular configuration), J_t^+ dr keeps only the part of
+    dr that J_t can make, and the essential part of dr is lost before any filter: the paper then works in
+    workspace coordinates ("Coordinate Transformation", nu <= 6). The equivalent joint-space form used
+    here, with X = wP_ep J_t (the essential end-effector motion of a joint motion):
+
+        jP_ep = X^+ X                               onto the joint motions that move essential variables
+        J_t_request = J_t^+ + X^+ (I - J_t J_t^+)    J_t^+ dr, corrected so that X dtheta_r = wP_ep dr
+
+    The correction is zero when J_t has full row rank, and X dtheta_r = wP_ep dr whenever rank(X) =
+    alpha. Then (29) with this jP_ep keeps wP_ep J_t F_p = X, so dr'' = J_t F_p dtheta_r has the
+    essential part of dr whenever the task is feasible. (With full row rank and Moore-Penrose, the F_p of
+    (29) is the same with either jP_ep when the task is feasible.)
+
+    J_t: shape (3, n). wP_ep: shape (3, 3), eq. (15). J_t_pinv: J_t^+ if the caller has it.
+    """
+    J_t = np.asarray(J_t, dtype=float)
+    J_t_pinv = pinv(J_t) if J_t_pinv is None else J_t_pinv
+    if rank(J_t) == J_t.shape[0]:
+        return J_t_pinv @ wP_ep @ J_t, J_t_pinv, False
+    X = wP_ep @ J_t
+    X_pinv = pinv(X)
+    request = J_t_pinv + X_pinv @ (np.eye(J_t.shape[0]) - J_t @ J_t_pinv)
+    return X_pinv @ X, request, True
+
+
+def motion_filter(J_t: np.ndarray, P_ap: np.ndarray, wP_ep: np.ndarray, inverse: str = "moore_penrose"
+                  ) -> MotionFilter:
+    """Return the position filter F_p (29) and the requested joint motion it acts on, for any J_t.
+
+    ``essential_motion_request`` gives jP_ep and the request map (the paper's joint-space form when J_t
+    has full row rank, the workspace form otherwise); F_p = P_ap (jP_ep P_ap)^g jP_ep. A controller's
+    reference rate is ``F_p @ J_t_request @ v_r``; its joint-error filter is ``F_p``.
+    West & Asada (1985), eqs. (17)-(19), (29) and "Coordinate Transformation".
+
+    J_t: shape (3, n). P_ap: shape (n, n), eq. (11). wP_ep: shape (3, 3), eq. (15). inverse: as in
+    ``filter_matrix``.
+
+    A free 2-joint arm (unit links, q = (0, pi/2); no contact, so P_ap = I) with x and y essential:
+    J_t^+ dr loses half of the requested x; the filtered motion keeps all of it.
+
+    >>> J_t = np.array([[-1.0, -1.0], [1.0, 0.0], [1.0, 1.0]])
+    >>> dr = np.array([1.0, 0.0, 0.0])
+    >>> print(np.round(J_t @ pinv(J_t) @ dr, 4) + 0.0)
+    [ 0.5  0.  -0.5]
+    >>> f = motion_filter(J_t, np.eye(2), np.diag([1.0, 1.0, 0.0]))
+    >>> print(np.round(J_t @ f.F_p @ f.J_t_request @ dr, 4) + 0.0, f.workspace)
+    [ 1.  0. -1.] True
+    """
+    jP_ep, request, workspace = essential_motion_request(J_t, wP_ep)
+    return MotionFilter(jP_ep=jP_ep, F_p=filter_matrix(P_ap, jP_ep, inverse), J_t_request=request,
+                        workspace=workspace)
+
+
 def work_allowable_motion(J_t: np.ndarray, P_ap: np.ndarray) -> np.ndarray:
     """Return wP_ap = J_t P_ap J_t^+, the allowable motion seen at the end effector.
 

@@ -255,3 +255,49 @@ def test_blocked_direction_is_named_in_the_reason(mechanisms):
     a = analyze(mech, mech.q_start, mech.scene.dr, _settings(mech.scene, ("x",), ("fx",)))
     assert not a.checks.position_feasible
     assert a.checks.position_reason.endswith("moves the end effector along x"), a.checks.position_reason
+
+
+# ------------------------------------------------- fewer joints than task coordinates (issue 18)
+
+TEST_SCENES = Path(__file__).resolve().parent / "scenes"
+
+
+@pytest.mark.parametrize("inverse", ["moore_penrose", "one_two"])
+def test_two_joint_arm_keeps_the_essential_part_of_dr_in_workspace_coordinates(inverse):
+    """A 2-joint arm (J_t of rank 2 everywhere) held by a second robot, x and y essential.
+
+    J_t^+ dr keeps only the part of dr that J_t can make; the analysis works in workspace coordinates, so
+    dr'' keeps the requested x and y exactly, like the minimum-norm allowable joint motion computed here.
+    The rank 2 is the structure's: no singular-configuration warning.
+    """
+    scene = load_scene(TEST_SCENES / "two_link_arm_holds_bar.toml")
+    mech = Mechanism(scene)
+    assert mech.structural_ranks == {"J_t": 2, "J_c": 3}
+    settings = _settings(scene, ("x", "y"), (), inverse)
+    rng = np.random.default_rng(11)
+    lost = 0
+    for q in _random_closed_configurations(mech, 5, seed=12, size=0.1):
+        J_t, J_c = mech.jacobians(q)
+        dr = 0.02 * rng.standard_normal(3)
+        a = analyze(mech, q, dr, settings)
+        assert a.checks.position_feasible and not a.checks.singular, a.checks.warnings
+        assert not a.checks.warnings and any("workspace coordinates" in note for note in a.checks.notes)
+        np.testing.assert_allclose(a.dr_filtered[:2], dr[:2], atol=1e-12)
+        np.testing.assert_allclose(J_c @ a.dtheta_filtered, 0.0, atol=1e-12)
+        np.testing.assert_allclose(a.dr_filtered, a.wF_p @ dr, atol=1e-12)
+        np.testing.assert_allclose(a.dtheta_filtered, a.F_p @ a.dtheta_requested, atol=1e-12)
+        if inverse == "moore_penrose":
+            N = _null_basis(J_c)
+            E = np.eye(3)[:, :2]
+            want = N @ np.linalg.pinv(E.T @ J_t @ N) @ (E.T @ dr)
+            np.testing.assert_allclose(a.dtheta_filtered, want, atol=1e-12)
+        lost += np.linalg.norm((J_t @ np.linalg.pinv(J_t) @ dr)[:2] - dr[:2]) > 1e-4
+    assert lost == 5, "J_t J_t+ dr loses part of the essential x, y of a generic dr"
+
+
+def test_two_joint_arm_cannot_have_three_essential_motions():
+    scene = load_scene(TEST_SCENES / "two_link_arm_holds_bar.toml")
+    mech = Mechanism(scene)
+    a = analyze(mech, mech.q_start, scene.dr, _settings(scene, ("x", "y", "phi"), ()))
+    assert not a.checks.position_feasible
+    assert "3 essential motions" in a.checks.position_reason

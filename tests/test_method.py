@@ -448,3 +448,44 @@ def test_filter_residuals_and_idempotence_error_on_known_matrices():
     assert residuals == pytest.approx({"eq22": 4.0, "eq23": 0.0, "eq24": 1.0, "eq25": 0.0})
     assert method.idempotence_error(2 * np.eye(3)) == pytest.approx(2.0)
     assert method.idempotence_error(np.array([[1.0, 5.0], [0.0, 0.0]])) == 0.0
+
+
+# --- fewer independent end-effector motions than task coordinates (issue 18, item 2) -----------------
+
+
+@FAST
+@given(seed=st.integers(0, 2**32 - 1), rank_t=st.sampled_from([1, 2, 3]), n=st.integers(3, 7),
+       alpha=st.integers(0, 3), inverse=st.sampled_from(INVERSES))
+def test_motion_filter_keeps_the_essential_part_of_dr_whatever_the_rank_of_J_t(seed, rank_t, n, alpha, inverse):
+    """dr'' = J_t F_p J_t_request dr keeps wP_ep dr whenever rank(E^T J_t N) = alpha (N: null(J_c)).
+
+    Independent reference: the minimum-norm allowable joint motion with the essential part of dr,
+    N pinv(E^T J_t N) E^T dr, from numpy's SVD; Moore-Penrose gives exactly it.
+    """
+    rng = np.random.default_rng(seed)
+    J_t = _random_matrix(rng, 3, n, rank_t)
+    k = int(rng.integers(0, n - 1))
+    J_c = _random_matrix(rng, k, n, k) if k else np.zeros((0, n))
+    E = _orthonormal(rng, 3, alpha)
+    wP_ep = E @ E.T
+    P_ap, _ = method.allowable_projectors(J_c, inverse)
+    f = method.motion_filter(J_t, P_ap, wP_ep, inverse)
+    assert f.workspace == (rank_t < 3)
+    N = _null_basis(J_c, n)
+    reach = E.T @ J_t @ N
+    feasible = np.linalg.matrix_rank(reach, tol=1e-8) == alpha if alpha else True
+    dr = rng.standard_normal(3)
+    dtheta = f.F_p @ f.J_t_request @ dr
+    np.testing.assert_allclose(J_c @ dtheta, 0.0, atol=1e-9)  # allowable
+    if rank_t == 3:  # the paper's joint-space form, eq. (19), unchanged
+        np.testing.assert_allclose(f.J_t_request, np.linalg.pinv(J_t), atol=1e-10)
+        np.testing.assert_allclose(f.jP_ep, np.linalg.pinv(J_t) @ wP_ep @ J_t, atol=1e-10)
+    if not feasible:
+        return
+    np.testing.assert_allclose(E.T @ J_t @ dtheta, E.T @ dr, atol=1e-8)  # the essential part of dr
+    if inverse == "moore_penrose":
+        want = N @ np.linalg.pinv(reach) @ (E.T @ dr) if alpha else np.zeros(n)
+        np.testing.assert_allclose(dtheta, want, atol=1e-8)
+    # The conditions (24), (25) of F_p on the jP_ep it was built from.
+    np.testing.assert_allclose(P_ap @ f.F_p, f.F_p, atol=1e-8)
+    np.testing.assert_allclose(f.jP_ep @ f.F_p, f.jP_ep, atol=1e-8)
