@@ -89,6 +89,8 @@ from hybridviz.mechanism import PLANAR_ROWS, Mechanism, wrap_angle
 MODES = ("west_asada", "p_ap", "selection", "no_force")
 DEFAULT_GAINS = {"kp": 1500.0, "kd": 30.0, "kf": 0.5, "ki": 200.0}
 ARBITRARY_STIFFNESS = 0.05
+KD_STEP_LIMIT = 1.0
+"""The largest K_d dt / I the default gains allow along an allowable motion (stable below 2)."""
 """K_a / K_p of the loose hold on the arbitrary allowable directions (D_a / K_d is its square root)."""
 # FAST_COND_LIMIT is the fast path's (hybridviz.sim.control_fast, where it is read); re-exported here.
 __all__ = ["ARBITRARY_STIFFNESS", "DEFAULT_GAINS", "FAST_COND_LIMIT", "MODES", "ControlOutput", "Controller",
@@ -137,6 +139,30 @@ def check_settings(mechanism: Mechanism, settings: Settings, q: np.ndarray | Non
         parts.append("Force task impossible: " + checks.force_reason)
     if parts:
         raise InfeasibleTaskError(" ".join(parts))
+
+
+def _light_arm_gains(mechanism: Mechanism) -> dict:
+    """Return the default K_p and K_d scaled down for an arm too light for them at the scene's dt, or {}.
+
+    The position loop is explicit, one step old: along an allowable motion of inertia I it is stable
+    only while ``K_d dt / I < 2``. With ``lambda`` the largest eigenvalue of the allowable motions'
+    inverse inertia (robot joints, ``(N^T M N)^-1 N^T N`` at the start) the defaults keep
+    ``K_d dt lambda <= KD_STEP_LIMIT``, K_p scaled alike (the loop's time constant K_d / K_p stays).
+    Every shipped scene is below the limit (0.05-0.8) and keeps the defaults; a scene's own
+    ``control.kp``/``kd`` always win.
+    """
+    scene = mechanism.scene
+    nr = sum(len(r.links) for r in scene.robots)
+    M = pin.crba(mechanism.model, mechanism.data, mechanism.q_start)[:nr, :nr]
+    _, J_c = mechanism.jacobians(mechanism.q_start)
+    N = linalg.null_space_basis(J_c)[:nr]
+    if N.shape[1] == 0:
+        return {}
+    lam = float(np.max(np.linalg.eigvals(np.linalg.solve(N.T @ M @ N, N.T @ N)).real))
+    ratio = DEFAULT_GAINS["kd"] * scene.dt * lam / KD_STEP_LIMIT
+    if ratio <= 1.0:
+        return {}
+    return {"kp": DEFAULT_GAINS["kp"] / ratio, "kd": DEFAULT_GAINS["kd"] / ratio}
 
 
 def _unit_axes(E: np.ndarray) -> list[int] | None:
@@ -206,7 +232,8 @@ class Controller:
         self.scene = scene
         self.mode = mode
         self.dt = scene.dt
-        gains = {**DEFAULT_GAINS, **{k: v for k, v in scene.control.items() if k in DEFAULT_GAINS}}
+        gains = {**DEFAULT_GAINS, **_light_arm_gains(mechanism),
+                 **{k: v for k, v in scene.control.items() if k in DEFAULT_GAINS}}
         self.kp, self.kd, self.kf, self.ki = gains["kp"], gains["kd"], gains["kf"], gains["ki"]
         self.model = mechanism.model.copy()
         self.model.gravity = pin.Motion(np.array([scene.gravity[0], scene.gravity[1], 0.0, 0.0, 0.0, 0.0]))
@@ -432,8 +459,8 @@ class Controller:
             B = EJ @ N
             if B.shape[0] == B.shape[1]:
                 F = N @ np.linalg.solve(B, EJ)
-            elif self.task_rank < 3:  # workspace coordinates: E_p^T J_t F = E_p^T J_t (see _trajectory_rate)
-                F = N @ linalg.pinv(B) @ EJ
+            elif self.task_rank < 3:  # workspace coordinates (see _trajectory_rate)
+                F = method.motion_filter(J_t, N @ N.T, self._wP_ep).F_p
             else:
                 P_ap = N @ N.T
                 F = method.filter_matrix(P_ap, method.joint_essential_motion(J_t, self._wP_ep))
@@ -465,14 +492,14 @@ class Controller:
 
         With fewer joints than task coordinates (rank J_t < 3) ``J_t J_t^+ v_r`` is not ``v_r``, so the
         joint-space form would keep the essential part of the wrong twist; the paper then works in
-        workspace coordinates: the allowable joint rate ``N y`` whose essential motion is the requested
-        one, ``E_p^T J_t N y = E_p^T v_r``, minimum norm: ``N (E_p^T J_t N)^+ E_p^T v_r`` (the same as
-        ``F_p J_t^+ v_r`` whenever J_t has full rank). Other modes keep ``F J_t^+ v_r``.
+        workspace coordinates: :func:`hybridviz.method.motion_filter`'s request map in place of J_t^+
+        (the allowable joint rate whose essential motion is the requested one, ``E_p^T J_t F r =
+        E_p^T v_r``; the same as ``F_p J_t^+ v_r`` whenever J_t has full rank). Other modes keep J_t^+.
         """
         if self.task_rank == 3 or self.mode not in ("west_asada", "no_force"):
             return F @ (J_t_pinv @ v_r)
         N = linalg.null_space_basis(J_c)
-        return N @ (linalg.pinv(self.E_p.T @ J_t @ N) @ (self.E_p.T @ v_r))
+        return F @ (method.motion_filter(J_t, N @ N.T, self._wP_ep).J_t_request @ v_r)
 
     def _wrench_to_ee(self) -> np.ndarray:
         """Return the map (3, 3k) from the contact wrenches to one wrench at the end effector's point.

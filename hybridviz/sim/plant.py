@@ -119,6 +119,7 @@ class Plant:
         # Everything the plant adds to its space, in order (bodies, constraints, shapes): what moves to
         # a shared space and back, the constraints in the order chipmunk's solver takes them.
         self.objects: tuple[list, list, list] = ([], [], [])
+        self.shareable = True  # whether a shared space may step it (shared_space.can_share)
         # The plant's own static body (not the space's): it moves with the plant.
         self.static = pymunk.Body(body_type=pymunk.Body.STATIC)
         self._add(self.static)
@@ -173,14 +174,25 @@ class Plant:
             normal = np.array([-d[1], d[0]])
             leg = next((a for a in self.scene.attachments
                         if a.robot == contact.at.robot and a.link == contact.at.link and a.role == "leg"), None)
+            # The normal points from the surface toward the robot: the task's force presses the robot onto
+            # the surface (robot on environment, so against the normal); without a normal force, the
+            # side of the leg's top (or the link's joint), which is ambiguous for a link along the line.
+            force = np.array(self.scene.task.force[3 * ci:3 * ci + 2])
             inside = np.array(body_a.local_to_world(leg.start if leg else (0.0, 0.0))) - np.array(p_a)
-            if inside @ normal < 0:
-                normal = -normal  # the normal points from the surface toward the robot
+            side = -float(force @ normal) if abs(float(force @ normal)) > 1e-9 else float(inside @ normal)
+            if side < 0:
+                normal = -normal
             surface = self.static
             if any(feature.velocity):
                 surface = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
                 surface.velocity = feature.velocity
                 self._add(surface)
+            elif self.parent[self._body_of[(contact.at.robot, contact.at.link)]] < 0:
+                # A base link is pinned to the plant's static body, whose pivot does not collide with it:
+                # its foot meets the surface on a static body of its own.
+                surface = pymunk.Body(body_type=pymunk.Body.STATIC)
+                self._add(surface)
+                self.shareable = False
             # The circle starts sunk by the collision slop, where a resting contact settles anyway.
             base = np.array(feature.point) - (FOOT_RADIUS - COLLISION_SLOP) * normal
             seg = pymunk.Segment(surface, tuple(base - feature.length * d), tuple(base + feature.length * d), 0.0)

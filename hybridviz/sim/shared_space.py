@@ -58,7 +58,8 @@ _ARBITER_FIELDS = ("e", "u", "surface_vr", "count", "n", "swapped", "state", "pr
 def can_share(plant) -> bool:
     """Whether `plant` can step in a shared space bit for bit: the lean step, at most one contact
     that can touch (one arbiter), and no sensor that needs the plant's inverse dynamics."""
-    return plant._lean and len(plant.sensors) <= 1 and all(s[0] == "surface" for s in plant.sensors)
+    return (plant._lean and plant.shareable and len(plant.sensors) <= 1
+            and all(s[0] == "surface" for s in plant.sensors))
 
 
 def space_signature(space: pymunk.Space) -> tuple:
