@@ -268,3 +268,25 @@ def test_load_refuses_unbounded_runs(capsys):
     assert cli.main(["load", "--clients", "0"]) == 2
     assert cli.main(["load", "--duration", "100000"]) == 2
     assert "--duration must be between" in capsys.readouterr().err
+
+
+def test_bench_skips_a_broken_scene_file_and_times_the_rest(capsys, monkeypatch, tmp_path):
+    """One broken file among the scenes: its one-line message, and every other scene still timed; the
+    other structures and the simulate command have their figures."""
+    broken = tmp_path / "broken.toml"
+    broken.write_text('title = "broken"\n[[robots]]\nname = 1\n', encoding="utf-8")
+    real_load, real_discover = bench.load_scene, bench.discover
+    monkeypatch.setattr(bench, "discover", lambda: {**real_discover(), "broken": broken})
+    monkeypatch.setattr(bench, "load_scene", lambda name: real_load(broken if name == "broken" else name))
+    assert cli.main(["bench", "--json", "--repetitions", "20", "--scene", "peg_in_hole", "--scene", "broken"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert [r["scene"] for r in report["scenes"]] == ["peg_in_hole"]
+    assert len(report["skipped"]) == 1 and report["skipped"][0]["scene"] == "broken"
+    assert "broken.toml" in report["skipped"][0]["error"] and "\n" not in report["skipped"][0]["error"]
+    assert [s["scene"] for s in report["structures"]] == ["arm4_hole", "two_robots_3_2"]
+    for s in report["structures"]:
+        assert 0 < s["control_step"]["median_us"] <= s["control_step"]["p95_us"]
+    cmd = report["simulate_command"]
+    assert cmd["simulated_s"] == 20.0 and cmd["real_time_factor"] == pytest.approx(20.0 / cmd["wall_s"])
+    assert cmd["npz_kib"] > cmd["json_kib"] > 0
+    assert "skipped" in bench.format_report(report) and "x real time" in bench.format_report(report)

@@ -35,7 +35,7 @@ from hybridviz import linalg
 from hybridviz.analysis import Settings, analyze
 from hybridviz.errors import HybridvizError
 from hybridviz.mechanism import Mechanism
-from hybridviz.scene import discover, load_scene
+from hybridviz.scene import SCENES_DIR, discover, load_scene
 
 MATRIX_FIELDS = ("J_t", "J_c", "J_t_pinv", "P_ap", "P_af", "P_af_active", "E_p", "E_f", "wP_ep", "jP_ep",
                  "F_p", "wP_ef", "jP_ef", "F_f", "wP_ap", "wP_af", "wF_p")
@@ -490,13 +490,72 @@ def _scenes(args: argparse.Namespace) -> list[str]:
     return chosen
 
 
+STRUCTURES = (("4-link arm, peg in a hole", "arm4_hole.toml"),
+              ("two robots of 3 and 2 links", "two_robots_3_2.toml"))
+"""Scenes beyond the shipped ones whose control step the bench times (files in ``tests/scenes/``)."""
+STRUCTURES_DIR = SCENES_DIR.parent / "tests" / "scenes"
+SIMULATE_SECONDS = 20.0  # the simulated seconds of the timed ``simulate`` command
+
+
+def bench_structure(label: str, path, repetitions: int) -> dict:
+    """Return the median and p95 of ``Simulation.step(1)`` [us] for the scene file at `path`, and its path."""
+    from hybridviz.sim.plant import Simulation
+
+    scene = load_scene(path)
+    sim = Simulation(scene, "west_asada")
+    clock = time.perf_counter_ns
+    for _ in range(20):
+        sim.step(1)
+    times = []
+    for _ in range(max(repetitions, 200)):
+        t0 = clock()
+        sim.step(1)
+        times.append(clock() - t0)
+        if sim.t > scene.task.duration + scene.task.settle:
+            sim.reset()
+    return {"label": label, "scene": scene.id, "joints": sim.mechanism.n, "contacts": sim.mechanism.n_contacts,
+            "control_step": _stats(times), "path": sim._controller.fast_note}
+
+
+def bench_simulate_command(seconds: float = SIMULATE_SECONDS) -> dict:
+    """Return the wall time of ``python app.py simulate --duration SECONDS --out ...`` (the jig hand), start
+    to files written, in a fresh interpreter, and the real-time factor it makes."""
+    import subprocess
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as directory:
+        out = Path(directory) / "run.json"
+        command = [sys.executable, str(SCENES_DIR.parent / "app.py"), "simulate", "--duration", f"{seconds:g}",
+                   "--out", str(out)]
+        start = time.perf_counter()
+        done = subprocess.run(command, capture_output=True, text=True, timeout=600)
+        wall = time.perf_counter() - start
+        if done.returncode != 0:
+            raise HybridvizError(f"the timed simulate command failed: {done.stderr.strip()}")
+        sizes = {"json_kib": out.stat().st_size / 1024, "npz_kib": out.with_suffix(".npz").stat().st_size / 1024}
+    return {"command": "python app.py simulate --duration " + f"{seconds:g} --out run.json", "wall_s": wall,
+            "simulated_s": seconds, "real_time_factor": seconds / wall, **sizes}
+
+
 def run_bench(args: argparse.Namespace) -> int:
-    """Run ``python app.py bench``: print a table per scene (or ``--json``); return the exit code."""
+    """Run ``python app.py bench``: print a table per scene (or ``--json``); return the exit code.
+
+    A scene file that does not load is skipped with its one-line message (the others are timed).
+    """
     if args.repetitions < 10:
         raise HybridvizError(f"--repetitions must be at least 10, got {args.repetitions}")
-    results = [bench_scene(sid, args.repetitions) for sid in _scenes(args)]
+    results, skipped = [], []
+    for sid in _scenes(args):
+        try:
+            results.append(bench_scene(sid, args.repetitions))
+        except HybridvizError as exc:
+            skipped.append({"scene": sid, "error": str(exc)})
+    structures = [bench_structure(label, STRUCTURES_DIR / name, args.repetitions)
+                  for label, name in STRUCTURES if (STRUCTURES_DIR / name).is_file()]
     report = {"command": "python app.py " + " ".join(sys.argv[1:]) if sys.argv[1:] else "python app.py bench",
-              "repetitions": args.repetitions, "machine": _machine(), "scenes": results}
+              "repetitions": args.repetitions, "machine": _machine(), "scenes": results, "skipped": skipped,
+              "structures": structures, "simulate_command": bench_simulate_command()}
     if args.json:
         sys.stdout.write(json.dumps(report, indent=1) + "\n")
     else:
@@ -555,6 +614,19 @@ def format_report(report: dict) -> str:
                 + f", process peak RSS {m['process_peak_rss_mib']:.0f} MiB")
         lines.append(f"  {'peak memory (traced)':<36}{text}")
         lines.append("")
+    for skipped in report.get("skipped", []):
+        lines.append(f"scene {skipped['scene']} skipped: {skipped['error']}")
+    if report.get("structures"):
+        lines.append("other structures: control step, Simulation.step [us]")
+        for st in report["structures"]:
+            f = st["control_step"]
+            lines.append(f"  {st['label'] + ' (' + str(st['joints']) + ' joints)':<36}{f['median_us']:>11.1f}"
+                         f"{f['p95_us']:>11.1f}   {st['path']}")
+    cmd = report.get("simulate_command")
+    if cmd is not None:
+        lines.append(f"{cmd['command']}: {cmd['wall_s']:.2f} s from start to files written, "
+                     f"{cmd['real_time_factor']:.1f}x real time (JSON {cmd['json_kib']:.0f} KiB, "
+                     f"NPZ {cmd['npz_kib']:.0f} KiB)")
     return "\n".join(lines) + "\n"
 
 
