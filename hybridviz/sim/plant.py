@@ -1013,7 +1013,10 @@ class Simulation:
             notes.append(note)
         if self.mode == "selection":
             if not controller._selection_at_ee:
-                names = ", ".join(repr(c.name) for c in scene.contacts)
+                ee = scene.end_effector
+                names = ", ".join(repr(c.name) for c in scene.contacts
+                                  if c.type == "grasp" or (c.at.robot, c.at.link, c.at.point)
+                                  != (ee.robot, ee.link, ee.point))
                 notes.append(
                     f"Raibert and Craig's selection matrix S is chosen by inspection at the end effector, but "
                     f"the constraint is at contact {names}, not at the end effector: there the allowed "
