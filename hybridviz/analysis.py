@@ -36,7 +36,7 @@ class Settings:
     def from_scene(scene: Scene) -> "Settings":
         """Return the scene's default settings."""
         return Settings(
-            essential_position=position_columns(scene.essential_position),
+            essential_position=position_columns(scene.essential_position, scene),
             essential_force=force_columns(scene, scene.essential_force),
             contact_force=tuple(scene.contact_force),
             inverse="moore_penrose",
@@ -47,43 +47,48 @@ class Settings:
         """Return a copy with essential variables given by axis names."""
         new = self
         if position is not None:
-            new = replace(new, essential_position=position_columns(position))
+            new = replace(new, essential_position=position_columns(position, scene))
         if force is not None:
             new = replace(new, essential_force=force_columns(scene, force))
         return new
 
 
-def position_columns(names) -> tuple[tuple[float, ...], ...]:
-    """Return the columns of E_p for essential position axis names from ``x y phi``."""
+def position_columns(names, scene: Scene | None = None) -> tuple[tuple[float, ...], ...]:
+    """Return the columns of E_p for essential position names: ``x y phi``, and with `scene` its
+    features' own axes (``hole.axis``, ``surface.normal``...: ``Scene.position_directions``)."""
+    directions = (scene.position_directions() if scene is not None
+                  else {a: tuple(float(i == j) for i in range(3)) for j, a in enumerate(POSITION_AXES)})
     columns = []
     for name in names:
-        if name not in POSITION_AXES:
-            raise SettingsError(f"unknown essential position {name!r}: use names from x, y, phi")
-        columns.append(tuple(float(i == POSITION_AXES.index(name)) for i in range(3)))
+        if name not in directions:
+            raise SettingsError(f"unknown essential position {name!r}: use names from {', '.join(directions)}")
+        columns.append(directions[name])
     return tuple(columns)
 
 
 def force_columns(scene: Scene, names) -> tuple[tuple[float, ...], ...]:
-    """Return the columns of E_f for essential force axis names (``fx fy mz``, ``CONTACT.fx``...)."""
-    axes = scene.force_axis_names()
+    """Return the columns of E_f for essential force names (``fx fy mz``, ``CONTACT.fx``..., and the
+    contact features' own axes such as ``normal`` or ``CONTACT.axis``: ``Scene.force_directions``)."""
+    directions = scene.force_directions()
     columns = []
     for name in names:
-        if name not in axes:
-            raise SettingsError(f"unknown essential force {name!r}: use names from {', '.join(axes)}")
-        columns.append(tuple(float(i == axes.index(name)) for i in range(len(axes))))
+        if name not in directions:
+            raise SettingsError(f"unknown essential force {name!r}: use names from {', '.join(directions)}")
+        columns.append(directions[name])
     return tuple(columns)
 
 
-def column_names(columns, axes: tuple[str, ...]) -> tuple[str, ...]:
-    """Name each unit column by its axis, or describe a general direction by its numbers."""
+def column_names(columns, axes) -> tuple[str, ...]:
+    """Name each column: by its axis (`axes`, a tuple of unit-axis names or a mapping name -> direction),
+    or describe a general direction by its numbers."""
+    if not isinstance(axes, dict):
+        axes = {a: tuple(float(i == j) for i in range(len(axes))) for j, a in enumerate(axes)}
+    named = [(name, np.asarray(d, dtype=float)) for name, d in axes.items()]
     names = []
     for col in columns:
         col = np.asarray(col, dtype=float)
-        hits = np.flatnonzero(np.abs(col) > 1e-12)
-        if len(hits) == 1 and abs(col[hits[0]] - 1.0) < 1e-12:
-            names.append(axes[hits[0]])
-        else:
-            names.append("(" + ", ".join(f"{v:.3g}" for v in col) + ")")
+        match = next((name for name, d in named if d.shape == col.shape and np.abs(d - col).max() < 1e-12), None)
+        names.append(match if match is not None else "(" + ", ".join(f"{v:.3g}" for v in col) + ")")
     return tuple(names)
 
 
@@ -366,8 +371,8 @@ def _with_scene_settings(mechanism: Mechanism, settings: Settings) -> _PerSettin
     out = _PerSettings(
         E_p=E_p, E_f=E_f, wP_ep=method.essential_projector(E_p), wP_ef=method.essential_projector(E_f),
         essential_twist_basis=linalg.range_basis(E_p),
-        contact_force=f_c, position_names=column_names(settings.essential_position, POSITION_AXES),
-        force_names=column_names(settings.essential_force, mechanism.scene.force_axis_names()),
+        contact_force=f_c, position_names=column_names(settings.essential_position, mechanism.scene.position_directions()),
+        force_names=column_names(settings.essential_force, mechanism.scene.force_directions()),
         inverse=settings.inverse,
     )
     _freeze(vars(out))
@@ -421,11 +426,14 @@ def _with_configuration(mechanism: Mechanism, q: np.ndarray, inverse: str) -> _P
 def _with_settings(mechanism: Mechanism, g: _PerQ, s: _PerSettings) -> _Part:
     """Return the filters (19), (20), (29), (30), their checks, and the matrix W of the dr part."""
     n = mechanism.n
-    full_row_rank = g.ranks["J_t"] == 3
-    if full_row_rank:
+    # The paper's choice of coordinates by the structure: joint space (19) when the end effector has 3
+    # independent motions (a singular configuration of such an arm stays a warning), workspace
+    # coordinates when it has fewer at every configuration (method.essential_motion_request).
+    workspace = mechanism.structural_ranks["J_t"] < 3
+    if not workspace:
         jP_ep, J_r = g.J_t_pinv @ s.wP_ep @ g.J_t, g.J_t_pinv  # (19), and dtheta_r = J_t^+ dr
-    else:  # fewer independent end-effector motions than task coordinates: workspace form
-        jP_ep, J_r, _ = method.essential_motion_request(g.J_t, s.wP_ep, g.J_t_pinv)
+    else:
+        jP_ep, J_r, _ = method.essential_motion_request(g.J_t, s.wP_ep, g.J_t_pinv, workspace=True)
     jP_ef = g.J_c.T @ s.wP_ef @ g.J_c_pinv_T
     # One SVD call: the products inverted in (29) and (30), and J_t P_ap (padded) for its rank.
     M = np.zeros((3, n, n))
@@ -437,9 +445,12 @@ def _with_settings(mechanism: Mechanism, g: _PerQ, s: _PerSettings) -> _Part:
     else:
         G_p, G_f = linalg.inverse_12(M[0]), linalg.inverse_12(M[1])
         r_pa, r_fa, r_tap = linalg.ranks(M)
-    # Every essential motion is required (alpha), even where J_t cannot make some of them at all.
-    r_p = s.E_p.shape[1]
-    r_f = s.E_f.shape[1] if g.well_conditioned else linalg.ranks(jP_ef[None])[0]
+    if g.well_conditioned:
+        r_p, r_f = s.E_p.shape[1], s.E_f.shape[1]
+    else:
+        r_p, r_f = linalg.ranks(np.stack([jP_ep, jP_ef]))
+    # In workspace coordinates every essential motion is required, also one that J_t cannot make.
+    required_p = s.E_p.shape[1] if workspace else r_p
     F_p = g.P_ap @ G_p @ jP_ep
     F_f = g.P_af_active @ G_f @ jP_ef
     wF_p = g.J_t @ F_p @ J_r
@@ -450,8 +461,9 @@ def _with_settings(mechanism: Mechanism, g: _PerQ, s: _PerSettings) -> _Part:
     # One projector per essential direction, built only if a reason must name the blocked ones.
     position = method.motion_feasibility(
         jP_ep, g.P_ap, r_tap, s.position_names,
-        (method.essential_motion_request(g.J_t, method.essential_projector(e[:, None]), g.J_t_pinv)[0]
-         for e in s.E_p.T), ranks=(r_p, r_pa))
+        (method.essential_motion_request(g.J_t, method.essential_projector(e[:, None]), g.J_t_pinv,
+                                         workspace=workspace)[0]
+         for e in s.E_p.T), ranks=(required_p, r_pa))
     force = method.force_feasibility(
         jP_ef, g.P_af_active, ranks["P_af_active"], s.force_names,
         (g.J_c.T @ method.essential_projector(e[:, None]) @ g.J_c_pinv_T for e in s.E_f.T), ranks=(r_f, r_fa))
@@ -475,7 +487,7 @@ def _with_settings(mechanism: Mechanism, g: _PerQ, s: _PerSettings) -> _Part:
         residuals_force={"eq22": _norm(g.P_af_active @ t - t), "eq23": _norm(jP_ef @ (t - tau_r)),
                          "eq24": e[5], "eq25": e[7]},
         work=0.0, ranks=ranks, singular=g.singular, warnings=g.warnings,
-        notes=_projector_note(g.wP_ap, r_tap) + _workspace_note(mechanism, full_row_rank),
+        notes=_projector_note(g.wP_ap, r_tap) + _workspace_note(mechanism, workspace),
     )
     # Rows of W, each block applied to dr: dtheta_r = J_t_request dr, dtheta' = P_ap dtheta_r,
     # dtheta'' = F_p dtheta_r, dr' = J_t dtheta', dr'' = J_t dtheta'', then the residual vectors of
@@ -483,7 +495,7 @@ def _with_settings(mechanism: Mechanism, g: _PerQ, s: _PerSettings) -> _Part:
     # wP_ep (dr' - dr), wP_ep (dr'' - dr).
     dtheta_a = g.P_ap @ J_r
     dtheta_f = F_p @ J_r
-    wP_ap_r = g.wP_ap if full_row_rank else g.J_t @ dtheta_a  # dr' = J_t P_ap dtheta_r
+    wP_ap_r = g.J_t @ dtheta_a if workspace else g.wP_ap  # dr' = J_t P_ap dtheta_r
     W = np.concatenate([J_r, dtheta_a, dtheta_f, wP_ap_r, wF_p, g.P_ap @ dtheta_f - dtheta_f,
                         jP_ep @ (dtheta_f - J_r), s.wP_ep @ wP_ap_r - s.wP_ep,
                         s.wP_ep @ wF_p - s.wP_ep])
@@ -514,10 +526,10 @@ def _projector_note(wP_ap: np.ndarray, dof: int) -> tuple[str, ...]:
             f"{dof}-dimensional; the twist-space view draws that subspace.",)
 
 
-def _workspace_note(mechanism: Mechanism, full_row_rank: bool) -> tuple[str, ...]:
+def _workspace_note(mechanism: Mechanism, workspace: bool) -> tuple[str, ...]:
     """Say so when the essential motions are taken in workspace coordinates (J_t of rank < 3)."""
     rank_t = mechanism.structural_ranks["J_t"]
-    if full_row_rank or rank_t == 3:
+    if not workspace:
         return ()
     return (f"The end effector has {rank_t} independent motions (J_t has rank {rank_t} at every "
             "configuration), fewer than its 3 coordinates, so J_t+ dr cannot keep every requested motion. "

@@ -41,46 +41,64 @@ class Fields:
             return default
         return self.raw[key]
 
-    def string(self, key: str, default: Any = None, choices: tuple[str, ...] | None = None) -> str:
+    def string(self, key: str, default: Any = None, choices: tuple[str, ...] | None = None,
+               max_length: int = 200) -> str:
         value = self._get(key, REQUIRED if default is None else default)
         if not isinstance(value, str) or not value:
-            raise FieldError(self._name(key), f"expected a non-empty string, got {value!r}")
+            raise FieldError(self._name(key), f"expected a non-empty string, got {_short(value)}")
+        if len(value) > max_length:
+            raise FieldError(self._name(key), f"expected at most {max_length} characters, got {len(value)}")
         if choices is not None and value not in choices:
-            raise FieldError(self._name(key), f"expected one of {', '.join(choices)}, got {value!r}")
+            raise FieldError(self._name(key), f"expected one of {', '.join(choices)}, got {_short(value)}")
         return value
 
     def number(self, key: str, default: Any = None, minimum: float | None = None,
-               positive: bool = False) -> float:
+               positive: bool = False, maximum: float | None = None, unit: str = "",
+               integer: bool = False, below: float | None = None) -> float:
+        """Read a finite number; `positive` (> 0), `minimum`, `maximum` (inclusive), `below` (strict)."""
         value = self._get(key, REQUIRED if default is None else default)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise FieldError(self._name(key), f"expected a finite number, got {value!r}")
-        if positive and value <= 0:
-            raise FieldError(self._name(key), f"expected a number > 0, got {value!r}")
-        if minimum is not None and value < minimum:
-            raise FieldError(self._name(key), f"expected a number >= {minimum}, got {value!r}")
-        return float(value)
+        number = _finite(value)
+        if number is None or (integer and not isinstance(value, int)):
+            kind = "an integer" if integer else "a finite number"
+            raise FieldError(self._name(key), f"expected {kind}, got {_short(value)}")
+        units = f" {unit}" if unit else ""
+        if positive and number <= 0:
+            raise FieldError(self._name(key), f"expected a number > 0{units}, got {_short(value)}")
+        if minimum is not None and number < minimum:
+            raise FieldError(self._name(key), f"expected a number >= {minimum:g}{units}, got {_short(value)}")
+        if maximum is not None and number > maximum:
+            raise FieldError(self._name(key), f"expected a number <= {maximum:g}{units}, got {_short(value)}")
+        if below is not None and number >= below:
+            raise FieldError(self._name(key), f"expected a number < {below:g}{units}, got {_short(value)}")
+        return number
 
     def boolean(self, key: str, default: bool) -> bool:
         value = self._get(key, default)
         if not isinstance(value, bool):
-            raise FieldError(self._name(key), f"expected true or false, got {value!r}")
+            raise FieldError(self._name(key), f"expected true or false, got {_short(value)}")
         return value
 
-    def vector(self, key: str, length: int, default: Any = None, unit: bool = False) -> tuple:
+    def vector(self, key: str, length: int, default: Any = None, unit: bool = False,
+               bound: float | None = None, units: str = "") -> tuple:
+        """Read `length` finite numbers, each within +-`bound` if given (normalised if `unit`)."""
         value = self._get(key, REQUIRED if default is None else default)
-        return _as_vector(value, self._name(key), length, unit)
+        return _as_vector(value, self._name(key), length, unit, bound, units)
 
-    def vectors(self, key: str, length: int, what: str) -> tuple[tuple[float, ...], ...]:
-        """Read a non-empty list of vectors of `length` numbers each."""
+    def vectors(self, key: str, length: int, what: str, bound: float | None = None, units: str = "",
+                max_count: int = 1000) -> tuple[tuple[float, ...], ...]:
+        """Read a non-empty list of at most `max_count` vectors of `length` numbers each."""
         value = self._get(key, REQUIRED)
         if not isinstance(value, list) or not value:
             raise FieldError(self._name(key), f"expected a non-empty list of {what}")
-        return tuple(_as_vector(v, f"{self._name(key)}[{i}]", length) for i, v in enumerate(value))
+        if len(value) > max_count:
+            raise FieldError(self._name(key), f"expected at most {max_count} {what}, got {len(value)}")
+        return tuple(_as_vector(v, f"{self._name(key)}[{i}]", length, False, bound, units)
+                     for i, v in enumerate(value))
 
     def strings(self, key: str, default: Any = None) -> tuple[str, ...]:
         value = self._get(key, REQUIRED if default is None else default)
         if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-            raise FieldError(self._name(key), f"expected a list of strings, got {value!r}")
+            raise FieldError(self._name(key), f"expected a list of strings, got {_short(value)}")
         return tuple(value)
 
     def table(self, key: str, required: bool = True) -> "Fields | None":
@@ -89,10 +107,12 @@ class Fields:
             return None
         return Fields(value, self._name(key))
 
-    def tables(self, key: str, required: bool = True) -> list["Fields"]:
+    def tables(self, key: str, required: bool = True, max_count: int | None = None) -> list["Fields"]:
         value = self._get(key, REQUIRED if required else [])
         if not isinstance(value, list) or (required and not value):
             raise FieldError(self._name(key), "expected a non-empty array of tables ([[...]])")
+        if max_count is not None and len(value) > max_count:
+            raise FieldError(self._name(key), f"expected at most {max_count} entries, got {len(value)}")
         return [Fields(v, f"{self._name(key)}[{i}]") for i, v in enumerate(value)]
 
     def finish(self) -> None:
@@ -106,14 +126,38 @@ class Fields:
 REQUIRED = object()
 
 
-def _as_vector(value: Any, name: str, length: int, unit: bool = False) -> tuple[float, ...]:
+def _finite(value: Any) -> float | None:
+    """Return `value` as a finite float, or None (not a number, a bool, infinite, NaN, too large)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    try:
+        number = float(value)
+    except OverflowError:  # an integer literal of hundreds of digits
+        return None
+    return number if math.isfinite(number) else None
+
+
+def _short(value: Any) -> str:
+    """Return repr(value), cut to 60 characters so a message stays one readable line."""
+    try:
+        text = repr(value)
+    except (ValueError, RecursionError):  # an integer too long to print, a deeply nested list
+        text = f"a {type(value).__name__} that is too large to show"
+    text = " ".join(text.split())
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _as_vector(value: Any, name: str, length: int, unit: bool = False, bound: float | None = None,
+               units: str = "") -> tuple[float, ...]:
     """Return `value` as `length` finite floats (normalised if `unit`), or raise FieldError for `name`."""
-    ok = isinstance(value, (list, tuple)) and len(value) == length and all(
-        isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value
-    )
-    if not ok:
-        raise FieldError(name, f"expected a list of {length} finite numbers, got {value!r}")
-    vec = tuple(float(v) for v in value)
+    numbers = ([_finite(v) for v in value] if isinstance(value, (list, tuple)) and len(value) == length
+               else None)
+    if numbers is None or any(v is None for v in numbers):
+        raise FieldError(name, f"expected a list of {length} finite numbers, got {_short(value)}")
+    if bound is not None and any(abs(v) > bound for v in numbers):
+        suffix = f" {units}" if units else ""
+        raise FieldError(name, f"expected numbers between -{bound:g} and {bound:g}{suffix}, got {_short(value)}")
+    vec = tuple(numbers)
     if unit:
         norm = math.hypot(*vec)
         if norm < 1e-9:

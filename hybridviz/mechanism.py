@@ -17,12 +17,13 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from hybridviz import linalg
-from hybridviz.errors import ConfigurationError
+from hybridviz import linalg, method
+from hybridviz.errors import ConfigurationError, SceneError
 from hybridviz.scene import Contact, LinkFrame, Scene
 
 PLANAR_ROWS = (0, 1, 5)
 CLOSURE_TOL = 1e-11  # closure residual counted as closed [m, rad]
+HOLE_TOL = 1e-3  # how far a peg may start outside its hole's mouth or past its bottom (rounding) [m]
 _VIRTUAL_REVOLUTE_INERTIA = 1e-6  # keeps the mass matrix regular; the virtual pivot has no body
 
 
@@ -129,10 +130,18 @@ class Mechanism:
         # One constant selection of the planar rows: (3, 6).
         self._planar = np.zeros((3, 6))
         self._planar[[0, 1, 2], list(PLANAR_ROWS)] = 1.0
-        q_start = np.array(q0, dtype=float)
-        q_start = self._seed_virtual_joints(q_start)
-        self.q_start = self.close(q_start)
+        q_seeded = self._seed_virtual_joints(np.array(q0, dtype=float))
+        try:
+            self.q_start = self.close(q_seeded)
+        except ConfigurationError:
+            worst = int(np.argmax(np.abs(self.closure_residual(q_seeded)))) // 3
+            raise _refuse(scene, f"contacts[{worst}]",
+                          f"cannot close the loop at contact {scene.contacts[worst].name!r}: the arm cannot reach "
+                          f"it from the file's joint angles ({self._mismatch(q_seeded)}); move the feature or "
+                          "change the joint angles") from None
+        self._check_start(q_seeded)
         self.structural_ranks = self._structural_ranks()
+        self._check_defaults()
 
     # ---------------------------------------------------------------------------------------- build
     def _add_link_frame(self, model: pin.Model, name: str, frame: LinkFrame) -> int:
@@ -155,6 +164,98 @@ class Mechanism:
             if len(ids) > 1:
                 q[self.model.joints[ids[1]].idx_q] = wrap_angle(angle_a - line_angle)
         return q
+
+    def _check_start(self, q_seeded: np.ndarray) -> None:
+        """Refuse a start the file does not describe: joints turned past closure_limit, a peg outside.
+
+        Closing the loops at load corrects a file's rounded angles. A turn of more than the scene's
+        ``closure_limit`` [rad] means a contact is not where the file puts it (a hole whose axis does not
+        match was once "closed" by turning the wrist 121 degrees). A peg must start at or inside its
+        hole's mouth and within its depth.
+        """
+        scene = self.scene
+        m = sum(len(r.links) for r in scene.robots)
+        turn = np.array([wrap_angle(a) for a in self.q_start[:m] - q_seeded[:m]])
+        worst = int(np.argmax(np.abs(turn))) if m else 0
+        if m and abs(turn[worst]) > scene.closure_limit:
+            r, j = _robot_link_index(scene, worst)
+            name = scene.robots[r].links[j].name
+            raise _refuse(scene, f"robots[{r}].links[{j}].q",
+                          f"closing the loops turns joint {name!r} by {turn[worst]:.3g} rad "
+                          f"({math.degrees(turn[worst]):.0f} degrees) from the file's value, more than "
+                          f"closure_limit = {scene.closure_limit:g} rad: {self._mismatch(q_seeded)}; put the "
+                          "joints where the contacts close (or raise closure_limit)")
+        for i, (contact, ids) in enumerate(zip(scene.contacts, self._virtual_ids)):
+            if contact.type != "hole":
+                continue
+            feature = scene.feature(contact.feature)
+            depth_in = float(self.q_start[self.model.joints[ids[0]].idx_q])
+            if depth_in < -HOLE_TOL:
+                where = f"{-depth_in:.3g} m outside the mouth of hole {feature.name!r}"
+            elif depth_in > feature.depth + HOLE_TOL:
+                where = f"{depth_in:.3g} m along the axis of hole {feature.name!r}, below its bottom"
+            else:
+                continue
+            raise _refuse(scene, f"contacts[{i}].at",
+                          f"the peg's point starts {where}; it must start at or inside the mouth, 0 to "
+                          f"{feature.depth:g} m (the depth) along the axis: move the arm or the hole")
+
+    def _mismatch(self, q_seeded: np.ndarray) -> str:
+        """Describe the contact farthest from closed at the file's joint angles."""
+        residual = self.closure_residual(q_seeded).reshape(-1, 3)
+        i = int(np.argmax(np.abs(residual).max(axis=1)))
+        contact = self.scene.contacts[i]
+        gap, off = float(np.hypot(*residual[i, :2])), abs(math.degrees(residual[i, 2]))
+        what = {"hole": "the hole's axis", "grasp": "the grasp frame", "surface": "the surface"}[contact.type]
+        return (f"at the file's angles contact {contact.name!r} is {gap:.3g} m from {what}"
+                + (f" and turned {off:.0f} degrees from it" if contact.type != "surface" else ""))
+
+    def _check_defaults(self) -> None:
+        """Refuse default essential variables the structure cannot have or the start cannot reach.
+
+        The paper's count: one actuator per essential variable, and no more essential motions than
+        the end effector has independent motions (J_t's structural rank). Then the default task must
+        be feasible at the start: West & Asada (1985), eqs. (25)-(30), with ``method``'s functions.
+        """
+        scene = self.scene
+        alpha, beta = len(scene.essential_position), len(scene.essential_force)
+        rank_t, active = self.structural_ranks["J_t"], int(self.active.sum())
+        if alpha > rank_t:
+            raise _refuse(scene, "defaults.essential_position",
+                          f"{_count(alpha, 'essential motion')} ({', '.join(scene.essential_position)}), but the joints "
+                          f"between the base and the end effector give it only {rank_t} independent "
+                          f"motions (J_t has rank {rank_t}); choose at most {rank_t}")
+        if alpha + beta > active:
+            raise _refuse(scene, "defaults.essential_force",
+                          f"{_count(alpha, 'essential motion')} and {_count(beta, 'essential force')} need "
+                          f"{alpha + beta} actuators "
+                          f"(one per essential variable), but the scene has {active} active joints")
+        directions_p, directions_f = scene.position_directions(), scene.force_directions()
+        E_p = np.array([directions_p[a] for a in scene.essential_position], dtype=float).reshape(-1, 3).T
+        E_f = np.array([directions_f[a] for a in scene.essential_force],
+                       dtype=float).reshape(-1, 3 * self.n_contacts).T
+        q = self.q_start
+        J_t, J_c = self.jacobians(q)
+        P_ap, P_af = method.allowable_projectors(J_c)
+        workspace = rank_t < 3
+        wP_ep = method.essential_projector(E_p)
+        jP_ep = method.essential_motion_request(J_t, wP_ep, workspace=workspace)[0]
+        per_p = [method.essential_motion_request(J_t, method.essential_projector(e[:, None]),
+                                                 workspace=workspace)[0] for e in E_p.T]
+        ranks = (alpha, linalg.rank(jP_ep @ P_ap)) if workspace else None
+        motion = method.motion_feasibility(jP_ep, P_ap, linalg.rank(J_t @ P_ap), scene.essential_position,
+                                           per_p, ranks=ranks)
+        if not motion.feasible:
+            raise _refuse(scene, "defaults.essential_position",
+                          f"the default task is impossible at the start: {motion.reason}")
+        P_af_active = method.active_force_projector(P_af, self.active)
+        jP_ef = method.joint_essential_force(J_c, method.essential_projector(E_f))
+        per_f = [method.joint_essential_force(J_c, method.essential_projector(e[:, None])) for e in E_f.T]
+        force = method.force_feasibility(jP_ef, P_af_active, linalg.rank(P_af_active), scene.essential_force,
+                                         per_f)
+        if not force.feasible:
+            raise _refuse(scene, "defaults.essential_force",
+                          f"the default task is impossible at the start: {force.reason}")
 
     def _structural_ranks(self) -> dict[str, int]:
         """Return the ranks J_t and J_c have at almost every closed configuration (the structure's).
@@ -283,6 +384,24 @@ class Mechanism:
         for _ in range(substeps):
             q = self.close(q + dtheta / substeps)
         return q
+
+
+def _count(k: int, noun: str) -> str:
+    return f"{k} {noun}" + ("" if k == 1 else "s")
+
+
+def _refuse(scene: Scene, field_name: str, message: str) -> SceneError:
+    """Return the one-line SceneError that names the scene's file and the field."""
+    return SceneError(f"{scene.source or scene.id}: field '{field_name}': {message}")
+
+
+def _robot_link_index(scene: Scene, column: int) -> tuple[int, int]:
+    """Return (robot index, link index) of a robot joint column."""
+    for r, robot in enumerate(scene.robots):
+        if column < len(robot.links):
+            return r, column
+        column -= len(robot.links)
+    raise IndexError(column)
 
 
 def _angle(R: np.ndarray) -> float:

@@ -139,8 +139,8 @@ class MotionFilter:
     workspace: bool
 
 
-def essential_motion_request(J_t: np.ndarray, wP_ep: np.ndarray, J_t_pinv: np.ndarray | None = None
-                             ) -> tuple[np.ndarray, np.ndarray, bool]:
+def essential_motion_request(J_t: np.ndarray, wP_ep: np.ndarray, J_t_pinv: np.ndarray | None = None,
+                             workspace: bool | None = None) -> tuple[np.ndarray, np.ndarray, bool]:
     """Return (jP_ep, J_t_request, workspace): the essential projector in joint space and the request map.
 
     With J_t of full row rank (3) this is the paper's joint-space form: jP_ep = J_t^+ wP_ep J_t (19) and
@@ -159,10 +159,15 @@ def essential_motion_request(J_t: np.ndarray, wP_ep: np.ndarray, J_t_pinv: np.nd
     (29) is the same with either jP_ep when the task is feasible.)
 
     J_t: shape (3, n). wP_ep: shape (3, 3), eq. (15). J_t_pinv: J_t^+ if the caller has it.
+    workspace: which form to take; by default the workspace form exactly when J_t has rank < 3 here.
+    The analysis follows the structure as the paper does (``Mechanism.structural_ranks["J_t"] < 3``),
+    so a singular configuration of a 3-joint arm keeps (19); a controller should pass the same.
     """
     J_t = np.asarray(J_t, dtype=float)
     J_t_pinv = pinv(J_t) if J_t_pinv is None else J_t_pinv
-    if rank(J_t) == J_t.shape[0]:
+    if workspace is None:
+        workspace = rank(J_t) < J_t.shape[0]
+    if not workspace:
         return J_t_pinv @ wP_ep @ J_t, J_t_pinv, False
     X = wP_ep @ J_t
     X_pinv = pinv(X)
@@ -170,8 +175,8 @@ def essential_motion_request(J_t: np.ndarray, wP_ep: np.ndarray, J_t_pinv: np.nd
     return X_pinv @ X, request, True
 
 
-def motion_filter(J_t: np.ndarray, P_ap: np.ndarray, wP_ep: np.ndarray, inverse: str = "moore_penrose"
-                  ) -> MotionFilter:
+def motion_filter(J_t: np.ndarray, P_ap: np.ndarray, wP_ep: np.ndarray, inverse: str = "moore_penrose",
+                  workspace: bool | None = None) -> MotionFilter:
     """Return the position filter F_p (29) and the requested joint motion it acts on, for any J_t.
 
     ``essential_motion_request`` gives jP_ep and the request map (the paper's joint-space form when J_t
@@ -180,7 +185,8 @@ def motion_filter(J_t: np.ndarray, P_ap: np.ndarray, wP_ep: np.ndarray, inverse:
     West & Asada (1985), eqs. (17)-(19), (29) and "Coordinate Transformation".
 
     J_t: shape (3, n). P_ap: shape (n, n), eq. (11). wP_ep: shape (3, 3), eq. (15). inverse: as in
-    ``filter_matrix``.
+    ``filter_matrix``. workspace: as in ``essential_motion_request`` (pass
+    ``mechanism.structural_ranks["J_t"] < 3`` to agree with the analysis everywhere).
 
     A free 2-joint arm (unit links, q = (0, pi/2); no contact, so P_ap = I) with x and y essential:
     J_t^+ dr loses half of the requested x; the filtered motion keeps all of it.
@@ -193,7 +199,7 @@ def motion_filter(J_t: np.ndarray, P_ap: np.ndarray, wP_ep: np.ndarray, inverse:
     >>> print(np.round(J_t @ f.F_p @ f.J_t_request @ dr, 4) + 0.0, f.workspace)
     [ 1.  0. -1.] True
     """
-    jP_ep, request, workspace = essential_motion_request(J_t, wP_ep)
+    jP_ep, request, workspace = essential_motion_request(J_t, wP_ep, workspace=workspace)
     return MotionFilter(jP_ep=jP_ep, F_p=filter_matrix(P_ap, jP_ep, inverse), J_t_request=request,
                         workspace=workspace)
 

@@ -9,6 +9,7 @@ along the work surface, y up, SI units, angles in radians. Every problem in a fi
 
 from __future__ import annotations
 
+import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +20,9 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - exercised on Python 3.10 only
     import tomli as tomllib
 
+import numpy as np
+
+from hybridviz import linalg
 from hybridviz.errors import SceneError
 from hybridviz.fields import FieldError, Fields
 
@@ -27,6 +31,33 @@ POSITION_AXES = ("x", "y", "phi")
 FORCE_AXES = ("fx", "fy", "mz")
 CONTACT_TYPES = ("surface", "hole", "grasp")
 FEATURE_TYPES = ("line", "hole")
+
+# What a scene file may hold. Far beyond any classroom scene, and small enough that no value can
+# overflow a computation, stall the plant or hang a run (issue 20: length = 1e300, dt = 1e-12,
+# iterations = 0 or 1e9). Each bound is named in the message that refuses a value.
+MAX_FILE_BYTES = 1_000_000
+MAX_COORDINATE = 100.0  # |x|, |y| of any point, base or size [m]
+MAX_LENGTH = 100.0  # link, surface, hole [m]
+MIN_LENGTH = 1e-3  # a link [m]
+MAX_MASS = 1e4  # [kg]
+MAX_INERTIA = 1e6  # [kg m^2]
+MAX_FORCE = 1e5  # contact forces, torque limits [N, N m]
+MAX_ANGLE = 2 * math.pi  # joint angles and frame angles [rad]: a value in degrees is refused
+MAX_SPEED = 10.0  # a surface's velocity [m/s]
+MAX_GRAVITY = 100.0  # [m/s^2]
+MAX_DURATION = 600.0  # [s]
+DT_RANGE = (1e-4, 0.02)  # the plant's and controller's step [s]
+MAX_STEPS = 1_000_000  # task.duration / dt
+MAX_LINKS, MAX_ROBOTS, MAX_FEATURES, MAX_ATTACHMENTS, MAX_CONTACTS = 12, 8, 32, 64, 8
+CONTROL_RANGES = {  # inclusive lower bound, upper bound, upper bound strict?
+    "kp": (0.0, 1e6, False), "kd": (0.0, 1e4, False), "ki": (0.0, 1e4, False),
+    "kf": (0.0, 1.0, True),  # K_f >= 1 makes the force loop oscillate and lose contact (notes/control.md)
+    "iterations": (1, 1000, False),
+}
+CLOSURE_LIMIT = 0.2
+"""Default largest turn [rad] of any robot joint from its value in the file that closing the scene's
+loops at load may make (the scene field ``closure_limit``). Closing only corrects a file's rounded
+angles; a larger turn means the contact is not where the file puts it."""
 
 
 @dataclass(frozen=True)
@@ -133,6 +164,7 @@ class Scene:
     control: Mapping[str, float] = field(default_factory=dict)
     gravity: tuple[float, float] = (0.0, -9.81)
     dt: float = 0.001
+    closure_limit: float = CLOSURE_LIMIT  # [rad] see CLOSURE_LIMIT
     source: str = ""
 
     def robot(self, name: str) -> Robot:
@@ -147,6 +179,38 @@ class Scene:
             return FORCE_AXES
         return tuple(f"{c.name}.{a}" for c in self.contacts for a in FORCE_AXES)
 
+    def position_directions(self) -> dict[str, tuple[float, ...]]:
+        """Return every named essential position direction, a twist (3,) in world axes.
+
+        The world axes ``x y phi``, then each feature's own axes (task frames): a line's
+        ``NAME.tangent`` (along its direction) and ``NAME.normal`` (the direction turned +90 degrees), a
+        hole's ``NAME.axis`` (into the hole) and ``NAME.lateral`` (the axis turned +90 degrees).
+        """
+        out = {name: tuple(float(i == j) for i in range(3)) for j, name in enumerate(POSITION_AXES)}
+        for feature in self.features:
+            for axis, (dx, dy) in _feature_axes(feature).items():
+                out[f"{feature.name}.{axis}"] = (dx, dy, 0.0)
+        return out
+
+    def force_directions(self) -> dict[str, tuple[float, ...]]:
+        """Return every named essential force direction, a wrench (3k,) over all contacts, world axes.
+
+        The world components of ``force_axis_names``, then for each contact on a feature its feature's
+        axes: ``normal`` and ``tangent`` on a surface, ``axis`` and ``lateral`` in a hole (prefixed
+        ``CONTACT.`` when there are several contacts), as in ``position_directions``.
+        """
+        k3 = 3 * len(self.contacts)
+        out = {name: tuple(float(i == j) for i in range(k3)) for j, name in enumerate(self.force_axis_names())}
+        for c_index, contact in enumerate(self.contacts):
+            if contact.feature is None:
+                continue
+            prefix = f"{contact.name}." if len(self.contacts) > 1 else ""
+            for axis, (dx, dy) in _feature_axes(self.feature(contact.feature)).items():
+                column = [0.0] * k3
+                column[3 * c_index:3 * c_index + 2] = dx, dy
+                out[f"{prefix}{axis}"] = tuple(column)
+        return out
+
 
 CONTROL_KEYS = {
     "kp": 1500.0,  # position gain on active joints [N m/rad]
@@ -155,6 +219,7 @@ CONTROL_KEYS = {
     "ki": 200.0,  # integral force gain [1/s]
     "iterations": 30.0,  # pymunk solver iterations
 }
+
 
 
 # --------------------------------------------------------------------------------------------------
@@ -177,18 +242,35 @@ def load_scene(name_or_path: str | Path, directory: Path | str = SCENES_DIR) -> 
             raise SceneError(f"unknown scene {str(name_or_path)!r}: the scenes are {known}")
         path = found[str(name_or_path)]
     try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise SceneError(f"{path}: cannot read the file ({exc.strerror})") from None
-    return parse_scene(text, scene_id=path.stem, source=str(path))
+        with path.open("rb") as handle:
+            data = handle.read(MAX_FILE_BYTES + 1)
+    except (OSError, ValueError) as exc:  # ValueError: a NUL byte in the path
+        reason = getattr(exc, "strerror", None) or "not a file name"
+        raise SceneError(f"{path}: cannot read the file ({reason})") from None
+    if len(data) > MAX_FILE_BYTES:
+        raise SceneError(f"{path}: the file is larger than {MAX_FILE_BYTES // 1000} kB; a scene is a short text file")
+    return parse_scene(decode(data, str(path)), scene_id=path.stem, source=str(path))
+
+
+def decode(data: bytes, source: str) -> str:
+    """Return the UTF-8 text of a scene file, or raise SceneError saying where it is not UTF-8."""
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        column = exc.start - (data.rfind(b"\n", 0, exc.start) + 1) + 1
+        raise SceneError(f"{source}: not UTF-8 text (byte 0x{data[exc.start]:02x} at line {line}, column "
+                         f"{column}): save the file as UTF-8 (a Latin-1 editor writes accents this way)") from None
 
 
 def parse_scene(text: str, scene_id: str, source: str = "<string>") -> Scene:
     """Parse and validate scene TOML text; raise SceneError naming `source` and the field."""
     try:
         raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise SceneError(f"{source}: not valid TOML ({exc})") from None
+    except RecursionError:
+        raise SceneError(f"{source}: not valid TOML (arrays or tables nested too deeply)") from None
+    except ValueError as exc:  # TOMLDecodeError, and integers of more than 4300 digits
+        raise SceneError(f"{source}: not valid TOML ({' '.join(str(exc).split())[:200]})") from None
     try:
         return _build_scene(Fields(raw, ""), scene_id, source)
     except FieldError as exc:
@@ -197,45 +279,46 @@ def parse_scene(text: str, scene_id: str, source: str = "<string>") -> Scene:
 
 def _build_scene(f: Fields, scene_id: str, source: str) -> Scene:
     title = f.string("title")
-    description = f.string("description", default=" ").strip()
-    gravity = f.vector("gravity", 2, default=(0.0, -9.81))
-    dt = f.number("dt", default=0.001, positive=True)
+    description = f.string("description", default=" ", max_length=10_000).strip()
+    gravity = f.vector("gravity", 2, default=(0.0, -9.81), bound=MAX_GRAVITY, units="m/s^2")
+    dt = f.number("dt", default=0.001, minimum=DT_RANGE[0], maximum=DT_RANGE[1], unit="s")
+    closure_limit = f.number("closure_limit", default=CLOSURE_LIMIT, positive=True, maximum=math.pi,
+                             unit="rad")
 
-    robots = tuple(_robot(r) for r in f.tables("robots"))
+    robots = tuple(_robot(r) for r in f.tables("robots", max_count=MAX_ROBOTS))
     _unique([r.name for r in robots], "robots", "robot")
     links = {(r.name, link.name) for r in robots for link in r.links}
 
     ee = _link_frame(f.table("end_effector"), robots, links, default_tip=True)
-    features = tuple(_feature(t) for t in f.tables("features", required=False))
+    features = tuple(_feature(t) for t in f.tables("features", required=False, max_count=MAX_FEATURES))
     _unique([x.name for x in features], "features", "feature")
-    attachments = tuple(_attachment(t, robots, links) for t in f.tables("attachments", required=False))
-    contacts = tuple(_contact(t, robots, links, features) for t in f.tables("contacts"))
+    attachments = tuple(_attachment(t, robots, links)
+                        for t in f.tables("attachments", required=False, max_count=MAX_ATTACHMENTS))
+    contacts = tuple(_contact(t, robots, links, features) for t in f.tables("contacts", max_count=MAX_CONTACTS))
     _unique([c.name for c in contacts], "contacts", "contact")
 
-    force_names = (FORCE_AXES if len(contacts) == 1
-                   else tuple(f"{c.name}.{a}" for c in contacts for a in FORCE_AXES))
+    # The directions the defaults may name come from the scene itself (its features' own axes).
+    frame = Scene(id=scene_id, title=title, description="", robots=robots, end_effector=ee, features=features,
+                  attachments=attachments, contacts=contacts, essential_position=(), essential_force=(),
+                  contact_force=(), dr=(0.0, 0.0, 0.0), task=Task(1.0, ((0.0, 0.0, 0.0),), ()))
     defaults = f.table("defaults")
-    essential_position = defaults.strings("essential_position")
-    for name in essential_position:
-        if name not in POSITION_AXES:
-            raise FieldError("defaults.essential_position",
-                              f"unknown axis {name!r}: expected names from {', '.join(POSITION_AXES)}")
-    essential_force = defaults.strings("essential_force")
-    for name in essential_force:
-        if name not in force_names:
-            raise FieldError("defaults.essential_force",
-                              f"unknown axis {name!r}: expected names from {', '.join(force_names)}")
-    contact_force = defaults.vector("contact_force", 3 * len(contacts))
-    dr = defaults.vector("dr", 3)
+    essential_position = _essential(defaults, "essential_position", frame.position_directions(), "axis")
+    essential_force = _essential(defaults, "essential_force", frame.force_directions(), "axis")
+    contact_force = defaults.vector("contact_force", 3 * len(contacts), bound=MAX_FORCE, units="N (N m)")
+    dr = defaults.vector("dr", 3, bound=1.0, units="m (rad)")
     defaults.finish()
 
     task_f = f.table("task")
-    duration = task_f.number("duration", positive=True)
+    duration = task_f.number("duration", positive=True, maximum=MAX_DURATION, unit="s")
+    if duration / dt > MAX_STEPS:
+        raise FieldError("task.duration", f"{duration:g} s at dt = {dt:g} s is {duration / dt:.3g} steps; "
+                                          f"at most {MAX_STEPS:,} (shorten the task or raise dt)")
     task = Task(
         duration=duration,
-        waypoints=task_f.vectors("waypoints", 3, what="[dx, dy, dphi] displacements"),
-        force=task_f.vector("force", 3 * len(contacts)),
-        settle=task_f.number("settle", default=0.5, minimum=0.0),
+        waypoints=task_f.vectors("waypoints", 3, what="[dx, dy, dphi] displacements", bound=MAX_COORDINATE,
+                                 units="m (rad)"),
+        force=task_f.vector("force", 3 * len(contacts), bound=MAX_FORCE, units="N (N m)"),
+        settle=task_f.number("settle", default=0.5, minimum=0.0, maximum=MAX_DURATION, unit="s"),
     )
     task_f.finish()
 
@@ -246,15 +329,49 @@ def _build_scene(f: Fields, scene_id: str, source: str) -> Scene:
             if key not in CONTROL_KEYS:
                 raise FieldError(f"control.{key}",
                                   f"unknown gain (known: {', '.join(CONTROL_KEYS)})")
-            control[key] = control_f.number(key, minimum=0.0)
+            low, high, strict = CONTROL_RANGES[key]
+            control[key] = control_f.number(key, minimum=low, maximum=None if strict else high,
+                                            below=high if strict else None, integer=key == "iterations")
     f.finish()
     return Scene(
         id=scene_id, title=title, description=description, robots=robots, end_effector=ee,
         features=features, attachments=attachments, contacts=contacts,
         essential_position=essential_position, essential_force=essential_force,
         contact_force=contact_force, dr=dr, task=task, control=control, gravity=gravity, dt=dt,
-        source=source,
+        closure_limit=closure_limit, source=source,
     )
+
+
+def _angle(f: Fields, key: str) -> float:
+    """Read an angle in radians, 0 by default; more than a turn either way is refused (degrees?)."""
+    value = f.number(key, default=0.0, unit="rad")
+    if abs(value) > MAX_ANGLE:
+        raise FieldError(f._name(key), f"expected an angle in radians between -2 pi and 2 pi, got {value:g} "
+                                       "(degrees? multiply by pi / 180)")
+    return value
+
+
+def _feature_axes(feature: Feature) -> dict[str, tuple[float, float]]:
+    """Return a feature's own unit axes by name: tangent, normal (a line) or axis, lateral (a hole)."""
+    dx, dy = feature.direction
+    first, second = ("tangent", "normal") if feature.type == "line" else ("axis", "lateral")
+    return {first: (dx, dy), second: (-dy, dx)}
+
+
+def _essential(f: Fields, key: str, directions: dict[str, tuple[float, ...]], what: str) -> tuple[str, ...]:
+    """Read essential direction names: each known, and together linearly independent (E of full rank)."""
+    names = f.strings(key)
+    field_name = f"defaults.{key}"
+    chosen: list[tuple[float, ...]] = []
+    for name in names:
+        if name not in directions:
+            raise FieldError(field_name, f"unknown {what} {name!r}: expected names from {', '.join(directions)}")
+        chosen.append(directions[name])
+        if linalg.rank(np.array(chosen).T) < len(chosen):
+            raise FieldError(field_name, f"the essential directions are linearly dependent: {name!r} is a "
+                                         f"combination of {', '.join(map(repr, names[:len(chosen) - 1]))}; "
+                                         "remove it (E_p and E_f need independent columns)")
+    return names
 
 
 def _unique(names: list[str], where: str, what: str) -> None:
@@ -266,21 +383,22 @@ def _unique(names: list[str], where: str, what: str) -> None:
 
 
 def _robot(f: Fields) -> Robot:
-    name = f.string("name")
-    base = f.vector("base", 2, default=(0.0, 0.0))
-    base_angle = f.number("base_angle", default=0.0)
+    name = f.string("name", max_length=64)
+    base = f.vector("base", 2, default=(0.0, 0.0), bound=MAX_COORDINATE, units="m")
+    base_angle = _angle(f, "base_angle")
     links = []
-    for lf in f.tables("links"):
-        length = lf.number("length", positive=True)
-        mass = lf.number("mass", positive=True)
+    for lf in f.tables("links", max_count=MAX_LINKS):
+        length = lf.number("length", minimum=MIN_LENGTH, maximum=MAX_LENGTH, unit="m")
+        mass = lf.number("mass", positive=True, maximum=MAX_MASS, unit="kg")
         links.append(Link(
-            name=lf.string("name"),
+            name=lf.string("name", max_length=64),
             length=length,
             mass=mass,
-            q=lf.number("q", default=0.0),
-            inertia=lf.number("inertia", default=mass * length**2 / 12.0, positive=True),
+            q=_angle(lf, "q"),
+            inertia=lf.number("inertia", default=mass * length**2 / 12.0, positive=True, maximum=MAX_INERTIA,
+                              unit="kg m^2"),
             active=lf.boolean("active", True),
-            torque_limit=lf.number("torque_limit", default=500.0, positive=True),
+            torque_limit=lf.number("torque_limit", default=500.0, positive=True, maximum=MAX_FORCE, unit="N m"),
         ))
         lf.finish()
     _unique([link.name for link in links], f"{f.path}.links", "link")
@@ -299,8 +417,8 @@ def _link_frame(f: Fields, robots, links, default_tip: bool = False) -> LinkFram
         raise FieldError(f"{f.path}.link", f"robot {robot_name!r} has no link {link!r} "
                           f"(links: {', '.join(li.name for li in robot.links)})")
     tip = next(li for li in robot.links if li.name == link).length if default_tip else 0.0
-    point = f.vector("point", 2, default=(tip, 0.0))
-    angle = f.number("angle", default=0.0)
+    point = f.vector("point", 2, default=(tip, 0.0), bound=MAX_COORDINATE, units="m")
+    angle = _angle(f, "angle")
     f.finish()
     return LinkFrame(robot=robot_name, link=link, point=point, angle=angle)
 
@@ -308,15 +426,15 @@ def _link_frame(f: Fields, robots, links, default_tip: bool = False) -> LinkFram
 def _feature(f: Fields) -> Feature:
     kind = f.string("type", choices=FEATURE_TYPES)
     feature = Feature(
-        name=f.string("name"),
+        name=f.string("name", max_length=64),
         type=kind,
-        point=f.vector("point", 2),
-        direction=f.vector("direction", 2, unit=True),
-        length=f.number("length", default=2.0, positive=True),
-        width=f.number("width", default=0.06, positive=True),
-        depth=f.number("depth", default=0.15, positive=True),
-        velocity=f.vector("velocity", 2, default=(0.0, 0.0)),
-        friction=f.number("friction", default=0.0, minimum=0.0),
+        point=f.vector("point", 2, bound=MAX_COORDINATE, units="m"),
+        direction=f.vector("direction", 2, unit=True, bound=MAX_COORDINATE),
+        length=f.number("length", default=2.0, positive=True, maximum=MAX_LENGTH, unit="m"),
+        width=f.number("width", default=0.06, positive=True, maximum=MAX_LENGTH, unit="m"),
+        depth=f.number("depth", default=0.15, positive=True, maximum=MAX_LENGTH, unit="m"),
+        velocity=f.vector("velocity", 2, default=(0.0, 0.0), bound=MAX_SPEED, units="m/s"),
+        friction=f.number("friction", default=0.0, minimum=0.0, maximum=10.0),
     )
     f.finish()
     return feature
@@ -327,26 +445,27 @@ def _attachment(f: Fields, robots, links) -> Attachment:
     robot_link = _link_frame(frame, robots, links)
     f.used.update({"robot", "link"})
     shape = f.string("shape", choices=("segment", "box"))
+    m = dict(bound=MAX_COORDINATE, units="m")
     att = Attachment(
-        name=f.string("name"),
+        name=f.string("name", max_length=64),
         role=f.string("role", choices=("leg", "peg", "object", "tool")),
         robot=robot_link.robot,
         link=robot_link.link,
         shape=shape,
-        start=f.vector("start", 2, default=(0.0, 0.0)),
-        end=f.vector("end", 2, default=(0.0, 0.0)) if shape == "box" else f.vector("end", 2),
-        center=f.vector("center", 2, default=(0.0, 0.0)),
-        size=f.vector("size", 2, default=(0.1, 0.1)),
-        angle=f.number("angle", default=0.0),
-        width=f.number("width", default=0.03, positive=True),
-        mass=f.number("mass", default=0.0, minimum=0.0),
+        start=f.vector("start", 2, default=(0.0, 0.0), **m),
+        end=f.vector("end", 2, default=(0.0, 0.0), **m) if shape == "box" else f.vector("end", 2, **m),
+        center=f.vector("center", 2, default=(0.0, 0.0), **m),
+        size=f.vector("size", 2, default=(0.1, 0.1), **m),
+        angle=_angle(f, "angle"),
+        width=f.number("width", default=0.03, positive=True, maximum=MAX_LENGTH, unit="m"),
+        mass=f.number("mass", default=0.0, minimum=0.0, maximum=MAX_MASS, unit="kg"),
     )
     f.finish()
     return att
 
 
 def _contact(f: Fields, robots, links, features) -> Contact:
-    name = f.string("name")
+    name = f.string("name", max_length=64)
     kind = f.string("type", choices=CONTACT_TYPES)
     at = _link_frame(f.table("at"), robots, links)
     feature = other = None
@@ -362,6 +481,7 @@ def _contact(f: Fields, robots, links, features) -> Contact:
             raise FieldError(f"{f.path}.feature",
                               f"a {kind} contact needs a feature of type {want!r}; {feature!r} is not one")
     contact = Contact(name=name, type=kind, at=at, feature=feature, other=other,
-                      virtual_mass=f.number("virtual_mass", default=0.05, positive=True))
+                      virtual_mass=f.number("virtual_mass", default=0.05, minimum=1e-4, maximum=MAX_MASS,
+                                            unit="kg"))
     f.finish()
     return contact

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hybridviz.errors import ConfigurationError
+from hybridviz.errors import ConfigurationError, SceneError
 from hybridviz.mechanism import Mechanism
 from hybridviz.scene import discover, load_scene, parse_scene
 
@@ -141,5 +141,5 @@ def test_move_stays_closed_and_unreachable_surface_is_reported():
     # A surface 5 m below the base is out of the arm's reach (2.3 m): the loop cannot be closed.
     text = Path(scene.source).read_text().replace("point = [0.0, 0.0]\ndirection", "point = [0.0, -5.0]\ndirection")
     assert "[0.0, -5.0]" in text
-    with pytest.raises(ConfigurationError, match="cannot close the loop at contact 'foot'"):
+    with pytest.raises(SceneError, match=r"^<string>: field 'contacts\[0\]': cannot close the loop at contact 'foot'"):
         Mechanism(parse_scene(text, "far_surface"))
