@@ -152,7 +152,8 @@ def legend_html() -> str:
 
 
 class EssentialToggles:
-    """The Essential position (x, y, phi) and Essential force checkboxes of one scene."""
+    """The Essential position and Essential force checkboxes of one scene: the world axes (x, y, phi;
+    fx, fy, mz per contact) and the scene's task frames (a feature's own axes, such as hole.axis)."""
 
     def __init__(self, gui, scene: Scene, on_change, order: float):
         self.gui = gui
@@ -162,22 +163,30 @@ class EssentialToggles:
         self.position = {}
         with self.position_folder:
             for axis in POSITION_AXES:
-                box = gui.add_checkbox(axis, initial_value=axis in scene.essential_position)
-                box.on_update(lambda _event: self.on_change())
-                self.position[axis] = box
+                self.position[axis] = self._box(axis, scene.essential_position)
         self.force = {}
         self.build_force(scene)
 
+    def _box(self, axis: str, ticked: tuple[str, ...]):
+        box = self.gui.add_checkbox(axis, initial_value=axis in ticked)
+        box.on_update(lambda _event: self.on_change())
+        return box
+
     def build_force(self, scene: Scene) -> None:
-        """(Re)create the force checkboxes for `scene`'s contacts."""
+        """(Re)create the checkboxes that depend on `scene`: its contacts' force components and the
+        position and force directions along its features' own axes."""
+        for axis in [a for a in self.position if a not in POSITION_AXES]:
+            self.position.pop(axis).remove()
         for box in self.force.values():
             box.remove()
         self.force = {}
+        with self.position_folder:
+            for axis in scene.position_directions():
+                if axis not in POSITION_AXES:
+                    self.position[axis] = self._box(axis, scene.essential_position)
         with self.force_folder:
-            for axis in scene.force_axis_names():
-                box = self.gui.add_checkbox(axis, initial_value=axis in scene.essential_force)
-                box.on_update(lambda _event: self.on_change())
-                self.force[axis] = box
+            for axis in scene.force_directions():
+                self.force[axis] = self._box(axis, scene.essential_force)
 
     def names(self) -> tuple[tuple[str, ...], tuple[str, ...]]:
         """Return the ticked position and force axis names, in axis order."""
