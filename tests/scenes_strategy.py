@@ -226,11 +226,29 @@ def scene_cases(draw, robots=(1, 2), joints=(2, 6), contacts=(1, 2)) -> SceneCas
     assume(_well_posed(J_c, J_c.shape[0]))  # no redundant closure rows (e.g. a hole on a first link)
     n_robot_joints = sum(len(r.lengths) for r in specs)
     active = np.arange(len(x)) < n_robot_joints
-    B = _null(J_c[:, ~active].T) if (~active).any() else np.eye(J_c.shape[0])
-    force_axes = WORLD_FORCE if len(contact_specs) == 1 else tuple(
-        f"{c.name}.{a}" for c in contact_specs for a in WORLD_FORCE)
-    position = _best_subset(WORLD_POSITION, lambda E: E.T @ J_t @ N, 3, n_robot_joints)
-    force = _best_subset(force_axes, lambda E: E.T @ B, len(force_axes), n_robot_joints - len(position))
+    B = _null(J_c[:, ~active].T) if (~active).any() else np.eye(J_c.shape[0])  # no passive-joint torque
+    # Candidate essential directions: the world axes and the features' own axes (task frames), in an
+    # order drawn here, so that defaults name either.
+    k3 = 3 * len(contact_specs)
+    prefix = len(contact_specs) > 1
+    position_dirs = {a: np.eye(3)[i] for i, a in enumerate(WORLD_POSITION)}
+    force_dirs = {(f"{c.name}.{a}" if prefix else a): np.eye(k3)[3 * i + j]
+                  for i, c in enumerate(contact_specs) for j, a in enumerate(WORLD_FORCE)}
+    for i, c in enumerate(contact_specs):
+        if c.feature is None:
+            continue
+        dx, dy = c.feature["direction"]
+        first, second = ("tangent", "normal") if c.feature["type"] == "line" else ("axis", "lateral")
+        for axis, (ex, ey) in ((first, (dx, dy)), (second, (-dy, dx))):
+            position_dirs[f"{c.feature['name']}.{axis}"] = np.array([ex, ey, 0.0])
+            column = np.zeros(k3)
+            column[3 * i:3 * i + 2] = ex, ey
+            force_dirs[f"{c.name}.{axis}" if prefix else axis] = column
+    frames_first = draw(st.booleans())
+    order = sorted(position_dirs, key=lambda a: (a in WORLD_POSITION) == frames_first)
+    position = _best_subset(order, position_dirs, lambda E: E.T @ J_t @ N, n_robot_joints)
+    order = sorted(force_dirs, key=lambda a: (a in WORLD_FORCE or a.split(".")[-1] in WORLD_FORCE) == frames_first)
+    force = _best_subset(order, force_dirs, lambda E: E.T @ B, n_robot_joints - len(position))
     contact_force = []
     for c in contact_specs:
         if c.type == "surface":
@@ -245,13 +263,14 @@ def scene_cases(draw, robots=(1, 2), joints=(2, 6), contacts=(1, 2)) -> SceneCas
                      expected={"n": len(x), "J_t": J_t, "J_c": J_c, "q": x, "active": active})
 
 
-def _best_subset(axes, reach, dim: int, budget: int) -> tuple[str, ...]:
-    """Return the largest subset of `axes` (at most `budget`) whose essential map reach(E) is well posed."""
-    for size in range(min(len(axes), budget), 0, -1):
-        for subset in itertools.combinations(range(len(axes)), size):
-            E = np.eye(dim)[:, list(subset)]
+def _best_subset(names, directions, reach, budget: int) -> tuple[str, ...]:
+    """Return the first largest subset of `names` (at most `budget`) whose columns E give a well-posed
+    essential map reach(E) (full row rank with margin, so independent columns too)."""
+    for size in range(min(len(names), budget), 0, -1):
+        for subset in itertools.combinations(names, size):
+            E = np.stack([directions[a] for a in subset], axis=1)
             if _well_posed(reach(E), size):
-                return tuple(axes[i] for i in subset)
+                return subset
     return ()
 
 
