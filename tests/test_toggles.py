@@ -40,6 +40,20 @@ class _Gui:
         return box
 
 
+def test_axes_along_world_axes_have_no_box_of_their_own():
+    """The jig hand's surface and the peg's hole lie along world axes: their boxes are x, y, fx...;
+    a direction named by its feature is ticked on the world box along it."""
+    gui = _Gui()
+    jig = load_scene("jig_hand")
+    toggles = EssentialToggles(gui, jig, lambda: None, order=1.0)
+    assert [b.label for b in gui.boxes] == ["x", "y", "phi", "fx", "fy", "mz"]
+    peg = load_scene("peg_in_hole")
+    toggles.build_force(peg)
+    assert [b.label for b in gui.boxes] == ["x", "y", "phi", "fx", "fy", "mz"]
+    toggles.show(("hole.axis",), ("lateral", "mz"))  # the hole's axis is -y, its lateral +x
+    assert toggles.names() == (("y",), ("fx", "mz"))
+
+
 def test_task_frame_toggles_follow_the_scene_and_give_its_columns():
     gui, changes = _Gui(), []
     hole = load_scene(HERE / "inclined_hole.toml")

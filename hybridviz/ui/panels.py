@@ -153,7 +153,8 @@ def legend_html() -> str:
 
 class EssentialToggles:
     """The Essential position and Essential force checkboxes of one scene: the world axes (x, y, phi;
-    fx, fy, mz per contact) and the scene's task frames (a feature's own axes, such as hole.axis)."""
+    fx, fy, mz per contact) and the scene's task frames (a feature's own axes, such as hole.axis),
+    except those along a world axis (the same essential direction: its world axis's box stands for it)."""
 
     def __init__(self, gui, scene: Scene, on_change, order: float):
         self.gui = gui
@@ -180,12 +181,13 @@ class EssentialToggles:
         for box in self.force.values():
             box.remove()
         self.force = {}
+        self._directions = (scene.position_directions(), scene.force_directions())
+        world_p, world_f = POSITION_AXES, scene.force_axis_names()
         with self.position_folder:
-            for axis in scene.position_directions():
-                if axis not in POSITION_AXES:
-                    self.position[axis] = self._box(axis, scene.essential_position)
+            for axis in _task_frame_axes(self._directions[0], world_p):
+                self.position[axis] = self._box(axis, scene.essential_position)
         with self.force_folder:
-            for axis in scene.force_directions():
+            for axis in world_f + _task_frame_axes(self._directions[1], world_f):
                 self.force[axis] = self._box(axis, scene.essential_force)
 
     def names(self) -> tuple[tuple[str, ...], tuple[str, ...]]:
@@ -194,11 +196,31 @@ class EssentialToggles:
                 tuple(a for a, box in self.force.items() if box.value))
 
     def show(self, position: tuple[str, ...], force: tuple[str, ...]) -> None:
-        """Tick exactly the named axes (the caller suppresses the change callbacks)."""
-        for axis, box in self.position.items():
-            box.value = axis in position
-        for axis, box in self.force.items():
-            box.value = axis in force
+        """Tick exactly the named axes, a direction without a box by the box along it (the caller
+        suppresses the change callbacks)."""
+        for boxes, names, directions in ((self.position, position, self._directions[0]),
+                                         (self.force, force, self._directions[1])):
+            ticked = {_box_along(name, boxes, directions) for name in names}
+            for axis, box in boxes.items():
+                box.value = axis in ticked
+
+
+def _task_frame_axes(directions: dict, world: tuple[str, ...]) -> tuple[str, ...]:
+    """Return the named directions that are not world axes and lie along none (up to sign)."""
+    return tuple(name for name, d in directions.items() if name not in world
+                 and not any(_parallel(d, directions[w]) for w in world))
+
+
+def _box_along(name: str, boxes: dict, directions: dict) -> str | None:
+    """Return the box for direction `name`: its own, or the first one along the same line."""
+    if name in boxes or name not in directions:
+        return name
+    return next((axis for axis in boxes if _parallel(directions[name], directions[axis])), None)
+
+
+def _parallel(a, b) -> bool:
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    return bool(abs(abs(a @ b) - np.linalg.norm(a) * np.linalg.norm(b)) < 1e-12)
 
 
 class HtmlPanel:
