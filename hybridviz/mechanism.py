@@ -240,8 +240,8 @@ class Mechanism:
         workspace = rank_t < 3
         wP_ep = method.essential_projector(E_p)
         jP_ep = method.essential_motion_request(J_t, wP_ep, workspace=workspace)[0]
-        per_p = [method.essential_motion_request(J_t, method.essential_projector(e[:, None]),
-                                                 workspace=workspace)[0] for e in E_p.T]
+        per_p = (method.essential_motion_request(J_t, method.essential_projector(e[:, None]),
+                                                 workspace=workspace)[0] for e in E_p.T)  # for a reason only
         ranks = (alpha, linalg.rank(jP_ep @ P_ap)) if workspace else None
         motion = method.motion_feasibility(jP_ep, P_ap, linalg.rank(J_t @ P_ap), scene.essential_position,
                                            per_p, ranks=ranks)
@@ -250,7 +250,7 @@ class Mechanism:
                           f"the default task is impossible at the start: {motion.reason}")
         P_af_active = method.active_force_projector(P_af, self.active)
         jP_ef = method.joint_essential_force(J_c, method.essential_projector(E_f))
-        per_f = [method.joint_essential_force(J_c, method.essential_projector(e[:, None])) for e in E_f.T]
+        per_f = (method.joint_essential_force(J_c, method.essential_projector(e[:, None])) for e in E_f.T)
         force = method.force_feasibility(jP_ef, P_af_active, linalg.rank(P_af_active), scene.essential_force,
                                          per_f)
         if not force.feasible:
@@ -261,18 +261,12 @@ class Mechanism:
         """Return the ranks J_t and J_c have at almost every closed configuration (the structure's).
 
         A 2-joint arm's J_t has rank 2 everywhere: that is its structure, not a singular configuration.
-        The structural rank is the largest rank seen at the start and at two closed configurations
-        reached from it by small allowable moves (a rank can only drop at special configurations).
+        The structural rank is the largest rank seen at the start and at two configurations near it
+        (a rank can only drop at special configurations; closing the loops first would cost more and
+        change nothing for the mechanisms a scene can describe).
         """
         rng = np.random.default_rng(0)
-        configurations = [self.q_start]
-        for _ in range(2):
-            _, J_c = self.jacobians(self.q_start)
-            N = linalg.null_space_basis(J_c)
-            try:
-                configurations.append(self.close(self.q_start + N @ (0.05 * rng.standard_normal(N.shape[1]))))
-            except ConfigurationError:
-                continue
+        configurations = [self.q_start] + [self.q_start + 0.05 * rng.standard_normal(self.n) for _ in range(2)]
         ranks = [tuple(linalg.rank(J) for J in self.jacobians(q)) for q in configurations]
         return {"J_t": max(r[0] for r in ranks), "J_c": max(r[1] for r in ranks)}
 
