@@ -186,11 +186,7 @@ class Scene:
         ``NAME.tangent`` (along its direction) and ``NAME.normal`` (the direction turned +90 degrees), a
         hole's ``NAME.axis`` (into the hole) and ``NAME.lateral`` (the axis turned +90 degrees).
         """
-        out = {name: tuple(float(i == j) for i in range(3)) for j, name in enumerate(POSITION_AXES)}
-        for feature in self.features:
-            for axis, (dx, dy) in _feature_axes(feature).items():
-                out[f"{feature.name}.{axis}"] = (dx, dy, 0.0)
-        return out
+        return position_directions(self.features)
 
     def force_directions(self) -> dict[str, tuple[float, ...]]:
         """Return every named essential force direction, a wrench (3k,) over all contacts, world axes.
@@ -199,17 +195,7 @@ class Scene:
         axes: ``normal`` and ``tangent`` on a surface, ``axis`` and ``lateral`` in a hole (prefixed
         ``CONTACT.`` when there are several contacts), as in ``position_directions``.
         """
-        k3 = 3 * len(self.contacts)
-        out = {name: tuple(float(i == j) for i in range(k3)) for j, name in enumerate(self.force_axis_names())}
-        for c_index, contact in enumerate(self.contacts):
-            if contact.feature is None:
-                continue
-            prefix = f"{contact.name}." if len(self.contacts) > 1 else ""
-            for axis, (dx, dy) in _feature_axes(self.feature(contact.feature)).items():
-                column = [0.0] * k3
-                column[3 * c_index:3 * c_index + 2] = dx, dy
-                out[f"{prefix}{axis}"] = tuple(column)
-        return out
+        return force_directions(self.features, self.contacts)
 
 
 CONTROL_KEYS = {
@@ -297,13 +283,10 @@ def _build_scene(f: Fields, scene_id: str, source: str) -> Scene:
     contacts = tuple(_contact(t, robots, links, features) for t in f.tables("contacts", max_count=MAX_CONTACTS))
     _unique([c.name for c in contacts], "contacts", "contact")
 
-    # The directions the defaults may name come from the scene itself (its features' own axes).
-    frame = Scene(id=scene_id, title=title, description="", robots=robots, end_effector=ee, features=features,
-                  attachments=attachments, contacts=contacts, essential_position=(), essential_force=(),
-                  contact_force=(), dr=(0.0, 0.0, 0.0), task=Task(1.0, ((0.0, 0.0, 0.0),), ()))
+    # The directions the defaults may name: world axes and the scene's features' own axes.
     defaults = f.table("defaults")
-    essential_position = _essential(defaults, "essential_position", frame.position_directions(), "axis")
-    essential_force = _essential(defaults, "essential_force", frame.force_directions(), "axis")
+    essential_position = _essential(defaults, "essential_position", position_directions(features), "axis")
+    essential_force = _essential(defaults, "essential_force", force_directions(features, contacts), "axis")
     contact_force = defaults.vector("contact_force", 3 * len(contacts), bound=MAX_FORCE, units="N (N m)")
     dr = defaults.vector("dr", 3, bound=1.0, units="m (rad)")
     defaults.finish()
@@ -349,6 +332,32 @@ def _angle(f: Fields, key: str) -> float:
         raise FieldError(f._name(key), f"expected an angle in radians between -2 pi and 2 pi, got {value:g} "
                                        "(degrees? multiply by pi / 180)")
     return value
+
+
+def position_directions(features) -> dict[str, tuple[float, ...]]:
+    """Return the named essential position directions of a scene with `features`: see Scene."""
+    out = {name: tuple(float(i == j) for i in range(3)) for j, name in enumerate(POSITION_AXES)}
+    for feature in features:
+        for axis, (dx, dy) in _feature_axes(feature).items():
+            out[f"{feature.name}.{axis}"] = (dx, dy, 0.0)
+    return out
+
+
+def force_directions(features, contacts) -> dict[str, tuple[float, ...]]:
+    """Return the named essential force directions of a scene with `features` and `contacts`: see Scene."""
+    k3 = 3 * len(contacts)
+    several = len(contacts) > 1
+    world = tuple(f"{c.name}.{a}" for c in contacts for a in FORCE_AXES) if several else FORCE_AXES
+    out = {name: tuple(float(i == j) for i in range(k3)) for j, name in enumerate(world)}
+    by_name = {f.name: f for f in features}
+    for c_index, contact in enumerate(contacts):
+        if contact.feature is None:
+            continue
+        for axis, (dx, dy) in _feature_axes(by_name[contact.feature]).items():
+            column = [0.0] * k3
+            column[3 * c_index:3 * c_index + 2] = dx, dy
+            out[f"{contact.name}.{axis}" if several else axis] = tuple(column)
+    return out
 
 
 def _feature_axes(feature: Feature) -> dict[str, tuple[float, float]]:

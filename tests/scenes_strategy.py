@@ -5,9 +5,11 @@ Independent of the code under test: the forward kinematics, the Jacobians (centr
 choice of feasible default essential variables are computed here with numpy alone, so a test can use
 them as expectations. Reusable by any test (the simulation's included):
 
-    from tests.scenes_strategy import scene_cases
-    @given(scene_cases())
-    def test_x(case): ...   # case.text is the TOML text, case.expected what it should load as
+    from tests.scenes_strategy import scene_cases, scene_file
+    @given(case=scene_cases())
+    def test_x(case):
+        with tempfile.TemporaryDirectory() as d:
+            scene = load_scene(scene_file(case, d))  # case.text: the TOML; case.expected: J_t, J_c, q...
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from hypothesis import assume
@@ -261,6 +264,13 @@ def scene_cases(draw, robots=(1, 2), joints=(2, 6), contacts=(1, 2)) -> SceneCas
     return SceneCase(text=text, robots=specs, contacts=contact_specs, essential_position=position,
                      essential_force=force, dof=N.shape[1],
                      expected={"n": len(x), "J_t": J_t, "J_c": J_c, "q": x, "active": active})
+
+
+def scene_file(case: SceneCase, directory, name: str = "generated") -> Path:
+    """Write `case` as `directory`/`name`.toml (UTF-8) and return the path; load it by id or by path."""
+    path = Path(directory) / f"{name}.toml"
+    path.write_text(case.text, encoding="utf-8")
+    return path
 
 
 def _best_subset(names, directions, reach, budget: int) -> tuple[str, ...]:

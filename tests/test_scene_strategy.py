@@ -2,7 +2,6 @@
 their snapshots pass ``snapshot --check``."""
 
 import tempfile
-from pathlib import Path
 
 import numpy as np
 from hypothesis import HealthCheck, given, settings
@@ -11,14 +10,14 @@ from hybridviz import snapshot
 from hybridviz.analysis import Settings, analyze
 from hybridviz.mechanism import Mechanism
 from hybridviz.scene import load_scene
-from tests.scenes_strategy import scene_cases
+from tests.scenes_strategy import scene_cases, scene_file
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 @given(case=scene_cases())
 def test_random_scenes_load_analyse_and_check(case):
     with tempfile.TemporaryDirectory() as directory:
-        Path(directory, "generated.toml").write_text(case.text, encoding="utf-8")
+        scene_file(case, directory)
         scene = load_scene("generated", directory)
         mech = Mechanism(scene)
         assert mech.n == case.expected["n"]
