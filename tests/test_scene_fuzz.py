@@ -8,7 +8,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from hybridviz.errors import HybridvizError
@@ -54,8 +54,27 @@ def mutated_scene(draw) -> bytes:
     return data
 
 
+JIG = SEEDS[0]
+assert b'title = "Jig hand on a surface"' in JIG
+
+
+def _jig(old: bytes, new: bytes) -> bytes:
+    assert old in JIG
+    return JIG.replace(old, new, 1)
+
+
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 @given(data=mutated_scene())
+# The inputs of issue 20, item 6, and of issue 18, item 5, each once for certain.
+@example(data=_jig(b"length = 1.0", b"length = 1e300"))
+@example(data=_jig(b"contact_force = [0.0, -20.0, 0.0]", b"contact_force = [0.0, -1e300, 0.0]"))
+@example(data=JIG + b"\n[control]\niterations = 0\n")
+@example(data=JIG + b"\n[control]\niterations = 1e9\n")
+@example(data=b"dt = 1e-12\n" + JIG)
+@example(data=_jig(b"Jig hand on a surface", "Main gabarit à surface".encode("latin-1")))
+@example(data=_jig(b"dr = [0.02, 0.01, 0.0]", b"dr = " + b"[" * 5000 + b"]" * 5000))
+@example(data=_jig(b"length = 1.0", b"length = " + b"9" * 5000))
+@example(data=_jig(b"point = [0.0, 0.0]\ndirection", b"point = [0.0, -0.5]\ndirection"))
 def test_loading_a_mutated_scene_gives_a_scene_or_one_line_naming_file_and_field(data):
     with tempfile.TemporaryDirectory() as directory:
         path = Path(directory) / "mutated.toml"
