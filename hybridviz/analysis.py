@@ -107,7 +107,7 @@ class Checks:
     residuals_force: dict[str, float]  # the force analogue for F_f
     work: float  # tau_filtered . dtheta_filtered: allowable force does no work on allowable motion
     ranks: dict[str, int]
-    singular: bool  # J_t or J_c lost rank at this configuration
+    singular: bool  # J_t or J_c has less than its structural rank here (Mechanism.structural_ranks)
     warnings: tuple[str, ...] = ()
     notes: tuple[str, ...] = ()  # facts worth showing beside the verdict that are not problems
 
@@ -371,7 +371,8 @@ def _with_scene_settings(mechanism: Mechanism, settings: Settings) -> _PerSettin
     out = _PerSettings(
         E_p=E_p, E_f=E_f, wP_ep=method.essential_projector(E_p), wP_ef=method.essential_projector(E_f),
         essential_twist_basis=linalg.range_basis(E_p),
-        contact_force=f_c, position_names=column_names(settings.essential_position, mechanism.scene.position_directions()),
+        contact_force=f_c,
+        position_names=column_names(settings.essential_position, mechanism.scene.position_directions()),
         force_names=column_names(settings.essential_force, mechanism.scene.force_directions()),
         inverse=settings.inverse,
     )

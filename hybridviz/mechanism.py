@@ -58,7 +58,9 @@ def wrap_angle(a: float) -> float:
 class Mechanism:
     """The kinematic model of a scene (immutable after construction; holds Pinocchio scratch data).
 
-    Not thread-safe: each session owns its own Mechanism.
+    Construction checks the scene against its kinematics and refuses, with a SceneError naming the file
+    and the field, a start it does not describe (``_check_start``) or a default task the structure or
+    the start cannot do (``_check_defaults``). Not thread-safe: each session owns its own Mechanism.
     """
 
     def __init__(self, scene: Scene):
@@ -222,7 +224,8 @@ class Mechanism:
         rank_t, active = self.structural_ranks["J_t"], int(self.active.sum())
         if alpha > rank_t:
             raise _refuse(scene, "defaults.essential_position",
-                          f"{_count(alpha, 'essential motion')} ({', '.join(scene.essential_position)}), but the joints "
+                          f"{_count(alpha, 'essential motion')} ({', '.join(scene.essential_position)}), "
+                          "but the joints "
                           f"between the base and the end effector give it only {rank_t} independent "
                           f"motions (J_t has rank {rank_t}); choose at most {rank_t}")
         if alpha + beta > active:

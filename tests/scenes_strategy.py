@@ -290,7 +290,8 @@ def _write(specs, contacts, ee, attachments, position, force, contact_force, way
         out += ["[[robots]]", f'name = "{r.name}"', f"base = {_fmt(r.base)}", f"base_angle = {_fmt(r.base_angle)}",
                 "links = ["]
         for j, (length, mass, q) in enumerate(zip(r.lengths, r.masses, r.q)):
-            out.append(f'    {{ name = "{r.name}_j{j}", length = {_fmt(length)}, mass = {_fmt(mass)}, q = {_fmt(q)} }},')
+            out.append(f'    {{ name = "{r.name}_j{j}", length = {_fmt(length)}, mass = {_fmt(mass)}, '
+                       f'q = {_fmt(q)} }},')
         out += ["]", ""]
     robot, link, point = ee
     out += ["[end_effector]", f'robot = "{specs[robot].name}"', f'link = "{specs[robot].name}_j{link}"',
