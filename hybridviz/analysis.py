@@ -1,8 +1,7 @@
 """One pure function from (mechanism, configuration, dr, settings) to every matrix, vector and check.
 
 The UI, the snapshot export and the command line all read an :class:`Analysis`; none of them computes.
-Symbols follow West & Asada (1985); conventions are in DESIGN.md: planar twists ``(v_x, v_y, w_z)``,
-planar wrenches ``(f_x, f_y, m_z)`` per contact, the force the robot exerts on the environment.
+Symbols follow West & Asada (1985); conventions and the memo that makes a drag cheap: docs/design.md.
 """
 
 from __future__ import annotations

@@ -1,10 +1,7 @@
 """Build the meshes of a scene with trimesh: links, joints, jig-hand leg, surface, peg, hole, object.
 
-Drawing only, no method: every pose comes from :class:`~hybridviz.mechanism.Mechanism`. Meshes are
-coloured by vertex (face colours make trimesh's GLB export import scipy). Each part lives in a frame:
-the world (environment), a robot link (origin at its joint, x along the link), or a virtual joint
-(origin at the joint, x along a prismatic joint's slide). Conventions: DESIGN.md (x along the
-surface, y up, z toward the viewer; scenes lie in z = 0, parts are stacked in thin layers above it).
+Drawing only, no method: every pose comes from :class:`~hybridviz.mechanism.Mechanism`; each part lives
+in the world, a link's or a virtual joint's frame (docs/design.md, "The math").
 """
 
 from __future__ import annotations

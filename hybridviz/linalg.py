@@ -1,17 +1,7 @@
-"""Generalized inverses and projectors for West & Asada (1985), Appendix.
+"""Generalized inverses and projectors for West & Asada (1985), Appendix, with one rank tolerance.
 
-Pure numpy, no I/O. Conventions (twists, wrenches, joint order) are in ``DESIGN.md``; this module only
-sees matrices.
-
-One rank tolerance is used everywhere (``rank``, ``pinv``, ``inverse_12``, the projectors and, through
-them, the feasibility checks of ``method``): a singular value ``s`` counts as zero when
-
-    s <= max(ATOL, rtol * s_max),    rtol = RTOL unless a caller passes another.
-
-The absolute part matters. The matrices of the method are products of projectors (norm 1), and for real
-mechanisms such products are often exactly rank-deficient or exactly zero up to rounding noise of about
-1e-15. A purely relative cut-off cannot zero a matrix that is entirely noise (its largest singular value
-is noise too), and then ``pinv`` of that noise is about 1e15 and the filters come out wrong.
+Pure numpy, no I/O; this module only sees matrices. A singular value ``s`` counts as zero when
+``s <= max(ATOL, rtol * s_max)``: why the absolute part matters is in docs/design.md ("The math").
 """
 
 from __future__ import annotations

@@ -1,12 +1,7 @@
 """The mechanism: a scene's robots and contacts as one Pinocchio tree, with its loops closed.
 
-Each robot is a chain of revolute joints from the universe. Each contact closes a loop at a point: the
-branch-a frame sits on a robot link; branch b is a chain of virtual lower pairs from the universe (a
-surface: prismatic along the line then revolute; a hole: prismatic along the axis) or a frame on another
-robot (a grasp). Closure is 3 planar rows per contact, ``(p_a - p_b, angle_a - angle_b)``, and
-``J_c = J_a - J_b`` (Pinocchio ``LOCAL_WORLD_ALIGNED`` rows ``[0, 1, 5]``). Joint (column) order: each
-robot's joints base to tip, robots in scene order, then each contact's virtual joints. Conventions:
-DESIGN.md.
+Closure is 3 planar rows per contact and ``J_c = J_a - J_b`` (Pinocchio ``LOCAL_WORLD_ALIGNED`` rows
+``[0, 1, 5]``); the branches, joint order and conventions are in docs/design.md.
 """
 
 from __future__ import annotations

@@ -1,14 +1,8 @@
-"""The equations of West & Asada (1985) as small pure functions.
+"""The equations of West & Asada (1985) as small pure functions (the table in docs/design.md).
 
-Conventions are those of ``DESIGN.md``: a planar twist is (v_x, v_y, w_z) [m/s, m/s, rad/s], a planar
-wrench is (f_x, f_y, m_z) [N, N, N m], every contact has 3 rows, ``J_t`` has shape (3, n) and ``J_c``
-shape (3k, n) for k contacts and n joints (virtual joints included), and the joint-space metric is the
-identity. Every rank decision goes through ``linalg``'s one documented tolerance.
-
-The examples use one tiny mechanism: a 2-link arm (unit links, q = (0, pi/2)) whose tip touches the
-line y = 1, modelled by a virtual prismatic joint along x and a virtual revolute at the tip. Joints are
-(q1, q2, s, psi), ``J_t`` is the arm's tip Jacobian padded with zeros and ``J_c = [J_tip, -J_virtual]``.
-The one allowable joint motion is (0, 1, -1, 1): the tip slides along -x while it turns.
+Planar twists and wrenches, ``J_t`` (3, n), ``J_c`` (3k, n), the identity joint-space metric, every rank
+through ``linalg``'s one tolerance. The examples use a 2-link arm (unit links, q = (0, pi/2)) whose tip
+touches the line y = 1 through a virtual slide along x and a virtual pivot: joints (q1, q2, s, psi).
 """
 
 from __future__ import annotations

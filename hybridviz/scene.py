@@ -1,10 +1,7 @@
-"""Scenes as data: the TOML schema, its validation and discovery.
+"""Scenes as data: the TOML schema, its validation and discovery of ``scenes/*.toml``.
 
-A scene declares planar robots (serial chains of revolute joints), rigid attachments drawn on their
-links (a jig-hand leg, a peg, a held object), environment features (a surface line, a hole) and
-contacts, each a kinematic loop closed at a point by virtual lower pairs (DESIGN.md). Conventions: x
-along the work surface, y up, SI units, angles in radians. Every problem in a file is reported as one
-:class:`~hybridviz.errors.SceneError` that names the file, the field and what was expected.
+Every problem in a file is one :class:`~hybridviz.errors.SceneError` that names the file, the field and
+what was expected. The fields are annotated in ``scenes/jig_hand.toml``; conventions: docs/design.md.
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """Snapshots: one JSON object that carries everything needed to recompute every matrix by hand.
 
-Format ``hybridviz-snapshot``, version 1 (DESIGN.md). Writing takes an :class:`~hybridviz.analysis.Analysis`
-and its mechanism; reading validates every field and raises one SnapshotError naming the field, so a
-malformed file never half-loads a session; checking recomputes everything and lists the mismatches.
+Format ``hybridviz-snapshot``, version 1 (docs/design.md): write from an
+:class:`~hybridviz.analysis.Analysis`, read with every field validated (one SnapshotError naming the
+field, never a half-loaded session), check by recomputing and listing the mismatches.
 """
 
 from __future__ import annotations

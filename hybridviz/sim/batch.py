@@ -1,58 +1,8 @@
 """Step many simulations together: the controller of Figure 7 vectorised over a worker's tabs.
 
-:func:`step_many` is the entry point of the worker processes (:mod:`hybridviz.sim.pool`): it advances
-each simulation by its own number of control steps with the same result, to rounding, as calling
-``Simulation.step`` on each, and isolates a simulation whose step raises from the others.
-
-Why: a ``Simulation.step`` is tens of microseconds of Python overhead on 3 x 5 matrices (about 250 us
-on the reference path, which runs every choice of essential variables the controller's fast path does
-not cover). Simulations of equal scene and mode are stepped in lock-step as arrays of shape (B, ...)
-whatever their essential variables (per-simulation masks where they differ: a class toggling an
-essential axis splits a worker's tabs into choices, and a lock-step costs about the same numpy calls
-whatever its size). The plants that can (``shared_space.can_share``: the jig hand) step in one chipmunk
-space for the lock-step (:mod:`hybridviz.sim.shared_space`, bit for bit as each in its own), the others each
-in its own (``Plant.step_values``).
-The control law is the module docstring of :mod:`hybridviz.sim.control` (conventions: DESIGN.md) in closed
-forms that cover every feasible choice of essential variables and every mode, with J_c of full row rank
-and ``G = J_c J_c^T``:
-
-- kinematics: everything but the angles is affine in the cosines and sines of the robot joints'
-  angles, so one matrix product gives J_t, J_c, the gravity torques and the virtual joints' slides
-  (:class:`~hybridviz.sim.batch_kinematics.MechanismKinematics`);
-- motion filter, West & Asada (1985), eq. (29) with Moore-Penrose inverses: with ``M = E_p^T J_t``
-  (alpha, n) and ``A = [J_c; M]``, ``F_p = P M^T (M P M^T)^-1 M = A^T (A A^T)^-1 [0; I] M``
-  (``P = I - J_c^T G^-1 J_c``; the block inverse of ``A A^T`` has ``(M P M^T)^-1`` in its corner), for
-  ``west_asada`` and ``no_force``; ``F = P`` (eq. (11)) for ``p_ap``; ``F = J_t^+ (I - S) J_t`` for
-  ``selection``. With different essential axes side by side, M is padded to the axes any of them
-  holds, ``M = D U^T J_t`` with U those axes and D the 0/1 mask of the simulation's own, and
-  ``A A^T + diag(1 - D)`` is inverted:
-  the padded block is decoupled (zero rows and columns of ``A A^T``), so its inverse is
-  ``((A A^T)_own^-1, I)`` and the padded rows contribute nothing (:class:`_Group`); essential motions
-  along general directions (not axes of the task frame) group with equal choices only;
-- the arbitrary allowable directions held loosely: ``(I - F_p) P = I - A^T (A A^T)^-1 A``, the
-  projector onto the allowable motions that move no essential variable;
-- force filter, eq. (30): with ``W`` an orthonormal basis of the wrenches that load no passive joint
-  (constant: the passive columns of J_c are), ``V = W^T E_f`` and ``Z = (W^T G W)^-1 V``,
-  ``F_f J_c^T w = J_c^T W Z (V^T Z)^-1 E_f^T w`` (the joint-torque metric, as in
-  ``Controller.filters``); a square V gives the constant ``J_c^T W V^-1 E_f^T w``; different essential
-  forces side by side: E_f padded with zero columns, ``V^T Z`` as ``A A^T``;
-- the first-step force reading, the force integral frozen off contact, the target-offset rate limit,
-  gravity feed-forward, torque clipping and saturation names: as ``Controller._update_reference``.
-
-Compiled: where ``hybridviz.sim._lockstep`` was built (:mod:`hybridviz.sim.compiled`), the same step from the
-affine map on runs one simulation at a time in C (``_lockstep.control``, for the groups whose q is
-(theta, slides, pivot angles) and whose force filter is constant: the jig hand, the peg, the two robots
-without an essential force; the motion loop alone, ``_lockstep.essential_motion``, for the other
-closed-form groups). The numpy code below is the fallback and the reference: ``tests/test_lockstep.py``
-checks the two against each other to rounding, and ``tests/test_batch.py`` runs every test on both.
-
-Each small inverse is guarded by a bound on its 1-norm condition number (``control.FAST_COND_LIMIT``);
-a simulation past it at a step takes that step alone (``Simulation.step(1)``) while the others keep the
-lock-step (one whose contact sensor reads no contact stays in it: its feedback then acts on every
-joint, "Contact lost" in :mod:`hybridviz.sim.control`), and one whose mechanism these kinematics do not
-cover (not planar RZ/PX joints, a passive robot joint, a virtual chain whose Jacobian moves) or that
-runs the reference path (``fast=False``) takes ``Simulation.step`` for the whole call.
-``tests/test_batch.py`` checks every scene and mode against both.
+:func:`step_many` advances each simulation by its own number of control steps with the same result, to
+rounding, as ``Simulation.step`` on each, and isolates a simulation whose step raises. The closed forms,
+the padding of mixed essential choices, the guards and the compiled loops: docs/design.md ("The lock-step").
 """
 
 from __future__ import annotations

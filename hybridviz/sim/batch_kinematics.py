@@ -1,10 +1,8 @@
 """Planar kinematics batched over many configurations, for :mod:`hybridviz.sim.batch`.
 
-Forward kinematics, frame Jacobians, the contacts' virtual joints and the gravity torques of a
-mechanism's own Pinocchio model (planar RZ/PX joints), evaluated for B configurations at once with
-numpy: everything but the angles is affine in the cosines and sines of the joints' angles, so one
-matrix product gives them all (:class:`MechanismKinematics`). ``tests/test_batch.py`` checks them
-against Pinocchio's ``getFrameJacobian`` and ``computeGeneralizedGravity`` and finite differences.
+Frame Jacobians, the virtual joints and gravity of a mechanism's own Pinocchio model for B
+configurations at once: all affine in the joints' cosines and sines, so one matrix product gives them
+(docs/design.md).
 """
 
 from __future__ import annotations

@@ -1,12 +1,7 @@
 """The compiled inner loops of the lock-step (``hybridviz/sim/_lockstep.c``), or None where they are not.
 
-``pip install -e .`` builds them where there is a C compiler (``setup.py``; optional). Without them, or
-with a build older than this code (a stale extension after an update), the lock-step runs the same
-arithmetic in numpy and Python: :mod:`hybridviz.sim.batch`'s controller step and
-:mod:`hybridviz.sim.shared_space`'s contact sensors. Those stay the reference the compiled loops are
-tested against (``tests/test_lockstep.py``, ``tests/test_batch.py``, ``tests/test_shared_space.py``).
-
-Users read :data:`lockstep` when they set up (a group, a shared space's layout), so tests can swap it.
+Without them, or with a stale build, the lock-step runs the same arithmetic in numpy, the reference the
+loops are tested against (docs/design.md). Users read :data:`lockstep` when they set up, so tests can swap it.
 """
 
 from __future__ import annotations

@@ -1,75 +1,10 @@
-"""The hybrid position/force controller of West & Asada (1985), Figure 7, as reconstructed in joint space.
+"""The hybrid position/force controller of West & Asada (1985), Figure 7, reconstructed in joint space.
 
-The controller reads only what a real one could: the robot joint angles ``theta`` and rates, and the
-contact force sensor (the wrench the robot exerts on the environment, world axes, one step old). It
-computes the virtual joints of the contacts from the joint angles and the known geometry, so every
-matrix below has the mechanism's n columns (conventions: DESIGN.md), and it writes torques on the
-active joints only. With ``v_r`` the reference end-effector twist and ``f_c`` the target contact wrench:
-
-    theta_d <- theta + F (theta_d - theta)                          re-close the reference on the constraint
-    theta_d' = F J_t^+ v_r + J_c^+ v_c                              trajectory filter, FFA
-    theta_d <- theta_d + theta_d' dt
-    tau_f    = J_c^T f_c                                            desired joint force
-    tau      = K_p F (theta_d - theta) + K_d F (theta_d' - theta')  position loop (F -> I off contact)
-             + F_f [tau_f + K_f (tau_f - tau_m) + K_i int (tau_f - tau_m) dt]   force loop, tau_m = J_c^T f_m
-             + g(theta)                                             FFB (gravity, Pinocchio)
-             + A [K_a J_t^+ (x_r - x) + D_a (J_t^+ v_r - theta')]   arbitrary directions, held loosely
-
-applied on the active joints only, clipped at each link's torque limit. ``F`` is the motion filter of
-the mode: ``F_p = P_ap (jP_ep P_ap)^g jP_ep`` (eq. (29)) for ``west_asada`` and ``no_force``, ``P_ap``
-alone (eq. (11)) for ``p_ap``, and Raibert and Craig's ``J_t^+ (I - S) J_t`` for ``selection``, whose
-force filter is ``J_t^T S (J_t^T)^+`` in place of ``F_f = P_af (jP_ef P_af)^g jP_ef`` (eq. (30)).
-``no_force`` switches the force loop off (no ``tau_f`` at all). ``E_p`` and ``E_f`` are the
-essential variables of an :class:`~hybridviz.analysis.Settings` (the scene's by default; a student's
-choice via ``Controller(..., settings=...)`` or ``set_settings`` mid-run, refused with the analysis's
-reason by :func:`check_settings` when the task is impossible); ``f_c`` is always the task's force,
-regulated along the chosen essential force directions. The integral term and the re-closing of
-the reference are what ``notes/control.md`` found necessary for robustness; gains are per scene.
-
-Arbitrary directions. West & Asada's arbitrary position variables "do not have to be controlled
-exactly, but [...] can vary over some range". With fewer essential motions than allowable degrees of
-freedom (the jig hand with only ``x`` essential: alpha = 1, dim null(J_c) = 2) ``F_p`` has rank alpha
-and the allowable motions it filters out get neither stiffness nor damping: the arm turns freely about
-its foot and the foot lifts off. ``A = (I - F_p) P_ap`` is the projector onto those arbitrary allowable
-motions (idempotent since ``P_ap F_p = F_p`` and ``F_p^2 = F_p``; ``A F_p = 0``; and
-``E_p^T J_t A = 0``: an arbitrary motion moves no essential variable). The re-closed reference carries
-nothing along them (``A (theta_d - theta) = A F_p (...) = 0``), so a ``K_a A (theta_d - theta)`` term would
-be damping only; the arbitrary variables are instead pulled toward the task path itself, ``x_r`` (the
-start pose plus the waypoint path and offset, all three coordinates, angle wrapped), through the joint
-displacement ``J_t^+ (x_r - x)`` that would reach it to first order, projected by ``A``. The gains are
-``K_a = ARBITRARY_STIFFNESS K_p`` (0.05: 20 times softer than the essential loop, so the arbitrary
-variables wander by millimetres where the essential ones are held to tenths) and
-``D_a = sqrt(ARBITRARY_STIFFNESS) K_d``, which keeps the loop's damping ratio that of the essential
-loop (zeta ~ D / sqrt(K M)). When the essential motions use every allowable degree of freedom (every
-scene's default) ``A = 0`` exactly: the term is not evaluated at all, so those runs are unchanged bit for
-bit. The term runs on the reference path (the fast path hands such choices to it anyway).
-
-Contact lost. The paper's controller assumes that the contact holds. Off it, the joint motions that
-``F`` filters out (those the constraint forbade) get no feedback at all: the free arm is under-actuated
-(``notes/control.md``). A one-sided contact does lift off, e.g. when a dragged target brings the
-constrained arm near a singular configuration, where the essential motions need fast joint motions (the
-jig hand's target dragged round a 5 cm circle, at its far side: the smallest singular value of
-``E_p^T J_t N`` falls from 0.15 to 0.03). Left to ``F``'s feedback, the arm then flails at its torque
-limits, its joints at hundreds of rad/s within a second, until the state is no longer finite. So while
-the contact sensor reads no contact (``in_contact`` False, one step old like the force reading), the
-position loop acts on every joint: ``tau = K_p (theta_d - theta) + K_d (theta_d' - theta') + ...``,
-stiffness and damping in every direction about the reference, while the force loop keeps pushing toward
-the surface. The arm is back in contact within a few steps and ``F`` takes over again. This is outside
-the paper. Runs that keep their contact (every scene's default run) are unchanged bit for bit. A single
-step off contact runs on the reference path; ``batch.step_many`` applies the same law in its lock-step.
-
-Closed forms (no pinv per step): with N an orthonormal basis of null(J_c) and ``B = E_p^T J_t N``
-square, ``F_p = N B^-1 E_p^T J_t``; with T an orthonormal basis of the active allowable torques and
-``B_f = E_f^T (J_c^T)^+ T`` square, ``F_f J_c^T w = T B_f^-1 E_f^T w``. Other shapes fall back to the
-literal formulas of :mod:`hybridviz.method`.
-
-Two paths compute the same step. This module is the reference path (``Controller(..., fast=False)``,
-and whenever ``filters`` is overridden on an instance): the equations above with Pinocchio kinematics,
-SVDs and QR in numpy, the arbitrary-direction hold included. The fast path (the default, what
-``Simulation.step`` runs through :meth:`Controller.step_values`) is :mod:`hybridviz.sim.control_fast`: the
-same equations on Python floats, specialised per structure, for the mechanisms, modes and essential
-variables its closed forms cover, and handing every other step to the reference path.
-``tests/test_control.py`` checks that both paths give the same runs on every scene and mode.
+:class:`Controller` reads the joint angles, rates and contact force sensor and writes the active joints'
+torques, in the modes ``west_asada``, ``p_ap``, ``selection`` and ``no_force``; this module is the
+reference path and hands covered steps to :mod:`hybridviz.sim.control_fast`. The control law,
+"Arbitrary directions" (held loosely), "Contact lost" (feedback on every joint) and the closed forms are
+in docs/design.md, "The simulation".
 """
 
 from __future__ import annotations

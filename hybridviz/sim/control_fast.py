@@ -1,36 +1,8 @@
 """The controller's fast path: the step of :mod:`hybridviz.sim.control` on Python floats, built per structure.
 
-:mod:`hybridviz.sim.control` holds the controller and its reference path (Pinocchio kinematics, SVD and QR
-filters, numpy); this module evaluates the same equations on Python floats, because at these sizes
-numpy's per-call overhead, not arithmetic, is the whole cost (``notes/control.md``, "Cost of one control
-step"). Conventions: DESIGN.md. What it precomputes once per mechanism (:class:`FastPath`):
-
-- planar kinematics of the mechanism's own Pinocchio model on floats
-  (:class:`~hybridviz.sim.planar_floats.PlanarMechanism`), checked against Pinocchio's Jacobians at the
-  start configuration; gravity stays Pinocchio's;
-- the virtual joints' contact-Jacobian columns ``J_cv``, which do not depend on q (a slide along a fixed
-  line, a pivot at the contact point), so with ``Q`` an orthonormal basis of ``range(J_cv)^perp`` (the
-  wrenches that load no passive joint), ``null(J_c) = {y : Q^T J_cr y_r = 0, y_v = -J_cv^+ J_cr y_r}``.
-  Then ``F_p`` (eq. (29) in its closed form) is ``K^-1 [0; E_p^T J_t]`` on the robot joints with the
-  square ``K = [Q^T J_cr; E_p^T J_t]`` (n_robot x n_robot: 3 x 3 for the jig hand), and
-  ``F_f J_c^T w = J_c^T Q (E_f^T Q)^-1 E_f^T w`` (eq. (30)) with the constant k3 x k3 matrix
-  ``Q (E_f^T Q)^-1 E_f^T`` (for the jig hand: push along ``J_c^T e_y``).
-
-:meth:`FastPath.step_for` then builds the step of the controller's mode and essential variables as a
-closure with its constants bound: :func:`_arm3_step`, unrolled, for one three-joint revolute arm with
-one contact on a fixed feature in ``west_asada`` or ``no_force`` (the jig hand and the peg), and
-:func:`_general_step` for every other covered case (two robots, ``p_ap``, ``selection``, a moving
-feature). Each small inverse is guarded by its 1-norm condition number (:data:`FAST_COND_LIMIT`); past
-it a step returns None before touching any state and the controller runs the reference step instead,
-as it does for whatever the closed forms do not cover (``K`` not square, as with one essential motion
-on the jig hand; ``E_f^T Q`` not square outside the grasp; essential directions that are not unit axes).
-
-How the two paths are kept equal: ``tests/test_control.py`` runs every shipped scene and mode, mode
-switches, target drags, settings changes, non-default essential variables and the ill-conditioned
-fallback both ways (``Simulation(..., fast=True)`` against ``fast=False``) and requires every recorded
-series to agree to 1e-9 of its scale (a tilted surface too, for the unrolled ``K``'s general rows); the
-unrolled arm step must give the general step's numbers bit for bit on the shipped scenes, and the
-grasp's block inverse the plain inverse of the matrix it stands for.
+:class:`FastPath` precomputes a mechanism's planar kinematics and constant virtual columns and builds
+each mode's step as a closure (unrolled for a three-joint arm in one contact); a step past its guard or
+outside its closed forms runs on the reference path (docs/design.md).
 """
 
 from __future__ import annotations

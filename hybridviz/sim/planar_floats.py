@@ -1,12 +1,7 @@
-"""Planar kinematics and small linear algebra on Python floats, for the per-step paths (DESIGN.md).
+"""Planar kinematics and small linear algebra on Python floats, for the per-step paths.
 
-At the sizes of these mechanisms (3 x 3 matrices, a handful of joints) numpy's and Pinocchio's per-call
-overhead, not arithmetic, is the whole cost of a step (``notes/control.md``, "Cost of one control
-step"), so the controller's fast path (:mod:`hybridviz.sim.control_fast`) and the plant's lean sensor
-(:mod:`hybridviz.sim.plant`) use these instead. Matrices are lists of rows; every inverse reports its 1-norm
-condition number so that its caller can fall back to the SVD path (``notes/numerics.md``).
-``tests/test_control.py`` checks them against numpy and Pinocchio (the fast path also checks its
-kinematics against Pinocchio's Jacobians whenever it is built).
+At these sizes per-call overhead, not arithmetic, is a step's cost (docs/design.md); matrices are lists
+of rows, and every inverse reports its 1-norm condition number so its caller can fall back.
 """
 
 from __future__ import annotations

@@ -1,32 +1,8 @@
-"""The plant: a pymunk world built from a scene, driven by the hybrid controller of :mod:`control`.
+"""The plant: a pymunk world built from a scene, and :class:`Simulation`, the controller driving it.
 
-SI units, gravity from the scene, a fixed step ``scene.dt``. Each robot link is one body carrying the
-link's mass and inertia plus its attachments' (as in the Pinocchio model), on pivot joints; joint
-torques are the only input. The contacts are real:
-
-- surface (jig hand): a small circle on the link at the foot against a static segment offset by the
-  circle's radius, a one-sided contact that can lift off, friction from the feature. The force is read
-  from the arbiter (``total_impulse / dt``, signed).
-- hole (peg): a slider body (moment locked: the walls hold the peg's angle) on a ``GrooveJoint`` along
-  the hole axis anchored at its centre of mass, welded to the peg tip by a ``PivotJoint`` and a
-  ``GearJoint`` (never a groove on an articulated link: ``notes/pymunk.md``).
-- grasp (two robots): the right hand welded to the object by a ``PivotJoint`` and a ``GearJoint``.
-
-pymunk reports constraint impulses as unsigned magnitudes, so for the hole and the grasp the wrench
-sensor is the inverse dynamics of one branch: with joint accelerations from the velocity change over
-the step, ``J^T w = M qdd + b(q, qd) - tau`` on that robot (Pinocchio RNEA), solved for the planar
-wrench w at the contact frame. Wrench convention (DESIGN.md): the force the robot exerts on the
-environment in world axes at the contact point; for a grasp, the force branch a exerts on branch b.
-
-Speed (one student's simulation runs a 1 ms step in real time, 30 share a 2-core server): by default
-``Simulation.step`` runs the controller's fast path (:mod:`control_fast`) and the plant's lean step
-(:meth:`Plant.step_values`): torques, state and contact impulses through pymunk's chipmunk functions
-directly (the surface sensor's arbiter walk is a bare cffi callback, not ``each_arbiter``), the joint
-state read once per step, plain floats throughout, and records kept as tuples until someone looks at
-them. In a worker's lock-step the plants of many simulations can step in one chipmunk space
-(:mod:`hybridviz.sim.shared_space`).
-``Simulation(..., fast=False)`` runs the straightforward path (``Controller.update`` on the
-reference path, ``Plant.step``); ``tests/test_control.py`` checks both give the same runs.
+Links are bodies on pivot joints driven by joint torques; contacts are real (a one-sided foot, a
+slider in a hole, a welded grasp) with a signed wrench sensor. ``Plant.step`` is the plain step,
+``Plant.step_values`` the lean one, bit for bit the same (docs/design.md, "The simulation").
 """
 
 from __future__ import annotations

@@ -1,39 +1,9 @@
 """Simulations off the server's GIL: a small pool of worker processes that step the tabs' simulations.
 
-The server process keeps one core for the pages (drag updates, websocket traffic); the simulations
-run in ``workers`` spawned processes (one per other core, at least one: ``default_workers``; at
-``WORKER_NICE``; with ``pin``, as the serve and load commands run them, each on a core of its own and
-the server on the first: ``core_plan``, ``pin_threads``), each stepping its share of
-:class:`~hybridviz.sim.plant.Simulation` objects against the wall clock:
-
-* a worker has one frame clock (``FRAME_HZ``) for all its simulations: at each tick every playing
-  simulation is due as many control steps as the wall clock asks for (times its speed), so none runs
-  ahead, and all the due ones are advanced by ONE :func:`hybridviz.sim.batch.step_many` call (which
-  vectorises the controller over the simulations that share scene, mode and settings). Each run counts
-  the clock from a whole step period, so runs at one speed are due the same steps at every tick and
-  step in lock-step. New tabs go to the worker with the fewest simulations, ties to the one with the
-  most of the same scene (``SimPool._pick``), so a worker's batches stay large. After a stall a
-  simulation makes up the debt in the next frames, up to ``MAX_CATCHUP`` seconds, and drops what is
-  older (the run then reports that it fell behind real time). The CPU time of the call is shared among
-  the runs in proportion to their steps (``cpu_per_step_us``: the mean cost of a step in this worker's
-  frames). A run whose step raised stops and says why; the others go on;
-* per tick it sends back ONE pipe message with what the pages draw for every due run: its last step
-  record (q for the arm, one plot sample per frame) and its pacing (lag behind the wall clock, the
-  real-time fraction, whether it is behind), never the whole history;
-* it keeps a log of its last ``FRAME_LOG`` frames (start, wall and CPU time, control steps, how late
-  the tick began, the requests served before it) and of its garbage collector's pauses
-  (:class:`FrameLog`), which :meth:`SimPool.frame_logs` fetches: ``python app.py load`` reads every
-  frame of a class from it.
-
-:class:`RemoteSimulation` is the server-side proxy with the part of the Simulation API the panel uses
-(``t``, ``settings``, ``mode``, ``dt``, ``scene``, ``last_record``, ``step``, ``reset``, ``set_mode``,
-``set_settings``, ``set_target_offset``) plus ``play``/``pause``/``set_speed``. Nothing a server
-thread calls writes to a pipe: messages go to the worker's outbox, which one sender thread per worker
-sends in batches, so a busy worker never blocks a thread that holds a tab's lock; a drag's target
-offsets coalesce there (the latest one wins, in order with the other messages of its simulation).
-Requests that return something wait for the worker's answer (with a timeout); a worker that exits
-fails its requests with :class:`SimulationLostError` and tells every simulation it ran
-(``on_event("lost", reason)``) instead of hanging. This module holds no viser code.
+Each worker steps its simulations against the wall clock, all due ones in one
+:func:`hybridviz.sim.batch.step_many` call a frame, and streams one message a frame back;
+:class:`RemoteSimulation` is the server-side proxy. The frame clock, pacing, pinning and request
+budget: docs/design.md. This module holds no viser code.
 """
 
 from __future__ import annotations

@@ -1,40 +1,9 @@
 """Many plants in one chipmunk space: the plant step of a lock-step in a few calls, not a few per plant.
 
-Why: in a lock-step of 30 jig hands (:mod:`hybridviz.sim.batch`) each plant's own step (torques, the
-chipmunk step, the joint state, the contact sensor: ``Plant.step_values``) took 7.6 us, more than half
-of the lock-step, of which chipmunk's own work is about 2 us. A :class:`SharedSpace` holds the plants
-of a lock-step in one pymunk space and steps them with one call each to set the torques, step, and read
-the bodies' angles and rates (pymunk's batched body iterators), plus one arbiter walk a contact (in C
-with chipmunk's own functions where :mod:`hybridviz.sim.compiled` has the loops, through the plants' cffi
-callbacks otherwise: the same sums in the same order).
-
-The plants do not interact: each plant's shapes get a collision category bit of their own (so at most
-``CAPACITY`` plants a space), and chipmunk's solver order within a plant is kept. Bodies integrate
-independently, a plant's arbiter is solved before its constraints (as in its own space), and its
-constraints keep the order they were created in. After a plant leaves, the remaining constraints are
-re-added in that order (chipmunk removes from its arrays by swapping the last element in). A plant
-with more than one surface contact could have two arbiters whose order would then depend on the
-space; :func:`can_share` keeps such plants (and those whose sensors need inverse dynamics) in their
-own spaces. So a plant steps bit for bit as it does alone (``tests/test_shared_space.py``).
-
-A plant moves between its own space and a shared one (:meth:`SharedSpace.admit`,
-:meth:`SharedSpace.release`) with its bodies, constraints (their accumulated impulses are theirs) and
-shapes. The contact it touched at the last step goes with it, with the impulses that warm-start the
-solver (pymunk's own arbiter restore, as its pickling does). One case is not carried: a contact that
-broke fewer than ``collision_persistence`` (3) steps before the move. Chipmunk keeps such a contact
-cached, and if it closes again within those steps the solver starts from the old impulses. After a
-move it starts cold instead, as it does for any contact broken longer. The move is otherwise exact.
-Any other use of a hosted plant (its own step, a new state, a reset) first releases it
-(``Plant._leave_host``), so a shared space only ever steps the plants its lock-step drives.
-
-Memory: restoring a contact takes a chipmunk arbiter (184 bytes) that chipmunk keeps in its pool for
-the space's life, so a plant costs that much more each time it moves while touching (one plant moved in
-and out 10,000 times: 90 bytes a move; 30 tabs paused and resumed 18,000 times in 9,000 frames: RSS
-+4.3 MiB). A plant's own space takes its first contact buffer (32 KiB) when a contact first comes home;
-``Simulation.reset`` drops the old plant's contact instead.
-
-This relies on pymunk's private cffi layer (``_chipmunk_cffi``, the arbiter struct, the pickling
-helpers); pymunk is pinned (7.3.1).
+Each plant steps bit for bit as it does in its own space and moves in and out with its contact's
+warm-start impulses, except a contact broken in the last ``collision_persistence`` (3) steps, which
+starts cold after a move. The invariants and the memory cost: docs/design.md. This relies on pymunk's
+private cffi layer (pymunk is pinned).
 """
 
 from __future__ import annotations

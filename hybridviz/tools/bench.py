@@ -1,20 +1,8 @@
 """The benchmark and soak commands, and the naive reference they measure the product against.
 
-``python app.py bench`` times, for every scene, one analysis refresh (``analysis.analyze``, the work
-behind one drag update) two ways: a drag update (the configuration and settings unchanged, only ``dr``
-new, as while a student drags the gizmo) and a fresh configuration (nothing remembered). Beside each it
-times the naive reference below, in the same run, interleaved call by call, and gives the ratio. It
-also times one control step of the simulation (``Simulation.step(1)``: kinematics, filters, control
-law, plant step), the real-time factor ``dt / step``, the cost per simulation-step when a worker
-process steps a class's tabs together (:func:`bench_class_step`), and the peak memory. ``python app.py soak`` runs
-many refreshes and simulated minutes in one process and reports the memory before and after.
-
-The naive reference, :func:`naive_analysis`, applies the paper's formulas literally with
-``numpy.linalg.pinv`` and recomputes everything on every call: every inverse where a formula writes
-one, every rank by its own SVD. It uses the product's one rank tolerance (``linalg.ATOL``,
-``linalg.RTOL``; numpy's default cut-off gives wrong filters, see ``notes/numerics.md``) and the same
-Pinocchio kinematics, so the ratio measures the filters, not the kinematics. It lives here, not in the
-product; ``tests/test_bench.py`` checks that the product equals it to rounding.
+``python app.py bench`` times analysis refreshes, control steps and a class's lock-step against the
+paper's formulas applied literally (:func:`naive_analysis`); ``python app.py soak`` checks memory growth.
+What each figure means: docs/performance.md.
 """
 
 from __future__ import annotations

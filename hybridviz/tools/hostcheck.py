@@ -1,18 +1,8 @@
 """Is this machine steady enough for a class? ``python app.py hostcheck --duration 60``.
 
-One process on each core this program may use (``simpool.usable_cores``), pinned there, repeats the
-same small numpy work as a worker's lock-step (a (30, 5, 5) stack inverted and multiplied) and counts
-how much of it each ``WINDOW`` of wall time holds. Run it with nothing else running: a window holding
-less than half of the core's median is a slow window, and slow windows on every core at once, far more
-often than independent slowdowns would give, are the host slowing the whole virtual machine. A worker
-due a fraction u of its core that runs at a fraction s of its speed (s < u) for a time D falls
-(1 - s / u) D further behind the wall clock: a class's worker (u about 0.42) at a tenth of its speed for
-130 ms loses what a simulation may (``simpool.LAG_LIMIT``, 100 ms). Slicing the same work differently
-does not change that; only a smaller u does (at u = 0.21, the same stall costs 68 ms).
-
-Why: on this project's virtual machine the class's losses of real time came in stalls of the worker
-that the same work showed offline too (README, Performance); this command measures the machine alone,
-so a teacher can tell a slow host from a slow program.
+One process pinned to each usable core repeats a worker-sized piece of numpy work and counts how much of
+it each ``WINDOW`` holds; slow windows on every core at once mean the host is slowing the machine
+(docs/performance.md).
 """
 
 from __future__ import annotations

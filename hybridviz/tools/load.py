@@ -1,31 +1,9 @@
 """The load test: a class of simulated students against a live server, all on 127.0.0.1.
 
-``python app.py load --clients 30 --duration 60`` starts the app's server (``hybridviz.ui.server.App``)
-on a free port of 127.0.0.1 and, in a second process, N students that speak viser's own websocket
-protocol with viser's own message classes (``viser._messages``): each connects as the browser does
-(subprotocol ``viser-v<version>``, then a ``ViewerCameraMessage``), finds its gizmo and toggles in the
-messages its session sends, and then drags the gizmo at 20 Hz (``TransformControlsDragStartMessage``,
-``TransformControlsUpdateMessage``, ``...DragEndMessage``), ticks an essential-variable toggle now and
-then (``GuiUpdateMessage``) and presses "Apply motion" and "Reset". A drag update waits for the answer
-of the previous one (a frame with the session's redrawn scene nodes, which a simulation frame never
-passes for: ``ANSWER_TYPES``), so the refresh latency is the time from sending a drag update to
-receiving its redraw.
-
-Each student also presses Play in its tab's Simulation folder (and again after each Reset, which
-rebuilds it), so the simulations run where the app runs them: in the app's pool of worker processes
-(``hybridviz.sim.pool``, one per core the server does not keep, at its priority, each on a core of its
-own and the server on the first, as ``serve`` runs them), paced against the
-wall clock and streaming ~30 frames a second back to the tab. A simulation keeps real time when its
-clock never falls more than ``LAG_LIMIT`` behind the wall clock after its first second, as measured
-by the worker that steps it. The report dates each loss of real time (many runs within a second of each
-other: one stall of the worker that steps them all) and reads every frame the workers stepped from
-their own logs (``simpool.FrameLog``): wall and CPU time, CPU per control step against the run's
-median (how much slower the same work ran), late starts and the requests served before them,
-garbage-collector pauses, and the slowest frame before each loss. After the class, a probe (simulations only, on the same workers) finds the
-largest number that keep real time at once.
-
-Traffic goes to 127.0.0.1 only, every loop is bounded by the duration, and every process is ended
-before the command returns.
+``python app.py load --clients 30 --duration 60`` starts the app's server and, in a second process,
+students speaking viser's websocket protocol that drag, toggle, press buttons and play the simulation;
+it reports latencies, real time and every worker frame (docs/performance.md). Every loop is bounded by
+the duration, and every process is ended before the command returns.
 """
 
 from __future__ import annotations

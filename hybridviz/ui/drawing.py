@@ -1,13 +1,7 @@
 """The 3D view of one session: meshes, arrows, ghost arms, the gizmo, the twist-space inset.
 
-Each class draws one concept into a viser scene API (``client.scene``, or ``server.scene`` for the
-standalone HTML export) and has ``update(analysis, ...)``. No method math here: vectors and matrices
-come from an :class:`~hybridviz.analysis.Analysis`, poses from the mechanism.
-
-A drag runs every ``update`` about 20 times a second per student, and viser compares every assigned
-property with ``np.allclose``: so each object remembers what it last drew and returns at once when
-its inputs did not change (a drag changes dr, never q), draws a moving multi-part thing as one node,
-and keeps constant geometry (colours, arc parameters) out of the per-frame path.
+Each class draws one concept into a viser scene API and has ``update(analysis, ...)``, returning at once
+when its inputs did not change (docs/design.md, "The browser app"). No method math here.
 """
 
 from __future__ import annotations

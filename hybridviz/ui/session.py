@@ -1,14 +1,8 @@
 """One browser tab's session: its scene, configuration, settings, dr, drawing and panels.
 
-Events (gizmo drags, checkboxes, buttons, uploads) change the session's state under its lock and
-call :meth:`Session.refresh`, which runs :func:`~hybridviz.analysis.analyze` and redraws everything
-in one ``atomic()`` block, flushed at once. Gizmo drags of every tab are drawn by one thread
-(:class:`DragQueue`), in order, the latest pose of each tab winning. A state is committed only
-after its analysis succeeded: bad input gives a notification that says why and leaves the session
-exactly as it was.
-
-``Session`` draws into an *owner*: a viser ``ClientHandle`` in the app, or :class:`HeadlessOwner`
-(a server with no browser) for :func:`measure_drag_update`, the benchmark of one drag update.
+Events change the state under the session's lock and call :meth:`Session.refresh`, which analyses and
+redraws in one ``atomic()`` block; a state is committed only after its analysis succeeded
+(docs/design.md, "A drag, from event to redraw"). :class:`HeadlessOwner` draws with no browser.
 """
 
 from __future__ import annotations

@@ -1,22 +1,8 @@
 """The Simulation folder of one session: Play, Pause, Step, Reset, speed, mode, live plots, warnings.
 
-Each tab owns one :class:`~hybridviz.sim.plant.Simulation`, stepped by its own background thread so the page
-never freezes. The controller uses the tab's essential variables (the checkboxes): Play and Step first
-apply the tab's current choice and refuse to start, saying why, when the task is impossible; a change
-while a run is under way rebuilds the filters on the fly from the next step (or, if the new task is
-impossible, pauses the run and says why). The status line names the essential variables in use.
-
-Without the app's worker pool, the panel's thread steps the simulation under the panel's lock, then
-draws the arm from the simulation's configuration (at ``FRAME_HZ``) and the uPlot plots (at ``PLOT_HZ``)
-under the session's lock, never holding both (the session takes them in the other order on a scene
-change). With the pool (the app), the workers step the simulations and stream frames; one drawing
-thread for all tabs (:class:`_Drawer`) draws each tab's latest frame in turn (older frames only add
-plot samples), skipping a tab whose session is busy (a drag) until its next turn, instead of a thread
-per tab contending for the GIL; at ``FRAME_HZ``, or ``LOADED_FRAME_HZ`` while the server is loaded
-(drags wait for it, :class:`ServerLoad`), so that the drags keep their latency when a whole class
-plays. The status line's clock is refreshed at ``STATUS_HZ`` (at once when its state changes) and
-the plots at ``PLOT_HZ`` (``LOADED_PLOT_HZ`` while loaded): they are read, not watched like the arm.
-A drag's target offset never waits for a panel's lock (:meth:`SimulationPanel.set_target_offset`).
+The tab's simulation follows its essential variables and refuses, saying why, an impossible task;
+with the worker pool, one drawing thread for all tabs draws each tab's latest frame
+(docs/design.md, "A simulation frame, from tab to page").
 """
 
 from __future__ import annotations
