@@ -75,3 +75,14 @@ def test_docs_design_names_every_module_of_the_package():
     assert len(modules) > 20
     unnamed = [str(p.relative_to(ROOT)) for p in modules if not re.search(rf"\b{re.escape(p.name)}\b", design)]
     assert not unnamed, f"docs/design.md does not describe {', '.join(unnamed)}"
+
+
+def test_the_sections_module_docstrings_cite_are_in_docs_design():
+    design = (ROOT / "docs" / "design.md").read_text()
+    cited = []
+    for path in sorted((ROOT / "hybridviz").rglob("*.py")):
+        text = path.read_text()
+        for title in re.findall(r'docs/design\.md,? \(?"([^"]+)"', text):
+            cited.append(title)
+            assert title in design, f"{path.relative_to(ROOT)} cites the section {title!r} of docs/design.md"
+    assert len(cited) >= 5
