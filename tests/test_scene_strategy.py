@@ -33,3 +33,18 @@ def test_random_scenes_load_analyse_and_check(case):
         np.testing.assert_allclose(J_c @ a.dtheta_filtered, 0.0, atol=1e-9)
         text = snapshot.dumps(mech, a)
         assert snapshot.check(text, directory) == []
+
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+@given(case=scene_cases(joints=(1, 7)))
+def test_robots_of_one_to_seven_joints_analyse_without_a_false_singularity(case):
+    """Issue 18: 1 to 7 joints a robot. A 1- or 2-joint arm's J_t has rank 1 or 2 everywhere: no warning,
+    and dr'' keeps the essential part of dr (workspace coordinates)."""
+    with tempfile.TemporaryDirectory() as directory:
+        scene = load_scene(scene_file(case, directory))
+        mech = Mechanism(scene)
+        assert mech.structural_ranks["J_t"] == min(3, len(case.robots[0].lengths))
+        a = analyze(mech, mech.q_start, scene.dr, Settings.from_scene(scene))
+        assert a.checks.position_feasible and a.checks.force_feasible, a.checks.verdict
+        assert not a.checks.singular, a.checks.warnings
+        np.testing.assert_allclose(a.wP_ep @ a.dr_filtered, a.wP_ep @ a.dr, atol=1e-9)
