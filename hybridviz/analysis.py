@@ -487,7 +487,8 @@ def _with_settings(mechanism: Mechanism, g: _PerQ, s: _PerSettings) -> _Part:
         residuals_force={"eq22": _norm(g.P_af_active @ t - t), "eq23": _norm(jP_ef @ (t - tau_r)),
                          "eq24": e[5], "eq25": e[7]},
         work=0.0, ranks=ranks, singular=g.singular, warnings=g.warnings,
-        notes=_projector_note(g.wP_ap, r_tap) + _workspace_note(mechanism, workspace),
+        notes=(_projector_note(g.wP_ap, r_tap) + _workspace_note(mechanism, workspace)
+               + _model_notes(mechanism.scene)),
     )
     # Rows of W, each block applied to dr: dtheta_r = J_t_request dr, dtheta' = P_ap dtheta_r,
     # dtheta'' = F_p dtheta_r, dr' = J_t dtheta', dr'' = J_t dtheta'', then the residual vectors of
@@ -536,6 +537,21 @@ def _workspace_note(mechanism: Mechanism, workspace: bool) -> tuple[str, ...]:
             "As the paper does for fewer joints than task coordinates, the essential motions are requested in "
             "workspace coordinates: dtheta_r = J_t+ dr + X+ (I - J_t J_t+) dr with X = wP_ep J_t, "
             "jP_ep = X+ X, and dr'' keeps the essential part of dr.",)
+
+
+def _model_notes(scene: Scene) -> tuple[str, ...]:
+    """Say where a scene steps outside the paper's model: friction, and a constraint that moves."""
+    notes = []
+    for feature in scene.features:
+        if feature.friction > 0:
+            notes.append(f"Feature {feature.name!r} has friction {feature.friction:g}: the paper's model is "
+                         "frictionless, so the allowable forces here leave out the tangential force friction "
+                         "adds (up to the friction coefficient times the normal force).")
+        if any(feature.velocity):
+            notes.append(f"Feature {feature.name!r} moves at ({feature.velocity[0]:g}, {feature.velocity[1]:g}) "
+                         "m/s: these matrices are those of this instant; following the constraint is the "
+                         "controller's feedforward J_c+ v_c (FFA in the paper).")
+    return tuple(notes)
 
 
 def _freeze(fields: dict) -> None:

@@ -301,3 +301,15 @@ def test_two_joint_arm_cannot_have_three_essential_motions():
     a = analyze(mech, mech.q_start, scene.dr, _settings(scene, ("x", "y", "phi"), ()))
     assert not a.checks.position_feasible
     assert "3 essential motions" in a.checks.position_reason
+
+
+def test_friction_and_a_moving_surface_are_named_as_outside_the_papers_model():
+    text = Path(load_scene("jig_hand").source).read_text().replace(
+        "length = 3.2", "length = 3.2\nfriction = 0.4\nvelocity = [0.05, 0.0]")
+    mech = Mechanism(parse_scene(text, "rough", source="rough.toml"))
+    a = analyze(mech, mech.q_start, mech.scene.dr, Settings.from_scene(mech.scene))
+    assert any("friction 0.4: the paper's model is frictionless" in note for note in a.checks.notes)
+    assert any("moves at (0.05, 0) m/s" in note for note in a.checks.notes)
+    plain = Mechanism(load_scene("jig_hand"))
+    notes = analyze(plain, plain.q_start, plain.scene.dr, Settings.from_scene(plain.scene)).checks.notes
+    assert not any("friction" in note or "moves at" in note for note in notes)
