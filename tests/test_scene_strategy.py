@@ -2,7 +2,6 @@
 their snapshots pass ``snapshot --check``."""
 
 import tempfile
-from pathlib import Path
 
 import numpy as np
 from hypothesis import HealthCheck, given, settings
@@ -11,14 +10,14 @@ from hybridviz import snapshot
 from hybridviz.analysis import Settings, analyze
 from hybridviz.mechanism import Mechanism
 from hybridviz.scene import load_scene
-from tests.scenes_strategy import scene_cases
+from tests.scenes_strategy import scene_cases, scene_file
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 @given(case=scene_cases())
 def test_random_scenes_load_analyse_and_check(case):
     with tempfile.TemporaryDirectory() as directory:
-        Path(directory, "generated.toml").write_text(case.text, encoding="utf-8")
+        scene_file(case, directory)
         scene = load_scene("generated", directory)
         mech = Mechanism(scene)
         assert mech.n == case.expected["n"]
@@ -34,3 +33,18 @@ def test_random_scenes_load_analyse_and_check(case):
         np.testing.assert_allclose(J_c @ a.dtheta_filtered, 0.0, atol=1e-9)
         text = snapshot.dumps(mech, a)
         assert snapshot.check(text, directory) == []
+
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+@given(case=scene_cases(joints=(1, 7)))
+def test_robots_of_one_to_seven_joints_analyse_without_a_false_singularity(case):
+    """Issue 18: 1 to 7 joints a robot. A 1- or 2-joint arm's J_t has rank 1 or 2 everywhere: no warning,
+    and dr'' keeps the essential part of dr (workspace coordinates)."""
+    with tempfile.TemporaryDirectory() as directory:
+        scene = load_scene(scene_file(case, directory))
+        mech = Mechanism(scene)
+        assert mech.structural_ranks["J_t"] == min(3, len(case.robots[0].lengths))
+        a = analyze(mech, mech.q_start, scene.dr, Settings.from_scene(scene))
+        assert a.checks.position_feasible and a.checks.force_feasible, a.checks.verdict
+        assert not a.checks.singular, a.checks.warnings
+        np.testing.assert_allclose(a.wP_ep @ a.dr_filtered, a.wP_ep @ a.dr, atol=1e-9)
