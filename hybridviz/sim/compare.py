@@ -1,0 +1,208 @@
+"""The four controllers side by side: the same task run headless in every mode (the lesson's step 8).
+
+Each mode is one :class:`~hybridviz.sim.plant.Simulation` of the scene, built and stepped as
+``python app.py simulate`` builds and steps it, so its summary is that command's; the traces are every
+``record_every``-th step. A mode the scene cannot run is a row that says why. The sentences compare each
+mode with ``west_asada``, the paper's controller, and give the paper's reason for what they show.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from hybridviz.analysis import Settings
+from hybridviz.errors import HybridvizError
+from hybridviz.scene import Scene
+from hybridviz.sim.control import MODES
+from hybridviz.sim.plant import Simulation
+
+MAX_DURATION = 600.0  # [s] of simulated time, as for `simulate`
+TRACE_EVERY = 10  # steps between trace points
+CHUNK = 100  # steps between progress reports (and chances to cancel)
+WORSE = 5.0
+"""A mode whose essential error (or force error) is this many times west_asada's fails that part."""
+FORCE_FLOOR = 0.01
+"""A force error below this share of the essential force target (or 0.01 N with a zero target) is
+regulated whatever west_asada's is."""
+
+WHY = {
+    "west_asada": "the filters F_p (29) and F_f (30) keep the essential motion and force within what the "
+                  "constraint allows",
+    "p_ap": "P_ap (11) keeps the motion on the constraint but changes its essential part (the paper's "
+            "Figures 5 and 6), while its force loop still acts",
+    "selection": "Raibert and Craig's selection matrix splits directions at the end effector, which "
+                 "matches the constraint only where the constraint is at the end effector",
+    "no_force": "without the force loop nothing regulates the contact force; only gravity and incidental "
+                "coupling press on the contact",
+}
+
+
+@dataclass(frozen=True)
+class Trace:
+    """Every ``record_every``-th step of a run, as arrays: m points, n joints, k contacts."""
+
+    t: np.ndarray  # (m,) [s]
+    q: np.ndarray  # (m, n) configurations (for the mode's ghost arm)
+    essential_error: np.ndarray  # (m, alpha) E_p^T (target - actual)
+    essential_error_norm: np.ndarray  # (m,)
+    contact_force: np.ndarray  # (m, 3k) measured wrench, robot on environment
+    essential_force: np.ndarray  # (m, beta) E_f^T of the measured wrench
+    essential_force_target: np.ndarray  # (m, beta)
+    in_contact: np.ndarray  # (m,) bool
+
+
+@dataclass(frozen=True)
+class ModeRun:
+    """One row of the comparison."""
+
+    mode: str
+    ran: bool
+    summary: dict | None  # Simulation.summary() of the whole run, None when it did not run
+    trace: Trace | None
+    sentence: str  # why it fails or succeeds (or why it did not run), one sentence
+    motion_ok: bool = False  # essential error within WORSE times west_asada's (and the contact held)
+    force_ok: bool = False  # essential force regulated (within WORSE times west_asada's, or FORCE_FLOOR)
+
+
+@dataclass(frozen=True)
+class Comparison:
+    scene_id: str
+    duration: float  # [s] simulated in each mode
+    runs: tuple[ModeRun, ...]
+
+    def run(self, mode: str) -> ModeRun:
+        return next(r for r in self.runs if r.mode == mode)
+
+
+def compare(scene: Scene, *, modes: tuple[str, ...] = MODES, duration: float | None = None,
+            settings: Settings | None = None, record_every: int = TRACE_EVERY,
+            on_progress: Callable[[float, str], None] | None = None,
+            cancel: Callable[[], bool] | None = None) -> Comparison:
+    """Run the scene's task in each of `modes` for `duration` seconds (default: the task's duration plus
+    its settling time) and return the rows, with the traces and a sentence each.
+
+    `settings` (None: the scene's) gives the essential variables every mode uses. `on_progress(fraction,
+    mode)` is called every CHUNK steps; when `cancel()` returns True the modes not finished become rows
+    that say so. Raises HybridvizError only for a bad `duration` or an unknown mode name.
+    """
+    if duration is None:
+        duration = scene.task.duration + scene.task.settle
+    if not (isinstance(duration, (int, float)) and math.isfinite(duration) and 0 < duration <= MAX_DURATION):
+        raise HybridvizError(f"the comparison's duration must be seconds in (0, {MAX_DURATION:g}], got {duration!r}")
+    unknown = [m for m in modes if m not in MODES]
+    if unknown:
+        raise HybridvizError(f"unknown controller mode {unknown[0]!r}: choose from {', '.join(MODES)}")
+    steps = max(1, int(round(duration / scene.dt)))
+    total = steps * len(modes)
+    results = []
+    cancelled = False
+    for i, mode in enumerate(modes):
+        if cancelled or (i > 0 and cancel is not None and cancel()):
+            cancelled = True
+            results.append((mode, None, None, "not run: the comparison was cancelled"))
+            continue
+        try:
+            sim = Simulation(scene, mode, record_seconds=steps * scene.dt + scene.dt, settings=settings,
+                             record_every=record_every)
+            done = 0
+            while done < steps:
+                n = min(CHUNK, steps - done)
+                sim.step(n)
+                done += n
+                if on_progress is not None:
+                    on_progress((i * steps + done) / total, mode)
+                if cancel is not None and done < steps and cancel():
+                    cancelled = True
+                    break
+        except HybridvizError as exc:
+            results.append((mode, None, None, f"cannot run: {exc}"))
+            continue
+        if cancelled:
+            results.append((mode, None, None, "not run: the comparison was cancelled"))
+            continue
+        results.append((mode, sim.summary(), _trace(sim), ""))
+    return Comparison(scene.id, steps * scene.dt, _judge(scene, results, settings))
+
+
+def _trace(sim: Simulation) -> Trace:
+    records = sim.records
+    k3 = 3 * sim.mechanism.n_contacts
+    E_f = np.array(sim.settings.essential_force, dtype=float).reshape(-1, k3).T
+    alpha = len(sim.settings.essential_position)
+    force = np.array([r.contact_force for r in records]).reshape(len(records), k3)
+    target = np.array([r.force_target for r in records]).reshape(len(records), k3)
+    error = np.array([r.essential_error for r in records]).reshape(len(records), alpha)
+    return Trace(
+        t=np.array([r.t for r in records]), q=np.array([r.q for r in records]), essential_error=error,
+        essential_error_norm=np.linalg.norm(error, axis=1), contact_force=force, essential_force=force @ E_f,
+        essential_force_target=target @ E_f, in_contact=np.array([r.in_contact for r in records], dtype=bool),
+    )
+
+
+def _judge(scene: Scene, results, settings: Settings | None) -> tuple[ModeRun, ...]:
+    """Turn the raw results into rows with a sentence each, judged against west_asada (or the best)."""
+    ran = {mode: summary for mode, summary, _, _ in results if summary is not None}
+    if not ran:
+        return tuple(ModeRun(mode, False, None, None, why) for mode, _, _, why in results)
+    reference = "west_asada" if "west_asada" in ran else min(ran, key=lambda m: ran[m]["essential_error_rms"])
+    ref = ran[reference]
+    chosen = settings or Settings.from_scene(scene)
+    force_names = chosen.essential_force
+    angles = any(col[2] != 0.0 for col in chosen.essential_position)
+    moments = any(v != 0.0 for col in chosen.essential_force for v in col[2::3])
+    target = _force_target(scene, settings)
+    rows = []
+    for mode, summary, trace, why in results:
+        if summary is None:
+            rows.append(ModeRun(mode, False, None, None, why))
+            continue
+        error, ref_error = summary["essential_error_rms"], ref["essential_error_rms"]
+        lost = summary["time_without_contact"] > 0
+        motion_ok = error <= WORSE * max(ref_error, 1e-12) and not lost
+        measured = summary["steps"] * scene.dt > scene.task.settle
+        floor = FORCE_FLOOR * target if target > 0 else 0.01
+        force_ok = (not force_names or not measured
+                    or summary["force_error_rms"] <= max(WORSE * ref["force_error_rms"], floor))
+        rows.append(ModeRun(mode, True, summary, trace,
+                            _sentence(mode, reference, summary, ref, motion_ok, force_ok, bool(force_names),
+                                      measured, target, angles, moments),
+                            motion_ok, force_ok))
+    return tuple(rows)
+
+
+def _force_target(scene: Scene, settings: Settings | None) -> float:
+    k3 = 3 * len(scene.contacts)
+    E_f = np.array((settings or Settings.from_scene(scene)).essential_force, dtype=float).reshape(-1, k3).T
+    return float(np.linalg.norm(E_f.T @ np.array(scene.task.force)))
+
+
+def _sentence(mode: str, reference: str, s: dict, ref: dict, motion_ok: bool, force_ok: bool, has_force: bool,
+              measured: bool, target: float, angles: bool, moments: bool) -> str:
+    """One sentence: the verdict, the figures that decide it, the paper's reason."""
+    if motion_ok and force_ok:
+        verdict = "Succeeds"
+    elif not motion_ok and not force_ok:
+        verdict = "Fails the motion and the force"
+    else:
+        verdict = "Fails the motion" if not motion_ok else "Fails the force"
+    error = s["essential_error_rms"]
+    figures = [f"{error * 1000:.3g} mm RMS essential error" + (" (angles in mrad)" if angles else "")]
+    if mode != reference and ref["essential_error_rms"] > 0:
+        figures[0] += f" ({error / ref['essential_error_rms']:.3g}x {reference}'s)"
+    if has_force and measured:
+        force = f"{s['force_error_rms']:.3g} {'N and N m' if moments else 'N'} RMS force error"
+        if target > 0:
+            force += f" ({s['force_error_rms'] / target * 100:.3g} % of the target)"
+        figures.append(force)
+    elif has_force:
+        figures.append("force not judged (the run ends before the task's settling time)")
+    if s["time_without_contact"] > 0:
+        figures.append(f"contact lost at {s['first_contact_loss']:.3g} s "
+                       f"({s['time_without_contact']:.3g} s without contact)")
+    else:
+        figures.append("contact held")
+    return f"{verdict}: {', '.join(figures)}; {WHY[mode]}."
