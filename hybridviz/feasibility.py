@@ -176,8 +176,8 @@ def explore(mechanism: Mechanism, q: np.ndarray, settings: Settings, *, cell: fl
     end effector one `cell` in +x, -x, +y or -y (the least-squares one where it cannot move exactly
     so; shortened to MAX_JOINT_STEP where that takes a larger joint motion), and Newton's closure of the mechanism re-closes the loop. A configuration is kept when the
     loop closed, the contact Jacobian kept its rank, every slide stays on its feature (a surface's
-    length, a hole's depth), no robot joint and not the end effector is under a surface the
-    mechanism rests on, and its end-effector cell is new (a step whose first-order end-effector
+    length, a hole's depth), no robot joint and not the end effector went under a surface the
+    mechanism rests on (from above it at the start), and its end-effector cell is new (a step whose first-order end-effector
     motion lands in a sampled cell is not tried). Stop iterating to cancel. The generator
     uses `mechanism`'s Pinocchio data: give it a Mechanism of its own when it runs beside a session.
     """
@@ -189,6 +189,7 @@ def explore(mechanism: Mechanism, q: np.ndarray, settings: Settings, *, cell: fl
     rank_c = linalg.rank(J_c)
     limits = _slide_limits(mechanism)
     surfaces = _surface_lines(mechanism)
+    above = _heights(_body_points(mechanism, q), surfaces) >= -SURFACE_TOLERANCE if surfaces else None
     seen: set[tuple[int, int]] = set()
     queue: deque[tuple[np.ndarray, np.ndarray]] = deque()  # (q, end-effector position)
     count = 0
@@ -231,7 +232,7 @@ def explore(mechanism: Mechanism, q: np.ndarray, settings: Settings, *, cell: fl
                 q_new = mechanism.close(q_from + dtheta)
             except ConfigurationError:
                 continue
-            if not _on_features(mechanism, q_new, limits, surfaces):
+            if not _on_features(mechanism, q_new, limits, surfaces, above):
                 continue
             J_t_new, J_c_new = mechanism.jacobians(q_new)
             if linalg.rank(J_c_new) < rank_c:
@@ -296,12 +297,28 @@ def _surface_lines(mechanism: Mechanism) -> list[tuple[np.ndarray, np.ndarray, f
             for f in (scene.feature(c.feature) for c in scene.contacts if c.type == "surface")]
 
 
-def _on_features(mechanism: Mechanism, q: np.ndarray, limits, surfaces) -> bool:
-    """Whether every slide is on its feature and no joint or end effector is under a surface."""
+def _body_points(mechanism: Mechanism, q: np.ndarray) -> np.ndarray:
+    """Return the robot joints' and the end effector's positions (p, 2) [m]."""
+    robot = [i for i, j in enumerate(mechanism.joints) if not j.virtual]
+    return np.vstack([mechanism.joint_positions(q)[robot], mechanism.end_effector_pose(q)[0]])
+
+
+def _heights(points: np.ndarray, surfaces) -> np.ndarray:
+    """Return each point's height above each surface line (s, p); +inf beyond the line's ends."""
+    out = np.empty((len(surfaces), len(points)))
+    for i, (point, d, half) in enumerate(surfaces):
+        rel = points - point
+        out[i] = np.where(np.abs(rel @ d) <= half, rel @ np.array([-d[1], d[0]]), np.inf)
+    return out
+
+
+def _on_features(mechanism: Mechanism, q: np.ndarray, limits, surfaces, above: np.ndarray) -> bool:
+    """Whether every slide is on its feature and no point that started above a surface is under it."""
     if not all(lo <= q[column] <= hi for column, lo, hi in limits):
         return False
     if not surfaces:
         return True
+    return not np.any(above & (_heights(_body_points(mechanism, q), surfaces) < -SURFACE_TOLERANCE))
     robot = [i for i, j in enumerate(mechanism.joints) if not j.virtual]
     points = np.vstack([mechanism.joint_positions(q)[robot], mechanism.end_effector_pose(q)[0]])
     for point, d, half in surfaces:

@@ -11,7 +11,7 @@ from hybridviz import feasibility, snapshot
 from hybridviz.analysis import Settings, analyze, force_columns, position_columns
 from hybridviz.errors import SettingsError
 from hybridviz.mechanism import Mechanism
-from hybridviz.scene import POSITION_AXES, discover, load_scene
+from hybridviz.scene import POSITION_AXES, SCENES_DIR, discover, load_scene, parse_scene
 
 SCENES = sorted(discover())
 
@@ -148,6 +148,16 @@ def test_map_samples_hold_the_contact_and_match_the_formula(setup):
     for sample in result.samples:
         cells.add(tuple(np.floor(sample.position / 0.05 + 0.5).astype(int)))
     assert len(cells) == len(result.samples)  # one sample a cell
+    for sample in result.samples:  # nothing passes through a surface the mechanism rests on
+        points = np.vstack([mechanism.joint_positions(sample.q)[[not j.virtual for j in mechanism.joints]],
+                            mechanism.end_effector_pose(sample.q)[0]])
+        for contact in scene.contacts:
+            if contact.type == "surface":
+                feature = scene.feature(contact.feature)
+                d = np.array(feature.direction)
+                rel = points - np.array(feature.point)
+                on = np.abs(rel @ d) <= feature.length / 2
+                assert np.all(rel[on] @ np.array([-d[1], d[0]]) >= -1e-6)
     for contact, points in zip(scene.contacts, np.transpose([mechanism.contact_points(s.q)
                                                              for s in result.samples], (1, 0, 2))):
         if contact.type == "grasp":
@@ -202,3 +212,25 @@ def test_the_map_refuses_what_it_cannot_compute():
         feasibility.feasibility_map(mechanism, mechanism.q_start, none)
     with pytest.raises(SettingsError, match="cell"):
         next(feasibility.explore(mechanism, mechanism.q_start, Settings.from_scene(scene), cell=-1.0))
+
+
+def test_the_map_leaves_alone_what_starts_under_a_surface():
+    """A table above the arm's base: the base is under the line from the start, which blocks nothing."""
+    text = (SCENES_DIR / "jig_hand.toml").read_text(encoding="utf-8")
+    raised = text.replace('point = [0.0, 0.0]\ndirection = [1.0, 0.0]', 'point = [0.0, 0.05]\ndirection = [1.0, 0.0]')
+    assert raised != text
+    scene = parse_scene(raised, "raised_table")
+    mechanism = Mechanism(scene)
+    assert mechanism.contact_points(mechanism.q_start)[0, 1] == pytest.approx(0.05, abs=1e-9)
+    result = feasibility.feasibility_map(mechanism, mechanism.q_start, Settings.from_scene(scene),
+                                         cell=0.05, max_samples=20)
+    assert len(result.samples) == 20
+
+
+def test_the_current_row_is_none_for_directions_that_are_not_axes():
+    scene = load_scene("jig_hand")
+    mechanism = Mechanism(scene)
+    settings = Settings((tuple(np.array([1.0, 1.0, 0.0]) / np.sqrt(2)),), ((0.0, 1.0, 0.0),), (0.0, -20.0, 0.0))
+    table = feasibility.feasibility_table(mechanism, mechanism.q_start, settings)
+    assert table.current is None
+    assert all(row.settings.contact_force == settings.contact_force for row in table.rows)
