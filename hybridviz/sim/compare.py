@@ -87,7 +87,9 @@ def compare(scene: Scene, *, modes: tuple[str, ...] = MODES, duration: float | N
 
     `settings` (None: the scene's) gives the essential variables every mode uses. `on_progress(fraction,
     mode)` is called every CHUNK steps; when `cancel()` returns True the modes not finished become rows
-    that say so. Raises HybridvizError only for a bad `duration` or an unknown mode name.
+    that say so. A mode that cannot run (the scene does not allow it, the task is impossible, the run
+    diverged or failed) is a row whose sentence says why. Raises HybridvizError only for a bad
+    `duration` or an unknown mode name.
     """
     if duration is None:
         duration = scene.task.duration + scene.task.settle
@@ -120,6 +122,10 @@ def compare(scene: Scene, *, modes: tuple[str, ...] = MODES, duration: float | N
                     break
         except HybridvizError as exc:
             results.append((mode, None, None, f"cannot run: {exc}"))
+            continue
+        except Exception as exc:  # a bug in one mode's run must not take the other rows with it
+            results.append((mode, None, None, f"cannot run: the simulation failed ({type(exc).__name__}: "
+                                              f"{exc}); this is a bug in hybridviz, please report it"))
             continue
         if cancelled:
             results.append((mode, None, None, "not run: the comparison was cancelled"))
