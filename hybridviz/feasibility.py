@@ -51,6 +51,14 @@ class FeasibilityTable:
 
     rows: tuple[Choice, ...]
     current: int | None  # index of the row equal to the settings' essential axes, None if not axes
+    force_axes: tuple[str, ...]  # the scene's force axes, in the order a row's force choice lists them
+
+    def row(self, position, force) -> Choice:
+        """Return the row of a choice given by axis names in any order; KeyError if there is none."""
+        key = (tuple(a for a in POSITION_AXES if a in position), tuple(a for a in self.force_axes if a in force))
+        if len(key[0]) != len(set(position)) or len(key[1]) != len(set(force)):
+            raise KeyError((tuple(position), tuple(force)))
+        return next(r for r in self.rows if (r.position, r.force) == key)
 
 
 def subsets(axes: tuple[str, ...]) -> list[tuple[str, ...]]:
@@ -62,26 +70,29 @@ def subsets(axes: tuple[str, ...]) -> list[tuple[str, ...]]:
     return [c for k in range(len(axes) + 1) for c in itertools.combinations(axes, k)]
 
 
-def feasibility_table(mechanism: Mechanism, q: np.ndarray, settings: Settings) -> FeasibilityTable:
-    """Return the verdict of every choice of essential position and force axes at configuration `q` (n,).
+def iter_choices(mechanism: Mechanism, q: np.ndarray, settings: Settings) -> Iterator[Choice]:
+    """Yield the verdict of every choice of essential position and force axes at configuration `q` (n,).
 
     Each row's verdict is that of ``analyze`` for `settings` with the row's axes (inverse and contact
-    force as in `settings`); nothing here decides feasibility a second way. Rows: position subsets
-    of x, y, phi times force subsets of the scene's force axes, position choice varying slowest.
+    force as in `settings`); nothing here decides feasibility a second way. Rows: position subsets of
+    x, y, phi times force subsets of the scene's force axes, the position choice varying slowest (64
+    rows with one contact, 512 with two: a UI can fill its table as they come). Each choice is a new
+    entry in the analysis memo of `mechanism`: give the table a Mechanism of its own beside a session.
     """
     scene = mechanism.scene
-    rows = []
-    current = None
     for position in subsets(POSITION_AXES):
         for force in subsets(scene.force_axis_names()):
             s = settings.with_names(scene, position, force)
             checks = analyze(mechanism, q, np.zeros(3), s).checks
-            if (s.essential_position, s.essential_force) == (settings.essential_position,
-                                                               settings.essential_force):
-                current = len(rows)
-            rows.append(Choice(position, force, s, checks.position_feasible, checks.force_feasible,
-                               _reason(checks)))
-    return FeasibilityTable(tuple(rows), current)
+            yield Choice(position, force, s, checks.position_feasible, checks.force_feasible, _reason(checks))
+
+
+def feasibility_table(mechanism: Mechanism, q: np.ndarray, settings: Settings) -> FeasibilityTable:
+    """Return every row of :func:`iter_choices` and the index of the one `settings` selects."""
+    rows = tuple(iter_choices(mechanism, q, settings))
+    current = next((i for i, r in enumerate(rows) if (r.settings.essential_position, r.settings.essential_force)
+                    == (settings.essential_position, settings.essential_force)), None)
+    return FeasibilityTable(rows, current, mechanism.scene.force_axis_names())
 
 
 def _reason(checks) -> str:
@@ -166,6 +177,12 @@ def conditioning(J_t: np.ndarray, J_c: np.ndarray, E_p: np.ndarray) -> float:
         return 0.0
     s = np.linalg.svd(E.T @ J_t @ N, compute_uv=False)
     return float(s[alpha - 1])
+
+
+def conditioning_along(mechanism: Mechanism, qs: np.ndarray, settings: Settings) -> np.ndarray:
+    """Return the map's figure at each configuration of a path, e.g. a simulation's trace (m, n) -> (m,)."""
+    E_p = np.array(settings.essential_position, dtype=float).reshape(-1, 3).T
+    return np.array([conditioning(*mechanism.jacobians(np.asarray(q, dtype=float)), E_p) for q in qs])
 
 
 def explore(mechanism: Mechanism, q: np.ndarray, settings: Settings, *, cell: float = MAP_CELL,

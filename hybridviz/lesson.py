@@ -536,21 +536,15 @@ class ChoiceScore:
 
 def score_choices(question: Question, ticked, table: FeasibilityTable) -> ChoiceScore:
     """Score the choices a student ticked as feasible (indices into ``question.choices``) by the table."""
-    verdicts = {(row.position, row.force): row.feasible for row in table.rows}
     ticked = set(ticked)
     if not ticked <= set(range(len(question.choices))):
         raise LessonError(f"ticked choices must be indices below {len(question.choices)}, got {sorted(ticked)}")
     feasible = []
     for position, force in question.choices:
-        key = (tuple(a for a in POSITION_AXES if a in position),
-               tuple(a for a in _axes_of(table) if a in force))
-        if key not in verdicts:
-            raise LessonError(f"the choice {position} / {force} is not a choice of this scene")
-        feasible.append(verdicts[key])
+        try:
+            feasible.append(table.row(position, force).feasible)
+        except KeyError:
+            raise LessonError(f"the choice {list(position)} / {list(force)} is not a choice of this scene") from None
     right = tuple(f == (i in ticked) for i, f in enumerate(feasible))
     return ChoiceScore(tuple(feasible), right)
 
-
-def _axes_of(table: FeasibilityTable) -> tuple[str, ...]:
-    """The scene's force axes in order: the force choice of the table's last row holds all of them."""
-    return table.rows[-1].force

@@ -134,3 +134,21 @@ def test_bad_arguments_are_one_clear_error():
         compare(scene, duration=1e9)
     with pytest.raises(HybridvizError, match="unknown controller mode 'pid'"):
         compare(scene, modes=("pid",))
+
+
+def test_a_mode_that_fails_unexpectedly_is_a_row_and_the_others_run(monkeypatch):
+    from hybridviz.sim import plant
+
+    original = plant.Simulation.step
+
+    def step(self, n=1):
+        if self.mode == "p_ap":
+            raise ZeroDivisionError("boom")
+        return original(self, n)
+
+    monkeypatch.setattr(plant.Simulation, "step", step)
+    result = compare(load_scene("peg_in_hole"), modes=("p_ap", "west_asada"), duration=0.05)
+    assert not result.run("p_ap").ran
+    assert result.run("p_ap").sentence == ("cannot run: the simulation failed (ZeroDivisionError: boom); "
+                                           "this is a bug in hybridviz, please report it")
+    assert result.run("west_asada").ran and result.run("west_asada").summary["steps"] == 50

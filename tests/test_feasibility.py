@@ -234,3 +234,22 @@ def test_the_current_row_is_none_for_directions_that_are_not_axes():
     table = feasibility.feasibility_table(mechanism, mechanism.q_start, settings)
     assert table.current is None
     assert all(row.settings.contact_force == settings.contact_force for row in table.rows)
+
+
+def test_a_row_is_found_by_its_axes_in_any_order(setup):
+    scene, _, _, table = setup
+    axes = tuple(scene.force_axis_names())
+    row = table.row(("y", "x"), tuple(reversed(axes[:2])))
+    assert (row.position, row.force) == (("x", "y"), axes[:2])
+    with pytest.raises(KeyError):
+        table.row(("x", "z"), ())
+    with pytest.raises(KeyError):
+        table.row(("x",), ("nope",))
+
+
+def test_the_figure_along_a_path_is_the_maps(setup):
+    scene, mechanism, settings, _ = setup
+    result = feasibility.feasibility_map(Mechanism(scene), mechanism.q_start, settings, cell=0.05, max_samples=6)
+    path = np.array([s.q for s in result.samples])
+    np.testing.assert_allclose(feasibility.conditioning_along(mechanism, path, settings),
+                               [s.value for s in result.samples], rtol=1e-12, atol=1e-15)
