@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hybridviz import linalg
-from hybridviz.analysis import Analysis, Settings, analyze
+from hybridviz.analysis import Settings, analyze
 from hybridviz.errors import ConfigurationError, SettingsError
 from hybridviz.mechanism import Mechanism
 from hybridviz.scene import POSITION_AXES
@@ -191,15 +191,18 @@ def explore(mechanism: Mechanism, q: np.ndarray, settings: Settings, *, cell: fl
 
     From each sample the mechanism moves along an allowable joint motion (in null(J_c)) that takes the
     end effector one `cell` in +x, -x, +y or -y (the least-squares one where it cannot move exactly
-    so; shortened to MAX_JOINT_STEP where that takes a larger joint motion), and Newton's closure of the mechanism re-closes the loop. A configuration is kept when the
-    loop closed, the contact Jacobian kept its rank, every slide stays on its feature (a surface's
-    length, a hole's depth), no robot joint and not the end effector went under a surface the
-    mechanism rests on (from above it at the start), and its end-effector cell is new (a step whose first-order end-effector
-    motion lands in a sampled cell is not tried). Stop iterating to cancel. The generator
-    uses `mechanism`'s Pinocchio data: give it a Mechanism of its own when it runs beside a session.
+    so; shortened to MAX_JOINT_STEP where that takes a larger joint motion), and the mechanism's
+    Newton closure re-closes the loop. A configuration is kept when the loop closed, the contact
+    Jacobian kept its rank, every slide stays on its feature (a surface's length, a hole's depth), no
+    robot joint and not the end effector went under a surface the mechanism rests on (from above it
+    at the start), and its end-effector cell is new (a step whose first-order end-effector motion
+    lands in a sampled cell is not tried). Stop iterating to cancel. The generator uses `mechanism`'s
+    Pinocchio data: give it a Mechanism of its own when it runs beside a session.
     """
     if not (cell > 0 and np.isfinite(cell)):
         raise SettingsError(f"the map's cell must be a positive number of metres, got {cell!r}")
+    if int(max_samples) != max_samples or max_samples < 1:
+        raise SettingsError(f"the map's sample budget must be a whole number >= 1, got {max_samples!r}")
     E_p = np.array(settings.essential_position, dtype=float).reshape(-1, 3).T
     q = mechanism.close(q)
     J_t, J_c = mechanism.jacobians(q)
@@ -336,12 +339,4 @@ def _on_features(mechanism: Mechanism, q: np.ndarray, limits, surfaces, above: n
     if not surfaces:
         return True
     return not np.any(above & (_heights(_body_points(mechanism, q), surfaces) < -SURFACE_TOLERANCE))
-    robot = [i for i, j in enumerate(mechanism.joints) if not j.virtual]
-    points = np.vstack([mechanism.joint_positions(q)[robot], mechanism.end_effector_pose(q)[0]])
-    for point, d, half in surfaces:
-        rel = points - point
-        along, up = rel @ d, rel @ np.array([-d[1], d[0]])
-        if np.any((np.abs(along) <= half) & (up < -SURFACE_TOLERANCE)):
-            return False
-    return True
 

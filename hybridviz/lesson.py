@@ -398,6 +398,10 @@ def render_equation(template: str, analysis: Analysis) -> str:
 
     Matrices and vectors become bracketed <mtable>s (vectors as columns) marked
     ``data-symbol="NAME"``, numbers 4 significant digits (``.Ng`` etc. to change), names escaped text.
+    `template` must have passed :func:`check_mathml` (every loaded lesson's and EQUATIONS' have).
+
+    >>> _number(-0.00004, ".2f"), _number(-1.5, ".4g"), _number(3, ".4g")
+    ('0.00', '−1.5', '3')
     """
     live = values(analysis)
     out = []
@@ -445,7 +449,10 @@ def _number(v, spec: str) -> str:
     v = float(v)
     if abs(v) < 1e-12:
         v = 0.0
-    return format(v, spec).replace("-", "−")
+    text = format(v, spec)
+    if text.startswith("-") and not any(c in "123456789" for c in text.split("e")[0]):
+        text = text[1:]  # -0.00: no minus sign on a number shown as zero
+    return text.replace("-", "−")
 
 
 def _mathml_value(name: str, value, spec: str) -> str:

@@ -132,6 +132,8 @@ def test_bad_arguments_are_one_clear_error():
         compare(scene, duration=float("nan"))
     with pytest.raises(HybridvizError, match="duration must be seconds"):
         compare(scene, duration=1e9)
+    with pytest.raises(HybridvizError, match="record_every must be a whole number"):
+        compare(scene, record_every=0)
     with pytest.raises(HybridvizError, match="unknown controller mode 'pid'"):
         compare(scene, modes=("pid",))
 

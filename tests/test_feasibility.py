@@ -212,6 +212,8 @@ def test_the_map_refuses_what_it_cannot_compute():
         feasibility.feasibility_map(mechanism, mechanism.q_start, none)
     with pytest.raises(SettingsError, match="cell"):
         next(feasibility.explore(mechanism, mechanism.q_start, Settings.from_scene(scene), cell=-1.0))
+    with pytest.raises(SettingsError, match="sample budget"):
+        feasibility.feasibility_map(mechanism, mechanism.q_start, Settings.from_scene(scene), max_samples=0)
 
 
 def test_the_map_leaves_alone_what_starts_under_a_surface():

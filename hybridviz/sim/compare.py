@@ -89,12 +89,14 @@ def compare(scene: Scene, *, modes: tuple[str, ...] = MODES, duration: float | N
     mode)` is called every CHUNK steps; when `cancel()` returns True the modes not finished become rows
     that say so. A mode that cannot run (the scene does not allow it, the task is impossible, the run
     diverged or failed) is a row whose sentence says why. Raises HybridvizError only for a bad
-    `duration` or an unknown mode name.
+    `duration` or `record_every`, or an unknown mode name.
     """
     if duration is None:
         duration = scene.task.duration + scene.task.settle
     if not (isinstance(duration, (int, float)) and math.isfinite(duration) and 0 < duration <= MAX_DURATION):
         raise HybridvizError(f"the comparison's duration must be seconds in (0, {MAX_DURATION:g}], got {duration!r}")
+    if isinstance(record_every, bool) or not isinstance(record_every, int) or record_every < 1:
+        raise HybridvizError(f"record_every must be a whole number >= 1, got {record_every!r}")
     unknown = [m for m in modes if m not in MODES]
     if unknown:
         raise HybridvizError(f"unknown controller mode {unknown[0]!r}: choose from {', '.join(MODES)}")
