@@ -200,7 +200,8 @@ def _sentence(mode: str, reference: str, s: dict, ref: dict, motion_ok: bool, fo
     error = s["essential_error_rms"]
     figures = [f"{error * 1000:.3g} mm RMS essential error" + (" (angles in mrad)" if angles else "")]
     if mode != reference and ref["essential_error_rms"] > 0:
-        figures[0] += f" ({error / ref['essential_error_rms']:.3g}x {reference}'s)"
+        ratio = error / ref["essential_error_rms"]
+        figures[0] += f" ({ratio:.3g}x {reference}'s)" if ratio < 1000 else f" ({ratio:,.0f}x {reference}'s)"
     if has_force and measured:
         force = f"{s['force_error_rms']:.3g} {'N and N m' if moments else 'N'} RMS force error"
         if target > 0:
