@@ -196,7 +196,8 @@ def explore(mechanism: Mechanism, q: np.ndarray, settings: Settings, *, cell: fl
     Jacobian kept its rank, every slide stays on its feature (a surface's length, a hole's depth), no
     robot joint and not the end effector went under a surface the mechanism rests on (from above it
     at the start), and its end-effector cell is new (a step whose first-order end-effector motion
-    lands in a sampled cell is not tried). Stop iterating to cancel. The generator uses `mechanism`'s
+    lands in a sampled cell is not tried). With more than two allowable freedoms (the grasp) a cell
+    keeps the first configuration that reached it. Stop iterating to cancel. The generator uses `mechanism`'s
     Pinocchio data: give it a Mechanism of its own when it runs beside a session.
     """
     if not (cell > 0 and np.isfinite(cell)):
