@@ -13,10 +13,89 @@ import pytest
 from hybridviz import feasibility, lesson, snapshot
 from hybridviz.analysis import Settings, analyze
 from hybridviz.mechanism import Mechanism
-from hybridviz.scene import discover, load_scene
+from hybridviz.scene import discover, load_scene, parse_scene
 
 SCENES = sorted(discover())
 NS = "{http://www.w3.org/1998/Math/MathML}"
+# Two contacts on one robot (the braced arm of branch i18b's tests/scenes/braced_peg.toml): force axes
+# table.fx ... hole.mz, a 6-row J_c.
+BRACED_PEG = """
+# A 4-joint arm braces its second link on a table and holds a peg in an inclined hole: two contacts on
+# one robot (issue 18, item 1: the hole's sensor charged the table's force to the peg).
+title = "Braced arm holding a peg"
+
+[[robots]]
+name = "arm"
+base = [0.0, 0.4]
+links = [
+    { name = "l1", length = 0.6, mass = 1.5, q = 0.3 },
+    { name = "l2", length = 0.5, mass = 1.2, q = -1.2 },
+    { name = "l3", length = 0.4, mass = 0.8, q = 1.5 },
+    { name = "l4", length = 0.3, mass = 0.5, q = -1.6 },
+]
+
+[end_effector]
+robot = "arm"
+link = "l4"
+
+[[features]]
+name = "table"
+type = "line"
+point = [0.0, 0.24907256]
+direction = [1.0, 0.0]
+length = 2.0
+
+[[features]]
+name = "hole"
+type = "hole"
+point = [1.34921667, 0.20113785]
+direction = [0.54030231, -0.84147098]
+width = 0.05
+depth = 0.2
+
+[[attachments]]
+name = "brace"
+role = "leg"
+robot = "arm"
+link = "l2"
+shape = "segment"
+start = [0.3, 0.0]
+end = [0.3, -0.15]
+
+[[attachments]]
+name = "peg"
+role = "peg"
+robot = "arm"
+link = "l4"
+shape = "segment"
+start = [0.15, 0.0]
+end = [0.3, 0.0]
+mass = 0.1
+
+[[contacts]]
+name = "table"
+type = "surface"
+feature = "table"
+at = { robot = "arm", link = "l2", point = [0.3, -0.15] }
+
+[[contacts]]
+name = "hole"
+type = "hole"
+feature = "hole"
+at = { robot = "arm", link = "l4", point = [0.3, 0.0] }
+
+[defaults]
+essential_position = ["y"]
+essential_force = ["table.fy", "hole.fx"]
+contact_force = [0.0, -10.0, 0.0, 0.0, 0.0, 0.0]
+dr = [0.0, -0.01, 0.0]
+
+[task]
+duration = 2.0
+waypoints = [[0.0, -0.04, 0.0]]
+force = [0.0, -10.0, 0.0, 0.0, 0.0, 0.0]
+settle = 0.5
+"""
 
 
 @pytest.fixture(scope="module")
@@ -135,6 +214,32 @@ def test_every_step_renders_on_every_scene_with_the_live_numbers(shipped, state)
                 placeholders = set(lesson.check_mathml(lesson.EQUATIONS[name], name))
                 assert _check_live_numbers(equation, snap, a) == placeholders, (item.id, step.id, name)
                 assert "style" not in equation and "href" not in equation and "@font" not in equation
+
+
+def test_the_generic_lesson_renders_on_a_scene_with_two_contacts(shipped):
+    scene = parse_scene(BRACED_PEG, "braced_peg")
+    mechanism = Mechanism(scene)
+    a = analyze(mechanism, mechanism.q_start, scene.dr, Settings.from_scene(scene))
+    snap = snapshot.to_dict(mechanism, a)
+    assert [x.id for x in lesson.lessons_for(scene.id, shipped)] == ["paper"]
+    for step in shipped["paper"].steps:
+        rendered = lesson.render_step(step, a, scene)
+        for name, equation in zip(step.equations, rendered.equations):
+            assert _check_live_numbers(equation, snap, a) == set(lesson.check_mathml(lesson.EQUATIONS[name]))
+    forces = lesson.render_step(shipped["paper"].steps[4], a, scene).text
+    assert "(table.fy, hole.fx)" in forces
+    # The tick question on 512 choices: each verdict is the rank condition of E_p^T J_t N.
+    table = feasibility.feasibility_table(mechanism, mechanism.q_start, Settings.from_scene(scene))
+    assert len(table.rows) == 512 and table.force_axes[3:] == ("hole.fx", "hole.fy", "hole.mz")
+    question = next(s.question for s in shipped["paper"].steps if s.id == "feasibility")
+    J_t, J_c = np.array(snap["matrices"]["J_t"]), np.array(snap["matrices"]["J_c"])
+    _, sv, Vt = np.linalg.svd(J_c)
+    N = Vt[int(np.sum(sv > 1e-9)):].T
+    rows = {"x": 0, "y": 1, "phi": 2}
+    truth = [np.linalg.matrix_rank(np.eye(3)[[rows[x] for x in position]] @ J_t @ N, tol=1e-8) == len(position)
+             for position, _ in question.choices]
+    assert truth == [True, False]  # one allowable freedom: x alone, never x, y and phi
+    assert lesson.score_choices(question, {i for i, t in enumerate(truth) if t}, table).score == 1.0
 
 
 def test_text_placeholders_get_the_live_values(state):
