@@ -10,6 +10,7 @@ uses only presentation elements (Chromium draws them with its own fonts: nothing
 
 from __future__ import annotations
 
+import math
 import re
 import string
 import sys
@@ -57,7 +58,9 @@ PREDICT_TARGETS = ("dr_filtered", "dr_allowable")
 FULL_MARKS = 0.05
 """A predicted motion within this share of the requested motion's size gets full marks."""
 MATHML_NS = "http://www.w3.org/1998/Math/MathML"
-MAX_TEXT = 1200  # characters of a step's text
+MAX_TEXT = 1200  # characters of a step's text, a question's prompt or explanation
+MAX_TITLE = 120  # characters of a title
+MAX_FILE = 256 * 1024  # bytes of a lesson file
 MAX_MATHML = 20000  # characters of a teacher's equation
 
 _ELEMENTS = frozenset((
@@ -207,6 +210,9 @@ def load_lesson(name_or_path: str | Path, directory: Path | str = LESSONS_DIR) -
                               f"{', '.join(found) or 'none'}")
         path = found[str(name_or_path)]
     try:
+        size = path.stat().st_size
+        if size > MAX_FILE:
+            raise LessonError(f"{path}: {size} bytes; a lesson file has at most {MAX_FILE // 1024} KiB")
         data = path.read_bytes()
     except OSError as exc:
         raise LessonError(f"{path}: cannot read the file ({exc.strerror})") from None
@@ -258,10 +264,10 @@ def parse_lesson(data: str | bytes, lesson_id: str, source: str = "<string>") ->
 
 
 def _build_lesson(f: Fields, lesson_id: str, source: str) -> Lesson:
-    title = f.string("title")
+    title = _short(f, "title")
     scenes = f.strings("scenes")
-    if not scenes:
-        raise FieldError("scenes", "name at least one scene id, or \"*\" for every scene")
+    if not scenes or not all(scenes):
+        raise FieldError("scenes", "name at least one scene id, or \"*\" for every scene (no empty names)")
     steps = tuple(_step(t) for t in f.tables("steps"))
     seen = set()
     for i, step in enumerate(steps):
@@ -274,11 +280,8 @@ def _build_lesson(f: Fields, lesson_id: str, source: str) -> Lesson:
 
 def _step(f: Fields) -> Step:
     step_id = f.string("step", choices=STEPS)
-    title = f.string("title")
-    text = f.string("text").strip()
-    if len(text) > MAX_TEXT:
-        raise FieldError(f"{f.path}.text", f"{len(text)} characters: keep a step to a few sentences "
-                                            f"(at most {MAX_TEXT})")
+    title = _short(f, "title")
+    text = _text(f, "text")
     _placeholders(text, f"{f.path}.text", SCALARS + TEXTS)
     highlight = f.strings("highlight", default=[])
     for name in highlight:
@@ -301,8 +304,8 @@ def _step(f: Fields) -> Step:
 
 def _question(f: Fields) -> Question:
     kind = f.string("kind", choices=QUESTION_KINDS)
-    prompt = f.string("prompt").strip()
-    explanation = f.string("explanation", default=" ").strip()
+    prompt = _text(f, "prompt")
+    explanation = _text(f, "explanation", default=" ")
     target, choices = "dr_filtered", ()
     if kind == "predict":
         target = f.string("target", default="dr_filtered", choices=PREDICT_TARGETS)
@@ -325,6 +328,22 @@ def _question(f: Fields) -> Question:
         choices = tuple(rows)
     f.finish()
     return Question(kind, prompt, target, choices, explanation)
+
+
+def _short(f: Fields, key: str) -> str:
+    value = f.string(key).strip()
+    if not value or len(value) > MAX_TITLE or "\n" in value:
+        raise FieldError(f"{f.path}.{key}" if f.path else key,
+                         f"a title is one line of 1 to {MAX_TITLE} characters, got {len(value)}")
+    return value
+
+
+def _text(f: Fields, key: str, default=None) -> str:
+    value = f.string(key, default=default).strip()
+    if len(value) > MAX_TEXT:
+        raise FieldError(f"{f.path}.{key}", f"{len(value)} characters: keep it to a few sentences "
+                                            f"(at most {MAX_TEXT})")
+    return value
 
 
 def _placeholders(template: str, field: str, allowed: tuple[str, ...]) -> list[str]:
@@ -512,6 +531,8 @@ def score_prediction(analysis: Analysis, predicted, length: float, target: str =
     predicted = np.asarray(predicted, dtype=float)
     if predicted.shape != (3,) or not np.all(np.isfinite(predicted)):
         raise LessonError(f"a prediction is 3 finite numbers (dx, dy, dphi), got {predicted.tolist()!r}")
+    if not (isinstance(length, (int, float)) and math.isfinite(length) and length > 0):
+        raise LessonError(f"the angle's length must be a positive number of metres, got {length!r}")
     W = np.array([1.0, 1.0, length])
     real = getattr(analysis, target)
     E = analysis.essential_twist_basis

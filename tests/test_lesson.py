@@ -298,6 +298,8 @@ def _lesson(body: str, head: str = 'title = "T"\nscenes = ["*"]\n') -> str:
     (_lesson(GOOD_STEP, 'title = 3\nscenes = ["*"]\n'), "title", "expected a non-empty string"),
     (_lesson(GOOD_STEP, 'title = "T"\nscenes = "jig_hand"\n'), "scenes", "expected a list of strings"),
     (_lesson(GOOD_STEP, 'title = "T"\nscenes = []\n'), "scenes", "at least one scene"),
+    (_lesson(GOOD_STEP, 'title = "' + "T" * 200 + '"\nscenes = ["*"]\n'), "title", "one line of 1 to 120"),
+    (_lesson(GOOD_STEP.replace("Two sentences.", "x" * 1300)), "steps[0].text", "1314 characters"),
     (_lesson(GOOD_STEP + 'colour = "red"\n'), "steps[0].colour", "unknown field"),
     (_lesson(GOOD_STEP + GOOD_STEP), "steps[1].step", "appears twice"),
     (_lesson(GOOD_STEP.replace('["eq29"]', '"eq29"')), "steps[0].equations", "expected a list of strings"),
@@ -309,7 +311,7 @@ def _lesson(body: str, head: str = 'title = "T"\nscenes = ["*"]\n') -> str:
     (_lesson(GOOD_STEP + '[steps.question]\nkind = "feasible_choice"\nprompt = "?"\n'
                          '[[steps.question.choices]]\nposition = ["z"]\n[[steps.question.choices]]\n'),
      "steps[0].question.choices[0].position", "unknown axis 'z'"),
-])
+], ids=lambda v: "lesson" if "\n" in v else v)
 def test_a_bad_lesson_is_one_error_naming_the_file_and_field(tmp_path, text, field, words):
     path = tmp_path / "broken.toml"
     path.write_text(text, encoding="utf-8")
@@ -332,6 +334,10 @@ def test_files_that_are_not_lessons_at_all(tmp_path):
         lesson.load_lesson(path)
     with pytest.raises(lesson.LessonError, match="unknown lesson 'nope': the lessons are jig_hand, paper"):
         lesson.load_lesson("nope")
+    path = tmp_path / "huge.toml"
+    path.write_bytes(b"#" * (lesson.MAX_FILE + 1))
+    with pytest.raises(lesson.LessonError, match=r"huge\.toml: 262145 bytes; a lesson file has at most 256 KiB"):
+        lesson.load_lesson(path)
 
 
 def test_a_bad_file_does_not_hide_the_good_ones(tmp_path):
@@ -393,6 +399,8 @@ def test_a_prediction_wrong_only_in_the_arbitrary_angle_keeps_its_essential_mark
     assert lesson.score_prediction(a, far, 0.5).essential == 0.0
     with pytest.raises(lesson.LessonError, match="3 finite numbers"):
         lesson.score_prediction(a, [0.0, np.nan, 0.0], 0.5)
+    with pytest.raises(lesson.LessonError, match="angle's length"):
+        lesson.score_prediction(a, a.dr, float("inf"))
     with pytest.raises(lesson.LessonError, match="unknown prediction target"):
         lesson.score_prediction(a, a.dr, 0.5, target="dr")
 
