@@ -246,6 +246,21 @@ def lessons_for(scene_id: str, lessons: dict[str, Lesson], named: str | None = N
     return out
 
 
+def find_step(lessons: dict[str, Lesson], lesson_id, step_id) -> tuple[Lesson, int]:
+    """Return a lesson and the index of one of its steps, e.g. from a snapshot's ``{lesson, step}``.
+
+    Raises LessonError naming what does not exist (a snapshot that opens on step "filter" of the jig
+    hand's lesson reads ``find_step(lessons, "jig_hand", "filter")``).
+    """
+    if not isinstance(lesson_id, str) or lesson_id not in lessons:
+        raise LessonError(f"no lesson {lesson_id!r}: the lessons are {', '.join(sorted(lessons)) or 'none'}")
+    item = lessons[lesson_id]
+    ids = [step.id for step in item.steps]
+    if not isinstance(step_id, str) or step_id not in ids:
+        raise LessonError(f"lesson {lesson_id!r} has no step {step_id!r}: its steps are {', '.join(ids)}")
+    return item, ids.index(step_id)
+
+
 def parse_lesson(data: str | bytes, lesson_id: str, source: str = "<string>") -> Lesson:
     """Parse and validate lesson TOML (text, or bytes that must be UTF-8); raise LessonError."""
     if isinstance(data, bytes):

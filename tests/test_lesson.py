@@ -135,6 +135,17 @@ def test_a_scene_finds_its_lesson_first(shipped):
     assert [x.id for x in lesson.lessons_for("jig_hand", shipped, named="missing")] == ["jig_hand", "paper"]
 
 
+def test_a_step_is_found_by_lesson_and_step_name(shipped):
+    item, index = lesson.find_step(shipped, "jig_hand", "filter")
+    assert item is shipped["jig_hand"] and index == 3  # step 4 of the jig hand
+    with pytest.raises(lesson.LessonError, match="no lesson 'nope': the lessons are jig_hand, paper"):
+        lesson.find_step(shipped, "nope", "filter")
+    with pytest.raises(lesson.LessonError, match="lesson 'paper' has no step 'intro': its steps are constraint"):
+        lesson.find_step(shipped, "paper", "intro")
+    with pytest.raises(lesson.LessonError, match="has no step 3"):
+        lesson.find_step(shipped, "paper", 3)
+
+
 def test_every_catalogue_equation_is_safe_mathml():
     for name, template in lesson.EQUATIONS.items():
         names = lesson.check_mathml(template, name)
