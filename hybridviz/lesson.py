@@ -121,7 +121,7 @@ class RenderedStep:
     title: str
     text: str  # plain text (escape it as any other text)
     highlight: tuple[str, ...]
-    equations: tuple[str, ...]  # MathML, one <math display="block"> element each
+    equations: tuple[str, ...]  # MathML, one <math> element each (EQUATIONS' are display="block")
     question: Question | None
 
 

@@ -131,6 +131,8 @@ def test_the_shipped_lessons_have_the_eight_steps_in_plain_sentences(shipped):
 def test_a_scene_finds_its_lesson_first(shipped):
     assert [x.id for x in lesson.lessons_for("jig_hand", shipped)] == ["jig_hand", "paper"]
     assert [x.id for x in lesson.lessons_for("peg_in_hole", shipped)] == ["paper"]
+    assert shipped["jig_hand"].fits("jig_hand") and not shipped["jig_hand"].fits("peg_in_hole")
+    assert all(shipped["paper"].fits(s) for s in SCENES)
     assert [x.id for x in lesson.lessons_for("jig_hand", shipped, named="paper")] == ["paper", "jig_hand"]
     assert [x.id for x in lesson.lessons_for("jig_hand", shipped, named="missing")] == ["jig_hand", "paper"]
 
