@@ -120,10 +120,16 @@ def test_a_cancelled_comparison_says_so():
     scene = load_scene("peg_in_hole")
     result = compare(scene, duration=0.5, cancel=lambda: True)
     assert [r.sentence for r in result.runs] == ["not run: the comparison was cancelled"] * len(MODES)
-    calls = []
-    result = compare(scene, modes=("west_asada", "no_force"), duration=0.2,
-                     cancel=lambda: calls.append(1) or len(calls) > 2)
-    assert result.run("west_asada").ran and not result.run("no_force").ran
+    calls, seen = [], []
+    result = compare(scene, modes=("west_asada", "no_force"), duration=0.3,
+                     on_step=lambda mode, record: seen.append((mode, record.t)),
+                     cancel=lambda: calls.append(1) or len(calls) >= 2)
+    assert not any(r.ran for r in result.runs) and len(calls) == 2
+    # The modes advanced together, a chunk each in turn, until the second round asked to stop.
+    assert [m for m, _ in seen] == ["west_asada", "no_force"] * 2
+    assert [t for _, t in seen] == pytest.approx([0.099, 0.099, 0.199, 0.199])
+    result = compare(scene, modes=("west_asada", "no_force"), duration=0.2, cancel=lambda: False)
+    assert result.run("west_asada").ran and result.run("no_force").ran
 
 
 def test_bad_arguments_are_one_clear_error():

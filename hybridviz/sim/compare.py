@@ -18,7 +18,7 @@ from hybridviz.analysis import Settings
 from hybridviz.errors import HybridvizError
 from hybridviz.scene import Scene
 from hybridviz.sim.control import MODES
-from hybridviz.sim.plant import Simulation
+from hybridviz.sim.plant import Simulation, StepRecord
 
 MAX_DURATION = 600.0  # [s] of simulated time, as for `simulate`
 TRACE_EVERY = 10  # steps between trace points
@@ -81,13 +81,15 @@ class Comparison:
 def compare(scene: Scene, *, modes: tuple[str, ...] = MODES, duration: float | None = None,
             settings: Settings | None = None, record_every: int = TRACE_EVERY,
             on_progress: Callable[[float, str], None] | None = None,
+            on_step: Callable[[str, StepRecord], None] | None = None,
             cancel: Callable[[], bool] | None = None) -> Comparison:
     """Run the scene's task in each of `modes` for `duration` seconds (default: the task's duration plus
     its settling time) and return the rows, with the traces and a sentence each.
 
-    `settings` (None: the scene's) gives the essential variables every mode uses. `on_progress(fraction,
-    mode)` is called every CHUNK steps; when `cancel()` returns True the modes not finished become rows
-    that say so. A mode that cannot run (the scene does not allow it, the task is impossible, the run
+    `settings` (None: the scene's) gives the essential variables every mode uses. The modes advance
+    together, CHUNK steps each in turn: after each chunk `on_step(mode, record)` gets the mode's last
+    StepRecord (to draw its ghost arm while the comparison runs) and `on_progress(fraction, mode)` the
+    share done. When `cancel()` returns True (asked after every round) every row says it was cancelled. A mode that cannot run (the scene does not allow it, the task is impossible, the run
     diverged or failed) is a row whose sentence says why. Raises HybridvizError only for a bad
     `duration` or `record_every`, or an unknown mode name.
     """
@@ -101,39 +103,47 @@ def compare(scene: Scene, *, modes: tuple[str, ...] = MODES, duration: float | N
     if unknown:
         raise HybridvizError(f"unknown controller mode {unknown[0]!r}: choose from {', '.join(MODES)}")
     steps = max(1, int(round(duration / scene.dt)))
-    total = steps * len(modes)
-    results = []
-    cancelled = False
-    for i, mode in enumerate(modes):
-        if cancelled or (i > 0 and cancel is not None and cancel()):
-            cancelled = True
-            results.append((mode, None, None, "not run: the comparison was cancelled"))
-            continue
+    sims: dict[str, Simulation] = {}
+    why: dict[str, str] = {}  # mode -> why it has no result
+    for mode in modes:
         try:
-            sim = Simulation(scene, mode, record_seconds=steps * scene.dt + scene.dt, settings=settings,
-                             record_every=record_every)
-            done = 0
-            while done < steps:
-                n = min(CHUNK, steps - done)
-                sim.step(n)
-                done += n
-                if on_progress is not None:
-                    on_progress((i * steps + done) / total, mode)
-                if cancel is not None and done < steps and cancel():
-                    cancelled = True
-                    break
-        except HybridvizError as exc:
-            results.append((mode, None, None, f"cannot run: {exc}"))
-            continue
-        except Exception as exc:  # a bug in one mode's run must not take the other rows with it
-            results.append((mode, None, None, f"cannot run: the simulation failed ({type(exc).__name__}: "
-                                              f"{exc}); this is a bug in hybridviz, please report it"))
-            continue
-        if cancelled:
-            results.append((mode, None, None, "not run: the comparison was cancelled"))
-            continue
-        results.append((mode, sim.summary(), _trace(sim), ""))
+            sims[mode] = Simulation(scene, mode, record_seconds=steps * scene.dt + scene.dt, settings=settings,
+                                    record_every=record_every)
+        except Exception as exc:
+            why[mode] = _cannot_run(exc)
+    done = 0
+    while done < steps:  # the modes in turn, CHUNK steps each, so that all of them advance together
+        n = min(CHUNK, steps - done)
+        running = [mode for mode in sims if mode not in why]
+        if not running:
+            break
+        for j, mode in enumerate(running):
+            try:
+                record = sims[mode].step(n)
+            except Exception as exc:
+                why[mode] = _cannot_run(exc)
+                continue
+            if on_step is not None:
+                on_step(mode, record)
+            if on_progress is not None:
+                on_progress((done + n * (j + 1) / len(running)) / steps, mode)
+        done += n
+        if done < steps and cancel is not None and cancel():
+            for mode in sims:
+                why.setdefault(mode, "not run: the comparison was cancelled")
+            break
+    results = [(mode, None, None, why[mode]) if mode in why else
+               (mode, sims[mode].summary(), _trace(sims[mode]), "") for mode in modes]
     return Comparison(scene.id, steps * scene.dt, _judge(scene, results, settings))
+
+
+def _cannot_run(exc: Exception) -> str:
+    """Say why a mode has no result: the error's own words, or that a bug stopped it."""
+    if isinstance(exc, HybridvizError):
+        return f"cannot run: {exc}"
+    # A bug in one mode's run must not take the other rows with it.
+    return (f"cannot run: the simulation failed ({type(exc).__name__}: {exc}); this is a bug in hybridviz, "
+            "please report it")
 
 
 def _trace(sim: Simulation) -> Trace:
