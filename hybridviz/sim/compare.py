@@ -1,8 +1,8 @@
 """The four controllers side by side: the same task run headless in every mode (the lesson's step 8).
 
-Each mode is one :class:`~hybridviz.sim.plant.Simulation` of the scene, built and stepped as
-``python app.py simulate`` builds and steps it, so its summary is that command's; the traces are every
-``record_every``-th step. A mode the scene cannot run is a row that says why. The sentences compare each
+Each mode is one :class:`~hybridviz.sim.plant.Simulation` of the scene, built as ``python app.py
+simulate`` builds it and stepped as far (in chunks, the modes in turn: the same steps), so its summary
+is that command's; the traces are every ``record_every``-th step. A mode the scene cannot run is a row that says why. The sentences compare each
 mode with ``west_asada``, the paper's controller, and give the paper's reason for what they show.
 """
 
