@@ -105,6 +105,8 @@ def test_the_jig_hand_orders_the_controllers_as_the_paper_says():
     # no_force does not regulate the force: the 20 N it should press with are missing.
     assert no_force.summary["force_error_rms"] > 10.0 and not no_force.force_ok
     assert "force" in no_force.sentence.split(":")[0]
+    # lessons/jig_hand.toml, step 8: P_ap keeps the foot down; without the force loop the foot lifts off.
+    assert p_ap.summary["time_without_contact"] == 0.0 and no_force.summary["time_without_contact"] > 0.0
 
 
 def test_an_impossible_task_is_a_row_in_every_mode_not_an_exception():

@@ -430,3 +430,23 @@ def test_ticking_the_feasible_tasks_of_the_jig_hand(shipped, jig):
     assert answer.feasible == (True, False, False, True) and answer.score == 0.25
     with pytest.raises(lesson.LessonError, match="indices below 4"):
         lesson.score_choices(question, {7}, table)
+
+
+def test_what_the_jig_hand_lesson_says_is_true(shipped, jig):
+    """The sentences of lessons/jig_hand.toml, checked on the mechanism."""
+    scene, mechanism, settings, _ = jig
+    text = {s.id: s.text for s in shipped["jig_hand"].steps}
+    right = analyze(mechanism, mechanism.q_start, (0.02, 0.0, 0.0), settings)
+    # Step 2: "Drag the gizmo to the right: dr' ... comes out shorter in x and turned".
+    assert "shorter in x and turned" in text["allowable_motion"]
+    assert 0.0 < right.dr_allowable[0] < 0.02 and abs(right.dr_allowable[2]) > 1e-4
+    assert np.abs(right.J_c @ right.dtheta_allowable).max() < 1e-12  # and stays on the constraint
+    # Step 4: "dr'' is unique: any generalized inverse gives the same end-effector motion".
+    assert "any generalized inverse gives the same" in text["filter"]
+    other = analyze(mechanism, mechanism.q_start, scene.dr, dataclasses.replace(settings, inverse="one_two"))
+    first = analyze(mechanism, mechanism.q_start, scene.dr, settings)
+    np.testing.assert_allclose(other.dr_filtered, first.dr_filtered, atol=1e-12)
+    assert np.abs(other.dr_allowable - first.dr_allowable).max() > 1e-4  # dr' does depend on it
+    # Step 7: "moves the part 0.3 m along the surface while pressing with 20 N".
+    assert "0.3 m along the surface while pressing with 20 N" in text["controller"]
+    assert scene.task.waypoints[-1] == (0.3, 0.0, 0.0) and scene.task.force == (0.0, -20.0, 0.0)
