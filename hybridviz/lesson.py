@@ -187,7 +187,11 @@ EQUATIONS = {
                f"<mo>]</mo><mo>+</mo><mi>g</mi><mo>(</mo><mi>θ</mi><mo>)</mo><mo>,</mo><mspace width='1em'/>"
                f"{_s('F', 'f')}{_s('τ', 'f')}{_EQ}{{tau_filtered}}",
 }
-EQUATIONS = {name: f'<math xmlns="{MATHML_NS}" display="block">{body}</math>' for name, body in EQUATIONS.items()}
+# The templates' own fences enclose symbols only: they keep their size (else a fence stretches to the
+# tallest thing in its row, a matrix further on). The brackets of a live matrix stretch around it.
+EQUATIONS = {name: f'<math xmlns="{MATHML_NS}" display="block">'
+                   + re.sub(r"<mo>([()\[\]‖])</mo>", r'<mo stretchy="false">\1</mo>', body) + "</math>"
+             for name, body in EQUATIONS.items()}
 """The paper's equations by name, as MathML templates with placeholders for the live numbers."""
 
 
