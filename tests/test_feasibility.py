@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import numpy as np
@@ -255,3 +256,13 @@ def test_the_figure_along_a_path_is_the_maps(setup):
     path = np.array([s.q for s in result.samples])
     np.testing.assert_allclose(feasibility.conditioning_along(mechanism, path, settings),
                                [s.value for s in result.samples], rtol=1e-12, atol=1e-15)
+
+
+def test_the_verdicts_do_not_depend_on_the_generalized_inverse(setup):
+    """range(P_ap) = null(J_c) for every 1,2-inverse (the reading notes), so feasibility is the same."""
+    _, mechanism, settings, table = setup
+    other = feasibility.feasibility_table(mechanism, mechanism.q_start,
+                                          dataclasses.replace(settings, inverse="one_two"))
+    assert [(r.position_feasible, r.force_feasible) for r in other.rows] == \
+        [(r.position_feasible, r.force_feasible) for r in table.rows]
+    assert all(r.settings.inverse == "one_two" for r in other.rows)
