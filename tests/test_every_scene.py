@@ -114,7 +114,10 @@ def test_infeasible_default_is_refused_with_the_analysis_reason():
                           cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode == 2
     lines = done.stderr.strip().splitlines()
-    assert len(lines) == 1 and "Position task impossible" in lines[0] and "infeasible_default" in lines[0], lines
+    # Refused where it is first seen (loading, or simulate's own check): one line naming the file and the
+    # essential variables, never "diverged (Singular matrix)".
+    assert len(lines) == 1 and "infeasible_default" in lines[0] and "essential" in lines[0], lines
+    assert "diverged" not in lines[0]
 
 
 # --------------------------------------------------------------------------- Raibert and Craig
