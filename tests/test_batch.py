@@ -48,9 +48,14 @@ def every_group_in_lock_step(monkeypatch, request):
 
 
 def _rotated(scene):
-    """The scene with its first robot's base turned and moved (placements with angles)."""
+    """The scene with its first robot's base turned and moved (placements with angles); the loops close
+    from the file's angles by more than a scene file may ask (scene.CLOSURE_LIMIT), so the limit is lifted,
+    and a hole is made longer so that the peg starts inside it (scene validation)."""
     robot = dataclasses.replace(scene.robots[0], base_angle=0.3, base=(0.05, -0.02))
-    return dataclasses.replace(scene, robots=(robot, *scene.robots[1:]))
+    # A hole's mouth moved 10 cm out along its axis and its depth 20 cm longer: the peg still starts in it.
+    features = tuple(dataclasses.replace(f, point=tuple(np.subtract(f.point, np.multiply(0.1, f.direction))),
+                                         depth=f.depth + 0.2) if f.type == "hole" else f for f in scene.features)
+    return dataclasses.replace(scene, robots=(robot, *scene.robots[1:]), features=features, closure_limit=3.0)
 
 
 def _settings(scene, choice):
