@@ -283,7 +283,7 @@ def test_bench_skips_a_broken_scene_file_and_times_the_rest(capsys, monkeypatch,
     assert [r["scene"] for r in report["scenes"]] == ["peg_in_hole"]
     assert len(report["skipped"]) == 1 and report["skipped"][0]["scene"] == "broken"
     assert "broken.toml" in report["skipped"][0]["error"] and "\n" not in report["skipped"][0]["error"]
-    assert [s["scene"] for s in report["structures"]] == ["arm4_hole", "two_robots_3_2"]
+    assert [s["scene"] for s in report["structures"]] == ["arm4_jig", "arm4_hole", "two_robots_3_2"]
     for s in report["structures"]:
         assert 0 < s["control_step"]["median_us"] <= s["control_step"]["p95_us"]
     cmd = report["simulate_command"]

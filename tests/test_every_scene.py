@@ -50,7 +50,8 @@ def _assert_succeeds(sim: Simulation, what: str) -> None:
 
 
 # ------------------------------------------------------------------- scene files, one per failure
-@pytest.mark.parametrize("name", ["arm4_hole", "arm2_surface", "two_robots_3_2", "braced_peg", "rising_table"])
+@pytest.mark.parametrize("name", ["arm4_hole", "arm4_jig", "arm2_surface", "two_robots_3_2", "braced_peg",
+                                  "rising_table"])
 def test_scene_that_once_failed_now_simulates_within_bounds(name):
     sim = _run(load_scene(SCENES / f"{name}.toml"))
     _assert_succeeds(sim, name)

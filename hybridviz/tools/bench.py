@@ -478,7 +478,8 @@ def _scenes(args: argparse.Namespace) -> list[str]:
     return chosen
 
 
-STRUCTURES = (("4-link arm, peg in a hole", "arm4_hole.toml"),
+STRUCTURES = (("4-link arm braced by a jig hand", "arm4_jig.toml"),
+              ("4-link arm, peg in a hole", "arm4_hole.toml"),  # an arbitrary direction: the reference step
               ("two robots of 3 and 2 links", "two_robots_3_2.toml"))
 """Scenes beyond the shipped ones whose control step the bench times (files in ``tests/scenes/``)."""
 STRUCTURES_DIR = SCENES_DIR.parent / "tests" / "scenes"
