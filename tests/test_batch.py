@@ -417,8 +417,11 @@ def test_mixed_choices_step_in_one_lock_step_as_each_alone(mix, mode, monkeypatc
     with monkeypatch.context() as patch:
         sizes, stepped_alone = _count_groups(patch)
         schedule(batched, batch.step_many)
-    assert sizes == [5, 4, 5, 5], "every call one lock-step of all the simulations it steps"
-    assert stepped_alone == [], "no simulation stepped alone"
+    if mode != "selection":  # Raibert-Craig's I - S follows the essential motions: equal choices group
+        assert sizes == [5, 4, 5, 5], "every call one lock-step of all the simulations it steps"
+        assert stepped_alone == [], "no simulation stepped alone"
+    else:  # Raibert-Craig's I - S follows each one's essential motions: each steps on its own
+        assert sizes == [], "selection steps each simulation with Simulation.step"
     schedule(alone, _alone)
     schedule(reference, _alone)
     for i, (sim, other, ref) in enumerate(zip(batched, alone, reference)):

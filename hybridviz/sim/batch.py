@@ -106,13 +106,11 @@ def _group_key(sim: Simulation, count) -> tuple | None:
     if (not sim.fast or "filters" in controller.__dict__ or int(count) != count or count < 1
             or np.any(controller.passive[:controller.n_robot])
             or controller._moving or controller.task_rank < 3
-            or (controller.mode == "selection" and not controller._selection_at_ee)
+            or controller.mode == "selection"
             or kinematics_of(sim.mechanism, controller) is None):
-        return None  # (a moving feature, fewer joints than task coordinates, a selection force carried
-        # to the end effector: the controller's own step, as Controller._update_reference has them)
+        return None  # (a moving feature, fewer joints than task coordinates, Raibert-Craig's I - S from
+        # each one's essential motions: the controller's own step, as Controller._update_reference has them)
     axes = controller.essential_axes
-    if controller.mode == "selection":  # I - S follows the essential motions: equal choices only
-        return (sim.scene, controller.mode, _choice(controller))
     if axes is not None and len(set(axes)) == len(axes):  # axes of the task frame: any mix (masks)
         return (sim.scene, controller.mode)
     return (sim.scene, controller.mode, _choice(controller))  # general directions: equal choices only
