@@ -123,8 +123,8 @@ class MotionFilter:
 
     ``dtheta'' = F_p J_t_request dr`` is the filtered joint motion for a requested end-effector motion
     ``dr`` (3,); ``dr'' = J_t dtheta''``. jP_ep and F_p: shape (n, n); J_t_request: shape (n, 3).
-    workspace: True when J_t has rank < 3 here, so the essential motions are taken in workspace
-    coordinates (see ``motion_filter``).
+    workspace: True when the essential motions were taken in workspace coordinates (the form for an
+    end effector with fewer independent motions than coordinates: ``essential_motion_request``).
     """
 
     jP_ep: np.ndarray

@@ -236,9 +236,10 @@ def load_scene(name_or_path: str | Path, directory: Path | str = SCENES_DIR) -> 
 
 
 def decode(data: bytes, source: str) -> str:
-    """Return the UTF-8 text of a scene file, or raise SceneError saying where it is not UTF-8."""
+    """Return the UTF-8 text of a scene file (a leading byte-order mark, as some editors write, is
+    dropped), or raise SceneError saying where it is not UTF-8."""
     try:
-        return data.decode("utf-8")
+        return data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         line = data.count(b"\n", 0, exc.start) + 1
         column = exc.start - (data.rfind(b"\n", 0, exc.start) + 1) + 1

@@ -87,6 +87,12 @@ def test_a_latin1_file_is_refused_with_where_it_is_not_utf8(tmp_path):
                                "UTF-8 (a Latin-1 editor writes accents this way)")
 
 
+def test_a_utf8_file_with_a_byte_order_mark_loads(tmp_path):
+    path = tmp_path / "bom.toml"
+    path.write_bytes(b"\xef\xbb\xbf" + JIG.replace("Jig hand on a surface", "Main gabarit à surface").encode())
+    assert load_scene(path).title == "Main gabarit à surface"
+
+
 def test_unreadable_paths_are_one_line(tmp_path):
     with pytest.raises(SceneError, match="cannot read the file"):
         load_scene(tmp_path / "missing.toml")
