@@ -82,3 +82,20 @@ def test_inclined_surface_in_its_own_frame():
     f_made = np.linalg.lstsq(J_c.T, a.tau_filtered, rcond=None)[0]
     assert math.isclose(normal @ f_made, normal @ np.array(scene.contact_force), rel_tol=1e-9)
     assert math.isclose(normal @ np.array(scene.contact_force), -20.0, rel_tol=1e-12)
+
+
+def test_closure_limit_is_a_scene_field_with_a_default_of_0_2_rad():
+    """The jig hand's shoulder written 0.3 rad off lifts the foot 0.39 m: closing the loop turns the
+    shoulder by 0.24 rad, more than 0.2, and the file is refused; with closure_limit = 0.6 it loads,
+    closed, as the teacher asked."""
+    from hybridviz.scene import parse_scene
+
+    text = Path(load_scene("jig_hand").source).read_text().replace("q = 1.095", "q = 1.4")
+    with pytest.raises(HybridvizError) as info:
+        Mechanism(parse_scene(text, "jig", source="jig.toml"))
+    assert str(info.value) == (
+        "jig.toml: field 'robots[0].links[0].q': closing the loops turns joint 'shoulder' by -0.243 rad "
+        "(-14 degrees) from the file's value, more than closure_limit = 0.2 rad: at the file's angles contact "
+        "'foot' is 0.39 m from the surface; put the joints where the contacts close (or raise closure_limit)")
+    loose = Mechanism(parse_scene("closure_limit = 0.6\n" + text, "jig", source="jig.toml"))
+    assert np.max(np.abs(loose.closure_residual(loose.q_start))) < 1e-10
