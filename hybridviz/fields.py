@@ -42,11 +42,11 @@ class Fields:
         return self.raw[key]
 
     def string(self, key: str, default: Any = None, choices: tuple[str, ...] | None = None,
-               max_length: int = 200) -> str:
+               max_length: int | None = None) -> str:
         value = self._get(key, REQUIRED if default is None else default)
         if not isinstance(value, str) or not value:
             raise FieldError(self._name(key), f"expected a non-empty string, got {_short(value)}")
-        if len(value) > max_length:
+        if max_length is not None and len(value) > max_length:
             raise FieldError(self._name(key), f"expected at most {max_length} characters, got {len(value)}")
         if choices is not None and value not in choices:
             raise FieldError(self._name(key), f"expected one of {', '.join(choices)}, got {_short(value)}")

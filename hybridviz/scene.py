@@ -262,7 +262,7 @@ def parse_scene(text: str, scene_id: str, source: str = "<string>") -> Scene:
 
 
 def _build_scene(f: Fields, scene_id: str, source: str) -> Scene:
-    title = f.string("title")
+    title = f.string("title", max_length=200)
     description = f.string("description", default=" ", max_length=10_000).strip()
     gravity = f.vector("gravity", 2, default=(0.0, -9.81), bound=MAX_GRAVITY, units="m/s^2")
     dt = f.number("dt", default=0.001, minimum=DT_RANGE[0], maximum=DT_RANGE[1], unit="s")
