@@ -35,7 +35,7 @@ class Settings:
     def from_scene(scene: Scene) -> "Settings":
         """Return the scene's default settings."""
         return Settings(
-            essential_position=position_columns(scene.essential_position),
+            essential_position=position_columns(scene.essential_position, scene),
             essential_force=force_columns(scene, scene.essential_force),
             contact_force=tuple(scene.contact_force),
             inverse="moore_penrose",
@@ -46,43 +46,48 @@ class Settings:
         """Return a copy with essential variables given by axis names."""
         new = self
         if position is not None:
-            new = replace(new, essential_position=position_columns(position))
+            new = replace(new, essential_position=position_columns(position, scene))
         if force is not None:
             new = replace(new, essential_force=force_columns(scene, force))
         return new
 
 
-def position_columns(names) -> tuple[tuple[float, ...], ...]:
-    """Return the columns of E_p for essential position axis names from ``x y phi``."""
+def position_columns(names, scene: Scene | None = None) -> tuple[tuple[float, ...], ...]:
+    """Return the columns of E_p for essential position names: ``x y phi``, and with `scene` its
+    features' own axes (``hole.axis``, ``surface.normal``...: ``Scene.position_directions``)."""
+    directions = (scene.position_directions() if scene is not None
+                  else {a: tuple(float(i == j) for i in range(3)) for j, a in enumerate(POSITION_AXES)})
     columns = []
     for name in names:
-        if name not in POSITION_AXES:
-            raise SettingsError(f"unknown essential position {name!r}: use names from x, y, phi")
-        columns.append(tuple(float(i == POSITION_AXES.index(name)) for i in range(3)))
+        if name not in directions:
+            raise SettingsError(f"unknown essential position {name!r}: use names from {', '.join(directions)}")
+        columns.append(directions[name])
     return tuple(columns)
 
 
 def force_columns(scene: Scene, names) -> tuple[tuple[float, ...], ...]:
-    """Return the columns of E_f for essential force axis names (``fx fy mz``, ``CONTACT.fx``...)."""
-    axes = scene.force_axis_names()
+    """Return the columns of E_f for essential force names (``fx fy mz``, ``CONTACT.fx``..., and the
+    contact features' own axes such as ``normal`` or ``CONTACT.axis``: ``Scene.force_directions``)."""
+    directions = scene.force_directions()
     columns = []
     for name in names:
-        if name not in axes:
-            raise SettingsError(f"unknown essential force {name!r}: use names from {', '.join(axes)}")
-        columns.append(tuple(float(i == axes.index(name)) for i in range(len(axes))))
+        if name not in directions:
+            raise SettingsError(f"unknown essential force {name!r}: use names from {', '.join(directions)}")
+        columns.append(directions[name])
     return tuple(columns)
 
 
-def column_names(columns, axes: tuple[str, ...]) -> tuple[str, ...]:
-    """Name each unit column by its axis, or describe a general direction by its numbers."""
+def column_names(columns, axes) -> tuple[str, ...]:
+    """Name each column: by its axis (`axes`, a tuple of unit-axis names or a mapping name -> direction),
+    or describe a general direction by its numbers."""
+    if not isinstance(axes, dict):
+        axes = {a: tuple(float(i == j) for i in range(len(axes))) for j, a in enumerate(axes)}
+    named = [(name, np.asarray(d, dtype=float)) for name, d in axes.items()]
     names = []
     for col in columns:
         col = np.asarray(col, dtype=float)
-        hits = np.flatnonzero(np.abs(col) > 1e-12)
-        if len(hits) == 1 and abs(col[hits[0]] - 1.0) < 1e-12:
-            names.append(axes[hits[0]])
-        else:
-            names.append("(" + ", ".join(f"{v:.3g}" for v in col) + ")")
+        match = next((name for name, d in named if d.shape == col.shape and np.abs(d - col).max() < 1e-12), None)
+        names.append(match if match is not None else "(" + ", ".join(f"{v:.3g}" for v in col) + ")")
     return tuple(names)
 
 
@@ -101,7 +106,7 @@ class Checks:
     residuals_force: dict[str, float]  # the force analogue for F_f
     work: float  # tau_filtered . dtheta_filtered: allowable force does no work on allowable motion
     ranks: dict[str, int]
-    singular: bool  # J_t or J_c lost rank at this configuration
+    singular: bool  # J_t or J_c has less than its structural rank here (Mechanism.structural_ranks)
     warnings: tuple[str, ...] = ()
     notes: tuple[str, ...] = ()  # facts worth showing beside the verdict that are not problems
 
@@ -138,6 +143,7 @@ class Analysis:
     J_t: np.ndarray  # (3, n)
     J_c: np.ndarray  # (3k, n)
     J_t_pinv: np.ndarray  # (n, 3)
+    J_t_request: np.ndarray  # (n, 3) dtheta_r = J_t_request dr: J_t^+, or the workspace form (method)
     P_ap: np.ndarray  # (n, n) eq. (11)
     P_af: np.ndarray  # (n, n) eq. (12)
     P_af_active: np.ndarray  # (n, n) onto span(A) ∩ range(P_af): forces the active joints can make
@@ -151,14 +157,14 @@ class Analysis:
     F_f: np.ndarray  # (n, n) eq. (30) on the active force space
     wP_ap: np.ndarray  # (3, 3) eq. (17)
     wP_af: np.ndarray  # (3k, 3k) eq. (18)
-    wF_p: np.ndarray  # (3, 3) J_t F_p J_t^+: the filter seen at the end effector
+    wF_p: np.ndarray  # (3, 3) J_t F_p J_t_request: the filter seen at the end effector, dr'' = wF_p dr
     allowable_twist_basis: np.ndarray  # (3, r) orthonormal basis of range(J_t P_ap): allowable ee motions
     essential_twist_basis: np.ndarray  # (3, alpha) orthonormal basis of range(E_p)
     selection_I_minus_S: np.ndarray | None  # Raibert-Craig I - S in world axes, when it applies
     dr: np.ndarray  # (3,) requested end-effector motion
-    dr_allowable: np.ndarray  # (3,) dr' = J_t P_ap J_t^+ dr
-    dr_filtered: np.ndarray  # (3,) dr'' = J_t F_p J_t^+ dr
-    dtheta_requested: np.ndarray  # (n,) J_t^+ dr
+    dr_allowable: np.ndarray  # (3,) dr' = J_t P_ap dtheta_r
+    dr_filtered: np.ndarray  # (3,) dr'' = J_t F_p dtheta_r
+    dtheta_requested: np.ndarray  # (n,) J_t_request dr (J_t^+ dr when J_t has full row rank)
     dtheta_allowable: np.ndarray  # (n,) P_ap dtheta_r
     dtheta_filtered: np.ndarray  # (n,) F_p dtheta_r
     contact_force: np.ndarray  # (3k,) requested contact wrench f_c
@@ -364,8 +370,9 @@ def _with_scene_settings(mechanism: Mechanism, settings: Settings) -> _PerSettin
     out = _PerSettings(
         E_p=E_p, E_f=E_f, wP_ep=method.essential_projector(E_p), wP_ef=method.essential_projector(E_f),
         essential_twist_basis=linalg.range_basis(E_p),
-        contact_force=f_c, position_names=column_names(settings.essential_position, POSITION_AXES),
-        force_names=column_names(settings.essential_force, mechanism.scene.force_axis_names()),
+        contact_force=f_c,
+        position_names=column_names(settings.essential_position, mechanism.scene.position_directions()),
+        force_names=column_names(settings.essential_force, mechanism.scene.force_directions()),
         inverse=settings.inverse,
     )
     _freeze(vars(out))
@@ -392,12 +399,14 @@ def _with_configuration(mechanism: Mechanism, q: np.ndarray, inverse: str) -> _P
         r_ap, r_af = n - r_c, r_c
     else:
         r_ap, r_af = linalg.ranks(np.stack([P_ap, P_af]))
+    # A rank the structure always has (a 2-joint arm's J_t: 2) is no singularity; a lost one is.
+    s_t, s_c = mechanism.structural_ranks["J_t"], mechanism.structural_ranks["J_c"]
     warnings = []
-    if r_t < 3:
-        warnings.append(f"The arm is at a singular configuration: J_t has rank {r_t} < 3, "
+    if r_t < s_t:
+        warnings.append(f"The arm is at a singular configuration: J_t has rank {r_t} here, {s_t} elsewhere, "
                         "so some end-effector motions cannot be requested at all.")
-    if r_c < k3:
-        warnings.append(f"The contact Jacobian lost rank ({r_c} < {k3}): the constraint is "
+    if r_c < s_c:
+        warnings.append(f"The contact Jacobian lost rank ({r_c} here, {s_c} elsewhere): the constraint is "
                         "at a singular configuration.")
     out = _PerQ(
         J_t=J_t, J_c=J_c, J_t_pinv=J_t_pinv, J_c_pinv_T=J_c_pinv_T,
@@ -407,7 +416,7 @@ def _with_configuration(mechanism: Mechanism, q: np.ndarray, inverse: str) -> _P
         T_world_ee=mechanism.end_effector_pose(q), selection=selection_matrix(mechanism, q),
         J_t_P_ap=J_t_P_ap, allowable_twist_basis=linalg.range_basis(J_t_P_ap),
         ranks={"J_t": r_t, "J_c": r_c, "P_ap": r_ap, "P_af": r_af, "P_af_active": V_in.shape[1]},
-        J_c_P_ap=_max_abs(J_c @ P_ap), warnings=tuple(warnings), singular=bool(r_t < 3 or r_c < k3),
+        J_c_P_ap=_max_abs(J_c @ P_ap), warnings=tuple(warnings), singular=bool(r_t < s_t or r_c < s_c),
         joint_names=tuple(j.name for j in mechanism.joints), active=mechanism.active.copy(),
     )
     _freeze(vars(out))
@@ -417,7 +426,14 @@ def _with_configuration(mechanism: Mechanism, q: np.ndarray, inverse: str) -> _P
 def _with_settings(mechanism: Mechanism, g: _PerQ, s: _PerSettings) -> _Part:
     """Return the filters (19), (20), (29), (30), their checks, and the matrix W of the dr part."""
     n = mechanism.n
-    jP_ep = g.J_t_pinv @ s.wP_ep @ g.J_t
+    # The paper's choice of coordinates by the structure: joint space (19) when the end effector has 3
+    # independent motions (a singular configuration of such an arm stays a warning), workspace
+    # coordinates when it has fewer at every configuration (method.essential_motion_request).
+    workspace = mechanism.structural_ranks["J_t"] < 3
+    if not workspace:
+        jP_ep, J_r = g.J_t_pinv @ s.wP_ep @ g.J_t, g.J_t_pinv  # (19), and dtheta_r = J_t^+ dr
+    else:
+        jP_ep, J_r, _ = method.essential_motion_request(g.J_t, s.wP_ep, g.J_t_pinv, workspace=True)
     jP_ef = g.J_c.T @ s.wP_ef @ g.J_c_pinv_T
     # One SVD call: the products inverted in (29) and (30), and J_t P_ap (padded) for its rank.
     M = np.zeros((3, n, n))
@@ -433,9 +449,11 @@ def _with_settings(mechanism: Mechanism, g: _PerQ, s: _PerSettings) -> _Part:
         r_p, r_f = s.E_p.shape[1], s.E_f.shape[1]
     else:
         r_p, r_f = linalg.ranks(np.stack([jP_ep, jP_ef]))
+    # In workspace coordinates every essential motion is required, also one that J_t cannot make.
+    required_p = s.E_p.shape[1] if workspace else r_p
     F_p = g.P_ap @ G_p @ jP_ep
     F_f = g.P_af_active @ G_f @ jP_ef
-    wF_p = g.J_t @ F_p @ g.J_t_pinv
+    wF_p = g.J_t @ F_p @ J_r
     tau_r = g.J_c.T @ s.contact_force
     tau_f = F_f @ tau_r
     ranks = {**g.ranks, "J_t P_ap": r_tap, "jP_ep": r_p, "jP_ep P_ap": r_pa, "jP_ef": r_f,
@@ -443,7 +461,9 @@ def _with_settings(mechanism: Mechanism, g: _PerQ, s: _PerSettings) -> _Part:
     # One projector per essential direction, built only if a reason must name the blocked ones.
     position = method.motion_feasibility(
         jP_ep, g.P_ap, r_tap, s.position_names,
-        (g.J_t_pinv @ method.essential_projector(e[:, None]) @ g.J_t for e in s.E_p.T), ranks=(r_p, r_pa))
+        (method.essential_motion_request(g.J_t, method.essential_projector(e[:, None]), g.J_t_pinv,
+                                         workspace=workspace)[0]
+         for e in s.E_p.T), ranks=(required_p, r_pa))
     force = method.force_feasibility(
         jP_ef, g.P_af_active, ranks["P_af_active"], s.force_names,
         (g.J_c.T @ method.essential_projector(e[:, None]) @ g.J_c_pinv_T for e in s.E_f.T), ranks=(r_f, r_fa))
@@ -467,25 +487,27 @@ def _with_settings(mechanism: Mechanism, g: _PerQ, s: _PerSettings) -> _Part:
         residuals_force={"eq22": _norm(g.P_af_active @ t - t), "eq23": _norm(jP_ef @ (t - tau_r)),
                          "eq24": e[5], "eq25": e[7]},
         work=0.0, ranks=ranks, singular=g.singular, warnings=g.warnings,
-        notes=_projector_note(g.wP_ap, r_tap),
+        notes=(_projector_note(g.wP_ap, r_tap) + _workspace_note(mechanism, workspace)
+               + _model_notes(mechanism.scene)),
     )
-    # Rows of W, each block applied to dr: dtheta_r = J_t^+ dr, dtheta' = P_ap dtheta_r,
+    # Rows of W, each block applied to dr: dtheta_r = J_t_request dr, dtheta' = P_ap dtheta_r,
     # dtheta'' = F_p dtheta_r, dr' = J_t dtheta', dr'' = J_t dtheta'', then the residual vectors of
     # (22) (P_ap - I) dtheta'' and (23) jP_ep (dtheta'' - dtheta_r), and the essential errors
     # wP_ep (dr' - dr), wP_ep (dr'' - dr).
-    dtheta_a = g.P_ap @ g.J_t_pinv
-    dtheta_f = F_p @ g.J_t_pinv
-    W = np.concatenate([g.J_t_pinv, dtheta_a, dtheta_f, g.wP_ap, wF_p, g.P_ap @ dtheta_f - dtheta_f,
-                        jP_ep @ (dtheta_f - g.J_t_pinv), s.wP_ep @ g.wP_ap - s.wP_ep,
+    dtheta_a = g.P_ap @ J_r
+    dtheta_f = F_p @ J_r
+    wP_ap_r = g.J_t @ dtheta_a if workspace else g.wP_ap  # dr' = J_t P_ap dtheta_r
+    W = np.concatenate([J_r, dtheta_a, dtheta_f, wP_ap_r, wF_p, g.P_ap @ dtheta_f - dtheta_f,
+                        jP_ep @ (dtheta_f - J_r), s.wP_ep @ wP_ap_r - s.wP_ep,
                         s.wP_ep @ wF_p - s.wP_ep])
     matrices = dict(
-        J_t=g.J_t, J_c=g.J_c, J_t_pinv=g.J_t_pinv, P_ap=g.P_ap, P_af=g.P_af, P_af_active=g.P_af_active,
+        J_t=g.J_t, J_c=g.J_c, J_t_pinv=g.J_t_pinv, J_t_request=J_r, P_ap=g.P_ap, P_af=g.P_af, P_af_active=g.P_af_active,
         E_p=s.E_p, E_f=s.E_f, wP_ep=s.wP_ep, jP_ep=jP_ep, F_p=F_p, wP_ef=s.wP_ef, jP_ef=jP_ef, F_f=F_f,
         wP_ap=g.wP_ap, wP_af=g.wP_af, wF_p=wF_p, selection_I_minus_S=g.selection,
         allowable_twist_basis=g.allowable_twist_basis, essential_twist_basis=s.essential_twist_basis,
         contact_force=s.contact_force, tau_requested=tau_r, tau_filtered=tau_f,
     )
-    _freeze({"jP_ep": jP_ep, "jP_ef": jP_ef, "F_p": F_p, "F_f": F_f, "wF_p": wF_p, "tau_r": tau_r,
+    _freeze({"jP_ep": jP_ep, "J_t_request": J_r, "jP_ef": jP_ef, "F_p": F_p, "F_f": F_f, "wF_p": wF_p, "tau_r": tau_r,
              "tau_f": tau_f, "W": W})
     return _Part(
         scene_id=mechanism.scene.id, joint_names=g.joint_names, active=g.active,
@@ -503,6 +525,33 @@ def _projector_note(wP_ap: np.ndarray, dof: int) -> tuple[str, ...]:
             "some joints (virtual joints, another robot's) do not move the end effector, so J_t+ J_t is "
             "not the identity. The allowable end-effector motions are range(J_t P_ap), "
             f"{dof}-dimensional; the twist-space view draws that subspace.",)
+
+
+def _workspace_note(mechanism: Mechanism, workspace: bool) -> tuple[str, ...]:
+    """Say so when the essential motions are taken in workspace coordinates (J_t of rank < 3)."""
+    rank_t = mechanism.structural_ranks["J_t"]
+    if not workspace:
+        return ()
+    return (f"The end effector has {rank_t} independent motions (J_t has rank {rank_t} at every "
+            "configuration), fewer than its 3 coordinates, so J_t+ dr cannot keep every requested motion. "
+            "As the paper does for fewer joints than task coordinates, the essential motions are requested in "
+            "workspace coordinates: dtheta_r = J_t+ dr + X+ (I - J_t J_t+) dr with X = wP_ep J_t, "
+            "jP_ep = X+ X, and dr'' keeps the essential part of dr.",)
+
+
+def _model_notes(scene: Scene) -> tuple[str, ...]:
+    """Say where a scene steps outside the paper's model: friction, and a constraint that moves."""
+    notes = []
+    for feature in scene.features:
+        if feature.friction > 0:
+            notes.append(f"Feature {feature.name!r} has friction {feature.friction:g}: the paper's model is "
+                         "frictionless, so the allowable forces here leave out the tangential force friction "
+                         "adds (up to the friction coefficient times the normal force).")
+        if any(feature.velocity):
+            notes.append(f"Feature {feature.name!r} moves at ({feature.velocity[0]:g}, {feature.velocity[1]:g}) "
+                         "m/s: these matrices are those of this instant; following the constraint is the "
+                         "controller's feedforward J_c+ v_c (FFA in the paper).")
+    return tuple(notes)
 
 
 def _freeze(fields: dict) -> None:
