@@ -501,7 +501,8 @@ def test_set_gui_prop_stores_and_sends_what_vipers_setter_does():
 
 def test_a_hidden_ghost_sends_nothing_and_shows_the_latest_drag_when_shown_again():
     """While a simulation drives the arm its ghosts are hidden: a drag then poses them for nobody, so
-    it sends no ghost message; shown again, each ghost is at the last drag's q + dtheta."""
+    it sends no ghost message; shown again, each ghost is where the last drag's motion along the
+    constraint ends (session.motions: the allowable one, then the filtered one)."""
     import viser
 
     from hybridviz.ui.session import HeadlessOwner, Session
@@ -524,11 +525,13 @@ def test_a_hidden_ghost_sends_nothing_and_shows_the_latest_drag_when_shown_again
         assert len(sent) > 0, "the drags themselves were drawn"
         session.show_ghosts(True)
         analysis = session.analysis
-        for ghost in session.ghosts:
+        filtered, allowable = session.motions(analysis)
+        for ghost, end in zip(session.ghosts, (allowable, filtered)):
             assert ghost.handle.visible
-            poses = session.mechanism.link_poses(analysis.q + getattr(analysis, ghost.attribute))
-            expected = np.array([(poses[link][0][0], poses[link][0][1], 0.0) for link in ghost.links], np.float32)
-            np.testing.assert_array_equal(ghost.handle.batched_positions, expected)
+            poses = session.mechanism.link_poses(end.q)
+            links = [(robot.name, link.name) for robot in session.scene.robots for link in robot.links]
+            expected = np.array([(poses[link][0][0], poses[link][0][1], 0.0) for link in links], np.float32)
+            np.testing.assert_array_equal(ghost.handle.batched_positions[:len(links)], expected)
         assert any(getattr(m, "name", None) in ghost_names for m in sent[len(ghost_updates):])
     finally:
         server.stop()

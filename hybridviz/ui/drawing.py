@@ -238,62 +238,84 @@ except ImportError:  # another viser: the public setters
 
 
 class GhostArm:
-    """A translucent arm at ``q + dtheta`` for one of the analysis's joint motions.
+    """A translucent copy of every moving body (links, legs, pegs, held objects) at a configuration:
+    where a motion along the constraint ends (:mod:`hybridviz.motion`).
 
-    One node for the whole arm: every link is an instance of one unit bar (x from 0 to 1), stretched
-    along x to its link's length, so a redraw is one assignment of positions and one of rotations.
+    One node for the whole ghost: every body is an instance of one unit bar (x from 0 to 1, width
+    ``UNIT_WIDTH``), stretched along x to its length and across to its width, so a redraw is one
+    assignment of positions and one of rotations.
     """
 
-    def __init__(self, scene_api, mechanism: Mechanism, name: str, color: tuple[int, int, int],
-                 attribute: str):
+    UNIT_WIDTH = geometry.LINK_WIDTH * 0.7
+
+    def __init__(self, scene_api, mechanism: Mechanism, name: str, color: tuple[int, int, int]):
         self.mechanism = mechanism
-        self.attribute = attribute
-        self.links = [(robot.name, link.name) for robot in mechanism.scene.robots for link in robot.links]
-        self._drawn: bytes | None = None  # q + dtheta on the page
-        self._hidden: Analysis | None = None  # the latest analysis asked for while hidden, if any
+        # Each body: (robot, link) it rides on, its start in the link frame (2,), angle in the link frame.
+        self.bodies: list[tuple[tuple[str, str], tuple[float, float], float]] = []
+        scales = []
+        for robot in mechanism.scene.robots:
+            for link in robot.links:
+                self.bodies.append(((robot.name, link.name), (0.0, 0.0), 0.0))
+                scales.append((link.length, 1.0))
+        for att in mechanism.scene.attachments:
+            if att.shape == "box":
+                c, s = math.cos(att.angle), math.sin(att.angle)
+                hx = att.size[0] / 2.0
+                start = (att.center[0] - c * hx, att.center[1] - s * hx)
+                self.bodies.append(((att.robot, att.link), start, att.angle))
+                scales.append((att.size[0], att.size[1] / self.UNIT_WIDTH))
+            else:
+                d = np.subtract(att.end, att.start)
+                self.bodies.append(((att.robot, att.link), tuple(att.start), math.atan2(d[1], d[0])))
+                scales.append((float(np.hypot(*d)), att.width / self.UNIT_WIDTH))
+        self._drawn: bytes | None = None  # the configuration on the page
+        self._wanted: np.ndarray | None = None  # the configuration asked for (None: nothing to show)
+        self._allowed = True  # False while the simulation drives the arm
         self.handle = None
-        if not self.links:
+        if not self.bodies:
             return
-        lengths = [link.length for robot in mechanism.scene.robots for link in robot.links]
-        unit = geometry.bar((0.0, 0.0), (1.0, 0.0), geometry.LINK_WIDTH * 0.7, color, 0.015)
-        n = len(self.links)
+        unit = geometry.bar((0.0, 0.0), (1.0, 0.0), self.UNIT_WIDTH, color, 0.015)
+        n = len(self.bodies)
         self.handle = scene_api.add_batched_meshes_simple(
             f"/ghost_{name}", unit.vertices.astype(np.float32), unit.faces.astype(np.uint32),
             batched_wxyzs=np.tile(np.array([1.0, 0.0, 0.0, 0.0], np.float32), (n, 1)),
             batched_positions=np.zeros((n, 3), np.float32),
-            batched_scales=np.array([[length, 1.0, 1.0] for length in lengths], np.float32),
+            batched_scales=np.array([[length, width, 1.0] for length, width in scales], np.float32),
             batched_colors=_linear(color),  # instance colours are read as linear, like vertex colours
-            opacity=GHOST_OPACITY, lod="off", flat_shading=True, cast_shadow=False, receive_shadow=False)
+            opacity=GHOST_OPACITY, lod="off", flat_shading=True, cast_shadow=False, receive_shadow=False,
+            visible=False)
 
     def set_visible(self, visible: bool) -> None:
-        """Show or hide the ghost. A hidden ghost is not redrawn (every drag of a playing tab would
-        pose it for nobody); shown again, it is first posed at the latest analysis asked for."""
+        """Allow or forbid showing the ghost (the simulation forbids it while it drives the arm). A
+        forbidden ghost is not redrawn; allowed again, it is first posed where it was last asked."""
+        self._allowed = visible
+        self._show()
+
+    def update(self, q: np.ndarray | None) -> None:
+        """Pose the ghost at configuration `q` (n,), or hide it (None: no motion to show)."""
+        self._wanted = None if q is None else np.asarray(q, dtype=float)
+        self._show()
+
+    def _show(self) -> None:
         if self.handle is None:
             return
-        if visible and self._hidden is not None:
-            analysis, self._hidden = self._hidden, None
-            self._pose(analysis)
-        self.handle.visible = visible
+        visible = self._allowed and self._wanted is not None
+        if visible:
+            self._pose(self._wanted)
+        if bool(self.handle.visible) != visible:
+            self.handle.visible = visible
 
-    def update(self, analysis: Analysis) -> None:
-        """Pose the ghost at ``analysis.q + dtheta`` (while hidden: when it is shown again); nothing
-        to do when that is the one drawn."""
-        if self.handle is not None and not self.handle.visible:
-            self._hidden = analysis
-            return
-        self._pose(analysis)
-
-    def _pose(self, analysis: Analysis) -> None:
-        q = analysis.q + getattr(analysis, self.attribute)
+    def _pose(self, q: np.ndarray) -> None:
         key = q.tobytes()
-        if self.handle is None or key == self._drawn:
+        if key == self._drawn:
             return
         poses = self.mechanism.link_poses(q)
         positions, wxyzs = [], []
-        for link in self.links:
-            origin, angle = poses[link]
-            positions.append((origin[0], origin[1], 0.0))
-            wxyzs.append(geometry.quaternion_z(angle))
+        for link, start, angle in self.bodies:
+            origin, link_angle = poses[link]
+            c, s = math.cos(link_angle), math.sin(link_angle)
+            positions.append((origin[0] + c * start[0] - s * start[1], origin[1] + s * start[0] + c * start[1], 0.0))
+            wxyzs.append(geometry.quaternion_z(link_angle + angle))
         set_props(self.handle, batched_positions=np.array(positions, dtype=np.float32),
                   batched_wxyzs=np.array(wxyzs, dtype=np.float32))
         self._drawn = key
@@ -324,14 +346,15 @@ class VectorArrows:
         p_ee, angle_ee = analysis.T_world_ee
         x0, y0, angle_ee = float(p_ee[0]), float(p_ee[1]), float(angle_ee)
         vectors = [getattr(analysis, key) for key, _, _ in VECTORS]
-        drawn = (x0, y0, angle_ee, *(float(c) for v in vectors for c in v))
+        feasible = bool(analysis.checks.position_feasible)  # infeasible: there is no dr'' to draw
+        drawn = (x0, y0, angle_ee, feasible, *(float(c) for v in vectors for c in v))
         if drawn == self._drawn:
             return
         shown = []
         for i, ((key, _, _), v) in enumerate(zip(VECTORS, vectors)):
             arrow = self.arrows[key]
             vx, vy, z = float(v[0]), float(v[1]), Z_ARROWS + 0.002 * i
-            visible = math.hypot(vx, vy) > MIN_ARROW
+            visible = math.hypot(vx, vy) > MIN_ARROW and (feasible or key != "dr_filtered")
             if visible:
                 set_props(arrow, points=np.array([[[x0, y0, z], [x0 + vx, y0 + vy, z]]], dtype=np.float32))
             shown.append(visible)
@@ -340,6 +363,8 @@ class VectorArrows:
                 arrow.visible = visible
             self._shown = shown
         dphi = np.array([float(v[2]) for v in vectors])[:, None]
+        if not feasible:
+            dphi[2] = 0.0
         angles = angle_ee + dphi * self._arc_t  # (3, segments + 1)
         pts = np.empty(angles.shape + (3,), dtype=np.float32)
         pts[..., 0] = x0 + self._arc_radius * np.cos(angles)
@@ -482,6 +507,13 @@ class TwistSpaceView:
             scene_api.add_label(f"{root}/label_{text}", text, position=pos, font_screen_scale=0.8)
         scene_api.add_label(f"{root}/title", "twist space (Fig. 5, 6)", position=(0.0, -s * 1.45, 0.0),
                             anchor="top-center", font_screen_scale=0.8)
+        self.infeasible = scene_api.add_label(f"{root}/infeasible", "✗ task infeasible: no dr''",
+                                              position=(0.0, s * 1.35, 0.0), anchor="bottom-center",
+                                              font_screen_scale=0.9, visible=False)
+        self.infeasible_box = scene_api.add_line_segments(
+            f"{root}/infeasible_box", points=_cube_edges(s * 1.05).astype(np.float32), colors=(200, 30, 30),
+            thickness=2.0, thickness_units="screen", visible=False)
+        self._drawn_feasible: bool | None = None
         # Labels below the origin (vectors dragged upward stay clear): allowable to the lower right,
         # essential to the lower left (the label_toward directions are those screen directions in
         # inset coordinates). The essential subspace is drawn thinner and on top of the allowable one.
@@ -515,7 +547,14 @@ class TwistSpaceView:
     def update(self, analysis: Analysis) -> None:
         for key, space in self.spaces.items():  # the bases change with q and settings, not with dr
             space.update(getattr(analysis, key))
+        feasible = bool(analysis.checks.position_feasible)
+        if feasible != self._drawn_feasible:
+            self.infeasible.visible = self.infeasible_box.visible = not feasible
+            self._drawn_feasible = feasible
+            self._drawn_vectors = None
         V = np.array([getattr(analysis, key) for key, _, _ in VECTORS], dtype=float)  # (3 vectors, 3)
+        if not feasible:
+            V[2] = 0.0  # no dr'' in an infeasible task
         if V.tobytes() == self._drawn_vectors:
             return
         lengths = np.linalg.norm(V, axis=1)

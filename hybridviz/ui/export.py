@@ -54,9 +54,9 @@ def standalone_html(session) -> str:
         drawing.flat_lighting(api)
         view = drawing.MechanismView(api, session.mechanism)
         view.update(analysis.q)
-        for name, color, attr in (("allowable", "ghost_allowable", "dtheta_allowable"),
-                                  ("filtered", "ghost_filtered", "dtheta_filtered")):
-            drawing.GhostArm(api, session.mechanism, name, drawing.P[color], attr).update(analysis)
+        filtered, allowable = session.motions(analysis)
+        for name, color, end in (("allowable", "ghost_allowable", allowable), ("filtered", "ghost_filtered", filtered)):
+            drawing.GhostArm(api, session.mechanism, name, drawing.P[color]).update(None if end is None else end.q)
         drawing.VectorArrows(api).update(analysis)
         drawing.TwistSpaceView(api, session.inset_origin).update(analysis)
         drawing.ScaleBar(api, (session.view_box[0, 0] + 0.05, session.view_box[0, 1] + 0.08))

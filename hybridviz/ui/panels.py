@@ -115,6 +115,30 @@ def motion_html(analysis: Analysis) -> str:
             f'<th>essential part ({html.escape(essential)})</th></tr>' + "".join(rows) + "</table>")
 
 
+def landing_html(analysis: Analysis, filtered, allowable) -> str:
+    """Return what the first-order numbers above mean for a finite drag, and where the ghosts land:
+    the end of dtheta'' followed along the constraint (what Apply does) and of dtheta'.
+
+    filtered, allowable: :class:`hybridviz.motion.Motion` or None (filtered: the task is infeasible).
+    """
+    lines = ["<b>First order:</b> dr' and dr'' are exact for a small dr. For a finite drag, Apply "
+             "follows dr'' along the constraint in small steps until the essential coordinates reach "
+             "the request; the ghosts show where each motion ends."]
+    if filtered is None:
+        lines.append('<span class="hv-bad" data-landing="infeasible">The task is infeasible: no motion keeps '
+                     "every essential coordinate, so there is no dr'' to follow (untick an essential "
+                     "position).</span>")
+    else:
+        moved = ", ".join(fmt(x) for x in filtered.moved)
+        where = (f"Apply lands at a motion of ({moved}) [m, m, rad] in {filtered.steps} steps."
+                 if filtered.reached else
+                 f"Apply stops short after {filtered.steps} steps, at ({moved}): {html.escape(filtered.reason)}.")
+        lines.append(f'<span data-landing="{"reached" if filtered.reached else "stopped"}">{where}</span>')
+    if allowable is not None and not allowable.reached:
+        lines.append(f"The dθ' ghost stops early: {html.escape(allowable.reason)}.")
+    return '<p class="hv-note hv-landing">' + "<br>".join(lines) + "</p>"
+
+
 def checks_html(analysis: Analysis) -> str:
     """Return the checks: the verdict in plain words, the notes (facts that are not problems, in the
     quiet note style), the paper's identities, the ranks."""

@@ -13,6 +13,7 @@ exactly as it was.
 
 from __future__ import annotations
 
+import logging
 import math
 import statistics
 import threading
@@ -21,7 +22,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from hybridviz import geometry, snapshot
+from hybridviz import geometry, motion, snapshot
 from hybridviz.analysis import Analysis, Settings, analyze
 from hybridviz.errors import HybridvizError
 from hybridviz.mechanism import Mechanism, wrap_angle
@@ -31,9 +32,9 @@ from hybridviz.ui.workers import drag_queue, settings_pusher
 
 DR_MAX_TRANSLATION = 0.3  # [m] a drag further than this from the end effector is clamped
 DR_MAX_ROTATION = 1.0  # [rad]
-APPLY_SUBSTEPS = 10  # closure steps when applying dtheta''
 INVERSE_LABELS = {"Moore-Penrose": "moore_penrose", "1,2-inverse": "one_two"}
 CAMERA_FOV = math.radians(3.0)
+_LOG = logging.getLogger(__name__)
 
 
 class Session:
@@ -53,6 +54,8 @@ class Session:
         self.extra_panels: list = []  # objects with rebuild(session) called on scene change
         self._camera_fitted = False
         self.drags_dropped = 0  # stale gizmo updates merged into a newer one (see _on_gizmo)
+        self._motions_key: tuple | None = None  # (q, dr, settings) of the motions below
+        self._motions: tuple[motion.Motion | None, motion.Motion | None] = (None, None)
         self.closed = False
         with self.lock:
             self._build_gui(scene_id)
@@ -73,10 +76,14 @@ class Session:
         self.scene_dropdown = gui.add_dropdown("Scene", tuple(discover()), initial_value=scene_id, order=1)
         self.scene_dropdown.on_update(lambda _e: self._guarded(lambda: self.set_scene(self.scene_dropdown.value)))
         self.description = gui.add_markdown("", order=2)
-        self.apply_button = gui.add_button("Apply motion", order=3, hint="move the arm along dtheta''")
+        self.apply_button = gui.add_button("Apply motion", order=3,
+                                           hint="follow dr'' along the constraint to the essential target")
         self.apply_button.on_click(lambda _e: self._guarded(self.apply_motion))
-        self.reset_button = gui.add_button("Reset", order=4, hint="restore the scene's start")
+        self.reset_button = gui.add_button("Reset arm", order=4,
+                                           hint="restore the scene's start: arm, dr and settings")
         self.reset_button.on_click(lambda _e: self._guarded(self.reset))
+        self.reset_view_button = gui.add_button("Reset view", order=4.5, hint="fit the top view again")
+        self.reset_view_button.on_click(lambda _e: self._guarded(self.reset_view))
         self.inverse = gui.add_dropdown("Inverse", tuple(INVERSE_LABELS), initial_value="Moore-Penrose", order=5)
         self.inverse.on_update(lambda _e: self._on_toggle())
         self.toggles: panels.EssentialToggles | None = None
@@ -84,6 +91,7 @@ class Session:
         self.motion_folder = gui.add_folder("Motion: dr, dr', dr''", order=8)
         with self.motion_folder:
             self.motion_panel = panels.HtmlPanel(gui, panels.motion_html, order=0)
+            self.landing_panel = panels.HtmlPanel(gui, lambda args: panels.landing_html(*args), order=1)
         self.checks_folder = gui.add_folder("Checks", order=9)
         with self.checks_folder:
             self.checks_panel = panels.HtmlPanel(gui, panels.checks_html, order=0)
@@ -111,6 +119,10 @@ class Session:
                 action()
         except HybridvizError as exc:
             self.notify("Not applied", str(exc))
+        except Exception:  # a bug, not the student's input: the log keeps it, the page gets a sentence
+            _LOG.exception("session action failed")
+            self.notify("Something went wrong", "That action failed inside the app (the server log has "
+                        "the details). Try again, or press Reset arm.")
 
     def notify(self, title: str, body: str, error: bool = True) -> None:
         """Show a notification in this tab."""
@@ -160,8 +172,8 @@ class Session:
         self.view_box = np.array([[box[0, 0] - 0.1, box[0, 1] - 0.45],
                                   [self.inset_origin[0] + 0.5, box[1, 1] + 0.15]])
         self.mechanism_view = drawing.MechanismView(api, mech)
-        self.ghosts = [drawing.GhostArm(api, mech, "allowable", geometry.PALETTE["ghost_allowable"], "dtheta_allowable"),
-                       drawing.GhostArm(api, mech, "filtered", geometry.PALETTE["ghost_filtered"], "dtheta_filtered")]
+        self.ghosts = [drawing.GhostArm(api, mech, "allowable", geometry.PALETTE["ghost_allowable"]),
+                       drawing.GhostArm(api, mech, "filtered", geometry.PALETTE["ghost_filtered"])]
         self.arrows = drawing.VectorArrows(api)
         self.twist_view = drawing.TwistSpaceView(api, self.inset_origin)
         drawing.ScaleBar(api, (self.view_box[0, 0] + 0.05, self.view_box[0, 1] + 0.08))
@@ -197,6 +209,11 @@ class Session:
         except (AssertionError, ValueError):  # the browser has not reported its camera yet
             self._camera_fitted = False
 
+    def reset_view(self) -> None:
+        """Fit the top view to the scene again (the arm, dr and settings stay as they are)."""
+        with self.lock:
+            self._fit_camera()
+
     def on_camera(self) -> None:
         """Fit the camera the first time the browser reports it."""
         with self.lock:
@@ -216,24 +233,46 @@ class Session:
         """Draw `analysis` in one atomic block; the matrices only when they can have changed."""
         matrices_changed = full or self.analysis is None or not (
             np.array_equal(self.analysis.q, analysis.q) and self.analysis.settings == analysis.settings)
+        filtered, allowable = self.motions(analysis)
         with self.owner.atomic():
-            if not any(getattr(extra, "active", False) for extra in self.extra_panels):
+            if not self._running():
                 self.mechanism_view.update(analysis.q)  # else the simulation draws the arm
-            for ghost in self.ghosts:
-                ghost.update(analysis)
+            self.ghosts[0].update(None if allowable is None else allowable.q)
+            self.ghosts[1].update(None if filtered is None else filtered.q)
             self.arrows.update(analysis)
             self.twist_view.update(analysis)
             if place_gizmo:  # never while the student holds it: that would fight the drag
                 self.gizmo.place(analysis)
             self.motion_panel.update(analysis)
+            self.landing_panel.update((analysis, filtered, allowable))
             self.checks_panel.update(analysis)
             if matrices_changed:
                 self.matrix_panel.update(analysis)
         self.owner.flush()  # send the answer now, not after viser's 1/60 s window
         self.analysis = analysis
 
+    def _running(self) -> bool:
+        """Whether the simulation drives the arm (from its first step until its Reset)."""
+        return any(getattr(extra, "active", False) for extra in self.extra_panels)
+
+    def motions(self, analysis: Analysis) -> tuple[motion.Motion | None, motion.Motion | None]:
+        """Return (filtered, allowable): where following dtheta'' to the essential target and
+        dtheta' along the constraint end (:mod:`hybridviz.motion`), for the analysis's q, dr and
+        settings (computed once per state). The filtered one is None when the task is infeasible:
+        no motion keeps the essential variables."""
+        key = (analysis.q.tobytes(), analysis.dr.tobytes(), analysis.settings)
+        if key != self._motions_key:
+            s = analysis.settings
+            filtered = None
+            if analysis.checks.position_feasible:
+                filtered = motion.follow_filtered(self.mechanism, analysis.q, analysis.dr, analysis.E_p, s.inverse)
+            allowable = motion.follow_allowable(self.mechanism, analysis.q, analysis.dr, s.inverse)
+            self._motions_key, self._motions = key, (filtered, allowable)
+        return self._motions
+
     def show_ghosts(self, visible: bool) -> None:
-        """Show or hide the ghost arms (the simulation hides them while it drives the arm).
+        """Show or hide the ghost arms and allow Apply (the simulation hides and disables them while
+        it drives the arm: Apply would move a kinematic arm nobody sees).
 
         Under the session lock: the ghosts are the current scene's, never handles that a rebuild
         (``_build_scene_views``, which resets the scene) has removed.
@@ -241,6 +280,7 @@ class Session:
         with self.lock:
             for ghost in self.ghosts:
                 ghost.set_visible(visible)
+            self.apply_button.disabled = not visible
 
     def _commit(self, q=None, dr=None, settings=None, place_gizmo: bool = True) -> bool:
         """Analyse a proposed state; commit and draw it, or notify and keep the old one."""
@@ -299,11 +339,32 @@ class Session:
         if norm > DR_MAX_TRANSLATION:
             dr[:2] *= DR_MAX_TRANSLATION / norm
         dr[2] = float(np.clip(dr[2], -DR_MAX_ROTATION, DR_MAX_ROTATION))
-        self._commit(dr=dr, place_gizmo=snap)
-        if clamped and snap:
+        dr, limit = self._reachable(dr)
+        self._commit(dr=dr, place_gizmo=snap or bool(limit))
+        if snap and limit:
+            self.notify("Drag limited", f"dr is limited to what the mechanism can reach: {limit}.",
+                        error=False)
+        elif clamped and snap:
             self.notify("Drag clamped", f"dr is limited to {DR_MAX_TRANSLATION} m and "
                         f"{DR_MAX_ROTATION} rad from the end effector.", error=False)
         return self.dr
+
+    def _reachable(self, dr: np.ndarray) -> tuple[np.ndarray, str]:
+        """Return dr with its essential part cut to where following dtheta'' stops, and why it stops
+        ("" when the request is reached, or when the task is infeasible: then nothing reaches it
+        and the view says so instead)."""
+        if self._running():  # the simulation's target: its own limits apply (ui/simulation.py)
+            return dr, ""
+        analysis = analyze(self.mechanism, self.q, dr, self.settings)
+        filtered, _ = self.motions(analysis)
+        if filtered is None or filtered.reached:
+            return dr, ""
+        limited = dr - analysis.wP_ep @ (dr - filtered.moved)  # the essential part of what was reached
+        reached = analyze(self.mechanism, self.q, limited, self.settings)
+        allowable = motion.follow_allowable(self.mechanism, self.q, limited, self.settings.inverse)
+        self._motions_key = (reached.q.tobytes(), reached.dr.tobytes(), reached.settings)
+        self._motions = (filtered, allowable)  # the same path ends there: no need to follow it again
+        return limited, filtered.reason
 
     def send_target_offset(self, dr: np.ndarray) -> None:
         """Let a running simulation follow dr (a pipe write to its worker: never under the lock,
@@ -369,13 +430,24 @@ class Session:
         self._push_settings()
 
     def apply_motion(self) -> None:
-        """Move the arm along dtheta'' and re-close the loop; the gizmo target stays where it is."""
+        """Follow dtheta'' along the constraint, re-linearised in small steps, until the essential
+        coordinates reach the request (or say why it stopped); the gizmo target stays where it is."""
         with self.lock:
+            if self._running():
+                raise HybridvizError("Apply moves the kinematic arm, and the simulation drives the arm "
+                                     "now: press Reset in the Simulation folder first")
+            filtered, _ = self.motions(self.analysis)
+            if filtered is None:
+                raise HybridvizError("the task is infeasible (see Checks): no motion keeps every essential "
+                                     "coordinate; untick an essential position to Apply")
             target = self.analysis.T_world_ee[0] + self.dr[:2], self.analysis.T_world_ee[1] + self.dr[2]
-            q = self.mechanism.move(self.q, self.analysis.dtheta_filtered, substeps=APPLY_SUBSTEPS)
+            q = filtered.q
             p_ee, angle_ee = self.mechanism.end_effector_pose(q)
             dr = np.array([target[0][0] - p_ee[0], target[0][1] - p_ee[1], wrap_angle(target[1] - angle_ee)])
             self._commit(q=q, dr=dr)
+            if not filtered.reached:
+                self.notify("Apply stopped short", f"{filtered.reason[0].upper()}{filtered.reason[1:]}.",
+                            error=False)
 
     def reset(self) -> None:
         """Restore the scene's start: configuration, dr and settings from the scene file.

@@ -157,17 +157,19 @@ class SimulationPanel:
         if not len(E_f):
             E_f = np.eye(len(axes))[:2]
         names = column_names(E_f, axes)
-        force_names = [f"{a} [N]" for a in names] + [f"{a} target" for a in names]
+        unit = lambda a: "N m" if a.split(".")[-1] == "mz" else "N"  # noqa: E731 - a moment is in N m
+        force_names = [f"{a} [{unit(a)}]" for a in names] + [f"{a} target [{unit(a)}]" for a in names]
         error_names = [f"{a} error [{'mrad' if a == 'phi' else 'mm'}]"
                        for a in column_names(settings.essential_position, POSITION_AXES)]
         active = [i for i, j in enumerate(session.mechanism.joints) if j.active]
         torque_names = [f"τ {session.mechanism.joints[i].name}" for i in active]
-        return [
+        series = [
             ("Contact force vs target", force_names,
              lambda r: (E_f @ r.contact_force).tolist() + (E_f @ r.force_target).tolist()),
             ("Essential tracking error", error_names, lambda r: [1e3 * e for e in r.essential_error]),
             ("Joint torques [N m]", torque_names, lambda r: [r.tau[i] for i in active]),
         ]
+        return [plot for plot in series if plot[1]]  # nothing essential: no plot (uPlot needs a series)
 
     # ----------------------------------------------------------------------------------- settings
     def _adopt_wanted(self) -> str | None:

@@ -1,0 +1,353 @@
+"""Follow the paper's first-order motions along the constraint, re-linearised in small steps.
+
+The analysis (``dr''= J_t F_p J_t^+ dr``) is first order: it is exact for an infinitesimal ``dr``, and a
+finite drag moved along ``dtheta''`` in one step drifts off the essential target and, closed again,
+can flip an arm through the floor. Here a finite motion is a path: at each step the filters are
+evaluated at the current configuration, the step is kept small, the loop is closed again, and the
+environment is checked. Two motions, one per ghost of the view:
+
+- :func:`follow_filtered` (Apply, the ``dtheta''`` ghost): ``dtheta = F_p J_t^+ e`` with ``e`` the
+  remaining end-effector error, until the essential coordinates reach the requested ones (first order,
+  the essential part of each step is exactly the essential part of ``e``: eq. (25)).
+- :func:`follow_allowable` (the ``dtheta'`` ghost): ``dq/ds = P_ap J_t^+ dr`` for s from 0 to 1, the
+  P_ap projection of the same request integrated along the constraint; its essential coordinates
+  generally miss the request (the point of the paper's Figures 5 and 6).
+
+Each stops, and says why in a sentence, at a singular configuration, a loop that cannot close, the end
+of a surface, a hole's bottom or mouth, or a body crossing the environment. The environment's solids
+(:func:`environment_solids`) are those the view draws. Conventions: DESIGN.md (twists ``(v_x, v_y,
+w_z)`` in world axes, SI units).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from hybridviz import linalg, method
+from hybridviz.errors import ConfigurationError
+from hybridviz.mechanism import Mechanism, wrap_angle
+
+STEP_TRANSLATION = 0.02  # [m] largest predicted end-effector translation of one step
+STEP_ROTATION = 0.05  # [rad] largest predicted end-effector rotation of one step
+STEP_JOINT = 0.1  # [rad or m] largest joint motion of one step
+REACHED = 1e-9  # [m or rad] essential coordinates within this of the request count as reached
+MIN_GAIN = 0.01  # [m/rad] smallest essential motion per unit of allowable joint motion (singular below)
+MAX_STEPS = 400
+BISECTIONS = 12  # halvings of a step that would cross a limit: the motion stops within 2^-12 of it
+SURFACE_DEPTH = 1.0  # [m] the solid under a surface line, as deep as a figure needs
+HOLE_SIDE = 0.25  # [m] width of the material on each side of a hole (as drawn)
+HOLE_BOTTOM = 0.03  # [m] thickness of a hole's bottom (as drawn)
+_CROSSING = 1e-7  # [m] penetration into a solid tolerated (a body resting on a surface touches it)
+
+
+@dataclass(frozen=True)
+class Motion:
+    """Where a finite motion along the constraint ends, and why there."""
+
+    q: np.ndarray  # (n,) the closed configuration at the end
+    reached: bool  # the motion went the whole way (filtered: essential coordinates within REACHED)
+    reason: str  # why it stopped short, a sentence for a student ("" when reached)
+    moved: np.ndarray  # (3,) end-effector pose at the end minus at the start (angle wrapped) [m, m, rad]
+    essential_error: np.ndarray  # (alpha,) essential coordinates still missing, Q^T (target - x) [m or rad]
+    steps: int  # linearisations taken
+
+
+def pose_error(mechanism: Mechanism, q: np.ndarray, target: tuple[np.ndarray, float]) -> np.ndarray:
+    """Return target minus the end-effector pose at `q` as a planar twist (3,), the angle wrapped."""
+    p, angle = mechanism.end_effector_pose(q)
+    return np.array([target[0][0] - p[0], target[0][1] - p[1], wrap_angle(target[1] - angle)])
+
+
+def essential_basis(E_p) -> np.ndarray:
+    """Return orthonormal columns (3, alpha) spanning the essential directions, the columns of E_p."""
+    E = np.asarray(E_p, dtype=float).reshape(3, -1)
+    if E.shape[1] == 0:
+        return E
+    Q, _ = np.linalg.qr(E)
+    return Q
+
+
+def essential_gain(J_t: np.ndarray, J_c: np.ndarray, Q: np.ndarray) -> tuple[int, float]:
+    """Return (rank, smallest singular value) of Q^T J_t N, N an orthonormal basis of null(J_c).
+
+    The essential end-effector motion per unit of allowable joint motion: the task is feasible when
+    the rank is alpha (Q's columns), and the arm is near a singular configuration when the smallest of
+    those alpha singular values is small [m/rad for translations].
+    """
+    alpha = Q.shape[1]
+    if alpha == 0:
+        return 0, math.inf
+    N = linalg.null_space_basis(J_c) if J_c.shape[0] else np.eye(J_t.shape[1])
+    if N.shape[1] == 0:
+        return 0, 0.0
+    A = Q.T @ J_t @ N
+    s = np.linalg.svd(A, compute_uv=False)
+    r = linalg.rank(A)
+    return r, float(s[alpha - 1]) if len(s) >= alpha else 0.0
+
+
+def follow_filtered(mechanism: Mechanism, q: np.ndarray, dr, E_p, inverse: str = "moore_penrose") -> Motion:
+    """Move from `q` (n,) toward the essential coordinates of ``x(q) + dr`` along ``F_p J_t^+ e``.
+
+    dr: (3,) requested end-effector motion [m, m, rad]; E_p: (3, alpha) the essential directions as
+    columns (alpha = 0: nothing is essential, nothing moves); inverse: as in the analysis (it changes the path when the essential variables are
+    fewer than the allowable motions, never the essential end point). Each step's predicted
+    end-effector motion is at most STEP_TRANSLATION / STEP_ROTATION and its joint motion STEP_JOINT.
+    West & Asada (1985), eqs. (27)-(29), applied at every step.
+    """
+    q = np.array(q, dtype=float)
+    Q = essential_basis(E_p)
+    x0 = mechanism.end_effector_pose(q)
+    target = (x0[0] + np.asarray(dr[:2], float), x0[1] + float(dr[2]))
+    env = _Environment(mechanism)
+    steps, reason = 0, ""
+    while True:
+        e = pose_error(mechanism, q, target)
+        missing = Q.T @ e
+        if missing.size == 0 or float(np.max(np.abs(missing))) < REACHED:
+            return _motion(mechanism, q, x0, Q, e, True, "", steps)
+        if steps >= MAX_STEPS:
+            reason = (f"the essential coordinates were not reached in {MAX_STEPS} steps "
+                      f"({_lengths(missing)} still missing); try a smaller drag")
+            break
+        J_t, J_c = mechanism.jacobians(q)
+        rank, gain = essential_gain(J_t, J_c, Q)
+        if rank < Q.shape[1]:
+            reason = ("the task is infeasible here: the constraint does not allow every essential "
+                      "motion (see Checks); untick an essential position")
+            break
+        if gain < MIN_GAIN:
+            reason = ("the mechanism is at a singular configuration: the essential coordinates "
+                      "cannot move further this way while the contacts hold")
+            break
+        P_ap, _ = method.allowable_projectors(J_c, inverse)
+        J_t_pinv = linalg.pinv(J_t)
+        jP_ep = J_t_pinv @ (Q @ Q.T) @ J_t
+        dtheta = method.filter_matrix(P_ap, jP_ep, inverse) @ J_t_pinv @ e
+        q, reason = _advance(env, q, dtheta * _step_scale(J_t @ dtheta, dtheta))
+        steps += 1
+        if reason:
+            break
+    return _motion(mechanism, q, x0, Q, pose_error(mechanism, q, target), False, reason, steps)
+
+
+def follow_allowable(mechanism: Mechanism, q: np.ndarray, dr, inverse: str = "moore_penrose") -> Motion:
+    """Integrate ``dq/ds = P_ap(q) J_t^+(q) dr`` from `q` (n,) for s from 0 to 1, closing the loop.
+
+    The P_ap projection (11) of the request dr (3,) followed along the constraint: where ``dtheta'``
+    leads. ``essential_error`` is empty (this motion does not aim at the essential coordinates).
+    """
+    q = np.array(q, dtype=float)
+    dr = np.asarray(dr, dtype=float)
+    x0 = mechanism.end_effector_pose(q)
+    env = _Environment(mechanism)
+    s, steps, reason = 0.0, 0, ""
+    while s < 1.0 - 1e-12:
+        if steps >= MAX_STEPS:
+            reason = f"the motion was not finished in {MAX_STEPS} steps"
+            break
+        J_t, J_c = mechanism.jacobians(q)
+        if np.linalg.svd(J_t, compute_uv=False)[-1] < MIN_GAIN:
+            reason = "the arm is at a singular configuration (stretched out or folded)"
+            break
+        P_ap, _ = method.allowable_projectors(J_c, inverse)
+        rate = P_ap @ linalg.pinv(J_t) @ dr  # joint motion per unit of s
+        h = min(1.0 - s, _step_scale(J_t @ rate, rate))
+        q_next, reason = _advance(env, q, rate * h)
+        steps += 1
+        if reason:
+            q = q_next
+            break
+        q, s = q_next, s + h
+    return _motion(mechanism, q, x0, np.zeros((3, 0)), np.zeros(3), not reason, reason, steps)
+
+
+def environment_crossing(mechanism: Mechanism, q: np.ndarray) -> str:
+    """Return why configuration `q` (n,) is not allowed by the environment, or "" when it is.
+
+    A surface contact's foot must stay on its surface (|slide| <= length / 2), a peg's tip between a
+    hole's mouth and its bottom, and no body (link, leg, peg, held object) may enter a solid of
+    :func:`environment_solids` (touching is allowed).
+    """
+    return _Environment(mechanism).crossing(q)
+
+
+def environment_solids(scene) -> list[tuple[str, np.ndarray]]:
+    """Return the environment's solids as (name, convex polygon (m, 2) counter-clockwise) [m].
+
+    A surface line is the top of a solid SURFACE_DEPTH deep on the right of its direction (below a
+    line along +x); a hole is two walls of its depth, HOLE_SIDE wide, and a bottom HOLE_BOTTOM thick.
+    """
+    out = []
+    for feature in scene.features:
+        p, d = np.asarray(feature.point, float), np.asarray(feature.direction, float)
+        n = np.array([-d[1], d[0]])  # the free side: left of the direction
+        if feature.type == "line":
+            a, b = p - d * feature.length / 2.0, p + d * feature.length / 2.0
+            out.append((f"surface {feature.name!r}", np.array([a - n * SURFACE_DEPTH, b - n * SURFACE_DEPTH, b, a])))
+            continue
+        w, depth = feature.width / 2.0, feature.depth
+
+        def box(u0, u1, v0, v1):  # along the axis u (into the hole), across it v (along n)
+            corners = [(u0, v0), (u1, v0), (u1, v1), (u0, v1)]
+            poly = np.array([p + d * u + n * v for u, v in corners])
+            return poly if _area(poly) > 0 else poly[::-1]
+
+        out.append((f"wall of the hole {feature.name!r}", box(0.0, depth, w, w + HOLE_SIDE)))
+        out.append((f"wall of the hole {feature.name!r}", box(0.0, depth, -w - HOLE_SIDE, -w)))
+        out.append((f"bottom of the hole {feature.name!r}",
+                    box(depth, depth + HOLE_BOTTOM, -w - HOLE_SIDE, w + HOLE_SIDE)))
+    return out
+
+
+def body_segments(mechanism: Mechanism, q: np.ndarray) -> list[tuple[str, np.ndarray]]:
+    """Return every moving body as (name, segment (2, 2) [m]): link centre lines, legs and pegs, and
+    the four edges of each held box, at configuration `q` (n,)."""
+    poses = mechanism.link_poses(q)
+    out = []
+    for robot in mechanism.scene.robots:
+        for link in robot.links:
+            origin, angle = poses[(robot.name, link.name)]
+            out.append((f"link {link.name!r}", np.array([origin, origin + link.length * _unit(angle)])))
+    for att in mechanism.scene.attachments:
+        origin, angle = poses[(att.robot, att.link)]
+        R = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+        if att.shape == "box":
+            hx, hy = att.size[0] / 2.0, att.size[1] / 2.0
+            Rb = np.array([[math.cos(att.angle), -math.sin(att.angle)], [math.sin(att.angle), math.cos(att.angle)]])
+            local = np.asarray(att.center) + np.array([(-hx, -hy), (hx, -hy), (hx, hy), (-hx, hy)]) @ Rb.T
+            corners = origin + local @ R.T
+            out += [(f"{att.role} {att.name!r}", np.array([corners[i], corners[(i + 1) % 4]])) for i in range(4)]
+        else:
+            ends = origin + np.array([att.start, att.end], dtype=float) @ R.T
+            out.append((f"{att.role} {att.name!r}", ends))
+    return out
+
+
+# ------------------------------------------------------------------------------------------ helpers
+
+
+class _Environment:
+    """The limits of one mechanism's scene, prepared once per motion (a motion checks every step)."""
+
+    def __init__(self, mechanism: Mechanism):
+        self.mechanism = mechanism
+        scene = mechanism.scene
+        self.slides = []  # (column, contact, feature)
+        for contact in scene.contacts:
+            if contact.type != "grasp":
+                column = next(i for i, j in enumerate(mechanism.joints)
+                              if j.virtual and j.owner == contact.name and j.type == "prismatic")
+                self.slides.append((column, contact, scene.feature(contact.feature)))
+        solids = environment_solids(scene)
+        self.solid_names = [name for name, _ in solids]
+        if solids:
+            polygons = np.array([poly for _, poly in solids])  # (P, 4, 2): every solid is a quadrilateral
+            edges = np.roll(polygons, -1, axis=1) - polygons
+            axes = np.stack([edges[..., 1], -edges[..., 0]], axis=-1)
+            self.axes = axes / np.linalg.norm(axes, axis=-1, keepdims=True)  # (P, 4, 2) edge normals
+            proj = np.einsum("pav,pkv->pak", self.axes, polygons)  # (P, 4 axes, 4 corners)
+            self.poly_lo, self.poly_hi = proj.min(axis=-1), proj.max(axis=-1)
+            self.polygons = polygons
+
+    def crossing(self, q: np.ndarray) -> str:
+        for column, contact, feature in self.slides:
+            s = float(q[column])
+            if contact.type == "surface" and abs(s) > feature.length / 2.0 + _CROSSING:
+                return f"the contact {contact.name!r} reached the end of the surface {feature.name!r}"
+            if contact.type == "hole" and s > feature.depth + _CROSSING:
+                return f"the peg reached the bottom of the hole {feature.name!r}"
+            if contact.type == "hole" and s < -_CROSSING:
+                return f"the peg would leave the hole {feature.name!r} through its mouth"
+        if not self.solid_names:
+            return ""
+        bodies = body_segments(self.mechanism, q)
+        segments = np.array([segment for _, segment in bodies])  # (S, 2 ends, 2)
+        enters = _segments_enter(segments, self.polygons, self.axes, self.poly_lo, self.poly_hi)
+        if enters.any():
+            i, j = np.argwhere(enters)[0]
+            return f"the {bodies[i][0]} would cross the {self.solid_names[j]}"
+        return ""
+
+
+def _segments_enter(segments, polygons, axes, poly_lo, poly_hi) -> np.ndarray:
+    """(S, P) whether each segment (S, 2, 2) enters each convex polygon (P, m, 2) deeper than
+    _CROSSING, by separating axes: the polygons' edge normals (P, m, 2) and each segment's normal."""
+    proj = np.einsum("pav,sev->spae", axes, segments)  # (S, P, axes, 2 ends)
+    separated = ((proj.max(-1) <= poly_lo + _CROSSING) | (proj.min(-1) >= poly_hi - _CROSSING)).any(-1)
+    direction = segments[:, 1] - segments[:, 0]
+    normal = np.stack([-direction[:, 1], direction[:, 0]], axis=-1)
+    length = np.linalg.norm(normal, axis=-1, keepdims=True)
+    normal = np.where(length > 0, normal / np.where(length > 0, length, 1.0), 0.0)
+    along = np.einsum("sv,pkv->spk", normal, polygons)  # (S, P, corners)
+    at = np.einsum("sv,sv->s", normal, segments[:, 0])[:, None]
+    degenerate = (length[:, 0] == 0)[:, None]
+    separated |= ~degenerate & ((along.max(-1) <= at + _CROSSING) | (along.min(-1) >= at - _CROSSING))
+    return ~separated
+
+
+def _motion(mechanism, q, x0, Q, e, reached, reason, steps) -> Motion:
+    p, angle = mechanism.end_effector_pose(q)
+    moved = np.array([p[0] - x0[0][0], p[1] - x0[0][1], wrap_angle(angle - x0[1])])
+    for a in (q, moved):
+        a.setflags(write=False)
+    error = Q.T @ e
+    error.setflags(write=False)
+    return Motion(q=q, reached=reached, reason=reason, moved=moved, essential_error=error, steps=steps)
+
+
+def _step_scale(twist: np.ndarray, dtheta: np.ndarray) -> float:
+    """The fraction (<= 1) of a step that keeps its predicted twist and joint motion within the limits."""
+    limits = [1.0]
+    translation = math.hypot(float(twist[0]), float(twist[1]))
+    if translation > STEP_TRANSLATION:
+        limits.append(STEP_TRANSLATION / translation)
+    if abs(float(twist[2])) > STEP_ROTATION:
+        limits.append(STEP_ROTATION / abs(float(twist[2])))
+    largest = float(np.max(np.abs(dtheta))) if dtheta.size else 0.0
+    if largest > STEP_JOINT:
+        limits.append(STEP_JOINT / largest)
+    return min(limits)
+
+
+def _advance(env: _Environment, q: np.ndarray, dtheta: np.ndarray) -> tuple[np.ndarray, str]:
+    """Close the loop at q + dtheta; if that is not allowed, go as far along dtheta as is (bisection).
+
+    Returns (configuration reached, "" or why the whole step was not allowed).
+    """
+    q_next, why = _try(env, q + dtheta)
+    if not why:
+        return q_next, ""
+    lo, hi, best = 0.0, 1.0, q
+    for _ in range(BISECTIONS):
+        mid = (lo + hi) / 2.0
+        q_mid, why_mid = _try(env, q + mid * dtheta)
+        if why_mid:
+            hi = mid
+        else:
+            lo, best = mid, q_mid
+    return best, why
+
+
+def _try(env: _Environment, q: np.ndarray) -> tuple[np.ndarray, str]:
+    try:
+        q = env.mechanism.close(q)
+    except ConfigurationError:
+        return q, "the loop cannot be closed beyond here: the arm cannot reach the contact"
+    return q, env.crossing(q)
+
+
+def _area(polygon: np.ndarray) -> float:
+    x, y = polygon[:, 0], polygon[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+
+
+def _unit(angle: float) -> np.ndarray:
+    return np.array([math.cos(angle), math.sin(angle)])
+
+
+def _lengths(values: np.ndarray) -> str:
+    return ", ".join(f"{v:.3g}" for v in values)
