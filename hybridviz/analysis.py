@@ -500,10 +500,11 @@ def _projector_note(wP_ap: np.ndarray, dof: int) -> tuple[str, ...]:
     error = method.idempotence_error(wP_ap)
     if error <= 1e-9:
         return ()
-    return (f"wP_ap = J_t P_ap J_t+ (eq. 17) is not idempotent here (|wP_ap^2 - wP_ap| = {error:.2g}): "
-            "some joints (virtual joints, another robot's) do not move the end effector, so J_t+ J_t is "
-            "not the identity. The allowable end-effector motions are range(J_t P_ap), "
-            f"{dof}-dimensional; the twist-space view draws that subspace.",)
+    return (f"Worth noticing: eq. (17)'s wP_ap = J_t P_ap J_t+ is not a projector here (|wP_ap² − wP_ap| = "
+            f"{error:.2g}), and that is expected, not an error. Some joints (the virtual joints, another "
+            "robot's) do not move the end effector, so J_t+ J_t is not the identity and the joint-space "
+            "projector does not carry over to the work space. The allowable end-effector motions are "
+            f"range(J_t P_ap), {dof}-dimensional: the subspace the twist-space inset draws.",)
 
 
 def _freeze(fields: dict) -> None:

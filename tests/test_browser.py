@@ -135,7 +135,7 @@ def test_importing_a_broken_file_shows_why_and_changes_nothing(open_tab, tmp_pat
     assert _checked(page, "phi") and "Task infeasible" in page.inner_text("body")
 
     # A valid snapshot of another state restores it.
-    page.get_by_role("button", name="Reset", exact=True).first.click()
+    page.get_by_role("button", name="Reset arm", exact=True).click()
     wait_until(lambda: session.snapshot_text() != before, message="the reset")
     with page.expect_file_chooser() as chooser:
         page.get_by_role("button", name="Import snapshot").click()
@@ -214,7 +214,7 @@ def test_play_updates_the_plots_and_pause_stops_the_arm(open_tab):
     time.sleep(1.0)
     assert panel.sim.t == t_paused, "the simulation kept running after Pause"
     assert np.allclose(_arm_pose_on_page(page), arm_paused, atol=1e-9), "the arm kept moving after Pause"
-    page.get_by_role("button", name="Reset", exact=True).nth(1).click()
+    page.get_by_role("button", name="Reset", exact=True).click()  # the simulation's (the arm's is "Reset arm")
     wait_until(lambda: panel.sim.t == 0.0, message="the simulation reset")
 
 

@@ -6,7 +6,7 @@ protocol with viser's own message classes (``viser._messages``): each connects a
 (subprotocol ``viser-v<version>``, then a ``ViewerCameraMessage``), finds its gizmo and toggles in the
 messages its session sends, and then drags the gizmo at 20 Hz (``TransformControlsDragStartMessage``,
 ``TransformControlsUpdateMessage``, ``...DragEndMessage``), ticks an essential-variable toggle now and
-then (``GuiUpdateMessage``) and presses "Apply motion" and "Reset". A drag update waits for the answer
+then (``GuiUpdateMessage``) and presses "Apply motion" and "Reset arm". A drag update waits for the answer
 of the previous one (a frame with the session's redrawn scene nodes, which a simulation frame never
 passes for: ``ANSWER_TYPES``), so the refresh latency is the time from sending a drag update to
 receiving its redraw.
@@ -284,14 +284,14 @@ async def _drive(ws, vm, ui, seconds, start_at, play, rec, index) -> None:
                 checkboxes[toggle[0]][1] = not value
                 await send(vm.GuiUpdateMessage(uuid=uuid, updates={"value": not value}), "toggle")
                 next_toggle += 3.0
-            elif now >= next_apply and "Apply motion" in buttons and "Reset" in buttons:
+            elif now >= next_apply and "Apply motion" in buttons and "Reset arm" in buttons:
                 # The student lets go of the gizmo to press the buttons, and grabs it again after: Reset
                 # rebuilds the gizmo, and viser routes the updates of a drag that is still open to the
                 # gizmo it started on (removed), so without this every later drag would change nothing.
                 await ws.send(_encode(vm.TransformControlsDragEndMessage(name=gizmo["name"], owner=gizmo["owner"])))
                 await send(vm.GuiUpdateMessage(uuid=buttons["Apply motion"], updates={"value": True}), "button")
                 built = gizmo["built"]
-                await send(vm.GuiUpdateMessage(uuid=buttons["Reset"], updates={"value": True}), "button")
+                await send(vm.GuiUpdateMessage(uuid=buttons["Reset arm"], updates={"value": True}), "button")
                 next_apply += 10.0
                 run = ui["groups"].get("Run")
                 if rec["played"] and run is not None:  # Reset rebuilds the Simulation folder: play again

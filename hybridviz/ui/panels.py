@@ -22,7 +22,7 @@ TWIST_NAMES = ("x", "y", "φ")
 PASSIVE_MARK = "°"
 MATRICES = (  # name, what it is, rows, columns ("twist" | "joint" | "wrench" | "closure")
     ("J_t", "task Jacobian: joint rates → end-effector twist", "twist", "joint"),
-    ("J_c", "contact Jacobian: joint rates → closure-loop twist, eq. (5)", "closure", "joint"),
+    ("J_c", "contact Jacobian: joint rates → closure-loop twist, eq. (6)", "closure", "joint"),
     ("P_ap", "allowable motion projector, eq. (11)", "joint", "joint"),
     ("P_af", "allowable force projector, eq. (12)", "joint", "joint"),
     ("wP_ep", "essential position projector (work space), eq. (15)", "twist", "twist"),
@@ -46,17 +46,22 @@ def fmt(value: float) -> str:
     return f"{v:.3g}"
 
 
+TWIST_UNITS = ("m", "m", "rad")
+
+
 def _axis_names(kind: str, analysis: Analysis, scene: Scene) -> list[tuple[str, bool]]:
-    """Return (label, passive) for each row or column of a matrix of `kind`."""
+    """Return (label with its unit, passive) for each row or column of a matrix of `kind`."""
     if kind == "joint":
-        return [(name + ("" if active else PASSIVE_MARK), not active)
+        units = {name: "m" if name.endswith("_slide") else "rad" for name in analysis.joint_names}
+        return [(f"{name}{'' if active else PASSIVE_MARK} [{units[name]}]", not active)
                 for name, active in zip(analysis.joint_names, analysis.active)]
     if kind == "twist":
-        return [(n, False) for n in TWIST_NAMES]
+        return [(f"{n} [{u}]", False) for n, u in zip(TWIST_NAMES, TWIST_UNITS)]
     if kind == "wrench":
-        return [(n, False) for n in scene.force_axis_names()]
+        return [(f"{n} [{'N m' if n.endswith('mz') else 'N'}]", False) for n in scene.force_axis_names()]
     several = len(scene.contacts) > 1
-    return [((f"{c.name}.{n}" if several else n), False) for c in scene.contacts for n in TWIST_NAMES]
+    return [((f"{c.name}.{n}" if several else n) + f" [{u}]", False)
+            for c in scene.contacts for n, u in zip(TWIST_NAMES, TWIST_UNITS)]
 
 
 def matrix_table(name: str, caption: str, M: np.ndarray, rows, cols) -> str:
@@ -66,8 +71,12 @@ def matrix_table(name: str, caption: str, M: np.ndarray, rows, cols) -> str:
     for (label, passive), row in zip(rows, np.asarray(M)):
         cells = "".join(f'<td class="{"zero" if fmt(v) == "0" else ""}">{fmt(v)}</td>' for v in row)
         body.append(f'<tr><th class="{"passive" if passive else ""}">{html.escape(label)}</th>{cells}</tr>')
-    return (f'<table class="hv-matrix" data-matrix="{html.escape(name)}"><caption><b>{html.escape(name)}</b>'
-            f' <span>{html.escape(caption)}</span></caption><tr><th></th>{head}</tr>{"".join(body)}</table>')
+    # The caption sits above its own scroll box: a wide table scrolls sideways by itself, and the
+    # caption wraps at the panel's width, not at the width of the table's first column.
+    return (f'<div class="hv-table" data-matrix-box="{html.escape(name)}"><p class="hv-caption">'
+            f'<b>{html.escape(name)}</b> <span>{html.escape(caption)}</span></p><div class="hv-scroll">'
+            f'<table class="hv-matrix" data-matrix="{html.escape(name)}"><tr><th></th>{head}</tr>'
+            f'{"".join(body)}</table></div></div>')
 
 
 def matrices_html(analysis: Analysis, scene: Scene) -> str:
@@ -84,8 +93,9 @@ def matrices_html(analysis: Analysis, scene: Scene) -> str:
                      + matrix_table("I − S", "Raibert & Craig's selection (free directions)",
                                     analysis.selection_I_minus_S, twist, twist)
                      + "</div>")
-    parts.append(f'<p class="hv-note">{PASSIVE_MARK} passive (virtual) joint. Joint-space metric: the '
-                 'identity in SI units (it changes P_ap, not the essential part of dr\'\').</p>')
+    parts.append(f'<p class="hv-note">{PASSIVE_MARK} passive (virtual) joint. Rows and columns carry the '
+                 'units of the quantity they stand for; an entry is a row unit per column unit. Joint-space '
+                 'metric: the identity in SI units (it changes P_ap, not the essential part of dr\'\').</p>')
     return '<div class="hv-matrices">' + "".join(parts) + "</div>"
 
 
@@ -93,8 +103,15 @@ _MOTION_ROWS = tuple((key, html.escape(label)) for key, label in (  # escaped on
     ("dr", "dr (requested)"), ("dr_allowable", "dr' = J_t P_ap J_t+ dr"),
     ("dr_filtered", "dr'' = J_t F_p J_t+ dr")))
 _CHECK_ROWS = tuple(html.escape(label) for label in (
-    "P P − P (idempotence)", "J_c P_ap = 0, eq. (6)-(7)", "P_af^T P_ap = 0, eq. (10)",
-    "F_p residuals, eq. (22)-(25)", "F_f residuals", "τ^T dθ (allowable force, allowable motion)", "ranks"))
+    "P P − P (idempotence)", "J_c P_ap = 0, eqs. (6), (7)", "P_af^T P_ap = 0, eq. (10)",
+    "F_p residuals, eqs. (22)-(25)", "F_f residuals (the force analogues of (22)-(25))",
+    "τ^T dθ (allowable force, allowable motion)", "ranks"))
+# What each residual checks, by its key: the position filter's are the paper's (22)-(25); the force
+# filter's are their analogues ("a similar set of equations", p. 4), named by what they say.
+_POSITION_RESIDUALS = {"eq22": "(22) P_ap dθ'' = dθ''", "eq23": "(23) jP_ep dθ'' = jP_ep dθ_r",
+                       "eq24": "(24) P_ap F_p = F_p", "eq25": "(25) jP_ep F_p = jP_ep"}
+_FORCE_RESIDUALS = {"eq22": "P_af τ'' = τ''", "eq23": "jP_ef τ'' = jP_ef τ_r",
+                    "eq24": "P_af F_f = F_f", "eq25": "jP_ef F_f = jP_ef"}
 
 
 def motion_html(analysis: Analysis) -> str:
@@ -148,11 +165,12 @@ def checks_html(analysis: Analysis) -> str:
              else '<span class="hv-badge bad">Task infeasible</span>')
     values = (", ".join(f"{k}: {fmt(v)}" for k, v in c.idempotence.items()),
               fmt(c.J_c_P_ap), fmt(c.P_af_T_P_ap),
-              ", ".join(f"{k}: {fmt(v)}" for k, v in c.residuals_position.items()),
-              ", ".join(f"{k}: {fmt(v)}" for k, v in c.residuals_force.items()), fmt(c.work),
+              ", ".join(f"{_POSITION_RESIDUALS.get(k, k)}: {fmt(v)}" for k, v in c.residuals_position.items()),
+              ", ".join(f"{_FORCE_RESIDUALS.get(k, k)}: {fmt(v)}" for k, v in c.residuals_force.items()),
+              fmt(c.work),
               ", ".join(f"{k}: {v}" for k, v in c.ranks.items()))  # one per row of _CHECK_ROWS
     rows = "".join(f"<tr><th>{k}</th><td>{html.escape(v)}</td></tr>" for k, v in zip(_CHECK_ROWS, values))
-    notes = "".join(f'<p class="hv-note" data-check-note>{html.escape(n)}</p>' for n in c.notes)
+    notes = "".join(f'<p class="hv-note hv-teach" data-check-note>{html.escape(n)}</p>' for n in c.notes)
     return (f'<div class="hv-checks" data-feasible="{str(feasible).lower()}">{badge}'
             f'<p class="hv-verdict">{html.escape(c.verdict)}</p>{notes}'
             f'<table class="hv-matrix hv-check-table">{rows}</table></div>')

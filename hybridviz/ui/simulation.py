@@ -45,6 +45,13 @@ PLOT_SECONDS = 6.0  # the plots show the last this many simulated seconds
 PLOT_POINTS = 300  # at most this many points per series
 STEP_SECONDS = 0.01  # simulated time per press of Step
 COLORS = ("#1e5adc", "#f08200", "#009646", "#8e44ad", "#c82828", "#555555")
+PREVIOUS_ALPHA = "55"  # the previous run's lines: the same colours, faint (hex alpha)
+# Per plot (by title): the y-axis title and the smallest y-span drawn, so that rounding noise on a
+# well-tracked value (0.004 N on 20 N) is not stretched to the plot's full height.
+PLOT_AXES = {"Contact force vs target": ("force [N, N m]", 2.0),
+             "Essential tracking error": ("error [mm, mrad]", 2.0),
+             "Joint torques [N m]": ("torque [N m]", 2.0)}
+Y_GUTTER = 64  # [px] room for tick labels such as -19.998 and the axis title
 
 
 class SimulationPanel:
@@ -87,6 +94,8 @@ class SimulationPanel:
             self.mode.on_update(lambda _e: self._set_mode())
         self.plots: list = []
         self._samples: deque = deque(maxlen=int(PLOT_SECONDS * FRAME_HZ * 2))  # [t, values of every plot]
+        self._previous: np.ndarray | None = None  # the last run's rows, for the faint comparison lines
+        self._y_ranges: list = []  # per plot, the y range on the page
         self._quiet = False
 
     # --------------------------------------------------------------------------------- building
@@ -135,15 +144,25 @@ class SimulationPanel:
         if self.sim is None:
             self._series = []
             return
+        series_before = [names for _, names, _ in getattr(self, "_series", [])]
         self._series = self._series_of(session, self.sim.settings)
+        if [names for _, names, _ in self._series] != series_before:
+            self._previous = None  # other columns: the last run cannot be compared
+        self._y_ranges = [None] * len(self._series)
         with self.folder:
             for i, (title, names, _) in enumerate(self._series):
-                empty = tuple(np.zeros(1) for _ in range(len(names) + 1))
+                empty = tuple(np.zeros(1) for _ in range(2 * len(names) + 1))
                 series = ({"label": "t [s]"},) + tuple(
                     {"label": name, "stroke": COLORS[j % len(COLORS)], "width": 1.5,
-                     **({"dash": [6, 4]} if "target" in name else {})} for j, name in enumerate(names))
+                     **({"dash": [6, 4]} if "target" in name else {})} for j, name in enumerate(names)) + tuple(
+                    {"label": f"{name}, previous run", "stroke": COLORS[j % len(COLORS)] + PREVIOUS_ALPHA,
+                     "width": 1.0, **({"dash": [6, 4]} if "target" in name else {})}
+                    for j, name in enumerate(names))
+                y_title = PLOT_AXES.get(title, ("", 0.0))[0]
+                axes = ({"label": "t [s]"}, {"label": y_title, "size": Y_GUTTER})
                 self.plots.append(self.gui.add_uplot(
-                    empty, series, title=title, scales={"x": {"time": False}}, aspect=2.0, order=4 + i))
+                    empty, series, title=title, scales={"x": {"time": False}}, axes=axes,
+                    legend={"show": False}, aspect=2.0, order=4 + i))
 
     @staticmethod
     def _series_of(session, settings) -> list:
@@ -161,12 +180,13 @@ class SimulationPanel:
         force_names = [f"{a} [{unit(a)}]" for a in names] + [f"{a} target [{unit(a)}]" for a in names]
         error_names = [f"{a} error [{'mrad' if a == 'phi' else 'mm'}]"
                        for a in column_names(settings.essential_position, POSITION_AXES)]
+        error_names += ["target 0"] if error_names else []  # the error's target, drawn
         active = [i for i, j in enumerate(session.mechanism.joints) if j.active]
         torque_names = [f"τ {session.mechanism.joints[i].name}" for i in active]
         series = [
             ("Contact force vs target", force_names,
              lambda r: (E_f @ r.contact_force).tolist() + (E_f @ r.force_target).tolist()),
-            ("Essential tracking error", error_names, lambda r: [1e3 * e for e in r.essential_error]),
+            ("Essential tracking error", error_names, lambda r: [1e3 * e for e in r.essential_error] + [0.0]),
             ("Joint torques [N m]", torque_names, lambda r: [r.tau[i] for i in active]),
         ]
         return [plot for plot in series if plot[1]]  # nothing essential: no plot (uPlot needs a series)
@@ -374,6 +394,7 @@ class SimulationPanel:
                 else:
                     message = None
                 self._warned.clear()
+                self._keep_previous()
                 self._samples.clear()
                 self._clear_mail()
                 self._pending_offset = None
@@ -577,14 +598,47 @@ class SimulationPanel:
             rows = rows[::max(1, len(rows) // PLOT_POINTS)]
             rows[:, 1:] = np.where(np.isfinite(rows[:, 1:]), rows[:, 1:], 0.0)
         start = 1
-        for plot, (_, names, _) in zip(self.plots, self._series):
+        for i, (plot, (title, names, _)) in enumerate(zip(self.plots, self._series)):
             if rows is None:
-                set_gui_prop(plot, "data", tuple(np.zeros(1) for _ in range(len(names) + 1)))
+                set_gui_prop(plot, "data", tuple(np.zeros(1) for _ in range(2 * len(names) + 1)))
                 continue
-            columns = (rows[:, start + j].copy() for j in range(len(names)))
-            set_gui_prop(plot, "data", (rows[:, 0].copy(), *columns))
+            columns = [rows[:, start + j].copy() for j in range(len(names))]
+            previous = self._previous_columns(rows[:, 0], start, columns)
+            set_gui_prop(plot, "data", (rows[:, 0].copy(), *columns, *previous))
+            self._set_y_range(i, plot, PLOT_AXES.get(title, ("", 0.0))[1], columns + previous)
             start += len(names)
         self.plot_updates += 1
+
+    def _keep_previous(self) -> None:
+        """Keep the run that ends (a Reset) for the faint comparison lines of the next one."""
+        if self._samples:
+            self._previous = np.array(self._samples, dtype=float).reshape(len(self._samples), -1)
+
+    def _previous_columns(self, t: np.ndarray, start: int, current: list) -> list:
+        """The previous run's values of one plot at the times `t` (its last value past its end), or
+        the current values where there is no previous run (drawn under them, so invisible)."""
+        rows = self._previous
+        if rows is None or rows.shape[1] < start + len(current):
+            return [c.copy() for c in current]
+        values = np.where(np.isfinite(rows), rows, 0.0)
+        return [np.interp(t, values[:, 0], values[:, start + j]) for j in range(len(current))]
+
+    def _set_y_range(self, index: int, plot, min_span: float, columns: list) -> None:
+        """Fix the plot's y range to its data with at least `min_span`, on round numbers; sent only
+        when the data leaves the range on the page or fills less than a quarter of it."""
+        values = np.concatenate(columns) if columns else np.zeros(1)
+        lo, hi = float(values.min()), float(values.max())
+        shown = self._y_ranges[index] if index < len(self._y_ranges) else None
+        if shown is not None and shown[0] <= lo and hi <= shown[1] and (hi - lo) * 4 >= shown[1] - shown[0] - 1e-12:
+            return
+        if shown is not None and shown[0] <= lo and hi <= shown[1] and shown[1] - shown[0] <= min_span * 1.5:
+            return  # already at the smallest span
+        middle, half = (lo + hi) / 2.0, max(hi - lo, min_span) * 0.6
+        step = 10.0 ** np.floor(np.log10(half / 2.0))
+        y_range = (float(np.floor((middle - half) / step) * step), float(np.ceil((middle + half) / step) * step))
+        if index < len(self._y_ranges):
+            self._y_ranges[index] = y_range
+        set_gui_prop(plot, "scales", {"x": {"time": False}, "y": {"auto": False, "range": list(y_range)}})
 
     def _status_text(self, record, throttle: bool = False) -> None:
         """Say the simulation's state; with `throttle` (a streamed frame), the clock alone is
