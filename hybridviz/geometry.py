@@ -16,6 +16,7 @@ import numpy as np
 import trimesh
 
 from hybridviz.mechanism import Mechanism
+from hybridviz.motion import HOLE_BOTTOM, HOLE_SIDE  # the solids that motions must not cross
 from hybridviz.scene import Attachment, Feature, Scene
 
 # One palette for the 3D view, the legend, the GLB export and the screenshot (RGB, 0-255).
@@ -31,13 +32,15 @@ PALETTE: dict[str, tuple[int, int, int]] = {
     "hole": (120, 120, 120),
     "object": (214, 170, 80),
     "contact": (200, 40, 40),
-    "dr": (30, 90, 220),
+    # The three motions and the two subspaces in five colours of their own: none is the gizmo's
+    # (red x, green y, blue plane and ring), the passive joints' purple or another's.
+    "dr": (200, 30, 140),
     "dr_allowable": (240, 130, 0),
-    "dr_filtered": (0, 150, 70),
-    "allowable_space": (240, 130, 0),
-    "essential_space": (142, 68, 173),
+    "dr_filtered": (0, 140, 130),
+    "allowable_space": (95, 135, 200),
+    "essential_space": (150, 100, 40),
     "ghost_allowable": (240, 130, 0),
-    "ghost_filtered": (0, 150, 70),
+    "ghost_filtered": (0, 140, 130),
     "axes": (60, 60, 60),
 }
 
@@ -166,8 +169,8 @@ def surface_mesh(feature: Feature) -> trimesh.Trimesh:
 def hole_mesh(feature: Feature) -> trimesh.Trimesh:
     """Return a hole: two walls of the feature's depth on both sides of its axis, and a bottom."""
     angle = math.atan2(feature.direction[1], feature.direction[0])
-    w, depth, side = feature.width, feature.depth, 0.25
-    wall = 0.03
+    w, depth, side = feature.width, feature.depth, HOLE_SIDE
+    wall = HOLE_BOTTOM
     # In the hole frame: x along the axis (into the hole), y across it.
     pieces = [
         rectangle((depth / 2.0, w / 2.0 + side / 2.0), (depth, side), 0.0, PALETTE["hole"], 0.0),
@@ -175,7 +178,7 @@ def hole_mesh(feature: Feature) -> trimesh.Trimesh:
         rectangle((depth + wall / 2.0, 0.0), (wall, w + 2 * side), 0.0, PALETTE["hole"], 0.0),
     ]
     mesh = _join(pieces)
-    mesh.apply_transform(pose_matrix(feature.point, angle, LAYER["ground"]))
+    mesh.apply_transform(pose_matrix(feature.point, angle, LAYER["ground"]))  # motion.environment_solids: the same
     return mesh
 
 

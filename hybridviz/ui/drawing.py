@@ -25,6 +25,10 @@ P = geometry.PALETTE
 Z_ARROWS = 0.08
 VECTORS = (("dr", "dr", "dr"), ("dr_allowable", "dr'", "dr_allowable"), ("dr_filtered", "dr''", "dr_filtered"))
 MIN_ARROW = 1e-6  # [m] shorter arrows are hidden (a zero-length arrow has no direction)
+MIN_DRAWN = 0.12  # [m] the longest arrow is drawn at least this long (all three magnified together)
+LABEL_MERGE = 0.02  # [m] arrow tips closer than this share one label
+LABEL_LINE = 0.05  # [m] a label's height at the fitted zoom
+LABEL_CHAR = 0.022  # [m] a label character's width at the fitted zoom
 ARC_SEGMENTS = 24  # line segments per rotation arc
 GHOST_OPACITY = 0.35
 
@@ -322,7 +326,9 @@ class GhostArm:
 
 
 class VectorArrows:
-    """dr, dr' and dr'' as arrows at the end effector, and their rotation parts as arcs."""
+    """dr, dr' and dr'' as arrows at the end effector, labelled at their tips, and their rotation
+    parts as arcs. Arrows shorter than MIN_DRAWN are drawn magnified together (their ratios kept)
+    and dr's label says by how much; tips that (nearly) coincide share one label ("dr = dr''")."""
 
     def __init__(self, scene_api, root: str = "/vectors"):
         self.arrows = {}
@@ -339,6 +345,9 @@ class VectorArrows:
         self.arcs = scene_api.add_line_segments(f"{root}/arcs", points=np.zeros((len(VECTORS) * ARC_SEGMENTS, 2, 3)),
                                                 colors=colors.reshape(-1, 2, 3),
                                                 thickness=3.0, thickness_units="screen")
+        self.labels = {key: scene_api.add_label(f"{root}/label_{key}", text, position=(0.0, 0.0, Z_ARROWS),
+                                                font_screen_scale=0.9, anchor="bottom-left", visible=False)
+                       for key, text, _ in VECTORS}
         self._drawn: tuple | None = None  # the end-effector pose and vectors on the page
         self._shown: list[bool] | None = None  # which arrows are visible on the page
 
@@ -350,14 +359,18 @@ class VectorArrows:
         drawn = (x0, y0, angle_ee, feasible, *(float(c) for v in vectors for c in v))
         if drawn == self._drawn:
             return
-        shown = []
+        longest = max(math.hypot(float(v[0]), float(v[1])) for v in vectors)
+        magnify = MIN_DRAWN / longest if MIN_ARROW < longest < MIN_DRAWN else 1.0
+        shown, tips = [], []
         for i, ((key, _, _), v) in enumerate(zip(VECTORS, vectors)):
             arrow = self.arrows[key]
-            vx, vy, z = float(v[0]), float(v[1]), Z_ARROWS + 0.002 * i
-            visible = math.hypot(vx, vy) > MIN_ARROW and (feasible or key != "dr_filtered")
+            vx, vy, z = magnify * float(v[0]), magnify * float(v[1]), Z_ARROWS + 0.002 * i
+            visible = math.hypot(vx, vy) > MIN_ARROW * magnify and (feasible or key != "dr_filtered")
             if visible:
                 set_props(arrow, points=np.array([[[x0, y0, z], [x0 + vx, y0 + vy, z]]], dtype=np.float32))
             shown.append(visible)
+            tips.append((x0 + vx, y0 + vy))
+        self._label_tips(shown, tips, magnify)
         if shown != self._shown:  # viser's setter costs a few us even when nothing changes
             for arrow, visible in zip(self.arrows.values(), shown):
                 arrow.visible = visible
@@ -372,6 +385,31 @@ class VectorArrows:
         pts[..., 2] = Z_ARROWS
         set_props(self.arcs, points=np.stack([pts[:, :-1], pts[:, 1:]], axis=2).reshape(-1, 2, 3))
         self._drawn = drawn
+
+    def _label_tips(self, shown: list[bool], tips: list[tuple[float, float]], magnify: float) -> None:
+        """One label at each visible tip; tips within LABEL_MERGE of an earlier one join its label."""
+        texts: dict[int, list[str]] = {}
+        for i, ((_, text, _), visible) in enumerate(zip(VECTORS, shown)):
+            if not visible:
+                continue
+            near = next((j for j in texts if math.dist(tips[i], tips[j]) < LABEL_MERGE), None)
+            texts.setdefault(i if near is None else near, []).append(text)
+        placed: list[tuple[float, float, int]] = []  # (x, y, characters) of the labels placed
+        for i, (key, _, _) in enumerate(VECTORS):
+            label = self.labels[key]
+            if i in texts:
+                text = " = ".join(texts[i]) + (f"  (×{magnify:.2g})" if magnify > 1.0 and i == 0 else "")
+                set_props(label, text=text)
+                x, y = tips[i][0] + 0.012, tips[i][1] + 0.012
+                # A label that would overlap one placed before goes a line lower (sizes at the fitted
+                # zoom: LABEL_LINE high, LABEL_CHAR per character).
+                while any(abs(y - py) < LABEL_LINE and x < px + LABEL_CHAR * pn and px < x + LABEL_CHAR * len(text)
+                          for px, py, pn in placed):
+                    y -= LABEL_LINE
+                placed.append((x, y, len(text)))
+                label.position = (x, y, Z_ARROWS)
+            if bool(label.visible) != (i in texts):
+                label.visible = i in texts
 
 
 class DragGizmo:
@@ -514,16 +552,16 @@ class TwistSpaceView:
             f"{root}/infeasible_box", points=_cube_edges(s * 1.05).astype(np.float32), colors=(200, 30, 30),
             thickness=2.0, thickness_units="screen", visible=False)
         self._drawn_feasible: bool | None = None
-        # Labels below the origin (vectors dragged upward stay clear): allowable to the lower right,
-        # essential to the lower left (the label_toward directions are those screen directions in
-        # inset coordinates). The essential subspace is drawn thinner and on top of the allowable one.
+        # Labels at opposite corners, so two subspaces on one line (the peg) do not run into each
+        # other: allowable to the lower right, essential to the upper left (the label_toward
+        # directions are those screen directions in inset coordinates). The essential subspace is drawn thinner and on top of the allowable one.
         self.spaces = {
             "allowable_twist_basis": SubspaceView(scene_api, f"{root}/allowable", "allowable", "allowable_space",
                                                   s * 0.9, s * 0.8, label_toward=(0.84, -0.7, -0.9),
                                                   label_anchor="top-left", thickness=1.4),
             "essential_twist_basis": SubspaceView(scene_api, f"{root}/essential", "essential", "essential_space",
-                                                  s * 0.9, s * 0.7, label_toward=(-0.84, -1.1, 0.1),
-                                                  label_anchor="top-right", thickness=0.8,
+                                                  s * 0.9, s * 0.7, label_toward=(-0.84, 1.1, 0.1),
+                                                  label_anchor="bottom-right", thickness=0.8,
                                                   lift=toward_camera * 0.01),
         }
         # dr widest, dr'' thinnest (as in the main view), each thinner one lifted toward the camera

@@ -34,6 +34,10 @@ DR_MAX_TRANSLATION = 0.3  # [m] a drag further than this from the end effector i
 DR_MAX_ROTATION = 1.0  # [rad]
 INVERSE_LABELS = {"Moore-Penrose": "moore_penrose", "1,2-inverse": "one_two"}
 CAMERA_FOV = math.radians(3.0)
+PANEL_PX = 420  # [px] the control panel (width "large") and its margin at the canvas's right edge
+MAX_TILT = 2e-3  # [rad] a camera looking further than this off straight down is set back
+ZOOM_OUT_MAX = 6.0  # the farthest zoom-out, in fitted distances
+ZOOM_IN_MAX = 20.0  # the nearest zoom-in, in fitted distances
 _LOG = logging.getLogger(__name__)
 
 
@@ -199,12 +203,15 @@ class Session:
         if camera is None:
             return
         try:
-            pose = self.camera_pose(aspect=float(camera.aspect))
+            width = float(getattr(camera, "image_width", 0) or 0)
+            covered = min(0.5, PANEL_PX / width) if width > 0 else 0.25
+            pose = self.camera_pose(aspect=float(camera.aspect), covered=covered)
             camera.up_direction = pose["up"]
             camera.position = pose["position"]
             camera.look_at = pose["look_at"]
             camera.fov = pose["fov"]
-            camera.far = pose["position"][2] * 2.0
+            distance = pose["position"][2]
+            camera.far = distance * ZOOM_OUT_MAX * 2.0  # zoomed out to the limit, the scene is still drawn
             self._camera_fitted = True
         except (AssertionError, ValueError):  # the browser has not reported its camera yet
             self._camera_fitted = False
@@ -215,10 +222,36 @@ class Session:
             self._fit_camera()
 
     def on_camera(self) -> None:
-        """Fit the camera the first time the browser reports it."""
+        """Fit the camera the first time the browser reports it; after that keep the view planar."""
         with self.lock:
             if not self._camera_fitted:
                 self._fit_camera()
+            else:
+                self._keep_top_view()
+
+    def _keep_top_view(self) -> None:
+        """A drag on empty canvas orbits viser's camera (there is no orbit lock): set its look
+        direction back to straight down the z axis, keeping where it looks (pan) and how far it is
+        (zoom), and the screen's up along +y."""
+        camera = getattr(self.owner, "camera", None)
+        try:
+            position, look_at = np.asarray(camera.position, float), np.asarray(camera.look_at, float)
+            up = np.asarray(camera.up_direction, float)
+            fov = float(camera.fov)
+        except (AssertionError, AttributeError, TypeError, ValueError):
+            return
+        if abs(fov - CAMERA_FOV) > 1e-4:  # a report from before the fit reached the browser
+            return
+        offset = position - look_at
+        distance = float(np.linalg.norm(offset))
+        if not np.isfinite(distance) or distance <= 0.0:
+            return
+        tilted = math.hypot(offset[0], offset[1]) > MAX_TILT * distance or offset[2] <= 0.0
+        if not tilted and abs(up[0]) <= MAX_TILT and up[1] > 0.0:
+            return
+        camera.up_direction = (0.0, 1.0, 0.0)
+        camera.position = (float(look_at[0]), float(look_at[1]) - 1e-3, distance)  # moves look_at along:
+        camera.look_at = (float(look_at[0]), float(look_at[1]), 0.0)  # so set it after the position
 
     # ----------------------------------------------------------------------------------- refresh
     def refresh(self) -> float:
