@@ -34,6 +34,8 @@ DR_MAX_TRANSLATION = 0.3  # [m] a drag further than this from the end effector i
 DR_MAX_ROTATION = 1.0  # [rad]
 INVERSE_LABELS = {"Moore-Penrose": "moore_penrose", "1,2-inverse": "one_two"}
 CAMERA_FOV = math.radians(3.0)
+PNG_SIZE = (1200, 800)  # [px] the exported figure, shrunk to fit a smaller canvas
+IMPORT_MISMATCHES_SHOWN = 3  # mismatches named in a refused import's notification
 PANEL_PX = 420  # [px] the control panel (width "large") and its margin at the canvas's right edge
 MAX_TILT = 2e-3  # [rad] a camera looking further than this off straight down is set back
 ZOOM_OUT_MAX = 6.0  # the farthest zoom-out, in fitted distances
@@ -513,7 +515,26 @@ class Session:
                                       save_immediately=True)
 
     def export_png(self) -> None:
-        image = self.owner.get_render(height=720, width=1080, transport_format="png", timeout=20.0)
+        """Download a PNG of the whole figure (arm, ghosts, arrows, inset, legend) fitted to the
+        image from its own top view, whatever the student's pan and zoom, without the gizmo."""
+        camera = getattr(self.owner, "camera", None)
+        width, height = PNG_SIZE
+        try:  # a render cannot be larger than the browser's canvas
+            scale = min(1.0, float(camera.image_width) / width, float(camera.image_height) / height)
+            width, height = int(width * scale), int(height * scale)
+        except (AttributeError, TypeError, ValueError, AssertionError, ZeroDivisionError):
+            pass
+        pose = self.camera_pose(aspect=width / height, covered=0.0)
+        with self.lock:
+            self.gizmo.handle.visible = False
+            self.owner.flush()
+        try:
+            image = self.owner.get_render(height=height, width=width, wxyz=(0.0, 1.0, 0.0, 0.0),
+                                          position=pose["position"], fov=pose["fov"],
+                                          transport_format="png", timeout=20.0)
+        finally:
+            with self.lock:
+                self.gizmo.handle.visible = True
         self.owner.send_file_download(f"hybridviz-{self.scene.id}.png", export.png_bytes(image),
                                       save_immediately=True)
 
@@ -532,9 +553,18 @@ class Session:
         """Restore scene, configuration, settings and dr from snapshot bytes (all or nothing)."""
         with self.lock:
             try:
+                mismatches = snapshot.check(data)  # what `app.py snapshot --check` lists
                 state, mechanism, _ = snapshot.load(data)
             except HybridvizError as exc:
                 self.notify("Import failed", str(exc))
+                return
+            if mismatches:
+                shown = "; ".join(mismatches[:IMPORT_MISMATCHES_SHOWN])
+                more = len(mismatches) - IMPORT_MISMATCHES_SHOWN
+                self.notify("Import failed", f"{len(mismatches)} numbers of the snapshot disagree with their "
+                            f"recomputation, so it was changed after export: {shown}"
+                            + (f"; and {more} more" if more > 0 else "")
+                            + ". Nothing was changed; `python app.py snapshot --check FILE` lists them all.")
                 return
             self._load(state.scene_id, state=state, mechanism=mechanism)
             self.notify("Snapshot imported", f"scene {state.scene_id}", error=False)
