@@ -310,10 +310,52 @@ def bounds(mechanism: Mechanism, q: np.ndarray) -> np.ndarray:
     return np.array([allp.min(axis=0), allp.max(axis=0)])
 
 
-def scene_glb(mechanism: Mechanism, q: np.ndarray) -> bytes:
-    """Return a GLB file of the scene at configuration `q`: environment, links, joints, contacts."""
+def arrow_mesh(start, end, radius: float, color, z: float) -> trimesh.Trimesh:
+    """Return a flat-lying arrow from `start` to `end` (2,) [m]: a cylinder shaft and a cone head."""
+    start, end = np.asarray(start, float), np.asarray(end, float)
+    length = float(np.hypot(*(end - start)))
+    head = min(radius * 5.0, 0.5 * length)
+    shaft = trimesh.creation.cylinder(radius=radius, height=max(length - head, 1e-6), sections=16)
+    shaft.apply_translation((0.0, 0.0, (length - head) / 2.0))
+    cone = trimesh.creation.cone(radius=radius * 2.4, height=max(head, 1e-6), sections=16)
+    cone.apply_translation((0.0, 0.0, length - head))
+    mesh = _join([_paint(shaft, color), _paint(cone, color)])
+    # Local +z along the arrow: turn z onto x, then by the arrow's angle about z.
+    to_x = np.array([[0.0, 0.0, 1.0, 0.0], [0.0, 1.0, 0.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+    mesh.apply_transform(pose_matrix(start, math.atan2(*(end - start)[::-1]), z) @ to_x)
+    return mesh
+
+
+def ghost_meshes(mechanism: Mechanism, q: np.ndarray, color) -> list[trimesh.Trimesh]:
+    """Return every moving body (links, legs, pegs, held objects) at configuration `q` (n,) as flat
+    bars of one colour in world coordinates: a ghost of the arm."""
+    T = part_transforms(mechanism, q)
+    out = []
+    for robot in mechanism.scene.robots:
+        for link in robot.links:
+            out.append(bar((0.0, 0.0), (link.length, 0.0), LINK_WIDTH * 0.7, color, 0.015)
+                       .apply_transform(T[("link", robot.name, link.name)]))
+    for att in mechanism.scene.attachments:
+        frame = T[("link", att.robot, att.link)]
+        if att.shape == "box":
+            out.append(rectangle(att.center, att.size, att.angle, color, 0.015).apply_transform(frame))
+        else:
+            out.append(bar(att.start, att.end, att.width, color, 0.015).apply_transform(frame))
+    return out
+
+
+def scene_glb(mechanism: Mechanism, q: np.ndarray, ghosts=(), arrows=()) -> bytes:
+    """Return a GLB file of the scene at configuration `q`: environment, links, joints, contacts,
+    and optionally ghosts ``(name, q (n,), colour)`` and arrows ``(name, start (2,), end (2,), colour)``."""
     T = part_transforms(mechanism, q)
     scene = trimesh.Scene()
+    for name, q_ghost, color in ghosts:
+        for i, mesh in enumerate(ghost_meshes(mechanism, q_ghost, color)):
+            scene.add_geometry(mesh, node_name=f"ghost_{name}_{i}", geom_name=f"ghost_{name}_{i}")
+    for name, start, end, color in arrows:
+        if np.hypot(*(np.asarray(end, float) - np.asarray(start, float))) > 1e-9:
+            scene.add_geometry(arrow_mesh(start, end, 0.008, color, 0.08), node_name=f"arrow_{name}",
+                               geom_name=f"arrow_{name}")
     for part in environment_parts(mechanism.scene) + link_parts(mechanism.scene) + virtual_joint_parts(mechanism):
         scene.add_geometry(part.mesh.copy(), node_name=part.name, geom_name=part.name,
                            transform=T[part.frame])

@@ -61,7 +61,7 @@ def standalone_html(session) -> str:
         drawing.TwistSpaceView(api, session.inset_origin).update(analysis)
         drawing.ScaleBar(api, (session.view_box[0, 0] + 0.05, session.view_box[0, 1] + 0.08))
         drawing.SceneLegend(api, (session.view_box[0, 0] + 0.75, session.view_box[0, 1] + 0.3))
-        pose = session.camera_pose(aspect=16 / 9, covered=0.3)
+        pose = session.camera_pose(aspect=16 / 9, covered=0.38)  # the report's panel: at most 36 % wide
         server.initial_camera.position = pose["position"]
         server.initial_camera.look_at = pose["look_at"]
         server.initial_camera.up = pose["up"]
@@ -71,10 +71,11 @@ def standalone_html(session) -> str:
     report = (f'<style>{panels.css()} #hv-report {{ padding: 12px 18px; font-family: system-ui, sans-serif; }}'
               '</style><section id="hv-report">'
               f"<h2>hybridviz: {html.escape(session.scene.title)}</h2>"
-              f"{panels.motion_html(analysis)}{panels.checks_html(analysis)}{panels.legend_html()}"
+              f"{panels.settings_html(analysis, session.scene)}"
+              f"{panels.motion_html(analysis)}{panels.landing_html(analysis, filtered, allowable)}{panels.checks_html(analysis)}{panels.legend_html()}"
               f"{panels.matrices_html(analysis, session.scene)}</section>")
     # The viewer fills the window; put the report in a scrollable panel beside it.
-    report = ('<div style="position:fixed;right:0;top:0;bottom:0;width:460px;overflow:auto;'
+    report = ('<div style="position:fixed;right:0;top:0;bottom:0;width:min(460px, 36vw);overflow:auto;'
               'background:#fff;border-left:1px solid #ddd;z-index:1000">' + report + "</div>")
     end = page.rindex("</body>")
     return page[:end] + report + page[end:]

@@ -132,6 +132,23 @@ def motion_html(analysis: Analysis) -> str:
             f'<th>essential part ({html.escape(essential)})</th></tr>' + "".join(rows) + "</table>")
 
 
+def settings_html(analysis: Analysis, scene: Scene) -> str:
+    """Return every setting of the state shown: scene, essential positions and forces, the
+    requested contact force, the inverse, the joint-space metric and the configuration."""
+    s = analysis.settings
+    force_axes = scene.force_axis_names()
+    rows = (("scene", f"{scene.title} ({scene.id})"),
+            ("essential positions (E_p)", ", ".join(analysis.position_names) or "none"),
+            ("essential forces (E_f)", ", ".join(analysis.force_names) or "none"),
+            ("requested contact force f_c", ", ".join(f"{a} = {fmt(v)}" for a, v in zip(force_axes, s.contact_force))),
+            ("generalized inverse", {"moore_penrose": "Moore-Penrose", "one_two": "1,2-inverse (A3)/(A4)"}
+             .get(s.inverse, s.inverse)),
+            ("joint-space metric", "the identity in SI units"),
+            ("configuration q", ", ".join(f"{n} = {fmt(v)}" for n, v in zip(analysis.joint_names, analysis.q))))
+    body = "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in rows)
+    return f'<table class="hv-matrix hv-check-table" data-settings>{body}</table>'
+
+
 def landing_html(analysis: Analysis, filtered, allowable) -> str:
     """Return what the first-order numbers above mean for a finite drag, and where the ghosts land:
     the end of dtheta'' followed along the constraint (what Apply does) and of dtheta'.

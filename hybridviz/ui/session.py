@@ -540,7 +540,15 @@ class Session:
 
     def export_glb(self) -> None:
         with self.lock:
-            data = geometry.scene_glb(self.mechanism, self.q)
+            a = self.analysis
+            filtered, allowable = self.motions(a)
+            P = geometry.PALETTE
+            ghosts = [(name, end.q, P[f"ghost_{name}"]) for name, end in
+                      (("allowable", allowable), ("filtered", filtered)) if end is not None]
+            p_ee = a.T_world_ee[0]
+            arrows = [(key, p_ee, p_ee + getattr(a, key)[:2], P[key]) for key in ("dr", "dr_allowable", "dr_filtered")
+                      if key != "dr_filtered" or a.checks.position_feasible]
+            data = geometry.scene_glb(self.mechanism, self.q, ghosts=ghosts, arrows=arrows)
         self.owner.send_file_download(f"hybridviz-{self.scene.id}.glb", data, save_immediately=True)
 
     def export_html(self) -> None:
