@@ -350,8 +350,23 @@ class VectorArrows:
                        for key, text, _ in VECTORS}
         self._drawn: tuple | None = None  # the end-effector pose and vectors on the page
         self._shown: list[bool] | None = None  # which arrows are visible on the page
+        self._allowed = True  # False while a simulation drives the arm
+        self._nodes = [*self.arrows.values(), self.arcs, *self.labels.values()]
+
+    def set_visible(self, visible: bool) -> None:
+        """Allow or hide the arrows (hidden while a simulation drives the arm; shown again, each
+        arrow and label as its last update left it)."""
+        self._allowed = visible
+        if not visible:
+            for node in self._nodes:
+                node.visible = False
+        else:
+            self._drawn, self._shown = None, None  # redrawn in full at the next update
+            self.arcs.visible = True
 
     def update(self, analysis: Analysis) -> None:
+        if not self._allowed:
+            return
         p_ee, angle_ee = analysis.T_world_ee
         x0, y0, angle_ee = float(p_ee[0]), float(p_ee[1]), float(angle_ee)
         vectors = [getattr(analysis, key) for key, _, _ in VECTORS]
@@ -432,8 +447,12 @@ class DragGizmo:
         """Put the gizmo at the end effector plus dr (does not fire the callback)."""
         p_ee, angle_ee = analysis.T_world_ee
         dr = analysis.dr
-        self.handle.position = (p_ee[0] + dr[0], p_ee[1] + dr[1], 0.1)
-        self.handle.wxyz = geometry.quaternion_z(angle_ee + dr[2])
+        self.place_at(p_ee[0] + dr[0], p_ee[1] + dr[1], angle_ee + dr[2])
+
+    def place_at(self, x: float, y: float, angle: float) -> None:
+        """Put the gizmo at the planar pose (x, y, angle) (does not fire the callback)."""
+        _set_position(self.handle, (float(x), float(y), 0.1))
+        _set_wxyz(self.handle, tuple(float(c) for c in geometry.quaternion_z(angle)))
 
     def pose(self) -> tuple[float, float, float]:
         """Return the gizmo's planar pose (x, y, angle)."""

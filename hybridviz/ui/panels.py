@@ -155,7 +155,11 @@ def landing_html(analysis: Analysis, filtered, allowable) -> str:
 
     filtered, allowable: :class:`hybridviz.motion.Motion` or None (filtered: the task is infeasible).
     """
-    lines = ["<b>First order:</b> dr' and dr'' are exact for a small dr. For a finite drag, Apply "
+    c = analysis.checks
+    feasible = c.position_feasible and c.force_feasible
+    badge = ('<span class="hv-badge ok">Task feasible</span>' if feasible
+             else f'<span class="hv-badge bad">Task infeasible</span> {html.escape(c.verdict)}')
+    lines = [badge, "<b>First order:</b> dr' and dr'' are exact for a small dr. For a finite drag, Apply "
              "follows dr'' along the constraint in small steps until the essential coordinates reach "
              "the request; the ghosts show where each motion ends."]
     if filtered is None:

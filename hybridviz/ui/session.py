@@ -36,6 +36,7 @@ INVERSE_LABELS = {"Moore-Penrose": "moore_penrose", "1,2-inverse": "one_two"}
 CAMERA_FOV = math.radians(3.0)
 PNG_SIZE = (1200, 800)  # [px] the exported figure, shrunk to fit a smaller canvas
 IMPORT_MISMATCHES_SHOWN = 3  # mismatches named in a refused import's notification
+RUN_REACH = 0.8  # a run's target goes at most this fraction of the way to where its arm stops
 PANEL_PX = 420  # [px] the control panel (width "large") and its margin at the canvas's right edge
 MAX_TILT = 2e-3  # [rad] a camera looking further than this off straight down is set back
 ZOOM_OUT_MAX = 6.0  # the farthest zoom-out, in fitted distances
@@ -60,6 +61,9 @@ class Session:
         self.extra_panels: list = []  # objects with rebuild(session) called on scene change
         self._camera_fitted = False
         self.drags_dropped = 0  # stale gizmo updates merged into a newer one (see _on_gizmo)
+        self._run_record = None  # the simulation's latest drawn step while it drives the arm
+        self._run_offset = np.zeros(3)  # the target offset last sent to the simulation
+        self._dragging = False  # the student holds the gizmo
         self._motions_key: tuple | None = None  # (q, dr, settings) of the motions below
         self._motions: tuple[motion.Motion | None, motion.Motion | None] = (None, None)
         self.closed = False
@@ -98,7 +102,7 @@ class Session:
         with self.motion_folder:
             self.motion_panel = panels.HtmlPanel(gui, panels.motion_html, order=0)
             self.landing_panel = panels.HtmlPanel(gui, lambda args: panels.landing_html(*args), order=1)
-        self.checks_folder = gui.add_folder("Checks", order=9)
+        self.checks_folder = gui.add_folder("Checks", order=9, expand_by_default=False)  # the verdict is above
         with self.checks_folder:
             self.checks_panel = panels.HtmlPanel(gui, panels.checks_html, order=0)
         self.matrix_folder = gui.add_folder("Matrices", order=10, expand_by_default=False)
@@ -112,7 +116,7 @@ class Session:
                 gui.add_button(label).on_click(lambda _e, action=action: self._guarded(action))
             self.upload = gui.add_upload_button("Import snapshot", mime_type="application/json")
             self.upload.on_upload(lambda _e: self._guarded(lambda: self.import_snapshot(self.upload.value.content)))
-        self.legend_folder = gui.add_folder("Legend", order=13)
+        self.legend_folder = gui.add_folder("Legend", order=13, expand_by_default=False)  # the view has one
         with self.legend_folder:
             gui.add_html(panels.legend_html())
 
@@ -316,6 +320,56 @@ class Session:
             for ghost in self.ghosts:
                 ghost.set_visible(visible)
             self.apply_button.disabled = not visible
+            self.arrows.set_visible(visible)  # they show the kinematic arm's dr, not the run's
+            if not visible:  # a run starts from its own target, with no offset
+                self._run_record, self._run_offset = None, np.zeros(3)
+            elif self.analysis is not None:
+                self.gizmo.place(self.analysis)  # back at the kinematic arm
+                self.arrows.update(self.analysis)
+
+    def follow_run(self, record) -> None:
+        """Keep the gizmo at the simulated task's target while a run drives the arm (the drawing of
+        a simulation step calls this under the lock), unless the student holds it."""
+        self._run_record = record
+        if not self._dragging:
+            target = np.asarray(record.ee_target, float)
+            self.gizmo.place_at(float(target[0]), float(target[1]), float(target[2]))
+
+    def _run_target_offset(self, x: float, y: float, angle: float, snap: bool) -> np.ndarray:
+        """During a run: the offset that moves the simulated target to the gizmo pose, its essential
+        part limited to RUN_REACH of what the mechanism can reach from the simulated configuration
+        with its contacts kept (an unreachable target drives the arm into its torque limits, off the
+        surface and, held there, to divergence)."""
+        record = self._run_record
+        if record is None:
+            return self._run_offset
+        wanted = np.array([x, y, angle], dtype=float)
+        try:
+            q = self.mechanism.close(np.asarray(record.q, float))
+            p_sim, angle_sim = self.mechanism.end_effector_pose(q)
+            x_sim = np.array([p_sim[0], p_sim[1], angle_sim])
+            request = wanted - x_sim
+            request[2] = wrap_angle(request[2])
+            analysis = analyze(self.mechanism, q, request, self.settings)
+        except HybridvizError:
+            return self._run_offset
+        limit = ""
+        if analysis.checks.position_feasible:
+            reach = motion.follow_filtered(self.mechanism, q, request, analysis.E_p, self.settings.inverse)
+            if not reach.reached:
+                P = analysis.wP_ep
+                wanted = x_sim + request - P @ (request - RUN_REACH * reach.moved)
+                limit = reach.reason
+        current = np.asarray(record.ee_target, float)
+        step = wanted - current
+        step[2] = wrap_angle(step[2])
+        self._run_offset = self._run_offset + step
+        if snap:
+            self.gizmo.place_at(float(wanted[0]), float(wanted[1]), float(wanted[2]))
+            if limit:
+                self.notify("Target limited", f"the target is limited to what the arm can reach with its "
+                            f"contact kept: {limit}.", error=False)
+        return self._run_offset
 
     def _commit(self, q=None, dr=None, settings=None, place_gizmo: bool = True) -> bool:
         """Analyse a proposed state; commit and draw it, or notify and keep the old one."""
@@ -367,6 +421,9 @@ class Session:
         values = np.array([x, y, angle], dtype=float)
         if not np.all(np.isfinite(values)):
             raise HybridvizError("the gizmo pose is not finite; the drag was ignored")
+        self._dragging = not snap
+        if self._running():  # the drag moves the simulation's target, not the kinematic arm's dr
+            return self._run_target_offset(x, y, angle, snap)
         p_ee, angle_ee = self.analysis.T_world_ee
         dr = np.array([x - p_ee[0], y - p_ee[1], wrap_angle(angle - angle_ee)])
         norm = math.hypot(dr[0], dr[1])

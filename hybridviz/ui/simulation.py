@@ -581,6 +581,7 @@ class SimulationPanel:
             with session.owner.atomic():
                 if record is not None:
                     session.mechanism_view.update(record.q)
+                    session.follow_run(record)  # the gizmo at the simulated target
                 self._status_text(record, throttle=record is not None and self.playing)
                 if plots:
                     self._plot()
