@@ -36,7 +36,7 @@ STEP_JOINT = 0.1  # [rad or m] largest joint motion of one step
 REACHED = 1e-9  # [m or rad] essential coordinates within this of the request count as reached
 MIN_GAIN = 0.01  # [m/rad] smallest essential motion per unit of allowable joint motion (singular below)
 MAX_STEPS = 400
-BISECTIONS = 12  # halvings of a step that would cross a limit: the motion stops within 2^-12 of it
+BISECTIONS = 8  # halvings of a step that would cross a limit: it stops within 2^-8 of a step (0.08 mm) of it
 SURFACE_DEPTH = 1.0  # [m] the solid under a surface line, as deep as a figure needs
 HOLE_SIDE = 0.25  # [m] width of the material on each side of a hole (as drawn)
 HOLE_BOTTOM = 0.03  # [m] thickness of a hole's bottom (as drawn)
@@ -89,18 +89,23 @@ def essential_gain(J_t: np.ndarray, J_c: np.ndarray, Q: np.ndarray) -> tuple[int
     return r, float(s[alpha - 1]) if len(s) >= alpha else 0.0
 
 
-def follow_filtered(mechanism: Mechanism, q: np.ndarray, dr, E_p, inverse: str = "moore_penrose") -> Motion:
+def follow_filtered(mechanism: Mechanism, q: np.ndarray, dr, E_p, inverse: str = "moore_penrose",
+                    start: np.ndarray | None = None) -> Motion:
     """Move from `q` (n,) toward the essential coordinates of ``x(q) + dr`` along ``F_p J_t^+ e``.
 
     dr: (3,) requested end-effector motion [m, m, rad]; E_p: (3, alpha) the essential directions as
     columns (alpha = 0: nothing is essential, nothing moves); inverse: as in the analysis (it changes the path when the essential variables are
     fewer than the allowable motions, never the essential end point). Each step's predicted
     end-effector motion is at most STEP_TRANSLATION / STEP_ROTATION and its joint motion STEP_JOINT.
+    start: a closed configuration to step from instead of `q` (a warm start from the end of the
+    motion to a nearby request, as while a drag moves); the target and ``moved`` stay relative to `q`.
     West & Asada (1985), eqs. (27)-(29), applied at every step.
     """
     q = np.array(q, dtype=float)
     Q = essential_basis(E_p)
     x0 = mechanism.end_effector_pose(q)
+    if start is not None:
+        q = np.array(start, dtype=float)
     target = (x0[0] + np.asarray(dr[:2], float), x0[1] + float(dr[2]))
     env = _Environment(mechanism)
     steps, reason = 0, ""
@@ -134,15 +139,18 @@ def follow_filtered(mechanism: Mechanism, q: np.ndarray, dr, E_p, inverse: str =
     return _motion(mechanism, q, x0, Q, pose_error(mechanism, q, target), False, reason, steps)
 
 
-def follow_allowable(mechanism: Mechanism, q: np.ndarray, dr, inverse: str = "moore_penrose") -> Motion:
+def follow_allowable(mechanism: Mechanism, q: np.ndarray, dr, inverse: str = "moore_penrose",
+                     origin: np.ndarray | None = None) -> Motion:
     """Integrate ``dq/ds = P_ap(q) J_t^+(q) dr`` from `q` (n,) for s from 0 to 1, closing the loop.
 
     The P_ap projection (11) of the request dr (3,) followed along the constraint: where ``dtheta'``
     leads. ``essential_error`` is empty (this motion does not aim at the essential coordinates).
+    origin: the configuration ``moved`` is measured from (default `q`): a warm start continues the
+    motion of an earlier request from its end, with dr the change of the request.
     """
     q = np.array(q, dtype=float)
     dr = np.asarray(dr, dtype=float)
-    x0 = mechanism.end_effector_pose(q)
+    x0 = mechanism.end_effector_pose(q if origin is None else np.asarray(origin, dtype=float))
     env = _Environment(mechanism)
     s, steps, reason = 0.0, 0, ""
     while s < 1.0 - 1e-12:
@@ -252,6 +260,7 @@ class _Environment:
             proj = np.einsum("pav,pkv->pak", self.axes, polygons)  # (P, 4 axes, 4 corners)
             self.poly_lo, self.poly_hi = proj.min(axis=-1), proj.max(axis=-1)
             self.polygons = polygons
+            self.box_lo, self.box_hi = polygons.min(axis=1), polygons.max(axis=1)  # (P, 2)
 
     def crossing(self, q: np.ndarray) -> str:
         for column, contact, feature in self.slides:
@@ -266,10 +275,17 @@ class _Environment:
             return ""
         bodies = body_segments(self.mechanism, q)
         segments = np.array([segment for _, segment in bodies])  # (S, 2 ends, 2)
-        enters = _segments_enter(segments, self.polygons, self.axes, self.poly_lo, self.poly_hi)
+        # Bounding boxes first: most bodies are nowhere near most solids (a tenth of the full test).
+        seg_lo, seg_hi = segments.min(axis=1), segments.max(axis=1)
+        near = np.all((seg_lo[:, None] < self.box_hi[None] - _CROSSING)
+                      & (seg_hi[:, None] > self.box_lo[None] + _CROSSING), axis=-1)  # (S, P)
+        rows = np.flatnonzero(near.any(axis=1))
+        if rows.size == 0:
+            return ""
+        enters = _segments_enter(segments[rows], self.polygons, self.axes, self.poly_lo, self.poly_hi) & near[rows]
         if enters.any():
             i, j = np.argwhere(enters)[0]
-            return f"the {bodies[i][0]} would cross the {self.solid_names[j]}"
+            return f"the {bodies[rows[i]][0]} would cross the {self.solid_names[j]}"
         return ""
 
 

@@ -284,3 +284,20 @@ def test_the_environment_solids_are_where_the_scene_puts_the_surface_and_the_hol
     # The hole at x = 1.2, 0.05 wide, its mouth at y = 0.2 and its bottom 0.15 below.
     assert sorted(round(float(np.abs(p[:, 0] - 1.2).min()), 6) for p in walls) == [0.025, 0.025]
     assert bottom[:, 1].max() == pytest.approx(0.05)
+
+
+def test_a_warm_start_from_a_nearby_motion_lands_on_the_same_essential_request():
+    """A drag continues each motion from the end of the last one: it must land where following the
+    whole path lands (the same configuration where the essential variables fix it: the jig hand)."""
+    mech, settings, a = start("jig_hand")
+    previous = motion.follow_filtered(mech, mech.q_start, np.array([-0.19, -0.05, 0.0]), a.E_p, settings.inverse)
+    dr = np.array([-0.2, -0.06, 0.0])
+    warm = motion.follow_filtered(mech, mech.q_start, dr, a.E_p, settings.inverse, start=previous.q)
+    full = motion.follow_filtered(mech, mech.q_start, dr, a.E_p, settings.inverse)
+    assert warm.reached and full.reached and warm.steps < full.steps
+    np.testing.assert_allclose(warm.moved[:2], dr[:2], atol=1e-7)
+    np.testing.assert_allclose(warm.q, full.q, atol=1e-6)
+    allowable_warm = motion.follow_allowable(mech, motion.follow_allowable(mech, mech.q_start, dr * 0.95).q,
+                                             dr * 0.05, origin=mech.q_start)
+    allowable_full = motion.follow_allowable(mech, mech.q_start, dr)
+    np.testing.assert_allclose(allowable_warm.moved, allowable_full.moved, atol=2e-3)

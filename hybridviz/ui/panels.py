@@ -182,8 +182,6 @@ def checks_html(analysis: Analysis) -> str:
     quiet note style), the paper's identities, the ranks."""
     c = analysis.checks
     feasible = c.position_feasible and c.force_feasible
-    badge = ('<span class="hv-badge ok">Task feasible</span>' if feasible
-             else '<span class="hv-badge bad">Task infeasible</span>')
     values = (", ".join(f"{k}: {fmt(v)}" for k, v in c.idempotence.items()),
               fmt(c.J_c_P_ap), fmt(c.P_af_T_P_ap),
               ", ".join(f"{_POSITION_RESIDUALS.get(k, k)}: {fmt(v)}" for k, v in c.residuals_position.items()),
@@ -192,7 +190,8 @@ def checks_html(analysis: Analysis) -> str:
               ", ".join(f"{k}: {v}" for k, v in c.ranks.items()))  # one per row of _CHECK_ROWS
     rows = "".join(f"<tr><th>{k}</th><td>{html.escape(v)}</td></tr>" for k, v in zip(_CHECK_ROWS, values))
     notes = "".join(f'<p class="hv-note hv-teach" data-check-note>{html.escape(n)}</p>' for n in c.notes)
-    return (f'<div class="hv-checks" data-feasible="{str(feasible).lower()}">{badge}'
+    # The badge itself is in landing_html, in the Motion folder that stays open.
+    return (f'<div class="hv-checks" data-feasible="{str(feasible).lower()}">'
             f'<p class="hv-verdict">{html.escape(c.verdict)}</p>{notes}'
             f'<table class="hv-matrix hv-check-table">{rows}</table></div>')
 

@@ -294,19 +294,34 @@ class Session:
         """Whether the simulation drives the arm (from its first step until its Reset)."""
         return any(getattr(extra, "active", False) for extra in self.extra_panels)
 
-    def motions(self, analysis: Analysis) -> tuple[motion.Motion | None, motion.Motion | None]:
+    def motions(self, analysis: Analysis, warm: bool = False) -> tuple[motion.Motion | None, motion.Motion | None]:
         """Return (filtered, allowable): where following dtheta'' to the essential target and
         dtheta' along the constraint end (:mod:`hybridviz.motion`), for the analysis's q, dr and
         settings (computed once per state). The filtered one is None when the task is infeasible:
-        no motion keeps the essential variables."""
+        no motion keeps the essential variables.
+
+        warm: while a drag moves, continue from the ends of the last request's motions (same q and
+        settings) instead of following the whole path again: a few steps instead of up to ~40 (a
+        class drags 20 times a second per student). The drag's end, Apply and exports follow the
+        whole path (``warm`` False), so what Apply does is what the ghost shows once the drag ends.
+        """
         key = (analysis.q.tobytes(), analysis.dr.tobytes(), analysis.settings)
-        if key != self._motions_key:
-            s = analysis.settings
-            filtered = None
-            if analysis.checks.position_feasible:
-                filtered = motion.follow_filtered(self.mechanism, analysis.q, analysis.dr, analysis.E_p, s.inverse)
-            allowable = motion.follow_allowable(self.mechanism, analysis.q, analysis.dr, s.inverse)
-            self._motions_key, self._motions = key, (filtered, allowable)
+        if key == self._motions_key:
+            return self._motions
+        s, mech = analysis.settings, self.mechanism
+        previous, (old_filtered, old_allowable) = self._motions_key, self._motions
+        warm = (warm and previous is not None and previous[0] == key[0] and previous[2] == key[2]
+                and old_allowable is not None and old_allowable.reached)
+        filtered = None
+        if analysis.checks.position_feasible:
+            start = old_filtered.q if warm and old_filtered is not None else None
+            filtered = motion.follow_filtered(mech, analysis.q, analysis.dr, analysis.E_p, s.inverse, start=start)
+        if warm:
+            change = analysis.dr - np.frombuffer(previous[1])
+            allowable = motion.follow_allowable(mech, old_allowable.q, change, s.inverse, origin=analysis.q)
+        else:
+            allowable = motion.follow_allowable(mech, analysis.q, analysis.dr, s.inverse)
+        self._motions_key, self._motions = key, (filtered, allowable)
         return self._motions
 
     def show_ghosts(self, visible: bool) -> None:
@@ -431,8 +446,8 @@ class Session:
         if norm > DR_MAX_TRANSLATION:
             dr[:2] *= DR_MAX_TRANSLATION / norm
         dr[2] = float(np.clip(dr[2], -DR_MAX_ROTATION, DR_MAX_ROTATION))
-        dr, limit = self._reachable(dr)
-        self._commit(dr=dr, place_gizmo=snap or bool(limit))
+        dr, limit = self._reachable(dr, warm=not snap)
+        self._commit(dr=dr, place_gizmo=snap)
         if snap and limit:
             self.notify("Drag limited", f"dr is limited to what the mechanism can reach: {limit}.",
                         error=False)
@@ -441,19 +456,21 @@ class Session:
                         f"{DR_MAX_ROTATION} rad from the end effector.", error=False)
         return self.dr
 
-    def _reachable(self, dr: np.ndarray) -> tuple[np.ndarray, str]:
+    def _reachable(self, dr: np.ndarray, warm: bool = False) -> tuple[np.ndarray, str]:
         """Return dr with its essential part cut to where following dtheta'' stops, and why it stops
         ("" when the request is reached, or when the task is infeasible: then nothing reaches it
         and the view says so instead)."""
         if self._running():  # the simulation's target: its own limits apply (ui/simulation.py)
             return dr, ""
         analysis = analyze(self.mechanism, self.q, dr, self.settings)
-        filtered, _ = self.motions(analysis)
+        filtered, _ = self.motions(analysis, warm=warm)
         if filtered is None or filtered.reached:
             return dr, ""
         limited = dr - analysis.wP_ep @ (dr - filtered.moved)  # the essential part of what was reached
         reached = analyze(self.mechanism, self.q, limited, self.settings)
-        allowable = motion.follow_allowable(self.mechanism, self.q, limited, self.settings.inverse)
+        _, allowable = self._motions
+        if not warm or allowable is None:
+            allowable = motion.follow_allowable(self.mechanism, self.q, limited, self.settings.inverse)
         self._motions_key = (reached.q.tobytes(), reached.dr.tobytes(), reached.settings)
         self._motions = (filtered, allowable)  # the same path ends there: no need to follow it again
         return limited, filtered.reason
