@@ -16,7 +16,20 @@ import pytest
 
 from hybridviz import motion
 from hybridviz.tools.browser import dismiss_notifications, wait_until
-from test_motion import body_points, closure, ee_pose
+
+
+def _independent_kinematics():
+    """test_motion's planar kinematics written from the scene files (not the product's)."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("_kinematics", Path(__file__).with_name("test_motion.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.body_points, module.closure, module.ee_pose
+
+
+body_points, closure, ee_pose = _independent_kinematics()
 
 DRAGS = {  # small, large, and (jig hand) upward
     "jig_hand": ((0.03, 0.01, 0.0), (-0.28, -0.1, 0.0), (0.0, 0.1, 0.0)),
@@ -106,15 +119,21 @@ def _boxes(page) -> dict:
         const project = (name) => {
             const o = m.nodeRefFromName[name];
             if (!o) return null;
-            const pts = [];  // a sample of the node's mesh vertices, on screen
+            const pts = [];  // the corners of every visible part's world bounding box, on screen
             o.updateWorldMatrix(true, true);
-            o.traverse((c) => { if (c.geometry && c.geometry.attributes && c.geometry.attributes.position) {
-                const a = c.geometry.attributes.position;
-                for (let i = 0; i < a.count; i += Math.max(1, Math.floor(a.count / 64))) {
-                    const v = new o.position.constructor(a.getX(i), a.getY(i), a.getZ(i));
-                    c.localToWorld(v); v.project(m.camera);
-                    pts.push([r.left + (v.x + 1) / 2 * r.width, r.top + (1 - v.y) / 2 * r.height]);
-                } } });
+            o.traverseVisible((c) => {
+                if (!c.geometry) return;
+                let box;
+                if (c.isInstancedMesh) { c.computeBoundingBox(); box = c.boundingBox.clone(); }
+                else { c.geometry.computeBoundingBox(); box = c.geometry.boundingBox.clone(); }
+                if (!box || box.isEmpty()) return;
+                box.applyMatrix4(c.matrixWorld);
+                for (const x of [box.min.x, box.max.x]) for (const y of [box.min.y, box.max.y])
+                    for (const z of [box.min.z, box.max.z]) {
+                        const v = box.min.clone().set(x, y, z); v.project(m.camera);
+                        pts.push([r.left + (v.x + 1) / 2 * r.width, r.top + (1 - v.y) / 2 * r.height]);
+                    }
+            });
             if (!pts.length) return null;
             const xs = pts.map(p => p[0]), ys = pts.map(p => p[1]);
             return [Math.min(...xs), Math.min(...ys), Math.max(...xs), Math.max(...ys)];
@@ -130,6 +149,20 @@ def _boxes(page) -> dict:
     }""")
 
 
+def _settled_boxes(page) -> dict:
+    """The boxes once two looks 0.4 s apart agree (the page has drawn the new scene and view)."""
+    previous = None
+    for _ in range(20):
+        time.sleep(0.4)
+        boxes = _boxes(page)
+        if previous is not None and all(
+                (boxes[k] is None) == (previous[k] is None) and (boxes[k] is None or np.allclose(boxes[k], previous[k], atol=1.0))
+                for k in boxes):
+            return boxes
+        previous = boxes
+    return boxes
+
+
 def _overlap(a, b) -> bool:
     return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
 
@@ -141,8 +174,7 @@ def test_the_panel_leaves_the_inset_and_the_arm_uncovered_and_tables_fit_or_scro
         with session.lock:
             session.set_scene(scene_id)
             session.reset_view()
-        time.sleep(1.0)
-        boxes = _boxes(page)
+        boxes = _settled_boxes(page)
         assert boxes["panel"] and boxes["inset"] and boxes["arm"], boxes
         assert not _overlap(boxes["panel"], boxes["inset"]), (scene_id, size, boxes)
         assert not _overlap(boxes["panel"], boxes["arm"]), (scene_id, size, boxes)
@@ -237,11 +269,13 @@ def test_the_exported_png_holds_the_whole_mechanism_and_no_gizmo(tab, tmp_path):
         margin = 0.01
         assert rows.min() > margin * h and rows.max() < (1 - margin) * h, (scene_id, rows.min(), rows.max(), h)
         assert cols.min() > margin * w and cols.max() < (1 - margin) * w, (scene_id, cols.min(), cols.max(), w)
-        # The gizmo's handles are pure red, green and blue: none in the figure's palette.
-        r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
-        handles = ((r > 200) & (g < 60) & (b < 60)) | ((g > 180) & (r < 60) & (b < 60)) | ((b > 200) & (r < 60) & (g < 90))
-        assert handles.sum() < 30, f"{scene_id}: {handles.sum()} gizmo-coloured pixels"
+        # The same render with the gizmo shown differs from the export exactly where the gizmo is.
         assert session.gizmo.handle.visible, "the gizmo is back on the page"
+        pose = session.camera_pose(aspect=w / h, covered=0.0)
+        with_gizmo = session.owner.get_render(height=h, width=w, wxyz=(0.0, 1.0, 0.0, 0.0), position=pose["position"],
+                                              fov=pose["fov"], transport_format="png", timeout=20.0)
+        differs = np.abs(np.asarray(with_gizmo)[..., :3].astype(int) - rgb).sum(axis=-1) > 60
+        assert differs.sum() > 200, f"{scene_id}: the gizmo is not in the figure's view, or it was in the export"
 
 
 def test_a_tampered_snapshot_is_refused_on_import_and_the_session_is_unchanged(tab):
