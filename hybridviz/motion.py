@@ -77,16 +77,21 @@ def essential_gain(J_t: np.ndarray, J_c: np.ndarray, Q: np.ndarray) -> tuple[int
     the rank is alpha (Q's columns), and the arm is near a singular configuration when the smallest of
     those alpha singular values is small [m/rad for translations].
     """
+    return _essential_map(J_t, J_c, Q)[:2]
+
+
+def _essential_map(J_t: np.ndarray, J_c: np.ndarray, Q: np.ndarray):
+    """(rank, smallest singular value, N, A = Q^T J_t N) for essential_gain and the filtered step."""
     alpha = Q.shape[1]
-    if alpha == 0:
-        return 0, math.inf
     N = linalg.null_space_basis(J_c) if J_c.shape[0] else np.eye(J_t.shape[1])
-    if N.shape[1] == 0:
-        return 0, 0.0
     A = Q.T @ J_t @ N
+    if alpha == 0:
+        return 0, math.inf, N, A
+    if N.shape[1] == 0:
+        return 0, 0.0, N, A
     s = np.linalg.svd(A, compute_uv=False)
     r = linalg.rank(A)
-    return r, float(s[alpha - 1]) if len(s) >= alpha else 0.0
+    return r, float(s[alpha - 1]) if len(s) >= alpha else 0.0, N, A
 
 
 def follow_filtered(mechanism: Mechanism, q: np.ndarray, dr, E_p, inverse: str = "moore_penrose",
@@ -119,7 +124,7 @@ def follow_filtered(mechanism: Mechanism, q: np.ndarray, dr, E_p, inverse: str =
                       f"({_lengths(missing)} still missing); try a smaller drag")
             break
         J_t, J_c = mechanism.jacobians(q)
-        rank, gain = essential_gain(J_t, J_c, Q)
+        rank, gain, N, A = _essential_map(J_t, J_c, Q)
         if rank < Q.shape[1]:
             reason = ("the task is infeasible here: the constraint does not allow every essential "
                       "motion (see Checks); untick an essential position")
@@ -128,10 +133,17 @@ def follow_filtered(mechanism: Mechanism, q: np.ndarray, dr, E_p, inverse: str =
             reason = ("the mechanism is at a singular configuration: the essential coordinates "
                       "cannot move further this way while the contacts hold")
             break
-        P_ap, _ = method.allowable_projectors(J_c, inverse)
-        J_t_pinv = linalg.pinv(J_t)
-        jP_ep = J_t_pinv @ (Q @ Q.T) @ J_t
-        dtheta = method.filter_matrix(P_ap, jP_ep, inverse) @ J_t_pinv @ e
+        if inverse == "moore_penrose" and linalg.rank(J_t) == 3:
+            # (29) with the Moore-Penrose inverse, written in a basis N of null(J_c) = range(P_ap):
+            # F_p J_t^+ e = N (Q^T J_t N)^+ Q^T e when J_t has full row rank and the task is
+            # feasible (checked above); two small SVDs instead of five (test_motion checks it
+            # against the analysis's dtheta'' by finite differences).
+            dtheta = N @ (linalg.pinv(A) @ (Q.T @ e))
+        else:
+            P_ap, _ = method.allowable_projectors(J_c, inverse)
+            J_t_pinv = linalg.pinv(J_t)
+            jP_ep = J_t_pinv @ (Q @ Q.T) @ J_t
+            dtheta = method.filter_matrix(P_ap, jP_ep, inverse) @ J_t_pinv @ e
         q, reason = _advance(env, q, dtheta * _step_scale(J_t @ dtheta, dtheta))
         steps += 1
         if reason:

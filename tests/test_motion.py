@@ -301,3 +301,26 @@ def test_a_warm_start_from_a_nearby_motion_lands_on_the_same_essential_request()
                                              dr * 0.05, origin=mech.q_start)
     allowable_full = motion.follow_allowable(mech, mech.q_start, dr)
     np.testing.assert_allclose(allowable_warm.moved, allowable_full.moved, atol=2e-3)
+
+
+@pytest.mark.parametrize("scene_id", SCENES)
+def test_the_filtered_step_in_a_null_space_basis_is_the_papers_filter(scene_id):
+    """The step N (Q^T J_t N)^+ Q^T e (Moore-Penrose) equals (29)'s F_p J_t^+ e from method.py, for
+    every choice of essential positions that is feasible here."""
+    from hybridviz import linalg, method
+    mech, settings, _ = start(scene_id)
+    J_t, J_c = mech.jacobians(mech.q_start)
+    e = np.array([0.03, -0.02, 0.05])
+    checked = 0
+    for names in (("x",), ("y",), ("phi",), ("x", "y"), ("x", "phi"), ("y", "phi"), ("x", "y", "phi")):
+        E = np.array([[1.0 if axis == name else 0.0 for axis in ("x", "y", "phi")] for name in names]).T
+        Q = motion.essential_basis(E)
+        rank, gain, N, A = motion._essential_map(J_t, J_c, Q)
+        if rank < Q.shape[1]:
+            continue
+        P_ap, _ = method.allowable_projectors(J_c)
+        jP_ep = linalg.pinv(J_t) @ method.essential_projector(E) @ J_t
+        expected = method.filter_matrix(P_ap, jP_ep) @ linalg.pinv(J_t) @ e
+        np.testing.assert_allclose(N @ (linalg.pinv(A) @ (Q.T @ e)), expected, atol=1e-10)
+        checked += 1
+    assert checked >= 1

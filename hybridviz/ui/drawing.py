@@ -422,7 +422,7 @@ class VectorArrows:
                           for px, py, pn in placed):
                     y -= LABEL_LINE
                 placed.append((x, y, len(text)))
-                label.position = (x, y, Z_ARROWS)
+                _set_position(label, (float(x), float(y), Z_ARROWS))
             if bool(label.visible) != (i in texts):
                 label.visible = i in texts
 
