@@ -135,7 +135,7 @@ def test_importing_a_broken_file_shows_why_and_changes_nothing(open_tab, tmp_pat
     assert _checked(page, "phi") and "Task infeasible" in page.inner_text("body")
 
     # A valid snapshot of another state restores it.
-    page.get_by_role("button", name="Reset", exact=True).first.click()
+    page.get_by_role("button", name="Reset arm", exact=True).click()
     wait_until(lambda: session.snapshot_text() != before, message="the reset")
     with page.expect_file_chooser() as chooser:
         page.get_by_role("button", name="Import snapshot").click()
@@ -214,7 +214,7 @@ def test_play_updates_the_plots_and_pause_stops_the_arm(open_tab):
     time.sleep(1.0)
     assert panel.sim.t == t_paused, "the simulation kept running after Pause"
     assert np.allclose(_arm_pose_on_page(page), arm_paused, atol=1e-9), "the arm kept moving after Pause"
-    page.get_by_role("button", name="Reset", exact=True).nth(1).click()
+    page.get_by_role("button", name="Reset", exact=True).click()  # the simulation's (the arm's is "Reset arm")
     wait_until(lambda: panel.sim.t == 0.0, message="the simulation reset")
 
 
@@ -501,7 +501,8 @@ def test_set_gui_prop_stores_and_sends_what_vipers_setter_does():
 
 def test_a_hidden_ghost_sends_nothing_and_shows_the_latest_drag_when_shown_again():
     """While a simulation drives the arm its ghosts are hidden: a drag then poses them for nobody, so
-    it sends no ghost message; shown again, each ghost is at the last drag's q + dtheta."""
+    it sends no ghost message; shown again, each ghost is where the last drag's motion along the
+    constraint ends (session.motions: the allowable one, then the filtered one)."""
     import viser
 
     from hybridviz.ui.session import HeadlessOwner, Session
@@ -524,11 +525,13 @@ def test_a_hidden_ghost_sends_nothing_and_shows_the_latest_drag_when_shown_again
         assert len(sent) > 0, "the drags themselves were drawn"
         session.show_ghosts(True)
         analysis = session.analysis
-        for ghost in session.ghosts:
+        filtered, allowable = session.motions(analysis)
+        for ghost, end in zip(session.ghosts, (allowable, filtered)):
             assert ghost.handle.visible
-            poses = session.mechanism.link_poses(analysis.q + getattr(analysis, ghost.attribute))
-            expected = np.array([(poses[link][0][0], poses[link][0][1], 0.0) for link in ghost.links], np.float32)
-            np.testing.assert_array_equal(ghost.handle.batched_positions, expected)
+            poses = session.mechanism.link_poses(end.q)
+            links = [(robot.name, link.name) for robot in session.scene.robots for link in robot.links]
+            expected = np.array([(poses[link][0][0], poses[link][0][1], 0.0) for link in links], np.float32)
+            np.testing.assert_array_equal(ghost.handle.batched_positions[:len(links)], expected)
         assert any(getattr(m, "name", None) in ghost_names for m in sent[len(ghost_updates):])
     finally:
         server.stop()
