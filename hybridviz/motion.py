@@ -140,10 +140,12 @@ def follow_filtered(mechanism: Mechanism, q: np.ndarray, dr, E_p, inverse: str =
             # against the analysis's dtheta'' by finite differences).
             dtheta = N @ (linalg.pinv(A) @ (Q.T @ e))
         else:
+            # the analysis's filter: the paper's joint-space form, or the workspace form where the
+            # structure has fewer than 3 end-effector motions (method.motion_filter)
             P_ap, _ = method.allowable_projectors(J_c, inverse)
-            J_t_pinv = linalg.pinv(J_t)
-            jP_ep = J_t_pinv @ (Q @ Q.T) @ J_t
-            dtheta = method.filter_matrix(P_ap, jP_ep, inverse) @ J_t_pinv @ e
+            f = method.motion_filter(J_t, P_ap, Q @ Q.T, inverse,
+                                     workspace=mechanism.structural_ranks["J_t"] < 3)
+            dtheta = f.F_p @ f.J_t_request @ e
         q, reason = _advance(env, q, dtheta * _step_scale(J_t @ dtheta, dtheta))
         steps += 1
         if reason:
