@@ -236,9 +236,10 @@ def load_scene(name_or_path: str | Path, directory: Path | str = SCENES_DIR) -> 
 
 
 def decode(data: bytes, source: str) -> str:
-    """Return the UTF-8 text of a scene file, or raise SceneError saying where it is not UTF-8."""
+    """Return the UTF-8 text of a scene file (a leading byte-order mark, as some editors write, is
+    dropped), or raise SceneError saying where it is not UTF-8."""
     try:
-        return data.decode("utf-8")
+        return data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         line = data.count(b"\n", 0, exc.start) + 1
         column = exc.start - (data.rfind(b"\n", 0, exc.start) + 1) + 1
@@ -261,7 +262,7 @@ def parse_scene(text: str, scene_id: str, source: str = "<string>") -> Scene:
 
 
 def _build_scene(f: Fields, scene_id: str, source: str) -> Scene:
-    title = f.string("title")
+    title = f.string("title", max_length=200)
     description = f.string("description", default=" ", max_length=10_000).strip()
     gravity = f.vector("gravity", 2, default=(0.0, -9.81), bound=MAX_GRAVITY, units="m/s^2")
     dt = f.number("dt", default=0.001, minimum=DT_RANGE[0], maximum=DT_RANGE[1], unit="s")

@@ -262,14 +262,14 @@ async def _drive(ws, vm, ui, seconds, start_at, play, rec, index) -> None:
                 checkboxes[toggle[0]][1] = not value
                 await send(vm.GuiUpdateMessage(uuid=uuid, updates={"value": not value}), "toggle")
                 next_toggle += 3.0
-            elif now >= next_apply and "Apply motion" in buttons and "Reset" in buttons:
+            elif now >= next_apply and "Apply motion" in buttons and "Reset arm" in buttons:
                 # The student lets go of the gizmo to press the buttons, and grabs it again after: Reset
                 # rebuilds the gizmo, and viser routes the updates of a drag that is still open to the
                 # gizmo it started on (removed), so without this every later drag would change nothing.
                 await ws.send(_encode(vm.TransformControlsDragEndMessage(name=gizmo["name"], owner=gizmo["owner"])))
                 await send(vm.GuiUpdateMessage(uuid=buttons["Apply motion"], updates={"value": True}), "button")
                 built = gizmo["built"]
-                await send(vm.GuiUpdateMessage(uuid=buttons["Reset"], updates={"value": True}), "button")
+                await send(vm.GuiUpdateMessage(uuid=buttons["Reset arm"], updates={"value": True}), "button")
                 next_apply += 10.0
                 run = ui["groups"].get("Run")
                 if rec["played"] and run is not None:  # Reset rebuilds the Simulation folder: play again

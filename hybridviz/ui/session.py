@@ -7,6 +7,7 @@ redraws in one ``atomic()`` block; a state is committed only after its analysis 
 
 from __future__ import annotations
 
+import logging
 import math
 import statistics
 import threading
@@ -15,7 +16,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from hybridviz import geometry, snapshot
+from hybridviz import geometry, motion, snapshot
 from hybridviz.analysis import Analysis, Settings, analyze
 from hybridviz.errors import HybridvizError
 from hybridviz.mechanism import Mechanism, wrap_angle
@@ -25,9 +26,16 @@ from hybridviz.ui.workers import drag_queue, settings_pusher
 
 DR_MAX_TRANSLATION = 0.3  # [m] a drag further than this from the end effector is clamped
 DR_MAX_ROTATION = 1.0  # [rad]
-APPLY_SUBSTEPS = 10  # closure steps when applying dtheta''
 INVERSE_LABELS = {"Moore-Penrose": "moore_penrose", "1,2-inverse": "one_two"}
 CAMERA_FOV = math.radians(3.0)
+PNG_SIZE = (1200, 800)  # [px] the exported figure, shrunk to fit a smaller canvas
+IMPORT_MISMATCHES_SHOWN = 3  # mismatches named in a refused import's notification
+RUN_REACH = 0.8  # a run's target goes at most this fraction of the way to where its arm stops
+PANEL_PX = 420  # [px] the control panel (width "large") and its margin at the canvas's right edge
+MAX_TILT = 2e-3  # [rad] a camera looking further than this off straight down is set back
+ZOOM_OUT_MAX = 6.0  # the farthest zoom-out, in fitted distances
+ZOOM_IN_MAX = 20.0  # the nearest zoom-in, in fitted distances
+_LOG = logging.getLogger(__name__)
 
 
 class Session:
@@ -47,6 +55,11 @@ class Session:
         self.extra_panels: list = []  # objects with rebuild(session) called on scene change
         self._camera_fitted = False
         self.drags_dropped = 0  # stale gizmo updates merged into a newer one (see _on_gizmo)
+        self._run_record = None  # the simulation's latest drawn step while it drives the arm
+        self._run_offset = np.zeros(3)  # the target offset last sent to the simulation
+        self._dragging = False  # the student holds the gizmo
+        self._motions_key: tuple | None = None  # (q, dr, settings) of the motions below
+        self._motions: tuple[motion.Motion | None, motion.Motion | None] = (None, None)
         self.closed = False
         with self.lock:
             self._build_gui(scene_id)
@@ -67,10 +80,14 @@ class Session:
         self.scene_dropdown = gui.add_dropdown("Scene", tuple(discover()), initial_value=scene_id, order=1)
         self.scene_dropdown.on_update(lambda _e: self._guarded(lambda: self.set_scene(self.scene_dropdown.value)))
         self.description = gui.add_markdown("", order=2)
-        self.apply_button = gui.add_button("Apply motion", order=3, hint="move the arm along dtheta''")
+        self.apply_button = gui.add_button("Apply motion", order=3,
+                                           hint="follow dr'' along the constraint to the essential target")
         self.apply_button.on_click(lambda _e: self._guarded(self.apply_motion))
-        self.reset_button = gui.add_button("Reset", order=4, hint="restore the scene's start")
+        self.reset_button = gui.add_button("Reset arm", order=4,
+                                           hint="restore the scene's start: arm, dr and settings")
         self.reset_button.on_click(lambda _e: self._guarded(self.reset))
+        self.reset_view_button = gui.add_button("Reset view", order=4.5, hint="fit the top view again")
+        self.reset_view_button.on_click(lambda _e: self._guarded(self.reset_view))
         self.inverse = gui.add_dropdown("Inverse", tuple(INVERSE_LABELS), initial_value="Moore-Penrose", order=5)
         self.inverse.on_update(lambda _e: self._on_toggle())
         self.toggles: panels.EssentialToggles | None = None
@@ -78,7 +95,8 @@ class Session:
         self.motion_folder = gui.add_folder("Motion: dr, dr', dr''", order=8)
         with self.motion_folder:
             self.motion_panel = panels.HtmlPanel(gui, panels.motion_html, order=0)
-        self.checks_folder = gui.add_folder("Checks", order=9)
+            self.landing_panel = panels.HtmlPanel(gui, lambda args: panels.landing_html(*args), order=1)
+        self.checks_folder = gui.add_folder("Checks", order=9, expand_by_default=False)  # the verdict is above
         with self.checks_folder:
             self.checks_panel = panels.HtmlPanel(gui, panels.checks_html, order=0)
         self.matrix_folder = gui.add_folder("Matrices", order=10, expand_by_default=False)
@@ -92,7 +110,7 @@ class Session:
                 gui.add_button(label).on_click(lambda _e, action=action: self._guarded(action))
             self.upload = gui.add_upload_button("Import snapshot", mime_type="application/json")
             self.upload.on_upload(lambda _e: self._guarded(lambda: self.import_snapshot(self.upload.value.content)))
-        self.legend_folder = gui.add_folder("Legend", order=13)
+        self.legend_folder = gui.add_folder("Legend", order=13, expand_by_default=False)  # the view has one
         with self.legend_folder:
             gui.add_html(panels.legend_html())
 
@@ -105,6 +123,10 @@ class Session:
                 action()
         except HybridvizError as exc:
             self.notify("Not applied", str(exc))
+        except Exception:  # a bug, not the student's input: the log keeps it, the page gets a sentence
+            _LOG.exception("session action failed")
+            self.notify("Something went wrong", "That action failed inside the app (the server log has "
+                        "the details). Try again, or press Reset arm.")
 
     def notify(self, title: str, body: str, error: bool = True) -> None:
         """Show a notification in this tab."""
@@ -154,8 +176,8 @@ class Session:
         self.view_box = np.array([[box[0, 0] - 0.1, box[0, 1] - 0.45],
                                   [self.inset_origin[0] + 0.5, box[1, 1] + 0.15]])
         self.mechanism_view = drawing.MechanismView(api, mech)
-        self.ghosts = [drawing.GhostArm(api, mech, "allowable", geometry.PALETTE["ghost_allowable"], "dtheta_allowable"),
-                       drawing.GhostArm(api, mech, "filtered", geometry.PALETTE["ghost_filtered"], "dtheta_filtered")]
+        self.ghosts = [drawing.GhostArm(api, mech, "allowable", geometry.PALETTE["ghost_allowable"]),
+                       drawing.GhostArm(api, mech, "filtered", geometry.PALETTE["ghost_filtered"])]
         self.arrows = drawing.VectorArrows(api)
         self.twist_view = drawing.TwistSpaceView(api, self.inset_origin)
         drawing.ScaleBar(api, (self.view_box[0, 0] + 0.05, self.view_box[0, 1] + 0.08))
@@ -181,21 +203,55 @@ class Session:
         if camera is None:
             return
         try:
-            pose = self.camera_pose(aspect=float(camera.aspect))
+            width = float(getattr(camera, "image_width", 0) or 0)
+            covered = min(0.5, PANEL_PX / width) if width > 0 else 0.25
+            pose = self.camera_pose(aspect=float(camera.aspect), covered=covered)
             camera.up_direction = pose["up"]
             camera.position = pose["position"]
             camera.look_at = pose["look_at"]
             camera.fov = pose["fov"]
-            camera.far = pose["position"][2] * 2.0
+            distance = pose["position"][2]
+            camera.far = distance * ZOOM_OUT_MAX * 2.0  # zoomed out to the limit, the scene is still drawn
             self._camera_fitted = True
         except (AssertionError, ValueError):  # the browser has not reported its camera yet
             self._camera_fitted = False
 
+    def reset_view(self) -> None:
+        """Fit the top view to the scene again (the arm, dr and settings stay as they are)."""
+        with self.lock:
+            self._fit_camera()
+
     def on_camera(self) -> None:
-        """Fit the camera the first time the browser reports it."""
+        """Fit the camera the first time the browser reports it; after that keep the view planar."""
         with self.lock:
             if not self._camera_fitted:
                 self._fit_camera()
+            else:
+                self._keep_top_view()
+
+    def _keep_top_view(self) -> None:
+        """A drag on empty canvas orbits viser's camera (there is no orbit lock): set its look
+        direction back to straight down the z axis, keeping where it looks (pan) and how far it is
+        (zoom), and the screen's up along +y."""
+        camera = getattr(self.owner, "camera", None)
+        try:
+            position, look_at = np.asarray(camera.position, float), np.asarray(camera.look_at, float)
+            up = np.asarray(camera.up_direction, float)
+            fov = float(camera.fov)
+        except (AssertionError, AttributeError, TypeError, ValueError):
+            return
+        if abs(fov - CAMERA_FOV) > 1e-4:  # a report from before the fit reached the browser
+            return
+        offset = position - look_at
+        distance = float(np.linalg.norm(offset))
+        if not np.isfinite(distance) or distance <= 0.0:
+            return
+        tilted = math.hypot(offset[0], offset[1]) > MAX_TILT * distance or offset[2] <= 0.0
+        if not tilted and abs(up[0]) <= MAX_TILT and up[1] > 0.0:
+            return
+        camera.up_direction = (0.0, 1.0, 0.0)
+        camera.position = (float(look_at[0]), float(look_at[1]) - 1e-3, distance)  # moves look_at along:
+        camera.look_at = (float(look_at[0]), float(look_at[1]), 0.0)  # so set it after the position
 
     # ----------------------------------------------------------------------------------- refresh
     def refresh(self) -> float:
@@ -210,24 +266,61 @@ class Session:
         """Draw `analysis` in one atomic block; the matrices only when they can have changed."""
         matrices_changed = full or self.analysis is None or not (
             np.array_equal(self.analysis.q, analysis.q) and self.analysis.settings == analysis.settings)
+        filtered, allowable = self.motions(analysis)
         with self.owner.atomic():
-            if not any(getattr(extra, "active", False) for extra in self.extra_panels):
+            if not self._running():
                 self.mechanism_view.update(analysis.q)  # else the simulation draws the arm
-            for ghost in self.ghosts:
-                ghost.update(analysis)
+            self.ghosts[0].update(None if allowable is None else allowable.q)
+            self.ghosts[1].update(None if filtered is None else filtered.q)
             self.arrows.update(analysis)
             self.twist_view.update(analysis)
             if place_gizmo:  # never while the student holds it: that would fight the drag
                 self.gizmo.place(analysis)
             self.motion_panel.update(analysis)
+            self.landing_panel.update((analysis, filtered, allowable))
             self.checks_panel.update(analysis)
             if matrices_changed:
                 self.matrix_panel.update(analysis)
         self.owner.flush()  # send the answer now, not after viser's 1/60 s window
         self.analysis = analysis
 
+    def _running(self) -> bool:
+        """Whether the simulation drives the arm (from its first step until its Reset)."""
+        return any(getattr(extra, "active", False) for extra in self.extra_panels)
+
+    def motions(self, analysis: Analysis, warm: bool = False) -> tuple[motion.Motion | None, motion.Motion | None]:
+        """Return (filtered, allowable): where following dtheta'' to the essential target and
+        dtheta' along the constraint end (:mod:`hybridviz.motion`), for the analysis's q, dr and
+        settings (computed once per state). The filtered one is None when the task is infeasible:
+        no motion keeps the essential variables.
+
+        warm: while a drag moves, continue from the ends of the last request's motions (same q and
+        settings) instead of following the whole path again: a few steps instead of up to ~40 (a
+        class drags 20 times a second per student). The drag's end, Apply and exports follow the
+        whole path (``warm`` False), so what Apply does is what the ghost shows once the drag ends.
+        """
+        key = (analysis.q.tobytes(), analysis.dr.tobytes(), analysis.settings)
+        if key == self._motions_key:
+            return self._motions
+        s, mech = analysis.settings, self.mechanism
+        previous, (old_filtered, old_allowable) = self._motions_key, self._motions
+        warm = (warm and previous is not None and previous[0] == key[0] and previous[2] == key[2]
+                and old_allowable is not None and old_allowable.reached)
+        filtered = None
+        if analysis.checks.position_feasible:
+            start = old_filtered.q if warm and old_filtered is not None else None
+            filtered = motion.follow_filtered(mech, analysis.q, analysis.dr, analysis.E_p, s.inverse, start=start)
+        if warm:
+            change = analysis.dr - np.frombuffer(previous[1])
+            allowable = motion.follow_allowable(mech, old_allowable.q, change, s.inverse, origin=analysis.q)
+        else:
+            allowable = motion.follow_allowable(mech, analysis.q, analysis.dr, s.inverse)
+        self._motions_key, self._motions = key, (filtered, allowable)
+        return self._motions
+
     def show_ghosts(self, visible: bool) -> None:
-        """Show or hide the ghost arms (the simulation hides them while it drives the arm).
+        """Show or hide the ghost arms and allow Apply (the simulation hides and disables them while
+        it drives the arm: Apply would move a kinematic arm nobody sees).
 
         Under the session lock: the ghosts are the current scene's, never handles that a rebuild
         (``_build_scene_views``, which resets the scene) has removed.
@@ -235,6 +328,57 @@ class Session:
         with self.lock:
             for ghost in self.ghosts:
                 ghost.set_visible(visible)
+            self.apply_button.disabled = not visible
+            self.arrows.set_visible(visible)  # they show the kinematic arm's dr, not the run's
+            if not visible:  # a run starts from its own target, with no offset
+                self._run_record, self._run_offset = None, np.zeros(3)
+            elif self.analysis is not None:
+                self.gizmo.place(self.analysis)  # back at the kinematic arm
+                self.arrows.update(self.analysis)
+
+    def follow_run(self, record) -> None:
+        """Keep the gizmo at the simulated task's target while a run drives the arm (the drawing of
+        a simulation step calls this under the lock), unless the student holds it."""
+        self._run_record = record
+        if not self._dragging:
+            target = np.asarray(record.ee_target, float)
+            self.gizmo.place_at(float(target[0]), float(target[1]), float(target[2]))
+
+    def _run_target_offset(self, x: float, y: float, angle: float, snap: bool) -> np.ndarray:
+        """During a run: the offset that moves the simulated target to the gizmo pose, its essential
+        part limited to RUN_REACH of what the mechanism can reach from the simulated configuration
+        with its contacts kept (an unreachable target drives the arm into its torque limits, off the
+        surface and, held there, to divergence)."""
+        record = self._run_record
+        if record is None:
+            return self._run_offset
+        wanted = np.array([x, y, angle], dtype=float)
+        try:
+            q = self.mechanism.close(np.asarray(record.q, float))
+            p_sim, angle_sim = self.mechanism.end_effector_pose(q)
+            x_sim = np.array([p_sim[0], p_sim[1], angle_sim])
+            request = wanted - x_sim
+            request[2] = wrap_angle(request[2])
+            analysis = analyze(self.mechanism, q, request, self.settings)
+        except HybridvizError:
+            return self._run_offset
+        limit = ""
+        if analysis.checks.position_feasible:
+            reach = motion.follow_filtered(self.mechanism, q, request, analysis.E_p, self.settings.inverse)
+            if not reach.reached:
+                P = analysis.wP_ep
+                wanted = x_sim + request - P @ (request - RUN_REACH * reach.moved)
+                limit = reach.reason
+        current = np.asarray(record.ee_target, float)
+        step = wanted - current
+        step[2] = wrap_angle(step[2])
+        self._run_offset = self._run_offset + step
+        if snap:
+            self.gizmo.place_at(float(wanted[0]), float(wanted[1]), float(wanted[2]))
+            if limit:
+                self.notify("Target limited", f"the target is limited to what the arm can reach with its "
+                            f"contact kept: {limit}.", error=False)
+        return self._run_offset
 
     def _commit(self, q=None, dr=None, settings=None, place_gizmo: bool = True) -> bool:
         """Analyse a proposed state; commit and draw it, or notify and keep the old one."""
@@ -286,6 +430,9 @@ class Session:
         values = np.array([x, y, angle], dtype=float)
         if not np.all(np.isfinite(values)):
             raise HybridvizError("the gizmo pose is not finite; the drag was ignored")
+        self._dragging = not snap
+        if self._running():  # the drag moves the simulation's target, not the kinematic arm's dr
+            return self._run_target_offset(x, y, angle, snap)
         p_ee, angle_ee = self.analysis.T_world_ee
         dr = np.array([x - p_ee[0], y - p_ee[1], wrap_angle(angle - angle_ee)])
         norm = math.hypot(dr[0], dr[1])
@@ -293,11 +440,34 @@ class Session:
         if norm > DR_MAX_TRANSLATION:
             dr[:2] *= DR_MAX_TRANSLATION / norm
         dr[2] = float(np.clip(dr[2], -DR_MAX_ROTATION, DR_MAX_ROTATION))
+        dr, limit = self._reachable(dr, warm=not snap)
         self._commit(dr=dr, place_gizmo=snap)
-        if clamped and snap:
+        if snap and limit:
+            self.notify("Drag limited", f"dr is limited to what the mechanism can reach: {limit}.",
+                        error=False)
+        elif clamped and snap:
             self.notify("Drag clamped", f"dr is limited to {DR_MAX_TRANSLATION} m and "
                         f"{DR_MAX_ROTATION} rad from the end effector.", error=False)
         return self.dr
+
+    def _reachable(self, dr: np.ndarray, warm: bool = False) -> tuple[np.ndarray, str]:
+        """Return dr with its essential part cut to where following dtheta'' stops, and why it stops
+        ("" when the request is reached, or when the task is infeasible: then nothing reaches it
+        and the view says so instead)."""
+        if self._running():  # the simulation's target: its own limits apply (ui/simulation.py)
+            return dr, ""
+        analysis = analyze(self.mechanism, self.q, dr, self.settings)
+        filtered, _ = self.motions(analysis, warm=warm)
+        if filtered is None or filtered.reached:
+            return dr, ""
+        limited = dr - analysis.wP_ep @ (dr - filtered.moved)  # the essential part of what was reached
+        reached = analyze(self.mechanism, self.q, limited, self.settings)
+        _, allowable = self._motions
+        if not warm or allowable is None:
+            allowable = motion.follow_allowable(self.mechanism, self.q, limited, self.settings.inverse)
+        self._motions_key = (reached.q.tobytes(), reached.dr.tobytes(), reached.settings)
+        self._motions = (filtered, allowable)  # the same path ends there: no need to follow it again
+        return limited, filtered.reason
 
     def send_target_offset(self, dr: np.ndarray) -> None:
         """Let a running simulation follow dr (a pipe write to its worker: never under the lock,
@@ -363,13 +533,24 @@ class Session:
         self._push_settings()
 
     def apply_motion(self) -> None:
-        """Move the arm along dtheta'' and re-close the loop; the gizmo target stays where it is."""
+        """Follow dtheta'' along the constraint, re-linearised in small steps, until the essential
+        coordinates reach the request (or say why it stopped); the gizmo target stays where it is."""
         with self.lock:
+            if self._running():
+                raise HybridvizError("Apply moves the kinematic arm, and the simulation drives the arm "
+                                     "now: press Reset in the Simulation folder first")
+            filtered, _ = self.motions(self.analysis)
+            if filtered is None:
+                raise HybridvizError("the task is infeasible (see Checks): no motion keeps every essential "
+                                     "coordinate; untick an essential position to Apply")
             target = self.analysis.T_world_ee[0] + self.dr[:2], self.analysis.T_world_ee[1] + self.dr[2]
-            q = self.mechanism.move(self.q, self.analysis.dtheta_filtered, substeps=APPLY_SUBSTEPS)
+            q = filtered.q
             p_ee, angle_ee = self.mechanism.end_effector_pose(q)
             dr = np.array([target[0][0] - p_ee[0], target[0][1] - p_ee[1], wrap_angle(target[1] - angle_ee)])
             self._commit(q=q, dr=dr)
+            if not filtered.reached:
+                self.notify("Apply stopped short", f"{filtered.reason[0].upper()}{filtered.reason[1:]}.",
+                            error=False)
 
     def reset(self) -> None:
         """Restore the scene's start: configuration, dr and settings from the scene file.
@@ -402,13 +583,40 @@ class Session:
                                       save_immediately=True)
 
     def export_png(self) -> None:
-        image = self.owner.get_render(height=720, width=1080, transport_format="png", timeout=20.0)
+        """Download a PNG of the whole figure (arm, ghosts, arrows, inset, legend) fitted to the
+        image from its own top view, whatever the student's pan and zoom, without the gizmo."""
+        camera = getattr(self.owner, "camera", None)
+        width, height = PNG_SIZE
+        try:  # a render cannot be larger than the browser's canvas
+            scale = min(1.0, float(camera.image_width) / width, float(camera.image_height) / height)
+            width, height = int(width * scale), int(height * scale)
+        except (AttributeError, TypeError, ValueError, AssertionError, ZeroDivisionError):
+            pass
+        pose = self.camera_pose(aspect=width / height, covered=0.0)
+        with self.lock:
+            self.gizmo.handle.visible = False
+            self.owner.flush()
+        try:
+            image = self.owner.get_render(height=height, width=width, wxyz=(0.0, 1.0, 0.0, 0.0),
+                                          position=pose["position"], fov=pose["fov"],
+                                          transport_format="png", timeout=20.0)
+        finally:
+            with self.lock:
+                self.gizmo.handle.visible = True
         self.owner.send_file_download(f"hybridviz-{self.scene.id}.png", export.png_bytes(image),
                                       save_immediately=True)
 
     def export_glb(self) -> None:
         with self.lock:
-            data = geometry.scene_glb(self.mechanism, self.q)
+            a = self.analysis
+            filtered, allowable = self.motions(a)
+            P = geometry.PALETTE
+            ghosts = [(name, end.q, P[f"ghost_{name}"]) for name, end in
+                      (("allowable", allowable), ("filtered", filtered)) if end is not None]
+            p_ee = a.T_world_ee[0]
+            arrows = [(key, p_ee, p_ee + getattr(a, key)[:2], P[key]) for key in ("dr", "dr_allowable", "dr_filtered")
+                      if key != "dr_filtered" or a.checks.position_feasible]
+            data = geometry.scene_glb(self.mechanism, self.q, ghosts=ghosts, arrows=arrows)
         self.owner.send_file_download(f"hybridviz-{self.scene.id}.glb", data, save_immediately=True)
 
     def export_html(self) -> None:
@@ -421,9 +629,18 @@ class Session:
         """Restore scene, configuration, settings and dr from snapshot bytes (all or nothing)."""
         with self.lock:
             try:
+                mismatches = snapshot.check(data)  # what `app.py snapshot --check` lists
                 state, mechanism, _ = snapshot.load(data)
             except HybridvizError as exc:
                 self.notify("Import failed", str(exc))
+                return
+            if mismatches:
+                shown = "; ".join(mismatches[:IMPORT_MISMATCHES_SHOWN])
+                more = len(mismatches) - IMPORT_MISMATCHES_SHOWN
+                self.notify("Import failed", f"{len(mismatches)} numbers of the snapshot disagree with their "
+                            f"recomputation, so it was changed after export: {shown}"
+                            + (f"; and {more} more" if more > 0 else "")
+                            + ". Nothing was changed; `python app.py snapshot --check FILE` lists them all.")
                 return
             self._load(state.scene_id, state=state, mechanism=mechanism)
             self.notify("Snapshot imported", f"scene {state.scene_id}", error=False)
