@@ -60,7 +60,7 @@ def _simulate_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", choices=MODES, default="west_asada", help="controller mode")
     p.add_argument("--duration", type=float, help="simulated seconds (default: the scene task's "
                    "duration plus its settling time)")
-    p.add_argument("--out", type=Path, help="write the time series and summary JSON here")
+    p.add_argument("--out", type=Path, help="write the summary JSON here and the time series beside it (.npz)")
 
 
 def _bench_arguments(p: argparse.ArgumentParser) -> None:
