@@ -28,12 +28,12 @@ from hybridviz.analysis import POSITION_AXES, Settings, column_names
 from hybridviz.sim.control import Controller, check_mode
 from hybridviz.errors import HybridvizError
 from hybridviz.mechanism import PLANAR_ROWS, Mechanism
-from hybridviz.sim.planar_floats import inverse as small_inverse
 from hybridviz.scene import Scene
 
 FOOT_RADIUS = 0.005  # radius of the contact circle at the jig hand's foot [m]
 SLIDER_MASS_RATIO = 0.02  # hole slider mass as a share of the peg link's mass
 COLLISION_SLOP = 1e-4  # [m]
+ITERATIONS_PER_CONTACT = 30  # the solver's default iterations, per contact (a scene's control.iterations wins)
 _ATTACHMENT_BOX = 0.01  # attachments are small boxes in the Pinocchio model [m]
 
 
@@ -85,13 +85,17 @@ class Plant:
         self.dt = scene.dt
         space = pymunk.Space()
         space.gravity = scene.gravity
-        space.iterations = int(scene.control.get("iterations", 30))
+        # Chipmunk's iterative solver: a contact loop takes about 30 iterations to read its forces to a
+        # per mille; two on one chain (a braced arm holding a peg) need about twice that (at 30 their
+        # readings were noisy enough to drive the force loop unstable), so 30 a contact by default.
+        space.iterations = int(scene.control.get("iterations", ITERATIONS_PER_CONTACT * max(1, len(scene.contacts))))
         space.collision_slop = COLLISION_SLOP
         self.space = space
         self._host = None  # the shared space this plant steps in (hybridviz.sim.shared_space), if any
         # Everything the plant adds to its space, in order (bodies, constraints, shapes): what moves to
         # a shared space and back, the constraints in the order chipmunk's solver takes them.
         self.objects: tuple[list, list, list] = ([], [], [])
+        self.shareable = True  # whether a shared space may step it (shared_space.can_share)
         # The plant's own static body (not the space's): it moves with the plant.
         self.static = pymunk.Body(body_type=pymunk.Body.STATIC)
         self._add(self.static)
@@ -129,9 +133,10 @@ class Plant:
         self.data = self.model.createData()
         self._q_full = q0.copy()
         self._v_full, self._a_full = np.zeros(self.model.nv), np.zeros(self.model.nv)  # for the lean step
-        self.sensors = []  # per contact: ("surface", shape, normal) | ("dynamics", columns, frame, sign)
+        self.sensors = []  # per contact: ("surface", body, foot, normal) | ("dynamics", contact index)
         for ci, contact in enumerate(scene.contacts):
             self._add_contact(ci, contact, mechanism)
+        self._prepare_dynamics(mechanism)
         self.reset_measurements()
         self._prepare_lean()
 
@@ -145,14 +150,25 @@ class Plant:
             normal = np.array([-d[1], d[0]])
             leg = next((a for a in self.scene.attachments
                         if a.robot == contact.at.robot and a.link == contact.at.link and a.role == "leg"), None)
+            # The normal points from the surface toward the robot: the task's force presses the robot onto
+            # the surface (robot on environment, so against the normal); without a normal force, the
+            # side of the leg's top (or the link's joint), which is ambiguous for a link along the line.
+            force = np.array(self.scene.task.force[3 * ci:3 * ci + 2])
             inside = np.array(body_a.local_to_world(leg.start if leg else (0.0, 0.0))) - np.array(p_a)
-            if inside @ normal < 0:
-                normal = -normal  # the normal points from the surface toward the robot
+            side = -float(force @ normal) if abs(float(force @ normal)) > 1e-9 else float(inside @ normal)
+            if side < 0:
+                normal = -normal
             surface = self.static
             if any(feature.velocity):
                 surface = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
                 surface.velocity = feature.velocity
                 self._add(surface)
+            elif self.parent[self._body_of[(contact.at.robot, contact.at.link)]] < 0:
+                # A base link is pinned to the plant's static body, whose pivot does not collide with it:
+                # its foot meets the surface on a static body of its own.
+                surface = pymunk.Body(body_type=pymunk.Body.STATIC)
+                self._add(surface)
+                self.shareable = False
             # The circle starts sunk by the collision slop, where a resting contact settles anyway.
             base = np.array(feature.point) - (FOOT_RADIUS - COLLISION_SLOP) * normal
             seg = pymunk.Segment(surface, tuple(base - feature.length * d), tuple(base + feature.length * d), 0.0)
@@ -181,17 +197,94 @@ class Plant:
                 c.collide_bodies = False
             self._add(slider, groove, pivot, gear)
             self.slider = slider
-            frame = self.model.getFrameId(f"{contact.name}/a")
-            cols = self._robot_columns(contact.at.robot)
-            self.sensors.append(("dynamics", cols, frame, -1.0))
+            self.sensors.append(("dynamics", ci))
             return
         body_b = self.bodies[self._body_of[(contact.other.robot, contact.other.link)]]
         pivot = pymunk.PivotJoint(body_a, body_b, contact.at.point, contact.other.point)
         gear = pymunk.GearJoint(body_a, body_b, body_b.angle - body_a.angle, 1.0)
         pivot.collide_bodies = gear.collide_bodies = False
         self._add(pivot, gear)
-        frame = self.model.getFrameId(f"{contact.name}/b")
-        self.sensors.append(("dynamics", self._robot_columns(contact.other.robot), frame, 1.0))
+        self.sensors.append(("dynamics", ci))
+
+    def _prepare_dynamics(self, mechanism: Mechanism) -> None:
+        """Set up the inverse-dynamics wrench sensor of every hole and grasp contact, all at once.
+
+        With J_c = J_a - J_b (robot columns) and w_c the wrench branch a exerts on branch b, the robots'
+        equations of motion read ``J_c^T w = tau - (M qdd + b)`` (n_robot rows): one least-squares
+        problem for the wrenches of every such contact, after the surface contacts' arbiter readings are
+        moved to the right-hand side (two contacts on one robot: the table's force is not the peg's).
+        Each unknown wrench is three components where the robots' joints determine them, else only the
+        components the contact can carry (those that load none of its virtual joints: a hole's wrench has
+        no axial force); a reading still not determined is refused here in one line.
+        """
+        self._dynamic = [sensor[1] for sensor in self.sensors if sensor[0] == "dynamics"]
+        self._surface_rows = [ci for ci, sensor in enumerate(self.sensors) if sensor[0] == "surface"]
+        self._frames = [(self.model.getFrameId(f"{c.name}/a"), self.model.getFrameId(f"{c.name}/b"))
+                        for c in self.scene.contacts]
+        self._wrench_basis = None
+        if not self._dynamic:
+            return
+        nr = self.n_robot
+        _, J_c = mechanism.jacobians(mechanism.q_start)
+        A = np.hstack([J_c[3 * ci:3 * ci + 3, :nr].T for ci in self._dynamic])
+        if np.linalg.matrix_rank(A, tol=1e-9) == A.shape[1]:
+            return
+        virtual = np.array([j.virtual for j in mechanism.joints])
+        blocks = []
+        for ci in self._dynamic:
+            owned = virtual & np.array([j.owner == self.scene.contacts[ci].name for j in mechanism.joints])
+            J_v = J_c[3 * ci:3 * ci + 3][:, owned]
+            if J_v.shape[1]:
+                U, sv, _ = np.linalg.svd(J_v)
+                blocks.append(U[:, int(np.count_nonzero(sv > 1e-10)):])
+            else:
+                blocks.append(np.eye(3))
+        W = np.zeros((3 * len(self._dynamic), sum(b.shape[1] for b in blocks)))
+        r = c = 0
+        for b in blocks:
+            W[r:r + 3, c:c + b.shape[1]] = b
+            r, c = r + 3, c + b.shape[1]
+        if np.linalg.matrix_rank(A @ W, tol=1e-9) < W.shape[1]:
+            names = ", ".join(self.scene.contacts[ci].name for ci in self._dynamic)
+            raise HybridvizError(
+                f"scene {self.scene.id!r}: the robots' {nr} joint torques cannot tell the contact wrenches "
+                f"of {names} apart (their force sensor is the robots' inverse dynamics): give the robots "
+                "more joints or fewer contacts")
+        self._wrench_basis = W
+
+    def _dynamic_wrenches(self, q: np.ndarray, theta_dot: np.ndarray, qdd: np.ndarray, tau,
+                          wrench: list) -> None:
+        """Fill the hole and grasp entries of `wrench` (3k list) from the robots' inverse dynamics.
+
+        q: (nv,) the plant model's configuration (robot angles first, the rest 0); theta_dot, qdd:
+        (n_robot,) rates and accelerations over the step; tau: (n_robot,) the applied torques;
+        `wrench` holds the surface readings already (see :meth:`_prepare_dynamics`).
+        """
+        model, data, nr = self.model, self.data, self.n_robot
+        v, a = self._v_full, self._a_full  # virtual entries stay 0
+        v[:nr] = theta_dot
+        a[:nr] = qdd
+        rhs = np.asarray(tau, dtype=float)[:nr] - pin.rnea(model, data, q, v, a)[:nr]
+        pin.computeJointJacobians(model, data, q)
+        rows = PLANAR_ROWS
+
+        def J_c(ci):
+            fa, fb = self._frames[ci]
+            return (pin.getFrameJacobian(model, data, fa, pin.LOCAL_WORLD_ALIGNED)
+                    - pin.getFrameJacobian(model, data, fb, pin.LOCAL_WORLD_ALIGNED))[rows, :nr]
+
+        for ci in self._surface_rows:
+            rhs = rhs - J_c(ci).T @ np.array(wrench[3 * ci:3 * ci + 3])
+        A = np.hstack([J_c(ci).T for ci in self._dynamic])
+        W = self._wrench_basis
+        if W is None and A.shape[0] == A.shape[1]:
+            w = np.linalg.solve(A, rhs)
+        elif W is None:
+            w = np.linalg.lstsq(A, rhs, rcond=None)[0]
+        else:
+            w = W @ np.linalg.lstsq(A @ W, rhs, rcond=None)[0]
+        for i, ci in enumerate(self._dynamic):
+            wrench[3 * ci:3 * ci + 3] = w[3 * i:3 * i + 3].tolist()
 
     def _add(self, *objects) -> None:
         """Add `objects` to the plant's space, each in order (pymunk adds a call's bodies first)."""
@@ -206,15 +299,6 @@ class Plant:
         `keep_contact` False for a plant that will not step again (``SharedSpace.release``)."""
         if self._host is not None:
             self._host.release(self, keep_contact)
-
-    def _robot_columns(self, robot_name: str) -> np.ndarray:
-        cols, k = [], 0
-        for robot in self.scene.robots:
-            for _ in robot.links:
-                if robot.name == robot_name:
-                    cols.append(k)
-                k += 1
-        return np.array(cols)
 
     # ------------------------------------------------------------------------------------ state
     def set_state(self, theta: np.ndarray, theta_dot: np.ndarray) -> None:
@@ -298,21 +382,9 @@ class Plant:
                 bodies[i].torque += t
                 if parent[i] >= 0:
                     bodies[parent[i]].torque -= t
-        needs_dynamics = any(s[0] == "dynamics" for s in self.sensors)
-        if needs_dynamics:
+        if self._dynamic:
             theta0, theta_dot0 = self.joint_state()
         self.space.step(self.dt)
-        if needs_dynamics:
-            _, theta_dot1 = self.joint_state()
-            qdd = (theta_dot1 - theta_dot0) / self.dt
-            q = self._q_full
-            q[:self.n_robot] = theta0
-            v = np.zeros(self.model.nv)
-            a = np.zeros(self.model.nv)
-            v[:self.n_robot] = theta_dot0
-            a[:self.n_robot] = qdd
-            inverse = pin.rnea(self.model, self.data, q, v, a)
-            pin.computeJointJacobians(self.model, self.data, q)
         contact = True
         for ci, sensor in enumerate(self.sensors):
             w = wrench[3 * ci:3 * ci + 3]
@@ -335,13 +407,13 @@ class Plant:
                 w[0], w[1], w[2] = -force_on_link[0], -force_on_link[1], 0.0
                 if not touching or float(force_on_link @ normal) <= 0.0:
                     contact = False
-            else:
-                _, cols, frame, sign = sensor
-                J = pin.getFrameJacobian(self.model, self.data, frame, pin.LOCAL_WORLD_ALIGNED)
-                J = J[list(PLANAR_ROWS)][:, cols]
-                rhs = inverse[cols] - np.asarray(tau, dtype=float)[cols]
-                w[:] = sign * np.linalg.solve(J.T, rhs)
-        self._wrench = wrench.tolist()
+        wrench = wrench.tolist()
+        if self._dynamic:
+            _, theta_dot1 = self.joint_state()
+            q = self._q_full
+            q[:self.n_robot] = theta0
+            self._dynamic_wrenches(q, theta_dot0, (theta_dot1 - theta_dot0) / self.dt, tau, wrench)
+        self._wrench = wrench
         self.in_contact = contact
 
     # -------------------------------------------------------------------------------- lean step
@@ -356,7 +428,6 @@ class Plant:
                     self._lean = False  # a link with two children: keep the += order of Plant.step
                 child[p] = i
         self._child = child
-        self._needs_dynamics = any(s[0] == "dynamics" for s in self.sensors)
         if not self._lean:
             return
         self._ptr = [b._body for b in self.bodies]
@@ -388,9 +459,6 @@ class Plant:
                 callback = _ffi.callback("void(cpBody *, cpArbiter *, void *)", read)
                 self._lean_sensors.append((ci, True, (body._body, callback, acc, float(normal[0]),
                                                       float(normal[1]), foot_ptr, single)))
-            else:
-                _, cols, frame, sign = sensor
-                self._lean_sensors.append((ci, False, (cols.tolist(), frame, sign)))
 
     def read_state(self) -> tuple[list, list]:
         """Return the robot joint angles and rates as lists (cached from the last lean step)."""
@@ -435,41 +503,22 @@ class Plant:
         dt = self.dt
         wrench = self._wrench = [0.0] * (3 * len(self.sensors))
         contact = True
-        inverse = None
-        for ci, surface, data in self._lean_sensors:
-            if surface:
-                body, callback, acc, nx, ny, _, _ = data
-                acc[0] = acc[1] = 0.0
-                acc[2] = 0
-                _cp.cpBodyEachArbiter(body, callback, _ffi.NULL)
-                fx, fy = acc[0] / dt, acc[1] / dt
-                # The moment about the foot (FOOT_RADIUS times the friction force) is ignored: Plant.step.
-                wrench[3 * ci] = -fx
-                wrench[3 * ci + 1] = -fy
-                if not acc[2] or fx * nx + fy * ny <= 0.0:
-                    contact = False
-            else:
-                cols, frame, sign = data
-                model, pdata = self.model, self.data
-                if inverse is None:
-                    nr = self.n_robot
-                    q, v, a = self._q_full, self._v_full, self._a_full  # virtual entries stay 0
-                    q[:nr] = theta
-                    v[:nr] = theta_dot
-                    a[:nr] = [(w1 - w0) / dt for w1, w0 in zip(state[1], theta_dot)]
-                    inverse = pin.rnea(model, pdata, q, v, a).tolist()
-                    pin.computeJointJacobians(model, pdata, q)
-                J = pin.getFrameJacobian(model, pdata, frame, pin.LOCAL_WORLD_ALIGNED).tolist()
-                # Solve J^T w = rhs on the planar rows and the robot's columns.
-                planar = [J[r] for r in PLANAR_ROWS]
-                JT = [[row[c] for row in planar] for c in cols]
-                rhs = [inverse[c] - tau[c] for c in cols]
-                JT_inv, _ = small_inverse(JT)
-                if JT_inv is None:
-                    w = np.linalg.solve(np.array(JT), np.array(rhs)).tolist()
-                else:
-                    w = [sum(map(mul, row, rhs)) for row in JT_inv]
-                wrench[3 * ci:3 * ci + 3] = [sign * x for x in w]
+        for ci, _, data in self._lean_sensors:
+            body, callback, acc, nx, ny, _, _ = data
+            acc[0] = acc[1] = 0.0
+            acc[2] = 0
+            _cp.cpBodyEachArbiter(body, callback, _ffi.NULL)
+            fx, fy = acc[0] / dt, acc[1] / dt
+            # The moment about the foot (FOOT_RADIUS times the friction force) is ignored: Plant.step.
+            wrench[3 * ci] = -fx
+            wrench[3 * ci + 1] = -fy
+            if not acc[2] or fx * nx + fy * ny <= 0.0:
+                contact = False
+        if self._dynamic:
+            q = self._q_full
+            q[:self.n_robot] = theta
+            self._dynamic_wrenches(q, theta_dot, [(w1 - w0) / dt for w1, w0 in zip(state[1], theta_dot)],
+                                   tau, wrench)
         self.in_contact = contact
 
 
@@ -515,6 +564,12 @@ def _record_layout(n: int, k3: int, alpha: int) -> tuple:
         bounds.append(slice(at, at + size))
         at += size
     return tuple(bounds) + (at, at + 1)
+
+
+def _flat_of(r: StepRecord) -> tuple:
+    """The flat tuple of a built record (:func:`_record_of` the other way; saturation as a flag)."""
+    return (r.t, *r.q, *r.qd, *r.contact_force, *r.force_target, *r.ee_position, r.ee_angle, *r.ee_target,
+            *r.essential_error, *r.tau, r.in_contact, r.torque_saturated)
 
 
 def _record_of(raw: tuple, layout: tuple, _new=object.__new__, _fromiter=np.fromiter) -> StepRecord:
@@ -675,6 +730,39 @@ class Simulation:
     def last_record(self) -> StepRecord | None:
         """The record of the last step (None before the first), without building the others."""
         return self._latest
+
+    def series(self) -> dict[str, np.ndarray]:
+        """Return the kept history (:attr:`records`) as arrays, one row a record, without building them.
+
+        Keys and shapes (T records): ``t`` (T,), ``q`` and ``qd`` (T, n), ``contact_force`` and
+        ``force_target`` (T, 3k), ``ee_actual`` (T, 3) (x, y, angle), ``ee_target`` (T, 3),
+        ``essential_error`` (T, alpha), ``tau`` (T, n), ``in_contact`` and ``torque_saturated`` (T,)
+        booleans. A history whose essential axes changed mid-run (rows of different widths) comes from
+        the built records, zero-padded to the widest.
+        """
+        rows = list(self._records)
+        latest = self._latest
+        if latest is not None and (not rows or rows[-1] is not latest):
+            rows.append(latest)
+        flat = [r if type(r) is not StepRecord else _flat_of(r) for r in rows]
+        n, k3 = self.mechanism.n, 3 * self.mechanism.n_contacts
+        width = max(map(len, flat), default=_record_layout(n, k3, len(self._axis_names))[-1] + 1)
+        layout = _record_layout(n, k3, width - (_record_layout(n, k3, 0)[-1] + 1))
+        s_q, s_qd, s_f, s_ft, s_ee, s_tg, s_err, s_tau, i_contact, i_sat = layout
+        if all(len(r) == width for r in flat):
+            values = np.array([r[:i_contact] for r in flat], dtype=float).reshape(len(flat), i_contact)
+        else:  # padded: the essential errors of the narrower rows, then zeros
+            values = np.zeros((len(flat), i_contact))
+            for row, r in zip(values, flat):
+                lay = _record_layout(n, k3, len(r) - (_record_layout(n, k3, 0)[-1] + 1))
+                row[:lay[6].start] = r[:lay[6].start]
+                row[s_err.start:s_err.start + lay[6].stop - lay[6].start] = r[lay[6]]
+                row[s_tau] = r[lay[7]]
+        return {"t": values[:, 0], "q": values[:, s_q], "qd": values[:, s_qd], "contact_force": values[:, s_f],
+                "force_target": values[:, s_ft], "ee_actual": values[:, s_ee], "ee_target": values[:, s_tg],
+                "essential_error": values[:, s_err], "tau": values[:, s_tau],
+                "in_contact": np.array([bool(r[-2]) for r in flat], dtype=bool),
+                "torque_saturated": np.array([bool(r[-1]) for r in flat], dtype=bool)}
 
     def _build_records(self) -> list[StepRecord]:
         """Turn every flat tuple of the history into its StepRecord, in place; return them all."""
@@ -872,4 +960,55 @@ class Simulation:
             "first_contact_loss": acc["lost_at"],
             "max_constraint_violation": acc["violation"],
             "torque_limit_hits": acc["saturated"],
+            "notes": self._notes(),
         }
+
+    def _notes(self) -> list[str]:
+        """Plain-words notes on the run, in the paper's terms: where it is outside the paper's model,
+        why a mode cannot do the task, and when the contact was lost."""
+        acc, scene, controller = self._acc, self.scene, self._controller
+        notes = []
+        series = None
+        for ci, contact in enumerate(scene.contacts):
+            feature = scene.feature(contact.feature) if contact.feature else None
+            if feature is None or feature.friction <= 0:
+                continue
+            note = (f"contact {contact.name!r} has friction {feature.friction:g}, outside the paper's "
+                    "frictionless model: the tangential force is a disturbance the filters do not model (the "
+                    "allowable motion slides along the surface; only the position loop resists it)")
+            if contact.type == "surface":
+                series = self.series() if series is None else series
+                d = np.array(feature.direction)
+                f = series["contact_force"][series["in_contact"], 3 * ci:3 * ci + 2]
+                normal = np.abs(f @ np.array([-d[1], d[0]]))
+                ratio = np.abs(f @ d)[normal > 0] / normal[normal > 0]
+                if ratio.size:
+                    note += (f"; the recorded tangential force reached {float(ratio.max()):.2g} of the normal "
+                             f"force" + (" (the friction cone's edge: the foot sticks, then slips)"
+                                         if ratio.max() >= 0.95 * feature.friction else ""))
+            notes.append(note)
+        if self.mode == "selection":
+            if not controller._selection_at_ee:
+                ee = scene.end_effector
+                names = ", ".join(repr(c.name) for c in scene.contacts
+                                  if c.type == "grasp" or (c.at.robot, c.at.link, c.at.point)
+                                  != (ee.robot, ee.link, ee.point))
+                notes.append(
+                    f"Raibert and Craig's selection matrix S is chosen by inspection at the end effector, but "
+                    f"the constraint is at contact {names}, not at the end effector: there the allowed "
+                    "end-effector motions depend on the configuration and couple the task axes, so no "
+                    "constant S separates position from force (West & Asada 1985, Introduction); the "
+                    "position loop drives motions the constraint forbids and the force loop pushes along "
+                    "directions the constraint does not take up")
+            if controller.task_rank < 3:
+                notes.append(
+                    f"the end effector has {controller.task_rank} independent joint motions for 3 task "
+                    "coordinates: J_t^+ (I - S) J_t cannot give the motion (I - S) asks for, which "
+                    "West & Asada's filter in workspace coordinates does")
+        if self.mode == "no_force" and np.any(controller._force):
+            notes.append("no_force: the force loop is off, so nothing holds the contact force the task asks "
+                         "for (the paper's force filter F_f is what does)")
+        if acc["lost_at"] is not None:
+            notes.append(f"the contact was lost at t = {acc['lost_at']:.3f} s ({acc['no_contact'] * self.dt:.3g} s "
+                         "without contact in all); the paper's controller assumes that the contact holds")
+        return notes
