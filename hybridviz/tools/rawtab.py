@@ -1,0 +1,100 @@
+"""A browser tab without a browser: viser's websocket protocol with viser's own message classes.
+
+For the checks of what a hostile or careless client can do (``tests/test_protocol.py``) and the
+soak's connects and drops: connect as the browser does (subprotocol ``viser-v<version>``, then a
+``ViewerCameraMessage``), read the GUI elements the session builds (by label), send any message.
+Traffic goes to 127.0.0.1 only; every wait is bounded.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+from hybridviz.tools.load import HOST, _decode, _encode
+
+GUI_KINDS = ("GuiSliderMessage", "GuiDropdownMessage", "GuiButtonGroupMessage", "GuiButtonMessage",
+             "GuiCheckboxMessage", "GuiNumberMessage", "GuiUploadButtonMessage")
+
+
+def camera_message(height: int = 720, width: int = 1280):
+    from viser import _messages as vm
+
+    return vm.ViewerCameraMessage(wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.5, 0.5, 20.0), fov=0.05, near=0.01,
+                                  far=1000.0, image_height=height, image_width=width, look_at=(0.5, 0.5, 0.0),
+                                  up_direction=(0.0, 1.0, 0.0))
+
+
+class RawTab:
+    """One websocket client of the app: ``uuids`` maps a GUI element's label to its uuid,
+    ``values`` its last value the server sent, ``notifications`` the titles and bodies received."""
+
+    def __init__(self, ws):
+        self.ws = ws
+        self.uuids: dict[str, str] = {}
+        self.values: dict[str, object] = {}
+        self.notifications: list[tuple[str, str]] = []
+        self._by_uuid: dict[str, str] = {}
+
+    @classmethod
+    async def open(cls, port: int, camera=True, timeout: float = 30.0) -> "RawTab":
+        """Connect; with `camera`, send the first camera message (the server then builds the session)."""
+        import viser
+        import websockets
+
+        ws = await websockets.connect(f"ws://{HOST}:{port}", subprotocols=[f"viser-v{viser.__version__}"],
+                                      max_size=None, open_timeout=timeout)
+        tab = cls(ws)
+        if camera:
+            await tab.send(camera_message())
+        return tab
+
+    async def send(self, message) -> None:
+        await self.ws.send(_encode(message))
+
+    async def set_value(self, label: str, value, **extra) -> None:
+        """Send a GuiUpdateMessage for the element labelled `label` (extra: other properties too)."""
+        from viser import _messages as vm
+
+        await self.send(vm.GuiUpdateMessage(uuid=self.uuids[label], updates={"value": value, **extra}))
+
+    async def read(self, seconds: float) -> None:
+        """Read what the server sends for `seconds`."""
+        end = time.monotonic() + seconds
+        while (left := end - time.monotonic()) > 0:
+            try:
+                frame = await asyncio.wait_for(self.ws.recv(), left)
+            except asyncio.TimeoutError:
+                return
+            self._track(_decode(frame))
+
+    async def read_until(self, labels, timeout: float = 30.0) -> None:
+        """Read until every label in `labels` has been seen (or `timeout`: TimeoutError)."""
+        end = time.monotonic() + timeout
+        while not all(label in self.uuids for label in labels):
+            left = end - time.monotonic()
+            if left <= 0:
+                raise TimeoutError(f"the session never sent {sorted(set(labels) - set(self.uuids))}")
+            try:
+                frame = await asyncio.wait_for(self.ws.recv(), left)
+            except asyncio.TimeoutError:
+                continue
+            self._track(_decode(frame))
+
+    def _track(self, messages: list[dict]) -> None:
+        for m in messages:
+            kind = m["type"]
+            if kind in GUI_KINDS:
+                label = m["props"]["label"]
+                self.uuids[label] = m["uuid"]
+                self._by_uuid[m["uuid"]] = label
+                if "value" in m:
+                    self.values[label] = m["value"]
+            elif kind == "GuiUpdateMessage" and "value" in m.get("updates", {}) and m["uuid"] in self._by_uuid:
+                self.values[self._by_uuid[m["uuid"]]] = m["updates"]["value"]
+            elif kind == "NotificationShowMessage":
+                props = m.get("props", {})
+                self.notifications.append((props.get("title", ""), props.get("body", "")))
+
+    async def close(self) -> None:
+        await self.ws.close()
