@@ -7,11 +7,12 @@ import socket
 import sys
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 from hybridviz.errors import HybridvizError
-from hybridviz.scene import load_scene
 
 GIL_SWITCH_INTERVAL = 0.001  # [s] Python's default is 0.005; see App
+SESSION_BUILDERS = 4  # threads that build the sessions of new tabs (a class arrives at once)
 
 
 def port_is_free(host: str, port: int) -> bool:
@@ -25,6 +26,46 @@ def port_is_free(host: str, port: int) -> bool:
     return True
 
 
+def _all_interfaces(host: str) -> bool:
+    return host in ("0.0.0.0", "::")
+
+
+def _check_bindable(host: str) -> None:
+    """A one-line error if `host` is no address of this machine (viser would fail in its thread)."""
+    import ipaddress
+
+    family = socket.AF_INET6 if ipaddress.ip_address(host).version == 6 else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, 0))
+        except OSError as exc:
+            raise HybridvizError(f"cannot serve on {host}: {exc.strerror} (give an address of this machine, "
+                                 "127.0.0.1 or 0.0.0.0)") from None
+
+
+def machine_addresses() -> list[str]:
+    """This machine's IPv4 addresses other than loopback (what students type), read from the network
+    interfaces without any name look-up (which can hang on a machine without DNS)."""
+    import fcntl
+    import struct
+
+    addresses = []
+    try:
+        names = [name for _, name in socket.if_nameindex()]
+    except OSError:
+        return []
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        for name in names:
+            try:
+                packed = fcntl.ioctl(s.fileno(), 0x8915, struct.pack("256s", name[:15].encode()))  # SIOCGIFADDR
+            except OSError:
+                continue  # no IPv4 address on this interface
+            address = socket.inet_ntoa(packed[20:24])
+            if not address.startswith("127.") and address not in addresses:
+                addresses.append(address)
+    return addresses
+
+
 class App:
     """The running app: one viser server and a Session per connected client.
 
@@ -36,12 +77,16 @@ class App:
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8080, scene: str = "jig_hand",
-                 verbose: bool = False, pin_cores: bool = False):
+                 verbose: bool = False, pin_cores: bool = False, scenes_dir=None):
         import viser
 
+        from hybridviz.catalog import from_command_line
         from hybridviz.ui.session import Session
 
-        load_scene(scene)  # an unknown scene is a one-line error before anything starts
+        # The tabs offer the scenes of scenes/ (or scenes_dir), and `scene` if it is a path (from the
+        # command line): by id only, whatever a client asks for.
+        self.scenes, scene = from_command_line(scene, scenes_dir)
+        self.scenes.load(scene)  # an unknown scene is a one-line error before anything starts
         self.scene_id = scene
         self.requested_port = port
         self.port_was_taken = port != 0 and not port_is_free(host, port)
@@ -59,6 +104,13 @@ class App:
             before = usable_cores()
             if pin_threads(self.sim_pool.server_cores):
                 self.server_cores, self._cores_before = self.sim_pool.server_cores, before
+        self._building: dict[int, bool] = {}  # client id -> closed while its session is being built
+        self._builder = ThreadPoolExecutor(SESSION_BUILDERS, thread_name_prefix="hybridviz-session")
+        self._session_options = {"scenes": self.scenes}
+        from hybridviz.ui import guard
+
+        guard.install_server(self.server)
+        self.server._websock_server.on_client_connect(self._guard_connection)
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
         _freeze_startup_objects()
@@ -73,27 +125,67 @@ class App:
     def url(self) -> str:
         return f"http://{self.host}:{self.port}/"
 
-    def _connect(self, client) -> None:
+    async def _guard_connection(self, conn) -> None:
+        """A new websocket (before its first message is served): check what it sends (``guard``)."""
+        from hybridviz.ui import guard
+
+        def notify(title: str, body: str) -> None:
+            client = self.server.get_clients().get(conn.client_id)
+            if client is not None:
+                client.add_notification(title, body, auto_close_seconds=8.0, color="red")
+
+        guard.install(conn, notify)
+
+    async def _connect(self, client) -> None:
+        """On the event loop, in order with :meth:`_disconnect`: the session is built on a thread
+        of the app's own (~40 ms of work), and a disconnect that comes first cancels it."""
+        with self._lock:
+            self._building[client.client_id] = False  # True once its tab has gone
+        self._builder.submit(self._build, client)
+
+    def _build(self, client) -> None:
+        client_id = client.client_id
+        with self._lock:
+            if self._building.get(client_id, True):  # closed before its build began
+                self._building.pop(client_id, None)
+                return
+        session = None
         try:
-            session = self._session_class(client, self.scene_id, sim_pool=self.sim_pool)
+            session = self._session_class(client, self.scene_id, sim_pool=self.sim_pool,
+                                          **self._session_options)
+            client.camera.on_update(lambda _camera: session.on_camera())
+            for extra in _extra_panel_factories:
+                extra(session)
         except Exception as exc:  # noqa: BLE001 - the tab says why instead of hanging
             import traceback
 
             traceback.print_exc()
+            if session is not None and hasattr(session, "close"):
+                session.close()
+            session = None
             client.add_notification("The app could not start this tab", f"{type(exc).__name__}: {exc}",
                                     color="red")
-            return
-        client.camera.on_update(lambda _camera: session.on_camera())
         with self._lock:
-            self.sessions[client.client_id] = session
-        for extra in _extra_panel_factories:
-            extra(session)
+            gone = self._building.pop(client_id, True)
+            if session is not None and not gone:
+                self.sessions[client_id] = session
+        if session is not None and gone and hasattr(session, "close"):
+            session.close()  # its tab closed while it was being built
 
-    def _disconnect(self, client) -> None:
+    async def _disconnect(self, client) -> None:
+        """On the event loop, in order with :meth:`_connect`: close the session (off the loop: a
+        worker round trip can take a while), or mark the build under way to be undone."""
         with self._lock:
+            if client.client_id in self._building:
+                self._building[client.client_id] = True
             session = self.sessions.pop(client.client_id, None)
         if session is not None and hasattr(session, "close"):
-            session.close()
+            self._builder.submit(session.close)
+
+    def session_count(self) -> int:
+        """Sessions alive or being built (a test's and the soak's measure of leaks)."""
+        with self._lock:
+            return len(self.sessions) + len(self._building)
 
     def stop(self) -> None:
         with self._lock:
@@ -103,6 +195,13 @@ class App:
             if hasattr(session, "close"):
                 session.close()
         self.server.stop()
+        self._builder.shutdown(wait=True)
+        with self._lock:
+            late = list(self.sessions.values())  # built while the server stopped
+            self.sessions.clear()
+        for session in late:
+            if hasattr(session, "close"):
+                session.close()
         if self.sim_pool is not None:
             self.sim_pool.close()
             self.sim_pool = None
@@ -143,13 +242,18 @@ _extra_panel_factories: list = []
 
 def run_serve(args) -> int:
     """Serve the app until interrupted; print the URL actually served."""
+    _check_bindable(args.host)
     try:
-        app = App(host=args.host, port=args.port, scene=args.scene, pin_cores=True)
+        app = App(host=args.host, port=args.port, scene=args.scene, pin_cores=True, scenes_dir=args.scenes)
     except OSError as exc:
         raise HybridvizError(f"cannot serve on {args.host}:{args.port}: {exc.strerror}") from None
     if app.port_was_taken or app.port != args.port:
         sys.stdout.write(f"port {args.port} is taken; serving on port {app.port} instead\n")
     sys.stdout.write(f"hybridviz is running at {app.url}  (scene {app.scene_id}; Ctrl+C to stop)\n")
+    if _all_interfaces(args.host):
+        urls = [f"http://{a}:{app.port}/" for a in machine_addresses()] or ["(no network address found)"]
+        sys.stderr.write("warning: --host " + args.host + " opens the app to every network this machine is "
+                         "on: anyone who can reach it can use it. Students open " + "  ".join(urls) + "\n")
     sys.stdout.flush()
     try:
         while True:
