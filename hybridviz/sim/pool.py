@@ -60,6 +60,8 @@ WORKER_NICE = 0  # the workers' scheduling priority: the server's (at nice 5 a c
 # simulation runs in real time, at 0 89-179, with the same drag latency: README, Performance)
 REQUEST_TIMEOUT = 30.0  # [s] a request's answer; a live worker answers within a frame or two
 SERVE_BUDGET = 0.010  # [s] a worker serves the requests waiting in its pipe for at most this between frames
+MIN_SPEED, MAX_SPEED = 1e-3, 16.0  # [x real time] a run's speed is clamped into these, whatever is asked
+MAX_STEP_REQUEST = 100_000  # control steps one "step" request may ask for (100 s of a 1 ms scene)
 FRAME_LOG = 1 << 15  # frames a worker's FrameLog keeps (18 minutes at FRAME_HZ; 1.3 MB)
 
 
@@ -145,7 +147,7 @@ class _Run:
         self.cpu_steps = 0
 
     def start(self, speed: float, now: float) -> None:
-        self.playing, self.speed = True, max(1e-3, float(speed))
+        self.playing, self.speed = True, bounded_speed(speed)
         self.run += 1
         self.anchor(now)
         self.wall0, self.steps0, self.max_lag, self.dropped, self.behind_until = now, self._steps(), 0.0, 0.0, 0.0
@@ -194,6 +196,23 @@ class _Run:
                 "real_time_fraction": simulated / wall if wall > 0 else 1.0, "dropped": self.dropped,
                 "behind": now < self.behind_until or (wall > WARMUP and lag > LAG_LIMIT),
                 "cpu_per_step_us": self.cpu / max(self.cpu_steps, 1) * 1e6}
+
+
+def bounded_speed(speed) -> float:
+    """`speed` clamped into [MIN_SPEED, MAX_SPEED]: the steps a frame is due grow with the speed, and a
+    worker asked for 1e9 x real time would step for good and freeze every tab it runs. Not a finite
+    number: HybridvizError."""
+    if isinstance(speed, bool) or not isinstance(speed, (int, float, np.floating, np.integer)) \
+            or not math.isfinite(speed):
+        raise HybridvizError(f"a simulation's speed must be a finite number, got {speed!r}")
+    return min(max(float(speed), MIN_SPEED), MAX_SPEED)
+
+
+def bounded_steps(n) -> int:
+    """`n` control steps for one request, at least 1 and at most MAX_STEP_REQUEST."""
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)):
+        raise HybridvizError(f"a step request needs a whole number of steps, got {n!r}")
+    return min(max(int(n), 1), MAX_STEP_REQUEST)
 
 
 class _FrameClock:
@@ -279,6 +298,8 @@ def _handle(runs: dict, op: str, sim_id: int, args: tuple):
         scene = _intern(scene, [run.sim.scene for run in runs.values()])
         runs[sim_id] = _Run(Simulation(scene, mode, record_seconds, settings=settings))
         return _state(runs[sim_id])
+    if op == "count":  # the worker's, not a simulation's
+        return len(runs)
     run = runs.get(sim_id)
     if run is None:  # closed (or "ping")
         return None
@@ -290,12 +311,12 @@ def _handle(runs: dict, op: str, sim_id: int, args: tuple):
         run.playing = False
         return _state(run)
     elif op == "speed":
-        run.speed = max(1e-3, float(args[0]))
+        run.speed = bounded_speed(args[0])
         if run.playing:
             run.anchor(time.perf_counter())
     elif op == "step":
         run.playing = False
-        run.sim.step(args[0])
+        run.sim.step(bounded_steps(args[0]))
         return _state(run)
     elif op == "reset":
         run.playing = False
@@ -502,8 +523,9 @@ class _Worker:
     """One worker process, its outbox, and two threads: the sender (outbox to pipe) and the reader
     (pipe to the waiting requests and to each simulation's ``on_event``)."""
 
-    def __init__(self, ctx, nice: int, cores: set[int] | None = None):
+    def __init__(self, ctx, nice: int, cores: set[int] | None = None, on_lost=None):
         self.cores = cores
+        self.on_lost = on_lost  # called with this worker once it is gone (the pool replaces it)
         self.conn, child = ctx.Pipe()
         self.proc = ctx.Process(target=_worker_main, args=(child, nice, cores), daemon=True,
                                 name="hybridviz-simworker")
@@ -592,6 +614,8 @@ class _Worker:
         self.pending.clear()
         for sim in list(self.sims.values()):
             sim._event("lost", False, reason)
+        if self.on_lost is not None:
+            self.on_lost(self)
 
     def stop(self) -> None:
         try:
@@ -620,9 +644,10 @@ class SimPool:
         self._lock = threading.Lock()
         self._ids = itertools.count(1)
         self._closed = False
+        self.restarts = 0  # workers started again after one died
         count = workers or default_workers()
         self.server_cores, plan = core_plan(count) if pin else (None, [None] * count)
-        self._workers = [_Worker(self._ctx, nice, cores) for cores in plan]
+        self._workers = [_Worker(self._ctx, nice, cores, self._replace) for cores in plan]
         for w in self._workers:  # fail here (and let the caller fall back) if a worker cannot start
             _request(w, ("ping", 0, None, ()), timeout=60.0)
 
@@ -651,10 +676,36 @@ class SimPool:
             raise SimulationLostError("the server is stopping")
         for i, w in enumerate(self._workers):
             if not w.alive:
-                self._workers[i] = _Worker(self._ctx, self._nice, w.cores)
+                self._workers[i] = _Worker(self._ctx, self._nice, w.cores, self._replace)
         fewest = min(len(w.sims) for w in self._workers)
         tied = [w for w in self._workers if len(w.sims) == fewest]
         return max(tied, key=lambda w: sum(s.scene is scene or s.scene == scene for s in list(w.sims.values())))
+
+    def _replace(self, worker: _Worker) -> None:
+        """A worker died (its tabs were told their runs stopped): start another in its place at once,
+        so the next Reset or new tab finds a live one (the reader thread of the dead one calls this)."""
+        with self._lock:
+            if self._closed or worker not in self._workers:
+                return
+            self._workers[self._workers.index(worker)] = _Worker(self._ctx, self._nice, worker.cores,
+                                                                 self._replace)
+        self.restarts += 1
+
+    def simulation_count(self) -> int:
+        """Simulations the workers run for the server's tabs (a leak check)."""
+        with self._lock:
+            return sum(len(w.sims) for w in self._workers)
+
+    def worker_simulation_count(self) -> int:
+        """Simulations the worker processes hold, as they count them (a tab that went and left its
+        simulation behind would show here; None-answering dead workers count 0)."""
+        total = 0
+        for w in list(self._workers):
+            try:
+                total += _request(w, ("count", 0, None, ()))
+            except SimulationLostError:
+                pass
+        return total
 
     def create(self, scene, mode: str = "west_asada", settings=None, record_seconds: float = 2.0,
                on_event=None) -> "RemoteSimulation":
@@ -752,7 +803,7 @@ class RemoteSimulation:
 
     # The Simulation API ------------------------------------------------------------------------
     def step(self, n: int = 1):
-        self._adopt(self._call("step", (int(n),)))
+        self._adopt(self._call("step", (bounded_steps(n),)))
         return self.last_record
 
     def reset(self) -> None:
@@ -778,10 +829,10 @@ class RemoteSimulation:
 
     # Running in the worker ---------------------------------------------------------------------
     def play(self, speed: float = 1.0) -> None:
-        self._cast("play", (float(speed),))
+        self._cast("play", (bounded_speed(speed),))
 
     def set_speed(self, speed: float) -> None:
-        self._cast("speed", (float(speed),))
+        self._cast("speed", (bounded_speed(speed),))
 
     def pause(self) -> None:
         self._adopt(self._call("pause"))
