@@ -48,11 +48,37 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def port_number(text: str) -> int:
+    """A TCP port, 0-65535 (0: any free port)."""
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number from 0 to 65535, got {text!r}") from None
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a port number from 0 to 65535, got {port}")
+    return port
+
+
+def host_address(text: str) -> str:
+    """An IP address to listen on (or localhost); a name would need a DNS look-up, which can hang."""
+    import ipaddress
+
+    if text == "localhost":
+        return "127.0.0.1"
+    try:
+        return str(ipaddress.ip_address(text))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an IP address of this machine such as 127.0.0.1 (this "
+                                         f"machine only) or 0.0.0.0 (every network), got {text!r}") from None
+
+
 def _serve_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--host", default="127.0.0.1",
+    p.add_argument("--host", type=host_address, default="127.0.0.1",
                    help="address to listen on (default 127.0.0.1; 0.0.0.0 for a classroom network)")
-    p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
-    p.add_argument("--scene", default="jig_hand", help="the scene a new tab opens (default jig_hand)")
+    p.add_argument("--port", type=port_number, default=8080, help="port (default 8080)")
+    p.add_argument("--scene", default="jig_hand",
+                   help="the scene a new tab opens: an id, or the path of a .toml file (default jig_hand)")
+    p.add_argument("--scenes", metavar="DIR", help="the folder of the scenes the tabs offer (default scenes/)")
 
 
 def _simulate_arguments(p: argparse.ArgumentParser) -> None:
@@ -112,7 +138,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scene", help="scene id (a file in scenes/) or a path to a .toml file")
+    p.add_argument("--scene", help="scene id (a file in scenes/) or a path to a .toml file; with --check, "
+                   "the file of a snapshot's scene that is not in scenes/")
+    p.add_argument("--scenes", metavar="DIR", help="the folder of the scenes (default scenes/)")
     p.add_argument("--dr", nargs=3, type=float, metavar=("DX", "DY", "DPHI"),
                    help="requested end-effector motion [m, m, rad] (default: the scene's)")
     p.add_argument("--essential-position", nargs="*", metavar="AXIS",
@@ -132,14 +160,23 @@ def run(args: argparse.Namespace) -> int:
     from hybridviz import snapshot
     from hybridviz.analysis import Settings, analyze
     from hybridviz.mechanism import Mechanism
-    from hybridviz.scene import load_scene
+    from hybridviz.catalog import from_command_line
 
+    scenes, scene_id = from_command_line(args.scene, args.scenes)
     if args.check is not None:
         try:
             text = args.check.read_bytes()
         except OSError as exc:
             raise HybridvizError(f"cannot read {args.check}: {exc.strerror}") from None
-        mismatches = snapshot.check(text)
+        except ValueError:  # a NUL byte in the path
+            raise HybridvizError(f"cannot read {args.check!r}: not a file name") from None
+        try:
+            mismatches = snapshot.check(text, scenes, source=str(args.check))
+        except HybridvizError as exc:
+            if "field 'scene': unknown scene" not in str(exc):
+                raise
+            raise HybridvizError(f"{exc}; for a snapshot of a scene given by path, give that path again "
+                                 "with --scene PATH (or its folder with --scenes DIR)") from None
         if mismatches:
             for line in mismatches:
                 sys.stdout.write(f"mismatch: {line}\n")
@@ -148,9 +185,9 @@ def run(args: argparse.Namespace) -> int:
             return 2
         sys.stdout.write(f"{args.check}: every number agrees with the recomputation\n")
         return 0
-    if args.scene is None:
+    if scene_id is None:
         raise HybridvizError("snapshot needs --scene NAME (or --check FILE)")
-    scene = load_scene(args.scene)
+    scene = scenes.load(scene_id)
     mechanism = Mechanism(scene)
     settings = Settings.from_scene(scene).with_names(
         scene, position=None if args.essential_position is None else tuple(args.essential_position),

@@ -17,7 +17,8 @@ import numpy as np
 from hybridviz.analysis import INVERSES, Analysis, Settings, analyze
 from hybridviz.errors import HybridvizError, SnapshotError
 from hybridviz.mechanism import Mechanism
-from hybridviz.scene import SCENES_DIR, load_scene
+from hybridviz.catalog import Scenes
+from hybridviz.scene import SCENES_DIR
 
 FORMAT = "hybridviz-snapshot"
 VERSION = 1
@@ -27,6 +28,9 @@ MOTION_NAMES = ("dr", "dr_allowable", "dr_filtered", "dtheta_requested", "dtheta
                 "dtheta_filtered")
 FORCE_NAMES = ("contact_force", "tau_requested", "tau_filtered")
 CHECK_TOL = 1e-7  # agreement of a recomputed number: |a - b| <= CHECK_TOL * (1 + |b|)
+MAX_BYTES = 5_000_000  # a snapshot is ~20 kB
+MAX_DEPTH = 32  # nesting of arrays and objects (a snapshot's is 4)
+MAX_INT_DIGITS = 30  # an integer literal longer than this is no number of a snapshot
 
 
 @dataclass(frozen=True)
@@ -131,37 +135,90 @@ def _rows(A) -> list[list[float]]:
 # Reading
 
 
-def parse(text: str | bytes) -> dict:
-    """Parse snapshot JSON text, rejecting NaN and Infinity; raise SnapshotError on bad JSON."""
+def parse(text: str | bytes, source: str = "snapshot") -> dict:
+    """Parse snapshot JSON text, rejecting NaN, Infinity, huge integers and deep nesting; raise
+    SnapshotError naming `source` (the file) and the field, or the line and column, on bad input."""
+    try:
+        return _parse(text)
+    except SnapshotError as exc:
+        raise SnapshotError(f"{source}: {exc}") from None
+
+
+def _parse(text: str | bytes) -> dict:
+    if len(text) > MAX_BYTES:
+        raise SnapshotError(f"not a snapshot: {len(text)} bytes, a snapshot has at most {MAX_BYTES}")
     if isinstance(text, bytes):
         try:
             text = text.decode("utf-8")
-        except UnicodeDecodeError:
-            raise SnapshotError("not a snapshot: the file is not UTF-8 text (expected hybridviz JSON)") from None
+        except UnicodeDecodeError as exc:
+            raise SnapshotError(f"not a snapshot: the file is not UTF-8 text (byte {exc.start}; expected "
+                                "hybridviz JSON)") from None
 
     def reject(token):
         raise SnapshotError(f"not a valid snapshot: {token} is not a finite number")
 
+    def integer(token: str) -> int:
+        if len(token.lstrip("-")) > MAX_INT_DIGITS:
+            raise SnapshotError(f"not a valid snapshot: an integer of {len(token.lstrip('-'))} digits "
+                                f"(a snapshot's numbers have at most {MAX_INT_DIGITS})")
+        return int(token)
+
+    def real(token: str) -> float:
+        value = float(token)
+        if not math.isfinite(value):
+            raise SnapshotError(f"not a valid snapshot: {_clip(token)} is not a finite number")
+        return value
+
     try:
-        data = json.loads(text, parse_constant=reject)
+        data = json.loads(text, parse_constant=reject, parse_int=integer, parse_float=real)
     except json.JSONDecodeError as exc:
         raise SnapshotError(f"not a snapshot: invalid JSON at line {exc.lineno}, column {exc.colno} "
                             f"({exc.msg})") from None
+    except RecursionError:
+        raise SnapshotError(f"not a snapshot: arrays or objects nested deeper than {MAX_DEPTH}") from None
     if not isinstance(data, dict):
         raise SnapshotError("not a snapshot: expected a JSON object at the top level")
+    too_deep = _too_deep(data)
+    if too_deep is not None:
+        raise SnapshotError(f"field '{too_deep}': nested deeper than {MAX_DEPTH} (a snapshot's fields "
+                            "are at most 4 deep)")
     if data.get("format") != FORMAT:
-        raise SnapshotError(f"field 'format': expected {FORMAT!r}, got {data.get('format')!r}")
-    if data.get("version") != VERSION:
+        raise SnapshotError(f"field 'format': expected {FORMAT!r}, got {_short(data.get('format'))}")
+    version = data.get("version")
+    if type(version) is not int or version != VERSION:
         raise SnapshotError(f"field 'version': this hybridviz reads version {VERSION}, "
-                            f"got {data.get('version')!r}")
+                            f"got {_short(version)}")
     return data
 
 
-def read_state(data: dict, scenes_dir: Path | str = SCENES_DIR) -> tuple[SnapshotState, Mechanism]:
-    """Validate a parsed snapshot against its scene and return what it restores and the mechanism."""
+def _too_deep(data) -> str | None:
+    """The path of the first value nested deeper than MAX_DEPTH (iteratively: no recursion), or None."""
+    stack = [(data, "", 1)]
+    while stack:
+        value, where, depth = stack.pop()
+        if isinstance(value, (dict, list)) and depth > MAX_DEPTH:
+            return where or "(top level)"
+        if isinstance(value, dict):
+            stack.extend((v, f"{where}.{k}" if where else str(k), depth + 1) for k, v in value.items())
+        elif isinstance(value, list):
+            stack.extend((v, f"{where}[{i}]", depth + 1) for i, v in enumerate(value))
+    return None
+
+
+def _clip(text: str, length: int = 40) -> str:
+    return text if len(text) <= length else text[:length - 3] + "..."
+
+
+def read_state(data: dict, scenes_dir: Path | str | Scenes = SCENES_DIR) -> tuple[SnapshotState, Mechanism]:
+    """Validate a parsed snapshot against its scene and return what it restores and the mechanism.
+
+    The snapshot names its scene by id, looked up among `scenes_dir`'s files (a directory or a
+    :class:`~hybridviz.catalog.Scenes`), never as a path: a snapshot cannot make the app read a file
+    elsewhere, nor tell whether one exists."""
     scene_id = _field(data, "scene", str)
+    scenes = scenes_dir if isinstance(scenes_dir, Scenes) else Scenes(scenes_dir)
     try:
-        scene = load_scene(scene_id, scenes_dir)
+        scene = scenes.load(scene_id)
     except HybridvizError as exc:
         raise SnapshotError(f"field 'scene': {exc}") from None
     mechanism = Mechanism(scene)
@@ -191,30 +248,39 @@ def read_state(data: dict, scenes_dir: Path | str = SCENES_DIR) -> tuple[Snapsho
     motion = _field(data, "motion", dict)
     dr = _vector(motion, "dr", 3, "motion.dr")
     residual = mechanism.closure_residual(q)
-    if np.max(np.abs(residual), initial=0.0) > 1e-6:
+    if not np.max(np.abs(residual), initial=0.0) <= 1e-6:  # NaN (an overflow) does not close it either
         raise SnapshotError(f"field 'mechanism.joints': the configuration does not close the loop "
                             f"(residual {np.max(np.abs(residual)):.3g}); the file was changed by hand?")
     return SnapshotState(scene_id=scene_id, q=q, dr=dr, settings=settings), mechanism
 
 
-def load(text: str | bytes, scenes_dir: Path | str = SCENES_DIR) -> tuple[SnapshotState, Mechanism, Analysis]:
-    """Parse, validate and recompute a snapshot; raise SnapshotError for anything wrong with it."""
-    return _recompute(parse(text), scenes_dir)
+def load(text: str | bytes, scenes_dir: Path | str | Scenes = SCENES_DIR,
+         source: str = "snapshot") -> tuple[SnapshotState, Mechanism, Analysis]:
+    """Parse, validate and recompute a snapshot; raise SnapshotError naming `source` (the file) and
+    the field for anything wrong with it."""
+    data = parse(text, source)
+    try:
+        return _recompute(data, scenes_dir)
+    except SnapshotError as exc:
+        raise SnapshotError(f"{source}: {exc}") from None
 
 
-def _recompute(data: dict, scenes_dir: Path | str) -> tuple[SnapshotState, Mechanism, Analysis]:
+def _recompute(data: dict, scenes_dir) -> tuple[SnapshotState, Mechanism, Analysis]:
     state, mechanism = read_state(data, scenes_dir)
     try:
         analysis = analyze(mechanism, state.q, state.dr, state.settings)
     except HybridvizError as exc:
-        raise SnapshotError(f"the snapshot's settings cannot be analysed: {exc}") from None
+        raise SnapshotError(f"field 'settings': the snapshot's settings cannot be analysed: {exc}") from None
     return state, mechanism, analysis
 
 
-def check(text: str | bytes, scenes_dir: Path | str = SCENES_DIR) -> list[str]:
+def check(text: str | bytes, scenes_dir: Path | str | Scenes = SCENES_DIR, source: str = "snapshot") -> list[str]:
     """Recompute a snapshot from its mechanism and settings; return one line per mismatch."""
-    data = parse(text)
-    _, mechanism, analysis = _recompute(data, scenes_dir)
+    data = parse(text, source)
+    try:
+        _, mechanism, analysis = _recompute(data, scenes_dir)
+    except SnapshotError as exc:
+        raise SnapshotError(f"{source}: {exc}") from None
     expected = to_dict(mechanism, analysis)
     mismatches: list[str] = []
     for section in ("motion", "force", "matrices", "mechanism", "checks", "raibert_craig_I_minus_S",
@@ -244,7 +310,7 @@ def _compare(got, want, where: str, out: list[str]) -> None:
             _compare(g, w, f"{where}[{i}]", out)
         return
     if isinstance(want, bool) or want is None or isinstance(want, str):
-        if got != want:
+        if type(got) is not type(want) or got != want:  # 1 is not true, 0 not false
             out.append(f"{where}: snapshot has {_short(got)}, recomputed {_short(want)}")
         return
     if isinstance(got, bool) or not isinstance(got, (int, float)):

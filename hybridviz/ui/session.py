@@ -25,8 +25,9 @@ from hybridviz import geometry, snapshot
 from hybridviz.analysis import Analysis, Settings, analyze
 from hybridviz.errors import HybridvizError
 from hybridviz.mechanism import Mechanism, wrap_angle
-from hybridviz.scene import discover, load_scene
+from hybridviz.catalog import Scenes
 from hybridviz.ui import drawing, export, panels
+from hybridviz.ui.guard import markdown_text
 from hybridviz.ui.workers import drag_queue, settings_pusher
 
 DR_MAX_TRANSLATION = 0.3  # [m] a drag further than this from the end effector is clamped
@@ -39,8 +40,9 @@ CAMERA_FOV = math.radians(3.0)
 class Session:
     """The state and views of one browser tab. Every public method takes the session lock."""
 
-    def __init__(self, owner, scene_id: str, on_scene_change=None, sim_pool=None):
+    def __init__(self, owner, scene_id: str, on_scene_change=None, sim_pool=None, scenes: Scenes | None = None):
         self.owner = owner
+        self.scenes = scenes or Scenes()  # the scenes this tab may load, by id (never a client's path)
         self.sim_pool = sim_pool  # a hybridviz.sim.pool.SimPool (the app's), or None: a thread here
         self.gui = owner.gui
         self.scene_api = owner.scene
@@ -70,7 +72,7 @@ class Session:
         except TypeError:  # a headless owner or an older theme signature
             pass
         gui.add_html(f"<style>{panels.css()}</style>", order=0)
-        self.scene_dropdown = gui.add_dropdown("Scene", tuple(discover()), initial_value=scene_id, order=1)
+        self.scene_dropdown = gui.add_dropdown("Scene", self.scenes.ids(), initial_value=scene_id, order=1)
         self.scene_dropdown.on_update(lambda _e: self._guarded(lambda: self.set_scene(self.scene_dropdown.value)))
         self.description = gui.add_markdown("", order=2)
         self.apply_button = gui.add_button("Apply motion", order=3, hint="move the arm along dtheta''")
@@ -97,7 +99,7 @@ class Session:
             for label, action in buttons:
                 gui.add_button(label).on_click(lambda _e, action=action: self._guarded(action))
             self.upload = gui.add_upload_button("Import snapshot", mime_type="application/json")
-            self.upload.on_upload(lambda _e: self._guarded(lambda: self.import_snapshot(self.upload.value.content)))
+            self.upload.on_upload(lambda _e: self._guarded(self._import_upload))
         self.legend_folder = gui.add_folder("Legend", order=13)
         with self.legend_folder:
             gui.add_html(panels.legend_html())
@@ -123,7 +125,7 @@ class Session:
         keep_views: the scene is the one shown (same mechanism): keep its scene nodes and redraw them
         instead of building them again.
         """
-        scene = mechanism.scene if mechanism is not None else load_scene(scene_id)
+        scene = mechanism.scene if mechanism is not None else self.scenes.load(scene_id)
         mechanism = mechanism or Mechanism(scene)
         if state is None:
             q, dr, settings = mechanism.q_start, np.asarray(scene.dr, float), Settings.from_scene(scene)
@@ -145,7 +147,7 @@ class Session:
             self.inverse.value = next(k for k, v in INVERSE_LABELS.items() if v == settings.inverse)
         finally:
             self._quiet = False
-        self.description.content = f"**{scene.title}.** {scene.description}"
+        self.description.content = f"**{markdown_text(scene.title)}.** {markdown_text(scene.description)}"
         self._draw(analysis, full=True)
         self._fit_camera()
         for extra in self.extra_panels:
@@ -385,7 +387,7 @@ class Session:
         messages, and a class presses Reset often.
         """
         with self.lock:
-            scene = load_scene(self.scene.id)
+            scene = self.scenes.load(self.scene.id)
             unchanged = scene == self.scene
             self._load(scene.id, mechanism=self.mechanism if unchanged else Mechanism(scene),
                        keep_views=unchanged)
@@ -423,11 +425,21 @@ class Session:
         self.owner.send_file_download(f"hybridviz-{self.scene.id}.html", page.encode("utf-8"),
                                       save_immediately=True)
 
-    def import_snapshot(self, data: bytes) -> None:
+    def _import_upload(self) -> None:
+        """Import the uploaded file, then forget it (the upload button would keep it until the next)."""
+        upload = self.upload.value
+        try:
+            self.upload._impl.value = None  # noqa: SLF001 - viser has no API to drop an upload
+        except AttributeError:
+            pass
+        if upload is not None:
+            self.import_snapshot(upload.content, source=upload.name or "the uploaded file")
+
+    def import_snapshot(self, data: bytes, source: str = "snapshot") -> None:
         """Restore scene, configuration, settings and dr from snapshot bytes (all or nothing)."""
         with self.lock:
             try:
-                state, mechanism, _ = snapshot.load(data)
+                state, mechanism, _ = snapshot.load(data, self.scenes, source=source)
             except HybridvizError as exc:
                 self.notify("Import failed", str(exc))
                 return
