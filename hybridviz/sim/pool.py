@@ -61,7 +61,7 @@ WORKER_NICE = 0  # the workers' scheduling priority: the server's (at nice 5 a c
 REQUEST_TIMEOUT = 30.0  # [s] a request's answer; a live worker answers within a frame or two
 SERVE_BUDGET = 0.010  # [s] a worker serves the requests waiting in its pipe for at most this between frames
 MIN_SPEED, MAX_SPEED = 1e-3, 16.0  # [x real time] a run's speed is clamped into these, whatever is asked
-MAX_STEP_REQUEST = 100_000  # control steps one "step" request may ask for (100 s of a 1 ms scene)
+MAX_STEP_REQUEST = 1000  # control steps one "step" request may ask for (1 s of a 1 ms scene, ~20-50 ms of work)
 FRAME_LOG = 1 << 15  # frames a worker's FrameLog keeps (18 minutes at FRAME_HZ; 1.3 MB)
 
 

@@ -7,6 +7,7 @@ import socket
 import sys
 import threading
 import time
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 
 from hybridviz.errors import HybridvizError
@@ -113,6 +114,9 @@ class App:
         self.server._websock_server.on_client_connect(self._guard_connection)
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
+        # A tab closed during its build (or a drag) is drawn into until its session closes: viser warns
+        # of every message kind queued on its closed connection, which says nothing wrong here.
+        warnings.filterwarnings("ignore", message=r"Queued a \w+ on a closed connection", category=UserWarning)
         _freeze_startup_objects()
         self._interval_before = sys.getswitchinterval()
         sys.setswitchinterval(GIL_SWITCH_INTERVAL)
