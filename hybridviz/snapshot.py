@@ -155,18 +155,18 @@ def _parse(text: str | bytes) -> dict:
                                 "hybridviz JSON)") from None
 
     def reject(token):
-        raise SnapshotError(f"not a valid snapshot: {token} is not a finite number")
+        raise _BadToken(token, "is not a finite number")
 
     def integer(token: str) -> int:
         if len(token.lstrip("-")) > MAX_INT_DIGITS:
-            raise SnapshotError(f"not a valid snapshot: an integer of {len(token.lstrip('-'))} digits "
-                                f"(a snapshot's numbers have at most {MAX_INT_DIGITS})")
+            raise _BadToken(token, f"is an integer of {len(token.lstrip('-'))} digits (a snapshot's numbers "
+                            f"have at most {MAX_INT_DIGITS} digits)")
         return int(token)
 
     def real(token: str) -> float:
         value = float(token)
         if not math.isfinite(value):
-            raise SnapshotError(f"not a valid snapshot: {_clip(token)} is not a finite number")
+            raise _BadToken(token, "is not a finite number")
         return value
 
     try:
@@ -174,8 +174,15 @@ def _parse(text: str | bytes) -> dict:
     except json.JSONDecodeError as exc:
         raise SnapshotError(f"not a snapshot: invalid JSON at line {exc.lineno}, column {exc.colno} "
                             f"({exc.msg})") from None
+    except _BadToken as exc:
+        at = text.find(exc.token)  # the first such literal (the parser stopped at it)
+        line = text.count("\n", 0, at) + 1
+        column = at - (text.rfind("\n", 0, at) + 1) + 1
+        raise SnapshotError(f"not a valid snapshot: {_clip(exc.token)} {exc.reason}, at line {line}, "
+                            f"column {column}") from None
     except RecursionError:
-        raise SnapshotError(f"not a snapshot: arrays or objects nested deeper than {MAX_DEPTH}") from None
+        raise SnapshotError(f"not a snapshot: arrays or objects nested deeper than {MAX_DEPTH} "
+                            f"{_where_too_deep(text)}") from None
     if not isinstance(data, dict):
         raise SnapshotError("not a snapshot: expected a JSON object at the top level")
     too_deep = _too_deep(data)
@@ -191,18 +198,51 @@ def _parse(text: str | bytes) -> dict:
     return data
 
 
+class _BadToken(Exception):
+    """A number literal the reader refuses (raised inside json.loads, placed in the text after)."""
+
+    def __init__(self, token: str, reason: str):
+        super().__init__(token)
+        self.token, self.reason = token, reason
+
+
 def _too_deep(data) -> str | None:
     """The path of the first value nested deeper than MAX_DEPTH (iteratively: no recursion), or None."""
     stack = [(data, "", 1)]
     while stack:
         value, where, depth = stack.pop()
         if isinstance(value, (dict, list)) and depth > MAX_DEPTH:
-            return where or "(top level)"
+            return _clip(where, 80) if where else "(top level)"
         if isinstance(value, dict):
-            stack.extend((v, f"{where}.{k}" if where else str(k), depth + 1) for k, v in value.items())
+            stack.extend((v, f"{where}.{_key(k)}" if where else _key(k), depth + 1) for k, v in value.items())
         elif isinstance(value, list):
             stack.extend((v, f"{where}[{i}]", depth + 1) for i, v in enumerate(value))
     return None
+
+
+def _where_too_deep(text: str) -> str:
+    """'at line L, column C': where the brackets of JSON `text` first open deeper than MAX_DEPTH."""
+    depth, in_string, escaped, line, column = 0, False, False, 1, 0
+    for char in text:
+        column += 1
+        if char == "\n":
+            line, column = line + 1, 0
+        elif in_string:
+            escaped, in_string = (not escaped and char == "\\"), in_string and (escaped or char != '"')
+        elif char == '"':
+            in_string = True
+        elif char in "[{":
+            depth += 1
+            if depth > MAX_DEPTH:
+                return f"at line {line}, column {column}"
+        elif char in "]}":
+            depth -= 1
+    return "(somewhere)"
+
+
+def _key(key: str) -> str:
+    """An object key as a field path shows it (JSON-quoted unless a plain name: one printable line)."""
+    return key if key.isidentifier() else json.dumps(key)
 
 
 def _clip(text: str, length: int = 40) -> str:

@@ -27,8 +27,15 @@ def port_is_free(host: str, port: int) -> bool:
     return True
 
 
-def _all_interfaces(host: str) -> bool:
-    return host in ("0.0.0.0", "::")
+def network_warning(host: str, port: int, addresses=None) -> str | None:
+    """The warning for a server open to every network (host 0.0.0.0 or ::), with the URLs students
+    can open (this machine's addresses: nobody can open 0.0.0.0); None for any other host."""
+    if host not in ("0.0.0.0", "::"):
+        return None
+    addresses = machine_addresses() if addresses is None else addresses
+    urls = "  ".join(f"http://{a}:{port}/" for a in addresses) or "(this machine has no network address)"
+    return (f"warning: --host {host} opens the app to every network this machine is on: anyone who can "
+            f"reach it can use it. Students open {urls}")
 
 
 def _check_bindable(host: str) -> None:
@@ -254,10 +261,9 @@ def run_serve(args) -> int:
     if app.port_was_taken or app.port != args.port:
         sys.stdout.write(f"port {args.port} is taken; serving on port {app.port} instead\n")
     sys.stdout.write(f"hybridviz is running at {app.url}  (scene {app.scene_id}; Ctrl+C to stop)\n")
-    if _all_interfaces(args.host):
-        urls = [f"http://{a}:{app.port}/" for a in machine_addresses()] or ["(no network address found)"]
-        sys.stderr.write("warning: --host " + args.host + " opens the app to every network this machine is "
-                         "on: anyone who can reach it can use it. Students open " + "  ".join(urls) + "\n")
+    warning = network_warning(args.host, app.port)
+    if warning is not None:
+        sys.stderr.write(warning + "\n")
     sys.stdout.flush()
     try:
         while True:
