@@ -85,11 +85,12 @@ def _short(value) -> str:
 
 
 def markdown_text(text: str) -> str:
-    """`text` for a Markdown element, with no HTML: viser renders Markdown's raw HTML (an iframe, a
-    script in srcdoc, a style, a form), so ``&``, ``<`` and ``>`` become entities and show as text.
-    Markdown emphasis stays (a teacher may write **bold**); its links lose every scheme but http(s)
-    and mailto in viser's renderer."""
-    return html.escape(str(text), quote=False)
+    """`text` for a Markdown element, with no HTML and no links: viser renders Markdown's raw HTML (an
+    iframe, a script in srcdoc, a style, a form) and any link scheme (a data: link), so ``&``, ``<``
+    and ``>`` become entities and ``[`` and ``]`` are escaped (with ``\\`` first): they show as the
+    characters typed. Emphasis stays (a teacher may write **bold**)."""
+    escaped = html.escape(str(text), quote=False).replace("\\", "\\\\")
+    return escaped.replace("[", "\\[").replace("]", "\\]")
 
 
 # --------------------------------------------------------------------------------------------------
