@@ -1,7 +1,7 @@
 """Exports of one session besides the snapshot JSON: PNG bytes of a render and a standalone HTML page.
 
-The standalone page is viser's ``as_html()`` of the session's 3D view (redrawn into a private,
-process-wide export server, since ``as_html`` exists only on ``server.scene``) with the matrices,
+The standalone page is viser's ``as_html()`` of the session's 3D view (redrawn into a private
+export server, stopped after each export, since ``as_html`` exists only on ``server.scene``) with the matrices,
 the motion numbers, the checks and the legend appended, so it opens offline.
 """
 
@@ -17,7 +17,6 @@ import numpy as np
 from hybridviz.ui import drawing, panels
 
 _export_lock = threading.Lock()
-_export_server = None
 
 
 def png_bytes(image: np.ndarray) -> bytes:
@@ -36,12 +35,11 @@ def png_bytes(image: np.ndarray) -> bytes:
 
 
 def _server():
-    global _export_server
-    if _export_server is None:
-        import viser
+    """A private viser server for one export (~0.1 s to start): stopped after it, so no second server
+    stays listening on a loopback port once the page is made."""
+    import viser
 
-        _export_server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    return _export_server
+    return viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
 
 
 def standalone_html(session) -> str:
@@ -49,25 +47,28 @@ def standalone_html(session) -> str:
     analysis = session.analysis
     with _export_lock:
         server = _server()
-        api = server.scene
-        api.reset()
-        drawing.flat_lighting(api)
-        view = drawing.MechanismView(api, session.mechanism)
-        view.update(analysis.q)
-        for name, color, attr in (("allowable", "ghost_allowable", "dtheta_allowable"),
-                                  ("filtered", "ghost_filtered", "dtheta_filtered")):
-            drawing.GhostArm(api, session.mechanism, name, drawing.P[color], attr).update(analysis)
-        drawing.VectorArrows(api).update(analysis)
-        drawing.TwistSpaceView(api, session.inset_origin).update(analysis)
-        drawing.ScaleBar(api, (session.view_box[0, 0] + 0.05, session.view_box[0, 1] + 0.08))
-        drawing.SceneLegend(api, (session.view_box[0, 0] + 0.75, session.view_box[0, 1] + 0.3))
-        pose = session.camera_pose(aspect=16 / 9, covered=0.3)
-        server.initial_camera.position = pose["position"]
-        server.initial_camera.look_at = pose["look_at"]
-        server.initial_camera.up = pose["up"]
-        server.initial_camera.fov = pose["fov"]
-        page = api.as_html()
-        api.reset()
+        try:
+            api = server.scene
+            api.reset()
+            drawing.flat_lighting(api)
+            view = drawing.MechanismView(api, session.mechanism)
+            view.update(analysis.q)
+            for name, color, attr in (("allowable", "ghost_allowable", "dtheta_allowable"),
+                                      ("filtered", "ghost_filtered", "dtheta_filtered")):
+                drawing.GhostArm(api, session.mechanism, name, drawing.P[color], attr).update(analysis)
+            drawing.VectorArrows(api).update(analysis)
+            drawing.TwistSpaceView(api, session.inset_origin).update(analysis)
+            drawing.ScaleBar(api, (session.view_box[0, 0] + 0.05, session.view_box[0, 1] + 0.08))
+            drawing.SceneLegend(api, (session.view_box[0, 0] + 0.75, session.view_box[0, 1] + 0.3))
+            pose = session.camera_pose(aspect=16 / 9, covered=0.3)
+            server.initial_camera.position = pose["position"]
+            server.initial_camera.look_at = pose["look_at"]
+            server.initial_camera.up = pose["up"]
+            server.initial_camera.fov = pose["fov"]
+            page = api.as_html()
+            api.reset()
+        finally:
+            server.stop()
     report = (f'<style>{panels.css()} #hv-report {{ padding: 12px 18px; font-family: system-ui, sans-serif; }}'
               '</style><section id="hv-report">'
               f"<h2>hybridviz: {html.escape(session.scene.title)}</h2>"
