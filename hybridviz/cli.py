@@ -21,7 +21,8 @@ COMMANDS = {
     "simulate": ("hybridviz.tools.simulate", "run the hybrid controller in the pymunk plant, headless"),
     "bench": ("hybridviz.tools.bench", "measure analysis refresh, control step, real-time factor, memory"),
     "load": ("hybridviz.tools.load", "simulate a class of students against a live server on 127.0.0.1"),
-    "soak": ("hybridviz.tools.bench", "many analysis refreshes and simulated minutes; memory before and after"),
+    "soak": ("hybridviz.tools.soak", "many analysis refreshes, simulated minutes and tabs that come and go; "
+             "memory before and after"),
     "hostcheck": ("hybridviz.tools.hostcheck", "is this machine steady? the same work on every core, window by window"),
 }
 MODES = ("west_asada", "p_ap", "selection", "no_force")
@@ -104,6 +105,8 @@ def _load_arguments(p: argparse.ArgumentParser) -> None:
 def _soak_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--refreshes", type=int, default=100_000, help="analysis refreshes")
     p.add_argument("--minutes", type=float, default=10.0, help="simulated minutes")
+    p.add_argument("--clients", type=int, default=200,
+                   help="tabs that connect and close during their build (default 200; 0: none)")
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
 
 

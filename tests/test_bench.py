@@ -133,11 +133,15 @@ def test_bench_rejects_an_unknown_scene(capsys):
 
 
 def test_soak_in_short_mode(capsys):
-    assert cli.main(["soak", "--json", "--refreshes", "2000", "--minutes", "0.05"]) == 0
+    assert cli.main(["soak", "--json", "--refreshes", "2000", "--minutes", "0.05", "--clients", "20"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["refreshes"] == 2000
     assert report["simulated_minutes"] == pytest.approx(0.05, abs=1e-6)
     assert report["growth_ok"] and report["growth_mib"] < 10.0
+    tabs = report["clients"]  # 20 tabs came and went: nothing of theirs is left
+    assert tabs["clients"] == 20 and tabs["ok"]
+    assert tabs["after"]["sessions"] == 0 and tabs["after"]["worker_simulations"] == 0
+    assert tabs["after"]["server_rss_mib"] - tabs["before"]["server_rss_mib"] < 10.0
 
 
 def test_load_in_short_mode(capsys):

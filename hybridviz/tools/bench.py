@@ -1,4 +1,4 @@
-"""The benchmark and soak commands, and the naive reference they measure the product against.
+"""The benchmark command, and the naive reference it measures the product against.
 
 ``python app.py bench`` times, for every scene, one analysis refresh (``analysis.analyze``, the work
 behind one drag update) two ways: a drag update (the configuration and settings unchanged, only ``dr``
@@ -6,8 +6,8 @@ new, as while a student drags the gizmo) and a fresh configuration (nothing reme
 times the naive reference below, in the same run, interleaved call by call, and gives the ratio. It
 also times one control step of the simulation (``Simulation.step(1)``: kinematics, filters, control
 law, plant step), the real-time factor ``dt / step``, the cost per simulation-step when a worker
-process steps a class's tabs together (:func:`bench_class_step`), and the peak memory. ``python app.py soak`` runs
-many refreshes and simulated minutes in one process and reports the memory before and after.
+process steps a class's tabs together (:func:`bench_class_step`), and the peak memory. ``python app.py soak``
+lives in :mod:`hybridviz.tools.soak`.
 
 The naive reference, :func:`naive_analysis`, applies the paper's formulas literally with
 ``numpy.linalg.pinv`` and recomputes everything on every call: every inverse where a formula writes
@@ -556,95 +556,3 @@ def format_report(report: dict) -> str:
         lines.append(f"  {'peak memory (traced)':<36}{text}")
         lines.append("")
     return "\n".join(lines) + "\n"
-
-
-def run_soak(args: argparse.Namespace) -> int:
-    """Run ``python app.py soak``: many refreshes and simulated minutes; memory before and after."""
-    if args.refreshes < 1 or args.minutes < 0:
-        raise HybridvizError("--refreshes must be at least 1 and --minutes not negative")
-    report = soak(args.refreshes, args.minutes)
-    if args.json:
-        sys.stdout.write(json.dumps(report, indent=1) + "\n")
-    else:
-        sys.stdout.write(
-            f"soak: {report['refreshes']} analysis refreshes over {len(report['scenes'])} scenes "
-            f"({report['refresh_seconds']:.1f} s), {report['simulated_minutes']:g} simulated minutes "
-            f"({report['simulation_seconds']:.1f} s wall)\n"
-            f"memory (RSS): {report['rss_start_mib']:.1f} MiB at start, {report['rss_before_mib']:.1f} MiB "
-            f"before, {report['rss_after_mib']:.1f} MiB after: growth {report['growth_mib']:+.2f} MiB (peak "
-            f"{report['rss_peak_mib']:.1f} MiB; target < 10 MiB: "
-            f"{'met' if report['growth_ok'] else 'NOT met'})\n"
-            + (f"simulation: {report['simulation_note']}\n" if report.get("simulation_note") else ""))
-    return 0 if report["growth_ok"] else 1
-
-
-def soak(refreshes: int, minutes: float, seed: int = 0) -> dict:
-    """Return the soak figures: `refreshes` analyses and `minutes` simulated minutes, memory around them.
-
-    Refreshes cycle over every scene, over new configurations, every essential position choice and
-    random dr, as a class of students would. Simulations run their task to the end (move plus
-    settling), then start again, round robin over the scenes. Memory is the resident set size (after
-    a garbage collection and ``malloc_trim``) at the start, before the work and after it. "Before" is
-    taken in steady state: everything built, and every code path run once as below (one refresh
-    pattern, one whole task per simulation), because the allocators keep the memory of the freed
-    step records of a run for the next one; both before and after, the simulations have just been
-    reset. Growth is after minus before; the peak is reported too.
-    """
-    start = _rss_mib()
-    scenes = list(discover())
-    mechanisms = [Mechanism(load_scene(sid)) for sid in scenes]
-    plans = []
-    for m in mechanisms:
-        base = Settings.from_scene(m.scene)
-        settings = [base.with_names(m.scene, position=p) for p in (("x",), ("x", "y"), ("y",), ())]
-        plans.append((m, random_configurations(m, 40, seed=seed), settings))
-    rng = np.random.default_rng(seed)
-    drs = 0.02 * rng.standard_normal((256, 3))
-    for m, qs, settings in plans:
-        for q in qs[:10]:
-            for s in settings:
-                analyze(m, q, drs[0], s)
-    note, sims = None, []
-    if minutes > 0:
-        try:
-            from hybridviz.sim.plant import Simulation
-        except ImportError as exc:
-            note = f"hybridviz.sim.plant is not available ({exc}); no simulated minutes"
-        else:
-            sims = [Simulation(load_scene(sid), "west_asada") for sid in scenes]
-            for sim in sims:  # warm-up: one whole task each, as below, not counted in the minutes
-                task = sim.scene.task
-                sim.step(max(1, int(round((task.duration + task.settle) / sim.dt))))
-            for sim in sims:
-                sim.reset()
-    gc.collect()
-    before = _rss_mib()
-    t0 = time.perf_counter()
-    for i in range(refreshes):
-        m, qs, settings = plans[i % len(plans)]
-        j = i // len(plans)
-        # A student drags for a while (same q and settings), then moves the arm or changes a setting.
-        analyze(m, qs[(j // 25) % len(qs)], drs[i % 256], settings[(j // 100) % len(settings)])
-    refresh_seconds = time.perf_counter() - t0
-    t1 = time.perf_counter()
-    simulated, target, steps, i = 0.0, minutes * 60.0, 0, 0
-    while sims and simulated < target - 1e-9:
-        sim = sims[i % len(sims)]
-        i += 1
-        task = sim.scene.task
-        n = max(1, int(round(min(task.duration + task.settle, target - simulated) / sim.dt)))
-        sim.reset()
-        sim.step(n)
-        steps += n
-        simulated += n * sim.dt
-    sim_seconds = time.perf_counter() - t1
-    for sim in sims:
-        sim.reset()
-    gc.collect()
-    after = _rss_mib()
-    return {"refreshes": refreshes, "scenes": scenes, "refresh_seconds": refresh_seconds,
-            "simulated_minutes": simulated / 60.0, "simulation_steps": steps,
-            "simulation_seconds": sim_seconds, "simulation_note": note,
-            "rss_start_mib": start, "rss_before_mib": before, "rss_after_mib": after,
-            "rss_peak_mib": _peak_rss_mib(), "growth_mib": after - before,
-            "growth_ok": bool(after - before < 10.0)}
