@@ -61,6 +61,8 @@ WORKER_NICE = 0  # the workers' scheduling priority: the server's (at nice 5 a c
 REQUEST_TIMEOUT = 30.0  # [s] a request's answer; a live worker answers within a frame or two
 SERVE_BUDGET = 0.010  # [s] a worker serves the requests waiting in its pipe for at most this between frames
 MIN_SPEED, MAX_SPEED = 1e-3, 16.0  # [x real time] a run's speed is clamped into these, whatever is asked
+MAX_FRAME_STEPS = 4000  # control steps one run may take in one frame: MAX_CATCHUP at MAX_SPEED of a 1 ms
+# scene; a run due more (a scene with a tiny dt) drops the rest and says it is behind
 MAX_STEP_REQUEST = 1000  # control steps one "step" request may ask for (1 s of a 1 ms scene, ~20-50 ms of work)
 FRAME_LOG = 1 << 15  # frames a worker's FrameLog keeps (18 minutes at FRAME_HZ; 1.3 MB)
 
@@ -165,10 +167,10 @@ class _Run:
 
     def due(self, now: float) -> int:
         """Return the control steps the wall clock asks for at `now` (never more; debt beyond
-        MAX_CATCHUP is dropped and reported)."""
+        MAX_CATCHUP, or beyond MAX_FRAME_STEPS in one frame, is dropped and reported)."""
         dt = self.sim.dt
         due = self.anchor_steps + int(self.speed * (now - self.anchor_wall) / dt + 1e-9) - self._steps()
-        bound = int(MAX_CATCHUP * self.speed / dt)
+        bound = min(int(MAX_CATCHUP * self.speed / dt), MAX_FRAME_STEPS)
         if due > bound:  # a long stall: make up MAX_CATCHUP of it, drop the rest (and say so)
             self.anchor_steps -= due - bound
             self.dropped += (due - bound) * dt / self.speed
@@ -315,8 +317,9 @@ def _handle(runs: dict, op: str, sim_id: int, args: tuple):
         if run.playing:
             run.anchor(time.perf_counter())
     elif op == "step":
+        n = bounded_steps(args[0])  # a bad request changes nothing
         run.playing = False
-        run.sim.step(bounded_steps(args[0]))
+        run.sim.step(n)
         return _state(run)
     elif op == "reset":
         run.playing = False
