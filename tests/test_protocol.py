@@ -263,3 +263,39 @@ def test_tabs_closed_during_their_build_leave_nothing_behind(app):
     assert _rss() - rss < 10.0, f"server RSS {rss:.1f} -> {_rss():.1f} MB"
     assert _rss(app.sim_pool.pids()[0]) - worker_rss < 10.0, f"worker RSS {worker_rss:.1f} -> {_rss(app.sim_pool.pids()[0]):.1f} MB"
     assert threading.active_count() <= threads, f"threads {threads} -> {threading.active_count()}"
+
+
+def test_a_bad_snapshot_upload_is_a_notification_naming_the_file_and_is_not_kept(app):
+    from hybridviz import snapshot
+    from hybridviz.mechanism import Mechanism
+
+    async def upload(tab, name: str, content: bytes) -> None:
+        from viser import _messages as vm
+
+        uuid = tab.uuids["Import snapshot"]
+        await tab.send(vm.FileTransferStartUpload(source_component_uuid=uuid, transfer_uuid=name, filename=name,
+                                                  mime_type="application/json", part_count=1,
+                                                  size_bytes=len(content)))
+        await tab.send(vm.FileTransferPart(source_component_uuid=uuid, transfer_uuid=name, part_index=0,
+                                           content=content))
+        await tab.read(1.0)
+
+    async def scenario():
+        tab, session = await _open(app)
+        good = snapshot.dumps(Mechanism(session.scene), session.analysis)
+        for name, text, says in (
+                ("digits.json", good.replace('"version": 1', '"version": ' + "9" * 4400), "an integer of 4400 digits"),
+                ("deep.json", good.replace('"motion": {', '"x": ' + "[" * 990 + "]" * 990 + ', "motion": {'),
+                 "nested deeper than 32"),
+                ("elsewhere.json", good.replace('"scene": "jig_hand"', '"scene": "/etc/passwd.toml"'),
+                 "field 'scene': unknown scene")):
+            await upload(tab, name, text.encode())
+            failed = [body for title, body in tab.notifications if title == "Import failed"]
+            assert failed and failed[-1].startswith(f"{name}: ") and says in failed[-1], failed
+            assert session.upload.value is None  # not kept after its import
+            tab.notifications.clear()
+        await upload(tab, "good.json", good.encode())
+        assert ("Snapshot imported", "scene jig_hand") in tab.notifications
+        await tab.close()
+
+    run(scenario())
