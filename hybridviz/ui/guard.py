@@ -84,6 +84,13 @@ def _short(value) -> str:
     return text if len(text) <= 40 else text[:37] + "..."
 
 
+def file_label(name) -> str:
+    """An uploaded file's name as a message names it: one printable line of at most 60 characters
+    (the name is the client's: it may hold anything)."""
+    text = "".join(c if c.isprintable() else "?" for c in str(name or "")).strip() or "the uploaded file"
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
 def markdown_text(text: str) -> str:
     """`text` for a Markdown element, with no HTML and no links: viser renders Markdown's raw HTML (an
     iframe, a script in srcdoc, a style, a form) and any link scheme (a data: link), so ``&``, ``<``

@@ -27,7 +27,7 @@ from hybridviz.errors import HybridvizError
 from hybridviz.mechanism import Mechanism, wrap_angle
 from hybridviz.catalog import Scenes
 from hybridviz.ui import drawing, export, panels
-from hybridviz.ui.guard import markdown_text
+from hybridviz.ui.guard import file_label, markdown_text
 from hybridviz.ui.workers import drag_queue, settings_pusher
 
 DR_MAX_TRANSLATION = 0.3  # [m] a drag further than this from the end effector is clamped
@@ -433,7 +433,7 @@ class Session:
         except AttributeError:
             pass
         if upload is not None:
-            self.import_snapshot(upload.content, source=upload.name or "the uploaded file")
+            self.import_snapshot(upload.content, source=file_label(upload.name))
 
     def import_snapshot(self, data: bytes, source: str = "snapshot") -> None:
         """Restore scene, configuration, settings and dr from snapshot bytes (all or nothing)."""
