@@ -299,3 +299,20 @@ def test_a_bad_snapshot_upload_is_a_notification_naming_the_file_and_is_not_kept
         await tab.close()
 
     run(scenario())
+
+
+def test_values_in_bounds_pass_silently_whole_numbers_included(app):
+    async def scenario():
+        tab, session = await _open(app)
+        for value in (2, 3.5, 0.1, 4):  # the page sends 2, not 2.0, for a whole number
+            await tab.set_value(SPEED, value)
+            await tab.read(0.3)
+            assert session.simulation.speed.value == float(value)
+            assert type(session.simulation.speed.value) is float
+        await tab.set_value("phi", True)
+        await tab.read(0.3)
+        assert "phi" in session.analysis.position_names
+        assert not [n for n in tab.notifications if n[0] in ("Value clamped", "Value refused")], tab.notifications
+        await tab.close()
+
+    run(scenario())

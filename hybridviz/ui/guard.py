@@ -187,7 +187,8 @@ def _gui_update(cb, message, limiter) -> bool:
         except Refused as exc:
             refusal = str(exc)
         else:
-            if value == updates["value"] and type(value) is type(updates["value"]):
+            if value == updates["value"]:  # in bounds (a whole number from the page becomes a float)
+                message.updates = {"value": value}
                 return True
             message.updates = {"value": value}
             limiter("Value clamped", f"{handle.label!r} takes {_short(handle.min)} to {_short(handle.max)}; "
