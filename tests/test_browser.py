@@ -251,7 +251,6 @@ def test_reset_keeps_the_scene_nodes_unless_the_scene_file_changed(monkeypatch):
     import viser
 
     from hybridviz.ui import drawing
-    from hybridviz.ui import session as session_module
     from hybridviz.ui.session import HeadlessOwner, Session
 
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
@@ -271,7 +270,7 @@ def test_reset_keeps_the_scene_nodes_unless_the_scene_file_changed(monkeypatch):
         assert np.array_equal(session.analysis.q, session.mechanism.q_start)
 
         edited = dataclasses.replace(session.scene, dr=(0.05, 0.0, 0.0))  # the teacher edits the file
-        monkeypatch.setattr(session_module, "load_scene", lambda scene_id: edited)
+        monkeypatch.setattr(session.scenes, "load", lambda scene_id: edited)
         session.reset()
         assert rebuilt and session.mechanism_view is not view and session.scene == edited
         assert np.allclose(session.dr, (0.05, 0.0, 0.0))
