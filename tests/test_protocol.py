@@ -221,7 +221,13 @@ def test_the_worker_survives_any_request_and_is_restarted_if_it_dies(app):
 
 
 def _rss(pid: int | str = "self") -> float:
-    """Resident memory of a process [MB]."""
+    """Resident memory of a process [MB]; of this one (the server) after a collection and after
+    handing freed heap back to the system (``malloc_trim``: glibc keeps freed blocks resident), as
+    the soak measures it."""
+    if pid == "self":
+        from hybridviz.tools.bench import _rss_mib
+
+        return _rss_mib() * 2**20 / 1e6
     with open(f"/proc/{pid}/statm") as f:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
 
@@ -278,7 +284,10 @@ def test_a_bad_snapshot_upload_is_a_notification_naming_the_file_and_is_not_kept
                                                   size_bytes=len(content)))
         await tab.send(vm.FileTransferPart(source_component_uuid=uuid, transfer_uuid=name, part_index=0,
                                            content=content))
-        await tab.read(1.0)
+        end = time.monotonic() + 20.0
+        while not any(title in ("Import failed", "Snapshot imported") for title, _ in tab.notifications):
+            assert time.monotonic() < end, f"no notification for {name}"
+            await tab.read(0.1)
 
     async def scenario():
         tab, session = await _open(app)

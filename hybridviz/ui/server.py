@@ -3,17 +3,18 @@
 from __future__ import annotations
 
 import gc
+import queue
 import socket
 import sys
 import threading
 import time
 import warnings
-from concurrent.futures import ThreadPoolExecutor
 
 from hybridviz.errors import HybridvizError
 
 GIL_SWITCH_INTERVAL = 0.001  # [s] Python's default is 0.005; see App
-SESSION_BUILDERS = 4  # threads that build the sessions of new tabs (a class arrives at once)
+SESSION_THREADS = 8  # threads that build and close the tabs' sessions (a build waits for the worker's answer)
+STOP_WAIT = 10.0  # [s] stop waits this long for each of them to finish its work
 
 
 def port_is_free(host: str, port: int) -> bool:
@@ -113,7 +114,11 @@ class App:
             if pin_threads(self.sim_pool.server_cores):
                 self.server_cores, self._cores_before = self.sim_pool.server_cores, before
         self._building: dict[int, bool] = {}  # client id -> closed while its session is being built
-        self._builder = ThreadPoolExecutor(SESSION_BUILDERS, thread_name_prefix="hybridviz-session")
+        self._work: queue.SimpleQueue = queue.SimpleQueue()  # (work, args) for the session threads; None: stop
+        self._threads = [threading.Thread(target=self._serve_work, name="hybridviz-session", daemon=True)
+                         for _ in range(SESSION_THREADS)]
+        for thread in self._threads:
+            thread.start()
         self._session_options = {"scenes": self.scenes}
         from hybridviz.ui import guard
 
@@ -149,10 +154,28 @@ class App:
 
     async def _connect(self, client) -> None:
         """On the event loop, in order with :meth:`_disconnect`: the session is built on a thread
-        of the app's own (~40 ms of work), and a disconnect that comes first cancels it."""
+        of its own (~40 ms of work and a worker round trip), and a disconnect that comes first
+        cancels it."""
         with self._lock:
             self._building[client.client_id] = False  # True once its tab has gone
-        self._builder.submit(self._build, client)
+        self._spawn(self._build, client)
+
+    def _spawn(self, work, *args) -> None:
+        """Run `work` on one of the app's SESSION_THREADS: a build waits for the simulation worker's
+        answer (a frame or two, more when the worker is busy), so a class arriving at once builds
+        its sessions side by side. The threads are started once (a thread per build cost the server
+        ~90 MB of RSS over 200 tabs: every new thread's malloc arena kept its share)."""
+        self._work.put((work, args))
+
+    def _serve_work(self) -> None:
+        while (item := self._work.get()) is not None:
+            work, args = item
+            try:
+                work(*args)
+            except Exception:  # noqa: BLE001 - a session's close failed; the thread serves on
+                import traceback
+
+                traceback.print_exc()
 
     def _build(self, client) -> None:
         client_id = client.client_id
@@ -191,7 +214,7 @@ class App:
                 self._building[client.client_id] = True
             session = self.sessions.pop(client.client_id, None)
         if session is not None and hasattr(session, "close"):
-            self._builder.submit(session.close)
+            self._spawn(session.close)
 
     def session_count(self) -> int:
         """Sessions alive or being built (a test's and the soak's measure of leaks)."""
@@ -206,7 +229,10 @@ class App:
             if hasattr(session, "close"):
                 session.close()
         self.server.stop()
-        self._builder.shutdown(wait=True)
+        for _ in self._threads:
+            self._work.put(None)
+        for thread in self._threads:
+            thread.join(STOP_WAIT)
         with self._lock:
             late = list(self.sessions.values())  # built while the server stopped
             self.sessions.clear()
