@@ -258,7 +258,7 @@ def test_tabs_closed_during_their_build_leave_nothing_behind(app):
     # Warm-up: the first sessions fill caches (meshes, bounds), start the build threads and raise the
     # allocator's high-water mark for ten builds at once (~10 MB over the first 100 drops, then flat:
     # 206.6, 206.8, 206.8, 206.8 MB after each further 100, with the same count of Python objects).
-    run(wave(60))
+    run(wave(100))
     _settle(app)
     rss, worker_rss, threads = _rss(), _rss(app.sim_pool.pids()[0]), threading.active_count()
     run(wave(200), timeout=300.0)

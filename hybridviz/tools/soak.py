@@ -31,7 +31,7 @@ from hybridviz.scene import discover, load_scene
 from hybridviz.tools.bench import _peak_rss_mib, _rss_mib, random_configurations
 
 GROWTH_LIMIT = 10.0  # [MiB] the memory a soak may gain
-WARMUP_CLIENTS = 60  # tabs that come and go before the baseline (caches, build threads, the allocator's
+WARMUP_CLIENTS = 100  # tabs that come and go before the baseline (caches, build threads, the allocator's
 # high-water mark for BATCH builds at once: ~10 MB over the first 100, then flat)
 BATCH = 10  # tabs connecting at once
 BUILD_SECONDS = 0.4  # a tab closes at a random moment within this long of connecting (a build takes ~0.1-0.3 s)

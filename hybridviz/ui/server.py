@@ -13,7 +13,8 @@ import warnings
 from hybridviz.errors import HybridvizError
 
 GIL_SWITCH_INTERVAL = 0.001  # [s] Python's default is 0.005; see App
-SESSION_THREADS = 8  # threads that build and close the tabs' sessions (a build waits for the worker's answer)
+SESSION_THREADS = 16  # threads that build and close the tabs' sessions (a build waits for the worker's answer; with 4
+# or 8 a class arriving under load queued behind the round trips: 23-24 of 30 sessions seen in a load run)
 STOP_WAIT = 10.0  # [s] stop waits this long for each of them to finish its work
 
 
