@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import gc
+import queue
 import socket
 import sys
 import threading
 import time
+import warnings
 
 from hybridviz.errors import HybridvizError
-from hybridviz.scene import load_scene
 
 GIL_SWITCH_INTERVAL = 0.001  # [s] Python's default is 0.005; see App
+SESSION_THREADS = 16  # threads that build and close the tabs' sessions (a build waits for the worker's answer; with 4
+# or 8 a class arriving under load queued behind the round trips: 23-24 of 30 sessions seen in a load run)
+STOP_WAIT = 10.0  # [s] stop waits this long for each of them to finish its work
 
 
 def port_is_free(host: str, port: int) -> bool:
@@ -25,6 +29,53 @@ def port_is_free(host: str, port: int) -> bool:
     return True
 
 
+def network_warning(host: str, port: int, addresses=None) -> str | None:
+    """The warning for a server open to every network (host 0.0.0.0 or ::), with the URLs students
+    can open (this machine's addresses: nobody can open 0.0.0.0); None for any other host."""
+    if host not in ("0.0.0.0", "::"):
+        return None
+    addresses = machine_addresses() if addresses is None else addresses
+    urls = "  ".join(f"http://{a}:{port}/" for a in addresses) or "(this machine has no network address)"
+    return (f"warning: --host {host} opens the app to every network this machine is on: anyone who can "
+            f"reach it can use it. Students open {urls}")
+
+
+def _check_bindable(host: str) -> None:
+    """A one-line error if `host` is no address of this machine (viser would fail in its thread)."""
+    import ipaddress
+
+    family = socket.AF_INET6 if ipaddress.ip_address(host).version == 6 else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, 0))
+        except OSError as exc:
+            raise HybridvizError(f"cannot serve on {host}: {exc.strerror} (give an address of this machine, "
+                                 "127.0.0.1 or 0.0.0.0)") from None
+
+
+def machine_addresses() -> list[str]:
+    """This machine's IPv4 addresses other than loopback (what students type), read from the network
+    interfaces without any name look-up (which can hang on a machine without DNS)."""
+    import fcntl
+    import struct
+
+    addresses = []
+    try:
+        names = [name for _, name in socket.if_nameindex()]
+    except OSError:
+        return []
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        for name in names:
+            try:
+                packed = fcntl.ioctl(s.fileno(), 0x8915, struct.pack("256s", name[:15].encode()))  # SIOCGIFADDR
+            except OSError:
+                continue  # no IPv4 address on this interface
+            address = socket.inet_ntoa(packed[20:24])
+            if not address.startswith("127.") and address not in addresses:
+                addresses.append(address)
+    return addresses
+
+
 class App:
     """The running app: one viser server and a Session per connected client.
 
@@ -36,12 +87,16 @@ class App:
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8080, scene: str = "jig_hand",
-                 verbose: bool = False, pin_cores: bool = False):
+                 verbose: bool = False, pin_cores: bool = False, scenes_dir=None):
         import viser
 
+        from hybridviz.catalog import from_command_line
         from hybridviz.ui.session import Session
 
-        load_scene(scene)  # an unknown scene is a one-line error before anything starts
+        # The tabs offer the scenes of scenes/ (or scenes_dir), and `scene` if it is a path (from the
+        # command line): by id only, whatever a client asks for.
+        self.scenes, scene = from_command_line(scene, scenes_dir)
+        self.scenes.load(scene)  # an unknown scene is a one-line error before anything starts
         self.scene_id = scene
         self.requested_port = port
         self.port_was_taken = port != 0 and not port_is_free(host, port)
@@ -59,8 +114,22 @@ class App:
             before = usable_cores()
             if pin_threads(self.sim_pool.server_cores):
                 self.server_cores, self._cores_before = self.sim_pool.server_cores, before
+        self._building: dict[int, bool] = {}  # client id -> closed while its session is being built
+        self._work: queue.SimpleQueue = queue.SimpleQueue()  # (work, args) for the session threads; None: stop
+        self._threads = [threading.Thread(target=self._serve_work, name="hybridviz-session", daemon=True)
+                         for _ in range(SESSION_THREADS)]
+        for thread in self._threads:
+            thread.start()
+        self._session_options = {"scenes": self.scenes}
+        from hybridviz.ui import guard
+
+        guard.install_server(self.server)
+        self.server._websock_server.on_client_connect(self._guard_connection)
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
+        # A tab closed during its build (or a drag) is drawn into until its session closes: viser warns
+        # of every message kind queued on its closed connection, which says nothing wrong here.
+        warnings.filterwarnings("ignore", message=r"Queued a \w+ on a closed connection", category=UserWarning)
         _freeze_startup_objects()
         self._interval_before = sys.getswitchinterval()
         sys.setswitchinterval(GIL_SWITCH_INTERVAL)
@@ -73,27 +142,85 @@ class App:
     def url(self) -> str:
         return f"http://{self.host}:{self.port}/"
 
-    def _connect(self, client) -> None:
+    async def _guard_connection(self, conn) -> None:
+        """A new websocket (before its first message is served): check what it sends (``guard``)."""
+        from hybridviz.ui import guard
+
+        def notify(title: str, body: str) -> None:
+            client = self.server.get_clients().get(conn.client_id)
+            if client is not None:
+                client.add_notification(title, body, auto_close_seconds=8.0, color="red")
+
+        guard.install(conn, notify)
+
+    async def _connect(self, client) -> None:
+        """On the event loop, in order with :meth:`_disconnect`: the session is built on a thread
+        of its own (~40 ms of work and a worker round trip), and a disconnect that comes first
+        cancels it."""
+        with self._lock:
+            self._building[client.client_id] = False  # True once its tab has gone
+        self._spawn(self._build, client)
+
+    def _spawn(self, work, *args) -> None:
+        """Run `work` on one of the app's SESSION_THREADS: a build waits for the simulation worker's
+        answer (a frame or two, more when the worker is busy), so a class arriving at once builds
+        its sessions side by side. The threads are started once (a thread per build cost the server
+        ~90 MB of RSS over 200 tabs: every new thread's malloc arena kept its share)."""
+        self._work.put((work, args))
+
+    def _serve_work(self) -> None:
+        while (item := self._work.get()) is not None:
+            work, args = item
+            try:
+                work(*args)
+            except Exception:  # noqa: BLE001 - a session's close failed; the thread serves on
+                import traceback
+
+                traceback.print_exc()
+
+    def _build(self, client) -> None:
+        client_id = client.client_id
+        with self._lock:
+            if self._building.get(client_id, True):  # closed before its build began
+                self._building.pop(client_id, None)
+                return
+        session = None
         try:
-            session = self._session_class(client, self.scene_id, sim_pool=self.sim_pool)
+            session = self._session_class(client, self.scene_id, sim_pool=self.sim_pool,
+                                          **self._session_options)
+            client.camera.on_update(lambda _camera: session.on_camera())
+            for extra in _extra_panel_factories:
+                extra(session)
         except Exception as exc:  # noqa: BLE001 - the tab says why instead of hanging
             import traceback
 
             traceback.print_exc()
+            if session is not None and hasattr(session, "close"):
+                session.close()
+            session = None
             client.add_notification("The app could not start this tab", f"{type(exc).__name__}: {exc}",
                                     color="red")
-            return
-        client.camera.on_update(lambda _camera: session.on_camera())
         with self._lock:
-            self.sessions[client.client_id] = session
-        for extra in _extra_panel_factories:
-            extra(session)
+            gone = self._building.pop(client_id, True)
+            if session is not None and not gone:
+                self.sessions[client_id] = session
+        if session is not None and gone and hasattr(session, "close"):
+            session.close()  # its tab closed while it was being built
 
-    def _disconnect(self, client) -> None:
+    async def _disconnect(self, client) -> None:
+        """On the event loop, in order with :meth:`_connect`: close the session (off the loop: a
+        worker round trip can take a while), or mark the build under way to be undone."""
         with self._lock:
+            if client.client_id in self._building:
+                self._building[client.client_id] = True
             session = self.sessions.pop(client.client_id, None)
         if session is not None and hasattr(session, "close"):
-            session.close()
+            self._spawn(session.close)
+
+    def session_count(self) -> int:
+        """Sessions alive or being built (a test's and the soak's measure of leaks)."""
+        with self._lock:
+            return len(self.sessions) + len(self._building)
 
     def stop(self) -> None:
         with self._lock:
@@ -103,6 +230,16 @@ class App:
             if hasattr(session, "close"):
                 session.close()
         self.server.stop()
+        for _ in self._threads:
+            self._work.put(None)
+        for thread in self._threads:
+            thread.join(STOP_WAIT)
+        with self._lock:
+            late = list(self.sessions.values())  # built while the server stopped
+            self.sessions.clear()
+        for session in late:
+            if hasattr(session, "close"):
+                session.close()
         if self.sim_pool is not None:
             self.sim_pool.close()
             self.sim_pool = None
@@ -143,13 +280,17 @@ _extra_panel_factories: list = []
 
 def run_serve(args) -> int:
     """Serve the app until interrupted; print the URL actually served."""
+    _check_bindable(args.host)
     try:
-        app = App(host=args.host, port=args.port, scene=args.scene, pin_cores=True)
+        app = App(host=args.host, port=args.port, scene=args.scene, pin_cores=True, scenes_dir=args.scenes)
     except OSError as exc:
         raise HybridvizError(f"cannot serve on {args.host}:{args.port}: {exc.strerror}") from None
     if app.port_was_taken or app.port != args.port:
         sys.stdout.write(f"port {args.port} is taken; serving on port {app.port} instead\n")
     sys.stdout.write(f"hybridviz is running at {app.url}  (scene {app.scene_id}; Ctrl+C to stop)\n")
+    warning = network_warning(args.host, app.port)
+    if warning is not None:
+        sys.stderr.write(warning + "\n")
     sys.stdout.flush()
     try:
         while True:
