@@ -586,7 +586,8 @@ def selection_matrix(mechanism: Mechanism, q: np.ndarray, E_p: np.ndarray | None
     """
     del q
     if E_p is None:
-        E_p = np.array(position_columns(mechanism.scene.essential_position), dtype=float).reshape(-1, 3).T
+        E_p = np.array(position_columns(mechanism.scene.essential_position, mechanism.scene),
+                       dtype=float).reshape(-1, 3).T
     if E_p.shape[1] == 0:
         return np.zeros((3, 3))
     if np.all((E_p == 0.0) | (E_p == 1.0)) and np.all(E_p.sum(axis=0) == 1.0):
