@@ -421,6 +421,32 @@ class VectorArrows:
                 label.visible = i in texts
 
 
+class RunTarget:
+    """While a run drives the arm: a line from the simulated end effector to the target a drag set
+    (limited to what the arm reaches with its contact kept), labelled "target"."""
+
+    def __init__(self, scene_api, root: str = "/run_target"):
+        self.line = scene_api.add_line_segments(f"{root}/line", points=np.zeros((1, 2, 3), np.float32),
+                                                colors=P["dr"], thickness=3.0, thickness_units="screen",
+                                                visible=False)
+        self.label = scene_api.add_label(f"{root}/label", "target", position=(0.0, 0.0, Z_ARROWS),
+                                         font_screen_scale=0.9, anchor="bottom-left", visible=False)
+
+    def update(self, p_from, p_to) -> None:
+        """Draw the line from `p_from` to `p_to` (each (x, y) [m]) and show it."""
+        points = np.array([[[p_from[0], p_from[1], Z_ARROWS], [p_to[0], p_to[1], Z_ARROWS]]], np.float32)
+        set_props(self.line, points=points)
+        _set_position(self.label, (float(p_to[0]) + 0.012, float(p_to[1]) + 0.012, Z_ARROWS))
+        for node in (self.line, self.label):
+            if not node.visible:
+                node.visible = True
+
+    def hide(self) -> None:
+        for node in (self.line, self.label):
+            if node.visible:
+                node.visible = False
+
+
 class DragGizmo:
     """The planar gizmo at the end effector (x, y, rotation about z); its pose minus the end
     effector's pose is dr."""

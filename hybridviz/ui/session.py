@@ -181,6 +181,7 @@ class Session:
         self.ghosts = [drawing.GhostArm(api, mech, "allowable", geometry.PALETTE["ghost_allowable"]),
                        drawing.GhostArm(api, mech, "filtered", geometry.PALETTE["ghost_filtered"])]
         self.arrows = drawing.VectorArrows(api)
+        self.run_target = drawing.RunTarget(api)
         self.twist_view = drawing.TwistSpaceView(api, self.inset_origin)
         drawing.ScaleBar(api, (self.view_box[0, 0] + 0.05, self.view_box[0, 1] + 0.08))
         drawing.SceneLegend(api, (self.view_box[0, 0] + 0.75, self.view_box[0, 1] + 0.3))
@@ -332,6 +333,8 @@ class Session:
                 ghost.set_visible(visible)
             self.apply_button.disabled = not visible
             self.arrows.set_visible(visible)  # they show the kinematic arm's dr, not the run's
+            if visible:
+                self.run_target.hide()
             if not visible:  # a run starts from its own target, with no offset
                 self._run_record, self._run_offset = None, np.zeros(3)
             elif self.analysis is not None:
@@ -375,6 +378,9 @@ class Session:
         step = wanted - current
         step[2] = wrap_angle(step[2])
         self._run_offset = self._run_offset + step
+        with self.owner.atomic():  # the answer on the page: where the arm is sent
+            self.run_target.update(x_sim[:2], wanted[:2])
+        self.owner.flush()
         if snap:
             self.gizmo.place_at(float(wanted[0]), float(wanted[1]), float(wanted[2]))
             if limit:
