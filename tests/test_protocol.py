@@ -10,6 +10,7 @@ simulation and no memory behind.
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import gc
 import os
 import random
@@ -37,7 +38,10 @@ def app():
 
 
 def run(coro, timeout: float = 120.0):
-    return asyncio.run(asyncio.wait_for(coro, timeout))
+    """Run `coro` to its end on an event loop of its own, in a thread: a browser test's Playwright
+    (sync API) may still hold a running loop in this one."""
+    with concurrent.futures.ThreadPoolExecutor(1) as executor:
+        return executor.submit(asyncio.run, asyncio.wait_for(coro, timeout)).result()
 
 
 async def _open(app: App) -> tuple[RawTab, object]:

@@ -30,10 +30,12 @@ REFUSED = {
     "latin1_title": "not UTF-8 text (byte 0xe0 at line 2, column 37)",
 }
 LOADS = ("inclined_hole", "inclined_surface", "two_link_arm_holds_bar")
+SIMULATED = ("arm4_hole", "arm4_jig", "arm2_surface", "two_robots_3_2", "braced_peg", "rising_table",
+             "friction_table", "infeasible_default")  # their outcomes are in tests/test_every_scene.py
 
 
 def test_every_file_has_an_expected_outcome():
-    assert {p.stem for p in HERE.glob("*.toml")} == set(REFUSED) | set(LOADS)
+    assert {p.stem for p in HERE.glob("*.toml")} == set(REFUSED) | set(LOADS) | set(SIMULATED)
 
 
 @pytest.mark.parametrize("name", sorted(REFUSED))
