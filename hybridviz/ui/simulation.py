@@ -212,6 +212,7 @@ class SimulationPanel:
                 self.playing = False
             changed = _essential(self.sim.settings) != before
             record = self._last_record() if running else None
+            used = self._essential_text() if running and changed else ""  # a Reset may drop self.sim after
         if changed:
             self._rebuild_plots()
         if running and refused is not None and _essential(settings) != before:
@@ -219,7 +220,7 @@ class SimulationPanel:
                                 f"t = {t:.3f} s: the new essential variables are not used. {refused}")
         elif running and changed:
             self.session.notify("Simulation updated",
-                                f"From t = {t:.3f} s the controller's filters use {self._essential_text()}.",
+                                f"From t = {t:.3f} s the controller's filters use {used}.",
                                 error=False)
         self._status_text(record)
 
