@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import functools
 import json
 import math
 import multiprocessing as mp
@@ -23,9 +22,10 @@ import time
 import numpy as np
 
 from hybridviz.errors import HybridvizError
+from hybridviz.ui import protocol
+from hybridviz.ui.protocol import HOST, decode as _decode, encode as _encode
 from hybridviz.sim.pool import LAG_LIMIT, WARMUP, WORKER_NICE
 
-HOST = "127.0.0.1"
 DRAG_HZ = 20.0  # viser sends about one drag update every 50 ms
 STUDENTS_NICE = 10  # the simulated students run below the server (a class's browsers are not on its machine)
 MAX_CLIENTS = 100
@@ -108,32 +108,6 @@ def probe_capacity(pool, scene_id: str, seconds: float, limit: int) -> dict:
 # Simulated students (one asyncio process, speaking viser's websocket protocol)
 
 
-def _decode(frame: bytes) -> list[dict]:
-    """Return the messages of one server frame (zstd-compressed msgpack, then raw buffers)."""
-    import msgspec
-
-    n_inner = int.from_bytes(frame[:8], "little")
-    n_comp = int.from_bytes(frame[8:16], "little")
-    inner = _decompressor().decompress(frame[16:16 + n_comp], max_output_size=n_inner)
-    return msgspec.msgpack.decode(inner)["messages"]
-
-
-@functools.lru_cache(maxsize=1)
-def _decompressor():
-    """One zstd decompressor for the students' process (one thread): making one costs ~47 us, more
-    than decoding a frame, and the students receive ~1000 frames a second in a class."""
-    import zstandard
-
-    return zstandard.ZstdDecompressor()
-
-
-def _encode(message) -> bytes:
-    """Return a viser message as the browser sends it: msgpack of its serializable dict."""
-    import msgspec
-
-    return msgspec.msgpack.encode(message.as_serializable_dict())
-
-
 def _track(messages: list[dict], ui: dict) -> None:
     """Keep what a student needs from its session's messages: gizmo, checkboxes and their values,
     buttons (they may be rebuilt, with new names, when the session rebuilds a view)."""
@@ -161,9 +135,7 @@ def _track(messages: list[dict], ui: dict) -> None:
 
 async def _student(index: int, port: int, seconds: float, start_at: float, play: bool, out: dict) -> None:
     """One student: connect, find the gizmo and toggles, then drag, toggle and apply until the end."""
-    import viser
-    import websockets
-    from viser import _messages as vm
+    vm = protocol.messages()
 
     rec = {"index": index, "drag_latency_s": [], "toggle_latency_s": [], "button_latency_s": [],
            "drags_sent": 0, "ticks_skipped": 0, "unanswered": 0, "played": False, "errors": [],
@@ -172,12 +144,9 @@ async def _student(index: int, port: int, seconds: float, start_at: float, play:
     ui = {"gizmo": {"name": None, "owner": "", "position": None, "wxyz": (1.0, 0.0, 0.0, 0.0), "built": 0},
           "checkboxes": {}, "buttons": {}, "groups": {}}
     try:
-        async with websockets.connect(f"ws://{HOST}:{port}", subprotocols=[f"viser-v{viser.__version__}"],
-                                      max_size=None, open_timeout=30) as ws:
+        async with protocol.connect(port, 30) as ws:
             # As the browser does: the server builds the session after the first camera message.
-            await ws.send(_encode(vm.ViewerCameraMessage(
-                wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.5, 0.5, 20.0), fov=0.05, near=0.01, far=1000.0,
-                image_height=720, image_width=1280, look_at=(0.5, 0.5, 0.0), up_direction=(0.0, 1.0, 0.0))))
+            await ws.send(_encode(protocol.camera_message()))
             deadline = max(start_at, time.time() + 10.0) + 30.0
             quiet_since = None
             while time.time() < deadline:  # until the session has been built and has gone quiet

@@ -11,18 +11,11 @@ from __future__ import annotations
 import asyncio
 import time
 
-from hybridviz.tools.load import HOST, _decode, _encode
+from hybridviz.ui import protocol
+from hybridviz.ui.protocol import camera_message, decode as _decode, encode as _encode
 
 GUI_KINDS = ("GuiSliderMessage", "GuiDropdownMessage", "GuiButtonGroupMessage", "GuiButtonMessage",
              "GuiCheckboxMessage", "GuiNumberMessage", "GuiUploadButtonMessage")
-
-
-def camera_message(height: int = 720, width: int = 1280):
-    from viser import _messages as vm
-
-    return vm.ViewerCameraMessage(wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.5, 0.5, 20.0), fov=0.05, near=0.01,
-                                  far=1000.0, image_height=height, image_width=width, look_at=(0.5, 0.5, 0.0),
-                                  up_direction=(0.0, 1.0, 0.0))
 
 
 class RawTab:
@@ -39,11 +32,7 @@ class RawTab:
     @classmethod
     async def open(cls, port: int, camera=True, timeout: float = 30.0) -> "RawTab":
         """Connect; with `camera`, send the first camera message (the server then builds the session)."""
-        import viser
-        import websockets
-
-        ws = await websockets.connect(f"ws://{HOST}:{port}", subprotocols=[f"viser-v{viser.__version__}"],
-                                      max_size=None, open_timeout=timeout)
+        ws = await protocol.connect(port, timeout)
         tab = cls(ws)
         if camera:
             await tab.send(camera_message())
@@ -54,7 +43,7 @@ class RawTab:
 
     async def set_value(self, label: str, value, **extra) -> None:
         """Send a GuiUpdateMessage for the element labelled `label` (extra: other properties too)."""
-        from viser import _messages as vm
+        vm = protocol.messages()
 
         await self.send(vm.GuiUpdateMessage(uuid=self.uuids[label], updates={"value": value, **extra}))
 
