@@ -23,3 +23,7 @@ class SettingsError(HybridvizError):
 
 class ConfigurationError(HybridvizError):
     """The mechanism cannot be put in the requested configuration (loop closure fails, singular)."""
+
+
+class LessonError(HybridvizError):
+    """A lesson file is malformed, or does not fit the scene it is shown on."""

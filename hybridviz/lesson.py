@@ -27,7 +27,7 @@ else:  # pragma: no cover - exercised on Python 3.10 only
     import tomli as tomllib
 
 from hybridviz.analysis import Analysis
-from hybridviz.errors import HybridvizError
+from hybridviz.errors import LessonError
 from hybridviz.feasibility import FeasibilityTable
 from hybridviz.fields import FieldError, Fields
 from hybridviz.scene import FORCE_AXES, POSITION_AXES, Scene
@@ -75,10 +75,6 @@ _ATTRIBUTES = frozenset((
 _SPEC = re.compile(r"\.[1-6][fge]")
 
 
-class LessonError(HybridvizError):
-    """A lesson file is malformed, or does not fit the scene it is shown on."""
-
-
 @dataclass(frozen=True)
 class Question:
     """A predict-then-reveal question: drag where a motion goes, or tick the feasible choices."""
@@ -99,6 +95,7 @@ class Step:
     equations: tuple[str, ...]  # names in EQUATIONS
     mathml: str  # a teacher's own <math> template, or ""
     question: Question | None
+    essential: tuple[tuple[str, ...], tuple[str, ...]] | None = None  # (position, force) the step ticks
 
 
 @dataclass(frozen=True)
@@ -317,8 +314,30 @@ def _step(f: Fields) -> Step:
         check_mathml(mathml, f"{f.path}.mathml")
     question_f = f.table("question", required=False)
     question = _question(question_f) if question_f is not None else None
+    essential_f = f.table("essential", required=False)
+    essential = _essential(essential_f) if essential_f is not None else None
     f.finish()
-    return Step(step_id, title, text, highlight, equations, mathml, question)
+    return Step(step_id, title, text, highlight, equations, mathml, question, essential)
+
+
+def _essential(f: Fields) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """The essential variables a step ticks when it opens (``[steps.essential]``)."""
+    position = _axes(f, "position")
+    force = f.strings("force", default=[])
+    for name in force:
+        if name.rsplit(".", 1)[-1] not in FORCE_AXES:
+            raise FieldError(f"{f.path}.force", f"unknown axis {name!r}: use fx, fy, mz "
+                                                "(CONTACT.fx ... with several contacts)")
+    f.finish()
+    return position, force
+
+
+def _axes(f: Fields, key: str) -> tuple[str, ...]:
+    names = f.strings(key, default=[])
+    for name in names:
+        if name not in POSITION_AXES:
+            raise FieldError(f"{f.path}.{key}", f"unknown axis {name!r}: use x, y, phi")
+    return names
 
 
 def _question(f: Fields) -> Question:
@@ -431,12 +450,13 @@ def values(analysis: Analysis) -> dict[str, object]:
     return out
 
 
-def render_equation(template: str, analysis: Analysis) -> str:
+def render_equation(template: str, analysis: Analysis, conceal: tuple[str, ...] = ()) -> str:
     """Return the MathML of `template` with every placeholder replaced by its live value.
 
     Matrices and vectors become bracketed <mtable>s (vectors as columns) marked
     ``data-symbol="NAME"``, numbers 4 significant digits (``.Ng`` etc. to change), names escaped text.
     `template` must have passed :func:`check_mathml` (every loaded lesson's and EQUATIONS' have).
+    Placeholders named in `conceal` show as ``?`` (a question's answer, before it is revealed).
 
     >>> _number(-0.00004, ".2f"), _number(-1.5, ".4g"), _number(3, ".4g")
     ('0.00', '−1.5', '3')
@@ -445,7 +465,9 @@ def render_equation(template: str, analysis: Analysis) -> str:
     out = []
     for literal, name, spec, _ in string.Formatter().parse(template):
         out.append(literal)
-        if name is not None:
+        if name in conceal:
+            out.append(f'<mi data-symbol="{name}" data-concealed="true">?</mi>')
+        elif name is not None:
             out.append(_mathml_value(name, live[name], spec or ".4g"))
     return "".join(out)
 
@@ -462,10 +484,19 @@ def render_text(template: str, analysis: Analysis) -> str:
     return "".join(out)
 
 
-def render_step(step: Step, analysis: Analysis, scene: Scene) -> RenderedStep:
-    """Return `step` with its equations and text filled from `analysis` of `scene`.
+def concealed(question: Question | None) -> tuple[str, ...]:
+    """Return the placeholders that give away `question`'s answer (shown as ``?`` until Reveal)."""
+    if question is None or question.kind != "predict":
+        return ()
+    return (question.target, f"error_{question.target}")
 
-    Raises LessonError when a question names a force axis the scene does not have.
+
+def render_step(step: Step, analysis: Analysis, scene: Scene, conceal: tuple[str, ...] = ()) -> RenderedStep:
+    """Return `step` with its equations and text filled from `analysis` of `scene`, the placeholders
+    in `conceal` (see :func:`concealed`) shown as ``?``.
+
+    Raises LessonError when a question or the step's essential variables name a force axis the scene
+    does not have.
     """
     axes = scene.force_axis_names()
     if step.question is not None:
@@ -474,9 +505,14 @@ def render_step(step: Step, analysis: Analysis, scene: Scene) -> RenderedStep:
             if bad:
                 raise LessonError(f"step {step.id!r}: the question's force {bad[0]!r} is not an axis of "
                                   f"scene {scene.id!r} ({', '.join(axes)})")
-    equations = tuple(render_equation(EQUATIONS[name], analysis) for name in step.equations)
+    if step.essential is not None:
+        bad = [name for name in step.essential[1] if name not in axes]
+        if bad:
+            raise LessonError(f"step {step.id!r}: its essential force {bad[0]!r} is not an axis of scene "
+                              f"{scene.id!r} ({', '.join(axes)})")
+    equations = tuple(render_equation(EQUATIONS[name], analysis, conceal) for name in step.equations)
     if step.mathml:
-        equations += (render_equation(step.mathml, analysis),)
+        equations += (render_equation(step.mathml, analysis, conceal),)
     return RenderedStep(step.id, step.title, render_text(step.text, analysis), step.highlight, equations,
                         step.question)
 
