@@ -154,6 +154,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="requested contact wrench, 3 numbers per contact [N, N, N m]")
     p.add_argument("--inverse", choices=("moore_penrose", "one_two"), default="moore_penrose",
                    help="the generalized inverse in (11) and (29)/(30)")
+    p.add_argument("--lesson", nargs=2, metavar=("LESSON", "STEP"),
+                   help="open the snapshot on this lesson's step when imported (e.g. jig_hand filter)")
     p.add_argument("--out", type=Path, help="write the snapshot here (default: standard output)")
     p.add_argument("--check", type=Path, metavar="SNAPSHOT",
                    help="recompute a snapshot and report every mismatch (exit 0 when it agrees)")
@@ -203,7 +205,10 @@ def run(args: argparse.Namespace) -> int:
     settings = replace(settings, inverse=args.inverse)
     dr = scene.dr if args.dr is None else args.dr
     analysis = analyze(mechanism, mechanism.q_start, dr, settings)
-    text = snapshot.dumps(mechanism, analysis)
+    lesson = None
+    if args.lesson is not None:  # checked as an import checks it
+        lesson = snapshot.read_lesson({"lesson": {"id": args.lesson[0], "step": args.lesson[1]}}, scene.id)
+    text = snapshot.dumps(mechanism, analysis, lesson=lesson)
     if args.out is None:
         sys.stdout.write(text + "\n")
     else:

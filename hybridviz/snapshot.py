@@ -16,6 +16,7 @@ import numpy as np
 
 from hybridviz.analysis import INVERSES, Analysis, Settings, analyze
 from hybridviz.errors import HybridvizError, SnapshotError
+from hybridviz.lesson import Lesson, find_step, load_lessons
 from hybridviz.mechanism import Mechanism
 from hybridviz.catalog import Scenes
 from hybridviz.scene import SCENES_DIR
@@ -31,6 +32,9 @@ CHECK_TOL = 1e-7  # agreement of a recomputed number: |a - b| <= CHECK_TOL * (1 
 MAX_BYTES = 5_000_000  # a snapshot is ~20 kB
 MAX_DEPTH = 32  # nesting of arrays and objects (a snapshot's is 4)
 MAX_INT_DIGITS = 30  # an integer literal longer than this is no number of a snapshot
+COMPARISON_MODES = ("west_asada", "p_ap", "selection", "no_force")  # sim.control.MODES (no sim import here)
+MAX_NOTE = 1000  # characters of a string in a comparison's summary
+MAX_ITEMS = 64  # entries of a list or object in a comparison's summary
 
 
 @dataclass(frozen=True)
@@ -41,10 +45,14 @@ class SnapshotState:
     q: np.ndarray
     dr: np.ndarray
     settings: Settings
+    lesson: tuple[str, str] | None = None  # (lesson id, step id) the snapshot opens on, or None
+    comparison: dict | None = None  # the side-by-side run's summary as recorded (see comparison_dict)
 
 
-def to_dict(mechanism: Mechanism, analysis: Analysis) -> dict:
-    """Return the snapshot of `analysis` as a JSON-ready dict."""
+def to_dict(mechanism: Mechanism, analysis: Analysis, lesson: tuple[str, str] | None = None,
+            comparison: dict | None = None) -> dict:
+    """Return the snapshot of `analysis` as a JSON-ready dict; `lesson` (lesson id, step id) and
+    `comparison` (:func:`comparison_dict`) add the optional fields of the same names."""
     q = analysis.q
     positions = mechanism.joint_positions(q)
     joints = []
@@ -62,7 +70,7 @@ def to_dict(mechanism: Mechanism, analysis: Analysis) -> dict:
         contacts.append({"name": contact.name, "type": contact.type, "point": _list(point),
                          "branch_a": list(branch_a), "branch_b": list(branch_b)})
     c = analysis.checks
-    return {
+    out = {
         "format": FORMAT,
         "version": VERSION,
         "scene": analysis.scene_id,
@@ -101,11 +109,39 @@ def to_dict(mechanism: Mechanism, analysis: Analysis) -> dict:
             "essential_error": analysis.essential_error,
         },
     }
+    if lesson is not None:
+        out["lesson"] = {"id": lesson[0], "step": lesson[1]}
+    if comparison is not None:
+        out["comparison"] = comparison
+    return out
 
 
-def dumps(mechanism: Mechanism, analysis: Analysis) -> str:
+def dumps(mechanism: Mechanism, analysis: Analysis, lesson: tuple[str, str] | None = None,
+          comparison: dict | None = None) -> str:
     """Return the snapshot JSON text (indented, stable key order)."""
-    return _format(to_dict(mechanism, analysis), 0)
+    return _format(to_dict(mechanism, analysis, lesson, comparison), 0)
+
+
+def comparison_dict(comparison) -> dict:
+    """Return a side-by-side run (:class:`hybridviz.sim.compare.Comparison`) as the snapshot's optional
+    ``comparison`` field: its duration and, per mode, whether it ran, its summary, its sentence and
+    its verdicts (no traces: a snapshot stays small)."""
+    return {"scene": comparison.scene_id, "duration": float(comparison.duration),
+            "runs": [{"mode": run.mode, "ran": bool(run.ran), "summary": _json_ready(run.summary),
+                      "sentence": run.sentence, "motion_ok": bool(run.motion_ok), "force_ok": bool(run.force_ok)}
+                     for run in comparison.runs]}
+
+
+def _json_ready(value):
+    if isinstance(value, dict):
+        return {str(k): _json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_ready(v) for v in value]
+    if isinstance(value, (bool, str)) or value is None:
+        return value
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    return float(value)
 
 
 def _format(value, depth: int) -> str:
@@ -249,12 +285,14 @@ def _clip(text: str, length: int = 40) -> str:
     return text if len(text) <= length else text[:length - 3] + "..."
 
 
-def read_state(data: dict, scenes_dir: Path | str | Scenes = SCENES_DIR) -> tuple[SnapshotState, Mechanism]:
+def read_state(data: dict, scenes_dir: Path | str | Scenes = SCENES_DIR,
+               lessons: dict[str, Lesson] | None = None) -> tuple[SnapshotState, Mechanism]:
     """Validate a parsed snapshot against its scene and return what it restores and the mechanism.
 
     The snapshot names its scene by id, looked up among `scenes_dir`'s files (a directory or a
     :class:`~hybridviz.catalog.Scenes`), never as a path: a snapshot cannot make the app read a file
-    elsewhere, nor tell whether one exists."""
+    elsewhere, nor tell whether one exists. The optional ``lesson`` is checked against `lessons`
+    (default: the lessons of lessons/), the optional ``comparison`` for its shape."""
     scene_id = _field(data, "scene", str)
     scenes = scenes_dir if isinstance(scenes_dir, Scenes) else Scenes(scenes_dir)
     try:
@@ -291,22 +329,99 @@ def read_state(data: dict, scenes_dir: Path | str | Scenes = SCENES_DIR) -> tupl
     if not np.max(np.abs(residual), initial=0.0) <= 1e-6:  # NaN (an overflow) does not close it either
         raise SnapshotError(f"field 'mechanism.joints': the configuration does not close the loop "
                             f"(residual {np.max(np.abs(residual)):.3g}); the file was changed by hand?")
-    return SnapshotState(scene_id=scene_id, q=q, dr=dr, settings=settings), mechanism
+    lesson = read_lesson(data, scene_id, lessons)
+    comparison = read_comparison(data)
+    return SnapshotState(scene_id=scene_id, q=q, dr=dr, settings=settings, lesson=lesson,
+                         comparison=comparison), mechanism
+
+
+def read_lesson(data: dict, scene_id: str, lessons: dict[str, Lesson] | None = None) -> tuple[str, str] | None:
+    """Validate the optional ``lesson`` field, ``{"id": LESSON, "step": STEP}``: the lesson must be one
+    of `lessons` (default: lessons/), fit the scene and have that step. Return (id, step) or None."""
+    if "lesson" not in data:
+        return None
+    raw = _field(data, "lesson", dict)
+    lesson_id = _field(raw, "id", str, "lesson.id")
+    step_id = _field(raw, "step", str, "lesson.step")
+    if lessons is None:
+        lessons, _ = load_lessons()
+    try:
+        item, _ = find_step(lessons, lesson_id, step_id)
+    except HybridvizError as exc:
+        raise SnapshotError(f"field 'lesson.{'id' if lesson_id not in lessons else 'step'}': {exc}") from None
+    if not item.fits(scene_id):
+        raise SnapshotError(f"field 'lesson.id': lesson {lesson_id!r} is not for scene {scene_id!r} "
+                            f"(it is for {', '.join(item.scenes)})")
+    return lesson_id, step_id
+
+
+def read_comparison(data: dict) -> dict | None:
+    """Validate the optional ``comparison`` field (see :func:`comparison_dict`); return it or None."""
+    if "comparison" not in data:
+        return None
+    raw = _field(data, "comparison", dict)
+    _field(raw, "scene", str, "comparison.scene")
+    duration = _number(raw, "duration", "comparison.duration")
+    if duration <= 0:
+        raise SnapshotError(f"field 'comparison.duration': expected a positive number of seconds, got {duration:g}")
+    runs = _field(raw, "runs", list, "comparison.runs")
+    seen = set()
+    for i, run in enumerate(runs):
+        where = f"comparison.runs[{i}]"
+        if not isinstance(run, dict):
+            raise SnapshotError(f"field '{where}': expected an object")
+        mode = _field(run, "mode", str, f"{where}.mode")
+        if mode not in COMPARISON_MODES or mode in seen:
+            raise SnapshotError(f"field '{where}.mode': expected one of {', '.join(COMPARISON_MODES)}, each once, "
+                                f"got {_clip(mode)!r}")
+        seen.add(mode)
+        for key in ("ran", "motion_ok", "force_ok"):
+            _field(run, key, bool, f"{where}.{key}")
+        sentence = _field(run, "sentence", str, f"{where}.sentence")
+        if len(sentence) > MAX_NOTE:
+            raise SnapshotError(f"field '{where}.sentence': at most {MAX_NOTE} characters")
+        if "summary" not in run:
+            raise SnapshotError(f"field '{where}.summary': missing (null for a mode that did not run)")
+        if run["summary"] is not None and not isinstance(run["summary"], dict):
+            raise SnapshotError(f"field '{where}.summary': expected an object or null")
+        _plain(run["summary"], f"{where}.summary", 0)
+    return raw
+
+
+def _plain(value, where: str, depth: int) -> None:
+    """A summary's value: finite numbers, booleans, null, short strings, small lists and objects."""
+    if depth > 3:
+        raise SnapshotError(f"field '{where}': nested too deeply for a run's summary")
+    if isinstance(value, dict):
+        if len(value) > MAX_ITEMS:
+            raise SnapshotError(f"field '{where}': at most {MAX_ITEMS} entries")
+        for key, item in value.items():
+            _plain(item, f"{where}.{_key(key)}", depth + 1)
+    elif isinstance(value, list):
+        if len(value) > MAX_ITEMS:
+            raise SnapshotError(f"field '{where}': at most {MAX_ITEMS} entries")
+        for i, item in enumerate(value):
+            _plain(item, f"{where}[{i}]", depth + 1)
+    elif isinstance(value, str):
+        if len(value) > MAX_NOTE:
+            raise SnapshotError(f"field '{where}': at most {MAX_NOTE} characters")
+    elif not (value is None or isinstance(value, bool)):
+        _number({"v": value}, "v", where)
 
 
 def load(text: str | bytes, scenes_dir: Path | str | Scenes = SCENES_DIR,
-         source: str = "snapshot") -> tuple[SnapshotState, Mechanism, Analysis]:
+         source: str = "snapshot", lessons: dict[str, Lesson] | None = None) -> tuple[SnapshotState, Mechanism, Analysis]:
     """Parse, validate and recompute a snapshot; raise SnapshotError naming `source` (the file) and
     the field for anything wrong with it."""
     data = parse(text, source)
     try:
-        return _recompute(data, scenes_dir)
+        return _recompute(data, scenes_dir, lessons)
     except SnapshotError as exc:
         raise SnapshotError(f"{source}: {exc}") from None
 
 
-def _recompute(data: dict, scenes_dir) -> tuple[SnapshotState, Mechanism, Analysis]:
-    state, mechanism = read_state(data, scenes_dir)
+def _recompute(data: dict, scenes_dir, lessons=None) -> tuple[SnapshotState, Mechanism, Analysis]:
+    state, mechanism = read_state(data, scenes_dir, lessons)
     try:
         analysis = analyze(mechanism, state.q, state.dr, state.settings)
     except HybridvizError as exc:
@@ -314,11 +429,13 @@ def _recompute(data: dict, scenes_dir) -> tuple[SnapshotState, Mechanism, Analys
     return state, mechanism, analysis
 
 
-def check(text: str | bytes, scenes_dir: Path | str | Scenes = SCENES_DIR, source: str = "snapshot") -> list[str]:
-    """Recompute a snapshot from its mechanism and settings; return one line per mismatch."""
+def check(text: str | bytes, scenes_dir: Path | str | Scenes = SCENES_DIR, source: str = "snapshot",
+          lessons: dict[str, Lesson] | None = None) -> list[str]:
+    """Recompute a snapshot from its mechanism and settings; return one line per mismatch (a bad
+    optional ``lesson`` or ``comparison`` field raises SnapshotError, as any other bad field)."""
     data = parse(text, source)
     try:
-        _, mechanism, analysis = _recompute(data, scenes_dir)
+        _, mechanism, analysis = _recompute(data, scenes_dir, lessons)
     except SnapshotError as exc:
         raise SnapshotError(f"{source}: {exc}") from None
     expected = to_dict(mechanism, analysis)
