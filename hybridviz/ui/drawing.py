@@ -7,6 +7,7 @@ when its inputs did not change (docs/design.md, "The browser app"). No method ma
 from __future__ import annotations
 
 import math
+import re
 import threading
 
 import numpy as np
@@ -709,3 +710,72 @@ def _qmul(a, b):
     w2, x2, y2, z2 = b
     return (w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
             w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2)
+
+
+# ---------------------------------------------------------------------------------- lesson emphasis
+FIGURE_NODES = {  # lesson.FIGURE_PARTS and arrows by name -> the scene nodes that draw them (regexes)
+    "arm": r"^/mech/link/(?!.*/contact_\d)", "virtual_joints": r"^/mech/joint/",
+    "contact": r"^/mech/env/feature_|/contact_\d+/", "ghost_allowable": r"^/ghost_allowable$",
+    "ghost_filtered": r"^/ghost_filtered$", "allowable_motion": r"^/twist/allowable/",
+    "essential_motion": r"^/twist/essential/", "twist_inset": r"^/twist/",
+    "dr": r"^/vectors/(label_)?dr$|^/vectors/arcs$|^/twist/dr$",
+    "dr_allowable": r"^/vectors/(label_)?dr_allowable$|^/vectors/arcs$|^/twist/dr_allowable$|^/twist/connectors$",
+    "dr_filtered": r"^/vectors/(label_)?dr_filtered$|^/vectors/arcs$|^/twist/dr_filtered$|^/twist/connectors$",
+}
+DIM_OPACITY = 0.2  # a dimmed mesh's opacity (times its own)
+DIM_TOWARD_WHITE = 0.8  # a dimmed arrow's or line's colour, this much of the way to white
+_NEVER_DIMMED = re.compile(r"^/(legend|scale|lesson|light|WorldAxes)(/|$)")
+
+
+class Emphasis:
+    """A lesson step's emphasis: the scene nodes of the named figure parts drawn as usual, every other
+    mesh, arrow and line set dimmed (meshes by opacity, arrows and lines by a faint colour; labels,
+    the legend and the scale stay). Only what the views never change after building is touched."""
+
+    def __init__(self, scene_api):
+        self.scene_api = scene_api
+        self._original: dict[str, tuple[object, str, object]] = {}  # name -> (handle, prop, value)
+
+    def set(self, parts) -> None:
+        """Emphasise `parts` (names of FIGURE_NODES; others are ignored) and dim the rest; None:
+        everything as drawn."""
+        patterns = [re.compile(FIGURE_NODES[p]) for p in (parts or ()) if p in FIGURE_NODES]
+        nodes = dict(getattr(self.scene_api, "_handle_from_node_name", {}))  # viser 1.1.1's registry
+        for name, (handle, prop, value) in list(self._original.items()):
+            if nodes.get(name) is not handle:  # removed, or built again since (a scene change)
+                del self._original[name]
+        for name, handle in nodes.items():
+            prop = _dim_prop(handle)
+            if prop is None or _NEVER_DIMMED.match(name):
+                continue
+            dim = parts is not None and not any(p.search(name) for p in patterns)
+            if name not in self._original:
+                if not dim:
+                    continue
+                self._original[name] = (handle, prop, _copy(getattr(handle, prop)))
+            original = self._original[name][2]
+            if dim:
+                value = ((1.0 if original is None else float(original)) * DIM_OPACITY if prop == "opacity"
+                         else (np.asarray(original, float) + (255.0 - np.asarray(original, float))
+                               * DIM_TOWARD_WHITE).astype(np.uint8))
+            else:
+                value = original
+                del self._original[name]
+            setattr(handle, prop, value)
+
+    def dimmed(self) -> tuple[str, ...]:
+        """The names of the nodes dimmed now."""
+        return tuple(sorted(self._original))
+
+
+def _dim_prop(handle) -> str | None:
+    kind = type(handle).__name__
+    if kind in ("MeshHandle", "BatchedMeshHandle"):
+        return "opacity"
+    if kind in ("ArrowsHandle", "LineSegmentsHandle"):
+        return "colors"
+    return None
+
+
+def _copy(value):
+    return value.copy() if isinstance(value, np.ndarray) else value
