@@ -22,6 +22,7 @@ from hybridviz.errors import HybridvizError
 from hybridviz.mechanism import Mechanism, wrap_angle
 from hybridviz.catalog import Scenes
 from hybridviz.ui import drawing, export, panels
+from hybridviz.ui.lesson import LessonPanel
 from hybridviz.ui.guard import file_label, markdown_text
 from hybridviz.ui.workers import drag_queue, settings_pusher
 
@@ -63,11 +64,14 @@ class Session:
         self._motions_key: tuple | None = None  # (q, dr, settings) of the motions below
         self._motions: tuple[motion.Motion | None, motion.Motion | None] = (None, None)
         self.closed = False
+        self.lesson: LessonPanel | None = None  # the Lesson folder (ui/lesson.py)
         with self.lock:
             self._build_gui(scene_id)
             self.simulation = _simulation_panel(self)
             if self.simulation is not None:
                 self.extra_panels.append(self.simulation)
+            self.lesson = LessonPanel(self)
+            self.extra_panels.append(self.lesson)
             self._load(scene_id)
 
     # ---------------------------------------------------------------------------------- building
@@ -284,6 +288,8 @@ class Session:
             self.checks_panel.update(analysis)
             if matrices_changed:
                 self.matrix_panel.update(analysis)
+            if self.lesson is not None:  # the open step's live numbers
+                self.lesson.update(analysis)
         self.owner.flush()  # send the answer now, not after viser's 1/60 s window
         self.analysis = analysis
 
@@ -540,6 +546,31 @@ class Session:
             self._settings_changed()
         self._push_settings()
 
+    def tick_essential(self, position: tuple[str, ...], force: tuple[str, ...]) -> None:
+        """set_essential for a caller that may hold the lock (a lesson step): the simulation follows
+        off the lock (SettingsPusher)."""
+        with self.lock:
+            self._quiet = True
+            try:
+                self.toggles.show(position, force)
+            finally:
+                self._quiet = False
+            self._settings_changed()
+        settings_pusher().push(self)
+
+    def restore(self, q: np.ndarray, dr: np.ndarray, settings: Settings) -> None:
+        """Put back a state this tab had (the lesson's close): the configuration (not during a run,
+        where the simulation drives the arm), dr, the settings and their toggles."""
+        with self.lock:
+            self._commit(q=None if self._running() else q, dr=dr, settings=settings)
+            self._quiet = True
+            try:
+                self.toggles.show(self.analysis.position_names, self.analysis.force_names)
+                self.inverse.value = next(k for k, v in INVERSE_LABELS.items() if v == settings.inverse)
+            finally:
+                self._quiet = False
+        settings_pusher().push(self)
+
     def apply_motion(self) -> None:
         """Follow dtheta'' along the constraint, re-linearised in small steps, until the essential
         coordinates reach the request (or say why it stopped); the gizmo target stays where it is."""
@@ -584,7 +615,8 @@ class Session:
     def snapshot_text(self) -> str:
         """Return the snapshot JSON of the current state (exactly ``snapshot.dumps``)."""
         with self.lock:
-            return snapshot.dumps(self.mechanism, self.analysis)
+            lesson = None if self.lesson is None else self.lesson.position()
+            return snapshot.dumps(self.mechanism, self.analysis, lesson=lesson)
 
     def export_snapshot(self) -> None:
         self.owner.send_file_download(f"hybridviz-{self.scene.id}.json", self.snapshot_text().encode("utf-8"),
@@ -661,7 +693,10 @@ class Session:
                             + ". Nothing was changed; `python app.py snapshot --check FILE` lists them all.")
                 return
             self._load(state.scene_id, state=state, mechanism=mechanism)
-            self.notify("Snapshot imported", f"scene {state.scene_id}", error=False)
+            if state.lesson is not None and self.lesson is not None:  # checked by snapshot.check
+                self.lesson.open(*state.lesson)
+            self.notify("Snapshot imported", f"scene {state.scene_id}" + (
+                "" if state.lesson is None else f", lesson {state.lesson[0]} at step {state.lesson[1]}"), error=False)
 
 
 _BOUNDS: list = []  # (scene, q_start bytes, box) for the last few scenes
