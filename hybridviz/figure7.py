@@ -85,9 +85,9 @@ def figure7_svg(values: dict[str, str] | None = None, running: bool = False) -> 
             parts.append(f'<text x="{lx}" y="{ly}" text-anchor="{anchor}" data-signal="{signal}">'
                          f'<tspan font-style="italic">{escape(caption)}</tspan>'
                          f'<tspan x="{lx}" dy="11" class="hv-value">{escape(v[signal])}</tspan></text>')
-    state = f"t = {v['t']} s · contact: {v['contact']}"
-    parts.append(f'<text x="{WIDTH - 6}" y="{HEIGHT - 4}" text-anchor="end" data-signal="contact" font-size="9">'
-                 f'{escape(state)}</text>')
+    parts.append(f'<text x="{WIDTH - 90}" y="{HEIGHT - 4}" text-anchor="end" data-signal="t" font-size="9">'
+                 f't = {escape(v["t"])} s</text><text x="{WIDTH - 6}" y="{HEIGHT - 4}" text-anchor="end" '
+                 f'data-signal="contact" font-size="9">contact: {escape(v["contact"])}</text>')
     parts.append('</svg>')
     return "".join(parts)
 

@@ -324,6 +324,11 @@ def _lesson(body: str, head: str = 'title = "T"\nscenes = ["*"]\n') -> str:
     (_lesson(GOOD_STEP + '[steps.question]\nkind = "feasible_choice"\nprompt = "?"\n'
                          '[[steps.question.choices]]\nposition = ["z"]\n[[steps.question.choices]]\n'),
      "steps[0].question.choices[0].position", "unknown axis 'z'"),
+    (_lesson(GOOD_STEP + '[steps.essential]\nposition = ["x", "z"]\n'), "steps[0].essential.position",
+     "unknown axis 'z'"),
+    (_lesson(GOOD_STEP + '[steps.essential]\nforce = ["fq"]\n'), "steps[0].essential.force", "unknown axis 'fq'"),
+    (_lesson(GOOD_STEP + '[steps.essential]\nposition = ["x"]\nspeed = 2\n'), "steps[0].essential.speed",
+     "unknown field"),
 ], ids=lambda v: "lesson" if "\n" in v else v)
 def test_a_bad_lesson_is_one_error_naming_the_file_and_field(tmp_path, text, field, words):
     path = tmp_path / "broken.toml"
@@ -450,3 +455,46 @@ def test_what_the_jig_hand_lesson_says_is_true(shipped, jig):
     # Step 7: "moves the part 0.3 m along the surface while pressing with 20 N".
     assert "0.3 m along the surface while pressing with 20 N" in text["controller"]
     assert scene.task.waypoints[-1] == (0.3, 0.0, 0.0) and scene.task.force == (0.0, -20.0, 0.0)
+
+
+def test_the_jig_hand_step_3_ticks_the_papers_essential_variables(shipped, jig):
+    scene, mechanism, settings, _ = jig
+    step = shipped["jig_hand"].steps[2]
+    assert step.id == "essential" and step.essential == (("x", "y"), ("fy",))
+    a = analyze(mechanism, mechanism.q_start, scene.dr, settings.with_names(scene, position=step.essential[0],
+                                                                           force=step.essential[1]))
+    assert a.checks.position_feasible and a.checks.force_feasible  # the step never ticks an impossible task
+    assert all(s.essential is None for s in shipped["paper"].steps)  # the generic lesson keeps the scene's
+
+
+def test_an_essential_force_the_scene_lacks_is_refused_when_rendered(tmp_path, state):
+    scene, _, a, _ = state
+    path = tmp_path / "forces.toml"
+    path.write_text(_lesson(GOOD_STEP + '[steps.essential]\nforce = ["hole.fx"]\n'), encoding="utf-8")
+    step = lesson.load_lesson(path).steps[0]
+    if "hole.fx" in scene.force_axis_names():
+        assert lesson.render_step(step, a, scene).id == step.id
+    else:
+        with pytest.raises(lesson.LessonError, match="its essential force 'hole.fx' is not an axis of scene"):
+            lesson.render_step(step, a, scene)
+
+
+def test_a_predict_questions_answer_is_concealed_until_reveal_and_nothing_else_is(shipped, jig):
+    scene, _, _, a = jig
+    step = next(s for s in shipped["jig_hand"].steps if s.id == "filter")
+    conceal = lesson.concealed(step.question)
+    assert conceal == ("dr_filtered", "error_dr_filtered")
+    hidden = lesson.render_step(step, a, scene, conceal=conceal)
+    shown = lesson.render_step(step, a, scene)
+    for name in conceal:
+        roots = [ElementTree.fromstring(eq) for eq in hidden.equations]
+        found = [e for r in roots for e in r.iter() if e.get("data-symbol") == name]
+        assert found and all(e.text == "?" and e.get("data-concealed") == "true" for e in found), name
+    # Every other live value is the same as when nothing is concealed.
+    def live(equations):
+        return [(e.get("data-symbol"), "".join(e.itertext())) for eq in equations
+                for e in ElementTree.fromstring(eq).iter() if e.get("data-symbol") not in (None, *conceal)]
+    assert live(hidden.equations) == live(shown.equations) and live(shown.equations)
+    assert lesson.concealed(None) == () and lesson.concealed(shipped["jig_hand"].steps[5].question) == ()
+    allowable = next(s for s in shipped["paper"].steps if s.id == "allowable_motion").question
+    assert lesson.concealed(allowable) == ("dr_allowable", "error_dr_allowable")

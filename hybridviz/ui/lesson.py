@@ -56,7 +56,7 @@ class LessonPanel:
             self.step_html = gui.add_html("", order=1)
             self.figure_html = gui.add_html("", order=2, visible=False)
             self.question_html = gui.add_html("", order=3, visible=False)
-            self.prediction = gui.add_vector3("Your prediction (dx, dy, dφ)", (0.0, 0.0, 0.0), step=0.001,
+            self.prediction = gui.add_vector3("Your prediction (dx, dy, dφ)", (0.0, 0.0, 0.0), step=1e-4,
                                               min=tuple(-b for b in PREDICTION_BOUNDS), max=PREDICTION_BOUNDS,
                                               order=4, visible=False)
             self.prediction.on_update(lambda _e: self._guarded(self._prediction_typed))
@@ -291,7 +291,8 @@ class LessonPanel:
     def _hide_answer(self, hidden: bool) -> None:
         """Hide (or show again) what gives a predict question's answer away: the arrows dr' and dr''
         and their labels, the twist-space inset, the ghost arms and the numbers of the Motion and
-        Checks folders. The lesson draws dr and the student's prediction itself meanwhile."""
+        Checks folders; and dr's gizmo (dr stays as it is while the student predicts). The lesson
+        draws dr and the student's prediction itself meanwhile."""
         s = self.session
         nodes = getattr(s.scene_api, "_handle_from_node_name", {})
         for name in ("/vectors", "/twist"):
@@ -302,6 +303,7 @@ class LessonPanel:
             ghost.set_visible(not hidden and not running)
         s.motion_folder.visible = not hidden
         s.checks_folder.visible = not hidden
+        s.gizmo.handle.visible = not hidden  # the prediction's gizmo stands where dr's would be
 
     # ------------------------------------------------------------------------------- Figure 7
     def _start_figure(self, step) -> None:
