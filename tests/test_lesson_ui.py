@@ -117,7 +117,9 @@ def test_the_numbers_follow_a_toggle_and_closing_puts_the_exploration_back_exact
     camera = session.owner.camera  # a pan of the exploration's own
     position, look_at = np.asarray(camera.position) + [0.07, -0.03, 0.0], np.asarray(camera.look_at) + [0.07, -0.03, 0.0]
     camera.position, camera.look_at = tuple(position), tuple(look_at)
-    page.wait_for_timeout(800)
+    wanted = np.array([*position, *look_at])  # the page reports the pan back (and only then it is the page's)
+    wait_until(lambda: np.allclose(_camera(session), wanted, rtol=1e-6, atol=1e-4), 10, message="the pan")
+    page.wait_for_timeout(500)
     saved = (session.q.copy(), session.dr.copy(), session.settings, _camera(session))
 
     _open_lesson(page)

@@ -91,7 +91,9 @@ class LessonPanel:
     def rebuild(self, session) -> None:
         """A scene was loaded (scene change, Reset arm, import): the lesson ends, nothing restored."""
         self._end(restore=False)
-        self.prediction_view = PredictionView(session.scene_api)
+        view = self.prediction_view  # kept where the scene's nodes were kept (a Reset of an unchanged scene)
+        if view is None or not view.drawn():
+            self.prediction_view = PredictionView(session.scene_api)
         self.emphasis = drawing.Emphasis(session.scene_api)
 
     def update(self, analysis) -> None:
@@ -185,7 +187,10 @@ class LessonPanel:
         self.score = None
         self.revealed = step.question is None
         if step.essential is not None:
-            s.tick_essential(*step.essential)
+            try:
+                s.tick_essential(*step.essential)
+            except HybridvizError as exc:  # impossible here (a teacher's lesson): the step shows anyway
+                s.notify("Not applied", f"this step's essential variables: {exc}")
         self.back_button.disabled = index == 0
         self.next_button.disabled = index == len(self.lesson.steps) - 1
         self.emphasis.set(step.highlight)
@@ -383,6 +388,11 @@ class PredictionView:
         if place:
             self.gizmo.position = (float(x0 + predicted[0]), float(y0 + predicted[1]), 0.12)
             self.gizmo.wxyz = tuple(float(c) for c in drawing.geometry.quaternion_z(angle + predicted[2]))
+
+    def drawn(self) -> bool:
+        """Whether this view's nodes are still in the scene (a scene rebuild removes every node)."""
+        nodes = getattr(self.scene_api, "_handle_from_node_name", {})
+        return self.gizmo is None or nodes.get(self.gizmo.name) is self.gizmo
 
     def pose(self) -> tuple[float, float, float]:
         w, _, _, z = (float(v) for v in self.gizmo.wxyz)
