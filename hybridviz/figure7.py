@@ -18,7 +18,11 @@ SIGNALS = ("x_r", "x", "e", "theta", "f_c", "f_m", "tau", "contact", "t")
 contact force target and measured wrench, applied torques, contact, time. The joint reference theta_d
 and the joint forces tau_f, tau_m are labelled without a value (a record does not carry them)."""
 NO_VALUE = "—"
-WIDTH, HEIGHT = 460, 330  # the viewBox [px]; the element scales to the panel's width
+VALUE_ROWS = (("x_r", "task reference x_r"), ("x", "end effector x"), ("e", "essential error e"),
+              ("theta", "joint angles θ"), ("f_c", "force target f_c"), ("f_m", "measured wrench f_m"),
+              ("tau", "joint torques τ"))
+DIAGRAM_HEIGHT, ROW = 318, 16  # [px] the diagram's height above the values, a value row's height
+WIDTH, HEIGHT = 460, DIAGRAM_HEIGHT + 16 + len(VALUE_ROWS) * ROW + 8  # the viewBox [px]; scaled to the panel
 
 # name: (x, y, w, h, title, equation or subtitle)
 BLOCKS = {
@@ -37,8 +41,9 @@ SUMS = {"position_sum": (86, 38), "force_sum": (180, 270), "torque_sum": (410, 1
 
 
 def figure7_svg(values: dict[str, str] | None = None, running: bool = False) -> str:
-    """Return the block diagram as one ``<svg>`` element, each signal labelled with ``values[name]``
-    (text, escaped here; a missing one shows as a dash), e.g. from :func:`record_values`.
+    """Return the block diagram as one ``<svg>`` element: the blocks, each signal's symbol on its wire,
+    and under the diagram one line a signal with ``values[name]`` (text, escaped here; a missing one
+    shows as a dash), e.g. from :func:`record_values`.
 
     >>> svg = figure7_svg({"tau": "(1, 2)"})
     >>> svg.startswith("<svg") and 'data-signal="tau"' in svg and "(1, 2)" in svg
@@ -60,34 +65,36 @@ def figure7_svg(values: dict[str, str] | None = None, running: bool = False) -> 
     for name, (cx, cy) in SUMS.items():
         parts.append(f'<g data-block="{name}"><circle cx="{cx}" cy="{cy}" r="8" fill="#fff" stroke="#333"/>'
                      f'<text x="{cx}" y="{cy + 4}" text-anchor="middle">Σ</text></g>')
-    wires = [  # (path, signal, label x, label y, label anchor, caption)
-        ("M68,38 L78,38", "x_r", 38, 72, "middle", "x_r"),
-        ("M94,38 L104,38", "", 0, 0, "", ""),
-        ("M178,38 L206,38", "e", 192, 84, "middle", "e = E_pᵀ(x_r − x)"),
-        ("M336,38 L364,38", "-", 350, 100, "middle", "θ_d"),
-        ("M409,58 L410,150", "", 0, 0, "", ""),
-        ("M402,158 L360,158", "tau", 408, 124, "end", "τ"),
-        ("M250,158 L206,158", "theta", 228, 128, "middle", "θ"),
-        ("M151,134 L86,46", "x", 40, 116, "start", "x"),
-        ("M250,176 L206,176", "f_m", 228, 200, "middle", "f_m"),
-        ("M151,182 L180,262", "-", 118, 226, "middle", "τ_m = J_cᵀ f_m"),
-        ("M68,270 L104,270", "f_c", 38, 312, "middle", "f_c"),
-        ("M164,270 L172,270", "-", 150, 312, "middle", "τ_f"),
-        ("M188,270 L196,270", "", 0, 0, "", ""),
-        ("M346,270 L410,270 L410,166", "", 0, 0, "", ""),
-        ("M413,196 L412,166", "", 0, 0, "", ""),
+    wires = [  # (path, label x, label y, label anchor, caption: the signal's symbol on its wire)
+        ("M68,38 L78,38", 38, 72, "middle", "x_r"),
+        ("M94,38 L104,38", 0, 0, "", ""),
+        ("M178,38 L206,38", 192, 84, "middle", "e = E_pᵀ(x_r − x)"),
+        ("M336,38 L364,38", 350, 84, "middle", "θ_d"),
+        ("M409,58 L410,150", 0, 0, "", ""),
+        ("M402,158 L360,158", 384, 150, "middle", "τ"),
+        ("M250,158 L206,158", 228, 150, "middle", "θ"),
+        ("M151,134 L86,46", 108, 100, "end", "x"),
+        ("M250,176 L206,176", 228, 194, "middle", "f_m"),
+        ("M151,182 L180,262", 150, 226, "end", "τ_m = J_cᵀ f_m"),
+        ("M68,270 L104,270", 86, 262, "middle", "f_c"),
+        ("M164,270 L172,270", 168, 306, "middle", "τ_f"),
+        ("M188,270 L196,270", 0, 0, "", ""),
+        ("M346,270 L410,270 L410,166", 0, 0, "", ""),
+        ("M413,196 L412,166", 0, 0, "", ""),
     ]
-    for path, signal, lx, ly, anchor, caption in wires:
+    for path, lx, ly, anchor, caption in wires:
         parts.append(f'<path d="{path}" fill="none" stroke="#333" marker-end="url(#hv-arrow)"/>')
-        if signal == "-":  # labelled, no value
+        if caption:
             parts.append(f'<text x="{lx}" y="{ly}" text-anchor="{anchor}" font-style="italic">{escape(caption)}</text>')
-        elif signal:
-            parts.append(f'<text x="{lx}" y="{ly}" text-anchor="{anchor}" data-signal="{signal}">'
-                         f'<tspan font-style="italic">{escape(caption)}</tspan>'
-                         f'<tspan x="{lx}" dy="11" class="hv-value">{escape(v[signal])}</tspan></text>')
-    parts.append(f'<text x="{WIDTH - 90}" y="{HEIGHT - 4}" text-anchor="end" data-signal="t" font-size="9">'
-                 f't = {escape(v["t"])} s</text><text x="{WIDTH - 6}" y="{HEIGHT - 4}" text-anchor="end" '
-                 f'data-signal="contact" font-size="9">contact: {escape(v["contact"])}</text>')
+    # The live values, one line a signal under the diagram (on the wires they would not fit the panel).
+    parts.append(f'<line x1="4" y1="{DIAGRAM_HEIGHT}" x2="{WIDTH - 4}" y2="{DIAGRAM_HEIGHT}" stroke="#bbb"/>')
+    for i, (name, caption) in enumerate(VALUE_ROWS):
+        y = DIAGRAM_HEIGHT + 16 + i * ROW
+        parts.append(f'<text x="8" y="{y}" data-signal="{name}" font-size="11"><tspan font-style="italic">'
+                     f'{escape(caption)}</tspan><tspan x="150" class="hv-value">{escape(v[name])}</tspan></text>')
+    y = DIAGRAM_HEIGHT + 16 + len(VALUE_ROWS) * ROW
+    parts.append(f'<text x="8" y="{y}" data-signal="t" font-size="11">t = {escape(v["t"])} s</text>'
+                 f'<text x="150" y="{y}" data-signal="contact" font-size="11">contact: {escape(v["contact"])}</text>')
     parts.append('</svg>')
     return "".join(parts)
 
