@@ -233,18 +233,20 @@ def test_figure7_shows_the_running_simulations_live_values(open_tab):
     def shown(signal):
         return page.locator(f'svg.hv-figure7 [data-signal="{signal}"] .hv-value').text_content()
 
-    first_tau, first_t = shown("tau"), page.locator('svg.hv-figure7 [data-signal="t"]').text_content()
-    page.wait_for_timeout(1500)
+    def shown_t():
+        return _numbers(page.locator('svg.hv-figure7 [data-signal="t"]').text_content() or "")
+
+    wait_until(lambda: shown_t() and shown_t()[0] > 0.3, 20, message="Figure 7 to show the run's time")
+    first_tau, first_t = shown("tau"), shown_t()[0]
+    wait_until(lambda: shown_t()[0] > first_t + 0.2 and shown("tau") != first_tau, 20,
+               message="Figure 7's time and torques to change during the run")
     record = session.simulation.sim.last_record
-    assert shown("tau") != first_tau, "the torques on Figure 7 did not change during the run"
-    assert page.locator('svg.hv-figure7 [data-signal="t"]').text_content() != first_t
     tau = _numbers(shown("tau"))
     assert len(tau) == len(record.tau), shown("tau")
-    f_m = _numbers(shown("f_m"))
-    assert len(f_m) == len(record.contact_force)
-    # The force target is the scene's 20 N pressing down, and the measured one is near it.
-    assert _numbers(shown("f_c")) == [0.0, -20.0, 0.0], shown("f_c")
-    assert abs(f_m[1] + 20.0) < 5.0, shown("f_m")
+    assert len(_numbers(shown("f_m"))) == len(record.contact_force)
+    assert _numbers(shown("f_c")) == [0.0, -20.0, 0.0], shown("f_c")  # the scene's 20 N, pressing down
+    # The measured wrench on the diagram comes to the target as the run holds the contact.
+    wait_until(lambda: abs(_numbers(shown("f_m"))[1] + 20.0) < 5.0, 20, message="f_m near the target")
     page.get_by_role("button", name="Reset", exact=True).click()
     wait_until(lambda: session.simulation.sim.t == 0.0, message="the simulation reset")
     page.get_by_role("button", name="Close lesson", exact=True).click()
