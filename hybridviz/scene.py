@@ -196,13 +196,15 @@ class Scene:
 
 
 CONTROL_KEYS = {
-    "kp": 1500.0,  # position gain on active joints [N m/rad]
-    "kd": 30.0,  # damping gain [N m s/rad]
-    "kf": 0.5,  # proportional force gain (dimensionless, < 1)
-    "ki": 200.0,  # integral force gain [1/s]
-    "iterations": 30.0,  # pymunk solver iterations
+    "kp": "position gain on active joints [N m/rad]",
+    "kd": "damping gain [N m s/rad]",
+    "kf": "proportional force gain (dimensionless, < 1)",
+    "ki": "integral force gain [1/s]",
+    "iterations": "pymunk solver iterations",
 }
-
+"""The gains a scene's ``[control]`` may set, with their units. Their defaults belong to the simulation
+(``sim.control.DEFAULT_GAINS``, lowered where the scene's dt and inertia would make them unstable;
+``sim.plant.ITERATIONS_PER_CONTACT`` times the number of contacts)."""
 
 
 # --------------------------------------------------------------------------------------------------
