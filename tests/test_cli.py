@@ -57,6 +57,9 @@ def test_check_reports_each_mismatch_with_exit_2(tmp_path):
     (("snapshot", "--scene", "jig_hand", "--inverse", "best"), "invalid choice: 'best'"),
     (("snapshot", "--check", "does/not/exist.json"), "cannot read does/not/exist.json"),
     (("snapshot",), "snapshot needs --scene"),
+    # the server refuses a scene whose loop does not close before it serves a tab (not once in every tab)
+    (("--port", "0", "--scene", "tests/scenes/peg_outside_hole.toml"), "outside the mouth of hole 'hole'"),
+    (("--port", "0", "--scene", "tests/scenes/impossible_default_task.toml"), "the default task is impossible"),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, message):
     result = run(*args)

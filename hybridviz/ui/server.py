@@ -91,12 +91,15 @@ class App:
         import viser
 
         from hybridviz.catalog import from_command_line
+        from hybridviz.mechanism import Mechanism
         from hybridviz.ui.session import Session
 
         # The tabs offer the scenes of scenes/ (or scenes_dir), and `scene` if it is a path (from the
         # command line): by id only, whatever a client asks for.
         self.scenes, scene = from_command_line(scene, scenes_dir)
-        self.scenes.load(scene)  # an unknown scene is a one-line error before anything starts
+        # An unknown or refused scene (a file that does not load, a loop that does not close, an
+        # impossible default task) is a one-line error before anything starts, not an error in every tab.
+        Mechanism(self.scenes.load(scene))
         self.scene_id = scene
         self.requested_port = port
         self.port_was_taken = port != 0 and not port_is_free(host, port)
@@ -285,7 +288,7 @@ def run_serve(args) -> int:
         app = App(host=args.host, port=args.port, scene=args.scene, pin_cores=True, scenes_dir=args.scenes)
     except OSError as exc:
         raise HybridvizError(f"cannot serve on {args.host}:{args.port}: {exc.strerror}") from None
-    if app.port_was_taken or app.port != args.port:
+    if args.port != 0 and (app.port_was_taken or app.port != args.port):
         sys.stdout.write(f"port {args.port} is taken; serving on port {app.port} instead\n")
     sys.stdout.write(f"hybridviz is running at {app.url}  (scene {app.scene_id}; Ctrl+C to stop)\n")
     warning = network_warning(args.host, app.port)
