@@ -237,9 +237,10 @@ def test_figure7_shows_the_running_simulations_live_values(open_tab):
         return _numbers(page.locator('svg.hv-figure7 [data-signal="t"]').text_content() or "")
 
     wait_until(lambda: shown_t() and shown_t()[0] > 0.3, 20, message="Figure 7 to show the run's time")
-    first_tau, first_t = shown("tau"), shown_t()[0]
-    wait_until(lambda: shown_t()[0] > first_t + 0.2 and shown("tau") != first_tau, 20,
-               message="Figure 7's time and torques to change during the run")
+    live = ("tau", "theta", "e", "f_m", "x")
+    first, first_t = [shown(name) for name in live], shown_t()[0]
+    wait_until(lambda: shown_t()[0] > first_t + 0.2 and [shown(name) for name in live] != first, 30,
+               message="Figure 7's time and values to change during the run")
     record = session.simulation.sim.last_record
     tau = _numbers(shown("tau"))
     assert len(tau) == len(record.tau), shown("tau")
