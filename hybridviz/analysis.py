@@ -13,6 +13,7 @@ from collections import OrderedDict
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+import pinocchio as pin
 
 from hybridviz import linalg, method
 from hybridviz.errors import ConfigurationError, SettingsError
@@ -20,6 +21,10 @@ from hybridviz.mechanism import Mechanism
 from hybridviz.scene import POSITION_AXES, Scene
 
 INVERSES = ("moore_penrose", "one_two")
+METRICS = method.METRICS
+METRIC_NOTE = ("The metric chooses which allowable motion is nearest the request: it changes P_ap (11) and so "
+               "dr', and the non-essential part of dr'' where the essential variables leave freedoms over; "
+               "the essential part of dr'' is the request's with either metric.")
 
 
 @dataclass(frozen=True)
@@ -30,6 +35,7 @@ class Settings:
     essential_force: tuple[tuple[float, ...], ...]  # columns of E_f, each (3k,)
     contact_force: tuple[float, ...]  # requested contact wrench f_c, (3k,) [N, N, N m]
     inverse: str = "moore_penrose"
+    metric: str = "identity"  # joint-space metric of P_ap, P_af: "identity" (the paper) or "mass" (MR 11.6)
 
     @staticmethod
     def from_scene(scene: Scene) -> "Settings":
@@ -39,6 +45,7 @@ class Settings:
             essential_force=force_columns(scene, scene.essential_force),
             contact_force=tuple(scene.contact_force),
             inverse="moore_penrose",
+            metric="identity",
         )
 
     def with_names(self, scene: Scene, position: tuple[str, ...] | None = None,
@@ -248,7 +255,7 @@ class _Memo:
             hash(key)
         except TypeError:  # settings built with lists: correct, just not remembered
             s = _with_scene_settings(mechanism, settings)
-            return _with_settings(mechanism, _with_configuration(mechanism, q, settings.inverse), s)
+            return _with_settings(mechanism, _with_configuration(mechanism, q, settings.inverse, settings.metric), s)
         with self.lock:
             part = self.parts.get(key)
             if part is not None:
@@ -256,8 +263,8 @@ class _Memo:
                 return part
         # Computed outside the lock: another thread may compute the same part; both are equal.
         s = self._get(self.per_settings, settings, lambda: _with_scene_settings(mechanism, settings))
-        per_q = self._get(self.per_q, (key[0], settings.inverse),
-                          lambda: _with_configuration(mechanism, q, settings.inverse))
+        per_q = self._get(self.per_q, (key[0], settings.inverse, settings.metric),
+                          lambda: _with_configuration(mechanism, q, settings.inverse, settings.metric))
         part = _with_settings(mechanism, per_q, s)
         self._put(self.parts, key, part)
         return part
@@ -361,6 +368,11 @@ def _with_scene_settings(mechanism: Mechanism, settings: Settings) -> _PerSettin
     """Validate the settings against the scene and return their projectors, eqs. (15), (16)."""
     if settings.inverse not in INVERSES:
         raise SettingsError(f"unknown inverse {settings.inverse!r}: use moore_penrose or one_two")
+    if settings.metric not in METRICS:
+        raise SettingsError(f"unknown joint-space metric {settings.metric!r}: use identity or mass")
+    if settings.metric == "mass" and settings.inverse != "moore_penrose":
+        raise SettingsError("the mass metric gives its own generalized inverse of J_c (the mass-weighted "
+                            "pseudo-inverse): choose the Moore-Penrose inverse with it")
     k3 = 3 * mechanism.n_contacts
     f_c = np.array(settings.contact_force, dtype=float)
     if f_c.shape != (k3,) or not np.all(np.isfinite(f_c)):
@@ -379,12 +391,14 @@ def _with_scene_settings(mechanism: Mechanism, settings: Settings) -> _PerSettin
     return out
 
 
-def _with_configuration(mechanism: Mechanism, q: np.ndarray, inverse: str) -> _PerQ:
+def _with_configuration(mechanism: Mechanism, q: np.ndarray, inverse: str, metric: str = "identity") -> _PerQ:
     """Return the Jacobians, the allowable projectors (11), (12), (A7), (17), (18) and their ranks."""
     n, k3 = mechanism.n, 3 * mechanism.n_contacts
     J_t, J_c = mechanism.jacobians(q)
     (J_t_pinv, r_t, cond_t, _), (J_c_pinv, r_c, cond_c, V_c) = linalg.pinv_and_rank((J_t, J_c))
-    if inverse == "moore_penrose":
+    if metric == "mass":
+        G = np.eye(n) - method.weighted_allowable_projectors(J_c, mass_matrix(mechanism, q))[0]
+    elif inverse == "moore_penrose":
         G = J_c_pinv @ J_c
     else:
         G = linalg.inverse_12(J_c) @ J_c
@@ -394,7 +408,7 @@ def _with_configuration(mechanism: Mechanism, q: np.ndarray, inverse: str) -> _P
     V_in = linalg.intersection_basis(np.diag(mechanism.active.astype(float)), V_c @ V_c.T)
     J_c_pinv_T = J_c_pinv.T
     J_t_P_ap = J_t @ P_ap
-    if inverse == "moore_penrose":
+    if inverse == "moore_penrose" and metric == "identity":
         # Orthogonal projectors: their singular values are 1 and 0 up to rounding (about 1e-15).
         r_ap, r_af = n - r_c, r_c
     else:
@@ -514,6 +528,17 @@ def _with_settings(mechanism: Mechanism, g: _PerQ, s: _PerSettings) -> _Part:
         position_names=s.position_names, force_names=s.force_names, T_world_ee=g.T_world_ee,
         matrices=matrices, W=W, tau_f=tau_f, checks=checks,
     )
+
+
+def mass_matrix(mechanism: Mechanism, q: np.ndarray) -> np.ndarray:
+    """Return the joint-space mass matrix M(q) (n, n) of the mechanism's Pinocchio model (``crba``).
+
+    The robots' links and attachments with their masses; each virtual joint with its contact's small
+    virtual mass (a slide) or inertia (a pivot), so M is positive definite and the virtual joints, all
+    but massless, move freely in the metric, as in the plant.
+    """
+    M = pin.crba(mechanism.model, mechanism.data, np.asarray(q, dtype=float))
+    return np.triu(M) + np.triu(M, 1).T  # crba fills the upper triangle
 
 
 def _projector_note(wP_ap: np.ndarray, dof: int) -> tuple[str, ...]:

@@ -1,7 +1,7 @@
 """The equations of West & Asada (1985) as small pure functions (the table in docs/design.md).
 
-Planar twists and wrenches, ``J_t`` (3, n), ``J_c`` (3k, n), the identity joint-space metric, every rank
-through ``linalg``'s one tolerance. The examples use a 2-link arm (unit links, q = (0, pi/2)) whose tip
+Planar twists and wrenches, ``J_t`` (3, n), ``J_c`` (3k, n), the identity joint-space metric (or the
+mass matrix: ``weighted_allowable_projectors``), every rank through ``linalg``'s one tolerance. The examples use a 2-link arm (unit links, q = (0, pi/2)) whose tip
 touches the line y = 1 through a virtual slide along x and a virtual pivot: joints (q1, q2, s, psi).
 """
 
@@ -60,6 +60,49 @@ def allowable_projectors(J_c: np.ndarray, inverse: str = "moore_penrose") -> tup
     J_c = np.asarray(J_c, dtype=float)
     G = generalized_inverse(J_c, inverse) @ J_c
     return np.eye(J_c.shape[1]) - G, G.T.copy()
+
+
+METRICS = ("identity", "mass")
+"""Joint-space metrics: the paper's identity (in SI units) and the mass matrix (Modern Robotics 11.6)."""
+
+
+def weighted_allowable_projectors(J_c: np.ndarray, W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return (P_ap, P_af) of eqs. (11), (12) with the generalized inverse of the metric W.
+
+    P_ap = I - W^-1 J_c^T (J_c W^-1 J_c^T)^+ J_c is the W-orthogonal projector onto null(J_c): the
+    allowable joint motion nearest the request in the norm dtheta^T W dtheta. With W the mass matrix
+    that is the dynamically consistent projector of Modern Robotics 11.6 (the allowable motion of least
+    kinetic-energy change); with W = I it is the paper's Moore-Penrose P_ap. P_af = (I - P_ap)^T, as in
+    (12). P_ap is idempotent with range null(J_c) for every W, and W-self-adjoint (W P_ap = P_ap^T W);
+    the essential part of dr'' does not depend on W, since (29) keeps the essential motions whatever
+    allowable projector it is given. Evaluated as C^-T (I - B^+ B) C^T with W = C C^T (Cholesky) and
+    B = J_c C^-T, the rank through linalg's tolerance.
+
+    J_c: shape (3k, n). W: shape (n, n), symmetric positive definite. Raises SettingsError otherwise.
+
+    >>> J_c = np.array([[-1.0, -1.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [1.0, 1.0, 0.0, -1.0]])
+    >>> P_ap, _ = weighted_allowable_projectors(J_c, np.eye(4))
+    >>> bool(np.allclose(P_ap, allowable_projectors(J_c)[0]))
+    True
+    >>> P_ap, P_af = weighted_allowable_projectors(J_c, np.diag([2.0, 1.0, 1.0, 1.0]))
+    >>> print(np.round(P_ap @ np.array([0.0, 1.0, -1.0, 1.0]), 6) + 0.0)  # still onto null(J_c)
+    [ 0.  1. -1.  1.]
+    """
+    J_c = np.asarray(J_c, dtype=float)
+    W = np.asarray(W, dtype=float)
+    n = J_c.shape[1]
+    if W.shape != (n, n) or not np.all(np.isfinite(W)) or np.abs(W - W.T).max(initial=0.0) > 1e-9 * (
+            1.0 + np.abs(W).max(initial=0.0)):
+        raise SettingsError(f"the joint-space metric must be a finite symmetric {n} x {n} matrix")
+    try:
+        C = np.linalg.cholesky(W)
+    except np.linalg.LinAlgError:
+        raise SettingsError("the joint-space metric is not positive definite (a joint without mass or "
+                            "inertia?): give every body a mass, or use the identity metric") from None
+    B = np.linalg.solve(C, J_c.T).T  # J_c C^-T
+    R = pinv(B) @ B if J_c.shape[0] else np.zeros((n, n))
+    P_ap = np.linalg.solve(C.T, (np.eye(n) - R) @ C.T)
+    return P_ap, (np.eye(n) - P_ap).T.copy()
 
 
 def essential_projector(E: np.ndarray, names: Sequence[str] | None = None) -> np.ndarray:

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hybridviz import linalg, method
+from hybridviz.analysis import mass_matrix
 from hybridviz.errors import ConfigurationError
 from hybridviz.mechanism import Mechanism, wrap_angle
 
@@ -154,13 +155,14 @@ def follow_filtered(mechanism: Mechanism, q: np.ndarray, dr, E_p, inverse: str =
 
 
 def follow_allowable(mechanism: Mechanism, q: np.ndarray, dr, inverse: str = "moore_penrose",
-                     origin: np.ndarray | None = None) -> Motion:
+                     origin: np.ndarray | None = None, metric: str = "identity") -> Motion:
     """Integrate ``dq/ds = P_ap(q) J_t^+(q) dr`` from `q` (n,) for s from 0 to 1, closing the loop.
 
     The P_ap projection (11) of the request dr (3,) followed along the constraint: where ``dtheta'``
     leads. ``essential_error`` is empty (this motion does not aim at the essential coordinates).
     origin: the configuration ``moved`` is measured from (default `q`): a warm start continues the
     motion of an earlier request from its end, with dr the change of the request.
+    metric: "identity" (the paper's P_ap) or "mass" (the mass-weighted one, as the analysis's Settings).
     """
     q = np.array(q, dtype=float)
     dr = np.asarray(dr, dtype=float)
@@ -175,7 +177,10 @@ def follow_allowable(mechanism: Mechanism, q: np.ndarray, dr, inverse: str = "mo
         if np.linalg.svd(J_t, compute_uv=False)[-1] < MIN_GAIN:
             reason = "the arm is at a singular configuration (stretched out or folded)"
             break
-        P_ap, _ = method.allowable_projectors(J_c, inverse)
+        if metric == "mass":
+            P_ap, _ = method.weighted_allowable_projectors(J_c, mass_matrix(mechanism, q))
+        else:
+            P_ap, _ = method.allowable_projectors(J_c, inverse)
         rate = P_ap @ linalg.pinv(J_t) @ dr  # joint motion per unit of s
         h = min(1.0 - s, _step_scale(J_t @ rate, rate))
         q_next, reason = _advance(env, q, rate * h)

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridviz.analysis import INVERSES, Analysis, Settings, analyze
+from hybridviz.analysis import INVERSES, METRICS, Analysis, Settings, analyze
 from hybridviz.errors import HybridvizError, SnapshotError
 from hybridviz.mechanism import Mechanism
 from hybridviz.catalog import Scenes
@@ -41,10 +41,12 @@ class SnapshotState:
     q: np.ndarray
     dr: np.ndarray
     settings: Settings
+    comparison: dict | None = None  # the side-by-side run's summary (validated; not recomputed), or None
 
 
-def to_dict(mechanism: Mechanism, analysis: Analysis) -> dict:
-    """Return the snapshot of `analysis` as a JSON-ready dict."""
+def to_dict(mechanism: Mechanism, analysis: Analysis, comparison: dict | None = None) -> dict:
+    """Return the snapshot of `analysis` as a JSON-ready dict (with `comparison`, a
+    :func:`comparison_dict`, when the four controllers were run side by side)."""
     q = analysis.q
     positions = mechanism.joint_positions(q)
     joints = []
@@ -62,7 +64,7 @@ def to_dict(mechanism: Mechanism, analysis: Analysis) -> dict:
         contacts.append({"name": contact.name, "type": contact.type, "point": _list(point),
                          "branch_a": list(branch_a), "branch_b": list(branch_b)})
     c = analysis.checks
-    return {
+    out = {
         "format": FORMAT,
         "version": VERSION,
         "scene": analysis.scene_id,
@@ -73,7 +75,7 @@ def to_dict(mechanism: Mechanism, analysis: Analysis) -> dict:
             "essential_position_names": list(analysis.position_names),
             "essential_force_names": list(analysis.force_names),
             "contact_force": list(analysis.settings.contact_force),
-            "metric": "identity",
+            "metric": analysis.settings.metric,
         },
         "mechanism": {
             "joints": joints,
@@ -101,11 +103,83 @@ def to_dict(mechanism: Mechanism, analysis: Analysis) -> dict:
             "essential_error": analysis.essential_error,
         },
     }
+    if comparison is not None:
+        out["comparison"] = comparison
+    return out
 
 
-def dumps(mechanism: Mechanism, analysis: Analysis) -> str:
+COMPARISON_FIGURES = ("essential_error_rms", "force_error_rms", "time_without_contact", "time_in_contact")
+COMPARISON_MODES = ("west_asada", "p_ap", "selection", "no_force")  # sim.control.MODES (the core imports no sim)
+MAX_SENTENCE = 2000  # characters of a comparison row's sentence
+
+
+def comparison_dict(scene_id: str, duration: float, rows) -> dict:
+    """Return the snapshot's record of a side-by-side run: per mode whether it ran, its figures and its
+    sentence. `rows`: (mode, ran, summary dict or None, sentence), as sim.compare's rows give them."""
+    out_rows = []
+    for mode, ran, summary, sentence in rows:
+        entry = {"mode": mode, "ran": bool(ran), "sentence": sentence}
+        for key in COMPARISON_FIGURES:
+            if not ran:
+                entry[key] = None
+            elif key == "time_in_contact":
+                entry[key] = float(summary["t"]) - float(summary["time_without_contact"])
+            else:
+                entry[key] = float(summary[key])
+        out_rows.append(entry)
+    return {"scene": scene_id, "duration": float(duration), "rows": out_rows}
+
+
+def _comparison(data: dict, scene_id: str) -> dict | None:
+    """Validate the optional `comparison` field (its figures cannot be recomputed without running it)."""
+    if "comparison" not in data or data["comparison"] is None:
+        return None
+    c = _field(data, "comparison", dict)
+    if _field(c, "scene", str, "comparison.scene") != scene_id:
+        raise SnapshotError(f"field 'comparison.scene': expected the snapshot's scene {scene_id!r}, "
+                            f"got {_short(c['scene'])}")
+    duration = _number(c, "duration", "comparison.duration")
+    if duration <= 0:
+        raise SnapshotError(f"field 'comparison.duration': expected seconds > 0, got {duration:g}")
+    rows = _field(c, "rows", list, "comparison.rows")
+    if not 1 <= len(rows) <= len(COMPARISON_MODES):
+        raise SnapshotError(f"field 'comparison.rows': expected 1 to {len(COMPARISON_MODES)} rows, got {len(rows)}")
+    seen = set()
+    out = []
+    for i, row in enumerate(rows):
+        where = f"comparison.rows[{i}]"
+        if not isinstance(row, dict):
+            raise SnapshotError(f"field '{where}': expected an object")
+        mode = _field(row, "mode", str, f"{where}.mode")
+        if mode not in COMPARISON_MODES or mode in seen:
+            raise SnapshotError(f"field '{where}.mode': expected one of {', '.join(COMPARISON_MODES)}, each "
+                                f"once, got {_short(mode)}")
+        seen.add(mode)
+        ran = row.get("ran")
+        if not isinstance(ran, bool):
+            raise SnapshotError(f"field '{where}.ran': expected true or false, got {_short(ran)}")
+        sentence = _field(row, "sentence", str, f"{where}.sentence")
+        if len(sentence) > MAX_SENTENCE or "\0" in sentence:
+            raise SnapshotError(f"field '{where}.sentence': expected one sentence of at most {MAX_SENTENCE} "
+                                "characters")
+        entry = {"mode": mode, "ran": ran, "sentence": sentence}
+        for key in COMPARISON_FIGURES:
+            if not ran:
+                if row.get(key) is not None:
+                    raise SnapshotError(f"field '{where}.{key}': a mode that did not run has null figures")
+                entry[key] = None
+                continue
+            value = _number(row, key, f"{where}.{key}")
+            if value < 0:
+                raise SnapshotError(f"field '{where}.{key}': expected a number >= 0, got {value:g}")
+            entry[key] = value
+        out.append(entry)
+    return {"scene": scene_id, "duration": duration, "rows": out}
+
+
+def dumps(mechanism: Mechanism, analysis: Analysis, comparison: dict | None = None) -> str:
     """Return the snapshot JSON text (indented, stable key order)."""
-    return _format(to_dict(mechanism, analysis), 0)
+    return _format(to_dict(mechanism, analysis, comparison), 0)
 
 
 def _format(value, depth: int) -> str:
@@ -266,12 +340,15 @@ def read_state(data: dict, scenes_dir: Path | str | Scenes = SCENES_DIR) -> tupl
     inverse = _field(settings_raw, "inverse", str, "settings.inverse")
     if inverse not in INVERSES:
         raise SnapshotError(f"field 'settings.inverse': expected one of {', '.join(INVERSES)}, got {inverse!r}")
+    metric = settings_raw.get("metric", "identity")  # absent in the first snapshots: the identity
+    if metric not in METRICS:
+        raise SnapshotError(f"field 'settings.metric': expected one of {', '.join(METRICS)}, got {_short(metric)}")
     k3 = 3 * mechanism.n_contacts
     ep = _matrix(settings_raw, "essential_position", None, 3, "settings.essential_position")
     ef = _matrix(settings_raw, "essential_force", None, k3, "settings.essential_force")
     f_c = _vector(settings_raw, "contact_force", k3, "settings.contact_force")
     settings = Settings(essential_position=tuple(map(tuple, ep)), essential_force=tuple(map(tuple, ef)),
-                        contact_force=tuple(f_c), inverse=inverse)
+                        contact_force=tuple(f_c), inverse=inverse, metric=metric)
     mech = _field(data, "mechanism", dict)
     joints = _field(mech, "joints", list, "mechanism.joints")
     if len(joints) != mechanism.n:
@@ -291,7 +368,8 @@ def read_state(data: dict, scenes_dir: Path | str | Scenes = SCENES_DIR) -> tupl
     if not np.max(np.abs(residual), initial=0.0) <= 1e-6:  # NaN (an overflow) does not close it either
         raise SnapshotError(f"field 'mechanism.joints': the configuration does not close the loop "
                             f"(residual {np.max(np.abs(residual)):.3g}); the file was changed by hand?")
-    return SnapshotState(scene_id=scene_id, q=q, dr=dr, settings=settings), mechanism
+    return SnapshotState(scene_id=scene_id, q=q, dr=dr, settings=settings,
+                         comparison=_comparison(data, scene_id)), mechanism
 
 
 def load(text: str | bytes, scenes_dir: Path | str | Scenes = SCENES_DIR,

@@ -95,7 +95,8 @@ def matrices_html(analysis: Analysis, scene: Scene) -> str:
                      + "</div>")
     parts.append(f'<p class="hv-note">{PASSIVE_MARK} passive (virtual) joint. Rows and columns carry the '
                  'units of the quantity they stand for; an entry is a row unit per column unit. Joint-space '
-                 'metric: the identity in SI units (it changes P_ap, not the essential part of dr\'\').</p>')
+                 f'metric: {"the mass matrix" if analysis.settings.metric == "mass" else "the identity in SI units"} '
+                 '(it changes P_ap, not the essential part of dr\'\').</p>')
     return '<div class="hv-matrices">' + "".join(parts) + "</div>"
 
 
@@ -143,7 +144,8 @@ def settings_html(analysis: Analysis, scene: Scene) -> str:
             ("requested contact force f_c", ", ".join(f"{a} = {fmt(v)}" for a, v in zip(force_axes, s.contact_force))),
             ("generalized inverse", {"moore_penrose": "Moore-Penrose", "one_two": "1,2-inverse (A3)/(A4)"}
              .get(s.inverse, s.inverse)),
-            ("joint-space metric", "the identity in SI units"),
+            ("joint-space metric", {"identity": "the identity in SI units", "mass": "the mass matrix M(q) "
+                                    "(dynamically consistent, Modern Robotics 11.6)"}.get(s.metric, s.metric)),
             ("configuration q", ", ".join(f"{n} = {fmt(v)}" for n, v in zip(analysis.joint_names, analysis.q))))
     body = "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in rows)
     return f'<table class="hv-matrix hv-check-table" data-settings>{body}</table>'

@@ -7,6 +7,7 @@ redraws in one ``atomic()`` block; a state is committed only after its analysis 
 
 from __future__ import annotations
 
+import html
 import logging
 import math
 import statistics
@@ -17,7 +18,7 @@ from dataclasses import replace
 import numpy as np
 
 from hybridviz import geometry, motion, snapshot
-from hybridviz.analysis import Analysis, Settings, analyze
+from hybridviz.analysis import METRIC_NOTE, Analysis, Settings, analyze
 from hybridviz.errors import HybridvizError
 from hybridviz.mechanism import Mechanism, wrap_angle
 from hybridviz.catalog import Scenes
@@ -28,6 +29,7 @@ from hybridviz.ui.workers import drag_queue, settings_pusher
 DR_MAX_TRANSLATION = 0.3  # [m] a drag further than this from the end effector is clamped
 DR_MAX_ROTATION = 1.0  # [rad]
 INVERSE_LABELS = {"Moore-Penrose": "moore_penrose", "1,2-inverse": "one_two"}
+METRIC_LABELS = {"Identity (paper)": "identity", "Mass (MR 11.6)": "mass"}
 CAMERA_FOV = math.radians(3.0)
 PNG_SIZE = (1200, 800)  # [px] the exported figure, shrunk to fit a smaller canvas
 IMPORT_MISMATCHES_SHOWN = 3  # mismatches named in a refused import's notification
@@ -92,6 +94,10 @@ class Session:
         self.reset_view_button.on_click(lambda _e: self._guarded(self.reset_view))
         self.inverse = gui.add_dropdown("Inverse", tuple(INVERSE_LABELS), initial_value="Moore-Penrose", order=5)
         self.inverse.on_update(lambda _e: self._on_toggle())
+        self.metric = gui.add_dropdown("Metric", tuple(METRIC_LABELS), initial_value="Identity (paper)", order=5.1,
+                                       hint=METRIC_NOTE)
+        self.metric.on_update(lambda _e: self._on_toggle())
+        gui.add_html(f'<p class="hv-note" data-metric-note>{html.escape(METRIC_NOTE)}</p>', order=5.2)
         self.toggles: panels.EssentialToggles | None = None
         self.toggles_order = 6.0
         self.motion_folder = gui.add_folder("Motion: dr, dr', dr''", order=8)
@@ -161,6 +167,7 @@ class Session:
                 self.toggles.build_force(scene)
             self.toggles.show(analysis.position_names, analysis.force_names)
             self.inverse.value = next(k for k, v in INVERSE_LABELS.items() if v == settings.inverse)
+            self.metric.value = next(k for k, v in METRIC_LABELS.items() if v == settings.metric)
         finally:
             self._quiet = False
         self.description.content = f"**{markdown_text(scene.title)}.** {markdown_text(scene.description)}"
@@ -315,9 +322,10 @@ class Session:
             filtered = motion.follow_filtered(mech, analysis.q, analysis.dr, analysis.E_p, s.inverse, start=start)
         if warm:
             change = analysis.dr - np.frombuffer(previous[1])
-            allowable = motion.follow_allowable(mech, old_allowable.q, change, s.inverse, origin=analysis.q)
+            allowable = motion.follow_allowable(mech, old_allowable.q, change, s.inverse, origin=analysis.q,
+                                                metric=s.metric)
         else:
-            allowable = motion.follow_allowable(mech, analysis.q, analysis.dr, s.inverse)
+            allowable = motion.follow_allowable(mech, analysis.q, analysis.dr, s.inverse, metric=s.metric)
         self._motions_key, self._motions = key, (filtered, allowable)
         return self._motions
 
@@ -472,7 +480,8 @@ class Session:
         reached = analyze(self.mechanism, self.q, limited, self.settings)
         _, allowable = self._motions
         if not warm or allowable is None:
-            allowable = motion.follow_allowable(self.mechanism, self.q, limited, self.settings.inverse)
+            allowable = motion.follow_allowable(self.mechanism, self.q, limited, self.settings.inverse,
+                                                metric=self.settings.metric)
         self._motions_key = (reached.q.tobytes(), reached.dr.tobytes(), reached.settings)
         self._motions = (filtered, allowable)  # the same path ends there: no need to follow it again
         return limited, filtered.reason
@@ -511,7 +520,8 @@ class Session:
     def _settings_changed(self) -> None:
         position, force = self.toggles.names()
         settings = self.settings.with_names(self.scene, position=position, force=force)
-        settings = replace(settings, inverse=INVERSE_LABELS[self.inverse.value])
+        settings = replace(settings, inverse=INVERSE_LABELS[self.inverse.value],
+                           metric=METRIC_LABELS[self.metric.value])
         try:
             self._commit(settings=settings)
         except HybridvizError:
@@ -519,6 +529,7 @@ class Session:
             try:
                 self.toggles.show(self.analysis.position_names, self.analysis.force_names)
                 self.inverse.value = next(k for k, v in INVERSE_LABELS.items() if v == self.settings.inverse)
+                self.metric.value = next(k for k, v in METRIC_LABELS.items() if v == self.settings.metric)
             finally:
                 self._quiet = False
             raise
