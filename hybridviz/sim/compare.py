@@ -9,6 +9,9 @@ mode with ``west_asada``, the paper's controller, and give the paper's reason fo
 from __future__ import annotations
 
 import math
+import os
+import pickle
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -225,3 +228,109 @@ def _sentence(mode: str, reference: str, s: dict, ref: dict, motion_ok: bool, fo
     else:
         figures.append("contact held")
     return f"{verdict}: {', '.join(figures)}; {WHY[mode]}."
+
+
+# --------------------------------------------------------------------------------------------------
+# A process for the lesson's long computations (the comparison, the feasibility map)
+
+NICE = 10  # the job process yields the cores to the server and the simulation workers
+PROGRESS_INTERVAL = 0.2  # [s] between progress messages of one job
+
+
+def serve_jobs(conn) -> None:
+    """Run comparisons and feasibility maps sent over `conn` (a multiprocessing Connection), one at a time.
+
+    Requests: ``("compare", job, scene, settings, duration)``, ``("map", job, scene, q, settings, cell,
+    max_samples, time_limit)``,
+    ``("cancel", job)`` (between or during jobs), ``("stop",)``. Replies: ``("progress", job, fraction,
+    payload)`` at most every PROGRESS_INTERVAL (a map's payload: the new samples as (positions (m, 2),
+    values (m,))), then ``("done", job, result)`` or ``("error", job, one-line message)``. A compare's
+    result is its :class:`Comparison`; a map's ``(positions, values, current, complete, stopped,
+    cell)``. The process runs at a lower priority (NICE): a class's presses never slow its live runs.
+    """
+    try:
+        os.nice(NICE)
+    except (AttributeError, OSError):
+        pass
+    cancelled: set[int] = set()
+    mechanisms: dict[bytes, object] = {}
+    while True:
+        try:
+            message = conn.recv()
+        except (EOFError, OSError):
+            return
+        if message[0] == "stop":
+            return
+        if message[0] == "cancel":
+            cancelled.add(message[1])
+            continue
+        job = message[1]
+        if job in cancelled:
+            cancelled.discard(job)
+            continue
+
+        def cancel(job=job) -> bool:
+            while conn.poll():
+                request = conn.recv()
+                if request[0] == "cancel":
+                    cancelled.add(request[1])
+            return job in cancelled
+
+        try:
+            if message[0] == "compare":
+                result = _compare_job(conn, job, *message[2:], cancel)
+            elif message[0] == "map":
+                result = _map_job(conn, job, *message[2:], cancel, mechanisms)
+            else:
+                raise HybridvizError(f"unknown job {message[0]!r}")
+            conn.send(("done", job, result))
+        except HybridvizError as exc:
+            conn.send(("error", job, str(exc)))
+        except Exception as exc:  # noqa: BLE001 - a bug in one job must not end the process
+            conn.send(("error", job, f"the computation failed ({type(exc).__name__}: {exc}); this is a bug in "
+                                     "hybridviz, please report it"))
+        cancelled.discard(job)
+
+
+def _compare_job(conn, job: int, scene: Scene, settings: Settings | None, duration: float | None, cancel):
+    last = [0.0]
+
+    def progress(fraction: float, mode: str) -> None:
+        now = time.monotonic()
+        if now - last[0] >= PROGRESS_INTERVAL:
+            last[0] = now
+            conn.send(("progress", job, fraction, mode))
+
+    return compare(scene, settings=settings, duration=duration, on_progress=progress, cancel=cancel)
+
+
+def _map_job(conn, job: int, scene: Scene, q: np.ndarray, settings: Settings, cell: float, max_samples: int,
+             time_limit: float, cancel, mechanisms: dict):
+    from hybridviz.feasibility import feasibility_map
+    from hybridviz.mechanism import Mechanism
+
+    key = pickle.dumps(scene)
+    mechanism = mechanisms.get(key)
+    if mechanism is None:
+        mechanisms.clear()  # one scene at a time is enough: a tab's map follows its scene
+        mechanism = mechanisms[key] = Mechanism(scene)
+    batch: list = []
+    last = [time.monotonic()]
+
+    def progress(p) -> None:
+        batch.append((p.sample.position, p.sample.value))
+        now = time.monotonic()
+        if now - last[0] >= PROGRESS_INTERVAL:
+            last[0] = now
+            conn.send(("progress", job, p.fraction, _samples(batch)))
+            batch.clear()
+
+    result = feasibility_map(mechanism, q, settings, cell=cell, max_samples=max_samples, time_limit=time_limit,
+                             on_progress=progress, cancel=cancel)
+    positions, values = _samples([(s.position, s.value) for s in result.samples])
+    return positions, values, result.current, result.complete, result.stopped, result.cell
+
+
+def _samples(pairs) -> tuple[np.ndarray, np.ndarray]:
+    return (np.array([p for p, _ in pairs], dtype=float).reshape(-1, 2),
+            np.array([v for _, v in pairs], dtype=float))

@@ -70,6 +70,8 @@ class Session:
             self.simulation = _simulation_panel(self)
             if self.simulation is not None:
                 self.extra_panels.append(self.simulation)
+            self.feasibility, self.comparison = _lesson_panels(self)
+            self.extra_panels += [p for p in (self.feasibility, self.comparison) if p is not None]
             self._load(scene_id)
 
     # ---------------------------------------------------------------------------------- building
@@ -293,6 +295,9 @@ class Session:
                 self.matrix_panel.update(analysis)
         self.owner.flush()  # send the answer now, not after viser's 1/60 s window
         self.analysis = analysis
+        for extra in self.extra_panels:  # the feasibility table and map follow q and the settings
+            if hasattr(extra, "on_analysis"):
+                extra.on_analysis(analysis)
 
     def _running(self) -> bool:
         """Whether the simulation drives the arm (from its first step until its Reset)."""
@@ -353,6 +358,9 @@ class Session:
         """Keep the gizmo at the simulated task's target while a run drives the arm (the drawing of
         a simulation step calls this under the lock), unless the student holds it."""
         self._run_record = record
+        for extra in self.extra_panels:  # the run's path on the feasibility map
+            if hasattr(extra, "on_run_record"):
+                extra.on_run_record(record)
         if not self._dragging:
             target = np.asarray(record.ee_target, float)
             self.gizmo.place_at(float(target[0]), float(target[1]), float(target[2]))
@@ -595,7 +603,8 @@ class Session:
     def snapshot_text(self) -> str:
         """Return the snapshot JSON of the current state (exactly ``snapshot.dumps``)."""
         with self.lock:
-            return snapshot.dumps(self.mechanism, self.analysis)
+            comparison = self.comparison.snapshot_field() if self.comparison is not None else None
+            return snapshot.dumps(self.mechanism, self.analysis, comparison)
 
     def export_snapshot(self) -> None:
         self.owner.send_file_download(f"hybridviz-{self.scene.id}.json", self.snapshot_text().encode("utf-8"),
@@ -692,6 +701,17 @@ def _bounds(mech: Mechanism) -> np.ndarray:
         _BOUNDS.insert(0, (mech.scene, key, box.copy()))
         del _BOUNDS[8:]
     return box
+
+
+def _lesson_panels(session: Session):
+    """Return the session's Feasibility folder and its four-controllers folder (None where the
+    simulation is not available: the comparison needs it)."""
+    from hybridviz.ui.feasibility import FeasibilityPanel
+    try:
+        from hybridviz.ui.compare import ComparePanel
+    except ImportError:
+        return FeasibilityPanel(session), None
+    return FeasibilityPanel(session), ComparePanel(session)
 
 
 def _simulation_panel(session: Session):
