@@ -151,3 +151,30 @@ def test_the_four_controllers_button_gives_the_headless_rows(open_tab):
     recorded = json.loads(session.snapshot_text())["comparison"]
     assert [r["mode"] for r in recorded["rows"]] == list(MODES)
     assert recorded["rows"][0]["essential_error_rms"] == headless.runs[0].summary["essential_error_rms"]
+    # The snapshot carries the run's summary; imported, the table shows it again.
+    text = session.snapshot_text()
+    session.import_snapshot(text.encode("utf-8"), source="comparison.json")
+    page.get_by_text("From the snapshot").first.wait_for(timeout=20_000)
+    again = page.eval_on_selector_all("table[data-compare] tr[data-mode]", """els => els.map(e => ({
+        mode: e.dataset.mode, rms: Number(e.dataset.essentialErrorRms), why: e.querySelector('.hv-why').innerText}))""")
+    assert again == [{"mode": r["mode"], "rms": r["rms"], "why": r["why"]} for r in rows]
+    assert json.loads(session.snapshot_text())["comparison"] == recorded
+
+
+def test_the_metric_dropdown_sets_the_mass_metric_and_says_what_it_changes(open_tab):
+    page, session = open_tab()
+    dismiss_notifications(page)
+    assert "essential part of dr'' is the request's" in page.locator("[data-metric-note]").inner_text()
+    page.get_by_label("Metric").click()
+    page.get_by_role("option", name="Mass (MR 11.6)", exact=True).click()
+    wait_until(lambda: session.settings.metric == "mass" and session.analysis.settings.metric == "mass", 10,
+               message="the mass metric")
+    from hybridviz.analysis import mass_matrix
+    a = session.analysis
+    mechanism = Mechanism(session.scene)
+    M = mass_matrix(mechanism, a.q)
+    assert np.abs(M @ a.P_ap - a.P_ap.T @ M).max() < 1e-9  # the panel's P_ap is the M-self-adjoint one
+    assert json.loads(session.snapshot_text())["settings"]["metric"] == "mass"
+    page.get_by_label("Metric").click()
+    page.get_by_role("option", name="Identity (paper)", exact=True).click()
+    wait_until(lambda: session.settings.metric == "identity", 10, message="the identity metric again")

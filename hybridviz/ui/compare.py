@@ -185,6 +185,7 @@ class ComparePanel:
         self._lock = threading.Lock()  # guards the result and the replay
         self.comparison: core.Comparison | None = None
         self.result_key = None  # (scene id, settings) the result is of
+        self.recorded: dict | None = None  # an imported snapshot's comparison (figures, no traces)
         self.ghosts: dict[str, drawing.GhostArm] = {}
         self.plots: list = []
         self._replay_id = 0
@@ -210,7 +211,7 @@ class ComparePanel:
         lesson_jobs().cancel(id(self), "compare")
         with self._lock:
             self._replay_id += 1
-            self.comparison, self.result_key = None, None
+            self.comparison, self.result_key, self.recorded = None, None, None
         self.ghosts = {mode: drawing.GhostArm(session.scene_api, session.mechanism, f"compare_{mode}", color)
                        for mode, color in MODE_COLORS.items()}
         self._set_plots(None)
@@ -280,12 +281,21 @@ class ComparePanel:
         if ran:
             self.replay()
 
-    def snapshot_field(self) -> dict | None:
-        """The snapshot's record of the last comparison of this scene, or None."""
+    def show_recorded(self, recorded: dict) -> None:
+        """Show an imported snapshot's comparison (validated by the snapshot reader): its rows and
+        sentences; its traces were not recorded, so there are no plots or ghosts until it is run again."""
         with self._lock:
-            c = self.comparison
+            self.recorded = recorded
+        set_gui_prop(self.table, "content", recorded_html(recorded))
+        self._status(f"From the snapshot: the four controllers run for {recorded['duration']:g} s each. Press the "
+                     "button to run them again and see their traces and arms.")
+
+    def snapshot_field(self) -> dict | None:
+        """The snapshot's record of the last comparison of this scene (or the imported one), or None."""
+        with self._lock:
+            c, recorded = self.comparison, self.recorded
         if c is None:
-            return None
+            return recorded
         return snapshot.comparison_dict(c.scene_id, c.duration,
                                         [(r.mode, r.ran, r.summary, r.sentence) for r in c.runs])
 
@@ -370,6 +380,31 @@ def _hex(color) -> str:
     return "#%02x%02x%02x" % tuple(color)
 
 
+def recorded_html(recorded: dict) -> str:
+    """The summary table of a snapshot's comparison record (the same columns as :func:`summary_html`)."""
+    rows = []
+    for r in recorded["rows"]:
+        label = (f'<span class="hv-swatch" style="background:{_hex(MODE_COLORS[r["mode"]])}"></span>'
+                 f'{html.escape(MODE_LABELS[r["mode"]])}')
+        if not r["ran"]:
+            rows.append(f'<tr data-mode="{r["mode"]}" data-ran="false"><th>{label}</th><td colspan="3">—</td>'
+                        f'<td class="hv-why">{html.escape(r["sentence"])}</td></tr>')
+            continue
+        total = r["time_in_contact"] + r["time_without_contact"]
+        rows.append(
+            f'<tr data-mode="{r["mode"]}" data-ran="true" data-essential-error-rms="{r["essential_error_rms"]!r}" '
+            f'data-force-error-rms="{r["force_error_rms"]!r}" data-time-in-contact="{r["time_in_contact"]!r}">'
+            f'<th>{label}</th><td>{r["essential_error_rms"] * 1000:.3g}</td><td>{r["force_error_rms"]:.3g}</td>'
+            f'<td>{r["time_in_contact"]:.3g} / {total:.3g}</td><td class="hv-why">{html.escape(r["sentence"])}</td></tr>')
+    return _table(rows)
+
+
+def _table(rows) -> str:
+    return ('<div class="hv-scroll"><table class="hv-matrix hv-compare" data-compare>'
+            '<tr><th>mode</th><th>RMS essential error [mm, mrad]</th><th>RMS force error [N, N m]</th>'
+            '<th>in contact [s]</th><th>why</th></tr>' + "".join(rows) + "</table></div>")
+
+
 def summary_html(result: core.Comparison) -> str:
     """One row per mode: its RMS essential error, force error, time in contact and sentence."""
     rows = []
@@ -387,6 +422,4 @@ def summary_html(result: core.Comparison) -> str:
             f'data-force-error-rms="{s["force_error_rms"]!r}" data-time-in-contact="{contact!r}">'
             f'<th>{label}</th><td>{s["essential_error_rms"] * 1000:.3g}</td><td>{s["force_error_rms"]:.3g}</td>'
             f'<td>{contact:.3g} / {s["t"]:.3g}</td><td class="hv-why">{html.escape(r.sentence)}</td></tr>')
-    return ('<div class="hv-scroll"><table class="hv-matrix hv-compare" data-compare>'
-            '<tr><th>mode</th><th>RMS essential error [mm, mrad]</th><th>RMS force error [N, N m]</th>'
-            '<th>in contact [s]</th><th>why</th></tr>' + "".join(rows) + "</table></div>")
+    return _table(rows)

@@ -681,6 +681,8 @@ class Session:
                             + ". Nothing was changed; `python app.py snapshot --check FILE` lists them all.")
                 return
             self._load(state.scene_id, state=state, mechanism=mechanism)
+            if state.comparison is not None and self.comparison is not None:
+                self.comparison.show_recorded(state.comparison)
             self.notify("Snapshot imported", f"scene {state.scene_id}", error=False)
 
 

@@ -238,6 +238,8 @@ class SimulationPanel:
         text = f"essential position {position}, essential force {force}"
         if settings.inverse != "moore_penrose":  # the controller's filters are Moore-Penrose's
             text += "; Moore-Penrose inverses (your Inverse choice applies to the analysis only)"
+        if getattr(settings, "metric", "identity") != "identity":  # and its P_ap the identity metric's
+            text += "; the identity metric (your Metric choice applies to the analysis only)"
         self._essential_cache = (settings, text)
         return text
 
