@@ -326,9 +326,11 @@ def table_html(table: feasibility.FeasibilityTable, current, row_uuid: str) -> s
     into the Row field (viser's React input, set as a typing student would) so the server ticks it."""
     # The click sets the input's value through the native setter and fires an input event: React's
     # onChange reads it and sends the value to the server like a typed one (checked there as any value).
-    click = ("var l=document.querySelector('label[for=\\'%s\\']');for(var e=l;e&amp;&amp;!e.querySelector('input');"
+    # One handler on the table (a row's number from the clicked row), not one per row: 512 rows with two contacts.
+    click = ("var r=event.target.closest('tr[data-row]');if(!r)return;"
+             "var l=document.querySelector('label[for=\\'%s\\']');for(var e=l;e&amp;&amp;!e.querySelector('input');"
              "e=e.parentElement);if(e){var i=e.querySelector('input');Object.getOwnPropertyDescriptor("
-             "HTMLInputElement.prototype,'value').set.call(i,this.dataset.row);i.dispatchEvent(new Event("
+             "HTMLInputElement.prototype,'value').set.call(i,r.dataset.row);i.dispatchEvent(new Event("
              "'input',{bubbles:true}));}" % html.escape(row_uuid))
     rows = []
     for i, r in enumerate(table.rows):
@@ -339,7 +341,7 @@ def table_html(table: feasibility.FeasibilityTable, current, row_uuid: str) -> s
             f'data-force="{html.escape(" ".join(r.force))}" data-verdict="{verdict}" '
             f'data-position-feasible="{str(r.position_feasible).lower()}" '
             f'data-force-feasible="{str(r.force_feasible).lower()}"{" data-current" if mine else ""} '
-            f'class="hv-choice {verdict}{" current" if mine else ""}" onclick="{click}" style="cursor:pointer;'
+            f'class="hv-choice {verdict}{" current" if mine else ""}" style="cursor:pointer;'
             f'{"background:#dfe9ff;" if mine else ""}">'
             f'<td>{i + 1}</td><td>{html.escape(", ".join(r.position) or "none")}</td>'
             f'<td>{html.escape(", ".join(r.force) or "none")}</td>'
@@ -349,7 +351,7 @@ def table_html(table: feasibility.FeasibilityTable, current, row_uuid: str) -> s
     return (f'<p class="hv-note">{feasible} of {len(table.rows)} choices are feasible here. Click a row to '
             'tick its essential variables.</p>'
             f'<div class="hv-scroll" data-feasibility-box style="max-height:{TABLE_HEIGHT}px;overflow:auto">'
-            '<table class="hv-matrix" data-feasibility><tr><th>#</th><th>positions</th><th>forces</th>'
+            f'<table class="hv-matrix" data-feasibility onclick="{click}"><tr><th>#</th><th>positions</th><th>forces</th>'
             '<th>feasible</th><th>why</th></tr>' + "".join(rows) + "</table></div>")
 
 
