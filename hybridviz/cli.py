@@ -154,6 +154,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="requested contact wrench, 3 numbers per contact [N, N, N m]")
     p.add_argument("--inverse", choices=("moore_penrose", "one_two"), default="moore_penrose",
                    help="the generalized inverse in (11) and (29)/(30)")
+    p.add_argument("--metric", choices=("identity", "mass"), default="identity",
+                   help="the joint-space metric of P_ap (11): the paper's identity or the mass matrix (MR 11.6)")
     p.add_argument("--out", type=Path, help="write the snapshot here (default: standard output)")
     p.add_argument("--check", type=Path, metavar="SNAPSHOT",
                    help="recompute a snapshot and report every mismatch (exit 0 when it agrees)")
@@ -200,7 +202,7 @@ def run(args: argparse.Namespace) -> int:
             raise HybridvizError(f"--contact-force needs {3 * len(scene.contacts)} numbers for scene "
                                  f"{scene.id!r}, got {len(args.contact_force)}")
         settings = replace(settings, contact_force=tuple(args.contact_force))
-    settings = replace(settings, inverse=args.inverse)
+    settings = replace(settings, inverse=args.inverse, metric=args.metric)
     dr = scene.dr if args.dr is None else args.dr
     analysis = analyze(mechanism, mechanism.q_start, dr, settings)
     text = snapshot.dumps(mechanism, analysis)

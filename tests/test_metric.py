@@ -213,3 +213,29 @@ def test_snapshot_comparison_field_is_validated():
         _, data = _snapshot_dict("identity", dict(comparison, rows=broken_rows))
         with pytest.raises(SnapshotError, match=re.escape(f"field '{field}'")):
             snapshot.load(snapshot._format(data, 0))
+
+
+def test_the_snapshot_command_takes_the_metric(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    app = Path(__file__).resolve().parent.parent / "app.py"
+    out = tmp_path / "mass.json"
+
+    def run(*args):
+        return subprocess.run([sys.executable, str(app), "snapshot", *args], capture_output=True, text=True,
+                              timeout=120)
+
+    result = run("--scene", "jig_hand", "--metric", "mass", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    data = snapshot.parse(out.read_text())
+    assert data["settings"]["metric"] == "mass"
+    mechanism = Mechanism(load_scene("jig_hand"))
+    M = mass_matrix(mechanism, mechanism.q_start)
+    P = np.array(data["matrices"]["P_ap"])
+    assert np.abs(M @ P - P.T @ M).max() < 1e-9
+    check = run("--check", str(out))
+    assert check.returncode == 0 and "agrees" in check.stdout
+    refused = run("--scene", "jig_hand", "--metric", "mass", "--inverse", "one_two")
+    assert refused.returncode != 0 and refused.stderr.count("\n") == 1 and "Moore-Penrose" in refused.stderr
