@@ -136,3 +136,15 @@ def test_a_dead_process_fails_its_job_with_a_sentence_and_is_replaced(jobs):
     ok = _Result()
     jobs.submit(ok.job(6, "map", _map_payload(scene, samples=5)))
     assert ok.wait().error == ""
+
+
+def test_a_comparison_past_its_time_limit_is_a_sentence_not_a_wait(monkeypatch):
+    from hybridviz.sim import compare as core
+
+    class Conn:
+        def send(self, message):
+            pass
+
+    monkeypatch.setattr(core, "COMPARE_TIME_LIMIT", 0.0)
+    with pytest.raises(HybridvizError, match=r"stopped after 0 s of the server's time; a shorter task"):
+        core._compare_job(Conn(), 1, load_scene("peg_in_hole"), None, 0.5, lambda: False)

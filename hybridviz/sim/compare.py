@@ -235,6 +235,7 @@ def _sentence(mode: str, reference: str, s: dict, ref: dict, motion_ok: bool, fo
 
 NICE = 10  # the job process yields the cores to the server and the simulation workers
 PROGRESS_INTERVAL = 0.2  # [s] between progress messages of one job
+COMPARE_TIME_LIMIT = 180.0  # [s] of wall time a comparison may take in the job process (the class waits)
 
 
 def serve_jobs(conn) -> None:
@@ -294,6 +295,12 @@ def serve_jobs(conn) -> None:
 
 def _compare_job(conn, job: int, scene: Scene, settings: Settings | None, duration: float | None, cancel):
     last = [0.0]
+    deadline = time.monotonic() + COMPARE_TIME_LIMIT
+    late = [False]
+
+    def stop() -> bool:
+        late[0] = time.monotonic() > deadline
+        return late[0] or cancel()
 
     def progress(fraction: float, mode: str) -> None:
         now = time.monotonic()
@@ -301,7 +308,11 @@ def _compare_job(conn, job: int, scene: Scene, settings: Settings | None, durati
             last[0] = now
             conn.send(("progress", job, fraction, mode))
 
-    return compare(scene, settings=settings, duration=duration, on_progress=progress, cancel=cancel)
+    result = compare(scene, settings=settings, duration=duration, on_progress=progress, cancel=stop)
+    if late[0]:
+        raise HybridvizError(f"the comparison was stopped after {COMPARE_TIME_LIMIT:g} s of the server's time; "
+                             "a shorter task (task.duration in the scene file) runs in time")
+    return result
 
 
 def _map_job(conn, job: int, scene: Scene, q: np.ndarray, settings: Settings, cell: float, max_samples: int,
