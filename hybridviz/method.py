@@ -1,8 +1,9 @@
 """The equations of West & Asada (1985) as small pure functions (the table in docs/design.md).
 
 Planar twists and wrenches, ``J_t`` (3, n), ``J_c`` (3k, n), the identity joint-space metric (or the
-mass matrix: ``weighted_allowable_projectors``), every rank through ``linalg``'s one tolerance. The examples use a 2-link arm (unit links, q = (0, pi/2)) whose tip
-touches the line y = 1 through a virtual slide along x and a virtual pivot: joints (q1, q2, s, psi).
+mass matrix: ``weighted_allowable_projectors``), every rank through ``linalg``'s one tolerance. The
+examples use a 2-link arm (unit links, q = (0, pi/2)) whose tip touches the line y = 1 through a
+virtual slide along x and a virtual pivot: joints (q1, q2, s, psi).
 """
 
 from __future__ import annotations

@@ -146,8 +146,15 @@ def test_the_four_controllers_button_gives_the_headless_rows(open_tab):
             assert row["force"] == pytest.approx(s["force_error_rms"], rel=1e-12)
             assert row["contact"] == pytest.approx(s["t"] - s["time_without_contact"], rel=1e-12)
     assert page.locator(".uplot").count() >= 2  # essential error and contact force, four traces each
-    wait_until(lambda: all(g.handle is not None and bool(g.handle.visible) for g in session.comparison.ghosts.values()),
-               10, message="the four ghosts replayed")
+    wait_until(lambda: len(session.comparison.ghosts) == 4 and all(
+        g.handle is not None and bool(g.handle.visible) for g in session.comparison.ghosts.values()),
+        20, message="the four ghosts replayed")
+    ghosts = session.comparison.ghosts
+    assert set(ghosts) == set(MODES)
+    # Replayed together: each ghost ends at its own run's last configuration.
+    wait_until(lambda: all(g._drawn == r.trace.q[-1].tobytes() for g, r in
+                           ((ghosts[r.mode], r) for r in session.comparison.comparison.runs)), 30,
+               message="the ghosts at the runs' ends")
     recorded = json.loads(session.snapshot_text())["comparison"]
     assert [r["mode"] for r in recorded["rows"]] == list(MODES)
     assert recorded["rows"][0]["essential_error_rms"] == headless.runs[0].summary["essential_error_rms"]

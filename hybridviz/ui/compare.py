@@ -186,7 +186,8 @@ class ComparePanel:
         self.comparison: core.Comparison | None = None
         self.result_key = None  # (scene id, settings) the result is of
         self.recorded: dict | None = None  # an imported snapshot's comparison (figures, no traces)
-        self.ghosts: dict[str, drawing.GhostArm] = {}
+        self.ghosts: dict[str, drawing.GhostArm] = {}  # built at the first replay of a scene's views
+        self._ghost_mechanism = None  # the mechanism whose views hold the ghosts
         self.plots: list = []
         self._replay_id = 0
         self.closed = False
@@ -212,8 +213,11 @@ class ComparePanel:
         with self._lock:
             self._replay_id += 1
             self.comparison, self.result_key, self.recorded = None, None, None
-        self.ghosts = {mode: drawing.GhostArm(session.scene_api, session.mechanism, f"compare_{mode}", color)
-                       for mode, color in MODE_COLORS.items()}
+        if self._ghost_mechanism is session.mechanism:  # the views were kept (a Reset): hide the ghosts
+            for ghost in self.ghosts.values():
+                ghost.update(None)
+        else:  # the views were built again: the old ghosts went with them
+            self.ghosts, self._ghost_mechanism = {}, None
         self._set_plots(None)
         self.progress.visible = False
         self.replay_button.disabled = True
@@ -356,6 +360,7 @@ class ComparePanel:
                         with self._lock:
                             if replay_id != self._replay_id:
                                 return
+                        self._ensure_ghosts()
                         with self.session.owner.atomic():
                             for r in runs:
                                 self.ghosts[r.mode].update(r.trace.q[max(new, 0)])
@@ -366,6 +371,15 @@ class ComparePanel:
             if index >= len(t) - 1:
                 return
             time.sleep(1.0 / REPLAY_HZ)
+
+
+    def _ensure_ghosts(self) -> None:
+        """Build the four modes' ghost arms in the tab's views (under the session lock), once per views."""
+        session = self.session
+        if self._ghost_mechanism is not session.mechanism:
+            self.ghosts = {mode: drawing.GhostArm(session.scene_api, session.mechanism, f"compare_{mode}", color)
+                           for mode, color in MODE_COLORS.items()}
+            self._ghost_mechanism = session.mechanism
 
 
 def _force_norm(trace: core.Trace, target: bool = False) -> np.ndarray:
@@ -395,7 +409,8 @@ def recorded_html(recorded: dict) -> str:
             f'<tr data-mode="{r["mode"]}" data-ran="true" data-essential-error-rms="{r["essential_error_rms"]!r}" '
             f'data-force-error-rms="{r["force_error_rms"]!r}" data-time-in-contact="{r["time_in_contact"]!r}">'
             f'<th>{label}</th><td>{r["essential_error_rms"] * 1000:.3g}</td><td>{r["force_error_rms"]:.3g}</td>'
-            f'<td>{r["time_in_contact"]:.3g} / {total:.3g}</td><td class="hv-why">{html.escape(r["sentence"])}</td></tr>')
+            f'<td>{r["time_in_contact"]:.3g} / {total:.3g}</td>'
+            f'<td class="hv-why">{html.escape(r["sentence"])}</td></tr>')
     return _table(rows)
 
 

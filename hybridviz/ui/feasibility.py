@@ -351,7 +351,8 @@ def table_html(table: feasibility.FeasibilityTable, current, row_uuid: str) -> s
     return (f'<p class="hv-note">{feasible} of {len(table.rows)} choices are feasible here. Click a row to '
             'tick its essential variables.</p>'
             f'<div class="hv-scroll" data-feasibility-box style="max-height:{TABLE_HEIGHT}px;overflow:auto">'
-            f'<table class="hv-matrix" data-feasibility onclick="{click}"><tr><th>#</th><th>positions</th><th>forces</th>'
+            f'<table class="hv-matrix" data-feasibility onclick="{click}">'
+            '<tr><th>#</th><th>positions</th><th>forces</th>'
             '<th>feasible</th><th>why</th></tr>' + "".join(rows) + "</table></div>")
 
 
@@ -414,8 +415,8 @@ def map_svg(positions: np.ndarray, values: np.ndarray, cell: float, path, names:
                  f'<text x="{left - 4}" y="{top_px + 8:.1f}" {fs} text-anchor="end">y {y1:.2f}</text>'
                  f'<text x="{left - 4}" y="{top_px + ph:.1f}" {fs} text-anchor="end">{y1 - h * cell:.2f}</text>')
     bar_y = top_px + ph + 22
-    stops = "".join(f'<stop offset="{i / (len(VIRIDIS) - 1):.2f}" stop-color="rgb({int(c[0])},{int(c[1])},{int(c[2])})"/>'
-                    for i, c in enumerate(VIRIDIS))
+    stops = "".join(f'<stop offset="{i / (len(VIRIDIS) - 1):.2f}" '
+                    f'stop-color="rgb({int(c[0])},{int(c[1])},{int(c[2])})"/>' for i, c in enumerate(VIRIDIS))
     parts.append(f'<defs><linearGradient id="hv-viridis">{stops}</linearGradient></defs>'
                  f'<rect x="{left}" y="{bar_y:.1f}" width="160" height="8" fill="url(#hv-viridis)"/>'
                  f'<text x="{left}" y="{bar_y + 20:.1f}" {fs}>0</text>'
