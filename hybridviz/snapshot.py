@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridviz.analysis import INVERSES, Analysis, Settings, analyze
+from hybridviz.analysis import INVERSES, METRICS, Analysis, Settings, analyze
 from hybridviz.errors import HybridvizError, SnapshotError
 from hybridviz.lesson import Lesson, find_step, load_lessons
 from hybridviz.mechanism import Mechanism
@@ -32,9 +32,6 @@ CHECK_TOL = 1e-7  # agreement of a recomputed number: |a - b| <= CHECK_TOL * (1 
 MAX_BYTES = 5_000_000  # a snapshot is ~20 kB
 MAX_DEPTH = 32  # nesting of arrays and objects (a snapshot's is 4)
 MAX_INT_DIGITS = 30  # an integer literal longer than this is no number of a snapshot
-COMPARISON_MODES = ("west_asada", "p_ap", "selection", "no_force")  # sim.control.MODES (no sim import here)
-MAX_NOTE = 1000  # characters of a string in a comparison's summary
-MAX_ITEMS = 64  # entries of a list or object in a comparison's summary
 
 
 @dataclass(frozen=True)
@@ -45,14 +42,15 @@ class SnapshotState:
     q: np.ndarray
     dr: np.ndarray
     settings: Settings
+    comparison: dict | None = None  # the side-by-side run's summary (validated; not recomputed), or None
     lesson: tuple[str, str] | None = None  # (lesson id, step id) the snapshot opens on, or None
-    comparison: dict | None = None  # the side-by-side run's summary as recorded (see comparison_dict)
 
 
-def to_dict(mechanism: Mechanism, analysis: Analysis, lesson: tuple[str, str] | None = None,
-            comparison: dict | None = None) -> dict:
-    """Return the snapshot of `analysis` as a JSON-ready dict; `lesson` (lesson id, step id) and
-    `comparison` (:func:`comparison_dict`) add the optional fields of the same names."""
+def to_dict(mechanism: Mechanism, analysis: Analysis, comparison: dict | None = None,
+            lesson: tuple[str, str] | None = None) -> dict:
+    """Return the snapshot of `analysis` as a JSON-ready dict (with `comparison`, a
+    :func:`comparison_dict`, when the four controllers were run side by side, and `lesson`, (lesson id,
+    step id), when it opens on a lesson's step)."""
     q = analysis.q
     positions = mechanism.joint_positions(q)
     joints = []
@@ -81,7 +79,7 @@ def to_dict(mechanism: Mechanism, analysis: Analysis, lesson: tuple[str, str] | 
             "essential_position_names": list(analysis.position_names),
             "essential_force_names": list(analysis.force_names),
             "contact_force": list(analysis.settings.contact_force),
-            "metric": "identity",
+            "metric": analysis.settings.metric,
         },
         "mechanism": {
             "joints": joints,
@@ -109,39 +107,86 @@ def to_dict(mechanism: Mechanism, analysis: Analysis, lesson: tuple[str, str] | 
             "essential_error": analysis.essential_error,
         },
     }
-    if lesson is not None:
-        out["lesson"] = {"id": lesson[0], "step": lesson[1]}
     if comparison is not None:
         out["comparison"] = comparison
+    if lesson is not None:
+        out["lesson"] = {"id": lesson[0], "step": lesson[1]}
     return out
 
 
-def dumps(mechanism: Mechanism, analysis: Analysis, lesson: tuple[str, str] | None = None,
-          comparison: dict | None = None) -> str:
+COMPARISON_FIGURES = ("essential_error_rms", "force_error_rms", "time_without_contact", "time_in_contact")
+COMPARISON_MODES = ("west_asada", "p_ap", "selection", "no_force")  # sim.control.MODES (the core imports no sim)
+MAX_SENTENCE = 2000  # characters of a comparison row's sentence
+
+
+def comparison_dict(scene_id: str, duration: float, rows) -> dict:
+    """Return the snapshot's record of a side-by-side run: per mode whether it ran, its figures and its
+    sentence. `rows`: (mode, ran, summary dict or None, sentence), as sim.compare's rows give them."""
+    out_rows = []
+    for mode, ran, summary, sentence in rows:
+        entry = {"mode": mode, "ran": bool(ran), "sentence": sentence}
+        for key in COMPARISON_FIGURES:
+            if not ran:
+                entry[key] = None
+            elif key == "time_in_contact":
+                entry[key] = float(summary["t"]) - float(summary["time_without_contact"])
+            else:
+                entry[key] = float(summary[key])
+        out_rows.append(entry)
+    return {"scene": scene_id, "duration": float(duration), "rows": out_rows}
+
+
+def _comparison(data: dict, scene_id: str) -> dict | None:
+    """Validate the optional `comparison` field (its figures cannot be recomputed without running it)."""
+    if "comparison" not in data or data["comparison"] is None:
+        return None
+    c = _field(data, "comparison", dict)
+    if _field(c, "scene", str, "comparison.scene") != scene_id:
+        raise SnapshotError(f"field 'comparison.scene': expected the snapshot's scene {scene_id!r}, "
+                            f"got {_short(c['scene'])}")
+    duration = _number(c, "duration", "comparison.duration")
+    if duration <= 0:
+        raise SnapshotError(f"field 'comparison.duration': expected seconds > 0, got {duration:g}")
+    rows = _field(c, "rows", list, "comparison.rows")
+    if not 1 <= len(rows) <= len(COMPARISON_MODES):
+        raise SnapshotError(f"field 'comparison.rows': expected 1 to {len(COMPARISON_MODES)} rows, got {len(rows)}")
+    seen = set()
+    out = []
+    for i, row in enumerate(rows):
+        where = f"comparison.rows[{i}]"
+        if not isinstance(row, dict):
+            raise SnapshotError(f"field '{where}': expected an object")
+        mode = _field(row, "mode", str, f"{where}.mode")
+        if mode not in COMPARISON_MODES or mode in seen:
+            raise SnapshotError(f"field '{where}.mode': expected one of {', '.join(COMPARISON_MODES)}, each "
+                                f"once, got {_short(mode)}")
+        seen.add(mode)
+        ran = row.get("ran")
+        if not isinstance(ran, bool):
+            raise SnapshotError(f"field '{where}.ran': expected true or false, got {_short(ran)}")
+        sentence = _field(row, "sentence", str, f"{where}.sentence")
+        if len(sentence) > MAX_SENTENCE or "\0" in sentence:
+            raise SnapshotError(f"field '{where}.sentence': expected one sentence of at most {MAX_SENTENCE} "
+                                "characters")
+        entry = {"mode": mode, "ran": ran, "sentence": sentence}
+        for key in COMPARISON_FIGURES:
+            if not ran:
+                if row.get(key) is not None:
+                    raise SnapshotError(f"field '{where}.{key}': a mode that did not run has null figures")
+                entry[key] = None
+                continue
+            value = _number(row, key, f"{where}.{key}")
+            if value < 0:
+                raise SnapshotError(f"field '{where}.{key}': expected a number >= 0, got {value:g}")
+            entry[key] = value
+        out.append(entry)
+    return {"scene": scene_id, "duration": duration, "rows": out}
+
+
+def dumps(mechanism: Mechanism, analysis: Analysis, comparison: dict | None = None,
+          lesson: tuple[str, str] | None = None) -> str:
     """Return the snapshot JSON text (indented, stable key order)."""
-    return _format(to_dict(mechanism, analysis, lesson, comparison), 0)
-
-
-def comparison_dict(comparison) -> dict:
-    """Return a side-by-side run (:class:`hybridviz.sim.compare.Comparison`) as the snapshot's optional
-    ``comparison`` field: its duration and, per mode, whether it ran, its summary, its sentence and
-    its verdicts (no traces: a snapshot stays small)."""
-    return {"scene": comparison.scene_id, "duration": float(comparison.duration),
-            "runs": [{"mode": run.mode, "ran": bool(run.ran), "summary": _json_ready(run.summary),
-                      "sentence": run.sentence, "motion_ok": bool(run.motion_ok), "force_ok": bool(run.force_ok)}
-                     for run in comparison.runs]}
-
-
-def _json_ready(value):
-    if isinstance(value, dict):
-        return {str(k): _json_ready(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_ready(v) for v in value]
-    if isinstance(value, (bool, str)) or value is None:
-        return value
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    return float(value)
+    return _format(to_dict(mechanism, analysis, comparison, lesson), 0)
 
 
 def _format(value, depth: int) -> str:
@@ -292,7 +337,7 @@ def read_state(data: dict, scenes_dir: Path | str | Scenes = SCENES_DIR,
     The snapshot names its scene by id, looked up among `scenes_dir`'s files (a directory or a
     :class:`~hybridviz.catalog.Scenes`), never as a path: a snapshot cannot make the app read a file
     elsewhere, nor tell whether one exists. The optional ``lesson`` is checked against `lessons`
-    (default: the lessons of lessons/), the optional ``comparison`` for its shape."""
+    (default: the lessons of lessons/)."""
     scene_id = _field(data, "scene", str)
     scenes = scenes_dir if isinstance(scenes_dir, Scenes) else Scenes(scenes_dir)
     try:
@@ -304,12 +349,15 @@ def read_state(data: dict, scenes_dir: Path | str | Scenes = SCENES_DIR,
     inverse = _field(settings_raw, "inverse", str, "settings.inverse")
     if inverse not in INVERSES:
         raise SnapshotError(f"field 'settings.inverse': expected one of {', '.join(INVERSES)}, got {inverse!r}")
+    metric = settings_raw.get("metric", "identity")  # absent in the first snapshots: the identity
+    if metric not in METRICS:
+        raise SnapshotError(f"field 'settings.metric': expected one of {', '.join(METRICS)}, got {_short(metric)}")
     k3 = 3 * mechanism.n_contacts
     ep = _matrix(settings_raw, "essential_position", None, 3, "settings.essential_position")
     ef = _matrix(settings_raw, "essential_force", None, k3, "settings.essential_force")
     f_c = _vector(settings_raw, "contact_force", k3, "settings.contact_force")
     settings = Settings(essential_position=tuple(map(tuple, ep)), essential_force=tuple(map(tuple, ef)),
-                        contact_force=tuple(f_c), inverse=inverse)
+                        contact_force=tuple(f_c), inverse=inverse, metric=metric)
     mech = _field(data, "mechanism", dict)
     joints = _field(mech, "joints", list, "mechanism.joints")
     if len(joints) != mechanism.n:
@@ -329,10 +377,9 @@ def read_state(data: dict, scenes_dir: Path | str | Scenes = SCENES_DIR,
     if not np.max(np.abs(residual), initial=0.0) <= 1e-6:  # NaN (an overflow) does not close it either
         raise SnapshotError(f"field 'mechanism.joints': the configuration does not close the loop "
                             f"(residual {np.max(np.abs(residual)):.3g}); the file was changed by hand?")
-    lesson = read_lesson(data, scene_id, lessons)
-    comparison = read_comparison(data)
-    return SnapshotState(scene_id=scene_id, q=q, dr=dr, settings=settings, lesson=lesson,
-                         comparison=comparison), mechanism
+    return SnapshotState(scene_id=scene_id, q=q, dr=dr, settings=settings,
+                         comparison=_comparison(data, scene_id),
+                         lesson=read_lesson(data, scene_id, lessons)), mechanism
 
 
 def read_lesson(data: dict, scene_id: str, lessons: dict[str, Lesson] | None = None) -> tuple[str, str] | None:
@@ -353,60 +400,6 @@ def read_lesson(data: dict, scene_id: str, lessons: dict[str, Lesson] | None = N
         raise SnapshotError(f"field 'lesson.id': lesson {lesson_id!r} is not for scene {scene_id!r} "
                             f"(it is for {', '.join(item.scenes)})")
     return lesson_id, step_id
-
-
-def read_comparison(data: dict) -> dict | None:
-    """Validate the optional ``comparison`` field (see :func:`comparison_dict`); return it or None."""
-    if "comparison" not in data:
-        return None
-    raw = _field(data, "comparison", dict)
-    _field(raw, "scene", str, "comparison.scene")
-    duration = _number(raw, "duration", "comparison.duration")
-    if duration <= 0:
-        raise SnapshotError(f"field 'comparison.duration': expected a positive number of seconds, got {duration:g}")
-    runs = _field(raw, "runs", list, "comparison.runs")
-    seen = set()
-    for i, run in enumerate(runs):
-        where = f"comparison.runs[{i}]"
-        if not isinstance(run, dict):
-            raise SnapshotError(f"field '{where}': expected an object")
-        mode = _field(run, "mode", str, f"{where}.mode")
-        if mode not in COMPARISON_MODES or mode in seen:
-            raise SnapshotError(f"field '{where}.mode': expected one of {', '.join(COMPARISON_MODES)}, each once, "
-                                f"got {_clip(mode)!r}")
-        seen.add(mode)
-        for key in ("ran", "motion_ok", "force_ok"):
-            _field(run, key, bool, f"{where}.{key}")
-        sentence = _field(run, "sentence", str, f"{where}.sentence")
-        if len(sentence) > MAX_NOTE:
-            raise SnapshotError(f"field '{where}.sentence': at most {MAX_NOTE} characters")
-        if "summary" not in run:
-            raise SnapshotError(f"field '{where}.summary': missing (null for a mode that did not run)")
-        if run["summary"] is not None and not isinstance(run["summary"], dict):
-            raise SnapshotError(f"field '{where}.summary': expected an object or null")
-        _plain(run["summary"], f"{where}.summary", 0)
-    return raw
-
-
-def _plain(value, where: str, depth: int) -> None:
-    """A summary's value: finite numbers, booleans, null, short strings, small lists and objects."""
-    if depth > 3:
-        raise SnapshotError(f"field '{where}': nested too deeply for a run's summary")
-    if isinstance(value, dict):
-        if len(value) > MAX_ITEMS:
-            raise SnapshotError(f"field '{where}': at most {MAX_ITEMS} entries")
-        for key, item in value.items():
-            _plain(item, f"{where}.{_key(key)}", depth + 1)
-    elif isinstance(value, list):
-        if len(value) > MAX_ITEMS:
-            raise SnapshotError(f"field '{where}': at most {MAX_ITEMS} entries")
-        for i, item in enumerate(value):
-            _plain(item, f"{where}[{i}]", depth + 1)
-    elif isinstance(value, str):
-        if len(value) > MAX_NOTE:
-            raise SnapshotError(f"field '{where}': at most {MAX_NOTE} characters")
-    elif not (value is None or isinstance(value, bool)):
-        _number({"v": value}, "v", where)
 
 
 def load(text: str | bytes, scenes_dir: Path | str | Scenes = SCENES_DIR,
@@ -432,7 +425,7 @@ def _recompute(data: dict, scenes_dir, lessons=None) -> tuple[SnapshotState, Mec
 def check(text: str | bytes, scenes_dir: Path | str | Scenes = SCENES_DIR, source: str = "snapshot",
           lessons: dict[str, Lesson] | None = None) -> list[str]:
     """Recompute a snapshot from its mechanism and settings; return one line per mismatch (a bad
-    optional ``lesson`` or ``comparison`` field raises SnapshotError, as any other bad field)."""
+    optional ``lesson`` field raises SnapshotError, as any other bad field)."""
     data = parse(text, source)
     try:
         _, mechanism, analysis = _recompute(data, scenes_dir, lessons)

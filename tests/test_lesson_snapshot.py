@@ -1,6 +1,6 @@
-"""The snapshot's optional lesson and comparison fields: written, read back, checked by `snapshot
---check`, and refused with one line naming the field when wrong; a snapshot without them reads as
-before (version 1 either way)."""
+"""The snapshot's optional lesson field: written, read back, checked by `snapshot
+--check`, and refused with one line naming the field when wrong; a snapshot without it reads as
+before (version 1 either way). The comparison field is tested with its panel (tests/test_compare*.py)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,6 @@ from hybridviz.analysis import Settings, analyze
 from hybridviz.errors import SnapshotError
 from hybridviz.mechanism import Mechanism
 from hybridviz.scene import load_scene
-from hybridviz.sim.compare import compare
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -62,17 +61,8 @@ def test_a_snapshot_without_the_optional_fields_reads_as_before(jig):
     ("lesson", {"id": "jig_hand"}, "field 'lesson.step': missing"),
     ("lesson", {"id": 4, "step": "filter"}, "field 'lesson.id': expected str"),
     ("lesson", "jig_hand", "field 'lesson': expected dict"),
-    ("comparison", {"scene": "jig_hand", "duration": 1.0, "runs": [{"mode": "fast"}]},
-     "field 'comparison.runs[0].mode': expected one of west_asada"),
-    ("comparison", {"scene": "jig_hand", "duration": -1.0, "runs": []}, "field 'comparison.duration'"),
-    ("comparison", {"scene": "jig_hand", "duration": 1.0, "runs": [
-        {"mode": "p_ap", "ran": True, "motion_ok": True, "force_ok": "yes", "sentence": "Fine.", "summary": None}]},
-     "field 'comparison.runs[0].force_ok': expected bool"),
-    ("comparison", {"scene": "jig_hand", "duration": 1.0, "runs": [
-        {"mode": "p_ap", "ran": True, "motion_ok": True, "force_ok": True, "sentence": "Fine.",
-         "summary": {"notes": ["x" * 5000]}}]}, "field 'comparison.runs[0].summary.notes[0]': at most"),
 ])
-def test_a_wrong_optional_field_is_one_line_naming_it_on_import_and_check(jig, field, value, words):
+def test_a_wrong_lesson_field_is_one_line_naming_it_on_import_and_check(jig, field, value, words):
     mechanism, a = jig
     data = json.loads(snapshot.dumps(mechanism, a))
     data[field] = value
@@ -92,24 +82,6 @@ def test_a_lesson_for_another_scene_is_refused(jig):
     with pytest.raises(SnapshotError, match="field 'lesson.id': lesson 'jig_hand' is not for scene 'peg_in_hole'"):
         snapshot.load(text)
     assert snapshot.load(snapshot.dumps(mechanism, a, lesson=("paper", "filter")))[0].lesson == ("paper", "filter")
-
-
-def test_the_side_by_side_runs_summary_round_trips_with_each_modes_figures(jig):
-    mechanism, a = jig
-    result = compare(mechanism.scene, duration=0.3)
-    recorded = snapshot.comparison_dict(result)
-    text = snapshot.dumps(mechanism, a, comparison=recorded)
-    state, _, _ = snapshot.load(text)
-    assert snapshot.check(text) == []
-    runs = {run["mode"]: run for run in state.comparison["runs"]}
-    assert set(runs) == set(snapshot.COMPARISON_MODES)
-    for run in result.runs:
-        got = runs[run.mode]
-        assert got["ran"] == run.ran and got["sentence"] == run.sentence
-        if run.ran:
-            for key in ("essential_error_rms", "force_error_rms", "time_without_contact", "steps"):
-                assert got["summary"][key] == pytest.approx(run.summary[key], rel=1e-12, abs=0.0)
-    assert state.comparison["duration"] == pytest.approx(0.3)
 
 
 def test_the_command_line_writes_a_handout_on_a_lesson_step_and_refuses_a_wrong_one(tmp_path):

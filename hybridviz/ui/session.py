@@ -7,6 +7,7 @@ redraws in one ``atomic()`` block; a state is committed only after its analysis 
 
 from __future__ import annotations
 
+import html
 import logging
 import math
 import statistics
@@ -17,7 +18,7 @@ from dataclasses import replace
 import numpy as np
 
 from hybridviz import geometry, motion, snapshot
-from hybridviz.analysis import Analysis, Settings, analyze
+from hybridviz.analysis import METRIC_NOTE, Analysis, Settings, analyze
 from hybridviz.errors import HybridvizError
 from hybridviz.mechanism import Mechanism, wrap_angle
 from hybridviz.catalog import Scenes
@@ -29,6 +30,7 @@ from hybridviz.ui.workers import drag_queue, settings_pusher
 DR_MAX_TRANSLATION = 0.3  # [m] a drag further than this from the end effector is clamped
 DR_MAX_ROTATION = 1.0  # [rad]
 INVERSE_LABELS = {"Moore-Penrose": "moore_penrose", "1,2-inverse": "one_two"}
+METRIC_LABELS = {"Identity (paper)": "identity", "Mass (MR 11.6)": "mass"}
 CAMERA_FOV = math.radians(3.0)
 PNG_SIZE = (1200, 800)  # [px] the exported figure, shrunk to fit a smaller canvas
 IMPORT_MISMATCHES_SHOWN = 3  # mismatches named in a refused import's notification
@@ -72,6 +74,8 @@ class Session:
                 self.extra_panels.append(self.simulation)
             self.lesson = LessonPanel(self)
             self.extra_panels.append(self.lesson)
+            self.feasibility, self.comparison = _lesson_panels(self)
+            self.extra_panels += [p for p in (self.feasibility, self.comparison) if p is not None]
             self._load(scene_id)
 
     # ---------------------------------------------------------------------------------- building
@@ -96,6 +100,10 @@ class Session:
         self.reset_view_button.on_click(lambda _e: self._guarded(self.reset_view))
         self.inverse = gui.add_dropdown("Inverse", tuple(INVERSE_LABELS), initial_value="Moore-Penrose", order=5)
         self.inverse.on_update(lambda _e: self._on_toggle())
+        self.metric = gui.add_dropdown("Metric", tuple(METRIC_LABELS), initial_value="Identity (paper)", order=5.1,
+                                       hint=METRIC_NOTE)
+        self.metric.on_update(lambda _e: self._on_toggle())
+        gui.add_html(f'<p class="hv-note" data-metric-note>{html.escape(METRIC_NOTE)}</p>', order=5.2)
         self.toggles: panels.EssentialToggles | None = None
         self.toggles_order = 6.0
         self.motion_folder = gui.add_folder("Motion: dr, dr', dr''", order=8)
@@ -165,6 +173,7 @@ class Session:
                 self.toggles.build_force(scene)
             self.toggles.show(analysis.position_names, analysis.force_names)
             self.inverse.value = next(k for k, v in INVERSE_LABELS.items() if v == settings.inverse)
+            self.metric.value = next(k for k, v in METRIC_LABELS.items() if v == settings.metric)
         finally:
             self._quiet = False
         self.description.content = f"**{markdown_text(scene.title)}.** {markdown_text(scene.description)}"
@@ -292,6 +301,9 @@ class Session:
                 self.lesson.update(analysis)
         self.owner.flush()  # send the answer now, not after viser's 1/60 s window
         self.analysis = analysis
+        for extra in self.extra_panels:  # the feasibility table and map follow q and the settings
+            if hasattr(extra, "on_analysis"):
+                extra.on_analysis(analysis)
 
     def _running(self) -> bool:
         """Whether the simulation drives the arm (from its first step until its Reset)."""
@@ -321,9 +333,10 @@ class Session:
             filtered = motion.follow_filtered(mech, analysis.q, analysis.dr, analysis.E_p, s.inverse, start=start)
         if warm:
             change = analysis.dr - np.frombuffer(previous[1])
-            allowable = motion.follow_allowable(mech, old_allowable.q, change, s.inverse, origin=analysis.q)
+            allowable = motion.follow_allowable(mech, old_allowable.q, change, s.inverse, origin=analysis.q,
+                                                metric=s.metric)
         else:
-            allowable = motion.follow_allowable(mech, analysis.q, analysis.dr, s.inverse)
+            allowable = motion.follow_allowable(mech, analysis.q, analysis.dr, s.inverse, metric=s.metric)
         self._motions_key, self._motions = key, (filtered, allowable)
         return self._motions
 
@@ -351,6 +364,9 @@ class Session:
         """Keep the gizmo at the simulated task's target while a run drives the arm (the drawing of
         a simulation step calls this under the lock), unless the student holds it."""
         self._run_record = record
+        for extra in self.extra_panels:  # the run's path on the feasibility map
+            if hasattr(extra, "on_run_record"):
+                extra.on_run_record(record)
         if not self._dragging:
             target = np.asarray(record.ee_target, float)
             self.gizmo.place_at(float(target[0]), float(target[1]), float(target[2]))
@@ -478,7 +494,8 @@ class Session:
         reached = analyze(self.mechanism, self.q, limited, self.settings)
         _, allowable = self._motions
         if not warm or allowable is None:
-            allowable = motion.follow_allowable(self.mechanism, self.q, limited, self.settings.inverse)
+            allowable = motion.follow_allowable(self.mechanism, self.q, limited, self.settings.inverse,
+                                                metric=self.settings.metric)
         self._motions_key = (reached.q.tobytes(), reached.dr.tobytes(), reached.settings)
         self._motions = (filtered, allowable)  # the same path ends there: no need to follow it again
         return limited, filtered.reason
@@ -517,7 +534,8 @@ class Session:
     def _settings_changed(self) -> None:
         position, force = self.toggles.names()
         settings = self.settings.with_names(self.scene, position=position, force=force)
-        settings = replace(settings, inverse=INVERSE_LABELS[self.inverse.value])
+        settings = replace(settings, inverse=INVERSE_LABELS[self.inverse.value],
+                           metric=METRIC_LABELS[self.metric.value])
         try:
             self._commit(settings=settings)
         except HybridvizError:
@@ -525,6 +543,7 @@ class Session:
             try:
                 self.toggles.show(self.analysis.position_names, self.analysis.force_names)
                 self.inverse.value = next(k for k, v in INVERSE_LABELS.items() if v == self.settings.inverse)
+                self.metric.value = next(k for k, v in METRIC_LABELS.items() if v == self.settings.metric)
             finally:
                 self._quiet = False
             raise
@@ -615,8 +634,9 @@ class Session:
     def snapshot_text(self) -> str:
         """Return the snapshot JSON of the current state (exactly ``snapshot.dumps``)."""
         with self.lock:
+            comparison = self.comparison.snapshot_field() if self.comparison is not None else None
             lesson = None if self.lesson is None else self.lesson.position()
-            return snapshot.dumps(self.mechanism, self.analysis, lesson=lesson)
+            return snapshot.dumps(self.mechanism, self.analysis, comparison, lesson=lesson)
 
     def export_snapshot(self) -> None:
         self.owner.send_file_download(f"hybridviz-{self.scene.id}.json", self.snapshot_text().encode("utf-8"),
@@ -693,6 +713,8 @@ class Session:
                             + ". Nothing was changed; `python app.py snapshot --check FILE` lists them all.")
                 return
             self._load(state.scene_id, state=state, mechanism=mechanism)
+            if state.comparison is not None and self.comparison is not None:
+                self.comparison.show_recorded(state.comparison)
             if state.lesson is not None and self.lesson is not None:  # checked by snapshot.check
                 self.lesson.open(*state.lesson)
             self.notify("Snapshot imported", f"scene {state.scene_id}" + (
@@ -716,6 +738,17 @@ def _bounds(mech: Mechanism) -> np.ndarray:
         _BOUNDS.insert(0, (mech.scene, key, box.copy()))
         del _BOUNDS[8:]
     return box
+
+
+def _lesson_panels(session: Session):
+    """Return the session's Feasibility folder and its four-controllers folder (None where the
+    simulation is not available: the comparison needs it)."""
+    from hybridviz.ui.feasibility import FeasibilityPanel
+    try:
+        from hybridviz.ui.compare import ComparePanel
+    except ImportError:
+        return FeasibilityPanel(session), None
+    return FeasibilityPanel(session), ComparePanel(session)
 
 
 def _simulation_panel(session: Session):
