@@ -22,6 +22,8 @@ w_z)`` in world axes, SI units).
 from __future__ import annotations
 
 import math
+import threading
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -81,17 +83,22 @@ def essential_gain(J_t: np.ndarray, J_c: np.ndarray, Q: np.ndarray) -> tuple[int
 
 
 def _essential_map(J_t: np.ndarray, J_c: np.ndarray, Q: np.ndarray):
-    """(rank, smallest singular value, N, A = Q^T J_t N) for essential_gain and the filtered step."""
+    """(rank, smallest singular value, N, A = Q^T J_t N, A^+) for essential_gain and the filtered step.
+
+    One SVD of A gives its rank (linalg's tolerance), its smallest singular value and its
+    Moore-Penrose inverse (exactly ``linalg.pinv(A)``): a step costs two SVDs here, not four.
+    """
     alpha = Q.shape[1]
     N = linalg.null_space_basis(J_c) if J_c.shape[0] else np.eye(J_t.shape[1])
     A = Q.T @ J_t @ N
     if alpha == 0:
-        return 0, math.inf, N, A
+        return 0, math.inf, N, A, A.T
     if N.shape[1] == 0:
-        return 0, 0.0, N, A
-    s = np.linalg.svd(A, compute_uv=False)
-    r = linalg.rank(A)
-    return r, float(s[alpha - 1]) if len(s) >= alpha else 0.0, N, A
+        return 0, 0.0, N, A, A.T
+    U, s, Vt = np.linalg.svd(A, full_matrices=False)
+    r = int(np.count_nonzero(s > max(linalg.ATOL, linalg.RTOL * float(s[0]))))
+    A_pinv = (Vt[:r].T / s[:r]) @ U[:, :r].T
+    return r, float(s[alpha - 1]) if len(s) >= alpha else 0.0, N, A, A_pinv
 
 
 def follow_filtered(mechanism: Mechanism, q: np.ndarray, dr, E_p, inverse: str = "moore_penrose",
@@ -112,7 +119,7 @@ def follow_filtered(mechanism: Mechanism, q: np.ndarray, dr, E_p, inverse: str =
     if start is not None:
         q = np.array(start, dtype=float)
     target = (x0[0] + np.asarray(dr[:2], float), x0[1] + float(dr[2]))
-    env = _Environment(mechanism)
+    env = _environment(mechanism)
     steps, reason = 0, ""
     while True:
         e = pose_error(mechanism, q, target)
@@ -124,7 +131,7 @@ def follow_filtered(mechanism: Mechanism, q: np.ndarray, dr, E_p, inverse: str =
                       f"({_lengths(missing)} still missing); try a smaller drag")
             break
         J_t, J_c = mechanism.jacobians(q)
-        rank, gain, N, A = _essential_map(J_t, J_c, Q)
+        rank, gain, N, A, A_pinv = _essential_map(J_t, J_c, Q)
         if rank < Q.shape[1]:
             reason = ("the task is infeasible here: the constraint does not allow every essential "
                       "motion (see Checks); untick an essential position")
@@ -136,9 +143,9 @@ def follow_filtered(mechanism: Mechanism, q: np.ndarray, dr, E_p, inverse: str =
         if inverse == "moore_penrose" and linalg.rank(J_t) == 3:
             # (29) with the Moore-Penrose inverse, written in a basis N of null(J_c) = range(P_ap):
             # F_p J_t^+ e = N (Q^T J_t N)^+ Q^T e when J_t has full row rank and the task is
-            # feasible (checked above); two small SVDs instead of five (test_motion checks it
+            # feasible (checked above); small SVDs instead of the filter's (test_motion checks it
             # against the analysis's dtheta'' by finite differences).
-            dtheta = N @ (linalg.pinv(A) @ (Q.T @ e))
+            dtheta = N @ (A_pinv @ (Q.T @ e))
         else:
             # the analysis's filter: the paper's joint-space form, or the workspace form where the
             # structure has fewer than 3 end-effector motions (method.motion_filter)
@@ -165,18 +172,24 @@ def follow_allowable(mechanism: Mechanism, q: np.ndarray, dr, inverse: str = "mo
     q = np.array(q, dtype=float)
     dr = np.asarray(dr, dtype=float)
     x0 = mechanism.end_effector_pose(q if origin is None else np.asarray(origin, dtype=float))
-    env = _Environment(mechanism)
+    env = _environment(mechanism)
     s, steps, reason = 0.0, 0, ""
     while s < 1.0 - 1e-12:
         if steps >= MAX_STEPS:
             reason = f"the motion was not finished in {MAX_STEPS} steps"
             break
         J_t, J_c = mechanism.jacobians(q)
-        if np.linalg.svd(J_t, compute_uv=False)[-1] < MIN_GAIN:
+        U, sv, Vt = np.linalg.svd(J_t, full_matrices=False)
+        if sv[-1] < MIN_GAIN:
             reason = "the arm is at a singular configuration (stretched out or folded)"
             break
-        P_ap, _ = method.allowable_projectors(J_c, inverse)
-        rate = P_ap @ linalg.pinv(J_t) @ dr  # joint motion per unit of s
+        J_t_pinv = (Vt.T / sv) @ U.T  # linalg.pinv(J_t): every singular value is above MIN_GAIN
+        if inverse == "moore_penrose" and J_c.shape[0]:
+            N = linalg.null_space_basis(J_c)  # P_ap = I - J_c^+ J_c = N N^T, one SVD
+            rate = N @ (N.T @ (J_t_pinv @ dr))  # joint motion per unit of s
+        else:
+            P_ap, _ = method.allowable_projectors(J_c, inverse)
+            rate = P_ap @ J_t_pinv @ dr  # joint motion per unit of s
         h = min(1.0 - s, _step_scale(J_t @ rate, rate))
         q_next, reason = _advance(env, q, rate * h)
         steps += 1
@@ -194,7 +207,7 @@ def environment_crossing(mechanism: Mechanism, q: np.ndarray) -> str:
     hole's mouth and its bottom, and no body (link, leg, peg, held object) may enter a solid of
     :func:`environment_solids` (touching is allowed).
     """
-    return _Environment(mechanism).crossing(q)
+    return _environment(mechanism).crossing(q)
 
 
 def environment_solids(scene) -> list[tuple[str, np.ndarray]]:
@@ -228,32 +241,53 @@ def environment_solids(scene) -> list[tuple[str, np.ndarray]]:
 def body_segments(mechanism: Mechanism, q: np.ndarray) -> list[tuple[str, np.ndarray]]:
     """Return every moving body as (name, segment (2, 2) [m]): link centre lines, legs and pegs, and
     the four edges of each held box, at configuration `q` (n,)."""
-    poses = mechanism.link_poses(q)
-    out = []
+    return [(name, segment) for name, segment, _ in _bodies(mechanism, mechanism.link_poses(q))]
+
+
+def _bodies(mechanism: Mechanism, poses: dict):
+    """(name, segment (2, 2), (robot, link) carrying it) of every body, its link frames at `poses`."""
     for robot in mechanism.scene.robots:
         for link in robot.links:
             origin, angle = poses[(robot.name, link.name)]
-            out.append((f"link {link.name!r}", np.array([origin, origin + link.length * _unit(angle)])))
+            yield f"link {link.name!r}", np.array([origin, origin + link.length * _unit(angle)]), (robot.name, link.name)
     for att in mechanism.scene.attachments:
-        origin, angle = poses[(att.robot, att.link)]
+        key = (att.robot, att.link)
+        origin, angle = poses[key]
         R = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
         if att.shape == "box":
             hx, hy = att.size[0] / 2.0, att.size[1] / 2.0
             Rb = np.array([[math.cos(att.angle), -math.sin(att.angle)], [math.sin(att.angle), math.cos(att.angle)]])
             local = np.asarray(att.center) + np.array([(-hx, -hy), (hx, -hy), (hx, hy), (-hx, hy)]) @ Rb.T
             corners = origin + local @ R.T
-            out += [(f"{att.role} {att.name!r}", np.array([corners[i], corners[(i + 1) % 4]])) for i in range(4)]
+            for i in range(4):
+                yield f"{att.role} {att.name!r}", np.array([corners[i], corners[(i + 1) % 4]]), key
         else:
-            ends = origin + np.array([att.start, att.end], dtype=float) @ R.T
-            out.append((f"{att.role} {att.name!r}", ends))
-    return out
+            yield f"{att.role} {att.name!r}", origin + np.array([att.start, att.end], dtype=float) @ R.T, key
 
 
 # ------------------------------------------------------------------------------------------ helpers
 
 
+_ENVIRONMENTS: "weakref.WeakKeyDictionary[Mechanism, _Environment]" = weakref.WeakKeyDictionary()
+_ENVIRONMENTS_LOCK = threading.Lock()
+
+
+def _environment(mechanism: Mechanism) -> "_Environment":
+    """The limits of `mechanism`'s scene, prepared once per mechanism (a drag follows two motions
+    twenty times a second, and preparing them cost more than a step)."""
+    with _ENVIRONMENTS_LOCK:
+        env = _ENVIRONMENTS.get(mechanism)
+        if env is None:
+            env = _ENVIRONMENTS[mechanism] = _Environment(mechanism)
+        return env
+
+
 class _Environment:
-    """The limits of one mechanism's scene, prepared once per motion (a motion checks every step)."""
+    """The limits of one mechanism's scene, read-only once built (a motion checks every step).
+
+    The bodies of :func:`body_segments` are kept as segment ends in their links' frames, so that a
+    check poses them all with one forward kinematics and a few array products.
+    """
 
     def __init__(self, mechanism: Mechanism):
         self.mechanism = mechanism
@@ -275,6 +309,28 @@ class _Environment:
             self.poly_lo, self.poly_hi = proj.min(axis=-1), proj.max(axis=-1)
             self.polygons = polygons
             self.box_lo, self.box_hi = polygons.min(axis=1), polygons.max(axis=1)  # (P, 2)
+        self._links = list(mechanism.link_poses(mechanism.q_start))  # (robot, link) in link_poses order
+        # The bodies as body_segments lists them, at a zero pose of their links: each link frame's
+        # segment ends, and the index of the link that carries it.
+        names, link_of, local = [], [], []
+        at_zero = {key: (np.zeros(2), 0.0) for key in self._links}
+        index = {key: i for i, key in enumerate(self._links)}
+        for name, segment, key in _bodies(mechanism, at_zero):
+            names.append(name)
+            link_of.append(index[key])
+            local.append(segment)
+        self.body_names = names
+        self._link_of = np.array(link_of, dtype=int)
+        self._local = np.array(local, dtype=float).reshape(-1, 2, 2)
+
+    def segments(self, q: np.ndarray) -> np.ndarray:
+        """Every body of :func:`body_segments` at `q` as segment ends (S, 2, 2) [m], in its order."""
+        poses = self.mechanism.link_poses(q)
+        origins = np.array([poses[key][0] for key in self._links])[self._link_of]  # (S, 2)
+        angles = np.array([poses[key][1] for key in self._links])[self._link_of]
+        c, s = np.cos(angles)[:, None], np.sin(angles)[:, None]
+        x, y = self._local[..., 0], self._local[..., 1]
+        return np.stack([origins[:, None, 0] + c * x - s * y, origins[:, None, 1] + s * x + c * y], axis=-1)
 
     def crossing(self, q: np.ndarray) -> str:
         for column, contact, feature in self.slides:
@@ -285,10 +341,9 @@ class _Environment:
                 return f"the peg reached the bottom of the hole {feature.name!r}"
             if contact.type == "hole" and s < -_CROSSING:
                 return f"the peg would leave the hole {feature.name!r} through its mouth"
-        if not self.solid_names:
+        if not self.solid_names or not len(self._local):
             return ""
-        bodies = body_segments(self.mechanism, q)
-        segments = np.array([segment for _, segment in bodies])  # (S, 2 ends, 2)
+        segments = self.segments(q)  # (S, 2 ends, 2)
         # Bounding boxes first: most bodies are nowhere near most solids (a tenth of the full test).
         seg_lo, seg_hi = segments.min(axis=1), segments.max(axis=1)
         near = np.all((seg_lo[:, None] < self.box_hi[None] - _CROSSING)
@@ -299,7 +354,7 @@ class _Environment:
         enters = _segments_enter(segments[rows], self.polygons, self.axes, self.poly_lo, self.poly_hi) & near[rows]
         if enters.any():
             i, j = np.argwhere(enters)[0]
-            return f"the {bodies[rows[i]][0]} would cross the {self.solid_names[j]}"
+            return f"the {self.body_names[rows[i]]} would cross the {self.solid_names[j]}"
         return ""
 
 

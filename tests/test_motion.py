@@ -315,12 +315,37 @@ def test_the_filtered_step_in_a_null_space_basis_is_the_papers_filter(scene_id):
     for names in (("x",), ("y",), ("phi",), ("x", "y"), ("x", "phi"), ("y", "phi"), ("x", "y", "phi")):
         E = np.array([[1.0 if axis == name else 0.0 for axis in ("x", "y", "phi")] for name in names]).T
         Q = motion.essential_basis(E)
-        rank, gain, N, A = motion._essential_map(J_t, J_c, Q)
+        rank, gain, N, A, A_pinv = motion._essential_map(J_t, J_c, Q)
         if rank < Q.shape[1]:
             continue
+        assert rank == linalg.rank(A) and gain == pytest.approx(np.linalg.svd(A, compute_uv=False)[-1])
+        np.testing.assert_allclose(A_pinv, linalg.pinv(A), atol=1e-12)  # one SVD for all three
         P_ap, _ = method.allowable_projectors(J_c)
         jP_ep = linalg.pinv(J_t) @ method.essential_projector(E) @ J_t
         expected = method.filter_matrix(P_ap, jP_ep) @ linalg.pinv(J_t) @ e
         np.testing.assert_allclose(N @ (linalg.pinv(A) @ (Q.T @ e)), expected, atol=1e-10)
         checked += 1
     assert checked >= 1
+
+
+@pytest.mark.parametrize("scene_id", SCENES)
+def test_the_environment_poses_every_body_where_the_independent_kinematics_puts_it(scene_id):
+    """The environment checks bodies posed from its own per-link segment ends: they must be
+    body_segments' bodies, the links where this file's forward kinematics puts them."""
+    mech = mechanism(scene_id)
+    env = motion._environment(mech)
+    assert motion._environment(mech) is env, "prepared once per mechanism"
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        q = mech.q_start + rng.uniform(-0.4, 0.4, mech.n)
+        segments = env.segments(q)
+        bodies = motion.body_segments(mech, q)
+        assert env.body_names == [name for name, _ in bodies]
+        np.testing.assert_allclose(segments, np.array([segment for _, segment in bodies]), atol=1e-12)
+        frames = link_frames(mech, q)
+        links = [(robot, link) for robot in mech.scene.robots for link in robot.links]
+        for i, (robot, link) in enumerate(links):
+            origin, theta = frames[(robot.name, link.name)]
+            np.testing.assert_allclose(segments[i, 0], origin, atol=1e-9)
+            np.testing.assert_allclose(segments[i, 1], origin + link.length * np.array([math.cos(theta), math.sin(theta)]),
+                                       atol=1e-9)
