@@ -23,7 +23,7 @@ from hybridviz.mechanism import Mechanism, wrap_angle
 from hybridviz.catalog import Scenes
 from hybridviz.ui import drawing, export, panels
 from hybridviz.ui.guard import file_label, markdown_text
-from hybridviz.ui.workers import drag_queue, settings_pusher
+from hybridviz.ui.workers import drag_queue, motion_queue, settings_pusher
 
 DR_MAX_TRANSLATION = 0.3  # [m] a drag further than this from the end effector is clamped
 DR_MAX_ROTATION = 1.0  # [rad]
@@ -62,6 +62,8 @@ class Session:
         self._dragging = False  # the student holds the gizmo
         self._motions_key: tuple | None = None  # (q, dr, settings) of the motions below
         self._motions: tuple[motion.Motion | None, motion.Motion | None] = (None, None)
+        self._motions_followed_at = -math.inf  # when the motion thread last followed this tab's ghosts
+        self._run_reach = None  # (a run's last reach, its settings): the next one's warm start
         self.closed = False
         with self.lock:
             self._build_gui(scene_id)
@@ -265,27 +267,52 @@ class Session:
             self._draw(analysis, full=False)
             return time.perf_counter() - start
 
-    def _draw(self, analysis: Analysis, full: bool, place_gizmo: bool = True) -> None:
-        """Draw `analysis` in one atomic block; the matrices only when they can have changed."""
+    def _draw(self, analysis: Analysis, full: bool, place_gizmo: bool = True, follow: bool = True) -> None:
+        """Draw `analysis` in one atomic block; the matrices only when they can have changed.
+
+        follow: also follow the motions along the constraint to the ghosts' end points now; a drag's
+        update does not (its first-order redraw is the answer) and leaves them to the motion thread
+        (:meth:`_follow_motions`), which draws them with the landing panel shortly after.
+        """
         matrices_changed = full or self.analysis is None or not (
             np.array_equal(self.analysis.q, analysis.q) and self.analysis.settings == analysis.settings)
-        filtered, allowable = self.motions(analysis)
+        motions = self.motions(analysis) if follow else None
         with self.owner.atomic():
             if not self._running():
                 self.mechanism_view.update(analysis.q)  # else the simulation draws the arm
-            self.ghosts[0].update(None if allowable is None else allowable.q)
-            self.ghosts[1].update(None if filtered is None else filtered.q)
+            if motions is not None:
+                self._draw_motions(analysis, *motions)
             self.arrows.update(analysis)
             self.twist_view.update(analysis)
             if place_gizmo:  # never while the student holds it: that would fight the drag
                 self.gizmo.place(analysis)
             self.motion_panel.update(analysis)
-            self.landing_panel.update((analysis, filtered, allowable))
             self.checks_panel.update(analysis)
             if matrices_changed:
                 self.matrix_panel.update(analysis)
         self.owner.flush()  # send the answer now, not after viser's 1/60 s window
         self.analysis = analysis
+
+    def _draw_motions(self, analysis: Analysis, filtered, allowable) -> None:
+        """Pose the ghosts where the motions end and say where Apply lands (inside an atomic block)."""
+        self.ghosts[0].update(None if allowable is None else allowable.q)
+        self.ghosts[1].update(None if filtered is None else filtered.q)
+        self.landing_panel.update((analysis, filtered, allowable))
+
+    def _follow_motions(self) -> None:
+        """Follow the motions of the tab's latest state and draw the ghosts there (the motion thread
+        calls this holding the lock, :class:`~hybridviz.ui.workers.MotionQueue`); warm-started from
+        the ends of the last follow, as while a drag moves."""
+        analysis = self.analysis
+        if self.closed or analysis is None or self._running():
+            return
+        key = (analysis.q.tobytes(), analysis.dr.tobytes(), analysis.settings)
+        if key == self._motions_key:
+            return
+        motions = self.motions(analysis, warm=True)
+        with self.owner.atomic():
+            self._draw_motions(analysis, *motions)
+        self.owner.flush()
 
     def _running(self) -> bool:
         """Whether the simulation drives the arm (from its first step until its Reset)."""
@@ -297,10 +324,10 @@ class Session:
         settings (computed once per state). The filtered one is None when the task is infeasible:
         no motion keeps the essential variables.
 
-        warm: while a drag moves, continue from the ends of the last request's motions (same q and
-        settings) instead of following the whole path again: a few steps instead of up to ~40 (a
-        class drags 20 times a second per student). The drag's end, Apply and exports follow the
-        whole path (``warm`` False), so what Apply does is what the ghost shows once the drag ends.
+        warm: while a drag moves (the motion thread), continue from the ends of the last request's
+        motions (same q and settings) instead of following the whole path again: a few steps instead
+        of up to ~40. The drag's end, Apply and exports follow the whole path (``warm`` False) unless
+        this very state was followed already, so Apply lands where the ghost shows.
         """
         key = (analysis.q.tobytes(), analysis.dr.tobytes(), analysis.settings)
         if key == self._motions_key:
@@ -336,10 +363,11 @@ class Session:
             if visible:
                 self.run_target.hide()
             if not visible:  # a run starts from its own target, with no offset
-                self._run_record, self._run_offset = None, np.zeros(3)
+                self._run_record, self._run_offset, self._run_reach = None, np.zeros(3), None
             elif self.analysis is not None:
                 self.gizmo.place(self.analysis)  # back at the kinematic arm
                 self.arrows.update(self.analysis)
+                self._draw_motions(self.analysis, *self.motions(self.analysis))  # drags while hidden
 
     def follow_run(self, record) -> None:
         """Keep the gizmo at the simulated task's target while a run drives the arm (the drawing of
@@ -369,7 +397,13 @@ class Session:
             return self._run_offset
         limit = ""
         if analysis.checks.position_feasible:
-            reach = motion.follow_filtered(self.mechanism, q, request, analysis.E_p, self.settings.inverse)
+            # Warm-started from the last reach's end (a closed configuration near this target): a
+            # step or two per drag update instead of the whole path from the simulated arm.
+            last, settings = self._run_reach or (None, None)
+            start = last.q if last is not None and settings == self.settings else None
+            reach = motion.follow_filtered(self.mechanism, q, request, analysis.E_p, self.settings.inverse,
+                                           start=start)
+            self._run_reach = (reach, self.settings)
             if not reach.reached:
                 P = analysis.wP_ep
                 wanted = x_sim + request - P @ (request - RUN_REACH * reach.moved)
@@ -388,14 +422,14 @@ class Session:
                             f"contact kept: {limit}.", error=False)
         return self._run_offset
 
-    def _commit(self, q=None, dr=None, settings=None, place_gizmo: bool = True) -> bool:
-        """Analyse a proposed state; commit and draw it, or notify and keep the old one."""
+    def _commit(self, q=None, dr=None, settings=None, place_gizmo: bool = True, follow: bool = True) -> bool:
+        """Analyse a proposed state; commit and draw it, or notify and keep the old one (follow: see _draw)."""
         q = self.q if q is None else np.asarray(q, float)
         dr = self.dr if dr is None else np.asarray(dr, float)
         settings = self.settings if settings is None else settings
         analysis = analyze(self.mechanism, q, dr, settings)  # HybridvizError -> notification
         self.q, self.dr, self.settings = q, dr, settings
-        self._draw(analysis, full=False, place_gizmo=place_gizmo)
+        self._draw(analysis, full=False, place_gizmo=place_gizmo, follow=follow)
         return True
 
     # ------------------------------------------------------------------------------------ events
@@ -448,31 +482,33 @@ class Session:
         if norm > DR_MAX_TRANSLATION:
             dr[:2] *= DR_MAX_TRANSLATION / norm
         dr[2] = float(np.clip(dr[2], -DR_MAX_ROTATION, DR_MAX_ROTATION))
-        dr, limit = self._reachable(dr, warm=not snap)
-        self._commit(dr=dr, place_gizmo=snap)
-        if snap and limit:
+        if not snap:  # the first-order answer now; the ghosts follow on the motion thread
+            self._commit(dr=dr, place_gizmo=False, follow=False)
+            motion_queue().put(self)
+            return self.dr
+        dr, limit = self._reachable(dr)
+        self._commit(dr=dr, place_gizmo=True)
+        if limit:
             self.notify("Drag limited", f"dr is limited to what the mechanism can reach: {limit}.",
                         error=False)
-        elif clamped and snap:
+        elif clamped:
             self.notify("Drag clamped", f"dr is limited to {DR_MAX_TRANSLATION} m and "
                         f"{DR_MAX_ROTATION} rad from the end effector.", error=False)
         return self.dr
 
-    def _reachable(self, dr: np.ndarray, warm: bool = False) -> tuple[np.ndarray, str]:
+    def _reachable(self, dr: np.ndarray) -> tuple[np.ndarray, str]:
         """Return dr with its essential part cut to where following dtheta'' stops, and why it stops
         ("" when the request is reached, or when the task is infeasible: then nothing reaches it
         and the view says so instead)."""
         if self._running():  # the simulation's target: its own limits apply (ui/simulation.py)
             return dr, ""
         analysis = analyze(self.mechanism, self.q, dr, self.settings)
-        filtered, _ = self.motions(analysis, warm=warm)
+        filtered, _ = self.motions(analysis)
         if filtered is None or filtered.reached:
             return dr, ""
         limited = dr - analysis.wP_ep @ (dr - filtered.moved)  # the essential part of what was reached
         reached = analyze(self.mechanism, self.q, limited, self.settings)
-        _, allowable = self._motions
-        if not warm or allowable is None:
-            allowable = motion.follow_allowable(self.mechanism, self.q, limited, self.settings.inverse)
+        allowable = motion.follow_allowable(self.mechanism, self.q, limited, self.settings.inverse)
         self._motions_key = (reached.q.tobytes(), reached.dr.tobytes(), reached.settings)
         self._motions = (filtered, allowable)  # the same path ends there: no need to follow it again
         return limited, filtered.reason

@@ -1,5 +1,6 @@
-"""The server's shared threads: the drag thread that draws every tab's gizmo drags in turn, and the
-settings pusher that hands each tab's choices to its simulation (docs/design.md, "The browser app")."""
+"""The server's shared threads: the drag thread that draws every tab's gizmo drags in turn, the motion
+thread that follows their ghosts along the constraint, and the settings pusher that hands each tab's
+choices to its simulation (docs/design.md, "The browser app")."""
 
 from __future__ import annotations
 
@@ -7,6 +8,9 @@ import threading
 import time
 import traceback
 from concurrent.futures import ThreadPoolExecutor
+
+MOTION_HZ = 10.0  # a dragging tab's ghosts are followed at most this often
+MOTION_SHARE = 0.25  # the motion thread's CPU is kept to at most this fraction of the server's core
 
 
 class DragQueue:
@@ -68,6 +72,83 @@ class DragQueue:
                 session.lock.release()
             if dr is not None:
                 session.send_target_offset(dr)
+
+
+class MotionQueue:
+    """The one thread that follows every dragging tab's motions along the constraint, off the drag path.
+
+    A drag's answer is its first-order redraw (the dr arrows, the twist inset, the panels): about a
+    millisecond. Following the motions to the ghosts' end points costs a few more (re-linearised
+    steps, each closing the loop and checking the environment), and done on every update it made a
+    class's drags cost 5-30 ms each and the server's core the bottleneck. Here a drag only puts its tab
+    in line (a tab already in line merges: the follow reads the tab's latest state, warm-started from
+    the last one's ends), a tab is followed at most `hz` times a second, and the thread sleeps after
+    each follow so that its CPU stays under `share` of the core: the ghosts' cost does not grow with
+    the drag rate, and under a class's load they update less often instead of slowing the drags. A
+    tab whose session is busy is passed over until its lock is free.
+    """
+
+    def __init__(self, hz: float = MOTION_HZ, share: float = MOTION_SHARE):
+        self.period, self.share = 1.0 / hz, share
+        self._cond = threading.Condition()
+        self._line: dict[int, list] = {}  # id(session) -> [session, earliest start], in order
+        self._busy = False  # a follow is running
+        self.followed = 0  # follows so far (tests, the load report)
+        self.cpu_seconds = 0.0  # CPU time of those follows (the thread's, in the session's lock)
+        self._thread = threading.Thread(target=self._run, name="hybridviz-motions", daemon=True)
+        self._thread.start()
+
+    def put(self, session) -> bool:
+        """Put `session` in line for a follow of its latest state; False when it was already waiting."""
+        with self._cond:
+            if id(session) in self._line:
+                return False
+            last = getattr(session, "_motions_followed_at", -float("inf"))
+            self._line[id(session)] = [session, last + self.period]
+            self._cond.notify()
+            return True
+
+    def wait(self, timeout: float = 10.0) -> bool:
+        """Wait until no tab is in line and no follow runs (tests); return False on timeout."""
+        with self._cond:
+            return self._cond.wait_for(lambda: not self._line and not self._busy, timeout)
+
+    def _next(self):
+        """Wait for the first tab in line that is due and whose session lock is free; return it, lock held."""
+        with self._cond:
+            while True:
+                now, soonest = time.perf_counter(), None
+                for key, (session, due) in self._line.items():
+                    if due > now:
+                        soonest = due if soonest is None else min(soonest, due)
+                    elif session.lock.acquire(blocking=False):
+                        del self._line[key]
+                        self._busy = True
+                        return session
+                if not self._line:
+                    self._cond.notify_all()  # wait() may return
+                    self._cond.wait()
+                else:
+                    self._cond.wait(0.002 if soonest is None else max(0.0005, min(soonest - now, 0.05)))
+
+    def _run(self) -> None:
+        while True:
+            session = self._next()
+            c0 = time.thread_time()
+            try:
+                session._follow_motions()
+            except Exception:  # noqa: BLE001 - one tab's failure must not stop every tab's ghosts
+                traceback.print_exc()
+            finally:
+                session._motions_followed_at = time.perf_counter()
+                session.lock.release()
+            cpu = time.thread_time() - c0
+            with self._cond:
+                self._busy = False
+                self.followed += 1
+                self.cpu_seconds += cpu
+                self._cond.notify_all()
+            time.sleep(cpu * (1.0 / self.share - 1.0))  # the share of the core, whatever the drag rate
 
 
 class SettingsPusher:
@@ -136,3 +217,5 @@ settings_pusher = one_per_server(SettingsPusher)
 """The server's settings pusher (started on first use)."""
 drag_queue = one_per_server(DragQueue)
 """The server's drag thread (started on first use)."""
+motion_queue = one_per_server(MotionQueue)
+"""The server's motion thread (started on first use)."""
