@@ -30,6 +30,8 @@ WORKER_NICE = 0  # the workers' scheduling priority: the server's (at nice 5 a c
 # simulation runs in real time, at 0 89-179, with the same drag latency: README, Performance)
 REQUEST_TIMEOUT = 30.0  # [s] a request's answer; a live worker answers within a frame or two
 SERVE_BUDGET = 0.010  # [s] a worker serves the requests waiting in its pipe for at most this between frames
+MIN_SERVE = 0.002  # [s] ... and for at least this, even behind its clock (one request a frame: a class's
+# drags' target offsets, a few microseconds each, waited a frame apiece and 30 Resets 30 frames)
 MIN_SPEED, MAX_SPEED = 1e-3, 16.0  # [x real time] a run's speed is clamped into these, whatever is asked
 MAX_FRAME_STEPS = 4000  # control steps one run may take in one frame: MAX_CATCHUP at MAX_SPEED of a 1 ms
 # scene; a run due more (a scene with a tiny dt) drops the rest and says it is behind
@@ -372,8 +374,9 @@ def _worker_main(conn, nice: int, cores: set[int] | None = None) -> None:
             timeout = max(0.0, clock.next - time.perf_counter()) if playing else 0.2
             if backlog or conn.poll(timeout):
                 began = time.perf_counter()
-                # Up to the next tick, SERVE_BUDGET at most: a frame due waits for one request at most.
-                budget = min(SERVE_BUDGET, max(0.0, clock.next - began)) if playing else SERVE_BUDGET
+                # Up to the next tick, SERVE_BUDGET at most, MIN_SERVE at least: a frame due waits
+                # for MIN_SERVE of requests (and the one that runs past it) at most.
+                budget = min(SERVE_BUDGET, max(MIN_SERVE, clock.next - began)) if playing else SERVE_BUDGET
                 served = _serve_waiting(conn, runs, backlog, budget, log)
                 if playing:  # time a frame may have waited for
                     log.serving += time.perf_counter() - began

@@ -46,39 +46,58 @@ why it was not applied. So a playing tab's frames never pass for a drag's answer
 # The capacity probe (the app's own worker processes, simulations only)
 
 
+PROBE_RETRIES = 2  # a try that lost real time at a stall of the host is run again this many times
+STALL = 0.05  # [s] a worker frame whose wall time exceeds its CPU time by this much waited for its core
+
+
 def probe_capacity(pool, scene_id: str, seconds: float, limit: int) -> dict:
     """Return the largest number of simultaneous simulations (up to `limit`) that all keep real time.
 
     Runs them in the app's pool (``hybridviz.sim.pool.SimPool``, the processes that step the tabs'
     simulations), paced as a playing tab's. Doubling from 1 until one falls behind, then bisection;
-    each try runs `seconds`.
+    each try runs `seconds`. Each try also reads the workers' own frame logs: their busy fraction
+    (CPU over the try's wall time: above 1 the work does not fit) and their stalls (frames that took
+    STALL longer than their CPU: the worker waited for its core, the host's or another process's
+    doing, not the simulations'). A try that lost real time at a stall is run again, up to
+    PROBE_RETRIES times, so that one pause of the machine does not decide the figure; the report
+    says how many stalls each try saw, and what the CPU alone would allow (``by_cpu``).
     """
     from hybridviz.scene import load_scene
 
     scene = load_scene(scene_id)
     tries = {}
 
-    def run(k: int) -> list[dict]:
+    def run(k: int) -> dict:
         sims = [pool.create(scene) for _ in range(k)]
         try:
+            t0 = time.perf_counter()
             for sim in sims:
                 sim.play(1.0)
             time.sleep(seconds)
-            for sim in sims:
-                sim.pause()
-            return [dict(sim.info or {"max_lag": float("inf"), "cpu_per_step_us": float("nan")}) for sim in sims]
+            # The runs' pacing from their last frames, read without a round trip per simulation: a
+            # worker far behind serves little between its frames, and k pauses in turn (one answer a
+            # frame) took longer than a request may (REQUEST_TIMEOUT), failing the whole load run.
+            infos = [dict(sim.info) if sim.info else {"max_lag": float("inf"), "cpu_per_step_us": float("nan")}
+                     for sim in sims]
+            logs = pool.frame_logs(t0)
         finally:
             for sim in sims:
                 sim.close()
+        frames = [log["frames"] for log in logs if log is not None and len(log["frames"])]
+        rows = np.vstack(frames) if frames else np.zeros((0, 6))
+        busy = float(rows[:, 2].sum()) / (seconds * max(len(logs), 1))
+        stalls = int(np.count_nonzero(rows[:, 1] - rows[:, 2] > STALL))
+        return {"all_kept_real_time": all(r["max_lag"] <= LAG_LIMIT for r in infos),
+                "worst_max_lag_s": max(r["max_lag"] for r in infos),
+                "cpu_per_step_us": float(np.median([r["cpu_per_step_us"] for r in infos])),
+                "worker_busy_fraction": busy, "worker_stalls": stalls}
 
     def ok(k: int) -> bool:
         if k not in tries:
-            res = run(k)
-            if not all(r["max_lag"] <= LAG_LIMIT for r in res):  # once more: one hiccup is not a verdict
-                res = run(k)
-            tries[k] = {"all_kept_real_time": all(r["max_lag"] <= LAG_LIMIT for r in res),
-                        "worst_max_lag_s": max(r["max_lag"] for r in res),
-                        "cpu_per_step_us": float(np.median([r["cpu_per_step_us"] for r in res]))}
+            res, runs = run(k), 1
+            while not res["all_kept_real_time"] and res["worker_stalls"] and runs <= PROBE_RETRIES:
+                res, runs = run(k), runs + 1  # lost at a stall of the machine: once more
+            tries[k] = {**res, "runs": runs}
         return tries[k]["all_kept_real_time"]
 
     good, bad, k = 0, None, 1
@@ -100,7 +119,13 @@ def probe_capacity(pool, scene_id: str, seconds: float, limit: int) -> dict:
                 good = mid
             else:
                 bad = mid
+    # What the workers' CPU alone allows: the simulations of the largest try that fitted in its
+    # workers' time (busy fraction under 1), scaled to a whole worker.
+    fitted = [(k, t) for k, t in tries.items() if t["worker_busy_fraction"] < 1.0]
+    k_fit, t_fit = max(fitted, default=(0, None))
+    by_cpu = int(k_fit / t_fit["worker_busy_fraction"]) if t_fit and t_fit["worker_busy_fraction"] > 0 else None
     return {"largest_real_time": good, "limit": limit, "seconds_per_try": seconds,
+            "by_cpu": by_cpu, "stalls": sum(t["worker_stalls"] for t in tries.values()),
             "tries": {str(k): v for k, v in sorted(tries.items())}}
 
 
@@ -670,9 +695,13 @@ def format_report(r: dict) -> str:
 def _capacity_line(c: dict, workers: int) -> str:
     most = (f"{c['limit']} or more (the probe's limit)" if c["largest_real_time"] >= c["limit"]
             else f"at most {c['largest_real_time']}")
-    return (f"capacity: {most} simultaneous simulations keep real time on the app's {workers} worker "
+    line = (f"capacity: {most} simultaneous simulations keep real time on the app's {workers} worker "
             f"process(es) (simulations only, no students; {c['seconds_per_try']:g} s per try, tried up to "
             f"{c['limit']})")
+    if c.get("by_cpu") is not None:
+        line += (f"; the workers' CPU alone would allow about {c['by_cpu']}; frames that waited for their "
+                 f"core (the machine, not the simulations): {c['stalls']}")
+    return line
 
 
 def run_load(args: argparse.Namespace) -> int:

@@ -301,15 +301,14 @@ class Session:
 
     def _follow_motions(self) -> None:
         """Follow the motions of the tab's latest state and draw the ghosts there (the motion thread
-        calls this holding the lock, :class:`~hybridviz.ui.workers.MotionQueue`); warm-started from
-        the ends of the last follow, as while a drag moves."""
+        calls this holding the lock, :class:`~hybridviz.ui.workers.MotionQueue`)."""
         analysis = self.analysis
         if self.closed or analysis is None or self._running():
             return
         key = (analysis.q.tobytes(), analysis.dr.tobytes(), analysis.settings)
         if key == self._motions_key:
             return
-        motions = self.motions(analysis, warm=True)
+        motions = self.motions(analysis)
         with self.owner.atomic():
             self._draw_motions(analysis, *motions)
         self.owner.flush()
@@ -318,33 +317,25 @@ class Session:
         """Whether the simulation drives the arm (from its first step until its Reset)."""
         return any(getattr(extra, "active", False) for extra in self.extra_panels)
 
-    def motions(self, analysis: Analysis, warm: bool = False) -> tuple[motion.Motion | None, motion.Motion | None]:
+    def motions(self, analysis: Analysis) -> tuple[motion.Motion | None, motion.Motion | None]:
         """Return (filtered, allowable): where following dtheta'' to the essential target and
         dtheta' along the constraint end (:mod:`hybridviz.motion`), for the analysis's q, dr and
         settings (computed once per state). The filtered one is None when the task is infeasible:
         no motion keeps the essential variables.
 
-        warm: while a drag moves (the motion thread), continue from the ends of the last request's
-        motions (same q and settings) instead of following the whole path again: a few steps instead
-        of up to ~40. The drag's end, Apply and exports follow the whole path (``warm`` False) unless
-        this very state was followed already, so Apply lands where the ghost shows.
+        Always the whole path from q: a warm start from the last drag's ends lands elsewhere where
+        the essential variables do not fix the configuration (the two robots' joints drifted by more
+        than a millimetre over a quarter turn of a drag), and the ghosts must show where Apply lands.
+        A drag's updates leave this to the motion thread, at a bounded rate (``_follow_motions``).
         """
         key = (analysis.q.tobytes(), analysis.dr.tobytes(), analysis.settings)
         if key == self._motions_key:
             return self._motions
         s, mech = analysis.settings, self.mechanism
-        previous, (old_filtered, old_allowable) = self._motions_key, self._motions
-        warm = (warm and previous is not None and previous[0] == key[0] and previous[2] == key[2]
-                and old_allowable is not None and old_allowable.reached)
         filtered = None
         if analysis.checks.position_feasible:
-            start = old_filtered.q if warm and old_filtered is not None else None
-            filtered = motion.follow_filtered(mech, analysis.q, analysis.dr, analysis.E_p, s.inverse, start=start)
-        if warm:
-            change = analysis.dr - np.frombuffer(previous[1])
-            allowable = motion.follow_allowable(mech, old_allowable.q, change, s.inverse, origin=analysis.q)
-        else:
-            allowable = motion.follow_allowable(mech, analysis.q, analysis.dr, s.inverse)
+            filtered = motion.follow_filtered(mech, analysis.q, analysis.dr, analysis.E_p, s.inverse)
+        allowable = motion.follow_allowable(mech, analysis.q, analysis.dr, s.inverse)
         self._motions_key, self._motions = key, (filtered, allowable)
         return self._motions
 

@@ -81,11 +81,11 @@ class MotionQueue:
     millisecond. Following the motions to the ghosts' end points costs a few more (re-linearised
     steps, each closing the loop and checking the environment), and done on every update it made a
     class's drags cost 5-30 ms each and the server's core the bottleneck. Here a drag only puts its tab
-    in line (a tab already in line merges: the follow reads the tab's latest state, warm-started from
-    the last one's ends), a tab is followed at most `hz` times a second, and the thread sleeps after
-    each follow so that its CPU stays under `share` of the core: the ghosts' cost does not grow with
-    the drag rate, and under a class's load they update less often instead of slowing the drags. A
-    tab whose session is busy is passed over until its lock is free.
+    in line (a tab already in line merges: the follow reads the tab's latest state), a tab is
+    followed at most `hz` times a second, and the thread sleeps after each follow so that its CPU
+    stays under `share` of the core: the ghosts' cost does not grow with the drag rate, and under a
+    class's load they update less often instead of slowing the drags. A tab whose session is busy is
+    passed over until its lock is free.
     """
 
     def __init__(self, hz: float = MOTION_HZ, share: float = MOTION_SHARE):
