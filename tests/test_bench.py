@@ -154,9 +154,15 @@ def test_load_in_short_mode(capsys):
     assert report["error_count"] == 0
     for name, run in report["runs"].items():
         assert run["sessions_seen_by_server"] == 3, name
-        assert run["drag_latency"]["n"] > 10, name
+        # The drags are answered, however busy the machine (stop-and-wait: a slow host sends fewer,
+        # not more): an update with no redraw within 2 s is unanswered, and one in twenty at most may
+        # be (a stall of the host); drags that go unanswered fail here.
+        drags, sent, unanswered = run["drag_latency"]["n"], run["drags_sent"], run["unanswered"]
+        assert drags >= 3 and sent >= 3, name
+        assert unanswered <= max(1, 0.05 * sent), f"{name}: {unanswered} of {sent} drags unanswered"
+        assert drags >= sent - unanswered - 1, name  # the others' redraws came back (the last may be in flight)
         assert 0 < run["drag_latency"]["median_ms"] <= run["drag_latency"]["p95_ms"], name
-        assert run["server_refresh"]["n"] > 10, name
+        assert run["server_refresh"]["n"] >= 0.5 * drags, name  # the server drew them (merged ones once)
         lag = run["students_loop_lag"]  # the probe of the students' own delay ran through the run
         assert lag["n"] > 0.2 * run["seconds"] / load.LAG_PROBE and lag["median_ms"] >= 0.0, name
         stalls = run["students_loop_stalls_at"]  # its lags of LOOP_STALL or more, dated
@@ -190,7 +196,12 @@ def test_load_in_short_mode(capsys):
     lost = sims["simulations_lost_real_time_at"]
     assert sum(n for _, n in lost) == sims["simulations"] - sims["simulations_kept_real_time"]
     assert all(0.0 <= t <= sims["seconds"] for t, _ in lost) and [t for t, _ in lost] == sorted(t for t, _ in lost)
-    assert report["capacity"]["largest_real_time"] >= 0
+    capacity = report["capacity"]  # the probe's figure is one of its tries that kept real time
+    tries = capacity["tries"]
+    good = capacity["largest_real_time"]
+    assert good == 0 or tries[str(good)]["all_kept_real_time"]
+    assert all(not t["all_kept_real_time"] for k, t in tries.items() if int(k) > good)
+    assert all(t["worker_busy_fraction"] > 0 and 1 <= t["runs"] <= 1 + load.PROBE_RETRIES for t in tries.values())
     assert os.sched_getaffinity(0) == cores, "the app gives this process its cores back when it stops"
     assert sys.getswitchinterval() == interval, "... and its GIL switch interval"
     if len(cores) >= 2:  # the server and its worker had a core each

@@ -32,6 +32,8 @@ REQUEST_TIMEOUT = 30.0  # [s] a request's answer; a live worker answers within a
 SERVE_BUDGET = 0.010  # [s] a worker serves the requests waiting in its pipe for at most this between frames
 MIN_SERVE = 0.002  # [s] ... and for at least this, even behind its clock (one request a frame: a class's
 # drags' target offsets, a few microseconds each, waited a frame apiece and 30 Resets 30 frames)
+SERVE_SHARE = 0.25  # ... or this fraction of its last frame's wall time, when more: a worker far behind
+# (frames of 200 ms) served 2 ms a frame, and a class's requests waited past REQUEST_TIMEOUT
 MIN_SPEED, MAX_SPEED = 1e-3, 16.0  # [x real time] a run's speed is clamped into these, whatever is asked
 MAX_FRAME_STEPS = 4000  # control steps one run may take in one frame: MAX_CATCHUP at MAX_SPEED of a 1 ms
 # scene; a run due more (a scene with a tiny dt) drops the rest and says it is behind
@@ -358,6 +360,7 @@ def _worker_main(conn, nice: int, cores: set[int] | None = None) -> None:
 
     runs: dict[int, _Run] = {}
     clock = _FrameClock()
+    frame_wall = 0.0  # [s] the last frame's wall time
     log = FrameLog()
     gc.callbacks.append(log.on_gc)
     backlog: collections.deque = collections.deque()  # requests received, not served yet (in order)
@@ -369,14 +372,16 @@ def _worker_main(conn, nice: int, cores: set[int] | None = None) -> None:
                 late = now - clock.next
                 clock.tick(now)
                 events = _step_frame(runs, now, clock.count, step_many, log, late)
+                frame_wall = time.perf_counter() - now
                 if events:
                     conn.send(events)
             timeout = max(0.0, clock.next - time.perf_counter()) if playing else 0.2
             if backlog or conn.poll(timeout):
                 began = time.perf_counter()
-                # Up to the next tick, SERVE_BUDGET at most, MIN_SERVE at least: a frame due waits
-                # for MIN_SERVE of requests (and the one that runs past it) at most.
-                budget = min(SERVE_BUDGET, max(MIN_SERVE, clock.next - began)) if playing else SERVE_BUDGET
+                # Up to the next tick, SERVE_BUDGET at most; behind the clock, MIN_SERVE or
+                # SERVE_SHARE of the last frame (and the request that runs past it).
+                budget = (max(min(SERVE_BUDGET, clock.next - began), MIN_SERVE, SERVE_SHARE * frame_wall)
+                          if playing else SERVE_BUDGET)
                 served = _serve_waiting(conn, runs, backlog, budget, log)
                 if playing:  # time a frame may have waited for
                     log.serving += time.perf_counter() - began

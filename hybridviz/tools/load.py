@@ -17,6 +17,7 @@ import multiprocessing as mp
 import os
 import resource
 import sys
+import threading
 import time
 
 import numpy as np
@@ -31,6 +32,8 @@ STUDENTS_NICE = 10  # the simulated students run below the server (a class's bro
 MAX_CLIENTS = 100
 MAX_DURATION = 600.0
 CAPACITY_LIMIT = 256  # the capacity probe tries up to 8 simulations a student, at most this many
+DRAIN_TIMEOUT = 60.0  # [s] the probe waits at most this for the class's simulations to be closed
+BUILD_TIMEOUT = 60.0  # [s] the class starts at the latest this long after its students connect
 LAG_PROBE = 0.005  # [s] the period of the students' event-loop lag probe (_loop_lag)
 _CLOCK_TICKS = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100  # /proc/stat's unit: 1/s
 LOOP_STALL = 0.05  # [s] a lag of the students' event loop this long is dated in the report (a stall of
@@ -158,8 +161,9 @@ def _track(messages: list[dict], ui: dict) -> None:
             ui["groups"][m["props"]["label"]] = (m["uuid"], tuple(m["props"]["options"]))
 
 
-async def _student(index: int, port: int, seconds: float, start_at: float, play: bool, out: dict) -> None:
-    """One student: connect, find the gizmo and toggles, then drag, toggle and apply until the end."""
+async def _student(index: int, port: int, seconds: float, start, play: bool, out: dict) -> None:
+    """One student: connect, find the gizmo and toggles, then (from the class's start, `start`: an
+    awaitable of the wall time) drag, toggle and apply until the end."""
     vm = protocol.messages()
 
     rec = {"index": index, "drag_latency_s": [], "toggle_latency_s": [], "button_latency_s": [],
@@ -172,7 +176,7 @@ async def _student(index: int, port: int, seconds: float, start_at: float, play:
         async with protocol.connect(port, 30) as ws:
             # As the browser does: the server builds the session after the first camera message.
             await ws.send(_encode(protocol.camera_message()))
-            deadline = max(start_at, time.time() + 10.0) + 30.0
+            deadline = time.time() + BUILD_TIMEOUT
             quiet_since = None
             while time.time() < deadline:  # until the session has been built and has gone quiet
                 try:
@@ -187,6 +191,7 @@ async def _student(index: int, port: int, seconds: float, start_at: float, play:
                 _track(_decode(frame), ui)
             if ui["gizmo"]["position"] is None:
                 raise HybridvizError("the session never sent its gizmo")
+            start_at = await asyncio.shield(start)
             await _drive(ws, vm, ui, seconds, start_at, play, rec, index)
     except Exception as exc:  # recorded, not raised: one student's failure must not hide the others
         rec["errors"].append(f"{type(exc).__name__}: {exc}")
@@ -290,8 +295,12 @@ async def _drive(ws, vm, ui, seconds, start_at, play, rec, index) -> None:
         await asyncio.gather(task, return_exceptions=True)
 
 
-def _students_process(port: int, clients: int, seconds: float, start_at: float, play: bool, conn) -> None:
+def _students_process(port: int, clients: int, seconds: float, play: bool, conn) -> None:
     """Run every student in one asyncio loop; send back their records and this process's CPU time.
+
+    The class's clock starts when the server says (the wall time it sends once every session is
+    built): a class of 30 took longer to build than a fixed head start gave it, and the late builds
+    ran on the server's core during the first seconds of the class, counted as drag latency.
 
     The students run where the server does (a spawned process inherits its cores) and below it
     (STUDENTS_NICE): a class's browsers take no time from the simulations' core, and here they take
@@ -304,8 +313,14 @@ def _students_process(port: int, clients: int, seconds: float, start_at: float, 
 
     async def main():
         out, lags, stalls = {}, [], []
-        probe = asyncio.create_task(_loop_lag(start_at, start_at + seconds, lags, stalls))
-        await asyncio.gather(*(_student(i, port, seconds, start_at, play, out) for i in range(clients)))
+        start = asyncio.get_running_loop().run_in_executor(None, lambda: conn.recv()["start_at"])
+
+        async def lag_probe():
+            start_at = await asyncio.shield(start)
+            await _loop_lag(start_at, start_at + seconds, lags, stalls)
+
+        probe = asyncio.create_task(lag_probe())
+        await asyncio.gather(*(_student(i, port, seconds, start, play, out) for i in range(clients)))
         probe.cancel()
         await asyncio.gather(probe, return_exceptions=True)
         return out, lags, stalls
@@ -334,6 +349,28 @@ async def _loop_lag(start: float, end: float, lags: list, stalls: list) -> None:
 
 # --------------------------------------------------------------------------------------------------
 # The command
+
+
+def _thread_cpu() -> dict[str, float]:
+    """CPU time so far [s] of each live thread of this process, by name (threads of one name summed):
+    where the server's core goes (the drag thread, the motion thread, the frame drawer, viser's event
+    loop, the session builds)."""
+    out: dict[str, float] = {}
+    for thread in threading.enumerate():
+        try:
+            seconds = time.clock_gettime(time.pthread_getcpuclockid(thread.ident))
+        except (AttributeError, OSError, TypeError):  # not on this platform, or the thread has ended
+            continue
+        name = thread.name.split("-")[0] if thread.name.startswith("Thread-") else thread.name
+        name = "ThreadPoolExecutor" if name.startswith("ThreadPoolExecutor") else name.rstrip("_0123456789")
+        out[name] = out.get(name, 0.0) + seconds
+    return out
+
+
+def _cpu_by_thread(before: dict[str, float], after: dict[str, float], top: int = 8) -> list:
+    """[name, CPU seconds between `before` and `after`] of the busiest thread names, busiest first."""
+    spent = {name: after[name] - before.get(name, 0.0) for name in after}
+    return [[name, seconds] for name, seconds in sorted(spent.items(), key=lambda kv: -kv[1])[:top] if seconds > 0]
 
 
 def _stats(values) -> dict:
@@ -416,15 +453,24 @@ def _class_run(app, clients: int, seconds: float, scene_id: str, simulations: st
     """
     ctx = mp.get_context("spawn")
     parent, child = ctx.Pipe()
-    # The students connect first (the server builds a session for each); the clock of dragging and
-    # simulating then starts for everyone at once.
-    start_at = time.time() + 3.0 + 0.15 * clients
+    before = set(app.sessions)  # the tabs of an earlier run, perhaps still closing
     proc = ctx.Process(target=_students_process,
-                       args=(app.port, clients, seconds, start_at, simulations == "app", child), daemon=True)
+                       args=(app.port, clients, seconds, simulations == "app", child), daemon=True)
     cpu0 = time.process_time()
+    threads0 = None  # each server thread's CPU at the start of the class's clock
     proc.start()
-    watch = _AppSimulationWatch(time.perf_counter() + start_at - time.time())
     try:
+        # The students connect first (the server builds a session for each); the clock of dragging
+        # and simulating starts for everyone at once, when every session is built (or BUILD_TIMEOUT).
+        built_by = time.time() + BUILD_TIMEOUT
+        while time.time() < built_by and proc.is_alive():
+            new = set(app.sessions) - before
+            if len(new) >= clients and app.session_count() == len(app.sessions):
+                break
+            time.sleep(0.1)
+        start_at = time.time() + 1.0 + 0.02 * clients  # the last students see their page go quiet
+        parent.send({"start_at": start_at})
+        watch = _AppSimulationWatch(time.perf_counter() + start_at - time.time())
         seen = {}  # every session seen: a session leaves app.sessions when its student disconnects
         deadline = start_at + seconds + 90.0
         steal = []  # (s into the run, each CPU's steal time so far [s])
@@ -433,6 +479,9 @@ def _class_run(app, clients: int, seconds: float, scene_id: str, simulations: st
                 seen[id(session)] = session
             now = time.time()
             if start_at < now < start_at + seconds:
+                if threads0 is None:
+                    threads0, cpu_at_start = _thread_cpu(), time.process_time()
+                threads1, cpu_at_end = _thread_cpu(), time.process_time()
                 steal.append((now - start_at, _steal_seconds()))
                 if simulations == "app":
                     watch.sample(list(seen.values()))
@@ -465,7 +514,9 @@ def _class_run(app, clients: int, seconds: float, scene_id: str, simulations: st
         "unanswered": sum(s["unanswered"] for s in records),
         "notifications": {k: sum(s["notifications"].get(k, 0) for s in records)
                           for k in sorted({k for s in records for k in s["notifications"]})},
-        "cpu_seconds": {"server_process": server_cpu, "students_process": students["cpu_s"]},
+        "cpu_seconds": {"server_process": server_cpu, "students_process": students["cpu_s"],
+                        "server_while_students_worked": cpu_at_end - cpu_at_start if threads0 else None,
+                        "server_threads": _cpu_by_thread(threads0, threads1) if threads0 else []},
         "students_loop_lag": _stats(students["loop_lag_s"]),
         "students_loop_stalls_at": _losses(students["loop_stalls_at_s"]),
         "errors": errors[:20], "error_count": len(errors),
@@ -601,11 +652,27 @@ def load_test(clients: int, seconds: float, scene_id: str = "jig_hand", probe: b
         if probe and app.sim_pool is not None:
             try_seconds = 3.0 if seconds >= 20 else 1.5
             limit = max(8 * clients, 8) if seconds >= 20 else max(clients, 4)
+            # The class's tabs close after their students leave, and their simulations with them; a
+            # worker far behind takes a while to serve the closes. Until then it still steps them,
+            # and the probe measured the class, not itself (its 1 or 2 "simultaneous simulations").
+            waited, left = _wait_for_no_simulations(app, DRAIN_TIMEOUT)
             report["capacity"] = probe_capacity(app.sim_pool, scene_id, try_seconds, min(limit, CAPACITY_LIMIT))
+            report["capacity"].update(waited_for_the_class_s=waited, class_simulations_left=left)
         return report
     finally:
         if app is not None:
             app.stop()
+
+
+def _wait_for_no_simulations(app, timeout: float) -> tuple[float, int]:
+    """Wait (at most `timeout` s) until the app has no session and its workers no simulation; return
+    (seconds waited, simulations the workers still held)."""
+    t0 = time.perf_counter()
+    while True:
+        left = app.sim_pool.worker_simulation_count() if app.sim_pool is not None else 0
+        if (left == 0 and app.session_count() == 0) or time.perf_counter() - t0 > timeout:
+            return time.perf_counter() - t0, left
+        time.sleep(0.2)
 
 
 _TITLES = {"drag_only": "dragging only",
@@ -641,8 +708,11 @@ def format_report(r: dict) -> str:
             f"the server: {p['drags_dropped_by_server']})",
             *(["  notifications: " + ", ".join(f"{k} x{v}" for k, v in p["notifications"].items())]
               if p["notifications"] else []),
-            f"  CPU: server process {p['cpu_seconds']['server_process']:.1f} s, students process "
-            f"{p['cpu_seconds']['students_process']:.1f} s",
+            f"  CPU: server process {p['cpu_seconds']['server_process']:.1f} s (from the students' start, "
+            f"{p['cpu_seconds']['server_while_students_worked'] or 0.0:.1f} s of it in the {p['seconds']:g} s "
+            f"they worked), students process {p['cpu_seconds']['students_process']:.1f} s",
+            "  server CPU by thread while they worked: " + ", ".join(
+                f"{name} {seconds:.2f} s" for name, seconds in p["cpu_seconds"]["server_threads"]),
             f"  students' own event-loop lag (in every latency above): {ms(p['students_loop_lag'])}",
         ]
         if p["students_loop_stalls_at"]:
@@ -701,6 +771,10 @@ def _capacity_line(c: dict, workers: int) -> str:
     if c.get("by_cpu") is not None:
         line += (f"; the workers' CPU alone would allow about {c['by_cpu']}; frames that waited for their "
                  f"core (the machine, not the simulations): {c['stalls']}")
+    if c.get("waited_for_the_class_s") is not None:
+        line += f"; it began {c['waited_for_the_class_s']:.1f} s after the class, once its simulations were closed"
+        if c.get("class_simulations_left"):
+            line += f" (NOT all: {c['class_simulations_left']} still in the workers)"
     return line
 
 
