@@ -164,7 +164,10 @@ def test_load_in_short_mode(capsys):
         assert 0 < run["drag_latency"]["median_ms"] <= run["drag_latency"]["p95_ms"], name
         assert run["server_refresh"]["n"] >= 0.5 * drags, name  # the server drew them (merged ones once)
         lag = run["students_loop_lag"]  # the probe of the students' own delay ran through the run
-        assert lag["n"] > 0.2 * run["seconds"] / load.LAG_PROBE and lag["median_ms"] >= 0.0, name
+        # Each probe takes at most LAG_PROBE plus the largest lag: running throughout, it took at least
+        # half the samples that allows (a busy host lags the students' loop, and it samples less).
+        longest = load.LAG_PROBE + lag["max_ms"] / 1e3
+        assert lag["n"] > 0.5 * run["seconds"] / longest and lag["median_ms"] >= 0.0, name
         stalls = run["students_loop_stalls_at"]  # its lags of LOOP_STALL or more, dated
         assert all(0.0 <= t <= run["seconds"] + 1.0 for t, _ in stalls), name
         assert sum(n for _, n in stalls) <= lag["n"], name
@@ -179,7 +182,10 @@ def test_load_in_short_mode(capsys):
     assert sims["simulations"] >= 3 and sims["simulation_min_real_time_fraction"] > 0
     frames = sims["worker_frames"]  # every frame of the worker (its own log), and when runs lost real time
     wall = frames["wall"]
-    assert frames["n"] == wall["n"] > 0.5 * 30 * sims["seconds"] / 2  # ~30 a second for most of the run
+    # ~30 a second for most of the run, fewer when the worker waits for its core: a frame starts at
+    # most its wall time, its serving and its late start after the one before.
+    period = 1.0 / 30 + (wall["max_ms"] + frames["serving"]["max_ms"] + frames["late"]["max_ms"]) / 1e3
+    assert frames["n"] == wall["n"] > 0.5 * sims["seconds"] / period
     assert 0 < wall["median_ms"] <= wall["p95_ms"] <= wall["max_ms"]
     per_step = frames["cpu_per_step_us"]
     assert 0 < per_step["median"] <= per_step["p99"] <= per_step["max"]
