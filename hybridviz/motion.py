@@ -290,7 +290,9 @@ class _Environment:
     """
 
     def __init__(self, mechanism: Mechanism):
-        self.mechanism = mechanism
+        # A proxy, not the mechanism: the cache of environments is keyed weakly by the mechanism, and
+        # a value holding its key would keep every tab's mechanism alive for good.
+        self.mechanism = weakref.proxy(mechanism)
         scene = mechanism.scene
         self.slides = []  # (column, contact, feature)
         for contact in scene.contacts:

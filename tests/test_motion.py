@@ -349,3 +349,17 @@ def test_the_environment_poses_every_body_where_the_independent_kinematics_puts_
             np.testing.assert_allclose(segments[i, 0], origin, atol=1e-9)
             np.testing.assert_allclose(segments[i, 1], origin + link.length * np.array([math.cos(theta), math.sin(theta)]),
                                        atol=1e-9)
+
+
+def test_the_environments_of_mechanisms_no_longer_used_are_freed():
+    """The environment cache must not keep a tab's mechanism alive once the tab has gone."""
+    import gc
+    import weakref
+
+    mech = Mechanism(load_scene("jig_hand"))
+    motion.environment_crossing(mech, mech.q_start)
+    assert mech in motion._ENVIRONMENTS
+    gone = weakref.ref(mech)
+    del mech
+    gc.collect()
+    assert gone() is None
