@@ -14,7 +14,7 @@ import pytest
 from hybridviz.sim import batch, batch_kinematics, compiled, control, shared_space
 
 from hybridviz.tools import bench
-from hybridviz.analysis import Settings
+from hybridviz.analysis import Settings, analyze
 from hybridviz.sim.control import Controller, reference_pose
 from hybridviz.errors import HybridvizError
 from hybridviz.mechanism import PLANAR_ROWS, Mechanism
@@ -734,3 +734,106 @@ def test_frames_of_the_same_choices_share_the_member_arrays_and_spaces(monkeypat
     for i, (sim, other) in enumerate(zip(batched, alone)):
         _assert_same_runs(sim.records, other.records, f"simulation {i}")
         _assert_same_state(sim, other, f"simulation {i}")
+
+
+GRASP_AND_HOLE = """title = "Grasp and hole"
+description = "A random scene of tests/scenes_strategy.py: W^T E_f square, not symmetric."
+
+[[robots]]
+name = "arm0"
+base = [0.0, 0.0]
+base_angle = 0.0
+links = [
+    { name = "arm0_j0", length = 0.5, mass = 1.9331838360904519, q = 0.0 },
+    { name = "arm0_j1", length = 0.8626569781471773, mass = 1.5859850070531272, q = -1.2069024905436532 },
+    { name = "arm0_j2", length = 0.8799052494227466, mass = 1.625226523793111, q = -1.320705971389303 },
+    { name = "arm0_j3", length = 0.8023286311430977, mass = 2.2950138472075987, q = -1.6123392228480689 },
+    { name = "arm0_j4", length = 0.43319133043676433, mass = 0.5, q = -0.8393146784773668 },
+]
+
+[[robots]]
+name = "arm1"
+base = [1.0655901193183626, 0.653353324918338]
+base_angle = -2.2414809851150244
+links = [
+    { name = "arm1_j0", length = 0.8340010146699115, mass = 1.0, q = 0.0 },
+    { name = "arm1_j1", length = 0.3671427805912227, mass = 1.6455099056406823, q = -0.9001116684747691 },
+]
+
+[end_effector]
+robot = "arm0"
+link = "arm0_j4"
+point = [0.566651705618044, 0.0]
+
+[[features]]
+name = "hole1"
+type = "hole"
+point = [-0.19733976221663496, -0.09209245216538575]
+direction = [0.2637167952612172, 0.9646001513047534]
+depth = 0.1
+
+[[attachments]]
+name = "peg1"
+role = "peg"
+robot = "arm0"
+link = "arm0_j4"
+shape = "segment"
+start = [0.43319133043676433, 0.0]
+end = [0.566651705618044, 0.0]
+
+[[contacts]]
+name = "c0"
+type = "grasp"
+at = { robot = "arm0", link = "arm0_j0", point = [0.18009695019772604, 0.0], angle = 3.141592653589793 }
+other = { robot = "arm1", link = "arm1_j1", point = [0.3671427805912227, 0.0] }
+
+[[contacts]]
+name = "c1"
+type = "hole"
+at = { robot = "arm0", link = "arm0_j4", point = [0.566651705618044, 0.0], angle = 0.0 }
+feature = "hole1"
+
+[defaults]
+essential_position = ["x"]
+essential_force = ["c0.fx", "c0.fy", "c0.mz", "c1.fx", "c1.mz"]
+contact_force = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+dr = [0.02, 0.01, 0.0]
+
+[task]
+duration = 2.0
+waypoints = [[0.02, 0.0, 0.0]]
+force = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+settle = 0.5
+"""
+"""Two contacts (a grasp on the first link, a peg in an inclined hole) found by tests/scenes_strategy.py:
+five essential forces on the five wrenches that load no passive joint, so the force filter is constant,
+J_c^T W (E_f^T W)^-1 E_f^T, with V = W^T E_f square and not symmetric (every single-contact scene's is)."""
+
+
+def test_a_constant_force_filter_of_an_unsymmetric_V_is_eq_30(tmp_path):
+    """The constant force filter against the analysis's F_f of eq. (30), and a lock-step of three
+    simulations against each alone (the transpose of V took the lock-step 1e-5 off from its third call)."""
+    (tmp_path / "grasp_and_hole.toml").write_text(GRASP_AND_HOLE)
+    scene = load_scene("grasp_and_hole", tmp_path)
+    sims = [Simulation(scene, record_every=1) for _ in range(3)]
+    group = batch._Group(sims, [1] * 3)
+    V, M_f = group._force_filter(sims[0]._controller.E_f)
+    assert V.shape[0] == V.shape[1] and np.abs(V - V.T).max() > 0.1  # the case this test is for
+    mechanism = sims[0].mechanism
+    J_t, J_c = mechanism.jacobians(mechanism.q_start)
+    F_f = analyze(mechanism, mechanism.q_start, np.zeros(3), Settings.from_scene(scene)).F_f
+    assert np.allclose(J_c.T @ M_f, F_f @ J_c.T, rtol=0, atol=1e-9)
+    alone = [Simulation(scene, record_every=1) for _ in range(3)]
+    for i, (a, b) in enumerate(zip(sims, alone)):
+        a.set_target_offset([0.002 * i, -0.001 * i, 0.0])
+        b.set_target_offset([0.002 * i, -0.001 * i, 0.0])
+    for _ in range(3):
+        assert batch._group_key(sims[0], 40) is not None
+        results = batch.step_many(sims, [40] * 3)
+        assert not any(isinstance(r, Exception) for r in results), results
+        _alone(alone, [40] * 3)
+    for sim, other in zip(sims, alone):
+        x, y = sim.series(), other.series()
+        for key in ("q", "tau", "contact_force"):
+            scale = max(float(np.max(np.abs(y[key]))), 1.0)
+            assert np.max(np.abs(x[key] - y[key])) <= 1e-9 * scale, key

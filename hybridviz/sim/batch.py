@@ -107,12 +107,9 @@ def _group_key(sim: Simulation, count) -> tuple | None:
             or np.any(controller.passive[:controller.n_robot])
             or controller._moving or controller.task_rank < 3
             or controller.mode == "selection"
-            or len(sim.mechanism.scene.contacts) > 1
             or kinematics_of(sim.mechanism, controller) is None):
         return None  # (a moving feature, fewer joints than task coordinates, Raibert-Craig's I - S from
-        # each one's essential motions: the controller's own step, as Controller._update_reference has them;
-        # several contacts: an arm braced on its first link and in a hole left its own step by 1e-5 from
-        # the third lock-step, a defect not yet found, so such simulations step alone)
+        # each one's essential motions: the controller's own step, as Controller._update_reference has them)
     axes = controller.essential_axes
     if axes is not None and len(set(axes)) == len(axes):  # axes of the task frame: any mix (masks)
         return (sim.scene, controller.mode)
@@ -372,7 +369,7 @@ class _Group:
             if V.shape[1] == 0:
                 M_f = np.zeros((self.k3, self.k3))
             elif V.shape[0] == V.shape[1] and np.linalg.cond(V, 1) <= control.FAST_COND_LIMIT:
-                M_f = W @ np.linalg.solve(V, E_f.T)
+                M_f = W @ np.linalg.solve(V.T, E_f.T)  # W (E_f^T W)^-1 E_f^T: V^T, not V (eq. (30))
             known = self.kin.constants[key] = (V, M_f)
         return known
 
