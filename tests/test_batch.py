@@ -284,6 +284,7 @@ CASES = [  # scene, mode, first choice, the choice set mid-run (None: the scene'
     ("peg_in_hole", "west_asada", None, (None, ("fx",))),
     ("peg_in_hole", "p_ap", (None, ("fx",)), None),
     ("peg_in_hole", "selection", None, None),
+    ("peg_in_hole", "selection", None, ((), None)),  # I - S follows the essential motions mid-run
     ("peg_in_hole", "no_force", None, None),
     ("two_robot_grasp", "west_asada", None, (("x", "y"), None)),
     ("two_robot_grasp", "west_asada", (("x",), None), None),
@@ -420,8 +421,10 @@ def test_mixed_choices_step_in_one_lock_step_as_each_alone(mix, mode, monkeypatc
     if mode != "selection":  # Raibert-Craig's I - S follows the essential motions: equal choices group
         assert sizes == [5, 4, 5, 5], "every call one lock-step of all the simulations it steps"
         assert stepped_alone == [], "no simulation stepped alone"
-    else:  # Raibert-Craig's I - S follows each one's essential motions: each steps on its own
-        assert sizes == [], "selection steps each simulation with Simulation.step"
+    else:  # Raibert-Craig's I - S follows the essential motions: equal essential motions group
+        # (y for four, none for ((), ("fx",)): a group of each a call; the second call steps three y ones)
+        assert sizes == [4, 1, 3, 1, 4, 1, 4, 1], "one lock-step a call and choice of essential motions"
+        assert stepped_alone == [], "no simulation stepped alone"
     schedule(alone, _alone)
     schedule(reference, _alone)
     for i, (sim, other, ref) in enumerate(zip(batched, alone, reference)):

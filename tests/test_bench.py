@@ -290,6 +290,13 @@ def test_bench_skips_a_broken_scene_file_and_times_the_rest(capsys, monkeypatch,
     assert [s["scene"] for s in report["structures"]] == ["arm4_jig", "arm4_hole", "two_robots_3_2"]
     for s in report["structures"]:
         assert 0 < s["control_step"]["median_us"] <= s["control_step"]["p95_us"]
+        assert 0 < s["class_step"]["per_simulation_us"]["median"] <= s["class_step"]["per_simulation_us"]["p95"]
+    # no silent gaps: each row says which path steps it; the 4-link arm in a hole has two allowable motions
+    # and one essential (y), an arbitrary self-motion the float path's square K does not cover
+    paths = {s["scene"]: (s["path"], s["lockstep"]) for s in report["structures"]}
+    assert paths["arm4_jig"] == ("fast path on", "lock-step"), paths
+    assert paths["arm4_hole"][0].startswith("reference path"), paths
+    assert report["scenes"][0]["control_path"] == "fast path on" and report["scenes"][0]["lockstep"] == "lock-step"
     cmd = report["simulate_command"]
     assert cmd["simulated_s"] == 20.0 and cmd["real_time_factor"] == pytest.approx(20.0 / cmd["wall_s"])
     assert cmd["npz_kib"] > cmd["json_kib"] > 0

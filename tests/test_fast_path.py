@@ -45,7 +45,7 @@ def _uncovered_for_a_stated_reason(sim: Simulation) -> bool:
 
 
 @settings(max_examples=10, **_SETTINGS)
-@given(case=scene_cases(), mode=st.sampled_from(["west_asada", "p_ap", "no_force"]), size=st.sampled_from([1, 3]),
+@given(case=scene_cases(), mode=st.sampled_from(["west_asada", "p_ap", "no_force", "selection"]), size=st.sampled_from([1, 3]),
        seed=st.integers(0, 2**32 - 1))
 def test_lockstep_control_step_equals_the_reference_on_random_scenes_and_states(loops, case, mode, size, seed):
     """One lock-step control step from random states (angles near the start, rates, force readings, a

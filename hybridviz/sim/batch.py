@@ -100,18 +100,36 @@ def _step_one(sim: Simulation, count: int) -> StepRecord | Exception:
         return exc
 
 
+def alone_reason(sim: Simulation) -> str | None:
+    """Why the lock-step leaves `sim` to its own ``Simulation.step``, in a few words, or None (it covers it).
+
+    A moving feature, fewer joints than task coordinates and Raibert-Craig's force command carried from a
+    contact away from the end effector have the controller's own step, as ``Controller._update_reference``
+    has them (under selection the lock-step groups equal essential motions only: ``I - S`` follows them); the
+    batched kinematics cover planar revolute robots with virtual slides and pivots, all robot joints active.
+    """
+    controller = sim._controller
+    why = ("the reference path (fast=False)" if not sim.fast else
+           "its filters are overridden" if "filters" in controller.__dict__ else
+           "a passive robot joint" if np.any(controller.passive[:controller.n_robot]) else
+           "a moving feature" if controller._moving else
+           "fewer joints than task coordinates" if controller.task_rank < 3 else
+           "selection with the contact away from the end effector" if (
+               controller.mode == "selection" and not controller._selection_at_ee) else None)
+    if why is None and kinematics_of(sim.mechanism, controller) is None:
+        why = "kinematics the lock-step does not batch"
+    return why
+
+
 def _group_key(sim: Simulation, count) -> tuple | None:
     """Return what must be equal for simulations to step together, or None (step it alone)."""
+    if int(count) != count or count < 1 or alone_reason(sim) is not None:
+        return None
     controller = sim._controller
-    if (not sim.fast or "filters" in controller.__dict__ or int(count) != count or count < 1
-            or np.any(controller.passive[:controller.n_robot])
-            or controller._moving or controller.task_rank < 3
-            or controller.mode == "selection"
-            or kinematics_of(sim.mechanism, controller) is None):
-        return None  # (a moving feature, fewer joints than task coordinates, Raibert-Craig's I - S from
-        # each one's essential motions: the controller's own step, as Controller._update_reference has them)
     axes = controller.essential_axes
-    if axes is not None and len(set(axes)) == len(axes):  # axes of the task frame: any mix (masks)
+    if axes is not None and len(set(axes)) == len(axes):  # axes of the task frame: any mix (masks) ...
+        if controller.mode == "selection":  # ... of forces: I - S follows the essential motions
+            return (sim.scene, controller.mode, controller.settings.essential_position)
         return (sim.scene, controller.mode)
     return (sim.scene, controller.mode, _choice(controller))  # general directions: equal choices only
 
@@ -990,6 +1008,8 @@ class _Group:
             integral = np.where(in_contact > 0.5, integral + error * dt, integral)
         new["integral"] = integral
         wrench = f_target + kf * error + ki * integral
+        if self.mode == "selection":  # J_t^T S w, whatever F_f is (on the peg with y essential they agree)
+            return self._force(st, J_t, J_c, wrench)
         if self.slice_JM is not None:  # F_f J_c^T w = J_c^T M_f w
             return _mv(out[:, self.slice_JM].reshape(len(f_m), self.nr, -1), wrench), True
         if "M_fT" in st:  # a mixed group whose members all have a constant one: (M_f w)^T J_cr

@@ -233,13 +233,13 @@ class Controller:
         self._force = np.array(scene.task.force, dtype=float)
         self.fast = fast
         self._fast = None  # the fast path's structure (control_fast.FastPath), or None
-        self.fast_note = "fast path off (fast=False)"
+        self._structure_note = "fast path off (fast=False)"
         if fast:
             try:
                 self._fast = FastPath(self)
-                self.fast_note = "fast path on"
+                self._structure_note = "fast path on"
             except NotCovered as why:
-                self.fast_note = f"reference path: {why}"
+                self._structure_note = f"reference path: {why}"
         self._configure_fast()
         self.reset()
 
@@ -561,6 +561,9 @@ class Controller:
         """Build the fast step of the current mode and essential variables (None: the reference path)."""
         self._fast_step = None if self._fast is None else self._fast.step_for(self)
         self._fast_mode = None if self._fast_step is None else self.mode
+        self.fast_note = (self._structure_note if self._fast is None or self._fast_step is not None else
+                          f"reference path: the closed forms do not cover {self.mode} with these essential "
+                          "variables")
 
     def step_values(self, t: float, theta: list, theta_dot: list, f_measured: list, in_contact: bool):
         """One control step on floats: what :meth:`update` returns, as lists and floats.

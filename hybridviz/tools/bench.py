@@ -385,8 +385,13 @@ def bench_control(scene_id: str, repetitions: int) -> dict:
     controller_part, plant_part = _step_parts(scene_id, steps)
     loop_fast, loop_naive = _interleaved(_control_loop(scene_id, False), _control_loop(scene_id, True),
                                          min(steps, 3000))
+    from hybridviz.sim.batch import alone_reason
+
+    alone = alone_reason(sim)
     return {
         "class_step": bench_class_step(scene, repetitions),
+        "control_path": sim._controller.fast_note,
+        "lockstep": "lock-step" if alone is None else f"each alone: {alone}",
         "control_step": _figure(fast, None),
         "controller_step": _figure(controller_part, None),
         "plant_step": _figure(plant_part, None),
@@ -488,7 +493,10 @@ SIMULATE_SECONDS = 20.0  # the simulated seconds of the timed ``simulate`` comma
 
 
 def bench_structure(label: str, path, repetitions: int) -> dict:
-    """Return the median and p95 of ``Simulation.step(1)`` [us] for the scene file at `path`, and its path."""
+    """Return the median and p95 of ``Simulation.step(1)`` [us] for the scene file at `path`, the path that
+    runs it (the float path, or the reference and why), a class's CPU per simulation-step (as
+    :func:`bench_class_step`) and whether the lock-step covers it (or why each steps alone)."""
+    from hybridviz.sim.batch import alone_reason
     from hybridviz.sim.plant import Simulation
 
     scene = load_scene(path)
@@ -503,8 +511,11 @@ def bench_structure(label: str, path, repetitions: int) -> dict:
         times.append(clock() - t0)
         if sim.t > scene.task.duration + scene.task.settle:
             sim.reset()
+    alone = alone_reason(sim)
     return {"label": label, "scene": scene.id, "joints": sim.mechanism.n, "contacts": sim.mechanism.n_contacts,
-            "control_step": _stats(times), "path": sim._controller.fast_note}
+            "control_step": _stats(times), "path": sim._controller.fast_note,
+            "class_step": bench_class_step(scene, min(repetitions, 100)),
+            "lockstep": "lock-step" if alone is None else f"each alone: {alone}"}
 
 
 def bench_simulate_command(seconds: float = SIMULATE_SECONDS) -> dict:
@@ -587,13 +598,16 @@ def format_report(report: dict) -> str:
             row = f"  {label:<36}{f['median_us']:>11.1f}{f['p95_us']:>11.1f}"
             if nv is not None:
                 row += f"{nv['median_us']:>12.1f}{nv['p95_us']:>12.1f}{fig['ratio_median']:>7.1f}x"
+            elif key == "control_step" and r.get("control_path"):
+                row += f"   {r['control_path']}"
             lines.append(row)
         cls = r.get("class_step")
         if cls is not None:
             per = cls["per_simulation_us"]
             lines.append(f"  {'class: ' + str(cls['tabs']) + ' tabs in lock-step [us/sim]':<36}"
                          f"{per['median']:>11.1f}{per['p95']:>11.1f}   CPU per simulation-step, "
-                         f"{cls['real_time_simulations_per_core']:.0f} real-time simulations a core")
+                         f"{cls['real_time_simulations_per_core']:.0f} real-time simulations a core"
+                         + (f" ({r['lockstep']})" if r.get("lockstep") else ""))
         rtf = r.get("real_time_factor")
         if rtf is not None:
             lines.append(f"  {'real-time factor (dt/step)':<36}{rtf['median']:>11.1f}{rtf['p95']:>11.1f}"
@@ -607,11 +621,15 @@ def format_report(report: dict) -> str:
     for skipped in report.get("skipped", []):
         lines.append(f"scene {skipped['scene']} skipped: {skipped['error']}")
     if report.get("structures"):
-        lines.append("other structures: control step, Simulation.step [us]")
+        lines.append("other structures: control step, Simulation.step [us]; class of "
+                     f"{CLASS_TABS} tabs, CPU per simulation-step [us]")
         for st in report["structures"]:
             f = st["control_step"]
             lines.append(f"  {st['label'] + ' (' + str(st['joints']) + ' joints)':<36}{f['median_us']:>11.1f}"
                          f"{f['p95_us']:>11.1f}   {st['path']}")
+            per = st.get("class_step", {}).get("per_simulation_us")
+            if per is not None:
+                lines.append(f"  {'  class':<36}{per['median']:>11.1f}{per['p95']:>11.1f}   {st['lockstep']}")
     cmd = report.get("simulate_command")
     if cmd is not None:
         lines.append(f"{cmd['command']}: {cmd['wall_s']:.2f} s from start to files written, "
