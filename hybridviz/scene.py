@@ -7,6 +7,7 @@ what was expected. The fields are annotated in ``scenes/jig_hand.toml``; convent
 from __future__ import annotations
 
 import math
+import re
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -162,6 +163,7 @@ class Scene:
     gravity: tuple[float, float] = (0.0, -9.81)
     dt: float = 0.001
     closure_limit: float = CLOSURE_LIMIT  # [rad] see CLOSURE_LIMIT
+    lesson: str | None = None  # the id of the lesson (lessons/ID.toml) the Lesson button opens first
     source: str = ""
 
     def robot(self, name: str) -> Robot:
@@ -270,6 +272,10 @@ def _build_scene(f: Fields, scene_id: str, source: str) -> Scene:
     dt = f.number("dt", default=0.001, minimum=DT_RANGE[0], maximum=DT_RANGE[1], unit="s")
     closure_limit = f.number("closure_limit", default=CLOSURE_LIMIT, positive=True, maximum=math.pi,
                              unit="rad")
+    lesson = f.string("lesson", max_length=64) if "lesson" in f.raw else None
+    if lesson is not None and not re.fullmatch(r"[A-Za-z0-9_-]+", lesson):
+        raise FieldError("lesson", f"expected a lesson's id (the name of its file in lessons/ without .toml), "
+                                   f"got {lesson!r}")
 
     robots = tuple(_robot(r) for r in f.tables("robots", max_count=MAX_ROBOTS))
     _unique([r.name for r in robots], "robots", "robot")
@@ -321,7 +327,7 @@ def _build_scene(f: Fields, scene_id: str, source: str) -> Scene:
         features=features, attachments=attachments, contacts=contacts,
         essential_position=essential_position, essential_force=essential_force,
         contact_force=contact_force, dr=dr, task=task, control=control, gravity=gravity, dt=dt,
-        closure_limit=closure_limit, source=source,
+        closure_limit=closure_limit, lesson=lesson, source=source,
     )
 
 

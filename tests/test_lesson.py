@@ -13,6 +13,7 @@ import pytest
 from hybridviz import feasibility, lesson, snapshot
 from hybridviz.analysis import Settings, analyze
 from hybridviz.mechanism import Mechanism
+from hybridviz.errors import SceneError
 from hybridviz.scene import discover, load_scene, parse_scene
 
 SCENES = sorted(discover())
@@ -135,6 +136,17 @@ def test_a_scene_finds_its_lesson_first(shipped):
     assert all(shipped["paper"].fits(s) for s in SCENES)
     assert [x.id for x in lesson.lessons_for("jig_hand", shipped, named="paper")] == ["paper", "jig_hand"]
     assert [x.id for x in lesson.lessons_for("jig_hand", shipped, named="missing")] == ["jig_hand", "paper"]
+
+
+def test_a_scene_file_names_its_lesson(shipped):
+    jig = load_scene(discover()["jig_hand"])
+    assert jig.lesson == "jig_hand"
+    text = discover()["jig_hand"].read_text().replace('lesson = "jig_hand"', 'lesson = "paper"')
+    named = parse_scene(text, "jig_hand")
+    assert [x.id for x in lesson.lessons_for(named.id, shipped, named=named.lesson)] == ["paper", "jig_hand"]
+    assert parse_scene(text.replace('lesson = "paper"', ""), "jig_hand").lesson is None
+    with pytest.raises(SceneError, match=r"field 'lesson': expected a lesson's id .* got '\.\./etc'"):
+        parse_scene(text.replace('lesson = "paper"', 'lesson = "../etc"'), "jig_hand")
 
 
 def test_a_step_is_found_by_lesson_and_step_name(shipped):

@@ -112,7 +112,8 @@ class LessonPanel:
 
     # --------------------------------------------------------------------------------- opening
     def fitting(self) -> list[core.Lesson]:
-        return core.lessons_for(self.session.scene.id, self.lessons)
+        scene = self.session.scene
+        return core.lessons_for(scene.id, self.lessons, named=scene.lesson)
 
     def open(self, lesson_id: str | None = None, step_id: str | None = None) -> None:
         """Open the lesson (the scene's best, or `lesson_id`) on its first step (or `step_id`),
@@ -122,6 +123,10 @@ class LessonPanel:
             fitting = self.fitting()
             if self.problems:
                 s.notify("Some lessons did not load", "; ".join(self.problems))
+            if s.scene.lesson is not None and s.scene.lesson not in self.lessons:
+                s.notify("The scene's lesson is missing",
+                         f"the scene names lesson {s.scene.lesson!r}, which is not in lessons/: add "
+                         f"lessons/{s.scene.lesson}.toml or change the scene's lesson field")
             if not fitting:
                 raise core.LessonError(f"no lesson fits scene {s.scene.id!r}: add one to lessons/ with "
                                        f"scenes = [\"{s.scene.id}\"] or [\"*\"]")
