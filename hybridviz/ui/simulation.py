@@ -14,7 +14,7 @@ from collections import deque
 
 import numpy as np
 
-from hybridviz.analysis import POSITION_AXES, column_names
+from hybridviz.analysis import column_names
 from hybridviz.errors import HybridvizError
 from hybridviz.ui.panels import set_gui_prop
 from hybridviz.ui.workers import drag_queue, one_per_server
@@ -161,11 +161,11 @@ class SimulationPanel:
         E_f = np.array(settings.essential_force, dtype=float).reshape(-1, len(axes))
         if not len(E_f):
             E_f = np.eye(len(axes))[:2]
-        names = column_names(E_f, axes)
+        names = column_names(E_f, session.scene.force_directions())  # task-frame columns by name
         unit = lambda a: "N m" if a.split(".")[-1] == "mz" else "N"  # noqa: E731 - a moment is in N m
         force_names = [f"{a} [{unit(a)}]" for a in names] + [f"{a} target [{unit(a)}]" for a in names]
         error_names = [f"{a} error [{'mrad' if a == 'phi' else 'mm'}]"
-                       for a in column_names(settings.essential_position, POSITION_AXES)]
+                       for a in column_names(settings.essential_position, session.scene.position_directions())]
         error_names += ["target 0"] if error_names else []  # the error's target, drawn
         active = [i for i, j in enumerate(session.mechanism.joints) if j.active]
         torque_names = [f"τ {session.mechanism.joints[i].name}" for i in active]
@@ -232,9 +232,9 @@ class SimulationPanel:
         settings = self.sim.settings
         if self._essential_cache[0] is settings:
             return self._essential_cache[1]
-        position = ", ".join(column_names(settings.essential_position, POSITION_AXES)) or "none"
-        force_axes = self.session.scene.force_axis_names()
-        force = ", ".join(column_names(settings.essential_force, force_axes)) or "none"
+        scene = self.session.scene  # a task-frame column by its name (hole.axis), not its numbers
+        position = ", ".join(column_names(settings.essential_position, scene.position_directions())) or "none"
+        force = ", ".join(column_names(settings.essential_force, scene.force_directions())) or "none"
         text = f"essential position {position}, essential force {force}"
         if settings.inverse != "moore_penrose":  # the controller's filters are Moore-Penrose's
             text += "; Moore-Penrose inverses (your Inverse choice applies to the analysis only)"
