@@ -113,30 +113,37 @@ def test_a_ten_centimetre_upward_target_drag_during_a_jig_hand_run_does_not_dive
 
 
 def _boxes(page) -> dict:
+    """Screen boxes [px] (x0, y0, x1, y1): the control panel, the twist-space inset, the canvas, and
+    the arm with its ghosts (the world boxes of every visible part, projected, clipped to the canvas:
+    what is drawn)."""
     return page.evaluate("""() => {
         const m = window.__viserMutable, canvas = document.querySelector('canvas');
         const r = canvas.getBoundingClientRect();
-        const project = (name) => {
-            const o = m.nodeRefFromName[name];
-            if (!o) return null;
+        const project = (names) => {
             const pts = [];  // the corners of every visible part's world bounding box, on screen
-            o.updateWorldMatrix(true, true);
-            o.traverseVisible((c) => {
-                if (!c.geometry) return;
-                let box;
-                if (c.isInstancedMesh) { c.computeBoundingBox(); box = c.boundingBox.clone(); }
-                else { c.geometry.computeBoundingBox(); box = c.geometry.boundingBox.clone(); }
-                if (!box || box.isEmpty()) return;
-                box.applyMatrix4(c.matrixWorld);
-                for (const x of [box.min.x, box.max.x]) for (const y of [box.min.y, box.max.y])
-                    for (const z of [box.min.z, box.max.z]) {
-                        const v = box.min.clone().set(x, y, z); v.project(m.camera);
-                        pts.push([r.left + (v.x + 1) / 2 * r.width, r.top + (1 - v.y) / 2 * r.height]);
-                    }
-            });
+            for (const name of names) {
+                const o = m.nodeRefFromName[name];
+                if (!o || !o.visible) continue;
+                o.updateWorldMatrix(true, true);
+                o.traverseVisible((c) => {
+                    if (!c.geometry) return;
+                    let box;
+                    if (c.isInstancedMesh) { c.computeBoundingBox(); box = c.boundingBox.clone(); }
+                    else { c.geometry.computeBoundingBox(); box = c.geometry.boundingBox.clone(); }
+                    if (!box || box.isEmpty()) return;
+                    box.applyMatrix4(c.matrixWorld);
+                    for (const x of [box.min.x, box.max.x]) for (const y of [box.min.y, box.max.y])
+                        for (const z of [box.min.z, box.max.z]) {
+                            const v = box.min.clone().set(x, y, z); v.project(m.camera);
+                            pts.push([r.left + (v.x + 1) / 2 * r.width, r.top + (1 - v.y) / 2 * r.height]);
+                        }
+                });
+            }
             if (!pts.length) return null;
             const xs = pts.map(p => p[0]), ys = pts.map(p => p[1]);
-            return [Math.min(...xs), Math.min(...ys), Math.max(...xs), Math.max(...ys)];
+            const box = [Math.max(r.left, Math.min(...xs)), Math.max(r.top, Math.min(...ys)),
+                         Math.min(r.right, Math.max(...xs)), Math.min(r.bottom, Math.max(...ys))];
+            return box[0] < box[2] && box[1] < box[3] ? box : null;
         };
         let best = null;
         for (const el of document.querySelectorAll('div')) {  // the control panel: the widest box at the right
@@ -144,8 +151,12 @@ def _boxes(page) -> dict:
             if (b.width > 250 && b.width < 600 && b.height > 200 && b.right > window.innerWidth - 40 &&
                 b.left > window.innerWidth / 2 && (!best || b.width * b.height > best.width * best.height)) best = b;
         }
+        const inset = document.querySelector('svg[data-inset]');
+        const i = inset && inset.getBoundingClientRect();
         return {panel: best && [best.left, best.top, best.right, best.bottom],
-                inset: project('/twist'), arm: project('/mech')};
+                inset: i && i.width > 0 ? [i.left, i.top, i.right, i.bottom] : null,
+                canvas: [r.left, r.top, r.right, r.bottom],
+                arm: project(['/mech', '/ghost_allowable', '/ghost_filtered'])};
     }""")
 
 
@@ -167,6 +178,15 @@ def _overlap(a, b) -> bool:
     return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
 
 
+def _assert_apart(boxes, where) -> None:
+    assert boxes["panel"] and boxes["inset"] and boxes["arm"], (where, boxes)
+    assert not _overlap(boxes["panel"], boxes["inset"]), (where, boxes)
+    assert not _overlap(boxes["panel"], boxes["arm"]), (where, boxes)
+    assert not _overlap(boxes["inset"], boxes["arm"]), (where, boxes)
+    assert not _overlap(boxes["inset"], boxes["canvas"]) and not _overlap(boxes["panel"], boxes["canvas"]), \
+        (where, "the figure's canvas is beside the panels, never under them", boxes)
+
+
 @pytest.mark.parametrize("size", [(1280, 720), (1600, 900)])
 def test_the_panel_leaves_the_inset_and_the_arm_uncovered_and_tables_fit_or_scroll(tab, size):
     page, session = tab(size)
@@ -175,9 +195,16 @@ def test_the_panel_leaves_the_inset_and_the_arm_uncovered_and_tables_fit_or_scro
             session.set_scene(scene_id)
             session.reset_view()
         boxes = _settled_boxes(page)
-        assert boxes["panel"] and boxes["inset"] and boxes["arm"], boxes
-        assert not _overlap(boxes["panel"], boxes["inset"]), (scene_id, size, boxes)
-        assert not _overlap(boxes["panel"], boxes["arm"]), (scene_id, size, boxes)
+        _assert_apart(boxes, (scene_id, size))
+        canvas = boxes["canvas"]
+        arm = boxes["arm"]
+        assert arm[0] > canvas[0] + 1 and arm[2] < canvas[2] - 1, (scene_id, size, "the fitted view shows the whole arm", boxes)
+        assert size[0] - (canvas[2] - canvas[0]) < 720, "the canvas keeps most of the width"
+    # The first things a student does are on the first screen of the panel, without scrolling.
+    for name in ("Apply motion", "Reset arm"):
+        button = page.get_by_role("button", name=name, exact=True).bounding_box()
+        assert button and button["y"] + button["height"] <= size[1], name
+    assert page.get_by_role("checkbox", name="y", exact=True).first.bounding_box()["y"] < size[1]
     page.get_by_text("Matrices", exact=True).first.click()
     time.sleep(0.8)
     tables = page.evaluate("""() => [...document.querySelectorAll('[data-matrix-box]')].map(box => {
@@ -190,6 +217,34 @@ def test_the_panel_leaves_the_inset_and_the_arm_uncovered_and_tables_fit_or_scro
     for name, visible, content, overflow, right, parent_right in tables:
         assert visible >= content or overflow in ("auto", "scroll"), (name, visible, content, overflow)
         assert right <= parent_right + 1, f"{name} runs out of its panel"
+    page.get_by_text("Matrices", exact=True).first.click()
+
+
+def test_the_inset_stays_put_beside_the_arm_after_a_pan_a_zoom_and_three_applies(tab):
+    page, session = tab((1280, 720))
+    with session.lock:
+        session.set_scene("jig_hand")
+        session.reset_view()
+    before = _settled_boxes(page)
+    _assert_apart(before, "fitted")
+    canvas = before["canvas"]
+    cx, cy = (canvas[0] + canvas[2]) / 2, (canvas[1] + canvas[3]) / 2
+    page.mouse.move(cx, cy + 150)  # a pan (right-button drag) toward the inset, then a zoom in
+    page.mouse.down(button="right")
+    page.mouse.move(cx - 200, cy + 150, steps=10)
+    page.mouse.up(button="right")
+    page.mouse.wheel(0, -300)
+    time.sleep(0.5)
+    for _ in range(3):
+        with session.lock:
+            p, a = session.analysis.T_world_ee
+        session.drag(p[0] - 0.12, p[1] + 0.03, a, snap=True)
+        page.get_by_role("button", name="Apply motion", exact=True).click()
+        time.sleep(0.6)
+    after = _settled_boxes(page)
+    assert after["arm"] != before["arm"], "the pan and zoom moved the figure"
+    assert np.allclose(after["inset"], before["inset"], atol=1.0), "the inset keeps its place and size on screen"
+    _assert_apart(after, "after a pan, a zoom and three Applies")
 
 
 def test_no_plot_tick_label_is_clipped(tab):

@@ -6,6 +6,8 @@ when its inputs did not change (docs/design.md, "The browser app"). No method ma
 
 from __future__ import annotations
 
+import functools
+import html
 import math
 import threading
 
@@ -20,9 +22,9 @@ Z_ARROWS = 0.08
 VECTORS = (("dr", "dr", "dr"), ("dr_allowable", "dr'", "dr_allowable"), ("dr_filtered", "dr''", "dr_filtered"))
 MIN_ARROW = 1e-6  # [m] shorter arrows are hidden (a zero-length arrow has no direction)
 MIN_DRAWN = 0.12  # [m] the longest arrow is drawn at least this long (all three magnified together)
-LABEL_MERGE = 0.02  # [m] arrow tips closer than this share one label
-LABEL_LINE = 0.05  # [m] a label's height at the fitted zoom
-LABEL_CHAR = 0.022  # [m] a label character's width at the fitted zoom
+LABEL_MERGE_PX = 8.0  # [px] arrow tips closer than this on screen share one label
+GIZMO_SCALE = 0.28  # [m] the gizmo's handle length
+DEFAULT_PPM = 300.0  # [px/m] the zoom assumed until the browser reports its camera
 ARC_SEGMENTS = 24  # line segments per rotation arc
 GHOST_OPACITY = 0.35
 
@@ -340,8 +342,10 @@ class VectorArrows:
                                                 colors=colors.reshape(-1, 2, 3),
                                                 thickness=3.0, thickness_units="screen")
         self.labels = {key: scene_api.add_label(f"{root}/label_{key}", text, position=(0.0, 0.0, Z_ARROWS),
-                                                font_screen_scale=0.9, anchor="bottom-left", visible=False)
+                                                font_screen_scale=0.9, anchor="top-left", visible=False)
                        for key, text, _ in VECTORS}
+        self._ppm = DEFAULT_PPM
+        self._window = None  # (x0, y0, x1, y1) [m] the world on the canvas, once the browser said
         self._drawn: tuple | None = None  # the end-effector pose and vectors on the page
         self._shown: list[bool] | None = None  # which arrows are visible on the page
         self._allowed = True  # False while a simulation drives the arm
@@ -359,6 +363,7 @@ class VectorArrows:
             self.arcs.visible = True
 
     def update(self, analysis: Analysis) -> None:
+        """Draw dr, dr', dr'' of `analysis` at its end effector (nothing to do when unchanged)."""
         if not self._allowed:
             return
         p_ee, angle_ee = analysis.T_world_ee
@@ -379,7 +384,8 @@ class VectorArrows:
                 set_props(arrow, points=np.array([[[x0, y0, z], [x0 + vx, y0 + vy, z]]], dtype=np.float32))
             shown.append(visible)
             tips.append((x0 + vx, y0 + vy))
-        self._label_tips(shown, tips, magnify)
+        self._label_tips(shown, tips, magnify, (x0 + float(vectors[0][0]), y0 + float(vectors[0][1]),
+                                                angle_ee + float(vectors[0][2])))
         if shown != self._shown:  # viser's setter costs a few us even when nothing changes
             for arrow, visible in zip(self.arrows.values(), shown):
                 arrow.visible = visible
@@ -395,28 +401,58 @@ class VectorArrows:
         set_props(self.arcs, points=np.stack([pts[:, :-1], pts[:, 1:]], axis=2).reshape(-1, 2, 3))
         self._drawn = drawn
 
-    def _label_tips(self, shown: list[bool], tips: list[tuple[float, float]], magnify: float) -> None:
-        """One label at each visible tip; tips within LABEL_MERGE of an earlier one join its label."""
+    def set_view(self, ppm: float, window=None) -> bool:
+        """Tell the labels the view's zoom `ppm` (screen px per metre) and the part of the world on
+        the canvas, `window` (x0, y0, x1, y1) [m] or None; return whether they must be placed again
+        (the zoom changed by a few per cent, or the window by more than a label's height)."""
+        if not (math.isfinite(ppm) and ppm > 0.0):
+            return False
+        if window is not None:
+            window = tuple(float(v) for v in window)
+            if not all(math.isfinite(v) for v in window):
+                window = None
+        same_zoom = abs(ppm / self._ppm - 1.0) < 0.05
+        same_window = (window is None) == (self._window is None) and (window is None or max(
+            abs(a - b) for a, b in zip(window, self._window)) * ppm < LABEL_FONT_PX)
+        if same_zoom and same_window:
+            return False
+        self._ppm, self._window = float(ppm), window
+        self._drawn = None
+        return True
+
+    def _label_tips(self, shown: list[bool], tips: list[tuple[float, float]], magnify: float,
+                    gizmo: tuple[float, float, float]) -> None:
+        """One label at each visible tip (tips closer than LABEL_MERGE_PX share one), placed on screen
+        by :func:`place_labels` so that labels never overlap each other or the gizmo's handles,
+        at the view's zoom (labels keep their size on screen while the figure scales)."""
+        ppm = self._ppm
         texts: dict[int, list[str]] = {}
         for i, ((_, text, _), visible) in enumerate(zip(VECTORS, shown)):
             if not visible:
                 continue
-            near = next((j for j in texts if math.dist(tips[i], tips[j]) < LABEL_MERGE), None)
+            near = next((j for j in texts if math.dist(tips[i], tips[j]) * ppm < LABEL_MERGE_PX), None)
             texts.setdefault(i if near is None else near, []).append(text)
-        placed: list[tuple[float, float, int]] = []  # (x, y, characters) of the labels placed
+        order = sorted(texts)
+        strings = {i: " = ".join(texts[i]) + (f"  (×{magnify:.2g})" if magnify > 1.0 and i == 0 else "")
+                   for i in order}
+        # Screen frame: x right, y down, px; the gizmo's handles are obstacles (GIZMO_SCALE m long).
+        gx, gy, ga = gizmo
+        obstacles = []
+        for direction in (ga, ga + math.pi / 2.0):
+            ex, ey = gx + GIZMO_SCALE * math.cos(direction), gy + GIZMO_SCALE * math.sin(direction)
+            obstacles.append((min(gx, ex) * ppm - 3, -max(gy, ey) * ppm - 3, max(gx, ex) * ppm + 3, -min(gy, ey) * ppm + 3))
+        bounds = None
+        if self._window is not None:
+            x0, y0, x1, y1 = self._window
+            bounds = (x0 * ppm, -y1 * ppm, x1 * ppm, -y0 * ppm)
+        boxes = place_labels([(tips[i][0] * ppm, -tips[i][1] * ppm) for i in order],
+                             [label_size(strings[i]) for i in order], obstacles=obstacles, bounds=bounds, gap=6.0)
         for i, (key, _, _) in enumerate(VECTORS):
             label = self.labels[key]
             if i in texts:
-                text = " = ".join(texts[i]) + (f"  (×{magnify:.2g})" if magnify > 1.0 and i == 0 else "")
-                set_props(label, text=text)
-                x, y = tips[i][0] + 0.012, tips[i][1] + 0.012
-                # A label that would overlap one placed before goes a line lower (sizes at the fitted
-                # zoom: LABEL_LINE high, LABEL_CHAR per character).
-                while any(abs(y - py) < LABEL_LINE and x < px + LABEL_CHAR * pn and px < x + LABEL_CHAR * len(text)
-                          for px, py, pn in placed):
-                    y -= LABEL_LINE
-                placed.append((x, y, len(text)))
-                _set_position(label, (float(x), float(y), Z_ARROWS))
+                set_props(label, text=strings[i])
+                box = boxes[order.index(i)]
+                _set_position(label, ((box[0] + LABEL_PAD_PX) / ppm, -(box[1] + LABEL_PAD_PX) / ppm, Z_ARROWS))
             if bool(label.visible) != (i in texts):
                 label.visible = i in texts
 
@@ -457,7 +493,7 @@ class DragGizmo:
         excluded from it) yet queues two messages per update on the event loop (its handling of
         an update 19 -> 5 us) and wakes the tab's sender for nothing: it is switched off."""
         self.handle = scene_api.add_transform_controls(
-            name, scale=0.28, active_axes=(True, True, False), depth_test=False, line_width=3.0)
+            name, scale=GIZMO_SCALE, active_axes=(True, True, False), depth_test=False, line_width=3.0)
         self.handle.on_update(on_change)
         aux = getattr(self.handle, "_impl_aux", None)
         if not echo and hasattr(aux, "sync_cb"):
@@ -678,6 +714,7 @@ class SceneLegend:
 
     def __init__(self, scene_api, corner, columns: int = 2, width: float = 1.2, root: str = "/legend"):
         x0, y0 = corner
+        self.group = scene_api.add_frame(root, show_axes=False)
         segments, colors = [], []
         for i, (key, text) in enumerate(self.ENTRIES):
             row, col = i % math.ceil(len(self.ENTRIES) / columns), i // math.ceil(len(self.ENTRIES) / columns)
@@ -709,3 +746,236 @@ def _qmul(a, b):
     w2, x2, y2, z2 = b
     return (w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
             w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2)
+
+
+# ------------------------------------------------------------------------------ screen-space labels
+
+LABEL_FONT_PX = 12.0  # [px] height of a label line on screen (the view's labels and the inset's)
+LABEL_CHAR_PX = 7.2  # [px] width of one label character at LABEL_FONT_PX (0.6 em: generous for a sans-serif)
+LABEL_PAD_PX = 3.0  # [px] empty space kept around each label
+# Where a label goes around its anchor, in order of preference: (dx, dy) of the box's top-left corner
+# in units of (box width, box height), screen y down: up-right, down-right, up-left, down-left,
+# right, left, above, below.
+_LABEL_SLOTS = ((0.0, -1.0), (0.0, 0.0), (-1.0, -1.0), (-1.0, 0.0), (0.0, -0.5), (-1.0, -0.5),
+                (-0.5, -1.0), (-0.5, 0.0))
+
+
+def label_size(text: str, font_px: float = LABEL_FONT_PX) -> tuple[float, float]:
+    """Return a label's (width, height) on screen [px], estimated from its characters."""
+    scale = font_px / LABEL_FONT_PX
+    return (len(text) * LABEL_CHAR_PX * scale + 2 * LABEL_PAD_PX, font_px * 1.25 + 2 * LABEL_PAD_PX)
+
+
+def place_labels(anchors, sizes, obstacles=(), bounds=None, gap: float = 4.0, rings: int = 12) -> list[tuple]:
+    """Place labels next to their anchors so that no two boxes overlap and none covers an obstacle.
+
+    Greedy, in the order given: each label tries the slots around its anchor (up-right first), `gap`
+    px from it, then the same slots pushed out ring by ring (one label height further each ring), and
+    takes the first box that overlaps no box placed before, no obstacle and stays inside `bounds`;
+    when none is free it takes the box of least overlap. Screen pixels, y down.
+
+    anchors: (n, 2) points [px]; sizes: (n, 2) widths and heights [px]; obstacles: boxes
+    (x0, y0, x1, y1) [px]; bounds: a box the labels must stay inside, or None.
+    Return the n boxes (x0, y0, x1, y1).
+
+    >>> place_labels([(0, 0), (1, 1)], [(40, 16), (40, 16)])
+    [(4.0, -20.0, 44.0, -4.0), (5.0, 5.0, 45.0, 21.0)]
+    """
+    placed: list[tuple] = []
+    blocked = [tuple(float(v) for v in b) for b in obstacles]
+    for (ax, ay), (w, h) in zip(anchors, sizes):
+        ax, ay, w, h = float(ax), float(ay), float(w), float(h)
+        best, best_cost = None, math.inf
+        for ring in range(rings):
+            reach = gap + ring * h
+            for fx, fy in _LABEL_SLOTS:
+                # the slot's box, moved away from the anchor by `reach` on the sides it leaves from
+                x = ax + fx * w + (reach if fx == 0.0 else -reach if fx == -1.0 else 0.0)
+                y = ay + fy * h + (reach if fy == 0.0 else -reach if fy == -1.0 else 0.0)
+                box = (x, y, x + w, y + h)
+                cost = sum(_overlap_area(box, other) for other in placed + blocked)
+                if bounds is not None:
+                    cost += w * h - _overlap_area(box, bounds)
+                if cost < 1e-6 * w * h:  # free (up to rounding)
+                    cost = 0.0
+                if cost < best_cost:
+                    best, best_cost = box, cost
+                if cost == 0.0:
+                    break
+            if best_cost == 0.0:
+                break
+        placed.append(best)
+    return placed
+
+
+def _overlap_area(a, b) -> float:
+    """The area common to boxes a and b, each (x0, y0, x1, y1)."""
+    return max(0.0, min(a[2], b[2]) - max(a[0], b[0])) * max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+
+
+# ------------------------------------------------------------------------- the twist-space inset (SVG)
+
+def _svg_color(color) -> str:
+    return "rgb({},{},{})".format(*color)
+
+
+def _svg_text(text: str, box, color) -> str:
+    """An SVG text element filling the label box (x0, y0, x1, y1) [px] (its baseline above the bottom)."""
+    escaped = _escaped(text)
+    return (f'<text x="{box[0] + LABEL_PAD_PX:.1f}" y="{box[3] - LABEL_PAD_PX - 3:.1f}" fill="{_svg_color(color)}" '
+            f'data-label="{escaped}">{escaped}</text>')
+
+
+@functools.lru_cache(maxsize=256)
+def _escaped(text: str) -> str:
+    return html.escape(text)  # the few label texts, escaped once each
+
+
+class TwistSpaceInset:
+    """The paper's Figures 5 and 6 as an SVG drawn in screen space (a panel beside the 3D view, never
+    under the arm): twist space (dx, dy, dphi) in the oblique view of :class:`TwistSpaceView`, the
+    allowable subspace range(J_t P_ap) and the essential subspace range(E_p) as a line, a disc or
+    the whole space, and dr, dr', dr'' scaled together so the longest reaches the inset's edge.
+    Every label keeps its size (SVG text in px) and is placed by :func:`place_labels`.
+
+    ``svg(analysis)`` returns the markup; the parts that change only with q and settings (axes,
+    subspaces) are kept from the last call, so a drag formats only the arrows and the labels.
+    """
+
+    WIDTH, HEIGHT = 280, 250  # [px]
+    SCALE = 88.0  # [px] per inset unit (the axes run from -1 to 1)
+    RIM = 48
+
+    def __init__(self):
+        a, b = -0.41, -0.58  # the 3D inset's rotation about x, then y
+        ca, sa, cb, sb = math.cos(a), math.sin(a), math.cos(b), math.sin(b)
+        Rx = np.array([[1, 0, 0], [0, ca, -sa], [0, sa, ca]])
+        Ry = np.array([[cb, 0, sb], [0, 1, 0], [-sb, 0, cb]])
+        R = Ry @ Rx
+        # screen (px, y down) of an inset point p: centre + SCALE * (R p)_x, centre - SCALE * (R p)_y
+        self._M = np.array([R[0], -R[1]]) * self.SCALE  # (2, 3)
+        self._centre = np.array([self.WIDTH * 0.52, self.HEIGHT * 0.50])
+        t = np.linspace(0.0, 2.0 * math.pi, self.RIM + 1)
+        self._circle = np.stack([np.cos(t), np.sin(t)], axis=1)
+        self._static_key = None
+        self._static = ("", [], [])  # (markup, label requests, obstacle boxes)
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """Screen points [px] (n, 2) of inset points (n, 3)."""
+        return np.asarray(points, float).reshape(-1, 3) @ self._M.T + self._centre
+
+    def _path(self, points: np.ndarray, closed: bool = False) -> str:
+        s = self.project(points)
+        d = "M" + " L".join(f"{x:.1f},{y:.1f}" for x, y in s)
+        return d + (" Z" if closed else "")
+
+    def _subspace(self, basis: np.ndarray, color, title: str, toward, width: float):
+        """Markup of one subspace and its label request (text, anchor px)."""
+        B = np.asarray(basis, float).reshape(3, -1)
+        r, c, h = B.shape[1], _svg_color(color), 0.9
+        toward = np.asarray(toward, float)
+        if r == 0:
+            return "", None
+        if r == 1:
+            end = h * B[:, 0]
+            end = end if end @ toward >= 0 else -end
+            markup = f'<path d="{self._path(np.array([-end, end]))}" stroke="{c}" stroke-width="{3.2 * width:.1f}" fill="none"/>'
+            return markup, (f"{title}: a line", self.project(end)[0])
+        if r == 2:
+            rim = h * self._circle @ B.T
+            markup = (f'<path d="{self._path(rim[:-1], closed=True)}" stroke="{c}" stroke-width="{2 * width:.1f}" '
+                      f'fill="{c}" fill-opacity="0.14"/>')
+            return markup, (f"{title}: a plane", self.project(rim[int(np.argmax(rim @ toward))])[0])
+        k = 0.8 if width > 1 else 0.7
+        edges = _cube_edges(k)
+        markup = "".join(f'<path d="{self._path(e)}" stroke="{c}" stroke-opacity="0.55" stroke-width="1.2" fill="none"/>'
+                         for e in edges)
+        corner = self.project(np.sign(toward) * k)[0]
+        return markup, (f"{title}: all of R³", corner)
+
+    def _static_part(self, analysis: Analysis):
+        """The markup that depends on q and settings only (axes, subspaces, their labels placed,
+        the title, the infeasible mark) and the boxes the arrows' labels must avoid."""
+        feasible = bool(analysis.checks.position_feasible)
+        key = (analysis.allowable_twist_basis.tobytes(), analysis.allowable_twist_basis.shape,
+               analysis.essential_twist_basis.tobytes(), analysis.essential_twist_basis.shape, feasible)
+        if key == self._static_key:
+            return self._static
+        parts, labels = [], []
+        axes = np.array([[[-1, 0, 0], [1, 0, 0]], [[0, -1, 0], [0, 1, 0]], [[0, 0, -1], [0, 0, 1]]], float)
+        for segment, text in zip(axes, ("dx", "dy", "dφ")):
+            parts.append(f'<path d="{self._path(segment)}" stroke="{_svg_color(P["axes"])}" stroke-width="1.2"/>')
+            labels.append((text, self.project(segment[1] * 1.04)[0]))
+        for key_, color, title, toward, width in (
+                ("allowable_twist_basis", P["allowable_space"], "allowable", (0.84, -0.7, -0.9), 1.4),
+                ("essential_twist_basis", P["essential_space"], "essential", (-0.84, 1.1, 0.1), 0.8)):
+            markup, label = self._subspace(getattr(analysis, key_), color, title, toward, width)
+            parts.append(markup)
+            if label is not None:
+                labels.append(label)
+        title = "twist space (Figs. 5, 6)"
+        origin = self.project(np.zeros(3))[0]
+        obstacles = [(4.0, self.HEIGHT - 18.0, 4.0 + label_size(title, 11)[0], self.HEIGHT - 2.0),
+                     (origin[0] - 4, origin[1] - 4, origin[0] + 4, origin[1] + 4)]
+        if not feasible:
+            obstacles.append((0.0, 0.0, self.WIDTH, 20.0))
+        boxes = place_labels([at for _, at in labels], [label_size(t, 11) for t, _ in labels],
+                             obstacles=obstacles, bounds=(0.0, 0.0, self.WIDTH, self.HEIGHT))
+        parts += [_svg_text(text, box, P["axes"]) for (text, _), box in zip(labels, boxes)]
+        parts.append(f'<text x="{obstacles[0][0] + LABEL_PAD_PX:.1f}" y="{obstacles[0][3] - 4:.1f}" fill="#555">{title}</text>')
+        if not feasible:
+            parts.append('<rect x="1" y="1" width="{}" height="{}" fill="none" stroke="rgb(200,30,30)" '
+                         'stroke-width="2"/>'.format(self.WIDTH - 2, self.HEIGHT - 2)
+                         + '<text x="8" y="15" fill="rgb(200,30,30)" font-weight="600">✗ task infeasible: no dr\'\'</text>')
+        self._static_key, self._static = key, ("".join(parts), obstacles + boxes)
+        return self._static
+
+    def svg(self, analysis: Analysis) -> str:
+        """Return the inset's SVG markup for `analysis` (dr'' hidden and the box marked red when the
+        task is infeasible)."""
+        static, taken = self._static_part(analysis)
+        feasible = bool(analysis.checks.position_feasible)
+        # On Python floats: a drag redraws this 20 times a second (numpy's per-call cost dominated).
+        vectors = [[float(c) for c in getattr(analysis, key)] for key, _, _ in VECTORS]
+        if not feasible:
+            vectors[2] = [0.0, 0.0, 0.0]
+        lengths = [math.sqrt(x * x + y * y + z * z) for x, y, z in vectors]
+        scale = 1.0 / max(lengths) if max(lengths) > MIN_ARROW else 0.0
+        (m00, m01, m02), (m10, m11, m12) = self._M.tolist()
+        ox, oy = (float(c) for c in self._centre)
+        tips = [(ox + scale * (m00 * x + m01 * y + m02 * z), oy + scale * (m10 * x + m11 * y + m12 * z))
+                for x, y, z in vectors]
+        parts, arrow_labels, shown = [], {}, set()
+        for (key, text, color), (tx, ty), length, width in zip(VECTORS, tips, lengths, (4.0, 3.0, 2.0)):
+            dx, dy = tx - ox, ty - oy
+            n = math.hypot(dx, dy)
+            if length * scale <= 1e-3 or n < 1.0:  # no direction to show (or seen end-on: a dot)
+                continue
+            shown.add(key)
+            c = _svg_color(P[color])
+            ux, uy = dx / n, dy / n
+            head = min(11.0, 0.5 * n)
+            bx, by = tx - ux * head, ty - uy * head
+            sx, sy = -uy * head * 0.45, ux * head * 0.45
+            parts.append(f'<line x1="{ox:.1f}" y1="{oy:.1f}" x2="{bx:.1f}" y2="{by:.1f}" '
+                         f'stroke="{c}" stroke-width="{width:.1f}"/>'
+                         f'<path d="M{tx:.1f},{ty:.1f} L{bx + sx:.1f},{by + sy:.1f} '
+                         f'L{bx - sx:.1f},{by - sy:.1f} Z" fill="{c}"/>')
+            near = next((k for k, (_, at) in arrow_labels.items() if math.dist(at, (tx, ty)) < 6.0), None)
+            if near is None:
+                arrow_labels[key] = ([text], (tx, ty))
+            else:
+                arrow_labels[near][0].append(text)
+        for (key, _, color), tip in zip(VECTORS[1:], tips[1:]):  # dashes from dr's tip to dr' and dr''
+            if key in shown and "dr" in shown:
+                parts.append(f'<line x1="{tips[0][0]:.1f}" y1="{tips[0][1]:.1f}" x2="{tip[0]:.1f}" y2="{tip[1]:.1f}" '
+                             f'stroke="{_svg_color(P[color])}" stroke-width="1.2" stroke-dasharray="3 3"/>')
+        # The arrows' labels, around the labels of the axes and subspaces placed with them.
+        requests = [(" = ".join(texts), at, P[key]) for key, (texts, at) in arrow_labels.items()]
+        boxes = place_labels([at for _, at, _ in requests], [label_size(t, 11) for t, _, _ in requests],
+                             obstacles=taken, bounds=(0.0, 0.0, self.WIDTH, self.HEIGHT))
+        texts = [_svg_text(text, box, color) for (text, _, color), box in zip(requests, boxes)]
+        return (f'<svg class="hv-inset" data-inset data-feasible="{str(feasible).lower()}" width="{self.WIDTH}" '
+                f'height="{self.HEIGHT}" viewBox="0 0 {self.WIDTH} {self.HEIGHT}" '
+                'font-family="system-ui, sans-serif" font-size="11" xmlns="http://www.w3.org/2000/svg">'
+                f'{static}{"".join(parts)}{"".join(texts)}</svg>')

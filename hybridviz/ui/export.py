@@ -72,7 +72,7 @@ def standalone_html(session) -> str:
     report = (f'<style>{panels.css()} #hv-report {{ padding: 12px 18px; font-family: system-ui, sans-serif; }}'
               '</style><section id="hv-report">'
               f"<h2>hybridviz: {html.escape(session.scene.title)}</h2>"
-              f"{panels.settings_html(analysis, session.scene)}"
+              f"{panels.settings_html(analysis, session.scene)}{drawing.TwistSpaceInset().svg(analysis)}"
               f"{panels.motion_html(analysis)}{panels.landing_html(analysis, filtered, allowable)}{panels.checks_html(analysis)}{panels.legend_html()}"
               f"{panels.matrices_html(analysis, session.scene)}</section>")
     # The viewer fills the window; put the report in a scrollable panel beside it.

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from hybridviz import geometry
+from hybridviz.ui import drawing
 from hybridviz.analysis import Analysis
 from hybridviz.scene import POSITION_AXES, Scene
 
@@ -211,6 +212,32 @@ def legend_html() -> str:
     return (f'<ul class="hv-legend">{items}</ul><p class="hv-note">Rotations: arcs at the end effector. Arrows at '
             'true scale. In the inset a subspace is a line, a disc (a plane) or a cube (all of R³); dashes join '
             'the tip of dr to the tips of dr\' and dr\'\'.</p>')
+
+
+class FigurePanel:
+    """A column docked at the canvas's left edge, outside the 3D view: the twist-space inset (an SVG
+    of :class:`hybridviz.ui.drawing.TwistSpaceInset`) and the legend of the view's colours. Docked,
+    it is in screen space: it keeps its place and size whatever the pan and zoom, and the canvas
+    (hence the arm, its ghosts and the gizmo) is beside it, never under it."""
+
+    WIDTH = drawing.TwistSpaceInset.WIDTH + 20  # [px]
+
+    def __init__(self, gui):
+        self.inset = drawing.TwistSpaceInset()
+        self.panel = None
+        add_panel = getattr(gui, "add_panel", None)
+        if add_panel is None:  # a GUI without panels (a test's stand-in): the inset goes in the main panel
+            self.html = HtmlPanel(gui, self.inset.svg, order=7.5)
+            return
+        self.panel = add_panel()
+        with self.panel.add_tab("Twist space (Figs. 5, 6)"):
+            self.html = HtmlPanel(gui, self.inset.svg, order=0)
+            gui.add_html(legend_html(), order=1)
+        self.panel.dock_left()
+        self.panel.set_width(self.WIDTH)
+
+    def update(self, analysis: Analysis) -> None:
+        self.html.update(analysis)
 
 
 class EssentialToggles:

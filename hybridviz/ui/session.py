@@ -32,7 +32,6 @@ CAMERA_FOV = math.radians(3.0)
 PNG_SIZE = (1200, 800)  # [px] the exported figure, shrunk to fit a smaller canvas
 IMPORT_MISMATCHES_SHOWN = 3  # mismatches named in a refused import's notification
 RUN_REACH = 0.8  # a run's target goes at most this fraction of the way to where its arm stops
-PANEL_PX = 420  # [px] the control panel (width "large") and its margin at the canvas's right edge
 MAX_TILT = 2e-3  # [rad] a camera looking further than this off straight down is set back
 ZOOM_OUT_MAX = 6.0  # the farthest zoom-out, in fitted distances
 ZOOM_IN_MAX = 20.0  # the nearest zoom-in, in fitted distances
@@ -78,6 +77,10 @@ class Session:
                                 show_share_button=False, brand_color=(30, 90, 220))
         except TypeError:  # a headless owner or an older theme signature
             pass
+        main_panel = getattr(gui, "main_panel", None)
+        if main_panel is not None:  # docked: the canvas is beside the panel, never under it
+            main_panel.dock_right()
+        self.figure_panel = panels.FigurePanel(gui)  # the twist-space inset and legend, docked left
         gui.add_html(f"<style>{panels.css()}</style>", order=0)
         self.scene_dropdown = gui.add_dropdown("Scene", self.scenes.ids(), initial_value=scene_id, order=1)
         self.scene_dropdown.on_update(lambda _e: self._guarded(lambda: self.set_scene(self.scene_dropdown.value)))
@@ -112,9 +115,6 @@ class Session:
                 gui.add_button(label).on_click(lambda _e, action=action: self._guarded(action))
             self.upload = gui.add_upload_button("Import snapshot", mime_type="application/json")
             self.upload.on_upload(lambda _e: self._guarded(self._import_upload))
-        self.legend_folder = gui.add_folder("Legend", order=13, expand_by_default=False)  # the view has one
-        with self.legend_folder:
-            gui.add_html(panels.legend_html())
 
     def _guarded(self, action) -> None:
         """Run a GUI action unless Python itself is setting values; report user errors."""
@@ -175,24 +175,35 @@ class Session:
         drawing.flat_lighting(api)  # the camera is far away: fog would wash out colours
         box = _bounds(mech)
         self.inset_origin = (box[1, 0] + 0.6, (box[0, 1] + box[1, 1]) / 2.0)
+        # The exports' figure: the mechanism, the inset and the legend drawn beside it in the world.
         self.view_box = np.array([[box[0, 0] - 0.1, box[0, 1] - 0.45],
                                   [self.inset_origin[0] + 0.5, box[1, 1] + 0.15]])
+        # The page's: the mechanism and its scale bar (the inset and legend are in the docked column).
+        # and room for the gizmo and the arrows around the end effector.
+        p_ee, _ = mech.end_effector_pose(mech.q_start)
+        reach = drawing.GIZMO_SCALE + 0.1
+        self.figure_box = np.array([[min(box[0, 0] - 0.1, p_ee[0] - reach), box[0, 1] - 0.2],
+                                    [max(box[1, 0] + 0.1, p_ee[0] + reach), max(box[1, 1], p_ee[1] + reach) + 0.05]])
         self.mechanism_view = drawing.MechanismView(api, mech)
         self.ghosts = [drawing.GhostArm(api, mech, "allowable", geometry.PALETTE["ghost_allowable"]),
                        drawing.GhostArm(api, mech, "filtered", geometry.PALETTE["ghost_filtered"])]
         self.arrows = drawing.VectorArrows(api)
         self.run_target = drawing.RunTarget(api)
+        # The world-space inset and legend appear only in the exported PNG (the page has them docked).
         self.twist_view = drawing.TwistSpaceView(api, self.inset_origin)
-        drawing.ScaleBar(api, (self.view_box[0, 0] + 0.05, self.view_box[0, 1] + 0.08))
-        drawing.SceneLegend(api, (self.view_box[0, 0] + 0.75, self.view_box[0, 1] + 0.3))
+        self.twist_view.group.visible = False
+        drawing.ScaleBar(api, (self.figure_box[0, 0] + 0.05, self.figure_box[0, 1] + 0.06))
+        self.scene_legend = drawing.SceneLegend(api, (self.view_box[0, 0] + 0.75, self.view_box[0, 1] + 0.3))
+        self.scene_legend.group.visible = False
         # A tab's own scene (a client's) has no other viewer for viser to echo the dragged pose to.
         self.gizmo = drawing.DragGizmo(api, self._on_gizmo_async,
                                        echo=getattr(self.owner, "client_id", None) is None)
 
-    def camera_pose(self, aspect: float = 16 / 9, covered: float = 0.25) -> dict:
-        """Return the near-orthographic top view that fits this scene in the part of a canvas of
-        `aspect` (width / height) left uncovered by the panel (the right `covered` fraction)."""
-        (x0, y0), (x1, y1) = self.view_box
+    def camera_pose(self, aspect: float = 16 / 9, covered: float = 0.0, box=None) -> dict:
+        """Return the near-orthographic top view that fits `box` ((2, 2) [m]; the exports' figure
+        ``view_box`` by default) in the part of a canvas of `aspect` (width / height) left
+        uncovered by a panel (the right `covered` fraction)."""
+        (x0, y0), (x1, y1) = self.view_box if box is None else box
         free = aspect * (1.0 - covered)  # visible width per unit of height, left of the panel
         half = max((y1 - y0) / 2.0, (x1 - x0) / 2.0 / free) * 1.08
         width = 2.0 * half * aspect
@@ -206,9 +217,7 @@ class Session:
         if camera is None:
             return
         try:
-            width = float(getattr(camera, "image_width", 0) or 0)
-            covered = min(0.5, PANEL_PX / width) if width > 0 else 0.25
-            pose = self.camera_pose(aspect=float(camera.aspect), covered=covered)
+            pose = self.camera_pose(aspect=float(camera.aspect), box=self.figure_box)  # the panels are docked
             camera.up_direction = pose["up"]
             camera.position = pose["position"]
             camera.look_at = pose["look_at"]
@@ -231,6 +240,23 @@ class Session:
                 self._fit_camera()
             else:
                 self._keep_top_view()
+            self._place_labels_for_zoom()
+
+    def _place_labels_for_zoom(self) -> None:
+        """Place the arrows' labels again when the zoom changed (they keep their size on screen)."""
+        camera = getattr(self.owner, "camera", None)
+        try:
+            distance = float(np.linalg.norm(np.asarray(camera.position, float) - np.asarray(camera.look_at, float)))
+            ppm = float(camera.image_height) / (2.0 * distance * math.tan(float(camera.fov) / 2.0))
+            cx, cy = (float(v) for v in np.asarray(camera.look_at, float)[:2])
+            half_w, half_h = float(camera.image_width) / ppm / 2.0, float(camera.image_height) / ppm / 2.0
+        except (AssertionError, AttributeError, TypeError, ValueError, ZeroDivisionError):
+            return
+        window = (cx - half_w, cy - half_h, cx + half_w, cy + half_h)
+        if self.analysis is not None and self.arrows.set_view(ppm, window):
+            with self.owner.atomic():
+                self.arrows.update(self.analysis)
+            self.owner.flush()
 
     def _keep_top_view(self) -> None:
         """A drag on empty canvas orbits viser's camera (there is no orbit lock): set its look
@@ -276,7 +302,7 @@ class Session:
             self.ghosts[0].update(None if allowable is None else allowable.q)
             self.ghosts[1].update(None if filtered is None else filtered.q)
             self.arrows.update(analysis)
-            self.twist_view.update(analysis)
+            self.figure_panel.update(analysis)
             if place_gizmo:  # never while the student holds it: that would fight the drag
                 self.gizmo.place(analysis)
             self.motion_panel.update(analysis)
@@ -601,8 +627,10 @@ class Session:
         except (AttributeError, TypeError, ValueError, AssertionError, ZeroDivisionError):
             pass
         pose = self.camera_pose(aspect=width / height, covered=0.0)
-        with self.lock:
+        with self.lock:  # the figure: no gizmo, the inset and legend beside the mechanism
             self.gizmo.handle.visible = False
+            self.twist_view.update(self.analysis)
+            self.twist_view.group.visible = self.scene_legend.group.visible = True
             self.owner.flush()
         try:
             image = self.owner.get_render(height=height, width=width, wxyz=(0.0, 1.0, 0.0, 0.0),
@@ -611,6 +639,7 @@ class Session:
         finally:
             with self.lock:
                 self.gizmo.handle.visible = True
+                self.twist_view.group.visible = self.scene_legend.group.visible = False
         self.owner.send_file_download(f"hybridviz-{self.scene.id}.png", export.png_bytes(image),
                                       save_immediately=True)
 
