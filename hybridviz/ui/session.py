@@ -55,6 +55,7 @@ class Session:
         self.analysis: Analysis | None = None
         self.extra_panels: list = []  # objects with rebuild(session) called on scene change
         self._camera_fitted = False
+        self._fitted_canvas = None  # (width, height) [px] of the canvas the view was fitted to
         self.drags_dropped = 0  # stale gizmo updates merged into a newer one (see _on_gizmo)
         self._run_record = None  # the simulation's latest drawn step while it drives the arm
         self._run_offset = np.zeros(3)  # the target offset last sent to the simulation
@@ -225,6 +226,7 @@ class Session:
             distance = pose["position"][2]
             camera.far = distance * ZOOM_OUT_MAX * 2.0  # zoomed out to the limit, the scene is still drawn
             self._camera_fitted = True
+            self._fitted_canvas = (camera.image_width, camera.image_height)
         except (AssertionError, ValueError):  # the browser has not reported its camera yet
             self._camera_fitted = False
 
@@ -236,8 +238,10 @@ class Session:
     def on_camera(self) -> None:
         """Fit the camera the first time the browser reports it; after that keep the view planar."""
         with self.lock:
-            if not self._camera_fitted:
-                self._fit_camera()
+            camera = getattr(self.owner, "camera", None)
+            canvas = (getattr(camera, "image_width", None), getattr(camera, "image_height", None))
+            if not self._camera_fitted or canvas != self._fitted_canvas:  # first report, or the canvas
+                self._fit_camera()  # changed size (the docked panels laid out, the window resized)
             else:
                 self._keep_top_view()
             self._place_labels_for_zoom()
