@@ -108,26 +108,48 @@ def test_the_insets_arrows_point_where_the_vectors_do_in_its_projection():
     assert tip[0] > origin[0] + 50, "dx points to the right, as in the main view"
 
 
+class _Node:
+    def __init__(self):
+        self.visible, self.text, self.position = True, "", (0.0, 0.0, 0.0)
+
+
+class _Api:
+    """A scene API that records each label's text and position (other nodes' props are not read)."""
+
+    def __init__(self):
+        self.labels = {}
+
+    def add_arrows(self, name, **_):
+        return _Node()
+
+    def add_line_segments(self, name, **_):
+        return _Node()
+
+    def add_label(self, name, text, **_):
+        self.labels[name] = _Node()
+        self.labels[name].text = text
+        return self.labels[name]
+
+
+def test_the_run_targets_label_never_sits_on_the_gizmos_handles():
+    api = _Api()
+    target = drawing.RunTarget(api)
+    (label,) = api.labels.values()
+    for ppm in (60.0, 300.0, 1200.0):
+        for angle in np.linspace(-np.pi, np.pi, 9):
+            target.ppm = ppm
+            target.update((0.0, 0.0), (0.4, 0.3), float(angle))
+            x, y = label.position[0] * ppm, -label.position[1] * ppm
+            box = (x, y, x + 0.58 * 10.8 * len("target"), y + 13.0)
+            # the handles: segments from the target along the gizmo's x and y axes, sampled on screen
+            for axis in (angle, angle + np.pi / 2):
+                for t in np.linspace(0.0, drawing.GIZMO_SCALE, 40):
+                    px, py = (0.4 + t * np.cos(axis)) * ppm, -(0.3 + t * np.sin(axis)) * ppm
+                    assert not (box[0] < px < box[2] and box[1] < py < box[3]), (ppm, angle, box, px, py)
+
+
 def test_the_arrows_labels_never_overlap_at_any_zoom():
-    class Node:
-        def __init__(self):
-            self.visible, self.text, self.position = True, "", (0.0, 0.0, 0.0)
-
-    class Api:  # records each label's text and position (the arrows' and arcs' props are not read)
-        def __init__(self):
-            self.labels = {}
-
-        def add_arrows(self, name, **_):
-            return Node()
-
-        def add_line_segments(self, name, **_):
-            return Node()
-
-        def add_label(self, name, text, **_):
-            self.labels[name] = Node()
-            self.labels[name].text = text
-            return self.labels[name]
-
+    Api = _Api
     scene = load_scene("jig_hand")
     mechanism = Mechanism(scene)
     api = Api()

@@ -435,16 +435,8 @@ class VectorArrows:
         order = sorted(texts)
         strings = {i: " = ".join(texts[i]) + (f"  (×{magnify:.2g})" if magnify > 1.0 and i == 0 else "")
                    for i in order}
-        # Screen frame: x right, y down, px; the gizmo's handles are obstacles (GIZMO_SCALE m long).
-        gx, gy, ga = gizmo
-        obstacles = []
-        for direction in (ga, ga + math.pi / 2.0):
-            ex, ey = gx + GIZMO_SCALE * math.cos(direction), gy + GIZMO_SCALE * math.sin(direction)
-            obstacles.append((min(gx, ex) * ppm - 3, -max(gy, ey) * ppm - 3, max(gx, ex) * ppm + 3, -min(gy, ey) * ppm + 3))
-        bounds = None
-        if self._window is not None:
-            x0, y0, x1, y1 = self._window
-            bounds = (x0 * ppm, -y1 * ppm, x1 * ppm, -y0 * ppm)
+        # Screen frame: x right, y down, px; the gizmo's handles are obstacles.
+        obstacles, bounds = gizmo_handle_boxes(gizmo, ppm), _screen_box(self._window, ppm)
         boxes = place_labels([(tips[i][0] * ppm, -tips[i][1] * ppm) for i in order],
                              [label_size(strings[i]) for i in order], obstacles=obstacles, bounds=bounds, gap=6.0)
         for i, (key, _, _) in enumerate(VECTORS):
@@ -457,6 +449,25 @@ class VectorArrows:
                 label.visible = i in texts
 
 
+def gizmo_handle_boxes(pose, ppm: float) -> list[tuple]:
+    """Screen boxes [px, y down] around the gizmo's x and y handles (GIZMO_SCALE m long) at the planar
+    pose (x, y, angle), at `ppm` px per metre: where a label would hide a handle."""
+    gx, gy, ga = pose
+    boxes = []
+    for direction in (ga, ga + math.pi / 2.0):
+        ex, ey = gx + GIZMO_SCALE * math.cos(direction), gy + GIZMO_SCALE * math.sin(direction)
+        boxes.append((min(gx, ex) * ppm - 3, -max(gy, ey) * ppm - 3, max(gx, ex) * ppm + 3, -min(gy, ey) * ppm + 3))
+    return boxes
+
+
+def _screen_box(window, ppm: float):
+    """The world box `window` (x0, y0, x1, y1) [m] in the labels' screen frame [px, y down], or None."""
+    if window is None:
+        return None
+    x0, y0, x1, y1 = window
+    return (x0 * ppm, -y1 * ppm, x1 * ppm, -y0 * ppm)
+
+
 class RunTarget:
     """While a run drives the arm: a line from the simulated end effector to the target a drag set
     (limited to what the arm reaches with its contact kept), labelled "target"."""
@@ -466,13 +477,19 @@ class RunTarget:
                                                 colors=P["dr"], thickness=3.0, thickness_units="screen",
                                                 visible=False)
         self.label = scene_api.add_label(f"{root}/label", "target", position=(0.0, 0.0, Z_ARROWS),
-                                         font_screen_scale=0.9, anchor="bottom-left", visible=False)
+                                         font_screen_scale=0.9, anchor="top-left", visible=False)
+        self.ppm, self.window = DEFAULT_PPM, None  # the view's zoom and world on the canvas (VectorArrows.set_view)
 
-    def update(self, p_from, p_to) -> None:
-        """Draw the line from `p_from` to `p_to` (each (x, y) [m]) and show it."""
+    def update(self, p_from, p_to, angle: float = 0.0) -> None:
+        """Draw the line from `p_from` to `p_to` (each (x, y) [m]; the gizmo there at `angle`) and
+        show it, its label beside the target clear of the gizmo's handles."""
         points = np.array([[[p_from[0], p_from[1], Z_ARROWS], [p_to[0], p_to[1], Z_ARROWS]]], np.float32)
         set_props(self.line, points=points)
-        _set_position(self.label, (float(p_to[0]) + 0.012, float(p_to[1]) + 0.012, Z_ARROWS))
+        ppm, x, y = self.ppm, float(p_to[0]), float(p_to[1])
+        (box,) = place_labels([(x * ppm, -y * ppm)], [label_size("target")], gap=6.0,
+                              obstacles=gizmo_handle_boxes((x, y, float(angle)), ppm),
+                              bounds=_screen_box(self.window, ppm))
+        _set_position(self.label, ((box[0] + LABEL_PAD_PX) / ppm, -(box[1] + LABEL_PAD_PX) / ppm, Z_ARROWS))
         for node in (self.line, self.label):
             if not node.visible:
                 node.visible = True

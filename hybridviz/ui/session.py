@@ -257,6 +257,7 @@ class Session:
         except (AssertionError, AttributeError, TypeError, ValueError, ZeroDivisionError):
             return
         window = (cx - half_w, cy - half_h, cx + half_w, cy + half_h)
+        self.run_target.ppm, self.run_target.window = ppm, window
         if self.analysis is not None and self.arrows.set_view(ppm, window):
             with self.owner.atomic():
                 self.arrows.update(self.analysis)
@@ -409,7 +410,7 @@ class Session:
         step[2] = wrap_angle(step[2])
         self._run_offset = self._run_offset + step
         with self.owner.atomic():  # the answer on the page: where the arm is sent
-            self.run_target.update(x_sim[:2], wanted[:2])
+            self.run_target.update(x_sim[:2], wanted[:2], float(wanted[2]))
         self.owner.flush()
         if snap:
             self.gizmo.place_at(float(wanted[0]), float(wanted[1]), float(wanted[2]))
