@@ -943,7 +943,7 @@ class TwistSpaceInset:
         if not feasible:
             parts.append('<rect x="1" y="1" width="{}" height="{}" fill="none" stroke="rgb(200,30,30)" '
                          'stroke-width="2"/>'.format(self.WIDTH - 2, self.HEIGHT - 2)
-                         + '<text x="8" y="15" fill="rgb(200,30,30)" font-weight="600">✗ task infeasible: no dr\'\'</text>')
+                         + '<text x="8" y="15" fill="rgb(200,30,30)" font-weight="600">✗ infeasible: no dr\'\' (see Checks)</text>')
         self._static_key, self._static = key, ("".join(parts), obstacles + boxes)
         return self._static
 
