@@ -146,6 +146,10 @@ def test_the_run_targets_label_never_sits_on_the_gizmos_handles():
                 for t in np.linspace(0.0, drawing.GIZMO_SCALE, 40):
                     px, py = (0.4 + t * np.cos(axis)) * ppm, -(0.3 + t * np.sin(axis)) * ppm
                     assert not (box[0] < px < box[2] and box[1] < py < box[3]), (ppm, angle, box, px, py)
+            # nor on the plane handle between them (a quarter of the handles' length out, on the diagonal)
+            diagonal = angle + np.pi / 4
+            px, py = (0.4 + 0.3 * drawing.GIZMO_SCALE * np.cos(diagonal)) * ppm, -(0.3 + 0.3 * drawing.GIZMO_SCALE * np.sin(diagonal)) * ppm
+            assert not (box[0] < px < box[2] and box[1] < py < box[3]), (ppm, angle, box, "the plane handle")
 
 
 def test_the_arrows_labels_never_overlap_at_any_zoom():

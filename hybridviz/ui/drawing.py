@@ -24,6 +24,7 @@ MIN_ARROW = 1e-6  # [m] shorter arrows are hidden (a zero-length arrow has no di
 MIN_DRAWN = 0.12  # [m] the longest arrow is drawn at least this long (all three magnified together)
 LABEL_MERGE_PX = 8.0  # [px] arrow tips closer than this on screen share one label
 GIZMO_SCALE = 0.28  # [m] the gizmo's handle length
+GIZMO_QUADRANT = 0.6  # the plane handle and rotation ring reach this fraction of a handle's length
 DEFAULT_PPM = 300.0  # [px/m] the zoom assumed until the browser reports its camera
 ARC_SEGMENTS = 24  # line segments per rotation arc
 GHOST_OPACITY = 0.35
@@ -450,13 +451,20 @@ class VectorArrows:
 
 
 def gizmo_handle_boxes(pose, ppm: float) -> list[tuple]:
-    """Screen boxes [px, y down] around the gizmo's x and y handles (GIZMO_SCALE m long) at the planar
-    pose (x, y, angle), at `ppm` px per metre: where a label would hide a handle."""
+    """Screen boxes [px, y down] around the gizmo's x and y handles (GIZMO_SCALE m long) and the
+    quadrant between them (its plane handle and rotation ring) at the planar pose (x, y, angle), at
+    `ppm` px per metre: where a label would hide a handle."""
     gx, gy, ga = pose
     boxes = []
     for direction in (ga, ga + math.pi / 2.0):
         ex, ey = gx + GIZMO_SCALE * math.cos(direction), gy + GIZMO_SCALE * math.sin(direction)
         boxes.append((min(gx, ex) * ppm - 3, -max(gy, ey) * ppm - 3, max(gx, ex) * ppm + 3, -min(gy, ey) * ppm + 3))
+    # the plane handle and the rotation ring between the two handles: the quadrant they span
+    r = GIZMO_SCALE * GIZMO_QUADRANT
+    c, s = math.cos(ga), math.sin(ga)
+    xs = [gx, gx + r * c, gx - r * s, gx + r * (c - s)]
+    ys = [gy, gy + r * s, gy + r * c, gy + r * (s + c)]
+    boxes.append((min(xs) * ppm, -max(ys) * ppm, max(xs) * ppm, -min(ys) * ppm))
     return boxes
 
 
