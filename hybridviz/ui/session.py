@@ -7,6 +7,7 @@ redraws in one ``atomic()`` block; a state is committed only after its analysis 
 
 from __future__ import annotations
 
+import html
 import logging
 import math
 import statistics
@@ -17,17 +18,18 @@ from dataclasses import replace
 import numpy as np
 
 from hybridviz import geometry, motion, snapshot
-from hybridviz.analysis import Analysis, Settings, analyze
+from hybridviz.analysis import METRIC_NOTE, Analysis, Settings, analyze
 from hybridviz.errors import HybridvizError
 from hybridviz.mechanism import Mechanism, wrap_angle
 from hybridviz.catalog import Scenes
 from hybridviz.ui import drawing, export, panels
 from hybridviz.ui.guard import file_label, markdown_text
-from hybridviz.ui.workers import drag_queue, settings_pusher
+from hybridviz.ui.workers import drag_queue, motion_queue, settings_pusher
 
 DR_MAX_TRANSLATION = 0.3  # [m] a drag further than this from the end effector is clamped
 DR_MAX_ROTATION = 1.0  # [rad]
 INVERSE_LABELS = {"Moore-Penrose": "moore_penrose", "1,2-inverse": "one_two"}
+METRIC_LABELS = {"Identity (paper)": "identity", "Mass (MR 11.6)": "mass"}
 CAMERA_FOV = math.radians(3.0)
 PNG_SIZE = (1200, 800)  # [px] the exported figure, shrunk to fit a smaller canvas
 IMPORT_MISMATCHES_SHOWN = 3  # mismatches named in a refused import's notification
@@ -62,12 +64,16 @@ class Session:
         self._dragging = False  # the student holds the gizmo
         self._motions_key: tuple | None = None  # (q, dr, settings) of the motions below
         self._motions: tuple[motion.Motion | None, motion.Motion | None] = (None, None)
+        self._motions_followed_at = -math.inf  # when the motion thread last followed this tab's ghosts
+        self._run_reach = None  # (a run's last reach, its settings): the next one's warm start
         self.closed = False
         with self.lock:
             self._build_gui(scene_id)
             self.simulation = _simulation_panel(self)
             if self.simulation is not None:
                 self.extra_panels.append(self.simulation)
+            self.feasibility, self.comparison = _lesson_panels(self)
+            self.extra_panels += [p for p in (self.feasibility, self.comparison) if p is not None]
             self._load(scene_id)
 
     # ---------------------------------------------------------------------------------- building
@@ -96,6 +102,10 @@ class Session:
         self.reset_view_button.on_click(lambda _e: self._guarded(self.reset_view))
         self.inverse = gui.add_dropdown("Inverse", tuple(INVERSE_LABELS), initial_value="Moore-Penrose", order=5)
         self.inverse.on_update(lambda _e: self._on_toggle())
+        self.metric = gui.add_dropdown("Metric", tuple(METRIC_LABELS), initial_value="Identity (paper)", order=5.1,
+                                       hint=METRIC_NOTE)
+        self.metric.on_update(lambda _e: self._on_toggle())
+        gui.add_html(f'<p class="hv-note" data-metric-note>{html.escape(METRIC_NOTE)}</p>', order=5.2)
         self.toggles: panels.EssentialToggles | None = None
         self.toggles_order = 6.0
         self.motion_folder = gui.add_folder("Motion: dr, dr', dr''", order=8)
@@ -162,6 +172,7 @@ class Session:
                 self.toggles.build_force(scene)
             self.toggles.show(analysis.position_names, analysis.force_names)
             self.inverse.value = next(k for k, v in INVERSE_LABELS.items() if v == settings.inverse)
+            self.metric.value = next(k for k, v in METRIC_LABELS.items() if v == settings.metric)
         finally:
             self._quiet = False
         self.description.content = f"**{markdown_text(scene.title)}.** {markdown_text(scene.description)}"
@@ -296,59 +307,78 @@ class Session:
             self._draw(analysis, full=False)
             return time.perf_counter() - start
 
-    def _draw(self, analysis: Analysis, full: bool, place_gizmo: bool = True) -> None:
-        """Draw `analysis` in one atomic block; the matrices only when they can have changed."""
+    def _draw(self, analysis: Analysis, full: bool, place_gizmo: bool = True, follow: bool = True) -> None:
+        """Draw `analysis` in one atomic block; the matrices only when they can have changed.
+
+        follow: also follow the motions along the constraint to the ghosts' end points now; a drag's
+        update does not (its first-order redraw is the answer) and leaves them to the motion thread
+        (:meth:`_follow_motions`), which draws them with the landing panel shortly after.
+        """
         matrices_changed = full or self.analysis is None or not (
             np.array_equal(self.analysis.q, analysis.q) and self.analysis.settings == analysis.settings)
-        filtered, allowable = self.motions(analysis)
+        motions = self.motions(analysis) if follow else None
         with self.owner.atomic():
             if not self._running():
                 self.mechanism_view.update(analysis.q)  # else the simulation draws the arm
-            self.ghosts[0].update(None if allowable is None else allowable.q)
-            self.ghosts[1].update(None if filtered is None else filtered.q)
+            if motions is not None:
+                self._draw_motions(analysis, *motions)
             self.arrows.update(analysis)
             self.figure_panel.update(analysis)
             if place_gizmo:  # never while the student holds it: that would fight the drag
                 self.gizmo.place(analysis)
             self.motion_panel.update(analysis)
-            self.landing_panel.update((analysis, filtered, allowable))
             self.checks_panel.update(analysis)
             if matrices_changed:
                 self.matrix_panel.update(analysis)
         self.owner.flush()  # send the answer now, not after viser's 1/60 s window
         self.analysis = analysis
+        for extra in self.extra_panels:  # the feasibility table and map follow q and the settings
+            if hasattr(extra, "on_analysis"):
+                extra.on_analysis(analysis)
+
+    def _draw_motions(self, analysis: Analysis, filtered, allowable) -> None:
+        """Pose the ghosts where the motions end and say where Apply lands (inside an atomic block)."""
+        self.ghosts[0].update(None if allowable is None else allowable.q)
+        self.ghosts[1].update(None if filtered is None else filtered.q)
+        self.landing_panel.update((analysis, filtered, allowable))
+
+    def _follow_motions(self) -> None:
+        """Follow the motions of the tab's latest state and draw the ghosts there (the motion thread
+        calls this holding the lock, :class:`~hybridviz.ui.workers.MotionQueue`)."""
+        analysis = self.analysis
+        if self.closed or analysis is None or self._running():
+            return
+        key = (analysis.q.tobytes(), analysis.dr.tobytes(), analysis.settings)
+        if key == self._motions_key:
+            return
+        motions = self.motions(analysis)
+        with self.owner.atomic():
+            self._draw_motions(analysis, *motions)
+        self.owner.flush()
 
     def _running(self) -> bool:
         """Whether the simulation drives the arm (from its first step until its Reset)."""
         return any(getattr(extra, "active", False) for extra in self.extra_panels)
 
-    def motions(self, analysis: Analysis, warm: bool = False) -> tuple[motion.Motion | None, motion.Motion | None]:
+    def motions(self, analysis: Analysis) -> tuple[motion.Motion | None, motion.Motion | None]:
         """Return (filtered, allowable): where following dtheta'' to the essential target and
         dtheta' along the constraint end (:mod:`hybridviz.motion`), for the analysis's q, dr and
         settings (computed once per state). The filtered one is None when the task is infeasible:
         no motion keeps the essential variables.
 
-        warm: while a drag moves, continue from the ends of the last request's motions (same q and
-        settings) instead of following the whole path again: a few steps instead of up to ~40 (a
-        class drags 20 times a second per student). The drag's end, Apply and exports follow the
-        whole path (``warm`` False), so what Apply does is what the ghost shows once the drag ends.
+        Always the whole path from q: a warm start from the last drag's ends lands elsewhere where
+        the essential variables do not fix the configuration (the two robots' joints drifted by more
+        than a millimetre over a quarter turn of a drag), and the ghosts must show where Apply lands.
+        A drag's updates leave this to the motion thread, at a bounded rate (``_follow_motions``).
         """
         key = (analysis.q.tobytes(), analysis.dr.tobytes(), analysis.settings)
         if key == self._motions_key:
             return self._motions
         s, mech = analysis.settings, self.mechanism
-        previous, (old_filtered, old_allowable) = self._motions_key, self._motions
-        warm = (warm and previous is not None and previous[0] == key[0] and previous[2] == key[2]
-                and old_allowable is not None and old_allowable.reached)
         filtered = None
         if analysis.checks.position_feasible:
-            start = old_filtered.q if warm and old_filtered is not None else None
-            filtered = motion.follow_filtered(mech, analysis.q, analysis.dr, analysis.E_p, s.inverse, start=start)
-        if warm:
-            change = analysis.dr - np.frombuffer(previous[1])
-            allowable = motion.follow_allowable(mech, old_allowable.q, change, s.inverse, origin=analysis.q)
-        else:
-            allowable = motion.follow_allowable(mech, analysis.q, analysis.dr, s.inverse)
+            filtered = motion.follow_filtered(mech, analysis.q, analysis.dr, analysis.E_p, s.inverse)
+        allowable = motion.follow_allowable(mech, analysis.q, analysis.dr, s.inverse, metric=s.metric)
         self._motions_key, self._motions = key, (filtered, allowable)
         return self._motions
 
@@ -367,15 +397,19 @@ class Session:
             if visible:
                 self.run_target.hide()
             if not visible:  # a run starts from its own target, with no offset
-                self._run_record, self._run_offset = None, np.zeros(3)
+                self._run_record, self._run_offset, self._run_reach = None, np.zeros(3), None
             elif self.analysis is not None:
                 self.gizmo.place(self.analysis)  # back at the kinematic arm
                 self.arrows.update(self.analysis)
+                self._draw_motions(self.analysis, *self.motions(self.analysis))  # drags while hidden
 
     def follow_run(self, record) -> None:
         """Keep the gizmo at the simulated task's target while a run drives the arm (the drawing of
         a simulation step calls this under the lock), unless the student holds it."""
         self._run_record = record
+        for extra in self.extra_panels:  # the run's path on the feasibility map
+            if hasattr(extra, "on_run_record"):
+                extra.on_run_record(record)
         if not self._dragging:
             target = np.asarray(record.ee_target, float)
             self.gizmo.place_at(float(target[0]), float(target[1]), float(target[2]))
@@ -400,7 +434,13 @@ class Session:
             return self._run_offset
         limit = ""
         if analysis.checks.position_feasible:
-            reach = motion.follow_filtered(self.mechanism, q, request, analysis.E_p, self.settings.inverse)
+            # Warm-started from the last reach's end (a closed configuration near this target): a
+            # step or two per drag update instead of the whole path from the simulated arm.
+            last, settings = self._run_reach or (None, None)
+            start = last.q if last is not None and settings == self.settings else None
+            reach = motion.follow_filtered(self.mechanism, q, request, analysis.E_p, self.settings.inverse,
+                                           start=start)
+            self._run_reach = (reach, self.settings)
             if not reach.reached:
                 P = analysis.wP_ep
                 wanted = x_sim + request - P @ (request - RUN_REACH * reach.moved)
@@ -419,14 +459,14 @@ class Session:
                             f"contact kept: {limit}.", error=False)
         return self._run_offset
 
-    def _commit(self, q=None, dr=None, settings=None, place_gizmo: bool = True) -> bool:
-        """Analyse a proposed state; commit and draw it, or notify and keep the old one."""
+    def _commit(self, q=None, dr=None, settings=None, place_gizmo: bool = True, follow: bool = True) -> bool:
+        """Analyse a proposed state; commit and draw it, or notify and keep the old one (follow: see _draw)."""
         q = self.q if q is None else np.asarray(q, float)
         dr = self.dr if dr is None else np.asarray(dr, float)
         settings = self.settings if settings is None else settings
         analysis = analyze(self.mechanism, q, dr, settings)  # HybridvizError -> notification
         self.q, self.dr, self.settings = q, dr, settings
-        self._draw(analysis, full=False, place_gizmo=place_gizmo)
+        self._draw(analysis, full=False, place_gizmo=place_gizmo, follow=follow)
         return True
 
     # ------------------------------------------------------------------------------------ events
@@ -479,31 +519,34 @@ class Session:
         if norm > DR_MAX_TRANSLATION:
             dr[:2] *= DR_MAX_TRANSLATION / norm
         dr[2] = float(np.clip(dr[2], -DR_MAX_ROTATION, DR_MAX_ROTATION))
-        dr, limit = self._reachable(dr, warm=not snap)
-        self._commit(dr=dr, place_gizmo=snap)
-        if snap and limit:
+        if not snap:  # the first-order answer now; the ghosts follow on the motion thread
+            self._commit(dr=dr, place_gizmo=False, follow=False)
+            motion_queue().put(self)
+            return self.dr
+        dr, limit = self._reachable(dr)
+        self._commit(dr=dr, place_gizmo=True)
+        if limit:
             self.notify("Drag limited", f"dr is limited to what the mechanism can reach: {limit}.",
                         error=False)
-        elif clamped and snap:
+        elif clamped:
             self.notify("Drag clamped", f"dr is limited to {DR_MAX_TRANSLATION} m and "
                         f"{DR_MAX_ROTATION} rad from the end effector.", error=False)
         return self.dr
 
-    def _reachable(self, dr: np.ndarray, warm: bool = False) -> tuple[np.ndarray, str]:
+    def _reachable(self, dr: np.ndarray) -> tuple[np.ndarray, str]:
         """Return dr with its essential part cut to where following dtheta'' stops, and why it stops
         ("" when the request is reached, or when the task is infeasible: then nothing reaches it
         and the view says so instead)."""
         if self._running():  # the simulation's target: its own limits apply (ui/simulation.py)
             return dr, ""
         analysis = analyze(self.mechanism, self.q, dr, self.settings)
-        filtered, _ = self.motions(analysis, warm=warm)
+        filtered, _ = self.motions(analysis)
         if filtered is None or filtered.reached:
             return dr, ""
         limited = dr - analysis.wP_ep @ (dr - filtered.moved)  # the essential part of what was reached
         reached = analyze(self.mechanism, self.q, limited, self.settings)
-        _, allowable = self._motions
-        if not warm or allowable is None:
-            allowable = motion.follow_allowable(self.mechanism, self.q, limited, self.settings.inverse)
+        allowable = motion.follow_allowable(self.mechanism, self.q, limited, self.settings.inverse,
+                                            metric=self.settings.metric)
         self._motions_key = (reached.q.tobytes(), reached.dr.tobytes(), reached.settings)
         self._motions = (filtered, allowable)  # the same path ends there: no need to follow it again
         return limited, filtered.reason
@@ -542,7 +585,8 @@ class Session:
     def _settings_changed(self) -> None:
         position, force = self.toggles.names()
         settings = self.settings.with_names(self.scene, position=position, force=force)
-        settings = replace(settings, inverse=INVERSE_LABELS[self.inverse.value])
+        settings = replace(settings, inverse=INVERSE_LABELS[self.inverse.value],
+                           metric=METRIC_LABELS[self.metric.value])
         try:
             self._commit(settings=settings)
         except HybridvizError:
@@ -550,6 +594,7 @@ class Session:
             try:
                 self.toggles.show(self.analysis.position_names, self.analysis.force_names)
                 self.inverse.value = next(k for k, v in INVERSE_LABELS.items() if v == self.settings.inverse)
+                self.metric.value = next(k for k, v in METRIC_LABELS.items() if v == self.settings.metric)
             finally:
                 self._quiet = False
             raise
@@ -615,7 +660,8 @@ class Session:
     def snapshot_text(self) -> str:
         """Return the snapshot JSON of the current state (exactly ``snapshot.dumps``)."""
         with self.lock:
-            return snapshot.dumps(self.mechanism, self.analysis)
+            comparison = self.comparison.snapshot_field() if self.comparison is not None else None
+            return snapshot.dumps(self.mechanism, self.analysis, comparison)
 
     def export_snapshot(self) -> None:
         self.owner.send_file_download(f"hybridviz-{self.scene.id}.json", self.snapshot_text().encode("utf-8"),
@@ -695,6 +741,8 @@ class Session:
                             + ". Nothing was changed; `python app.py snapshot --check FILE` lists them all.")
                 return
             self._load(state.scene_id, state=state, mechanism=mechanism)
+            if state.comparison is not None and self.comparison is not None:
+                self.comparison.show_recorded(state.comparison)
             self.notify("Snapshot imported", f"scene {state.scene_id}", error=False)
 
 
@@ -715,6 +763,17 @@ def _bounds(mech: Mechanism) -> np.ndarray:
         _BOUNDS.insert(0, (mech.scene, key, box.copy()))
         del _BOUNDS[8:]
     return box
+
+
+def _lesson_panels(session: Session):
+    """Return the session's Feasibility folder and its four-controllers folder (None where the
+    simulation is not available: the comparison needs it)."""
+    from hybridviz.ui.feasibility import FeasibilityPanel
+    try:
+        from hybridviz.ui.compare import ComparePanel
+    except ImportError:
+        return FeasibilityPanel(session), None
+    return FeasibilityPanel(session), ComparePanel(session)
 
 
 def _simulation_panel(session: Session):
