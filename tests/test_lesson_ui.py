@@ -191,6 +191,8 @@ def test_predict_then_reveal_hides_the_answer_and_scores_dr_filtered_full_and_dr
     assert page.locator(f'{LESSON} [data-symbol="dr_filtered"][data-concealed]').count() == 1
     assert page.locator('[data-vector="dr_filtered"]').count() == 0 or \
         not page.locator('[data-vector="dr_filtered"]').first.is_visible()
+    # the twist-space inset beside the canvas draws dr'' too: hidden until Reveal
+    assert not page.locator("svg[data-inset]").first.is_visible()
     for target, full in ((a.dr_filtered, True), (a.dr_allowable, False)):
         _predict(page, target)
         wait_until(lambda: np.allclose(session.lesson._predicted(), np.round(target, 4), atol=2e-4),
@@ -206,6 +208,7 @@ def test_predict_then_reveal_hides_the_answer_and_scores_dr_filtered_full_and_dr
         assert ("essential part kept: yes" in result.inner_text()) == full
         # Revealed: the arrows and the numbers are back.
         assert page.evaluate("() => window.__viserMutable.nodeRefFromName['/vectors'].visible") is True
+        assert page.locator("svg[data-inset]").first.is_visible()
         assert page.locator(f'{LESSON} [data-concealed]').count() == 0
         assert _assert_live_numbers(page, session, "revealed") >= 3
         page.get_by_role("button", name="Back", exact=True).click()

@@ -38,6 +38,10 @@ STYLE = (f"<style>.hv-lesson math {{ font-family: {MATH_FONTS}; font-size: 0.95e
 _LOG = logging.getLogger(__name__)
 
 
+INSET_PARTS = {"twist_inset", "allowable_motion", "essential_motion", "dr", "dr_allowable", "dr_filtered"}
+"""The figure parts the twist-space inset draws: a step that highlights none of them dims it."""
+
+
 class LessonPanel:
     """The Lesson folder of one session; the session calls :meth:`update` after every redraw and
     :meth:`rebuild` after a scene loads. Every method runs under the session's lock."""
@@ -171,6 +175,7 @@ class LessonPanel:
         self.lesson = None
         self._clear_question()
         self.emphasis.set(None)
+        self.session.figure_panel.set_dimmed(False)
         for handle in (self.figure_html, self.result_html, self.question_html):
             handle.visible = False
         self._set(self.step_html, "")
@@ -199,6 +204,8 @@ class LessonPanel:
         self.back_button.disabled = index == 0
         self.next_button.disabled = index == len(self.lesson.steps) - 1
         self.emphasis.set(step.highlight)
+        # the twist-space inset is an SVG beside the canvas (panels.FigurePanel), not a scene node
+        self.session.figure_panel.set_dimmed(not set(step.highlight) & INSET_PARTS)
         if step.question is not None:
             self._build_question(step.question)
         self._start_figure(step)
@@ -305,9 +312,10 @@ class LessonPanel:
         draws dr and the student's prediction itself meanwhile."""
         s = self.session
         nodes = getattr(s.scene_api, "_handle_from_node_name", {})
-        for name in ("/vectors", "/twist"):
-            if name in nodes:
-                nodes[name].visible = not hidden
+        if "/vectors" in nodes:
+            nodes["/vectors"].visible = not hidden
+        # the page's inset is the docked SVG (the world-space /twist is drawn only into a PNG export)
+        s.figure_panel.html.handle.visible = not hidden
         running = s._running()  # noqa: SLF001 - the simulation hides the ghosts while it drives the arm
         for ghost in s.ghosts:
             ghost.set_visible(not hidden and not running)
