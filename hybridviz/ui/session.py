@@ -59,6 +59,7 @@ class Session:
         self.extra_panels: list = []  # objects with rebuild(session) called on scene change
         self._camera_fitted = False
         self._fitted_canvas = None  # (width, height) [px] of the canvas the view was fitted to
+        self._fitted_pose = None  # (position, look_at) the fit set: the view is the automatic one while it holds
         self.drags_dropped = 0  # stale gizmo updates merged into a newer one (see _on_gizmo)
         self._run_record = None  # the simulation's latest drawn step while it drives the arm
         self._run_offset = np.zeros(3)  # the target offset last sent to the simulation
@@ -242,6 +243,7 @@ class Session:
             camera.far = distance * ZOOM_OUT_MAX * 2.0  # zoomed out to the limit, the scene is still drawn
             self._camera_fitted = True
             self._fitted_canvas = (camera.image_width, camera.image_height)
+            self._fitted_pose = (np.asarray(pose["position"], float), np.asarray(pose["look_at"], float))
         except (AssertionError, ValueError):  # the browser has not reported its camera yet
             self._camera_fitted = False
 
@@ -255,11 +257,25 @@ class Session:
         with self.lock:
             camera = getattr(self.owner, "camera", None)
             canvas = (getattr(camera, "image_width", None), getattr(camera, "image_height", None))
-            if not self._camera_fitted or canvas != self._fitted_canvas:  # first report, or the canvas
-                self._fit_camera()  # changed size (the docked panels laid out, the window resized)
-            else:
+            if not self._camera_fitted:
+                self._fit_camera()  # the first report
+            elif canvas != self._fitted_canvas and self._at_fitted_pose(camera):
+                self._fit_camera()  # the canvas changed size (the docked panels laid out, a resized window)
+            else:  # under the automatic view; a view the student (or a lesson) set stays as it is
+                self._fitted_canvas = canvas
                 self._keep_top_view()
             self._place_labels_for_zoom()
+
+    def _at_fitted_pose(self, camera) -> bool:
+        """Whether the camera is where the last fit put it (neither panned nor zoomed since)."""
+        try:
+            position, look_at = np.asarray(camera.position, float), np.asarray(camera.look_at, float)
+        except (AssertionError, AttributeError, TypeError, ValueError):
+            return False
+        fitted = self._fitted_pose
+        scale = 1e-4 * max(1.0, float(np.linalg.norm(position - look_at)))
+        return (fitted is not None and np.allclose(position, fitted[0], rtol=0, atol=scale)
+                and np.allclose(look_at, fitted[1], rtol=0, atol=scale))
 
     def _place_labels_for_zoom(self) -> None:
         """Place the arrows' labels again when the zoom changed (they keep their size on screen)."""
