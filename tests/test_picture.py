@@ -290,6 +290,16 @@ def test_an_empty_canvas_drag_does_not_rotate_the_view(tab):
     time.sleep(1.0)
     wait_until(lambda: direction()[2] > 0.9999, timeout=5, message="the top view back")
     assert np.allclose(direction(), before, atol=1e-4)
+    # A tilted report far from the view (viser's default camera, 5 m away, as a report from before the
+    # fit reached the browser) is turned back to the top view at the view's own zoom, not at 5 m.
+    distance = float(np.linalg.norm(np.asarray(camera.position, float) - np.asarray(camera.look_at, float)))
+    look_at = np.asarray(camera.look_at, float)
+    camera.position = tuple(look_at + np.array([3.0, 3.0, 3.0]))
+    camera.look_at = tuple(look_at)  # (setting the position alone moves look_at along)
+    assert direction()[2] < 0.9
+    wait_until(lambda: direction()[2] > 0.9999, timeout=10, message="the top view back after a far tilt")
+    after = float(np.linalg.norm(np.asarray(camera.position, float) - np.asarray(camera.look_at, float)))
+    assert abs(after - distance) < 1e-3 * distance, (after, distance)
 
 
 def test_unticking_every_essential_position_shows_no_exception_text(tab):

@@ -35,6 +35,7 @@ def main() -> int:
             session.drag(p_ee[0] + args.dr[0], p_ee[1] + args.dr[1], angle + args.dr[2], snap=True)
             tooling.dismiss_notifications(page)
             time.sleep(2.0)
+            tooling.dismiss_notifications(page)  # the browser's own (software WebGL) come late
             args.out.parent.mkdir(parents=True, exist_ok=True)
             page.screenshot(path=str(args.out))
             chromium.close()

@@ -60,6 +60,7 @@ class Session:
         self._camera_fitted = False
         self._fitted_canvas = None  # (width, height) [px] of the canvas the view was fitted to
         self._fitted_pose = None  # (position, look_at) the fit set: the view is the automatic one while it holds
+        self._view_distance = None  # [m] the top view's camera distance (its zoom), as last fitted or reported
         self.drags_dropped = 0  # stale gizmo updates merged into a newer one (see _on_gizmo)
         self._run_record = None  # the simulation's latest drawn step while it drives the arm
         self._run_offset = np.zeros(3)  # the target offset last sent to the simulation
@@ -244,6 +245,7 @@ class Session:
             self._camera_fitted = True
             self._fitted_canvas = (camera.image_width, camera.image_height)
             self._fitted_pose = (np.asarray(pose["position"], float), np.asarray(pose["look_at"], float))
+            self._view_distance = float(distance)
         except (AssertionError, ValueError):  # the browser has not reported its camera yet
             self._camera_fitted = False
 
@@ -313,7 +315,11 @@ class Session:
             return
         tilted = math.hypot(offset[0], offset[1]) > MAX_TILT * distance or offset[2] <= 0.0
         if not tilted and abs(up[0]) <= MAX_TILT and up[1] > 0.0:
+            self._view_distance = distance  # the student's zoom
             return
+        # An orbit keeps the distance; a stale report from before the fit reached the browser (viser's
+        # default camera, 5 m away) does not: the zoom is the top view's own, not the report's.
+        distance = self._view_distance or distance
         camera.up_direction = (0.0, 1.0, 0.0)
         camera.position = (float(look_at[0]), float(look_at[1]) - 1e-3, distance)  # moves look_at along:
         camera.look_at = (float(look_at[0]), float(look_at[1]), 0.0)  # so set it after the position
