@@ -635,26 +635,23 @@ class Session:
 
     def set_essential(self, position: tuple[str, ...], force: tuple[str, ...]) -> None:
         """Tick exactly these essential axes and refresh (as if the student clicked them)."""
-        with self.lock:
-            self._quiet = True
-            try:
-                self.toggles.show(position, force)
-            finally:
-                self._quiet = False
-            self._settings_changed()
+        self._show_essential(position, force)
         self._push_settings()
 
     def tick_essential(self, position: tuple[str, ...], force: tuple[str, ...]) -> None:
         """set_essential for a caller that may hold the lock (a lesson step): the simulation follows
         off the lock (SettingsPusher)."""
+        self._show_essential(position, force)
+        settings_pusher().push(self)
+
+    def _show_essential(self, position: tuple[str, ...], force: tuple[str, ...]) -> None:
         with self.lock:
-            self._quiet = True
+            self._quiet = True  # the boxes' own callbacks stay silent: one refresh for the lot
             try:
                 self.toggles.show(position, force)
             finally:
                 self._quiet = False
             self._settings_changed()
-        settings_pusher().push(self)
 
     def restore(self, q: np.ndarray, dr: np.ndarray, settings: Settings) -> None:
         """Put back a state this tab had (the lesson's close): the configuration (not during a run,
