@@ -106,7 +106,8 @@ def test_bench_json_in_short_mode(capsys):
             assert fig["ratio_median"] == pytest.approx(fig["naive"]["median_us"] / fig["fast"]["median_us"])
         assert r["control_step"]["fast"]["median_us"] > 0
         assert r["controller_step"]["fast"]["n"] == r["plant_step"]["fast"]["n"] == 200
-        assert 0 < r["controller_step"]["fast"]["median_us"] < r["control_step"]["fast"]["median_us"]
+        # (its parts are timed apart from the whole: on a busy host a part's median may pass the whole's)
+        assert r["controller_step"]["fast"]["median_us"] > 0 and r["plant_step"]["fast"]["median_us"] > 0
         assert r["control_loop"]["naive"]["median_us"] > 0
         assert r["real_time_factor"]["median"] > 0
         cls = r["class_step"]  # a worker's frame: a class of 30 tabs stepped together by batch.step_many
