@@ -539,7 +539,7 @@ def test_a_failing_simulation_does_not_affect_the_others():
 
 @pytest.mark.parametrize("choices", [[(("y",), None)] * 3, [(("y",), None), None, (("x",), ())]])
 def test_a_simulation_past_a_guard_takes_the_step_alone(monkeypatch, choices):
-    """Rows whose inverse fails the condition guard step alone (Simulation.step(1)), the others keep the
+    """Rows whose inverse fails the condition guard step alone (Simulation._step_alone(1)), the others keep the
     lock-step; every row past the guard at every step gives the same runs too (one choice, mixed)."""
     scene = load_scene("jig_hand")
     original = batch._inverse
@@ -554,8 +554,8 @@ def test_a_simulation_past_a_guard_takes_the_step_alone(monkeypatch, choices):
         return A_inv, ok
 
     stepped_alone = []
-    step = Simulation.step
-    monkeypatch.setattr(Simulation, "step", lambda self, n=1: stepped_alone.append(n) or step(self, n))
+    step = Simulation._step_alone
+    monkeypatch.setattr(Simulation, "_step_alone", lambda self, n=1: stepped_alone.append(n) or step(self, n))
     batched = [Simulation(scene, settings=_settings(scene, c)) for c in choices]
     alone = [Simulation(scene, settings=_settings(scene, c)) for c in choices]
     for i, (sim, other) in enumerate(zip(batched, alone)):

@@ -95,7 +95,7 @@ def step_many(sims: Sequence[Simulation], counts: Sequence[int]) -> list[StepRec
 
 def _step_one(sim: Simulation, count: int) -> StepRecord | Exception:
     try:
-        return sim.step(count)
+        return sim._step_alone(count)
     except Exception as exc:  # noqa: BLE001 - the contract: one failing tab does not stop the others
         return exc
 
@@ -744,7 +744,7 @@ class _Group:
             self._write_back(i)
             self._flush([i], s, last=False)
             try:
-                sims[i].step(1)
+                sims[i]._step_alone(1)
             except Exception as exc:  # noqa: BLE001
                 self.alive[i] = False
                 self.failures[i] = exc

@@ -795,6 +795,10 @@ class Simulation:
         is no longer finite, or a decomposition failed on it. The simulation then stays where it
         was left (every later step raises too) until ``reset``.
         """
+        return self._step_alone(n)
+
+    def _step_alone(self, n: int) -> StepRecord:
+        """:meth:`step` of this simulation by itself, not in a lock-step (what the lock-step falls back on)."""
         if n < 1:
             raise HybridvizError(f"step needs n >= 1, got {n}")
         t = self.t
