@@ -19,7 +19,8 @@ import numpy as np
 from hybridviz.sim import compiled, control, shared_space
 from hybridviz.sim.batch_kinematics import kinematics_of
 from hybridviz.sim.control import ARBITRARY_STIFFNESS, Controller
-from hybridviz.sim.plant import Simulation, StepRecord, _record_of
+from hybridviz.sim.records import StepRecord, _record_of  # Simulation (hybridviz.sim.plant) steps through
+# this module, so its name in the annotations here is not imported
 
 MIN_COVERED_GROUP = 3
 """Where the controller's fast path covers every member's choice (``Simulation.step`` about 25-80 us a

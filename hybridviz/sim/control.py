@@ -2,7 +2,7 @@
 
 :class:`Controller` reads the joint angles, rates and contact force sensor and writes the active joints'
 torques, in the modes ``west_asada``, ``p_ap``, ``selection`` and ``no_force``; this module is the
-reference path and hands covered steps to :mod:`hybridviz.sim.control_fast`. The control law,
+reference path (the lock-step, :mod:`hybridviz.sim.batch`, is the fast one). The control law,
 "Arbitrary directions" (held loosely), "Contact lost" (feedback on every joint) and the closed forms are
 in docs/design.md, "The simulation".
 """
@@ -17,17 +17,20 @@ import pinocchio as pin
 
 from hybridviz import linalg, method
 from hybridviz.analysis import Settings, analyze, selection_matrix
-from hybridviz.sim.control_fast import FAST_COND_LIMIT, FastPath, NotCovered
 from hybridviz.errors import HybridvizError, SettingsError
 from hybridviz.mechanism import PLANAR_ROWS, Mechanism, wrap_angle
 
 MODES = ("west_asada", "p_ap", "selection", "no_force")
 DEFAULT_GAINS = {"kp": 1500.0, "kd": 30.0, "kf": 0.5, "ki": 200.0}
 ARBITRARY_STIFFNESS = 0.05
+"""K_a / K_p of the loose hold on the arbitrary allowable directions (D_a / K_d is its square root)."""
 KD_STEP_LIMIT = 1.0
 """The largest K_d dt / I the default gains allow along an allowable motion (stable below 2)."""
-"""K_a / K_p of the loose hold on the arbitrary allowable directions (D_a / K_d is its square root)."""
-# FAST_COND_LIMIT is the fast path's (hybridviz.sim.control_fast, where it is read); re-exported here.
+FAST_COND_LIMIT = 1e6
+"""The fast path's closed forms (the lock-step, :mod:`hybridviz.sim.batch`) run while the 1-norm condition
+number of each small matrix they invert (``K``, or a Gram ``J J^T``) stays below this; beyond it the step
+takes the reference path here (SVD, rank tolerance). At 1e6 the two agree to about 1e-10 relative
+(``notes/numerics.md``)."""
 __all__ = ["ARBITRARY_STIFFNESS", "DEFAULT_GAINS", "FAST_COND_LIMIT", "MODES", "ControlOutput", "Controller",
            "InfeasibleTaskError", "check_mode", "check_settings", "reference_pose"]
 
@@ -142,9 +145,10 @@ def reference_pose(waypoints: np.ndarray, duration: float, t: float) -> tuple[np
 class Controller:
     """The hybrid controller of one mechanism; holds the reference and the force integral.
 
-    Not thread-safe (its own Pinocchio data). `update` is the only per-step call. ``fast=False`` keeps
-    every step on the reference path (see the module docstring); so does overriding ``filters`` on an
-    instance, since only the reference path calls it.
+    Not thread-safe (its own Pinocchio data). `update` is the only per-step call: the reference step.
+    ``fast`` is accepted and ignored (every step here is the reference one; the fast path is the
+    lock-step's). Overriding ``filters`` on an instance changes the reference step, and the lock-step
+    then leaves the simulation to it (``batch.alone_reason``).
     """
 
     # A student's drag moves the task target a little every frame (about 30 a second). The applied
@@ -231,16 +235,6 @@ class Controller:
         self.task_rank = linalg.rank(J_t0)
         self._waypoints = np.array(scene.task.waypoints, dtype=float)
         self._force = np.array(scene.task.force, dtype=float)
-        self.fast = fast
-        self._fast = None  # the fast path's structure (control_fast.FastPath), or None
-        self._structure_note = "fast path off (fast=False)"
-        if fast:
-            try:
-                self._fast = FastPath(self)
-                self._structure_note = "fast path on"
-            except NotCovered as why:
-                self._structure_note = f"reference path: {why}"
-        self._configure_fast()
         self.reset()
 
     def _set_essential(self, settings: Settings) -> None:
@@ -251,7 +245,7 @@ class Controller:
         self.E_f = np.array(settings.essential_force, dtype=float).reshape(-1, k3).T
         self._wP_ep, self._wP_ef = _projector(self.E_p), _projector(self.E_f)
         self._I_minus_S = selection_matrix(self.mechanism, self.mechanism.q_start, self.E_p)
-        # Unit axes: the fast path picks rows; general directions take the reference path (E_p^T).
+        # Unit axes: the essential errors are those rows of the pose error (E_p^T for general directions).
         self.essential_axes = _unit_axes(self.E_p)
 
     def set_settings(self, settings: Settings, q: np.ndarray | None = None) -> None:
@@ -264,9 +258,6 @@ class Controller:
         """
         check_settings(self.mechanism, settings, q)
         self._set_essential(settings)
-        if self._fast is not None:
-            self._fast.set_force(self.E_f)
-        self._configure_fast()
 
     # ------------------------------------------------------------------------------------ state
     def reset(self) -> None:
@@ -304,7 +295,6 @@ class Controller:
         """Switch the controller mode (raises HybridvizError where it does not apply)."""
         check_mode(self.mechanism, mode)
         self.mode = mode
-        self._configure_fast()
 
     def set_target_offset(self, offset) -> None:
         """Set an extra end-effector displacement (3,) (dx, dy, dphi) added to the task target."""
@@ -477,16 +467,7 @@ class Controller:
         the contact wrench sensor (robot on environment). in_contact: False once the sensor says the
         contact has lifted off (the force integral is then frozen).
         """
-        if self._fast_step is None or "filters" in self.__dict__:
-            return self._update_reference(t, theta, theta_dot, f_measured, in_contact)
-        (tau, q, qd, ee_x, ee_y, ee_a, target, err, f_target, residual,
-         saturated) = self.step_values(t, np.asarray(theta, dtype=float).tolist(),
-                                       np.asarray(theta_dot, dtype=float).tolist(),
-                                       np.asarray(f_measured, dtype=float).tolist(), in_contact)
-        return ControlOutput(
-            tau=np.array(tau), q=np.array(q), qd=np.array(qd), ee_position=np.array([ee_x, ee_y]),
-            ee_angle=ee_a, ee_target=np.array(target), essential_error=np.array(err),
-            force_target=np.array(f_target), closure_residual=np.array(residual), saturated=saturated)
+        return self._update_reference(t, theta, theta_dot, f_measured, in_contact)
 
     def _update_reference(self, t, theta, theta_dot, f_measured, in_contact) -> ControlOutput:
         """The reference step: Pinocchio kinematics, :meth:`filters` (SVD, QR), numpy throughout."""
@@ -555,36 +536,3 @@ class Controller:
             force_target=f_target,
             closure_residual=residual, saturated=saturated,
         )
-
-    # -------------------------------------------------------------------------------- fast path
-    def _configure_fast(self) -> None:
-        """Build the fast step of the current mode and essential variables (None: the reference path)."""
-        self._fast_step = None if self._fast is None else self._fast.step_for(self)
-        self._fast_mode = None if self._fast_step is None else self.mode
-        self.fast_note = (self._structure_note if self._fast is None or self._fast_step is not None else
-                          f"reference path: the closed forms do not cover {self.mode} with these essential "
-                          "variables")
-
-    def step_values(self, t: float, theta: list, theta_dot: list, f_measured: list, in_contact: bool):
-        """One control step on floats: what :meth:`update` returns, as lists and floats.
-
-        theta, theta_dot: lists (n_robot,); f_measured: list (3k,) (read, never kept). Returns (tau,
-        q, qd, ee_x, ee_y, ee_angle, ee_target, essential_error, force_target, closure_residual,
-        saturated): lists of floats but for the floats and the tuple of names; force_target is shared
-        between steps and must not be modified. Runs the reference path where the fast one does not
-        apply (a mode, mechanism or choice it does not cover, an ill-conditioned configuration) and
-        while the contact is lost (its feedback then acts on every joint: module docstring).
-        """
-        step = self._fast_step
-        if step is not None and in_contact and "filters" not in self.__dict__:
-            values = step(t, theta, theta_dot, f_measured, in_contact)
-            if values is not None:
-                return values
-        return self._values_of(self._update_reference(t, np.array(theta), np.array(theta_dot),
-                                                      np.array(f_measured), in_contact))
-
-    @staticmethod
-    def _values_of(out: ControlOutput):
-        return (out.tau.tolist(), out.q.tolist(), out.qd.tolist(), float(out.ee_position[0]),
-                float(out.ee_position[1]), out.ee_angle, out.ee_target.tolist(), out.essential_error.tolist(),
-                out.force_target.tolist(), out.closure_residual.tolist(), out.saturated)

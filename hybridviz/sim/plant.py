@@ -7,13 +7,10 @@ slider in a hole, a welded grasp) with a signed wrench sensor. ``Plant.step`` is
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections import deque
-from dataclasses import dataclass
-from functools import lru_cache, partial
-from itertools import accumulate
-from operator import itemgetter, mul, sub
+from functools import partial
+from operator import itemgetter, sub
 
 import numpy as np
 import pinocchio as pin
@@ -25,43 +22,18 @@ except ImportError:  # pragma: no cover - another pymunk build: the lean step us
     _ffi = _cp = None
 
 from hybridviz.analysis import POSITION_AXES, Settings, column_names
-from hybridviz.sim.control import Controller, check_mode
 from hybridviz.errors import HybridvizError
 from hybridviz.mechanism import PLANAR_ROWS, Mechanism
 from hybridviz.scene import Scene
+from hybridviz.sim import batch, compiled
+from hybridviz.sim.control import Controller, check_mode
+from hybridviz.sim.records import _CONTACT_LOST, StepRecord, _flat_of, _record_layout, _record_of
 
 FOOT_RADIUS = 0.005  # radius of the contact circle at the jig hand's foot [m]
 SLIDER_MASS_RATIO = 0.02  # hole slider mass as a share of the peg link's mass
 COLLISION_SLOP = 1e-4  # [m]
 ITERATIONS_PER_CONTACT = 30  # the solver's default iterations, per contact (a scene's control.iterations wins)
 _ATTACHMENT_BOX = 0.01  # attachments are small boxes in the Pinocchio model [m]
-
-
-@dataclass(frozen=True)
-class StepRecord:
-    """One control step. n joints (mechanism column order), k contacts, alpha essential axes."""
-
-    t: float  # [s]
-    q: np.ndarray  # (n,) [rad or m], virtual joints computed from the plant state
-    qd: np.ndarray  # (n,) [rad/s or m/s]
-    contact_force: np.ndarray  # (3k,) measured wrench, robot on environment [N, N, N m]
-    force_target: np.ndarray  # (3k,)
-    ee_position: np.ndarray  # (2,) [m]
-    ee_angle: float  # [rad]
-    ee_target: np.ndarray  # (3,) (x, y, phi)
-    essential_error: np.ndarray  # (alpha,) E_p^T (target - actual): along the essential directions in use
-    tau: np.ndarray  # (n,) applied joint torques [N m], zeros on passive joints
-    in_contact: bool
-    torque_saturated: bool
-    warnings: tuple[str, ...]
-
-    def __reduce__(self):
-        """Pickle the eight float arrays as the bytes of one (a worker sends the record of every playing
-        tab each frame): about 4 us each way instead of 9-14 for eight numpy arrays."""
-        arrays = [getattr(self, name) for name in _RECORD_ARRAYS]
-        values = np.concatenate(arrays, dtype=float).tobytes()
-        return (_unpickle_record, (self.t, self.ee_angle, values, tuple(map(len, arrays)),
-                                   self.in_contact, self.torque_saturated, self.warnings))
 
 
 def _link_body_parameters(scene: Scene, robot, link) -> tuple[float, tuple[float, float], float]:
@@ -522,10 +494,6 @@ class Plant:
         self.in_contact = contact
 
 
-_CONTACT_LOST = ("contact lost: the force sensor reads no contact; until it does, the controller holds "
-                 "every joint on its reference (the paper assumes the contact holds)")
-
-
 class SimulationDivergedError(HybridvizError):
     """The run blew up (a state that is no longer finite); only ``Simulation.reset`` recovers."""
 
@@ -533,64 +501,6 @@ class SimulationDivergedError(HybridvizError):
 def _diverged(t: float, why: str) -> str:
     return (f"the simulation diverged by t = {t:.3f} s ({why}): the controller lost the arm, "
             f"e.g. past a singular configuration or its torque limits; press Reset to start again")
-_RECORD_FIELDS = tuple(f.name for f in dataclasses.fields(StepRecord))
-_RECORD_ARRAYS = ("q", "qd", "contact_force", "force_target", "ee_position", "ee_target", "essential_error",
-                  "tau")
-
-
-def _unpickle_record(t, ee_angle, values, sizes, in_contact, saturated, warnings) -> StepRecord:
-    """The StepRecord of :meth:`StepRecord.__reduce__`: its arrays are views of one array of `values`."""
-    v = np.frombuffer(values, dtype=float).copy()  # writable, as a record's arrays always are
-    q, qd, f, f_t, ee, target, err, tau = [v[i:j] for i, j in _record_bounds(sizes)]
-    record = object.__new__(StepRecord)
-    record.__dict__.update(zip(_RECORD_FIELDS, (t, q, qd, f, f_t, ee, ee_angle, target, err, tau, in_contact,
-                                                saturated, warnings)))
-    return record
-
-
-@lru_cache(maxsize=64)
-def _record_bounds(sizes: tuple) -> tuple:
-    """(start, end) of each of a record's arrays in its pickled values."""
-    ends = tuple(accumulate(sizes))
-    return tuple(zip((0,) + ends[:-1], ends))
-
-
-def _record_layout(n: int, k3: int, alpha: int) -> tuple:
-    """Return the slices of one flat record tuple: t, q, qd, contact_force, force_target, ee (x, y,
-    angle), ee_target, essential_error, tau, in_contact, saturated names (a tuple of length
-    ``layout[-1] + 1``)."""
-    bounds, at = [], 1
-    for size in (n, n, k3, k3, 3, 3, alpha, n):
-        bounds.append(slice(at, at + size))
-        at += size
-    return tuple(bounds) + (at, at + 1)
-
-
-def _flat_of(r: StepRecord) -> tuple:
-    """The flat tuple of a built record (:func:`_record_of` the other way; saturation as a flag)."""
-    return (r.t, *r.q, *r.qd, *r.contact_force, *r.force_target, *r.ee_position, r.ee_angle, *r.ee_target,
-            *r.essential_error, *r.tau, r.in_contact, r.torque_saturated)
-
-
-def _record_of(raw: tuple, layout: tuple, _new=object.__new__, _fromiter=np.fromiter) -> StepRecord:
-    """Build the StepRecord of one step from the flat tuple the fast loop keeps.
-
-    A flat tuple of floats holds no GC-tracked objects (the collector untracks it), so a long history
-    costs the garbage collector nothing. The frozen dataclass's ``__init__`` sets its 13 fields one
-    ``object.__setattr__`` at a time; filling ``__dict__`` in one call makes the same object faster.
-    """
-    s_q, s_qd, s_f, s_ft, s_ee, s_tg, s_err, s_tau, i_contact, i_sat = layout
-    in_contact, saturated = raw[i_contact], raw[i_sat]
-    warnings = () if in_contact else (_CONTACT_LOST,)
-    if saturated:
-        warnings += ("torque limit hit on " + ", ".join(saturated),)
-    values = _fromiter(raw, float, i_contact)  # one array of the leading floats; the fields are views of it
-    e = s_ee.start
-    record = _new(StepRecord)
-    record.__dict__.update(zip(_RECORD_FIELDS, (
-        raw[0], values[s_q], values[s_qd], values[s_f], values[s_ft], values[e:e + 2], raw[e + 2],
-        values[s_tg], values[s_err], values[s_tau], in_contact, bool(saturated), warnings)))
-    return record
 
 
 class Simulation:
@@ -654,23 +564,12 @@ class Simulation:
         self._configure()
 
     def _configure(self) -> None:
-        """Set what depends on the essential variables: record layout, force rows, the fast context."""
+        """Set what depends on the essential variables: the essential axes' names and the record layout."""
         controller = self._controller
         self._axis_names = column_names(controller.settings.essential_position, POSITION_AXES)
         n_axes = len(self._axis_names)
         self._acc["sq_err_axes"] = [0.0] * n_axes
-        E_f = controller.E_f
-        unit = E_f.size and np.all((E_f == 0.0) | (E_f == 1.0)) and np.all(E_f.sum(axis=0) == 1.0)
-        self._ef_index = [int(np.argmax(col)) for col in E_f.T] if unit else None
-        self._ef_rows = [[(k, float(v)) for k, v in enumerate(col) if v != 0.0] for col in E_f.T]
         self._layout = _record_layout(self.mechanism.n, 3 * self.mechanism.n_contacts, n_axes)
-        # The essential force target is the task's (constant): its norm, as the reference path has it.
-        self._target_norm = float(np.linalg.norm(E_f.T @ controller._force))
-        plant = self._plant
-        # What the fast loop needs, in one tuple (one attribute load a call instead of a dozen).
-        self._context = (plant, controller.step_values, plant.step_values, plant.read_state, self.dt,
-                         self.scene.task.settle, self._acc, self._acc["sq_err_axes"], self._ef_rows,
-                         self._ef_index, self._target_norm, self._records, self._layout, self.record_every)
 
     @property
     def settings(self) -> Settings:
@@ -791,97 +690,56 @@ class Simulation:
     def step(self, n: int = 1) -> StepRecord:
         """Advance n control steps (each one plant step of dt) and return the last record.
 
+        The steps run on the lock-step (:func:`hybridviz.sim.batch.step_many` of this simulation alone,
+        its compiled loops) where it covers the simulation (:attr:`path` says which), else on the
+        reference loop (``Controller.update``, the paper's equations): the same run to rounding.
+
         Raises SimulationDivergedError (a HybridvizError) when the run has blown up: the joint state
         is no longer finite, or a decomposition failed on it. The simulation then stays where it
         was left (every later step raises too) until ``reset``.
         """
-        return self._step_alone(n)
+        if n < 1:
+            raise HybridvizError(f"step needs n >= 1, got {n}")
+        if self._lockstep_reason() is not None:
+            return self._step_alone(n)
+        record = batch.step_many([self], [n])[0]
+        if isinstance(record, Exception):
+            raise record
+        if not all(map(math.isfinite, self._q)):
+            raise SimulationDivergedError(_diverged(self.t, "the joint state is no longer finite"))
+        return record
+
+    def _lockstep_reason(self) -> str | None:
+        """Why :meth:`step` takes the reference loop, in a few words, or None (the lock-step covers it)."""
+        if compiled.lockstep is None:
+            return "the compiled loops are not built"
+        return batch.alone_reason(self)
+
+    @property
+    def path(self) -> str:
+        """Which loop :meth:`step` runs: "lock-step, compiled" or "reference: <why>" (for reports)."""
+        why = self._lockstep_reason()
+        return "lock-step, compiled" if why is None else f"reference: {why}"
 
     def _step_alone(self, n: int) -> StepRecord:
-        """:meth:`step` of this simulation by itself, not in a lock-step (what the lock-step falls back on)."""
+        """:meth:`step` of this simulation by itself, not in a lock-step (what the lock-step falls back on):
+        the reference loop."""
         if n < 1:
             raise HybridvizError(f"step needs n >= 1, got {n}")
         t = self.t
         try:
-            record = self._step_fast(n) if self.fast else self._step_reference(n)
+            record = self._step_reference(n)
         except np.linalg.LinAlgError as exc:
             raise SimulationDivergedError(_diverged(self.t if self.t > t else t, str(exc))) from exc
         if not all(map(math.isfinite, self._q)):
             raise SimulationDivergedError(_diverged(self.t, "the joint state is no longer finite"))
         return record
 
-    def _step_fast(self, n: int) -> StepRecord:
-        """:meth:`step` on the fast path: the controller's and the plant's float steps."""
-        (plant, control, advance, read_state, dt, settle, acc, sq_axes, ef_rows, ef_index, target_norm,
-         records, layout, every) = self._context
-        append = records.append
-        kept = False
-        sq_err, violation, sq_force = acc["sq_err"], acc["violation"], acc["sq_force"]
-        max_force, max_rel, n_force = acc["max_force"], acc["max_rel"], acc["n_force"]
-        steps = self._steps
-        for _ in range(n):
-            t = steps * dt
-            theta, theta_dot = read_state()
-            measured = plant._wrench
-            in_contact = plant.in_contact
-            (tau, q, qd, ee_x, ee_y, ee_a, target, err, f_target, residual,
-             saturated) = control(t, theta, theta_dot, measured, in_contact)
-            advance(tau, theta, theta_dot)
-            kept = steps % every == 0
-            steps += 1
-            if not in_contact:
-                acc["no_contact"] += 1
-                if acc["lost_at"] is None:
-                    acc["lost_at"] = t
-            if saturated:
-                acc["saturated"] += 1
-            for i, e in enumerate(err):
-                e2 = e * e
-                sq_err += e2
-                sq_axes[i] += e2
-            if residual:
-                v = max(map(abs, residual))
-                if v > violation:
-                    violation = v
-            if t >= settle and steps > 1:
-                worst = 0.0  # the largest essential force error of the step (0 without any)
-                if ef_index is not None:  # E_f selects force axes
-                    for k in ef_index:
-                        e = measured[k] - f_target[k]
-                        sq_force += e * e
-                        e = abs(e)
-                        if e > worst:
-                            worst = e
-                else:
-                    fe = [sum([c * (measured[k] - f_target[k]) for k, c in row]) for row in ef_rows]
-                    sq_force += sum(map(mul, fe, fe))
-                    worst = max(map(abs, fe), default=0.0)
-                if worst > max_force:
-                    max_force = worst
-                if target_norm > 0 and worst / target_norm > max_rel:
-                    max_rel = worst / target_norm
-                n_force += 1
-            if kept:
-                append((t, *q, *qd, *measured, *f_target, ee_x, ee_y, ee_a, *target, *err, *tau, in_contact,
-                        saturated))
-        acc["n"] += n
-        acc["sq_err"], acc["violation"], acc["sq_force"] = sq_err, violation, sq_force
-        acc["max_force"], acc["max_rel"], acc["n_force"] = max_force, max_rel, n_force
-        self._steps = steps
-        self._q = q
-        if n > 1:
-            self._pending = True
-        if kept:  # the latest step is in the history too: the same object in both
-            record = records[-1] = _record_of(records[-1], layout)
-        else:
-            record = _record_of((t, *q, *qd, *measured, *f_target, ee_x, ee_y, ee_a, *target, *err, *tau,
-                                 in_contact, saturated), layout)
-        self._latest = record
-        return record
-
     def _step_reference(self, n: int) -> StepRecord:
-        """The straightforward step: ``Controller.update`` (reference path), ``Plant.step``, numpy."""
+        """The reference loop: ``Controller.update`` (the paper's equations), the plant's lean step
+        (``Plant.step_values``, bit for bit ``Plant.step``)."""
         plant, controller = self._plant, self._controller
+        nr = plant.n_robot
         e_axes = self._controller.E_f
         settle = self.scene.task.settle
         acc = self._acc
@@ -890,11 +748,11 @@ class Simulation:
         for _ in range(n):
             t = self._steps * self.dt
             kept = self._steps % every == 0
-            theta, theta_dot = plant.joint_state()
-            measured = plant.wrench.copy()
+            theta, theta_dot = plant.read_state()
+            measured = plant.wrench
             in_contact = plant.in_contact
-            out = controller.update(t, theta, theta_dot, measured, in_contact)
-            plant.step(out.tau[:plant.n_robot])
+            out = controller.update(t, np.array(theta), np.array(theta_dot), measured, in_contact)
+            plant.step_values(out.tau[:nr].tolist(), theta, theta_dot)
             self._steps += 1
             self._q = out.q.tolist()
             warnings = []
