@@ -122,7 +122,8 @@ def test_bench_table_names_every_figure(capsys):
     assert cli.main(["bench", "--repetitions", "50", "--scene", "peg_in_hole"]) == 0
     out = capsys.readouterr().out
     for words in ("scene peg_in_hole", "analysis refresh, drag", "analysis refresh, new q", "control step",
-                  "of which Controller.step_values", "of which Plant.step_values", "class: 30 tabs in lock-step",
+                  "of which the controller (the rest)", "of which the plant (step_values)",
+                  "class: 30 tabs in lock-step", "lock-step, compiled",
                   "real-time factor",
                   "peak memory", "ratio"):
         assert words in out
@@ -309,12 +310,13 @@ def test_bench_skips_a_broken_scene_file_and_times_the_rest(capsys, monkeypatch,
     for s in report["structures"]:
         assert 0 < s["control_step"]["median_us"] <= s["control_step"]["p95_us"]
         assert 0 < s["class_step"]["per_simulation_us"]["median"] <= s["class_step"]["per_simulation_us"]["p95"]
-    # no silent gaps: each row says which path steps it; the 4-link arm in a hole has two allowable motions
-    # and one essential (y), an arbitrary self-motion the float path's square K does not cover
+    # no silent gaps: each row says which path steps it (the 4-link arm in a hole has two allowable motions
+    # and one essential, y: an arbitrary self-motion, held loosely, that the lock-step covers too)
     paths = {s["scene"]: (s["path"], s["lockstep"]) for s in report["structures"]}
-    assert paths["arm4_jig"] == ("fast path on", "lock-step"), paths
-    assert paths["arm4_hole"][0].startswith("reference path"), paths
-    assert report["scenes"][0]["control_path"] == "fast path on" and report["scenes"][0]["lockstep"] == "lock-step"
+    for scene in ("arm4_jig", "arm4_hole", "two_robots_3_2"):
+        assert paths[scene] == ("lock-step, compiled", "lock-step"), paths
+    assert report["scenes"][0]["control_path"] == "lock-step, compiled"
+    assert report["scenes"][0]["lockstep"] == "lock-step"
     cmd = report["simulate_command"]
     assert cmd["simulated_s"] == 20.0 and cmd["real_time_factor"] == pytest.approx(20.0 / cmd["wall_s"])
     assert cmd["npz_kib"] > cmd["json_kib"] > 0

@@ -1,6 +1,7 @@
 """The hybrid controller at work in the plant: one physical-outcome test per scene and mode, the
-closed-form filters against the paper's literal formulas, the fast step against the straightforward
-reference path (every scene and mode, to 1e-9 of each series' scale), and the simulate command."""
+closed-form filters against the paper's literal formulas, ``Simulation.step`` (the compiled lock-step)
+against the reference loop (``fast=False``: every scene and mode, to 1e-9 of each series' scale), and the
+simulate command."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ import numpy as np
 import pytest
 
 from hybridviz.analysis import Settings, analyze
+from hybridviz.sim import compiled, control
 from hybridviz.sim.control import Controller, InfeasibleTaskError, reference_pose
 from hybridviz.errors import HybridvizError
 from hybridviz.mechanism import Mechanism
@@ -245,14 +247,15 @@ def test_simulate_command_bad_flags_exit_2(flags):
     assert done.stderr.startswith("error:") and len(done.stderr.strip().splitlines()) == 1
 
 
-# ------------------------------------------------------------------ fast path against the reference
+# ------------------------------------------------------------------ the lock-step against the reference
 CASES = [("jig_hand", "west_asada"), ("jig_hand", "p_ap"), ("jig_hand", "no_force"),
          ("peg_in_hole", "west_asada"), ("peg_in_hole", "p_ap"), ("peg_in_hole", "selection"),
          ("peg_in_hole", "no_force"), ("two_robot_grasp", "west_asada"), ("two_robot_grasp", "p_ap"),
          ("two_robot_grasp", "no_force")]
 SERIES = ("q", "qd", "tau", "contact_force", "force_target", "ee_position", "ee_target", "essential_error")
 REL = 1e-9
-# The default runs as the commit before the arbitrary-direction hold (45abb16) had them, fast path:
+# The default runs as the commit before the arbitrary-direction hold (45abb16) had them, on the float path
+# retired since (the lock-step and the reference agree with them to rounding):
 # (essential_error_rms, force_error_rms, sum |q|, sum |tau|, sum |contact_force|) over the whole task.
 # Every default uses all its allowable degrees of freedom, so (I - F_p) P_ap = 0 and nothing may change.
 BEFORE = {
@@ -311,61 +314,41 @@ def _assert_same_summaries(s_fast: dict, s_ref: dict) -> None:
             assert s_fast[key] == value, key
 
 
+LOCKSTEP = "lock-step, compiled"
+
+
+def _lockstep_path(sim: Simulation) -> None:
+    """Assert that ``sim.step`` runs the compiled lock-step (which these tests need built)."""
+    assert compiled.lockstep is not None, "hybridviz.sim._lockstep is not built (python setup.py build_ext --inplace)"
+    assert sim.path == LOCKSTEP, sim.path
+
+
 @pytest.mark.parametrize("scene_name,mode", CASES)
-def test_fast_path_reproduces_the_reference_path(scene_name, mode):
-    """The default step (floats, closed forms, lean plant) against the straightforward one (fast=False:
-    Pinocchio kinematics, SVD/QR filters, numpy, Plant.step), over the whole task."""
+def test_lockstep_reproduces_the_reference_path(scene_name, mode):
+    """The default step (``Simulation.step``: the lock-step of one simulation, compiled loops, lean plant)
+    against the reference loop (fast=False: Pinocchio kinematics, SVD/QR filters, numpy), over the whole
+    task, and the run's figures as they were."""
     scene = load_scene(scene_name)
     steps = int(round((scene.task.duration + scene.task.settle) / scene.dt))
     fast = Simulation(scene, mode, record_seconds=steps * scene.dt, record_every=1)
     reference = Simulation(scene, mode, record_seconds=steps * scene.dt, fast=False, record_every=1)
-    assert fast._controller.fast_note == "fast path on", fast._controller.fast_note
-    assert fast._controller._fast_mode == mode, "the fast path must cover every shipped scene and mode"
-    unrolled = scene_name != "two_robot_grasp" and mode in ("west_asada", "no_force")
-    assert _builder(fast) == ("_arm3_step" if unrolled else "_general_step")
+    _lockstep_path(fast)
+    assert reference.path == "reference: the reference path (fast=False)", reference.path
     fast.step(steps)  # one call: records kept as tuples, built on demand
     reference.step(steps)
     _assert_same_runs(fast.records, reference.records, f"{scene_name}/{mode}")
     _assert_same_summaries(fast.summary(), reference.summary())
     assert np.allclose(fast.q, reference.q, rtol=0, atol=1e-12)
-    summary, records = fast.summary(), fast.records
-    now = (summary["essential_error_rms"], summary["force_error_rms"],
-           *(float(np.abs([getattr(r, name) for r in records]).sum()) for name in ("q", "tau", "contact_force")))
-    assert now == pytest.approx(BEFORE[scene_name, mode], rel=1e-9), "the default run changed"
+    for sim in (fast, reference):
+        summary, records = sim.summary(), sim.records
+        now = (summary["essential_error_rms"], summary["force_error_rms"],
+               *(float(np.abs([getattr(r, name) for r in records]).sum()) for name in ("q", "tau", "contact_force")))
+        assert now == pytest.approx(BEFORE[scene_name, mode], rel=1e-9), f"the default run changed ({sim.path})"
 
 
-def _builder(sim: Simulation) -> str:
-    """The name of the control_fast function that built the simulation's fast step."""
-    return sim._controller._fast_step.__qualname__.split(".")[0]
-
-
-@pytest.mark.parametrize("scene_name,mode", [(s, m) for s in ("jig_hand", "peg_in_hole")
-                                             for m in ("west_asada", "no_force")])
-def test_unrolled_arm_step_is_the_general_step_bit_for_bit(scene_name, mode, monkeypatch):
-    """The jig hand's and the peg's unrolled step (K from its affine rows, masked 3 x 3 products, dense
-    J_cv^+) adds only exact zeros to what the general step computes: the same numbers, every step."""
-    from hybridviz.sim import control_fast
-
-    scene = load_scene(scene_name)
-    steps = int(round((scene.task.duration + scene.task.settle) / scene.dt))
-    unrolled = Simulation(scene, mode, record_seconds=steps * scene.dt, record_every=1)
-    monkeypatch.setattr(control_fast, "_arm3_covers", lambda fp: False)
-    general = Simulation(scene, mode, record_seconds=steps * scene.dt, record_every=1)
-    assert (_builder(unrolled), _builder(general)) == ("_arm3_step", "_general_step")
-    unrolled.step(steps)
-    general.step(steps)
-    for name in SERIES + ("ee_angle",):
-        a = np.array([getattr(r, name) for r in unrolled.records])
-        b = np.array([getattr(r, name) for r in general.records])
-        assert np.array_equal(a, b), f"{scene_name}/{mode}: {name} differs"
-    for name in ("in_contact", "torque_saturated", "warnings"):
-        assert [getattr(r, name) for r in unrolled.records] == [getattr(r, name) for r in general.records], name
-    assert unrolled.summary() == general.summary()
-
-
-def test_fast_path_on_a_tilted_surface_reproduces_the_reference_path():
-    """A surface at 0.1 rad: Q^T J_c mixes the contact's x and y rows (the unrolled K's general
-    coefficients) and the essential fy is not along the normal."""
+def test_lockstep_on_a_tilted_surface_reproduces_the_reference_path():
+    """A surface at 0.1 rad: the wrenches that load no passive joint mix the contact's x and y rows and
+    the essential fy is not along the normal."""
     scene = load_scene("jig_hand")
     mechanism = Mechanism(scene)
     controller = Controller(mechanism, fast=False)
@@ -376,15 +359,14 @@ def test_fast_path_on_a_tilted_surface_reproduces_the_reference_path():
     tilted = dataclasses.replace(scene, features=(surface,))
     fast = Simulation(tilted, record_every=1)
     reference = Simulation(tilted, fast=False, record_every=1)
-    assert _builder(fast) == "_arm3_step"
-    assert all(len(row) == 2 for row in fast._controller._fast.Q_rows), "Q^T mixes the contact rows"
+    _lockstep_path(fast)
     fast.step(800)
     reference.step(800)
     _assert_same_runs(fast.records, reference.records, "jig_hand on a tilted surface")
     assert fast.summary()["time_without_contact"] == 0.0
 
 
-def test_fast_path_follows_mode_switches_and_drags_like_the_reference():
+def test_lockstep_follows_mode_switches_and_drags_like_the_reference():
     """theta_d's virtual entries, the applied offset and the force integral carry over identically."""
     runs = []
     for fast in (True, False):
@@ -403,14 +385,13 @@ def test_fast_path_follows_mode_switches_and_drags_like_the_reference():
 
 
 def test_ill_conditioned_steps_fall_back_to_the_reference_path(monkeypatch):
-    """Past FAST_COND_LIMIT the fast path hands the step to the reference path (SVD, rank tolerance)."""
-    from hybridviz.sim import control_fast
-
+    """Past FAST_COND_LIMIT the lock-step hands the step to the reference step (SVD, rank tolerance)."""
     scene = load_scene("peg_in_hole")
     reference = Simulation(scene, fast=False, record_every=1)
     reference.step(300)
-    monkeypatch.setattr(control_fast, "FAST_COND_LIMIT", 0.0)  # every closed form counts as ill-conditioned
+    monkeypatch.setattr(control, "FAST_COND_LIMIT", 0.0)  # every closed form counts as ill-conditioned
     sim = Simulation(scene, record_every=1)
+    _lockstep_path(sim)
     calls = []
     original = sim._controller._update_reference
     sim._controller._update_reference = lambda *a: calls.append(1) or original(*a)
@@ -419,35 +400,35 @@ def test_ill_conditioned_steps_fall_back_to_the_reference_path(monkeypatch):
     _assert_same_runs(sim.records, reference.records, "fallback")
 
 
-def test_update_keeps_its_contract_on_both_paths():
-    """Controller.update returns ControlOutput on either path; an instance-level ``filters`` (as the
-    benchmark's naive reference installs) sends every step through the reference path that calls it."""
+def test_update_is_the_reference_step_and_an_overridden_filters_takes_every_step():
+    """Controller.update returns the reference step's ControlOutput; an instance-level ``filters`` (as the
+    benchmark's naive reference installs) is what it calls, and the lock-step then leaves the simulation
+    to the reference loop that calls it."""
     mechanism = Mechanism(load_scene("jig_hand"))
     theta, rate = mechanism.q_start[:3], np.zeros(3)
     force = np.array([0.0, -20.0, 0.0])
-    fast, reference = Controller(mechanism), Controller(mechanism, fast=False)
-    a = fast.update(0.1, theta, rate, force, True)
-    b = reference.update(0.1, theta, rate, force, True)
-    for field in dataclasses.fields(a):
-        x, y = getattr(a, field.name), getattr(b, field.name)
-        if isinstance(y, np.ndarray):
-            assert isinstance(x, np.ndarray) and x.shape == y.shape
-            assert np.allclose(x, y, rtol=1e-9, atol=1e-9), field.name
-        else:
-            assert x == pytest.approx(y) if isinstance(y, float) else x == y, field.name
+    out = Controller(mechanism).update(0.1, theta, rate, force, True)
+    assert isinstance(out.tau, np.ndarray) and out.tau.shape == (mechanism.n,)
+    assert out.essential_error.shape == (2,) and out.force_target.shape == (3,)
     patched = Controller(mechanism)
     seen = []
     patched.filters = lambda J_t, J_c: seen.append(1) or Controller.filters(patched, J_t, J_c)
-    patched.update(0.1, theta, rate, force, True)
-    assert seen == [1]
+    again = patched.update(0.1, theta, rate, force, True)
+    assert seen == [1] and np.array_equal(again.tau, out.tau)
+    sim = Simulation(load_scene("jig_hand"))
+    calls = []
+    sim._controller.filters = lambda J_t, J_c: calls.append(1) or Controller.filters(sim._controller, J_t, J_c)
+    assert sim.path == "reference: its filters are overridden", sim.path
+    sim.step(5)
+    assert calls == [1] * 5
 
 
 # ------------------------------------------------------------------ the student's essential variables
-CHOICES = [  # (scene, essential position, essential force, does the fast path cover it)
-    ("jig_hand", ("x",), None, False),  # one essential motion, two allowable: B is 1 x 2
-    ("jig_hand", None, (), True),  # no essential force: F_f = 0
-    ("peg_in_hole", None, ("fx",), False),  # one essential force, two active allowable ones
-    ("two_robot_grasp", None, ("fx", "fy"), True),  # the grasp's Gram form with two rows
+CHOICES = [  # (scene, essential position, essential force)
+    ("jig_hand", ("x",), None),  # one essential motion, two allowable: B is 1 x 2
+    ("jig_hand", None, ()),  # no essential force: F_f = 0
+    ("peg_in_hole", None, ("fx",)),  # one essential force, two active allowable ones
+    ("two_robot_grasp", None, ("fx", "fy")),  # the grasp's Gram form with two rows
 ]
 
 
@@ -455,9 +436,9 @@ def _chosen(scene, position, force) -> Settings:
     return Settings.from_scene(scene).with_names(scene, position=position, force=force)
 
 
-@pytest.mark.parametrize("scene_name,position,force,covered", CHOICES)
-def test_chosen_essential_variables_run_alike_on_both_paths(scene_name, position, force, covered):
-    """A feasible non-default choice: the fast step (or its fallback) against the reference path, and the
+@pytest.mark.parametrize("scene_name,position,force", CHOICES)
+def test_chosen_essential_variables_run_alike_on_both_paths(scene_name, position, force):
+    """A feasible non-default choice: the lock-step (or its fallback) against the reference path, and the
     error is measured along the chosen essential directions."""
     scene = load_scene(scene_name)
     settings = _chosen(scene, position, force)
@@ -467,7 +448,7 @@ def test_chosen_essential_variables_run_alike_on_both_paths(scene_name, position
     fast = Simulation(scene, settings=settings, record_seconds=steps * scene.dt, record_every=1)
     reference = Simulation(scene, settings=settings, record_seconds=steps * scene.dt, fast=False,
                            record_every=1)
-    assert (fast._controller._fast_mode == "west_asada") == covered, fast._controller._fast_mode
+    _lockstep_path(fast)
     fast.step(steps)
     reference.step(steps)
     _assert_same_runs(fast.records, reference.records, f"{scene_name} with {settings}")
@@ -567,58 +548,3 @@ def test_arbitrary_directions_are_held_loosely():
     for name in ("jig_hand", "peg_in_hole", "two_robot_grasp"):
         c = Controller(Mechanism(load_scene(name)))
         assert c.arbitrary_filter(*c.mechanism.jacobians(c.mechanism.q_start)[1:], None) is None
-
-
-def test_grasp_filter_by_blocks_equals_the_full_inverse():
-    """The two arms' K = [J_c; E_p^T J_t] is [[A_e, A_r], [C, 0]]: H from two 3 x 3 inverses equals the
-    last columns of the 6 x 6 inverse (the fast-vs-reference runs above cover it over the whole task)."""
-    from hybridviz.sim import planar_floats
-
-    controller = Controller(Mechanism(load_scene("two_robot_grasp")))
-    fast = controller._fast
-    split = fast.split_for(controller.essential_axes)
-    assert split == ([0, 1, 2], [3, 4, 5])
-    q = controller.mechanism.q_start.tolist()
-    J_t, J_c, _, _ = fast.kinematics(q)
-    K = [planar_floats.combine(row, J_c) for row in fast.Q_rows]
-    EJ = [J_t[a] for a in controller.essential_axes]
-    full = np.linalg.inv(np.array(K + EJ))
-    H, cond = planar_floats.block_h(K, EJ, *split)
-    assert np.allclose(np.array(H), full[:, 3:], rtol=0, atol=1e-12 * np.max(np.abs(full)))
-    assert cond == pytest.approx(np.linalg.cond(np.array(K + EJ), 1), rel=1e-9)
-    jig = Controller(Mechanism(load_scene("jig_hand")))
-    assert jig._fast.split_for(jig.essential_axes) is None  # one arm: the 3 x 3 closed form
-
-
-@pytest.mark.parametrize("alpha,m", [(1, 3), (2, 3), (3, 3), (2, 2), (3, 1)])
-def test_block_inverse_equals_numpy_on_random_blocks(alpha, m):
-    """block_h against numpy's inverse of M = [[A_e, A_r], [C, 0]] (columns shuffled), any block sizes."""
-    from hybridviz.sim import planar_floats
-
-    rng = np.random.default_rng(alpha * 10 + m)
-    for _ in range(20):
-        n = alpha + m
-        columns = rng.permutation(n)
-        ee_cols, rest = sorted(columns[:alpha].tolist()), sorted(columns[alpha:].tolist())
-        M = rng.normal(size=(n, n))
-        M[m:, rest] = 0.0  # EJ is zero off the end effector's columns
-        H, cond = planar_floats.block_h(M[:m].tolist(), M[m:].tolist(), ee_cols, rest)
-        full = np.linalg.inv(M)
-        assert np.allclose(np.array(H), full[:, m:], rtol=1e-9, atol=1e-9)
-        assert cond == pytest.approx(np.linalg.cond(M, 1), rel=1e-9)
-    singular = np.zeros((n, n))
-    assert planar_floats.block_h(singular[:m].tolist(), singular[m:].tolist(), ee_cols, rest) == (None, math.inf)
-
-
-@pytest.mark.parametrize("n", [1, 2, 3, 4, 5])
-def test_small_inverse_equals_numpy(n):
-    """planar_floats.inverse (closed forms up to 3 x 3, Gauss-Jordan above) and its 1-norm condition."""
-    from hybridviz.sim import planar_floats
-
-    rng = np.random.default_rng(n)
-    for _ in range(20):
-        A = rng.normal(size=(n, n))
-        X, cond = planar_floats.inverse(A.tolist())
-        assert np.allclose(np.array(X), np.linalg.inv(A), rtol=1e-9, atol=1e-9)
-        assert cond == pytest.approx(np.linalg.cond(A, 1), rel=1e-9)
-    assert planar_floats.inverse(np.zeros((n, n)).tolist()) == (None, math.inf)

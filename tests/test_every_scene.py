@@ -1,7 +1,7 @@
 """Every scene a teacher writes simulates as the paper says (issue 18): scene files of our own for each
 failure once found (tests/scenes/), random valid scenes (tests/scenes_strategy.py), Raibert and Craig's
-selection on the jig hand and the peg, and the fast path against the reference on random scenes and
-states."""
+selection on the jig hand and the peg, and ``Simulation.step`` (the lock-step where it covers a scene)
+against the reference step on random scenes and states."""
 
 from __future__ import annotations
 
@@ -80,9 +80,9 @@ def test_rising_table_is_followed_by_the_model_and_costs_no_essential_motion():
     table_y = scene.feature("table").point[1] + scene.feature("table").velocity[1] * series["t"][-1]
     assert table_y - scene.feature("table").point[1] > 0.04
     assert sim.summary()["max_constraint_violation"] < 1e-4
-    # The fast path leaves moving features to the reference step; a reference run agrees.
+    # The lock-step leaves moving features to the reference step; a reference run agrees.
     reference = _run(scene, fast=False)
-    assert sim._controller.fast_note.startswith("reference path: a feature moves")
+    assert sim.path == "reference: a moving feature", sim.path
     assert sim.summary()["essential_error_rms"] == pytest.approx(reference.summary()["essential_error_rms"],
                                                                  rel=1e-6)
 
@@ -97,13 +97,18 @@ def test_friction_outside_the_paper_is_said_plainly():
 
 
 def test_fewer_joints_than_task_coordinates_no_force_runs_and_paths_agree():
-    """A 2-joint arm: no_force no longer dies at t = 0 on inv(J_t J_t^T), and the fast step and the
-    reference step give the same run (they once gave 0.17 against 91 mm RMS)."""
+    """A 2-joint arm: no_force no longer dies at t = 0 on inv(J_t J_t^T), and the default step and the
+    reference step give the same run (the float path, retired, once gave 0.17 against 91 mm RMS): where
+    the lock-step leaves the scene to the reference step, it says why."""
     scene = load_scene(SCENES / "arm2_surface.toml")
     sim = _run(scene, "no_force")
     assert math.isfinite(sim.summary()["essential_error_rms"])
-    fast, reference = _run(scene, record_every=1), _run(scene, fast=False, record_every=1)
-    assert fast._controller._fast_mode == "west_asada"
+    fast = Simulation(scene, record_every=1)
+    if fast.path != "lock-step, compiled":
+        assert fast.path == "reference: fewer joints than task coordinates", fast.path
+        return
+    fast.step(int(round((scene.task.duration + scene.task.settle) / scene.dt)))
+    reference = _run(scene, fast=False, record_every=1)
     a, b = fast.series(), reference.series()
     for key in ("q", "tau", "contact_force", "essential_error"):
         scale = max(float(np.max(np.abs(b[key]))), 1e-3)
@@ -170,40 +175,45 @@ def test_random_valid_scene_simulates_within_bounds(case):
         _assert_succeeds(sim, "generated scene:\n" + case.text)
 
 
-def _values(out) -> np.ndarray:
-    tau, q, qd, ee_x, ee_y, ee_a, target, err, f_target, residual, _ = out
-    return np.concatenate([tau, q, qd, [ee_x, ee_y, ee_a], target, err, f_target, residual])
+RECORD_FIELDS = ("tau", "q", "qd", "ee_position", "ee_target", "essential_error", "force_target")
 
 
 @settings(max_examples=12, deadline=None, database=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 @given(case=scene_cases(), mode=st.sampled_from(["west_asada", "p_ap", "no_force", "selection"]),
        seed=st.integers(0, 2**32 - 1))
-def test_fast_step_equals_the_reference_step_on_random_scenes_and_states(case, mode, seed):
-    """Two steps from random states (angles near the start, rates, force readings, a target offset):
-    the fast step's outputs equal the reference step's to 1e-9 of their scale wherever it runs."""
-    mechanism = Mechanism(_scene_of(case))
+def test_default_step_equals_the_reference_step_on_random_scenes_and_states(case, mode, seed):
+    """Two steps of ``Simulation.step`` from random states (angles near the start, rates, force readings,
+    a target offset, after a random number of steps) against the reference step of a controller in the
+    same state: every number of the step's record to 1e-9 of its scale, whichever path ran (the lock-step
+    where it covers the scene, else the reference loop, which must say why)."""
+    scene = _scene_of(case)
     rng = np.random.default_rng(seed)
-    nr = sum(len(r.links) for r in mechanism.scene.robots)
-    k3 = 3 * mechanism.n_contacts
-    fast, reference = Controller(mechanism, mode), Controller(mechanism, mode, fast=False)
-    offset = rng.normal(0.0, 0.01, 3)
-    fast.set_target_offset(offset)
-    reference.set_target_offset(offset)
+    sim = Simulation(scene, mode)
+    if sim.path != "lock-step, compiled":
+        assert sim.path.startswith("reference: ") and len(sim.path) > len("reference: "), sim.path
+    sim.set_target_offset(rng.normal(0.0, 0.01, 3))
+    sim.step(int(rng.integers(1, 30)))
+    plant, c = sim._plant, sim._controller
+    reference = Controller(sim.mechanism, mode)  # the scene's essential variables, as the simulation's
+    nr, k3 = plant.n_robot, 3 * sim.mechanism.n_contacts
     for k in range(2):
-        theta = (mechanism.q_start[:nr] + rng.normal(0.0, 1e-3, nr)).tolist()
-        theta_dot = rng.normal(0.0, 0.1, nr).tolist()
-        f_measured = rng.normal(0.0, 5.0, k3).tolist()
-        t = float(rng.uniform(0.0, mechanism.scene.task.duration))
-        step = fast._fast_step
-        out = step(t, theta, theta_dot, f_measured, True) if step is not None else None
-        if out is None:  # not covered, or ill-conditioned here: the controller runs the reference step
-            out = fast.step_values(t, theta, theta_dot, f_measured, True)
-        expected = reference.step_values(t, theta, theta_dot, f_measured, True)
-        a, b = _values(out), _values(expected)
-        scale = max(float(np.max(np.abs(b))), 1.0)
-        assert np.max(np.abs(a - b)) <= 1e-9 * scale, f"step {k}: {np.max(np.abs(a - b)):.3g} ({fast.fast_note})"
-        assert out[-1] == expected[-1]
+        for name in ("_theta_d", "_integral", "_offset", "_applied", "_x0", "_first"):  # the same state
+            value = getattr(c, name)
+            setattr(reference, name, list(value) if isinstance(value, list) else value)
+        plant.set_state(np.array(plant.read_state()[0]) + rng.normal(0.0, 1e-3, nr), rng.normal(0.0, 0.1, nr))
+        plant.wrench = np.array(plant.wrench) + rng.normal(0.0, 5.0, k3)
+        plant.in_contact = True
+        theta, theta_dot = plant.read_state()
+        expected = reference.update(sim.t, np.array(theta), np.array(theta_dot), plant.wrench, True)
+        record = sim.step(1)
+        for name in RECORD_FIELDS:
+            a, b = getattr(record, name), getattr(expected, name)
+            scale = max(float(np.max(np.abs(b), initial=0.0)), 1.0)
+            assert np.max(np.abs(a - b), initial=0.0) <= 1e-9 * scale, (
+                f"step {k}, {name}: {np.max(np.abs(a - b)):.3g} ({sim.path})")
+        assert abs(record.ee_angle - expected.ee_angle) <= 1e-9, (k, sim.path)
+        assert record.torque_saturated == bool(expected.saturated) and record.in_contact, (k, sim.path)
 
 
 @settings(max_examples=4, deadline=None, database=None, derandomize=True,
@@ -211,7 +221,8 @@ def test_fast_step_equals_the_reference_step_on_random_scenes_and_states(case, m
 @given(case=scene_cases())
 def test_lockstep_of_random_scenes_equals_each_alone(case):
     """B = many: a class of four tabs of a random scene with different drags, stepped together by
-    ``batch.step_many``, against each stepped alone."""
+    ``batch.step_many``, against each stepped alone (``Simulation.step``: the lock-step of one, or the
+    reference loop where the lock-step leaves the scene)."""
     scene = _scene_of(case)
     together = [Simulation(scene, record_every=1) for _ in range(4)]
     alone = [Simulation(scene, record_every=1) for _ in range(4)]
@@ -225,7 +236,7 @@ def test_lockstep_of_random_scenes_equals_each_alone(case):
             b.step(40)
     for a, b in zip(together, alone):
         x, y = a.series(), b.series()
-        # 120 steps, not one: the lock-step's Gram forms (condition up to FAST_COND_LIMIT) and the float
+        # 120 steps, not one: the lock-step's Gram forms (condition up to FAST_COND_LIMIT) and the reference
         # step round differently, and a link lying along its surface (a structurally locked joint) grew
         # that to 3e-9 of scale over the run; one step is held to 1e-9 above.
         for key in ("q", "tau", "contact_force"):

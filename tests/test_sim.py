@@ -182,6 +182,18 @@ def test_lean_plant_step_matches_plant_step(scene_name):
         assert np.array_equal(lean.wrench, reference.wrench), "the surface sensor reads the same impulses"
 
 
+def _same_summary(a: dict, b: dict) -> bool:
+    """Whether two summaries are equal, their sums to rounding: the lock-step adds a call's steps up
+    before it adds them to the run's, so runs stepped in other call sizes differ in the last bits."""
+    def close(x, y):
+        if isinstance(y, float) and isinstance(x, float):
+            return x == pytest.approx(y, rel=1e-12, abs=1e-300)
+        if isinstance(y, dict):
+            return x.keys() == y.keys() and all(close(x[k], y[k]) for k in y)
+        return x == y
+    return close(a, b)
+
+
 @pytest.mark.parametrize("fast", [True, False])
 def test_both_paths_are_deterministic(fast):
     a, b = Simulation(load_scene("peg_in_hole"), fast=fast), Simulation(load_scene("peg_in_hole"), fast=fast)
@@ -228,7 +240,7 @@ def test_history_is_decimated_bounded_and_ends_with_the_latest_step(fast):
             a, b = getattr(r, field.name), getattr(other, field.name)
             assert np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b, field.name
     assert len(full.records) == 50
-    assert sim.summary() == full.summary(), "the summary covers every step whatever the history keeps"
+    assert _same_summary(sim.summary(), full.summary()), "the summary covers every step whatever the history keeps"
     with pytest.raises(HybridvizError):
         Simulation(scene, record_every=0)
 
@@ -249,7 +261,7 @@ def test_summary_running_sums_equal_the_full_history(scene_name):
     records = full.records
     assert len(records) == 900
     summary = full.summary()
-    assert decimated.summary() == summary
+    assert _same_summary(decimated.summary(), summary)
     err = np.array([r.essential_error for r in records])
     assert summary["essential_error_rms"] == pytest.approx(np.sqrt(np.mean(np.sum(err**2, axis=1))), rel=1e-12)
     for name, column in zip(summary["essential_error_rms_axes"], err.T):

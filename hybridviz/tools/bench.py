@@ -321,33 +321,44 @@ def _control_loop(scene_id: str, naive: bool):
     return step
 
 
-def _step_parts(scene_id: str, steps: int) -> tuple[dict, dict]:
-    """Time ``Controller.step_values`` and ``Plant.step_values`` apart, in the loop ``Simulation.step`` runs.
+def _step_parts(sim, steps: int) -> tuple[dict, dict]:
+    """Time the plant's own step (``Plant.step_values``) inside ``Simulation.step(1)``, and the rest.
 
-    A fresh controller (west_asada) and plant run the scene's task from the start, over again once it
-    is done; the rest of a ``Simulation.step`` (records, running sums) is its figure minus these two.
+    The same loop as the control step's figure, on whichever path `sim` runs (the lock-step's C call, or
+    the reference loop): each step's plant step is timed where it is called, and the controller's part
+    is the whole step less it (the controller itself, the readings and the records). `sim` starts from
+    t = 0 and again once its task is done.
     """
-    from hybridviz.sim.control import Controller
-    from hybridviz.sim.plant import Plant
-
-    scene = load_scene(scene_id)
-    mechanism = Mechanism(scene)
-    end = int(round((scene.task.duration + scene.task.settle) / scene.dt))
+    scene = sim.scene
+    end = scene.task.duration + scene.task.settle
     clock = time.perf_counter_ns
-    t_control, t_plant, done = [], [], 0
-    while done < steps:
-        plant, controller = Plant(scene, mechanism), Controller(mechanism, "west_asada")
-        for i in range(min(end, steps - done)):
-            theta, theta_dot = plant.read_state()
-            wrench = plant.wrench.tolist()
-            t0 = clock()
-            values = controller.step_values(i * plant.dt, theta, theta_dot, wrench, plant.in_contact)
-            t1 = clock()
-            plant.step_values(values[0], theta, theta_dot)
-            t2 = clock()
-            t_control.append(t1 - t0)
-            t_plant.append(t2 - t1)
-        done += min(end, steps - done)
+    t_control, t_plant = [], []
+    spent = [0]
+    sim.reset()
+    try:
+        while len(t_plant) < steps:
+            plant = sim._plant
+            step_values = plant.step_values
+
+            def timed(*args, step_values=step_values, spent=spent):
+                t0 = clock()
+                step_values(*args)
+                spent[0] += clock() - t0
+
+            plant.step_values = timed  # on this instance only: what the step calls is timed
+            try:
+                while len(t_plant) < steps and sim.t <= end:
+                    spent[0] = 0
+                    t0 = clock()
+                    sim.step(1)
+                    whole = clock() - t0
+                    t_plant.append(spent[0])
+                    t_control.append(whole - spent[0])
+            finally:
+                del plant.step_values
+            sim.reset()
+    finally:
+        sim.reset()
     return _stats(t_control), _stats(t_plant)
 
 
@@ -355,10 +366,11 @@ def bench_control(scene_id: str, repetitions: int) -> dict:
     """Return the control-step figures of one scene, or a note when the simulation is not available.
 
     ``control_step``: one ``Simulation.step(1)`` (sensors, kinematics, filters, control law, pymunk
-    step, records), and its two parts ``controller_step`` (``Controller.step_values``) and
-    ``plant_step`` (``Plant.step_values``). ``control_loop``: the bare loop of controller and plant,
-    product against the naive filters, interleaved. The real-time factor is dt over the median (and
-    p95) ``Simulation.step``.
+    step, records) on the path it takes (``control_path``: "lock-step, compiled" or "reference: <why>"),
+    and its two parts ``plant_step`` (the plant's own ``Plant.step_values``, timed inside the step) and
+    ``controller_step`` (the rest: the controller, its readings and the records). ``control_loop``: the
+    reference controller's loop with the plant, product against the naive filters, interleaved. The
+    real-time factor is dt over the median (and p95) ``Simulation.step``.
     """
     try:
         from hybridviz.sim.plant import Simulation
@@ -382,7 +394,7 @@ def bench_control(scene_id: str, repetitions: int) -> dict:
     fast = _stats(times)
     sim.reset()
     kib = _peak_traced_kib(lambda i: sim.step(1), min(steps, 200))
-    controller_part, plant_part = _step_parts(scene_id, steps)
+    controller_part, plant_part = _step_parts(sim, steps)
     loop_fast, loop_naive = _interleaved(_control_loop(scene_id, False), _control_loop(scene_id, True),
                                          min(steps, 3000))
     from hybridviz.sim.batch import alone_reason
@@ -390,7 +402,7 @@ def bench_control(scene_id: str, repetitions: int) -> dict:
     alone = alone_reason(sim)
     return {
         "class_step": bench_class_step(scene, repetitions),
-        "control_path": sim._controller.fast_note,
+        "control_path": sim.path,
         "lockstep": "lock-step" if alone is None else f"each alone: {alone}",
         "control_step": _figure(fast, None),
         "controller_step": _figure(controller_part, None),
@@ -485,7 +497,7 @@ def _scenes(args: argparse.Namespace) -> list[str]:
 
 
 STRUCTURES = (("4-link arm braced by a jig hand", "arm4_jig.toml"),
-              ("4-link arm, peg in a hole", "arm4_hole.toml"),  # an arbitrary direction: the reference step
+              ("4-link arm, peg in a hole", "arm4_hole.toml"),  # an arbitrary direction, held loosely
               ("two robots of 3 and 2 links", "two_robots_3_2.toml"))
 """Scenes beyond the shipped ones whose control step the bench times (files in ``tests/scenes/``)."""
 STRUCTURES_DIR = SCENES_DIR.parent / "tests" / "scenes"
@@ -494,7 +506,7 @@ SIMULATE_SECONDS = 20.0  # the simulated seconds of the timed ``simulate`` comma
 
 def bench_structure(label: str, path, repetitions: int) -> dict:
     """Return the median and p95 of ``Simulation.step(1)`` [us] for the scene file at `path`, the path that
-    runs it (the float path, or the reference and why), a class's CPU per simulation-step (as
+    runs it ("lock-step, compiled", or "reference: <why>"), a class's CPU per simulation-step (as
     :func:`bench_class_step`) and whether the lock-step covers it (or why each steps alone)."""
     from hybridviz.sim.batch import alone_reason
     from hybridviz.sim.plant import Simulation
@@ -513,7 +525,7 @@ def bench_structure(label: str, path, repetitions: int) -> dict:
             sim.reset()
     alone = alone_reason(sim)
     return {"label": label, "scene": scene.id, "joints": sim.mechanism.n, "contacts": sim.mechanism.n_contacts,
-            "control_step": _stats(times), "path": sim._controller.fast_note,
+            "control_step": _stats(times), "path": sim.path,
             "class_step": bench_class_step(scene, min(repetitions, 100)),
             "lockstep": "lock-step" if alone is None else f"each alone: {alone}"}
 
@@ -586,8 +598,8 @@ def format_report(report: dict) -> str:
         for label, key in (("analysis refresh, drag [us]", "refresh_drag"),
                            ("analysis refresh, new q [us]", "refresh_fresh_configuration"),
                            ("control step, Simulation.step [us]", "control_step"),
-                           ("  of which Controller.step_values", "controller_step"),
-                           ("  of which Plant.step_values", "plant_step"),
+                           ("  of which the controller (the rest)", "controller_step"),
+                           ("  of which the plant (step_values)", "plant_step"),
                            ("controller + plant loop [us]", "control_loop")):
             fig = r.get(key)
             if fig is None:
