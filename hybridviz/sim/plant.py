@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from functools import partial
+from itertools import chain
 from operator import itemgetter, sub
 
 import numpy as np
@@ -649,7 +650,9 @@ class Simulation:
         layout = _record_layout(n, k3, width - (_record_layout(n, k3, 0)[-1] + 1))
         s_q, s_qd, s_f, s_ft, s_ee, s_tg, s_err, s_tau, i_contact, i_sat = layout
         if all(len(r) == width for r in flat):
-            values = np.array([r[:i_contact] for r in flat], dtype=float).reshape(len(flat), i_contact)
+            # One pass over the rows' leading floats (half the time of an array of sliced rows).
+            values = np.fromiter(chain.from_iterable(r[:i_contact] for r in flat), float,
+                                 len(flat) * i_contact).reshape(len(flat), i_contact)
         else:  # padded: the essential errors of the narrower rows, then zeros
             values = np.zeros((len(flat), i_contact))
             for row, r in zip(values, flat):

@@ -16,10 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from hybridviz.analysis import Settings
-from hybridviz.errors import HybridvizError
-from hybridviz.mechanism import Mechanism
+from hybridviz.errors import HybridvizError, SettingsError
 from hybridviz.scene import POSITION_AXES, load_scene
-from hybridviz.sim.control import check_settings
 from hybridviz.sim.plant import Simulation
 
 MAX_DURATION = 600.0  # [s] of simulated time
@@ -33,13 +31,12 @@ def simulate(scene_name: str, mode: str, duration: float | None) -> tuple[dict, 
         duration = scene.task.duration + scene.task.settle
     if not math.isfinite(duration) or duration <= 0 or duration > MAX_DURATION:
         raise HybridvizError(f"--duration must be a number of seconds in (0, {MAX_DURATION:g}], got {duration:g}")
-    mechanism = Mechanism(scene)
-    try:
-        check_settings(mechanism, Settings.from_scene(scene))
-    except HybridvizError as exc:
-        raise HybridvizError(f"scene {scene.id!r}: its default essential variables: {exc}") from None
     steps = max(1, int(round(duration / scene.dt)))
-    sim = Simulation(scene, mode, record_seconds=steps * scene.dt + scene.dt, record_every=1)  # every step
+    try:  # the scene's essential variables, given: the controller checks them (check_settings)
+        sim = Simulation(scene, mode, record_seconds=steps * scene.dt + scene.dt, record_every=1,  # every step
+                         settings=Settings.from_scene(scene))
+    except SettingsError as exc:
+        raise HybridvizError(f"scene {scene.id!r}: its default essential variables: {exc}") from None
     sim.step(steps)
     series = sim.series()
     joints = [j.name for j in sim.mechanism.joints]
