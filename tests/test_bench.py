@@ -104,12 +104,14 @@ def test_bench_json_in_short_mode(capsys):
             assert fig["fast"]["n"] == 200 and fig["naive"]["n"] == 200
             assert 0 < fig["fast"]["median_us"] <= fig["fast"]["p95_us"]
             assert fig["ratio_median"] == pytest.approx(fig["naive"]["median_us"] / fig["fast"]["median_us"])
-        assert r["control_step"]["fast"]["median_us"] > 0
-        assert r["controller_step"]["fast"]["n"] == r["plant_step"]["fast"]["n"] == 200
-        # (its parts are timed apart from the whole: on a busy host a part's median may pass the whole's)
+        assert r["control_step"]["fast"]["median_us"] > 0 and r["control_path"] == "lock-step, compiled"
+        # a step of the app's 33-step calls, and its plant and the rest, timed in those same calls
+        frame = r["frame_step"]["fast"]
+        assert r["controller_step"]["fast"]["n"] == r["plant_step"]["fast"]["n"] == frame["n"] >= 20
         assert r["controller_step"]["fast"]["median_us"] > 0 and r["plant_step"]["fast"]["median_us"] > 0
+        assert frame["median_us"] <= r["controller_step"]["fast"]["p95_us"] + r["plant_step"]["fast"]["p95_us"]
         assert r["control_loop"]["naive"]["median_us"] > 0
-        assert r["real_time_factor"]["median"] > 0
+        assert r["real_time_factor"]["median"] == pytest.approx(r["real_time_factor"]["dt_s"] / (frame["median_us"] * 1e-6))
         cls = r["class_step"]  # a worker's frame: a class of 30 tabs stepped together by batch.step_many
         assert cls["tabs"] == 30 and cls["steps_per_call"] == 33 and cls["calls"] >= 5
         assert 0 < cls["per_simulation_us"]["median"] <= cls["per_simulation_us"]["p95"]
@@ -122,7 +124,7 @@ def test_bench_table_names_every_figure(capsys):
     assert cli.main(["bench", "--repetitions", "50", "--scene", "peg_in_hole"]) == 0
     out = capsys.readouterr().out
     for words in ("scene peg_in_hole", "analysis refresh, drag", "analysis refresh, new q", "control step",
-                  "of which the controller (the rest)", "of which the plant (step_values)",
+                  "in 33-step calls, a step", "of which the plant (step_values)", "of which the rest",
                   "class: 30 tabs in lock-step", "lock-step, compiled",
                   "real-time factor",
                   "peak memory", "ratio"):
@@ -309,6 +311,7 @@ def test_bench_skips_a_broken_scene_file_and_times_the_rest(capsys, monkeypatch,
     assert [s["scene"] for s in report["structures"]] == ["arm4_jig", "arm4_hole", "two_robots_3_2"]
     for s in report["structures"]:
         assert 0 < s["control_step"]["median_us"] <= s["control_step"]["p95_us"]
+        assert 0 < s["frame_step"]["median_us"] <= s["frame_step"]["p95_us"]
         assert 0 < s["class_step"]["per_simulation_us"]["median"] <= s["class_step"]["per_simulation_us"]["p95"]
     # no silent gaps: each row says which path steps it (the 4-link arm in a hole has two allowable motions
     # and one essential, y: an arbitrary self-motion, held loosely, that the lock-step covers too)
@@ -319,5 +322,6 @@ def test_bench_skips_a_broken_scene_file_and_times_the_rest(capsys, monkeypatch,
     assert report["scenes"][0]["lockstep"] == "lock-step"
     cmd = report["simulate_command"]
     assert cmd["simulated_s"] == 20.0 and cmd["real_time_factor"] == pytest.approx(20.0 / cmd["wall_s"])
+    assert 0 < cmd["cpu_s"] and cmd["real_time_factor_cpu"] == pytest.approx(20.0 / cmd["cpu_s"])
     assert cmd["npz_kib"] > cmd["json_kib"] > 0
     assert "skipped" in bench.format_report(report) and "x real time" in bench.format_report(report)

@@ -300,3 +300,27 @@ def test_a_run_that_blows_up_stops_with_a_clear_error(fast):
     assert results[1].t == pytest.approx(0.029) and np.all(np.isfinite(results[1].q))
     sims[0].reset()
     assert np.all(np.isfinite(sims[0].step(5).q))
+
+
+@pytest.mark.parametrize("scene_name", ["jig_hand", "peg_in_hole"])
+def test_a_blown_up_run_is_left_alike_by_the_lockstep_and_the_reference(scene_name):
+    """Simulation.step on the lock-step (an exception result of step_many, raised) and on the reference
+    loop: the same error, at the same step, with the same history and figures left, and it says so again."""
+    from hybridviz.sim.plant import SimulationDivergedError
+
+    left = []
+    for fast in (True, False):
+        sim = Simulation(load_scene(scene_name), fast=fast, record_every=1)
+        assert sim.path == ("lock-step, compiled" if fast else "reference: the reference path (fast=False)")
+        sim.step(20)
+        sim._plant.bodies[1].angular_velocity = float("nan")
+        with pytest.raises(SimulationDivergedError) as first:
+            sim.step(10)
+        with pytest.raises(SimulationDivergedError) as again:
+            sim.step(1)
+        left.append((str(first.value), str(again.value), sim.t, len(sim.records), sim.summary()))
+    (message, repeated, t, kept, summary), other = left
+    assert (message, repeated, t, kept) == other[:4] and "diverged by t = 0.021 s" in message
+    assert summary.keys() == other[4].keys()
+    for key, value in other[4].items():  # the two paths' runs, to their rounding
+        assert summary[key] == (pytest.approx(value, rel=1e-6) if isinstance(value, (float, dict)) else value), key

@@ -703,14 +703,24 @@ class Simulation:
         """
         if n < 1:
             raise HybridvizError(f"step needs n >= 1, got {n}")
-        if self._lockstep_reason() is not None:
+        if compiled.lockstep is None:
             return self._step_alone(n)
-        record = batch.step_many([self], [n])[0]
+        record = batch.step_many([self], [n])[0]  # it steps what it does not cover alone (alone_reason)
         if isinstance(record, Exception):
+            self._after_failed_lockstep()
             raise record
         if not all(map(math.isfinite, self._q)):
             raise SimulationDivergedError(_diverged(self.t, "the joint state is no longer finite"))
         return record
+
+    def _after_failed_lockstep(self) -> None:
+        """Leave the history as the reference loop leaves it after a failed step: the steps the lock-step
+        kept before the failure may be flat tuples (built on demand) newer than ``_latest``, which is
+        then the newest of them (with ``record_every`` > 1, the newest kept rather than the newest run)."""
+        self._pending = True
+        built = self._build_records()
+        if built and (self._latest is None or built[-1].t > self._latest.t):
+            self._latest = built[-1]
 
     def _lockstep_reason(self) -> str | None:
         """Why :meth:`step` takes the reference loop, in a few words, or None (the lock-step covers it)."""

@@ -321,22 +321,22 @@ def _control_loop(scene_id: str, naive: bool):
     return step
 
 
-def _step_parts(sim, steps: int) -> tuple[dict, dict]:
-    """Time the plant's own step (``Plant.step_values``) inside ``Simulation.step(1)``, and the rest.
+def _frame_parts(sim, calls: int, steps: int) -> tuple[dict, dict, dict]:
+    """Time `calls` calls of ``sim.step(steps)`` (a worker's frame), per control step: the whole, the
+    plant's own step (``Plant.step_values``, timed where the step calls it) and the rest (the controller,
+    the lock-step's readings and records), each a median and p95 over the calls.
 
-    The same loop as the control step's figure, on whichever path `sim` runs (the lock-step's C call, or
-    the reference loop): each step's plant step is timed where it is called, and the controller's part
-    is the whole step less it (the controller itself, the readings and the records). `sim` starts from
-    t = 0 and again once its task is done.
+    On whichever path `sim` runs (the lock-step's C call, or the reference loop); `sim` starts from t = 0,
+    and again once its task is done.
     """
     scene = sim.scene
     end = scene.task.duration + scene.task.settle
     clock = time.perf_counter_ns
-    t_control, t_plant = [], []
+    t_whole, t_control, t_plant = [], [], []
     spent = [0]
     sim.reset()
     try:
-        while len(t_plant) < steps:
+        while len(t_whole) < calls:
             plant = sim._plant
             step_values = plant.step_values
 
@@ -347,30 +347,32 @@ def _step_parts(sim, steps: int) -> tuple[dict, dict]:
 
             plant.step_values = timed  # on this instance only: what the step calls is timed
             try:
-                while len(t_plant) < steps and sim.t <= end:
+                while len(t_whole) < calls and sim.t + steps * sim.dt <= end:
                     spent[0] = 0
                     t0 = clock()
-                    sim.step(1)
+                    sim.step(steps)
                     whole = clock() - t0
-                    t_plant.append(spent[0])
-                    t_control.append(whole - spent[0])
+                    t_whole.append(whole / steps)
+                    t_plant.append(spent[0] / steps)
+                    t_control.append((whole - spent[0]) / steps)
             finally:
                 del plant.step_values
             sim.reset()
     finally:
         sim.reset()
-    return _stats(t_control), _stats(t_plant)
+    return _stats(t_whole), _stats(t_control), _stats(t_plant)
 
 
 def bench_control(scene_id: str, repetitions: int) -> dict:
     """Return the control-step figures of one scene, or a note when the simulation is not available.
 
     ``control_step``: one ``Simulation.step(1)`` (sensors, kinematics, filters, control law, pymunk
-    step, records) on the path it takes (``control_path``: "lock-step, compiled" or "reference: <why>"),
-    and its two parts ``plant_step`` (the plant's own ``Plant.step_values``, timed inside the step) and
-    ``controller_step`` (the rest: the controller, its readings and the records). ``control_loop``: the
-    reference controller's loop with the plant, product against the naive filters, interleaved. The
-    real-time factor is dt over the median (and p95) ``Simulation.step``.
+    step, records) on the path it takes (``control_path``: "lock-step, compiled" or "reference: <why>").
+    ``frame_step``: the same per control step of ``Simulation.step(FRAME_STEPS)`` calls, as the app steps a
+    tab each frame, and its two parts ``plant_step`` (the plant's own ``Plant.step_values``, timed inside
+    the step) and ``controller_step`` (the rest: the controller, its readings and the records).
+    ``control_loop``: the reference controller's loop with the plant, product against the naive filters,
+    interleaved. The real-time factor is dt over the median (and p95) frame step.
     """
     try:
         from hybridviz.sim.plant import Simulation
@@ -394,7 +396,7 @@ def bench_control(scene_id: str, repetitions: int) -> dict:
     fast = _stats(times)
     sim.reset()
     kib = _peak_traced_kib(lambda i: sim.step(1), min(steps, 200))
-    controller_part, plant_part = _step_parts(sim, steps)
+    frame, controller_part, plant_part = _frame_parts(sim, max(steps // FRAME_STEPS, 20), FRAME_STEPS)
     loop_fast, loop_naive = _interleaved(_control_loop(scene_id, False), _control_loop(scene_id, True),
                                          min(steps, 3000))
     from hybridviz.sim.batch import alone_reason
@@ -405,10 +407,11 @@ def bench_control(scene_id: str, repetitions: int) -> dict:
         "control_path": sim.path,
         "lockstep": "lock-step" if alone is None else f"each alone: {alone}",
         "control_step": _figure(fast, None),
+        "frame_step": _figure(frame, None),
         "controller_step": _figure(controller_part, None),
         "plant_step": _figure(plant_part, None),
         "control_loop": _figure(loop_fast, loop_naive),
-        "real_time_factor": {"median": dt / (fast["median_us"] * 1e-6), "p95": dt / (fast["p95_us"] * 1e-6),
+        "real_time_factor": {"median": dt / (frame["median_us"] * 1e-6), "p95": dt / (frame["p95_us"] * 1e-6),
                              "dt_s": dt},
         "_simulation_kib": kib,
     }
@@ -505,8 +508,9 @@ SIMULATE_SECONDS = 20.0  # the simulated seconds of the timed ``simulate`` comma
 
 
 def bench_structure(label: str, path, repetitions: int) -> dict:
-    """Return the median and p95 of ``Simulation.step(1)`` [us] for the scene file at `path`, the path that
-    runs it ("lock-step, compiled", or "reference: <why>"), a class's CPU per simulation-step (as
+    """Return the median and p95 of ``Simulation.step(1)`` [us] for the scene file at `path` and of a step of
+    ``FRAME_STEPS``-step calls, the path that runs it ("lock-step, compiled", or "reference: <why>"), a
+    class's CPU per simulation-step (as
     :func:`bench_class_step`) and whether the lock-step covers it (or why each steps alone)."""
     from hybridviz.sim.batch import alone_reason
     from hybridviz.sim.plant import Simulation
@@ -524,15 +528,17 @@ def bench_structure(label: str, path, repetitions: int) -> dict:
         if sim.t > scene.task.duration + scene.task.settle:
             sim.reset()
     alone = alone_reason(sim)
+    frame, _, _ = _frame_parts(sim, max(repetitions // FRAME_STEPS, 20), FRAME_STEPS)
     return {"label": label, "scene": scene.id, "joints": sim.mechanism.n, "contacts": sim.mechanism.n_contacts,
-            "control_step": _stats(times), "path": sim.path,
+            "control_step": _stats(times), "frame_step": frame, "path": sim.path,
             "class_step": bench_class_step(scene, min(repetitions, 100)),
             "lockstep": "lock-step" if alone is None else f"each alone: {alone}"}
 
 
 def bench_simulate_command(seconds: float = SIMULATE_SECONDS) -> dict:
     """Return the wall time of ``python app.py simulate --duration SECONDS --out ...`` (the jig hand), start
-    to files written, in a fresh interpreter, and the real-time factor it makes."""
+    to files written, in a fresh interpreter, the real-time factor it makes, and the command's CPU time
+    (user and system, ``cpu_s``: what the machine's other load does not change)."""
     import subprocess
     import tempfile
     from pathlib import Path
@@ -541,14 +547,18 @@ def bench_simulate_command(seconds: float = SIMULATE_SECONDS) -> dict:
         out = Path(directory) / "run.json"
         command = [sys.executable, str(SCENES_DIR.parent / "app.py"), "simulate", "--duration", f"{seconds:g}",
                    "--out", str(out)]
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
         start = time.perf_counter()
         done = subprocess.run(command, capture_output=True, text=True, timeout=600)
         wall = time.perf_counter() - start
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
         if done.returncode != 0:
             raise HybridvizError(f"the timed simulate command failed: {done.stderr.strip()}")
         sizes = {"json_kib": out.stat().st_size / 1024, "npz_kib": out.with_suffix(".npz").stat().st_size / 1024}
     return {"command": "python app.py simulate --duration " + f"{seconds:g} --out run.json", "wall_s": wall,
-            "simulated_s": seconds, "real_time_factor": seconds / wall, **sizes}
+            "simulated_s": seconds, "real_time_factor": seconds / wall, "cpu_s": cpu,
+            "real_time_factor_cpu": seconds / cpu, **sizes}
 
 
 def run_bench(args: argparse.Namespace) -> int:
@@ -598,8 +608,9 @@ def format_report(report: dict) -> str:
         for label, key in (("analysis refresh, drag [us]", "refresh_drag"),
                            ("analysis refresh, new q [us]", "refresh_fresh_configuration"),
                            ("control step, Simulation.step [us]", "control_step"),
-                           ("  of which the controller (the rest)", "controller_step"),
+                           (f"  in {FRAME_STEPS}-step calls, a step", "frame_step"),
                            ("  of which the plant (step_values)", "plant_step"),
+                           ("  of which the rest (controller...)", "controller_step"),
                            ("controller + plant loop [us]", "control_loop")):
             fig = r.get(key)
             if fig is None:
@@ -623,7 +634,7 @@ def format_report(report: dict) -> str:
         rtf = r.get("real_time_factor")
         if rtf is not None:
             lines.append(f"  {'real-time factor (dt/step)':<36}{rtf['median']:>11.1f}{rtf['p95']:>11.1f}"
-                         f"   at dt = {rtf['dt_s'] * 1e3:g} ms")
+                         f"   at dt = {rtf['dt_s'] * 1e3:g} ms, in {FRAME_STEPS}-step calls")
         m = r["peak_memory"]
         text = (f"analysis {m['analysis_fast_kib']:.0f} KiB (naive {m['analysis_naive_kib']:.0f} KiB)"
                 + (f", simulation {m['simulation_kib']:.0f} KiB" if "simulation_kib" in m else "")
@@ -639,12 +650,17 @@ def format_report(report: dict) -> str:
             f = st["control_step"]
             lines.append(f"  {st['label'] + ' (' + str(st['joints']) + ' joints)':<36}{f['median_us']:>11.1f}"
                          f"{f['p95_us']:>11.1f}   {st['path']}")
+            frame = st.get("frame_step")
+            if frame is not None:
+                lines.append(f"  {'  in ' + str(FRAME_STEPS) + '-step calls, a step':<36}{frame['median_us']:>11.1f}"
+                             f"{frame['p95_us']:>11.1f}")
             per = st.get("class_step", {}).get("per_simulation_us")
             if per is not None:
                 lines.append(f"  {'  class':<36}{per['median']:>11.1f}{per['p95']:>11.1f}   {st['lockstep']}")
     cmd = report.get("simulate_command")
     if cmd is not None:
         lines.append(f"{cmd['command']}: {cmd['wall_s']:.2f} s from start to files written, "
-                     f"{cmd['real_time_factor']:.1f}x real time (JSON {cmd['json_kib']:.0f} KiB, "
+                     f"{cmd['real_time_factor']:.1f}x real time; CPU {cmd['cpu_s']:.2f} s, "
+                     f"{cmd['real_time_factor_cpu']:.1f}x (JSON {cmd['json_kib']:.0f} KiB, "
                      f"NPZ {cmd['npz_kib']:.0f} KiB)")
     return "\n".join(lines) + "\n"
