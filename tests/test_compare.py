@@ -48,8 +48,8 @@ def test_each_row_is_the_headless_simulate_run(run):
             continue
         expected = simulate(scene.id, row.mode, result.duration)[0]["summary"]
         assert set(row.summary) == set(expected)
-        for key, value in expected.items():
-            if isinstance(value, float):
+        for key, value in expected.items():  # sums to rounding: the lock-step adds up each call's steps first
+            if isinstance(value, (float, dict)):
                 assert row.summary[key] == pytest.approx(value, rel=1e-9, abs=1e-15), (row.mode, key)
             else:
                 assert row.summary[key] == value, (row.mode, key)
