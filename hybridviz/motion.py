@@ -210,9 +210,23 @@ def environment_crossing(mechanism: Mechanism, q: np.ndarray) -> str:
 
     A surface contact's foot must stay on its surface (|slide| <= length / 2), a peg's tip between a
     hole's mouth and its bottom, and no body (link, leg, peg, held object) may enter a solid of
-    :func:`environment_solids` (touching is allowed).
+    :func:`environment_solids` (touching is allowed) that it did not lie in at the scene's start
+    (:func:`start_overlaps`).
     """
     return _environment(mechanism).crossing(q)
+
+
+def start_overlaps(mechanism: Mechanism) -> tuple[str, ...]:
+    """Say which bodies already lie in a solid of the environment at the scene's start configuration.
+
+    Those pairs do not stop a motion (:func:`environment_crossing` counts only a body entering a solid);
+    the note tells the scene's author how to part them.
+    """
+    env = _environment(mechanism)
+    return tuple(f"At the start, the {env.body_names[i]} lies inside the {env.solid_names[j]} (the solid "
+                 f"under a surface line is {SURFACE_DEPTH:g} m deep): motions here do not stop for it. Move "
+                 "the robot's base or the feature in the scene file to part them."
+                 for i, j in np.argwhere(env.overlap))
 
 
 def environment_solids(scene) -> list[tuple[str, np.ndarray]]:
@@ -329,6 +343,12 @@ class _Environment:
         self.body_names = names
         self._link_of = np.array(link_of, dtype=int)
         self._local = np.array(local, dtype=float).reshape(-1, 2, 2)
+        # A body that already lies in a solid at the scene's start (a robot based under its table) does
+        # not enter it by moving: such pairs do not stop a motion, and start_overlaps says so once.
+        self.overlap = np.zeros((len(self._local), len(self.solid_names)), dtype=bool)
+        if self.solid_names and len(self._local):
+            self.overlap = _segments_enter(self.segments(mechanism.q_start), self.polygons, self.axes,
+                                           self.poly_lo, self.poly_hi)
 
     def segments(self, q: np.ndarray) -> np.ndarray:
         """Every body of :func:`body_segments` at `q` as segment ends (S, 2, 2) [m], in its order."""
@@ -358,7 +378,8 @@ class _Environment:
         rows = np.flatnonzero(near.any(axis=1))
         if rows.size == 0:
             return ""
-        enters = _segments_enter(segments[rows], self.polygons, self.axes, self.poly_lo, self.poly_hi) & near[rows]
+        enters = (_segments_enter(segments[rows], self.polygons, self.axes, self.poly_lo, self.poly_hi)
+                  & near[rows] & ~self.overlap[rows])
         if enters.any():
             i, j = np.argwhere(enters)[0]
             return f"the {self.body_names[rows[i]]} would cross the {self.solid_names[j]}"

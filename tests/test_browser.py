@@ -280,6 +280,31 @@ def test_reset_keeps_the_scene_nodes_unless_the_scene_file_changed(monkeypatch):
         server.stop()
 
 
+def test_a_scene_whose_arm_starts_inside_its_table_says_so_under_its_title():
+    """A teacher's arm based under the table line (tests/scenes/friction_table.toml): the scene's text
+    names the link and the surface, and the shipped scenes say nothing of the kind."""
+    from pathlib import Path
+
+    import viser
+
+    from hybridviz.catalog import Scenes
+    from hybridviz.ui.session import HeadlessOwner, Session
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    session = None
+    try:
+        scenes = Scenes(paths=[Path(__file__).parent / "scenes" / "friction_table.toml"])
+        session = Session(HeadlessOwner(server), "jig_hand", scenes=scenes)
+        assert "lies inside" not in session.description.content
+        session._load("friction_table")
+        text = session.description.content
+        assert "the link 'shoulder' lies inside the surface 'table'" in text and "Move the robot's base" in text
+    finally:
+        if session is not None:
+            session.close()
+        server.stop()
+
+
 def test_play_during_a_rebuild_never_touches_the_ghosts_the_rebuild_removed(monkeypatch):
     """Regression: Play right after a rebuild of the scene's nodes (a Reset did one every time) raised
     "Cannot assign to 'visible' on a removed handle".

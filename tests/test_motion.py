@@ -3,6 +3,7 @@ forward kinematics written here from the scene files, the scenes' geometry, and 
 the analysis's first-order vectors."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -363,3 +364,25 @@ def test_the_environments_of_mechanisms_no_longer_used_are_freed():
     del mech
     gc.collect()
     assert gone() is None
+
+
+def test_a_body_inside_a_solid_at_the_start_does_not_freeze_the_motions_and_is_said():
+    """A teacher's arm based under its table (tests/scenes/friction_table.toml: the shoulder starts inside
+    the solid under the surface line): the motions move, and still stop where another body enters it."""
+    mech = Mechanism(load_scene(Path(__file__).parent / "scenes" / "friction_table.toml"))
+    table = mech.scene.feature("table")
+    top = table.point[1]
+    points = body_points(mech, mech.q_start)
+    shoulder = points[:50]  # body_points lists the first link's centre line first
+    assert (shoulder[:, 1] < top - 1e-3).any()  # independently: part of the shoulder is under the line
+    assert points[50:150, 1].min() > top - 1e-9  # the elbow and the wrist are not
+    notes = motion.start_overlaps(mech)
+    assert len(notes) == 1 and "'shoulder'" in notes[0] and "surface 'table'" in notes[0]
+    assert motion.environment_crossing(mech, mech.q_start) == ""
+    E_p = np.eye(3)[:, :2]
+    along = motion.follow_filtered(mech, mech.q_start, np.array([-0.3, 0.0, 0.0]), E_p)
+    assert along.reached and abs(along.moved[0] + 0.3) < 1e-6
+    down = motion.follow_filtered(mech, mech.q_start, np.array([0.0, -0.3, 0.0]), E_p)
+    assert not down.reached and "'wrist' would cross the surface 'table'" in down.reason
+    assert body_points(mech, down.q)[50:150, 1].min() > top - 1e-6
+    assert motion.start_overlaps(mechanism("jig_hand")) == ()

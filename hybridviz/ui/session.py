@@ -181,7 +181,9 @@ class Session:
             self.metric.value = next(k for k, v in METRIC_LABELS.items() if v == settings.metric)
         finally:
             self._quiet = False
-        self.description.content = f"**{markdown_text(scene.title)}.** {markdown_text(scene.description)}"
+        overlaps = "".join(f"\n\n*{markdown_text(note)}*" for note in motion.start_overlaps(mechanism))
+        self.description.content = (f"**{markdown_text(scene.title)}.** {markdown_text(scene.description)}"
+                                    f"{overlaps}")
         self._draw(analysis, full=True)
         self._fit_camera()
         for extra in self.extra_panels:
