@@ -162,7 +162,7 @@ def follow_filtered(mechanism: Mechanism, q: np.ndarray, dr, E_p, inverse: str =
 
 
 def follow_allowable(mechanism: Mechanism, q: np.ndarray, dr, inverse: str = "moore_penrose",
-                     origin: np.ndarray | None = None, metric: str = "identity") -> Motion:
+                     origin: np.ndarray | None = None, metric: str = "identity", E_p=None) -> Motion:
     """Integrate ``dq/ds = P_ap(q) J_t^+(q) dr`` from `q` (n,) for s from 0 to 1, closing the loop.
 
     The P_ap projection (11) of the request dr (3,) followed along the constraint: where ``dtheta'``
@@ -170,11 +170,18 @@ def follow_allowable(mechanism: Mechanism, q: np.ndarray, dr, inverse: str = "mo
     origin: the configuration ``moved`` is measured from (default `q`): a warm start continues the
     motion of an earlier request from its end, with dr the change of the request.
     metric: "identity" (the paper's P_ap) or "mass" (the mass-weighted one, as the analysis's Settings).
+    E_p: (3, alpha) the essential directions, read only where the end effector has fewer than 3
+    independent motions: the request is then the analysis's workspace form (J_t_request), not J_t^+.
     """
     q = np.array(q, dtype=float)
     dr = np.asarray(dr, dtype=float)
     x0 = mechanism.end_effector_pose(q if origin is None else np.asarray(origin, dtype=float))
     env = _environment(mechanism)
+    r = mechanism.structural_ranks["J_t"]  # an arm of fewer joints has fewer motions everywhere
+    wP_ep = None
+    if r < 3 and E_p is not None:
+        Q = essential_basis(E_p)
+        wP_ep = Q @ Q.T
     s, steps, reason = 0.0, 0, ""
     while s < 1.0 - 1e-12:
         if steps >= MAX_STEPS:
@@ -182,10 +189,12 @@ def follow_allowable(mechanism: Mechanism, q: np.ndarray, dr, inverse: str = "mo
             break
         J_t, J_c = mechanism.jacobians(q)
         U, sv, Vt = np.linalg.svd(J_t, full_matrices=False)
-        if sv[-1] < MIN_GAIN:
+        if sv[r - 1] < MIN_GAIN:
             reason = "the arm is at a singular configuration (stretched out or folded)"
             break
-        J_t_pinv = (Vt.T / sv) @ U.T  # linalg.pinv(J_t): every singular value is above MIN_GAIN
+        J_t_pinv = (Vt[:r].T / sv[:r]) @ U[:, :r].T  # linalg.pinv(J_t): its r singular values > MIN_GAIN
+        if wP_ep is not None:
+            J_t_pinv = method.essential_motion_request(J_t, wP_ep, J_t_pinv, workspace=True)[1]
         if metric == "mass":
             P_ap, _ = method.weighted_allowable_projectors(J_c, mass_matrix(mechanism, q))
             rate = P_ap @ J_t_pinv @ dr  # joint motion per unit of s

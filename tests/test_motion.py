@@ -386,3 +386,21 @@ def test_a_body_inside_a_solid_at_the_start_does_not_freeze_the_motions_and_is_s
     assert not down.reached and "'wrist' would cross the surface 'table'" in down.reason
     assert body_points(mech, down.q)[50:150, 1].min() > top - 1e-6
     assert motion.start_overlaps(mechanism("jig_hand")) == ()
+
+
+@pytest.mark.parametrize("file", ["arm2_surface.toml", "two_link_arm_holds_bar.toml"])
+def test_an_arm_of_two_joints_follows_dr_prime_without_calling_every_pose_singular(file):
+    """J_t has rank 2 at every pose of a 2-joint arm: the dtheta' ghost used to stop at once ("singular
+    configuration") for every drag. It follows the analysis's request map (the workspace form) and its
+    finite differences are the analysis's dr'."""
+    mech = Mechanism(load_scene(Path(__file__).parent / "scenes" / file))
+    settings = Settings.from_scene(mech.scene)
+    direction = np.array([0.6, -0.5, 0.3])
+    a = analyze(mech, mech.q_start, direction, settings)
+    h = 1e-5
+    small = motion.follow_allowable(mech, mech.q_start, h * direction, settings.inverse, E_p=a.E_p)
+    np.testing.assert_allclose(small.moved / h, a.dr_allowable, atol=1e-3)
+    far = motion.follow_allowable(mech, mech.q_start, 0.1 * direction / np.linalg.norm(direction),
+                                  settings.inverse, E_p=a.E_p)
+    assert far.steps > 0 and "singular" not in far.reason
+    assert closure(mech, far.q) < 1e-9

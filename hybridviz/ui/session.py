@@ -408,7 +408,8 @@ class Session:
         filtered = None
         if analysis.checks.position_feasible:
             filtered = motion.follow_filtered(mech, analysis.q, analysis.dr, analysis.E_p, s.inverse)
-        allowable = motion.follow_allowable(mech, analysis.q, analysis.dr, s.inverse, metric=s.metric)
+        allowable = motion.follow_allowable(mech, analysis.q, analysis.dr, s.inverse, metric=s.metric,
+                                            E_p=analysis.E_p)
         self._motions_key, self._motions = key, (filtered, allowable)
         return self._motions
 
@@ -576,7 +577,7 @@ class Session:
         limited = dr - analysis.wP_ep @ (dr - filtered.moved)  # the essential part of what was reached
         reached = analyze(self.mechanism, self.q, limited, self.settings)
         allowable = motion.follow_allowable(self.mechanism, self.q, limited, self.settings.inverse,
-                                            metric=self.settings.metric)
+                                            metric=self.settings.metric, E_p=analysis.E_p)
         self._motions_key = (reached.q.tobytes(), reached.dr.tobytes(), reached.settings)
         self._motions = (filtered, allowable)  # the same path ends there: no need to follow it again
         return limited, filtered.reason
