@@ -162,7 +162,7 @@ def follow_filtered(mechanism: Mechanism, q: np.ndarray, dr, E_p, inverse: str =
 
 
 def follow_allowable(mechanism: Mechanism, q: np.ndarray, dr, inverse: str = "moore_penrose",
-                     origin: np.ndarray | None = None, metric: str = "identity") -> Motion:
+                     origin: np.ndarray | None = None, metric: str = "identity", E_p=None) -> Motion:
     """Integrate ``dq/ds = P_ap(q) J_t^+(q) dr`` from `q` (n,) for s from 0 to 1, closing the loop.
 
     The P_ap projection (11) of the request dr (3,) followed along the constraint: where ``dtheta'``
@@ -170,11 +170,18 @@ def follow_allowable(mechanism: Mechanism, q: np.ndarray, dr, inverse: str = "mo
     origin: the configuration ``moved`` is measured from (default `q`): a warm start continues the
     motion of an earlier request from its end, with dr the change of the request.
     metric: "identity" (the paper's P_ap) or "mass" (the mass-weighted one, as the analysis's Settings).
+    E_p: (3, alpha) the essential directions, read only where the end effector has fewer than 3
+    independent motions: the request is then the analysis's workspace form (J_t_request), not J_t^+.
     """
     q = np.array(q, dtype=float)
     dr = np.asarray(dr, dtype=float)
     x0 = mechanism.end_effector_pose(q if origin is None else np.asarray(origin, dtype=float))
     env = _environment(mechanism)
+    r = mechanism.structural_ranks["J_t"]  # an arm of fewer joints has fewer motions everywhere
+    wP_ep = None
+    if r < 3 and E_p is not None:
+        Q = essential_basis(E_p)
+        wP_ep = Q @ Q.T
     s, steps, reason = 0.0, 0, ""
     while s < 1.0 - 1e-12:
         if steps >= MAX_STEPS:
@@ -182,10 +189,12 @@ def follow_allowable(mechanism: Mechanism, q: np.ndarray, dr, inverse: str = "mo
             break
         J_t, J_c = mechanism.jacobians(q)
         U, sv, Vt = np.linalg.svd(J_t, full_matrices=False)
-        if sv[-1] < MIN_GAIN:
+        if sv[r - 1] < MIN_GAIN:
             reason = "the arm is at a singular configuration (stretched out or folded)"
             break
-        J_t_pinv = (Vt.T / sv) @ U.T  # linalg.pinv(J_t): every singular value is above MIN_GAIN
+        J_t_pinv = (Vt[:r].T / sv[:r]) @ U[:, :r].T  # linalg.pinv(J_t): its r singular values > MIN_GAIN
+        if wP_ep is not None:
+            J_t_pinv = method.essential_motion_request(J_t, wP_ep, J_t_pinv, workspace=True)[1]
         if metric == "mass":
             P_ap, _ = method.weighted_allowable_projectors(J_c, mass_matrix(mechanism, q))
             rate = P_ap @ J_t_pinv @ dr  # joint motion per unit of s
@@ -210,9 +219,23 @@ def environment_crossing(mechanism: Mechanism, q: np.ndarray) -> str:
 
     A surface contact's foot must stay on its surface (|slide| <= length / 2), a peg's tip between a
     hole's mouth and its bottom, and no body (link, leg, peg, held object) may enter a solid of
-    :func:`environment_solids` (touching is allowed).
+    :func:`environment_solids` (touching is allowed) that it did not lie in at the scene's start
+    (:func:`start_overlaps`).
     """
     return _environment(mechanism).crossing(q)
+
+
+def start_overlaps(mechanism: Mechanism) -> tuple[str, ...]:
+    """Say which bodies already lie in a solid of the environment at the scene's start configuration.
+
+    Those pairs do not stop a motion (:func:`environment_crossing` counts only a body entering a solid);
+    the note tells the scene's author how to part them.
+    """
+    env = _environment(mechanism)
+    return tuple(f"At the start, the {env.body_names[i]} lies inside the {env.solid_names[j]} (the solid "
+                 f"under a surface line is {SURFACE_DEPTH:g} m deep): motions here do not stop for it. Move "
+                 "the robot's base or the feature in the scene file to part them."
+                 for i, j in np.argwhere(env.overlap))
 
 
 def environment_solids(scene) -> list[tuple[str, np.ndarray]]:
@@ -329,6 +352,12 @@ class _Environment:
         self.body_names = names
         self._link_of = np.array(link_of, dtype=int)
         self._local = np.array(local, dtype=float).reshape(-1, 2, 2)
+        # A body that already lies in a solid at the scene's start (a robot based under its table) does
+        # not enter it by moving: such pairs do not stop a motion, and start_overlaps says so once.
+        self.overlap = np.zeros((len(self._local), len(self.solid_names)), dtype=bool)
+        if self.solid_names and len(self._local):
+            self.overlap = _segments_enter(self.segments(mechanism.q_start), self.polygons, self.axes,
+                                           self.poly_lo, self.poly_hi)
 
     def segments(self, q: np.ndarray) -> np.ndarray:
         """Every body of :func:`body_segments` at `q` as segment ends (S, 2, 2) [m], in its order."""
@@ -358,7 +387,8 @@ class _Environment:
         rows = np.flatnonzero(near.any(axis=1))
         if rows.size == 0:
             return ""
-        enters = _segments_enter(segments[rows], self.polygons, self.axes, self.poly_lo, self.poly_hi) & near[rows]
+        enters = (_segments_enter(segments[rows], self.polygons, self.axes, self.poly_lo, self.poly_hi)
+                  & near[rows] & ~self.overlap[rows])
         if enters.any():
             i, j = np.argwhere(enters)[0]
             return f"the {self.body_names[rows[i]]} would cross the {self.solid_names[j]}"
