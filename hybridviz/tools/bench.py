@@ -326,12 +326,14 @@ def _frame_parts(sim, calls: int, steps: int) -> tuple[dict, dict, dict]:
     plant's own step (``Plant.step_values``, timed where the step calls it) and the rest (the controller,
     the lock-step's readings and records), each a median and p95 over the calls.
 
-    On whichever path `sim` runs (the lock-step's C call, or the reference loop); `sim` starts from t = 0,
-    and again once its task is done.
+    CPU time (``time.process_time_ns``, as the class figure), so the machine's other load does not count:
+    on a shared host the wall time of a call is mostly waiting for the core. On whichever path `sim`
+    runs (the lock-step's C call, or the reference loop); `sim` starts from t = 0, and again once its
+    task is done.
     """
     scene = sim.scene
     end = scene.task.duration + scene.task.settle
-    clock = time.perf_counter_ns
+    clock = time.process_time_ns
     t_whole, t_control, t_plant = [], [], []
     spent = [0]
     sim.reset()
@@ -368,8 +370,8 @@ def bench_control(scene_id: str, repetitions: int) -> dict:
 
     ``control_step``: one ``Simulation.step(1)`` (sensors, kinematics, filters, control law, pymunk
     step, records) on the path it takes (``control_path``: "lock-step, compiled" or "reference: <why>").
-    ``frame_step``: the same per control step of ``Simulation.step(FRAME_STEPS)`` calls, as the app steps a
-    tab each frame, and its two parts ``plant_step`` (the plant's own ``Plant.step_values``, timed inside
+    ``frame_step``: the CPU time per control step of ``Simulation.step(FRAME_STEPS)`` calls, as the app
+    steps a tab each frame, and its two parts ``plant_step`` (the plant's own ``Plant.step_values``, timed inside
     the step) and ``controller_step`` (the rest: the controller, its readings and the records).
     ``control_loop``: the reference controller's loop with the plant, product against the naive filters,
     interleaved. The real-time factor is dt over the median (and p95) frame step.
@@ -608,7 +610,7 @@ def format_report(report: dict) -> str:
         for label, key in (("analysis refresh, drag [us]", "refresh_drag"),
                            ("analysis refresh, new q [us]", "refresh_fresh_configuration"),
                            ("control step, Simulation.step [us]", "control_step"),
-                           (f"  in {FRAME_STEPS}-step calls, a step", "frame_step"),
+                           (f"  in {FRAME_STEPS}-step calls, a step, CPU", "frame_step"),
                            ("  of which the plant (step_values)", "plant_step"),
                            ("  of which the rest (controller...)", "controller_step"),
                            ("controller + plant loop [us]", "control_loop")):
@@ -652,7 +654,7 @@ def format_report(report: dict) -> str:
                          f"{f['p95_us']:>11.1f}   {st['path']}")
             frame = st.get("frame_step")
             if frame is not None:
-                lines.append(f"  {'  in ' + str(FRAME_STEPS) + '-step calls, a step':<36}{frame['median_us']:>11.1f}"
+                lines.append(f"  {'  in ' + str(FRAME_STEPS) + '-step calls, a step, CPU':<36}{frame['median_us']:>11.1f}"
                              f"{frame['p95_us']:>11.1f}")
             per = st.get("class_step", {}).get("per_simulation_us")
             if per is not None:
