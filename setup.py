@@ -1,7 +1,7 @@
-"""The compiled part of hybridviz (the rest is in pyproject.toml): the lock-step's inner loops.
+"""The compiled part of hybridviz (the rest is in pyproject.toml): the lock-step's whole controller step.
 
-Optional: where it cannot be built (no C compiler), hybridviz runs the same arithmetic in numpy
-(hybridviz.sim.compiled), and ``python app.py bench`` says which one it measured.
+Optional: where it cannot be built (no C compiler), every simulation takes the reference controller's
+step by itself (hybridviz.sim.compiled), and ``python app.py bench`` says which one it measured.
 """
 
 from setuptools import Extension, setup

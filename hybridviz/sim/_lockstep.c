@@ -1,16 +1,15 @@
-/* The lock-step's inner loops compiled: the controller's step and the plants' contact sensors.
+/* The lock-step's controller step and the plants' contact sensors, compiled.
 
-   essential_motion: hybridviz.sim.batch._Group._essential_motion computes it as some forty numpy calls on
-   stacks (B, k, k) of a class's tabs; each call costs microseconds of overhead on matrices of 3 to 5
-   rows. This is the same arithmetic, West & Asada (1985) eq. (29) in the closed forms of batch.py's
-   module docstring, as one loop over the simulations: the numpy path stays the reference, and
-   tests/test_lockstep.py checks the two against each other to rounding (guards, padding, contact lost,
-   the loose hold).
-
-   control: batch._Group._control from the affine map's output on (the kinematics' unpacking, the
-   virtual rates, the target, the motion loop above, a constant force filter, gravity, the torque
-   limits and the step's row), for the groups it covers (batch._Group._compiled_constants); checked
-   against the numpy _control in tests/test_lockstep.py, and whole runs in tests/test_batch.py.
+   Stepper: the lock-step's one fast path (hybridviz.sim.batch._Group), for one simulation as for a
+   class: the whole controller step of Figure 7 (West & Asada 1985) for each simulation of a group, from
+   the plants' readings to the torques and the step's row, in one call: the planar kinematics' features
+   and affine map (batch_kinematics), the virtual rates, the target, the motion loop (eq. (29) in the
+   closed forms of batch.py's docstring, the loose hold, or P_ap, or Raibert and Craig's J_t^+ (I - S)
+   J_t), the force loop (a constant F_f from the map or per simulation, eq. (30) otherwise, or J_t^T S),
+   gravity and the torque limits. Built once per group; it holds the constants and the state arrays and
+   allocates nothing per step. tests/test_fast_path.py and tests/test_lockstep.py check it against the
+   reference controller (hybridviz.sim.control.Controller._update_reference) on random scenes and states,
+   guards and padding included.
 
    surface_sensors: a shared chipmunk space's contact sensors (hybridviz.sim.shared_space), one Python
    callback per plant and step there, read here with chipmunk's own functions (their addresses come
@@ -26,8 +25,9 @@
 #include <string.h>
 
 #define MAXD 16
-#define ABI 3 /* hybridviz.sim.compiled refuses a build whose ABI differs (a stale extension after an update) */
-#define FLOOR (1.0 - 1e-9) /* batch.SPD_BOUND_FLOOR: tr(G) tr(G^-1) >= k^2 for a Gram matrix G */
+#define ABI 4 /* hybridviz.sim.compiled refuses a build whose ABI differs (a stale extension after an update) */
+#define FLOOR (1.0 - 1e-9) /* tr(G) tr(G^-1) >= k^2 for a Gram matrix G, less rounding: below it, G^-1 is
+                              that of a numerically singular G (its trace small or negative) */
 
 /* Inverse of a symmetric positive definite k x k matrix G by Cholesky; 0 where a pivot is not
    positive (singular, indefinite or not finite). */
@@ -135,7 +135,7 @@ static PyObject *release(Py_buffer **all, size_t count, int failed)
 static int check(Py_buffer *b, Py_ssize_t count, Py_ssize_t item, const char *name)
 {
     if (b->len != count * item) {
-        PyErr_Format(PyExc_ValueError, "_lockstep.essential_motion: %s has %zd bytes, expected %zd", name,
+        PyErr_Format(PyExc_ValueError, "_lockstep: %s has %zd bytes, expected %zd", name,
                      b->len, count * item);
         return 0;
     }
@@ -144,11 +144,11 @@ static int check(Py_buffer *b, Py_ssize_t count, Py_ssize_t item, const char *na
 
 /* ------------------------------------------------------------------- the motion controller */
 typedef struct {
-    int n, nr, k3, u, a0, k0, lj0, t0, m, everyone, mixed;
+    int n, nr, k3, u, a0, k0, lj0, t0, m, mixed;
     double dt, kp, kd, k_a, d_a, limit;
 } Motion;
 
-/* batch._Group._essential_motion for one simulation: theta_new (n), tau (nr); returns ok.
+/* The motion loop of eq. (29) for one simulation (west_asada, no_force): theta_new (n), tau (nr); returns ok.
    o: its row of the affine map's output; keep: its own rows of A (k3 + u) or NULL (one choice);
    theta_d (n) the reference; th, thd (nr) the joints' angles and rates; q, qd (n); e_v (u) = E_p^T v_r;
    err, vr (3): the pose error and the reference twist (for the hold); hold: this one holds its
@@ -248,7 +248,7 @@ static int motion_one(const Motion *p, const double *o, const double *keep, cons
             s += H[j * u + i] * w[i];
         tau[j] = s;
     }
-    if (!p->everyone && !(contact > 0.5)) /* contact lost: the feedback on every joint */
+    if (!(contact > 0.5)) /* contact lost: the feedback on every joint */
         for (int j = 0; j < nr; j++)
             tau[j] = p->kp * (theta_new[j] - th[j]) + p->kd * (y1[j] - thd[j]);
     if (hold) { /* (I - F_p) P of the loose hold */
@@ -295,7 +295,7 @@ static int motion_one(const Motion *p, const double *o, const double *keep, cons
     return ok;
 }
 
-/* The dimensions shared by essential_motion and control; 0 (with the error set) where they do not fit. */
+/* The motion loop's dimensions; 0 (with the error set) where they do not fit. */
 static int motion_checks(const Motion *p, int W, int hold_mode, const char *who)
 {
     const int n = p->n, nr = p->nr, R = p->k3 + p->u, square = p->k0 >= 0;
@@ -313,63 +313,6 @@ static int motion_checks(const Motion *p, int W, int hold_mode, const char *who)
     return 1;
 }
 
-PyDoc_STRVAR(essential_motion_doc,
-"essential_motion(out, keep, theta_d, raw, q, qd, e_v, error_pose, v_r, hold, theta_d_new, tau, ok,\n"
-"                 B, n, nr, k3, u, W, RW, a0, k0, lj0, t0, m, dt, kp, kd, k_a, d_a, cond_limit,\n"
-"                 everyone_in_contact, hold_mode)\n\n"
-"theta_d_new (B, n), tau (B, nr) and ok (B,) of batch._Group._essential_motion, filled in place.\n\n"
-"out (B, W): the affine map's output (A = [J_c; M] (k3 + u, n) at column a0, K (nr, nr) at k0 or -1\n"
-"for the Gram form, -L_v J_cr (n - nr, nr) at lj0 or -1, J_t (3, n) at t0); keep (B, k3 + u): a mixed\n"
-"group's own rows (1.0, padding 0.0) or empty; raw (B, RW): theta, theta_dot, ..., in_contact last;\n"
-"e_v (B, u) = E_p^T v_r; hold (B,) bool, read where hold_mode is 2 (per simulation; 1: all, 0: none);\n"
-"m: the columns of W (the square K's first rows).");
-
-static PyObject *essential_motion(PyObject *self, PyObject *args)
-{
-    (void)self;
-    Py_buffer b_out, b_keep, b_thd, b_raw, b_q, b_qd, b_ev, b_err, b_vr, b_hold, b_new, b_tau, b_ok;
-    Py_ssize_t B;
-    Motion p;
-    int W, RW, hold_mode;
-    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*y*y*y*w*w*w*niiiiiiiiiiidddddd" "ii:essential_motion",
-                          &b_out, &b_keep, &b_thd, &b_raw, &b_q, &b_qd, &b_ev, &b_err, &b_vr, &b_hold,
-                          &b_new, &b_tau, &b_ok, &B, &p.n, &p.nr, &p.k3, &p.u, &W, &RW, &p.a0, &p.k0, &p.lj0,
-                          &p.t0, &p.m, &p.dt, &p.kp, &p.kd, &p.k_a, &p.d_a, &p.limit, &p.everyone, &hold_mode))
-        return NULL;
-    Py_buffer *all[] = {&b_out, &b_keep, &b_thd, &b_raw, &b_q, &b_qd, &b_ev, &b_err, &b_vr, &b_hold,
-                        &b_new, &b_tau, &b_ok};
-    const int n = p.n, nr = p.nr, u = p.u, R = p.k3 + u;
-    const Py_ssize_t D = sizeof(double);
-    p.mixed = b_keep.len > 0;
-    if (B < 0 || !motion_checks(&p, W, hold_mode, "essential_motion"))
-        goto done;
-    if (RW < 2 * nr + 1) {
-        PyErr_SetString(PyExc_ValueError, "_lockstep.essential_motion: raw is narrower than theta, theta_dot, contact");
-        goto done;
-    }
-    if (!check(&b_out, B * W, D, "out") || (p.mixed && !check(&b_keep, B * R, D, "keep"))
-        || !check(&b_thd, B * n, D, "theta_d") || !check(&b_raw, B * RW, D, "raw")
-        || !check(&b_q, B * n, D, "q") || !check(&b_qd, B * n, D, "qd") || !check(&b_ev, B * u, D, "e_v")
-        || !check(&b_err, B * 3, D, "error_pose") || !check(&b_vr, B * 3, D, "v_r")
-        || (hold_mode == 2 && !check(&b_hold, B, 1, "hold")) || !check(&b_new, B * n, D, "theta_d_new")
-        || !check(&b_tau, B * nr, D, "tau") || !check(&b_ok, B, 1, "ok"))
-        goto done;
-    const double *out = b_out.buf, *keep = b_keep.buf, *theta_d = b_thd.buf, *raw = b_raw.buf;
-    const double *q = b_q.buf, *qd = b_qd.buf, *e_v = b_ev.buf, *err = b_err.buf, *vr = b_vr.buf;
-    const char *hold = b_hold.buf;
-    double *theta_new = b_new.buf, *tau = b_tau.buf;
-    char *ok = b_ok.buf;
-    for (Py_ssize_t b = 0; b < B; b++) {
-        const double *th = raw + b * RW;
-        ok[b] = (char)motion_one(&p, out + b * W, p.mixed ? keep + b * R : NULL, theta_d + b * n, th, th + nr,
-                                 th[RW - 1], q + b * n, qd + b * n, e_v + b * u, err + 3 * b, vr + 3 * b,
-                                 hold_mode == 1 || (hold_mode == 2 && hold[b]), theta_new + b * n, tau + b * nr);
-    }
-    return release(all, sizeof(all) / sizeof(all[0]), 0);
-done:
-    return release(all, sizeof(all) / sizeof(all[0]), 1);
-}
-
 /* ------------------------------------------------------------------------- the whole step */
 /* max |x_i| over k values, NaN if one is (numpy's max) */
 static double abs_max(const double *x, int k)
@@ -384,238 +327,692 @@ static double abs_max(const double *x, int k)
     return best;
 }
 
-PyDoc_STRVAR(control_doc,
-"control(out, z, raw, theta_d, integral, applied, offset, x0, first, steps, keep, axes, hold, M_fT,\n"
-"        path, E_p, union, f_target, limits, free, theta_d_new, integral_new, applied_new, x0_new, tau,\n"
-"        ok, row, B, n, nr, k3, u, W, Z, RW, P, npiv, nslide, nres, a0, k0, lj0, t0, m, s_ee, s_g,\n"
-"        s_slide, s_res, jm0, T, force, fresh, dragging, hold_mode, everyone, width, dt, kp, kd, kf, ki,\n"
-"        k_a, d_a, cond_limit, offset_limit, offset_gain, offset_snap)\n\n"
-"batch._Group._control after the affine map, one simulation at a time: the kinematics' unpacking, the\n"
-"virtual rates, the target, the motion loop (essential_motion), the force loop, gravity, torque\n"
-"clipping and the step's row, for groups whose q is (theta, slides, pivot angles) in that order and\n"
-"whose force filter is constant (force 0: no force loop, 1: J_c^T M_f from the map at jm0, 2: M_fT\n"
-"(B, k3, k3) per simulation). out (B, W), z (B, Z); the state arrays (B, ...), first bool, steps int64;\n"
-"keep, axes: a mixed group's masks or empty (then E_p (3, u)); union (u,) int64; free (nres - 2k) int64:\n"
-"the residual angles among the angle columns after the pivots; path (T, 2, 3). Writes the new state,\n"
-"tau (B, nr), ok (B,) and row (B, width).");
-
-static PyObject *control(PyObject *self, PyObject *args)
+/* The guard of a Gram matrix's inverse (batch's SPD guard): k tr(G) tr(G^-1) within [k^3 FLOOR, limit]. */
+static int gram_inverse(const double *G, int k, double limit, double *inv)
 {
-    (void)self;
-    Py_buffer b_out, b_z, b_raw, b_thd, b_int, b_app, b_off, b_x0, b_first, b_steps, b_keep, b_axes, b_hold,
-        b_MfT, b_path, b_Ep, b_union, b_ft, b_lim, b_free, b_thd_new, b_int_new, b_app_new, b_x0_new, b_tau,
-        b_ok, b_row;
-    Py_ssize_t B;
-    Motion p;
-    int W, Z, RW, P, npiv, nslide, nres, s_ee, s_g, s_slide, s_res, jm0, T, force, fresh, dragging, hold_mode,
-        width;
-    double kf, ki, off_lim, off_gain, off_snap;
-    if (!PyArg_ParseTuple(args,
-                          "y*y*y*y*y*y*y*y*y*y*y*y*y*y*y*y*y*y*y*y*w*w*w*w*w*w*w*"
-                          "niiiiiiiiiiiiiiiiiiiiiiiiiiii" "ddddddddddd:control",
-                          &b_out, &b_z, &b_raw, &b_thd, &b_int, &b_app, &b_off, &b_x0, &b_first, &b_steps,
-                          &b_keep, &b_axes, &b_hold, &b_MfT, &b_path, &b_Ep, &b_union, &b_ft, &b_lim, &b_free,
-                          &b_thd_new, &b_int_new, &b_app_new, &b_x0_new, &b_tau, &b_ok, &b_row,
-                          &B, &p.n, &p.nr, &p.k3, &p.u, &W, &Z, &RW, &P, &npiv, &nslide, &nres, &p.a0, &p.k0,
-                          &p.lj0, &p.t0, &p.m, &s_ee, &s_g, &s_slide, &s_res, &jm0, &T, &force, &fresh, &dragging,
-                          &hold_mode, &p.everyone, &width,
-                          &p.dt, &p.kp, &p.kd, &kf, &ki, &p.k_a, &p.d_a, &p.limit, &off_lim, &off_gain, &off_snap))
-        return NULL;
-    Py_buffer *all[] = {&b_out, &b_z, &b_raw, &b_thd, &b_int, &b_app, &b_off, &b_x0, &b_first, &b_steps,
-                        &b_keep, &b_axes, &b_hold, &b_MfT, &b_path, &b_Ep, &b_union, &b_ft, &b_lim, &b_free,
-                        &b_thd_new, &b_int_new, &b_app_new, &b_x0_new, &b_tau, &b_ok, &b_row};
-    const int n = p.n, nr = p.nr, k3 = p.k3, u = p.u, R = k3 + u, nangles = P - nr;
-    const int nfree = nres - 2 * (k3 / 3), k = k3 / 3;
-    const Py_ssize_t D = sizeof(double), I = sizeof(long long);
-    p.mixed = b_keep.len > 0;
-    if (B < 0 || !motion_checks(&p, W, hold_mode, "control"))
-        goto done;
-    if (RW != 2 * nr + k3 + 1 || nr + nslide + npiv != n || nangles < 1 + npiv || Z < 2 * P || T < 1
-        || k3 % 3 || nfree < 0 || nfree > nangles - 1 - npiv || force < 0 || force > 2
-        || (force == 1 && (jm0 < 0 || jm0 + nr * k3 > W)) || s_ee < 0 || s_ee + 2 > W || s_g < 0
-        || s_g + nr > W || s_slide < 0 || s_slide + nslide > W || s_res < 0 || s_res + 2 * k > W
-        || width != 1 + 3 * n + 2 * k3 + 6 + u + 3 || (p.lj0 >= 0) != (n > nr) || nangles > 2 * MAXD + 4
-        || 2 * k + nfree > 3 * MAXD) {
-        PyErr_SetString(PyExc_ValueError, "_lockstep.control: inconsistent dimensions");
-        goto done;
+    if (k == 0)
+        return 1;
+    if (!spd_inverse(G, k, inv))
+        return 0;
+    double trace = 0.0, inv_trace = 0.0;
+    for (int i = 0; i < k; i++) {
+        trace += G[i * k + i];
+        inv_trace += inv[i * k + i];
     }
-    if (!check(&b_out, B * W, D, "out") || !check(&b_z, B * Z, D, "z") || !check(&b_raw, B * RW, D, "raw")
-        || !check(&b_thd, B * n, D, "theta_d") || !check(&b_int, B * k3, D, "integral")
-        || !check(&b_app, B * 3, D, "applied") || !check(&b_off, B * 3, D, "offset") || !check(&b_x0, B * 3, D, "x0")
-        || !check(&b_first, B, 1, "first") || !check(&b_steps, B, I, "steps")
-        || (p.mixed && (!check(&b_keep, B * R, D, "keep") || !check(&b_axes, B * u, D, "axes")))
-        || (!p.mixed && !check(&b_Ep, 3 * u, D, "E_p")) || (hold_mode == 2 && !check(&b_hold, B, 1, "hold"))
-        || (force == 2 && !check(&b_MfT, B * k3 * k3, D, "M_fT")) || !check(&b_path, T * 6, D, "path")
-        || !check(&b_union, p.mixed ? u : 0, I, "union") || !check(&b_ft, k3, D, "f_target")
-        || !check(&b_lim, nr, D, "limits") || !check(&b_free, nfree, I, "free")
-        || !check(&b_thd_new, B * n, D, "theta_d_new") || !check(&b_int_new, B * k3, D, "integral_new")
-        || !check(&b_app_new, B * 3, D, "applied_new") || !check(&b_x0_new, B * 3, D, "x0_new")
-        || !check(&b_tau, B * nr, D, "tau") || !check(&b_ok, B, 1, "ok") || !check(&b_row, B * width, D, "row"))
-        goto done;
-    const long long *un = b_union.buf, *fr = b_free.buf, *steps = b_steps.buf;
-    for (int i = 0; p.mixed && i < u; i++)
-        if (un[i] < 0 || un[i] > 2) {
-            PyErr_SetString(PyExc_ValueError, "_lockstep.control: union holds an axis outside 0..2");
-            goto done;
-        }
-    for (int i = 0; i < nfree; i++)
-        if (fr[i] < 0 || fr[i] >= nangles - 1 - npiv) {
-            PyErr_SetString(PyExc_ValueError, "_lockstep.control: free names an angle column that is not there");
-            goto done;
-        }
-    const double *out = b_out.buf, *z = b_z.buf, *raw = b_raw.buf, *theta_d = b_thd.buf, *integral = b_int.buf;
-    const double *applied = b_app.buf, *offset = b_off.buf, *x0 = b_x0.buf, *keep = b_keep.buf, *axes = b_axes.buf;
-    const double *M_fT = b_MfT.buf, *path = b_path.buf, *E_p = b_Ep.buf, *f_target = b_ft.buf, *limits = b_lim.buf;
-    const char *first = b_first.buf, *hold = b_hold.buf;
-    double *theta_new_all = b_thd_new.buf, *int_new = b_int_new.buf, *app_new = b_app_new.buf;
-    double *x0_new = b_x0_new.buf, *tau_all = b_tau.buf, *row_all = b_row.buf;
-    char *ok = b_ok.buf;
-    for (Py_ssize_t b = 0; b < B; b++) {
-        const double *o = out + b * W, *zb = z + b * Z, *th = raw + b * RW, *thd = th + nr, *f_m = thd + nr;
-        const double contact = th[RW - 1];
-        double angles[2 * MAXD + 4], q[MAXD], qd[MAXD], pose[3], target[3], err[3], vr[3], e_v[MAXD];
-        for (int c = 0; c < nangles; c++) /* ee, pivots, residuals: wrapped */
-            angles[c] = atan2(zb[P + nr + c], zb[nr + c]);
-        pose[0] = o[s_ee];
-        pose[1] = o[s_ee + 1];
-        pose[2] = angles[0];
-        for (int j = 0; j < nr; j++)
-            q[j] = th[j];
-        for (int j = 0; j < nslide; j++)
-            q[nr + j] = o[s_slide + j];
-        for (int j = 0; j < npiv; j++)
-            q[nr + nslide + j] = angles[1 + j];
-        double violation = 0.0;
-        if (k) {
-            double residual[3 * MAXD];
-            int count = 0;
-            for (int j = 0; j < 2 * k; j++)
-                residual[count++] = o[s_res + j];
-            for (int j = 0; j < nfree; j++)
-                residual[count++] = angles[1 + npiv + fr[j]];
-            violation = abs_max(residual, count);
-        }
-        for (int j = 0; j < nr; j++) /* the virtual joints' rates: -L_v J_cr theta_dot */
-            qd[j] = thd[j];
-        for (int v = 0; v < n - nr; v++) {
-            const double *LJ = o + p.lj0 + v * nr;
-            double t = 0.0;
-            for (int j = 0; j < nr; j++)
-                t += LJ[j] * thd[j];
-            qd[nr + v] = t;
-        }
-        /* the target: x0 (a first step: the measured pose), the path, the offset followed */
-        const double *x0b = x0 + 3 * b;
-        double x0v[3], app[3];
-        for (int i = 0; i < 3; i++) {
-            x0v[i] = (fresh && isnan(x0b[0])) ? pose[i] : x0b[i];
-            app[i] = applied[3 * b + i];
-        }
-        const long long at = steps[b] < T - 1 ? steps[b] : T - 1;
-        const double *disp = path + 6 * at, *v_path = disp + 3;
-        for (int i = 0; i < 3; i++) {
-            vr[i] = v_path[i];
-            if (dragging) {
-                const double d = offset[3 * b + i] - app[i];
-                double step = off_gain * d;
-                step = step < -off_lim ? -off_lim : (step > off_lim ? off_lim : step);
-                if (fabs(d) <= off_snap)
-                    step = d;
-                app[i] = app[i] + step;
-                vr[i] = vr[i] + step / p.dt;
-            }
-            target[i] = x0v[i] + disp[i] + app[i];
-            err[i] = target[i] - pose[i];
-            x0_new[3 * b + i] = x0v[i];
-            app_new[3 * b + i] = app[i];
-        }
-        err[2] = atan2(sin(err[2]), cos(err[2]));
-        for (int i = 0; i < u; i++) {
-            if (p.mixed) {
-                e_v[i] = vr[un[i]] * axes[b * u + i];
-            } else {
-                e_v[i] = vr[0] * E_p[i] + vr[1] * E_p[u + i] + vr[2] * E_p[2 * u + i];
-            }
-        }
-        double *tau = tau_all + b * nr, *theta_new = theta_new_all + b * n;
-        ok[b] = (char)motion_one(&p, o, p.mixed ? keep + b * R : NULL, theta_d + b * n, th, thd, contact, q, qd,
-                                 e_v, err, vr, hold_mode == 1 || (hold_mode == 2 && hold[b]), theta_new, tau);
-        if (force) { /* F_f [f_c + K_f e + K_i int e dt], the integral frozen off contact */
-            double wrench[MAXD];
-            for (int r = 0; r < k3; r++) {
-                const double error = (fresh && first[b]) ? 0.0 : f_target[r] - f_m[r];
-                double next = integral[b * k3 + r];
-                if (p.everyone || contact > 0.5)
-                    next = next + error * p.dt;
-                int_new[b * k3 + r] = next;
-                wrench[r] = f_target[r] + kf * error + ki * next;
-            }
-            if (force == 1) {
-                const double *JM = o + jm0;
-                for (int j = 0; j < nr; j++) {
-                    double t = 0.0;
-                    for (int r = 0; r < k3; r++)
-                        t += JM[j * k3 + r] * wrench[r];
-                    tau[j] += t;
-                }
-            } else {
-                const double *Mb = M_fT + b * k3 * k3, *J_c = o + p.a0;
-                double v[MAXD];
-                for (int c = 0; c < k3; c++) {
-                    double t = 0.0;
-                    for (int r = 0; r < k3; r++)
-                        t += wrench[r] * Mb[r * k3 + c];
-                    v[c] = t;
-                }
-                for (int j = 0; j < nr; j++) {
-                    double t = 0.0;
-                    for (int c = 0; c < k3; c++)
-                        t += v[c] * J_c[c * n + j];
-                    tau[j] += t;
-                }
-            }
-        } else {
-            for (int r = 0; r < k3; r++)
-                int_new[b * k3 + r] = integral[b * k3 + r];
-        }
-        double bits = 0.0, bit = 1.0;
-        for (int j = 0; j < nr; j++, bit *= 2.0) { /* gravity feed-forward, then the joints' limits */
-            const double t = tau[j] + o[s_g + j], L = limits[j];
-            const double c = t > L ? L : (t < -L ? -L : t);
-            if (c != t)
-                bits += bit;
-            tau[j] = c;
-        }
-        double *row = row_all + b * width;
-        int at_col = 0;
-        row[at_col++] = (double)steps[b];
-        for (int j = 0; j < n; j++)
-            row[at_col++] = q[j];
-        for (int j = 0; j < n; j++)
-            row[at_col++] = qd[j];
-        for (int r = 0; r < k3; r++)
-            row[at_col++] = f_m[r];
-        for (int r = 0; r < k3; r++)
-            row[at_col++] = f_target[r];
-        for (int i = 0; i < 3; i++)
-            row[at_col++] = pose[i];
-        for (int i = 0; i < 3; i++)
-            row[at_col++] = target[i];
-        for (int i = 0; i < u; i++)
-            row[at_col++] = p.mixed ? err[un[i]] * axes[b * u + i]
-                                    : err[0] * E_p[i] + err[1] * E_p[u + i] + err[2] * E_p[2 * u + i];
-        for (int j = 0; j < nr; j++)
-            row[at_col++] = tau[j];
-        for (int j = nr; j < n; j++)
-            row[at_col++] = 0.0;
-        row[at_col++] = contact;
-        row[at_col++] = bits;
-        row[at_col++] = violation;
-    }
-    return release(all, sizeof(all) / sizeof(all[0]), 0);
-done:
-    return release(all, sizeof(all) / sizeof(all[0]), 1);
+    const double bound = trace * inv_trace;
+    return bound <= limit / k && bound >= (double)k * k * FLOOR;
 }
+
+/* G = X X^T of the r x n rows X (r x r). */
+static void gram(const double *X, int r, int n, double *G)
+{
+    for (int i = 0; i < r; i++)
+        for (int s = i; s < r; s++) {
+            double t = 0.0;
+            for (int j = 0; j < n; j++)
+                t += X[i * n + j] * X[s * n + j];
+            G[i * r + s] = G[s * r + i] = t;
+        }
+}
+
+enum { MOTION_CLOSED = 0, MOTION_P_AP = 1, MOTION_SELECTION = 2 };
+enum { FORCE_NONE = 0, FORCE_MAP = 1, FORCE_PER_SIM = 2, FORCE_GENERAL = 3, FORCE_SELECTION = 4 };
+
+/* The arrays a Stepper holds (buffers taken once, released when it goes): their order in the
+   constructor's first argument. */
+enum {
+    A_L, A_B, A_SC, A_PHI, A_PATH, A_EP, A_UNION, A_FT, A_LIM, A_FREE, A_WF, A_IMS, /* constants */
+    A_THD, A_INT, A_APP, A_OFF, A_X0, A_FIRST, A_STEPS, /* the group's state */
+    A_KEEP, A_AXES, A_HOLD, A_MFT, A_V, A_EFT, A_KEEPF, /* per simulation */
+    A_THD_NEW, A_INT_NEW, A_APP_NEW, A_X0_NEW, A_TAU, A_OK, /* written each step */
+    N_ARRAYS
+};
+static const char *const array_names[N_ARRAYS] = {
+    "L", "b", "A_sc", "phi_sc", "path", "E_p", "union", "f_target", "limits", "free", "W", "I_minus_S",
+    "theta_d", "integral", "applied", "offset", "x0", "first", "steps",
+    "keep", "axes", "hold", "M_fT", "V", "E_fT", "keep_f",
+    "theta_d_new", "integral_new", "applied_new", "x0_new", "tau", "ok"};
+static const char array_writable[N_ARRAYS] = {
+    0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 0, 1, 1, 1, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1};
+
+typedef struct {
+    PyObject_HEAD
+    Py_buffer views[N_ARRAYS];
+    int taken; /* how many of views hold a buffer */
+    Py_buffer rows;
+    int has_rows;
+    Py_ssize_t B, chunk;
+    Motion p;
+    int W, Z, RW, P, npiv, nslide, nres, s_ee, s_g, s_slide, s_res, jm0, T, force, hold_mode, width, motion;
+    int nfree, k, nangles, m, beta;
+    double kf, ki, off_lim, off_gain, off_snap;
+    double *out, *z, *raw; /* scratch: one row of the map's output and features; B rows of readings */
+} Stepper;
+
+#define BUF(w, i) ((w)->views[i].buf)
+
+/* y = F x (n) of p_ap (F = I - J_c^T (J_c J_c^T)^-1 J_c) or selection (F = J_t^+ (I - S) J_t). */
+static void filter_apply(const Stepper *w, const double *Jt, const double *Jp, const double *Jc, const double *Gc_inv,
+                         const double *x, double *y)
+{
+    const int n = w->p.n, k3 = w->p.k3;
+    if (w->motion == MOTION_SELECTION) {
+        const double *IS = BUF(w, A_IMS);
+        double t3[3], s3[3];
+        for (int i = 0; i < 3; i++) {
+            double t = 0.0;
+            for (int j = 0; j < n; j++)
+                t += Jt[i * n + j] * x[j];
+            t3[i] = t;
+        }
+        for (int i = 0; i < 3; i++)
+            s3[i] = t3[0] * IS[i * 3] + t3[1] * IS[i * 3 + 1] + t3[2] * IS[i * 3 + 2];
+        for (int j = 0; j < n; j++)
+            y[j] = Jp[j * 3] * s3[0] + Jp[j * 3 + 1] * s3[1] + Jp[j * 3 + 2] * s3[2];
+        return;
+    }
+    double a[MAXD], g[MAXD];
+    for (int r = 0; r < k3; r++) {
+        double t = 0.0;
+        for (int j = 0; j < n; j++)
+            t += Jc[r * n + j] * x[j];
+        a[r] = t;
+    }
+    for (int r = 0; r < k3; r++) {
+        double t = 0.0;
+        for (int s = 0; s < k3; s++)
+            t += Gc_inv[r * k3 + s] * a[s];
+        g[r] = t;
+    }
+    for (int j = 0; j < n; j++) {
+        double t = 0.0;
+        for (int r = 0; r < k3; r++)
+            t += Jc[r * n + j] * g[r];
+        y[j] = x[j] - t;
+    }
+}
+
+/* batch._Group._motion for p_ap and selection, one simulation: theta_new (n), tau (nr); returns ok
+   (the guards of J_t J_t^T and J_c J_c^T). Off contact the feedback acts unfiltered on every joint. */
+static int general_motion(const Stepper *w, const double *o, const double *theta_d, double contact,
+                          const double *q, const double *qd, const double *vr, double *theta_new, double *tau)
+{
+    const Motion *p = &w->p;
+    const int n = p->n, k3 = p->k3;
+    const double *Jt = o + p->t0, *Jc = o + p->a0;
+    double Gt[9], Gt_inv[9], Gc[MAXD * MAXD], Gc_inv[MAXD * MAXD], Jp[3 * MAXD];
+    gram(Jt, 3, n, Gt);
+    gram(Jc, k3, n, Gc);
+    int ok = gram_inverse(Gt, 3, p->limit, Gt_inv);
+    ok = gram_inverse(Gc, k3, p->limit, Gc_inv) && ok;
+    Jp[0] = 0.0; /* n >= 1 (checked) */
+    for (int j = 0; j < n; j++) /* J_t^+ = J_t^T (J_t J_t^T)^-1 (n x 3) */
+        for (int i = 0; i < 3; i++)
+            Jp[j * 3 + i] = Jt[j] * Gt_inv[i] + Jt[n + j] * Gt_inv[3 + i] + Jt[2 * n + j] * Gt_inv[6 + i];
+    double v[MAXD], d[MAXD], rate[MAXD], closed[MAXD], fb[MAXD], filtered[MAXD];
+    v[0] = d[0] = 0.0;
+    for (int j = 0; j < n; j++) {
+        v[j] = Jp[j * 3] * vr[0] + Jp[j * 3 + 1] * vr[1] + Jp[j * 3 + 2] * vr[2];
+        d[j] = theta_d[j] - q[j];
+    }
+    filter_apply(w, Jt, Jp, Jc, Gc_inv, v, rate); /* theta_d' = F J_t^+ v_r */
+    filter_apply(w, Jt, Jp, Jc, Gc_inv, d, closed);
+    for (int j = 0; j < n; j++) {
+        theta_new[j] = (q[j] + closed[j]) + rate[j] * p->dt; /* the reference path's association */
+        fb[j] = p->kp * (theta_new[j] - q[j]) + p->kd * (rate[j] - qd[j]);
+    }
+    filter_apply(w, Jt, Jp, Jc, Gc_inv, fb, filtered);
+    const int lost = !(contact > 0.5);
+    for (int j = 0; j < p->nr; j++)
+        tau[j] = lost ? fb[j] : filtered[j];
+    return ok;
+}
+
+/* F_f J_c^T w where the force filter is not constant, eq. (30): J_c^T W Z (V^T Z)^-1 E_f^T w with
+   Z = (W^T J_c J_c^T W)^-1 V, the V^T Z of a mixed group padded with the identity (keep_f); adds it to
+   tau (nr); returns ok (both guards). */
+static int general_force(const Stepper *w, Py_ssize_t b, const double *o, const double *wrench, double *tau)
+{
+    const int n = w->p.n, nr = w->p.nr, k3 = w->p.k3, m = w->m, beta = w->beta;
+    const double *Jc = o + w->p.a0, *Wf = BUF(w, A_WF), *V = (const double *)BUF(w, A_V) + b * m * beta;
+    const double *EfT = (const double *)BUF(w, A_EFT) + b * beta * k3, *keep = (const double *)BUF(w, A_KEEPF) + b * beta;
+    double Gc[MAXD * MAXD], CW[MAXD * MAXD], U[MAXD * MAXD], U_inv[MAXD * MAXD], Zm[MAXD * MAXD];
+    double S[MAXD * MAXD], S_inv[MAXD * MAXD], e[MAXD], s[MAXD], g[MAXD], h[MAXD];
+    U[0] = S[0] = 0.0; /* m, beta >= 1 (checked): this keeps the compiler sure of it */
+    if (m == 0)
+        return 0;
+    gram(Jc, k3, n, Gc);
+    for (int r = 0; r < k3; r++) /* G W (k3 x m) */
+        for (int c = 0; c < m; c++) {
+            double t = 0.0;
+            for (int i = 0; i < k3; i++)
+                t += Gc[r * k3 + i] * Wf[i * m + c];
+            CW[r * m + c] = t;
+        }
+    for (int a = 0; a < m; a++) /* U = W^T G W */
+        for (int c = 0; c < m; c++) {
+            double t = 0.0;
+            for (int r = 0; r < k3; r++)
+                t += Wf[r * m + a] * CW[r * m + c];
+            U[a * m + c] = t;
+        }
+    int ok = gram_inverse(U, m, w->p.limit, U_inv);
+    for (int a = 0; a < m; a++) /* Z = U^-1 V (m x beta) */
+        for (int c = 0; c < beta; c++) {
+            double t = 0.0;
+            for (int i = 0; i < m; i++)
+                t += U_inv[a * m + i] * V[i * beta + c];
+            Zm[a * beta + c] = t;
+        }
+    double trace = 0.0, inv_trace = 0.0, padded = 0.0;
+    for (int a = 0; a < beta; a++) /* S = V^T Z, the padding's diagonal 1 */
+        for (int c = 0; c < beta; c++) {
+            double t = 0.0;
+            for (int i = 0; i < m; i++)
+                t += V[i * beta + a] * Zm[i * beta + c];
+            S[a * beta + c] = t;
+        }
+    for (int a = 0; a < beta; a++) {
+        trace += S[a * beta + a];
+        padded += 1.0 - keep[a];
+        S[a * beta + a] += 1.0 - keep[a];
+    }
+    int good = spd_inverse(S, beta, S_inv);
+    for (int a = 0; a < beta; a++)
+        inv_trace += S_inv[a * beta + a];
+    const double kept = beta - padded, bound = kept * trace * (inv_trace - padded);
+    ok = ok && good && bound <= w->p.limit && bound >= kept * kept * kept * FLOOR;
+    for (int a = 0; a < beta; a++) { /* e = E_f^T w */
+        double t = 0.0;
+        for (int r = 0; r < k3; r++)
+            t += EfT[a * k3 + r] * wrench[r];
+        e[a] = t;
+    }
+    for (int a = 0; a < beta; a++) {
+        double t = 0.0;
+        for (int c = 0; c < beta; c++)
+            t += S_inv[a * beta + c] * e[c];
+        s[a] = t;
+    }
+    for (int a = 0; a < m; a++) {
+        double t = 0.0;
+        for (int c = 0; c < beta; c++)
+            t += Zm[a * beta + c] * s[c];
+        g[a] = t;
+    }
+    for (int r = 0; r < k3; r++) {
+        double t = 0.0;
+        for (int a = 0; a < m; a++)
+            t += Wf[r * m + a] * g[a];
+        h[r] = t;
+    }
+    for (int j = 0; j < nr; j++) {
+        double t = 0.0;
+        for (int r = 0; r < k3; r++)
+            t += Jc[r * n + j] * h[r];
+        tau[j] += t;
+    }
+    return ok;
+}
+
+/* One simulation's whole control step (batch._Group._control): features and affine map, the
+   kinematics' unpacking, the virtual rates, the target, the motion loop, the force loop, gravity, the
+   torque limits and the step's row. th: its readings (theta, theta_dot, wrench, in_contact). */
+static void step_row(Stepper *w, Py_ssize_t b, const double *th, double *row)
+{
+    const Motion *pp = &w->p;
+    Motion p = *pp;
+    const int n = p.n, nr = p.nr, k3 = p.k3, u = p.u, R = k3 + u, W = w->W, Z = w->Z, P = w->P, k = w->k;
+    const int nangles = w->nangles, npiv = w->npiv, nslide = w->nslide, T = w->T;
+    const double *L = BUF(w, A_L), *bv = BUF(w, A_B), *A_sc = BUF(w, A_SC), *phi = BUF(w, A_PHI);
+    const double *path = BUF(w, A_PATH), *E_p = BUF(w, A_EP), *f_target = BUF(w, A_FT), *limits = BUF(w, A_LIM);
+    const long long *un = BUF(w, A_UNION), *fr = BUF(w, A_FREE), *steps = BUF(w, A_STEPS);
+    const double *theta_d = (const double *)BUF(w, A_THD) + b * n, *integral = (const double *)BUF(w, A_INT) + b * k3;
+    const double *applied = (const double *)BUF(w, A_APP) + 3 * b, *offset = (const double *)BUF(w, A_OFF) + 3 * b;
+    const double *x0b = (const double *)BUF(w, A_X0) + 3 * b, *axes = (const double *)BUF(w, A_AXES) + b * u;
+    const char first = ((const char *)BUF(w, A_FIRST))[b];
+    double *theta_new = (double *)BUF(w, A_THD_NEW) + b * n, *int_new = (double *)BUF(w, A_INT_NEW) + b * k3;
+    double *app_new = (double *)BUF(w, A_APP_NEW) + 3 * b, *x0_new = (double *)BUF(w, A_X0_NEW) + 3 * b;
+    double *tau = (double *)BUF(w, A_TAU) + b * nr;
+    char *ok = (char *)BUF(w, A_OK) + b;
+    double *o = w->out, *zb = w->z;
+    const double *thd = th + nr, *f_m = thd + nr, contact = th[w->RW - 1];
+    for (int c = 0; c < Z; c++) { /* z = sin(theta A_sc + phi_sc): cos, then sin of the angle columns */
+        double t = 0.0;
+        for (int j = 0; j < nr; j++)
+            t += th[j] * A_sc[j * Z + c];
+        zb[c] = sin(t + phi[c]);
+    }
+    for (int c = 0; c < W; c++) /* out = z L + b */
+        o[c] = 0.0;
+    for (int r = 0; r < Z; r++) {
+        const double zr = zb[r], *Lr = L + (Py_ssize_t)r * W;
+        for (int c = 0; c < W; c++)
+            o[c] += zr * Lr[c];
+    }
+    for (int c = 0; c < W; c++)
+        o[c] += bv[c];
+    double angles[2 * MAXD + 4], q[MAXD], qd[MAXD], pose[3], target[3], err[3], vr[3], e_v[MAXD];
+    for (int c = 0; c < nangles; c++) /* ee, pivots, residuals: wrapped */
+        angles[c] = atan2(zb[P + nr + c], zb[nr + c]);
+    pose[0] = o[w->s_ee];
+    pose[1] = o[w->s_ee + 1];
+    pose[2] = angles[0];
+    for (int j = 0; j < nr; j++)
+        q[j] = th[j];
+    for (int j = 0; j < nslide; j++)
+        q[nr + j] = o[w->s_slide + j];
+    for (int j = 0; j < npiv; j++)
+        q[nr + nslide + j] = angles[1 + j];
+    double violation = 0.0;
+    if (k) {
+        double residual[3 * MAXD];
+        int count = 0;
+        for (int j = 0; j < 2 * k; j++)
+            residual[count++] = o[w->s_res + j];
+        for (int j = 0; j < w->nfree; j++)
+            residual[count++] = angles[1 + npiv + fr[j]];
+        violation = abs_max(residual, count);
+    }
+    for (int j = 0; j < nr; j++) /* the virtual joints' rates: -L_v J_cr theta_dot */
+        qd[j] = thd[j];
+    for (int v = 0; v < n - nr; v++) {
+        const double *LJ = o + p.lj0 + v * nr;
+        double t = 0.0;
+        for (int j = 0; j < nr; j++)
+            t += LJ[j] * thd[j];
+        qd[nr + v] = t;
+    }
+    /* the target: x0 (a first step: the measured pose), the path, the offset followed */
+    const long long at = steps[b] < T - 1 ? steps[b] : T - 1;
+    const double *disp = path + 6 * at, *v_path = disp + 3;
+    for (int i = 0; i < 3; i++) {
+        const double x0 = isnan(x0b[0]) ? pose[i] : x0b[i], d = offset[i] - applied[i];
+        double step = w->off_gain * d;
+        step = step < -w->off_lim ? -w->off_lim : (step > w->off_lim ? w->off_lim : step);
+        if (fabs(d) <= w->off_snap)
+            step = d;
+        const double app = applied[i] + step;
+        vr[i] = v_path[i] + step / p.dt;
+        target[i] = x0 + disp[i] + app;
+        err[i] = target[i] - pose[i];
+        x0_new[i] = x0;
+        app_new[i] = app;
+    }
+    err[2] = atan2(sin(err[2]), cos(err[2]));
+    for (int i = 0; i < u; i++)
+        e_v[i] = p.mixed ? vr[un[i]] * axes[i] : vr[0] * E_p[i] + vr[1] * E_p[u + i] + vr[2] * E_p[2 * u + i];
+    int good;
+    if (w->motion == MOTION_CLOSED)
+        good = motion_one(&p, o, p.mixed ? (const double *)BUF(w, A_KEEP) + b * R : NULL, theta_d, th, thd, contact,
+                          q, qd, e_v, err, vr,
+                          w->hold_mode == 1 || (w->hold_mode == 2 && ((const char *)BUF(w, A_HOLD))[b]),
+                          theta_new, tau);
+    else
+        good = general_motion(w, o, theta_d, contact, q, qd, vr, theta_new, tau);
+    if (w->force != FORCE_NONE) { /* F_f [f_c + K_f e + K_i int e dt], the integral frozen off contact */
+        double wrench[MAXD];
+        for (int r = 0; r < k3; r++) {
+            const double error = first ? 0.0 : f_target[r] - f_m[r];
+            double next = integral[r];
+            if (contact > 0.5)
+                next = next + error * p.dt;
+            int_new[r] = next;
+            wrench[r] = f_target[r] + w->kf * error + w->ki * next;
+        }
+        if (w->force == FORCE_MAP) { /* J_c^T M_f w, from the map */
+            const double *JM = o + w->jm0;
+            for (int j = 0; j < nr; j++) {
+                double t = 0.0;
+                for (int r = 0; r < k3; r++)
+                    t += JM[j * k3 + r] * wrench[r];
+                tau[j] += t;
+            }
+        } else if (w->force == FORCE_PER_SIM) { /* (M_f w)^T J_cr, M_f of each simulation */
+            const double *Mb = (const double *)BUF(w, A_MFT) + b * k3 * k3, *J_c = o + p.a0;
+            double v[MAXD];
+            for (int c = 0; c < k3; c++) {
+                double t = 0.0;
+                for (int r = 0; r < k3; r++)
+                    t += wrench[r] * Mb[r * k3 + c];
+                v[c] = t;
+            }
+            for (int j = 0; j < nr; j++) {
+                double t = 0.0;
+                for (int c = 0; c < k3; c++)
+                    t += v[c] * J_c[c * n + j];
+                tau[j] += t;
+            }
+        } else if (w->force == FORCE_GENERAL) {
+            good = general_force(w, b, o, wrench, tau) && good;
+        } else { /* Raibert and Craig: J_t^T S w, S = I - (I - S), the contact at the end effector */
+            const double *Jt = o + p.t0, *IS = BUF(w, A_IMS);
+            double s3[3];
+            for (int i = 0; i < 3; i++)
+                s3[i] = wrench[i] - (IS[i * 3] * wrench[0] + IS[i * 3 + 1] * wrench[1] + IS[i * 3 + 2] * wrench[2]);
+            for (int j = 0; j < nr; j++)
+                tau[j] += Jt[j] * s3[0] + Jt[n + j] * s3[1] + Jt[2 * n + j] * s3[2];
+        }
+    } else {
+        for (int r = 0; r < k3; r++)
+            int_new[r] = integral[r];
+    }
+    *ok = (char)good;
+    double bits = 0.0, bit = 1.0;
+    for (int j = 0; j < nr; j++, bit *= 2.0) { /* gravity feed-forward, then the joints' limits */
+        const double t = tau[j] + o[w->s_g + j], lim = limits[j];
+        const double c = t > lim ? lim : (t < -lim ? -lim : t);
+        if (c != t)
+            bits += bit;
+        tau[j] = c;
+    }
+    int at_col = 0;
+    row[at_col++] = (double)steps[b];
+    for (int j = 0; j < n; j++)
+        row[at_col++] = q[j];
+    for (int j = 0; j < n; j++)
+        row[at_col++] = qd[j];
+    for (int r = 0; r < k3; r++)
+        row[at_col++] = f_m[r];
+    for (int r = 0; r < k3; r++)
+        row[at_col++] = f_target[r];
+    for (int i = 0; i < 3; i++)
+        row[at_col++] = pose[i];
+    for (int i = 0; i < 3; i++)
+        row[at_col++] = target[i];
+    for (int i = 0; i < u; i++)
+        row[at_col++] = p.mixed ? err[un[i]] * axes[i] : err[0] * E_p[i] + err[1] * E_p[u + i] + err[2] * E_p[2 * u + i];
+    for (int j = 0; j < nr; j++)
+        row[at_col++] = tau[j];
+    for (int j = nr; j < n; j++)
+        row[at_col++] = 0.0;
+    row[at_col++] = contact;
+    row[at_col++] = bits;
+    row[at_col++] = violation;
+}
+
+static void Stepper_dealloc(Stepper *w)
+{
+    for (int i = 0; i < w->taken; i++)
+        PyBuffer_Release(&w->views[i]);
+    if (w->has_rows)
+        PyBuffer_Release(&w->rows);
+    PyMem_Free(w->out);
+    PyMem_Free(w->z);
+    PyMem_Free(w->raw);
+    Py_TYPE(w)->tp_free((PyObject *)w);
+}
+
+/* The bytes array i must have, from the dimensions; -1 where its size is free (checked elsewhere). */
+static Py_ssize_t expected_bytes(const Stepper *w, int i)
+{
+    const Py_ssize_t D = sizeof(double), I = sizeof(long long), B = w->B;
+    const int n = w->p.n, nr = w->p.nr, k3 = w->p.k3, u = w->p.u, R = k3 + u, mixed = w->p.mixed;
+    const int general = w->force == FORCE_GENERAL;
+    switch (i) {
+    case A_L: return (Py_ssize_t)w->Z * w->W * D;
+    case A_B: return w->W * D;
+    case A_SC: return (Py_ssize_t)nr * w->Z * D;
+    case A_PHI: return w->Z * D;
+    case A_PATH: return (Py_ssize_t)w->T * 6 * D;
+    case A_EP: return mixed ? 0 : 3 * u * D;
+    case A_UNION: return mixed ? u * I : 0;
+    case A_FT: return k3 * D;
+    case A_LIM: return nr * D;
+    case A_FREE: return w->nfree * I;
+    case A_WF: return general ? (Py_ssize_t)k3 * w->m * D : 0;
+    case A_IMS: return w->motion == MOTION_SELECTION ? 9 * D : 0;
+    case A_THD: case A_THD_NEW: return B * n * D;
+    case A_INT: case A_INT_NEW: return B * k3 * D;
+    case A_APP: case A_OFF: case A_X0: case A_APP_NEW: case A_X0_NEW: return B * 3 * D;
+    case A_FIRST: case A_OK: return B;
+    case A_STEPS: return B * I;
+    case A_KEEP: return mixed ? B * R * D : 0;
+    case A_AXES: return mixed ? B * u * D : 0;
+    case A_HOLD: return w->hold_mode == 2 ? B : 0;
+    case A_MFT: return w->force == FORCE_PER_SIM ? B * k3 * k3 * D : 0;
+    case A_V: return general ? B * w->m * w->beta * D : 0;
+    case A_EFT: return general ? B * w->beta * k3 * D : 0;
+    case A_KEEPF: return general ? B * w->beta * D : 0;
+    case A_TAU: return B * nr * D;
+    }
+    return -1;
+}
+
+static int Stepper_init(Stepper *w, PyObject *args, PyObject *kwds)
+{
+    PyObject *arrays;
+    (void)kwds;
+    if (w->taken) {
+        PyErr_SetString(PyExc_TypeError, "_lockstep.Stepper: already initialised");
+        return -1;
+    }
+    int mixed;
+    if (!PyArg_ParseTuple(args, "O!n" "iiiiiiiiiiiiiiiiiiiiiiiiiiii" "ddddddddddd:Stepper", &PyTuple_Type, &arrays,
+                          &w->B, &w->p.n, &w->p.nr, &w->p.k3, &w->p.u, &w->W, &w->Z, &w->RW, &w->P, &w->npiv,
+                          &w->nslide, &w->nres, &w->p.a0, &w->p.k0, &w->p.lj0, &w->p.t0, &w->p.m, &w->s_ee, &w->s_g,
+                          &w->s_slide, &w->s_res, &w->jm0, &w->T, &w->force, &w->hold_mode, &w->width, &w->motion,
+                          &mixed, &w->beta,
+                          &w->p.dt, &w->p.kp, &w->p.kd, &w->kf, &w->ki, &w->p.k_a, &w->p.d_a, &w->p.limit,
+                          &w->off_lim, &w->off_gain, &w->off_snap))
+        return -1;
+    Motion *p = &w->p;
+    const int n = p->n, nr = p->nr, k3 = p->k3;
+    p->mixed = mixed != 0;
+    w->k = k3 / 3;
+    w->nangles = w->P - nr;
+    w->nfree = w->nres - 2 * w->k;
+    w->m = p->m;
+    if (w->B < 1 || !motion_checks(p, w->W, w->hold_mode, "Stepper"))
+        return -1;
+    if (w->RW != 2 * nr + k3 + 1 || nr + w->nslide + w->npiv != n || w->nangles < 1 + w->npiv || w->Z != 2 * w->P
+        || w->T < 1 || k3 % 3 || w->nfree < 0 || w->nfree > w->nangles - 1 - w->npiv || w->force < FORCE_NONE
+        || w->force > FORCE_SELECTION || (w->force == FORCE_MAP && (w->jm0 < 0 || w->jm0 + nr * k3 > w->W))
+        || w->s_ee < 0 || w->s_ee + 2 > w->W || w->s_g < 0 || w->s_g + nr > w->W || w->s_slide < 0
+        || w->s_slide + w->nslide > w->W || w->s_res < 0 || w->s_res + 2 * w->k > w->W
+        || w->width != 1 + 3 * n + 2 * k3 + 6 + p->u + 3 || (p->lj0 >= 0) != (n > nr) || w->nangles > 2 * MAXD + 4
+        || 2 * w->k + w->nfree > 3 * MAXD || w->motion < MOTION_CLOSED || w->motion > MOTION_SELECTION
+        || (w->motion != MOTION_CLOSED && w->hold_mode) || (w->force == FORCE_SELECTION && k3 != 3)
+        || (w->force == FORCE_SELECTION) != (w->motion == MOTION_SELECTION)
+        || (w->force == FORCE_GENERAL && (w->beta < 1 || w->beta > k3 || w->m > k3 || w->m < 0))) {
+        PyErr_SetString(PyExc_ValueError, "_lockstep.Stepper: inconsistent dimensions");
+        return -1;
+    }
+    if (PyTuple_GET_SIZE(arrays) != N_ARRAYS) {
+        PyErr_Format(PyExc_ValueError, "_lockstep.Stepper: %d arrays expected", N_ARRAYS);
+        return -1;
+    }
+    for (int i = 0; i < N_ARRAYS; i++) {
+        int flags = PyBUF_C_CONTIGUOUS | (array_writable[i] ? PyBUF_WRITABLE : 0);
+        if (PyObject_GetBuffer(PyTuple_GET_ITEM(arrays, i), &w->views[i], flags) < 0)
+            return -1;
+        w->taken = i + 1;
+        const Py_ssize_t want = expected_bytes(w, i);
+        if (w->views[i].len != want) {
+            PyErr_Format(PyExc_ValueError, "_lockstep.Stepper: %s has %zd bytes, expected %zd", array_names[i],
+                         w->views[i].len, want);
+            return -1;
+        }
+    }
+    const long long *un = BUF(w, A_UNION), *fr = BUF(w, A_FREE);
+    for (int i = 0; p->mixed && i < p->u; i++)
+        if (un[i] < 0 || un[i] > 2) {
+            PyErr_SetString(PyExc_ValueError, "_lockstep.Stepper: union holds an axis outside 0..2");
+            return -1;
+        }
+    for (int i = 0; i < w->nfree; i++)
+        if (fr[i] < 0 || fr[i] >= w->nangles - 1 - w->npiv) {
+            PyErr_SetString(PyExc_ValueError, "_lockstep.Stepper: free names an angle column that is not there");
+            return -1;
+        }
+    w->out = PyMem_Malloc(sizeof(double) * w->W);
+    w->z = PyMem_Malloc(sizeof(double) * w->Z);
+    w->raw = PyMem_Malloc(sizeof(double) * w->B * w->RW);
+    if (!w->out || !w->z || !w->raw) {
+        PyErr_NoMemory();
+        return -1;
+    }
+    return 0;
+}
+
+static PyObject *Stepper_bind_rows(Stepper *w, PyObject *rows)
+{
+    Py_buffer view;
+    if (PyObject_GetBuffer(rows, &view, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0)
+        return NULL;
+    const Py_ssize_t per = w->B * w->width * (Py_ssize_t)sizeof(double);
+    if (view.len % per || view.len == 0) {
+        PyBuffer_Release(&view);
+        PyErr_Format(PyExc_ValueError, "_lockstep.Stepper.bind_rows: rows must be (steps, %zd, %d) float64",
+                     w->B, w->width);
+        return NULL;
+    }
+    if (w->has_rows)
+        PyBuffer_Release(&w->rows);
+    w->rows = view;
+    w->has_rows = 1;
+    w->chunk = view.len / per;
+    Py_RETURN_NONE;
+}
+
+static int count_arg(PyObject *obj, Py_ssize_t most, const char *what, Py_ssize_t *value)
+{
+    const Py_ssize_t v = PyLong_AsSsize_t(obj);
+    if (v == -1 && PyErr_Occurred())
+        return 0;
+    if (v < 0 || v >= most) {
+        PyErr_Format(PyExc_ValueError, "_lockstep.Stepper: %s = %zd outside 0..%zd", what, v, most - 1);
+        return 0;
+    }
+    *value = v;
+    return 1;
+}
+
+/* control(raw, b, s): the whole step of simulations 0..b-1 (their readings raw: a (b, RW) float64
+   buffer or a flat sequence of b * RW numbers), their rows into row s of the bound rows; True where
+   every one's guards hold. */
+static PyObject *Stepper_control(Stepper *w, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_ssize_t b, s;
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "_lockstep.Stepper.control(raw, b, s)");
+        return NULL;
+    }
+    if (!w->has_rows) {
+        PyErr_SetString(PyExc_ValueError, "_lockstep.Stepper.control: bind_rows first");
+        return NULL;
+    }
+    if (!count_arg(args[1], w->B + 1, "b", &b) || !count_arg(args[2], w->chunk, "s", &s))
+        return NULL;
+    const Py_ssize_t count = b * w->RW;
+    const double *raw;
+    Py_buffer view;
+    int viewed = 0;
+    if (PyObject_CheckBuffer(args[0])) {
+        if (PyObject_GetBuffer(args[0], &view, PyBUF_C_CONTIGUOUS) < 0)
+            return NULL;
+        viewed = 1;
+        if (view.len != count * (Py_ssize_t)sizeof(double) && view.len != w->B * w->RW * (Py_ssize_t)sizeof(double)) {
+            PyBuffer_Release(&view);
+            PyErr_Format(PyExc_ValueError, "_lockstep.Stepper.control: raw has %zd bytes, expected %zd", view.len,
+                         count * (Py_ssize_t)sizeof(double));
+            return NULL;
+        }
+        raw = view.buf;
+    } else {
+        PyObject *seq = PySequence_Fast(args[0], "_lockstep.Stepper.control: raw is neither a buffer nor a sequence");
+        if (!seq)
+            return NULL;
+        if (PySequence_Fast_GET_SIZE(seq) != count) {
+            PyErr_Format(PyExc_ValueError, "_lockstep.Stepper.control: raw has %zd numbers, expected %zd",
+                         PySequence_Fast_GET_SIZE(seq), count);
+            Py_DECREF(seq);
+            return NULL;
+        }
+        PyObject **items = PySequence_Fast_ITEMS(seq);
+        for (Py_ssize_t i = 0; i < count; i++) {
+            PyObject *item = items[i];
+            w->raw[i] = PyFloat_CheckExact(item) ? PyFloat_AS_DOUBLE(item) : PyFloat_AsDouble(item);
+        }
+        Py_DECREF(seq);
+        if (PyErr_Occurred())
+            return NULL;
+        raw = w->raw;
+    }
+    double *rows = (double *)w->rows.buf + s * w->B * w->width;
+    const char *ok = BUF(w, A_OK);
+    int all = 1;
+    for (Py_ssize_t i = 0; i < b; i++) {
+        step_row(w, i, raw + i * w->RW, rows + i * w->width);
+        all = all && ok[i];
+    }
+    if (viewed)
+        PyBuffer_Release(&view);
+    return PyBool_FromLong(all);
+}
+
+/* commit(b): the new state of simulations 0..b-1 whose ok is set (the step counted, first cleared);
+   True where every one's is. */
+static PyObject *Stepper_commit(Stepper *w, PyObject *arg)
+{
+    Py_ssize_t b;
+    if (!count_arg(arg, w->B + 1, "b", &b))
+        return NULL;
+    const int n = w->p.n, k3 = w->p.k3;
+    const char *ok = BUF(w, A_OK);
+    double *theta_d = BUF(w, A_THD), *integral = BUF(w, A_INT), *applied = BUF(w, A_APP), *x0 = BUF(w, A_X0);
+    const double *theta_new = BUF(w, A_THD_NEW), *int_new = BUF(w, A_INT_NEW), *app_new = BUF(w, A_APP_NEW);
+    const double *x0_new = BUF(w, A_X0_NEW);
+    char *first = BUF(w, A_FIRST);
+    long long *steps = BUF(w, A_STEPS);
+    int all = 1;
+    for (Py_ssize_t i = 0; i < b; i++) {
+        if (!ok[i]) {
+            all = 0;
+            continue;
+        }
+        memcpy(theta_d + i * n, theta_new + i * n, sizeof(double) * n);
+        memcpy(integral + i * k3, int_new + i * k3, sizeof(double) * k3);
+        memcpy(applied + 3 * i, app_new + 3 * i, sizeof(double) * 3);
+        memcpy(x0 + 3 * i, x0_new + 3 * i, sizeof(double) * 3);
+        first[i] = 0;
+        steps[i] += 1;
+    }
+    return PyBool_FromLong(all);
+}
+
+static PyMethodDef Stepper_methods[] = {
+    {"bind_rows", (PyCFunction)Stepper_bind_rows, METH_O,
+     "bind_rows(rows): the buffer (steps, B, width) the steps' rows go into."},
+    {"control", (PyCFunction)(void (*)(void))Stepper_control, METH_FASTCALL,
+     "control(raw, b, s) -> all ok: the whole step of simulations 0..b-1 (batch._Group._control)."},
+    {"commit", (PyCFunction)Stepper_commit, METH_O,
+     "commit(b) -> all ok: the new state of simulations 0..b-1 whose ok is set into the state arrays."},
+    {NULL, NULL, 0, NULL},
+};
+
+PyDoc_STRVAR(Stepper_doc,
+"Stepper(arrays, B, n, nr, k3, u, W, Z, RW, P, npiv, nslide, nres, a0, k0, lj0, t0, m, s_ee, s_g, s_slide,\n"
+"        s_res, jm0, T, force, hold_mode, width, motion, mixed, beta, dt, kp, kd, kf, ki, k_a, d_a,\n"
+"        cond_limit, offset_limit, offset_gain, offset_snap)\n\n"
+"A lock-step group's whole controller step compiled (batch._Group._stepper): built once per group, it\n"
+"holds its constants and its state arrays (arrays: the tuple in the order of batch.STEPPER_ARRAYS) and\n"
+"steps them with the plants' readings, one call a step (control, then commit), allocating nothing.\n"
+"motion: 0 the closed forms of eq. (29) (west_asada, no_force), 1 p_ap, 2 selection; force: 0 none,\n"
+"1 J_c^T M_f from the map at jm0, 2 M_fT (B, k3, k3), 3 eq. (30) with W (k3, m), V (B, m, beta),\n"
+"E_fT (B, beta, k3) and keep_f (B, beta), 4 Raibert and Craig's J_t^T S w.");
+
+static PyTypeObject StepperType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "hybridviz.sim._lockstep.Stepper",
+    .tp_basicsize = sizeof(Stepper),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = Stepper_doc,
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)Stepper_init,
+    .tp_dealloc = (destructor)Stepper_dealloc,
+    .tp_methods = Stepper_methods,
+};
 
 /* ---------------------------------------------------------------- the plants' contact sensors */
 typedef struct { double x, y; } Vect; /* chipmunk's cpVect (cpFloat is double in pymunk) */
@@ -706,9 +1103,7 @@ done:
 }
 
 static PyMethodDef methods[] = {
-    {"essential_motion", essential_motion, METH_VARARGS, essential_motion_doc},
     {"surface_sensors", surface_sensors, METH_VARARGS, surface_sensors_doc},
-    {"control", control, METH_VARARGS, control_doc},
     {NULL, NULL, 0, NULL},
 };
 
@@ -722,8 +1117,11 @@ static struct PyModuleDef module = {
 
 PyMODINIT_FUNC PyInit__lockstep(void)
 {
+    if (PyType_Ready(&StepperType) < 0)
+        return NULL;
     PyObject *mod = PyModule_Create(&module);
-    if (mod && PyModule_AddIntConstant(mod, "ABI", ABI) < 0) {
+    if (mod && (PyModule_AddIntConstant(mod, "ABI", ABI) < 0
+                || PyModule_AddObjectRef(mod, "Stepper", (PyObject *)&StepperType) < 0)) {
         Py_DECREF(mod);
         return NULL;
     }

@@ -1,8 +1,9 @@
-"""Step many simulations together: the controller of Figure 7 vectorised over a worker's tabs.
+"""Step many simulations together: the controller of Figure 7 compiled, one call a step for a group.
 
 :func:`step_many` advances each simulation by its own number of control steps with the same result, to
-rounding, as ``Simulation.step`` on each, and isolates a simulation whose step raises. The closed forms,
-the padding of mixed essential choices, the guards and the compiled loops: docs/design.md ("The lock-step").
+rounding, as ``Simulation.step`` on each, and isolates a simulation whose step raises; one simulation
+(B = 1) is a group of one. The closed forms, the padding of mixed essential choices, the guards and the
+compiled step (``_lockstep.Stepper``): docs/design.md ("The lock-step").
 """
 
 from __future__ import annotations
@@ -20,22 +21,6 @@ from hybridviz.sim import compiled, control, shared_space
 from hybridviz.sim.batch_kinematics import kinematics_of
 from hybridviz.sim.control import ARBITRARY_STIFFNESS, Controller
 from hybridviz.sim.plant import Simulation, StepRecord, _record_of
-
-MIN_COVERED_GROUP = 3
-"""Where the controller's fast path covers every member's choice (``Simulation.step`` about 25-80 us a
-step), groups smaller than this step each simulation alone; with the compiled loops
-(:mod:`hybridviz.sim.compiled`) a lock-step costs about 30 us plus the plants' step, whatever its size.
-Measured in 33-step frames (CPU a simulation-step, best of two), lock-step against alone: jig hand 1 tab
-36.6 against 23.7 us, 2 tabs 20.4 against 24.0, 3 tabs 13.9 against 24.5; the peg 2 tabs 34.4 against
-33.7, 3 tabs 29.3 against 34.0; the two robots 2 tabs 84.4 against 79.8, 3 tabs 65.4 against 80.4.
-A group with another choice (the reference path, about 250 us) is stepped together from one simulation
-on, its covered members too: next to a lock-step that runs anyway, one covered member costs about what
-it costs alone and two or more cost less."""
-
-MIN_COVERED_GROUP_NUMPY = 7
-"""MIN_COVERED_GROUP where the loops are not compiled (a lock-step then costs about 130 us of numpy calls
-whatever its size): jig hand, 6 tabs 27.3 us in a lock-step against 25.1 alone, 7 tabs 24.3-25.3
-against 26.2-26.4, 8 tabs 21.7 against 25.6 (in their own spaces the break-even was at 8)."""
 
 MEMBER_CACHE = 16
 """Choices of essential variables (in a group's row order) whose per-simulation arrays a scene's
@@ -83,12 +68,6 @@ def step_many(sims: Sequence[Simulation], counts: Sequence[int]) -> list[StepRec
         else:
             groups.append((key, [i]))
     for _, members in groups:
-        covered = all(getattr(sims[i]._controller, "_fast_mode", None) is not None for i in members)
-        smallest = MIN_COVERED_GROUP if compiled.lockstep is not None else MIN_COVERED_GROUP_NUMPY
-        if covered and len(members) < smallest:  # the controller's own fast step is cheaper
-            for i in members:
-                results[i] = _step_one(sims[i], counts[i])
-            continue
         _Group([sims[i] for i in members], [int(counts[i]) for i in members]).run(results, members)
     return results
 
@@ -103,22 +82,35 @@ def _step_one(sim: Simulation, count: int) -> StepRecord | Exception:
 def alone_reason(sim: Simulation) -> str | None:
     """Why the lock-step leaves `sim` to its own ``Simulation.step``, in a few words, or None (it covers it).
 
-    A moving feature, fewer joints than task coordinates and Raibert-Craig's force command carried from a
-    contact away from the end effector have the controller's own step, as ``Controller._update_reference``
-    has them (under selection the lock-step groups equal essential motions only: ``I - S`` follows them); the
-    batched kinematics cover planar revolute robots with virtual slides and pivots, all robot joints active.
+    The lock-step is the compiled whole step (``hybridviz/sim/_lockstep.c``): without it, every simulation
+    steps alone. A moving feature, fewer joints than task coordinates and Raibert-Craig's force command
+    carried from a contact away from the end effector have the controller's own step, as
+    ``Controller._update_reference`` has them (under selection the lock-step groups equal essential motions
+    only: ``I - S`` follows them); the batched kinematics cover planar revolute robots with virtual slides
+    and pivots, all robot joints active, up to MAXD (16) joints and rows of A.
     """
     controller = sim._controller
-    why = ("the reference path (fast=False)" if not sim.fast else
+    why = ("the lock-step is not compiled" if compiled.lockstep is None else
+           "the reference path (fast=False)" if not sim.fast else
            "its filters are overridden" if "filters" in controller.__dict__ else
            "a passive robot joint" if np.any(controller.passive[:controller.n_robot]) else
            "a moving feature" if controller._moving else
            "fewer joints than task coordinates" if controller.task_rank < 3 else
            "selection with the contact away from the end effector" if (
                controller.mode == "selection" and not controller._selection_at_ee) else None)
-    if why is None and kinematics_of(sim.mechanism, controller) is None:
-        why = "kinematics the lock-step does not batch"
+    if why is None:
+        kin = kinematics_of(sim.mechanism, controller)
+        why = ("kinematics the lock-step does not batch" if kin is None else
+               None if _compiled_covers(kin) else "kinematics the compiled step does not cover")
     return why
+
+
+def _compiled_covers(kin) -> bool:
+    """Whether the compiled step covers the batched kinematics `kin`: q is (theta, slides, pivot angles)
+    in that order, no prismatic robot joint, and A = [J_c; E_p^T J_t] (3k + 3 rows) and q within its
+    matrices (16)."""
+    return bool(kin._in_order and not kin.prismatic.any() and max(kin.n, 3 * kin.k + 3) <= 16
+                and kin.P - kin.nr <= 36)
 
 
 def _group_key(sim: Simulation, count) -> tuple | None:
@@ -135,77 +127,6 @@ def _group_key(sim: Simulation, count) -> tuple | None:
 
 
 # ------------------------------------------------------------------------------ the lock-step
-def _inverse(A: np.ndarray, pad: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-             ) -> tuple[np.ndarray, np.ndarray]:
-    """Return (A^-1, ok) for symmetric positive definite matrices A (B, k, k) (Gram matrices).
-
-    ok (B,): the bound ``k tr(A) tr(A^-1)`` on the 1-norm condition number (``||A||_1 <= sqrt(k) ||A||_2
-    <= sqrt(k) tr(A)`` for such matrices) is at most ``control.FAST_COND_LIMIT``; a singular or
-    non-finite matrix is not ok.
-
-    pad: (identity, padded, kept) for Gram matrices of padded rows, whose rows and columns of A are zero
-    on the padding: identity (B, k, k) is 1.0 on the padding's diagonal, padded and kept (B,) count the
-    padding's and a simulation's own rows. A + identity is block diagonal (own block, I), so its inverse
-    is (own block^-1, I) and its product with the padded rows is the unpadded one; the guard is that of
-    the own block alone (k = kept, tr(A) is the own block's, tr((A + identity)^-1) - padded the own
-    inverse's), so the identity neither hides an ill-conditioned block nor makes a good one look bad.
-    No own rows: ok.
-
-    The bound is also at least k^2 (``tr(A) tr(A^-1) >= k^2`` for such matrices): one below it (to
-    rounding) is the inverse of a numerically singular matrix, whose trace can come out small or
-    negative (about a third of 5 x 5 Gram matrices of rows equal to 1e-9).
-    """
-    if pad is not None:
-        identity, padded, kept = pad
-        A_inv = _stacked_inverse(A + identity)
-        own_trace = np.trace(A_inv, axis1=1, axis2=2) - padded
-        bound = kept * np.trace(A, axis1=1, axis2=2) * own_trace
-        return A_inv, (bound <= control.FAST_COND_LIMIT) & (bound >= kept ** 3 * SPD_BOUND_FLOOR)
-    k = A.shape[-1]
-    A_inv = 1.0 / A if k == 1 else _stacked_inverse(A)
-    bound = np.trace(A, axis1=1, axis2=2) * np.trace(A_inv, axis1=1, axis2=2)
-    return A_inv, (bound <= control.FAST_COND_LIMIT / k) & (bound >= k * k * SPD_BOUND_FLOOR)
-
-
-SPD_BOUND_FLOOR = 1.0 - 1e-9
-""":func:`_inverse`'s lower bound ``k^2`` on ``tr(A) tr(A^-1)``, less rounding (``hybridviz/sim/_lockstep.c``
-applies the same)."""
-
-
-def _padding(keep: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The ``pad`` argument of :func:`_inverse` for own-row masks keep (B, k) of 1.0 and 0.0."""
-    return np.eye(keep.shape[1]) * (1.0 - keep)[:, None, :], (1.0 - keep).sum(axis=1), keep.sum(axis=1)
-
-
-def _stacked_inverse(A: np.ndarray) -> np.ndarray:
-    """Return the inverses of a stack A (B, k, k); a singular matrix's inverse is all NaN (the guards
-    then refuse it), the others are inverted one by one."""
-    try:
-        return np.linalg.inv(A)
-    except np.linalg.LinAlgError:
-        A_inv = np.full_like(A, np.nan)
-        for i, a in enumerate(A):
-            try:
-                A_inv[i] = np.linalg.inv(a)
-            except np.linalg.LinAlgError:
-                pass
-        return A_inv
-
-
-def _inverse_square(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Return (A^-1, ok) for square matrices A (B, k, k): ok (B,) where the 1-norm condition number is
-    at most ``control.FAST_COND_LIMIT`` (the fast path's guard); singular or non-finite: not ok."""
-    A_inv = _stacked_inverse(A)
-    norms = np.abs(np.concatenate((A, A_inv), axis=2)).sum(axis=1)  # column sums of both, (B, 2k)
-    k = A.shape[-1]
-    return A_inv, norms[:, :k].max(axis=1) * norms[:, k:].max(axis=1) <= control.FAST_COND_LIMIT
-
-
-def _mv(A: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """Return A x for stacks A (B, r, c) and x (B, c): (B, r)."""
-    return (A @ x[..., None])[..., 0]
-
-
 _CHUNK = 256  # steps kept in the row buffer before they go into the simulations' histories
 
 
@@ -249,17 +170,16 @@ class _Group:
       of I), ``M = D U^T J_t`` with D (B, u) the 0/1 mask of a simulation's own axes (F_p depends on
       the rows' span only, so their order does not matter), so ``A = [J_c; D U^T J_t]`` (3k + u rows;
       an axis nobody holds costs no row) has zero rows and ``A A^T`` zero rows and columns on the
-      padding, which :func:`_inverse` fills with a decoupled identity block: ``(A A^T + I - D)^-1``
+      padding, which the compiled step fills with a decoupled identity block: ``(A A^T + I - D)^-1``
       is ``((A A^T)_own^-1, I)`` and the padded rows contribute exactly nothing (``H``'s padded columns
       are zero, ``D E_p^T v_r`` zero there); the row keeps ``D * error`` and each simulation's history
       its own axes in its own order;
     - force: E_f (3k, beta_i) padded with zero columns to the widest, ``V = W^T E_f`` (B, m, beta) and
-      ``V^T Z`` padded as ``A A^T``; where every member's force filter is constant (no essential
+      ``V^T Z`` padded as ``A A^T`` (``keep_f``); where every member's force filter is constant (no essential
       force, or a square V), the stack of M_f (B, 3k, 3k);
     - the hold of the arbitrary directions: selected per simulation (``hold``).
 
-    The square K is a per-choice special case: a mixed group uses the Gram form for all its members
-    (one set of numpy calls whatever the mix; a sub-path for its square members would add calls).
+    The square K is a per-choice special case: a mixed group uses the Gram form for all its members.
     """
 
     def __init__(self, sims: list[Simulation], counts: list[int]):
@@ -280,15 +200,12 @@ class _Group:
         self.duration = rep.scene.task.duration
         self.path = kin.path(self.waypoints, self.duration, self.dt)
         self.settle = rep.scene.task.settle
-        self.v_c = c._v_c.copy() if np.any(c._v_c) else None
         self.limits = c.limits
-        self.lowest_limit = float(np.min(c.limits))
         self.names = c.joint_names
         self.offset_follow = (c.OFFSET_SPEED * self.dt, c.OFFSET_RATE * self.dt, c.OFFSET_SNAP)
         self.k_a, self.d_a = ARBITRARY_STIFFNESS * c.kp, math.sqrt(ARBITRARY_STIFFNESS) * c.kd
         if self.mode == "selection":
             self.I_minus_S = c._I_minus_S
-            self.S_sel = np.eye(3) - c._I_minus_S
         shared = kin.constants.get("shared")
         if shared is None:  # what no choice changes: W, the virtual-rate map
             shared = kin.constants["shared"] = self._shared_constants(c)
@@ -305,34 +222,22 @@ class _Group:
         else:
             known.move_to_end((self.mode, choices))
         self.__dict__.update(bundle)
-        self.pow2 = 2.0 ** np.arange(n)
         # Row layout: the record tuple's numbers (Simulation's _record_layout, with the widest alpha),
         # then contact, saturation bits and the closure violation.
         self.width = 1 + 3 * n + 2 * k3 + 6 + self.alpha
         self.raw_width = 2 * nr + k3 + 1  # theta, theta_dot, wrench, in_contact
-        self.fast_motion = self.mode in ("west_asada", "no_force") and self.v_c is None
         B = len(self.sims)
-        self.no_bits, self.zeros_v = np.zeros((B, 1)), np.zeros((B, n - nr))
-        self.f_targets = np.broadcast_to(self.f_target, (B, k3))
         self.rows = None  # (steps, B, width + 3), from run
         self.alive = np.ones(B, dtype=bool)
         self.failures: dict[int, Exception] = {}
         self.start = [0] * B  # the first buffered row not yet flushed, per simulation
         self.state = {"theta_d": np.zeros((B, n)), "integral": np.zeros((B, k3)), "applied": np.zeros((B, 3)),
                       "offset": np.zeros((B, 3)), "x0": np.zeros((B, 3)), "first": np.zeros(B, dtype=bool),
-                      "steps": np.zeros(B, dtype=int)}
+                      "steps": np.zeros(B, dtype=np.int64)}
         for i in range(B):
             self._load(i)
-        self.fresh = bool(self.state["first"].any() or np.isnan(self.state["x0"]).any())
-        self.dragging = bool((self.state["offset"] != self.state["applied"]).any())
         self._views = (None,)
-        self._compiled = compiled.lockstep  # or None: the numpy motion loop
-        self._u = (self.slice_A.stop - self.slice_A.start) // n - k3  # A's rows of essential motions
-        self._t0 = kin._slices[1].start  # J_t's columns in the affine map's output
-        self._empty = np.empty(0)  # what the compiled loops get for an array a group does not use
-        # The loose hold of the arbitrary directions: 0 none, 1 every member, 2 each as st["hold"] says.
-        self._hold_mode = (1 if self.hold_all else 2) if self.hold_any else 0
-        self._whole_step = self._compiled_constants()
+        self._stepper = self._make_stepper()
         self._hosts, self._hosted, self._whole = [], [], None  # shared chipmunk spaces: _share_plants
 
     def _essentials(self, c: Controller, controllers: list[Controller], choices: tuple) -> dict:
@@ -431,10 +336,9 @@ class _Group:
         are a simulation's own, in its order, or None: all of them), E_f_all (B, 3k, beta) and
         target_norms, for the histories; hold_any and hold_all: whether some or every member holds the
         arbitrary allowable directions (fewer essential motions than allowable degrees of freedom,
-        west_asada and no_force). A mixed group's arrays: hold (B, 1) and free (B,) (its negation),
-        axes D (B, u), keep_A (B, 3k + u, 1) and pad_A (A's own rows and its padding), E_fT (B, beta,
-        3k), V (B, m, beta), pad_f, and M_fT (B, 3k, 3k) (M_f^T) where every member has a constant
-        force filter.
+        west_asada and no_force). A mixed group's arrays: hold (B, 1), axes D (B, u), keep_A (B, 3k + u,
+        1) (A's own rows), E_fT (B, beta, 3k), V (B, m, beta), keep_f (B, beta) (V^T Z's own rows) and
+        M_fT (B, 3k, 3k) (M_f^T) where every member has a constant force filter.
         """
         B, k3 = len(controllers), self.k3
         if not self.mixed:
@@ -451,27 +355,20 @@ class _Group:
         hold = np.array([self.mode in ("west_asada", "no_force") and d.E_p.shape[1] < d.n_allowable
                          for d in controllers])
         self.hold_any, self.hold_all = bool(hold.any()), bool(hold.all())
-        members = {"hold": hold[:, None], "free": ~hold}
+        members = {"hold": hold[:, None]}
         at = {axis: i for i, axis in enumerate(self.union.tolist())}
         axes = [[at[a] for a in d.essential_axes] for d in controllers]  # positions in the union
         self.alpha = len(self.union)  # the row's essential errors: D * error on the union's axes
         self.own_errors = [None if a == list(range(self.alpha)) else a for a in axes]
         D = _mask(axes, self.alpha)
         keep = np.concatenate((np.ones((B, k3)), D), axis=1)
-        members.update(axes=D, keep_A=keep[:, :, None], pad_A=_padding(keep))
+        members.update(axes=D, keep_A=keep[:, :, None])
         betas = [E.shape[1] for E in E_fs]
-        members.update(E_fT=self.E_f_all.transpose(0, 2, 1).copy(), V=self.W.T @ self.E_f_all,
-                       pad_f=_padding(_mask([list(range(b)) for b in betas], self.E_f_all.shape[2])))
+        members.update(E_fT=self.E_f_all.transpose(0, 2, 1).copy(), V=np.ascontiguousarray(self.W.T @ self.E_f_all),
+                       keep_f=_mask([list(range(b)) for b in betas], self.E_f_all.shape[2]))
         if all(M_f is not None for M_f in M_fs):
             members["M_fT"] = np.array([M_f.T for M_f in M_fs])
         self.members = members
-
-    def _prefix(self, b: int) -> dict:
-        """The state and per-simulation arrays of simulations 0..b-1 (views)."""
-        st = {name: a[:b] for name, a in self.state.items()}
-        for name, value in self.members.items():
-            st[name] = tuple(a[:b] for a in value) if isinstance(value, tuple) else value[:b]
-        return st
 
     # ------------------------------------------------------------------------ state in and out
     def _load(self, i: int) -> None:
@@ -588,6 +485,7 @@ class _Group:
         B = len(self.sims)
         b, done = B, 0
         self.rows = np.empty((min(_CHUNK, self.counts[0]), B, self.width + 3))
+        self._stepper.bind_rows(self.rows)
         self._share_plants()
         # A row past a guard is computed, then stepped alone.
         with np.errstate(all="ignore"), self._synced():
@@ -712,34 +610,27 @@ class _Group:
     def _lockstep(self, b: int, s: int) -> None:
         """Control step s (row s of the buffer) of simulations 0..b-1, each plant its own step."""
         if self._views[0] != b:  # the prefix of simulations still stepping
-            self._views = (b, self.sims[:b], [sim._plant for sim in self.sims[:b]], self._prefix(b))
-        _, sims, plants, st = self._views
-        nr, alive = self.nr, self.alive[:b]
-        everyone = alive.all()
+            self._views = (b, self.sims[:b], [sim._plant for sim in self.sims[:b]], self.ok[:b], self.tau[:b])
+        _, sims, plants, ok, tau = self._views
+        alive = self.alive[:b]
+        everyone = not self.failures or alive.all()
         if self._hosted:
             raw, states = self._read_shared(b, plants, alive)
         elif everyone:
             states = [p.read_state() for p in plants]
-            raw = np.fromiter(chain.from_iterable(th + thd + p._wrench + [p.in_contact]
-                                                  for (th, thd), p in zip(states, plants)),
-                              float, b * self.raw_width).reshape(b, self.raw_width)
+            raw = list(chain.from_iterable(th + thd + p._wrench + [p.in_contact]
+                                           for (th, thd), p in zip(states, plants)))
         else:
             states = [p.read_state() if a else None for p, a in zip(plants, alive)]
             raw = np.array([state[0] + state[1] + p._wrench + [p.in_contact] if a else self._stand_in()
                             for state, p, a in zip(states, plants, alive)])
-        new, ok, tau = self._control(st, raw, self.rows[s, :b])
+        all_ok = self._control(raw, b, s)
         if not everyone:
             ok &= alive
-        self._step_plants(plants, tau, states, ok, s)
-        self.fresh = False  # every row of this step was a first one or stepped alone
-        if ok.all():
-            for name, value in new.items():
-                st[name][...] = value
-            if self.dragging:
-                self.dragging = bool((self.state["offset"] != self.state["applied"]).any())
+            all_ok = False
+        self._step_plants(plants, tau, states, ok, s, all_ok)
+        if self._commit(b):
             return
-        for name, value in new.items():
-            st[name][ok] = value[ok] if np.ndim(value) else value
         for i in np.flatnonzero(~ok & alive):  # past a guard: this step alone
             self._write_back(i)
             self._flush([i], s, last=False)
@@ -751,15 +642,15 @@ class _Group:
                 continue
             self._load(i)
             self.start[i] = s + 1
-        self.dragging = bool((self.state["offset"] != self.state["applied"]).any())
 
-    def _step_plants(self, plants: list, tau: np.ndarray, states: list, ok: np.ndarray, s: int) -> None:
+    def _step_plants(self, plants: list, tau: np.ndarray, states: list, ok: np.ndarray, s: int,
+                     all_ok: bool) -> None:
         """Step each plant whose row is ok; one that raises is taken out (ok False) and the rest go on."""
         if self._hosted:
             self._step_shared(plants, tau, ok, s)
             rows = [i for i in self._loose if i < len(plants) and ok[i]]
         else:
-            rows = np.flatnonzero(ok).tolist()
+            rows = range(len(plants)) if all_ok else np.flatnonzero(ok).tolist()
         torques = tau.tolist()
         for i in rows:
             try:
@@ -777,298 +668,71 @@ class _Group:
         self.sims[i]._plant._leave_host()
 
     # ---------------------------------------------------------------------------- the controller
-    def _control(self, st: dict, raw: np.ndarray, row: np.ndarray) -> tuple[dict, np.ndarray, np.ndarray]:
-        """One controller step of B simulations: (the new state, ok (B,), torques (B, n_robot) [N m]).
-
-        st: the state and per-simulation arrays (B, ...) (:meth:`_prefix`); raw (B, raw_width): the
-        plants' readings, theta, theta_dot (n_robot each) [rad, rad/s], f_m (3k) the wrench sensor
-        (robot on environment) and in_contact, 1.0 or 0.0. Fills row (B, width + 3): the record's
-        numbers (t as the step index), then contact, saturation bits, closure violation. ok is False
-        where a guard failed (that simulation's step runs alone instead).
-        """
-        if self._whole_step is not None:
-            return self._compiled_control(st, raw, row)
-        nr = self.nr
-        theta, theta_dot, f_m, in_contact = raw[:, :nr], raw[:, nr:2 * nr], raw[:, 2 * nr:-1], raw[:, -1:]
-        self.everyone_in_contact = bool(in_contact.all())
-        z = self.kin.features(theta)
-        out = z @ self.L + self.b
-        q, pose, J_t, J_c, violation, gravity = self.kin.unpack(theta, out, z)
-        qd = self._rates(out, theta_dot)
-        new = {"steps": st["steps"] + 1}
-        target, error_pose, v_r = self._target(st, pose, new)
-        if self.fast_motion and self._compiled is not None:
-            theta_d, tau, ok = self._compiled_motion(st, out, q, qd, raw, v_r, error_pose)
-        elif self.fast_motion:
-            theta_d, tau, ok = self._essential_motion(st, out, q, qd, theta, theta_dot, J_t, v_r, error_pose,
-                                                      in_contact)
+    def _make_stepper(self):
+        """The group's whole controller step compiled (``_lockstep.Stepper``): its constants, the state
+        arrays (``state``), the per-simulation arrays of a mixed group and the arrays it writes each step
+        (``new``, ``tau``, ``ok``), in the order of :data:`STEPPER_ARRAYS`."""
+        kin, n, nr, k3, B = self.kin, self.n, self.nr, self.k3, len(self.sims)
+        u = (self.slice_A.stop - self.slice_A.start) // n - k3  # A's rows of essential motions
+        mode, members = self.mode, self.members
+        motion = {"west_asada": 0, "no_force": 0, "p_ap": 1, "selection": 2}[mode]
+        force = (0 if mode == "no_force" else 4 if mode == "selection" else 1 if self.slice_JM is not None
+                 else 2 if "M_fT" in members else 3)
+        empty, floats = np.empty(0), np.ascontiguousarray
+        s_ee, s_t, s_g, s_slide, s_res, _ = kin._slices
+        beta = self.E_f_all.shape[2] if force == 3 else 0
+        if force == 3 and self.mixed:
+            V, E_fT, keep_f = members["V"], members["E_fT"], members["keep_f"]
+        elif force == 3:
+            V = floats(np.broadcast_to(self.V, (B, *self.V.shape)))
+            E_fT = floats(np.broadcast_to(self.E_f.T, (B, beta, k3)))
+            keep_f = np.ones((B, beta))
         else:
-            theta_d, tau, ok = self._motion(st, out, q, qd, J_t, J_c, v_r, error_pose, in_contact)
-        new["theta_d"] = theta_d
-        if self.mode != "no_force":
-            tau_f, good = self._force_loop(st, out, J_t, J_c, f_m, in_contact, new)
-            tau = tau + tau_f
-            ok &= good
-        tau = tau + gravity
-        B = len(q)
-        bits = self.no_bits[:B]
-        if not (np.abs(tau) <= self.lowest_limit).all():  # else no joint can be at its limit (NaN: clip)
-            limits = self.limits[:self.nr]
-            clipped = np.clip(tau, -limits, limits)
-            bits = ((clipped != tau) @ self.pow2[:self.nr])[:, None]
-            tau = clipped
-        np.concatenate((st["steps"][:, None], q, qd, f_m, self.f_targets[:B], pose, target,
-                        self._essential(st, error_pose), tau, self.zeros_v[:B], in_contact, bits,
-                        violation[:, None] if violation is not None else self.no_bits[:B]), axis=1, out=row)
-        return new, ok, tau
-
-    def _compiled_constants(self) -> tuple | None:
-        """The compiled whole step's constant arguments (``_lockstep.control``), or None where it does
-        not cover this group: no compiled loops, a mode with no closed form (or a moving feature), a
-        kinematics whose q is not (theta, slides, pivot angles) in that order (prismatic joints), a force
-        filter that is not constant, or matrices past the loop's size."""
-        kin, n, nr, k3, u = self.kin, self.n, self.nr, self.k3, self._u
-        force = (0 if self.mode == "no_force" else 1 if self.slice_JM is not None  # J_c^T M_f in the map
-                 else 2 if "M_fT" in self.members else None)  # M_f per simulation; None: not constant
-        if (self._compiled is None or not self.fast_motion or force is None or not kin._in_order
-                or kin.prismatic.any() or not (self.virtual_in_order or n == nr)
-                or (self.slice_LJ is not None) != (n > nr) or kin._slices[5].start != self.slice_A.start
-                or max(n, k3 + u) > 16 or kin.P - nr > 36 or k3 % 3):
-            return None
-        s_ee, _, s_g, s_slide, s_res, _ = kin._slices
+            V = E_fT = keep_f = empty
+        hold_mode = (1 if self.hold_all else 2) if self.hold_any else 0
+        self.new = {"theta_d": np.empty((B, n)), "integral": np.empty((B, k3)), "applied": np.empty((B, 3)),
+                    "x0": np.empty((B, 3))}
+        self.tau, self.ok = np.empty((B, nr)), np.zeros(B, dtype=bool)
+        st = self.state
+        arrays = (floats(self.L), floats(self.b), floats(kin.A_sc), floats(kin.phi_sc), floats(self.path),
+                  empty if self.mixed else floats(self.E_p),
+                  np.asarray(self.union if self.mixed else [], dtype=np.int64), floats(self.f_target, dtype=float),
+                  floats(self.limits[:nr], dtype=float), np.asarray(kin._unpivoted if k3 else [], dtype=np.int64),
+                  floats(self.W) if force == 3 else empty, floats(self.I_minus_S) if motion == 2 else empty,
+                  st["theta_d"], st["integral"], st["applied"], st["offset"], st["x0"], st["first"], st["steps"],
+                  members["keep_A"] if self.mixed else empty, members["axes"] if self.mixed else empty,
+                  members["hold"] if hold_mode == 2 else empty, members["M_fT"] if force == 2 else empty,
+                  V, E_fT, keep_f, self.new["theta_d"], self.new["integral"], self.new["applied"], self.new["x0"],
+                  self.tau, self.ok)
         k = k3 // 3
-        free = np.asarray(kin._unpivoted if k else [], dtype=np.int64)
-        buffers = (np.ascontiguousarray(self.path),
-                   np.ascontiguousarray(self.E_p if not self.mixed else np.empty(0)),
-                   np.asarray(self.union if self.mixed else [], dtype=np.int64),
-                   np.ascontiguousarray(self.f_target, dtype=float),
-                   np.ascontiguousarray(self.limits[:nr], dtype=float), free)
-        ints = (n, nr, k3, u, self.L.shape[1], self.L.shape[0], self.raw_width, kin.P, len(kin.pivots),
-                s_slide.stop - s_slide.start, 2 * k + len(free), self.slice_A.start,
-                -1 if self.slice_K is None else self.slice_K.start,
-                -1 if self.slice_LJ is None else self.slice_LJ.start, self._t0, self.m, s_ee.start, s_g.start,
-                s_slide.start, s_res.start, -1 if self.slice_JM is None else self.slice_JM.start, len(self.path),
-                force)
-        return buffers, ints, force
+        return compiled.lockstep.Stepper(
+            arrays, B, n, nr, k3, u, self.L.shape[1], self.L.shape[0], self.raw_width, kin.P, len(kin.pivots),
+            s_slide.stop - s_slide.start, 2 * k + len(kin._unpivoted if k else []), self.slice_A.start,
+            -1 if self.slice_K is None else self.slice_K.start, -1 if self.slice_LJ is None else self.slice_LJ.start,
+            s_t.start, self.m, s_ee.start, s_g.start, s_slide.start, s_res.start,
+            -1 if self.slice_JM is None else self.slice_JM.start, len(self.path), force, hold_mode, self.width + 3,
+            motion, int(self.mixed), beta, self.dt, *self.gains, self.k_a, self.d_a, control.FAST_COND_LIMIT,
+            *self.offset_follow)
 
-    def _compiled_control(self, st: dict, raw: np.ndarray, row: np.ndarray) -> tuple[dict, np.ndarray, np.ndarray]:
-        """:meth:`_control` from the affine map on, compiled (``_lockstep.control``: the same steps one
-        simulation at a time)."""
-        (path, E_p, union, f_target, limits, free), ints, force = self._whole_step
-        hold_mode = self._hold_mode
-        B, n, nr, k3 = len(raw), self.n, self.nr, self.k3
-        self.everyone_in_contact = bool(raw[:, -1].all())
-        z = self.kin.features(raw[:, :nr])
-        out = z @ self.L + self.b
-        theta_d, integral, applied, x0 = np.empty((B, n)), np.empty((B, k3)), np.empty((B, 3)), np.empty((B, 3))
-        tau, ok = np.empty((B, nr)), np.empty(B, dtype=bool)
-        empty, mixed = self._empty, self.mixed
-        self._compiled.control(
-            out, z, raw, st["theta_d"], st["integral"], st["applied"], st["offset"], st["x0"], st["first"],
-            st["steps"], st["keep_A"] if mixed else empty, st["axes"] if mixed else empty,
-            st["hold"] if hold_mode == 2 else empty, st["M_fT"] if force == 2 else empty, path, E_p, union,
-            f_target, limits, free, theta_d, integral, applied, x0, tau, ok, row, B, *ints, self.fresh,
-            self.dragging, hold_mode, self.everyone_in_contact, row.shape[1], self.dt, *self.gains, self.k_a,
-            self.d_a, control.FAST_COND_LIMIT, *self.offset_follow)
-        new = {"steps": st["steps"] + 1, "theta_d": theta_d}
-        if self.fresh:
-            new["x0"], new["first"] = x0, False
-        if self.dragging:
-            new["applied"] = applied
-        if self.mode != "no_force":
-            new["integral"] = integral
-        return new, ok, tau
+    def _control(self, raw, b: int, s: int) -> bool:
+        """One controller step of simulations 0..b-1 (``Stepper.control``): fills ``tau`` (B, n_robot)
+        [N m], ``ok`` (B,) (False where a guard failed: that simulation's step runs alone instead), ``new``
+        (the state after the step, committed by :meth:`_commit`) and row s of the buffer (the record's
+        numbers, t as the step index, then contact, saturation bits, closure violation); returns whether
+        every one is ok.
 
-    def _rates(self, out: np.ndarray, theta_dot: np.ndarray) -> np.ndarray:
-        """qd (B, n): the robot rates and the virtual ones from J_c qd = 0 (least squares, -L_v J_cr)."""
-        B, n, nr = len(theta_dot), self.n, self.nr
-        if self.slice_LJ is None:
-            return np.concatenate((theta_dot, np.zeros((B, n - nr))), axis=1) if n > nr else theta_dot
-        qd_v = _mv(out[:, self.slice_LJ].reshape(B, -1, nr), theta_dot)
-        if self.virtual_in_order:
-            return np.concatenate((theta_dot, qd_v), axis=1)
-        qd = np.zeros((B, n))
-        qd[:, :nr] = theta_dot
-        qd[:, self.virtual_cols] = qd_v
-        return qd
-
-    def _target(self, st: dict, pose: np.ndarray, new: dict):
-        """The target pose (B, 3), the error to it (B, 3) (angle wrapped) and the reference twist v_r
-        (B, 3): start pose x0, the task path at this step and the target offset followed as the
-        controller's OFFSET_* say (its new value and x0 at a first step go into `new`)."""
-        dt = self.dt
-        x0 = st["x0"]
-        if self.fresh:  # a first step: x0 from the measured pose
-            x0 = new["x0"] = np.where(np.isnan(x0[:, :1]), pose, x0)
-            new["first"] = False
-        path = self.path[np.minimum(st["steps"], len(self.path) - 1)]
-        disp, v_r = path[:, 0], path[:, 1]
-        applied = st["applied"]
-        if self.dragging:  # a target offset still being followed (Controller.OFFSET_RATE, ...)
-            lim, gain, snap = self.offset_follow
-            d = st["offset"] - applied
-            step = np.where(np.abs(d) <= snap, d, np.clip(gain * d, -lim, lim))
-            applied = new["applied"] = applied + step
-            v_r = v_r + step / dt
-        target = x0 + disp + applied
-        error_pose = target - pose
-        error_pose[:, 2] = np.arctan2(np.sin(error_pose[:, 2]), np.cos(error_pose[:, 2]))
-        return target, error_pose, v_r
-
-    def _essential_motion(self, st, out, q, qd, theta, theta_dot, J_t, v_r, error_pose, in_contact):
-        """theta_d (B, n), the motion torques (B, n_robot) and ok, with F_p of eq. (29) (west_asada,
-        no_force).
-
-        With A = [J_c; M], M = E_p^T J_t (zero on the virtual joints): F_p = H M, H = A^T (A A^T)^-1 [0; I]
-        (for a square choice, H = K^-1 [0; I] on the robot rows and -L_v J_cr H on the virtual ones), and
-        M H = I, so theta_d <- (q + H M (theta_d - q)) + H E_p^T v_r dt and
-        tau = H (K_p M (theta_d - q) + K_d (E_p^T v_r - M qd)), rounded as the reference path rounds them
-        (K_p amplifies one ulp of theta_d); plus the loose hold (I - F_p) P = I - A^T (A A^T)^-1 A.
-        A mixed group's padded rows of M are zero (see the class docstring). Off contact (in_contact
-        (B, 1) 0.0) the feedback acts on every joint: K_p (theta_d - q) + K_d (theta_d' - qd).
+        raw (b, raw_width) or a flat list: the plants' readings, theta, theta_dot (n_robot each) [rad,
+        rad/s], f_m (3k) the wrench sensor (robot on environment) and in_contact, 1.0 or 0.0.
         """
-        kp, kd = self.gains[:2]
-        B, nr, k3 = len(q), self.nr, self.k3
-        A = self._A(st, out)
-        M_r = A[:, k3:, :nr]
-        e_v = self._essential(st, v_r)
-        d = (st["theta_d"][:, :nr] - theta)[..., None]
-        u = M_r @ np.concatenate((d, theta_dot[..., None]), axis=2)  # M (theta_d - q), M qd
-        x = np.concatenate((u[:, :, :1], e_v[..., None]), axis=2)
-        if self.slice_K is not None:  # square: no arbitrary directions
-            K_inv, ok = _inverse_square(out[:, self.slice_K].reshape(B, nr, nr))
-            H_r = K_inv[:, :, self.m:]
-            y = H_r @ x
-            if self.slice_LJ is not None:
-                y = np.concatenate((y, out[:, self.slice_LJ].reshape(B, -1, nr) @ y), axis=1)
-        else:
-            A_T = A.transpose(0, 2, 1)
-            Gamma_inv, ok = _inverse(A @ A_T, st.get("pad_A"))
-            H = A_T @ Gamma_inv[:, :, k3:]
-            H_r = H[:, :nr]
-            y = H @ x
-        theta_d = (q + y[:, :, 0]) + y[:, :, 1] * self.dt  # the reference path's association
-        tau = _mv(H_r, kp * _mv(M_r, theta_d[:, :nr] - theta) + kd * (e_v - u[:, :, 1]))
-        if not self.everyone_in_contact:  # control's "Contact lost": no filter on the feedback
-            feedback = kp * (theta_d[:, :nr] - theta) + kd * (y[:, :nr, 1] - theta_dot)
-            tau = np.where(in_contact > 0.5, tau, feedback)
-        if self.hold_any:  # the arbitrary allowable directions, held loosely near the task path
-            J_tT = J_t.transpose(0, 2, 1)
-            Gt_inv, good = _inverse(J_t @ J_tT)
-            x = _mv(J_tT, _mv(Gt_inv, self.k_a * error_pose + self.d_a * v_r)) - self.d_a * qd
-            tau, ok = self._held(st, tau, (x - _mv(A_T, _mv(Gamma_inv, _mv(A, x))))[:, :nr], ok, good)
-        return theta_d, tau, ok
+        return self._stepper.control(raw, b, s)
 
-    def _compiled_motion(self, st, out, q, qd, raw, v_r, error_pose):
-        """:meth:`_essential_motion`'s (theta_d, tau, ok) from the compiled loop (``hybridviz/sim/_lockstep.c``,
-        the same arithmetic one simulation at a time)."""
-        B, n, nr = len(q), self.n, self.nr
-        theta_d, tau, ok = np.empty((B, n)), np.empty((B, nr)), np.empty(B, dtype=bool)
-        hold = st["hold"] if self._hold_mode == 2 else self._empty
-        self._compiled.essential_motion(
-            out, st["keep_A"] if self.mixed else self._empty, st["theta_d"], raw, np.ascontiguousarray(q),
-            np.ascontiguousarray(qd), np.ascontiguousarray(self._essential(st, v_r)), error_pose,
-            np.ascontiguousarray(v_r), hold, theta_d, tau, ok, B, n, nr, self.k3, self._u, out.shape[1],
-            raw.shape[1], self.slice_A.start, -1 if self.slice_K is None else self.slice_K.start,
-            -1 if self.slice_K is None or self.slice_LJ is None else self.slice_LJ.start, self._t0,
-            self.m, self.dt, *self.gains[:2], self.k_a, self.d_a, control.FAST_COND_LIMIT,
-            self.everyone_in_contact, self._hold_mode)
-        return theta_d, tau, ok
+    def _commit(self, b: int) -> bool:
+        """The new state of simulations 0..b-1 whose ``ok`` holds into ``state``; whether all of them."""
+        return self._stepper.commit(b)
 
-    def _A(self, st: dict, out: np.ndarray) -> np.ndarray:
-        """A = [J_c; M] (B, 3k + alpha, n) from the affine map's output: M = E_p^T J_t, or a mixed
-        group's D J_t (rows of the axes a simulation does not hold essential zeroed)."""
-        A = out[:, self.slice_A].reshape(len(out), -1, self.n)
-        return A * st["keep_A"] if self.mixed else A
 
-    def _essential(self, st: dict, x: np.ndarray) -> np.ndarray:
-        """E_p^T x of task-frame vectors x (B, 3): (B, alpha); a mixed group's D * x on its axes."""
-        return x[:, self.union] * st["axes"] if self.mixed else x @ self.E_p
-
-    def _held(self, st, tau, term, ok, good):
-        """(tau + term, ok & good) for the simulations that hold their arbitrary directions (st["hold"]);
-        the others keep tau and ok exactly (selected, not multiplied: a term that is not finite there
-        changes nothing)."""
-        if self.hold_all:
-            return tau + term, ok & good
-        return np.where(st["hold"], tau + term, tau), ok & (good | st["free"])
-
-    def _force_loop(self, st, out, J_t, J_c, f_m, in_contact, new):
-        """The force loop's torques (B, n_robot) and ok: F_f [f_c + K_f e + K_i int e dt] with the first
-        step's reading the target and the integral frozen off contact (its new value into `new`)."""
-        dt, kf, ki = self.dt, self.gains[2], self.gains[3]
-        f_target = self.f_target
-        error = f_target - f_m
-        if self.fresh and st["first"].any():  # no reading yet: start from the target
-            error[st["first"]] = 0.0
-        integral = st["integral"]
-        if self.everyone_in_contact:
-            integral = integral + error * dt
-        else:
-            integral = np.where(in_contact > 0.5, integral + error * dt, integral)
-        new["integral"] = integral
-        wrench = f_target + kf * error + ki * integral
-        if self.mode == "selection":  # J_t^T S w, whatever F_f is (on the peg with y essential they agree)
-            return self._force(st, J_t, J_c, wrench)
-        if self.slice_JM is not None:  # F_f J_c^T w = J_c^T M_f w
-            return _mv(out[:, self.slice_JM].reshape(len(f_m), self.nr, -1), wrench), True
-        if "M_fT" in st:  # a mixed group whose members all have a constant one: (M_f w)^T J_cr
-            return (wrench[:, None] @ st["M_fT"] @ J_c[:, :, :self.nr])[:, 0], True
-        return self._force(st, J_t, J_c, wrench)
-
-    def _motion(self, st, out, q, qd, J_t, J_c, v_r, error_pose, in_contact):
-        """theta_d, the robot joints' motion torques and ok, for the modes with no closed form above
-        (p_ap, selection, and west_asada/no_force with a moving feature); off contact (in_contact
-        (B, 1) 0.0) the feedback acts on every joint."""
-        kp, kd, dt, mode = *self.gains[:2], self.dt, self.mode
-        J_cT, J_tT = J_c.transpose(0, 2, 1), J_t.transpose(0, 2, 1)
-        G_inv, ok = _inverse(J_c @ J_cT)
-        Gt_inv, good = _inverse(J_t @ J_tT)
-        ok &= good
-        J_t_pinv = J_tT @ Gt_inv  # (B, n, 3)
-        if mode == "p_ap":
-            def F(x):
-                return x - _mv(J_cT, _mv(G_inv, _mv(J_c, x)))
-        elif mode == "selection":  # F = J_t^+ (I - S) J_t
-            def F(x):
-                return _mv(J_t_pinv, _mv(J_t, x) @ self.I_minus_S.T)
-        else:
-            A = self._A(st, out)
-            A_T = A.transpose(0, 2, 1)
-            Gamma_inv, good = _inverse(A @ A_T, st.get("pad_A"))
-            ok &= good
-            H = A_T @ Gamma_inv[:, :, self.k3:]
-            M = A[:, self.k3:]
-
-            def F(x):
-                return _mv(H, _mv(M, x))
-        theta_d_dot = F(_mv(J_t_pinv, v_r))
-        if self.v_c is not None:
-            theta_d_dot = theta_d_dot + _mv(J_cT, G_inv @ self.v_c)
-        theta_d = (q + F(st["theta_d"] - q)) + theta_d_dot * dt
-        feedback = kp * (theta_d - q) + kd * (theta_d_dot - qd)
-        tau = F(feedback)
-        if not self.everyone_in_contact:  # control's "Contact lost": no filter on the feedback
-            tau = np.where(in_contact > 0.5, tau, feedback)
-        if self.hold_any:
-            x = _mv(J_t_pinv, self.k_a * error_pose + self.d_a * v_r) - self.d_a * qd
-            tau, ok = self._held(st, tau, x - _mv(A_T, _mv(Gamma_inv, _mv(A, x))), ok, True)
-        return theta_d, tau[:, :self.nr], ok
-
-    def _force(self, st, J_t, J_c, wrench):
-        """The robot joints' force-loop torques and ok, where the force filter is not constant."""
-        if self.mode == "selection":  # force_map = J_t^T S
-            return _mv(J_t.transpose(0, 2, 1), wrench @ self.S_sel.T)[:, :self.nr], True
-        # F_f J_c^T w = J_c^T W Z (V^T Z)^-1 E_f^T w, Z = (W^T G W)^-1 V, eq. (30); V (B, m, beta)
-        J_cT = J_c.transpose(0, 2, 1)
-        U_inv, ok = _inverse(self.W.T @ (J_c @ J_cT) @ self.W)
-        if self.mixed:  # per simulation, padded
-            V = st["V"]
-            Z = U_inv @ V
-            Sf_inv, good = _inverse(V.transpose(0, 2, 1) @ Z, st["pad_f"])
-            e_f = _mv(st["E_fT"], wrench)
-        else:
-            Z = U_inv @ self.V
-            Sf_inv, good = _inverse(self.V.T @ Z)
-            e_f = wrench @ self.E_f
-        return _mv(J_cT, _mv(Z, _mv(Sf_inv, e_f)) @ self.W.T)[:, :self.nr], ok & good
+STEPPER_ARRAYS = ("L", "b", "A_sc", "phi_sc", "path", "E_p", "union", "f_target", "limits", "free", "W",
+                  "I_minus_S", "theta_d", "integral", "applied", "offset", "x0", "first", "steps", "keep", "axes",
+                  "hold", "M_fT", "V", "E_fT", "keep_f", "theta_d_new", "integral_new", "applied_new", "x0_new",
+                  "tau", "ok")
+"""The arrays of ``_lockstep.Stepper`` in its constructor's order (``hybridviz/sim/_lockstep.c``)."""
