@@ -28,21 +28,25 @@ SERIES = ("q", "qd", "tau", "contact_force", "force_target", "ee_position", "ee_
 REL = 1e-9
 
 
-@pytest.fixture(autouse=True, params=["shared spaces", "own spaces", "numpy motion"])
+def one_step(group: batch._Group, raw: np.ndarray) -> tuple[dict, np.ndarray, np.ndarray]:
+    """One compiled controller step of a whole group from readings raw (B, raw_width): (the new state,
+    ok, tau), the step's row in group.rows[0]."""
+    B = len(group.sims)
+    group.rows = np.zeros((1, B, group.width + 3))
+    group._stepper.bind_rows(group.rows)
+    group._control(np.ascontiguousarray(raw), B, 0)
+    return group.new, group.ok, group.tau
+
+
+@pytest.fixture(autouse=True, params=["shared spaces", "own spaces"])
 def every_group_in_lock_step(monkeypatch, request):
-    """Groups of every size run the lock-step here (covered choices need MIN_COVERED_GROUP otherwise),
-    every test three times: the plants of any number of them in shared chipmunk spaces where they can
-    (SHARE_FROM 1), and each in its own, both with the compiled loops (hybridviz.sim.compiled, which must
-    have been built); and in shared spaces with the numpy and Python loops instead ("numpy motion"). A plant made
-    to fail (_break_plant) steps in its own space, where Plant.step_values runs."""
-    monkeypatch.setattr(batch, "MIN_COVERED_GROUP", 1)
-    monkeypatch.setattr(batch, "MIN_COVERED_GROUP_NUMPY", 1)
+    """Every test twice: the plants of any number of simulations in shared chipmunk spaces where they
+    can (SHARE_FROM 1), and each in its own, with the compiled step (hybridviz.sim.compiled, which must
+    have been built). A plant made to fail (_break_plant) steps in its own space, where
+    Plant.step_values runs."""
     monkeypatch.setattr(batch, "SHARE_FROM", 10**6 if request.param == "own spaces" else 1)
-    if request.param == "numpy motion":
-        monkeypatch.setattr(compiled, "lockstep", None)
-    else:
-        assert compiled.lockstep is not None, ("hybridviz.sim._lockstep is not built: install with a C compiler "
-                                            "(`pip install -e .`)")
+    assert compiled.lockstep is not None, ("hybridviz.sim._lockstep is not built: install with a C compiler "
+                                        "(`pip install -e .`)")
     can_share = shared_space.can_share
     monkeypatch.setattr(shared_space, "can_share", lambda plant: not hasattr(plant, "broken") and can_share(plant))
 
@@ -205,73 +209,13 @@ def test_group_filters_equal_the_controllers(scene_name, mode, choices):
     theta = np.array([sim._plant.read_state()[0] for sim in sims]) + rng.normal(0.0, 0.01, (B, nr))
     theta_dot = rng.normal(0.0, 0.1, (B, nr))
     f_m = np.array([sim._plant._wrench for sim in sims]) + rng.normal(0.0, 0.5, (B, group.k3))
-    group.rows = np.zeros((1, B, group.width + 3))
-    group._views = (None,)
-    st = group._prefix(B)
-    new, ok, tau = group._control(st, np.hstack((theta, theta_dot, f_m, np.ones((B, 1)))), group.rows[0])
+    new, ok, tau = one_step(group, np.hstack((theta, theta_dot, f_m, np.ones((B, 1)))))
     assert ok.all()
     for i, sim in enumerate(sims):
         c = sim._controller
         out = c._update_reference(sim.t, theta[i], theta_dot[i], f_m[i], True)
         assert np.allclose(new["theta_d"][i], c.theta_d, rtol=0, atol=1e-12), i
         assert np.allclose(tau[i], out.tau[:nr], rtol=1e-9, atol=1e-9), (i, tau[i], out.tau)
-
-
-def _gram_with_bound(ratio: float, rng) -> np.ndarray:
-    """A 3x3 symmetric positive definite matrix whose guard bound 3 tr(A) tr(A^-1) is `ratio` times
-    control.FAST_COND_LIMIT: eigenvalues (1, 1, s), (2 + s)(2 + 1/s) = ratio LIMIT / 3 (the small root
-    of 2 s^2 - (T - 5) s + 2, written without cancellation)."""
-    T = ratio * control.FAST_COND_LIMIT / 3
-    s = 4 / ((T - 5) + np.sqrt((T - 5) ** 2 - 16))
-    Q = np.linalg.qr(rng.normal(size=(3, 3)))[0]
-    return Q @ np.diag([1.0, 1.0, s]) @ Q.T
-
-
-def test_numerically_singular_gram_matrices_are_refused():
-    """Gram matrices of two rows equal to 1e-9 (cond about 1e18): numpy's inverse is noise, whose trace
-    comes out negative or small for about a third of them; the guard refuses every one (the bound is
-    at least k^2), padded or not, and keeps well-conditioned ones."""
-    rng = np.random.default_rng(4)
-    A = rng.normal(size=(300, 5, 5))
-    A[:, 4] = A[:, 0] * (1 + 1e-9) + 1e-12
-    G = A @ A.transpose(0, 2, 1)
-    good = rng.normal(size=(300, 5, 5))
-    good = good @ good.transpose(0, 2, 1) + 5 * np.eye(5)
-    _, ok = batch._inverse(np.concatenate((G, good)))
-    assert not ok[:300].any() and ok[300:].all()
-    keep = np.ones((600, 6))
-    keep[:, 2] = 0.0  # a padded row and column in the middle
-    padded = np.zeros((600, 6, 6))
-    rows = [0, 1, 3, 4, 5]
-    padded[np.ix_(range(600), rows, rows)] = np.concatenate((G, good))
-    _, ok = batch._inverse(padded, batch._padding(keep))
-    assert not ok[:300].any() and ok[300:].all()
-
-
-def test_padded_inverse_is_the_own_blocks_with_its_guard():
-    """Gram matrices with zero rows and columns on the padding (at any positions): the own block's inverse
-    (np.linalg.inv), an identity block, zero coupling, and the guard the own block alone gets from the
-    unpadded _inverse, on both sides of the limit; no own rows: identity, ok."""
-    rng = np.random.default_rng(11)
-    ratios = [1 - 1e-7, 1 + 1e-7, 0.5, 2.0, 1 - 1e-7]
-    keeps = [[1, 0, 1, 1, 0], [0, 1, 1, 0, 1], [1, 1, 1, 0, 0], [0, 0, 1, 1, 1], [1, 1, 0, 1, 0]]
-    own = np.array([_gram_with_bound(r, rng) for r in ratios])
-    padded = np.zeros((len(keeps) + 1, 5, 5))
-    for i, keep in enumerate(keeps):
-        rows = np.flatnonzero(keep)
-        padded[i][np.ix_(rows, rows)] = own[i]
-    keep = np.array(keeps + [[0] * 5], dtype=float)
-    A_inv, ok = batch._inverse(padded, batch._padding(keep))
-    _, ok_own = batch._inverse(own)
-    assert list(ok_own) == [True, False, True, False, True], "the construction straddles the limit"
-    assert list(ok) == list(ok_own) + [True]
-    for i, k in enumerate(keeps):
-        rows, pad = np.flatnonzero(k), np.flatnonzero(np.array(k) == 0)
-        expected = np.linalg.inv(own[i])
-        assert np.allclose(A_inv[i][np.ix_(rows, rows)], expected, rtol=0, atol=1e-9 * np.abs(expected).max())
-        assert np.array_equal(A_inv[i][np.ix_(pad, pad)], np.eye(len(pad)))
-        assert not A_inv[i][np.ix_(rows, pad)].any() and not A_inv[i][np.ix_(pad, rows)].any()
-    assert np.array_equal(A_inv[-1], np.eye(5))
 
 
 # ------------------------------------------------------------------------------------ runs
@@ -374,7 +318,8 @@ def _break_plant(sim: Simulation, at: int) -> None:
 
 
 def _count_groups(monkeypatch) -> tuple[list[int], list[int]]:
-    """Record the size of every _Group step_many builds and the count of every Simulation.step."""
+    """Record the size of every _Group step_many builds and the count of every step a simulation takes
+    by itself (Simulation._step_alone)."""
     sizes, stepped_alone = [], []
 
     class Counted(batch._Group):
@@ -382,9 +327,9 @@ def _count_groups(monkeypatch) -> tuple[list[int], list[int]]:
             sizes.append(len(sims))
             super().__init__(sims, counts)
 
-    step = Simulation.step
+    step = Simulation._step_alone
     monkeypatch.setattr(batch, "_Group", Counted)
-    monkeypatch.setattr(Simulation, "step", lambda self, n=1: stepped_alone.append(n) or step(self, n))
+    monkeypatch.setattr(Simulation, "_step_alone", lambda self, n=1: stepped_alone.append(n) or step(self, n))
     return sizes, stepped_alone
 
 
@@ -542,16 +487,16 @@ def test_a_simulation_past_a_guard_takes_the_step_alone(monkeypatch, choices):
     """Rows whose inverse fails the condition guard step alone (Simulation._step_alone(1)), the others keep the
     lock-step; every row past the guard at every step gives the same runs too (one choice, mixed)."""
     scene = load_scene("jig_hand")
-    original = batch._inverse
+    original = batch._Group._control
     calls = []
 
-    def flaky(A, pad=None):
-        A_inv, ok = original(A, pad)
+    def flaky(self, raw, b, s):  # every 7th step, row 1 past a guard
+        all_ok = original(self, raw, b, s)
         calls.append(1)
-        if len(calls) % 7 == 0 and len(ok) > 1:
-            ok = ok.copy()
-            ok[1] = False
-        return A_inv, ok
+        if len(calls) % 7 == 0 and b > 1:
+            self.ok[1] = False
+            return False
+        return all_ok
 
     stepped_alone = []
     step = Simulation._step_alone
@@ -561,29 +506,10 @@ def test_a_simulation_past_a_guard_takes_the_step_alone(monkeypatch, choices):
     for i, (sim, other) in enumerate(zip(batched, alone)):
         sim.set_target_offset([0.01 * i, 0.0, 0.0])
         other.set_target_offset([0.01 * i, 0.0, 0.0])
-    monkeypatch.setattr(batch, "_inverse", flaky)
-    kernel = compiled.lockstep
-    if kernel is not None:  # the compiled loop's guards too: every 7th call fails row 1
-
-        def flaky_kernel(name: str, ok_at: int):
-            def run(*args):
-                getattr(kernel, name)(*args)
-                calls.append(1)
-                ok = args[ok_at]
-                if len(calls) % 7 == 0 and len(ok) > 1:
-                    ok[1] = False
-            return staticmethod(run)
-
-        class Flaky:
-            surface_sensors = staticmethod(kernel.surface_sensors)
-            essential_motion = flaky_kernel("essential_motion", 12)
-            control = flaky_kernel("control", 25)
-
-        monkeypatch.setattr(compiled, "lockstep", Flaky)
+    monkeypatch.setattr(batch._Group, "_control", flaky)
     batch.step_many(batched, [300, 300, 300])
-    assert stepped_alone and set(stepped_alone) == {1}, "past the guard: Simulation.step(1)"
-    monkeypatch.setattr(batch, "_inverse", original)
-    monkeypatch.setattr(compiled, "lockstep", kernel)
+    assert len(stepped_alone) == 300 // 7 and set(stepped_alone) == {1}, "past the guard: Simulation.step(1)"
+    monkeypatch.setattr(batch._Group, "_control", original)
     _alone(alone, [300, 300, 300])
     for sim, other in zip(batched, alone):
         _assert_same_runs(sim.records, other.records, "jig_hand y with steps alone")
@@ -624,27 +550,25 @@ def test_measure_batch_returns_microseconds_per_simulation_step():
     assert set(figures) == {1, 3} and all(v > 0.0 for v in figures.values())
 
 
-def test_small_groups_of_covered_choices_step_alone(monkeypatch):
-    """Groups of only choices the controller's fast path covers step with Simulation.step below
-    MIN_COVERED_GROUP, mixed or not; a group with a choice it does not cover is one lock-step whatever
-    its size, the covered members included (the reference path costs far more)."""
-    monkeypatch.setattr(batch, "MIN_COVERED_GROUP", 3)
-    monkeypatch.setattr(batch, "MIN_COVERED_GROUP_NUMPY", 3)
-    sizes, stepped_alone = _count_groups(monkeypatch)
+def test_every_covered_group_lock_steps_from_one_and_none_without_the_compiled_step(monkeypatch):
+    """One simulation is a lock-step of one, mixed choices or not; without the compiled step
+    (compiled.lockstep None) no group is built and every simulation takes its own step, with the same
+    runs."""
     scene = load_scene("jig_hand")
-    y_only, x_phi = _settings(scene, (("y",), None)), _settings(scene, (("x", "phi"), None))
-    covered, other = Simulation(scene), Simulation(scene, settings=x_phi)
-    uncovered = Simulation(scene, settings=y_only)
-    assert covered._controller._fast_mode is not None and other._controller._fast_mode is not None
-    assert uncovered._controller._fast_mode is None
-    batch.step_many([covered, other], [20, 20])
-    assert sizes == [] and stepped_alone == [20, 20], "two covered ones (mixed): each alone"
-    batch.step_many([covered, uncovered], [20, 20])
-    assert sizes == [2] and stepped_alone == [20, 20], "with an uncovered one: one lock-step"
-    batch.step_many([covered, other, Simulation(scene)], [20, 20, 20])
-    assert sizes == [2, 3] and stepped_alone == [20, 20], "three covered ones (mixed): one lock-step"
-    batch.step_many([uncovered], [20])
-    assert sizes == [2, 3, 1]
+    others = [Simulation(scene), Simulation(scene, settings=_settings(scene, (("y",), None)))]
+    _alone(others, [60, 60])
+    sizes, stepped_alone = _count_groups(monkeypatch)
+    sims = [Simulation(scene), Simulation(scene, settings=_settings(scene, (("y",), None)))]
+    batch.step_many(sims[:1], [20])
+    batch.step_many(sims[1:], [20])
+    batch.step_many(sims, [20, 20])
+    assert sizes == [1, 1, 2] and stepped_alone == []
+    monkeypatch.setattr(compiled, "lockstep", None)
+    assert batch.alone_reason(sims[0]) == "the lock-step is not compiled"
+    batch.step_many(sims, [20, 20])
+    assert sizes == [1, 1, 2] and stepped_alone == [20, 20]
+    for sim, other in zip(sims, others):
+        _assert_same_runs(sim.records, other.records, "with and without the compiled step")
 
 
 def test_the_kinematics_cache_goes_with_the_simulations():

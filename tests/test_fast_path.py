@@ -1,9 +1,9 @@
-"""The fast forms of the controller against the reference (``Controller._update_reference``, the paper's
-equations with SVDs) on random scenes of tests/scenes_strategy.py and random states: the lock-step's one
-control step for B = 1 and B = 3 (``batch._Group._control``, compiled and numpy loops) to 1e-9 of scale,
-and whole short runs of ``Simulation`` (the default float path) and of ``batch.step_many`` at B = 1
-against ``Simulation(..., fast=False)``. The float step against the reference, one step from random
-states, is in tests/test_every_scene.py."""
+"""The fast path against the reference (``Controller._update_reference``, the paper's equations with
+SVDs) on random scenes of tests/scenes_strategy.py and random states, in every mode: the compiled
+lock-step's one control step for B = 1 and B = 3 (``batch._Group._control``) to 1e-9 of scale, and
+whole short runs of ``Simulation.step`` and of ``batch.step_many`` at B = 1 against
+``Simulation(..., fast=False)``; what the lock-step leaves alone is so for the reason ``alone_reason``
+names."""
 
 from __future__ import annotations
 
@@ -25,29 +25,28 @@ _SETTINGS = dict(deadline=None, database=None, derandomize=True,
                                         HealthCheck.function_scoped_fixture])  # loops: the same for every input
 
 
-@pytest.fixture(params=["compiled", "numpy"])
-def loops(monkeypatch, request):
-    """Every lock-step test on the compiled loops (which must have been built) and on the numpy ones."""
-    monkeypatch.setattr(batch, "MIN_COVERED_GROUP", 1)
-    monkeypatch.setattr(batch, "MIN_COVERED_GROUP_NUMPY", 1)
-    if request.param == "numpy":
-        monkeypatch.setattr(compiled, "lockstep", None)
-    else:
-        assert compiled.lockstep is not None, "hybridviz.sim._lockstep is not built (python setup.py build_ext --inplace)"
-    return request.param
+@pytest.fixture(autouse=True)
+def kernel():
+    assert compiled.lockstep is not None, "hybridviz.sim._lockstep is not built (python setup.py build_ext --inplace)"
+    return compiled.lockstep
 
 
 def _uncovered_for_a_stated_reason(sim: Simulation) -> bool:
-    """Whether a simulation the lock-step leaves to its own step is one of the cases batch._group_key
-    names (a moving feature, fewer joints than task coordinates, selection, a passive robot joint)."""
+    """Whether a simulation the lock-step leaves to its own step is one of the cases alone_reason names
+    (a moving feature, fewer joints than task coordinates, selection away from the end effector, a
+    passive robot joint), each checked here on the controller itself."""
     c = sim._controller
-    return bool(c._moving or c.task_rank < 3 or c.mode == "selection" or np.any(c.passive[:c.n_robot]))
+    why = batch.alone_reason(sim)
+    return why is not None and {
+        "a moving feature": bool(c._moving), "fewer joints than task coordinates": c.task_rank < 3,
+        "selection with the contact away from the end effector": c.mode == "selection" and not c._selection_at_ee,
+        "a passive robot joint": bool(np.any(c.passive[:c.n_robot]))}.get(why, False)
 
 
 @settings(max_examples=10, **_SETTINGS)
 @given(case=scene_cases(), mode=st.sampled_from(["west_asada", "p_ap", "no_force", "selection"]), size=st.sampled_from([1, 3]),
        seed=st.integers(0, 2**32 - 1))
-def test_lockstep_control_step_equals_the_reference_on_random_scenes_and_states(loops, case, mode, size, seed):
+def test_lockstep_control_step_equals_the_reference_on_random_scenes_and_states(case, mode, size, seed):
     """One lock-step control step from random states (angles near the start, rates, force readings, a
     target offset) against each member's reference step: theta_d and tau to 1e-9 of scale."""
     scene = _scene_of(case)
@@ -65,17 +64,17 @@ def test_lockstep_control_step_equals_the_reference_on_random_scenes_and_states(
     theta_dot = rng.normal(0.0, 0.1, (B, nr))
     f_m = np.array([sim._plant._wrench for sim in sims]) + rng.normal(0.0, 0.5, (B, k3))
     group.rows = np.zeros((1, B, group.width + 3))
-    group._views = (None,)
-    new, ok, tau = group._control(group._prefix(B), np.hstack((theta, theta_dot, f_m, np.ones((B, 1)))),
-                                  group.rows[0])
+    group._stepper.bind_rows(group.rows)
+    group._control(np.hstack((theta, theta_dot, f_m, np.ones((B, 1)))), B, 0)
+    new, ok, tau = group.new, group.ok, group.tau
     for i, sim in enumerate(sims):
         out = sim._controller._update_reference(sim.t, theta[i], theta_dot[i], f_m[i], True)
         if not ok[i]:  # past a guard: that member takes the reference step alone (test_batch checks it)
             continue
         scale = max(float(np.max(np.abs(out.tau))), 1.0)
         assert np.max(np.abs(new["theta_d"][i] - sim._controller.theta_d)) <= REL * max(
-            float(np.max(np.abs(sim._controller.theta_d))), 1.0), (i, loops)
-        assert np.max(np.abs(tau[i] - out.tau[:nr])) <= REL * scale, (i, loops, tau[i], out.tau)
+            float(np.max(np.abs(sim._controller.theta_d))), 1.0), i
+        assert np.max(np.abs(tau[i] - out.tau[:nr])) <= REL * scale, (i, tau[i], out.tau)
 
 
 def _assert_same_series(sim: Simulation, reference: Simulation, what: str) -> None:
@@ -86,22 +85,22 @@ def _assert_same_series(sim: Simulation, reference: Simulation, what: str) -> No
     assert np.array_equal(x["in_contact"], y["in_contact"]), what
 
 
-@settings(max_examples=6, **_SETTINGS)
-@given(case=scene_cases())
-def test_whole_short_runs_equal_the_reference_on_random_scenes(loops, case):
-    """150 steps with a drag of the default task: Simulation.step (the float path) and step_many at
-    B = 1 (the lock-step, where it covers the scene) against Simulation(fast=False), series to rounding."""
+@settings(max_examples=8, **_SETTINGS)
+@given(case=scene_cases(), mode=st.sampled_from(["west_asada", "p_ap", "no_force", "selection"]))
+def test_whole_short_runs_equal_the_reference_on_random_scenes(case, mode):
+    """150 steps with a drag of the default task: Simulation.step and step_many at B = 1 (the lock-step,
+    where it covers the scene) against Simulation(fast=False), series to rounding."""
     scene = _scene_of(case)
-    reference = Simulation(scene, fast=False, record_every=1)
-    fast = Simulation(scene, record_every=1)
-    single = Simulation(scene, record_every=1)
+    reference = Simulation(scene, mode, fast=False, record_every=1)
+    fast = Simulation(scene, mode, record_every=1)
+    single = Simulation(scene, mode, record_every=1)
     for sim in (reference, fast, single):
         sim.set_target_offset([0.003, -0.002, 0.0])
     reference.step(150)
-    if loops == "compiled":  # the float path does not depend on the loops: once is enough
-        fast.step(150)
-        _assert_same_series(fast, reference, "Simulation.step")
+    fast.step(150)
+    _assert_same_series(fast, reference, "Simulation.step")
+    assert batch.alone_reason(single) is None or _uncovered_for_a_stated_reason(single), batch.alone_reason(single)
     for _ in range(3):
         result = batch.step_many([single], [50])[0]
         assert not isinstance(result, Exception), result
-    _assert_same_series(single, reference, f"step_many, B = 1, {loops}")
+    _assert_same_series(single, reference, f"step_many, B = 1, {mode}")

@@ -1,11 +1,13 @@
-"""The compiled motion loop (hybridviz/sim/_lockstep.c) against the numpy path it replaces.
+"""The compiled step (``_lockstep.Stepper``, hybridviz/sim/_lockstep.c) against the reference controller.
 
-``_Group._essential_motion`` (numpy, checked against ``Controller.update``'s SVD filters in
-tests/test_batch.py) is the reference: at random configurations of every scene whose groups take the
-closed form (square K, the Gram form of one choice, mixed choices with padding, the loose hold of some
-or all members, contact lost on some rows), the compiled loop gives the same theta_d and torques to
-rounding and the same guard verdicts, including rows made singular, ill-conditioned or not finite.
-The whole runs, compiled and not, are checked against simulations stepped alone in test_batch.py.
+One step of a group from random states (first steps, a target offset followed or snapped, contact lost
+on some rows, torques past the joints' limits), every mode and form the compiled step has (the square K,
+the Gram form with the loose hold, mixed choices with padding, a constant force filter from the map or
+per simulation, eq. (30) otherwise, p_ap, selection), against each member's
+``Controller._update_reference`` (Pinocchio kinematics, SVD filters): the new state, the torques and the
+step's row. The guards against their bounds computed here with numpy, including matrices made singular,
+nearly so, numerically singular and not finite; wrong buffers refused with their names. Whole runs
+against the reference: tests/test_batch.py and tests/test_fast_path.py.
 """
 
 from __future__ import annotations
@@ -13,10 +15,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hybridviz.sim import batch, compiled
 from hybridviz.analysis import Settings
 from hybridviz.scene import load_scene
+from hybridviz.sim import batch, compiled, control
 from hybridviz.sim.plant import Simulation
+
+REL = 1e-9
 
 
 @pytest.fixture(autouse=True)
@@ -25,50 +29,191 @@ def kernel():
     return compiled.lockstep
 
 
-def _group(scene_name: str, choices: list) -> batch._Group:
+def _sims(scene_name: str, choices: list, mode: str = "west_asada", size: int = 8) -> list[Simulation]:
     scene = load_scene(scene_name)
     base = Settings.from_scene(scene)
     sims = []
-    for i in range(max(8, len(choices))):
+    for i in range(max(size, len(choices))):
         choice = choices[i % len(choices)]
         settings = base if choice is None else base.with_names(scene, position=choice[0], force=choice[1])
-        sims.append(Simulation(scene, "west_asada", settings=settings))
+        sims.append(Simulation(scene, mode, settings=settings))
     for sim in sims:
         sim.step(5)
-    return batch._Group(sims, [1] * len(sims))
+    return sims
 
 
-def _inputs(group: batch._Group, rng, contact: np.ndarray) -> tuple:
-    """What _control hands the motion loop, at configurations perturbed from the simulations' own."""
-    B, nr = len(group.sims), group.nr
-    theta = np.array([sim._plant.read_state()[0] for sim in group.sims]) + rng.normal(0.0, 0.05, (B, nr))
-    raw = np.hstack((theta, rng.normal(0.0, 0.3, (B, nr)), rng.normal(0.0, 1.0, (B, group.k3)), contact[:, None]))
-    st = group._prefix(B)
-    st["theta_d"][...] += rng.normal(0.0, 0.02, st["theta_d"].shape)
-    group.fresh = True
-    z = group.kin.features(theta)
-    out = z @ group.L + group.b
-    q, pose, J_t, *_ = group.kin.unpack(theta, out, z)
-    qd = group._rates(out, raw[:, nr:2 * nr])
-    _, error_pose, v_r = group._target(st, pose, {})
-    return st, out, q, qd, raw, J_t, v_r, error_pose
+def _step(group: batch._Group, raw: np.ndarray) -> bool:
+    """One compiled step of the whole group from readings raw (B, raw_width); the row in group.rows[0]."""
+    group.rows = np.zeros((1, len(group.sims), group.width + 3))
+    group._stepper.bind_rows(group.rows)
+    return group._control(np.ascontiguousarray(raw), len(group.sims), 0)
 
 
-def _both(group, st, out, q, qd, raw, J_t, v_r, error_pose):
-    nr = group.nr
-    group.everyone_in_contact = bool(raw[:, -1].all())
-    numpy = group._essential_motion(st, out, q, qd, raw[:, :nr], raw[:, nr:2 * nr], J_t, v_r, error_pose,
-                                    raw[:, -1:])
-    compiled = group._compiled_motion(st, out, q, qd, raw, v_r, error_pose)
-    return numpy, compiled
+def _reference(group: batch._Group, i: int, raw_i: np.ndarray):
+    """Member i's reference step from the group's state row i and readings raw_i: (its output, the
+    controller's state after it)."""
+    st, c, nr = group.state, group.sims[i]._controller, group.nr
+    c._theta_d = st["theta_d"][i].tolist()
+    c._integral = st["integral"][i].tolist()
+    c._applied = st["applied"][i].tolist()
+    c._offset = st["offset"][i].tolist()
+    c._x0 = None if np.isnan(st["x0"][i, 0]) else st["x0"][i].tolist()
+    c._first = bool(st["first"][i])
+    t = float(st["steps"][i]) * group.dt
+    out = c._update_reference(t, raw_i[:nr], raw_i[nr:2 * nr], raw_i[2 * nr:-1], bool(raw_i[-1] > 0.5))
+    return out, c
 
 
-def _assert_agree(numpy, compiled, what: str) -> None:
-    (theta_d, tau, ok), (theta_d_c, tau_c, ok_c) = numpy, compiled
-    assert np.array_equal(np.broadcast_to(ok, ok_c.shape), ok_c), f"{what}: guards {ok} against {ok_c}"
-    assert np.allclose(theta_d_c[ok_c], theta_d[ok_c], rtol=0, atol=1e-12), what
-    scale = max(1.0, float(np.abs(tau[ok_c]).max(initial=0.0)))
-    assert np.allclose(tau_c[ok_c], tau[ok_c], rtol=0, atol=1e-10 * scale), what
+def _assert_row_is_the_reference(group, i, row, out, contact, what):
+    n, k3, alpha = group.n, group.k3, group.alpha
+    scale = max(1.0, float(np.abs(out.tau).max()))
+    at = 1
+    for name, value, tol in (("q", out.q, 1e-12), ("qd", out.qd, 1e-9), ("f_m", None, 0), ("f_target", out.force_target, 0),
+                             ("pose", np.r_[out.ee_position, out.ee_angle], 1e-12), ("target", out.ee_target, 1e-12)):
+        width = n if name in ("q", "qd") else k3 if name.startswith("f_") else 3
+        if value is not None:
+            assert np.allclose(row[at:at + width], value, rtol=0, atol=tol * max(1.0, np.abs(value).max())), (what, name)
+        at += width
+    errors = row[at:at + alpha]
+    own = group.own_errors[i] or list(range(alpha))
+    assert np.allclose(errors[own], out.essential_error, rtol=0, atol=1e-12), (what, "essential error")
+    assert not np.delete(errors, own).any(), (what, "the padding's errors are zero")
+    at += alpha
+    assert np.allclose(row[at:at + group.nr], out.tau[:group.nr], rtol=0, atol=REL * scale), (what, "tau")
+    assert not row[at + group.nr:at + n].any()
+    at += n
+    assert row[at] == contact
+    bits = sum(2 ** j for j, name in enumerate(group.names) if name in out.saturated)
+    assert row[at + 1] == bits, (what, "saturation bits", out.saturated)
+    residual = float(np.abs(out.closure_residual).max()) if k3 else 0.0
+    assert abs(row[at + 2] - residual) <= 1e-9, (what, "closure violation")
+
+
+CASES = [  # scene, choices (None: the scene's), mode, the forms the group must take
+    ("jig_hand", [None], "west_asada", {"square", "force in the map"}),
+    ("jig_hand", [(("y",), None)], "west_asada", {"gram", "hold", "force in the map"}),
+    ("jig_hand", [None, (("y",), None), (("x",), ())], "west_asada", {"mixed", "hold", "force per simulation"}),
+    ("jig_hand", [(("x",), ()), (("phi", "x"), None), (("y",), None)], "west_asada", {"mixed", "hold"}),
+    ("jig_hand", [(("y",), None), None], "no_force", {"mixed", "no force"}),
+    ("jig_hand", [None, (("y",), None)], "p_ap", {"p_ap"}),
+    ("peg_in_hole", [None, (("y",), None)], "west_asada", {"closed"}),  # a residual angle in the closure violation
+    ("peg_in_hole", [None, ((), ("fx",)), (("y",), None)], "west_asada", {"mixed", "hold"}),
+    ("peg_in_hole", [None], "selection", {"selection"}),
+    ("peg_in_hole", [(None, ("mz",)), None, ((), ())], "p_ap", {"p_ap", "mixed"}),
+    ("two_robot_grasp", [None], "west_asada", {"eq. (30)"}),
+    ("two_robot_grasp", [None, (("phi",), ("mz",)), (("y", "x"), ("fx", "fy"))], "west_asada",
+     {"mixed", "eq. (30)"}),
+    ("two_robot_grasp", [(None, ()), (("phi",), ())], "west_asada", {"mixed", "force per simulation"}),
+    ("two_robot_grasp", [None], "p_ap", {"p_ap", "eq. (30)"}),
+]
+
+
+def _forms(group: batch._Group) -> set[str]:
+    arrays, B, n, nr, k3, u, *ints = group._stepper_arguments()
+    force, hold_mode, _width, motion = ints[18:22]
+    forms = {{0: "no force", 1: "force in the map", 2: "force per simulation", 3: "eq. (30)", 4: "selection"}[force],
+             {0: "closed", 1: "p_ap", 2: "selection"}[motion]}
+    if motion == 0:
+        forms.add("square" if group.slice_K is not None else "gram")
+    if group.mixed:
+        forms.add("mixed")
+    if hold_mode:
+        forms.add("hold")
+    return forms
+
+
+@pytest.mark.parametrize("scene_name, choices, mode, forms", CASES)
+def test_the_compiled_step_equals_the_reference(scene_name, choices, mode, forms):
+    """The new state, ok, the torques and the row against each member's reference step, at random states."""
+    sims = _sims(scene_name, choices, mode)
+    group = batch._Group(sims, [1] * len(sims))
+    assert forms <= _forms(group), _forms(group)
+    rng = np.random.default_rng(9)
+    B, nr, k3, st = len(sims), group.nr, group.k3, group.state
+    for trial in range(10):
+        st["theta_d"][...] += rng.normal(0.0, 0.01, st["theta_d"].shape)
+        st["integral"][...] = rng.normal(0.0, 0.1, st["integral"].shape)
+        st["steps"][...] = rng.integers(0, len(group.path) + 50, B)
+        st["first"][...] = rng.random(B) < 0.3
+        st["x0"][...] = np.where(rng.random((B, 1)) < 0.3, np.nan, np.array([sim._controller._x0 for sim in sims]))
+        st["offset"][...] = st["applied"] + rng.normal(0.0, 0.01, (B, 3)) * (rng.random((B, 1)) < 0.7)
+        theta = np.array([s._plant.read_state()[0] for s in sims]) + rng.normal(0.0, 0.02, (B, nr))
+        contact = np.ones(B) if trial % 3 else (rng.random(B) > 0.3).astype(float)
+        raw = np.hstack((theta, rng.normal(0.0, 0.3, (B, nr)), rng.normal(0.0, 5.0, (B, k3)), contact[:, None]))
+        if trial % 4 == 3:  # large requests: torques past the joints' limits
+            raw[:, nr:2 * nr] *= 300.0
+        before = {name: value.copy() for name, value in st.items()}
+        all_ok = _step(group, raw)
+        assert all(np.array_equal(st[name], value, equal_nan=True) for name, value in before.items()), "state kept"
+        assert all_ok and group.ok.all(), f"trial {trial}: every row within the guards here"
+        for i in range(B):
+            what = f"{scene_name} {mode} {choices[i % len(choices)]} trial {trial} row {i}"
+            out, c = _reference(group, i, raw[i])
+            assert np.allclose(group.new["theta_d"][i], c.theta_d, rtol=0, atol=REL * max(1.0, np.abs(c.theta_d).max())), what
+            assert np.allclose(group.new["integral"][i], c.integral, rtol=0, atol=1e-12), what
+            assert np.allclose(group.new["applied"][i], c.applied_offset, rtol=0, atol=1e-15), what
+            assert np.allclose(group.new["x0"][i], c._x0, rtol=0, atol=1e-12), what
+            assert np.allclose(group.tau[i], out.tau[:nr], rtol=0, atol=REL * max(1.0, np.abs(out.tau).max())), what
+            _assert_row_is_the_reference(group, i, group.rows[0, i], out, contact[i], what)
+        if trial % 4 == 3:
+            assert group.rows[0, :, -2].any(), "some torques were clipped (saturation bits)"
+        assert group._commit(B)
+        assert np.array_equal(st["steps"], before["steps"] + 1) and not st["first"].any()
+        assert np.array_equal(st["theta_d"], group.new["theta_d"]) and np.array_equal(st["x0"], group.new["x0"])
+
+
+# ------------------------------------------------------------------------------------- guards
+def _bound(G: np.ndarray) -> float:
+    """k tr(G) tr(G^-1) of a Gram matrix G (k x k): the guard's bound on its 1-norm condition number."""
+    return G.shape[0] * np.trace(G) * np.trace(np.linalg.inv(G)) if len(G) else 0.0
+
+
+def _expected_bound(group: batch._Group, i: int, raw_i: np.ndarray) -> float:
+    """The largest guard bound of member i's step at readings raw_i, from the reference's Jacobians
+    (Controller.measure, Pinocchio): what the compiled step must compare with FAST_COND_LIMIT."""
+    c, nr = group.sims[i]._controller, group.nr
+    _, _, J_t, J_c = c.measure(raw_i[:nr], raw_i[nr:2 * nr], 0.0)
+    if group.mode in ("p_ap", "selection"):
+        return max(_bound(J_t @ J_t.T), _bound(J_c @ J_c.T))
+    A = np.vstack((J_c, c.E_p.T @ J_t))
+    if group.slice_K is not None:  # the square form: K = [W^T J_cr; E_p^T J_tr]
+        K = np.vstack((group.W.T @ J_c[:, :nr], (c.E_p.T @ J_t)[:, :nr]))
+        return np.linalg.norm(K, 1) * np.linalg.norm(np.linalg.inv(K), 1)
+    bounds = [_bound(A @ A.T)]
+    if group.hold_any:
+        bounds.append(_bound(J_t @ J_t.T))
+    return max(bounds)
+
+
+@pytest.mark.parametrize("scene_name, choices, mode", [
+    ("jig_hand", [None], "west_asada"), ("jig_hand", [(("y",), None)], "west_asada"),
+    ("peg_in_hole", [None], "p_ap"), ("peg_in_hole", [None], "selection"), ("two_robot_grasp", [None], "no_force")])
+def test_the_guards_are_the_condition_bounds(monkeypatch, scene_name, choices, mode):
+    """At random configurations, each row is ok exactly where its bound (computed here from the reference's
+    Jacobians) is within FAST_COND_LIMIT: the limit set just above and just below one row's bound."""
+    sims = _sims(scene_name, choices, mode, size=4)
+    group = batch._Group(sims, [1] * len(sims))
+    rng = np.random.default_rng(3)
+    B, nr, k3 = len(sims), group.nr, group.k3
+    theta = np.array([s._plant.read_state()[0] for s in sims]) + rng.normal(0.0, 0.3, (B, nr))
+    raw = np.hstack((theta, np.zeros((B, nr)), np.zeros((B, k3)), np.ones((B, 1))))
+    bounds = np.array([_expected_bound(group, i, raw[i]) for i in range(B)])
+    order = np.argsort(bounds)
+    assert bounds[order[-1]] > bounds[order[0]] * (1 + 1e-6), "the configurations' bounds differ"
+    for limit, expected in ((bounds[order[1]] * (1 + 1e-7), bounds <= bounds[order[1]]),
+                            (bounds[order[1]] * (1 - 1e-7), bounds < bounds[order[1]])):
+        monkeypatch.setattr(control, "FAST_COND_LIMIT", limit)
+        group._stepper = group._make_stepper()
+        _step(group, raw)
+        assert group.ok.tolist() == expected.tolist(), (bounds, limit, group.ok)
+
+
+def _crafted(group: batch._Group, out: np.ndarray) -> batch._Group:
+    """The group's stepper with an affine map whose output is `out` (W,) at every configuration."""
+    group.L = np.zeros_like(group.L)
+    group.b = out
+    group._stepper = group._make_stepper()
+    return group
 
 
 def _unit(rng, n: int) -> np.ndarray:
@@ -76,163 +221,121 @@ def _unit(rng, n: int) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-CASES = [
-    ("jig_hand", [None], "square"),  # x and y essential: K = [W^T J_cr; M_r] is square
-    ("jig_hand", [(("y",), None)], "gram"),  # one essential motion: the Gram form, every member holds
-    ("jig_hand", [None, (("y",), None)], "mixed"),  # padding, the hold of some members
-    ("jig_hand", [(("x",), ()), (("phi", "x"), None), (("y",), None)], "mixed"),
-    ("peg_in_hole", [None, ((), ("fx",)), (("y",), None)], "mixed"),
-    ("two_robot_grasp", [None], None),
-    ("two_robot_grasp", [None, (("phi",), ("mz",)), (("y", "x"), ("fx", "fy"))], "mixed"),
-]
-
-
-@pytest.mark.parametrize("scene_name, choices, form", CASES)
-def test_compiled_motion_equals_the_numpy_path(scene_name, choices, form):
-    group = _group(scene_name, choices)
-    assert group.fast_motion
-    if form is not None:
-        assert {"square": group.slice_K is not None and not group.mixed,
-                "gram": group.slice_K is None and not group.mixed and group.hold_all,
-                "mixed": group.mixed and group.hold_any}[form], form
-    rng = np.random.default_rng(3)
-    B = len(group.sims)
-    for trial in range(20):
-        contact = np.ones(B) if trial % 2 else (rng.random(B) > 0.3).astype(float)
-        numpy, compiled = _both(group, *_inputs(group, rng, contact))
-        assert compiled[2].any(), "some rows pass the guard"
-        _assert_agree(numpy, compiled, f"{scene_name} {choices} trial {trial}")
-
-
-@pytest.mark.parametrize("scene_name, choices", [("jig_hand", [None]), ("jig_hand", [None, (("y",), None)]),
-                                                 ("peg_in_hole", [None, ((), ("fx",))])])
-def test_rows_past_the_guard_are_refused_by_both(scene_name, choices):
-    """A row of the map's output not finite, one whose essential motion repeats a contact row (a
-    singular A A^T or K), one nearly so (cond about 1e8) and one numerically singular (equal to 1e-9,
-    where numpy's inverse is noise and its trace can come out negative): not ok on both paths; the
-    other rows as before."""
-    group = _group(scene_name, choices)
+@pytest.mark.parametrize("scene_name, choices, mode", [
+    ("jig_hand", [None], "west_asada"), ("jig_hand", [(("y",), None)], "west_asada"),
+    ("peg_in_hole", [None], "west_asada"), ("peg_in_hole", [None], "p_ap")])
+def test_singular_and_not_finite_rows_are_refused(scene_name, choices, mode):
+    """An essential motion (or, under p_ap, a contact row) that repeats another row of A (a singular A A^T
+    or K), nearly repeats it (cond about 1e8), repeats it to 1e-9 (numerically singular) and a map output
+    not finite, or readings not finite: not ok; the map's own output ok."""
+    sims = _sims(scene_name, choices, mode, size=1)
     rng = np.random.default_rng(5)
-    st, out, q, qd, raw, J_t, v_r, error_pose = _inputs(group, rng, np.ones(len(group.sims)))
-    n, k3, a = group.n, group.k3, group.slice_A.start
-    out = out.copy()
-    out[0, group.slice_A] = np.nan  # A = [J_c; M]
-    if group.slice_K is not None:
-        out[0, group.slice_K] = np.nan
-    M = a + k3 * n  # the first essential motion's row of A (a member that holds it: row 1 or 2)
-    bad = [i for i in range(1, len(group.sims)) if not group.mixed or st["keep_A"][i, k3, 0]][:3]
-    assert len(bad) == 3
-    out[bad[0], M:M + n] = out[bad[0], a:a + n]  # repeats J_c's first row: singular
-    row = out[bad[1], a:a + n]  # nearly repeats it: cond(A A^T) about 1e8 > FAST_COND_LIMIT
-    out[bad[1], M:M + n] = row + 1e-4 * np.linalg.norm(row) * _unit(rng, n)
-    row = out[bad[2], a:a + n]  # numerically singular: numpy's inverse of A A^T is noise
-    out[bad[2], M:M + n] = row * (1 + 1e-9) + 1e-12
-    if group.slice_K is not None:  # the square form inverts K: its last row is M_r
-        K = group.slice_K.start
-        nr = group.nr
-        out[bad[0], K + (nr - 1) * nr:K + nr * nr] = out[bad[0], K:K + nr]
-        row = out[bad[1], K:K + nr]
-        out[bad[1], K + (nr - 1) * nr:K + nr * nr] = row + 1e-8 * np.linalg.norm(row) * _unit(rng, nr)
-        out[bad[2], K + (nr - 1) * nr:K + nr * nr] = out[bad[2], K:K + nr] * (1 + 1e-15)
-    numpy, compiled = _both(group, st, out, q, qd, raw, J_t, v_r, error_pose)
-    assert not compiled[2][0] and not compiled[2][bad].any()
-    assert compiled[2][[i for i in range(len(group.sims)) if i not in (0, *bad)]].all()
-    _assert_agree(numpy, compiled, "rows past the guard")
+    group = batch._Group(sims, [1])
+    nr, n, k3, a = group.nr, group.n, group.k3, group.slice_A.start
+    theta = np.array(sims[0]._plant.read_state()[0])
+    raw = np.concatenate((theta, np.zeros(nr + k3), [1.0]))[None]
+    z = group.kin.features(theta[None])
+    base = (z @ group.L + group.b)[0]
+    assert _step(_crafted(batch._Group(sims, [1]), base.copy()), raw), "the map's own output passes"
+    if mode == "p_ap":  # the rows p_ap inverts: J_c J_c^T (and J_t J_t^T)
+        first, second = a, a + n
+    else:  # A = [J_c; M]: M's first row against J_c's first
+        first, second = a, a + k3 * n
+    square = group.slice_K is not None and mode != "p_ap"
+    for what, scale in (("singular", 0.0), ("nearly singular", 1e-4), ("numerically singular", 1e-9)):
+        out = base.copy()
+        row = out[first:first + n]
+        out[second:second + n] = row * (1 + scale) if scale == 1e-9 else row + scale * np.linalg.norm(row) * _unit(rng, n)
+        if what == "numerically singular":
+            out[second:second + n] += 1e-12
+        if square:  # the square form inverts K, whose last row is M_r and first W^T J_cr
+            K = group.slice_K.start
+            krow = out[K:K + nr]
+            out[K + (nr - 1) * nr:K + nr * nr] = (krow * (1 + 1e-15) if scale == 1e-9 else
+                                                  krow + scale * 1e-4 * np.linalg.norm(krow) * _unit(rng, nr))
+        assert not _step(_crafted(batch._Group(sims, [1]), out), raw), what
+    out = base.copy()
+    out[second] = np.nan
+    assert not _step(_crafted(batch._Group(sims, [1]), out), raw), "not finite"
+    assert not _step(_crafted(batch._Group(sims, [1]), base.copy()), raw * np.nan), "readings not finite"
 
 
+def test_the_loose_hold_refuses_a_singular_J_t():
+    """The hold of the arbitrary directions inverts J_t J_t^T: a J_t of repeated rows is refused."""
+    sims = _sims("jig_hand", [(("y",), None)], size=1)
+    group = batch._Group(sims, [1])
+    assert group.hold_all
+    theta = np.array(sims[0]._plant.read_state()[0])
+    raw = np.concatenate((theta, np.zeros(group.nr + group.k3), [1.0]))[None]
+    out = (group.kin.features(theta[None]) @ group.L + group.b)[0]
+    t0, n = group.kin._slices[1].start, group.n
+    out[t0 + 2 * n:t0 + 3 * n] = out[t0:t0 + n]  # J_t's angle row repeats its x row
+    assert not _step(_crafted(group, out), raw)
+
+
+def test_a_row_past_a_guard_keeps_its_state_and_the_others_commit():
+    """commit(b) takes the new state of the rows that are ok only; the row past its guard keeps its own."""
+    sims = _sims("jig_hand", [None], size=3)
+    group = batch._Group(sims, [1] * 3)
+    nr, k3 = group.nr, group.k3
+    theta = np.array([s._plant.read_state()[0] for s in sims])
+    raw = np.hstack((theta, np.zeros((3, nr + k3)), np.ones((3, 1))))
+    raw[1, 0] = np.nan
+    before = {name: value.copy() for name, value in group.state.items()}
+    assert not _step(group, raw) and group.ok.tolist() == [True, False, True]
+    assert not group._commit(3)
+    st = group.state
+    assert np.array_equal(st["theta_d"][1], before["theta_d"][1]) and st["steps"][1] == before["steps"][1]
+    assert np.array_equal(st["theta_d"][[0, 2]], group.new["theta_d"][[0, 2]])
+    assert np.array_equal(st["steps"][[0, 2]], before["steps"][[0, 2]] + 1)
+
+
+# --------------------------------------------------------------------------------- interface
 def test_wrong_buffers_are_refused_with_their_names(kernel):
-    group = _group("jig_hand", [None, (("y",), None)])
-    rng = np.random.default_rng(2)
-    st, out, q, qd, raw, J_t, v_r, error_pose = _inputs(group, rng, np.ones(len(group.sims)))
-    group.everyone_in_contact = True
+    group = batch._Group(_sims("jig_hand", [None, (("y",), None)], size=3), [1] * 3)
+    arrays, *dimensions = group._stepper_arguments()
+    at = batch.STEPPER_ARRAYS.index("theta_d")
+    wrong = arrays[:at] + (arrays[at][:, :2].copy(),) + arrays[at + 1:]
     with pytest.raises(ValueError, match="theta_d has"):
-        group._compiled_motion({**st, "theta_d": st["theta_d"][:, :2].copy()}, out, q, qd, raw, v_r, error_pose)
+        kernel.Stepper(wrong, *dimensions)
+    at = batch.STEPPER_ARRAYS.index("tau")
+    read_only = arrays[at].copy()
+    read_only.flags.writeable = False
+    with pytest.raises((ValueError, BufferError)):
+        kernel.Stepper(arrays[:at] + (read_only,) + arrays[at + 1:], *dimensions)
+    with pytest.raises(ValueError, match="_lockstep.Stepper: (inconsistent dimensions|a block lies outside)"):
+        kernel.Stepper(arrays, dimensions[0], dimensions[1] + 1, *dimensions[2:])
+    stepper = kernel.Stepper(arrays, *dimensions)
+    B, RW = len(group.sims), group.raw_width
+    with pytest.raises(ValueError, match="bind_rows first"):
+        stepper.control(np.zeros((B, RW)), B, 0)
+    with pytest.raises(ValueError, match="rows must be"):
+        stepper.bind_rows(np.zeros((2, B, group.width)))
+    stepper.bind_rows(np.zeros((2, B, group.width + 3)))
     with pytest.raises(ValueError, match="raw has"):
-        group._compiled_motion(st, out, q, qd, raw[:-1], v_r, error_pose)
-    with pytest.raises(ValueError, match="not C-contiguous"):
-        group._compiled_motion(st, out[:, ::2], q, qd, raw, v_r, error_pose)
+        stepper.control(np.zeros((B, RW - 1)), B, 0)
+    with pytest.raises(ValueError, match="raw has 3 numbers"):
+        stepper.control([0.0, 0.0, 0.0], B, 0)
+    with pytest.raises(ValueError, match="s = 2 outside"):
+        stepper.control(np.zeros((B, RW)), B, 2)
+    with pytest.raises(ValueError, match="b = 4 outside"):
+        stepper.commit(4)
     with pytest.raises(TypeError):
-        kernel.essential_motion(out)
+        stepper.control(np.zeros((B, RW)))
     assert kernel.ABI == compiled.ABI
+    assert len(batch.STEPPER_ARRAYS) == len(arrays)
 
 
-WHOLE = [
-    ("jig_hand", [None], "west_asada"),  # the square K, J_c^T M_f in the map
-    ("jig_hand", [None, (("y",), None), (("x",), ())], "west_asada"),  # mixed: M_fT per simulation
-    ("jig_hand", [(("y",), None), None], "no_force"),
-    ("peg_in_hole", [None, (("y",), None)], "west_asada"),  # a residual angle in the closure violation
-    ("two_robot_grasp", [(None, ()), (("phi",), ())], "west_asada"),  # no virtual joints; M_f = 0
-]
-
-
-@pytest.mark.parametrize("scene_name, choices, mode", WHOLE)
-def test_the_compiled_step_equals_the_numpy_one(scene_name, choices, mode):
-    """_lockstep.control against _Group._control on the numpy path: the new state, ok, the torques and
-    the step's row, at random states: first steps (x0 from the pose, no force reading yet), a target
-    offset followed at its rate limit or snapped, contact lost on some rows, torques past the limits next
-    to a row that is not finite (which does not stop the others' clipping)."""
-    scene = load_scene(scene_name)
-    base = Settings.from_scene(scene)
-    sims = []
-    for i in range(8):
-        choice = choices[i % len(choices)]
-        settings = base if choice is None else base.with_names(scene, position=choice[0], force=choice[1])
-        sims.append(Simulation(scene, mode, settings=settings))
-    for sim in sims:
-        sim.step(5)
-    group = batch._Group(sims, [1] * len(sims))
-    assert group._whole_step is not None, "the compiled step covers this group"
-    rng = np.random.default_rng(9)
-    B, nr, k3 = len(sims), group.nr, group.k3
-    group.rows = np.zeros((2, B, group.width + 3))
-    for trial in range(12):
-        st = group._prefix(B)
-        st["theta_d"][...] += rng.normal(0.0, 0.02, st["theta_d"].shape)
-        st["integral"][...] = rng.normal(0.0, 0.1, st["integral"].shape)
-        st["steps"][...] = rng.integers(0, len(group.path) + 50, B)
-        group.fresh = bool(trial % 3 == 0)
-        st["first"][...] = group.fresh & (rng.random(B) < 0.5)
-        st["x0"][...] = np.where(rng.random((B, 1)) < 0.3, np.nan, rng.normal(0.0, 0.01, (B, 3)) + 0.3)
-        if not group.fresh:
-            st["x0"][...] = np.nan_to_num(st["x0"], nan=0.3)
-        group.dragging = bool(trial % 2)
-        st["offset"][...] = st["applied"] + rng.normal(0.0, 0.01, (B, 3)) * (rng.random((B, 1)) < 0.7)
-        theta = np.array([s._plant.read_state()[0] for s in sims]) + rng.normal(0.0, 0.05, (B, nr))
-        contact = np.ones(B) if trial % 4 else (rng.random(B) > 0.3).astype(float)
-        raw = np.hstack((theta, rng.normal(0.0, 0.5, (B, nr)), rng.normal(0.0, 10.0, (B, k3)), contact[:, None]))
-        if trial % 5 == 4:  # large requests: torques past the joints' limits, and one row not finite
-            raw[:, nr:2 * nr] *= 200.0
-            raw[0, 0] = np.nan
-        before = {name: value.copy() for name, value in st.items() if isinstance(value, np.ndarray)}
-        new_c, ok_c, tau_c = group._compiled_control(st, raw, group.rows[0])
-        whole, group._whole_step = group._whole_step, None
-        try:
-            new, ok, tau = group._control(st, raw, group.rows[1])
-        finally:
-            group._whole_step = whole
-        assert all(np.array_equal(st[name], value, equal_nan=True) for name, value in before.items()), "inputs kept"
-        what = f"{scene_name} {mode} trial {trial}"
-        assert np.array_equal(ok_c, np.broadcast_to(ok, ok_c.shape)), what
-        assert ok_c.any(), what
-        assert new_c.keys() == new.keys(), what
-        for name, value in new.items():
-            if np.ndim(value) == 0:  # first: False
-                assert new_c[name] == value, (what, name)
-                continue
-            assert np.allclose(new_c[name][ok_c], value[ok_c], rtol=1e-12, atol=1e-12), (what, name)
-        scale = max(1.0, float(np.abs(tau[ok_c]).max()))
-        assert np.allclose(tau_c[ok_c], tau[ok_c], rtol=0, atol=1e-10 * scale), what
-        rows_c, rows = group.rows[0][ok_c], group.rows[1][ok_c]
-        assert np.allclose(rows_c, rows, rtol=1e-11, atol=1e-10 * scale), (what, np.argwhere(~np.isclose(rows_c, rows)))
-        if trial % 5 == 4:  # the others clipped all the same
-            assert not ok_c[0] and rows[:, -2].any(), "some torques were clipped (saturation bits)"
-
-
-def test_groups_the_compiled_step_does_not_cover_take_the_numpy_one():
-    """A force filter that is not constant (the grasp's one essential force of three wrench rows), a
-    mode with no closed form (p_ap): _control's numpy path, the motion loop compiled where it applies."""
-    scene = load_scene("two_robot_grasp")
-    group = batch._Group([Simulation(scene, "west_asada") for _ in range(3)], [1] * 3)
-    assert group._whole_step is None and group.fast_motion and group._compiled is not None
-    group = batch._Group([Simulation(load_scene("jig_hand"), "p_ap") for _ in range(3)], [1] * 3)
-    assert group._whole_step is None and not group.fast_motion
+def test_readings_as_a_list_or_a_buffer_step_alike():
+    """The plants' readings as one flat list (the loose plants') or an array (a shared space's): the same step."""
+    sims = _sims("peg_in_hole", [None], size=2)
+    group = batch._Group(sims, [1] * 2)
+    nr, k3 = group.nr, group.k3
+    theta = np.array([s._plant.read_state()[0] for s in sims])
+    raw = np.hstack((theta, np.full((2, nr), 0.1), np.ones((2, k3)), np.ones((2, 1))))
+    _step(group, raw)
+    rows, tau = group.rows.copy(), group.tau.copy()
+    group._control(raw.ravel().tolist(), 2, 0)
+    assert np.array_equal(group.rows, rows) and np.array_equal(group.tau, tau)
+    group._control([*raw[0].tolist()], 1, 0)  # a prefix of the group: the rows still stepping
+    assert np.array_equal(group.rows[0, 0], rows[0, 0])

@@ -25,7 +25,7 @@
 #include <string.h>
 
 #define MAXD 16
-#define ABI 4 /* hybridviz.sim.compiled refuses a build whose ABI differs (a stale extension after an update) */
+#define ABI 5 /* hybridviz.sim.compiled refuses a build whose ABI differs (a stale extension after an update) */
 #define FLOOR (1.0 - 1e-9) /* tr(G) tr(G^-1) >= k^2 for a Gram matrix G, less rounding: below it, G^-1 is
                               that of a numerically singular G (its trace small or negative) */
 
@@ -361,19 +361,19 @@ enum { FORCE_NONE = 0, FORCE_MAP = 1, FORCE_PER_SIM = 2, FORCE_GENERAL = 3, FORC
 /* The arrays a Stepper holds (buffers taken once, released when it goes): their order in the
    constructor's first argument. */
 enum {
-    A_L, A_B, A_SC, A_PHI, A_PATH, A_EP, A_UNION, A_FT, A_LIM, A_FREE, A_WF, A_IMS, /* constants */
+    A_L, A_B, A_SC, A_PHI, A_PATH, A_EP, A_UNION, A_FT, A_LIM, A_FREE, A_WF, A_IMS, A_VCOL, /* constants */
     A_THD, A_INT, A_APP, A_OFF, A_X0, A_FIRST, A_STEPS, /* the group's state */
     A_KEEP, A_AXES, A_HOLD, A_MFT, A_V, A_EFT, A_KEEPF, /* per simulation */
     A_THD_NEW, A_INT_NEW, A_APP_NEW, A_X0_NEW, A_TAU, A_OK, /* written each step */
     N_ARRAYS
 };
 static const char *const array_names[N_ARRAYS] = {
-    "L", "b", "A_sc", "phi_sc", "path", "E_p", "union", "f_target", "limits", "free", "W", "I_minus_S",
+    "L", "b", "A_sc", "phi_sc", "path", "E_p", "union", "f_target", "limits", "free", "W", "I_minus_S", "columns",
     "theta_d", "integral", "applied", "offset", "x0", "first", "steps",
     "keep", "axes", "hold", "M_fT", "V", "E_fT", "keep_f",
     "theta_d_new", "integral_new", "applied_new", "x0_new", "tau", "ok"};
 static const char array_writable[N_ARRAYS] = {
-    0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 0, 1, 1, 1, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1};
+    0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 0, 1, 1, 1, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1};
 
 typedef struct {
     PyObject_HEAD
@@ -566,7 +566,7 @@ static void step_row(Stepper *w, Py_ssize_t b, const double *th, double *row)
     const int nangles = w->nangles, npiv = w->npiv, nslide = w->nslide, T = w->T;
     const double *L = BUF(w, A_L), *bv = BUF(w, A_B), *A_sc = BUF(w, A_SC), *phi = BUF(w, A_PHI);
     const double *path = BUF(w, A_PATH), *E_p = BUF(w, A_EP), *f_target = BUF(w, A_FT), *limits = BUF(w, A_LIM);
-    const long long *un = BUF(w, A_UNION), *fr = BUF(w, A_FREE), *steps = BUF(w, A_STEPS);
+    const long long *un = BUF(w, A_UNION), *fr = BUF(w, A_FREE), *steps = BUF(w, A_STEPS), *cols = BUF(w, A_VCOL);
     const double *theta_d = (const double *)BUF(w, A_THD) + b * n, *integral = (const double *)BUF(w, A_INT) + b * k3;
     const double *applied = (const double *)BUF(w, A_APP) + 3 * b, *offset = (const double *)BUF(w, A_OFF) + 3 * b;
     const double *x0b = (const double *)BUF(w, A_X0) + 3 * b, *axes = (const double *)BUF(w, A_AXES) + b * u;
@@ -600,10 +600,10 @@ static void step_row(Stepper *w, Py_ssize_t b, const double *th, double *row)
     pose[2] = angles[0];
     for (int j = 0; j < nr; j++)
         q[j] = th[j];
-    for (int j = 0; j < nslide; j++)
-        q[nr + j] = o[w->s_slide + j];
+    for (int j = 0; j < nslide; j++) /* the virtual joints in their columns: the slides', then the pivots' */
+        q[cols[j]] = o[w->s_slide + j];
     for (int j = 0; j < npiv; j++)
-        q[nr + nslide + j] = angles[1 + j];
+        q[cols[nslide + j]] = angles[1 + j];
     double violation = 0.0;
     if (k) {
         double residual[3 * MAXD];
@@ -697,6 +697,8 @@ static void step_row(Stepper *w, Py_ssize_t b, const double *th, double *row)
         for (int r = 0; r < k3; r++)
             int_new[r] = integral[r];
     }
+    for (int j = 0; j < n; j++) /* a torque or reference that is not finite: the step alone says why */
+        good = good && isfinite(theta_new[j]) && (j >= nr || isfinite(tau[j]));
     *ok = (char)good;
     double bits = 0.0, bit = 1.0;
     for (int j = 0; j < nr; j++, bit *= 2.0) { /* gravity feed-forward, then the joints' limits */
@@ -762,6 +764,7 @@ static Py_ssize_t expected_bytes(const Stepper *w, int i)
     case A_FREE: return w->nfree * I;
     case A_WF: return general ? (Py_ssize_t)k3 * w->m * D : 0;
     case A_IMS: return w->motion == MOTION_SELECTION ? 9 * D : 0;
+    case A_VCOL: return (Py_ssize_t)(w->nslide + w->npiv) * I;
     case A_THD: case A_THD_NEW: return B * n * D;
     case A_INT: case A_INT_NEW: return B * k3 * D;
     case A_APP: case A_OFF: case A_X0: case A_APP_NEW: case A_X0_NEW: return B * 3 * D;
@@ -834,7 +837,16 @@ static int Stepper_init(Stepper *w, PyObject *args, PyObject *kwds)
             return -1;
         }
     }
-    const long long *un = BUF(w, A_UNION), *fr = BUF(w, A_FREE);
+    const long long *un = BUF(w, A_UNION), *fr = BUF(w, A_FREE), *cols = BUF(w, A_VCOL);
+    for (int j = 0; j < n - nr; j++) { /* a permutation of the virtual columns nr..n-1 */
+        int seen = 0;
+        for (int i = 0; i < n - nr; i++)
+            seen += cols[i] == nr + j;
+        if (seen != 1) {
+            PyErr_SetString(PyExc_ValueError, "_lockstep.Stepper: columns is not a permutation of the virtual joints'");
+            return -1;
+        }
+    }
     for (int i = 0; p->mixed && i < p->u; i++)
         if (un[i] < 0 || un[i] > 2) {
             PyErr_SetString(PyExc_ValueError, "_lockstep.Stepper: union holds an axis outside 0..2");

@@ -106,11 +106,9 @@ def alone_reason(sim: Simulation) -> str | None:
 
 
 def _compiled_covers(kin) -> bool:
-    """Whether the compiled step covers the batched kinematics `kin`: q is (theta, slides, pivot angles)
-    in that order, no prismatic robot joint, and A = [J_c; E_p^T J_t] (3k + 3 rows) and q within its
-    matrices (16)."""
-    return bool(kin._in_order and not kin.prismatic.any() and max(kin.n, 3 * kin.k + 3) <= 16
-                and kin.P - kin.nr <= 36)
+    """Whether the compiled step covers the batched kinematics `kin`: no prismatic robot joint, and
+    A = [J_c; E_p^T J_t] (3k + 3 rows) and q within its matrices (16)."""
+    return bool(not kin.prismatic.any() and max(kin.n, 3 * kin.k + 3) <= 16 and kin.P - kin.nr <= 36)
 
 
 def _group_key(sim: Simulation, count) -> tuple | None:
@@ -237,6 +235,10 @@ class _Group:
         for i in range(B):
             self._load(i)
         self._views = (None,)
+        # What the compiled step writes: the state after a step (committed where ok), torques, guards.
+        self.new = {"theta_d": np.empty((B, n)), "integral": np.empty((B, k3)), "applied": np.empty((B, 3)),
+                    "x0": np.empty((B, 3))}
+        self.tau, self.ok = np.empty((B, nr)), np.zeros(B, dtype=bool)
         self._stepper = self._make_stepper()
         self._hosts, self._hosted, self._whole = [], [], None  # shared chipmunk spaces: _share_plants
 
@@ -669,9 +671,14 @@ class _Group:
 
     # ---------------------------------------------------------------------------- the controller
     def _make_stepper(self):
-        """The group's whole controller step compiled (``_lockstep.Stepper``): its constants, the state
-        arrays (``state``), the per-simulation arrays of a mixed group and the arrays it writes each step
-        (``new``, ``tau``, ``ok``), in the order of :data:`STEPPER_ARRAYS`."""
+        """The group's whole controller step compiled (``_lockstep.Stepper``)."""
+        arrays, *dimensions = self._stepper_arguments()
+        return compiled.lockstep.Stepper(arrays, *dimensions)
+
+    def _stepper_arguments(self) -> tuple:
+        """``_lockstep.Stepper``'s arguments: the constants, the state arrays (``state``), the
+        per-simulation arrays of a mixed group and the arrays it writes each step (``new``, ``tau``,
+        ``ok``), in the order of :data:`STEPPER_ARRAYS`, then the dimensions and gains."""
         kin, n, nr, k3, B = self.kin, self.n, self.nr, self.k3, len(self.sims)
         u = (self.slice_A.stop - self.slice_A.start) // n - k3  # A's rows of essential motions
         mode, members = self.mode, self.members
@@ -690,22 +697,20 @@ class _Group:
         else:
             V = E_fT = keep_f = empty
         hold_mode = (1 if self.hold_all else 2) if self.hold_any else 0
-        self.new = {"theta_d": np.empty((B, n)), "integral": np.empty((B, k3)), "applied": np.empty((B, 3)),
-                    "x0": np.empty((B, 3))}
-        self.tau, self.ok = np.empty((B, nr)), np.zeros(B, dtype=bool)
         st = self.state
         arrays = (floats(self.L), floats(self.b), floats(kin.A_sc), floats(kin.phi_sc), floats(self.path),
                   empty if self.mixed else floats(self.E_p),
                   np.asarray(self.union if self.mixed else [], dtype=np.int64), floats(self.f_target, dtype=float),
                   floats(self.limits[:nr], dtype=float), np.asarray(kin._unpivoted if k3 else [], dtype=np.int64),
                   floats(self.W) if force == 3 else empty, floats(self.I_minus_S) if motion == 2 else empty,
+                  np.asarray(kin._slide_cols + kin._pivot_cols, dtype=np.int64),
                   st["theta_d"], st["integral"], st["applied"], st["offset"], st["x0"], st["first"], st["steps"],
                   members["keep_A"] if self.mixed else empty, members["axes"] if self.mixed else empty,
                   members["hold"] if hold_mode == 2 else empty, members["M_fT"] if force == 2 else empty,
                   V, E_fT, keep_f, self.new["theta_d"], self.new["integral"], self.new["applied"], self.new["x0"],
                   self.tau, self.ok)
         k = k3 // 3
-        return compiled.lockstep.Stepper(
+        return (
             arrays, B, n, nr, k3, u, self.L.shape[1], self.L.shape[0], self.raw_width, kin.P, len(kin.pivots),
             s_slide.stop - s_slide.start, 2 * k + len(kin._unpivoted if k else []), self.slice_A.start,
             -1 if self.slice_K is None else self.slice_K.start, -1 if self.slice_LJ is None else self.slice_LJ.start,
@@ -732,7 +737,7 @@ class _Group:
 
 
 STEPPER_ARRAYS = ("L", "b", "A_sc", "phi_sc", "path", "E_p", "union", "f_target", "limits", "free", "W",
-                  "I_minus_S", "theta_d", "integral", "applied", "offset", "x0", "first", "steps", "keep", "axes",
+                  "I_minus_S", "columns", "theta_d", "integral", "applied", "offset", "x0", "first", "steps", "keep", "axes",
                   "hold", "M_fT", "V", "E_fT", "keep_f", "theta_d_new", "integral_new", "applied_new", "x0_new",
                   "tau", "ok")
 """The arrays of ``_lockstep.Stepper`` in its constructor's order (``hybridviz/sim/_lockstep.c``)."""
