@@ -17,11 +17,11 @@ from hybridviz.sim.plant import Plant, Simulation
 @pytest.fixture(autouse=True, params=["compiled sensors", "python sensors"])
 def sensors(request, monkeypatch):
     """Every test twice: the shared spaces' contact sensors read by the compiled loop
-    (``_lockstep.surface_sensors``, which must have been built) and by the plants' Python callbacks."""
+    (``_lockstep.surface_sensors``, which must have been built) and by the plants' Python callbacks (the
+    lock-step compiled all the same: without it no plant shares a space)."""
+    assert compiled.lockstep is not None, "hybridviz.sim._lockstep is not built: pip install -e . with a C compiler"
     if request.param == "python sensors":
-        monkeypatch.setattr(compiled, "lockstep", None)
-    else:
-        assert compiled.lockstep is not None, "hybridviz.sim._lockstep is not built: pip install -e . with a C compiler"
+        monkeypatch.setattr(SharedSpace, "_compiled_sensors", lambda self, sensors: None)
     return request.param
 
 
@@ -179,8 +179,6 @@ def test_a_hosted_plant_stepped_on_its_own_leaves_and_no_other_moves(monkeypatch
     """Simulation.step on one simulation of a lock-step (a paused tab's Step button) first takes its plant
     out of the shared space: the others stay where they were (to the bit), and it steps as it would alone
     (to rounding: the lock-step's controller equals Simulation.step's to rounding, tests/test_batch.py)."""
-    monkeypatch.setattr(batch, "MIN_COVERED_GROUP", 1)
-    monkeypatch.setattr(batch, "MIN_COVERED_GROUP_NUMPY", 1)
     scene = load_scene("jig_hand")
     sims, twins = [Simulation(scene) for _ in range(5)], [Simulation(scene) for _ in range(5)]
     for sim, twin in zip(sims, twins):

@@ -620,8 +620,12 @@ class _Group:
             raw, states = self._read_shared(b, plants, alive)
         elif everyone:
             states = [p.read_state() for p in plants]
-            raw = list(chain.from_iterable(th + thd + p._wrench + [p.in_contact]
-                                           for (th, thd), p in zip(states, plants)))
+            if b == 1:  # one simulation: its readings as one list (chain's generator costs microseconds)
+                p = plants[0]
+                raw = states[0][0] + states[0][1] + p._wrench + [p.in_contact]
+            else:
+                raw = list(chain.from_iterable(th + thd + p._wrench + [p.in_contact]
+                                               for (th, thd), p in zip(states, plants)))
         else:
             states = [p.read_state() if a else None for p, a in zip(plants, alive)]
             raw = np.array([state[0] + state[1] + p._wrench + [p.in_contact] if a else self._stand_in()
