@@ -98,7 +98,9 @@ CASES = [  # scene, choices (None: the scene's), mode, the forms the group must 
     ("jig_hand", [None, (("y",), None)], "p_ap", {"p_ap"}),
     ("peg_in_hole", [None, (("y",), None)], "west_asada", {"closed"}),  # a residual angle in the closure violation
     ("peg_in_hole", [None, ((), ("fx",)), (("y",), None)], "west_asada", {"mixed", "hold"}),
-    ("peg_in_hole", [None], "selection", {"selection"}),
+    ("peg_in_hole", [None], "selection", {"selection"}),  # the contact at the end effector: T = I
+    ("jig_hand", [None, (None, ())], "selection", {"selection", "mixed"}),  # the contact away from it: T
+    ("two_robot_grasp", [None], "selection", {"selection"}),  # a grasp: two contacts carried to the ee
     ("peg_in_hole", [(None, ("mz",)), None, ((), ())], "p_ap", {"p_ap", "mixed"}),
     ("two_robot_grasp", [None], "west_asada", {"eq. (30)"}),
     ("two_robot_grasp", [None, (("phi",), ("mz",)), (("y", "x"), ("fx", "fy"))], "west_asada",
@@ -130,6 +132,7 @@ def test_the_compiled_step_equals_the_reference(scene_name, choices, mode, forms
     assert forms <= _forms(group), _forms(group)
     rng = np.random.default_rng(9)
     B, nr, k3, st = len(sims), group.nr, group.k3, group.state
+    sq_err, lost, sq_force, n_force = np.zeros(B), np.zeros(B), np.zeros(B), np.zeros(B)
     for trial in range(10):
         st["theta_d"][...] += rng.normal(0.0, 0.01, st["theta_d"].shape)
         st["integral"][...] = rng.normal(0.0, 0.1, st["integral"].shape)
@@ -155,11 +158,37 @@ def test_the_compiled_step_equals_the_reference(scene_name, choices, mode, forms
             assert np.allclose(group.new["x0"][i], c._x0, rtol=0, atol=1e-12), what
             assert np.allclose(group.tau[i], out.tau[:nr], rtol=0, atol=REL * max(1.0, np.abs(out.tau).max())), what
             _assert_row_is_the_reference(group, i, group.rows[0, i], out, contact[i], what)
+            sq_err[i] += float(np.sum(out.essential_error ** 2))
+            lost[i] += contact[i] < 0.5
+            if st["steps"][i] >= 1 and st["steps"][i] * group.dt >= group.settle:
+                sq_force[i] += float(np.sum((c.E_f.T @ (raw[i, 2 * nr:-1] - out.force_target)) ** 2))
+                n_force[i] += 1
         if trial % 4 == 3:
             assert group.rows[0, :, -2].any(), "some torques were clipped (saturation bits)"
-        assert group._commit(B)
+        assert group._commit(B, 0)
         assert np.array_equal(st["steps"], before["steps"] + 1) and not st["first"].any()
         assert np.array_equal(st["theta_d"], group.new["theta_d"]) and np.array_equal(st["x0"], group.new["x0"])
+    figures = group.figures  # the running figures of the ten committed steps, against the reference's
+    assert np.allclose(group.squared_errors.sum(axis=1), sq_err, rtol=1e-9, atol=1e-18)
+    assert np.array_equal(figures[:, 0], lost) and np.array_equal(figures[:, -1], np.full(B, 10.0))
+    assert np.array_equal(figures[:, 6], n_force) and np.allclose(figures[:, 4], sq_force, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("scene_name", ["jig_hand", "two_robot_grasp"])
+def test_selection_away_from_the_end_effector_runs_as_the_reference(scene_name):
+    """Raibert and Craig's force command carried from contacts away from the end effector (the jig hand's
+    foot, the grasp): 300 steps of the lock-step at B = 1 against the reference, series to rounding (a
+    short run: the jig hand under selection is the paper's failing case, whose rounding grows later)."""
+    scene = load_scene(scene_name)
+    sim, reference = Simulation(scene, "selection", record_every=1), Simulation(scene, "selection", fast=False,
+                                                                                record_every=1)
+    assert batch.alone_reason(sim) is None
+    for _ in range(10):
+        assert not isinstance(batch.step_many([sim], [30])[0], Exception)
+    reference.step(300)
+    x, y = sim.series(), reference.series()
+    for key in ("q", "tau", "contact_force", "essential_error"):
+        assert np.allclose(x[key], y[key], rtol=0, atol=1e-8 * max(1.0, float(np.abs(y[key]).max()))), key
 
 
 # ------------------------------------------------------------------------------------- guards
@@ -283,7 +312,8 @@ def test_a_row_past_a_guard_keeps_its_state_and_the_others_commit():
     raw[1, 0] = np.nan
     before = {name: value.copy() for name, value in group.state.items()}
     assert not _step(group, raw) and group.ok.tolist() == [True, False, True]
-    assert not group._commit(3)
+    assert not group._commit(3, 0)
+    assert group.figures[:, -1].tolist() == [1.0, 0.0, 1.0], "the step counted in the committed rows' figures only"
     st = group.state
     assert np.array_equal(st["theta_d"][1], before["theta_d"][1]) and st["steps"][1] == before["steps"][1]
     assert np.array_equal(st["theta_d"][[0, 2]], group.new["theta_d"][[0, 2]])
@@ -319,7 +349,7 @@ def test_wrong_buffers_are_refused_with_their_names(kernel):
     with pytest.raises(ValueError, match="s = 2 outside"):
         stepper.control(np.zeros((B, RW)), B, 2)
     with pytest.raises(ValueError, match="b = 4 outside"):
-        stepper.commit(4)
+        stepper.commit(4, 0)
     with pytest.raises(TypeError):
         stepper.control(np.zeros((B, RW)))
     assert kernel.ABI == compiled.ABI

@@ -25,7 +25,7 @@
 #include <string.h>
 
 #define MAXD 16
-#define ABI 5 /* hybridviz.sim.compiled refuses a build whose ABI differs (a stale extension after an update) */
+#define ABI 7 /* hybridviz.sim.compiled refuses a build whose ABI differs (a stale extension after an update) */
 #define FLOOR (1.0 - 1e-9) /* tr(G) tr(G^-1) >= k^2 for a Gram matrix G, less rounding: below it, G^-1 is
                               that of a numerically singular G (its trace small or negative) */
 
@@ -365,15 +365,20 @@ enum {
     A_THD, A_INT, A_APP, A_OFF, A_X0, A_FIRST, A_STEPS, /* the group's state */
     A_KEEP, A_AXES, A_HOLD, A_MFT, A_V, A_EFT, A_KEEPF, /* per simulation */
     A_THD_NEW, A_INT_NEW, A_APP_NEW, A_X0_NEW, A_TAU, A_OK, /* written each step */
+    A_ACC, A_ACC_SQ, /* the running figures since the last flush */
     N_ARRAYS
 };
 static const char *const array_names[N_ARRAYS] = {
     "L", "b", "A_sc", "phi_sc", "path", "E_p", "union", "f_target", "limits", "free", "W", "I_minus_S", "columns",
     "theta_d", "integral", "applied", "offset", "x0", "first", "steps",
     "keep", "axes", "hold", "M_fT", "V", "E_fT", "keep_f",
-    "theta_d_new", "integral_new", "applied_new", "x0_new", "tau", "ok"};
+    "theta_d_new", "integral_new", "applied_new", "x0_new", "tau", "ok", "figures", "squared_errors"};
 static const char array_writable[N_ARRAYS] = {
-    0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 0, 1, 1, 1, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1};
+    0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 0, 1, 1, 1, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1};
+
+/* The running figures of a simulation (figures (B, FIGURES)), as Simulation.summary's accumulators: */
+enum { F_NO_CONTACT, F_LOST_AT, F_SATURATED, F_VIOLATION, F_SQ_FORCE, F_MAX_FORCE, F_N_FORCE, F_N, FIGURES };
+/* F_LOST_AT: the step index of the first step without contact, -1 none. */
 
 typedef struct {
     PyObject_HEAD
@@ -384,8 +389,8 @@ typedef struct {
     Py_ssize_t B, chunk;
     Motion p;
     int W, Z, RW, P, npiv, nslide, nres, s_ee, s_g, s_slide, s_res, jm0, T, force, hold_mode, width, motion;
-    int nfree, k, nangles, m, beta;
-    double kf, ki, off_lim, off_gain, off_snap;
+    int nfree, k, nangles, m, beta, s_a;
+    double kf, ki, off_lim, off_gain, off_snap, settle;
     double *out, *z, *raw; /* scratch: one row of the map's output and features; B rows of readings */
 } Stepper;
 
@@ -685,11 +690,24 @@ static void step_row(Stepper *w, Py_ssize_t b, const double *th, double *row)
             }
         } else if (w->force == FORCE_GENERAL) {
             good = general_force(w, b, o, wrench, tau) && good;
-        } else { /* Raibert and Craig: J_t^T S w, S = I - (I - S), the contact at the end effector */
+        } else { /* Raibert and Craig: J_t^T S T w, S = I - (I - S), T the wrenches carried to the end effector */
             const double *Jt = o + p.t0, *IS = BUF(w, A_IMS);
-            double s3[3];
+            double s3[3], we[3] = {0.0, 0.0, 0.0};
+            if (w->s_a < 0) { /* one contact at the end effector's own point: T = I */
+                we[0] = wrench[0];
+                we[1] = wrench[1];
+                we[2] = wrench[2];
+            } else { /* m_ee = m_c + (p_c - p_ee) x f_c, p_c the contact's point (branch a) */
+                for (int c = 0; c < k; c++) {
+                    const double rx = o[w->s_a + 2 * c] - o[w->s_ee], ry = o[w->s_a + 2 * c + 1] - o[w->s_ee + 1];
+                    const double *wc = wrench + 3 * c;
+                    we[0] += wc[0];
+                    we[1] += wc[1];
+                    we[2] += -ry * wc[0] + rx * wc[1] + wc[2];
+                }
+            }
             for (int i = 0; i < 3; i++)
-                s3[i] = wrench[i] - (IS[i * 3] * wrench[0] + IS[i * 3 + 1] * wrench[1] + IS[i * 3 + 2] * wrench[2]);
+                s3[i] = we[i] - (IS[i * 3] * we[0] + IS[i * 3 + 1] * we[1] + IS[i * 3 + 2] * we[2]);
             for (int j = 0; j < nr; j++)
                 tau[j] += Jt[j] * s3[0] + Jt[n + j] * s3[1] + Jt[2 * n + j] * s3[2];
         }
@@ -775,9 +793,11 @@ static Py_ssize_t expected_bytes(const Stepper *w, int i)
     case A_HOLD: return w->hold_mode == 2 ? B : 0;
     case A_MFT: return w->force == FORCE_PER_SIM ? B * k3 * k3 * D : 0;
     case A_V: return general ? B * w->m * w->beta * D : 0;
-    case A_EFT: return general ? B * w->beta * k3 * D : 0;
+    case A_EFT: return B * w->beta * k3 * D;
     case A_KEEPF: return general ? B * w->beta * D : 0;
     case A_TAU: return B * nr * D;
+    case A_ACC: return B * FIGURES * D;
+    case A_ACC_SQ: return B * u * D;
     }
     return -1;
 }
@@ -791,13 +811,13 @@ static int Stepper_init(Stepper *w, PyObject *args, PyObject *kwds)
         return -1;
     }
     int mixed;
-    if (!PyArg_ParseTuple(args, "O!n" "iiiiiiiiiiiiiiiiiiiiiiiiiiii" "ddddddddddd:Stepper", &PyTuple_Type, &arrays,
+    if (!PyArg_ParseTuple(args, "O!n" "iiiiiiiiiiiiiiiiiiiiiiiiiiiii" "dddddddddddd:Stepper", &PyTuple_Type, &arrays,
                           &w->B, &w->p.n, &w->p.nr, &w->p.k3, &w->p.u, &w->W, &w->Z, &w->RW, &w->P, &w->npiv,
                           &w->nslide, &w->nres, &w->p.a0, &w->p.k0, &w->p.lj0, &w->p.t0, &w->p.m, &w->s_ee, &w->s_g,
                           &w->s_slide, &w->s_res, &w->jm0, &w->T, &w->force, &w->hold_mode, &w->width, &w->motion,
-                          &mixed, &w->beta,
+                          &mixed, &w->beta, &w->s_a,
                           &w->p.dt, &w->p.kp, &w->p.kd, &w->kf, &w->ki, &w->p.k_a, &w->p.d_a, &w->p.limit,
-                          &w->off_lim, &w->off_gain, &w->off_snap))
+                          &w->off_lim, &w->off_gain, &w->off_snap, &w->settle))
         return -1;
     Motion *p = &w->p;
     const int n = p->n, nr = p->nr, k3 = p->k3;
@@ -815,9 +835,10 @@ static int Stepper_init(Stepper *w, PyObject *args, PyObject *kwds)
         || w->s_slide + w->nslide > w->W || w->s_res < 0 || w->s_res + 2 * w->k > w->W
         || w->width != 1 + 3 * n + 2 * k3 + 6 + p->u + 3 || (p->lj0 >= 0) != (n > nr) || w->nangles > 2 * MAXD + 4
         || 2 * w->k + w->nfree > 3 * MAXD || w->motion < MOTION_CLOSED || w->motion > MOTION_SELECTION
-        || (w->motion != MOTION_CLOSED && w->hold_mode) || (w->force == FORCE_SELECTION && k3 != 3)
+        || (w->motion != MOTION_CLOSED && w->hold_mode) || (w->s_a >= 0 && w->s_a + 2 * w->k > w->W)
+        || (w->force == FORCE_SELECTION && w->s_a < 0 && k3 != 3)
         || (w->force == FORCE_SELECTION) != (w->motion == MOTION_SELECTION)
-        || (w->force == FORCE_GENERAL && (w->beta < 1 || w->beta > k3 || w->m > k3 || w->m < 0))) {
+        || w->beta < 0 || w->beta > k3 || (w->force == FORCE_GENERAL && (w->beta < 1 || w->m > k3 || w->m < 0))) {
         PyErr_SetString(PyExc_ValueError, "_lockstep.Stepper: inconsistent dimensions");
         return -1;
     }
@@ -963,18 +984,66 @@ static PyObject *Stepper_control(Stepper *w, PyObject *const *args, Py_ssize_t n
     return PyBool_FromLong(all);
 }
 
-/* commit(b): the new state of simulations 0..b-1 whose ok is set (the step counted, first cleared);
-   True where every one's is. */
-static PyObject *Stepper_commit(Stepper *w, PyObject *arg)
+/* Add simulation i's step (its row) to its running figures, as Simulation.step counts them: squared
+   essential errors per row column, steps without contact (the first one's index), saturated steps, the
+   largest closure violation (NaN sticks, as numpy's max), and after the settling time and the first step
+   the squared and largest essential force errors E_f^T (f_m - f_c). */
+static void add_figures(Stepper *w, Py_ssize_t i, const double *row)
 {
-    Py_ssize_t b;
-    if (!count_arg(arg, w->B + 1, "b", &b))
+    const int n = w->p.n, k3 = w->p.k3, u = w->p.u, beta = w->beta;
+    double *fig = (double *)BUF(w, A_ACC) + i * FIGURES, *sq = (double *)BUF(w, A_ACC_SQ) + i * u;
+    const double *errors = row + 1 + 2 * n + 2 * k3 + 6, *tail = row + w->width - 3;
+    const double *f_m = row + 1 + 2 * n, *f_c = f_m + k3, steps = row[0];
+    for (int c = 0; c < u; c++)
+        sq[c] += errors[c] * errors[c];
+    if (!(tail[0] > 0.5)) {
+        if (fig[F_LOST_AT] < 0.0)
+            fig[F_LOST_AT] = steps;
+        fig[F_NO_CONTACT] += 1.0;
+    }
+    if (tail[1] != 0.0)
+        fig[F_SATURATED] += 1.0;
+    if (k3 && (tail[2] > fig[F_VIOLATION] || isnan(tail[2])) && !isnan(fig[F_VIOLATION]))
+        fig[F_VIOLATION] = tail[2];
+    if (steps * w->p.dt >= w->settle && steps >= 1.0) {
+        const double *EfT = (const double *)BUF(w, A_EFT) + i * beta * k3;
+        double sum = 0.0, worst = 0.0;
+        for (int j = 0; j < beta; j++) {
+            double e = 0.0;
+            for (int r = 0; r < k3; r++)
+                e += (f_m[r] - f_c[r]) * EfT[j * k3 + r];
+            sum += e * e;
+            if (fabs(e) > worst)
+                worst = fabs(e);
+        }
+        fig[F_SQ_FORCE] += sum;
+        if (worst > fig[F_MAX_FORCE])
+            fig[F_MAX_FORCE] = worst;
+        fig[F_N_FORCE] += 1.0;
+    }
+    fig[F_N] += 1.0;
+}
+
+/* commit(b, s): the new state of simulations 0..b-1 whose ok is set (the step counted, first cleared,
+   its row s added to its running figures); True where every one's is. */
+static PyObject *Stepper_commit(Stepper *w, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_ssize_t b, s;
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "_lockstep.Stepper.commit(b, s)");
+        return NULL;
+    }
+    if (!w->has_rows) {
+        PyErr_SetString(PyExc_ValueError, "_lockstep.Stepper.commit: bind_rows first");
+        return NULL;
+    }
+    if (!count_arg(args[0], w->B + 1, "b", &b) || !count_arg(args[1], w->chunk, "s", &s))
         return NULL;
     const int n = w->p.n, k3 = w->p.k3;
     const char *ok = BUF(w, A_OK);
     double *theta_d = BUF(w, A_THD), *integral = BUF(w, A_INT), *applied = BUF(w, A_APP), *x0 = BUF(w, A_X0);
     const double *theta_new = BUF(w, A_THD_NEW), *int_new = BUF(w, A_INT_NEW), *app_new = BUF(w, A_APP_NEW);
-    const double *x0_new = BUF(w, A_X0_NEW);
+    const double *x0_new = BUF(w, A_X0_NEW), *rows = (const double *)w->rows.buf + s * w->B * w->width;
     char *first = BUF(w, A_FIRST);
     long long *steps = BUF(w, A_STEPS);
     int all = 1;
@@ -989,6 +1058,7 @@ static PyObject *Stepper_commit(Stepper *w, PyObject *arg)
         memcpy(x0 + 3 * i, x0_new + 3 * i, sizeof(double) * 3);
         first[i] = 0;
         steps[i] += 1;
+        add_figures(w, i, rows + i * w->width);
     }
     return PyBool_FromLong(all);
 }
@@ -998,21 +1068,25 @@ static PyMethodDef Stepper_methods[] = {
      "bind_rows(rows): the buffer (steps, B, width) the steps' rows go into."},
     {"control", (PyCFunction)(void (*)(void))Stepper_control, METH_FASTCALL,
      "control(raw, b, s) -> all ok: the whole step of simulations 0..b-1 (batch._Group._control)."},
-    {"commit", (PyCFunction)Stepper_commit, METH_O,
-     "commit(b) -> all ok: the new state of simulations 0..b-1 whose ok is set into the state arrays."},
+    {"commit", (PyCFunction)(void (*)(void))Stepper_commit, METH_FASTCALL,
+     "commit(b, s) -> all ok: the new state of simulations 0..b-1 whose ok is set into the state arrays,\n"
+     "their rows s into their running figures."},
     {NULL, NULL, 0, NULL},
 };
 
 PyDoc_STRVAR(Stepper_doc,
 "Stepper(arrays, B, n, nr, k3, u, W, Z, RW, P, npiv, nslide, nres, a0, k0, lj0, t0, m, s_ee, s_g, s_slide,\n"
-"        s_res, jm0, T, force, hold_mode, width, motion, mixed, beta, dt, kp, kd, kf, ki, k_a, d_a,\n"
-"        cond_limit, offset_limit, offset_gain, offset_snap)\n\n"
+"        s_res, jm0, T, force, hold_mode, width, motion, mixed, beta, s_a, dt, kp, kd, kf, ki, k_a, d_a,\n"
+"        cond_limit, offset_limit, offset_gain, offset_snap, settle)\n\n"
 "A lock-step group's whole controller step compiled (batch._Group._stepper): built once per group, it\n"
 "holds its constants and its state arrays (arrays: the tuple in the order of batch.STEPPER_ARRAYS) and\n"
-"steps them with the plants' readings, one call a step (control, then commit), allocating nothing.\n"
+"steps them with the plants' readings, one call a step (control, then commit), allocating nothing;\n"
+"commit keeps each simulation's running figures (figures, squared_errors) until batch's flush takes them.\n"
 "motion: 0 the closed forms of eq. (29) (west_asada, no_force), 1 p_ap, 2 selection; force: 0 none,\n"
-"1 J_c^T M_f from the map at jm0, 2 M_fT (B, k3, k3), 3 eq. (30) with W (k3, m), V (B, m, beta),\n"
-"E_fT (B, beta, k3) and keep_f (B, beta), 4 Raibert and Craig's J_t^T S w.");
+"1 J_c^T M_f from the map at jm0, 2 M_fT (B, k3, k3), 3 eq. (30) with W (k3, m), V (B, m, beta) and\n"
+"keep_f (B, beta), 4 Raibert and Craig's J_t^T S T w (T the identity, or from the contact points at s_a\n"
+"when s_a >= 0). E_fT (B, beta, k3): the essential force directions\n"
+"(zero columns padding each to beta), for eq. (30) and the force error's figures.");
 
 static PyTypeObject StepperType = {
     PyVarObject_HEAD_INIT(NULL, 0)

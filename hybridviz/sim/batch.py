@@ -83,11 +83,10 @@ def alone_reason(sim: Simulation) -> str | None:
     """Why the lock-step leaves `sim` to its own ``Simulation.step``, in a few words, or None (it covers it).
 
     The lock-step is the compiled whole step (``hybridviz/sim/_lockstep.c``): without it, every simulation
-    steps alone. A moving feature, fewer joints than task coordinates and Raibert-Craig's force command
-    carried from a contact away from the end effector have the controller's own step, as
-    ``Controller._update_reference`` has them (under selection the lock-step groups equal essential motions
-    only: ``I - S`` follows them); the batched kinematics cover planar revolute robots with virtual slides
-    and pivots, all robot joints active, up to MAXD (16) joints and rows of A.
+    steps alone. A moving feature and fewer joints than task coordinates have the controller's own step,
+    as ``Controller._update_reference`` has them (under selection the lock-step groups equal essential
+    motions only: ``I - S`` follows them); the batched kinematics cover planar revolute robots with
+    virtual slides and pivots, all robot joints active, up to MAXD (16) joints and rows of A.
     """
     controller = sim._controller
     why = ("the lock-step is not compiled" if compiled.lockstep is None else
@@ -95,9 +94,7 @@ def alone_reason(sim: Simulation) -> str | None:
            "its filters are overridden" if "filters" in controller.__dict__ else
            "a passive robot joint" if np.any(controller.passive[:controller.n_robot]) else
            "a moving feature" if controller._moving else
-           "fewer joints than task coordinates" if controller.task_rank < 3 else
-           "selection with the contact away from the end effector" if (
-               controller.mode == "selection" and not controller._selection_at_ee) else None)
+           "fewer joints than task coordinates" if controller.task_rank < 3 else None)
     if why is None:
         kin = kinematics_of(sim.mechanism, controller)
         why = ("kinematics the lock-step does not batch" if kin is None else
@@ -126,6 +123,9 @@ def _group_key(sim: Simulation, count) -> tuple | None:
 
 # ------------------------------------------------------------------------------ the lock-step
 _CHUNK = 256  # steps kept in the row buffer before they go into the simulations' histories
+_NO_FIGURES = np.array([0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+"""A simulation's running figures before its first step (``_lockstep.c``'s FIGURES: no step without contact,
+none first lost, none saturated, no violation, no force error, no steps)."""
 
 
 def _choice(controller: Controller) -> tuple:
@@ -155,10 +155,12 @@ class _Group:
     essential variables.
 
     The controller's state (theta_d, force integral, applied offset, x0, first step) lives in arrays
-    while the group runs. Each step writes one row per simulation (the record's numbers, contact,
-    saturation, closure violation) into a buffer; :meth:`_flush` turns a simulation's rows into its
-    history and running figures exactly as ``Simulation.step`` does, before a step it takes alone
-    (``Simulation.step(1)``), every ``_CHUNK`` steps and at the end of its count.
+    while the group runs, stepped by the compiled step (``_lockstep.Stepper``, one call a step). Each
+    step writes one row per simulation (the record's numbers, contact, saturation, closure violation)
+    into a buffer and adds it to the simulation's running figures (``figures``, ``squared_errors``);
+    :meth:`_flush` turns a simulation's rows into its history and its figures into its summary's, as
+    ``Simulation.step`` keeps them, before a step it takes alone (``Simulation._step_alone(1)``), every
+    ``_CHUNK`` steps and at the end of its count.
 
     Essential variables. Where every member has the same, what they fix is folded into the affine map
     (E_p^T J_t next to J_c, J_c^T M_f, the square K). A mixed group (essential motions along axes of
@@ -239,6 +241,9 @@ class _Group:
         self.new = {"theta_d": np.empty((B, n)), "integral": np.empty((B, k3)), "applied": np.empty((B, 3)),
                     "x0": np.empty((B, 3))}
         self.tau, self.ok = np.empty((B, nr)), np.zeros(B, dtype=bool)
+        # The running figures of the committed steps since each one's last flush (_lockstep.c's FIGURES).
+        self.figures = np.tile(_NO_FIGURES, (B, 1))
+        self.squared_errors = np.zeros((B, self.alpha))
         self._stepper = self._make_stepper()
         self._hosts, self._hosted, self._whole = [], [], None  # shared chipmunk spaces: _share_plants
 
@@ -261,6 +266,7 @@ class _Group:
                                                    if self.mixed else self._map(c.E_p, self.M_f, square=True))
         self.__dict__.update(constants)
         self._prepare_members(controllers, M_fs)
+        self._compiled = {}  # the compiled step's constants for these choices (_stepper_constants)
         bundle = {name: value for name, value in self.__dict__.items() if name not in before}
         for value in (self.E_f_all, *self.members.values()):  # the arrays made here
             for a in value if isinstance(value, tuple) else (value,):
@@ -308,7 +314,7 @@ class _Group:
         kin, n, nr, k3 = self.kin, self.n, self.nr, self.k3
         L = np.vstack((kin.L, kin.b))  # the last row: the constant part
         J_t = L[:, kin._slices[1]].reshape(-1, 3, n)
-        J_c = L[:, kin._slices[5]].reshape(-1, k3, n)
+        J_c = L[:, kin._slices[-1]].reshape(-1, k3, n)
         blocks, at = [L], L.shape[1]
         found = {"slice_A": None, "slice_JM": None, "slice_LJ": None, "slice_K": None, "m": self.W.shape[1]}
 
@@ -394,85 +400,66 @@ class _Group:
         c._first = bool(st["first"][i])
 
     def _flush(self, ids: list[int], stop: int, last: bool) -> None:
-        """Put the buffered rows start..stop-1 of simulations `ids` into their histories and running
-        figures, as Simulation.step keeps them (one set of reductions for those with equal starts).
+        """Put the buffered rows start..stop-1 of simulations `ids` into their histories and their running
+        figures (the compiled step's, which hold exactly those rows) into theirs, as Simulation.step keeps
+        them; the figures start again from zero.
 
         last: this ends their counts, so each one's latest record is built as Simulation.step leaves it.
         """
-        by_start: dict[int, list[int]] = {}
-        for i in ids:
-            by_start.setdefault(self.start[i], []).append(i)
-            self.start[i] = stop
-        for start, group in by_start.items():
-            if stop > start:
-                self._reduce(group, self.rows[start:stop][:, group], last)
-
-    def _reduce(self, ids: list[int], R: np.ndarray, last: bool) -> None:
-        """The running figures and kept records of simulations `ids` from their rows R (T, len(ids), L)."""
-        n, k3, alpha, w = self.n, self.k3, self.alpha, self.width
-        sims = [self.sims[i] for i in ids]
-        T = R.shape[0]
-        R[:, :, 0] *= self.dt  # the step index -> t = steps dt, as Simulation.step has it
-        t = R[:, :, 0]
-        e2 = R[:, :, w - n - alpha:w - n] ** 2
-        sq_axes = e2.sum(axis=0)
-        contact = R[:, :, w] > 0.5
-        lost = (T - contact.sum(axis=0)).tolist()
-        first_lost = np.argmin(contact, axis=0)
-        saturated = R[:, :, w + 1]
-        n_saturated = np.count_nonzero(saturated, axis=0).tolist()
-        violation = R[:, :, w + 2].max(axis=0).tolist() if k3 else None
-        steps0 = np.array([sim._steps for sim in sims])
-        after = steps0 + 1 + np.arange(T)[:, None]  # (T, nb): each step's count after it
-        force = (t >= self.settle) & (after > 1)
-        n_force = force.sum(axis=0).tolist()
-        fe = None
-        if self.E_f_all.shape[2] and force.any():  # padded columns of E_f: zero errors, no change
-            f = 1 + 2 * n
-            error = R[:, :, f:f + k3] - R[:, :, f + k3:f + 2 * k3]
-            fe = (error[:, :, None, :] @ self.E_f_all[ids])[:, :, 0]
-            sq_force = np.where(force, (fe * fe).sum(axis=2), 0.0).sum(axis=0).tolist()
-            worst = np.where(force, np.abs(fe).max(axis=2), 0.0).max(axis=0).tolist()
-        kept = (after - 1) % np.array([sim.record_every for sim in sims]) == 0
-        values = R[:, :, :w]
+        n, k3, alpha, w, dt = self.n, self.k3, self.alpha, self.width, self.dt
         errors = w - n - alpha  # the first essential error column
-        for j, sim in enumerate(sims):
-            own = self.own_errors[ids[j]]  # None: every column is its own, in its order
+        forces = self.E_f_all.shape[2]
+        for i in ids:
+            start, self.start[i] = self.start[i], stop
+            if stop <= start:
+                continue
+            sim, own = self.sims[i], self.own_errors[i]  # own None: every error column is its own, in order
+            (no_contact, lost_at, saturated, violation, sq_force, max_force, n_force, count
+             ) = self.figures[i].tolist()
+            sq = self.squared_errors[i].tolist()
+            self.figures[i] = _NO_FIGURES
+            self.squared_errors[i] = 0.0
             acc = sim._acc
-            acc["sq_err"] += float(sq_axes[j].sum())  # the others' columns are zero
-            mine = sq_axes[j] if own is None else sq_axes[j, own]
-            acc["sq_err_axes"][:] = [a + v for a, v in zip(acc["sq_err_axes"], mine.tolist())]
-            if lost[j]:
-                acc["no_contact"] += lost[j]
+            acc["sq_err"] += sum(sq)  # the others' columns are zero
+            mine = sq if own is None else [sq[a] for a in own]
+            acc["sq_err_axes"][:] = [a + v for a, v in zip(acc["sq_err_axes"], mine)]
+            if no_contact:
+                acc["no_contact"] += int(no_contact)
                 if acc["lost_at"] is None:
-                    acc["lost_at"] = float(t[first_lost[j], j])
-            acc["saturated"] += n_saturated[j]
-            if violation is not None:
-                acc["violation"] = max(acc["violation"], violation[j])
-            if fe is not None:
-                acc["sq_force"] += sq_force[j]
-                acc["max_force"] = max(acc["max_force"], worst[j])
-                if self.target_norms[ids[j]] > 0:
-                    acc["max_rel"] = max(acc["max_rel"], worst[j] / self.target_norms[ids[j]])
-            acc["n_force"] += n_force[j]
-            acc["n"] += T
-            records = sim._records
-            rows = np.flatnonzero(kept[:, j]).tolist()
-            mine = values[:, j]
-            if own is not None:  # its own essential errors, in its order, where the row has every axis
-                mine = np.concatenate((mine[:, :errors], mine[:, [errors + a for a in own]],
-                                       mine[:, errors + alpha:]), axis=1)
-            for r in rows:
-                records.append((*mine[r].tolist(), bool(contact[r, j]), self._names(saturated[r, j])))
+                    acc["lost_at"] = lost_at * dt
+            acc["saturated"] += int(saturated)
+            if k3:
+                acc["violation"] = max(acc["violation"], violation)
+            if forces and n_force:
+                acc["sq_force"] += sq_force
+                acc["max_force"] = max(acc["max_force"], max_force)
+                if self.target_norms[i] > 0:
+                    acc["max_rel"] = max(acc["max_rel"], max_force / self.target_norms[i])
+            acc["n_force"] += int(n_force)
+            acc["n"] += int(count)
+            rows = self.rows[start:stop, i]
+            records, every, T = sim._records, sim.record_every, stop - start
+            kept = range((-sim._steps) % every, T, every)  # the rows whose step count is a multiple of every
+            for r in kept:
+                records.append(self._record_tuple(rows[r], own, errors))
             sim._steps += T
-            sim._q = values[-1, j, 1:1 + n].tolist()
+            sim._q = rows[-1, 1:1 + n].tolist()
             if last:
-                if rows and rows[-1] == T - 1:
+                if kept and kept[-1] == T - 1:
                     record = records[-1] = _record_of(records[-1], sim._layout)
                 else:
-                    record = _record_of((*mine[-1].tolist(), bool(contact[-1, j]),
-                                         self._names(saturated[-1, j])), sim._layout)
+                    record = _record_of(self._record_tuple(rows[-1], own, errors), sim._layout)
                 sim._latest = record
+
+    def _record_tuple(self, row: np.ndarray, own: list[int] | None, errors: int) -> tuple:
+        """A history's tuple from a buffered row: t (the step index times dt), the record's numbers with a
+        simulation's own essential errors in its order, contact and the saturated joints' names."""
+        w, alpha = self.width, self.alpha
+        values = row[:w].tolist()
+        values[0] *= self.dt
+        if own is not None:
+            values = values[:errors] + [values[errors + a] for a in own] + values[errors + alpha:]
+        return (*values, bool(row[w] > 0.5), self._names(row[w + 1]))
 
     def _names(self, bits: float) -> tuple[str, ...]:
         """The names of the joints whose torque was clipped, from a row's saturation bits."""
@@ -635,7 +622,7 @@ class _Group:
             ok &= alive
             all_ok = False
         self._step_plants(plants, tau, states, ok, s, all_ok)
-        if self._commit(b):
+        if self._commit(b, s):
             return
         for i in np.flatnonzero(~ok & alive):  # past a guard: this step alone
             self._write_back(i)
@@ -683,6 +670,22 @@ class _Group:
         """``_lockstep.Stepper``'s arguments: the constants, the state arrays (``state``), the
         per-simulation arrays of a mixed group and the arrays it writes each step (``new``, ``tau``,
         ``ok``), in the order of :data:`STEPPER_ARRAYS`, then the dimensions and gains."""
+        (L, b, A_sc, phi_sc, path, E_p, union, f_target, limits, free, W, I_minus_S, columns, members,
+         V, E_fT, keep_f), dimensions = self._stepper_constants()
+        st, new = self.state, self.new
+        arrays = (L, b, A_sc, phi_sc, path, E_p, union, f_target, limits, free, W, I_minus_S, columns,
+                  st["theta_d"], st["integral"], st["applied"], st["offset"], st["x0"], st["first"], st["steps"],
+                  *members, V, E_fT, keep_f, new["theta_d"], new["integral"], new["applied"], new["x0"],
+                  self.tau, self.ok, self.figures, self.squared_errors)
+        return (arrays, *dimensions)
+
+    def _stepper_constants(self) -> tuple:
+        """The arrays and dimensions of ``_lockstep.Stepper`` that no step changes, kept with the members'
+        choices (``_essentials``: a later frame of the same choices builds none of them)."""
+        limit = control.FAST_COND_LIMIT
+        known = self._compiled.get("stepper")
+        if known is not None and known[0] is self.L and known[1] is self.b and known[2] == limit:
+            return known[3]
         kin, n, nr, k3, B = self.kin, self.n, self.nr, self.k3, len(self.sims)
         u = (self.slice_A.stop - self.slice_A.start) // n - k3  # A's rows of essential motions
         mode, members = self.mode, self.members
@@ -690,38 +693,36 @@ class _Group:
         force = (0 if mode == "no_force" else 4 if mode == "selection" else 1 if self.slice_JM is not None
                  else 2 if "M_fT" in members else 3)
         empty, floats = np.empty(0), np.ascontiguousarray
-        s_ee, s_t, s_g, s_slide, s_res, _ = kin._slices
-        beta = self.E_f_all.shape[2] if force == 3 else 0
+        s_ee, s_t, s_g, s_slide, s_res, s_a, _ = kin._slices
+        beta = self.E_f_all.shape[2]
+        E_fT = members["E_fT"] if self.mixed else floats(np.broadcast_to(self.E_f.T, (B, beta, k3)))
         if force == 3 and self.mixed:
-            V, E_fT, keep_f = members["V"], members["E_fT"], members["keep_f"]
+            V, keep_f = members["V"], members["keep_f"]
         elif force == 3:
-            V = floats(np.broadcast_to(self.V, (B, *self.V.shape)))
-            E_fT = floats(np.broadcast_to(self.E_f.T, (B, beta, k3)))
-            keep_f = np.ones((B, beta))
+            V, keep_f = floats(np.broadcast_to(self.V, (B, *self.V.shape))), np.ones((B, beta))
         else:
-            V = E_fT = keep_f = empty
+            V = keep_f = empty
         hold_mode = (1 if self.hold_all else 2) if self.hold_any else 0
-        st = self.state
         arrays = (floats(self.L), floats(self.b), floats(kin.A_sc), floats(kin.phi_sc), floats(self.path),
                   empty if self.mixed else floats(self.E_p),
                   np.asarray(self.union if self.mixed else [], dtype=np.int64), floats(self.f_target, dtype=float),
                   floats(self.limits[:nr], dtype=float), np.asarray(kin._unpivoted if k3 else [], dtype=np.int64),
                   floats(self.W) if force == 3 else empty, floats(self.I_minus_S) if motion == 2 else empty,
                   np.asarray(kin._slide_cols + kin._pivot_cols, dtype=np.int64),
-                  st["theta_d"], st["integral"], st["applied"], st["offset"], st["x0"], st["first"], st["steps"],
-                  members["keep_A"] if self.mixed else empty, members["axes"] if self.mixed else empty,
-                  members["hold"] if hold_mode == 2 else empty, members["M_fT"] if force == 2 else empty,
-                  V, E_fT, keep_f, self.new["theta_d"], self.new["integral"], self.new["applied"], self.new["x0"],
-                  self.tau, self.ok)
+                  (members["keep_A"] if self.mixed else empty, members["axes"] if self.mixed else empty,
+                   members["hold"] if hold_mode == 2 else empty, members["M_fT"] if force == 2 else empty),
+                  V, E_fT, keep_f)
         k = k3 // 3
-        return (
-            arrays, B, n, nr, k3, u, self.L.shape[1], self.L.shape[0], self.raw_width, kin.P, len(kin.pivots),
+        dimensions = (
+            B, n, nr, k3, u, self.L.shape[1], self.L.shape[0], self.raw_width, kin.P, len(kin.pivots),
             s_slide.stop - s_slide.start, 2 * k + len(kin._unpivoted if k else []), self.slice_A.start,
             -1 if self.slice_K is None else self.slice_K.start, -1 if self.slice_LJ is None else self.slice_LJ.start,
             s_t.start, self.m, s_ee.start, s_g.start, s_slide.start, s_res.start,
             -1 if self.slice_JM is None else self.slice_JM.start, len(self.path), force, hold_mode, self.width + 3,
-            motion, int(self.mixed), beta, self.dt, *self.gains, self.k_a, self.d_a, control.FAST_COND_LIMIT,
-            *self.offset_follow)
+            motion, int(self.mixed), beta, -1 if motion != 2 or self.sims[0]._controller._selection_at_ee else s_a.start,
+            self.dt, *self.gains, self.k_a, self.d_a, limit, *self.offset_follow, self.settle)
+        self._compiled["stepper"] = (self.L, self.b, limit, (arrays, dimensions))
+        return arrays, dimensions
 
     def _control(self, raw, b: int, s: int) -> bool:
         """One controller step of simulations 0..b-1 (``Stepper.control``): fills ``tau`` (B, n_robot)
@@ -735,13 +736,14 @@ class _Group:
         """
         return self._stepper.control(raw, b, s)
 
-    def _commit(self, b: int) -> bool:
-        """The new state of simulations 0..b-1 whose ``ok`` holds into ``state``; whether all of them."""
-        return self._stepper.commit(b)
+    def _commit(self, b: int, s: int) -> bool:
+        """The new state of simulations 0..b-1 whose ``ok`` holds into ``state``, their rows s into their
+        running figures (``figures``, ``squared_errors``); whether all of them."""
+        return self._stepper.commit(b, s)
 
 
 STEPPER_ARRAYS = ("L", "b", "A_sc", "phi_sc", "path", "E_p", "union", "f_target", "limits", "free", "W",
                   "I_minus_S", "columns", "theta_d", "integral", "applied", "offset", "x0", "first", "steps", "keep", "axes",
                   "hold", "M_fT", "V", "E_fT", "keep_f", "theta_d_new", "integral_new", "applied_new", "x0_new",
-                  "tau", "ok")
+                  "tau", "ok", "figures", "squared_errors")
 """The arrays of ``_lockstep.Stepper`` in its constructor's order (``hybridviz/sim/_lockstep.c``)."""

@@ -102,7 +102,7 @@ class MechanismKinematics:
     ``z = (cos phi_k, sin phi_k, q_k cos phi_k, q_k sin phi_k)`` of the robot joints: one product
     ``z L + b`` gives the end effector's position, J_t, J_c, the gravity torques ``g(q)`` (Pinocchio's
     ``computeGeneralizedGravity``: ``-sum_b m_b J_b^T g`` over the bodies' centres of mass), the slide
-    values and the closure residual's positions. Raises ValueError for a model it does not cover.
+    values, the closure residual's positions and the contacts' points (branch a). Raises ValueError for a model it does not cover.
     """
 
     def __init__(self, mechanism: Mechanism, controller: Controller):
@@ -211,7 +211,7 @@ class MechanismKinematics:
         basis = np.vstack((np.zeros((1, Z)), np.eye(Z)))
         out = self._affine(basis)
         self.L, self.b = out[1:] - out[0], out[0]
-        sizes = [2, 3 * n, nr, len(self.slides), 2 * k, 3 * k * n]
+        sizes = [2, 3 * n, nr, len(self.slides), 2 * k, 2 * k, 3 * k * n]
         bounds = np.concatenate(([0], np.cumsum(sizes)))
         self._slices = [slice(int(a), int(e)) for a, e in zip(bounds[:-1], bounds[1:])]
         self.J_c_start = int(bounds[-2])  # J_c comes last: (J_c, E_p^T J_t) is one block for the group
@@ -229,7 +229,8 @@ class MechanismKinematics:
         return self._path
 
     def _affine(self, z: np.ndarray) -> np.ndarray:
-        """The affine outputs (ee x, y; J_t; g; slide values; closure x, y; J_c) as one row per z."""
+        """The affine outputs (ee x, y; J_t; g; slide values; closure x, y; contact points x, y; J_c) as one
+        row per z."""
         robot, nr, n, k, P = self.robot, self.nr, self.n, self.k, self.P
         c, s = z[:, :nr], z[:, P:P + nr]
         qc, qs = (z[:, 2 * P:2 * P + nr], z[:, 2 * P + nr:]) if z.shape[1] > 2 * P else (0.0 * c, 0.0 * s)
@@ -267,7 +268,8 @@ class MechanismKinematics:
                   + (gy * x[:, self.com] - gx * y[:, self.com]) @ self.com_weights.T)
         g = -moment * robot.revolute - (gx * c + gy * s) * total * robot.prismatic
         ee = np.stack((x[:, self._ee], y[:, self._ee]), axis=1)
-        return np.hstack((ee, J_t.reshape(B, -1), g, slide, res.reshape(B, -1), J_c.reshape(B, -1)))
+        return np.hstack((ee, J_t.reshape(B, -1), g, slide, res.reshape(B, -1), xa.reshape(B, -1),
+                          J_c.reshape(B, -1)))
 
     def features(self, theta: np.ndarray) -> np.ndarray:
         """Return z (B, Z) at theta (B, n_robot): cos, then sin of the angle columns (the robot joints,
@@ -292,7 +294,7 @@ class MechanismKinematics:
         zero to rounding and taken as 0; the others are ``wrap(angle_a - angle_b)``.
         """
         B, n, nr, P = theta.shape[0], self.n, self.nr, self.P
-        s_ee, s_t, s_g, s_slide, s_res, s_c = self._slices
+        s_ee, s_t, s_g, s_slide, s_res, _s_a, s_c = self._slices
         angles = np.arctan2(z[:, P + nr:2 * P], z[:, nr:P])  # ee, pivots, residuals: wrapped
         pose = np.concatenate((out[:, s_ee], angles[:, :1]), axis=1)
         m = len(self.pivots)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import warnings
 
-ABI = 5
+ABI = 7
 """The interface of ``_lockstep.c`` (its ABI) this code calls."""
 
 
