@@ -33,13 +33,12 @@ def kernel():
 
 def _uncovered_for_a_stated_reason(sim: Simulation) -> bool:
     """Whether a simulation the lock-step leaves to its own step is one of the cases alone_reason names
-    (a moving feature, fewer joints than task coordinates, selection away from the end effector, a
-    passive robot joint), each checked here on the controller itself."""
+    (a moving feature, fewer joints than task coordinates, a passive robot joint), each checked here on
+    the controller itself."""
     c = sim._controller
     why = batch.alone_reason(sim)
     return why is not None and {
         "a moving feature": bool(c._moving), "fewer joints than task coordinates": c.task_rank < 3,
-        "selection with the contact away from the end effector": c.mode == "selection" and not c._selection_at_ee,
         "a passive robot joint": bool(np.any(c.passive[:c.n_robot]))}.get(why, False)
 
 
