@@ -545,6 +545,23 @@ def test_what_the_batch_does_not_cover_steps_alone():
     assert batch._group_key(sim, 1) is None
 
 
+def test_a_group_the_compiled_step_refuses_steps_each_alone(monkeypatch):
+    """Dimensions the compiled step refuses (its ValueError, forced here) leave each simulation to its own
+    step, with its own results."""
+    scene = load_scene("jig_hand")
+    sims, alone = [Simulation(scene) for _ in range(2)], [Simulation(scene) for _ in range(2)]
+
+    def refuse(self):
+        raise ValueError("_lockstep.Stepper: inconsistent dimensions")
+
+    monkeypatch.setattr(batch._Group, "_make_stepper", refuse)
+    results = batch.step_many(sims, [30, 20])
+    assert not any(isinstance(r, Exception) for r in results), results
+    _alone(alone, [30, 20])
+    for sim, other in zip(sims, alone):
+        _assert_same_runs(sim.records, other.records, "a refused group")
+
+
 def test_measure_batch_returns_microseconds_per_simulation_step():
     figures = bench.measure_batch(load_scene("jig_hand"), sizes=(1, 3), steps=20, repeats=1)
     assert set(figures) == {1, 3} and all(v > 0.0 for v in figures.values())

@@ -68,7 +68,13 @@ def step_many(sims: Sequence[Simulation], counts: Sequence[int]) -> list[StepRec
         else:
             groups.append((key, [i]))
     for _, members in groups:
-        _Group([sims[i] for i in members], [int(counts[i]) for i in members]).run(results, members)
+        try:
+            group = _Group([sims[i] for i in members], [int(counts[i]) for i in members])
+        except ValueError:  # the compiled step refuses the group's dimensions: each takes its own step
+            for i in members:
+                results[i] = _step_one(sims[i], counts[i])
+            continue
+        group.run(results, members)
     return results
 
 
