@@ -1,4 +1,5 @@
-"""The compiled part of hybridviz (the rest is in pyproject.toml): the lock-step's inner loops.
+"""The compiled part of hybridviz (the rest is in pyproject.toml): the lock-step's inner loops
+and the plant's step.
 
 Optional: where it cannot be built (no C compiler), hybridviz runs the same arithmetic in numpy
 (hybridviz.sim.compiled), and ``python app.py bench`` says which one it measured.
@@ -7,4 +8,6 @@ Optional: where it cannot be built (no C compiler), hybridviz runs the same arit
 from setuptools import Extension, setup
 
 setup(ext_modules=[Extension("hybridviz.sim._lockstep", ["hybridviz/sim/_lockstep.c"], optional=True,
+                             extra_compile_args=["-O2", "-std=c99", "-ffp-contract=off"]),
+                   Extension("hybridviz.sim._plant", ["hybridviz/sim/_plant.c"], optional=True,
                              extra_compile_args=["-O2", "-std=c99", "-ffp-contract=off"])])

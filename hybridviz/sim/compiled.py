@@ -29,6 +29,28 @@ lockstep = _load()
 """The module ``hybridviz.sim._lockstep`` (``control``, ``essential_motion``, ``surface_sensors``), or None."""
 
 
+PLANT_ABI = 1
+"""The interface of ``_plant.c`` (the plant's step and its inverse-dynamics sensor) this code calls."""
+
+
+def _load_plant():
+    try:
+        from hybridviz.sim import _plant
+    except ImportError:
+        return None
+    if getattr(_plant, "ABI", None) != PLANT_ABI:
+        warnings.warn(f"hybridviz/_plant was built for ABI {getattr(_plant, 'ABI', None)}, this code needs "
+                      f"{PLANT_ABI}: the plant steps through cffi and Pinocchio; rebuild it with `pip install -e .`",
+                      RuntimeWarning, stacklevel=2)
+        return None
+    return _plant
+
+
+plant = _load_plant()
+"""The module ``hybridviz.sim._plant`` (``build``, ``set_lean``, ``step``, ``wrenches``, ``rows``), or None:
+then the plant steps through pymunk's cffi calls and reads its inverse-dynamics sensor with Pinocchio."""
+
+
 def loops() -> str:
     """Which loops the lock-step runs, for the benchmark and load reports: "compiled" or "numpy"."""
     return "numpy" if lockstep is None else "compiled"

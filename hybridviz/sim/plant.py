@@ -25,6 +25,7 @@ except ImportError:  # pragma: no cover - another pymunk build: the lean step us
     _ffi = _cp = None
 
 from hybridviz.analysis import POSITION_AXES, Settings, column_names
+from hybridviz.sim import compiled
 from hybridviz.sim.control import Controller, check_mode
 from hybridviz.errors import HybridvizError
 from hybridviz.mechanism import PLANAR_ROWS, Mechanism
@@ -137,6 +138,7 @@ class Plant:
         for ci, contact in enumerate(scene.contacts):
             self._add_contact(ci, contact, mechanism)
         self._prepare_dynamics(mechanism)
+        self._prepare_compiled()
         self.reset_measurements()
         self._prepare_lean()
 
@@ -252,15 +254,77 @@ class Plant:
                 "more joints or fewer contacts")
         self._wrench_basis = W
 
-    def _dynamic_wrenches(self, q: np.ndarray, theta_dot: np.ndarray, qdd: np.ndarray, tau,
-                          wrench: list) -> None:
+    def _prepare_compiled(self) -> None:
+        """Set up the compiled step and sensor (``hybridviz/sim/_plant.c``), where it is built and applies.
+
+        The closed form needs what the planar chain's inverse dynamics assumes of the Pinocchio model:
+        robot joints revolute about z (columns 0..n_robot-1, parents first, as the plant's bodies),
+        placements in the plane, and nothing else hanging below a robot joint (the contacts' virtual
+        joints hang from the world). Otherwise ``self._compiled`` stays None and the reference runs.
+        """
+        self._compiled = self._structure = None
+        kernel = compiled.plant
+        model, nr, k = self.model, self.n_robot, len(self.sensors)
+        if kernel is None or nr > 32 or k > 8:
+            return
+        joints = np.zeros((nr, 8))
+        for j in range(nr):
+            jid = j + 1
+            placement = model.jointPlacements[jid]
+            R, t = placement.rotation, placement.translation
+            if (model.joints[jid].shortname() != "JointModelRZ" or model.idx_vs[jid] != j
+                    or model.parents[jid] - 1 != self.parent[j] or abs(R[2, 2] - 1.0) > 1e-12 or t[2] != 0.0):
+                return
+            inertia = model.inertias[jid]
+            lever = inertia.lever
+            joints[j] = (self.parent[j], t[0], t[1], math.atan2(R[1, 0], R[0, 0]), inertia.mass, lever[0], lever[1],
+                         inertia.inertia[2, 2])
+        for jid in range(nr + 1, model.njoints):
+            up = model.parents[jid]
+            while up > 0:
+                if up <= nr:
+                    return
+                up = model.parents[up]
+        frames = np.zeros((k, 2, 3))
+        for ci, pair in enumerate(self._frames):
+            for side, fid in enumerate(pair):
+                frame = model.frames[fid]
+                jid = frame.parentJoint
+                frames[ci, side] = (jid - 1 if 1 <= jid <= nr else -1, *frame.placement.translation[:2])
+        kinds = np.array([0 if sensor[0] == "surface" else 1 for sensor in self.sensors], dtype=np.int64)
+        W = self._wrench_basis if self._wrench_basis is not None else np.eye(3 * len(self._dynamic))
+        if W.shape[1] > nr:
+            return
+        W, gravity = np.ascontiguousarray(W, dtype=float), np.array(model.gravity.linear[:2], dtype=float)
+        self._compiled = kernel.build(joints, frames, kinds, W, gravity, nr, k, W.shape[1])
+        # What the sensor's arithmetic depends on: plants equal in it share one compiled sensor.
+        self._structure = (joints.tobytes(), frames.tobytes(), kinds.tobytes(), W.shape, W.tobytes(), gravity.tobytes())
+
+    def _dynamic_wrenches(self, theta, theta_dot, theta_dot_after, tau, wrench: list) -> None:
         """Fill the hole and grasp entries of `wrench` (3k list) from the robots' inverse dynamics.
 
-        q: (nv,) the plant model's configuration (robot angles first, the rest 0); theta_dot, qdd:
-        (n_robot,) rates and accelerations over the step; tau: (n_robot,) the applied torques;
-        `wrench` holds the surface readings already (see :meth:`_prepare_dynamics`).
+        theta, theta_dot: (n_robot,) the state before the step; theta_dot_after: the rates after it;
+        tau: (n_robot,) the applied torques; `wrench` holds the surface readings already (see
+        :meth:`_prepare_dynamics`). The compiled closed form where it is set up and its solve is well
+        conditioned, else :meth:`_reference_wrenches` (Pinocchio and numpy).
         """
+        nr = self.n_robot
+        if self._compiled is not None:
+            out = np.array(wrench, dtype=float)
+            if compiled.plant.wrenches(self._compiled, np.asarray(theta, dtype=float)[:nr],
+                                       np.asarray(theta_dot, dtype=float)[:nr],
+                                       np.asarray(theta_dot_after, dtype=float)[:nr],
+                                       np.asarray(tau, dtype=float)[:nr], out, self.dt):
+                wrench[:] = out.tolist()
+                return
+        self._reference_wrenches(theta, theta_dot, theta_dot_after, tau, wrench)
+
+    def _reference_wrenches(self, theta, theta_dot, theta_dot_after, tau, wrench: list) -> None:
+        """:meth:`_dynamic_wrenches` by Pinocchio's rnea and frame Jacobians and numpy's solve or lstsq."""
         model, data, nr = self.model, self.data, self.n_robot
+        q = self._q_full
+        q[:nr] = theta
+        qdd = [(w1 - w0) / self.dt for w1, w0 in zip(theta_dot_after, theta_dot)]
         v, a = self._v_full, self._a_full  # virtual entries stay 0
         v[:nr] = theta_dot
         a[:nr] = qdd
@@ -409,10 +473,7 @@ class Plant:
                     contact = False
         wrench = wrench.tolist()
         if self._dynamic:
-            _, theta_dot1 = self.joint_state()
-            q = self._q_full
-            q[:self.n_robot] = theta0
-            self._dynamic_wrenches(q, theta_dot0, (theta_dot1 - theta_dot0) / self.dt, tau, wrench)
+            self._dynamic_wrenches(theta0, theta_dot0, self.joint_state()[1], tau, wrench)
         self._wrench = wrench
         self.in_contact = contact
 
@@ -428,6 +489,7 @@ class Plant:
                     self._lean = False  # a link with two children: keep the += order of Plant.step
                 child[p] = i
         self._child = child
+        self._compiled_step, self._checked = None, False
         if not self._lean:
             return
         self._ptr = [b._body for b in self.bodies]
@@ -459,6 +521,16 @@ class Plant:
                 callback = _ffi.callback("void(cpBody *, cpArbiter *, void *)", read)
                 self._lean_sensors.append((ci, True, (body._body, callback, acc, float(normal[0]),
                                                       float(normal[1]), foot_ptr, single)))
+        if self._compiled is not None:  # the whole lean step in one call (hybridviz/sim/_plant.c)
+            pointer = partial(_ffi.cast, "uintptr_t")
+            surfaces = np.array([[ci, int(pointer(d[0])), int(pointer(d[5])), d[6]] for ci, _, d in self._lean_sensors],
+                                dtype=np.uint64).reshape(-1, 4)
+            normals = np.array([d[3:5] for _, _, d in self._lean_sensors], dtype=float).reshape(-1, 2)
+            compiled.plant.set_lean(self._compiled, int(pointer(self.space._space)),
+                                    np.array([int(pointer(p)) for p in self._ptr], dtype=np.uint64),
+                                    np.array(child, dtype=np.int64), np.array(self.base_angle, dtype=float),
+                                    surfaces, normals, self.dt, _CHIPMUNK_STEP)
+            self._compiled_step = partial(compiled.plant.step, self._compiled)
 
     def read_state(self) -> tuple[list, list]:
         """Return the robot joint angles and rates as lists (cached from the last lean step)."""
@@ -495,6 +567,16 @@ class Plant:
         if not self._lean:
             self.step(np.array(tau[:self.n_robot]))
             return
+        if self._compiled_step is not None:
+            if not self._checked:  # pymunk's checks of the bodies, once (chipmunk steps nothing at dt 0)
+                self.space.step(0.0)
+                self._checked = True
+            theta_1, theta_dot_1, wrench, self.in_contact, solved = self._compiled_step(tau, theta, theta_dot)
+            self._state = (theta_1, theta_dot_1)
+            if not solved:  # an ill-conditioned solve: the reference reads this step
+                self._reference_wrenches(theta, theta_dot, theta_dot_1, tau, wrench)
+            self._wrench = wrench
+            return
         child, set_torque = self._child, _cp.cpBodySetTorque
         for ptr, c, t in zip(self._ptr, child, tau):
             set_torque(ptr, t - tau[c] if c >= 0 else t)
@@ -515,12 +597,15 @@ class Plant:
             if not acc[2] or fx * nx + fy * ny <= 0.0:
                 contact = False
         if self._dynamic:
-            q = self._q_full
-            q[:self.n_robot] = theta
-            self._dynamic_wrenches(q, theta_dot, [(w1 - w0) / dt for w1, w0 in zip(state[1], theta_dot)],
-                                   tau, wrench)
+            self._dynamic_wrenches(theta, theta_dot, state[1], tau, wrench)
         self.in_contact = contact
 
+
+_CHIPMUNK_STEP = (() if _cp is None else
+                  tuple(int(_ffi.cast("uintptr_t", _ffi.addressof(_cp, name)))
+                        for name in ("cpBodySetTorque", "cpSpaceStep", "cpBodyGetAngle", "cpBodyGetAngularVelocity",
+                                     "cpBodyEachArbiter", "cpArbiterTotalImpulse", "cpArbiterGetShapes")))
+"""The addresses of the chipmunk functions the compiled plant step calls (pymunk's own library)."""
 
 _CONTACT_LOST = ("contact lost: the force sensor reads no contact; until it does, the controller holds "
                  "every joint on its reference (the paper assumes the contact holds)")
