@@ -4,6 +4,8 @@ share and what may not; the one case a move does not carry (a contact broken in 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -11,24 +13,33 @@ from hybridviz.sim import batch, compiled, shared_space
 from hybridviz.mechanism import Mechanism
 from hybridviz.scene import load_scene
 from hybridviz.sim.shared_space import SharedSpace, can_share
+from hybridviz.sim.control import Controller
 from hybridviz.sim.plant import Plant, Simulation
+
+SCENES = Path(__file__).parent / "scenes"
 
 
 @pytest.fixture(autouse=True, params=["compiled sensors", "python sensors"])
 def sensors(request, monkeypatch):
-    """Every test twice: the shared spaces' contact sensors read by the compiled loop
-    (``_lockstep.surface_sensors``, which must have been built) and by the plants' Python callbacks."""
+    """Every test twice: the shared spaces' contact sensors and the plants' own steps compiled
+    (``_lockstep.surface_sensors``, ``_plant``, which must have been built), and by the plants' Python
+    callbacks, cffi calls and Pinocchio."""
     if request.param == "python sensors":
         monkeypatch.setattr(compiled, "lockstep", None)
+        monkeypatch.setattr(compiled, "plant", None)
     else:
         assert compiled.lockstep is not None, "hybridviz.sim._lockstep is not built: pip install -e . with a C compiler"
+        assert compiled.plant is not None, "hybridviz.sim._plant is not built: pip install -e . with a C compiler"
     return request.param
 
 
 def _plants(n: int, scene_name: str = "jig_hand") -> list[Plant]:
     scene = load_scene(scene_name)
     mechanism = Mechanism(scene)
-    return [Plant(scene, mechanism) for _ in range(n)]
+    plants = [Plant(scene, mechanism) for _ in range(n)]
+    for plant in plants:
+        plant._mechanism_for_tests = mechanism
+    return plants
 
 
 def _state(plant: Plant) -> list:
@@ -47,12 +58,49 @@ def _torques(rng, step: int, B: int, nr: int) -> np.ndarray:
     return tau * 0.2 if step % 200 < 100 else tau
 
 
-def test_the_jig_hand_can_share_and_the_others_cannot():
-    """The jig hand (one surface contact) shares; the peg and the grasp read their wrench from inverse
-    dynamics (the per-plant Pinocchio step), so they step in their own spaces."""
+def test_which_plants_can_share():
+    """The jig hand (one surface contact) shares, and so do the peg and the grasp (constraints only,
+    their wrench read from the robots' inverse dynamics over the shared step); a surface with a hole
+    (two contacts, one with an arbiter) steps in its own space."""
     assert can_share(_plants(1)[0])
-    assert not can_share(_plants(1, "peg_in_hole")[0])
-    assert not can_share(_plants(1, "two_robot_grasp")[0])
+    assert can_share(_plants(1, "peg_in_hole")[0])
+    assert can_share(_plants(1, "two_robot_grasp")[0])
+    assert can_share(_plants(1, str(SCENES / "two_robots_3_2.toml"))[0])
+    assert not can_share(_plants(1, str(SCENES / "braced_peg.toml"))[0])
+    peg, grasp = _plants(1, "peg_in_hole")[0], _plants(1, "two_robot_grasp")[0]
+    assert not SharedSpace(peg).accepts(grasp) and not SharedSpace(peg).accepts(_plants(1)[0])
+
+
+@pytest.mark.parametrize("scene_name", ["peg_in_hole", "two_robot_grasp", str(SCENES / "two_robots_3_2.toml"),
+                                        str(SCENES / "arm4_hole.toml")])
+def test_hole_and_grasp_plants_share_bit_for_bit(scene_name, sensors):
+    """Five pegs (or grasps) under their controller's torques and random kicks, moved in and out of one
+    shared space every few steps, against five each in its own space: the same state and wrench to the
+    bit (the inverse-dynamics sensor of all the members in one compiled call, or each member's)."""
+    B, steps = 5, 400
+    alone, shared = _plants(B, scene_name), _plants(B, scene_name)
+    nr = alone[0].n_robot
+    controllers = [Controller(alone[0]._mechanism_for_tests, "west_asada") for _ in range(B)]
+    space = SharedSpace(shared[0])
+    space.bind(shared[:3])
+    rng = np.random.default_rng(11)
+    for step in range(steps):
+        tau = np.array([c.step_values(step * p.dt, *p.read_state(), list(p._wrench), p.in_contact)[0][:nr]
+                        for c, p in zip(controllers, alone)]) + rng.normal(0.0, 0.5, (B, nr))
+        for i, plant in enumerate(alone):
+            _step_alone(plant, tau[i])
+        members = [shared.index(p) for p in space.plants]
+        if members:
+            space.step(tau[members])
+        for i, plant in enumerate(shared):
+            if plant._host is None:
+                _step_alone(plant, tau[i])
+        space.sync()
+        assert [_state(p) for p in shared] == [_state(p) for p in alone], f"step {step}"
+        if step % 5 == 0:
+            plant = shared[rng.integers(B)]
+            space.release(plant) if plant._host is space else space.admit(plant)
+    assert (space._rows is not None) == (sensors == "compiled sensors")
 
 
 def test_shared_plants_step_bit_for_bit_as_each_alone(sensors):

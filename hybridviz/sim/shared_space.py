@@ -8,6 +8,8 @@ private cffi layer (pymunk is pinned).
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 import pymunk
 from pymunk._chipmunk_cffi import ffi, lib
@@ -25,10 +27,12 @@ _ARBITER_FIELDS = ("e", "u", "surface_vr", "count", "n", "swapped", "state", "pr
 
 
 def can_share(plant) -> bool:
-    """Whether `plant` can step in a shared space bit for bit: the lean step, at most one contact
-    that can touch (one arbiter), and no sensor that needs the plant's inverse dynamics."""
-    return (plant._lean and plant.shareable and len(plant.sensors) <= 1
-            and all(s[0] == "surface" for s in plant.sensors))
+    """Whether `plant` can step in a shared space bit for bit: the lean step, and either one surface
+    contact alone (one arbiter, read by the shared space's surface sensor) or only holes and grasps
+    (constraints, no shapes: a plant's constraints touch only its own bodies, so another plant's in the
+    solver's loop change nothing), whose inverse-dynamics sensor reads the state the shared step leaves."""
+    kinds = [s[0] for s in plant.sensors]
+    return plant._lean and plant.shareable and (kinds == ["surface"] or "surface" not in kinds)
 
 
 def space_signature(space: pymunk.Space) -> tuple:
@@ -75,6 +79,13 @@ class SharedSpace:
         lib.cpSpaceSetCurrentTimeStep(space._space, self.dt)
         self.nr = template.n_robot
         self.k3 = 3 * len(template.sensors)
+        self._layout_of = (tuple(s[0] for s in template.sensors), tuple(template.parent), tuple(template.base_angle))
+        self.surface = any(s[0] == "surface" for s in template.sensors)
+        self.dynamic = bool(template._dynamic)  # holes and grasps: the inverse-dynamics sensor
+        # Their sensor, compiled (one structure for every member: accepts), or each member's reference.
+        self._structure = template._structure
+        self._rows = (None if template._compiled is None or compiled.plant is None
+                      else partial(compiled.plant.rows, template._compiled))
         self.plants: list = []  # in the lock-step's row order
         self._blocks: list = []  # in the order of their constraints in chipmunk's array
         self._bits: dict[int, int] = {}  # id(plant) -> its category bit
@@ -84,7 +95,9 @@ class SharedSpace:
 
     def accepts(self, plant) -> bool:
         return (can_share(plant) and plant.dt == self.dt and plant.n_robot == self.nr
-                and 3 * len(plant.sensors) == self.k3 and space_signature(plant.space) == self.signature)
+                and 3 * len(plant.sensors) == self.k3 and space_signature(plant.space) == self.signature
+                and (tuple(s[0] for s in plant.sensors), tuple(plant.parent), tuple(plant.base_angle)) == self._layout_of
+                and (not self.dynamic or plant._structure == self._structure))
 
     # ----------------------------------------------------------------------------- membership
     def bind(self, plants: list) -> list:
@@ -198,7 +211,7 @@ class SharedSpace:
         pointers, whether the foot is the body's only shape, the surface normals), or None: the Python
         callbacks read them (no compiled loops, or no contact)."""
         kernel = compiled.lockstep
-        if kernel is None or not self.k3:
+        if kernel is None or not self.surface:
             return None
         data = [s[0][2] for s in sensors]  # (body, callback, acc, nx, ny, foot, single) each
         pointers = np.array([[int(ffi.cast("uintptr_t", d[0])), int(ffi.cast("uintptr_t", d[5]))] for d in data],
@@ -212,7 +225,8 @@ class SharedSpace:
 
         The same numbers as each member's ``Plant.step_values``: each body gets its net joint torque
         ``tau_i - tau_child``, a joint angle is the body's angle less its parent's (the base angle at a
-        base), and the wrench and contact flag come from the foot's arbiters.
+        base), and the wrench and contact flag come from the foot's arbiters, or the holes' and grasps'
+        wrenches from the robots' inverse dynamics over the step (the state before it is ``raw``'s).
         """
         checked = self._layout is not None
         if not checked:
@@ -235,7 +249,7 @@ class SharedSpace:
         if fast is not None:  # the same sums, compiled (hybridviz/sim/_lockstep.c)
             read, bodies_at, feet, single, normals = fast
             read(bodies_at, feet, single, normals, raw, H, 2 * nr, raw.shape[1], self.dt, *_CHIPMUNK)
-        elif self.k3:
+        elif self.surface:
             dt, each, null, readings = self.dt, lib.cpBodyEachArbiter, ffi.NULL, []
             for ((_, _, (body, callback, acc, nx, ny, _, _)),) in sensors:
                 acc[0] = acc[1] = 0.0
@@ -246,9 +260,26 @@ class SharedSpace:
                 readings.append((-fx, -fy, 0.0, bool(acc[2]) and fx * nx + fy * ny > 0.0))
             raw[:, 2 * nr:] = readings
         else:
+            raw[:, 2 * nr:] = 0.0
             raw[:, -1] = 1.0
+        if self.dynamic:
+            self._dynamic_sensors(raw, tau)
         self.raw = raw
         return raw
+
+    def _dynamic_sensors(self, raw: np.ndarray, tau: np.ndarray) -> None:
+        """The members' hole and grasp wrenches into `raw` (the state after the step; ``self.raw`` the
+        state before it): one compiled call for all, each member's reference where it is refused."""
+        nr, H = self.nr, len(self.plants)
+        tau = np.ascontiguousarray(tau, dtype=float)
+        solved = np.zeros(H, dtype=bool)
+        if self._rows is not None:
+            self._rows(self.raw, raw, tau, solved, H, raw.shape[1], self.dt)
+        for i in np.flatnonzero(~solved).tolist():
+            before, row = self.raw[i].tolist(), raw[i].tolist()
+            wrench = row[2 * nr:-1]
+            self.plants[i]._reference_wrenches(before[:nr], before[nr:2 * nr], row[nr:2 * nr], tau[i].tolist(), wrench)
+            raw[i, 2 * nr:-1] = wrench
 
     def sync(self) -> None:
         """Write the members' state, wrench and contact flag (``raw``) into the plants."""
