@@ -247,3 +247,22 @@ def test_a_hosted_plant_stepped_on_its_own_leaves_and_no_other_moves(monkeypatch
     assert np.allclose(_state(sims[0]._plant), _state(twins[0]._plant), rtol=0, atol=1e-9)
     sims[2].reset()  # a reset plant leaves too (a new plant takes its place)
     assert len(host.plants) == 3
+
+
+def test_a_member_whose_state_is_not_finite_loses_only_its_own_reading():
+    """Three grasps in one space, one of them blown up (its state not finite, where the reference solve
+    raises): the step goes on, the others read what they read alone and the broken one a wrench that
+    is not finite (its lock-step guard then takes it out, and its own step says it diverged)."""
+    alone, shared = _plants(2, "two_robot_grasp"), _plants(3, "two_robot_grasp")
+    nr = alone[0].n_robot
+    shared[1].set_state(np.full(nr, np.nan), np.full(nr, np.nan))
+    space = SharedSpace(shared[0])
+    space.bind(shared)
+    tau = np.full((3, nr), 0.5)
+    for _ in range(3):
+        for plant in alone:
+            _step_alone(plant, tau[0])
+        space.step(tau)
+        space.sync()
+    assert [_state(shared[0]), _state(shared[2])] == [_state(p) for p in alone]
+    assert not np.any(np.isfinite(shared[1]._wrench))

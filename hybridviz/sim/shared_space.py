@@ -8,6 +8,7 @@ private cffi layer (pymunk is pinned).
 
 from __future__ import annotations
 
+import math
 from functools import partial
 
 import numpy as np
@@ -276,9 +277,13 @@ class SharedSpace:
         if self._rows is not None:
             self._rows(self.raw, raw, tau, solved, H, raw.shape[1], self.dt)
         for i in np.flatnonzero(~solved).tolist():
-            before, row = self.raw[i].tolist(), raw[i].tolist()
+            plant, before, row = self.plants[i], self.raw[i].tolist(), raw[i].tolist()
             wrench = row[2 * nr:-1]
-            self.plants[i]._reference_wrenches(before[:nr], before[nr:2 * nr], row[nr:2 * nr], tau[i].tolist(), wrench)
+            try:
+                plant._reference_wrenches(before[:nr], before[nr:2 * nr], row[nr:2 * nr], tau[i].tolist(), wrench)
+            except np.linalg.LinAlgError:  # a state past saving (not finite): this member's reading only is lost
+                for ci in plant._dynamic:
+                    wrench[3 * ci:3 * ci + 3] = [math.nan] * 3
             raw[i, 2 * nr:-1] = wrench
 
     def sync(self) -> None:
