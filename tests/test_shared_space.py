@@ -60,19 +60,19 @@ def _torques(rng, step: int, B: int, nr: int) -> np.ndarray:
 
 def test_which_plants_can_share():
     """The jig hand (one surface contact) shares, and so do the peg and the grasp (constraints only,
-    their wrench read from the robots' inverse dynamics over the shared step); a surface with a hole
-    (two contacts, one with an arbiter) steps in its own space."""
+    their wrench read from the robots' inverse dynamics over the shared step) and a foot braced on a
+    table holding a peg (one arbiter); a space takes only plants of its own structure."""
     assert can_share(_plants(1)[0])
     assert can_share(_plants(1, "peg_in_hole")[0])
     assert can_share(_plants(1, "two_robot_grasp")[0])
     assert can_share(_plants(1, str(SCENES / "two_robots_3_2.toml"))[0])
-    assert not can_share(_plants(1, str(SCENES / "braced_peg.toml"))[0])
+    assert can_share(_plants(1, str(SCENES / "braced_peg.toml"))[0])
     peg, grasp = _plants(1, "peg_in_hole")[0], _plants(1, "two_robot_grasp")[0]
     assert not SharedSpace(peg).accepts(grasp) and not SharedSpace(peg).accepts(_plants(1)[0])
 
 
 @pytest.mark.parametrize("scene_name", ["peg_in_hole", "two_robot_grasp", str(SCENES / "two_robots_3_2.toml"),
-                                        str(SCENES / "arm4_hole.toml")])
+                                        str(SCENES / "arm4_hole.toml"), str(SCENES / "braced_peg.toml")])
 def test_hole_and_grasp_plants_share_bit_for_bit(scene_name, sensors):
     """Five pegs (or grasps) under their controller's torques and random kicks, moved in and out of one
     shared space every few steps, against five each in its own space: the same state and wrench to the
@@ -99,8 +99,12 @@ def test_hole_and_grasp_plants_share_bit_for_bit(scene_name, sensors):
         assert [_state(p) for p in shared] == [_state(p) for p in alone], f"step {step}"
         if step % 5 == 0:
             plant = shared[rng.integers(B)]
-            space.release(plant) if plant._host is space else space.admit(plant)
+            if plant._host is space:
+                space.release(plant)
+            elif not shared_space._recently_broken(plant):
+                space.admit(plant)
     assert (space._rows is not None) == (sensors == "compiled sensors")
+    assert all(p.in_contact for p in alone), "the contacts hold (the foot, if any, is on its table)"
 
 
 def test_shared_plants_step_bit_for_bit_as_each_alone(sensors):

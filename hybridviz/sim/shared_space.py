@@ -28,12 +28,11 @@ _ARBITER_FIELDS = ("e", "u", "surface_vr", "count", "n", "swapped", "state", "pr
 
 
 def can_share(plant) -> bool:
-    """Whether `plant` can step in a shared space bit for bit: the lean step, and either one surface
-    contact alone (one arbiter, read by the shared space's surface sensor) or only holes and grasps
-    (constraints, no shapes: a plant's constraints touch only its own bodies, so another plant's in the
-    solver's loop change nothing), whose inverse-dynamics sensor reads the state the shared step leaves."""
-    kinds = [s[0] for s in plant.sensors]
-    return plant._lean and plant.shareable and (kinds == ["surface"] or "surface" not in kinds)
+    """Whether `plant` can step in a shared space bit for bit: the lean step and at most one contact
+    that can touch (one arbiter: a plant's arbiter is solved before its constraints whatever the other
+    plants'), with any number of holes and grasps (constraints that touch only the plant's own bodies),
+    whose inverse-dynamics sensor reads the state the shared step leaves."""
+    return plant._lean and plant.shareable and [s[0] for s in plant.sensors].count("surface") <= 1
 
 
 def space_signature(space: pymunk.Space) -> tuple:
@@ -82,6 +81,7 @@ class SharedSpace:
         self.k3 = 3 * len(template.sensors)
         self._layout_of = (tuple(s[0] for s in template.sensors), tuple(template.parent), tuple(template.base_angle))
         self.surface = any(s[0] == "surface" for s in template.sensors)
+        self.surface_at = next((ci for ci, s in enumerate(template.sensors) if s[0] == "surface"), 0)  # its contact
         self.dynamic = bool(template._dynamic)  # holes and grasps: the inverse-dynamics sensor
         # Their sensor, compiled (one structure for every member: accepts), or each member's reference.
         self._structure = template._structure
@@ -247,9 +247,16 @@ class SharedSpace:
         joints = (bodies[where] - bodies[less]).reshape(H, nr, 2)
         raw = np.empty_like(self.raw)
         raw[:, :2 * nr] = joints.transpose(0, 2, 1).reshape(H, 2 * nr)  # theta, then theta_dot
+        if self.surface and self.k3 > 3:  # with holes or grasps: their entries are written below
+            raw[:, 2 * nr:-1] = 0.0
+        # The surface's (f_x, f_y, m) and the contact flag: written in place where they are the row's end.
+        c0, alone = 2 * nr + 3 * self.surface_at, self.k3 == 3
         if fast is not None:  # the same sums, compiled (hybridviz/sim/_lockstep.c)
             read, bodies_at, feet, single, normals = fast
-            read(bodies_at, feet, single, normals, raw, H, 2 * nr, raw.shape[1], self.dt, *_CHIPMUNK)
+            out = raw if alone else np.empty((H, 4))
+            read(bodies_at, feet, single, normals, out, H, c0 if alone else 0, out.shape[1], self.dt, *_CHIPMUNK)
+            if not alone:
+                raw[:, c0:c0 + 3], raw[:, -1] = out[:, :3], out[:, 3]
         elif self.surface:
             dt, each, null, readings = self.dt, lib.cpBodyEachArbiter, ffi.NULL, []
             for ((_, _, (body, callback, acc, nx, ny, _, _)),) in sensors:
@@ -259,7 +266,11 @@ class SharedSpace:
                 fx, fy = acc[0] / dt, acc[1] / dt
                 # The moment about the foot is ignored, as in Plant.step_values.
                 readings.append((-fx, -fy, 0.0, bool(acc[2]) and fx * nx + fy * ny > 0.0))
-            raw[:, 2 * nr:] = readings
+            if alone:
+                raw[:, 2 * nr:] = readings
+            else:
+                readings = np.array(readings, dtype=float).reshape(H, 4)
+                raw[:, c0:c0 + 3], raw[:, -1] = readings[:, :3], readings[:, 3]
         else:
             raw[:, 2 * nr:] = 0.0
             raw[:, -1] = 1.0
