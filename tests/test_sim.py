@@ -157,8 +157,9 @@ def test_a_pickled_record_is_the_record(scene_name):
 
 @pytest.mark.parametrize("scene_name", ["jig_hand", "peg_in_hole", "two_robot_grasp"])
 def test_lean_plant_step_matches_plant_step(scene_name):
-    """Plant.step_values (direct chipmunk calls, cffi arbiter walk, float sensors) against Plant.step:
-    the same torques give the same states (bit for bit: the same chipmunk inputs) and wrenches."""
+    """Plant.step_values (one compiled call: chipmunk's functions, the arbiter walk, the closed-form
+    inverse-dynamics sensor) against Plant.step (pymunk's API, the same sensor): the same torques give
+    the same states and wrenches, bit for bit (the same chipmunk inputs, the same sensor arithmetic)."""
     scene = load_scene(scene_name)
     mechanism = Mechanism(scene)
     plants = Plant(scene, mechanism), Plant(scene, mechanism)
@@ -176,10 +177,8 @@ def test_lean_plant_step_matches_plant_step(scene_name):
         a, b = lean.joint_state(), reference.joint_state()
         assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]), f"states differ at step {i}"
         assert lean.read_state() == (a[0].tolist(), a[1].tolist()), "the cached state is the plant's"
-        assert np.allclose(lean.wrench, reference.wrench, rtol=1e-9, atol=1e-9), (lean.wrench, reference.wrench)
+        assert np.array_equal(lean.wrench, reference.wrench), (lean.wrench, reference.wrench)
         assert lean.in_contact == reference.in_contact
-    if scene_name == "jig_hand":
-        assert np.array_equal(lean.wrench, reference.wrench), "the surface sensor reads the same impulses"
 
 
 @pytest.mark.parametrize("fast", [True, False])

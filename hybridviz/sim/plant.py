@@ -560,7 +560,9 @@ class Plant:
         """:meth:`step` on floats: tau (n_robot,) list, theta and theta_dot the state before the step.
 
         Each body gets its net joint torque ``tau_i - tau_child`` in one call (the same numbers as
-        ``+=`` in :meth:`step`, which starts from the zero torque pymunk leaves after every step).
+        ``+=`` in :meth:`step`, which starts from the zero torque pymunk leaves after every step). Where
+        ``hybridviz/sim/_plant.c`` is built the whole step is one compiled call (torques, chipmunk's
+        step, the state, every sensor); else chipmunk through cffi and the Pinocchio sensor.
         """
         if self._host is not None:  # _leave_host, inline: this is the loose plants' hot path
             self._host.release(self)
