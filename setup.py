@@ -1,8 +1,9 @@
-"""The compiled part of hybridviz (the rest is in pyproject.toml): the lock-step's inner loops
+"""The compiled part of hybridviz (the rest is in pyproject.toml): the lock-step's whole controller step
 and the plant's step.
 
-Optional: where it cannot be built (no C compiler), hybridviz runs the same arithmetic in numpy
-(hybridviz.sim.compiled), and ``python app.py bench`` says which one it measured.
+Optional: where it cannot be built (no C compiler), every simulation takes the reference controller's
+step by itself and the plant steps through pymunk's cffi calls and Pinocchio (hybridviz.sim.compiled),
+and ``python app.py bench`` says which one it measured.
 """
 
 from setuptools import Extension, setup
