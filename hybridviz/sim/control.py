@@ -536,3 +536,13 @@ class Controller:
             force_target=f_target,
             closure_residual=residual, saturated=saturated,
         )
+
+    def step_values(self, t: float, theta: list, theta_dot: list, f_measured: list, in_contact: bool):
+        """:meth:`update` on lists: (tau, q, qd, ee_x, ee_y, ee_angle, ee_target, essential_error,
+        force_target, closure_residual, saturated), lists of floats but for the floats and the tuple of
+        names. theta, theta_dot: (n_robot,); f_measured: (3k,)."""
+        out = self._update_reference(t, np.array(theta, dtype=float), np.array(theta_dot, dtype=float),
+                                     np.array(f_measured, dtype=float), in_contact)
+        return (out.tau.tolist(), out.q.tolist(), out.qd.tolist(), float(out.ee_position[0]),
+                float(out.ee_position[1]), out.ee_angle, out.ee_target.tolist(), out.essential_error.tolist(),
+                out.force_target.tolist(), out.closure_residual.tolist(), out.saturated)
