@@ -556,10 +556,9 @@ class _Worker:
         except Exception as exc:  # noqa: BLE001 - the caller gets the reason
             slot = self.pending.pop(message[2], None)
             if slot is not None:
-                slot[1], slot[2] = False, HybridvizError(
+                _settle(slot, False, HybridvizError(
                     f"cannot send {message[0]!r} to the simulation process ({type(exc).__name__}: {exc}); "
-                    "pass plain values (numbers, settings, scenes)")
-                slot[0].set()
+                    "pass plain values (numbers, settings, scenes)"))
             return False
 
     def _read(self) -> None:
@@ -575,8 +574,7 @@ class _Worker:
                 if kind == "reply":
                     slot = self.pending.pop(req, None)
                     if slot is not None:
-                        slot[1], slot[2] = ok, value
-                        slot[0].set()
+                        _settle(slot, ok, value)
                     continue
                 sim = self.sims.get(sim_id)
                 if sim is not None:
@@ -590,8 +588,7 @@ class _Worker:
         self.proc.join(timeout=1.0)
         reason = self.lost_reason()
         for slot in list(self.pending.values()):
-            slot[1], slot[2] = False, SimulationLostError(reason)
-            slot[0].set()
+            _settle(slot, False, SimulationLostError(reason))
         self.pending.clear()
         for sim in list(self.sims.values()):
             sim._event("lost", False, reason)
@@ -689,14 +686,38 @@ class SimPool:
         return total
 
     def create(self, scene, mode: str = "west_asada", settings=None, record_seconds: float = 2.0,
-               on_event=None) -> "RemoteSimulation":
-        """Make a simulation of `scene` in a worker; `on_event(kind, value)` gets its frames and troubles."""
+               on_event=None, on_created=None) -> "RemoteSimulation":
+        """Make a simulation of `scene` in a worker; `on_event(kind, value)` gets its frames and troubles.
+
+        Without `on_created`, wait for the worker to make it (and raise what it raised). With it,
+        return at once: the handle reads t = 0, `mode` and `settings` (the scene's by default) and
+        takes requests, which the worker serves after the creation; ``on_created(error)`` is called
+        on the reader thread once the worker answered (error None, or why there is no simulation:
+        the handle is then closed), as :meth:`RemoteSimulation.ask`'s `on_done`.
+        """
         with self._lock:  # picked and registered at once, so concurrent tabs see each other's choice
             worker = self._pick(scene)
             sim = RemoteSimulation(worker, next(self._ids), scene, on_event)
             worker.sims[sim.sim_id] = sim
+        args = (scene, mode, settings, record_seconds)
+        if on_created is None:
+            try:
+                sim._adopt(sim._call("create", args))
+            except BaseException:
+                worker.sims.pop(sim.sim_id, None)
+                raise
+            return sim
+        from hybridviz.analysis import Settings
+
+        sim.mode, sim.settings = mode, settings if settings is not None else Settings.from_scene(scene)
+
+        def created(error) -> None:
+            if error is not None:
+                sim.close()
+            on_created(error)
+
         try:
-            sim._adopt(sim._call("create", (scene, mode, settings, record_seconds)))
+            sim.ask("create", args, created)
         except BaseException:
             worker.sims.pop(sim.sim_id, None)
             raise
@@ -722,8 +743,21 @@ class SimPool:
 
 
 def _request(worker: _Worker, message, timeout: float = REQUEST_TIMEOUT):
+    """Send a request and wait for its answer (raise what the worker raised)."""
+    slot = _send_request(worker, message, None)
+    if not slot[0].wait(timeout):
+        worker.pending.pop(req, None)
+        raise SimulationLostError(f"the simulation process did not answer within {timeout:g} s")
+    if not slot[1]:
+        raise slot[2]
+    return slot[2]
+
+
+def _send_request(worker: _Worker, message, on_reply) -> list:
+    """Queue a request; return its slot [answered, ok, value, on_reply]. `on_reply(ok, value)`, if
+    given, is called on the reader thread once it is answered (or fails: a dead worker)."""
     req = next(_REQUESTS)
-    slot = [threading.Event(), False, None]
+    slot = [threading.Event(), False, None, on_reply]
     worker.pending[req] = slot
     op, sim_id, _, args = message
     try:
@@ -731,12 +765,21 @@ def _request(worker: _Worker, message, timeout: float = REQUEST_TIMEOUT):
     except SimulationLostError:
         worker.pending.pop(req, None)
         raise
-    if not slot[0].wait(timeout):
-        worker.pending.pop(req, None)
-        raise SimulationLostError(f"the simulation process did not answer within {timeout:g} s")
-    if not slot[1]:
-        raise slot[2]
-    return slot[2]
+    return slot
+
+
+def _settle(slot: list, ok: bool, value) -> None:
+    """Answer a request's slot: wake its waiter, call its callback (whose failure is printed, never
+    raised into the reader thread, which must go on reading)."""
+    slot[1], slot[2] = ok, value
+    slot[0].set()
+    if slot[3] is not None:
+        try:
+            slot[3](ok, value)
+        except Exception:  # noqa: BLE001 - the reader thread serves every simulation of its worker
+            import traceback
+
+            traceback.print_exc()
 
 
 _REQUESTS = itertools.count(1)
@@ -753,14 +796,23 @@ class RemoteSimulation:
         self.info: dict | None = None  # pacing of the current run (from the last frame)
         self.lost: str | None = None  # why the worker is gone, once it is
         self.closed = False
-        self._discard = False  # frames sent before a reset are not drawn
+        self.on_wait = None  # on_wait(op, seconds) after each round trip that waited (the server's checks)
+        self.unanswered = 0  # requests sent by ask() and not answered yet
+        self._counts = threading.Lock()  # for unanswered and _resets (the sender's thread and the reader's)
+        self._resets = 0  # resets sent and not answered yet: the frames streamed meanwhile are from before them
 
     def _call(self, op: str, args=()):
+        """A round trip: send `op` and wait for the answer (``on_wait(op, seconds)`` is told how long)."""
         if self.lost is not None:
             raise SimulationLostError(self.lost)
         if self.closed:
             raise HybridvizError("this simulation was closed; make a new one with SimPool.create")
-        return _request(self._worker, (op, self.sim_id, None, args))
+        start = time.perf_counter()
+        try:
+            return _request(self._worker, (op, self.sim_id, None, args))
+        finally:
+            if self.on_wait is not None:
+                self.on_wait(op, time.perf_counter() - start)
 
     def _cast(self, op: str, args=()) -> None:
         if self.lost is not None:
@@ -774,7 +826,7 @@ class RemoteSimulation:
     def _event(self, kind: str, ok: bool, value) -> None:  # the reader thread
         if kind == "frame":
             record, info = value
-            if self._discard:
+            if self._resets:
                 return
             self.t, self.last_record, self.info = record.t, record, info
         elif kind == "lost":
@@ -788,12 +840,54 @@ class RemoteSimulation:
         return self.last_record
 
     def reset(self) -> None:
-        self._discard = True
+        with self._counts:
+            self._resets += 1
         try:
             self._adopt(self._call("reset"))
         finally:
-            self._discard = False
+            with self._counts:
+                self._resets -= 1
         self.info = None
+
+    def ask(self, op: str, args=(), on_done=None) -> None:
+        """Send `op` ("step", "reset", "pause", "set_mode", "set_settings") without waiting for it.
+
+        The worker serves a simulation's requests in the order sent, so later calls see its effect.
+        When the answer comes, the reader thread adopts the state it carries (t, settings, mode,
+        record) and calls ``on_done(error)``: None, or what the worker raised (a dead worker:
+        SimulationLostError). Keep `on_done` short (hand it to another thread): it holds up the
+        frames of every simulation of the worker. After a "reset", t reads 0 and the frames streamed
+        before the reset was served are dropped.
+        """
+        if self.lost is not None:
+            raise SimulationLostError(self.lost)
+        if self.closed:
+            raise HybridvizError("this simulation was closed; make a new one with SimPool.create")
+        resetting = op == "reset"
+
+        def count(change: int) -> None:
+            with self._counts:
+                self.unanswered += change
+                if resetting:
+                    self._resets += change
+
+        def answered(ok: bool, value) -> None:
+            try:
+                if ok and isinstance(value, dict):  # a simulation's state (a closed one answers None)
+                    self._adopt(value)
+                if on_done is not None:
+                    on_done(None if ok else value)
+            finally:
+                count(-1)  # after on_done has handed the answer on
+
+        count(+1)
+        if resetting:
+            self.t, self.last_record, self.info = 0.0, None, None
+        try:
+            _send_request(self._worker, (op, self.sim_id, None, args), answered)
+        except SimulationLostError:
+            count(-1)
+            raise
 
     def set_mode(self, mode: str) -> None:
         self._adopt(self._call("set_mode", (mode,)))
