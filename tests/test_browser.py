@@ -402,6 +402,7 @@ def test_the_apps_simulations_run_in_worker_processes_and_a_crashed_worker_is_sa
         assert panel.sim.t <= wall + 0.05, "the simulation ran ahead of the wall clock"
         assert panel.sim.info["real_time_fraction"] > 0.5 and panel.frames > 10
         panel.pause()
+        wait_until(panel.answered, 10, message="the worker to pause")  # Pause does not wait for it
         t_paused = panel.sim.t
         time.sleep(0.5)
         assert panel.sim.t == t_paused

@@ -215,6 +215,9 @@ def test_the_worker_survives_any_request_and_is_restarted_if_it_dies(app):
         assert app.sim_pool.pids()[0] != pids[0]
         await watcher.set_value("Run", "Reset")  # a new simulation, on the new worker
         await watcher.read(1.0)
+        while not watched.simulation.answered():  # Reset does not wait for the new worker to make it
+            assert time.monotonic() < end + 30.0, "the new worker never made the simulation"
+            await watcher.read(0.1)
         await watcher.set_value("Run", "Play")
         await watcher.read(1.5)
         rate = await _advance(watcher, watched)

@@ -62,6 +62,8 @@ class Session:
         self._fitted_pose = None  # (position, look_at) the fit set: the view is the automatic one while it holds
         self._view_distance = None  # [m] the top view's camera distance (its zoom), as last fitted or reported
         self.drags_dropped = 0  # stale gizmo updates merged into a newer one (see _on_gizmo)
+        self.worker_waits_locked: list[tuple[str, float]] = []  # (request, seconds): round trips to the
+        # simulation's worker made holding this lock, which the drags need (none by design; the load report says)
         self._run_record = None  # the simulation's latest drawn step while it drives the arm
         self._run_offset = np.zeros(3)  # the target offset last sent to the simulation
         self._dragging = False  # the student holds the gizmo
@@ -603,8 +605,8 @@ class Session:
 
     def _on_toggle(self) -> None:
         """A checkbox or the Inverse dropdown changed: redraw under the lock, then let the
-        simulation follow (a round trip to its worker: never under the lock, where a busy worker
-        would stall this tab's drags and frames, nor on viser's callback thread: SettingsPusher)."""
+        simulation follow, off viser's callback thread (SettingsPusher; the panel sends the
+        settings to its worker and carries out the answer when it comes, never waiting for it)."""
         if self._quiet:
             return
         self._guarded(self._settings_changed)

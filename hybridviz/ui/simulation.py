@@ -46,8 +46,13 @@ class SimulationPanel:
     def __init__(self, session):
         self.session = session
         self.gui = session.gui
-        self.lock = threading.Lock()  # guards self.sim
+        # Guards self.sim; taken after the session's lock, never held across a wait for the worker:
+        # its requests are sent and their replies carried out later (_send), so no drag waits on them.
+        self.lock = threading.RLock()
         self.sim = None
+        self._epoch = 0  # simulations made (rebuilds): replies for an earlier one change nothing
+        self._resets = 0  # Resets pressed: replies sent before one change nothing (unless kept)
+        self._starting = None  # the Play or Step waiting for the worker to take the tab's settings
         self.playing = False
         self.active = False  # the arm shows the simulation (from the first step until Reset)
         self._closed = threading.Event()
@@ -89,14 +94,20 @@ class SimulationPanel:
         """Make a fresh simulation of the session's scene and plots with its series."""
         from hybridviz.sim.plant import Simulation
 
-        with self.lock:
+        with session.lock, self.lock:
             self.playing = False
             self.active = False
+            self._epoch += 1
+            self._starting = None
             self._wanted, self._refused = session.settings, None
             self._close_sim()
+            self.sim = None
+            self._clear_mail()
             try:
                 if getattr(session, "sim_pool", None) is not None:  # stepped in a worker process
-                    self.sim = session.sim_pool.create(session.scene, mode="west_asada", on_event=self._on_event)
+                    self.sim = session.sim_pool.create(session.scene, mode="west_asada", on_event=self._on_event,
+                                                       on_created=self._on_reply(self._created))
+                    self.sim.on_wait = self._waited
                 else:  # no pool: stepped by this panel's thread in the server process
                     self.sim = Simulation(session.scene, mode="west_asada")
             except HybridvizError as exc:
@@ -106,15 +117,29 @@ class SimulationPanel:
                 self._adopt_wanted()  # an impossible choice is refused (and said) at Play
             self._warned.clear()
             self._samples.clear()
-            self._clear_mail()
             self._pending_offset = None
-        self._quiet = True
-        try:
-            self.mode.value = "west_asada"
-        finally:
-            self._quiet = False
+            self._quiet = True
+            try:
+                self.mode.value = "west_asada"
+            finally:
+                self._quiet = False
+            self._rebuild_plots()
+            self._status_text(None)
+
+    def _created(self, error) -> None:
+        """The worker made the simulation, or says why it cannot (then the tab has none)."""
+        if error is None:
+            return
+        self.sim = None
+        self.session.notify("No simulation for this scene", str(error))
         self._rebuild_plots()
         self._status_text(None)
+
+    def _waited(self, op: str, seconds: float) -> None:
+        """A round trip to the worker waited `seconds`: counted when the tab's lock was held (the
+        drag path's; never, by design: the load report and the tests check it)."""
+        if self.session.lock._is_owned():  # noqa: SLF001 - RLock's own "held by this thread"
+            self.session.worker_waits_locked.append((op, seconds))
 
     def _rebuild_plots(self) -> None:
         """Replace the plots by ones with the series of the simulation's essential variables."""
@@ -178,58 +203,117 @@ class SimulationPanel:
         return [plot for plot in series if plot[1]]  # nothing essential: no plot (uPlot needs a series)
 
     # ----------------------------------------------------------------------------------- settings
-    def _adopt_wanted(self) -> str | None:
-        """Give the simulation the tab's settings if they differ; return why not (None: adopted).
-
-        Holds the panel lock (the caller's). Refused settings leave the simulation as it was.
-        """
+    def _adopt_wanted(self) -> None:
+        """Give the simulation the tab's settings if they differ, quietly (a refusal is kept in
+        ``_refused`` and said at Play). Holds the session and panel locks (the caller's)."""
         if self.sim is None or self._wanted is None or self._wanted == self.sim.settings:
             self._refused = None
-            return None
-        try:
-            self.sim.set_settings(self._wanted)
-        except HybridvizError as exc:
-            self._refused = str(exc)
-            return self._refused
-        self._refused = None
-        return None
+            return
+        wanted, before = self._wanted, _essential(self.sim.settings)
+
+        def adopted(error) -> None:
+            if wanted != self._wanted:
+                return  # a later choice is on its way
+            self._refused = None if error is None else str(error)
+            if _essential(self.sim.settings) != before:
+                self._rebuild_plots()
+            self._status_text(None if not self.active else self._last_record())
+
+        self._send("set_settings", (wanted,), adopted)
 
     def set_settings(self, settings) -> None:
         """Follow the tab's new settings (the session calls this after a checkbox or Inverse change).
 
         Before a run they are taken now, or refused at Play. During a run (playing or paused) the
         filters are rebuilt on the fly from the next step; an impossible task pauses the run instead.
-        Both are said in a notification and on the status line.
+        Both are said in a notification and on the status line once the worker has answered; the
+        request is sent without waiting for it.
         """
-        with self.lock:
+        with self.session.lock, self.lock:
             if self.sim is None:
                 return
-            before = _essential(self.sim.settings)
             self._wanted = settings
-            refused = self._adopt_wanted()
-            running, t, was_playing = self.active, self.sim.t, self.playing
-            if refused is not None and running:
-                self.playing = False
-            changed = _essential(self.sim.settings) != before
-            record = self._last_record() if running else None
-            used = self._essential_text() if running and changed else ""  # a Reset may drop self.sim after
+            if settings == self.sim.settings:
+                self._refused = None
+                self._status_text(self._last_record() if self.active else None)
+                return
+            before = _essential(self.sim.settings)
+            self._send("set_settings", (settings,), lambda error: self._settings_answered(settings, before, error))
+
+    def _settings_answered(self, settings, before: tuple, error) -> None:
+        """The worker took (error None) or refused the tab's `settings` (under both locks)."""
+        if settings != self._wanted:
+            return  # a later choice is on its way: its answer says what the run uses
+        running, t, was_playing = self.active, self.sim.t, self.playing
+        self._refused = None if error is None else str(error)
+        if error is not None and running and was_playing:  # an impossible task pauses the run
+            self.playing = False
+            self._starting = None
+            self._send("pause", (), None)
+        changed = _essential(self.sim.settings) != before
         if changed:
             self._rebuild_plots()
-        if running and refused is not None and _essential(settings) != before:
+        if running and error is not None and _essential(settings) != before:
             self.session.notify("Simulation paused" if was_playing else "Simulation keeps its task",
-                                f"t = {t:.3f} s: the new essential variables are not used. {refused}")
+                                f"t = {t:.3f} s: the new essential variables are not used. {error}")
         elif running and changed:
             self.session.notify("Simulation updated",
-                                f"From t = {t:.3f} s the controller's filters use {used}.",
+                                f"From t = {t:.3f} s the controller's filters use {self._essential_text()}.",
                                 error=False)
-        self._status_text(record)
+        self._status_text(self._last_record() if running else None)
+
+    # ------------------------------------------------------------------------- worker requests
+    def _send(self, op: str, args, then, keep: bool = False) -> None:
+        """Carry out `op` on the simulation without waiting for a worker: one stepped here at once,
+        one in a worker by a request whose reply ``then(error)`` (error: None or what the worker
+        raised) carries out later, on the drawing thread; `then` may be None. The caller holds the
+        session and panel locks, and `then` runs holding them, unless the tab has moved on
+        meanwhile (another simulation, a closed tab, or a Reset unless `keep`): then only the
+        handle's state follows.
+        """
+        sim = self.sim
+        if not self.remote:
+            try:
+                getattr(sim, op)(*args)
+            except HybridvizError as exc:
+                error = exc
+            else:
+                error = None
+            if then is not None:
+                then(error)
+            return
+        try:
+            sim.ask(op, args, self._on_reply(then, keep) if then is not None else None)
+        except HybridvizError as exc:  # the worker is gone
+            if then is not None:
+                then(exc)
+
+    def answered(self) -> bool:
+        """Whether every request to the worker has been answered and carried out (tests, tools)."""
+        with self.session.lock, self._mail_lock:  # the drawing thread carries replies out under it
+            if any(kind == "reply" for kind, _ in self._mail):
+                return False
+            return not self.remote or self.sim.unanswered == 0
+
+    def _on_reply(self, then, keep: bool = False):
+        """The reader-thread callback that hands a reply to the drawing thread, for `then` to run
+        under the session's lock if the tab is still on this simulation (and, unless `keep`, no
+        Reset came since)."""
+        since = (self._epoch, None if keep else self._resets)
+
+        def answered(error) -> None:  # the pool's reader thread: never draw or lock here
+            with self._mail_lock:
+                self._mail.append(("reply", (since, then, error)))
+            _drawer().wake(self, urgent=True)
+
+        return answered
 
     def _last_record(self):
         return self.sim.last_record if self.sim is not None else None
 
-    def _essential_text(self) -> str:
+    def _essential_text(self, sim=None) -> str:
         """Name the essential variables the controller uses (cached per settings)."""
-        settings = self.sim.settings
+        settings = (sim or self.sim).settings
         if self._essential_cache[0] is settings:
             return self._essential_cache[1]
         scene = self.session.scene  # a task-frame column by its name (hole.axis), not its numbers
@@ -270,27 +354,27 @@ class SimulationPanel:
         return self.sim is not None and hasattr(self.sim, "play")
 
     def play(self) -> None:
-        """Run with the tab's current settings; refuse (and say why) when their task is impossible."""
-        if not self._start():
-            return
-        with self.lock:
-            if self.remote:
-                try:
-                    self.sim.play(float(self.speed.value))
-                except HybridvizError as exc:
-                    self.playing = False
-                    message = str(exc)
-                else:
-                    self.playing, message = True, None
-                    self._behind_said = False
-            else:
-                self.playing, message = True, None
-        if message is not None:
-            self.session.notify("Simulation stopped", message)
-            return
+        """Run with the tab's current settings; refuse (and say why) when their task is impossible.
+
+        With settings the simulation does not have yet, the run starts when the worker has taken
+        them (a Pause or Reset meanwhile cancels it); nothing here waits for the worker.
+        """
+        self._start(self._play_now)
+
+    def _play_now(self) -> None:
+        """Run (the settings are the simulation's; under the session and panel locks)."""
         if self.remote:
+            try:
+                self.sim.play(float(self.speed.value))
+            except HybridvizError as exc:
+                self.playing = False
+                self.session.notify("Simulation stopped", str(exc))
+                return
+            self.playing = True
+            self._behind_said = False
             _drawer().wake(self)
             return
+        self.playing = True
         self._ensure_thread()
         self._wake.set()
 
@@ -302,109 +386,115 @@ class SimulationPanel:
                 except HybridvizError:
                     pass  # said by the lost-worker notification
 
-    def _start(self) -> bool:
-        """Adopt the tab's settings before running; False (notified) when there is nothing to run."""
-        with self.session.lock:
-            return self._start_locked()
-
-    def _start_locked(self) -> bool:
-        with self.lock:
+    def _start(self, go) -> None:
+        """Adopt the tab's settings, then ``go()`` under the session and panel locks: at once when
+        the simulation has them, else when the worker has taken them. A refused task is said
+        ("Simulation not started") and nothing runs; a Pause, a Reset or another start meanwhile
+        cancels `go`."""
+        with self.session.lock, self.lock:
             if self.sim is None:
-                return False
+                return
             self._wanted = self.session.settings  # the tab's choice now, its push landed or not
             lost = getattr(self.sim, "lost", None)
             if lost is not None:
                 self.playing = False
-        if lost is not None:
-            self.session.notify("Simulation stopped", lost)
-            return False
-        with self.lock:
+                self.session.notify("Simulation stopped", lost)
+                return
+            token = self._starting = object()
             before = _essential(self.sim.settings)
-            refused = self._adopt_wanted()
-            if refused is None:
-                self._activate(True)
-            else:
-                self.playing = False
-            changed = _essential(self.sim.settings) != before
-            record = self._last_record()
-        if changed:
+            if self._wanted == self.sim.settings:
+                self._started(token, before, go, None)
+                return
+            self._send("set_settings", (self._wanted,), lambda error: self._started(token, before, go, error))
+
+    def _started(self, token, before: tuple, go, error) -> None:
+        """The simulation has the tab's settings (error None) or refused them (under both locks)."""
+        if self._starting is not token:
+            return  # a Pause, a Reset or another start since
+        self._starting = None
+        self._refused = None if error is None or getattr(self.sim, "lost", None) is not None else str(error)
+        if _essential(self.sim.settings) != before:
             self._rebuild_plots()
-        if refused is not None:
-            self.session.notify("Simulation not started", refused)
-            self._status_text(record)
-            return False
-        return True
+        if error is not None:
+            self.playing = False
+            self.session.notify("Simulation not started", str(error))
+            self._status_text(self._last_record() if self.active else None)
+            return
+        self._activate(True)
+        go()
 
     def pause(self) -> None:
-        with self.lock:
+        with self.session.lock, self.lock:
             self.playing = False
-            if self.remote and self.sim.lost is None:
-                try:
-                    self.sim.pause()  # answered once the worker has stopped stepping it
-                except HybridvizError:
-                    pass  # said by the lost-worker notification
-            record = self._last_record() if self.active else None
+            self._starting = None
+            if self.remote and self.sim.lost is None:  # the arm is drawn where the worker stopped it
+                self._send("pause", (), lambda _error: self._paused())
+            else:
+                self._paused()
+
+    def _paused(self) -> None:
+        record = self._last_record() if self.active else None
         if record is not None:  # the status line's clock is throttled while playing: say where it stopped
             self._draw(record, plots=True)
 
     def step(self, n: int) -> None:
-        if not self._start():
+        self._start(lambda: self._step_now(n))
+
+    def _step_now(self, n: int) -> None:
+        self.playing = False
+        self._take_offset()
+        self._send("step", (n,), self._stepped)
+
+    def _stepped(self, error) -> None:
+        if error is not None:
+            self.session.notify("Simulation stopped", str(error))
             return
-        with self.lock:
-            self.playing = False
-            self._take_offset()
-            try:
-                record = self.sim.step(n)
-            except HybridvizError as exc:
-                record, message = None, str(exc)
-            else:
-                message = None
-        if message is not None:
-            self.session.notify("Simulation stopped", message)
-            return
-        self._draw(record, plots=True)
+        self._draw(self._last_record(), plots=True)
 
     def reset(self) -> None:
-        with self.session.lock:  # before the panel lock: _activate touches the session's ghosts
+        """Back to t = 0 with the same settings; the arm shows the kinematic state again. The
+        worker's reset is sent, not waited for: its frames from before are dropped."""
+        session = self.session
+        with session.lock:  # before the panel lock: _activate touches the session's ghosts
             if getattr(self.sim, "lost", None) is not None:  # its worker died: a new simulation
                 self._activate(False)
-                self.rebuild(self.session)
-                self.session._draw(self.session.analysis, full=False)
+                self.rebuild(session)
+                session._draw(session.analysis, full=False)
                 return
             with self.lock:
                 if self.sim is None:
                     return
                 self.playing = False
+                self._starting = None
+                self._resets += 1
                 self._activate(False)
-                try:
-                    self.sim.reset()
-                except HybridvizError as exc:
-                    message = str(exc)
-                else:
-                    message = None
                 self._warned.clear()
                 self._keep_previous()
                 self._samples.clear()
                 self._clear_mail()
                 self._pending_offset = None
-            if message is not None:
-                self.session.notify("Simulation stopped", message)
-            self.session._draw(self.session.analysis, full=False)
-        self._draw(None, plots=True)
+                self._send("reset", (), self._reset_answered)
+                session._draw(session.analysis, full=False)
+                self._draw(None, plots=True)
+
+    def _reset_answered(self, error) -> None:
+        if error is not None:
+            self.session.notify("Simulation stopped", str(error))
+        self._status_text(None)
 
     def _set_mode(self) -> None:
         if self._quiet:
             return
-        with self.lock:
+        with self.session.lock, self.lock:
             if self.sim is None:
                 return
             old = self.sim.mode
-            try:
-                self.sim.set_mode(self.mode.value)
-                return
-            except HybridvizError as exc:
-                message = str(exc)
-        self.session.notify("Mode not applied", message)
+            self._send("set_mode", (self.mode.value,), lambda error: self._mode_answered(old, error), keep=True)
+
+    def _mode_answered(self, old: str, error) -> None:
+        if error is None:
+            return
+        self.session.notify("Mode not applied", str(error))
         self._quiet = True
         try:
             self.mode.value = old
@@ -414,8 +504,8 @@ class SimulationPanel:
     def set_target_offset(self, dr) -> None:
         """Let a drag move the simulated task's target while the simulation runs.
 
-        Never waits (the server's one drag thread calls it for every tab): not for this panel's
-        lock, which a worker round trip (Play, Pause, Reset) can hold for long. A worker's
+        Never waits (the server's one drag thread calls it for every tab): not even for this
+        panel's lock, which the thread fallback holds while it steps. A worker's
         simulation takes the offset at once (its handle queues it without waiting); one stepped
         here (no workers) takes the latest at its next step.
         """
@@ -458,8 +548,8 @@ class SimulationPanel:
         """From the pool's reader thread: keep it for this panel's thread (never draw here)."""
         with self._mail_lock:
             self._mail.append((kind, value))
-            if len(self._mail) > 128:  # the page is far behind: keep the latest
-                del self._mail[:-64]
+            if len(self._mail) > 128:  # the page is far behind: keep the latest frames (and all else)
+                self._mail = [m for m in self._mail[:-64] if m[0] != "frame"] + self._mail[-64:]
         if kind == "lost":
             self.playing = False
         _drawer().wake(self, urgent=kind != "frame")
@@ -478,8 +568,9 @@ class SimulationPanel:
         self._pace = None
 
     def _drain(self, plot_interval: float = 1.0 / PLOT_HZ) -> None:
-        """Draw the latest frame the worker streamed (older ones only add plot samples), and the
-        plots if they were last drawn `plot_interval` seconds ago or more.
+        """Carry out the worker's replies (:meth:`_send`), in order, and draw the latest frame it
+        streamed (older ones only add plot samples), and the plots if they were last drawn
+        `plot_interval` seconds ago or more.
 
         Called by the drawing thread (:class:`_Drawer`) with the session's lock held.
         """
@@ -494,6 +585,12 @@ class SimulationPanel:
         for kind, value in mail:
             if kind == "frame":
                 self._pace = value[1]
+            elif kind == "reply":
+                (epoch, resets), then, error = value
+                with self.lock:
+                    if (epoch == self._epoch and resets in (None, self._resets) and self.sim is not None
+                            and not self._closed.is_set()):
+                        then(error)
             elif kind in ("stopped", "lost"):
                 self.playing = False
                 self.session.notify("Simulation stopped", str(value))
@@ -543,6 +640,7 @@ class SimulationPanel:
         self._closed.set()
         self._wake.set()
         with self.lock:
+            self._starting = None
             self._close_sim()
         self._clear_mail()
 
@@ -632,12 +730,13 @@ class SimulationPanel:
 
     def _status_text(self, record, throttle: bool = False) -> None:
         """Say the simulation's state; with `throttle` (a streamed frame), the clock alone is
-        refreshed at most STATUS_HZ times a second, any other change at once."""
+        refreshed at most STATUS_HZ times a second, any other change at once. Under the session's
+        lock (a rebuild replaces the simulation under it)."""
         sim = self.sim
         essential = ""
         if sim is not None:
             essential = (f'<p class="hv-note" data-sim-essential>Controller: '
-                         f'{html.escape(self._essential_text())}.</p>')
+                         f'{html.escape(self._essential_text(sim))}.</p>')
         if self._refused is not None:
             essential += (f'<p class="hv-badge bad" data-sim-refused>Your essential variables are not used: '
                           f'{html.escape(self._refused)}</p>')
