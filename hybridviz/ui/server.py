@@ -125,8 +125,10 @@ class App:
             thread.start()
         self._session_options = {"scenes": self.scenes}
         from hybridviz.ui import guard
+        from hybridviz.ui.workers import thread_safe_wakeups
 
         guard.install_server(self.server)
+        thread_safe_wakeups(self.server._websock_server._broadcast_buffer)  # noqa: SLF001 - viser's own buffer
         self.server._websock_server.on_client_connect(self._guard_connection)
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
@@ -146,8 +148,10 @@ class App:
         return f"http://{self.host}:{self.port}/"
 
     async def _guard_connection(self, conn) -> None:
-        """A new websocket (before its first message is served): check what it sends (``guard``)."""
+        """A new websocket (before its first message is served): check what it sends (``guard``);
+        our threads may wake its sender (``thread_safe_wakeups``)."""
         from hybridviz.ui import guard
+        from hybridviz.ui.workers import thread_safe_wakeups
 
         def notify(title: str, body: str) -> None:
             client = self.server.get_clients().get(conn.client_id)
@@ -155,6 +159,7 @@ class App:
                 client.add_notification(title, body, auto_close_seconds=8.0, color="red")
 
         guard.install(conn, notify)
+        thread_safe_wakeups(conn.get_message_buffer())
 
     async def _connect(self, client) -> None:
         """On the event loop, in order with :meth:`_disconnect`: the session is built on a thread

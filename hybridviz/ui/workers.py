@@ -4,6 +4,7 @@ choices to its simulation (docs/design.md, "The browser app")."""
 
 from __future__ import annotations
 
+import asyncio
 import threading
 import time
 import traceback
@@ -154,12 +155,12 @@ class MotionQueue:
 class SettingsPusher:
     """Hands each tab's new essential variables to its simulation off viser's callback threads.
 
-    A simulation in a worker process takes new settings in a round trip that waits for the worker's
-    next frame: tens of ms, seconds when the worker is behind. On viser's pool of 32 callback
-    threads, a class ticking its toggles at once can then hold every thread, and all tabs' toggles
-    and buttons queue behind them. Here a tab's push waits in line instead, at most one per tab (it
-    reads the tab's settings when it runs, so later changes merge into it), and a tab's pushes run in
-    order. Play and Step adopt the tab's current settings themselves, pushed or not.
+    A push sends the settings to the worker and returns (the panel carries out the answer when it
+    comes, ``SimulationPanel.set_settings``); it once waited for the worker's answer, seconds when
+    the worker was behind, and on viser's 32 callback threads a class ticking its toggles at once
+    held every thread. A tab's push waits in line, at most one per tab (it reads the tab's settings
+    when it runs, so later changes merge into it), and a tab's pushes run in order. Play and Step
+    adopt the tab's current settings themselves, pushed or not.
     """
 
     def __init__(self, threads: int = 4):
@@ -219,3 +220,46 @@ drag_queue = one_per_server(DragQueue)
 """The server's drag thread (started on first use)."""
 motion_queue = one_per_server(MotionQueue)
 """The server's motion thread (started on first use)."""
+
+
+class _LoopEvent(asyncio.Event):
+    """An asyncio.Event that is set on its own event loop, whichever thread calls ``set``.
+
+    viser 1.1.1's message buffer sets its ``message_event`` in ``push`` on the pushing thread, and
+    ``asyncio.Event.set`` walks the event's waiters (a deque) that the loop adds to and removes
+    from: our threads (drags, the drawing thread, the settings pushers) push all the time, and under a
+    class's load one did so while the loop changed the deque ("deque mutated during iteration",
+    raised into our drawing, cutting a Reset short). Off its loop, ``set`` here is scheduled on the
+    loop instead; viser wakes the loop the same way right after (or at the end of an atomic block).
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop):
+        super().__init__()
+        self._home = loop
+
+    def set(self) -> None:
+        try:
+            running = asyncio.get_running_loop()
+        except RuntimeError:
+            running = None
+        if running is self._home:
+            super().set()
+            return
+        try:
+            self._home.call_soon_threadsafe(super().set)
+        except RuntimeError:  # the loop is closed (the server stopped): nobody waits any more
+            pass
+
+
+def thread_safe_wakeups(buffer) -> None:
+    """Give a viser message buffer (``conn.get_message_buffer()``, the server's broadcast buffer)
+    an event that our threads may set safely (:class:`_LoopEvent`); a waiter on its old event is
+    woken, and waits on the new one from its next message on."""
+    old = buffer.message_event
+    if isinstance(old, _LoopEvent):
+        return
+    buffer.message_event = _LoopEvent(buffer.event_loop)
+    try:
+        buffer.event_loop.call_soon_threadsafe(old.set)
+    except RuntimeError:
+        pass
