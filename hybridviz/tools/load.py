@@ -499,11 +499,16 @@ def _class_run(app, clients: int, seconds: float, scene_id: str, simulations: st
     drag = [t for s in records for t in s["drag_latency_s"]]
     errors = [f"student {s['index']}: {e}" for s in records for e in s["errors"]]
     kept = sum(r["kept_real_time"] for r in sims)
+    # Round trips to the simulation worker made holding a tab's lock: that tab's drags waited on them.
+    waits = [w for s in seen.values() for w in getattr(s, "worker_waits_locked", [])]
     out = {
         "clients": clients, "seconds": seconds, "simulations_run_by": simulations,
         "simulations_in": ("worker processes" if app.sim_pool is not None else "server threads")
         if simulations == "app" else None,
         "drags_dropped_by_server": sum(getattr(s, "drags_dropped", 0) for s in seen.values()),
+        "worker_waits_under_lock": {"count": len(waits), "seconds": sum(w[1] for w in waits),
+                                    "max_s": max((w[1] for w in waits), default=0.0),
+                                    "requests": sorted({w[0] for w in waits})},
         "sessions_seen_by_server": len(seen), "students_pressed_play": sum(s["played"] for s in records),
         "drag_latency": _stats(drag),
         "toggle_latency": _stats([t for s in records for t in s["toggle_latency_s"]]),
@@ -708,6 +713,7 @@ def format_report(r: dict) -> str:
             f"the server: {p['drags_dropped_by_server']})",
             *(["  notifications: " + ", ".join(f"{k} x{v}" for k, v in p["notifications"].items())]
               if p["notifications"] else []),
+            *([_waits_line(p["worker_waits_under_lock"])] if "worker_waits_under_lock" in p else []),
             f"  CPU: server process {p['cpu_seconds']['server_process']:.1f} s (from the students' start, "
             f"{p['cpu_seconds']['server_while_students_worked'] or 0.0:.1f} s of it in the {p['seconds']:g} s "
             f"they worked), students process {p['cpu_seconds']['students_process']:.1f} s",
@@ -760,6 +766,15 @@ def format_report(r: dict) -> str:
     if "capacity" in r:
         lines.append(_capacity_line(r["capacity"], r["workers"]))
     return "\n".join(lines) + "\n"
+
+
+def _waits_line(w: dict) -> str:
+    """Whether any tab's drags waited on a worker reply (a round trip made holding the tab's lock)."""
+    line = f"  worker round trips made holding a tab's lock (its drags wait on them): {w['count']}"
+    if w["count"]:
+        line += (f", {w['seconds']:.2f} s in all, longest {w['max_s'] * 1e3:.0f} ms "
+                 f"({', '.join(w['requests'])})")
+    return line
 
 
 def _capacity_line(c: dict, workers: int) -> str:
