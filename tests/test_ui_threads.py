@@ -69,6 +69,27 @@ def test_a_push_from_our_threads_wakes_vipers_sender_on_its_loop_only():
         assert walked and set(walked) == {thread.ident}, "only the loop may walk the waiters"
         thread_safe_wakeups(fixed)  # twice is once
         assert type(fixed.message_event).__name__ == "_LoopEvent"
+
+        # Dozens of pushes while the loop is busy (one drag's atomic block) wake it once, not per message.
+        from viser import _messages as vm
+
+        scheduled, real = [], loop.call_soon_threadsafe
+
+        def counting(callback, *args, **kwargs):
+            scheduled.append(getattr(callback, "__name__", ""))
+            return real(callback, *args, **kwargs)
+
+        loop.call_soon_threadsafe = counting
+        busy = asyncio.run_coroutine_threadsafe(asyncio.sleep(0), loop)
+        busy.result(5)
+        blocked, release = threading.Event(), threading.Event()
+        loop.call_soon_threadsafe(lambda: (blocked.set(), release.wait(5)))
+        assert blocked.wait(5)
+        for i in range(50):
+            fixed.push(vm.GuiRemoveMessage(uuid=f"y{i}"))
+        release.set()
+        loop.call_soon_threadsafe = real
+        assert scheduled.count("_set_here") == 1, scheduled
     finally:
         loop.call_soon_threadsafe(loop.stop)
         thread.join(5)

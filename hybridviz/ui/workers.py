@@ -230,12 +230,16 @@ class _LoopEvent(asyncio.Event):
     from: our threads (drags, the drawing thread, the settings pushers) push all the time, and under a
     class's load one did so while the loop changed the deque ("deque mutated during iteration",
     raised into our drawing, cutting a Reset short). Off its loop, ``set`` here is scheduled on the
-    loop instead; viser wakes the loop the same way right after (or at the end of an atomic block).
+    loop instead, at most one at a time: viser calls it for every message, dozens in one drag's
+    atomic block, and one wake-up of the loop per message (a write to its self-pipe each) cost a
+    class's drags more than the race. A set scheduled and not run yet covers every message pushed
+    before it runs (they are in the buffer when its waiter wakes).
     """
 
     def __init__(self, loop: asyncio.AbstractEventLoop):
         super().__init__()
         self._home = loop
+        self._scheduled = False  # a set is scheduled on the loop and has not run yet
 
     def set(self) -> None:
         try:
@@ -245,10 +249,17 @@ class _LoopEvent(asyncio.Event):
         if running is self._home:
             super().set()
             return
+        if self._scheduled:
+            return
+        self._scheduled = True
         try:
-            self._home.call_soon_threadsafe(super().set)
+            self._home.call_soon_threadsafe(self._set_here)
         except RuntimeError:  # the loop is closed (the server stopped): nobody waits any more
-            pass
+            self._scheduled = False
+
+    def _set_here(self) -> None:
+        self._scheduled = False  # before the set: a message pushed from now on schedules another
+        super().set()
 
 
 def thread_safe_wakeups(buffer) -> None:
