@@ -226,3 +226,22 @@ def test_no_worker_round_trip_is_made_holding_the_tabs_lock(tab):
         panel.sim._call("ping")
     assert [op for op, _ in session.worker_waits_locked] == ["ping"]
     assert session.worker_waits_locked[0][1] >= DELAY * 0.9
+
+
+def test_an_impossible_toggle_during_a_run_pauses_it_in_the_worker_too_and_says_so(tab):
+    """During a run, essential variables the task cannot keep are refused: the run pauses (the
+    worker stops stepping it, not only the panel) at the settings it had, and the student is told."""
+    session, panel, owner = tab
+    panel.play()
+    wait_until(lambda: panel.playing and panel.sim.t > 0.2, 30, message="the run")
+    before = panel.sim.settings
+    _toggle(session, ("x", "y", "phi"))
+    slowest = _while(session._push_settings, session)
+    assert slowest < DRAG_LIMIT, f"a drag waited {slowest:.2f} s while a toggle's push waited for the worker"
+    wait_until(lambda: any(t == "Simulation paused" for t, _ in owner.notifications), 10, message="the pause")
+    wait_until(panel.answered, 10, message="the worker's pause")
+    t_paused = panel.sim.t
+    time.sleep(0.5)
+    assert panel.sim.t == t_paused and not panel.playing, "the worker kept stepping a refused run"
+    assert panel.sim.settings == before and panel.active
+    assert "Your essential variables are not used" in panel.status.content
