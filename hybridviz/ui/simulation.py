@@ -139,7 +139,9 @@ class SimulationPanel:
         """A round trip to the worker waited `seconds`: counted when the tab's lock was held (the
         drag path's; never, by design: the load report and the tests check it)."""
         if self.session.lock._is_owned():  # noqa: SLF001 - RLock's own "held by this thread"
-            self.session.worker_waits_locked.append((op, seconds))
+            waits = self.session.worker_waits_locked
+            waits.append((op, seconds))
+            del waits[:-1000]
 
     def _rebuild_plots(self) -> None:
         """Replace the plots by ones with the series of the simulation's essential variables."""
