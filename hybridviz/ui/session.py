@@ -183,7 +183,9 @@ class Session:
             self.metric.value = next(k for k, v in METRIC_LABELS.items() if v == settings.metric)
         finally:
             self._quiet = False
-        self.description.content = f"**{markdown_text(scene.title)}.** {markdown_text(scene.description)}"
+        overlaps = "".join(f"\n\n*{markdown_text(note)}*" for note in motion.start_overlaps(mechanism))
+        self.description.content = (f"**{markdown_text(scene.title)}.** {markdown_text(scene.description)}"
+                                    f"{overlaps}")
         self._draw(analysis, full=True)
         self._fit_camera()
         for extra in self.extra_panels:
@@ -408,7 +410,8 @@ class Session:
         filtered = None
         if analysis.checks.position_feasible:
             filtered = motion.follow_filtered(mech, analysis.q, analysis.dr, analysis.E_p, s.inverse)
-        allowable = motion.follow_allowable(mech, analysis.q, analysis.dr, s.inverse, metric=s.metric)
+        allowable = motion.follow_allowable(mech, analysis.q, analysis.dr, s.inverse, metric=s.metric,
+                                            E_p=analysis.E_p)
         self._motions_key, self._motions = key, (filtered, allowable)
         return self._motions
 
@@ -576,7 +579,7 @@ class Session:
         limited = dr - analysis.wP_ep @ (dr - filtered.moved)  # the essential part of what was reached
         reached = analyze(self.mechanism, self.q, limited, self.settings)
         allowable = motion.follow_allowable(self.mechanism, self.q, limited, self.settings.inverse,
-                                            metric=self.settings.metric)
+                                            metric=self.settings.metric, E_p=analysis.E_p)
         self._motions_key = (reached.q.tobytes(), reached.dr.tobytes(), reached.settings)
         self._motions = (filtered, allowable)  # the same path ends there: no need to follow it again
         return limited, filtered.reason
