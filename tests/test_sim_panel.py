@@ -29,10 +29,11 @@ class _SlowReplies:
 
     def __init__(self, conn, delay: float):
         self._conn, self.delay = conn, delay
+        self.slow = {"reply"}  # the kinds held back (add "frame" for a worker whose frames are late too)
 
     def recv(self):
         events = self._conn.recv()
-        if any(event[0] == "reply" for event in events):
+        if any(event[0] in self.slow for event in events):
             time.sleep(self.delay)
         return events
 
@@ -153,7 +154,7 @@ def test_no_button_of_the_panel_holds_up_a_drag_while_the_worker_is_slow(tab):
     session, panel, owner = tab
     slowest = _while(lambda: panel.step(10), session)
     assert slowest < DRAG_LIMIT, f"a drag waited {slowest:.2f} s while Step waited for the worker"
-    wait_until(lambda: panel.sim.t > 0.0, 10, message="the step's reply")
+    wait_until(panel.answered, 10, message="the step's reply")
     assert np.isclose(panel.sim.t, 10 * panel.sim.dt) and panel.active
 
     panel.play()
@@ -245,3 +246,19 @@ def test_an_impossible_toggle_during_a_run_pauses_it_in_the_worker_too_and_says_
     assert panel.sim.t == t_paused and not panel.playing, "the worker kept stepping a refused run"
     assert panel.sim.settings == before and panel.active
     assert "Your essential variables are not used" in panel.status.content
+
+
+def test_until_the_runs_first_step_is_drawn_a_drag_moves_the_kinematic_arm(tab):
+    """Play with a worker whose frames come a second late: the arm shows the run from its first step
+    drawn; until then a drag is answered as before the run (dr follows the gizmo), not swallowed by
+    a run with no step to aim from."""
+    session, panel, owner = tab
+    session.simulation.sim._worker.conn.slow.add("frame")
+    panel.play()
+    dr = session.dr.copy()
+    assert _drag_seconds(session, step=0.01) < DRAG_LIMIT
+    assert not panel.active and not np.allclose(session.dr, dr), "the drag moved nothing"
+    assert any(g.handle is None or g.handle.visible for g in session.ghosts)
+    wait_until(lambda: panel.active and panel.frames > 0, 10, message="the run's first step drawn")
+    assert all(g.handle is None or not g.handle.visible for g in session.ghosts)
+    panel.pause()

@@ -341,9 +341,10 @@ class SimulationPanel:
             self.reset()
 
     def _activate(self, active: bool) -> None:
-        """The arm shows the simulation (ghost arms hidden) or the kinematic state again.
+        """The arm shows the simulation (ghost arms hidden; from the first step drawn) or the
+        kinematic state again (Reset).
 
-        The caller holds the session lock, then the panel lock (the session's order): a scene
+        The caller holds the session lock (and the panel lock, if any, after it): a scene
         rebuild (Reset, Apply, a new scene) replaces the ghost handles under the session lock, so
         only the current ones are touched, never those a rebuild has just removed.
         """
@@ -422,8 +423,7 @@ class SimulationPanel:
             self.session.notify("Simulation not started", str(error))
             self._status_text(self._last_record() if self.active else None)
             return
-        self._activate(True)
-        go()
+        go()  # the arm shows the run from its first step drawn (_draw)
 
     def pause(self) -> None:
         with self.session.lock, self.lock:
@@ -658,6 +658,8 @@ class SimulationPanel:
         with session.lock:
             if self.sim is None or self.sim.scene is not session.scene:
                 return  # the scene changed meanwhile
+            if record is not None and not self.active:  # the run's first step: the arm shows it from now
+                self._activate(True)  # (until then, with a worker far behind, drags move the kinematic arm)
             for r in (*earlier, *((record,) if record is not None else ())):
                 row = [r.t]
                 for _, names, pick in self._series:
