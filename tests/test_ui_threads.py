@@ -87,9 +87,14 @@ def test_a_push_from_our_threads_wakes_vipers_sender_on_its_loop_only():
         assert blocked.wait(5)
         for i in range(50):
             fixed.push(vm.GuiRemoveMessage(uuid=f"y{i}"))
+        fixed.atomic_start()  # inside an atomic block, not at all: viser wakes the loop at its end
+        for i in range(50):
+            fixed.push(vm.GuiRemoveMessage(uuid=f"z{i}"))
+        fixed.atomic_end()
         release.set()
         loop.call_soon_threadsafe = real
         assert scheduled.count("_set_here") == 1, scheduled
+        assert scheduled.count("set") == 51, "viser's own wake-ups: each push outside the block, and its end"
     finally:
         loop.call_soon_threadsafe(loop.stop)
         thread.join(5)

@@ -230,15 +230,17 @@ class _LoopEvent(asyncio.Event):
     from: our threads (drags, the drawing thread, the settings pushers) push all the time, and under a
     class's load one did so while the loop changed the deque ("deque mutated during iteration",
     raised into our drawing, cutting a Reset short). Off its loop, ``set`` here is scheduled on the
-    loop instead, at most one at a time: viser calls it for every message, dozens in one drag's
-    atomic block, and one wake-up of the loop per message (a write to its self-pipe each) cost a
-    class's drags more than the race. A set scheduled and not run yet covers every message pushed
-    before it runs (they are in the buffer when its waiter wakes).
+    loop instead, at most one at a time, and not at all inside an atomic block of `buffer` (viser
+    wakes the loop at its end): viser calls it for every message, dozens in one drag's atomic block,
+    and one wake-up of the loop per message (a write to its self-pipe each) cost a class's drags
+    more than the race. A set scheduled and not run yet covers every message pushed before it runs
+    (they are in the buffer when its waiter wakes).
     """
 
-    def __init__(self, loop: asyncio.AbstractEventLoop):
+    def __init__(self, loop: asyncio.AbstractEventLoop, buffer=None):
         super().__init__()
         self._home = loop
+        self._buffer = buffer
         self._scheduled = False  # a set is scheduled on the loop and has not run yet
 
     def set(self) -> None:
@@ -249,7 +251,7 @@ class _LoopEvent(asyncio.Event):
         if running is self._home:
             super().set()
             return
-        if self._scheduled:
+        if self._scheduled or getattr(self._buffer, "atomic_counter", 0) > 0:  # (read under its lock: push's)
             return
         self._scheduled = True
         try:
@@ -269,7 +271,7 @@ def thread_safe_wakeups(buffer) -> None:
     old = buffer.message_event
     if isinstance(old, _LoopEvent):
         return
-    buffer.message_event = _LoopEvent(buffer.event_loop)
+    buffer.message_event = _LoopEvent(buffer.event_loop, buffer)
     try:
         buffer.event_loop.call_soon_threadsafe(old.set)
     except RuntimeError:
