@@ -255,6 +255,7 @@ def test_until_the_runs_first_step_is_drawn_a_drag_moves_the_kinematic_arm(tab):
     session, panel, owner = tab
     session.simulation.sim._worker.conn.slow.add("frame")
     panel.play()
+    assert "Starting the run" in panel.status.content, "Play says at once that it was taken"
     dr = session.dr.copy()
     assert _drag_seconds(session, step=0.01) < DRAG_LIMIT
     assert not panel.active and not np.allclose(session.dr, dr), "the drag moved nothing"

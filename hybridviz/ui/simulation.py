@@ -375,6 +375,7 @@ class SimulationPanel:
                 return
             self.playing = True
             self._behind_said = False
+            self._status_text(self._last_record() if self.active else None)  # the press is taken, at once
             _drawer().wake(self)
             return
         self.playing = True
@@ -750,8 +751,9 @@ class SimulationPanel:
         if record is None:
             t = sim.t if sim is not None else 0.0
             self._status_key = None
-            self._set_status(f'<p class="hv-note">t = {t:.3f} s. Press Play to run the hybrid '
-                             f'controller.</p>{essential}')
+            prompt = ("Starting the run…" if self.playing and self.remote  # until the worker's first step
+                      else "Press Play to run the hybrid controller.")
+            self._set_status(f'<p class="hv-note">t = {t:.3f} s. {prompt}</p>{essential}')
             return
         warning = ""
         if record.warnings:
