@@ -13,8 +13,8 @@ import warnings
 from hybridviz.errors import HybridvizError
 
 GIL_SWITCH_INTERVAL = 0.001  # [s] Python's default is 0.005; see App
-SESSION_THREADS = 16  # threads that build and close the tabs' sessions (a build waits for the worker's answer; with 4
-# or 8 a class arriving under load queued behind the round trips: 23-24 of 30 sessions seen in a load run)
+SESSION_THREADS = 16  # threads that build and close the tabs' sessions (a build once waited for the worker's answer;
+# with 4 or 8 a class arriving under load queued behind those round trips: 23-24 of 30 sessions seen in a load run)
 STOP_WAIT = 10.0  # [s] stop waits this long for each of them to finish its work
 
 
@@ -163,16 +163,15 @@ class App:
 
     async def _connect(self, client) -> None:
         """On the event loop, in order with :meth:`_disconnect`: the session is built on a thread
-        of its own (~40 ms of work and a worker round trip), and a disconnect that comes first
-        cancels it."""
+        of its own (~40 ms of work; its simulation is asked of the worker without waiting), and a
+        disconnect that comes first cancels it."""
         with self._lock:
             self._building[client.client_id] = False  # True once its tab has gone
         self._spawn(self._build, client)
 
     def _spawn(self, work, *args) -> None:
-        """Run `work` on one of the app's SESSION_THREADS: a build waits for the simulation worker's
-        answer (a frame or two, more when the worker is busy), so a class arriving at once builds
-        its sessions side by side. The threads are started once (a thread per build cost the server
+        """Run `work` on one of the app's SESSION_THREADS, so a class arriving at once builds its
+        sessions side by side. The threads are started once (a thread per build cost the server
         ~90 MB of RSS over 200 tabs: every new thread's malloc arena kept its share)."""
         self._work.put((work, args))
 
