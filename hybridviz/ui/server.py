@@ -13,8 +13,8 @@ import warnings
 from hybridviz.errors import HybridvizError
 
 GIL_SWITCH_INTERVAL = 0.001  # [s] Python's default is 0.005; see App
-SESSION_THREADS = 16  # threads that build and close the tabs' sessions (a build waits for the worker's answer; with 4
-# or 8 a class arriving under load queued behind the round trips: 23-24 of 30 sessions seen in a load run)
+SESSION_THREADS = 16  # threads that build and close the tabs' sessions (a build once waited for the worker's answer;
+# with 4 or 8 a class arriving under load queued behind those round trips: 23-24 of 30 sessions seen in a load run)
 STOP_WAIT = 10.0  # [s] stop waits this long for each of them to finish its work
 
 
@@ -125,8 +125,10 @@ class App:
             thread.start()
         self._session_options = {"scenes": self.scenes}
         from hybridviz.ui import guard
+        from hybridviz.ui.workers import thread_safe_wakeups
 
         guard.install_server(self.server)
+        thread_safe_wakeups(self.server._websock_server._broadcast_buffer)  # noqa: SLF001 - viser's own buffer
         self.server._websock_server.on_client_connect(self._guard_connection)
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
@@ -146,8 +148,10 @@ class App:
         return f"http://{self.host}:{self.port}/"
 
     async def _guard_connection(self, conn) -> None:
-        """A new websocket (before its first message is served): check what it sends (``guard``)."""
+        """A new websocket (before its first message is served): check what it sends (``guard``);
+        our threads may wake its sender (``thread_safe_wakeups``)."""
         from hybridviz.ui import guard
+        from hybridviz.ui.workers import thread_safe_wakeups
 
         def notify(title: str, body: str) -> None:
             client = self.server.get_clients().get(conn.client_id)
@@ -155,19 +159,19 @@ class App:
                 client.add_notification(title, body, auto_close_seconds=8.0, color="red")
 
         guard.install(conn, notify)
+        thread_safe_wakeups(conn.get_message_buffer())
 
     async def _connect(self, client) -> None:
         """On the event loop, in order with :meth:`_disconnect`: the session is built on a thread
-        of its own (~40 ms of work and a worker round trip), and a disconnect that comes first
-        cancels it."""
+        of its own (~40 ms of work; its simulation is asked of the worker without waiting), and a
+        disconnect that comes first cancels it."""
         with self._lock:
             self._building[client.client_id] = False  # True once its tab has gone
         self._spawn(self._build, client)
 
     def _spawn(self, work, *args) -> None:
-        """Run `work` on one of the app's SESSION_THREADS: a build waits for the simulation worker's
-        answer (a frame or two, more when the worker is busy), so a class arriving at once builds
-        its sessions side by side. The threads are started once (a thread per build cost the server
+        """Run `work` on one of the app's SESSION_THREADS, so a class arriving at once builds its
+        sessions side by side. The threads are started once (a thread per build cost the server
         ~90 MB of RSS over 200 tabs: every new thread's malloc arena kept its share)."""
         self._work.put((work, args))
 
