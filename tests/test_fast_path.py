@@ -79,8 +79,9 @@ def test_lockstep_control_step_equals_the_reference_on_random_scenes_and_states(
 def _assert_same_series(sim: Simulation, reference: Simulation, what: str) -> None:
     x, y = sim.series(), reference.series()
     for key in SERIES:
-        scale = max(float(np.max(np.abs(y[key]))), 1.0)
-        assert np.max(np.abs(x[key] - y[key])) <= RUN_REL * scale, (what, key, np.max(np.abs(x[key] - y[key])))
+        scale = max(float(np.max(np.abs(y[key]), initial=0.0)), 1.0)  # a series may have no columns
+        worst = np.max(np.abs(x[key] - y[key]), initial=0.0)
+        assert worst <= RUN_REL * scale, (what, key, worst)
     assert np.array_equal(x["in_contact"], y["in_contact"]), what
 
 

@@ -360,7 +360,7 @@ def path_table(waypoints: np.ndarray, duration: float, dt: float) -> np.ndarray:
     """Return :func:`~hybridviz.sim.control.reference_pose` at t = k dt, k = 0..K: (K + 1, 2, 3) displacement
     and twist, K the first step at which the path holds (entry K is the hold, for every later step).
 
-    The same operations as ``reference_pose_floats`` in :mod:`hybridviz.sim.control_fast`, on all steps at once.
+    The same operations as :func:`~hybridviz.sim.control.reference_pose`, on all steps at once.
     """
     K = int(math.ceil(duration / dt))
     while K > 0 and (K - 1) * dt >= duration:
