@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import concurrent.futures
 import threading
 import time
 
@@ -120,7 +121,8 @@ def test_the_app_installs_the_wakeups_on_its_broadcast_buffer_and_every_connecti
                 states = list(websock._client_state_from_id.values())
                 return [type(s.message_buffer.message_event) for s in states]
 
-        kinds = asyncio.run(visit())
+        with concurrent.futures.ThreadPoolExecutor(1) as executor:  # a browser test's Playwright (sync API)
+            kinds = executor.submit(asyncio.run, visit()).result()  # may hold a running loop in this thread
         assert kinds and all(kind is _LoopEvent for kind in kinds)
     finally:
         app.stop()
