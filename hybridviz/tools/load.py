@@ -697,7 +697,7 @@ def format_report(r: dict) -> str:
                  f"the worker(s) on {'; '.join(cores(c) for c in r['worker_cores'])}" if r["worker_cores"] else "")
     lines = [f"hybridviz load: {r['clients']} simulated students on {r['host']}, scene {r['scene']} "
              f"({r['workers']} simulation worker process(es) at nice {r['worker_nice']}{placement}; "
-             f"{r.get('lockstep_loops', 'numpy')} lock-step loops; "
+             f"lock-step {r.get('lockstep_loops', 'none')}; "
              f"a simulation keeps real time while it stays within {r['lag_limit_s'] * 1e3:.0f} ms of the wall "
              f"clock)"]
     for key, p in r["runs"].items():
