@@ -8,7 +8,8 @@ and ``python app.py bench`` says which one it measured.
 
 from setuptools import Extension, setup
 
-setup(ext_modules=[Extension("hybridviz.sim._lockstep", ["hybridviz/sim/_lockstep.c"], optional=True,
-                             extra_compile_args=["-O2", "-std=c99", "-ffp-contract=off"]),
-                   Extension("hybridviz.sim._plant", ["hybridviz/sim/_plant.c"], optional=True,
-                             extra_compile_args=["-O2", "-std=c99", "-ffp-contract=off"])])
+FLAGS = ["-O2", "-std=c99", "-ffp-contract=off"]  # no fused multiply-add: the same sums as the Python code
+
+setup(ext_modules=[Extension(f"hybridviz.sim.{name}", [f"hybridviz/sim/{name}.c"], optional=True,
+                             depends=["hybridviz/sim/_chipmunk.h"], extra_compile_args=FLAGS)
+                   for name in ("_lockstep", "_plant")])

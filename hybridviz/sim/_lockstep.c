@@ -24,6 +24,8 @@
 #include <stdint.h>
 #include <string.h>
 
+#include "_chipmunk.h"
+
 #define MAXD 16
 #define ABI 7 /* hybridviz.sim.compiled refuses a build whose ABI differs (a stale extension after an update) */
 #define FLOOR (1.0 - 1e-9) /* tr(G) tr(G^-1) >= k^2 for a Gram matrix G, less rounding: below it, G^-1 is
@@ -1101,37 +1103,6 @@ static PyTypeObject StepperType = {
 };
 
 /* ---------------------------------------------------------------- the plants' contact sensors */
-typedef struct { double x, y; } Vect; /* chipmunk's cpVect (cpFloat is double in pymunk) */
-typedef void (*ArbiterFunc)(void *body, void *arbiter, void *data);
-typedef void (*EachArbiter)(void *body, ArbiterFunc func, void *data);
-typedef Vect (*TotalImpulse)(const void *arbiter);
-typedef void (*GetShapes)(const void *arbiter, void **a, void **b);
-
-typedef struct {
-    double x, y;
-    long count;
-    int single;
-    void *foot;
-    TotalImpulse impulse;
-    GetShapes shapes;
-} Reading;
-
-/* Plant._lean_sensors' read(): the foot's arbiters' total impulses, summed in chipmunk's order. */
-static void read_arbiter(void *body, void *arbiter, void *data)
-{
-    (void)body;
-    Reading *r = data;
-    if (!r->single) {
-        void *a, *b;
-        r->shapes(arbiter, &a, &b);
-        if (a != r->foot && b != r->foot)
-            return;
-    }
-    Vect v = r->impulse(arbiter);
-    r->x += v.x;
-    r->y += v.y;
-    r->count += 1;
-}
 
 PyDoc_STRVAR(surface_sensors_doc,
 "surface_sensors(bodies, feet, single, normals, raw, H, c0, RW, dt, each_arbiter, total_impulse,\n"

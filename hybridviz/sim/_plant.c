@@ -26,16 +26,13 @@
 #include <stdint.h>
 #include <string.h>
 
+#include "_chipmunk.h"
+
 #define ABI 1 /* hybridviz.sim.compiled refuses a build whose ABI differs (a stale extension after an update) */
 #define MAXJ 32 /* robot joints */
 #define MAXK 8  /* contacts */
 #define GUARD 1e-6
 
-typedef struct { double x, y; } Vect; /* chipmunk's cpVect (cpFloat is double in pymunk) */
-typedef void (*ArbiterFunc)(void *body, void *arbiter, void *data);
-typedef void (*EachArbiter)(void *body, ArbiterFunc func, void *data);
-typedef Vect (*TotalImpulse)(const void *arbiter);
-typedef void (*GetShapes)(const void *arbiter, void **a, void **b);
 typedef void (*SetTorque)(void *body, double t);
 typedef double (*GetDouble)(const void *body);
 typedef void (*SpaceStep)(void *space, double dt);
@@ -440,32 +437,6 @@ done:
 }
 
 /* ------------------------------------------------------------------------------ the step */
-typedef struct {
-    double x, y;
-    long count;
-    int single;
-    void *foot;
-    TotalImpulse impulse;
-    GetShapes shapes;
-} Reading;
-
-/* Plant._lean_sensors' read(): the foot's arbiters' total impulses, summed in chipmunk's order. */
-static void read_arbiter(void *body, void *arbiter, void *data)
-{
-    (void)body;
-    Reading *r = data;
-    if (!r->single) {
-        void *a, *b;
-        r->shapes(arbiter, &a, &b);
-        if (a != r->foot && b != r->foot)
-            return;
-    }
-    Vect v = r->impulse(arbiter);
-    r->x += v.x;
-    r->y += v.y;
-    r->count += 1;
-}
-
 PyDoc_STRVAR(step_doc,
 "step(plant, tau, theta, theta_dot) -> (theta, theta_dot, wrench, in_contact, solved)\n\n"
 "Plant.step_values: apply tau (nr floats) for one step dt from the state (theta, theta_dot) it is in; the\n"

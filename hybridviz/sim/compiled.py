@@ -13,41 +13,30 @@ ABI = 7
 """The interface of ``_lockstep.c`` (its ABI) this code calls."""
 
 
-def _load():
-    try:
-        from hybridviz.sim import _lockstep
-    except ImportError:
-        return None
-    if getattr(_lockstep, "ABI", None) != ABI:
-        warnings.warn(f"hybridviz/_lockstep was built for ABI {getattr(_lockstep, 'ABI', None)}, this code "
-                      f"needs {ABI}: every simulation steps alone; rebuild it with `pip install -e .`",
-                      RuntimeWarning, stacklevel=2)
-        return None
-    return _lockstep
-
-
-lockstep = _load()
-"""The module ``hybridviz.sim._lockstep`` (``Stepper``, ``surface_sensors``), or None."""
-
-
 PLANT_ABI = 1
 """The interface of ``_plant.c`` (the plant's step and its inverse-dynamics sensor) this code calls."""
 
 
-def _load_plant():
+def _load(name: str, abi: int, without: str):
+    """The built module ``hybridviz.sim.<name>``, or None (not built, or built for another ABI: `without`
+    says what runs instead)."""
+    import importlib
+
     try:
-        from hybridviz.sim import _plant
+        module = importlib.import_module(f"hybridviz.sim.{name}")
     except ImportError:
         return None
-    if getattr(_plant, "ABI", None) != PLANT_ABI:
-        warnings.warn(f"hybridviz/_plant was built for ABI {getattr(_plant, 'ABI', None)}, this code needs "
-                      f"{PLANT_ABI}: the plant steps through cffi and Pinocchio; rebuild it with `pip install -e .`",
-                      RuntimeWarning, stacklevel=2)
+    if getattr(module, "ABI", None) != abi:
+        warnings.warn(f"hybridviz/{name} was built for ABI {getattr(module, 'ABI', None)}, this code needs "
+                      f"{abi}: {without}; rebuild it with `pip install -e .`", RuntimeWarning, stacklevel=3)
         return None
-    return _plant
+    return module
 
 
-plant = _load_plant()
+lockstep = _load("_lockstep", ABI, "every simulation steps alone")
+"""The module ``hybridviz.sim._lockstep`` (``Stepper``, ``surface_sensors``), or None."""
+
+plant = _load("_plant", PLANT_ABI, "the plant steps through cffi and Pinocchio")
 """The module ``hybridviz.sim._plant`` (``build``, ``set_lean``, ``step``, ``wrenches``, ``rows``), or None:
 then the plant steps through pymunk's cffi calls and reads its inverse-dynamics sensor with Pinocchio."""
 
