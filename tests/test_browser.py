@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from hybridviz.scene import discover, load_scene
-from hybridviz.tools.browser import dismiss_notifications, node_screen_point, wait_until
+from hybridviz.tools.browser import dismiss_notifications, drag_node, wait_until
 
 pytestmark = pytest.mark.browser
 ROOT = Path(__file__).resolve().parent.parent
@@ -34,16 +34,13 @@ def _checked(page, name: str) -> bool:
     return page.get_by_role("checkbox", name=name, exact=True).is_checked()
 
 
+Y_ARROW = [(0.0, 0.15, 0.0), (0.0, 0.12, 0.0), (0.0, 0.18, 0.0)]  # points along the gizmo's y arrow [m]
+
+
 def _drag_gizmo_y(page, session, pixels: float) -> None:
     """Grab the gizmo's y arrow with the mouse and pull it `pixels` up the screen."""
     page.wait_for_timeout(500)
-    x, y = node_screen_point(page, "/gizmo", (0.0, 0.15, 0.0))
-    page.mouse.move(x, y)
-    page.mouse.down()
-    for i in range(1, 11):
-        page.mouse.move(x, y - pixels * i / 10)
-        page.wait_for_timeout(40)
-    page.mouse.up()
+    drag_node(page, "/gizmo", Y_ARROW, 0.0, -pixels)
 
 
 def _download(page, button: str):
@@ -91,10 +88,17 @@ def test_ticking_phi_on_the_jig_hand_makes_the_task_infeasible_and_unticking_res
 
 
 def test_a_mouse_drag_changes_dr_and_the_exported_snapshot_keeps_its_essential_part(open_tab, tmp_path):
-    page, session = open_tab()
-    dismiss_notifications(page)
-    dr_before = session.dr.copy()
-    _drag_gizmo_y(page, session, 60)
+    for _ in range(3):  # now and then a headless page's gizmo takes no press at all: a new tab then
+        page, session = open_tab()
+        dismiss_notifications(page)
+        dr_before = session.dr.copy()
+        try:
+            _drag_gizmo_y(page, session, 60)
+            break
+        except TimeoutError:
+            continue
+    else:
+        raise AssertionError("no tab's gizmo moved under the mouse")
     wait_until(lambda: abs(session.dr[1] - dr_before[1]) > 0.02, message="the drag to change dr")
     time.sleep(0.3)
     shown = page.locator('[data-vector="dr"]').inner_text()

@@ -14,7 +14,7 @@ from hybridviz.analysis import Settings
 from hybridviz.mechanism import Mechanism
 from hybridviz.scene import discover, load_scene
 from hybridviz.sim.compare import MODES, compare
-from hybridviz.tools.browser import dismiss_notifications, node_screen_point, wait_until
+from hybridviz.tools.browser import dismiss_notifications, drag_node, wait_until
 
 pytestmark = pytest.mark.browser
 FOLDER = "Feasibility: table and map"
@@ -96,13 +96,7 @@ def test_clicking_a_row_ticks_its_choice_and_a_drag_is_answered_while_the_map_co
     wait_until(lambda: panel.computing and _current_value(page) is None, 10, message="the new map to start")
     drags = len(session.timings)  # one entry per drag update drawn
     page.wait_for_timeout(300)
-    x, y = node_screen_point(page, "/gizmo", (0.0, 0.15, 0.0))  # the gizmo's y arrow, pulled up
-    page.mouse.move(x, y)
-    page.mouse.down()
-    for i in range(1, 11):
-        page.mouse.move(x, y - 6 * i)
-        page.wait_for_timeout(40)
-    page.mouse.up()
+    drag_node(page, "/gizmo", [(0.0, 0.15, 0.0), (0.0, 0.12, 0.0), (0.0, 0.18, 0.0)], 0.0, -60.0)  # its y arrow, up
     wait_until(lambda: len(session.timings) > drags, 60, message="the drag answered")
     dy = session.dr[1]
     wait_until(lambda: page.locator('tr[data-vector="dr"] td').nth(1).inner_text() == f"{dy:.3g}", 20,

@@ -62,6 +62,33 @@ def node_screen_point(page, name: str, offset=(0.0, 0.0, 0.0)) -> tuple[float, f
         }""", [name, list(offset)]))
 
 
+def drag_node(page, name: str, offsets, dx: float, dy: float) -> None:
+    """Drag a scene node's handle with the mouse: press at the node's origin plus an offset [m] and pull
+    it (dx, dy) pixels in ten steps. In headless Chromium a press on a handle now and then picks nothing
+    (the node, which the server places where a drag leaves it, does not move within 3 s); the next
+    offset of `offsets` (points along the same handle) is then tried, and a node none of them moves
+    raises."""
+    where = """(name) => { const o = window.__viserMutable.nodeRefFromName[name];
+                          return [o.position.x, o.position.y, o.position.z]; }"""
+    for offset in offsets:
+        before = page.evaluate(where, name)
+        x, y = node_screen_point(page, name, offset)
+        page.mouse.move(x - 3, y + 3)
+        page.wait_for_timeout(50)
+        page.mouse.move(x, y)  # a hover first: the handle is picked before the press
+        page.wait_for_timeout(50)
+        page.mouse.down()
+        for i in range(1, 11):
+            page.mouse.move(x + dx * i / 10, y + dy * i / 10)
+            page.wait_for_timeout(40)
+        page.mouse.up()
+        for _ in range(30):
+            page.wait_for_timeout(100)
+            if page.evaluate(where, name) != before:
+                return
+    raise TimeoutError(f"the mouse did not move the node {name!r} from any of {len(offsets)} points")
+
+
 def dismiss_notifications(page) -> None:
     """Close every notification on the page (e.g. the software-WebGL notice)."""
     try:
