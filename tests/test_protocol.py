@@ -18,6 +18,7 @@ import signal
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from hybridviz.tools.rawtab import RawTab, camera_message
@@ -329,6 +330,55 @@ def test_values_in_bounds_pass_silently_whole_numbers_included(app):
         await tab.read(0.3)
         assert "phi" in session.analysis.position_names
         assert not [n for n in tab.notifications if n[0] in ("Value clamped", "Value refused")], tab.notifications
+        await tab.close()
+
+    run(scenario())
+
+
+def test_a_gizmo_pose_that_is_not_a_pose_is_refused_and_the_gizmo_still_drags(app):
+    """viser stores any gizmo pose a client sends; a quaternion of 1 number or a position of text once
+    broke every later read of the gizmo (the drag thread raised on each drag). Each bad pose is
+    refused (the tab is told), dr and the gizmo's pose stay, and a good drag after them still moves dr."""
+    import math
+
+    import msgspec
+
+    async def raw_drag(tab, name, wxyz, position):
+        owner = tab.gizmos[name]["owner"]
+        await tab.ws.send(msgspec.msgpack.encode({"type": "TransformControlsDragStartMessage", "name": name,
+                                                  "owner": owner}))
+        await tab.ws.send(msgspec.msgpack.encode({"type": "TransformControlsUpdateMessage", "name": name,
+                                                  "wxyz": wxyz, "position": position, "owner": owner}))
+        await tab.ws.send(msgspec.msgpack.encode({"type": "TransformControlsDragEndMessage", "name": name,
+                                                  "owner": owner}))
+
+    async def scenario():
+        tab, session = await _open(app)
+        name = session.gizmo.handle.name
+        x, y, angle = session.gizmo.pose()
+        dr, pose = session.dr.copy(), (x, y, angle)
+        good_wxyz, good_position = [1.0, 0.0, 0.0, 0.0], [x, y, 0.1]
+        # (text where viser expects floats never gets here: viser's own decoding closes that connection)
+        for wxyz, position in (([1.0], good_position), (good_wxyz, [0.0] * 5), ([1.0, 0.0], [0.0]),
+                               ([math.nan, 0.0, 0.0, 0.0], good_position), ([0.0] * 4, good_position),
+                               (good_wxyz, [math.inf, 0.0, 0.1]), (good_wxyz, [1e308, 0.0, 0.1]),
+                               ([1e308, 1e308, 0.0, 0.0], [x, y, -1e308])):
+            tab.notifications.clear()
+            await raw_drag(tab, name, wxyz, position)
+            await tab.read(0.4)
+            np.testing.assert_allclose(session.gizmo.pose(), pose, rtol=0, atol=1e-12, err_msg=str((wxyz, position)))
+            np.testing.assert_allclose(session.dr, dr, rtol=0, atol=1e-12)  # the end of a drag redraws it
+        await asyncio.sleep(2.1)  # the refusals' notifications are limited to one each NOTIFY_EVERY s
+        tab.notifications.clear()
+        await raw_drag(tab, name, [1.0], good_position)
+        await tab.read(0.4)
+        assert any(title == "Drag refused" for title, _ in tab.notifications), tab.notifications
+        # a good drag, 2 cm along x, non-unit quaternion (the same rotation), still moves dr
+        await raw_drag(tab, name, [3.0, 0.0, 0.0, 0.0], [x + 0.02, y, 0.1])
+        end = time.monotonic() + 10.0
+        while abs(session.dr[0] - (dr[0] + 0.02)) > 1e-9:
+            assert time.monotonic() < end, f"the good drag after the bad ones did not move dr: {session.dr}"
+            await tab.read(0.1)
         await tab.close()
 
     run(scenario())

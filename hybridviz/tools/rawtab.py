@@ -20,13 +20,15 @@ GUI_KINDS = ("GuiSliderMessage", "GuiDropdownMessage", "GuiButtonGroupMessage", 
 
 class RawTab:
     """One websocket client of the app: ``uuids`` maps a GUI element's label to its uuid,
-    ``values`` its last value the server sent, ``notifications`` the titles and bodies received."""
+    ``values`` its last value the server sent, ``notifications`` the titles and bodies received,
+    ``gizmos`` each transform control's name, owner and last pose the server sent (by name)."""
 
     def __init__(self, ws):
         self.ws = ws
         self.uuids: dict[str, str] = {}
         self.values: dict[str, object] = {}
         self.notifications: list[tuple[str, str]] = []
+        self.gizmos: dict[str, dict] = {}
         self._by_uuid: dict[str, str] = {}
 
     @classmethod
@@ -81,9 +83,25 @@ class RawTab:
                     self.values[label] = m["value"]
             elif kind == "GuiUpdateMessage" and "value" in m.get("updates", {}) and m["uuid"] in self._by_uuid:
                 self.values[self._by_uuid[m["uuid"]]] = m["updates"]["value"]
+            elif kind == "TransformControlsMessage":
+                self.gizmos[m["name"]] = {"name": m["name"], "owner": m.get("owner", ""),
+                                          "position": (0.0, 0.0, 0.0), "wxyz": (1.0, 0.0, 0.0, 0.0)}
+            elif kind in ("SetPositionMessage", "SetOrientationMessage") and m.get("name") in self.gizmos:
+                key = "position" if kind == "SetPositionMessage" else "wxyz"
+                self.gizmos[m["name"]][key] = tuple(m[key])
             elif kind == "NotificationShowMessage":
                 props = m.get("props", {})
                 self.notifications.append((props.get("title", ""), props.get("body", "")))
+
+    async def drag(self, name: str, wxyz, position, end: bool = True) -> None:
+        """Drag the gizmo `name` to a pose (start, one update, and the end unless `end` is false),
+        as the page sends it; the values are sent as given (a hostile client's too)."""
+        vm = protocol.messages()
+        owner = self.gizmos[name]["owner"]
+        await self.send(vm.TransformControlsDragStartMessage(name=name, owner=owner))
+        await self.send(vm.TransformControlsUpdateMessage(name=name, wxyz=wxyz, position=position, owner=owner))
+        if end:
+            await self.send(vm.TransformControlsDragEndMessage(name=name, owner=owner))
 
     async def close(self) -> None:
         await self.ws.close()

@@ -6,7 +6,8 @@ numbers (an image height of 0 divides by zero later) and buffers any upload a cl
 raw websocket client can send all of that. :func:`install` wraps the handlers viser registered on
 one connection: a value is clamped into its control's bounds or refused (the tab is told, and its
 widget set back to the server's value); a camera message that is not finite or has no image is
-dropped; an upload larger than ``MAX_UPLOAD_BYTES`` is refused. Nothing refused reaches a callback.
+dropped; an upload larger than ``MAX_UPLOAD_BYTES`` is refused; a gizmo pose that is not 4 + 3 finite
+numbers (a quaternion of norm 0 included) is refused. Nothing refused reaches a callback.
 
 The checks read viser's private handler lists (``_incoming_handlers``), pinned to viser 1.1.1;
 ``tests/test_protocol.py`` sends each hostile message over a raw websocket and fails if one passes.
@@ -23,6 +24,7 @@ import time
 MAX_UPLOAD_BYTES = 2_000_000  # a snapshot is ~20 kB; anything this large is not one
 MAX_UPLOADS_IN_FLIGHT = 2  # per client
 MAX_TEXT = 10_000  # characters of a text input
+MAX_GIZMO_COORDINATE = 1e6  # [m] a gizmo position further out is no drag (the session clamps dr far below)
 NOTIFY_EVERY = 2.0  # [s] at most one "refused" notification per client this often (a flood says once)
 
 
@@ -114,6 +116,7 @@ def install(conn, notify) -> None:
     _wrap(conn, _messages.ViewerCameraMessage, lambda cb, m: _camera_ok(m))
     _wrap(conn, _messages.FileTransferStartUpload, lambda cb, m: _upload_start(cb, m, conn.client_id, limiter))
     _wrap(conn, _messages.FileTransferPart, lambda cb, m: _upload_part(cb, m))
+    _wrap(conn, _messages.TransformControlsUpdateMessage, lambda cb, m: _gizmo_ok(m, limiter))
 
 
 def install_server(server) -> None:
@@ -126,6 +129,7 @@ def install_server(server) -> None:
     _wrap(interface, _messages.FileTransferStartUpload,
           lambda cb, m: _upload_start(cb, m, None, limiter))
     _wrap(interface, _messages.FileTransferPart, lambda cb, m: _upload_part(cb, m))
+    _wrap(interface, _messages.TransformControlsUpdateMessage, lambda cb, m: _gizmo_ok(m, limiter))
 
 
 def _wrap(interface, message_cls, allow) -> None:
@@ -220,6 +224,22 @@ def _camera_ok(message) -> bool:
             and 0.0 < message.fov < math.pi and 0.0 <= message.near < message.far
     except TypeError:
         return False
+
+
+def _gizmo_ok(message, limiter) -> bool:
+    """A gizmo pose the session can read: a quaternion of 4 finite numbers, not all zero (any
+    other norm is the same rotation), and a position of 3 finite numbers within
+    MAX_GIZMO_COORDINATE. viser stores whatever arrives as the gizmo's pose, and a pose of the wrong
+    shape or of text broke every later read of it (the drag thread raised on each drag)."""
+    wxyz, position = getattr(message, "wxyz", None), getattr(message, "position", None)
+    ok = (isinstance(wxyz, (list, tuple)) and len(wxyz) == 4 and all(_is_real(v) and math.isfinite(v) for v in wxyz)
+          and any(v != 0 for v in wxyz)
+          and isinstance(position, (list, tuple)) and len(position) == 3
+          and all(_is_real(v) and math.isfinite(v) and abs(v) <= MAX_GIZMO_COORDINATE for v in position))
+    if not ok:
+        limiter("Drag refused", f"the gizmo pose {_short(position)}, {_short(wxyz)} is not a position of 3 finite "
+                "numbers and a rotation of 4; the drag was ignored")
+    return ok
 
 
 def _is_real(value) -> bool:
