@@ -139,6 +139,7 @@ class Mechanism:
         self._check_start(q_seeded)
         self.structural_ranks = self._structural_ranks()
         self._check_defaults()
+        self._check_weight()
 
     # ---------------------------------------------------------------------------------------- build
     def _add_link_frame(self, model: pin.Model, name: str, frame: LinkFrame) -> int:
@@ -254,6 +255,54 @@ class Mechanism:
         if not force.feasible:
             raise _refuse(scene, "defaults.essential_force",
                           f"the default task is impossible at the start: {force.reason}")
+
+    def gravity_torques(self, q: np.ndarray) -> np.ndarray:
+        """Return g(q) (n,): the generalized forces of the scene's gravity on every joint (the
+        derivative of the potential energy), from Pinocchio (its model's gravity left as it was)."""
+        saved = self.model.gravity
+        try:
+            gx, gy = self.scene.gravity
+            self.model.gravity = pin.Motion(np.array([gx, gy, 0.0, 0.0, 0.0, 0.0]))
+            return np.array(pin.computeGeneralizedGravity(self.model, self.data, np.asarray(q, dtype=float)))
+        finally:
+            self.model.gravity = saved
+
+    def _check_weight(self) -> None:
+        """Refuse a start where the robots cannot hold their own weight within their torque limits.
+
+        Statics at the start: ``tau = g(q) - J_c^T lambda`` with no torque on a passive joint, for
+        any contact wrench lambda (either sign: more than the contacts can give). The least-squares
+        lambda minimises ``|tau_a / limit|_2``; when even that exceeds ``sqrt(active joints)``, some
+        joint needs more than its limit however the contacts share the load (|x|_inf >= |x|_2 /
+        sqrt(n)), and every run would saturate and fall. A bound that can only refuse what no
+        controller can hold; the joint named is the one most over its limit at that lambda.
+        """
+        scene = self.scene
+        active = np.flatnonzero(self.active)
+        if not active.size or not any(scene.gravity):
+            return
+        g = self.gravity_torques(self.q_start)
+        limits = np.array([scene.robots[r].links[i].torque_limit
+                           for r, i in (_robot_link_index(scene, int(c)) for c in active)])
+        B = self.jacobians(self.q_start)[1].T  # (n, 3k): J_c^T
+        passive = ~self.active
+        lam = linalg.pinv(B[passive]) @ g[passive] if B.shape[1] and passive.any() else np.zeros(B.shape[1])
+        if B.shape[1]:
+            N = linalg.null_space_basis(B[passive]) if passive.any() else np.eye(B.shape[1])
+            D = B[active] / limits[:, None]
+            z = np.linalg.lstsq(D @ N, g[active] / limits - D @ lam, rcond=None)[0] if N.shape[1] else 0.0
+            lam = lam + N @ z if N.shape[1] else lam
+        ratio = (g[active] - B[active] @ lam) / limits
+        if float(np.linalg.norm(ratio)) <= math.sqrt(active.size):
+            return
+        worst = int(np.argmax(np.abs(ratio)))
+        r, i = _robot_link_index(scene, int(active[worst]))
+        link = scene.robots[r].links[i]
+        raise _refuse(scene, f"robots[{r}].links[{i}].torque_limit",
+                      f"the robots cannot hold their own weight at the start: however the contacts share it, "
+                      f"a joint needs more than its torque limit (joint {link.name!r} about "
+                      f"{abs(ratio[worst]) * link.torque_limit:.3g} N m against {link.torque_limit:g}); raise "
+                      "torque_limit (at most 1e5 N m), make the links lighter or shorter, or set gravity = [0, 0]")
 
     def _structural_ranks(self) -> dict[str, int]:
         """Return the ranks J_t and J_c have at almost every closed configuration (the structure's).

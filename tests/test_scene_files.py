@@ -35,7 +35,9 @@ SIMULATED = ("arm4_hole", "arm4_jig", "arm2_surface", "two_robots_3_2", "braced_
 
 
 def test_every_file_has_an_expected_outcome():
-    assert {p.stem for p in HERE.glob("*.toml")} == set(REFUSED) | set(LOADS) | set(SIMULATED)
+    # (the audit's scenes, audit_*.toml, have theirs in tests/test_audit_scenes.py)
+    assert {p.stem for p in HERE.glob("*.toml") if not p.stem.startswith("audit_")} == \
+        set(REFUSED) | set(LOADS) | set(SIMULATED)
 
 
 @pytest.mark.parametrize("name", sorted(REFUSED))

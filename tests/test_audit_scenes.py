@@ -1,0 +1,167 @@
+"""Scenes a teacher writes, off the defaults (tests/scenes/audit_*.toml): a 7-joint arm, a 1-joint
+robot, a passive wrist, three contacts on one robot, a grasp plus a surface, a moving hole, a
+frictional moving surface, an arm hung from a ceiling, huge and tiny arms, a scene far from the
+origin, a title of Markdown and HTML. Each loads, analyses, opens in a headless session and
+simulates with finite values, or is refused in one line naming its file, its field and the fix."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hybridviz.analysis import Settings, analyze
+from hybridviz.errors import SceneError
+from hybridviz.mechanism import Mechanism
+from hybridviz.scene import load_scene
+
+HERE = Path(__file__).resolve().parent / "scenes"
+
+REFUSED = {  # the file, then: field 'F': the reason ... and the fix
+    "audit_passive_wrist": ("defaults.essential_force", "need 3 actuators", "2 active joints"),
+    "audit_passive_wrist_x": ("defaults.essential_force", "the default task is impossible at the start",
+                              "leave only 0 controllable force directions"),
+    "audit_huge": ("robots[0].links[1].torque_limit", "cannot hold their own weight", "raise torque_limit"),
+}
+KEEP_CONTACT = ("audit_arm7", "audit_ceiling", "audit_far", "audit_friction_moving", "audit_grasp_surface",
+                "audit_huge_light", "audit_markup_title", "audit_moving_hole", "audit_one_joint",
+                "audit_three_contacts", "audit_tiny")  # under west_asada, over their first 0.3 s
+
+
+def test_every_audit_scene_has_an_expected_outcome():
+    assert {p.stem for p in HERE.glob("audit_*.toml")} == set(REFUSED) | set(KEEP_CONTACT)
+
+
+@pytest.mark.parametrize("name", sorted(REFUSED))
+def test_refused_in_one_line_naming_file_field_and_fix(name):
+    field, *says = REFUSED[name]
+    with pytest.raises(SceneError) as info:
+        Mechanism(load_scene(HERE / f"{name}.toml"))
+    text = str(info.value)
+    assert "\n" not in text and text.startswith(f"{HERE / name}.toml: field '{field}': "), text
+    assert all(s in text for s in says), text
+
+
+def test_a_link_at_the_largest_length_and_mass_is_not_refused_for_its_default_inertia():
+    """m L^2 / 12 at the scene format's largest mass (1e4 kg) and a 30 m link is 7.5e5 kg m^2 and at
+    100 m 8.3e6: the default inertia of valid fields was once refused (MAX_INERTIA was 1e6)."""
+    text = (HERE / "audit_huge_light.toml").read_text().replace("length = 30.0, mass = 10.0",
+                                                               "length = 100.0, mass = 10000.0")
+    from hybridviz.scene import parse_scene
+
+    scene = parse_scene(text, "big")
+    assert scene.robots[0].links[0].inertia == pytest.approx(1e4 * 100.0**2 / 12.0)
+
+
+def _potential(mechanism: Mechanism, q: np.ndarray) -> float:
+    """V(q) = -sum m g . c over every body, from the scene's numbers and plain planar kinematics:
+    each link's centre half way along it, each massive attachment's at its segment's middle or its
+    box's centre, each contact's virtual slide (and pivot) at the feature's point plus q along it."""
+    scene, g = mechanism.scene, np.array(mechanism.scene.gravity)
+    V, column = 0.0, 0
+    for robot in scene.robots:
+        origin, angle = np.array(robot.base, float), robot.base_angle
+        frames = {}
+        for link in robot.links:
+            angle += q[column]
+            column += 1
+            u = np.array([math.cos(angle), math.sin(angle)])
+            frames[link.name] = (origin.copy(), angle)
+            V -= link.mass * g @ (origin + u * link.length / 2.0)
+            origin = origin + u * link.length
+        for att in scene.attachments:
+            if att.robot == robot.name and att.mass > 0:
+                o, a = frames[att.link]
+                local = (np.add(att.start, att.end) / 2.0) if att.shape == "segment" else np.array(att.center)
+                R = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+                V -= att.mass * g @ (o + R @ local)
+    for contact in scene.contacts:
+        if contact.type == "grasp":
+            continue
+        feature = scene.feature(contact.feature)
+        at = np.array(feature.point) + q[column] * np.array(feature.direction)
+        V -= contact.virtual_mass * g @ at
+        column += 1
+        if contact.type == "surface":
+            V -= 1e-6 * g @ at  # the pivot's placeholder body (mechanism._VIRTUAL_REVOLUTE_INERTIA's)
+            column += 1
+    assert column == mechanism.n
+    return V
+
+
+@pytest.mark.parametrize("name", ["audit_arm7", "audit_grasp_surface", "audit_moving_hole", "audit_ceiling"])
+def test_gravity_torques_are_the_derivative_of_the_potential_energy(name):
+    mechanism = Mechanism(load_scene(HERE / f"{name}.toml"))
+    rng = np.random.default_rng(3)
+    for q in (mechanism.q_start, mechanism.q_start + rng.normal(0.0, 0.3, mechanism.n)):
+        h = 1e-6
+        fd = np.array([(_potential(mechanism, q + h * e) - _potential(mechanism, q - h * e)) / (2 * h)
+                       for e in np.eye(mechanism.n)])
+        np.testing.assert_allclose(mechanism.gravity_torques(q), fd, rtol=1e-6, atol=1e-6)
+
+
+def test_the_weight_check_refuses_only_what_no_contact_force_can_hold():
+    """The huge arm (10 t links of 15-30 m, 500 N m limits) is refused; the same arm in zero gravity,
+    or with the largest torque limit and 10 kg links, loads: the refusal is its weight. Statics
+    checked independently: at the start, no contact wrench (least squares over lambda of the
+    torques scaled by their limits, a plain lstsq of the whole system) brings every torque under
+    its limit."""
+    text = (HERE / "audit_huge.toml").read_text()
+    from hybridviz.scene import parse_scene
+
+    Mechanism(parse_scene(text.replace("[[robots]]", "gravity = [0.0, 0.0]\n\n[[robots]]", 1), "weightless"))
+    Mechanism(load_scene(HERE / "audit_huge_light.toml"))
+    heavy = parse_scene(text, "heavy")
+    light = parse_scene(text.replace("mass = 10000.0", "mass = 1.0").replace("-20000.0", "-20.0"), "light")
+    for scene, refused in ((heavy, True), (light, False)):
+        m = _unchecked(scene)
+        g = m.gravity_torques(m.q_start)
+        Jc_T = m.jacobians(m.q_start)[1].T
+        a = m.active
+        limits = np.array([link.torque_limit for r in scene.robots for link in r.links] +
+                          [math.inf] * (m.n - sum(len(r.links) for r in scene.robots)))[a]
+        # tau_a = g_a - (J_c^T lam)_a within the limits, 0 = g_p - (J_c^T lam)_p (rows weighted heavily)
+        W = 1e6
+        A = np.vstack([Jc_T[a] / limits[:, None], W * Jc_T[~a]])
+        b = np.concatenate([g[a] / limits, W * g[~a]])
+        lam = np.linalg.lstsq(A, b, rcond=None)[0]
+        worst = float(np.max(np.abs((g[a] - Jc_T[a] @ lam) / limits)))
+        assert (worst > 1.0) == refused, worst
+        if refused:
+            with pytest.raises(SceneError, match="cannot hold their own weight"):
+                Mechanism(scene)
+        else:
+            Mechanism(scene)
+
+
+def _unchecked(scene):
+    """The mechanism of `scene` without its weight check (to compute the statics independently)."""
+    original = Mechanism._check_weight
+    Mechanism._check_weight = lambda self: None
+    try:
+        return Mechanism(scene)
+    finally:
+        Mechanism._check_weight = original
+
+
+@pytest.mark.parametrize("name", KEEP_CONTACT)
+def test_loads_analyses_and_simulates_with_its_contact_kept(name):
+    from hybridviz.sim.plant import Simulation
+
+    scene = load_scene(HERE / f"{name}.toml")
+    mechanism = Mechanism(scene)
+    analysis = analyze(mechanism, mechanism.q_start, np.array(scene.dr), Settings.from_scene(scene))
+    assert analysis.checks.position_feasible and analysis.checks.force_feasible, analysis.checks.verdict
+    # eq. (25): dr'' keeps the essential part of dr (E_p's columns, projected independently here)
+    E = analysis.E_p
+    essential = E @ np.linalg.pinv(E) if E.size else np.zeros((3, 3))
+    scale = max(1e-3, float(np.abs(analysis.dr).max()))
+    np.testing.assert_allclose(essential @ analysis.dr_filtered, essential @ analysis.dr, rtol=0, atol=1e-9 * scale)
+    assert np.all(np.isfinite(analysis.F_p)) and np.all(np.isfinite(analysis.tau_filtered))
+    sim = Simulation(scene, "west_asada")
+    sim.step(int(round(0.3 / scene.dt)))
+    series = sim.series()
+    assert np.all(np.isfinite(series["tau"])) and np.all(np.isfinite(series["q"]))
+    assert sim.summary()["time_without_contact"] == 0.0, sim.summary()["notes"]
