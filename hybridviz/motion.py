@@ -38,6 +38,8 @@ STEP_ROTATION = 0.05  # [rad] largest predicted end-effector rotation of one ste
 STEP_JOINT = 0.1  # [rad or m] largest joint motion of one step
 REACHED = 1e-9  # [m or rad] essential coordinates within this of the request count as reached
 MIN_GAIN = 0.01  # [m/rad] smallest essential motion per unit of allowable joint motion (singular below)
+# for an arm of 1 m reach or more; a smaller arm's gains are smaller in proportion (size_factor)
+SIZE_RANGE = (1.0, 10.0)  # [m] robot reaches for which the lengths above hold as written
 MAX_STEPS = 400
 BISECTIONS = 8  # halvings of a step that would cross a limit: it stops within 2^-8 of a step (0.08 mm) of it
 SURFACE_DEPTH = 1.0  # [m] the solid under a surface line, as deep as a figure needs
@@ -56,6 +58,16 @@ class Motion:
     moved: np.ndarray  # (3,) end-effector pose at the end minus at the start (angle wrapped) [m, m, rad]
     essential_error: np.ndarray  # (alpha,) essential coordinates still missing, Q^T (target - x) [m or rad]
     steps: int  # linearisations taken
+
+
+def size_factor(mechanism: Mechanism) -> float:
+    """Return how much larger than the lengths above a scene's own lengths are: 1 for a longest
+    robot reach (the sum of its links) within SIZE_RANGE (every shipped scene), else the reach over
+    the nearer end of it. A 5 mm arm moves 5 mm per radian, far below MIN_GAIN everywhere: every
+    drag of it stopped at "a singular configuration". Kinematics has no scale of its own."""
+    reach = max(sum(link.length for link in robot.links) for robot in mechanism.scene.robots)
+    low, high = SIZE_RANGE
+    return reach / low if reach < low else (reach / high if reach > high else 1.0)
 
 
 def pose_error(mechanism: Mechanism, q: np.ndarray, target: tuple[np.ndarray, float]) -> np.ndarray:
@@ -137,7 +149,7 @@ def follow_filtered(mechanism: Mechanism, q: np.ndarray, dr, E_p, inverse: str =
             reason = ("the task is infeasible here: the constraint does not allow every essential "
                       "motion (see Checks); untick an essential position")
             break
-        if gain < MIN_GAIN:
+        if gain < MIN_GAIN * min(1.0, env.size):
             reason = ("the mechanism is at a singular configuration: the essential coordinates "
                       "cannot move further this way while the contacts hold")
             break
@@ -154,7 +166,7 @@ def follow_filtered(mechanism: Mechanism, q: np.ndarray, dr, E_p, inverse: str =
             f = method.motion_filter(J_t, P_ap, Q @ Q.T, inverse,
                                      workspace=mechanism.structural_ranks["J_t"] < 3)
             dtheta = f.F_p @ f.J_t_request @ e
-        q, reason = _advance(env, q, dtheta * _step_scale(J_t @ dtheta, dtheta))
+        q, reason = _advance(env, q, dtheta * _step_scale(J_t @ dtheta, dtheta, env.size))
         steps += 1
         if reason:
             break
@@ -189,10 +201,10 @@ def follow_allowable(mechanism: Mechanism, q: np.ndarray, dr, inverse: str = "mo
             break
         J_t, J_c = mechanism.jacobians(q)
         U, sv, Vt = np.linalg.svd(J_t, full_matrices=False)
-        if sv[r - 1] < MIN_GAIN:
+        if sv[r - 1] < MIN_GAIN * min(1.0, env.size):
             reason = "the arm is at a singular configuration (stretched out or folded)"
             break
-        J_t_pinv = (Vt[:r].T / sv[:r]) @ U[:, :r].T  # linalg.pinv(J_t): its r singular values > MIN_GAIN
+        J_t_pinv = (Vt[:r].T / sv[:r]) @ U[:, :r].T  # linalg.pinv(J_t): its r singular values > the gain
         if wP_ep is not None:
             J_t_pinv = method.essential_motion_request(J_t, wP_ep, J_t_pinv, workspace=True)[1]
         if metric == "mass":
@@ -204,7 +216,7 @@ def follow_allowable(mechanism: Mechanism, q: np.ndarray, dr, inverse: str = "mo
         else:
             P_ap, _ = method.allowable_projectors(J_c, inverse)
             rate = P_ap @ J_t_pinv @ dr  # joint motion per unit of s
-        h = min(1.0 - s, _step_scale(J_t @ rate, rate))
+        h = min(1.0 - s, _step_scale(J_t @ rate, rate, env.size))
         q_next, reason = _advance(env, q, rate * h)
         steps += 1
         if reason:
@@ -322,6 +334,7 @@ class _Environment:
         # a value holding its key would keep every tab's mechanism alive for good.
         self.mechanism = weakref.proxy(mechanism)
         scene = mechanism.scene
+        self.size = size_factor(mechanism)
         self.slides = []  # (column, contact, feature)
         for contact in scene.contacts:
             if contact.type != "grasp":
@@ -421,12 +434,13 @@ def _motion(mechanism, q, x0, Q, e, reached, reason, steps) -> Motion:
     return Motion(q=q, reached=reached, reason=reason, moved=moved, essential_error=error, steps=steps)
 
 
-def _step_scale(twist: np.ndarray, dtheta: np.ndarray) -> float:
-    """The fraction (<= 1) of a step that keeps its predicted twist and joint motion within the limits."""
+def _step_scale(twist: np.ndarray, dtheta: np.ndarray, size: float = 1.0) -> float:
+    """The fraction (<= 1) of a step that keeps its predicted twist and joint motion within the limits
+    (the translation's scaled by the scene's `size`, :func:`size_factor`)."""
     limits = [1.0]
     translation = math.hypot(float(twist[0]), float(twist[1]))
-    if translation > STEP_TRANSLATION:
-        limits.append(STEP_TRANSLATION / translation)
+    if translation > STEP_TRANSLATION * size:
+        limits.append(STEP_TRANSLATION * size / translation)
     if abs(float(twist[2])) > STEP_ROTATION:
         limits.append(STEP_ROTATION / abs(float(twist[2])))
     largest = float(np.max(np.abs(dtheta))) if dtheta.size else 0.0

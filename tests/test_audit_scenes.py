@@ -165,3 +165,78 @@ def test_loads_analyses_and_simulates_with_its_contact_kept(name):
     series = sim.series()
     assert np.all(np.isfinite(series["tau"])) and np.all(np.isfinite(series["q"]))
     assert sim.summary()["time_without_contact"] == 0.0, sim.summary()["notes"]
+
+
+@pytest.fixture(scope="module")
+def session_on():
+    """A headless session (no browser) that can load any audit scene: session_on(name)."""
+    import viser
+
+    from hybridviz.catalog import Scenes
+    from hybridviz.ui.session import HeadlessOwner, Session
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    session = Session(HeadlessOwner(server), "jig_hand",
+                      scenes=Scenes(paths=sorted(HERE.glob("audit_*.toml"))))
+
+    def load(name):
+        session._load(name)
+        session.owner.notifications.clear()
+        return session
+
+    yield load
+    session.close()
+    server.stop()
+
+
+@pytest.mark.parametrize("name", KEEP_CONTACT)
+def test_a_session_opens_it_and_takes_wild_drags(session_on, name):
+    """dr of 3 m, 40 rad, 1e6, NaN, inf and -0 from the gizmo: dr stays finite and within the
+    session's limits (scaled with the scene, motion.size_factor), NaN and inf are refused in words."""
+    from hybridviz import motion
+    from hybridviz.errors import HybridvizError
+    from hybridviz.ui.session import DR_MAX_ROTATION, DR_MAX_TRANSLATION
+
+    session = session_on(name)
+    assert session.scene.id == name
+    reach = DR_MAX_TRANSLATION * motion.size_factor(session.mechanism)
+    x, y, angle = session.gizmo.pose()
+    for dx, dy, da in ((3.0, 0.0, 0.0), (0.0, 0.0, 40.0), (1e6, 1e6, 1e6), (-0.0, -0.0, -0.0), (-3.0, 2.0, -40.0)):
+        session.drag(x + dx, y + dy, angle + da, snap=True)
+        assert np.all(np.isfinite(session.dr))
+        assert math.hypot(*session.dr[:2]) <= reach * (1 + 1e-12) and abs(session.dr[2]) <= DR_MAX_ROTATION
+    for bad in (math.nan, math.inf):
+        before = session.dr.copy()
+        with pytest.raises(HybridvizError, match="not finite"):
+            session.drag(bad, y, angle, snap=True)
+        np.testing.assert_array_equal(session.dr, before)
+    session.reset()
+
+
+def test_a_tiny_arm_is_dragged_by_its_own_size_and_is_not_called_singular(session_on):
+    """The 5 mm arm: a drag of 3 m is clamped to 0.3 m times its size (1.4 mm), not to 0.3 m (65
+    times the arm), and a drag of half a millimetre is reached, not stopped at "a singular
+    configuration" (every drag of it once was, at dr = 0)."""
+    session = session_on("audit_tiny")
+    p, angle = session.analysis.T_world_ee
+    session.drag(p[0] + 3.0, p[1], angle, snap=True)
+    assert math.hypot(*session.dr[:2]) == pytest.approx(0.3 * 0.0046)
+    session.reset()
+    p, angle = session.analysis.T_world_ee
+    session.owner.notifications.clear()
+    session.drag(p[0] + 5e-4, p[1], angle, snap=True)
+    np.testing.assert_allclose(session.dr, [5e-4, 0.0, 0.0], atol=1e-12)
+    assert not any("singular" in body for _, body in session.owner.notifications), session.owner.notifications
+
+
+def test_a_title_of_markdown_and_html_shows_as_typed(session_on):
+    """The title and description are a teacher's text: no tag, link or image of theirs reaches the
+    page's Markdown as markup (viser renders Markdown's raw HTML)."""
+    session = session_on("audit_markup_title")
+    text = session.description.content
+    import re
+
+    for markup in ("<img", "<script", "<iframe", "<style"):
+        assert markup not in text, (markup, text)
+    assert not re.search(r"(?<!\\)\]\(", text), text  # no link or image: each ] is escaped
+    assert "&lt;img src=x onerror=alert(1)&gt;" in text and "\\[link\\]" in text

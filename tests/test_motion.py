@@ -404,3 +404,30 @@ def test_an_arm_of_two_joints_follows_dr_prime_without_calling_every_pose_singul
                                   settings.inverse, E_p=a.E_p)
     assert far.steps > 0 and "singular" not in far.reason
     assert closure(mech, far.q) < 1e-9
+
+
+def test_a_millimetre_arm_moves_as_the_same_arm_a_metre_long():
+    """Kinematics has no scale: tests/scenes/audit_tiny.toml is audit_markup_title.toml's jig hand
+    shrunk 500 times (links of 2, 1.6 and 1 mm). Each filtered motion of the tiny arm by dr / 500
+    ends at the joint angles the large arm's motion by dr ends at (two freedoms, both essential). Before the motions' lengths scaled with the
+    scene (motion.size_factor), every motion of the tiny arm stopped at once: "a singular
+    configuration" (its 2 mm per radian is below MIN_GAIN everywhere)."""
+    here = Path(__file__).resolve().parent / "scenes"
+    large, tiny = (Mechanism(load_scene(here / f"audit_{name}.toml")) for name in ("markup_title", "tiny"))
+    shrink = tiny.scene.robots[0].links[0].length / large.scene.robots[0].links[0].length
+    assert shrink == pytest.approx(1 / 500)
+    np.testing.assert_allclose(tiny.q_start, large.q_start, atol=1e-9)
+    E_p = np.eye(3)[:, :2]  # x and y essential, as the scenes' defaults
+    per_joint = np.array([shrink if j.type == "prismatic" else 1.0 for j in tiny.joints])  # a slide is a length
+    for dr in ((0.05, 0.0, 0.0), (-0.03, 0.02, 0.0), (0.0, -0.02, 0.1)):
+        dr = np.array(dr)
+        want = motion.follow_filtered(large, large.q_start, dr, E_p)
+        got = motion.follow_filtered(tiny, tiny.q_start, dr * np.array([shrink, shrink, 1.0]), E_p)
+        assert want.reached and got.reached, (dr, want.reason, got.reason)
+        np.testing.assert_allclose(got.q, want.q * per_joint, atol=1e-7)
+        # dr' is not scale-free (J_t^+ weighs metres of the slide against radians, the identity
+        # metric in SI units), but it is no more singular for being small
+        want = motion.follow_allowable(large, large.q_start, dr)
+        got = motion.follow_allowable(tiny, tiny.q_start, dr * np.array([shrink, shrink, 1.0]))
+        assert want.reached and got.reached, (dr, want.reason, got.reason)
+    assert motion.size_factor(large) == 1.0 and motion.size_factor(tiny) == pytest.approx(0.0046)

@@ -27,7 +27,7 @@ from hybridviz.ui.lesson import LessonPanel
 from hybridviz.ui.guard import file_label, markdown_text
 from hybridviz.ui.workers import drag_queue, motion_queue, settings_pusher
 
-DR_MAX_TRANSLATION = 0.3  # [m] a drag further than this from the end effector is clamped
+DR_MAX_TRANSLATION = 0.3  # [m] a drag further than this (times motion.size_factor) from the end effector is clamped
 DR_MAX_ROTATION = 1.0  # [rad]
 INVERSE_LABELS = {"Moore-Penrose": "moore_penrose", "1,2-inverse": "one_two"}
 METRIC_LABELS = {"Identity (paper)": "identity", "Mass (MR 11.6)": "mass"}
@@ -548,9 +548,10 @@ class Session:
         p_ee, angle_ee = self.analysis.T_world_ee
         dr = np.array([x - p_ee[0], y - p_ee[1], wrap_angle(angle - angle_ee)])
         norm = math.hypot(dr[0], dr[1])
-        clamped = norm > DR_MAX_TRANSLATION or abs(dr[2]) > DR_MAX_ROTATION
-        if norm > DR_MAX_TRANSLATION:
-            dr[:2] *= DR_MAX_TRANSLATION / norm
+        reach = DR_MAX_TRANSLATION * motion.size_factor(self.mechanism)  # a 5 mm arm is not dragged 30 cm
+        clamped = norm > reach or abs(dr[2]) > DR_MAX_ROTATION
+        if norm > reach:
+            dr[:2] *= reach / norm
         dr[2] = float(np.clip(dr[2], -DR_MAX_ROTATION, DR_MAX_ROTATION))
         if not snap:  # the first-order answer now; the ghosts follow on the motion thread
             self._commit(dr=dr, place_gizmo=False, follow=False)
@@ -562,7 +563,7 @@ class Session:
             self.notify("Drag limited", f"dr is limited to what the mechanism can reach: {limit}.",
                         error=False)
         elif clamped:
-            self.notify("Drag clamped", f"dr is limited to {DR_MAX_TRANSLATION} m and "
+            self.notify("Drag clamped", f"dr is limited to {reach:.3g} m and "
                         f"{DR_MAX_ROTATION} rad from the end effector.", error=False)
         return self.dr
 
