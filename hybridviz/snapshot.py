@@ -230,10 +230,11 @@ def _parse(text: str | bytes) -> dict:
         raise SnapshotError(f"not a snapshot: {len(text)} bytes, a snapshot has at most {MAX_BYTES}")
     if isinstance(text, bytes):
         try:
-            text = text.decode("utf-8")
+            text = text.decode("utf-8-sig")  # a leading byte-order mark, as Notepad saves UTF-8, is dropped
         except UnicodeDecodeError as exc:
             raise SnapshotError(f"not a snapshot: the file is not UTF-8 text (byte {exc.start}; expected "
                                 "hybridviz JSON)") from None
+    text = text[1:] if text.startswith("\ufeff") else text
 
     def reject(token):
         raise _BadToken(token, "is not a finite number")
@@ -250,8 +251,16 @@ def _parse(text: str | bytes) -> dict:
             raise _BadToken(token, "is not a finite number")
         return value
 
+    def unique(pairs):  # a key given twice would be read as its last value, another reader its first
+        data = dict(pairs)
+        if len(data) < len(pairs):
+            seen = set()
+            twice = next(k for k, _ in pairs if k in seen or seen.add(k))
+            raise _BadToken(json.dumps(twice), "is a key given twice in one object (which value counts?)")
+        return data
+
     try:
-        data = json.loads(text, parse_constant=reject, parse_int=integer, parse_float=real)
+        data = json.loads(text, parse_constant=reject, parse_int=integer, parse_float=real, object_pairs_hook=unique)
     except json.JSONDecodeError as exc:
         raise SnapshotError(f"not a snapshot: invalid JSON at line {exc.lineno}, column {exc.colno} "
                             f"({exc.msg})") from None

@@ -88,3 +88,26 @@ def test_nan_anywhere_is_rejected():
     text = _snapshot_text("jig_hand")[0].replace('"dr": [', '"dr": [NaN, ', 1)
     with pytest.raises(SnapshotError, match="NaN is not a finite number"):
         snapshot.load(text)
+
+
+def test_a_snapshot_saved_with_a_byte_order_mark_imports_as_the_same_state():
+    """Windows Notepad saves UTF-8 with a byte-order mark: a snapshot opened and saved there was
+    refused ("invalid JSON ... Unexpected UTF-8 BOM") while a scene file saved the same way loads."""
+    text, original = _snapshot_text("jig_hand")
+    for marked in (b"\xef\xbb\xbf" + text.encode("utf-8"), "\ufeff" + text):
+        state, _, _ = snapshot.load(marked)
+        np.testing.assert_array_equal(state.q, original.q)
+        assert snapshot.check(marked) == []
+
+
+def test_a_key_given_twice_is_refused_naming_it():
+    """json.loads keeps a repeated key's last value, other readers its first: a snapshot that says
+    two things about one field is refused, not read one way here and another way there."""
+    text, _ = _snapshot_text("jig_hand")
+    twice = text.replace('"version": 1', '"version": 1, "version": 1', 1)
+    assert twice != text
+    with pytest.raises(SnapshotError, match='"version" is a key given twice'):
+        snapshot.load(twice)
+    inner = text.replace('"scene": "jig_hand"', '"scene": "jig_hand", "scene": "peg_in_hole"', 1)
+    with pytest.raises(SnapshotError, match='"scene" is a key given twice'):
+        snapshot.load(inner)
