@@ -381,6 +381,8 @@ def _essential(f: Fields, key: str, directions: dict[str, tuple[float, ...]], wh
     for name in names:
         if name not in directions:
             raise FieldError(field_name, f"unknown {what} {name!r}: expected names from {', '.join(directions)}")
+        if name in names[:len(chosen)]:
+            raise FieldError(field_name, f"{name!r} is listed twice; list each essential direction once")
         chosen.append(directions[name])
         if linalg.rank(np.array(chosen).T) < len(chosen):
             raise FieldError(field_name, f"the essential directions are linearly dependent: {name!r} is a "

@@ -113,3 +113,19 @@ def test_a_bad_waypoint_is_named_by_its_index():
     text = JIG.replace("waypoints = [[0.3, 0.0, 0.0]]", "waypoints = [[0.3, 0.0]]")
     with pytest.raises(SceneError, match=r"field 'task.waypoints\[0\]': expected a list of 3 finite numbers"):
         parse_scene(text, "broken", source="broken.toml")
+
+
+def test_an_essential_direction_listed_twice_is_named_as_such_and_a_dependent_one_as_a_combination():
+    """'x' listed twice was reported as "'x' is a combination of 'x'"; a direction that is another's
+    in a feature's frame (a horizontal surface's tangent is x) is the combination."""
+    from hybridviz.errors import SceneError
+    from hybridviz.scene import SCENES_DIR, parse_scene
+
+    text = (SCENES_DIR / "jig_hand.toml").read_text()
+    for listed, says in (('["x", "x"]', "'x' is listed twice; list each essential direction once"),
+                         ('["x", "surface.tangent"]', "'surface.tangent' is a combination of 'x'")):
+        changed = text.replace('essential_position = ["x", "y"]', f"essential_position = {listed}")
+        assert changed != text
+        with pytest.raises(SceneError) as info:
+            parse_scene(changed, "jig", source="jig.toml")
+        assert str(info.value).startswith("jig.toml: field 'defaults.essential_position': ") and says in str(info.value)

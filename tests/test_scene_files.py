@@ -23,8 +23,8 @@ REFUSED = {
                           "(120 degrees) from the file's value, more than closure_limit = 0.2 rad",
     "two_link_arm_three_essentials": "field 'defaults.essential_position': 3 essential motions (x, y, phi), but "
                                      "the joints between the base and the end effector give it only 2",
-    "dependent_essential_defaults": "field 'defaults.essential_position': the essential directions are linearly "
-                                    "dependent: 'x' is a combination of 'x'",
+    "dependent_essential_defaults": "field 'defaults.essential_position': 'x' is listed twice; list each "
+                                    "essential direction once",
     "impossible_default_task": "field 'defaults.essential_position': the default task is impossible at the start: "
                                "3 essential motions (x, y, phi) but the constraint leaves only 2",
     "latin1_title": "not UTF-8 text (byte 0xe0 at line 2, column 37)",
