@@ -60,12 +60,17 @@ class Motion:
     steps: int  # linearisations taken
 
 
+def longest_reach(scene) -> float:
+    """Return the longest robot reach of `scene` [m]: the largest sum of one robot's link lengths."""
+    return max(sum(link.length for link in robot.links) for robot in scene.robots)
+
+
 def size_factor(mechanism: Mechanism) -> float:
     """Return how much larger than the lengths above a scene's own lengths are: 1 for a longest
     robot reach (the sum of its links) within SIZE_RANGE (every shipped scene), else the reach over
     the nearer end of it. A 5 mm arm moves 5 mm per radian, far below MIN_GAIN everywhere: every
     drag of it stopped at "a singular configuration". Kinematics has no scale of its own."""
-    reach = max(sum(link.length for link in robot.links) for robot in mechanism.scene.robots)
+    reach = longest_reach(mechanism.scene)
     low, high = SIZE_RANGE
     return reach / low if reach < low else (reach / high if reach > high else 1.0)
 

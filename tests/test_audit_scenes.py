@@ -240,3 +240,14 @@ def test_a_title_of_markdown_and_html_shows_as_typed(session_on):
         assert markup not in text, (markup, text)
     assert not re.search(r"(?<!\\)\]\(", text), text  # no link or image: each ] is escaped
     assert "&lt;img src=x onerror=alert(1)&gt;" in text and "\\[link\\]" in text
+
+
+def test_a_scene_far_smaller_or_larger_than_the_view_draws_says_so_under_its_title(session_on):
+    """The view draws links, joints and the gizmo at sizes for arms of 1-10 m (the screenshots: a
+    5 mm arm hidden under 4.5 cm links and a 28 cm gizmo; a 69 m arm drawn as hairlines)."""
+    tiny = session_on("audit_tiny").description.content
+    assert "reaches 0.0046 m" in tiny and "far too thick and hide the arm" in tiny
+    huge = session_on("audit_huge_light").description.content
+    assert "reaches 69 m" in huge and "hard to see" in huge
+    for name in ("audit_far", "audit_arm7", "audit_one_joint"):  # reaches of 2.3, 2.45 and 1 m
+        assert "The view draws links" not in session_on(name).description.content, name

@@ -183,7 +183,8 @@ class Session:
             self.metric.value = next(k for k, v in METRIC_LABELS.items() if v == settings.metric)
         finally:
             self._quiet = False
-        overlaps = "".join(f"\n\n*{markdown_text(note)}*" for note in motion.start_overlaps(mechanism))
+        notes = motion.start_overlaps(mechanism) + _size_note(scene)
+        overlaps = "".join(f"\n\n*{markdown_text(note)}*" for note in notes)
         self.description.content = (f"**{markdown_text(scene.title)}.** {markdown_text(scene.description)}"
                                     f"{overlaps}")
         self._draw(analysis, full=True)
@@ -808,6 +809,21 @@ class Session:
 
 _BOUNDS: list = []  # (scene, q_start bytes, box) for the last few scenes
 _BOUNDS_LOCK = threading.Lock()
+
+
+def _size_note(scene) -> tuple[str, ...]:
+    """Say so when a scene's robots are far smaller or larger than the view draws well: links, joints,
+    the gizmo and the arrows are drawn at sizes for arms of 1 to 10 m (motion.SIZE_RANGE); the
+    method and the drags scale with the scene, the drawing does not."""
+    reach = motion.longest_reach(scene)
+    low, high = motion.SIZE_RANGE
+    if low <= reach <= high:
+        return ()
+    return (f"This scene's longest robot reaches {reach:.3g} m. The view draws links, joints, the gizmo and "
+            f"the arrows at sizes made for arms of {low:g} to {high:g} m, so here they are "
+            f"{'far too thick and hide the arm' if reach < low else 'hard to see'}; the numbers, the drags and "
+            f"the motions scale with the scene. To see it well, scale the scene so that its arm reaches {low:g} "
+            f"to {high:g} m: the method has no scale of its own.",)
 
 
 def _bounds(mech: Mechanism) -> np.ndarray:
