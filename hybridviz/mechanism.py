@@ -169,7 +169,8 @@ class Mechanism:
         Closing the loops at load corrects a file's rounded angles. A turn of more than the scene's
         ``closure_limit`` [rad] means a contact is not where the file puts it (a hole whose axis does not
         match was once "closed" by turning the wrist 121 degrees). A peg must start at or inside its
-        hole's mouth and within its depth.
+        hole's mouth and within its depth, and a surface contact on its surface (the line is drawn and
+        simulated as a segment of the feature's length: a foot beyond its end rests on nothing).
         """
         scene = self.scene
         m = sum(len(r.links) for r in scene.robots)
@@ -184,6 +185,15 @@ class Mechanism:
                           f"closure_limit = {scene.closure_limit:g} rad: {self._mismatch(q_seeded)}; put the "
                           "joints where the contacts close (or raise closure_limit)")
         for i, (contact, ids) in enumerate(zip(scene.contacts, self._virtual_ids)):
+            if contact.type == "surface":
+                feature = scene.feature(contact.feature)
+                along = float(self.q_start[self.model.joints[ids[0]].idx_q])
+                if abs(along) > feature.length / 2.0 + HOLE_TOL:
+                    raise _refuse(scene, f"contacts[{i}].at",
+                                  f"the contact starts {abs(along):.3g} m from the middle of surface "
+                                  f"{feature.name!r} (its point), beyond its end: the surface is {feature.length:g} m "
+                                  "long; move the surface's point under the contact or make it longer")
+                continue
             if contact.type != "hole":
                 continue
             feature = scene.feature(contact.feature)

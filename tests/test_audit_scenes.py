@@ -251,3 +251,24 @@ def test_a_scene_far_smaller_or_larger_than_the_view_draws_says_so_under_its_tit
     assert "reaches 69 m" in huge and "hard to see" in huge
     for name in ("audit_far", "audit_arm7", "audit_one_joint"):  # reaches of 2.3, 2.45 and 1 m
         assert "The view draws links" not in session_on(name).description.content, name
+
+
+def test_a_surface_far_away_along_its_own_line_is_refused_naming_the_contact():
+    """The jig hand's surface moved 50 m along its own line: the foot is on the line but 48.7 m off
+    the end of the 3.2 m surface (drawn and simulated as that segment), resting on nothing. It loaded,
+    and every drag said the contact had reached the end of the surface. The contact must start on it."""
+    from hybridviz.scene import SCENES_DIR, parse_scene
+
+    text = (SCENES_DIR / "jig_hand.toml").read_text()
+    far = text.replace("point = [0.0, 0.0]\ndirection", "point = [50.0, 0.0]\ndirection", 1)
+    assert far != text
+    with pytest.raises(SceneError) as info:
+        Mechanism(parse_scene(far, "far", source="far.toml"))
+    message = str(info.value)
+    assert message.startswith("far.toml: field 'contacts[0].at': the contact starts 48.") and \
+        "beyond its end: the surface is 3.2 m long; move the surface's point" in message, message
+    # 0.5 mm inside its end, it loads
+    jig = Mechanism(load_scene("jig_hand"))
+    foot_x = float(jig.contact_points(jig.q_start)[0][0])
+    edge = text.replace("point = [0.0, 0.0]\ndirection", f"point = [{foot_x - 1.6 + 5e-4!r}, 0.0]\ndirection", 1)
+    Mechanism(parse_scene(edge, "edge", source="edge.toml"))
