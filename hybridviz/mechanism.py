@@ -169,8 +169,8 @@ class Mechanism:
         Closing the loops at load corrects a file's rounded angles. A turn of more than the scene's
         ``closure_limit`` [rad] means a contact is not where the file puts it (a hole whose axis does not
         match was once "closed" by turning the wrist 121 degrees). A peg must start at or inside its
-        hole's mouth and within its depth, and a surface contact on its surface (the line is drawn and
-        simulated as a segment of the feature's length: a foot beyond its end rests on nothing).
+        hole's mouth and within its depth, and a surface contact on its surface as the plant simulates
+        it (a segment of twice the feature's length: a foot beyond it rests on nothing).
         """
         scene = self.scene
         m = sum(len(r.links) for r in scene.robots)
@@ -188,11 +188,14 @@ class Mechanism:
             if contact.type == "surface":
                 feature = scene.feature(contact.feature)
                 along = float(self.q_start[self.model.joints[ids[0]].idx_q])
-                if abs(along) > feature.length / 2.0 + HOLE_TOL:
+                # The plant's segment runs `length` either way of the point (the drawing half that): beyond
+                # it the simulated foot rests on nothing.
+                if abs(along) > feature.length + HOLE_TOL:
                     raise _refuse(scene, f"contacts[{i}].at",
                                   f"the contact starts {abs(along):.3g} m from the middle of surface "
-                                  f"{feature.name!r} (its point), beyond its end: the surface is {feature.length:g} m "
-                                  "long; move the surface's point under the contact or make it longer")
+                                  f"{feature.name!r} (its point), beyond its end even in the simulation (the surface is "
+                                  f"{feature.length:g} m long, simulated {feature.length:g} m either way); move the "
+                                  "surface's point under the contact or make it longer")
                 continue
             if contact.type != "hole":
                 continue
@@ -278,41 +281,69 @@ class Mechanism:
             self.model.gravity = saved
 
     def _check_weight(self) -> None:
-        """Refuse a start where the robots cannot hold their own weight within their torque limits.
+        """Refuse a start where the joints cannot hold the robots' weight, or press the default or the
+        task's essential contact force, within their torque limits.
 
-        Statics at the start: ``tau = g(q) - J_c^T lambda`` with no torque on a passive joint, for
-        any contact wrench lambda (either sign: more than the contacts can give). The least-squares
-        lambda minimises ``|tau_a / limit|_2``; when even that exceeds ``sqrt(active joints)``, some
-        joint needs more than its limit however the contacts share the load (|x|_inf >= |x|_2 /
-        sqrt(n)), and every run would saturate and fall. A bound that can only refuse what no
-        controller can hold; the joint named is the one most over its limit at that lambda.
+        Statics at the start: ``tau = g(q) + J_c^T f`` with no torque on a passive joint, for any
+        contact wrench f (either sign: more than the contacts can give) whose essential components
+        ``E_f^T f`` are the ones asked for (none, for the weight alone). The least-squares f
+        minimises ``|tau_a / limit|_2``; when even that exceeds ``sqrt(active joints)``, some joint
+        needs more than its limit whatever the free components are (|x|_inf >= |x|_2 / sqrt(n)), and
+        every run would saturate. A bound that can only refuse what no controller can do; the joint
+        named is the one most over its limit at that f.
         """
         scene = self.scene
         active = np.flatnonzero(self.active)
-        if not active.size or not any(scene.gravity):
+        if not active.size:
             return
-        g = self.gravity_torques(self.q_start)
+        directions = scene.force_directions()
+        E_f = np.array([directions[a] for a in scene.essential_force], dtype=float).reshape(-1, 3 * self.n_contacts).T
+        fix = ("the robots cannot hold their own weight at the start",
+               "raise torque_limit (at most 1e5 N m), make the links lighter or shorter, or set gravity = [0, 0]")
+        over = self._torque_over_limits(active, E_f[:, :0], np.zeros(0))
+        if over is None:
+            for field_name, wrench in (("defaults.contact_force", scene.contact_force), ("task.force", scene.task.force)):
+                over = self._torque_over_limits(active, E_f, E_f.T @ np.asarray(wrench, dtype=float))
+                if over is not None:
+                    fix = ("the joints cannot press this essential contact force at the start",
+                           "ask for a smaller force, or raise the joints' torque_limit (at most 1e5 N m)")
+                    break
+            else:
+                return
+        else:
+            field_name = None
+        column, needed = over
+        r, i = _robot_link_index(scene, column)
+        link = scene.robots[r].links[i]
+        raise _refuse(scene, field_name or f"robots[{r}].links[{i}].torque_limit",
+                      f"{fix[0]}: however the contacts share the rest, a joint needs more than its torque limit "
+                      f"(joint {link.name!r} about {needed:.3g} N m against {link.torque_limit:g}); {fix[1]}")
+
+    def _torque_over_limits(self, active: np.ndarray, E: np.ndarray, b: np.ndarray):
+        """For :meth:`_check_weight`: None when some wrench f with ``E^T f = b`` may keep every active
+        torque of ``g + J_c^T f`` within its limit, else (joint column, its torque [N m]) at the
+        least-squares f."""
+        scene = self.scene
         limits = np.array([scene.robots[r].links[i].torque_limit
                            for r, i in (_robot_link_index(scene, int(c)) for c in active)])
+        g = self.gravity_torques(self.q_start)
         B = self.jacobians(self.q_start)[1].T  # (n, 3k): J_c^T
         passive = ~self.active
-        lam = linalg.pinv(B[passive]) @ g[passive] if B.shape[1] and passive.any() else np.zeros(B.shape[1])
-        if B.shape[1]:
-            N = linalg.null_space_basis(B[passive]) if passive.any() else np.eye(B.shape[1])
+        f = linalg.pinv(E.T) @ b if E.shape[1] else np.zeros(B.shape[1])
+        N = linalg.null_space_basis(E.T) if E.shape[1] else np.eye(B.shape[1])
+        if passive.any() and N.shape[1]:  # no torque on a passive joint: B_p (f + N z) = -g_p
+            z = linalg.pinv(B[passive] @ N) @ (-g[passive] - B[passive] @ f)
+            f = f + N @ z
+            N = N @ linalg.null_space_basis(B[passive] @ N)
+        if N.shape[1]:
             D = B[active] / limits[:, None]
-            z = np.linalg.lstsq(D @ N, g[active] / limits - D @ lam, rcond=None)[0] if N.shape[1] else 0.0
-            lam = lam + N @ z if N.shape[1] else lam
-        ratio = (g[active] - B[active] @ lam) / limits
+            f = f + N @ np.linalg.lstsq(D @ N, -(g[active] / limits) - D @ f, rcond=None)[0]
+        tau = g[active] + B[active] @ f
+        ratio = tau / limits
         if float(np.linalg.norm(ratio)) <= math.sqrt(active.size):
-            return
+            return None
         worst = int(np.argmax(np.abs(ratio)))
-        r, i = _robot_link_index(scene, int(active[worst]))
-        link = scene.robots[r].links[i]
-        raise _refuse(scene, f"robots[{r}].links[{i}].torque_limit",
-                      f"the robots cannot hold their own weight at the start: however the contacts share it, "
-                      f"a joint needs more than its torque limit (joint {link.name!r} about "
-                      f"{abs(ratio[worst]) * link.torque_limit:.3g} N m against {link.torque_limit:g}); raise "
-                      "torque_limit (at most 1e5 N m), make the links lighter or shorter, or set gravity = [0, 0]")
+        return int(active[worst]), float(abs(tau[worst]))
 
     def _structural_ranks(self) -> dict[str, int]:
         """Return the ranks J_t and J_c have at almost every closed configuration (the structure's).

@@ -111,10 +111,11 @@ def test_the_weight_check_refuses_only_what_no_contact_force_can_hold():
     text = (HERE / "audit_huge.toml").read_text()
     from hybridviz.scene import parse_scene
 
-    Mechanism(parse_scene(text.replace("[[robots]]", "gravity = [0.0, 0.0]\n\n[[robots]]", 1), "weightless"))
+    weightless = text.replace("[[robots]]", "gravity = [0.0, 0.0]\n\n[[robots]]", 1).replace("-20000.0", "-1.0")
+    Mechanism(parse_scene(weightless, "weightless"))  # (20 kN would be refused too: the joints cannot press it)
     Mechanism(load_scene(HERE / "audit_huge_light.toml"))
     heavy = parse_scene(text, "heavy")
-    light = parse_scene(text.replace("mass = 10000.0", "mass = 1.0").replace("-20000.0", "-20.0"), "light")
+    light = parse_scene(text.replace("mass = 10000.0", "mass = 1.0").replace("-20000.0", "-1.0"), "light")
     for scene, refused in ((heavy, True), (light, False)):
         m = _unchecked(scene)
         g = m.gravity_torques(m.q_start)
@@ -255,8 +256,9 @@ def test_a_scene_far_smaller_or_larger_than_the_view_draws_says_so_under_its_tit
 
 def test_a_surface_far_away_along_its_own_line_is_refused_naming_the_contact():
     """The jig hand's surface moved 50 m along its own line: the foot is on the line but 48.7 m off
-    the end of the 3.2 m surface (drawn and simulated as that segment), resting on nothing. It loaded,
-    and every drag said the contact had reached the end of the surface. The contact must start on it."""
+    the end of the 3.2 m surface (drawn 3.2 m long, simulated 6.4 m), resting on nothing. It loaded,
+    and every drag said the contact had reached the end of the surface. The contact must start on it
+    (on the simulated segment: within `length` of the point)."""
     from hybridviz.scene import SCENES_DIR, parse_scene
 
     text = (SCENES_DIR / "jig_hand.toml").read_text()
@@ -266,9 +268,46 @@ def test_a_surface_far_away_along_its_own_line_is_refused_naming_the_contact():
         Mechanism(parse_scene(far, "far", source="far.toml"))
     message = str(info.value)
     assert message.startswith("far.toml: field 'contacts[0].at': the contact starts 48.") and \
-        "beyond its end: the surface is 3.2 m long; move the surface's point" in message, message
+        "beyond its end even in the simulation (the surface is 3.2 m long, simulated 3.2 m either way); move the " \
+        "surface's point" in message, message
     # 0.5 mm inside its end, it loads
     jig = Mechanism(load_scene("jig_hand"))
     foot_x = float(jig.contact_points(jig.q_start)[0][0])
-    edge = text.replace("point = [0.0, 0.0]\ndirection", f"point = [{foot_x - 1.6 + 5e-4!r}, 0.0]\ndirection", 1)
+    edge = text.replace("point = [0.0, 0.0]\ndirection", f"point = [{foot_x - 3.2 + 5e-4!r}, 0.0]\ndirection", 1)
     Mechanism(parse_scene(edge, "edge", source="edge.toml"))
+
+
+@pytest.mark.parametrize("fy", [-20.0, -300.0, -600.0, -1000.0, -1e5])
+def test_an_essential_contact_force_the_joints_cannot_press_is_refused_exactly_when_statics_says(fy):
+    """The jig hand asked to press fy (its essential force) with 500 N m joints: refused naming
+    defaults.contact_force (then task.force) exactly when no contact wrench with that fy keeps the
+    torques under their limits by the test's own statics (a weighted least squares of the whole
+    system: fy fixed, no torque on a passive joint, torques scaled by their limits). 1e5 N once
+    loaded, and every run saturated all its torques and lost the contact at once."""
+    from hybridviz.scene import SCENES_DIR, parse_scene
+
+    text = (SCENES_DIR / "jig_hand.toml").read_text()
+    pressing = text.replace("[0.0, -20.0, 0.0]", f"[0.0, {fy!r}, 0.0]")
+    assert pressing.count(f"{fy!r}") == 2 or fy == -20.0
+    scene = parse_scene(pressing, "pressing", source="pressing.toml")
+    m = _unchecked(scene)
+    g, B, a = m.gravity_torques(m.q_start), m.jacobians(m.q_start)[1].T, m.active
+    limits = np.array([link.torque_limit for link in scene.robots[0].links])
+    W = 1e6
+    E = np.array([[0.0, 1.0, 0.0]])  # fy
+    A = np.vstack([B[a] / limits[:, None], W * B[~a], W * E])
+    rhs = np.concatenate([-g[a] / limits, -W * g[~a], W * np.array([fy])])
+    f = np.linalg.lstsq(A, rhs, rcond=None)[0]
+    refused = float(np.linalg.norm((g[a] + B[a] @ f) / limits)) > math.sqrt(a.sum())
+    if refused:
+        with pytest.raises(SceneError) as info:
+            Mechanism(scene)
+        assert str(info.value).startswith("pressing.toml: field 'defaults.contact_force': the joints cannot press "
+                                          "this essential contact force"), str(info.value)
+    else:
+        Mechanism(scene)
+    assert refused == (fy <= -600.0)  # the figures seen: 20 and 300 N can be pressed, 600 N cannot
+    if not refused:  # the task's force is checked the same way
+        task_only = text.replace("force = [0.0, -20.0, 0.0]           #", "force = [0.0, -100000.0, 0.0]  #")
+        with pytest.raises(SceneError, match="field 'task.force': the joints cannot press"):
+            Mechanism(parse_scene(task_only, "task", source="task.toml"))
