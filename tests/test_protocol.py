@@ -338,7 +338,8 @@ def test_values_in_bounds_pass_silently_whole_numbers_included(app):
 def test_a_gizmo_pose_that_is_not_a_pose_is_refused_and_the_gizmo_still_drags(app):
     """viser stores any gizmo pose a client sends; a quaternion of 1 number or a position of text once
     broke every later read of the gizmo (the drag thread raised on each drag). Each bad pose is
-    refused (the tab is told), dr and the gizmo's pose stay, and a good drag after them still moves dr."""
+    refused (the tab is told, and its gizmo is sent back to the server's pose), dr and the gizmo's pose
+    stay, and a good drag after them still moves dr."""
     import math
 
     import msgspec
@@ -364,9 +365,12 @@ def test_a_gizmo_pose_that_is_not_a_pose_is_refused_and_the_gizmo_still_drags(ap
                                (good_wxyz, [math.inf, 0.0, 0.1]), (good_wxyz, [1e308, 0.0, 0.1]),
                                ([1e308, 1e308, 0.0, 0.0], [x, y, -1e308])):
             tab.notifications.clear()
+            tab.gizmos[name]["position"] = None  # the page's gizmo, wherever the bad pose put it
             await raw_drag(tab, name, wxyz, position)
             await tab.read(0.4)
             np.testing.assert_allclose(session.gizmo.pose(), pose, rtol=0, atol=1e-12, err_msg=str((wxyz, position)))
+            assert tab.gizmos[name]["position"] is not None, "the sender's gizmo was not sent back"
+            np.testing.assert_allclose(tab.gizmos[name]["position"][:2], pose[:2], rtol=0, atol=1e-9)
             np.testing.assert_allclose(session.dr, dr, rtol=0, atol=1e-12)  # the end of a drag redraws it
         await asyncio.sleep(2.1)  # the refusals' notifications are limited to one each NOTIFY_EVERY s
         tab.notifications.clear()

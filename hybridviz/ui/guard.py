@@ -116,7 +116,7 @@ def install(conn, notify) -> None:
     _wrap(conn, _messages.ViewerCameraMessage, lambda cb, m: _camera_ok(m))
     _wrap(conn, _messages.FileTransferStartUpload, lambda cb, m: _upload_start(cb, m, conn.client_id, limiter))
     _wrap(conn, _messages.FileTransferPart, lambda cb, m: _upload_part(cb, m))
-    _wrap(conn, _messages.TransformControlsUpdateMessage, lambda cb, m: _gizmo_ok(m, limiter))
+    _wrap(conn, _messages.TransformControlsUpdateMessage, lambda cb, m: _gizmo_ok(cb, m, limiter))
 
 
 def install_server(server) -> None:
@@ -129,7 +129,7 @@ def install_server(server) -> None:
     _wrap(interface, _messages.FileTransferStartUpload,
           lambda cb, m: _upload_start(cb, m, None, limiter))
     _wrap(interface, _messages.FileTransferPart, lambda cb, m: _upload_part(cb, m))
-    _wrap(interface, _messages.TransformControlsUpdateMessage, lambda cb, m: _gizmo_ok(m, limiter))
+    _wrap(interface, _messages.TransformControlsUpdateMessage, lambda cb, m: _gizmo_ok(cb, m, limiter))
 
 
 def _wrap(interface, message_cls, allow) -> None:
@@ -226,11 +226,12 @@ def _camera_ok(message) -> bool:
         return False
 
 
-def _gizmo_ok(message, limiter) -> bool:
+def _gizmo_ok(cb, message, limiter) -> bool:
     """A gizmo pose the session can read: a quaternion of 4 finite numbers, not all zero (any
     other norm is the same rotation), and a position of 3 finite numbers within
     MAX_GIZMO_COORDINATE. viser stores whatever arrives as the gizmo's pose, and a pose of the wrong
-    shape or of text broke every later read of it (the drag thread raised on each drag)."""
+    shape or of text broke every later read of it (the drag thread raised on each drag). A refused
+    pose is not stored, and the sender's gizmo is sent back to the pose the server holds."""
     wxyz, position = getattr(message, "wxyz", None), getattr(message, "position", None)
     ok = (isinstance(wxyz, (list, tuple)) and len(wxyz) == 4 and all(_is_real(v) and math.isfinite(v) for v in wxyz)
           and any(v != 0 for v in wxyz)
@@ -239,7 +240,25 @@ def _gizmo_ok(message, limiter) -> bool:
     if not ok:
         limiter("Drag refused", f"the gizmo pose {_short(position)}, {_short(wxyz)} is not a position of 3 finite "
                 "numbers and a rotation of 4; the drag was ignored")
+        _gizmo_back(cb, getattr(message, "name", None))
     return ok
+
+
+def _gizmo_back(cb, name) -> None:
+    """Send the gizmo `name` back to its server-side pose on the connection `cb` serves (viser's
+    owner-scoped handler closes over its scene API, which holds the gizmo's handle)."""
+    from viser import _messages
+
+    try:
+        api = inspect.getclosurevars(cb).nonlocals.get("self")
+        handle = api._handle_from_transform_controls_name.get(name)
+        if handle is None:
+            return
+        interface = api._websock_interface
+        interface.queue_message(_messages.SetPositionMessage(name, tuple(float(v) for v in handle.position)))
+        interface.queue_message(_messages.SetOrientationMessage(name, tuple(float(v) for v in handle.wxyz)))
+    except Exception:  # noqa: BLE001 - not a scene API we know (another viser): nothing to send back
+        pass
 
 
 def _is_real(value) -> bool:
