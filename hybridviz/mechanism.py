@@ -300,10 +300,13 @@ class Mechanism:
         E_f = np.array([directions[a] for a in scene.essential_force], dtype=float).reshape(-1, 3 * self.n_contacts).T
         fix = ("the robots cannot hold their own weight at the start",
                "raise torque_limit (at most 1e5 N m), make the links lighter or shorter, or set gravity = [0, 0]")
-        over = self._torque_over_limits(active, E_f[:, :0], np.zeros(0))
+        statics = (active, self.gravity_torques(self.q_start), self.jacobians(self.q_start)[1].T,
+                   np.array([scene.robots[r].links[i].torque_limit
+                             for r, i in (_robot_link_index(scene, int(c)) for c in active)]))
+        over = self._torque_over_limits(statics, E_f[:, :0], np.zeros(0))
         if over is None:
             for field_name, wrench in (("defaults.contact_force", scene.contact_force), ("task.force", scene.task.force)):
-                over = self._torque_over_limits(active, E_f, E_f.T @ np.asarray(wrench, dtype=float))
+                over = self._torque_over_limits(statics, E_f, E_f.T @ np.asarray(wrench, dtype=float))
                 if over is not None:
                     fix = ("the joints cannot press this essential contact force at the start",
                            "ask for a smaller force, or raise the joints' torque_limit (at most 1e5 N m)")
@@ -319,15 +322,11 @@ class Mechanism:
                       f"{fix[0]}: however the contacts share the rest, a joint needs more than its torque limit "
                       f"(joint {link.name!r} about {needed:.3g} N m against {link.torque_limit:g}); {fix[1]}")
 
-    def _torque_over_limits(self, active: np.ndarray, E: np.ndarray, b: np.ndarray):
+    def _torque_over_limits(self, statics, E: np.ndarray, b: np.ndarray):
         """For :meth:`_check_weight`: None when some wrench f with ``E^T f = b`` may keep every active
         torque of ``g + J_c^T f`` within its limit, else (joint column, its torque [N m]) at the
-        least-squares f."""
-        scene = self.scene
-        limits = np.array([scene.robots[r].links[i].torque_limit
-                           for r, i in (_robot_link_index(scene, int(c)) for c in active)])
-        g = self.gravity_torques(self.q_start)
-        B = self.jacobians(self.q_start)[1].T  # (n, 3k): J_c^T
+        least-squares f. statics: (active columns, g (n,), J_c^T (n, 3k), their limits)."""
+        active, g, B, limits = statics
         passive = ~self.active
         f = linalg.pinv(E.T) @ b if E.shape[1] else np.zeros(B.shape[1])
         N = linalg.null_space_basis(E.T) if E.shape[1] else np.eye(B.shape[1])
