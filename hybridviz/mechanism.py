@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from hybridviz import linalg, method
+from hybridviz import gains, linalg, method
 from hybridviz.errors import ConfigurationError, SceneError
 from hybridviz.scene import Contact, LinkFrame, Scene
 
@@ -140,6 +140,11 @@ class Mechanism:
         self.structural_ranks = self._structural_ranks()
         self._check_defaults()
         self._check_weight()
+        check = gains.check_gains(self)
+        if check.refusal is not None:
+            raise _refuse(scene, *check.refusal)
+        self.gain_notes: tuple[str, ...] = check.notes
+        """What the scene's dt and gains will degrade in a run, and why (hybridviz.gains); () if nothing."""
 
     # ---------------------------------------------------------------------------------------- build
     def _add_link_frame(self, model: pin.Model, name: str, frame: LinkFrame) -> int:

@@ -183,7 +183,7 @@ class Session:
             self.metric.value = next(k for k, v in METRIC_LABELS.items() if v == settings.metric)
         finally:
             self._quiet = False
-        notes = motion.start_overlaps(mechanism) + _size_note(scene)
+        notes = motion.start_overlaps(mechanism) + _size_note(scene) + _gain_notes(mechanism)
         overlaps = "".join(f"\n\n*{markdown_text(note)}*" for note in notes)
         self.description.content = (f"**{markdown_text(scene.title)}.** {markdown_text(scene.description)}"
                                     f"{overlaps}")
@@ -809,6 +809,11 @@ class Session:
 
 _BOUNDS: list = []  # (scene, q_start bytes, box) for the last few scenes
 _BOUNDS_LOCK = threading.Lock()
+
+
+def _gain_notes(mechanism) -> tuple[str, ...]:
+    """Say before a run what the scene's dt and gains will degrade, and why (the load's hybridviz.gains)."""
+    return tuple(f"Simulation: {note}." for note in getattr(mechanism, "gain_notes", ()))
 
 
 def _size_note(scene) -> tuple[str, ...]:
