@@ -36,6 +36,11 @@ inside the explicit step's bound (the contact's own compliance adds lag; the swe
 FORCE_MARGIN = 0.3
 """Beyond this fraction of the force loop's bound the force rings (the sweep: peg_in_hole saturated its
 joints at 0.4 and 0.5, jig_hand held to 0.6): a note."""
+HOLE_FORCE_MARGIN = 0.25
+"""The same for a force loop through a hole: with zero lateral force asked, the peg floats in its
+clearance and the loop closes through the arm's motion, not a rigid wall, so it rings sooner (the sweep:
+peg_in_hole held at 0.24 and lost its force at 0.3, a 34 N error; at 0.4, 1.6 kN and saturated joints).
+Measured, not derived: the rigid-contact bound above does not model it."""
 KF_RINGING = 0.9
 """From this kf the force loop's pole (-kf) rings (the sweep: two_robot_grasp at kf = 0.999, ki = 0: a
 force error of 12 times the target)."""
@@ -79,6 +84,28 @@ def modal_masses(mechanism) -> np.ndarray:
     return np.sort(1.0 / inverse)
 
 
+def position_loop_bound(kp: float, kd: float, m: float, dt: float) -> float:
+    """Return how far the explicit step of ``m x'' = -kp x - kd x'`` is towards instability: stable below 1.
+
+    One step: the controller reads (x, v), the plant integrates semi-implicit Euler,
+    ``v += dt (-kp x - kd v) / m; x += dt v``; its characteristic polynomial
+    ``z^2 - (2 - a - b) z + (1 - b)`` (``a = kp dt^2 / m``, ``b = kd dt / m``) has both roots inside the
+    unit circle (Jury) iff ``b < 2`` and ``a + 2 b < 4`` (and a, b > 0).
+    """
+    a, b = kp * dt**2 / m, kd * dt / m
+    return max(b / 2.0, (a + 2.0 * b) / 4.0)
+
+
+def force_loop_bound(kf: float, ki: float, dt: float) -> float:
+    """Return how far the P+I force loop on a rigid contact is towards instability: stable below 1.
+
+    Each step the integral takes the error, the controller asks ``f_t + kf e + ki I`` and the rigid
+    contact returns it at the next reading: ``z^2 - (1 - kf - ki dt) z - kf``, stable (Jury) iff
+    ``|kf| < 1`` and ``0 < ki dt < 2 (1 - kf)`` (notes/control.md).
+    """
+    return ki * dt / (2.0 * (1.0 - kf))
+
+
 def effective_gains(scene, masses: np.ndarray) -> dict:
     """Return the gains a run uses: the defaults (scaled down for a light arm, as the simulation does),
     then the scene's own ``[control]`` values."""
@@ -107,7 +134,7 @@ def check_gains(mechanism) -> GainCheck:
     if masses.size:
         m = masses[0]  # the lightest mode is the fastest: it bounds the step
         a, b = kp * dt**2 / m, kd * dt / m
-        position_bound = max(b / 2.0, (a + 2.0 * b) / 4.0)
+        position_bound = position_loop_bound(kp, kd, m, dt)
         damping = float(np.min(kd / (2.0 * np.sqrt(np.maximum(kp, 1e-300) * masses)))) if kp > 0 else math.inf
         if position_bound >= 1.0:
             # A value that works: the one the scene set scaled to half its bound, the others kept.
@@ -116,8 +143,8 @@ def check_gains(mechanism) -> GainCheck:
             if field == "control.kd":
                 value = 0.5 * min(2.0, (4.0 - a) / 2.0) * m / dt if a < 4.0 else 0.0
                 fix = f"control.kd = {_round_down(value):g}" if value > 0 else "lower control.kp first"
-            elif field == "control.kp":
-                value = 0.5 * max(4.0 - 2.0 * b, 0.0) * m / dt**2
+            elif field == "control.kp":  # half the stiffness the sweep found to ring (STIFF_STEP)
+                value = min(0.5 * STIFF_STEP, 0.5 * max(4.0 - 2.0 * b, 0.0)) * m / dt**2
                 fix = f"control.kp = {_round_down(value):g}" if value > 0 else "lower control.kd first"
             else:
                 fix = f"dt = {_round_down(_position_dt(kp, kd, m) * 0.5):g}"
@@ -135,27 +162,33 @@ def check_gains(mechanism) -> GainCheck:
                 notes.append(f"a position mode is damped only zeta = {damping:.2g} (kd = {kd:.4g}, kp = {kp:.4g}, "
                              f"zeta = kd / (2 sqrt(kp m))): it rings through the task; raise kd")
             elif speed < MIN_SPEED:
+                need = (MIN_SPEED / scene.task.duration) ** 2 * masses[-1]
+                cap = 0.5 * STIFF_STEP * masses[0] / dt**2
+                fix = (f"control.kp = {_round_down(min(2.0 * need, cap)):g} tracks it" if cap >= need else
+                       f"no kp suits both its heaviest and its lightest motion at dt = {dt:g} s: a smaller dt, "
+                       "then a larger kp, tracks it")
                 notes.append(f"kp = {kp:.4g} is soft for this arm: its heaviest allowable motion (inertia "
                              f"{masses[-1]:.3g} kg m^2) answers at sqrt(kp / m) = {speed / scene.task.duration:.3g} "
                              f"rad/s, too slow for a {scene.task.duration:g} s task, so the arm lags its path; "
-                             f"control.kp = {_round_up(4 * (MIN_SPEED / scene.task.duration) ** 2 * masses[-1]):g} "
-                             "tracks it")
+                             + fix)
 
     force_bound = None
     if scene.essential_force:
-        force_bound = ki * dt / (2.0 * (1.0 - kf))
+        force_bound = force_loop_bound(kf, ki, dt)
         if force_bound > 1.0 + 1e-9 and refusal is None:
             field = "control.ki" if "ki" in own else ("control.kf" if "kf" in own else "dt")
-            limit = 2.0 * (1.0 - kf) / dt
-            fix = (f"control.ki = {_round_down(0.5 * limit):g}" if field != "dt"
-                   else f"dt = {_round_down((1.0 - kf) / ki):g} or control.ki = {_round_down(0.5 * limit):g}")
+            ki_fix = _round_down(FORCE_MARGIN * 2.0 * (1.0 - kf) / dt)  # quiet: no note either
+            fix = (f"control.ki = {ki_fix:g}" if field != "dt"
+                   else f"dt = {_round_down(FORCE_MARGIN * 2.0 * (1.0 - kf) / ki):g} or control.ki = {ki_fix:g}")
             refusal = (field, f"the force loop diverges: ki dt = {ki * dt:.3g} with kf = {kf:g}, and a P+I force "
                               f"loop on a rigid contact is stable only while ki dt < 2 (1 - kf) = "
                               f"{2 * (1 - kf):.3g}; try {fix}")
-        elif force_bound > FORCE_MARGIN and refusal is None:
+        holes = any(c.type == "hole" for c in scene.contacts)
+        if refusal is None and force_bound > (HOLE_FORCE_MARGIN if holes else FORCE_MARGIN):
             notes.append(f"the force loop is at {force_bound:.0%} of its stability bound (ki dt = {ki * dt:.3g}, "
                          f"kf = {kf:g}; stable while ki dt < 2 (1 - kf)): the force rings and the contact may "
-                         "lift off; lower ki or dt")
+                         "lift off; lower ki or dt" + (" (a hole's force loop closes through the peg's clearance and "
+                                                      "rings sooner than a rigid contact's)" if holes else ""))
         elif kf >= KF_RINGING and refusal is None:
             notes.append(f"kf = {kf:g} puts the force loop's pole at -{kf:g}, near -1: the force alternates step to "
                          "step and settles slowly (kf = 0.5 settles in a few steps)")
@@ -166,7 +199,8 @@ def check_gains(mechanism) -> GainCheck:
                      "both walls each step and, short of its default 30 per hole, leaves the peg pressing one "
                      f"wall, so the joints saturate; use at least {need}")
     elif g["iterations"] < need:
-        notes.append(f"{g['iterations']} solver iterations for {len(scene.contacts)} contact(s) is too few for "
+        contacts = f"{len(scene.contacts)} contact" + ("s" if len(scene.contacts) > 1 else "")
+        notes.append(f"{g['iterations']} solver iteration{'s' if g['iterations'] > 1 else ''} for {contacts} is too few for "
                      "chipmunk to converge on the contact force each step: the force reading is wrong, the force "
                      f"loop follows it and the contact may be lost; use at least {need}")
     return GainCheck(gains=g, masses=tuple(float(x) for x in masses), position_bound=position_bound,
@@ -179,14 +213,6 @@ def _position_dt(kp: float, kd: float, m: float) -> float:
     if kp > 0:  # kp x^2 + 2 kd x - 4 m = 0
         limit = min(limit, (-2.0 * kd + math.sqrt(4.0 * kd * kd + 16.0 * kp * m)) / (2.0 * kp))
     return limit
-
-
-def _round_up(x: float) -> float:
-    """Return x rounded up to two significant figures."""
-    if x <= 0 or not math.isfinite(x):
-        return x
-    e = math.floor(math.log10(x)) - 1
-    return math.ceil(x / 10**e) * 10**e
 
 
 def _round_down(x: float) -> float:
