@@ -19,6 +19,7 @@ import numpy as np
 import pinocchio as pin
 
 from hybridviz import linalg
+from hybridviz.scene import CONTROL_RANGES
 
 DEFAULT_GAINS = {"kp": 1500.0, "kd": 30.0, "kf": 0.5, "ki": 200.0}
 """The simulation's default gains (``sim.control.DEFAULT_GAINS``; a test keeps the two equal)."""
@@ -159,11 +160,14 @@ def check_gains(mechanism) -> GainCheck:
         if refusal is None and kp > 0:
             speed = math.sqrt(kp / masses[-1]) * scene.task.duration
             if damping < MIN_DAMPING:
+                kd_fix = _round_down(min(math.sqrt(kp * masses[-1]), KD_STEP_LIMIT * masses[0] / dt,
+                                         CONTROL_RANGES["kd"][1]))
                 notes.append(f"a position mode is damped only zeta = {damping:.2g} (kd = {kd:.4g}, kp = {kp:.4g}, "
-                             f"zeta = kd / (2 sqrt(kp m))): it rings through the task; raise kd")
-            elif speed < MIN_SPEED:
+                             f"zeta = kd / (2 sqrt(kp m))): it rings through the task; control.kd = {kd_fix:g} "
+                             "damps it")
+            if speed < MIN_SPEED:
                 need = (MIN_SPEED / scene.task.duration) ** 2 * masses[-1]
-                cap = 0.5 * STIFF_STEP * masses[0] / dt**2
+                cap = min(0.5 * STIFF_STEP * masses[0] / dt**2, CONTROL_RANGES["kp"][1])
                 fix = (f"control.kp = {_round_down(min(2.0 * need, cap)):g} tracks it" if cap >= need else
                        f"no kp suits both its heaviest and its lightest motion at dt = {dt:g} s: a smaller dt, "
                        "then a larger kp, tracks it")
@@ -203,8 +207,35 @@ def check_gains(mechanism) -> GainCheck:
         notes.append(f"{g['iterations']} solver iteration{'s' if g['iterations'] > 1 else ''} for {contacts} is too few for "
                      "chipmunk to converge on the contact force each step: the force reading is wrong, the force "
                      f"loop follows it and the contact may be lost; use at least {need}")
+    notes.extend(_moving_surface_notes(mechanism))
     return GainCheck(gains=g, masses=tuple(float(x) for x in masses), position_bound=position_bound,
                      force_bound=force_bound, damping=damping, refusal=refusal, notes=tuple(notes))
+
+
+def _moving_surface_notes(mechanism) -> list[str]:
+    """Say when a moving surface carries its segment (2 ``length`` long about its ``point``, as the plant
+    builds it) out from under a contact before the run ends: a frictionless foot stays where the arm
+    holds it while the surface slides on, so it runs off the end at ``t = (length -+ s0) / |v_t|``."""
+    scene = mechanism.scene
+    run = scene.task.duration + scene.task.settle
+    points = mechanism.contact_points(mechanism.q_start)
+    out = []
+    for contact, point in zip(scene.contacts, points):
+        if contact.type != "surface":
+            continue
+        feature = scene.feature(contact.feature)
+        d = np.array(feature.direction, dtype=float)
+        v_t = float(np.dot(feature.velocity, d))
+        if v_t == 0.0:
+            continue
+        s0 = float(np.dot(point - np.array(feature.point), d))  # the foot along the surface, from its point
+        t_off = (feature.length + s0) / v_t if v_t > 0 else (feature.length - s0) / -v_t
+        if t_off < run:
+            out.append(f"surface {feature.name!r} slides at {abs(v_t):g} m/s along itself and is "
+                       f"{2 * feature.length:g} m long: contact {contact.name!r} runs off its end at about "
+                       f"t = {t_off:.2g} s of the {run:g} s run (the foot stays with the arm, the surface slides "
+                       "on); a slower surface or a longer one (length) keeps it")
+    return out
 
 
 def _position_dt(kp: float, kd: float, m: float) -> float:

@@ -311,3 +311,12 @@ def test_an_essential_contact_force_the_joints_cannot_press_is_refused_exactly_w
         task_only = text.replace("force = [0.0, -20.0, 0.0]           #", "force = [0.0, -100000.0, 0.0]  #")
         with pytest.raises(SceneError, match="field 'task.force': the joints cannot press"):
             Mechanism(parse_scene(task_only, "task", source="task.toml"))
+
+
+def test_a_scene_whose_gains_do_not_suit_its_arm_says_so_under_its_title_before_a_run(session_on):
+    """hybridviz.gains at load: the 7-joint arm's default gains are scaled down for its light wrist, too
+    soft for its heavy shoulder (13 mm RMS on a 2 mm task); the note says so and names a kp that tracks."""
+    text = session_on("audit_arm7").description.content
+    assert "Simulation: kp = 98.7 is soft for this arm" in text and "control.kp = 980 tracks it" in text, text
+    for name in ("audit_far", "audit_one_joint", "audit_three_contacts"):
+        assert "Simulation:" not in session_on(name).description.content, name

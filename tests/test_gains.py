@@ -208,9 +208,20 @@ def test_a_run_that_degrades_is_noted_before_it_and_does_degrade(scene_id, top, 
 def test_an_arm_the_default_gains_do_not_suit_is_noted_and_does_lag(name, says):
     scene = load_scene(HERE / f"{name}.toml")
     notes = Mechanism(scene).gain_notes
-    assert len(notes) == 1 and says in notes[0], notes
+    assert any(says in n for n in notes), notes
     summary = _run(scene)
     assert summary["essential_error_rms"] > 0.002, summary
+
+
+def test_the_30_m_arm_notes_fixes_within_the_format_track_its_30_cm_move_within_2_cm():
+    """Both notes' values (kd at the format's largest, 1e4): 185 mm RMS at the defaults, 7 mm with them."""
+    notes = Mechanism(load_scene(HERE / "audit_huge_light.toml")).gain_notes
+    assert len(notes) == 2 and "control.kd = 3400 damps it" in notes[0] and "control.kp = 400000 tracks it" in notes[1]
+    text = (HERE / "audit_huge_light.toml").read_text() + "\n[control]\nkp = 400000\nkd = 10000\n"
+    scene = parse_scene(text, "huge")
+    assert Mechanism(scene).gain_notes == ()
+    summary = _run(scene)
+    assert summary["essential_error_rms"] < 0.02 and _holds({**summary, "essential_error_rms": 0.0}), summary
 
 
 def test_the_arm7_note_fix_tracks_within_2_mm():
@@ -259,3 +270,17 @@ def test_the_session_shows_the_gain_note_under_the_scene_description():
 def test_a_value_to_type_is_rounded_down_to_two_figures():
     assert [gains._round_down(x) for x in (27365.0, 0.6666, 54.9)] == [27000.0, 0.66, 54.0]
     assert re.fullmatch(r"[0-9.]+", f"{gains._round_down(0.0015):g}")
+
+
+def test_a_surface_that_slides_out_from_under_the_foot_is_noted_with_the_time_it_leaves():
+    """The audit's surface at 10 m/s (the format's largest speed) along itself: the frictionless foot
+    stays with the arm and the 6.4 m segment slides on; the run loses contact when the foot is past its
+    end. The note's time is the plant's first contact loss."""
+    text = (SCENES_DIR / "jig_hand.toml").read_text().replace("length = 3.2", "length = 3.2\nvelocity = [10.0, 0.0]", 1)
+    scene = parse_scene(text, "fast", source="fast.toml")
+    notes = Mechanism(scene).gain_notes
+    assert len(notes) == 1 and "runs off its end at about t = 0.45 s" in notes[0], notes
+    summary = _run(scene)
+    assert summary["first_contact_loss"] == pytest.approx(0.45, abs=0.01), summary
+    slow = parse_scene(text.replace("[10.0, 0.0]", "[1.0, 0.0]"), "slow")
+    assert Mechanism(slow).gain_notes == () and _holds(_run(slow))
