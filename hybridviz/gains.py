@@ -34,17 +34,17 @@ STIFF_STEP = 1.0
 """Beyond ``kp dt^2 / m = STIFF_STEP`` on the lightest mode a run in contact rings and may lose it even
 inside the explicit step's bound (the contact's own compliance adds lag; the sweep: jig_hand at kp = 1e5,
 ``kp dt^2 / m`` = 1.8, lost contact at once; at 0.55 it held): a note."""
-FORCE_MARGIN = 0.3
-"""Beyond this fraction of the force loop's bound the force rings (the sweep: peg_in_hole saturated its
-joints at 0.4 and 0.5, jig_hand held to 0.6): a note."""
+FORCE_MARGIN = 0.75
+"""Beyond this fraction of the force loop's bound the force rings (the sweep: jig_hand and
+two_robot_grasp held to 0.6 in 3.5 s runs; two_robot_grasp lost its force at the bound): a note."""
 HOLE_FORCE_MARGIN = 0.25
 """The same for a force loop through a hole: with zero lateral force asked, the peg floats in its
 clearance and the loop closes through the arm's motion, not a rigid wall, so it rings sooner (the sweep:
 peg_in_hole held at 0.24 and lost its force at 0.3, a 34 N error; at 0.4, 1.6 kN and saturated joints).
 Measured, not derived: the rigid-contact bound above does not model it."""
-KF_RINGING = 0.9
+KF_RINGING = 0.99
 """From this kf the force loop's pole (-kf) rings (the sweep: two_robot_grasp at kf = 0.999, ki = 0: a
-force error of 12 times the target)."""
+force error of 12 times the target; at 0.9 every shipped scene held)."""
 MIN_DAMPING = 0.02
 """A position mode damped less than this (zeta = kd / (2 sqrt(kp m))) rings through the whole task (the
 sweep: kd = 1 lost jig_hand at zeta = 0.012; zeta = 0.025 held)."""
@@ -179,16 +179,17 @@ def check_gains(mechanism) -> GainCheck:
     force_bound = None
     if scene.essential_force:
         force_bound = force_loop_bound(kf, ki, dt)
+        holes = any(c.type == "hole" for c in scene.contacts)
+        margin = HOLE_FORCE_MARGIN if holes else FORCE_MARGIN
         if force_bound > 1.0 + 1e-9 and refusal is None:
             field = "control.ki" if "ki" in own else ("control.kf" if "kf" in own else "dt")
-            ki_fix = _round_down(FORCE_MARGIN * 2.0 * (1.0 - kf) / dt)  # quiet: no note either
+            ki_fix = _round_down(margin * 2.0 * (1.0 - kf) / dt)  # quiet: no note either
             fix = (f"control.ki = {ki_fix:g}" if field != "dt"
-                   else f"dt = {_round_down(FORCE_MARGIN * 2.0 * (1.0 - kf) / ki):g} or control.ki = {ki_fix:g}")
+                   else f"dt = {_round_down(margin * 2.0 * (1.0 - kf) / ki):g} or control.ki = {ki_fix:g}")
             refusal = (field, f"the force loop diverges: ki dt = {ki * dt:.3g} with kf = {kf:g}, and a P+I force "
                               f"loop on a rigid contact is stable only while ki dt < 2 (1 - kf) = "
                               f"{2 * (1 - kf):.3g}; try {fix}")
-        holes = any(c.type == "hole" for c in scene.contacts)
-        if refusal is None and force_bound > (HOLE_FORCE_MARGIN if holes else FORCE_MARGIN):
+        if refusal is None and force_bound > margin:
             notes.append(f"the force loop is at {force_bound:.0%} of its stability bound (ki dt = {ki * dt:.3g}, "
                          f"kf = {kf:g}; stable while ki dt < 2 (1 - kf)): the force rings and the contact may "
                          "lift off; lower ki or dt" + (" (a hole's force loop closes through the peg's clearance and "

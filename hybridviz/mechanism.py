@@ -55,7 +55,9 @@ class Mechanism:
 
     Construction checks the scene against its kinematics and refuses, with a SceneError naming the file
     and the field, a start it does not describe (``_check_start``) or a default task the structure or
-    the start cannot do (``_check_defaults``). Not thread-safe: each session owns its own Mechanism.
+    the start cannot do (``_check_defaults``), or a dt and gains under which a loop of the run must
+    diverge (:mod:`hybridviz.gains`; ``gain_notes`` say what they will degrade). Not thread-safe: each
+    session owns its own Mechanism.
     """
 
     def __init__(self, scene: Scene):

@@ -143,11 +143,11 @@ def _holds(s) -> bool:
 
 
 REFUSED = [  # the audit's diverging cases: (scene, top-level line, [control] lines, field, a fix in the message)
-    ("jig_hand", "dt = 0.01", "", "dt", "control.ki = 30"),
-    ("two_robot_grasp", "dt = 0.0075", "", "dt", "control.ki = 40"),
+    ("jig_hand", "dt = 0.01", "", "dt", "control.ki = 75"),
+    ("two_robot_grasp", "dt = 0.0075", "", "dt", "control.ki = 100"),
     ("jig_hand", "", "kp = 1e6", "control.kp", "control.kp = 27000"),
     ("jig_hand", "", "kd = 1e4", "control.kd", "control.kd = 54"),
-    ("jig_hand", "", "kf = 0.999\nki = 1e4", "control.ki", "control.ki = 0.6"),
+    ("jig_hand", "", "kf = 0.999\nki = 1e4", "control.ki", "control.ki = 1.5"),
 ]
 
 
@@ -284,3 +284,14 @@ def test_a_surface_that_slides_out_from_under_the_foot_is_noted_with_the_time_it
     assert summary["first_contact_loss"] == pytest.approx(0.45, abs=0.01), summary
     slow = parse_scene(text.replace("[10.0, 0.0]", "[1.0, 0.0]"), "slow")
     assert Mechanism(slow).gain_notes == () and _holds(_run(slow))
+
+
+@pytest.mark.parametrize("scene_id, bad_dt", [("jig_hand", 0.01), ("two_robot_grasp", 0.0075)])
+def test_the_dt_a_refusal_names_loads_quietly_and_holds_the_task(scene_id, bad_dt):
+    with pytest.raises(SceneError) as info:
+        Mechanism(_scene(scene_id, f"dt = {bad_dt}"))
+    dt = re.search(r"try dt = ([0-9.e-]+) or", str(info.value)).group(1)
+    scene = _scene(scene_id, f"dt = {dt}")
+    assert Mechanism(scene).gain_notes == ()
+    summary = _run(scene)
+    assert _holds(summary), (dt, summary)
