@@ -27,7 +27,7 @@
 #include "_chipmunk.h"
 
 #define MAXD 16
-#define ABI 7 /* hybridviz.sim.compiled refuses a build whose ABI differs (a stale extension after an update) */
+#define ABI 8 /* hybridviz.sim.compiled refuses a build whose ABI differs (a stale extension after an update) */
 #define FLOOR (1.0 - 1e-9) /* tr(G) tr(G^-1) >= k^2 for a Gram matrix G, less rounding: below it, G^-1 is
                               that of a numerically singular G (its trace small or negative) */
 
@@ -146,19 +146,23 @@ static int check(Py_buffer *b, Py_ssize_t count, Py_ssize_t item, const char *na
 
 /* ------------------------------------------------------------------- the motion controller */
 typedef struct {
-    int n, nr, k3, u, a0, k0, lj0, t0, m, mixed;
+    int n, nr, k3, u, a0, k0, lj0, t0, m, mixed, ntc;
     double dt, kp, kd, k_a, d_a, limit;
+    const long long *tc; /* the columns of J_t's columns' form (jt_pinv), ntc of them (0: its rows' form) */
 } Motion;
+
+static int jt_pinv(const double *Jt, int n, const long long *tc, int ntc, double limit, double *Jp);
 
 /* The motion loop of eq. (29) for one simulation (west_asada, no_force): theta_new (n), tau (nr); returns ok.
    o: its row of the affine map's output; keep: its own rows of A (k3 + u) or NULL (one choice);
    theta_d (n) the reference; th, thd (nr) the joints' angles and rates; q, qd (n); e_v (u) = E_p^T v_r;
    err, vr (3): the pose error and the reference twist (for the hold); hold: this one holds its
-   arbitrary directions loosely. */
+   arbitrary directions loosely; y_c (n): J_c^+ v_c of a moving constraint, or NULL (the feedforward
+   J_c^+ v_c - F J_c^+ v_c added to the reference rate, as Controller._update_reference adds it). */
 static int motion_one(const Motion *p, const double *o, const double *keep, const double *theta_d,
                       const double *th, const double *thd, double contact, const double *q, const double *qd,
-                      const double *e_v, const double *err, const double *vr, int hold, double *theta_new,
-                      double *tau)
+                      const double *e_v, const double *err, const double *vr, int hold, const double *y_c,
+                      double *theta_new, double *tau)
 {
     const int n = p->n, nr = p->nr, k3 = p->k3, u = p->u, R = k3 + u, square = p->k0 >= 0;
     double A[MAXD * MAXD], Ginv[MAXD * MAXD], H[MAXD * MAXD], u0[MAXD], u1[MAXD], y0[MAXD], y1[MAXD];
@@ -234,8 +238,37 @@ static int motion_one(const Motion *p, const double *o, const double *keep, cons
             y0[nr + v] = s0;
             y1[nr + v] = s1;
         }
+    double ff[MAXD];
     for (int j = 0; j < n; j++)
-        theta_new[j] = (q[j] + y0[j]) + y1[j] * p->dt; /* the reference path's association */
+        ff[j] = 0.0;
+    if (y_c) { /* the constraint's feedforward with no essential part: y_c - F y_c, F y_c = H M y_c */
+        double uy[MAXD], Fy[MAXD];
+        for (int i = 0; i < u; i++) {
+            const double *M = A + (k3 + i) * n;
+            double t = 0.0;
+            for (int j = 0; j < nr; j++)
+                t += M[j] * y_c[j];
+            uy[i] = t;
+        }
+        for (int j = 0; j < rows; j++) {
+            double t = 0.0;
+            for (int i = 0; i < u; i++)
+                t += H[j * u + i] * uy[i];
+            Fy[j] = t;
+        }
+        if (square && p->lj0 >= 0)
+            for (int v = 0; v < n - nr; v++) {
+                const double *LJ = o + p->lj0 + v * nr;
+                double t = 0.0;
+                for (int j = 0; j < nr; j++)
+                    t += LJ[j] * Fy[j];
+                Fy[nr + v] = t;
+            }
+        for (int j = 0; j < n; j++)
+            ff[j] = y_c[j] - Fy[j];
+    }
+    for (int j = 0; j < n; j++)
+        theta_new[j] = (q[j] + y0[j]) + (y1[j] + ff[j]) * p->dt; /* the reference path's association */
     double w[MAXD];
     for (int i = 0; i < u; i++) {
         const double *M = A + (k3 + i) * n;
@@ -252,7 +285,7 @@ static int motion_one(const Motion *p, const double *o, const double *keep, cons
     }
     if (!(contact > 0.5)) /* contact lost: the feedback on every joint */
         for (int j = 0; j < nr; j++)
-            tau[j] = p->kp * (theta_new[j] - th[j]) + p->kd * (y1[j] - thd[j]);
+            tau[j] = p->kp * (theta_new[j] - th[j]) + p->kd * ((y1[j] + ff[j]) - thd[j]);
     if (hold) { /* (I - F_p) P of the loose hold */
         const double *Jt = o + p->t0;
         double Gt[9], Gt_inv[9], r3[3], s3[3], x[MAXD], Ax[MAXD], g[MAXD], trace = 0.0, inv_trace = 0.0;
@@ -263,17 +296,26 @@ static int motion_one(const Motion *p, const double *o, const double *keep, cons
                     t += Jt[i * n + j] * Jt[k * n + j];
                 Gt[i * 3 + k] = t;
             }
-        int good = spd_inverse(Gt, 3, Gt_inv);
-        for (int i = 0; i < 3; i++) {
-            trace += Gt[i * 3 + i];
-            inv_trace += Gt_inv[i * 3 + i];
-            r3[i] = p->k_a * err[i] + p->d_a * vr[i];
-        }
-        good = good && trace * inv_trace <= p->limit / 3 && trace * inv_trace >= 9 * FLOOR;
         for (int i = 0; i < 3; i++)
-            s3[i] = Gt_inv[i * 3] * r3[0] + Gt_inv[i * 3 + 1] * r3[1] + Gt_inv[i * 3 + 2] * r3[2];
-        for (int j = 0; j < n; j++)
-            x[j] = (Jt[j] * s3[0] + Jt[n + j] * s3[1] + Jt[2 * n + j] * s3[2]) - p->d_a * qd[j];
+            r3[i] = p->k_a * err[i] + p->d_a * vr[i];
+        int good;
+        if (p->ntc) { /* fewer joints than task coordinates: J_t^+ in its columns' form */
+            double Jp[3 * MAXD];
+            good = jt_pinv(Jt, n, p->tc, p->ntc, p->limit, Jp);
+            for (int j = 0; j < n; j++)
+                x[j] = (Jp[j * 3] * r3[0] + Jp[j * 3 + 1] * r3[1] + Jp[j * 3 + 2] * r3[2]) - p->d_a * qd[j];
+        } else {
+            good = spd_inverse(Gt, 3, Gt_inv);
+            for (int i = 0; i < 3; i++) {
+                trace += Gt[i * 3 + i];
+                inv_trace += Gt_inv[i * 3 + i];
+            }
+            good = good && trace * inv_trace <= p->limit / 3 && trace * inv_trace >= 9 * FLOOR;
+            for (int i = 0; i < 3; i++)
+                s3[i] = Gt_inv[i * 3] * r3[0] + Gt_inv[i * 3 + 1] * r3[1] + Gt_inv[i * 3 + 2] * r3[2];
+            for (int j = 0; j < n; j++)
+                x[j] = (Jt[j] * s3[0] + Jt[n + j] * s3[1] + Jt[2 * n + j] * s3[2]) - p->d_a * qd[j];
+        }
         for (int r = 0; r < R; r++) {
             double t = 0.0;
             for (int j = 0; j < n; j++)
@@ -357,6 +399,41 @@ static void gram(const double *X, int r, int n, double *G)
         }
 }
 
+/* J_t^+ (n x 3) of J_t (3 x n) into Jp; returns ok (the guard of the Gram matrix inverted). With ntc = 0
+   (J_t of rank 3) J_t^T (J_t J_t^T)^-1; with fewer joints than task coordinates (rank J_t = ntc < 3, its
+   nonzero columns tc, the joints that move the end effector) the columns' form: rows tc of
+   (S^T S)^-1 S^T with S = J_t[:, tc], zero elsewhere, which is the Moore-Penrose inverse of J_t
+   (linalg.pinv) wherever S keeps its full column rank. */
+static int jt_pinv(const double *Jt, int n, const long long *tc, int ntc, double limit, double *Jp)
+{
+    if (ntc == 0) {
+        double Gt[9], Gt_inv[9];
+        gram(Jt, 3, n, Gt);
+        const int ok = gram_inverse(Gt, 3, limit, Gt_inv);
+        for (int j = 0; j < n; j++)
+            for (int i = 0; i < 3; i++)
+                Jp[j * 3 + i] = Jt[j] * Gt_inv[i] + Jt[n + j] * Gt_inv[3 + i] + Jt[2 * n + j] * Gt_inv[6 + i];
+        return ok;
+    }
+    double G[9] = {0.0}, G_inv[9];
+    for (int a = 0; a < ntc; a++)
+        for (int c = a; c < ntc; c++) {
+            const long long ja = tc[a], jc = tc[c];
+            G[a * ntc + c] = G[c * ntc + a] = Jt[ja] * Jt[jc] + Jt[n + ja] * Jt[n + jc] + Jt[2 * n + ja] * Jt[2 * n + jc];
+        }
+    const int ok = gram_inverse(G, ntc, limit, G_inv);
+    for (int k = 0; k < 3 * n; k++)
+        Jp[k] = 0.0;
+    for (int a = 0; a < ntc; a++)
+        for (int i = 0; i < 3; i++) {
+            double t = 0.0;
+            for (int c = 0; c < ntc; c++)
+                t += G_inv[a * ntc + c] * Jt[i * n + tc[c]];
+            Jp[tc[a] * 3 + i] = t;
+        }
+    return ok;
+}
+
 enum { MOTION_CLOSED = 0, MOTION_P_AP = 1, MOTION_SELECTION = 2 };
 enum { FORCE_NONE = 0, FORCE_MAP = 1, FORCE_PER_SIM = 2, FORCE_GENERAL = 3, FORCE_SELECTION = 4 };
 
@@ -364,6 +441,7 @@ enum { FORCE_NONE = 0, FORCE_MAP = 1, FORCE_PER_SIM = 2, FORCE_GENERAL = 3, FORC
    constructor's first argument. */
 enum {
     A_L, A_B, A_SC, A_PHI, A_PATH, A_EP, A_UNION, A_FT, A_LIM, A_FREE, A_WF, A_IMS, A_VCOL, /* constants */
+    A_TC, A_DRIFT, A_VC, A_PCOL, /* J_t's columns, a moving feature's drift and v_c, the passive columns */
     A_THD, A_INT, A_APP, A_OFF, A_X0, A_FIRST, A_STEPS, /* the group's state */
     A_KEEP, A_AXES, A_HOLD, A_MFT, A_V, A_EFT, A_KEEPF, /* per simulation */
     A_THD_NEW, A_INT_NEW, A_APP_NEW, A_X0_NEW, A_TAU, A_OK, /* written each step */
@@ -372,11 +450,12 @@ enum {
 };
 static const char *const array_names[N_ARRAYS] = {
     "L", "b", "A_sc", "phi_sc", "path", "E_p", "union", "f_target", "limits", "free", "W", "I_minus_S", "columns",
-    "theta_d", "integral", "applied", "offset", "x0", "first", "steps",
+    "task_columns", "drift", "v_c", "passive_columns", "theta_d", "integral", "applied", "offset", "x0", "first", "steps",
     "keep", "axes", "hold", "M_fT", "V", "E_fT", "keep_f",
     "theta_d_new", "integral_new", "applied_new", "x0_new", "tau", "ok", "figures", "squared_errors"};
 static const char array_writable[N_ARRAYS] = {
-    0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 0, 1, 1, 1, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1};
+    0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 0, 1, 1, 1, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1,
+    1};
 
 /* The running figures of a simulation (figures (B, FIGURES)), as Simulation.summary's accumulators: */
 enum { F_NO_CONTACT, F_LOST_AT, F_SATURATED, F_VIOLATION, F_SQ_FORCE, F_MAX_FORCE, F_N_FORCE, F_N, FIGURES };
@@ -392,6 +471,8 @@ typedef struct {
     Motion p;
     int W, Z, RW, P, npiv, nslide, nres, s_ee, s_g, s_slide, s_res, jm0, T, force, hold_mode, width, motion;
     int nfree, k, nangles, m, beta, s_a;
+    int moving, feed, npas, mf; /* a drift in t; a feedforward v_c; the npas passive columns (W per step, mf wide) */
+    char robot_passive[MAXD]; /* the robot joints among them (no torque) */
     double kf, ki, off_lim, off_gain, off_snap, settle;
     double *out, *z, *raw; /* scratch: one row of the map's output and features; B rows of readings */
 } Stepper;
@@ -442,20 +523,17 @@ static void filter_apply(const Stepper *w, const double *Jt, const double *Jp, c
 /* batch._Group._motion for p_ap and selection, one simulation: theta_new (n), tau (nr); returns ok
    (the guards of J_t J_t^T and J_c J_c^T). Off contact the feedback acts unfiltered on every joint. */
 static int general_motion(const Stepper *w, const double *o, const double *theta_d, double contact,
-                          const double *q, const double *qd, const double *vr, double *theta_new, double *tau)
+                          const double *q, const double *qd, const double *vr, const double *y_c, double *theta_new,
+                          double *tau)
 {
     const Motion *p = &w->p;
     const int n = p->n, k3 = p->k3;
     const double *Jt = o + p->t0, *Jc = o + p->a0;
-    double Gt[9], Gt_inv[9], Gc[MAXD * MAXD], Gc_inv[MAXD * MAXD], Jp[3 * MAXD];
-    gram(Jt, 3, n, Gt);
+    double Gc[MAXD * MAXD], Gc_inv[MAXD * MAXD], Jp[3 * MAXD];
     gram(Jc, k3, n, Gc);
-    int ok = gram_inverse(Gt, 3, p->limit, Gt_inv);
-    ok = gram_inverse(Gc, k3, p->limit, Gc_inv) && ok;
     Jp[0] = 0.0; /* n >= 1 (checked) */
-    for (int j = 0; j < n; j++) /* J_t^+ = J_t^T (J_t J_t^T)^-1 (n x 3) */
-        for (int i = 0; i < 3; i++)
-            Jp[j * 3 + i] = Jt[j] * Gt_inv[i] + Jt[n + j] * Gt_inv[3 + i] + Jt[2 * n + j] * Gt_inv[6 + i];
+    int ok = jt_pinv(Jt, n, p->tc, p->ntc, p->limit, Jp); /* J_t^+ (n x 3) */
+    ok = gram_inverse(Gc, k3, p->limit, Gc_inv) && ok;
     double v[MAXD], d[MAXD], rate[MAXD], closed[MAXD], fb[MAXD], filtered[MAXD];
     v[0] = d[0] = 0.0;
     for (int j = 0; j < n; j++) {
@@ -463,6 +541,12 @@ static int general_motion(const Stepper *w, const double *o, const double *theta
         d[j] = theta_d[j] - q[j];
     }
     filter_apply(w, Jt, Jp, Jc, Gc_inv, v, rate); /* theta_d' = F J_t^+ v_r */
+    if (y_c) { /* a moving constraint's feedforward with no essential part: y_c - F y_c */
+        double Fy[MAXD];
+        filter_apply(w, Jt, Jp, Jc, Gc_inv, y_c, Fy);
+        for (int j = 0; j < n; j++)
+            rate[j] = (rate[j] + y_c[j]) - Fy[j];
+    }
     filter_apply(w, Jt, Jp, Jc, Gc_inv, d, closed);
     for (int j = 0; j < n; j++) {
         theta_new[j] = (q[j] + closed[j]) + rate[j] * p->dt; /* the reference path's association */
@@ -475,19 +559,103 @@ static int general_motion(const Stepper *w, const double *o, const double *theta
     return ok;
 }
 
+/* W (k3 x (k3 - p), row-major): an orthonormal basis of the wrenches that load none of the p passive
+   columns pc of J_c (k3 x n), the last columns of Q in the Householder QR of X = J_c[:, pc] (the span
+   the reference's SVD gives, Controller.filters: (30) does not depend on the basis); returns ok, the 1-norm
+   condition number of R within limit (X of full column rank with margin). */
+static int passive_free_wrenches(const double *Jc, int n, int k3, const long long *pc, int p, double limit, double *W)
+{
+    double X[MAXD * MAXD], vs[MAXD * MAXD], vvs[MAXD], R[MAXD * MAXD], R_inv[MAXD * MAXD];
+    const int m = k3 - p;
+    if (p < 1 || m < 1 || p > k3)
+        return 0;
+    for (int r = 0; r < k3; r++)
+        for (int c = 0; c < p; c++)
+            X[r * p + c] = Jc[r * n + pc[c]];
+    int ok = 1;
+    for (int c = 0; c < p; c++) { /* reflector c: v (rows c..k3-1, kept in vs[c]), X <- (I - 2 v v^T / v^T v) X */
+        double norm = 0.0;
+        for (int r = c; r < k3; r++)
+            norm += X[r * p + c] * X[r * p + c];
+        norm = sqrt(norm);
+        const double alpha = X[c * p + c] > 0.0 ? -norm : norm;
+        double *v = vs + c * MAXD, vv = 0.0;
+        for (int r = c; r < k3; r++)
+            v[r] = X[r * p + c];
+        v[c] -= alpha;
+        for (int r = c; r < k3; r++)
+            vv += v[r] * v[r];
+        if (!(vv > 0.0) || !(norm > 0.0)) {
+            ok = 0;
+            vv = 1.0;
+        }
+        for (int j = c; j < p; j++) {
+            double t = 0.0;
+            for (int r = c; r < k3; r++)
+                t += v[r] * X[r * p + j];
+            t = 2.0 * t / vv;
+            for (int r = c; r < k3; r++)
+                X[r * p + j] -= t * v[r];
+        }
+        vvs[c] = vv;
+    }
+    for (int i = 0; i < p; i++) /* R, and its inverse by back substitution, for the guard */
+        for (int j = 0; j < p; j++)
+            R[i * p + j] = j >= i ? X[i * p + j] : 0.0;
+    for (int i = 0; i < p; i++)
+        ok = ok && R[i * p + i] != 0.0 && isfinite(R[i * p + i]);
+    for (int j = p - 1; j >= 0 && ok; j--)
+        for (int i = p - 1; i >= 0; i--) {
+            double t = i == j ? 1.0 : 0.0;
+            for (int k = i + 1; k < p; k++)
+                t -= R[i * p + k] * R_inv[k * p + j];
+            R_inv[i * p + j] = i > j ? 0.0 : t / R[i * p + i];
+        }
+    ok = ok && norm1(R, p) * norm1(R_inv, p) <= limit;
+    for (int r = 0; r < k3; r++) /* W = H_0 ... H_{p-1} [0; I] */
+        for (int a = 0; a < m; a++)
+            W[r * m + a] = r == p + a ? 1.0 : 0.0;
+    for (int c = p - 1; c >= 0; c--) {
+        const double *v = vs + c * MAXD, vv = vvs[c];
+        for (int a = 0; a < m; a++) {
+            double t = 0.0;
+            for (int r = c; r < k3; r++)
+                t += v[r] * W[r * m + a];
+            t = 2.0 * t / vv;
+            for (int r = c; r < k3; r++)
+                W[r * m + a] -= t * v[r];
+        }
+    }
+    return ok;
+}
+
 /* F_f J_c^T w where the force filter is not constant, eq. (30): J_c^T W Z (V^T Z)^-1 E_f^T w with
    Z = (W^T J_c J_c^T W)^-1 V, the V^T Z of a mixed group padded with the identity (keep_f); adds it to
    tau (nr); returns ok (both guards). */
 static int general_force(const Stepper *w, Py_ssize_t b, const double *o, const double *wrench, double *tau)
 {
-    const int n = w->p.n, nr = w->p.nr, k3 = w->p.k3, m = w->m, beta = w->beta;
+    const int n = w->p.n, nr = w->p.nr, k3 = w->p.k3, m = w->mf, beta = w->beta;
     const double *Jc = o + w->p.a0, *Wf = BUF(w, A_WF), *V = (const double *)BUF(w, A_V) + b * m * beta;
     const double *EfT = (const double *)BUF(w, A_EFT) + b * beta * k3, *keep = (const double *)BUF(w, A_KEEPF) + b * beta;
     double Gc[MAXD * MAXD], CW[MAXD * MAXD], U[MAXD * MAXD], U_inv[MAXD * MAXD], Zm[MAXD * MAXD];
     double S[MAXD * MAXD], S_inv[MAXD * MAXD], e[MAXD], s[MAXD], g[MAXD], h[MAXD];
+    double W_step[MAXD * MAXD], V_step[MAXD * MAXD];
     U[0] = S[0] = 0.0; /* m, beta >= 1 (checked): this keeps the compiler sure of it */
     if (m == 0)
         return 0;
+    int ok = 1;
+    if (w->npas) { /* a passive robot joint: W and V = W^T E_f at this configuration */
+        ok = passive_free_wrenches(Jc, n, k3, BUF(w, A_PCOL), w->npas, w->p.limit, W_step);
+        for (int a = 0; a < m; a++)
+            for (int c = 0; c < beta; c++) {
+                double t = 0.0;
+                for (int r = 0; r < k3; r++)
+                    t += W_step[r * m + a] * EfT[c * k3 + r];
+                V_step[a * beta + c] = t;
+            }
+        Wf = W_step;
+        V = V_step;
+    }
     gram(Jc, k3, n, Gc);
     for (int r = 0; r < k3; r++) /* G W (k3 x m) */
         for (int c = 0; c < m; c++) {
@@ -503,7 +671,7 @@ static int general_force(const Stepper *w, Py_ssize_t b, const double *o, const 
                 t += Wf[r * m + a] * CW[r * m + c];
             U[a * m + c] = t;
         }
-    int ok = gram_inverse(U, m, w->p.limit, U_inv);
+    ok = gram_inverse(U, m, w->p.limit, U_inv) && ok;
     for (int a = 0; a < m; a++) /* Z = U^-1 V (m x beta) */
         for (int c = 0; c < beta; c++) {
             double t = 0.0;
@@ -599,6 +767,11 @@ static void step_row(Stepper *w, Py_ssize_t b, const double *th, double *row)
     }
     for (int c = 0; c < W; c++)
         o[c] += bv[c];
+    if (w->moving) { /* a moving feature: its slides and the closure residual drift with t */
+        const double t = (double)steps[b] * p.dt, *drift = BUF(w, A_DRIFT);
+        for (int c = 0; c < W; c++)
+            o[c] += t * drift[c];
+    }
     double angles[2 * MAXD + 4], q[MAXD], qd[MAXD], pose[3], target[3], err[3], vr[3], e_v[MAXD];
     for (int c = 0; c < nangles; c++) /* ee, pivots, residuals: wrapped */
         angles[c] = atan2(zb[P + nr + c], zb[nr + c]);
@@ -649,14 +822,33 @@ static void step_row(Stepper *w, Py_ssize_t b, const double *th, double *row)
     err[2] = atan2(sin(err[2]), cos(err[2]));
     for (int i = 0; i < u; i++)
         e_v[i] = p.mixed ? vr[un[i]] * axes[i] : vr[0] * E_p[i] + vr[1] * E_p[u + i] + vr[2] * E_p[2 * u + i];
-    int good;
+    int good = 1;
+    double y_c[MAXD];
+    if (w->feed) { /* a moving constraint: y_c = J_c^+ v_c = J_c^T (J_c J_c^T)^-1 v_c */
+        const double *Jc = o + p.a0, *v_c = BUF(w, A_VC);
+        double Gc[MAXD * MAXD], Gc_inv[MAXD * MAXD], g[MAXD];
+        gram(Jc, k3, n, Gc);
+        good = gram_inverse(Gc, k3, p.limit, Gc_inv);
+        for (int r = 0; r < k3; r++) {
+            double t = 0.0;
+            for (int c = 0; c < k3; c++)
+                t += Gc_inv[r * k3 + c] * v_c[c];
+            g[r] = t;
+        }
+        for (int j = 0; j < n; j++) {
+            double t = 0.0;
+            for (int r = 0; r < k3; r++)
+                t += Jc[r * n + j] * g[r];
+            y_c[j] = t;
+        }
+    }
     if (w->motion == MOTION_CLOSED)
         good = motion_one(&p, o, p.mixed ? (const double *)BUF(w, A_KEEP) + b * R : NULL, theta_d, th, thd, contact,
                           q, qd, e_v, err, vr,
                           w->hold_mode == 1 || (w->hold_mode == 2 && ((const char *)BUF(w, A_HOLD))[b]),
-                          theta_new, tau);
+                          w->feed ? y_c : NULL, theta_new, tau) && good;
     else
-        good = general_motion(w, o, theta_d, contact, q, qd, vr, theta_new, tau);
+        good = general_motion(w, o, theta_d, contact, q, qd, vr, w->feed ? y_c : NULL, theta_new, tau) && good;
     if (w->force != FORCE_NONE) { /* F_f [f_c + K_f e + K_i int e dt], the integral frozen off contact */
         double wrench[MAXD];
         for (int r = 0; r < k3; r++) {
@@ -721,8 +913,8 @@ static void step_row(Stepper *w, Py_ssize_t b, const double *th, double *row)
         good = good && isfinite(theta_new[j]) && (j >= nr || isfinite(tau[j]));
     *ok = (char)good;
     double bits = 0.0, bit = 1.0;
-    for (int j = 0; j < nr; j++, bit *= 2.0) { /* gravity feed-forward, then the joints' limits */
-        const double t = tau[j] + o[w->s_g + j], lim = limits[j];
+    for (int j = 0; j < nr; j++, bit *= 2.0) { /* gravity feed-forward (none on a passive joint), the limits */
+        const double t = w->robot_passive[j] ? 0.0 : tau[j] + o[w->s_g + j], lim = limits[j];
         const double c = t > lim ? lim : (t < -lim ? -lim : t);
         if (c != t)
             bits += bit;
@@ -782,9 +974,13 @@ static Py_ssize_t expected_bytes(const Stepper *w, int i)
     case A_FT: return k3 * D;
     case A_LIM: return nr * D;
     case A_FREE: return w->nfree * I;
-    case A_WF: return general ? (Py_ssize_t)k3 * w->m * D : 0;
+    case A_WF: return general && !w->npas ? (Py_ssize_t)k3 * w->mf * D : 0;
     case A_IMS: return w->motion == MOTION_SELECTION ? 9 * D : 0;
     case A_VCOL: return (Py_ssize_t)(w->nslide + w->npiv) * I;
+    case A_TC: return w->p.ntc * I;
+    case A_DRIFT: return w->moving ? w->W * D : 0;
+    case A_VC: return w->feed ? k3 * D : 0;
+    case A_PCOL: return w->npas * I;
     case A_THD: case A_THD_NEW: return B * n * D;
     case A_INT: case A_INT_NEW: return B * k3 * D;
     case A_APP: case A_OFF: case A_X0: case A_APP_NEW: case A_X0_NEW: return B * 3 * D;
@@ -794,7 +990,7 @@ static Py_ssize_t expected_bytes(const Stepper *w, int i)
     case A_AXES: return mixed ? B * u * D : 0;
     case A_HOLD: return w->hold_mode == 2 ? B : 0;
     case A_MFT: return w->force == FORCE_PER_SIM ? B * k3 * k3 * D : 0;
-    case A_V: return general ? B * w->m * w->beta * D : 0;
+    case A_V: return general && !w->npas ? B * w->mf * w->beta * D : 0;
     case A_EFT: return B * w->beta * k3 * D;
     case A_KEEPF: return general ? B * w->beta * D : 0;
     case A_TAU: return B * nr * D;
@@ -813,11 +1009,11 @@ static int Stepper_init(Stepper *w, PyObject *args, PyObject *kwds)
         return -1;
     }
     int mixed;
-    if (!PyArg_ParseTuple(args, "O!n" "iiiiiiiiiiiiiiiiiiiiiiiiiiiii" "dddddddddddd:Stepper", &PyTuple_Type, &arrays,
-                          &w->B, &w->p.n, &w->p.nr, &w->p.k3, &w->p.u, &w->W, &w->Z, &w->RW, &w->P, &w->npiv,
+    if (!PyArg_ParseTuple(args, "O!n" "iiiiiiiiiiiiiiiiiiiiiiiiiiiii" "iiiii" "dddddddddddd:Stepper", &PyTuple_Type,
+                          &arrays, &w->B, &w->p.n, &w->p.nr, &w->p.k3, &w->p.u, &w->W, &w->Z, &w->RW, &w->P, &w->npiv,
                           &w->nslide, &w->nres, &w->p.a0, &w->p.k0, &w->p.lj0, &w->p.t0, &w->p.m, &w->s_ee, &w->s_g,
                           &w->s_slide, &w->s_res, &w->jm0, &w->T, &w->force, &w->hold_mode, &w->width, &w->motion,
-                          &mixed, &w->beta, &w->s_a,
+                          &mixed, &w->beta, &w->s_a, &w->p.ntc, &w->moving, &w->feed, &w->npas, &w->mf,
                           &w->p.dt, &w->p.kp, &w->p.kd, &w->kf, &w->ki, &w->p.k_a, &w->p.d_a, &w->p.limit,
                           &w->off_lim, &w->off_gain, &w->off_snap, &w->settle))
         return -1;
@@ -840,7 +1036,10 @@ static int Stepper_init(Stepper *w, PyObject *args, PyObject *kwds)
         || (w->motion != MOTION_CLOSED && w->hold_mode) || (w->s_a >= 0 && w->s_a + 2 * w->k > w->W)
         || (w->force == FORCE_SELECTION && w->s_a < 0 && k3 != 3)
         || (w->force == FORCE_SELECTION) != (w->motion == MOTION_SELECTION)
-        || w->beta < 0 || w->beta > k3 || (w->force == FORCE_GENERAL && (w->beta < 1 || w->m > k3 || w->m < 0))) {
+        || w->beta < 0 || w->beta > k3 || (w->force == FORCE_GENERAL && (w->beta < 1 || w->mf > k3 || w->mf < 0))
+        || w->p.ntc < 0 || w->p.ntc > 2 || w->p.ntc > nr || (w->moving != 0 && w->moving != 1)
+        || (w->feed != 0 && w->feed != 1) || w->npas < 0 || w->npas > n
+        || (w->npas && w->force == FORCE_GENERAL && w->mf != k3 - w->npas)) {
         PyErr_SetString(PyExc_ValueError, "_lockstep.Stepper: inconsistent dimensions");
         return -1;
     }
@@ -869,6 +1068,22 @@ static int Stepper_init(Stepper *w, PyObject *args, PyObject *kwds)
             PyErr_SetString(PyExc_ValueError, "_lockstep.Stepper: columns is not a permutation of the virtual joints'");
             return -1;
         }
+    }
+    const long long *tc = BUF(w, A_TC), *pcols = BUF(w, A_PCOL);
+    for (int i = 0; i < p->ntc; i++)
+        if (tc[i] < 0 || tc[i] >= nr) {
+            PyErr_SetString(PyExc_ValueError, "_lockstep.Stepper: task_columns names a column that is not a robot joint's");
+            return -1;
+        }
+    p->tc = tc;
+    memset(w->robot_passive, 0, sizeof(w->robot_passive));
+    for (int i = 0; i < w->npas; i++) {
+        if (pcols[i] < 0 || pcols[i] >= n) {
+            PyErr_SetString(PyExc_ValueError, "_lockstep.Stepper: passive_columns names a column that is not there");
+            return -1;
+        }
+        if (pcols[i] < nr)
+            w->robot_passive[pcols[i]] = 1;
     }
     for (int i = 0; p->mixed && i < p->u; i++)
         if (un[i] < 0 || un[i] > 2) {
@@ -1078,8 +1293,8 @@ static PyMethodDef Stepper_methods[] = {
 
 PyDoc_STRVAR(Stepper_doc,
 "Stepper(arrays, B, n, nr, k3, u, W, Z, RW, P, npiv, nslide, nres, a0, k0, lj0, t0, m, s_ee, s_g, s_slide,\n"
-"        s_res, jm0, T, force, hold_mode, width, motion, mixed, beta, s_a, dt, kp, kd, kf, ki, k_a, d_a,\n"
-"        cond_limit, offset_limit, offset_gain, offset_snap, settle)\n\n"
+"        s_res, jm0, T, force, hold_mode, width, motion, mixed, beta, s_a, ntc, moving, feed, npas, mf, dt, kp,\n"
+"        kd, kf, ki, k_a, d_a, cond_limit, offset_limit, offset_gain, offset_snap, settle)\n\n"
 "A lock-step group's whole controller step compiled (batch._Group._stepper): built once per group, it\n"
 "holds its constants and its state arrays (arrays: the tuple in the order of batch.STEPPER_ARRAYS) and\n"
 "steps them with the plants' readings, one call a step (control, then commit), allocating nothing;\n"
@@ -1088,7 +1303,11 @@ PyDoc_STRVAR(Stepper_doc,
 "1 J_c^T M_f from the map at jm0, 2 M_fT (B, k3, k3), 3 eq. (30) with W (k3, m), V (B, m, beta) and\n"
 "keep_f (B, beta), 4 Raibert and Craig's J_t^T S T w (T the identity, or from the contact points at s_a\n"
 "when s_a >= 0). E_fT (B, beta, k3): the essential force directions\n"
-"(zero columns padding each to beta), for eq. (30) and the force error's figures.");
+"(zero columns padding each to beta), for eq. (30) and the force error's figures.\n"
+"ntc > 0: fewer joints than task coordinates, J_t^+ from its task_columns (ntc of them); moving: out drifts\n"
+"by t drift (a moving feature's slides and closure residual); feed: the feedforward J_c^+ v_c - F J_c^+ v_c;\n"
+"npas: the passive columns of J_c (passive_columns) where a robot joint is passive, their joints' torque\n"
+"zero and, under eq. (30), W (k3, mf) computed each step from them (W and V then empty).");
 
 static PyTypeObject StepperType = {
     PyVarObject_HEAD_INIT(NULL, 0)

@@ -90,23 +90,43 @@ def alone_reason(sim: Simulation) -> str | None:
     """Why the lock-step leaves `sim` to its own ``Simulation.step``, in a few words, or None (it covers it).
 
     The lock-step is the compiled whole step (``hybridviz/sim/_lockstep.c``): without it, every simulation
-    steps alone. A moving feature and fewer joints than task coordinates have the controller's own step,
-    as ``Controller._update_reference`` has them (under selection the lock-step groups equal essential
-    motions only: ``I - S`` follows them); the batched kinematics cover planar revolute robots with
-    virtual slides and pivots, all robot joints active, up to MAXD (16) joints and rows of A.
+    steps alone. It covers planar revolute robots with virtual slides and pivots, up to MAXD (16) joints
+    and rows of A, in every mode (under selection it groups equal essential motions only: ``I - S``
+    follows them), with fewer joints than task coordinates (J_t^+ from the joints that move the end
+    effector), moving features (the slides and the residual drift with t, the feedforward filtered) and
+    passive robot joints (W at each step). Left to the reference: an end effector whose joints are
+    fewer than its rank says (singular at the start: the reference then keeps its rank), passive joints
+    whose columns of J_c are dependent at the start (W's width would change).
     """
     controller = sim._controller
     why = ("the lock-step is not compiled" if compiled.lockstep is None else
            "the reference path (fast=False)" if not sim.fast else
-           "its filters are overridden" if "filters" in controller.__dict__ else
-           "a passive robot joint" if np.any(controller.passive[:controller.n_robot]) else
-           "a moving feature" if controller._moving else
-           "fewer joints than task coordinates" if controller.task_rank < 3 else None)
+           "its filters are overridden" if "filters" in controller.__dict__ else None)
     if why is None:
         kin = kinematics_of(sim.mechanism, controller)
         why = ("kinematics the lock-step does not batch" if kin is None else
-               None if _compiled_covers(kin) else "kinematics the compiled step does not cover")
+               "kinematics the compiled step does not cover" if not _compiled_covers(kin) else
+               "an end effector singular at the start" if (
+                   controller.task_rank < 3 and len(kin.task_columns) != controller.task_rank) else
+               "passive joints the contacts' Jacobian does not tell apart" if not _passive_independent(
+                   kin, sim.mechanism, controller) else None)
     return why
+
+
+def _passive_independent(kin, mechanism, controller: Controller) -> bool:
+    """Whether the passive columns of J_c at the start are independent (with margin) where a robot joint is
+    passive: the compiled step's W (wrenches loading no passive joint) then has a constant width. Kept
+    with the kinematics (one scene, one answer)."""
+    if not np.any(controller.passive[:controller.n_robot]):
+        return True
+    known = kin.constants.get("passive independent")
+    if known is None:
+        _, J_c = mechanism.jacobians(mechanism.q_start)
+        X = J_c[:, controller.passive]
+        sv = np.linalg.svd(X, compute_uv=False)
+        known = kin.constants["passive independent"] = bool(X.shape[1] <= X.shape[0]
+                                                             and sv[-1] > 1e-6 * max(sv[0], 1.0))
+    return known
 
 
 def _compiled_covers(kin) -> bool:
@@ -216,7 +236,7 @@ class _Group:
         shared = kin.constants.get("shared")
         if shared is None:  # what no choice changes: W, the virtual-rate map
             shared = kin.constants["shared"] = self._shared_constants(c)
-        self.W, self.L_v, self.virtual_cols, self.virtual_in_order = shared
+        self.W, self.L_v, self.virtual_cols, self.virtual_in_order, self.W_v, self.passive_cols = shared
         controllers = [sim._controller for sim in self.sims]
         choices = tuple(_choice(d) for d in controllers)
         known = kin.constants.setdefault("members", collections.OrderedDict())
@@ -281,24 +301,32 @@ class _Group:
         return bundle
 
     def _shared_constants(self, c: Controller) -> tuple:
-        """(W, L_v, virtual columns, whether they follow the robot's): W (3k, m) an orthonormal basis of
-        the wrenches that load no passive joint, L_v the virtual rates' least squares map (or None)."""
+        """(W, L_v, virtual columns, whether they follow the robot's, W_v, passive columns): W (3k, m) an
+        orthonormal basis of the wrenches that load no passive joint (at the start: constant unless a robot
+        joint is passive, and then the compiled step computes it each step from the passive columns of J_c,
+        ``passive_cols``, else empty), W_v that of the wrenches that load no virtual joint (constant: the
+        square form's K), L_v the virtual rates' least squares map (or None)."""
         J_c0 = self.kin.evaluate(c.mechanism.q_start[None, :self.nr])[3][0]
-        passive = c.passive
-        if np.any(passive):
-            _, sv, Vt = np.linalg.svd(J_c0[:, passive].T)
+
+        def free_of(columns: np.ndarray) -> np.ndarray:
+            if not len(columns):
+                return np.eye(self.k3)
+            _, sv, Vt = np.linalg.svd(J_c0[:, columns].T)
             rank = int(np.count_nonzero(sv > 1e-10 * max(sv[0], 1.0)))
-            W = Vt[rank:].T
-        else:
-            W = np.eye(self.k3)
+            return Vt[rank:].T
+
         virtual_cols = c._virtual_cols
+        W, W_v = free_of(np.flatnonzero(c.passive)), free_of(virtual_cols)
+        robot_passive = bool(np.any(c.passive[:self.nr]))
+        passive_cols = np.flatnonzero(c.passive) if robot_passive else np.zeros(0, dtype=int)
         Jv = J_c0[:, virtual_cols]
         L_v = np.linalg.solve(Jv.T @ Jv, Jv.T) if len(virtual_cols) else None
-        return W, L_v, virtual_cols, list(virtual_cols) == list(range(self.nr, self.n))
+        return W, L_v, virtual_cols, list(virtual_cols) == list(range(self.nr, self.n)), W_v, passive_cols
 
     def _force_filter(self, E_f: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """(V, M_f) of essential forces E_f (3k, beta): V = W^T E_f (m, beta) and, where it is constant
-        (no essential force, or a square well-conditioned V), M_f (3k, 3k) with F_f J_c^T w = J_c^T M_f w."""
+        (no essential force, or a square well-conditioned V and no passive robot joint: W constant),
+        M_f (3k, 3k) with F_f J_c^T w = J_c^T M_f w."""
         key = ("force", E_f.shape, E_f.tobytes())
         known = self.kin.constants.get(key)
         if known is None:
@@ -306,7 +334,8 @@ class _Group:
             V, M_f = W.T @ E_f, None
             if V.shape[1] == 0:
                 M_f = np.zeros((self.k3, self.k3))
-            elif V.shape[0] == V.shape[1] and np.linalg.cond(V, 1) <= control.FAST_COND_LIMIT:
+            elif (V.shape[0] == V.shape[1] and not len(self.passive_cols)
+                  and np.linalg.cond(V, 1) <= control.FAST_COND_LIMIT):
                 M_f = W @ np.linalg.solve(V.T, E_f.T)  # W (E_f^T W)^-1 E_f^T: V^T, not V (eq. (30))
             known = self.kin.constants[key] = (V, M_f)
         return known
@@ -316,14 +345,15 @@ class _Group:
         M = E_p^T J_t right after J_c (A = [J_c; M] is one block, ``slice_A``; a mixed group's E_p is
         I, its A rows masked per simulation), -L_v J_cr (the virtual rates from the robot ones), the
         robot rows of J_c^T M_f where M_f (3k, 3k) is given and, if `square` (one choice) and there are
-        as many essential motions as allowable degrees of freedom, K = [W^T J_cr; M_r] (n_robot,
-        n_robot): F_p = N B^-1 M does not depend on the metric there (the controller's fast form)."""
+        as many essential motions as allowable degrees of freedom, K = [W_v^T J_cr; M_r] (n_robot,
+        n_robot): F_p = N B^-1 M does not depend on the metric there (the controller's fast form). A moving
+        feature's drift (``drift``: d out / dt, nonzero on the slides and the closure residual only) or None."""
         kin, n, nr, k3 = self.kin, self.n, self.nr, self.k3
         L = np.vstack((kin.L, kin.b))  # the last row: the constant part
         J_t = L[:, kin._slices[1]].reshape(-1, 3, n)
         J_c = L[:, kin._slices[-1]].reshape(-1, k3, n)
         blocks, at = [L], L.shape[1]
-        found = {"slice_A": None, "slice_JM": None, "slice_LJ": None, "slice_K": None, "m": self.W.shape[1]}
+        found = {"slice_A": None, "slice_JM": None, "slice_LJ": None, "slice_K": None, "m": self.W_v.shape[1]}
 
         def append(block: np.ndarray) -> slice:
             nonlocal at
@@ -338,10 +368,12 @@ class _Group:
         if self.L_v is not None:
             found["slice_LJ"] = append(-self.L_v @ J_c[:, :, :nr])
         if square and found["m"] + E_p.shape[1] == nr:
-            found["slice_K"] = append(np.concatenate((self.W.T @ J_c[:, :, :nr], (E_p.T @ J_t)[:, :, :nr]),
+            found["slice_K"] = append(np.concatenate((self.W_v.T @ J_c[:, :, :nr], (E_p.T @ J_t)[:, :, :nr]),
                                                      axis=1))
         full = np.hstack(blocks)
         found["L"], found["b"] = full[:-1], full[-1]
+        found["drift"] = (None if kin.drift is None else
+                          np.concatenate((kin.drift, np.zeros(full.shape[1] - len(kin.drift)))))
         return found
 
     def _prepare_members(self, controllers: list[Controller], M_fs: list[np.ndarray | None]) -> None:
@@ -677,11 +709,11 @@ class _Group:
         """``_lockstep.Stepper``'s arguments: the constants, the state arrays (``state``), the
         per-simulation arrays of a mixed group and the arrays it writes each step (``new``, ``tau``,
         ``ok``), in the order of :data:`STEPPER_ARRAYS`, then the dimensions and gains."""
-        (L, b, A_sc, phi_sc, path, E_p, union, f_target, limits, free, W, I_minus_S, columns, members,
-         V, E_fT, keep_f), dimensions = self._stepper_constants()
+        (L, b, A_sc, phi_sc, path, E_p, union, f_target, limits, free, W, I_minus_S, columns, task_columns, drift,
+         v_c, passive_columns, members, V, E_fT, keep_f), dimensions = self._stepper_constants()
         st, new = self.state, self.new
-        arrays = (L, b, A_sc, phi_sc, path, E_p, union, f_target, limits, free, W, I_minus_S, columns,
-                  st["theta_d"], st["integral"], st["applied"], st["offset"], st["x0"], st["first"], st["steps"],
+        arrays = (L, b, A_sc, phi_sc, path, E_p, union, f_target, limits, free, W, I_minus_S, columns, task_columns,
+                  drift, v_c, passive_columns, st["theta_d"], st["integral"], st["applied"], st["offset"], st["x0"], st["first"], st["steps"],
                   *members, V, E_fT, keep_f, new["theta_d"], new["integral"], new["applied"], new["x0"],
                   self.tau, self.ok, self.figures, self.squared_errors)
         return (arrays, *dimensions)
@@ -703,19 +735,29 @@ class _Group:
         s_ee, s_t, s_g, s_slide, s_res, s_a, _ = kin._slices
         beta = self.E_f_all.shape[2]
         E_fT = members["E_fT"] if self.mixed else floats(np.broadcast_to(self.E_f.T, (B, beta, k3)))
+        per_step = force == 3 and len(self.passive_cols) > 0  # W (and V) at each step's configuration
         if force == 3 and self.mixed:
             V, keep_f = members["V"], members["keep_f"]
         elif force == 3:
             V, keep_f = floats(np.broadcast_to(self.V, (B, *self.V.shape))), np.ones((B, beta))
         else:
             V = keep_f = empty
+        if per_step:
+            V = empty
+        c = self.sims[0]._controller
+        ntc = c.task_rank if c.task_rank < 3 else 0  # fewer joints than task coordinates: J_t^+ by columns
+        feed = bool(np.any(c._v_c))
         hold_mode = (1 if self.hold_all else 2) if self.hold_any else 0
         arrays = (floats(self.L), floats(self.b), floats(kin.A_sc), floats(kin.phi_sc), floats(self.path),
                   empty if self.mixed else floats(self.E_p),
                   np.asarray(self.union if self.mixed else [], dtype=np.int64), floats(self.f_target, dtype=float),
                   floats(self.limits[:nr], dtype=float), np.asarray(kin._unpivoted if k3 else [], dtype=np.int64),
-                  floats(self.W) if force == 3 else empty, floats(self.I_minus_S) if motion == 2 else empty,
+                  floats(self.W) if force == 3 and not per_step else empty,
+                  floats(self.I_minus_S) if motion == 2 else empty,
                   np.asarray(kin._slide_cols + kin._pivot_cols, dtype=np.int64),
+                  np.asarray(kin.task_columns if ntc else [], dtype=np.int64),
+                  empty if self.drift is None else floats(self.drift), floats(c._v_c) if feed else empty,
+                  np.asarray(self.passive_cols, dtype=np.int64),
                   (members["keep_A"] if self.mixed else empty, members["axes"] if self.mixed else empty,
                    members["hold"] if hold_mode == 2 else empty, members["M_fT"] if force == 2 else empty),
                   V, E_fT, keep_f)
@@ -727,6 +769,7 @@ class _Group:
             s_t.start, self.m, s_ee.start, s_g.start, s_slide.start, s_res.start,
             -1 if self.slice_JM is None else self.slice_JM.start, len(self.path), force, hold_mode, self.width + 3,
             motion, int(self.mixed), beta, -1 if motion != 2 or self.sims[0]._controller._selection_at_ee else s_a.start,
+            ntc, int(self.drift is not None), int(feed), len(self.passive_cols), self.W.shape[1],
             self.dt, *self.gains, self.k_a, self.d_a, limit, *self.offset_follow, self.settle)
         self._compiled["stepper"] = (self.L, self.b, limit, (arrays, dimensions))
         return arrays, dimensions
@@ -750,7 +793,7 @@ class _Group:
 
 
 STEPPER_ARRAYS = ("L", "b", "A_sc", "phi_sc", "path", "E_p", "union", "f_target", "limits", "free", "W",
-                  "I_minus_S", "columns", "theta_d", "integral", "applied", "offset", "x0", "first", "steps", "keep", "axes",
-                  "hold", "M_fT", "V", "E_fT", "keep_f", "theta_d_new", "integral_new", "applied_new", "x0_new",
+                  "I_minus_S", "columns", "task_columns", "drift", "v_c", "passive_columns", "theta_d", "integral",
+                  "applied", "offset", "x0", "first", "steps", "keep", "axes", "hold", "M_fT", "V", "E_fT", "keep_f", "theta_d_new", "integral_new", "applied_new", "x0_new",
                   "tau", "ok", "figures", "squared_errors")
 """The arrays of ``_lockstep.Stepper`` in its constructor's order (``hybridviz/sim/_lockstep.c``)."""

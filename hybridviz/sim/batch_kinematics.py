@@ -106,7 +106,7 @@ class MechanismKinematics:
     """
 
     def __init__(self, mechanism: Mechanism, controller: Controller):
-        model = controller.model
+        model = mechanism.model  # the placements at t = 0 (the controller's model moves a moving feature's line)
         n, nr = controller.n, controller.n_robot
         k = mechanism.n_contacts
         self.n, self.nr, self.k = n, nr, k
@@ -150,8 +150,11 @@ class MechanismKinematics:
         first_com = nr + 1 + len(frames["R"])
         self.com = list(range(first_com, first_com + nr))
         self.com_weights = robot.support[:, self.com] * np.array(masses)  # (nr, nr): joint k, body b
-        gravity = model.gravity.linear
+        gravity = controller.model.gravity.linear  # the scene's (the mechanism's model keeps Pinocchio's)
         self.gravity = (float(gravity[0]), float(gravity[1]))
+        # The joints that move the end effector (J_t's nonzero columns): J_t's columns' form of J_t^+ where
+        # they are fewer than the task coordinates (_lockstep.c's jt_pinv).
+        self.task_columns = [j for j in range(nr) if robot.support[j, ee]]
 
         # The virtual tree: constant Jacobians at the branch-b frames, positions affine in the slides.
         self.slides, self.pivots = [], []  # (contact, column); (contact, column, line angle)
@@ -164,6 +167,9 @@ class MechanismKinematics:
             raise ValueError("the virtual joints are not each a contact's slide or pivot")
         self._virtual = [(ci, float(p[0]), float(p[1]), float(d[0]), float(d[1]))
                          for ci, _, _, p, d, _ in controller._virtual]
+        scene = mechanism.scene  # each contact's feature velocity (its line moves, Controller.measure)
+        self._velocity = [np.array(scene.feature(c.feature).velocity, dtype=float) if c.type != "grasp"
+                          else np.zeros(2) for c in scene.contacts]
         v_nodes = [b for side, b in fb if side == "V"]
         J_V = np.zeros((len(v_nodes), 3, n - nr))
         self._x_b0 = np.zeros((len(v_nodes), 2))
@@ -211,6 +217,9 @@ class MechanismKinematics:
         basis = np.vstack((np.zeros((1, Z)), np.eye(Z)))
         out = self._affine(basis)
         self.L, self.b = out[1:] - out[0], out[0]
+        # A moving feature: the slides and the closure residual are affine in t as well, out = z L + b + t drift.
+        moving = any(np.any(v) for v in self._velocity)
+        self.drift = self._affine(basis[:1], t=1.0)[0] - self.b if moving else None
         sizes = [2, 3 * n, nr, len(self.slides), 2 * k, 2 * k, 3 * k * n]
         bounds = np.concatenate(([0], np.cumsum(sizes)))
         self._slices = [slice(int(a), int(e)) for a, e in zip(bounds[:-1], bounds[1:])]
@@ -228,9 +237,9 @@ class MechanismKinematics:
             self._path_key, self._path = key, path_table(waypoints, duration, dt)
         return self._path
 
-    def _affine(self, z: np.ndarray) -> np.ndarray:
+    def _affine(self, z: np.ndarray, t: float = 0.0) -> np.ndarray:
         """The affine outputs (ee x, y; J_t; g; slide values; closure x, y; contact points x, y; J_c) as one
-        row per z."""
+        row per z, at time t [s] (a moving feature's line at its point + velocity t)."""
         robot, nr, n, k, P = self.robot, self.nr, self.n, self.k, self.P
         c, s = z[:, :nr], z[:, P:P + nr]
         qc, qs = (z[:, 2 * P:2 * P + nr], z[:, 2 * P + nr:]) if z.shape[1] > 2 * P else (0.0 * c, 0.0 * s)
@@ -246,6 +255,7 @@ class MechanismKinematics:
         xa = np.stack((x[:, self._fa], y[:, self._fa]), axis=2)  # (B, k, 2)
         for i, (ci, _col) in enumerate(self.slides):
             _, lx, ly, dx, dy = self._virtual[i]
+            lx, ly = lx + self._velocity[ci][0] * t, ly + self._velocity[ci][1] * t
             slide[:, i] = (xa[:, ci, 0] - lx) * dx + (xa[:, ci, 1] - ly) * dy
         r = 1 + k
         for ci, (side, b) in enumerate(self._fb):
@@ -260,7 +270,7 @@ class MechanismKinematics:
                 q_v = np.zeros((B, n - nr))
                 for i, (_, col) in enumerate(self.slides):
                     q_v[:, col - nr] = slide[:, i]
-                res[:, ci] = xa[:, ci] - (self._x_b0[v] + q_v @ self._J_V[v, :2].T)
+                res[:, ci] = xa[:, ci] - (self._x_b0[v] + self._velocity[ci] * t + q_v @ self._J_V[v, :2].T)
         xj, yj = x[:, 1:nr + 1], y[:, 1:nr + 1]
         gx, gy = self.gravity
         total = self.com_weights.sum(axis=1)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import warnings
 
-ABI = 7
+ABI = 8
 """The interface of ``_lockstep.c`` (its ABI) this code calls."""
 
 
