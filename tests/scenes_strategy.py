@@ -1,5 +1,6 @@
 """Hypothesis strategies that write random valid scene files: 1-2 robots of 2-6 joints, random bases,
-inclined surfaces, holes and grasps, 1-2 contacts, each loop closed at the start by construction.
+inclined surfaces, holes and grasps, 1-2 contacts, each loop closed at the start by construction; on
+request (``moving``, ``passive``) features that move and a passive robot joint.
 
 Independent of the code under test: the forward kinematics, the Jacobians (central differences) and the
 choice of feasible default essential variables are computed here with numpy alone, so a test can use
@@ -35,6 +36,7 @@ class RobotSpec:
     lengths: list[float]
     masses: list[float]
     q: list[float]
+    passive: set[int] = field(default_factory=set)  # the links whose joint is passive (active = false)
 
     def link_poses(self, q: np.ndarray) -> list[tuple[np.ndarray, float]]:
         """World (origin, angle) of each link frame (origin at its joint, x along the link)."""
@@ -142,8 +144,13 @@ def _links(draw, count: int, prefix: str):
 
 
 @st.composite
-def scene_cases(draw, robots=(1, 2), joints=(2, 6), contacts=(1, 2)) -> SceneCase:
-    """Return a random valid scene (see the module docstring) with feasible default essentials."""
+def scene_cases(draw, robots=(1, 2), joints=(2, 6), contacts=(1, 2), moving: bool = False,
+                passive: bool = False) -> SceneCase:
+    """Return a random valid scene (see the module docstring) with feasible default essentials.
+
+    moving: each surface or hole may move (a drawn ``velocity`` up to 3 cm/s); passive: one robot joint
+    may be passive (its column of J_c then changes the wrenches the active joints can exert, so the
+    defaults are chosen with it, as the analysis does)."""
     n_contacts = draw(st.integers(*contacts))
     kinds = draw(st.lists(st.sampled_from(("surface", "hole", "grasp")), min_size=n_contacts,
                           max_size=n_contacts).filter(lambda k: k.count("grasp") <= 1 and k.count("hole") <= 1))
@@ -209,7 +216,12 @@ def scene_cases(draw, robots=(1, 2), joints=(2, 6), contacts=(1, 2)) -> SceneCas
                 normal_angle = a + math.pi / 2 + draw(st.floats(-0.3, 0.3))
             d = (math.sin(normal_angle), -math.cos(normal_angle))  # normal = (-d_y, d_x)
             feature = {"name": f"surface{i}", "type": "line", "point": tuple(p), "direction": d}
+        if moving and draw(st.booleans()):
+            feature["velocity"] = (draw(st.floats(-0.03, 0.03)), draw(st.floats(-0.03, 0.03)))
         contact_specs.append(ContactSpec(name, kind, robot, link, point, feature=feature))
+    if passive and draw(st.booleans()):
+        r = draw(st.integers(0, n_robots - 1))
+        specs[r].passive.add(draw(st.integers(0, len(specs[r].lengths) - 1)))
 
     # The start is closed by construction; find the allowable motions and feasible defaults here.
     x = [v for r in specs for v in r.q]
@@ -229,6 +241,8 @@ def scene_cases(draw, robots=(1, 2), joints=(2, 6), contacts=(1, 2)) -> SceneCas
     assume(_well_posed(J_c, J_c.shape[0]))  # no redundant closure rows (e.g. a hole on a first link)
     n_robot_joints = sum(len(r.lengths) for r in specs)
     active = np.arange(len(x)) < n_robot_joints
+    active[[i for i, (r, j) in enumerate((r, j) for r in specs for j in range(len(r.lengths))) if j in r.passive]] = False
+    n_active = int(active.sum())
     B = _null(J_c[:, ~active].T) if (~active).any() else np.eye(J_c.shape[0])  # no passive-joint torque
     # Candidate essential directions: the world axes and the features' own axes (task frames), in an
     # order drawn here, so that defaults name either.
@@ -249,9 +263,9 @@ def scene_cases(draw, robots=(1, 2), joints=(2, 6), contacts=(1, 2)) -> SceneCas
             force_dirs[f"{c.name}.{axis}" if prefix else axis] = column
     frames_first = draw(st.booleans())
     order = sorted(position_dirs, key=lambda a: (a in WORLD_POSITION) == frames_first)
-    position = _best_subset(order, position_dirs, lambda E: E.T @ J_t @ N, n_robot_joints)
+    position = _best_subset(order, position_dirs, lambda E: E.T @ J_t @ N, n_active)
     order = sorted(force_dirs, key=lambda a: (a in WORLD_FORCE or a.split(".")[-1] in WORLD_FORCE) == frames_first)
-    force = _best_subset(order, force_dirs, lambda E: E.T @ B, n_robot_joints - len(position))
+    force = _best_subset(order, force_dirs, lambda E: E.T @ B, n_active - len(position))
     contact_force = []
     for c in contact_specs:
         if c.type == "surface":
@@ -291,7 +305,7 @@ def _write(specs, contacts, ee, attachments, position, force, contact_force, way
                 "links = ["]
         for j, (length, mass, q) in enumerate(zip(r.lengths, r.masses, r.q)):
             out.append(f'    {{ name = "{r.name}_j{j}", length = {_fmt(length)}, mass = {_fmt(mass)}, '
-                       f'q = {_fmt(q)} }},')
+                       f'q = {_fmt(q)}{", active = false" if j in r.passive else ""} }},')
         out += ["]", ""]
     robot, link, point = ee
     out += ["[end_effector]", f'robot = "{specs[robot].name}"', f'link = "{specs[robot].name}_j{link}"',
@@ -305,6 +319,8 @@ def _write(specs, contacts, ee, attachments, position, force, contact_force, way
                 out.append(f"depth = {_fmt(f['depth'])}")
             else:
                 out.append("length = 0.6")
+            if "velocity" in f:
+                out.append(f"velocity = {_fmt(f['velocity'])}")
             out.append("")
     out += attachments
     for c in contacts:

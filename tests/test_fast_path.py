@@ -1,17 +1,22 @@
 """The fast path against the reference (``Controller._update_reference``, the paper's equations with
-SVDs) on random scenes of tests/scenes_strategy.py and random states, in every mode: the compiled
-lock-step's one control step for B = 1 and B = 3 (``batch._Group._control``) to 1e-9 of scale, and
-whole short runs of ``Simulation.step`` and of ``batch.step_many`` at B = 1 against
-``Simulation(..., fast=False)``; what the lock-step leaves alone is so for the reason ``alone_reason``
-names."""
+SVDs) on random scenes of tests/scenes_strategy.py (2-joint arms, moving features and passive robot
+joints among them) and random states, in every mode: the compiled lock-step's one control step for B = 1
+and B = 3 (``batch._Group._control``) to 1e-9 of scale, and whole short runs of ``Simulation.step`` and
+of ``batch.step_many`` at B = 1 against ``Simulation(..., fast=False)``; what the lock-step leaves alone
+is so for the reason ``alone_reason`` names. Scene files of its own (tests/scenes: a passive wrist, a
+moving hole, a 1-joint robot, a 7-joint arm, three contacts): every step in the lock-step, as the
+reference, and the default task within issue 18's bounds."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from hybridviz.scene import load_scene
 from hybridviz.sim import batch, compiled
 from hybridviz.sim.plant import Simulation
 from tests.scenes_strategy import scene_cases
@@ -33,18 +38,29 @@ def kernel():
 
 def _uncovered_for_a_stated_reason(sim: Simulation) -> bool:
     """Whether a simulation the lock-step leaves to its own step is one of the cases alone_reason names
-    (a moving feature, fewer joints than task coordinates, a passive robot joint), each checked here on
-    the controller itself."""
-    c = sim._controller
+    (an end effector whose joints are more than J_t's rank at the start, passive joints whose columns of
+    J_c are dependent, more joints or rows than the compiled matrices hold), each checked here on the
+    mechanism itself (Pinocchio's Jacobians, numpy's SVD)."""
+    c, m = sim._controller, sim.mechanism
+    J_t, J_c = m.jacobians(m.q_start)
+    moving_ee = int(np.count_nonzero(np.any(J_t[:, :c.n_robot] != 0.0, axis=0)))
+    passive = J_c[:, c.passive]
+    passive = passive[:, np.any(passive != 0.0, axis=0)]  # a passive joint that moves no contact loads no wrench
+    sv = np.linalg.svd(passive, compute_uv=False) if passive.size else np.ones(1)
     why = batch.alone_reason(sim)
     return why is not None and {
-        "a moving feature": bool(c._moving), "fewer joints than task coordinates": c.task_rank < 3,
-        "a passive robot joint": bool(np.any(c.passive[:c.n_robot]))}.get(why, False)
+        "an end effector singular at the start": np.linalg.matrix_rank(J_t) < min(3, moving_ee),
+        "passive joints the contacts' Jacobian does not tell apart": bool(
+            np.any(c.passive[:c.n_robot]) and sv[-1] <= 1e-6 * max(sv[0], 1.0)),
+        "kinematics the compiled step does not cover": max(c.n, J_c.shape[0] + 3) > 16}.get(why, False)
 
 
-@settings(max_examples=10, **_SETTINGS)
-@given(case=scene_cases(), mode=st.sampled_from(["west_asada", "p_ap", "no_force", "selection"]), size=st.sampled_from([1, 3]),
-       seed=st.integers(0, 2**32 - 1))
+MODES = ["west_asada", "p_ap", "no_force", "selection"]
+CASES = scene_cases(moving=True, passive=True)  # 2-6 joints a robot (2: fewer than task coordinates)
+
+
+@settings(max_examples=24, **_SETTINGS)
+@given(case=CASES, mode=st.sampled_from(MODES), size=st.sampled_from([1, 3]), seed=st.integers(0, 2**32 - 1))
 def test_lockstep_control_step_equals_the_reference_on_random_scenes_and_states(case, mode, size, seed):
     """One lock-step control step from random states (angles near the start, rates, force readings, a
     target offset) against each member's reference step: theta_d and tau to 1e-9 of scale."""
@@ -85,8 +101,8 @@ def _assert_same_series(sim: Simulation, reference: Simulation, what: str) -> No
     assert np.array_equal(x["in_contact"], y["in_contact"]), what
 
 
-@settings(max_examples=8, **_SETTINGS)
-@given(case=scene_cases(), mode=st.sampled_from(["west_asada", "p_ap", "no_force", "selection"]))
+@settings(max_examples=12, **_SETTINGS)
+@given(case=CASES, mode=st.sampled_from(MODES))
 def test_whole_short_runs_equal_the_reference_on_random_scenes(case, mode):
     """150 steps with a drag of the default task: Simulation.step and step_many at B = 1 (the lock-step,
     where it covers the scene) against Simulation(fast=False), series to rounding."""
@@ -104,3 +120,62 @@ def test_whole_short_runs_equal_the_reference_on_random_scenes(case, mode):
         result = batch.step_many([single], [50])[0]
         assert not isinstance(result, Exception), result
     _assert_same_series(single, reference, f"step_many, B = 1, {mode}")
+
+
+# ---------------------------------------------------------------- scene files of the lock-step's own
+SCENES = Path(__file__).parent / "scenes"
+OWN = {  # what each file puts in the compiled step (alone_reason named these before)
+    "arm4_passive_wrist_peg": "a passive robot joint that moves the contact: W at each step",
+    "moving_hole_arm3": "a moving inclined hole: the drift in t and the filtered feedforward",
+    "crank1_held": "a 1-joint robot carrying the end effector: J_t of rank 1",
+    "arm7_inclined_jig": "7 joints, three arbitrary directions held loosely",
+    "arm6_three_contacts": "three contacts (two surfaces and a hole), 11 joints, 9 closure rows",
+}
+
+
+@pytest.fixture
+def steps_alone(monkeypatch):
+    """Count the steps simulations take on the reference (``Simulation._step_alone``) rather than the lock-step."""
+    count = [0]
+    alone = Simulation._step_alone
+
+    def counted(self, n):
+        count[0] += n
+        return alone(self, n)
+
+    monkeypatch.setattr(Simulation, "_step_alone", counted)
+    return count
+
+
+@pytest.mark.parametrize("mode", ["west_asada", "p_ap", "no_force", "selection"])
+@pytest.mark.parametrize("name", sorted(OWN))
+def test_own_scene_files_lockstep_every_step_as_the_reference(name, mode, steps_alone):
+    """300 steps with a drag: every step in the compiled lock-step (none alone), series to rounding of
+    Simulation(fast=False)."""
+    scene = load_scene(SCENES / f"{name}.toml")
+    reference = Simulation(scene, mode, fast=False, record_every=1)
+    fast = Simulation(scene, mode, record_every=1)
+    assert batch.alone_reason(fast) is None, (OWN[name], batch.alone_reason(fast))
+    for sim in (reference, fast):
+        sim.set_target_offset([0.003, -0.002, 0.0])
+    reference.step(300)
+    steps_alone[0] = 0
+    for _ in range(3):
+        fast.step(100)
+    assert steps_alone[0] == 0, f"{name} {mode}: {steps_alone[0]} steps past a guard"
+    _assert_same_series(fast, reference, f"{name} {mode}")
+
+
+@pytest.mark.parametrize("name", sorted(OWN))
+def test_own_scene_files_do_their_task_on_the_lockstep(name, steps_alone):
+    """The default task (2.5 s, west_asada) on the lock-step: the contact held, the essential tracking error
+    under 2 mm RMS and the essential force within 5 % after settling (issue 18's bounds)."""
+    sim = Simulation(load_scene(SCENES / f"{name}.toml"))
+    sim.step(2500)
+    summary = sim.summary()
+    assert steps_alone[0] == 0
+    assert summary["time_without_contact"] == 0.0, summary
+    assert summary["essential_error_rms"] < 2e-3, summary
+    relative = summary["force_error_max_relative"]
+    assert relative is None or relative < 0.05, summary
+    assert summary["force_error_rms"] < 0.05, summary  # N: the tasks whose essential force is zero too

@@ -12,6 +12,8 @@ against the reference: tests/test_batch.py and tests/test_fast_path.py.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -21,6 +23,7 @@ from hybridviz.sim import batch, compiled, control
 from hybridviz.sim.plant import Simulation
 
 REL = 1e-9
+SCENES = str(Path(__file__).parent / "scenes")
 
 
 @pytest.fixture(autouse=True)
@@ -107,12 +110,34 @@ CASES = [  # scene, choices (None: the scene's), mode, the forms the group must 
      {"mixed", "eq. (30)"}),
     ("two_robot_grasp", [(None, ()), (("phi",), ())], "west_asada", {"mixed", "force per simulation"}),
     ("two_robot_grasp", [None], "p_ap", {"p_ap", "eq. (30)"}),
+    # Fewer joints than task coordinates (J_t of rank 2): J_t^+ by the joints that move the end effector.
+    (f"{SCENES}/arm2_surface.toml", [None], "west_asada", {"columns", "square"}),
+    (f"{SCENES}/arm2_surface.toml", [None], "p_ap", {"columns", "p_ap"}),
+    (f"{SCENES}/arm2_surface.toml", [None, (None, ())], "selection", {"columns", "selection", "mixed"}),
+    (f"{SCENES}/two_link_arm_holds_bar.toml", [(("x",), None)], "west_asada", {"columns", "gram", "hold"}),
+    (f"{SCENES}/two_link_arm_holds_bar.toml", [None, (("y",), None)], "no_force", {"columns", "mixed", "hold"}),
+    # A moving feature: the slides and the residual drift with t, the feedforward filtered.
+    (f"{SCENES}/rising_table.toml", [None], "west_asada", {"moving", "feedforward", "square"}),
+    (f"{SCENES}/rising_table.toml", [(("y",), None)], "west_asada", {"moving", "feedforward", "gram", "hold"}),
+    (f"{SCENES}/rising_table.toml", [None, (("x",), ()), (("y",), None)], "west_asada", {"moving", "mixed", "hold"}),
+    (f"{SCENES}/rising_table.toml", [None], "p_ap", {"moving", "feedforward", "p_ap"}),
+    (f"{SCENES}/rising_table.toml", [None], "selection", {"moving", "feedforward", "selection"}),
+    (f"{SCENES}/moving_hole_arm3.toml", [None], "west_asada", {"moving", "feedforward"}),  # the hole's own axis
+    (f"{SCENES}/moving_hole_arm3.toml", [None], "p_ap", {"moving", "feedforward", "p_ap"}),
+    # A passive robot joint: W (wrenches that load no passive joint) at each step's configuration.
+    (f"{SCENES}/arm4_passive_wrist_peg.toml", [None], "west_asada", {"W per step", "eq. (30)"}),
+    (f"{SCENES}/arm4_passive_wrist_peg.toml", [None, ((), ()), ((), ("mz",))], "west_asada",
+     {"W per step", "mixed", "eq. (30)"}),
+    (f"{SCENES}/arm4_passive_wrist_peg.toml", [None], "p_ap", {"W per step", "p_ap"}),
+    (f"{SCENES}/arm4_passive_wrist_peg.toml", [None], "selection", {"selection"}),
+    (f"{SCENES}/arm4_passive_wrist_peg.toml", [None], "no_force", {"no force"}),
 ]
 
 
 def _forms(group: batch._Group) -> set[str]:
     arrays, B, n, nr, k3, u, *ints = group._stepper_arguments()
     force, hold_mode, _width, motion = ints[18:22]
+    ntc, moving, feed, npas = ints[25:29]
     forms = {{0: "no force", 1: "force in the map", 2: "force per simulation", 3: "eq. (30)", 4: "selection"}[force],
              {0: "closed", 1: "p_ap", 2: "selection"}[motion]}
     if motion == 0:
@@ -121,6 +146,9 @@ def _forms(group: batch._Group) -> set[str]:
         forms.add("mixed")
     if hold_mode:
         forms.add("hold")
+    for name, on in (("columns", ntc), ("moving", moving), ("feedforward", feed), ("W per step", npas and force == 3)):
+        if on:
+            forms.add(name)
     return forms
 
 

@@ -471,7 +471,8 @@ typedef struct {
     Motion p;
     int W, Z, RW, P, npiv, nslide, nres, s_ee, s_g, s_slide, s_res, jm0, T, force, hold_mode, width, motion;
     int nfree, k, nangles, m, beta, s_a;
-    int moving, feed, npas, mf; /* a drift in t; a feedforward v_c; the npas passive columns (W per step, mf wide) */
+    int moving, feed, npas, nw, mf; /* a drift in t; a feedforward v_c; npas passive columns, W per step (mf
+                                       wide) from the first nw of them (0: W constant) */
     char robot_passive[MAXD]; /* the robot joints among them (no torque) */
     double kf, ki, off_lim, off_gain, off_snap, settle;
     double *out, *z, *raw; /* scratch: one row of the map's output and features; B rows of readings */
@@ -644,8 +645,8 @@ static int general_force(const Stepper *w, Py_ssize_t b, const double *o, const 
     if (m == 0)
         return 0;
     int ok = 1;
-    if (w->npas) { /* a passive robot joint: W and V = W^T E_f at this configuration */
-        ok = passive_free_wrenches(Jc, n, k3, BUF(w, A_PCOL), w->npas, w->p.limit, W_step);
+    if (w->nw) { /* a passive robot joint that moves a contact: W and V = W^T E_f at this configuration */
+        ok = passive_free_wrenches(Jc, n, k3, BUF(w, A_PCOL), w->nw, w->p.limit, W_step);
         for (int a = 0; a < m; a++)
             for (int c = 0; c < beta; c++) {
                 double t = 0.0;
@@ -974,7 +975,7 @@ static Py_ssize_t expected_bytes(const Stepper *w, int i)
     case A_FT: return k3 * D;
     case A_LIM: return nr * D;
     case A_FREE: return w->nfree * I;
-    case A_WF: return general && !w->npas ? (Py_ssize_t)k3 * w->mf * D : 0;
+    case A_WF: return general && !w->nw ? (Py_ssize_t)k3 * w->mf * D : 0;
     case A_IMS: return w->motion == MOTION_SELECTION ? 9 * D : 0;
     case A_VCOL: return (Py_ssize_t)(w->nslide + w->npiv) * I;
     case A_TC: return w->p.ntc * I;
@@ -990,7 +991,7 @@ static Py_ssize_t expected_bytes(const Stepper *w, int i)
     case A_AXES: return mixed ? B * u * D : 0;
     case A_HOLD: return w->hold_mode == 2 ? B : 0;
     case A_MFT: return w->force == FORCE_PER_SIM ? B * k3 * k3 * D : 0;
-    case A_V: return general && !w->npas ? B * w->mf * w->beta * D : 0;
+    case A_V: return general && !w->nw ? B * w->mf * w->beta * D : 0;
     case A_EFT: return B * w->beta * k3 * D;
     case A_KEEPF: return general ? B * w->beta * D : 0;
     case A_TAU: return B * nr * D;
@@ -1009,11 +1010,11 @@ static int Stepper_init(Stepper *w, PyObject *args, PyObject *kwds)
         return -1;
     }
     int mixed;
-    if (!PyArg_ParseTuple(args, "O!n" "iiiiiiiiiiiiiiiiiiiiiiiiiiiii" "iiiii" "dddddddddddd:Stepper", &PyTuple_Type,
+    if (!PyArg_ParseTuple(args, "O!n" "iiiiiiiiiiiiiiiiiiiiiiiiiiiii" "iiiiii" "dddddddddddd:Stepper", &PyTuple_Type,
                           &arrays, &w->B, &w->p.n, &w->p.nr, &w->p.k3, &w->p.u, &w->W, &w->Z, &w->RW, &w->P, &w->npiv,
                           &w->nslide, &w->nres, &w->p.a0, &w->p.k0, &w->p.lj0, &w->p.t0, &w->p.m, &w->s_ee, &w->s_g,
                           &w->s_slide, &w->s_res, &w->jm0, &w->T, &w->force, &w->hold_mode, &w->width, &w->motion,
-                          &mixed, &w->beta, &w->s_a, &w->p.ntc, &w->moving, &w->feed, &w->npas, &w->mf,
+                          &mixed, &w->beta, &w->s_a, &w->p.ntc, &w->moving, &w->feed, &w->npas, &w->nw, &w->mf,
                           &w->p.dt, &w->p.kp, &w->p.kd, &w->kf, &w->ki, &w->p.k_a, &w->p.d_a, &w->p.limit,
                           &w->off_lim, &w->off_gain, &w->off_snap, &w->settle))
         return -1;
@@ -1038,8 +1039,8 @@ static int Stepper_init(Stepper *w, PyObject *args, PyObject *kwds)
         || (w->force == FORCE_SELECTION) != (w->motion == MOTION_SELECTION)
         || w->beta < 0 || w->beta > k3 || (w->force == FORCE_GENERAL && (w->beta < 1 || w->mf > k3 || w->mf < 0))
         || w->p.ntc < 0 || w->p.ntc > 2 || w->p.ntc > nr || (w->moving != 0 && w->moving != 1)
-        || (w->feed != 0 && w->feed != 1) || w->npas < 0 || w->npas > n
-        || (w->npas && w->force == FORCE_GENERAL && w->mf != k3 - w->npas)) {
+        || (w->feed != 0 && w->feed != 1) || w->npas < 0 || w->npas > n || w->nw < 0 || w->nw > w->npas
+        || (w->nw && (w->force != FORCE_GENERAL || w->mf != k3 - w->nw))) {
         PyErr_SetString(PyExc_ValueError, "_lockstep.Stepper: inconsistent dimensions");
         return -1;
     }
@@ -1293,8 +1294,8 @@ static PyMethodDef Stepper_methods[] = {
 
 PyDoc_STRVAR(Stepper_doc,
 "Stepper(arrays, B, n, nr, k3, u, W, Z, RW, P, npiv, nslide, nres, a0, k0, lj0, t0, m, s_ee, s_g, s_slide,\n"
-"        s_res, jm0, T, force, hold_mode, width, motion, mixed, beta, s_a, ntc, moving, feed, npas, mf, dt, kp,\n"
-"        kd, kf, ki, k_a, d_a, cond_limit, offset_limit, offset_gain, offset_snap, settle)\n\n"
+"        s_res, jm0, T, force, hold_mode, width, motion, mixed, beta, s_a, ntc, moving, feed, npas, nw, mf, dt,\n"
+"        kp, kd, kf, ki, k_a, d_a, cond_limit, offset_limit, offset_gain, offset_snap, settle)\n\n"
 "A lock-step group's whole controller step compiled (batch._Group._stepper): built once per group, it\n"
 "holds its constants and its state arrays (arrays: the tuple in the order of batch.STEPPER_ARRAYS) and\n"
 "steps them with the plants' readings, one call a step (control, then commit), allocating nothing;\n"
@@ -1306,8 +1307,9 @@ PyDoc_STRVAR(Stepper_doc,
 "(zero columns padding each to beta), for eq. (30) and the force error's figures.\n"
 "ntc > 0: fewer joints than task coordinates, J_t^+ from its task_columns (ntc of them); moving: out drifts\n"
 "by t drift (a moving feature's slides and closure residual); feed: the feedforward J_c^+ v_c - F J_c^+ v_c;\n"
-"npas: the passive columns of J_c (passive_columns) where a robot joint is passive, their joints' torque\n"
-"zero and, under eq. (30), W (k3, mf) computed each step from them (W and V then empty).");
+"npas: the passive columns (passive_columns) where a robot joint is passive, its torque zero; nw > 0:\n"
+"under eq. (30), W (k3, mf) computed each step from the first nw of them, J_c's passive columns (W and V\n"
+"then empty).");
 
 static PyTypeObject StepperType = {
     PyVarObject_HEAD_INIT(NULL, 0)

@@ -114,15 +114,16 @@ def alone_reason(sim: Simulation) -> str | None:
 
 
 def _passive_independent(kin, mechanism, controller: Controller) -> bool:
-    """Whether the passive columns of J_c at the start are independent (with margin) where a robot joint is
-    passive: the compiled step's W (wrenches loading no passive joint) then has a constant width. Kept
-    with the kinematics (one scene, one answer)."""
+    """Whether the passive columns of J_c at the start (those not zero) are independent, with margin, where a
+    robot joint is passive: the compiled step's W (wrenches loading no passive joint) then has a constant
+    width. Kept with the kinematics (one scene, one answer)."""
     if not np.any(controller.passive[:controller.n_robot]):
         return True
     known = kin.constants.get("passive independent")
     if known is None:
         _, J_c = mechanism.jacobians(mechanism.q_start)
         X = J_c[:, controller.passive]
+        X = X[:, np.any(X != 0.0, axis=0)]  # a passive joint that moves no contact loads no wrench
         sv = np.linalg.svd(X, compute_uv=False)
         known = kin.constants["passive independent"] = bool(X.shape[1] <= X.shape[0]
                                                              and sv[-1] > 1e-6 * max(sv[0], 1.0))
@@ -302,10 +303,11 @@ class _Group:
 
     def _shared_constants(self, c: Controller) -> tuple:
         """(W, L_v, virtual columns, whether they follow the robot's, W_v, passive columns): W (3k, m) an
-        orthonormal basis of the wrenches that load no passive joint (at the start: constant unless a robot
-        joint is passive, and then the compiled step computes it each step from the passive columns of J_c,
-        ``passive_cols``, else empty), W_v that of the wrenches that load no virtual joint (constant: the
-        square form's K), L_v the virtual rates' least squares map (or None)."""
+        orthonormal basis of the wrenches that load no passive joint (at the start: constant unless a
+        passive robot joint moves a contact, and then the compiled step computes it each step from the
+        passive columns of J_c), W_v that of the wrenches that load no virtual joint (constant: the
+        square form's K), L_v the virtual rates' least squares map (or None); the passive columns: (those
+        W comes from each step, or none; the other passive robot joints), each a column index array."""
         J_c0 = self.kin.evaluate(c.mechanism.q_start[None, :self.nr])[3][0]
 
         def free_of(columns: np.ndarray) -> np.ndarray:
@@ -317,8 +319,14 @@ class _Group:
 
         virtual_cols = c._virtual_cols
         W, W_v = free_of(np.flatnonzero(c.passive)), free_of(virtual_cols)
-        robot_passive = bool(np.any(c.passive[:self.nr]))
-        passive_cols = np.flatnonzero(c.passive) if robot_passive else np.zeros(0, dtype=int)
+        # A passive robot joint that moves a contact (a column of J_c not zero by structure) changes W with
+        # the configuration; one that moves none only takes no torque.
+        kin, n = self.kin, self.n
+        J_c_map = np.vstack((kin.L, kin.b))[:, kin._slices[-1]].reshape(-1, self.k3, n)
+        loads = np.any(J_c_map != 0.0, axis=(0, 1)) & c.passive
+        per_step = np.flatnonzero(loads) if np.any(loads[:self.nr]) else np.zeros(0, dtype=int)
+        rest = [j for j in np.flatnonzero(c.passive[:self.nr]) if j not in set(per_step.tolist())]
+        passive_cols = (per_step, np.array(rest, dtype=int))
         Jv = J_c0[:, virtual_cols]
         L_v = np.linalg.solve(Jv.T @ Jv, Jv.T) if len(virtual_cols) else None
         return W, L_v, virtual_cols, list(virtual_cols) == list(range(self.nr, self.n)), W_v, passive_cols
@@ -334,7 +342,7 @@ class _Group:
             V, M_f = W.T @ E_f, None
             if V.shape[1] == 0:
                 M_f = np.zeros((self.k3, self.k3))
-            elif (V.shape[0] == V.shape[1] and not len(self.passive_cols)
+            elif (V.shape[0] == V.shape[1] and not len(self.passive_cols[0])
                   and np.linalg.cond(V, 1) <= control.FAST_COND_LIMIT):
                 M_f = W @ np.linalg.solve(V.T, E_f.T)  # W (E_f^T W)^-1 E_f^T: V^T, not V (eq. (30))
             known = self.kin.constants[key] = (V, M_f)
@@ -735,7 +743,7 @@ class _Group:
         s_ee, s_t, s_g, s_slide, s_res, s_a, _ = kin._slices
         beta = self.E_f_all.shape[2]
         E_fT = members["E_fT"] if self.mixed else floats(np.broadcast_to(self.E_f.T, (B, beta, k3)))
-        per_step = force == 3 and len(self.passive_cols) > 0  # W (and V) at each step's configuration
+        per_step = force == 3 and len(self.passive_cols[0]) > 0  # W (and V) at each step's configuration
         if force == 3 and self.mixed:
             V, keep_f = members["V"], members["keep_f"]
         elif force == 3:
@@ -757,7 +765,7 @@ class _Group:
                   np.asarray(kin._slide_cols + kin._pivot_cols, dtype=np.int64),
                   np.asarray(kin.task_columns if ntc else [], dtype=np.int64),
                   empty if self.drift is None else floats(self.drift), floats(c._v_c) if feed else empty,
-                  np.asarray(self.passive_cols, dtype=np.int64),
+                  np.concatenate(self.passive_cols).astype(np.int64),
                   (members["keep_A"] if self.mixed else empty, members["axes"] if self.mixed else empty,
                    members["hold"] if hold_mode == 2 else empty, members["M_fT"] if force == 2 else empty),
                   V, E_fT, keep_f)
@@ -769,7 +777,8 @@ class _Group:
             s_t.start, self.m, s_ee.start, s_g.start, s_slide.start, s_res.start,
             -1 if self.slice_JM is None else self.slice_JM.start, len(self.path), force, hold_mode, self.width + 3,
             motion, int(self.mixed), beta, -1 if motion != 2 or self.sims[0]._controller._selection_at_ee else s_a.start,
-            ntc, int(self.drift is not None), int(feed), len(self.passive_cols), self.W.shape[1],
+            ntc, int(self.drift is not None), int(feed), len(self.passive_cols[0]) + len(self.passive_cols[1]),
+            len(self.passive_cols[0]) if per_step else 0, self.W.shape[1],
             self.dt, *self.gains, self.k_a, self.d_a, limit, *self.offset_follow, self.settle)
         self._compiled["stepper"] = (self.L, self.b, limit, (arrays, dimensions))
         return arrays, dimensions
