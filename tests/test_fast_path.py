@@ -4,7 +4,7 @@ joints among them) and random states, in every mode: the compiled lock-step's on
 and B = 3 (``batch._Group._control``) to 1e-9 of scale, and whole short runs of ``Simulation.step`` and
 of ``batch.step_many`` at B = 1 against ``Simulation(..., fast=False)``; what the lock-step leaves alone
 is so for the reason ``alone_reason`` names. Scene files of its own (tests/scenes: a passive wrist, a
-moving hole, a 1-joint robot, a 7-joint arm, three contacts): every step in the lock-step, as the
+moving hole, a 1-joint robot, a 7-joint arm, three contacts, two 7-joint arms): every step in the lock-step, as the
 reference, and the default task within issue 18's bounds."""
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ def kernel():
 def _uncovered_for_a_stated_reason(sim: Simulation) -> bool:
     """Whether a simulation the lock-step leaves to its own step is one of the cases alone_reason names
     (an end effector whose joints are more than J_t's rank at the start, passive joints whose columns of
-    J_c are dependent, more joints or rows than the compiled matrices hold), each checked here on the
+    J_c are dependent, more joints or rows than the compiled matrices hold (24)), each checked here on the
     mechanism itself (Pinocchio's Jacobians, numpy's SVD)."""
     c, m = sim._controller, sim.mechanism
     J_t, J_c = m.jacobians(m.q_start)
@@ -52,7 +52,7 @@ def _uncovered_for_a_stated_reason(sim: Simulation) -> bool:
         "an end effector singular at the start": np.linalg.matrix_rank(J_t) < min(3, moving_ee),
         "passive joints the contacts' Jacobian does not tell apart": bool(
             np.any(c.passive[:c.n_robot]) and sv[-1] <= 1e-6 * max(sv[0], 1.0)),
-        "kinematics the compiled step does not cover": max(c.n, J_c.shape[0] + 3) > 16}.get(why, False)
+        "kinematics the compiled step does not cover": max(c.n, J_c.shape[0] + 3) > 24}.get(why, False)
 
 
 MODES = ["west_asada", "p_ap", "no_force", "selection"]
@@ -130,6 +130,7 @@ OWN = {  # what each file puts in the compiled step (alone_reason named these be
     "crank1_held": "a 1-joint robot carrying the end effector: J_t of rank 1",
     "arm7_inclined_jig": "7 joints, three arbitrary directions held loosely",
     "arm6_three_contacts": "three contacts (two surfaces and a hole), 11 joints, 9 closure rows",
+    "two_arms7_two_tables": "two robots of 7 joints on two surfaces: 18 columns, past the former 16",
 }
 
 

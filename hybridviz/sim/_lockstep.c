@@ -26,7 +26,7 @@
 
 #include "_chipmunk.h"
 
-#define MAXD 16
+#define MAXD 24 /* two robots of 7 joints with two surfaces: 18 joints; 3k + 3 rows up to 7 contacts */
 #define ABI 8 /* hybridviz.sim.compiled refuses a build whose ABI differs (a stale extension after an update) */
 #define FLOOR (1.0 - 1e-9) /* tr(G) tr(G^-1) >= k^2 for a Gram matrix G, less rounding: below it, G^-1 is
                               that of a numerically singular G (its trace small or negative) */
@@ -1398,7 +1398,7 @@ PyMODINIT_FUNC PyInit__lockstep(void)
     if (PyType_Ready(&StepperType) < 0)
         return NULL;
     PyObject *mod = PyModule_Create(&module);
-    if (mod && (PyModule_AddIntConstant(mod, "ABI", ABI) < 0
+    if (mod && (PyModule_AddIntConstant(mod, "ABI", ABI) < 0 || PyModule_AddIntConstant(mod, "MAXD", MAXD) < 0
                 || PyModule_AddObjectRef(mod, "Stepper", (PyObject *)&StepperType) < 0)) {
         Py_DECREF(mod);
         return NULL;

@@ -90,7 +90,7 @@ def alone_reason(sim: Simulation) -> str | None:
     """Why the lock-step leaves `sim` to its own ``Simulation.step``, in a few words, or None (it covers it).
 
     The lock-step is the compiled whole step (``hybridviz/sim/_lockstep.c``): without it, every simulation
-    steps alone. It covers planar revolute robots with virtual slides and pivots, up to MAXD (16) joints
+    steps alone. It covers planar revolute robots with virtual slides and pivots, up to MAXD (24) joints
     and rows of A, in every mode (under selection it groups equal essential motions only: ``I - S``
     follows them), with fewer joints than task coordinates (J_t^+ from the joints that move the end
     effector), moving features (the slides and the residual drift with t, the feedforward filtered) and
@@ -132,8 +132,9 @@ def _passive_independent(kin, mechanism, controller: Controller) -> bool:
 
 def _compiled_covers(kin) -> bool:
     """Whether the compiled step covers the batched kinematics `kin`: no prismatic robot joint, and
-    A = [J_c; E_p^T J_t] (3k + 3 rows) and q within its matrices (16)."""
-    return bool(not kin.prismatic.any() and max(kin.n, 3 * kin.k + 3) <= 16 and kin.P - kin.nr <= 36)
+    A = [J_c; E_p^T J_t] (3k + 3 rows), q and the angle columns within its matrices (``_lockstep.MAXD``)."""
+    most = compiled.lockstep.MAXD
+    return bool(not kin.prismatic.any() and max(kin.n, 3 * kin.k + 3) <= most and kin.P - kin.nr <= 2 * most + 4)
 
 
 def _group_key(sim: Simulation, count) -> tuple | None:
