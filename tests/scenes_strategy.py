@@ -241,7 +241,8 @@ def scene_cases(draw, robots=(1, 2), joints=(2, 6), contacts=(1, 2), moving: boo
     assume(_well_posed(J_c, J_c.shape[0]))  # no redundant closure rows (e.g. a hole on a first link)
     n_robot_joints = sum(len(r.lengths) for r in specs)
     active = np.arange(len(x)) < n_robot_joints
-    active[[i for i, (r, j) in enumerate((r, j) for r in specs for j in range(len(r.lengths))) if j in r.passive]] = False
+    columns = [(r, j) for r in specs for j in range(len(r.lengths))]  # the robot joints in column order
+    active[[i for i, (r, j) in enumerate(columns) if j in r.passive]] = False
     n_active = int(active.sum())
     B = _null(J_c[:, ~active].T) if (~active).any() else np.eye(J_c.shape[0])  # no passive-joint torque
     # Candidate essential directions: the world axes and the features' own axes (task frames), in an

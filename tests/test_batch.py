@@ -525,14 +525,15 @@ def test_a_simulation_past_a_guard_takes_the_step_alone(monkeypatch, choices):
 
 
 def test_what_the_batch_does_not_cover_steps_alone():
-    """The reference path (fast=False), a passive robot joint and an overridden filters step alone, with
-    Simulation.step's own results."""
+    """The reference path (fast=False) and an overridden filters step alone, with Simulation.step's own
+    results; a passive robot joint lock-steps (W at each step: tests/test_fast_path.py and test_lockstep.py
+    hold it to the reference)."""
     scene = load_scene("two_robot_grasp")
     links = tuple(dataclasses.replace(link, active=(i != 1)) for i, link in enumerate(scene.robots[1].links))
     right = dataclasses.replace(scene.robots[1], links=links)
     passive = dataclasses.replace(scene, robots=(scene.robots[0], right))
-    cases = {"reference path": lambda: Simulation(scene, fast=False),
-             "passive joint": lambda: Simulation(passive)}
+    assert batch._group_key(Simulation(passive), 1) is not None, "a passive robot joint lock-steps"
+    cases = {"reference path": lambda: Simulation(scene, fast=False)}
     for what, make in cases.items():
         sims, alone = [make(), make()], [make(), make()]
         assert all(batch._group_key(sim, 1) is None for sim in sims), what

@@ -80,9 +80,9 @@ def test_rising_table_is_followed_by_the_model_and_costs_no_essential_motion():
     table_y = scene.feature("table").point[1] + scene.feature("table").velocity[1] * series["t"][-1]
     assert table_y - scene.feature("table").point[1] > 0.04
     assert sim.summary()["max_constraint_violation"] < 1e-4
-    # The lock-step leaves moving features to the reference step; a reference run agrees.
+    # The lock-step moves the table with t too (its drift, the filtered feedforward); a reference run agrees.
     reference = _run(scene, fast=False)
-    assert sim.path == "reference: a moving feature", sim.path
+    assert sim.path == "lock-step, compiled", sim.path
     assert sim.summary()["essential_error_rms"] == pytest.approx(reference.summary()["essential_error_rms"],
                                                                  rel=1e-6)
 

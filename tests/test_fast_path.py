@@ -4,8 +4,8 @@ joints among them) and random states, in every mode: the compiled lock-step's on
 and B = 3 (``batch._Group._control``) to 1e-9 of scale, and whole short runs of ``Simulation.step`` and
 of ``batch.step_many`` at B = 1 against ``Simulation(..., fast=False)``; what the lock-step leaves alone
 is so for the reason ``alone_reason`` names. Scene files of its own (tests/scenes: a passive wrist, a
-moving hole, a 1-joint robot, a 7-joint arm, three contacts, two 7-joint arms): every step in the lock-step, as the
-reference, and the default task within issue 18's bounds."""
+moving hole, a 1-joint robot, a 7-joint arm, three contacts, two 7-joint arms): every step in the
+lock-step, as the reference, and the default task within issue 18's bounds."""
 
 from __future__ import annotations
 

@@ -419,7 +419,8 @@ static int jt_pinv(const double *Jt, int n, const long long *tc, int ntc, double
     for (int a = 0; a < ntc; a++)
         for (int c = a; c < ntc; c++) {
             const long long ja = tc[a], jc = tc[c];
-            G[a * ntc + c] = G[c * ntc + a] = Jt[ja] * Jt[jc] + Jt[n + ja] * Jt[n + jc] + Jt[2 * n + ja] * Jt[2 * n + jc];
+            G[a * ntc + c] = G[c * ntc + a]
+                = Jt[ja] * Jt[jc] + Jt[n + ja] * Jt[n + jc] + Jt[2 * n + ja] * Jt[2 * n + jc];
         }
     const int ok = gram_inverse(G, ntc, limit, G_inv);
     for (int k = 0; k < 3 * n; k++)
@@ -450,7 +451,8 @@ enum {
 };
 static const char *const array_names[N_ARRAYS] = {
     "L", "b", "A_sc", "phi_sc", "path", "E_p", "union", "f_target", "limits", "free", "W", "I_minus_S", "columns",
-    "task_columns", "drift", "v_c", "passive_columns", "theta_d", "integral", "applied", "offset", "x0", "first", "steps",
+    "task_columns", "drift", "v_c", "passive_columns",
+    "theta_d", "integral", "applied", "offset", "x0", "first", "steps",
     "keep", "axes", "hold", "M_fT", "V", "E_fT", "keep_f",
     "theta_d_new", "integral_new", "applied_new", "x0_new", "tau", "ok", "figures", "squared_errors"};
 static const char array_writable[N_ARRAYS] = {
@@ -1073,7 +1075,7 @@ static int Stepper_init(Stepper *w, PyObject *args, PyObject *kwds)
     const long long *tc = BUF(w, A_TC), *pcols = BUF(w, A_PCOL);
     for (int i = 0; i < p->ntc; i++)
         if (tc[i] < 0 || tc[i] >= nr) {
-            PyErr_SetString(PyExc_ValueError, "_lockstep.Stepper: task_columns names a column that is not a robot joint's");
+            PyErr_SetString(PyExc_ValueError, "_lockstep.Stepper: task_columns names a column that is no robot joint's");
             return -1;
         }
     p->tc = tc;

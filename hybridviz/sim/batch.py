@@ -94,9 +94,10 @@ def alone_reason(sim: Simulation) -> str | None:
     and rows of A, in every mode (under selection it groups equal essential motions only: ``I - S``
     follows them), with fewer joints than task coordinates (J_t^+ from the joints that move the end
     effector), moving features (the slides and the residual drift with t, the feedforward filtered) and
-    passive robot joints (W at each step). Left to the reference: an end effector whose joints are
-    fewer than its rank says (singular at the start: the reference then keeps its rank), passive joints
-    whose columns of J_c are dependent at the start (W's width would change).
+    passive robot joints (W at each step). Left to the reference, each for its reason: an end effector
+    moved by more joints than J_t's rank at the start (singular there: the reference keeps that rank all
+    run), passive joints whose columns of J_c are dependent at the start (W's width would change), more
+    joints or rows than the compiled matrices hold.
     """
     controller = sim._controller
     why = ("the lock-step is not compiled" if compiled.lockstep is None else
@@ -722,7 +723,8 @@ class _Group:
          v_c, passive_columns, members, V, E_fT, keep_f), dimensions = self._stepper_constants()
         st, new = self.state, self.new
         arrays = (L, b, A_sc, phi_sc, path, E_p, union, f_target, limits, free, W, I_minus_S, columns, task_columns,
-                  drift, v_c, passive_columns, st["theta_d"], st["integral"], st["applied"], st["offset"], st["x0"], st["first"], st["steps"],
+                  drift, v_c, passive_columns,
+                  st["theta_d"], st["integral"], st["applied"], st["offset"], st["x0"], st["first"], st["steps"],
                   *members, V, E_fT, keep_f, new["theta_d"], new["integral"], new["applied"], new["x0"],
                   self.tau, self.ok, self.figures, self.squared_errors)
         return (arrays, *dimensions)
@@ -804,6 +806,6 @@ class _Group:
 
 STEPPER_ARRAYS = ("L", "b", "A_sc", "phi_sc", "path", "E_p", "union", "f_target", "limits", "free", "W",
                   "I_minus_S", "columns", "task_columns", "drift", "v_c", "passive_columns", "theta_d", "integral",
-                  "applied", "offset", "x0", "first", "steps", "keep", "axes", "hold", "M_fT", "V", "E_fT", "keep_f", "theta_d_new", "integral_new", "applied_new", "x0_new",
-                  "tau", "ok", "figures", "squared_errors")
+                  "applied", "offset", "x0", "first", "steps", "keep", "axes", "hold", "M_fT", "V", "E_fT", "keep_f",
+                  "theta_d_new", "integral_new", "applied_new", "x0_new", "tau", "ok", "figures", "squared_errors")
 """The arrays of ``_lockstep.Stepper`` in its constructor's order (``hybridviz/sim/_lockstep.c``)."""
