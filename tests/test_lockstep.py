@@ -5,8 +5,10 @@ on some rows, torques past the joints' limits), every mode and form the compiled
 the Gram form with the loose hold, mixed choices with padding, a constant force filter from the map or
 per simulation, eq. (30) otherwise, p_ap, selection), against each member's
 ``Controller._update_reference`` (Pinocchio kinematics, SVD filters): the new state, the torques and the
-step's row. The guards against their bounds computed here with numpy, including matrices made singular,
-nearly so, numerically singular and not finite; wrong buffers refused with their names. Whole runs
+step's row; and the general forms (J_t^+ from the joints that move a 2-joint arm's end effector, a moving
+feature's drift and feedforward, W at each step of a passive robot joint). The guards against their
+bounds computed here with numpy, including matrices made singular, nearly so, numerically singular and
+not finite; wrong buffers refused with their names. Whole runs
 against the reference: tests/test_batch.py and tests/test_fast_path.py.
 """
 
@@ -397,3 +399,34 @@ def test_readings_as_a_list_or_a_buffer_step_alike():
     assert np.array_equal(group.rows, rows) and np.array_equal(group.tau, tau)
     group._control([*raw[0].tolist()], 1, 0)  # a prefix of the group: the rows still stepping
     assert np.array_equal(group.rows[0, 0], rows[0, 0])
+
+
+@pytest.mark.parametrize("what, scene_name, mode", [
+    ("J_t's columns' form", f"{SCENES}/arm2_surface.toml", "p_ap"),
+    ("J_t's columns' form in the loose hold", f"{SCENES}/two_link_arm_holds_bar.toml", "west_asada"),
+    ("W at each step", f"{SCENES}/arm4_passive_wrist_peg.toml", "west_asada")])
+def test_the_general_forms_refuse_a_singular_matrix(what, scene_name, mode):
+    """The inverses the general forms add are guarded as the others: the two joints that move a 2-joint
+    arm's end effector given equal columns of J_t (its S^T S singular), or a passive wrist's column of J_c
+    made a multiple of the hole's slide (its Householder R singular): not ok; the map's own output ok."""
+    choices = [(("x",), None)] if "hold" in what else [None]
+    sims = _sims(scene_name, choices, mode, size=1)
+    group = batch._Group(sims, [1])
+    n, nr, k3 = group.n, group.nr, group.k3
+    theta = np.array(sims[0]._plant.read_state()[0])
+    raw = np.concatenate((theta, np.zeros(nr + k3), [1.0]))[None]
+    base = (group.kin.features(theta[None]) @ group.L + group.b)[0]
+    assert _step(_crafted(batch._Group(sims, [1]), base.copy()), raw), "the map's own output passes"
+    out = base.copy()
+    if "W" in what:
+        assert group.passive_cols[0].tolist() == [nr - 1, n - 1]  # the wrist and the hole's slide
+        a0 = group.slice_A.start
+        for r in range(k3):
+            out[a0 + r * n + nr - 1] = 2.0 * out[a0 + r * n + n - 1]
+    else:
+        columns = group.kin.task_columns
+        assert len(columns) == 2 < nr or len(columns) == nr == 2, columns
+        t0 = group.kin._slices[1].start
+        for i in range(3):
+            out[t0 + i * n + columns[1]] = out[t0 + i * n + columns[0]]
+    assert not _step(_crafted(batch._Group(sims, [1]), out), raw), what
