@@ -57,10 +57,11 @@ def _uncovered_for_a_stated_reason(sim: Simulation) -> bool:
 
 MODES = ["west_asada", "p_ap", "no_force", "selection"]
 CASES = scene_cases(moving=True, passive=True)  # 2-6 joints a robot (2: fewer than task coordinates)
+WIDE = scene_cases(joints=(1, 7), contacts=(1, 3), moving=True, passive=True)  # one step: no run to diverge
 
 
-@settings(max_examples=24, **_SETTINGS)
-@given(case=CASES, mode=st.sampled_from(MODES), size=st.sampled_from([1, 3]), seed=st.integers(0, 2**32 - 1))
+@settings(max_examples=30, **_SETTINGS)
+@given(case=WIDE, mode=st.sampled_from(MODES), size=st.sampled_from([1, 3]), seed=st.integers(0, 2**32 - 1))
 def test_lockstep_control_step_equals_the_reference_on_random_scenes_and_states(case, mode, size, seed):
     """One lock-step control step from random states (angles near the start, rates, force readings, a
     target offset) against each member's reference step: theta_d and tau to 1e-9 of scale."""

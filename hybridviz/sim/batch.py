@@ -125,7 +125,7 @@ def _passive_independent(kin, mechanism, controller: Controller) -> bool:
         _, J_c = mechanism.jacobians(mechanism.q_start)
         X = J_c[:, controller.passive]
         X = X[:, np.any(X != 0.0, axis=0)]  # a passive joint that moves no contact loads no wrench
-        sv = np.linalg.svd(X, compute_uv=False)
+        sv = np.linalg.svd(X, compute_uv=False) if X.size else np.ones(1)
         known = kin.constants["passive independent"] = bool(X.shape[1] <= X.shape[0]
                                                              and sv[-1] > 1e-6 * max(sv[0], 1.0))
     return known
