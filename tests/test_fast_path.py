@@ -9,6 +9,7 @@ lock-step, as the reference, and the default task within issue 18's bounds."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -39,19 +40,21 @@ def kernel():
 def _uncovered_for_a_stated_reason(sim: Simulation) -> bool:
     """Whether a simulation the lock-step leaves to its own step is one of the cases alone_reason names
     (an end effector whose joints are more than J_t's rank at the start, passive joints whose columns of
-    J_c are dependent, more joints or rows than the compiled matrices hold (24)), each checked here on the
-    mechanism itself (Pinocchio's Jacobians, numpy's SVD)."""
+    J_c change rank with the configuration, more joints or rows than the compiled matrices hold (24)),
+    each checked here on the mechanism itself (Pinocchio's Jacobians, numpy's SVD)."""
     c, m = sim._controller, sim.mechanism
     J_t, J_c = m.jacobians(m.q_start)
     moving_ee = int(np.count_nonzero(np.any(J_t[:, :c.n_robot] != 0.0, axis=0)))
-    passive = J_c[:, c.passive]
-    passive = passive[:, np.any(passive != 0.0, axis=0)]  # a passive joint that moves no contact loads no wrench
-    sv = np.linalg.svd(passive, compute_uv=False) if passive.size else np.ones(1)
+    rng = np.random.default_rng(1)
+    ranks = set()
+    for q in (m.q_start, *rng.uniform(-np.pi, np.pi, (3, c.n))):
+        passive = m.jacobians(q)[1][:, c.passive]
+        ranks.add(np.linalg.matrix_rank(passive[:, np.any(passive != 0.0, axis=0)], tol=1e-6))
     why = batch.alone_reason(sim)
     return why is not None and {
         "an end effector singular at the start": np.linalg.matrix_rank(J_t) < min(3, moving_ee),
-        "passive joints the contacts' Jacobian does not tell apart": bool(
-            np.any(c.passive[:c.n_robot]) and sv[-1] <= 1e-6 * max(sv[0], 1.0)),
+        "passive joints whose columns of J_c change rank": bool(
+            np.any(c.passive[:c.n_robot]) and (len(ranks) > 1 or max(ranks) >= J_c.shape[0])),
         "kinematics the compiled step does not cover": max(c.n, J_c.shape[0] + 3) > 24}.get(why, False)
 
 
@@ -181,3 +184,27 @@ def test_own_scene_files_do_their_task_on_the_lockstep(name, steps_alone):
     relative = summary["force_error_max_relative"]
     assert relative is None or relative < 0.05, summary
     assert summary["force_error_rms"] < 0.05, summary  # N: the tasks whose essential force is zero too
+
+
+def test_a_passive_ankle_on_the_surface_repeats_the_pivot_and_lock_steps():
+    """The jig hand's foot moved onto its wrist joint, the wrist passive (an ankle on the surface): the
+    wrist's column of J_c is the surface pivot's at every configuration, so W stays constant (the
+    wrist only takes no torque), the lock-step covers it and runs as the reference."""
+    scene = load_scene("jig_hand")
+    arm = scene.robots[0]
+    p, angle = np.array(arm.base, dtype=float), arm.base_angle
+    for link in arm.links[:2]:  # the wrist joint at the start
+        angle += link.q
+        p = p + link.length * np.array([np.cos(angle), np.sin(angle)])
+    links = tuple(dataclasses.replace(link, active=link.name != "wrist") for link in arm.links)
+    foot = dataclasses.replace(scene.contacts[0], at=dataclasses.replace(scene.contacts[0].at, point=(0.0, 0.0)))
+    ankle = dataclasses.replace(scene, robots=(dataclasses.replace(arm, links=links),), contacts=(foot,),
+                                features=(dataclasses.replace(scene.features[0], point=tuple(p)),), attachments=(),
+                                essential_position=("x",))  # two actuators: x and the normal force
+    fast, reference = Simulation(ankle, record_every=1), Simulation(ankle, fast=False, record_every=1)
+    assert batch.alone_reason(fast) is None
+    per_step, rest = batch._Group([fast], [1]).passive_cols
+    assert per_step.tolist() == [] and rest.tolist() == [2], (per_step, rest)
+    fast.step(200)
+    reference.step(200)
+    _assert_same_series(fast, reference, "a passive ankle")

@@ -419,7 +419,7 @@ def test_the_general_forms_refuse_a_singular_matrix(what, scene_name, mode):
     assert _step(_crafted(batch._Group(sims, [1]), base.copy()), raw), "the map's own output passes"
     out = base.copy()
     if "W" in what:
-        assert group.passive_cols[0].tolist() == [nr - 1, n - 1]  # the wrist and the hole's slide
+        assert sorted(group.passive_cols[0].tolist()) == [nr - 1, n - 1]  # the wrist and the hole's slide
         a0 = group.slice_A.start
         for r in range(k3):
             out[a0 + r * n + nr - 1] = 2.0 * out[a0 + r * n + n - 1]

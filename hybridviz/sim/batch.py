@@ -96,8 +96,8 @@ def alone_reason(sim: Simulation) -> str | None:
     effector), moving features (the slides and the residual drift with t, the feedforward filtered) and
     passive robot joints (W at each step). Left to the reference, each for its reason: an end effector
     moved by more joints than J_t's rank at the start (singular there: the reference keeps that rank all
-    run), passive joints whose columns of J_c are dependent at the start (W's width would change), more
-    joints or rows than the compiled matrices hold.
+    run), passive joints whose columns of J_c change rank with the configuration (W's width would
+    change), more joints or rows than the compiled matrices hold.
     """
     controller = sim._controller
     why = ("the lock-step is not compiled" if compiled.lockstep is None else
@@ -109,26 +109,51 @@ def alone_reason(sim: Simulation) -> str | None:
                "kinematics the compiled step does not cover" if not _compiled_covers(kin) else
                "an end effector singular at the start" if (
                    controller.task_rank < 3 and len(kin.task_columns) != controller.task_rank) else
-               "passive joints the contacts' Jacobian does not tell apart" if not _passive_independent(
-                   kin, sim.mechanism, controller) else None)
+               "passive joints whose columns of J_c change rank" if (
+                   (basis := _passive_basis(kin, controller)) is not None and not len(basis)) else None)
     return why
 
 
-def _passive_independent(kin, mechanism, controller: Controller) -> bool:
-    """Whether the passive columns of J_c at the start (those not zero) are independent, with margin, where a
-    robot joint is passive: the compiled step's W (wrenches loading no passive joint) then has a constant
-    width. Kept with the kinematics (one scene, one answer)."""
-    if not np.any(controller.passive[:controller.n_robot]):
-        return True
-    known = kin.constants.get("passive independent")
-    if known is None:
-        _, J_c = mechanism.jacobians(mechanism.q_start)
-        X = J_c[:, controller.passive]
-        X = X[:, np.any(X != 0.0, axis=0)]  # a passive joint that moves no contact loads no wrench
-        sv = np.linalg.svd(X, compute_uv=False) if X.size else np.ones(1)
-        known = kin.constants["passive independent"] = bool(X.shape[1] <= X.shape[0]
-                                                             and sv[-1] > 1e-6 * max(sv[0], 1.0))
-    return known
+def _passive_basis(kin, controller: Controller) -> np.ndarray | None:
+    """The passive columns of J_c the compiled step takes W (the wrenches that load no passive joint) from
+    at each step, or None where the scene has none to take it from each step (no passive robot joint
+    moves a contact: W is constant), or an empty array where they cannot be chosen once for all.
+
+    A passive joint that moves no contact (its column zero by structure) loads no wrench; of the others,
+    those that add to the rank of the ones before (virtual joints first) at the start, kept only if at
+    random configurations too they stay independent and the rest stay in their span (a passive ankle at
+    a surface contact repeats the pivot's column everywhere): W's width is then constant, and its span
+    the reference's (``Controller.filters``: the null space of all the passive columns). Kept with the
+    kinematics (one scene, one answer).
+    """
+    known = kin.constants.get("passive basis", False)
+    if known is not False:
+        return known
+    n, nr = kin.n, kin.nr
+    J_c_map = np.vstack((kin.L, kin.b))[:, kin._slices[-1]].reshape(-1, 3 * kin.k, n)
+    loads = np.any(J_c_map != 0.0, axis=(0, 1)) & controller.passive
+    basis = None
+    if np.any(loads[:nr]):
+        order = [j for j in range(nr, n) if loads[j]] + [j for j in range(nr) if loads[j]]
+        theta = np.vstack((controller.mechanism.q_start[None, :nr],
+                           np.random.default_rng(0).uniform(-math.pi, math.pi, (3, nr))))
+        J_c = kin.evaluate(theta)[3]
+
+        def rank(X: np.ndarray) -> int:
+            sv = np.linalg.svd(X, compute_uv=False)
+            return int(np.count_nonzero(sv > 1e-6 * max(sv[0], 1.0))) if len(sv) else 0
+
+        kept: list[int] = []
+        for j in order:
+            if rank(J_c[0][:, kept + [j]]) == len(kept) + 1:
+                kept.append(j)
+        steady = all(rank(J[:, kept]) == len(kept) == rank(J[:, order]) for J in J_c)
+        if not steady or len(kept) >= 3 * kin.k:
+            basis = np.zeros(0, dtype=int)
+        elif any(j < nr for j in kept):
+            basis = np.array(kept, dtype=int)  # else the robot's columns repeat the virtual ones': W constant
+    kin.constants["passive basis"] = basis
+    return basis
 
 
 def _compiled_covers(kin) -> bool:
@@ -321,12 +346,10 @@ class _Group:
 
         virtual_cols = c._virtual_cols
         W, W_v = free_of(np.flatnonzero(c.passive)), free_of(virtual_cols)
-        # A passive robot joint that moves a contact (a column of J_c not zero by structure) changes W with
-        # the configuration; one that moves none only takes no torque.
-        kin, n = self.kin, self.n
-        J_c_map = np.vstack((kin.L, kin.b))[:, kin._slices[-1]].reshape(-1, self.k3, n)
-        loads = np.any(J_c_map != 0.0, axis=(0, 1)) & c.passive
-        per_step = np.flatnonzero(loads) if np.any(loads[:self.nr]) else np.zeros(0, dtype=int)
+        # A passive robot joint that moves a contact changes W with the configuration (_passive_basis); one
+        # that moves none, or whose column repeats others', only takes no torque.
+        basis = _passive_basis(self.kin, c)
+        per_step = np.zeros(0, dtype=int) if basis is None else basis
         rest = [j for j in np.flatnonzero(c.passive[:self.nr]) if j not in set(per_step.tolist())]
         passive_cols = (per_step, np.array(rest, dtype=int))
         Jv = J_c0[:, virtual_cols]
