@@ -208,3 +208,16 @@ def test_a_passive_ankle_on_the_surface_repeats_the_pivot_and_lock_steps():
     fast.step(200)
     reference.step(200)
     _assert_same_series(fast, reference, "a passive ankle")
+
+
+def test_an_arm_singular_at_the_start_stays_on_the_reference_and_says_why():
+    """A 3-joint arm that starts stretched: J_t has rank 2 there (numpy's rank of Pinocchio's J_t), so the
+    reference keeps its rank-2 forms all run; the lock-step leaves it to the reference and names why."""
+    scene = load_scene(SCENES / "arm3_stretched_start.toml")
+    sim = Simulation(scene)
+    J_t = sim.mechanism.jacobians(sim.mechanism.q_start)[0]
+    assert np.linalg.matrix_rank(J_t) == 2 and np.count_nonzero(np.any(J_t != 0.0, axis=0)) == 3
+    assert batch.alone_reason(sim) == "an end effector singular at the start"
+    assert sim.path == "reference: an end effector singular at the start"
+    sim.step(300)
+    assert np.isfinite(sim.summary()["essential_error_rms"])

@@ -33,7 +33,7 @@ LOADS = ("inclined_hole", "inclined_surface", "two_link_arm_holds_bar")
 SIMULATED = ("arm4_hole", "arm4_jig", "arm2_surface", "two_robots_3_2", "braced_peg", "rising_table",
              "friction_table", "infeasible_default")  # their outcomes are in tests/test_every_scene.py
 LOCKSTEPPED = ("arm4_passive_wrist_peg", "moving_hole_arm3", "crank1_held", "arm7_inclined_jig", "arm6_three_contacts",
-               "two_arms7_two_tables")  # the lock-step's own: their outcomes are in tests/test_fast_path.py
+               "two_arms7_two_tables", "arm3_stretched_start")  # the fast path's: outcomes in tests/test_fast_path.py
 
 
 def test_every_file_has_an_expected_outcome():
