@@ -108,10 +108,10 @@ def test_compiled_sensor_equals_pinocchio_on_every_structure(scene_name):
 
 
 def test_a_contact_lost_and_saturated_torques_read_the_same(tmp_path):
-    """The braced peg (a foot on a table, a peg in a hole) with torque limits of 6 N m: torques thrown to
-    their limits every third step lift the foot (the surface reads nothing) and the peg's wrench is
-    still Pinocchio's."""
-    text = (SCENES / "braced_peg.toml").read_text(encoding="utf-8").replace(" q = ", " torque_limit = 6.0, q = ")
+    """The braced peg (a foot on a table, a peg in a hole) with torque limits of 15 N m (near the least
+    with which loading lets it press its contact force): torques thrown to their limits every third step
+    lift the foot (the surface reads nothing) and the peg's wrench is still Pinocchio's."""
+    text = (SCENES / "braced_peg.toml").read_text(encoding="utf-8").replace(" q = ", " torque_limit = 15.0, q = ")
     (tmp_path / "limited.toml").write_text(text, encoding="utf-8")
     seen = _check_run(load_scene("limited", tmp_path), 400, np.random.default_rng(2), saturate=True)
     assert seen["lost"] > 0, "the foot lifted off at least once"
