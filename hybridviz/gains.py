@@ -221,11 +221,14 @@ def _moving_surface_notes(mechanism) -> list[str]:
     run = scene.task.duration + scene.task.settle
     points = mechanism.contact_points(mechanism.q_start)
     out = []
-    for contact, point in zip(scene.contacts, points):
+    for ci, (contact, point) in enumerate(zip(scene.contacts, points)):
         if contact.type != "surface":
             continue
         feature = scene.feature(contact.feature)
         d = np.array(feature.direction, dtype=float)
+        normal_note = _normal_speed_note(mechanism, ci, contact, feature)
+        if normal_note:
+            out.append(normal_note)
         v_t = float(np.dot(feature.velocity, d))
         if v_t == 0.0:
             continue
@@ -237,6 +240,48 @@ def _moving_surface_notes(mechanism) -> list[str]:
                        f"t = {t_off:.2g} s of the {run:g} s run (the foot stays with the arm, the surface slides "
                        "on); a slower surface or a longer one (length) keeps it")
     return out
+
+
+IMPACT_RATIO = 6.0
+"""A surface moving into a resting foot at ``v_n`` strikes it: the first reading is about the impulse
+``m v_n / dt`` (m: the arm's effective mass at the foot along the normal). Beyond this many times the
+target force the force loop's answer to that spike pulls the foot off (the sweep, jig_hand: 4.6 held,
+9.2 lost contact in 6 ms). Measured, not derived."""
+
+
+def _normal_speed_note(mechanism, ci: int, contact, feature) -> str | None:
+    """Say when a surface moving along its normal must lose the foot at the start: receding faster than
+    the pressing force can accelerate the arm in one step (``f dt / m``), or striking it (IMPACT_RATIO)."""
+    scene = mechanism.scene
+    d = np.array(feature.direction, dtype=float)
+    n = np.array([-d[1], d[0]])
+    pressed = -float(np.dot(scene.task.force[3 * ci:3 * ci + 2], n))  # the robot presses along -n: > 0
+    if pressed == 0.0:
+        return None
+    n = n * math.copysign(1.0, pressed)  # now from the surface towards the foot
+    push = abs(pressed)
+    v_n = float(np.dot(feature.velocity, n))  # > 0: the surface moves into the foot
+    if v_n == 0.0:
+        return None
+    nr = sum(len(r.links) for r in scene.robots)
+    q = mechanism.q_start
+    M = pin.crba(mechanism.model, mechanism.data, q)[:nr, :nr]
+    J = pin.computeFrameJacobian(mechanism.model, mechanism.data, q, mechanism._frames_a[ci],
+                                 pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)[:2, :nr]
+    m_eff = 1.0 / float(n @ J @ np.linalg.solve(M, J.T) @ n)
+    towards = v_n > 0
+    dt = scene.dt
+    if not towards and abs(v_n) > push * dt / m_eff:
+        return (f"surface {feature.name!r} moves away from contact {contact.name!r} at {abs(v_n):g} m/s from the "
+                f"start, faster than the {push:g} N push can bring the arm (effective mass {m_eff:.3g} kg at the "
+                f"foot) in one step ({push * dt / m_eff:.2g} m/s): the foot lifts off at once")
+    ratio = m_eff * abs(v_n) / (dt * push)
+    if towards and ratio > IMPACT_RATIO:
+        return (f"surface {feature.name!r} strikes contact {contact.name!r} at {abs(v_n):g} m/s from the start: "
+                f"the first reading is about {m_eff * abs(v_n) / dt:.3g} N, {ratio:.2g} times the {push:g} N asked, "
+                f"and the force loop's answer pulls the foot off; below about "
+                f"{_round_down(IMPACT_RATIO * dt * push / m_eff):g} m/s it holds")
+    return None
 
 
 def _position_dt(kp: float, kd: float, m: float) -> float:

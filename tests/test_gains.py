@@ -295,3 +295,21 @@ def test_the_dt_a_refusal_names_loads_quietly_and_holds_the_task(scene_id, bad_d
     assert Mechanism(scene).gain_notes == ()
     summary = _run(scene)
     assert _holds(summary), (dt, summary)
+
+
+@pytest.mark.parametrize("velocity, says", [("[0.0, 0.1]", None), ("[0.0, -0.01]", None),
+                                            ("[0.0, 0.2]", "strikes contact 'foot' at 0.2 m/s"),
+                                            ("[0.0, 10.0]", "strikes contact 'foot' at 10 m/s"),
+                                            ("[0.0, -0.1]", "faster than the 20 N push can bring the arm")])
+def test_a_surface_moving_along_its_normal_is_noted_when_it_loses_the_foot_at_the_start(velocity, says):
+    """Receding faster than the push accelerates the arm in a step (20 N dt / 0.92 kg = 0.022 m/s), or
+    striking it with an impulse reading over IMPACT_RATIO times the force asked: contact lost at once."""
+    text = (SCENES_DIR / "jig_hand.toml").read_text().replace("length = 3.2", f"length = 3.2\nvelocity = {velocity}", 1)
+    scene = parse_scene(text, "moving")
+    notes = Mechanism(scene).gain_notes
+    summary = _run(scene)
+    if says is None:
+        assert notes == () and _holds(summary), (notes, summary)
+    else:
+        assert len(notes) == 1 and says in notes[0], notes
+        assert summary["first_contact_loss"] is not None and summary["first_contact_loss"] < 0.01, summary
