@@ -156,7 +156,7 @@ def check_gains(mechanism) -> GainCheck:
         elif a > STIFF_STEP:
             notes.append(f"kp = {kp:.4g} is stiff for dt = {dt:g} s: kp dt^2 / m = {a:.3g} on the lightest allowable "
                          f"motion (inertia {m:.3g} kg m^2), and beyond {STIFF_STEP:g} a run in contact rings and may "
-                         f"lose it; kp = {_round_down(STIFF_STEP * m / dt**2):g} or a smaller dt holds")
+                         f"lose it; control.kp = {_round_down(0.5 * STIFF_STEP * m / dt**2):g} or a smaller dt holds")
         if refusal is None and kp > 0:
             speed = math.sqrt(kp / masses[-1]) * scene.task.duration
             if damping < MIN_DAMPING:
@@ -197,9 +197,9 @@ def check_gains(mechanism) -> GainCheck:
         elif kf >= KF_RINGING and refusal is None:
             notes.append(f"kf = {kf:g} puts the force loop's pole at -{kf:g}, near -1: the force alternates step to "
                          "step and settles slowly (kf = 0.5 settles in a few steps)")
-    holes = sum(c.type == "hole" for c in scene.contacts)
-    need = max(MIN_ITERATIONS_PER_CONTACT * max(1, len(scene.contacts)), ITERATIONS_PER_CONTACT * holes)
-    if g["iterations"] < need and holes and g["iterations"] >= MIN_ITERATIONS_PER_CONTACT * len(scene.contacts):
+    n_holes = sum(c.type == "hole" for c in scene.contacts)
+    need = max(MIN_ITERATIONS_PER_CONTACT * max(1, len(scene.contacts)), ITERATIONS_PER_CONTACT * n_holes)
+    if g["iterations"] < need and n_holes and g["iterations"] >= MIN_ITERATIONS_PER_CONTACT * len(scene.contacts):
         notes.append(f"{g['iterations']} solver iterations are too few for a hole: chipmunk solves the peg against "
                      "both walls each step and, short of its default 30 per hole, leaves the peg pressing one "
                      f"wall, so the joints saturate; use at least {need}")
