@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from hybridviz import linalg, method
+from hybridviz import gains, linalg, method
 from hybridviz.errors import ConfigurationError, SceneError
 from hybridviz.scene import Contact, LinkFrame, Scene
 
@@ -55,7 +55,9 @@ class Mechanism:
 
     Construction checks the scene against its kinematics and refuses, with a SceneError naming the file
     and the field, a start it does not describe (``_check_start``) or a default task the structure or
-    the start cannot do (``_check_defaults``). Not thread-safe: each session owns its own Mechanism.
+    the start cannot do (``_check_defaults``), or a dt and gains under which a loop of the run must
+    diverge (:mod:`hybridviz.gains`; ``gain_notes`` say what they will degrade). Not thread-safe: each
+    session owns its own Mechanism.
     """
 
     def __init__(self, scene: Scene):
@@ -140,6 +142,11 @@ class Mechanism:
         self.structural_ranks = self._structural_ranks()
         self._check_defaults()
         self._check_weight()
+        check = gains.check_gains(self)
+        if check.refusal is not None:
+            raise _refuse(scene, *check.refusal)
+        self.gain_notes: tuple[str, ...] = check.notes
+        """What the scene's dt and gains will degrade in a run, and why (hybridviz.gains); () if nothing."""
 
     # ---------------------------------------------------------------------------------------- build
     def _add_link_frame(self, model: pin.Model, name: str, frame: LinkFrame) -> int:
