@@ -22,11 +22,11 @@ from hybridviz import linalg
 from hybridviz.scene import CONTROL_RANGES
 
 DEFAULT_GAINS = {"kp": 1500.0, "kd": 30.0, "kf": 0.5, "ki": 200.0}
-"""The simulation's default gains (``sim.control.DEFAULT_GAINS``; a test keeps the two equal)."""
+"""The simulation's default gains, where a scene's ``[control]`` does not give its own."""
 KD_STEP_LIMIT = 1.0
-"""The simulation scales its default kp, kd down so that ``kd dt / m <= KD_STEP_LIMIT`` on the lightest
-mode (``sim.control.KD_STEP_LIMIT``; a test keeps the two equal)."""
-ITERATIONS_PER_CONTACT = 30  # sim.plant.ITERATIONS_PER_CONTACT (a test keeps the two equal)
+"""The largest ``kd dt / m`` the default gains allow on the lightest allowable mode (stable below 2)."""
+ITERATIONS_PER_CONTACT = 30
+"""Chipmunk's solver iterations per contact, where a scene's ``control.iterations`` does not say."""
 MIN_ITERATIONS_PER_CONTACT = 5
 """Below this many chipmunk iterations per contact the solver does not converge to the contact force
 within a step: the force reading, and so the force loop, is wrong (the sweep: 1-2 per contact lose it)."""
@@ -108,8 +108,13 @@ def force_loop_bound(kf: float, ki: float, dt: float) -> float:
 
 
 def effective_gains(scene, masses: np.ndarray) -> dict:
-    """Return the gains a run uses: the defaults (scaled down for a light arm, as the simulation does),
-    then the scene's own ``[control]`` values."""
+    """Return the gains a run uses (kp, kd, kf, ki, iterations): the defaults, then the scene's own
+    ``[control]`` values. `masses`: :func:`modal_masses`, ascending.
+
+    For an arm too light for the defaults at the scene's dt (``kd dt / m > KD_STEP_LIMIT`` on the lightest
+    mode) the default kp and kd are scaled down alike, so the loop's time constant kd / kp stays. Every
+    shipped scene keeps the defaults; a scene's own kp, kd always win.
+    """
     gains = dict(DEFAULT_GAINS)
     if masses.size:
         ratio = DEFAULT_GAINS["kd"] * scene.dt / masses[0] / KD_STEP_LIMIT

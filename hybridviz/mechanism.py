@@ -147,6 +147,8 @@ class Mechanism:
             raise _refuse(scene, *check.refusal)
         self.gain_notes: tuple[str, ...] = check.notes
         """What the scene's dt and gains will degrade in a run, and why (hybridviz.gains); () if nothing."""
+        self.gains: dict = check.gains
+        """The gains a run uses (kp, kd, kf, ki, iterations): :func:`hybridviz.gains.effective_gains`."""
 
     # ---------------------------------------------------------------------------------------- build
     def _add_link_frame(self, model: pin.Model, name: str, frame: LinkFrame) -> int:

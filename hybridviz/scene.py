@@ -205,8 +205,8 @@ CONTROL_KEYS = {
     "iterations": "pymunk solver iterations",
 }
 """The gains a scene's ``[control]`` may set, with their units. Their defaults belong to the simulation
-(``sim.control.DEFAULT_GAINS``, lowered where the scene's dt and inertia would make them unstable;
-``sim.plant.ITERATIONS_PER_CONTACT`` times the number of contacts)."""
+(``hybridviz.gains.DEFAULT_GAINS``, lowered where the scene's dt and inertia would make them unstable;
+``hybridviz.gains.ITERATIONS_PER_CONTACT`` times the number of contacts)."""
 
 
 # --------------------------------------------------------------------------------------------------

@@ -4,9 +4,11 @@ cases (i23c) refused in one line or noted before the run, the note deserved by t
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 from pathlib import Path
+from unittest import mock
 
 import numpy as np
 import pytest
@@ -19,12 +21,23 @@ from hybridviz.scene import SCENES_DIR, load_scene, parse_scene
 HERE = Path(__file__).resolve().parent / "scenes"
 
 
-def test_the_mirrored_constants_are_the_simulations():
-    from hybridviz.sim import control, plant
+def test_a_light_arm_runs_on_default_gains_scaled_to_its_lightest_mode():
+    """The 2 mm arm is far too light for the default kd at its dt: the controller it simulates with has
+    kd dt / m at KD_STEP_LIMIT on the lightest mode (m from the kinetic energy test's modal masses), the
+    defaults' kd / kp, and a run of it stays finite (the unscaled defaults are past the explicit step's
+    bound)."""
+    from hybridviz.sim.control import Controller
+    from hybridviz.sim.plant import Simulation
 
-    assert gains.DEFAULT_GAINS == control.DEFAULT_GAINS
-    assert gains.KD_STEP_LIMIT == control.KD_STEP_LIMIT
-    assert gains.ITERATIONS_PER_CONTACT == plant.ITERATIONS_PER_CONTACT
+    scene = load_scene(HERE / "audit_tiny.toml")
+    mechanism = Mechanism(scene)
+    m = gains.modal_masses(mechanism)[0]
+    assert gains.position_loop_bound(gains.DEFAULT_GAINS["kp"], gains.DEFAULT_GAINS["kd"], m, scene.dt) > 1.0
+    controller = Controller(mechanism)
+    assert controller.kd * scene.dt / m == pytest.approx(gains.KD_STEP_LIMIT, rel=1e-9)
+    assert controller.kd / controller.kp == pytest.approx(gains.DEFAULT_GAINS["kd"] / gains.DEFAULT_GAINS["kp"])
+    record = Simulation(scene).step(300)
+    assert np.all(np.isfinite(record.q)) and np.all(np.isfinite(record.tau))
 
 
 def _mass_matrix_from_kinetic_energy(mechanism: Mechanism, q: np.ndarray, nr: int, h: float = 1e-6) -> np.ndarray:
@@ -174,9 +187,8 @@ def test_the_diverging_cases_do_diverge():
         scene = _scene(scene_id, top, control)
         with pytest.raises(SceneError):
             Mechanism(scene)
-        from unittest import mock
-
-        with mock.patch.object(gains, "check_gains", lambda m: gains.GainCheck({}, (), 0, None, 0, None, ())):
+        check = gains.check_gains  # the verdict as it is, but for its refusal
+        with mock.patch.object(gains, "check_gains", lambda m: dataclasses.replace(check(m), refusal=None)):
             summary = _run(scene)
         lost = summary["time_without_contact"] > 0.3 or summary["essential_error_rms"] > 0.05
         assert not _holds(summary) and lost, (scene_id, top, control, summary)

@@ -18,14 +18,12 @@ import pinocchio as pin
 from hybridviz import linalg, method
 from hybridviz.analysis import Settings, analyze, selection_matrix
 from hybridviz.errors import HybridvizError, SettingsError
+from hybridviz.gains import DEFAULT_GAINS
 from hybridviz.mechanism import PLANAR_ROWS, Mechanism, wrap_angle
 
 MODES = ("west_asada", "p_ap", "selection", "no_force")
-DEFAULT_GAINS = {"kp": 1500.0, "kd": 30.0, "kf": 0.5, "ki": 200.0}
 ARBITRARY_STIFFNESS = 0.05
 """K_a / K_p of the loose hold on the arbitrary allowable directions (D_a / K_d is its square root)."""
-KD_STEP_LIMIT = 1.0
-"""The largest K_d dt / I the default gains allow along an allowable motion (stable below 2)."""
 FAST_COND_LIMIT = 1e6
 """The fast path's closed forms (the lock-step, :mod:`hybridviz.sim.batch`) run while the 1-norm condition
 number of each small matrix they invert (``K``, or a Gram ``J J^T``) stays below this; beyond it the step
@@ -77,30 +75,6 @@ def check_settings(mechanism: Mechanism, settings: Settings, q: np.ndarray | Non
         parts.append("Force task impossible: " + checks.force_reason)
     if parts:
         raise InfeasibleTaskError(" ".join(parts))
-
-
-def _light_arm_gains(mechanism: Mechanism) -> dict:
-    """Return the default K_p and K_d scaled down for an arm too light for them at the scene's dt, or {}.
-
-    The position loop is explicit, one step old: along an allowable motion of inertia I it is stable
-    only while ``K_d dt / I < 2``. With ``lambda`` the largest eigenvalue of the allowable motions'
-    inverse inertia (robot joints, ``(N^T M N)^-1 N^T N`` at the start) the defaults keep
-    ``K_d dt lambda <= KD_STEP_LIMIT``, K_p scaled alike (the loop's time constant K_d / K_p stays).
-    Every shipped scene is below the limit (0.05-0.8) and keeps the defaults; a scene's own
-    ``control.kp``/``kd`` always win.
-    """
-    scene = mechanism.scene
-    nr = sum(len(r.links) for r in scene.robots)
-    M = pin.crba(mechanism.model, mechanism.data, mechanism.q_start)[:nr, :nr]
-    _, J_c = mechanism.jacobians(mechanism.q_start)
-    N = linalg.null_space_basis(J_c)[:nr]
-    if N.shape[1] == 0:
-        return {}
-    lam = float(np.max(np.linalg.eigvals(np.linalg.solve(N.T @ M @ N, N.T @ N)).real))
-    ratio = DEFAULT_GAINS["kd"] * scene.dt * lam / KD_STEP_LIMIT
-    if ratio <= 1.0:
-        return {}
-    return {"kp": DEFAULT_GAINS["kp"] / ratio, "kd": DEFAULT_GAINS["kd"] / ratio}
 
 
 def _unit_axes(E: np.ndarray) -> list[int] | None:
@@ -171,8 +145,7 @@ class Controller:
         self.scene = scene
         self.mode = mode
         self.dt = scene.dt
-        gains = {**DEFAULT_GAINS, **_light_arm_gains(mechanism),
-                 **{k: v for k, v in scene.control.items() if k in DEFAULT_GAINS}}
+        gains = mechanism.gains  # the defaults, lowered for a light arm, then the scene's (hybridviz.gains)
         self.kp, self.kd, self.kf, self.ki = gains["kp"], gains["kd"], gains["kf"], gains["ki"]
         self.model = mechanism.model.copy()
         self.model.gravity = pin.Motion(np.array([scene.gravity[0], scene.gravity[1], 0.0, 0.0, 0.0, 0.0]))
