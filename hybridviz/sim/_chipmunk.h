@@ -35,4 +35,15 @@ static void read_arbiter(void *body, void *arbiter, void *data)
     r->count += 1;
 }
 
+/* The compiled plant's step as the lock-step's whole-call loop calls it (_plant.c exports it as the
+   capsule _plant.STEP_ROW, _lockstep.run_steps takes it): step(plant, tau, row) steps a Plant capsule's
+   pointer from the reading row (theta, theta_dot, wrench, in contact) in place and returns whether its
+   inverse-dynamics solve held; ready(plant, nr, k) whether a pointer is set up for it. */
+typedef struct {
+    int (*step)(void *plant, const double *tau, double *row);
+    int (*ready)(void *plant, int nr, int k);
+} PlantRowStep;
+#define PLANT_ROW_STEP "hybridviz.sim._plant.STEP_ROW"
+#define PLANT_CAPSULE "hybridviz.sim._plant.Plant"
+
 #endif

@@ -1159,8 +1159,134 @@ done:
     return release(all, sizeof(all) / sizeof(all[0]), 1);
 }
 
+/* ----------------------------------------------------- the whole call: controller and plants in one loop */
+#define MAXB_RUN 1024 /* simulations of one run_steps call */
+
+/* commit(b, s) of a step where every one of simulations 0..b-1 is ok (Stepper_commit's loop). */
+static void commit_ok(Stepper *w, Py_ssize_t b, Py_ssize_t s)
+{
+    const int n = w->p.n, k3 = w->p.k3;
+    double *theta_d = BUF(w, A_THD), *integral = BUF(w, A_INT), *applied = BUF(w, A_APP), *x0 = BUF(w, A_X0);
+    const double *theta_new = BUF(w, A_THD_NEW), *int_new = BUF(w, A_INT_NEW), *app_new = BUF(w, A_APP_NEW);
+    const double *x0_new = BUF(w, A_X0_NEW), *rows = (const double *)w->rows.buf + s * w->B * w->width;
+    char *first = BUF(w, A_FIRST);
+    long long *steps = BUF(w, A_STEPS);
+    for (Py_ssize_t i = 0; i < b; i++) {
+        memcpy(theta_d + i * n, theta_new + i * n, sizeof(double) * n);
+        memcpy(integral + i * k3, int_new + i * k3, sizeof(double) * k3);
+        memcpy(applied + 3 * i, app_new + 3 * i, sizeof(double) * 3);
+        memcpy(x0 + 3 * i, x0_new + 3 * i, sizeof(double) * 3);
+        first[i] = 0;
+        steps[i] += 1;
+        add_figures(w, i, rows + i * w->width);
+    }
+}
+
+PyDoc_STRVAR(run_steps_doc,
+"run_steps(stepper, plants, row_step, raw, before, unsolved, b, s, count) -> done\n\n"
+"Up to `count` whole steps of simulations 0..b-1 of a Stepper's group in one call (batch._Group.run):\n"
+"each step is control (rows s, s + 1, ...), each plant's compiled step (row_step: the capsule\n"
+"_plant.STEP_ROW; plants: b Plant capsules, set_lean done), commit, as Stepper.control, Plant.step_values\n"
+"and Stepper.commit one call each. raw (B, RW) float64: the plants' readings, stepped in place; before\n"
+"(B, RW): the readings each plant's last step started from; unsolved (B,) bool, written. It stops before\n"
+"a step where a guard fails (not committed: the caller takes that step its own way) and after a step\n"
+"where a plant's inverse-dynamics solve was refused (unsolved set: the caller reads those wrenches);\n"
+"done is the number of steps committed.");
+
+static PyObject *run_steps(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    if (nargs != 9 || !PyObject_TypeCheck(args[0], &StepperType) || !PyTuple_Check(args[1])) {
+        PyErr_SetString(PyExc_TypeError,
+                        "_lockstep.run_steps(stepper, plants (tuple), row_step, raw, before, unsolved, b, s, count)");
+        return NULL;
+    }
+    Stepper *w = (Stepper *)args[0];
+    if (!w->has_rows) {
+        PyErr_SetString(PyExc_ValueError, "_lockstep.run_steps: bind_rows first");
+        return NULL;
+    }
+    const PlantRowStep *plant = PyCapsule_GetPointer(args[2], PLANT_ROW_STEP);
+    if (!plant)
+        return NULL;
+    Py_ssize_t b, s, count;
+    if (!count_arg(args[6], w->B + 1, "b", &b) || !count_arg(args[7], w->chunk, "s", &s)
+        || !count_arg(args[8], w->chunk - s + 1, "count", &count))
+        return NULL;
+    if (PyTuple_GET_SIZE(args[1]) != b) {
+        PyErr_Format(PyExc_ValueError, "_lockstep.run_steps: %zd plants for b = %zd", PyTuple_GET_SIZE(args[1]), b);
+        return NULL;
+    }
+    const int nr = w->p.nr, RW = w->RW;
+    void *ptr[MAXB_RUN];
+    if (b > MAXB_RUN) {
+        PyErr_Format(PyExc_ValueError, "_lockstep.run_steps: b = %zd above %d", b, MAXB_RUN);
+        return NULL;
+    }
+    for (Py_ssize_t i = 0; i < b; i++) {
+        ptr[i] = PyCapsule_GetPointer(PyTuple_GET_ITEM(args[1], i), PLANT_CAPSULE);
+        if (!ptr[i])
+            return NULL;
+        if (!plant->ready(ptr[i], nr, w->k)) {
+            PyErr_SetString(PyExc_ValueError, "_lockstep.run_steps: a plant without the lean step or of another size");
+            return NULL;
+        }
+    }
+    Py_buffer v_raw, v_before, v_unsolved;
+    if (PyObject_GetBuffer(args[3], &v_raw, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0)
+        return NULL;
+    if (PyObject_GetBuffer(args[4], &v_before, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) {
+        PyBuffer_Release(&v_raw);
+        return NULL;
+    }
+    if (PyObject_GetBuffer(args[5], &v_unsolved, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) {
+        PyBuffer_Release(&v_raw);
+        PyBuffer_Release(&v_before);
+        return NULL;
+    }
+    Py_buffer *all[] = {&v_raw, &v_before, &v_unsolved};
+    const Py_ssize_t bytes = w->B * RW * (Py_ssize_t)sizeof(double);
+    if (v_raw.len != bytes || v_before.len != bytes || v_unsolved.len != w->B) {
+        PyErr_Format(PyExc_ValueError, "_lockstep.run_steps: raw and before must be (%zd, %d) float64, unsolved (%zd,) bool",
+                     w->B, RW, w->B);
+        return release(all, 3, 1);
+    }
+    double *raw = v_raw.buf, *before = v_before.buf;
+    char *unsolved = v_unsolved.buf;
+    const char *ok = BUF(w, A_OK);
+    const double *tau = BUF(w, A_TAU);
+    Py_ssize_t done = 0;
+    for (Py_ssize_t i = 0; i < b; i++)
+        unsolved[i] = 0;
+    while (done < count) {
+        double *rows = (double *)w->rows.buf + (s + done) * w->B * w->width;
+        int every = 1, refused = 0;
+        for (Py_ssize_t i = 0; i < b; i++) {
+            step_row(w, i, raw + i * RW, rows + i * w->width);
+            every = every && ok[i];
+        }
+        if (!every)
+            break;
+        for (Py_ssize_t i = 0; i < b; i++) {
+            memcpy(before + i * RW, raw + i * RW, sizeof(double) * RW);
+            if (!plant->step(ptr[i], tau + i * nr, raw + i * RW)) {
+                unsolved[i] = 1;
+                refused = 1;
+            }
+        }
+        commit_ok(w, b, s + done);
+        done++;
+        if (refused)
+            break;
+    }
+    for (int i = 0; i < 3; i++)
+        PyBuffer_Release(all[i]);
+    return PyLong_FromSsize_t(done);
+}
+
 static PyMethodDef methods[] = {
     {"surface_sensors", surface_sensors, METH_VARARGS, surface_sensors_doc},
+    {"run_steps", (PyCFunction)(void (*)(void))run_steps, METH_FASTCALL, run_steps_doc},
     {NULL, NULL, 0, NULL},
 };
 

@@ -28,7 +28,7 @@
 
 #include "_chipmunk.h"
 
-#define ABI 1 /* hybridviz.sim.compiled refuses a build whose ABI differs (a stale extension after an update) */
+#define ABI 2 /* hybridviz.sim.compiled refuses a build whose ABI differs (a stale extension after an update) */
 #define MAXJ 32 /* robot joints */
 #define MAXK 8  /* contacts */
 #define GUARD 1e-6
@@ -67,7 +67,7 @@ typedef struct {
     GetShapes get_shapes;
 } Plant;
 
-static const char *CAPSULE = "hybridviz.sim._plant.Plant";
+static const char *CAPSULE = PLANT_CAPSULE;
 
 /* ------------------------------------------------------------------------- inverse dynamics */
 /* tau_out = tau - RNEA(q, v, a) on the robot joints, and each joint's world origin and angle. */
@@ -443,24 +443,19 @@ PyDoc_STRVAR(step_doc,
 "state after, the wrench (3k list) and the contact flag. solved is False where the inverse-dynamics\n"
 "solve was refused (its entries are then 0: the caller reads them another way).");
 
-static PyObject *step(PyObject *self, PyObject *args)
+/* The lean step of plant p from (theta, thd) with torques tau: the state after (th1, thd1), the wrench
+   (3k) and the contact flag; returns whether the inverse-dynamics solve held (its entries 0 otherwise).
+   The inputs are read before any output is written (the outputs may alias them). */
+static int lean_step(const Plant *p, const double *tau_in, const double *theta_in, const double *thd_in,
+                     double *th1_out, double *thd1_out, double *wrench_out, int *contact_out)
 {
-    (void)self;
-    PyObject *capsule, *o_tau, *o_theta, *o_thd;
-    if (!PyArg_ParseTuple(args, "OOOO:step", &capsule, &o_tau, &o_theta, &o_thd))
-        return NULL;
-    Plant *p = get_plant(capsule);
-    if (!p)
-        return NULL;
-    if (!p->lean) {
-        PyErr_SetString(PyExc_ValueError, "_plant.step: set_lean first");
-        return NULL;
-    }
     const int nr = p->nr;
     double tau[MAXJ], theta[MAXJ], thd[MAXJ], a[MAXJ], w[MAXJ], th1[MAXJ], thd1[MAXJ], wrench[3 * MAXK];
-    if (!floats(o_tau, nr, tau, "tau") || (p->nd && (!floats(o_theta, nr, theta, "theta")
-                                                    || !floats(o_thd, nr, thd, "theta_dot"))))
-        return NULL;
+    memcpy(tau, tau_in, sizeof(double) * nr);
+    if (p->nd) {
+        memcpy(theta, theta_in, sizeof(double) * nr);
+        memcpy(thd, thd_in, sizeof(double) * nr);
+    }
     for (int j = 0; j < nr; j++) {
         const int c = p->child[j];
         p->set_torque(p->bodies[j], c >= 0 ? tau[j] - tau[c] : tau[j]);
@@ -488,7 +483,34 @@ static PyObject *step(PyObject *self, PyObject *args)
         if (!r.count || fx * p->s_nx[i] + fy * p->s_ny[i] <= 0.0)
             contact = 0;
     }
-    int solved = p->nd ? dynamic_wrenches(p, theta, thd, thd1, tau, p->dt, wrench) : 1;
+    const int solved = p->nd ? dynamic_wrenches(p, theta, thd, thd1, tau, p->dt, wrench) : 1;
+    memcpy(th1_out, th1, sizeof(double) * nr);
+    memcpy(thd1_out, thd1, sizeof(double) * nr);
+    memcpy(wrench_out, wrench, sizeof(double) * 3 * p->k);
+    *contact_out = contact;
+    return solved;
+}
+
+static PyObject *step(PyObject *self, PyObject *args)
+{
+    (void)self;
+    PyObject *capsule, *o_tau, *o_theta, *o_thd;
+    if (!PyArg_ParseTuple(args, "OOOO:step", &capsule, &o_tau, &o_theta, &o_thd))
+        return NULL;
+    Plant *p = get_plant(capsule);
+    if (!p)
+        return NULL;
+    if (!p->lean) {
+        PyErr_SetString(PyExc_ValueError, "_plant.step: set_lean first");
+        return NULL;
+    }
+    const int nr = p->nr;
+    double tau[MAXJ], theta[MAXJ], thd[MAXJ], th1[MAXJ], thd1[MAXJ], wrench[3 * MAXK];
+    if (!floats(o_tau, nr, tau, "tau") || (p->nd && (!floats(o_theta, nr, theta, "theta")
+                                                    || !floats(o_thd, nr, thd, "theta_dot"))))
+        return NULL;
+    int contact;
+    const int solved = lean_step(p, tau, theta, thd, th1, thd1, wrench, &contact);
     PyObject *l1 = float_list(th1, nr), *l2 = float_list(thd1, nr), *l3 = float_list(wrench, 3 * p->k);
     if (!l1 || !l2 || !l3) {
         Py_XDECREF(l1);
@@ -498,6 +520,29 @@ static PyObject *step(PyObject *self, PyObject *args)
     }
     return Py_BuildValue("(NNNOO)", l1, l2, l3, contact ? Py_True : Py_False, solved ? Py_True : Py_False);
 }
+
+/* The lean step on the lock-step's reading rows (batch._Group: theta, theta_dot (nr each), wrench (3k),
+   in contact 1.0 or 0.0): `row` from the state it holds to the state after, in place; returns whether
+   the inverse-dynamics solve held. What _lockstep.run_steps calls through STEP_ROW; `plant` a Plant
+   capsule's pointer, set_lean done (run_steps checks it with plant_ready). */
+static int step_row(void *plant, const double *tau, double *row)
+{
+    const Plant *p = plant;
+    const int nr = p->nr;
+    int contact;
+    const int solved = lean_step(p, tau, row, row + nr, row, row + nr, row + 2 * nr, &contact);
+    row[2 * nr + 3 * p->k] = contact ? 1.0 : 0.0;
+    return solved;
+}
+
+/* Whether a Plant capsule's pointer is ready for step_row, with nr robot joints and k contacts. */
+static int plant_ready(void *plant, int nr, int k)
+{
+    const Plant *p = plant;
+    return p && p->lean && p->nr == nr && p->k == k;
+}
+
+static const PlantRowStep ROW_STEP = {step_row, plant_ready};
 
 PyDoc_STRVAR(wrenches_doc,
 "wrenches(plant, theta, theta_dot, theta_dot_after, tau, wrench, dt) -> bool\n\n"
@@ -592,7 +637,10 @@ static struct PyModuleDef module = {
 PyMODINIT_FUNC PyInit__plant(void)
 {
     PyObject *mod = PyModule_Create(&module);
-    if (mod && PyModule_AddIntConstant(mod, "ABI", ABI) < 0) {
+    PyObject *row_step = mod ? PyCapsule_New((void *)&ROW_STEP, PLANT_ROW_STEP, NULL) : NULL;
+    const int added = row_step && PyModule_AddObjectRef(mod, "STEP_ROW", row_step) == 0;
+    Py_XDECREF(row_step);
+    if (mod && (PyModule_AddIntConstant(mod, "ABI", ABI) < 0 || !added)) {
         Py_DECREF(mod);
         return NULL;
     }

@@ -13,8 +13,9 @@ ABI = 7
 """The interface of ``_lockstep.c`` (its ABI) this code calls."""
 
 
-PLANT_ABI = 1
-"""The interface of ``_plant.c`` (the plant's step and its inverse-dynamics sensor) this code calls."""
+PLANT_ABI = 2
+"""The interface of ``_plant.c`` (the plant's step and its inverse-dynamics sensor, 2: and ``STEP_ROW``) this
+code calls."""
 
 
 def _load(name: str, abi: int, without: str):
@@ -37,7 +38,7 @@ lockstep = _load("_lockstep", ABI, "every simulation steps alone")
 """The module ``hybridviz.sim._lockstep`` (``Stepper``, ``surface_sensors``), or None."""
 
 plant = _load("_plant", PLANT_ABI, "the plant steps through cffi and Pinocchio")
-"""The module ``hybridviz.sim._plant`` (``build``, ``set_lean``, ``step``, ``wrenches``, ``rows``), or None:
+"""The module ``hybridviz.sim._plant`` (``build``, ``set_lean``, ``step``, ``wrenches``, ``rows``, ``STEP_ROW``), or None:
 then the plant steps through pymunk's cffi calls and reads its inverse-dynamics sensor with Pinocchio."""
 
 
