@@ -20,6 +20,7 @@ from hybridviz.errors import HybridvizError
 from hybridviz.mechanism import PLANAR_ROWS, Mechanism
 from hybridviz.scene import load_scene
 from hybridviz.sim.plant import Simulation
+from hybridviz.sim.records import StepRecord
 
 SCENES = ("jig_hand", "peg_in_hole", "two_robot_grasp")
 OFFSET = {"jig_hand": (0.004, 0.0, 0.0), "peg_in_hole": (0.0, -0.003, 0.0),  # along what each allows
@@ -333,6 +334,20 @@ def _count_groups(monkeypatch) -> tuple[list[int], list[int]]:
     return sizes, stepped_alone
 
 
+def _count_runs(monkeypatch) -> list[int]:
+    """Record the size of every group step_many runs (a call's lock-step: a group built for it or an
+    earlier call's reused, batch._cached)."""
+    sizes = []
+    run = batch._Group.run
+
+    def counted(self, results, members):
+        sizes.append(len(self.sims))
+        return run(self, results, members)
+
+    monkeypatch.setattr(batch._Group, "run", counted)
+    return sizes
+
+
 @pytest.mark.parametrize("mix,mode", [
     ("jig_hand", "west_asada"), ("jig_hand", "p_ap"), ("jig_hand", "no_force"), ("jig_hand_xy", "west_asada"),
     ("peg_in_hole", "west_asada"), ("peg_in_hole", "selection"), ("two_robot_grasp", "west_asada"),
@@ -362,13 +377,17 @@ def test_mixed_choices_step_in_one_lock_step_as_each_alone(mix, mode, monkeypatc
     batched, alone, reference = make(), make(), make(fast=False)
     with monkeypatch.context() as patch:
         sizes, stepped_alone = _count_groups(patch)
+        runs = _count_runs(patch)
         schedule(batched, batch.step_many)
     if mode != "selection":  # Raibert-Craig's I - S follows the essential motions: equal choices group
-        assert sizes == [5, 4, 5, 5], "every call one lock-step of all the simulations it steps"
+        assert runs == [5, 4, 5, 5], "every call one lock-step of all the simulations it steps"
+        assert sizes == runs, "each call another set or order of counts: a group built for each"
         assert stepped_alone == [], "no simulation stepped alone"
     else:  # Raibert-Craig's I - S follows the essential motions: equal essential motions group
         # (y for four, none for ((), ("fx",)): a group of each a call; the second call steps three y ones)
-        assert sizes == [4, 1, 3, 1, 4, 1, 4, 1], "one lock-step a call and choice of essential motions"
+        assert runs == [4, 1, 3, 1, 4, 1, 4, 1], "one lock-step a call and choice of essential motions"
+        # the group of one (none) is reused while its simulation and choice do not change
+        assert sizes == [4, 1, 3, 4, 4, 1], "a group built for each new set or order of counts"
         assert stepped_alone == [], "no simulation stepped alone"
     schedule(alone, _alone)
     schedule(reference, _alone)
@@ -441,6 +460,237 @@ def test_records_are_built_as_simulation_step_builds_them():
         _assert_same_summaries(sim.summary(), other.summary())
 
 
+# ------------------------------------------------------------------------------ the group cache
+def _twins(scene, count: int = 2, **kw) -> tuple[list[Simulation], list[Simulation]]:
+    """Simulations on the lock-step and their twins on the reference path (fast=False), offsets apart."""
+    fast, reference = [Simulation(scene, **kw) for _ in range(count)], [Simulation(scene, fast=False, **kw)
+                                                                          for _ in range(count)]
+    for i, (sim, ref) in enumerate(zip(fast, reference)):
+        sim.set_target_offset(np.array(OFFSET[scene.id]) * (i + 1))
+        ref.set_target_offset(np.array(OFFSET[scene.id]) * (i + 1))
+    return fast, reference
+
+
+def _assert_as_reference(sims, reference, what: str) -> None:
+    for i, (sim, ref) in enumerate(zip(sims, reference)):
+        _assert_same_runs(sim.records, ref.records, f"{what}, simulation {i}")
+        _assert_same_runs([sim.last_record], [ref.last_record], f"{what}, simulation {i} (last record)")
+        _assert_same_summaries(sim.summary(), ref.summary())
+        _assert_same_state(sim, ref, f"{what}, simulation {i}")
+
+
+def test_a_simulation_and_a_class_reuse_their_group_while_nothing_changed(monkeypatch):
+    """Calls of the same simulations in the same order of counts build one group (one simulation, a class),
+    a different set or order builds its own, and the runs are the reference path's."""
+    scene = load_scene("jig_hand")
+    (one, *klass), (one_ref, *klass_ref) = _twins(scene, 4)
+    sizes, _ = _count_groups(monkeypatch)  # (the reference twins step alone)
+    for count in (33, 33, 1, 2, 40):
+        one.step(count)
+        one_ref.step(count)
+    assert sizes == [1], "one group for a simulation stepped alone call after call"
+    calls = ([33, 33, 33], [33, 33, 33], [20, 33, 20], [20, 33, 20], [33, 33, 33], [300, 300, 300])
+    for counts in calls:
+        batch.step_many(klass, counts)
+        _alone(klass_ref, counts)
+    assert sizes == [1, 3, 3, 3], "a class reuses its group; another order of counts builds one"
+    klass[0].step(5)  # by itself: its own group, so the class's next call builds the class's again
+    klass_ref[0].step(5)
+    batch.step_many(klass, [33, 33, 33])
+    _alone(klass_ref, [33, 33, 33])
+    assert sizes == [1, 3, 3, 3, 1, 3]
+    _assert_as_reference([one, *klass], [one_ref, *klass_ref], "reused groups")
+
+
+@pytest.mark.parametrize("change", ["reset", "set_mode", "set_settings", "set_target_offset", "fast",
+                                    "record_every", "step alone"])
+def test_a_cached_group_follows_what_changed_between_calls(change, monkeypatch):
+    """Between two calls of a class (and of one of its simulations alone), each thing a group is built
+    from or loads changes on one simulation: the next calls run as the reference path does the same."""
+    scene = load_scene("jig_hand")
+    sims, reference = _twins(scene, 3)
+    y = _settings(scene, (("y",), None))
+
+    def apply(sim):
+        if change == "reset":
+            sim.reset()
+        elif change == "set_mode":
+            sim.set_mode("p_ap")
+        elif change == "set_settings":
+            sim.set_settings(y)
+        elif change == "set_target_offset":
+            sim.set_target_offset([-0.006, 0.0, 0.0])
+        elif change == "fast":  # a few steps on the reference loop, then the lock-step again
+            sim.fast = not sim.fast
+            sim.step(7)
+            sim.fast = not sim.fast
+        elif change == "record_every":
+            sim.record_every = 1
+        else:
+            sim._step_alone(7)
+
+    for counts in ([33, 33, 33], [33, 33, 33]):
+        batch.step_many(sims, counts)
+        _alone(reference, counts)
+    apply(sims[1])
+    apply(reference[1])
+    for counts in ([33, 33, 33], [40, 40, 40]):
+        batch.step_many(sims, counts)
+        _alone(reference, counts)
+    _assert_as_reference(sims, reference, f"a class after {change}")
+    apply(sims[0])
+    apply(reference[0])
+    sims[0].step(25)  # its own group, then again after the change
+    reference[0].step(25)
+    apply(sims[0])
+    apply(reference[0])
+    sims[0].step(25)
+    reference[0].step(25)
+    _assert_as_reference(sims[:1], reference[:1], f"one simulation after {change}")
+
+
+def _assert_left_as_alone(sim: Simulation, other: Simulation, what: str) -> None:
+    """The state, the history (every record built, as the reference's) and the latest record agree."""
+    _assert_same_state(sim, other, what)
+    assert sim._controller._first == other._controller._first
+    records = sim.records
+    assert all(type(r) is StepRecord for r in records), f"{what}: the history holds unbuilt tuples"
+    _assert_same_runs(records, other.records, what)
+    assert sim.last_record is not None and sim.last_record.t == other.last_record.t, what
+    _assert_same_runs([sim.last_record], [other.last_record], f"{what} (latest record)")
+    _assert_same_summaries(sim.summary(), other.summary())
+
+
+@pytest.mark.parametrize("at", [1, 40, 300])
+@pytest.mark.parametrize("every", [1, 10])
+def test_a_member_failing_mid_group_is_left_as_its_steps_alone_leave_it(at, every):
+    """A plant that raises at its `at`-th step of a call (the first; mid-chunk; past a full chunk of the
+    row buffer) leaves its simulation, alone (Simulation.step) or in a group of three (step_many),
+    exactly as Simulation._step_alone leaves it: state, history and latest record."""
+    scene = load_scene("jig_hand")
+    sims, twins = [[Simulation(scene, record_every=every) for _ in range(3)] for _ in range(2)]
+    for sim, twin in zip(sims, twins):
+        sim.step(12)
+        twin._step_alone(12)
+    _break_plant(sims[1], at=at)
+    _break_plant(twins[1], at=at)
+    results = batch.step_many(sims, [400, 400, 400])
+    with pytest.raises(RuntimeError, match="blew up"):
+        twins[1]._step_alone(400)
+    assert isinstance(results[1], RuntimeError) and sims[1].t == pytest.approx((12 + at - 1) * scene.dt)
+    _assert_left_as_alone(sims[1], twins[1], f"a member failing at step {at} of a group")
+    one, twin = Simulation(scene, record_every=every), Simulation(scene, record_every=every)
+    one.step(12)
+    twin._step_alone(12)
+    _break_plant(one, at=at)
+    _break_plant(twin, at=at)
+    for sim in (one, twin):
+        with pytest.raises(RuntimeError, match="blew up"):
+            (sim.step if sim is one else sim._step_alone)(400)
+    _assert_left_as_alone(one, twin, f"one simulation failing at step {at}")
+
+
+# ----------------------------------------------------------------- the whole call in one C loop
+WHOLE_CALL_CASES = [("jig_hand", "west_asada"), ("jig_hand", "no_force"), ("peg_in_hole", "west_asada"),
+                    ("two_robot_grasp", "west_asada"), ("tests/scenes/arm4_jig.toml", "west_asada"),
+                    ("tests/scenes/arm4_hole.toml", "west_asada"), ("tests/scenes/two_robots_3_2.toml", "west_asada")]
+
+
+def _step_by_step(monkeypatch) -> None:
+    """Make every group take its steps one by one in Python (_lockstep), not in _lockstep.run_steps."""
+    monkeypatch.setattr(batch._Group, "_compiled_plants", lambda self: None)
+
+
+def _assert_identical(sim: Simulation, other: Simulation, what: str) -> None:
+    """The same run bit for bit: every series, the summary, the state, the latest record."""
+    a, b = sim.series(), other.series()
+    for key in b:
+        assert np.array_equal(a[key], b[key]), f"{what}: {key}"
+    assert sim.summary() == other.summary(), what
+    assert sim._q == other._q and sim._plant.read_state() == other._plant.read_state(), what
+    assert sim._plant._wrench == other._plant._wrench and sim._plant.in_contact == other._plant.in_contact, what
+    c, d = sim._controller, other._controller
+    assert (c._theta_d, c._integral, c._applied, c._x0, c._first) == (d._theta_d, d._integral, d._applied,
+                                                                     d._x0, d._first), what
+    assert np.array_equal(sim.last_record.q, other.last_record.q) and sim.last_record.t == other.last_record.t
+
+
+@pytest.mark.parametrize("scene_name,mode", WHOLE_CALL_CASES)
+def test_the_whole_call_loop_is_the_step_by_step_loop_bit_for_bit(scene_name, mode, monkeypatch):
+    """_lockstep.run_steps (controller, compiled plants, commit, a call's steps in one C loop) leaves exactly
+    what the step-by-step loop leaves: one simulation and a group of three, counts across the row buffer's
+    chunks, a drag between calls, every step kept and every tenth (the jig hand without its force loop
+    loses its contact)."""
+    scene = load_scene(scene_name)
+    calls = [[300, 300, 300], [33, 20, 33], [1, 1, 1], [520, 7, 520]]
+
+    def run(sims):
+        one, *group = sims
+        for i, counts in enumerate(calls):
+            one.step(counts[0])
+            batch.step_many(group, counts)
+            if i == 1:
+                for sim in sims:
+                    sim.set_target_offset(np.array(OFFSET.get(scene_name, (0.003, 0.0, 0.0))) * 0.5)
+        return sims
+
+    def make():
+        return [Simulation(scene, mode, record_every=1 if i % 2 else None) for i in range(4)]
+
+    taken = []
+    original = compiled.lockstep.run_steps
+    with monkeypatch.context() as patch:
+        patch.setattr(compiled.lockstep, "run_steps", lambda *a: taken.append(original(*a)) or taken[-1])
+        whole = run(make())
+    with monkeypatch.context() as patch:
+        _step_by_step(patch)
+        stepwise = run(make())
+    if batch.SHARE_FROM > 3:  # own spaces: every call in the C loop (shared spaces: the group's go step by step)
+        assert sum(taken) == sum(c[0] for c in calls) + sum(max(c) for c in calls), "every step in run_steps"
+    assert all(t >= 1 for t in taken)
+    if mode == "no_force" and scene_name == "jig_hand":
+        assert whole[0].summary()["time_without_contact"] > 0, "the contact is lost"
+    for i, (sim, other) in enumerate(zip(whole, stepwise)):
+        _assert_identical(sim, other, f"{scene_name}/{mode}, simulation {i}")
+
+
+def test_a_refused_solve_in_the_whole_call_loop_is_read_as_the_step_by_step_loop_reads_it(monkeypatch):
+    """Where the compiled inverse-dynamics solve is refused (forced every 50th step), both loops read that
+    step's hole wrench with the reference (Plant._reference_wrenches): the same run bit for bit."""
+    scene = load_scene("peg_in_hole")
+    original, done = compiled.lockstep.run_steps, []
+
+    def refusing(stepper, plants, row_step, raw, before, unsolved, b, s, count):  # one step a call
+        done.append(original(stepper, plants, row_step, raw, before, unsolved, b, s, 1))
+        if done[-1] and sum(done) % 50 == 0:
+            unsolved[:b] = True
+        return done[-1]
+
+    sims = {}
+    for loop in ("whole", "stepwise"):
+        sim = Simulation(scene, record_every=1)
+        with monkeypatch.context() as patch:
+            if loop == "whole":
+                patch.setattr(compiled.lockstep, "run_steps", refusing)
+                sim.step(1)
+                sim.step(400)
+            else:
+                _step_by_step(patch)
+                step, calls = sim._plant._compiled_step, []
+
+                def refused(tau, theta, theta_dot):
+                    calls.append(1)
+                    out = step(tau, theta, theta_dot)
+                    return (*out[:4], out[4] and len(calls) % 50 != 0)
+
+                sim._plant._compiled_step = refused
+                sim.step(401)
+        sims[loop] = sim
+    if batch.SHARE_FROM > 1:  # (shared spaces: a group of one is not in one)
+        assert sum(done) == 401, "every step in run_steps"
+    _assert_identical(sims["whole"], sims["stepwise"], "refused solves")
+
+
 # ------------------------------------------------------------------------ failures and guards
 def test_counts_of_zero_leave_a_simulation_untouched():
     scene = load_scene("jig_hand")
@@ -507,7 +757,9 @@ def test_a_simulation_past_a_guard_takes_the_step_alone(monkeypatch, choices):
         sim.set_target_offset([0.01 * i, 0.0, 0.0])
         other.set_target_offset([0.01 * i, 0.0, 0.0])
     monkeypatch.setattr(batch._Group, "_control", flaky)
-    batch.step_many(batched, [300, 300, 300])
+    with monkeypatch.context() as patch:
+        _step_by_step(patch)  # the flaky guard is the step-by-step loop's (_control); the real one below is
+        batch.step_many(batched, [300, 300, 300])  # both loops' (run_steps stops before such a step)
     assert len(stepped_alone) == 300 // 7 and set(stepped_alone) == {1}, "past the guard: Simulation.step(1)"
     monkeypatch.setattr(batch._Group, "_control", original)
     _alone(alone, [300, 300, 300])
@@ -582,6 +834,7 @@ def test_every_covered_group_lock_steps_from_one_and_none_without_the_compiled_s
     assert sizes == [1, 1, 2] and stepped_alone == []
     monkeypatch.setattr(compiled, "lockstep", None)
     assert batch.alone_reason(sims[0]) == "the lock-step is not compiled"
+    assert sims[0].path == "reference: the lock-step is not compiled", "Simulation.path says alone_reason's why"
     batch.step_many(sims, [20, 20])
     assert sizes == [1, 1, 2] and stepped_alone == [20, 20]
     for sim, other in zip(sims, others):

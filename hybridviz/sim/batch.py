@@ -69,14 +69,50 @@ def step_many(sims: Sequence[Simulation], counts: Sequence[int]) -> list[StepRec
         else:
             groups.append((key, [i]))
     for _, members in groups:
-        try:
-            group = _Group([sims[i] for i in members], [int(counts[i]) for i in members])
-        except ValueError:  # the compiled step refuses the group's dimensions: each takes its own step
-            for i in members:
-                results[i] = _step_one(sims[i], counts[i])
-            continue
+        group_sims, group_counts = [sims[i] for i in members], [int(counts[i]) for i in members]
+        group = _cached(group_sims, group_counts)
+        if group is None:
+            try:
+                group = _Group(group_sims, group_counts)
+            except ValueError:  # the compiled step refuses the group's dimensions: each takes its own step
+                for i in members:
+                    results[i] = _step_one(sims[i], counts[i])
+                continue
+            for sim in group_sims:
+                sim._group = group
         group.run(results, members)
     return results
+
+
+def _sources(sim: Simulation) -> tuple:
+    """What a simulation's part of a group is built from, compared by identity (:func:`_cached`): the
+    scene, mechanism, plant and controller (``reset`` replaces the last two), the controller's mode,
+    settings and essential directions (``set_mode``, ``set_settings``), its gains, limits, task and any
+    filters put in its place, and ``fast``. Its state (reference, force integral, offsets, steps) is
+    not here: a group loads it at the start of every call (``_Group.restart``)."""
+    c = sim._controller
+    return (sim.scene, sim.mechanism, sim._plant, c, c.mode, c.settings, c.E_p, c.E_f, c._I_minus_S,
+            c._waypoints, c._force, c.limits, c.kp, c.kd, c.kf, c.ki, c.dt, c.__dict__.get("filters"), sim.fast)
+
+
+def _cached(sims: list[Simulation], counts: list[int]) -> _Group | None:
+    """The group an earlier call built for exactly these simulations in this order of counts, restarted
+    for `counts`, or None where there is none or anything it was built from changed (:func:`_sources`).
+
+    Each simulation keeps the last group it stepped in (``Simulation._group``): one simulation's own, or
+    its class's, so a call builds no group (about 250-500 us: the constants, the Stepper and its
+    buffers) while nothing changed."""
+    order = sorted(range(len(sims)), key=lambda i: -counts[i])
+    group = getattr(sims[order[0]], "_group", None)
+    if group is None or len(group.sims) != len(sims) or group.cond_limit != control.FAST_COND_LIMIT:
+        return None
+    for j, i in enumerate(order):
+        sim = sims[i]
+        if group.sims[j] is not sim or sim._group is not group or not all(
+                a is b for a, b in zip(_sources(sim), group.sources[j])):
+            return None
+    group.restart(order, [counts[i] for i in order])
+    return group
 
 
 def _step_one(sim: Simulation, count: int) -> StepRecord | Exception:
@@ -187,6 +223,11 @@ class _Group:
     - the hold of the arbitrary directions: selected per simulation (``hold``).
 
     The square K is a per-choice special case: a mixed group uses the Gram form for all its members.
+
+    A group stays with its simulations for their next call (``Simulation._group``, :func:`_cached`): a
+    call of the same simulations in the same order of counts, nothing it was built from changed, only
+    restarts it (:meth:`restart`). Where every plant steps in its own space with the compiled step, a
+    call's steps run in one C loop (:meth:`_run_compiled`), else step by step (:meth:`_lockstep`).
     """
 
     def __init__(self, sims: list[Simulation], counts: list[int]):
@@ -194,6 +235,8 @@ class _Group:
         self.order = order
         self.sims = [sims[i] for i in order]
         self.counts = [counts[i] for i in order]
+        self.sources = [_sources(sim) for sim in self.sims]  # what _cached compares before reusing it
+        self.cond_limit = control.FAST_COND_LIMIT  # the compiled step's guard (_stepper_constants)
         rep = self.sims[0]
         c = rep._controller
         self.kin = kin = kinematics_of(rep.mechanism, c)
@@ -235,15 +278,9 @@ class _Group:
         self.raw_width = 2 * nr + k3 + 1  # theta, theta_dot, wrench, in_contact
         B = len(self.sims)
         self.rows = None  # (steps, B, width + 3), from run
-        self.alive = np.ones(B, dtype=bool)
-        self.failures: dict[int, Exception] = {}
-        self.start = [0] * B  # the first buffered row not yet flushed, per simulation
         self.state = {"theta_d": np.zeros((B, n)), "integral": np.zeros((B, k3)), "applied": np.zeros((B, 3)),
                       "offset": np.zeros((B, 3)), "x0": np.zeros((B, 3)), "first": np.zeros(B, dtype=bool),
                       "steps": np.zeros(B, dtype=np.int64)}
-        for i in range(B):
-            self._load(i)
-        self._views = (None,)
         # What the compiled step writes: the state after a step (committed where ok), torques, guards.
         self.new = {"theta_d": np.empty((B, n)), "integral": np.empty((B, k3)), "applied": np.empty((B, 3)),
                     "x0": np.empty((B, 3))}
@@ -253,6 +290,22 @@ class _Group:
         self.squared_errors = np.zeros((B, self.alpha))
         self._stepper = self._make_stepper()
         self._hosts, self._hosted, self._whole = [], [], None  # shared chipmunk spaces: _share_plants
+        self.restart(order, self.counts)
+
+    def restart(self, order: list[int], counts: list[int]) -> None:
+        """Start a call: `counts` (in the group's row order; `order` maps rows to the call's members),
+        every member alive, and each one's state loaded from its simulation (which may have changed
+        since the last call: a step alone, a new target offset)."""
+        self.order, self.counts = order, counts
+        B = len(self.sims)
+        self.alive = np.ones(B, dtype=bool)
+        self.failures: dict[int, Exception] = {}
+        self.start = [0] * B  # the first buffered row not yet flushed, per simulation
+        self.figures[:] = _NO_FIGURES
+        self.squared_errors[:] = 0.0
+        for i in range(B):
+            self._load(i)
+        self._views = (None,)
 
     def _essentials(self, c: Controller, controllers: list[Controller], choices: tuple) -> dict:
         """The attributes the members' choices of essential variables fix (``choices``, in row order;
@@ -397,22 +450,24 @@ class _Group:
         st["first"][i] = c._first
         st["steps"][i] = sim._steps
 
-    def _write_back(self, i: int) -> None:
+    def _write_back(self, i: int, stepped: bool = False) -> None:
+        """Simulation i's controller state back into its controller: the committed one, or with `stepped`
+        the one its last controller step computed (``new``: as ``Controller.update`` leaves it)."""
         c, st = self.sims[i]._controller, self.state
-        c._theta_d = st["theta_d"][i].tolist()
-        c._integral = st["integral"][i].tolist()
-        c._applied = st["applied"][i].tolist()
-        x0 = st["x0"][i]
+        new = self.new if stepped else st
+        c._theta_d = new["theta_d"][i].tolist()
+        c._integral = new["integral"][i].tolist()
+        c._applied = new["applied"][i].tolist()
+        x0 = new["x0"][i]
         c._x0 = None if np.isnan(x0[0]) else x0.tolist()
-        c._first = bool(st["first"][i])
+        c._first = False if stepped else bool(st["first"][i])
 
-    def _flush(self, ids: list[int], stop: int, last: bool) -> None:
+    def _flush(self, ids: list[int], stop: int) -> None:
         """Put the buffered rows start..stop-1 of simulations `ids` into their histories and their running
         figures (the compiled step's, which hold exactly those rows) into theirs, as Simulation.step keeps
-        them; the figures start again from zero.
-
-        last: this ends their counts, so each one's latest record is built as Simulation.step leaves it.
-        """
+        them; the figures start again from zero. Each one's latest record is its last row's, built, and
+        its history is marked as holding tuples to build (``_pending``): whatever follows (the end of its
+        count, a failure, a step alone past a guard), the simulation is as ``_step_alone`` leaves it."""
         n, k3, alpha, w, dt = self.n, self.k3, self.alpha, self.width, self.dt
         errors = w - n - alpha  # the first essential error column
         forces = self.E_f_all.shape[2]
@@ -447,16 +502,32 @@ class _Group:
             rows = self.rows[start:stop, i]
             records, every, T = sim._records, sim.record_every, stop - start
             kept = range((-sim._steps) % every, T, every)  # the rows whose step count is a multiple of every
-            for r in kept:
-                records.append(self._record_tuple(rows[r], own, errors))
+            if kept:
+                records.extend(self._record_tuples(rows[kept.start::every], own, errors))
             sim._steps += T
             sim._q = rows[-1, 1:1 + n].tolist()
-            if last:
-                if kept and kept[-1] == T - 1:
-                    record = records[-1] = _record_of(records[-1], sim._layout)
-                else:
-                    record = _record_of(self._record_tuple(rows[-1], own, errors), sim._layout)
-                sim._latest = record
+            if kept and kept[-1] == T - 1:
+                record = records[-1] = _record_of(records[-1], sim._layout)
+            else:
+                record = _record_of(self._record_tuple(rows[-1], own, errors), sim._layout)
+            sim._latest = record
+            if kept:
+                sim._pending = True
+
+    def _record_tuples(self, rows: np.ndarray, own: list[int] | None, errors: int) -> list[tuple]:
+        """:meth:`_record_tuple` of every row of `rows` (T, width + 3), the same numbers: one ``tolist`` of
+        the block rather than one a row (a 20 s run of every step: 20,000 rows)."""
+        w, alpha, dt, names = self.width, self.alpha, self.dt, self._names
+        block = rows[:, :w].tolist()
+        contact = (rows[:, w] > 0.5).tolist()
+        bits = rows[:, w + 1].tolist()
+        out = []
+        for values, touching, saturated in zip(block, contact, bits):
+            values[0] *= dt
+            if own is not None:
+                values = values[:errors] + [values[errors + a] for a in own] + values[errors + alpha:]
+            out.append((*values, touching, names(saturated) if saturated else ()))
+        return out
 
     def _record_tuple(self, row: np.ndarray, own: list[int] | None, errors: int) -> tuple:
         """A history's tuple from a buffered row: t (the step index times dt), the record's numbers with a
@@ -480,24 +551,77 @@ class _Group:
         """Step every simulation its count; put each one's last record (or exception) in results."""
         B = len(self.sims)
         b, done = B, 0
-        self.rows = np.empty((min(_CHUNK, self.counts[0]), B, self.width + 3))
-        self._stepper.bind_rows(self.rows)
+        steps = min(_CHUNK, self.counts[0])
+        if self.rows is None or len(self.rows) < steps:  # else the last call's (the Stepper holds it anyway)
+            self.rows = np.empty((steps, B, self.width + 3))
+            self._stepper.bind_rows(self.rows)
         self._share_plants()
+        capsules = self._compiled_plants()
         # A row past a guard is computed, then stepped alone.
         with np.errstate(all="ignore"), self._synced():
             while b:
                 s = done % _CHUNK
                 if s == 0 and done:
-                    self._flush([i for i in range(b) if self.alive[i]], _CHUNK, last=False)
+                    self._flush([i for i in range(b) if self.alive[i]], _CHUNK)
                     self.start[:b] = [0] * b
-                self._lockstep(b, s)
-                done += 1
+                taken = 0
+                if capsules is not None and not self.failures:  # as many steps as it can in one call
+                    taken = self._run_compiled(capsules, b, s, min(_CHUNK - s, self.counts[b - 1] - done))
+                if not taken:  # past a guard (or no whole-call loop): this step the general way
+                    self._lockstep(b, s)
+                    taken = 1
+                done += taken
                 finished = []
                 while b and self.counts[b - 1] <= done:
                     b -= 1
                     finished.append(b)
                 if finished:
-                    self._finish(finished, s + 1, results, members)
+                    self._finish(finished, s + taken, results, members)
+
+    # ------------------------------------------------------------------ the whole call in C
+    def _compiled_plants(self) -> tuple | None:
+        """The compiled plants of every row (``Plant._row_step``) where the whole call may run in one C
+        loop (``_lockstep.run_steps``), else None: no plant in a shared space, every plant's step the
+        compiled one (not replaced), the loop built."""
+        run = getattr(compiled.lockstep, "run_steps", None)
+        step = getattr(compiled.plant, "STEP_ROW", None)
+        if run is None or step is None or self._hosted:
+            return None
+        capsules = tuple(sim._plant._row_step() for sim in self.sims)
+        if any(c is None for c in capsules):
+            return None
+        if getattr(self, "_raw", None) is None:
+            B = len(self.sims)
+            self._raw, self._before = np.empty((B, self.raw_width)), np.empty((B, self.raw_width))
+            self._unsolved = np.zeros(B, dtype=bool)
+        return capsules
+
+    def _run_compiled(self, capsules: tuple, b: int, s: int, count: int) -> int:
+        """Up to `count` steps of simulations 0..b-1 from row s in one call (``_lockstep.run_steps``: each
+        step control, the plants' compiled steps, commit, the same numbers as :meth:`_lockstep`); return
+        how many it took (0: the first is past a guard). The plants' readings go in from their state and
+        come back into it; a refused inverse-dynamics solve is read by the reference, as in
+        ``Plant.step_values``."""
+        raw, nr, k3 = self._raw, self.nr, self.k3
+        plants = [sim._plant for sim in self.sims[:b]]
+        for i, p in enumerate(plants):
+            theta, theta_dot = p.read_state()
+            raw[i] = theta + theta_dot + p._wrench + [p.in_contact]
+        taken = compiled.lockstep.run_steps(self._stepper, capsules[:b], compiled.plant.STEP_ROW, raw,
+                                            self._before, self._unsolved, b, s, count)
+        if not taken:
+            return 0
+        for i in np.flatnonzero(self._unsolved[:b]).tolist():
+            before, after = self._before[i].tolist(), raw[i].tolist()
+            wrench = after[2 * nr:2 * nr + k3]
+            plants[i]._reference_wrenches(before[:nr], before[nr:2 * nr], after[nr:2 * nr], self.tau[i].tolist(),
+                                          wrench)
+            raw[i, 2 * nr:2 * nr + k3] = wrench
+        for p, row in zip(plants, raw[:b].tolist()):
+            p._state = (row[:nr], row[nr:2 * nr])
+            p._wrench = row[2 * nr:2 * nr + k3]
+            p.in_contact = row[-1] > 0.5
+        return taken
 
     # ------------------------------------------------------------------ shared chipmunk spaces
     def _share_plants(self) -> None:
@@ -596,12 +720,9 @@ class _Group:
         live = [i for i in ids if self.alive[i]]
         for i in live:
             self._write_back(i)
-        self._flush(live, stop, last=True)
+        self._flush(live, stop)
         for i in ids:
-            sim = self.sims[i]
-            if self.alive[i] and self.counts[i] > 1:
-                sim._pending = True
-            results[members[self.order[i]]] = sim._latest if self.alive[i] else self.failures[i]
+            results[members[self.order[i]]] = self.sims[i]._latest if self.alive[i] else self.failures[i]
 
     def _lockstep(self, b: int, s: int) -> None:
         """Control step s (row s of the buffer) of simulations 0..b-1, each plant its own step."""
@@ -633,7 +754,7 @@ class _Group:
             return
         for i in np.flatnonzero(~ok & alive):  # past a guard: this step alone
             self._write_back(i)
-            self._flush([i], s, last=False)
+            self._flush([i], s)
             try:
                 sims[i]._step_alone(1)
             except Exception as exc:  # noqa: BLE001
@@ -660,9 +781,12 @@ class _Group:
                 self._fail(i, s, exc)
 
     def _fail(self, i: int, s: int, exc: Exception) -> None:
-        """Take simulation i out of the lock-step at step s; its result is the exception."""
-        self._write_back(i)  # the state before the failing step
-        self._flush([i], s, last=False)
+        """Take simulation i out of the lock-step at step s, whose controller step ran and whose plant step
+        raised; its result is the exception. It is left as ``Simulation._step_alone`` leaves a plant that
+        raises: the steps before in its history and figures, the last of them its latest record, and the
+        controller's state of step s (``Controller.update`` ran before the plant's step)."""
+        self._write_back(i, stepped=True)
+        self._flush([i], s)
         self.alive[i] = False
         self.failures[i] = exc
         self.sims[i]._plant._leave_host()

@@ -504,6 +504,19 @@ class Plant:
                                     surfaces, normals, self.dt, _CHIPMUNK_STEP)
             self._compiled_step = partial(compiled.plant.step, self._compiled)
 
+    def _row_step(self):
+        """The compiled plant (``_plant.c``'s capsule) for the lock-step's whole-call loop
+        (``batch._Group._run_compiled``, which steps it through ``_plant.STEP_ROW`` and sets ``_state``,
+        ``_wrench`` and ``in_contact`` as :meth:`step_values` does), or None where :meth:`step_values` must
+        run: a plant in a shared space, without the compiled step, or whose step_values is replaced."""
+        if (self._host is not None or self._compiled_step is None or "step_values" in self.__dict__
+                or type(self).step_values is not Plant.step_values):
+            return None
+        if not self._checked:  # pymunk's checks of the bodies, once (as step_values)
+            self.space.step(0.0)
+            self._checked = True
+        return self._compiled
+
     def read_state(self) -> tuple[list, list]:
         """Return the robot joint angles and rates as lists (cached from the last lean step)."""
         if self._state is not None:
@@ -644,6 +657,7 @@ class Simulation:
         self._records: deque = deque(maxlen=self._history_len)
         self._latest: StepRecord | None = None
         self._pending = False  # whether the history may hold tuples not built yet
+        self._group = None  # the lock-step group of its last call, kept for the next (batch._cached)
         self._acc = {"sq_err": 0.0, "sq_err_axes": [], "n": 0,
                      "sq_force": 0.0, "max_force": 0.0, "max_rel": 0.0, "n_force": 0,
                      "no_contact": 0, "violation": 0.0, "saturated": 0, "lost_at": None}
@@ -794,25 +808,13 @@ class Simulation:
             return self._step_alone(n)
         record = batch.step_many([self], [n])[0]  # it steps what it does not cover alone (alone_reason)
         if isinstance(record, Exception):
-            self._after_failed_lockstep()
             raise record
         if not all(map(math.isfinite, self._q)):
             raise SimulationDivergedError(_diverged(self.t, "the joint state is no longer finite"))
         return record
 
-    def _after_failed_lockstep(self) -> None:
-        """Leave the history as the reference loop leaves it after a failed step: the steps the lock-step
-        kept before the failure may be flat tuples (built on demand) newer than ``_latest``, which is
-        then the newest of them (with ``record_every`` > 1, the newest kept rather than the newest run)."""
-        self._pending = True
-        built = self._build_records()
-        if built and (self._latest is None or built[-1].t > self._latest.t):
-            self._latest = built[-1]
-
     def _lockstep_reason(self) -> str | None:
         """Why :meth:`step` takes the reference loop, in a few words, or None (the lock-step covers it)."""
-        if compiled.lockstep is None:
-            return "the compiled loops are not built"
         return batch.alone_reason(self)
 
     @property

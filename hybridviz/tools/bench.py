@@ -323,18 +323,21 @@ def _control_loop(scene_id: str, naive: bool):
 
 def _frame_parts(sim, calls: int, steps: int) -> tuple[dict, dict, dict]:
     """Time `calls` calls of ``sim.step(steps)`` (a worker's frame), per control step: the whole, the
-    plant's own step (``Plant.step_values``, timed where the step calls it) and the rest (the controller,
-    the lock-step's readings and records), each a median and p95 over the calls.
+    plant's own step and the rest (the controller, the lock-step's readings and records), each a median
+    and p95 over the calls.
 
     CPU time (``time.process_time_ns``, as the class figure), so the machine's other load does not count:
-    on a shared host the wall time of a call is mostly waiting for the core. On whichever path `sim`
-    runs (the lock-step's C call, or the reference loop); `sim` starts from t = 0, and again once its
-    task is done.
+    on a shared host the wall time of a call is mostly waiting for the core. The whole is timed on the
+    path `sim` runs (the lock-step's whole call in one C loop, or the reference loop). The plant's own
+    step cannot be timed inside that loop: it is timed in calls interleaved with those, where
+    ``Plant.step_values`` is timed where the step calls it (a timed plant takes the step-by-step loop,
+    the same compiled plant step), and the rest is the whole less it. `sim` starts from t = 0, and again
+    once its task is done.
     """
     scene = sim.scene
     end = scene.task.duration + scene.task.settle
     clock = time.process_time_ns
-    t_whole, t_control, t_plant = [], [], []
+    t_whole, t_plant = [], []
     spent = [0]
     sim.reset()
     try:
@@ -347,21 +350,21 @@ def _frame_parts(sim, calls: int, steps: int) -> tuple[dict, dict, dict]:
                 step_values(*args)
                 spent[0] += clock() - t0
 
-            plant.step_values = timed  # on this instance only: what the step calls is timed
-            try:
-                while len(t_whole) < calls and sim.t + steps * sim.dt <= end:
+            while len(t_whole) < calls and sim.t + 2 * steps * sim.dt <= end:
+                t0 = clock()
+                sim.step(steps)
+                t_whole.append((clock() - t0) / steps)
+                plant.step_values = timed  # on this instance only: what the step calls is timed
+                try:
                     spent[0] = 0
-                    t0 = clock()
                     sim.step(steps)
-                    whole = clock() - t0
-                    t_whole.append(whole / steps)
                     t_plant.append(spent[0] / steps)
-                    t_control.append((whole - spent[0]) / steps)
-            finally:
-                del plant.step_values
+                finally:
+                    del plant.step_values
             sim.reset()
     finally:
         sim.reset()
+    t_control = [whole - own for whole, own in zip(t_whole, t_plant)]
     return _stats(t_whole), _stats(t_control), _stats(t_plant)
 
 
@@ -371,8 +374,9 @@ def bench_control(scene_id: str, repetitions: int) -> dict:
     ``control_step``: one ``Simulation.step(1)`` (sensors, kinematics, filters, control law, pymunk
     step, records) on the path it takes (``control_path``: "lock-step, compiled" or "reference: <why>").
     ``frame_step``: the CPU time per control step of ``Simulation.step(FRAME_STEPS)`` calls, as the app
-    steps a tab each frame, and its two parts ``plant_step`` (the plant's own ``Plant.step_values``, timed inside
-    the step) and ``controller_step`` (the rest: the controller, its readings and the records).
+    steps a tab each frame, and its two parts ``plant_step`` (the plant's own ``Plant.step_values``, timed in
+    interleaved calls: :func:`_frame_parts`) and ``controller_step`` (the rest: the controller, its readings
+    and the records).
     ``control_loop``: the reference controller's loop with the plant, product against the naive filters,
     interleaved. The real-time factor is dt over the median (and p95) frame step.
     """
