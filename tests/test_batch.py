@@ -538,9 +538,7 @@ def test_a_cached_group_follows_what_changed_between_calls(change, monkeypatch):
         batch.step_many(sims, counts)
         _alone(reference, counts)
     _assert_as_reference(sims, reference, f"a class after {change}")
-    apply(sims[0])
-    apply(reference[0])
-    sims[0].step(25)  # its own group, then again after the change
+    sims[0].step(25)  # its own group, then that group again after the change
     reference[0].step(25)
     apply(sims[0])
     apply(reference[0])
