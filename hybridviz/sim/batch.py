@@ -515,19 +515,19 @@ class _Group:
                 sim._pending = True
 
     def _record_tuples(self, rows: np.ndarray, own: list[int] | None, errors: int) -> list[tuple]:
-        """:meth:`_record_tuple` of every row of `rows` (T, width + 3), the same numbers: one ``tolist`` of
-        the block rather than one a row (a 20 s run of every step: 20,000 rows)."""
-        w, alpha, dt, names = self.width, self.alpha, self.dt, self._names
-        block = rows[:, :w].tolist()
-        contact = (rows[:, w] > 0.5).tolist()
-        bits = rows[:, w + 1].tolist()
-        out = []
-        for values, touching, saturated in zip(block, contact, bits):
-            values[0] *= dt
-            if own is not None:
-                values = values[:errors] + [values[errors + a] for a in own] + values[errors + alpha:]
-            out.append((*values, touching, names(saturated) if saturated else ()))
-        return out
+        """:meth:`_record_tuple` of every row of `rows` (T, width + 3), the same numbers: t scaled, a
+        simulation's own error columns picked and the block turned into floats once, not a row at a time
+        (a 20 s run of every step is 20,000 rows)."""
+        w, alpha, names = self.width, self.alpha, self._names
+        columns = (slice(0, w) if own is None else
+                   [*range(errors), *(errors + a for a in own), *range(errors + alpha, w)])
+        block = rows[:, columns]  # a copy (rows[:, :w] copied below)
+        if own is None:
+            block = block.copy()
+        block[:, 0] *= self.dt
+        contact, bits = (rows[:, w] > 0.5).tolist(), rows[:, w + 1].tolist()
+        return [(*values, touching, names(saturated) if saturated else ())
+                for values, touching, saturated in zip(block.tolist(), contact, bits)]
 
     def _record_tuple(self, row: np.ndarray, own: list[int] | None, errors: int) -> tuple:
         """A history's tuple from a buffered row: t (the step index times dt), the record's numbers with a
