@@ -489,17 +489,25 @@ def test_a_simulation_and_a_class_reuse_their_group_while_nothing_changed(monkey
         one.step(count)
         one_ref.step(count)
     assert sizes == [1], "one group for a simulation stepped alone call after call"
-    calls = ([33, 33, 33], [33, 33, 33], [20, 33, 20], [20, 33, 20], [33, 33, 33], [300, 300, 300])
+    calls = ([33, 33, 33], [33, 33, 33], [20, 33, 20], [32, 33, 34], [33, 33, 33], [300, 300, 300])
     for counts in calls:
         batch.step_many(klass, counts)
         _alone(klass_ref, counts)
-    assert sizes == [1, 3, 3, 3], "a class reuses its group; another order of counts builds one"
+    assert sizes == [1, 3], "a class of one choice reuses its group, whatever the order of its counts"
     klass[0].step(5)  # by itself: its own group, so the class's next call builds the class's again
     klass_ref[0].step(5)
     batch.step_many(klass, [33, 33, 33])
     _alone(klass_ref, [33, 33, 33])
-    assert sizes == [1, 3, 3, 3, 1, 3]
+    assert sizes == [1, 3, 1, 3]
     _assert_as_reference([one, *klass], [one_ref, *klass_ref], "reused groups")
+    mixed = [Simulation(scene, settings=_settings(scene, c)) for c in (None, (("y",), None), (("x",), None))]
+    mixed_ref = [Simulation(scene, settings=_settings(scene, c), fast=False)
+                 for c in (None, (("y",), None), (("x",), None))]
+    for counts in ([33, 33, 33], [33, 33, 33], [20, 33, 20], [20, 33, 20], [34, 33, 32]):
+        batch.step_many(mixed, counts)
+        _alone(mixed_ref, counts)
+    assert sizes == [1, 3, 1, 3, 3, 3, 3], "a mixed group is reused in its own order of counts only"
+    _assert_as_reference(mixed, mixed_ref, "a reused mixed group")
 
 
 @pytest.mark.parametrize("change", ["reset", "set_mode", "set_settings", "set_target_offset", "fast",

@@ -96,21 +96,29 @@ def _sources(sim: Simulation) -> tuple:
 
 
 def _cached(sims: list[Simulation], counts: list[int]) -> _Group | None:
-    """The group an earlier call built for exactly these simulations in this order of counts, restarted
-    for `counts`, or None where there is none or anything it was built from changed (:func:`_sources`).
+    """The group an earlier call built for exactly these simulations, restarted for `counts`, or None
+    where there is none or anything it was built from changed (:func:`_sources`).
 
     Each simulation keeps the last group it stepped in (``Simulation._group``): one simulation's own, or
     its class's, so a call builds no group (about 250-500 us: the constants, the Stepper and its
-    buffers) while nothing changed."""
+    buffers) while nothing changed. The group's rows go in the order of the call's counts (those still
+    stepping are a prefix): a group of one choice of essential variables takes them in any order (its
+    rows differ only in the state each call loads), a mixed group (per-row arrays) in its own only."""
     order = sorted(range(len(sims)), key=lambda i: -counts[i])
     group = getattr(sims[order[0]], "_group", None)
     if group is None or len(group.sims) != len(sims) or group.cond_limit != control.FAST_COND_LIMIT:
         return None
-    for j, i in enumerate(order):
+    row = {id(sim): j for j, sim in enumerate(group.sims)}
+    rows = [row.get(id(sims[i]), -1) for i in order]
+    if rows != list(range(len(sims))) and (group.mixed or sorted(rows) != list(range(len(sims)))):
+        return None
+    for j, i in zip(rows, order):
         sim = sims[i]
         if group.sims[j] is not sim or sim._group is not group or not all(
                 a is b for a, b in zip(_sources(sim), group.sources[j])):
             return None
+    if rows != list(range(len(sims))):  # one choice: the rows take the call's order
+        group.sims, group.sources = [group.sims[j] for j in rows], [group.sources[j] for j in rows]
     group.restart(order, [counts[i] for i in order])
     return group
 
