@@ -794,9 +794,10 @@ class Simulation:
     def step(self, n: int = 1) -> StepRecord:
         """Advance n control steps (each one plant step of dt) and return the last record.
 
-        The steps run on the lock-step (:func:`hybridviz.sim.batch.step_many` of this simulation alone,
-        its compiled loops) where it covers the simulation (:attr:`path` says which), else on the
-        reference loop (``Controller.update``, the paper's equations): the same run to rounding.
+        The steps run on the lock-step (:func:`hybridviz.sim.batch.step_many` of this simulation alone:
+        its group kept from the last call, the call's steps in one C loop) where it covers the simulation
+        (:attr:`path` says which), else on the reference loop (``Controller.update``, the paper's
+        equations): the same run to rounding.
 
         Raises SimulationDivergedError (a HybridvizError) when the run has blown up: the joint state
         is no longer finite, or a decomposition failed on it. The simulation then stays where it
