@@ -697,34 +697,6 @@ def test_a_refused_solve_in_the_whole_call_loop_is_read_as_the_step_by_step_loop
     _assert_identical(sims["whole"], sims["stepwise"], "refused solves")
 
 
-def test_the_plants_of_each_count_share_a_space_of_their_own(monkeypatch):
-    """A worker's tabs are due 32 to 34 steps a frame: the plants of each count (two or more of it) step in
-    a shared space of their own, not only the largest count's, and every run is its own alone."""
-    monkeypatch.setattr(batch, "SHARE_FROM", 2)
-    scene = load_scene("jig_hand")
-    sims, alone = [Simulation(scene) for _ in range(6)], [Simulation(scene) for _ in range(6)]
-    for k, (sim, other) in enumerate(zip(sims, alone)):
-        sim.set_target_offset([0.0005 * k, 0.0, 0.0])
-        other.set_target_offset([0.0005 * k, 0.0, 0.0])
-    hosted = []
-    run = batch._Group.run
-
-    def recorded(self, results, members):
-        run(self, results, members)
-        if len(self.sims) == len(sims):  # (not the ones stepped alone)
-            hosted.append(sorted(sorted(self.counts[i] for i in rows.tolist()) for _, rows in self._hosted))
-
-    monkeypatch.setattr(batch._Group, "run", recorded)
-    for counts in ([33, 34, 33, 34, 32, 34], [34, 33, 33, 32, 34, 33], [33] * 6):
-        batch.step_many(sims, counts)
-        _alone(alone, counts)
-    assert hosted == [[[33, 33], [34, 34, 34]], [[33, 33, 33], [34, 34]], [[33] * 6]]
-    for i, (sim, other) in enumerate(zip(sims, alone)):
-        _assert_same_runs(sim.records, other.records, f"simulation {i} in a space of its count")
-        _assert_same_summaries(sim.summary(), other.summary())
-        _assert_same_state(sim, other, f"simulation {i} in a space of its count")
-
-
 # ------------------------------------------------------------------------ failures and guards
 def test_counts_of_zero_leave_a_simulation_untouched():
     scene = load_scene("jig_hand")

@@ -633,29 +633,20 @@ class _Group:
 
     # ------------------------------------------------------------------ shared chipmunk spaces
     def _share_plants(self) -> None:
-        """Put the plants that can share one space into shared spaces (up to CAPACITY each), those of
-        equal counts together (a space steps all its members every step: each of its members' counts
-        ends on the same step, so it stops as a whole), reusing the spaces they are already in; the
-        others (fewer than SHARE_FROM of a count) step in their own.
-
-        (With only the largest count's plants shared, a worker's class, whose tabs are due 32 to 34
-        steps a frame, stepped two thirds of its plants in their own spaces, moving them in and out
-        every frame: 38-40 us a simulation-step against 14-15 at equal counts.)"""
+        """Put the plants that step the whole run (the group's largest count) and can share one space
+        into shared spaces (up to CAPACITY each), reusing the spaces they are already in; the others
+        step in their own."""
         self._hosts: list = []
         self._hosted: list[tuple] = []  # (shared space, the group rows of its members)
         self._loose = list(range(len(self.sims)))  # rows whose plants step in their own spaces
         self._whole = None  # the shared space that holds every row in order, if one does
         plants = [sim._plant for sim in self.sims]
-        tiers: dict[int, list[int]] = {}  # count -> rows, largest first (the rows' order)
-        for i, p in enumerate(plants):
-            if shared_space.can_share(p):
-                tiers.setdefault(self.counts[i], []).append(i)
-        chunks = [rows[start:start + shared_space.CAPACITY] for rows in tiers.values() if len(rows) >= SHARE_FROM
-                  for start in range(0, len(rows), shared_space.CAPACITY)]
-        if not chunks:
+        rows = [i for i, p in enumerate(plants)
+                if self.counts[i] == self.counts[0] and shared_space.can_share(p)]
+        if len(rows) < SHARE_FROM:
             return
-        for rows in chunks:
-            chunk = [plants[i] for i in rows]
+        for start in range(0, len(rows), shared_space.CAPACITY):
+            chunk = [plants[i] for i in rows[start:start + shared_space.CAPACITY]]
             host = chunk[0]._host
             if (host is not None and host not in self._hosts and len(host.plants) == len(chunk)
                     and all(a is b for a, b in zip(chunk, host.plants))):  # as the last frame left them
@@ -700,8 +691,7 @@ class _Group:
         raw = np.empty((b, self.raw_width))
         states = [None] * b
         for host, rows in self._hosted:
-            if rows[0] < b:  # (a space's rows are of one count: all of them step, or none)
-                raw[rows] = host.raw
+            raw[rows] = host.raw
         for i in self._loose:
             if i >= b:
                 break
@@ -718,17 +708,14 @@ class _Group:
         return self.state["theta_d"][0, :self.nr].tolist() + [0.0] * (self.nr + self.k3) + [True]
 
     def _step_shared(self, plants: list, tau: np.ndarray, ok: np.ndarray, s: int) -> None:
-        """Step the shared spaces' members still stepping (rows 0..len(ok) - 1; a space's rows are of one
-        count); one whose row is not ok leaves its space first (it steps alone, or not at all)."""
-        b = len(ok)
-        left = [i for _, rows in self._hosted if rows[0] < b for i in rows[~ok[rows]].tolist()]
+        """Step the shared spaces' members; one whose row is not ok leaves its space first (it steps
+        alone, or not at all)."""
+        left = [i for _, rows in self._hosted for i in rows[~ok[rows]].tolist()]
         for i in left:
             plants[i]._leave_host()
         if left:
             self._index_shared()
         for host, rows in self._hosted:
-            if rows[0] >= b:
-                continue
             try:
                 host.step(tau if host is self._whole else tau[rows])
             except Exception as exc:  # noqa: BLE001 - these fail, the others go on
