@@ -38,7 +38,7 @@ MAX_COORDINATE = 100.0  # |x|, |y| of any point, base or size [m]
 MAX_LENGTH = 100.0  # link, surface, hole [m]
 MIN_LENGTH = 1e-3  # a link [m]
 MAX_MASS = 1e4  # [kg]
-MAX_INERTIA = 1e6  # [kg m^2]
+MAX_INERTIA = 1e8  # [kg m^2] at least MAX_MASS * MAX_LENGTH^2 / 12, the default of a link at both bounds
 MAX_FORCE = 1e5  # contact forces, torque limits [N, N m]
 MAX_ANGLE = 2 * math.pi  # joint angles and frame angles [rad]: a value in degrees is refused
 MAX_SPEED = 10.0  # a surface's velocity [m/s]
@@ -381,6 +381,8 @@ def _essential(f: Fields, key: str, directions: dict[str, tuple[float, ...]], wh
     for name in names:
         if name not in directions:
             raise FieldError(field_name, f"unknown {what} {name!r}: expected names from {', '.join(directions)}")
+        if name in names[:len(chosen)]:
+            raise FieldError(field_name, f"{name!r} is listed twice; list each essential direction once")
         chosen.append(directions[name])
         if linalg.rank(np.array(chosen).T) < len(chosen):
             raise FieldError(field_name, f"the essential directions are linearly dependent: {name!r} is a "
