@@ -599,7 +599,9 @@ def test_a_member_failing_mid_group_is_left_as_its_steps_alone_leave_it(at, ever
 # ----------------------------------------------------------------- the whole call in one C loop
 WHOLE_CALL_CASES = [("jig_hand", "west_asada"), ("jig_hand", "no_force"), ("peg_in_hole", "west_asada"),
                     ("two_robot_grasp", "west_asada"), ("tests/scenes/arm4_jig.toml", "west_asada"),
-                    ("tests/scenes/arm4_hole.toml", "west_asada"), ("tests/scenes/two_robots_3_2.toml", "west_asada")]
+                    ("tests/scenes/arm4_hole.toml", "west_asada"), ("tests/scenes/two_robots_3_2.toml", "west_asada"),
+                    ("tests/scenes/audit_arm7.toml", "west_asada"), ("tests/scenes/audit_three_contacts.toml", "west_asada"),
+                    ("tests/scenes/audit_grasp_surface.toml", "west_asada")]
 
 
 def _step_by_step(monkeypatch) -> None:
