@@ -134,11 +134,13 @@ def test_unknown_mode_is_refused_and_the_run_goes_on():
 def test_torque_limit_hits_are_reported():
     scene = load_scene("jig_hand")
     robot = scene.robots[0]
-    weak = dataclasses.replace(robot, links=tuple(dataclasses.replace(l, torque_limit=3.0) for l in robot.links))
+    # 4.5 N m: above the elbow's 3.93 N m of the arm's own weight at the start (a scene that cannot hold it
+    # is refused at load), below what pressing the foot down takes
+    weak = dataclasses.replace(robot, links=tuple(dataclasses.replace(l, torque_limit=4.5) for l in robot.links))
     sim = Simulation(dataclasses.replace(scene, robots=(weak,)))
     record = sim.step(50)
     assert record.torque_saturated and any("torque limit" in w for w in record.warnings)
-    assert np.all(np.abs(record.tau) <= 3.0 + 1e-12)
+    assert np.all(np.abs(record.tau) <= 4.5 + 1e-12)
     assert sim.summary()["torque_limit_hits"] > 0
 
 
