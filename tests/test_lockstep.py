@@ -5,12 +5,16 @@ on some rows, torques past the joints' limits), every mode and form the compiled
 the Gram form with the loose hold, mixed choices with padding, a constant force filter from the map or
 per simulation, eq. (30) otherwise, p_ap, selection), against each member's
 ``Controller._update_reference`` (Pinocchio kinematics, SVD filters): the new state, the torques and the
-step's row. The guards against their bounds computed here with numpy, including matrices made singular,
-nearly so, numerically singular and not finite; wrong buffers refused with their names. Whole runs
+step's row; and the general forms (J_t^+ from the joints that move a 2-joint arm's end effector, a moving
+feature's drift and feedforward, W at each step of a passive robot joint). The guards against their
+bounds computed here with numpy, including matrices made singular, nearly so, numerically singular and
+not finite; wrong buffers refused with their names. Whole runs
 against the reference: tests/test_batch.py and tests/test_fast_path.py.
 """
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,6 +25,7 @@ from hybridviz.sim import batch, compiled, control
 from hybridviz.sim.plant import Simulation
 
 REL = 1e-9
+SCENES = str(Path(__file__).parent / "scenes")
 
 
 @pytest.fixture(autouse=True)
@@ -107,12 +112,34 @@ CASES = [  # scene, choices (None: the scene's), mode, the forms the group must 
      {"mixed", "eq. (30)"}),
     ("two_robot_grasp", [(None, ()), (("phi",), ())], "west_asada", {"mixed", "force per simulation"}),
     ("two_robot_grasp", [None], "p_ap", {"p_ap", "eq. (30)"}),
+    # Fewer joints than task coordinates (J_t of rank 2): J_t^+ by the joints that move the end effector.
+    (f"{SCENES}/arm2_surface.toml", [None], "west_asada", {"columns", "square"}),
+    (f"{SCENES}/arm2_surface.toml", [None], "p_ap", {"columns", "p_ap"}),
+    (f"{SCENES}/arm2_surface.toml", [None, (None, ())], "selection", {"columns", "selection", "mixed"}),
+    (f"{SCENES}/two_link_arm_holds_bar.toml", [(("x",), None)], "west_asada", {"columns", "gram", "hold"}),
+    (f"{SCENES}/two_link_arm_holds_bar.toml", [None, (("y",), None)], "no_force", {"columns", "mixed", "hold"}),
+    # A moving feature: the slides and the residual drift with t, the feedforward filtered.
+    (f"{SCENES}/rising_table.toml", [None], "west_asada", {"moving", "feedforward", "square"}),
+    (f"{SCENES}/rising_table.toml", [(("y",), None)], "west_asada", {"moving", "feedforward", "gram", "hold"}),
+    (f"{SCENES}/rising_table.toml", [None, (("x",), ()), (("y",), None)], "west_asada", {"moving", "mixed", "hold"}),
+    (f"{SCENES}/rising_table.toml", [None], "p_ap", {"moving", "feedforward", "p_ap"}),
+    (f"{SCENES}/rising_table.toml", [None], "selection", {"moving", "feedforward", "selection"}),
+    (f"{SCENES}/moving_hole_arm3.toml", [None], "west_asada", {"moving", "feedforward"}),  # the hole's own axis
+    (f"{SCENES}/moving_hole_arm3.toml", [None], "p_ap", {"moving", "feedforward", "p_ap"}),
+    # A passive robot joint: W (wrenches that load no passive joint) at each step's configuration.
+    (f"{SCENES}/arm4_passive_wrist_peg.toml", [None], "west_asada", {"W per step", "eq. (30)"}),
+    (f"{SCENES}/arm4_passive_wrist_peg.toml", [None, ((), ()), ((), ("mz",))], "west_asada",
+     {"W per step", "mixed", "eq. (30)"}),
+    (f"{SCENES}/arm4_passive_wrist_peg.toml", [None], "p_ap", {"W per step", "p_ap"}),
+    (f"{SCENES}/arm4_passive_wrist_peg.toml", [None], "selection", {"selection"}),
+    (f"{SCENES}/arm4_passive_wrist_peg.toml", [None], "no_force", {"no force"}),
 ]
 
 
 def _forms(group: batch._Group) -> set[str]:
     arrays, B, n, nr, k3, u, *ints = group._stepper_arguments()
     force, hold_mode, _width, motion = ints[18:22]
+    ntc, moving, feed, npas = ints[25:29]
     forms = {{0: "no force", 1: "force in the map", 2: "force per simulation", 3: "eq. (30)", 4: "selection"}[force],
              {0: "closed", 1: "p_ap", 2: "selection"}[motion]}
     if motion == 0:
@@ -121,6 +148,9 @@ def _forms(group: batch._Group) -> set[str]:
         forms.add("mixed")
     if hold_mode:
         forms.add("hold")
+    for name, on in (("columns", ntc), ("moving", moving), ("feedforward", feed), ("W per step", npas and force == 3)):
+        if on:
+            forms.add(name)
     return forms
 
 
@@ -369,3 +399,34 @@ def test_readings_as_a_list_or_a_buffer_step_alike():
     assert np.array_equal(group.rows, rows) and np.array_equal(group.tau, tau)
     group._control([*raw[0].tolist()], 1, 0)  # a prefix of the group: the rows still stepping
     assert np.array_equal(group.rows[0, 0], rows[0, 0])
+
+
+@pytest.mark.parametrize("what, scene_name, mode", [
+    ("J_t's columns' form", f"{SCENES}/arm2_surface.toml", "p_ap"),
+    ("J_t's columns' form in the loose hold", f"{SCENES}/two_link_arm_holds_bar.toml", "west_asada"),
+    ("W at each step", f"{SCENES}/arm4_passive_wrist_peg.toml", "west_asada")])
+def test_the_general_forms_refuse_a_singular_matrix(what, scene_name, mode):
+    """The inverses the general forms add are guarded as the others: the two joints that move a 2-joint
+    arm's end effector given equal columns of J_t (its S^T S singular), or a passive wrist's column of J_c
+    made a multiple of the hole's slide (its Householder R singular): not ok; the map's own output ok."""
+    choices = [(("x",), None)] if "hold" in what else [None]
+    sims = _sims(scene_name, choices, mode, size=1)
+    group = batch._Group(sims, [1])
+    n, nr, k3 = group.n, group.nr, group.k3
+    theta = np.array(sims[0]._plant.read_state()[0])
+    raw = np.concatenate((theta, np.zeros(nr + k3), [1.0]))[None]
+    base = (group.kin.features(theta[None]) @ group.L + group.b)[0]
+    assert _step(_crafted(batch._Group(sims, [1]), base.copy()), raw), "the map's own output passes"
+    out = base.copy()
+    if "W" in what:
+        assert sorted(group.passive_cols[0].tolist()) == [nr - 1, n - 1]  # the wrist and the hole's slide
+        a0 = group.slice_A.start
+        for r in range(k3):
+            out[a0 + r * n + nr - 1] = 2.0 * out[a0 + r * n + n - 1]
+    else:
+        columns = group.kin.task_columns
+        assert len(columns) == 2 < nr or len(columns) == nr == 2, columns
+        t0 = group.kin._slices[1].start
+        for i in range(3):
+            out[t0 + i * n + columns[1]] = out[t0 + i * n + columns[0]]
+    assert not _step(_crafted(batch._Group(sims, [1]), out), raw), what
