@@ -601,7 +601,9 @@ WHOLE_CALL_CASES = [("jig_hand", "west_asada"), ("jig_hand", "no_force"), ("peg_
                     ("two_robot_grasp", "west_asada"), ("tests/scenes/arm4_jig.toml", "west_asada"),
                     ("tests/scenes/arm4_hole.toml", "west_asada"), ("tests/scenes/two_robots_3_2.toml", "west_asada"),
                     ("tests/scenes/audit_arm7.toml", "west_asada"), ("tests/scenes/audit_three_contacts.toml", "west_asada"),
-                    ("tests/scenes/audit_grasp_surface.toml", "west_asada")]
+                    ("tests/scenes/audit_grasp_surface.toml", "west_asada"), ("tests/scenes/rising_table.toml", "west_asada"),
+                    ("tests/scenes/audit_moving_hole.toml", "west_asada"), ("tests/scenes/arm2_surface.toml", "west_asada"),
+                    ("tests/scenes/two_arms7_two_tables.toml", "west_asada"), ("tests/scenes/friction_table.toml", "west_asada")]
 
 
 def _step_by_step(monkeypatch) -> None:
