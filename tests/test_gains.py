@@ -213,6 +213,7 @@ def test_a_run_that_degrades_is_noted_before_it_and_does_degrade(scene_id, top, 
     assert all("\n" not in n for n in notes)
     summary = _run(scene)
     assert not _holds(summary), summary
+    assert summary["notes"][:len(notes)] == list(notes), "the run's summary says it too (simulate prints it)"
 
 
 @pytest.mark.parametrize("name, says", [("audit_arm7", "control.kp = 980 tracks it"),

@@ -33,7 +33,6 @@ from hybridviz.sim.records import _CONTACT_LOST, StepRecord, _flat_of, _record_l
 FOOT_RADIUS = 0.005  # radius of the contact circle at the jig hand's foot [m]
 SLIDER_MASS_RATIO = 0.02  # hole slider mass as a share of the peg link's mass
 COLLISION_SLOP = 1e-4  # [m]
-ITERATIONS_PER_CONTACT = 30  # the solver's default iterations, per contact (a scene's control.iterations wins)
 _ATTACHMENT_BOX = 0.01  # attachments are small boxes in the Pinocchio model [m]
 
 
@@ -60,8 +59,9 @@ class Plant:
         space.gravity = scene.gravity
         # Chipmunk's iterative solver: a contact loop takes about 30 iterations to read its forces to a
         # per mille; two on one chain (a braced arm holding a peg) need about twice that (at 30 their
-        # readings were noisy enough to drive the force loop unstable), so 30 a contact by default.
-        space.iterations = int(scene.control.get("iterations", ITERATIONS_PER_CONTACT * max(1, len(scene.contacts))))
+        # readings were noisy enough to drive the force loop unstable), so 30 a contact by default
+        # (hybridviz.gains.ITERATIONS_PER_CONTACT; a scene's control.iterations wins).
+        space.iterations = mechanism.gains["iterations"]
         space.collision_slop = COLLISION_SLOP
         self.space = space
         self._host = None  # the shared space this plant steps in (hybridviz.sim.shared_space), if any
@@ -930,9 +930,10 @@ class Simulation:
 
     def _notes(self) -> list[str]:
         """Plain-words notes on the run, in the paper's terms: where it is outside the paper's model,
-        why a mode cannot do the task, and when the contact was lost."""
+        why a mode cannot do the task, what the scene's dt and gains degrade (``Mechanism.gain_notes``) and
+        when the contact was lost."""
         acc, scene, controller = self._acc, self.scene, self._controller
-        notes = []
+        notes = list(self.mechanism.gain_notes)
         series = None
         for ci, contact in enumerate(scene.contacts):
             feature = scene.feature(contact.feature) if contact.feature else None
