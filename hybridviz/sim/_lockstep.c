@@ -125,6 +125,32 @@ static double norm1(const double *M, int k)
 }
 
 /* Release the buffers an entry point took; return None, or NULL where it failed (the error set). */
+/* y[i] = sum_j M[i rs + j cs] x[j] for i < rows, j < cols, summed in j's order: a matrix times a vector,
+   or its transpose (rs = 1, cs = the row length), or a block of rows or columns of one. */
+static inline void mat_vec(const double *M, int rows, int cols, int rs, int cs, const double *x, double *y)
+{
+    for (int i = 0; i < rows; i++) {
+        double t = 0.0;
+        for (int j = 0; j < cols; j++)
+            t += M[i * rs + j * cs] * x[j];
+        y[i] = t;
+    }
+}
+
+/* C[a cb + c] = sum_i X[a xr + i xc] Y[i yr + c yc] for a < ra, c < cb, i < inner, summed in i's order:
+   a product of two matrices, either of them transposed by its strides. */
+static inline void mat_mat(const double *X, int xr, int xc, const double *Y, int yr, int yc, int ra, int inner,
+                           int cb, double *C)
+{
+    for (int a = 0; a < ra; a++)
+        for (int c = 0; c < cb; c++) {
+            double t = 0.0;
+            for (int i = 0; i < inner; i++)
+                t += X[a * xr + i * xc] * Y[i * yr + c * yc];
+            C[a * cb + c] = t;
+        }
+}
+
 static PyObject *release(Py_buffer **all, size_t count, int failed)
 {
     for (size_t i = 0; i < count; i++)
@@ -152,6 +178,7 @@ typedef struct {
 } Motion;
 
 static int jt_pinv(const double *Jt, int n, const long long *tc, int ntc, double limit, double *Jp);
+static void gram(const double *X, int r, int n, double *G);
 
 /* The motion loop of eq. (29) for one simulation (west_asada, no_force): theta_new (n), tau (nr); returns ok.
    o: its row of the affine map's output; keep: its own rows of A (k3 + u) or NULL (one choice);
@@ -243,59 +270,29 @@ static int motion_one(const Motion *p, const double *o, const double *keep, cons
         ff[j] = 0.0;
     if (y_c) { /* the constraint's feedforward with no essential part: y_c - F y_c, F y_c = H M y_c */
         double uy[MAXD], Fy[MAXD];
-        for (int i = 0; i < u; i++) {
-            const double *M = A + (k3 + i) * n;
-            double t = 0.0;
-            for (int j = 0; j < nr; j++)
-                t += M[j] * y_c[j];
-            uy[i] = t;
-        }
-        for (int j = 0; j < rows; j++) {
-            double t = 0.0;
-            for (int i = 0; i < u; i++)
-                t += H[j * u + i] * uy[i];
-            Fy[j] = t;
-        }
+        mat_vec(A + k3 * n, u, nr, n, 1, y_c, uy); /* M y_c on the robot joints */
+        mat_vec(H, rows, u, u, 1, uy, Fy);
         if (square && p->lj0 >= 0)
-            for (int v = 0; v < n - nr; v++) {
-                const double *LJ = o + p->lj0 + v * nr;
-                double t = 0.0;
-                for (int j = 0; j < nr; j++)
-                    t += LJ[j] * Fy[j];
-                Fy[nr + v] = t;
-            }
+            mat_vec(o + p->lj0, n - nr, nr, nr, 1, Fy, Fy + nr);
         for (int j = 0; j < n; j++)
             ff[j] = y_c[j] - Fy[j];
     }
     for (int j = 0; j < n; j++)
         theta_new[j] = (q[j] + y0[j]) + (y1[j] + ff[j]) * p->dt; /* the reference path's association */
-    double w[MAXD];
-    for (int i = 0; i < u; i++) {
-        const double *M = A + (k3 + i) * n;
-        double s = 0.0;
-        for (int j = 0; j < nr; j++)
-            s += M[j] * (theta_new[j] - th[j]);
-        w[i] = p->kp * s + p->kd * (e_v[i] - u1[i]);
-    }
-    for (int j = 0; j < nr; j++) {
-        double s = 0.0;
-        for (int i = 0; i < u; i++)
-            s += H[j * u + i] * w[i];
-        tau[j] = s;
-    }
+    double w[MAXD], d[MAXD];
+    for (int j = 0; j < nr; j++)
+        d[j] = theta_new[j] - th[j];
+    mat_vec(A + k3 * n, u, nr, n, 1, d, w); /* M (theta_new - theta) */
+    for (int i = 0; i < u; i++)
+        w[i] = p->kp * w[i] + p->kd * (e_v[i] - u1[i]);
+    mat_vec(H, nr, u, u, 1, w, tau);
     if (!(contact > 0.5)) /* contact lost: the feedback on every joint */
         for (int j = 0; j < nr; j++)
             tau[j] = p->kp * (theta_new[j] - th[j]) + p->kd * ((y1[j] + ff[j]) - thd[j]);
     if (hold) { /* (I - F_p) P of the loose hold */
         const double *Jt = o + p->t0;
-        double Gt[9], Gt_inv[9], r3[3], s3[3], x[MAXD], Ax[MAXD], g[MAXD], trace = 0.0, inv_trace = 0.0;
-        for (int i = 0; i < 3; i++)
-            for (int k = 0; k < 3; k++) {
-                double t = 0.0;
-                for (int j = 0; j < n; j++)
-                    t += Jt[i * n + j] * Jt[k * n + j];
-                Gt[i * 3 + k] = t;
-            }
+        double Gt[9], Gt_inv[9], r3[3], s3[3], x[MAXD], Ax[MAXD], g[MAXD], Atg[MAXD], trace = 0.0, inv_trace = 0.0;
+        gram(Jt, 3, n, Gt);
         for (int i = 0; i < 3; i++)
             r3[i] = p->k_a * err[i] + p->d_a * vr[i];
         int good;
@@ -316,24 +313,11 @@ static int motion_one(const Motion *p, const double *o, const double *keep, cons
             for (int j = 0; j < n; j++)
                 x[j] = (Jt[j] * s3[0] + Jt[n + j] * s3[1] + Jt[2 * n + j] * s3[2]) - p->d_a * qd[j];
         }
-        for (int r = 0; r < R; r++) {
-            double t = 0.0;
-            for (int j = 0; j < n; j++)
-                t += A[r * n + j] * x[j];
-            Ax[r] = t;
-        }
-        for (int r = 0; r < R; r++) {
-            double t = 0.0;
-            for (int s = 0; s < R; s++)
-                t += Ginv[r * R + s] * Ax[s];
-            g[r] = t;
-        }
-        for (int j = 0; j < nr; j++) {
-            double t = 0.0;
-            for (int r = 0; r < R; r++)
-                t += A[r * n + j] * g[r];
-            tau[j] += x[j] - t;
-        }
+        mat_vec(A, R, n, n, 1, x, Ax); /* x - A^T (A A^T)^-1 A x */
+        mat_vec(Ginv, R, R, R, 1, Ax, g);
+        mat_vec(A, nr, R, 1, n, g, Atg);
+        for (int j = 0; j < nr; j++)
+            tau[j] += x[j] - Atg[j];
         ok = ok && good;
     }
     return ok;
@@ -490,37 +474,19 @@ static void filter_apply(const Stepper *w, const double *Jt, const double *Jp, c
     if (w->motion == MOTION_SELECTION) {
         const double *IS = BUF(w, A_IMS);
         double t3[3], s3[3];
-        for (int i = 0; i < 3; i++) {
-            double t = 0.0;
-            for (int j = 0; j < n; j++)
-                t += Jt[i * n + j] * x[j];
-            t3[i] = t;
-        }
+        mat_vec(Jt, 3, n, n, 1, x, t3);
         for (int i = 0; i < 3; i++)
             s3[i] = t3[0] * IS[i * 3] + t3[1] * IS[i * 3 + 1] + t3[2] * IS[i * 3 + 2];
         for (int j = 0; j < n; j++)
             y[j] = Jp[j * 3] * s3[0] + Jp[j * 3 + 1] * s3[1] + Jp[j * 3 + 2] * s3[2];
         return;
     }
-    double a[MAXD], g[MAXD];
-    for (int r = 0; r < k3; r++) {
-        double t = 0.0;
-        for (int j = 0; j < n; j++)
-            t += Jc[r * n + j] * x[j];
-        a[r] = t;
-    }
-    for (int r = 0; r < k3; r++) {
-        double t = 0.0;
-        for (int s = 0; s < k3; s++)
-            t += Gc_inv[r * k3 + s] * a[s];
-        g[r] = t;
-    }
-    for (int j = 0; j < n; j++) {
-        double t = 0.0;
-        for (int r = 0; r < k3; r++)
-            t += Jc[r * n + j] * g[r];
-        y[j] = x[j] - t;
-    }
+    double a[MAXD], g[MAXD], Jg[MAXD]; /* x - J_c^T (J_c J_c^T)^-1 J_c x */
+    mat_vec(Jc, k3, n, n, 1, x, a);
+    mat_vec(Gc_inv, k3, k3, k3, 1, a, g);
+    mat_vec(Jc, n, k3, 1, n, g, Jg);
+    for (int j = 0; j < n; j++)
+        y[j] = x[j] - Jg[j];
 }
 
 /* batch._Group._motion for p_ap and selection, one simulation: theta_new (n), tau (nr); returns ok
@@ -649,47 +615,17 @@ static int general_force(const Stepper *w, Py_ssize_t b, const double *o, const 
     int ok = 1;
     if (w->nw) { /* a passive robot joint that moves a contact: W and V = W^T E_f at this configuration */
         ok = passive_free_wrenches(Jc, n, k3, BUF(w, A_PCOL), w->nw, w->p.limit, W_step);
-        for (int a = 0; a < m; a++)
-            for (int c = 0; c < beta; c++) {
-                double t = 0.0;
-                for (int r = 0; r < k3; r++)
-                    t += W_step[r * m + a] * EfT[c * k3 + r];
-                V_step[a * beta + c] = t;
-            }
+        mat_mat(W_step, 1, m, EfT, 1, k3, m, k3, beta, V_step);
         Wf = W_step;
         V = V_step;
     }
     gram(Jc, k3, n, Gc);
-    for (int r = 0; r < k3; r++) /* G W (k3 x m) */
-        for (int c = 0; c < m; c++) {
-            double t = 0.0;
-            for (int i = 0; i < k3; i++)
-                t += Gc[r * k3 + i] * Wf[i * m + c];
-            CW[r * m + c] = t;
-        }
-    for (int a = 0; a < m; a++) /* U = W^T G W */
-        for (int c = 0; c < m; c++) {
-            double t = 0.0;
-            for (int r = 0; r < k3; r++)
-                t += Wf[r * m + a] * CW[r * m + c];
-            U[a * m + c] = t;
-        }
+    mat_mat(Gc, k3, 1, Wf, m, 1, k3, k3, m, CW); /* G W (k3 x m) */
+    mat_mat(Wf, 1, m, CW, m, 1, m, k3, m, U); /* U = W^T G W */
     ok = gram_inverse(U, m, w->p.limit, U_inv) && ok;
-    for (int a = 0; a < m; a++) /* Z = U^-1 V (m x beta) */
-        for (int c = 0; c < beta; c++) {
-            double t = 0.0;
-            for (int i = 0; i < m; i++)
-                t += U_inv[a * m + i] * V[i * beta + c];
-            Zm[a * beta + c] = t;
-        }
+    mat_mat(U_inv, m, 1, V, beta, 1, m, m, beta, Zm); /* Z = U^-1 V (m x beta) */
     double trace = 0.0, inv_trace = 0.0, padded = 0.0;
-    for (int a = 0; a < beta; a++) /* S = V^T Z, the padding's diagonal 1 */
-        for (int c = 0; c < beta; c++) {
-            double t = 0.0;
-            for (int i = 0; i < m; i++)
-                t += V[i * beta + a] * Zm[i * beta + c];
-            S[a * beta + c] = t;
-        }
+    mat_mat(V, 1, beta, Zm, beta, 1, beta, m, beta, S); /* S = V^T Z, the padding's diagonal 1 below */
     for (int a = 0; a < beta; a++) {
         trace += S[a * beta + a];
         padded += 1.0 - keep[a];
@@ -700,36 +636,14 @@ static int general_force(const Stepper *w, Py_ssize_t b, const double *o, const 
         inv_trace += S_inv[a * beta + a];
     const double kept = beta - padded, bound = kept * trace * (inv_trace - padded);
     ok = ok && good && bound <= w->p.limit && bound >= kept * kept * kept * FLOOR;
-    for (int a = 0; a < beta; a++) { /* e = E_f^T w */
-        double t = 0.0;
-        for (int r = 0; r < k3; r++)
-            t += EfT[a * k3 + r] * wrench[r];
-        e[a] = t;
-    }
-    for (int a = 0; a < beta; a++) {
-        double t = 0.0;
-        for (int c = 0; c < beta; c++)
-            t += S_inv[a * beta + c] * e[c];
-        s[a] = t;
-    }
-    for (int a = 0; a < m; a++) {
-        double t = 0.0;
-        for (int c = 0; c < beta; c++)
-            t += Zm[a * beta + c] * s[c];
-        g[a] = t;
-    }
-    for (int r = 0; r < k3; r++) {
-        double t = 0.0;
-        for (int a = 0; a < m; a++)
-            t += Wf[r * m + a] * g[a];
-        h[r] = t;
-    }
-    for (int j = 0; j < nr; j++) {
-        double t = 0.0;
-        for (int r = 0; r < k3; r++)
-            t += Jc[r * n + j] * h[r];
-        tau[j] += t;
-    }
+    double Jh[MAXD]; /* J_c^T W Z S^-1 E_f^T w */
+    mat_vec(EfT, beta, k3, k3, 1, wrench, e);
+    mat_vec(S_inv, beta, beta, beta, 1, e, s);
+    mat_vec(Zm, m, beta, beta, 1, s, g);
+    mat_vec(Wf, k3, m, m, 1, g, h);
+    mat_vec(Jc, nr, k3, 1, n, h, Jh);
+    for (int j = 0; j < nr; j++)
+        tau[j] += Jh[j];
     return ok;
 }
 
@@ -799,13 +713,7 @@ static void step_row(Stepper *w, Py_ssize_t b, const double *th, double *row)
     }
     for (int j = 0; j < nr; j++) /* the virtual joints' rates: -L_v J_cr theta_dot */
         qd[j] = thd[j];
-    for (int v = 0; v < n - nr; v++) {
-        const double *LJ = o + p.lj0 + v * nr;
-        double t = 0.0;
-        for (int j = 0; j < nr; j++)
-            t += LJ[j] * thd[j];
-        qd[nr + v] = t;
-    }
+    mat_vec(o + p.lj0, n - nr, nr, nr, 1, thd, qd + nr);
     /* the target: x0 (a first step: the measured pose), the path, the offset followed */
     const long long at = steps[b] < T - 1 ? steps[b] : T - 1;
     const double *disp = path + 6 * at, *v_path = disp + 3;
@@ -832,18 +740,8 @@ static void step_row(Stepper *w, Py_ssize_t b, const double *th, double *row)
         double Gc[MAXD * MAXD], Gc_inv[MAXD * MAXD], g[MAXD];
         gram(Jc, k3, n, Gc);
         good = gram_inverse(Gc, k3, p.limit, Gc_inv);
-        for (int r = 0; r < k3; r++) {
-            double t = 0.0;
-            for (int c = 0; c < k3; c++)
-                t += Gc_inv[r * k3 + c] * v_c[c];
-            g[r] = t;
-        }
-        for (int j = 0; j < n; j++) {
-            double t = 0.0;
-            for (int r = 0; r < k3; r++)
-                t += Jc[r * n + j] * g[r];
-            y_c[j] = t;
-        }
+        mat_vec(Gc_inv, k3, k3, k3, 1, v_c, g);
+        mat_vec(Jc, n, k3, 1, n, g, y_c);
     }
     if (w->motion == MOTION_CLOSED)
         good = motion_one(&p, o, p.mixed ? (const double *)BUF(w, A_KEEP) + b * R : NULL, theta_d, th, thd, contact,
@@ -863,28 +761,17 @@ static void step_row(Stepper *w, Py_ssize_t b, const double *th, double *row)
             wrench[r] = f_target[r] + w->kf * error + w->ki * next;
         }
         if (w->force == FORCE_MAP) { /* J_c^T M_f w, from the map */
-            const double *JM = o + w->jm0;
-            for (int j = 0; j < nr; j++) {
-                double t = 0.0;
-                for (int r = 0; r < k3; r++)
-                    t += JM[j * k3 + r] * wrench[r];
-                tau[j] += t;
-            }
+            double JMw[MAXD];
+            mat_vec(o + w->jm0, nr, k3, k3, 1, wrench, JMw);
+            for (int j = 0; j < nr; j++)
+                tau[j] += JMw[j];
         } else if (w->force == FORCE_PER_SIM) { /* (M_f w)^T J_cr, M_f of each simulation */
             const double *Mb = (const double *)BUF(w, A_MFT) + b * k3 * k3, *J_c = o + p.a0;
-            double v[MAXD];
-            for (int c = 0; c < k3; c++) {
-                double t = 0.0;
-                for (int r = 0; r < k3; r++)
-                    t += wrench[r] * Mb[r * k3 + c];
-                v[c] = t;
-            }
-            for (int j = 0; j < nr; j++) {
-                double t = 0.0;
-                for (int c = 0; c < k3; c++)
-                    t += v[c] * J_c[c * n + j];
-                tau[j] += t;
-            }
+            double v[MAXD], Jv[MAXD];
+            mat_vec(Mb, k3, k3, 1, k3, wrench, v);
+            mat_vec(J_c, nr, k3, 1, n, v, Jv);
+            for (int j = 0; j < nr; j++)
+                tau[j] += Jv[j];
         } else if (w->force == FORCE_GENERAL) {
             good = general_force(w, b, o, wrench, tau) && good;
         } else { /* Raibert and Craig: J_t^T S T w, S = I - (I - S), T the wrenches carried to the end effector */
