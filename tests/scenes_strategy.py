@@ -304,8 +304,11 @@ def _write(specs, contacts, ee, attachments, position, force, contact_force, way
     for r in specs:
         out += ["[[robots]]", f'name = "{r.name}"', f"base = {_fmt(r.base)}", f"base_angle = {_fmt(r.base_angle)}",
                 "links = ["]
+        # A passive joint's weight is held through the contacts, which can take far more torque of the
+        # active joints than the default limit (500 N m): loading refuses a robot that cannot hold itself.
+        limit = ", torque_limit = 1e5" if r.passive else ""
         for j, (length, mass, q) in enumerate(zip(r.lengths, r.masses, r.q)):
-            out.append(f'    {{ name = "{r.name}_j{j}", length = {_fmt(length)}, mass = {_fmt(mass)}, '
+            out.append(f'    {{ name = "{r.name}_j{j}", length = {_fmt(length)}, mass = {_fmt(mass)}{limit}, '
                        f'q = {_fmt(q)}{", active = false" if j in r.passive else ""} }},')
         out += ["]", ""]
     robot, link, point = ee
