@@ -1131,6 +1131,33 @@ static void add_figures(Stepper *w, Py_ssize_t i, const double *row)
     fig[F_N] += 1.0;
 }
 
+/* Step s of simulations 0..b-1 whose ok holds (ok NULL: every one) into the state and their rows into the
+   running figures; returns whether all of them were ok. */
+static int commit_rows(Stepper *w, Py_ssize_t b, Py_ssize_t s, const char *ok)
+{
+    const int n = w->p.n, k3 = w->p.k3;
+    double *theta_d = BUF(w, A_THD), *integral = BUF(w, A_INT), *applied = BUF(w, A_APP), *x0 = BUF(w, A_X0);
+    const double *theta_new = BUF(w, A_THD_NEW), *int_new = BUF(w, A_INT_NEW), *app_new = BUF(w, A_APP_NEW);
+    const double *x0_new = BUF(w, A_X0_NEW), *rows = (const double *)w->rows.buf + s * w->B * w->width;
+    char *first = BUF(w, A_FIRST);
+    long long *steps = BUF(w, A_STEPS);
+    int all = 1;
+    for (Py_ssize_t i = 0; i < b; i++) {
+        if (ok && !ok[i]) {
+            all = 0;
+            continue;
+        }
+        memcpy(theta_d + i * n, theta_new + i * n, sizeof(double) * n);
+        memcpy(integral + i * k3, int_new + i * k3, sizeof(double) * k3);
+        memcpy(applied + 3 * i, app_new + 3 * i, sizeof(double) * 3);
+        memcpy(x0 + 3 * i, x0_new + 3 * i, sizeof(double) * 3);
+        first[i] = 0;
+        steps[i] += 1;
+        add_figures(w, i, rows + i * w->width);
+    }
+    return all;
+}
+
 /* commit(b, s): the new state of simulations 0..b-1 whose ok is set (the step counted, first cleared,
    its row s added to its running figures); True where every one's is. */
 static PyObject *Stepper_commit(Stepper *w, PyObject *const *args, Py_ssize_t nargs)
@@ -1146,28 +1173,7 @@ static PyObject *Stepper_commit(Stepper *w, PyObject *const *args, Py_ssize_t na
     }
     if (!count_arg(args[0], w->B + 1, "b", &b) || !count_arg(args[1], w->chunk, "s", &s))
         return NULL;
-    const int n = w->p.n, k3 = w->p.k3;
-    const char *ok = BUF(w, A_OK);
-    double *theta_d = BUF(w, A_THD), *integral = BUF(w, A_INT), *applied = BUF(w, A_APP), *x0 = BUF(w, A_X0);
-    const double *theta_new = BUF(w, A_THD_NEW), *int_new = BUF(w, A_INT_NEW), *app_new = BUF(w, A_APP_NEW);
-    const double *x0_new = BUF(w, A_X0_NEW), *rows = (const double *)w->rows.buf + s * w->B * w->width;
-    char *first = BUF(w, A_FIRST);
-    long long *steps = BUF(w, A_STEPS);
-    int all = 1;
-    for (Py_ssize_t i = 0; i < b; i++) {
-        if (!ok[i]) {
-            all = 0;
-            continue;
-        }
-        memcpy(theta_d + i * n, theta_new + i * n, sizeof(double) * n);
-        memcpy(integral + i * k3, int_new + i * k3, sizeof(double) * k3);
-        memcpy(applied + 3 * i, app_new + 3 * i, sizeof(double) * 3);
-        memcpy(x0 + 3 * i, x0_new + 3 * i, sizeof(double) * 3);
-        first[i] = 0;
-        steps[i] += 1;
-        add_figures(w, i, rows + i * w->width);
-    }
-    return PyBool_FromLong(all);
+    return PyBool_FromLong(commit_rows(w, b, s, BUF(w, A_OK)));
 }
 
 static PyMethodDef Stepper_methods[] = {
@@ -1272,26 +1278,6 @@ done:
 /* ----------------------------------------------------- the whole call: controller and plants in one loop */
 #define MAXB_RUN 1024 /* simulations of one run_steps call */
 
-/* commit(b, s) of a step where every one of simulations 0..b-1 is ok (Stepper_commit's loop). */
-static void commit_ok(Stepper *w, Py_ssize_t b, Py_ssize_t s)
-{
-    const int n = w->p.n, k3 = w->p.k3;
-    double *theta_d = BUF(w, A_THD), *integral = BUF(w, A_INT), *applied = BUF(w, A_APP), *x0 = BUF(w, A_X0);
-    const double *theta_new = BUF(w, A_THD_NEW), *int_new = BUF(w, A_INT_NEW), *app_new = BUF(w, A_APP_NEW);
-    const double *x0_new = BUF(w, A_X0_NEW), *rows = (const double *)w->rows.buf + s * w->B * w->width;
-    char *first = BUF(w, A_FIRST);
-    long long *steps = BUF(w, A_STEPS);
-    for (Py_ssize_t i = 0; i < b; i++) {
-        memcpy(theta_d + i * n, theta_new + i * n, sizeof(double) * n);
-        memcpy(integral + i * k3, int_new + i * k3, sizeof(double) * k3);
-        memcpy(applied + 3 * i, app_new + 3 * i, sizeof(double) * 3);
-        memcpy(x0 + 3 * i, x0_new + 3 * i, sizeof(double) * 3);
-        first[i] = 0;
-        steps[i] += 1;
-        add_figures(w, i, rows + i * w->width);
-    }
-}
-
 PyDoc_STRVAR(run_steps_doc,
 "run_steps(stepper, plants, row_step, raw, before, unsolved, b, s, count) -> done\n\n"
 "Up to `count` whole steps of simulations 0..b-1 of a Stepper's group in one call (batch._Group.run):\n"
@@ -1384,7 +1370,7 @@ static PyObject *run_steps(PyObject *self, PyObject *const *args, Py_ssize_t nar
                 refused = 1;
             }
         }
-        commit_ok(w, b, s + done);
+        commit_rows(w, b, s + done, NULL);
         done++;
         if (refused)
             break;
