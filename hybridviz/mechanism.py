@@ -251,10 +251,9 @@ class Mechanism:
                           f"{_count(alpha, 'essential motion')} and {_count(beta, 'essential force')} need "
                           f"{alpha + beta} actuators "
                           f"(one per essential variable), but the scene has {active} active joints")
-        directions_p, directions_f = scene.position_directions(), scene.force_directions()
+        directions_p = scene.position_directions()
         E_p = np.array([directions_p[a] for a in scene.essential_position], dtype=float).reshape(-1, 3).T
-        E_f = np.array([directions_f[a] for a in scene.essential_force],
-                       dtype=float).reshape(-1, 3 * self.n_contacts).T
+        E_f = self._default_E_f()
         q = self.q_start
         J_t, J_c = self.jacobians(q)
         P_ap, P_af = method.allowable_projectors(J_c)
@@ -277,6 +276,12 @@ class Mechanism:
         if not force.feasible:
             raise _refuse(scene, "defaults.essential_force",
                           f"the default task is impossible at the start: {force.reason}")
+
+    def _default_E_f(self) -> np.ndarray:
+        """E_f (3k, beta) of the scene's default essential forces, by their directions' names."""
+        directions = self.scene.force_directions()
+        return np.array([directions[a] for a in self.scene.essential_force],
+                        dtype=float).reshape(-1, 3 * self.n_contacts).T
 
     def gravity_torques(self, q: np.ndarray) -> np.ndarray:
         """Return g(q) (n,): the generalized forces of the scene's gravity on every joint (the
@@ -305,8 +310,7 @@ class Mechanism:
         active = np.flatnonzero(self.active)
         if not active.size:
             return
-        directions = scene.force_directions()
-        E_f = np.array([directions[a] for a in scene.essential_force], dtype=float).reshape(-1, 3 * self.n_contacts).T
+        E_f = self._default_E_f()
         fix = ("the robots cannot hold their own weight at the start",
                "raise torque_limit (at most 1e5 N m), make the links lighter or shorter, or set gravity = [0, 0]")
         statics = (active, self.gravity_torques(self.q_start), self.jacobians(self.q_start)[1].T,

@@ -582,15 +582,16 @@ class _Group:
             if kept and kept[-1] == T - 1:
                 record = records[-1] = _record_of(records[-1], sim._layout)
             else:
-                record = _record_of(self._record_tuple(rows[-1], own, errors), sim._layout)
+                record = _record_of(self._record_tuples(rows[-1:], own, errors)[0], sim._layout)
             sim._latest = record
             if kept:
                 sim._pending = True
 
     def _record_tuples(self, rows: np.ndarray, own: list[int] | None, errors: int) -> list[tuple]:
-        """:meth:`_record_tuple` of every row of `rows` (T, width + 3), the same numbers: t scaled, a
-        simulation's own error columns picked and the block turned into floats once, not a row at a time
-        (a 20 s run of every step is 20,000 rows)."""
+        """A history's tuple of every row of `rows` (T, width + 3): t (the step index times dt), the
+        record's numbers with a simulation's own essential errors in its order, contact and the saturated
+        joints' names; the block turned into floats once, not a row at a time (a 20 s run of every step
+        is 20,000 rows)."""
         w, alpha, names = self.width, self.alpha, self._names
         columns = (slice(0, w) if own is None else
                    [*range(errors), *(errors + a for a in own), *range(errors + alpha, w)])
@@ -601,16 +602,6 @@ class _Group:
         contact, bits = (rows[:, w] > 0.5).tolist(), rows[:, w + 1].tolist()
         return [(*values, touching, names(saturated) if saturated else ())
                 for values, touching, saturated in zip(block.tolist(), contact, bits)]
-
-    def _record_tuple(self, row: np.ndarray, own: list[int] | None, errors: int) -> tuple:
-        """A history's tuple from a buffered row: t (the step index times dt), the record's numbers with a
-        simulation's own essential errors in its order, contact and the saturated joints' names."""
-        w, alpha = self.width, self.alpha
-        values = row[:w].tolist()
-        values[0] *= self.dt
-        if own is not None:
-            values = values[:errors] + [values[errors + a] for a in own] + values[errors + alpha:]
-        return (*values, bool(row[w] > 0.5), self._names(row[w + 1]))
 
     def _names(self, bits: float) -> tuple[str, ...]:
         """The names of the joints whose torque was clipped, from a row's saturation bits."""
